@@ -1,0 +1,102 @@
+"""``hapticpose data info`` and ``hapticpose data convert``."""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass, field
+
+from hapticpose._cli.common import CliError, stderr_console, stdout_console, write_json
+
+
+@dataclass
+class DataInfoConfig:
+    """Options of ``data info``."""
+
+    paths: list[str] = field(default_factory=list)
+    json: bool = False
+    strict: bool = False
+
+
+@dataclass
+class DataConvertConfig:
+    """Options of ``data convert``."""
+
+    paths: list[str] = field(default_factory=list)
+    out: str = ""
+    strict: bool = False
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add the ``data`` command group."""
+    p = sub.add_parser("data", help="inspect and convert episode data")
+    dsub = p.add_subparsers(dest="data_command", required=True, metavar="{info,convert}")
+    info = dsub.add_parser("info", help="summarise episodes below PATH(s)")
+    info.add_argument("paths", nargs="+", metavar="PATH")
+    info.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    info.add_argument("--strict", action="store_true", help="any bad file is fatal")
+    info.set_defaults(func=lambda a: data_info(DataInfoConfig(a.paths, a.json, a.strict)))
+    conv = dsub.add_parser("convert", help="published pickles → the project's own store")
+    conv.add_argument("paths", nargs="+", metavar="PATH")
+    conv.add_argument("--out", required=True, metavar="DIR")
+    conv.add_argument("--strict", action="store_true", help="any bad file is fatal")
+    conv.set_defaults(func=lambda a: data_convert(DataConvertConfig(a.paths, a.out, a.strict)))
+
+
+def data_info(cfg: DataInfoConfig) -> int:
+    """Summarise the episodes below ``cfg.paths``; exit 1 when bad files were found."""
+    from hapticpose.data import load_episodes, summarize
+
+    result = load_episodes(cfg.paths, strict=cfg.strict, progress=None)
+    summary = summarize(result)
+    err = stderr_console()
+    for e in result.errors:
+        err.print(f"[red]bad file:[/red] {e}", highlight=False, soft_wrap=True)
+    if cfg.json:
+        write_json(summary, None)
+    else:
+        print_summary_table(summary)
+    return 1 if result.errors else 0
+
+
+def print_summary_table(summary: dict) -> None:
+    """Print a data summary (from `hapticpose.data.summarize`) as a table."""
+    from rich.table import Table
+
+    t = Table(title=f"{summary['episodes']} episodes, {summary['rows']} rows "
+                    f"({summary['files']} files, {summary['duplicates_skipped']} duplicates "
+                    f"skipped, {summary['bad_files']} bad)")
+    for col in ("object", "files", "duplicates", "episodes", "rows", "plans", "end reasons"):
+        t.add_column(col, justify="left" if col in ("object", "end reasons") else "right")
+    for obj, s in summary["objects"].items():
+        reasons = ", ".join(f"{k} {v}" for k, v in s["end_reasons"].items())
+        t.add_row(obj, str(s["files"]), str(s["duplicates_skipped"]), str(s["episodes"]),
+                  str(s["rows"]), str(s["plans"]), reasons)
+    out = stdout_console()
+    out.print(t)
+    for sess in summary["sessions"]:
+        out.print(f"session {sess['settings']}: {sess['episodes']} episodes", highlight=False)
+
+
+def data_convert(cfg: DataConvertConfig) -> int:
+    """Convert all episodes below ``cfg.paths`` into an episode store at ``cfg.out``."""
+    from pathlib import Path
+
+    from hapticpose.data import EpisodeStore, load_episodes
+
+    out = Path(cfg.out)
+    if out.exists() and not out.is_dir():
+        raise CliError(f"{out}: --out must be a directory")
+    result = load_episodes(cfg.paths, strict=cfg.strict, progress=None)
+    err = stderr_console()
+    for e in result.errors:
+        err.print(f"[red]bad file:[/red] {e}", highlight=False, soft_wrap=True)
+    store = EpisodeStore(out)
+    from rich.progress import Progress
+
+    with Progress(console=err, transient=True) as prog:
+        task = prog.add_task("writing episodes", total=len(result.episodes))
+        store.write(result.episodes, on_written=lambda _ep: prog.advance(task))
+    err.print(f"wrote {len(result.episodes)} episodes to {out} "
+              f"({result.duplicates_skipped} duplicates skipped, {len(result.errors)} bad files)",
+              highlight=False)
+    return 1 if result.errors else 0
