@@ -1,0 +1,37 @@
+"""Names of the estimators the command line offers, and where each is implemented.
+
+Entries are import paths (``module:Class``) so this file never has to change when a backend is
+added or rewritten, and importing it costs nothing. Each class implements `Estimator` and has a
+``from_models(models, *, seed=0, **options)`` classmethod.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+ESTIMATORS: dict[str, str] = {
+    "observation": "hapticpose.estimation.observation_only:ObservationOnly",
+    "ukf": "hapticpose.estimation.filters.ukf:UnscentedKalmanFilter",
+    "pf": "hapticpose.estimation.filters.particle:ParticleFilter",
+    "fixed-lag": "hapticpose.estimation.smoothers.fixed_lag:FixedLagSmoother",
+    "smoother": "hapticpose.estimation.smoothers.batch:BatchSmoother",
+}
+
+
+def estimator_class(name: str) -> type:
+    """The class registered under ``name``.
+
+    Raises:
+        KeyError: unknown name (the message lists the valid ones).
+        ImportError: the backend is not built / not importable.
+    """
+    if name not in ESTIMATORS:
+        raise KeyError(f"unknown estimator {name!r}; valid: {', '.join(ESTIMATORS)}")
+    module, _, cls = ESTIMATORS[name].partition(":")
+    return getattr(importlib.import_module(module), cls)
+
+
+def make_estimator(name: str, models: Any, *, seed: int = 0, **options: Any) -> Any:
+    """Build the estimator ``name`` from a trained model set."""
+    return estimator_class(name).from_models(models, seed=seed, **options)
