@@ -19,12 +19,21 @@ import numpy as np
 from hapticpose.data.episode import Episode, wrap_angle
 from hapticpose.data.errors import DatasetError, UnsafePickleError
 
+def _latin1_encode(text: str, encoding: str = "latin1") -> bytes:
+    """``_codecs.encode`` as Python-3 protocol-2 pickles use it for bytes, limited to latin-1."""
+    if not isinstance(text, str) or encoding not in ("latin1", "latin-1"):
+        raise pickle.UnpicklingError("_codecs.encode is allowed only for latin-1 text")
+    return text.encode("latin1")
+
+
 #: Globals a published pickle may reference: numpy array reconstruction and nothing else.
 #: Python-2 numpy pickles name ``numpy.core.multiarray``; numpy 2 moved it to ``numpy._core``.
 _ALLOWED_GLOBALS: dict[tuple[str, str], Any] = {
     ("numpy.core.multiarray", "_reconstruct"): np._core.multiarray._reconstruct,
     ("numpy._core.multiarray", "_reconstruct"): np._core.multiarray._reconstruct,
     ("numpy", "ndarray"): np.ndarray,
+    # Python 3 writes bytes in protocol 2 as _codecs.encode(str, "latin1"); re-saved files use it.
+    ("_codecs", "encode"): _latin1_encode,
     ("numpy", "dtype"): np.dtype,
     ("numpy.core.multiarray", "scalar"): np._core.multiarray.scalar,
     ("numpy._core.multiarray", "scalar"): np._core.multiarray.scalar,

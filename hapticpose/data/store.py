@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import json
 import os
+import re
+import struct
 import tempfile
 import zipfile
 from collections.abc import Callable, Iterable
@@ -58,11 +60,21 @@ def _episode_metadata(ep: Episode) -> dict[str, Any]:
 _WIDTHS = {"time": 1, "features": 6, "action": 2, "pose": 3, "setpoint": 2}
 
 
+def _npy_bytes(arr: np.ndarray) -> bytes:
+    import io
+
+    buf = io.BytesIO()
+    np.lib.format.write_array(buf, arr, allow_pickle=False)
+    return buf.getvalue()
+
+
 def episode_to_npz_bytes(ep: Episode) -> bytes:
-    """Serialise an episode to the bytes of an ``.npz``.
+    """Serialise an episode to the bytes of an ``.npz`` (a valid archive for `numpy.load`).
 
     One float64 ``table`` (T, n) holds every array side by side (column layout in the metadata),
-    and ``metadata_json`` holds the rest as a JSON string: two members, so loading is fast.
+    and ``metadata_json`` holds the rest as a JSON string. Members are stored uncompressed with
+    sizes in their local headers, which lets `read_episode_file` read them without the zip
+    machinery (several times faster than `numpy.load`).
     """
     import io
 
@@ -72,9 +84,42 @@ def episode_to_npz_bytes(ep: Episode) -> bytes:
     # A list, not a dict: JSON is written with sorted keys and the order matters.
     meta["columns"] = [[k, _WIDTHS[k]] for k in present]
     buf = io.BytesIO()
-    np.savez(buf, table=np.ascontiguousarray(table, dtype="<f8"),
-             metadata_json=np.array(json.dumps(meta, sort_keys=True)))
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_STORED) as zf:
+        zf.writestr("table.npy", _npy_bytes(np.ascontiguousarray(table, dtype="<f8")))
+        zf.writestr("metadata_json.npy", _npy_bytes(np.array(json.dumps(meta, sort_keys=True))))
     return buf.getvalue()
+
+
+_LOCAL_HEADER = struct.Struct("<4s2B4HL2L2H")
+_NPY_HEADER = re.compile(rb"\{'descr': '([<|][fU]\d+)', 'fortran_order': False, "
+                         rb"'shape': \((\d*),? ?(\d*),?\), \}")
+
+
+def _fast_members(data: bytes) -> dict[str, np.ndarray] | None:
+    """Parse the stored members of an archive written by `episode_to_npz_bytes`, or ``None``."""
+    out: dict[str, np.ndarray] = {}
+    pos = 0
+    while data[pos:pos + 4] == b"PK\x03\x04":
+        (_, _, _, flags, method, _, _, _, csize, usize, nlen, xlen) = _LOCAL_HEADER.unpack_from(
+            data, pos)
+        if method != 0 or flags & 0x08 or csize != usize:
+            return None
+        name = data[pos + 30:pos + 30 + nlen].decode("ascii", "replace")
+        start = pos + 30 + nlen + xlen
+        member = data[start:start + csize]
+        if len(member) != csize or member[:8] != b"\x93NUMPY\x01\x00":
+            return None
+        hlen = int.from_bytes(member[8:10], "little")
+        m = _NPY_HEADER.match(member[10:10 + hlen].rstrip(b" \n"))
+        if m is None:
+            return None
+        shape = tuple(int(d) for d in m.groups()[1:] if d)
+        arr = np.frombuffer(member, dtype=np.dtype(m.group(1).decode()), offset=10 + hlen)
+        if arr.size != int(np.prod(shape)):
+            return None
+        out[name.removesuffix(".npy")] = arr.reshape(shape)
+        pos = start + csize
+    return out or None
 
 
 def write_episode_file(path: str | Path, ep: Episode) -> Path:
@@ -92,20 +137,30 @@ def read_episode_file(path: str | Path) -> Episode:
     """
     p = Path(path).absolute()
     try:
-        with np.load(p, allow_pickle=False) as z:
-            if "metadata_json" not in z.files or "table" not in z.files:
-                raise DatasetError("not a hapticpose episode file (no table/metadata_json)",
-                                   path=str(p))
-            meta = json.loads(str(z["metadata_json"]))
-            table = z["table"]
-    except DatasetError:
-        raise
+        data = p.read_bytes()
     except FileNotFoundError:
         raise DatasetError("file does not exist", path=str(p)) from None
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError, KeyError,
-            json.JSONDecodeError) as exc:
-        raise DatasetError(f"corrupt episode file ({type(exc).__name__}: {exc})",
-                           path=str(p)) from None
+    except OSError as exc:
+        raise DatasetError(f"cannot read file ({exc.strerror})", path=str(p)) from None
+    members = _fast_members(data)
+    if members is None:  # written by another tool, or damaged: let numpy's reader decide
+        try:
+            import io
+
+            with np.load(io.BytesIO(data), allow_pickle=False) as z:
+                members = {k: z[k] for k in z.files}
+        except (OSError, ValueError, zipfile.BadZipFile, EOFError, KeyError) as exc:
+            raise DatasetError(f"corrupt episode file ({type(exc).__name__}: {exc})",
+                               path=str(p)) from None
+    if "metadata_json" not in members or "table" not in members:
+        raise DatasetError("not a hapticpose episode file (no table/metadata_json)", path=str(p))
+    try:
+        meta = json.loads(str(members["metadata_json"]))
+    except (json.JSONDecodeError, TypeError) as exc:
+        raise DatasetError(f"corrupt episode metadata ({exc})", path=str(p)) from None
+    table = members["table"]
+    if table.dtype.kind != "f":
+        raise DatasetError(f"episode table must be float, got {table.dtype}", path=str(p))
     try:
         columns = [(str(k), int(w)) for k, w in meta["columns"]]
         if table.ndim != 2 or table.shape[1] != sum(w for _, w in columns):
