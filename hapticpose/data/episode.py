@@ -41,11 +41,10 @@ def _check_array(
     if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
         want = "(" + ", ".join("T" if s is None else str(s) for s in shape) + ")"
         raise DatasetError(f"{name} must have shape {want}, got {arr.shape}", path=source)
-    if not allow_nan:
-        bad = ~np.isfinite(arr)
-        if bad.any():
-            row = int(np.argwhere(bad)[0][0])
-            raise DatasetError(f"{name} has a non-finite value", path=source, row=row)
+    # One reduction on the common (valid) path; locate the bad row only when there is one.
+    if not allow_nan and not np.isfinite(arr).all():
+        row = int(np.argwhere(~np.isfinite(arr))[0][0])
+        raise DatasetError(f"{name} has a non-finite value", path=source, row=row)
     return arr
 
 
@@ -98,8 +97,8 @@ class Episode:
         setpoint = None
         if self.setpoint is not None:
             setpoint = _check_array("setpoint", self.setpoint, (n, 2), source=src)
-        steps = np.diff(time)
-        if (steps <= 0).any():
+        steps = time[1:] - time[:-1]
+        if n > 1 and steps.min() <= 0:
             row = int(np.argmax(steps <= 0)) + 1
             raise DatasetError("time is not strictly increasing", path=src, row=row)
         if self.end_reason not in END_REASONS:
