@@ -50,7 +50,8 @@ def test_imports_point_down(path):
     for name in _imports(path):
         parts = name.split(".")
         if parts[0] == "hapticpose" and top in ALLOWED and len(parts) > 1:
-            assert parts[1] in ALLOWED[top], f"{rel} imports {name}: {top} may not import {parts[1]}"
+            assert parts[1] in ALLOWED[top], \
+                f"{rel} imports {name}: {top} may not import {parts[1]}"
         if parts[0] in SDK_HOMES:
             homes = SDK_HOMES[parts[0]]
             assert any(str(rel).startswith(h) for h in homes), \

@@ -19,6 +19,7 @@ import numpy as np
 from hapticpose.data.episode import Episode, wrap_angle
 from hapticpose.data.errors import DatasetError, UnsafePickleError
 
+
 def _latin1_encode(text: str, encoding: str = "latin1") -> bytes:
     """``_codecs.encode`` as Python-3 protocol-2 pickles use it for bytes, limited to latin-1."""
     if not isinstance(text, str) or encoding not in ("latin1", "latin-1"):
@@ -95,7 +96,8 @@ def _array(payload: dict, key: str, path: str, ncols: int) -> np.ndarray:
     if value.ndim == 1 and ncols == 1:
         value = value[:, None]
     if value.ndim != 2 or value.shape[1] < ncols:
-        raise DatasetError(f"key {key!r} must have shape (T, {ncols}), got {value.shape}", path=path)
+        raise DatasetError(f"key {key!r} must have shape (T, {ncols}), got {value.shape}",
+                           path=path)
     return value.astype(np.float64, copy=False)
 
 

@@ -76,7 +76,7 @@ def split_episodes(episodes: Sequence[Episode], config: SplitConfig | None = Non
             acc += cfg.fractions[r]
             bounds.append(round(acc * n))
         start = 0
-        for r, stop in zip(roles, bounds):
+        for r, stop in zip(roles, bounds, strict=True):
             # Every role with a positive share gets at least one unit when there are enough.
             stop = max(stop, start + 1) if n >= len(roles) else stop
             for k in ordered[start:stop]:

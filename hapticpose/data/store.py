@@ -231,12 +231,14 @@ class EpisodeStore:
         try:
             manifest = json.loads(self.manifest_path.read_text())
         except (OSError, json.JSONDecodeError) as exc:
-            raise DatasetError(f"unreadable manifest ({exc})", path=str(self.manifest_path)) from None
+            raise DatasetError(f"unreadable manifest ({exc})",
+                               path=str(self.manifest_path)) from None
         if manifest.get("format") != STORE_FORMAT:
             raise DatasetError("not a hapticpose episode store", path=str(self.manifest_path))
         if manifest.get("version", 0) > STORE_VERSION:
             raise DatasetError(f"store version {manifest.get('version')} is newer than this "
-                               f"hapticpose supports ({STORE_VERSION})", path=str(self.manifest_path))
+                               f"hapticpose supports ({STORE_VERSION})",
+                               path=str(self.manifest_path))
         return manifest
 
     def write(self, episodes: Iterable[Episode], *, manifest_every: int = 25,

@@ -91,7 +91,7 @@ class Hand(abc.ABC):
     def release(self) -> None:
         """Open the fingers (ends the episode)."""
 
-    def close(self) -> None:
+    def close(self) -> None:  # noqa: B027 - optional hook, most backends have nothing to free
         """Free the backend's resources (ports, simulators). Safe to call twice."""
 
     def true_pose(self) -> np.ndarray | None:

@@ -21,7 +21,8 @@ class ReplayHand(Hand):
         self._ended: str | None = None
 
     def _sample(self) -> HapticSample:
-        return HapticSample.from_features(self.episode.time[self._t], self.episode.features[self._t])
+        ep = self.episode
+        return HapticSample.from_features(ep.time[self._t], ep.features[self._t])
 
     def grasp(self) -> HapticSample:  # noqa: D102
         self._t = 0

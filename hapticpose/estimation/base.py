@@ -95,7 +95,8 @@ class Filter(Estimator):
         """Start a new episode (with the initial glance as a prior when given)."""
 
     @abc.abstractmethod
-    def step(self, features: np.ndarray, action: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    def step(self, features: np.ndarray, action: np.ndarray | None
+             ) -> tuple[np.ndarray, np.ndarray]:
         """Fuse one sample.
 
         Args:
