@@ -15,8 +15,8 @@ class Controller(abc.ABC):
     """
 
     @abc.abstractmethod
-    def reset(self, goal_mm: np.ndarray) -> None:
-        """Start a new reach towards ``goal_mm``."""
+    def reset(self, goal_mm: np.ndarray, glance: np.ndarray | None = None) -> None:
+        """Start a new reach towards ``goal_mm`` (``glance``: (3,) initial pose for glance sets)."""
 
     @abc.abstractmethod
     def act(self, features: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> np.ndarray:

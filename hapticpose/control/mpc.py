@@ -1,0 +1,151 @@
+"""Random-shooting MPC over the learned models: MPC without critic (w1 = 1) and MPC-Critic.
+
+Each control step samples m action sequences of horizon H uniformly within the action bounds,
+propagates them with the feature-space transition model (`rollout`), evaluates Γ (and the critic)
+on every predicted state and executes the first action of the cheapest sequence (the paper's
+MPC-Critic). Γ's output is shifted by the belief: predicted position = Γ(x̂_τ) + (μ_t − Γ(x_t)),
+so the controller is driven by the online estimator (whose mean carries what the filter learned
+about Γ's slowly varying bias), not by Γ alone.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from hapticpose.control.base import Controller
+from hapticpose.control.costs import ShootingCost
+from hapticpose.control.rollout import FeatureBuffer, RolloutModel, rollout
+
+
+@dataclass(frozen=True)
+class MPCConfig:
+    """Random-shooting MPC settings.
+
+    Attributes:
+        samples: m, action sequences per step.
+        horizon: H, steps per sequence.
+        w1: weight of the squared goal distance.
+        w2: weight of the critic's expected squared error.
+        goal_epsilon_mm: the reach ends when the believed position is this close to the goal.
+        correct_bias: shift Γ predictions by (belief mean − Γ now); False gives the paper's raw Γ.
+        seed: seed of the action sampler.
+    """
+
+    samples: int = 1000
+    horizon: int = 10
+    w1: float = 1.0
+    w2: float = 0.0
+    goal_epsilon_mm: float = 2.0
+    correct_bias: bool = True
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.samples < 1 or self.horizon < 1:
+            raise ValueError("MPCConfig: samples and horizon must be ≥ 1")
+
+
+#: The paper's two random-shooting variants.
+MPC_PLAIN = MPCConfig(w1=1.0, w2=0.0)
+MPC_CRITIC = MPCConfig(w1=0.8, w2=0.2)
+
+
+class ModelPredictiveController(Controller):
+    """Shared machinery of the MPC controllers: feature buffer, goal, belief shift, bounds.
+
+    Args:
+        model: the learned models as a `RolloutModel`.
+        action_low: (2,) lower action bound (the hand's).
+        action_high: (2,) upper action bound.
+        seed: seed of the torch generator (same seed, same calls → same actions).
+    """
+
+    def __init__(self, model: RolloutModel, action_low: np.ndarray, action_high: np.ndarray,
+                 seed: int = 0):
+        self.model = model
+        self.low = torch.as_tensor(np.asarray(action_low, dtype=np.float32))
+        self.high = torch.as_tensor(np.asarray(action_high, dtype=np.float32))
+        if self.low.shape != (2,) or self.high.shape != (2,) or bool((self.low > self.high).any()):
+            raise ValueError("action bounds must be (2,) with low ≤ high")
+        self.seed = int(seed)
+        self.generator = torch.Generator().manual_seed(self.seed)
+        self.buffer = FeatureBuffer(model.buffer_length)
+        self.goal = torch.zeros(2)
+        self.goal_mm = np.zeros(2)
+        self.glance: torch.Tensor | None = None
+        #: (H, 2) predicted positions of the last chosen sequence (for plots and tests).
+        self.last_plan: np.ndarray | None = None
+        self.last_cost: float = float("nan")
+
+    def reset(self, goal_mm: np.ndarray, glance: np.ndarray | None = None) -> None:
+        goal = np.asarray(goal_mm, dtype=np.float64)
+        if goal.shape != (2,):
+            raise ValueError(f"goal_mm must have shape (2,), got {goal.shape}")
+        self.goal_mm = goal
+        self.goal = torch.as_tensor(goal, dtype=torch.float32)
+        self.glance = None if glance is None else torch.as_tensor(
+            np.asarray(glance, dtype=np.float32).reshape(3))
+        self.buffer.reset()
+        self.last_plan = None
+
+    def uniform_actions(self, n: int, horizon: int) -> torch.Tensor:
+        """(n, H, 2) actions uniform within the bounds."""
+        u = torch.rand((n, horizon, 2), generator=self.generator)
+        return self.low + u * (self.high - self.low)
+
+    def position_shift(self, buffer: torch.Tensor, mean: np.ndarray, correct: bool
+                       ) -> torch.Tensor:
+        """(2,) added to Γ's predicted positions so that Γ(now) + shift = the belief mean."""
+        if not correct:
+            return torch.zeros(2)
+        with torch.inference_mode():
+            g = None if self.glance is None else self.glance.reshape(1, 3)
+            now = self.model.observe(buffer[-self.model.window:].unsqueeze(0), g)[0, :2]
+        return torch.as_tensor(np.asarray(mean[:2], dtype=np.float32)) - now
+
+    @staticmethod
+    def check_belief(features: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> None:
+        """Shape checks at the boundary."""
+        if np.shape(features) != (6,) or np.shape(mean) != (3,) or np.shape(cov) != (3, 3):
+            raise ValueError("act expects features (6,), mean (3,), cov (3, 3); got "
+                             f"{np.shape(features)}, {np.shape(mean)}, {np.shape(cov)}")
+
+
+class RandomShootingMPC(ModelPredictiveController):
+    """The paper's MPC (``MPC_PLAIN``) and MPC-Critic (``MPC_CRITIC``).
+
+    Args:
+        model: the learned models.
+        cfg: `MPCConfig` (weights, m, H, ε).
+        action_low: (2,) hand action bound.
+        action_high: (2,) hand action bound.
+    """
+
+    def __init__(self, model: RolloutModel, cfg: MPCConfig, action_low: np.ndarray,
+                 action_high: np.ndarray):
+        super().__init__(model, action_low, action_high, seed=cfg.seed)
+        self.cfg = cfg
+        self.cost = ShootingCost(cfg.w1, cfg.w2)
+
+    def plan(self, buffer: torch.Tensor, mean: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        """Sample, roll out and score; returns ``(actions (m, H, 2), costs (m,))``."""
+        actions = self.uniform_actions(self.cfg.samples, self.cfg.horizon)
+        res = rollout(self.model, buffer, actions, self.glance, with_critic=self.cost.uses_critic)
+        shift = self.position_shift(buffer, mean, self.cfg.correct_bias)
+        position = res.pose[..., :2] + shift
+        costs = self.cost(position, res.sigma, self.goal)
+        best = int(torch.argmin(costs))
+        self.last_plan = position[best].numpy().astype(np.float64)
+        self.last_cost = float(costs[best])
+        return actions, costs
+
+    def act(self, features: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
+        self.check_belief(features, mean, cov)
+        self.buffer.push(features)
+        actions, costs = self.plan(self.buffer.tensor(), mean)
+        return actions[int(torch.argmin(costs)), 0].numpy().astype(np.float64)
+
+    def done(self, mean: np.ndarray, cov: np.ndarray) -> bool:
+        return bool(np.hypot(*(np.asarray(mean)[:2] - self.goal_mm)) < self.cfg.goal_epsilon_mm)

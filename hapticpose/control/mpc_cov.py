@@ -1,0 +1,144 @@
+"""Covariance-aware MPC (MPC-cov): MPPI on the expected cost ‖μ − p_g‖² + tr Σ_p.
+
+Per control step: perturb a warm-started nominal sequence with Gaussian noise (plus a share of
+uniform samples for exploration, the nominal itself and the zero action "hold"), clip to the
+bounds, roll out all m × H with the transition model, and score each sequence by the expected
+squared distance of the TRUE position from the goal:
+
+    E‖p_τ − p_g‖² = ‖μ_τ − p_g‖² + tr Σ_τ,
+    μ_τ = Γ(x̂_τ) + (μ_t − Γ(x_t))                      (belief-shifted Γ prediction)
+    P_τ = Σ_t,pos + J Σ_{j≤τ} diag(var_j) Jᵀ            (belief + transition uncertainty through Γ)
+    Σ_τ = (P_τ⁻¹ + R_τ⁻¹)⁻¹,  R_τ = diag(critic σ_x², σ_y²) at x̂_τ
+
+(J: Γ's Jacobian w.r.t. the newest feature row at the current state). The nominal is updated with
+MPPI weights softmax(−(S − min S)/λ), λ relative to the cost spread. The reach stops when the
+estimator's 95% position region lies inside the goal tolerance — not when the mean does.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from hapticpose.control.costs import ExpectedPositionCost, region95_inside, region95_radius_mm
+from hapticpose.control.mpc import ModelPredictiveController
+from hapticpose.control.rollout import RolloutModel, observe_jacobian, rollout
+
+
+@dataclass(frozen=True)
+class MPCCovConfig:
+    """MPC-cov (MPPI) settings.
+
+    Attributes:
+        samples: m sequences per step.
+        horizon: H.
+        noise_fraction: std of the MPPI perturbation as a fraction of the action range.
+        explore_fraction: share of the m samples drawn uniformly within the bounds.
+        temperature: λ as a fraction of (median − min) of the step's costs.
+        tolerance_mm: goal radius the 95% region must fit in (the 4 mm success criterion).
+        use_critic: fuse the critic's R_τ into Σ_τ.
+        use_transition_var: add the transition model's variance (through Γ's Jacobian).
+        stop_mean_mm: the reach also ends once the mean is this close AND the 95% region radius
+            has not shrunk for ``patience`` steps (an estimator that can never be that sure would
+            otherwise keep pushing the object until the step budget runs out).
+        patience: steps, see ``stop_mean_mm``.
+        seed: sampler seed.
+    """
+
+    samples: int = 1000
+    horizon: int = 10
+    noise_fraction: float = 0.3
+    explore_fraction: float = 0.1
+    temperature: float = 0.1
+    tolerance_mm: float = 4.0
+    use_critic: bool = True
+    use_transition_var: bool = True
+    stop_mean_mm: float = 1.0
+    patience: int = 10
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.samples < 3 or self.horizon < 1:
+            raise ValueError("MPCCovConfig: samples must be ≥ 3 and horizon ≥ 1")
+        if not 0.0 <= self.explore_fraction <= 1.0:
+            raise ValueError("MPCCovConfig: explore_fraction must be in [0, 1]")
+
+
+class CovarianceAwareMPC(ModelPredictiveController):
+    """MPC-cov: MPPI on the expected cost, stopping on the 95% region.
+
+    Args:
+        model: the learned models.
+        cfg: `MPCCovConfig`.
+        action_low: (2,) hand action bound.
+        action_high: (2,) hand action bound.
+    """
+
+    def __init__(self, model: RolloutModel, cfg: MPCCovConfig, action_low: np.ndarray,
+                 action_high: np.ndarray):
+        super().__init__(model, action_low, action_high, seed=cfg.seed)
+        self.cfg = cfg
+        self.cost = ExpectedPositionCost(use_critic=cfg.use_critic)
+        self.nominal = torch.zeros((cfg.horizon, 2))
+        self._radius_history: list[float] = []
+
+    def reset(self, goal_mm: np.ndarray, glance: np.ndarray | None = None) -> None:
+        super().reset(goal_mm, glance)
+        self.nominal = torch.clamp(torch.zeros((self.cfg.horizon, 2)), self.low, self.high)
+        self._radius_history = []
+
+    def sample(self) -> torch.Tensor:
+        """(m, H, 2) candidates: nominal, hold, uniform exploration, perturbed nominal; clipped."""
+        m, h = self.cfg.samples, self.cfg.horizon
+        span = self.high - self.low
+        noise = torch.randn((m, h, 2), generator=self.generator) * (self.cfg.noise_fraction * span)
+        actions = self.nominal.unsqueeze(0) + noise
+        n_uniform = int(round(self.cfg.explore_fraction * m))
+        if n_uniform:
+            actions[2:2 + n_uniform] = self.uniform_actions(min(n_uniform, m - 2), h)
+        actions[0] = self.nominal
+        actions[1] = 0.0
+        return torch.maximum(torch.minimum(actions, self.high), self.low)
+
+    def score(self, buffer: torch.Tensor, actions: torch.Tensor, mean: np.ndarray,
+              cov: np.ndarray) -> torch.Tensor:
+        """(m,) expected cost of each sequence."""
+        res = rollout(self.model, buffer, actions, self.glance, with_critic=self.cfg.use_critic)
+        position = res.pose[..., :2] + self.position_shift(buffer, mean, True)
+        m, h = actions.shape[:2]
+        prior = torch.as_tensor(np.asarray(cov[:2, :2], dtype=np.float32)).expand(m, h, 2, 2)
+        if self.cfg.use_transition_var and bool((res.feature_var > 0).any()):
+            jac = observe_jacobian(self.model, buffer, self.glance)[:2]        # (2, 6)
+            # J diag(v) Jᵀ for every (m, H): einsum keeps it one batched op.
+            prior = prior + torch.einsum("ij,mhj,kj->mhik", jac, res.feature_var, jac)
+        costs = self.cost(position, prior, res.sigma, self.goal)
+        best = int(torch.argmin(costs))
+        self.last_plan = position[best].numpy().astype(np.float64)
+        self.last_cost = float(costs[best])
+        return costs
+
+    def act(self, features: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
+        self.check_belief(features, mean, cov)
+        self.buffer.push(features)
+        actions = self.sample()
+        costs = self.score(self.buffer.tensor(), actions, mean, cov)
+        spread = torch.clamp(torch.median(costs) - costs.min(), min=1e-6)
+        weights = torch.softmax(-(costs - costs.min()) / (self.cfg.temperature * spread), dim=0)
+        # A convex combination of in-bounds sequences stays in bounds.
+        self.nominal = (weights[:, None, None] * actions).sum(0)
+        action = self.nominal[0].clone()
+        self.nominal = torch.cat([self.nominal[1:], self.nominal[-1:]], 0)
+        return action.numpy().astype(np.float64)
+
+    def done(self, mean: np.ndarray, cov: np.ndarray) -> bool:
+        if region95_inside(mean, cov, self.goal_mm, self.cfg.tolerance_mm):
+            return True
+        d = float(np.hypot(*(np.asarray(mean)[:2] - self.goal_mm)))
+        self._radius_history.append(region95_radius_mm(np.asarray(cov)[:2, :2]))
+        p = self.cfg.patience
+        if d < self.cfg.stop_mean_mm and len(self._radius_history) > p:
+            recent = self._radius_history[-p:]
+            return min(recent) >= self._radius_history[-p - 1] - 1e-3
+        return False

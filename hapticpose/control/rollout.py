@@ -1,0 +1,212 @@
+"""Batched torch rollouts of the learned models: m action sequences × H steps per control step.
+
+The MPC controllers see the learned models only through `RolloutModel` (a small ABC), so they can
+be tested on toy systems with known optima and run on a `ModelSet` through `ModelSetRolloutModel`.
+
+Shapes:
+    buffer: (L, 6) the last L feature rows, oldest first, L = max(window, history + 1).
+    actions: (m, H, 2) candidate action sequences (already within the bounds).
+    features: (m, H, 6) predicted x_{t+1..t+H}.
+    pose: (m, H, 3) Γ on the window ending at each predicted row ``[x_mm, y_mm, theta_rad]``.
+    sigma: (m, H, 3) critic σ per axis (mm, mm, rad) at each predicted row.
+    feature_var: (m, H, 6) accumulated transition variance of each predicted row (zeros when the
+        transition model gives no uncertainty).
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+
+class RolloutModel(abc.ABC):
+    """What a rollout needs: a feature-space transition model, Γ and the critic, batched in torch.
+
+    Attributes:
+        window: observation window w (rows Γ and the critic read, oldest first).
+        history: transition history k (the transition model reads k + 1 rows).
+    """
+
+    window: int
+    history: int
+
+    @abc.abstractmethod
+    def transition(self, history: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Mean feature change: (B, k+1, 6), (B, 2) → (B, 6) x_{t+1} - x_t."""
+
+    def transition_var(self, history: torch.Tensor, action: torch.Tensor) -> torch.Tensor | None:
+        """(B, 6) variance of the feature change, or ``None`` when the model has none."""
+        return None
+
+    @abc.abstractmethod
+    def observe(self, window: torch.Tensor, glance: torch.Tensor | None = None) -> torch.Tensor:
+        """Γ: (B, w, 6) (and (B, 3) glance for glance feature sets) → (B, 3) pose."""
+
+    @abc.abstractmethod
+    def critic_sigma(self, window: torch.Tensor, glance: torch.Tensor | None = None
+                     ) -> torch.Tensor:
+        """The critic: (B, w, 6) → (B, 3) per-axis σ of Γ's error (mm, mm, rad)."""
+
+    @property
+    def buffer_length(self) -> int:
+        """Rows of feature history a rollout starts from: max(w, k + 1)."""
+        return max(int(self.window), int(self.history) + 1)
+
+
+class ModelSetRolloutModel(RolloutModel):
+    """`RolloutModel` over a trained `hapticpose.estimation.models.ModelSet` (its torch functions).
+
+    Args:
+        models: a loaded ModelSet (duck-typed: ``window``, ``history``, ``torch_transition``,
+            ``torch_observe``, ``torch_critic_sigma`` and optionally ``torch_transition_std``).
+    """
+
+    def __init__(self, models: Any):
+        self.models = models
+        self.window = int(models.window)
+        self.history = int(models.history)
+        self.uses_glance = bool(getattr(models.feature_set, "glance", False))
+        self._has_std = callable(getattr(models, "torch_transition_std", None))
+
+    def transition(self, history: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return self.models.torch_transition(history, action)
+
+    def transition_var(self, history: torch.Tensor, action: torch.Tensor) -> torch.Tensor | None:
+        if not self._has_std:
+            return None
+        std = self.models.torch_transition_std(history, action)
+        return None if std is None else std * std
+
+    def observe(self, window: torch.Tensor, glance: torch.Tensor | None = None) -> torch.Tensor:
+        if self.uses_glance:
+            return self.models.torch_observe(window, glance)
+        return self.models.torch_observe(window)
+
+    def critic_sigma(self, window: torch.Tensor, glance: torch.Tensor | None = None
+                     ) -> torch.Tensor:
+        if self.uses_glance:
+            try:
+                return self.models.torch_critic_sigma(window, glance)
+            except TypeError:
+                pass
+        return self.models.torch_critic_sigma(window)
+
+
+@dataclass(frozen=True)
+class RolloutResult:
+    """Predictions of one batched rollout (shapes in the module docstring)."""
+
+    features: torch.Tensor
+    pose: torch.Tensor
+    sigma: torch.Tensor
+    feature_var: torch.Tensor
+
+
+def rollout(model: RolloutModel, buffer: torch.Tensor, actions: torch.Tensor,
+            glance: torch.Tensor | None = None, *, with_critic: bool = True) -> RolloutResult:
+    """Propagate m action sequences H steps with the transition model; Γ and critic on every state.
+
+    The transition model is called H times on batches of m (it is autoregressive); Γ and the critic
+    are then called once each on all m × H predicted windows.
+
+    Args:
+        model: the models.
+        buffer: (L, 6) current feature history, L = ``model.buffer_length``, oldest first.
+        actions: (m, H, 2) action sequences.
+        glance: (3,) the initial glance for glance feature sets, else ``None``.
+        with_critic: skip the critic (sigma is zeros) when the cost does not use it.
+
+    Returns:
+        The `RolloutResult`.
+    """
+    length = model.buffer_length
+    if buffer.ndim != 2 or buffer.shape != (length, 6):
+        raise ValueError(f"buffer must have shape ({length}, 6), got {tuple(buffer.shape)}")
+    if actions.ndim != 3 or actions.shape[2] != 2:
+        raise ValueError(f"actions must have shape (m, H, 2), got {tuple(actions.shape)}")
+    m, horizon, _ = actions.shape
+    k1, w = model.history + 1, model.window
+    with torch.inference_mode():
+        traj = torch.empty((m, length + horizon, 6), dtype=buffer.dtype)
+        traj[:, :length] = buffer
+        var = torch.zeros((m, horizon, 6), dtype=buffer.dtype)
+        acc = torch.zeros((m, 6), dtype=buffer.dtype)
+        for tau in range(horizon):
+            end = length + tau
+            hist = traj[:, end - k1:end]
+            a = actions[:, tau]
+            traj[:, end] = traj[:, end - 1] + model.transition(hist, a)
+            v = model.transition_var(hist, a)
+            if v is not None:
+                acc = acc + v
+                var[:, tau] = acc
+        # (m, L+H-w+1, 6, w) sliding windows; the last H end at the predicted rows.
+        windows = traj.unfold(1, w, 1)[:, -horizon:].permute(0, 1, 3, 2).reshape(m * horizon, w, 6)
+        g = None if glance is None else glance.reshape(1, 3).expand(m * horizon, 3)
+        pose = model.observe(windows, g).reshape(m, horizon, 3)
+        if with_critic:
+            sigma = model.critic_sigma(windows, g).reshape(m, horizon, 3)
+        else:
+            sigma = torch.zeros((m, horizon, 3), dtype=buffer.dtype)
+    return RolloutResult(features=traj[:, length:], pose=pose, sigma=sigma, feature_var=var)
+
+
+def observe_jacobian(model: RolloutModel, buffer: torch.Tensor,
+                     glance: torch.Tensor | None = None, rel_step: float = 1e-3) -> torch.Tensor:
+    """(3, 6) finite-difference Jacobian of Γ w.r.t. the newest feature row, at ``buffer``.
+
+    Maps the transition model's feature variance to pose variance (one batched Γ call of 7).
+    The step is relative to each feature's magnitude because the columns differ in scale by
+    orders of magnitude (normalised angles vs. load units).
+    """
+    w = model.window
+    with torch.inference_mode():
+        base = buffer[-w:]
+        step = rel_step * torch.clamp(base[-1].abs(), min=1.0)
+        batch = base.unsqueeze(0).repeat(7, 1, 1)
+        idx = torch.arange(6)
+        batch[idx + 1, -1, idx] += step
+        g = None if glance is None else glance.reshape(1, 3).expand(7, 3)
+        out = model.observe(batch, g)
+        return ((out[1:] - out[0]) / step.unsqueeze(1)).T
+
+
+class FeatureBuffer:
+    """The last L feature rows of the running episode, padded at the start by repeating row 0."""
+
+    def __init__(self, length: int):
+        self.length = int(length)
+        self._rows: np.ndarray | None = None
+
+    def reset(self) -> None:
+        """Forget the episode."""
+        self._rows = None
+
+    def push(self, features: np.ndarray) -> None:
+        """Append one (6,) row."""
+        f = np.asarray(features, dtype=np.float64)
+        if f.shape != (6,):
+            raise ValueError(f"features must have shape (6,), got {f.shape}")
+        if self._rows is None:
+            self._rows = np.repeat(f[None], self.length, axis=0)
+        else:
+            self._rows = np.concatenate([self._rows[1:], f[None]], axis=0)
+
+    @property
+    def empty(self) -> bool:
+        """No row pushed since the last reset."""
+        return self._rows is None
+
+    def array(self) -> np.ndarray:
+        """(L, 6) oldest first."""
+        if self._rows is None:
+            raise RuntimeError("FeatureBuffer is empty: push a row first")
+        return self._rows.copy()
+
+    def tensor(self, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+        """(L, 6) as a torch tensor."""
+        return torch.as_tensor(self.array(), dtype=dtype)

@@ -1,0 +1,259 @@
+"""Closed-loop goal reaching: grasp, estimate online, act until done/budget/drop, score on the truth.
+
+One reach: ``hand.grasp()``, then per step the online estimator fuses the sample, the controller
+(fed by the estimator's belief) picks an action, the hand applies it. The reach ends when the
+controller says it is done, the step budget runs out, or the object drops / overloads
+(`EpisodeEnded`; counted as a failure). Success = the TRUE final position within 4 mm of the goal.
+
+Goals ("random reachable goals from the workspace the collected data covers"): for a reach that
+starts at true position p_0, a displacement d is drawn from the displacements p_t − p_0 observed
+inside the workspace episodes (e.g. the training episodes from ``sim collect``), restricted to
+``goal_min_mm ≤ ‖d‖ ≤ goal_max_mm``; the goal p_0 + d is accepted only if it lies within
+``coverage_mm`` of a position visited in those episodes. So every goal is a move the random-action
+data made from a comparable grasp, inside the covered workspace. The true start is used only to
+place the goal, never by a haptic controller.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from hapticpose.control.base import Controller
+from hapticpose.data.episode import Episode
+from hapticpose.drivers.base import EpisodeEnded, Hand
+from hapticpose.errors import HapticposeError
+
+
+class ReachError(HapticposeError):
+    """A closed-loop run cannot be set up (no workspace data, no true pose, ...)."""
+
+
+@dataclass
+class ReachOutcome:
+    """One reach.
+
+    Attributes:
+        goal_mm: (2,) goal.
+        true_pose: (T, 3) true pose at every step, from the grasp on.
+        mean: (T, 3) estimator mean at every step.
+        cov: (T, 3, 3) estimator covariance.
+        actions: (T-1, 2) applied actions.
+        end: ``done`` (controller stopped), ``budget``, ``drop`` or ``load``.
+        ms_per_step: mean wall time of estimator update + controller decision.
+    """
+
+    goal_mm: np.ndarray
+    true_pose: np.ndarray
+    mean: np.ndarray
+    cov: np.ndarray
+    actions: np.ndarray
+    end: str
+    ms_per_step: float
+    tolerance_mm: float = 4.0
+
+    @property
+    def dropped(self) -> bool:
+        """The object fell or the hand overloaded."""
+        return self.end in ("drop", "load")
+
+    @property
+    def goal_error_mm(self) -> float:
+        """True final distance to the goal (mm)."""
+        return float(np.hypot(*(self.true_pose[-1, :2] - self.goal_mm)))
+
+    @property
+    def start_error_mm(self) -> float:
+        """True initial distance to the goal (mm)."""
+        return float(np.hypot(*(self.true_pose[0, :2] - self.goal_mm)))
+
+    @property
+    def path_length_mm(self) -> float:
+        """Length of the true position path (mm)."""
+        return float(np.hypot(*np.diff(self.true_pose[:, :2], axis=0).T).sum())
+
+    @property
+    def success(self) -> bool:
+        """Not dropped and the true final position within the tolerance."""
+        return (not self.dropped) and self.goal_error_mm <= self.tolerance_mm
+
+
+def run_reach(hand: Hand, controller: Controller, estimator, goal_mm: np.ndarray, *,
+              max_steps: int = 150, use_glance: bool = False, tolerance_mm: float = 4.0,
+              first_sample=None) -> ReachOutcome:
+    """Run one reach on a hand that has already grasped (``first_sample``) or will grasp now.
+
+    Args:
+        hand: the hand (must know its true pose, for scoring).
+        controller: any `Controller`.
+        estimator: an online `hapticpose.estimation.base.Filter`.
+        goal_mm: (2,) goal.
+        max_steps: step budget.
+        use_glance: give the estimator and controller the true pose at the grasp (feature sets
+            8/9: the paper's initial glance).
+        tolerance_mm: success radius.
+        first_sample: the grasp's `HapticSample` when the caller grasped already.
+    """
+    goal = np.asarray(goal_mm, dtype=np.float64).reshape(2)
+    sample = hand.grasp() if first_sample is None else first_sample
+    start = hand.true_pose()
+    if start is None:
+        raise ReachError(f"{type(hand).__name__} has no true pose: cannot score a reach")
+    glance = np.asarray(start, dtype=np.float64) if use_glance else None
+    estimator.reset(glance=glance)
+    controller.reset(goal, glance)
+    truth, means, covs, actions = [np.asarray(start, float)], [], [], []
+    elapsed = 0.0
+    n_timed = 0
+    t0 = time.perf_counter()
+    mean, cov = estimator.step(sample.features, None)
+    elapsed += time.perf_counter() - t0
+    means.append(mean)
+    covs.append(cov)
+    end = "budget"
+    for _ in range(max_steps):
+        if controller.done(mean, cov):
+            end = "done"
+            break
+        t0 = time.perf_counter()
+        action = hand.clip_action(controller.act(sample.features, mean, cov))
+        elapsed += time.perf_counter() - t0
+        try:
+            sample = hand.apply(action)
+        except EpisodeEnded as exc:
+            end = exc.reason if exc.reason in ("drop", "load") else "drop"
+            break
+        actions.append(action)
+        truth.append(np.asarray(hand.true_pose(), float))
+        t0 = time.perf_counter()
+        mean, cov = estimator.step(sample.features, action)
+        elapsed += time.perf_counter() - t0
+        n_timed += 1
+        means.append(mean)
+        covs.append(cov)
+    try:
+        hand.release()
+    except Exception:  # noqa: BLE001 - releasing a dropped object may legitimately fail
+        pass
+    return ReachOutcome(goal_mm=goal, true_pose=np.array(truth), mean=np.array(means),
+                        cov=np.array(covs), actions=np.array(actions).reshape(-1, 2), end=end,
+                        ms_per_step=1000.0 * elapsed / max(n_timed, 1), tolerance_mm=tolerance_mm)
+
+
+@dataclass
+class GoalSampler:
+    """Draws reachable goals from the workspace covered by logged episodes (see module docstring).
+
+    Args:
+        episodes: episodes with a true pose (e.g. the ``sim collect`` training data).
+        goal_min_mm: shortest goal displacement (> the 4 mm tolerance, so no reach starts solved).
+        goal_max_mm: longest displacement (capped by what the data shows, see `from_episodes`).
+        coverage_mm: a goal must be this close to a visited position.
+    """
+
+    displacements: np.ndarray
+    visited: np.ndarray
+    goal_min_mm: float = 6.0
+    goal_max_mm: float = 15.0
+    coverage_mm: float = 1.5
+    info: dict = field(default_factory=dict)
+
+    @classmethod
+    def from_episodes(cls, episodes: Sequence[Episode], goal_min_mm: float = 6.0,
+                      goal_max_mm: float = 15.0, coverage_mm: float = 1.5) -> GoalSampler:
+        """Pool displacements and visited positions of ``episodes``.
+
+        ``goal_max_mm`` is lowered to the 90th percentile of the displacements the data reached,
+        so goals stay within what random actions did from a grasp.
+        """
+        disp, vis = [], []
+        for ep in episodes:
+            p = np.asarray(ep.pose[:, :2], dtype=np.float64)
+            if len(p) < 2 or not np.isfinite(p).all():
+                continue
+            disp.append(p[1:] - p[0])
+            vis.append(p)
+        if not disp:
+            raise ReachError("no workspace episodes with a true pose to sample goals from")
+        d = np.concatenate(disp)
+        norms = np.hypot(d[:, 0], d[:, 1])
+        p90 = float(np.quantile(norms, 0.9))
+        gmax = min(goal_max_mm, max(p90, goal_min_mm + 1.0))
+        keep = (norms >= goal_min_mm) & (norms <= gmax)
+        if not keep.any():
+            raise ReachError(f"workspace episodes never moved {goal_min_mm}–{gmax:.1f} mm from "
+                             "their grasp: no reachable goals")
+        info = {"episodes": len(disp), "displacement_p90_mm": p90, "goal_min_mm": goal_min_mm,
+                "goal_max_mm": gmax, "candidates": int(keep.sum())}
+        return cls(displacements=d[keep], visited=np.concatenate(vis), goal_min_mm=goal_min_mm,
+                   goal_max_mm=gmax, coverage_mm=coverage_mm, info=info)
+
+    def sample(self, start_mm: np.ndarray, rng: np.random.Generator, tries: int = 200
+               ) -> np.ndarray:
+        """(2,) a goal for a reach starting at true position ``start_mm``."""
+        start = np.asarray(start_mm, dtype=np.float64)[:2]
+        best, best_gap = None, np.inf
+        for _ in range(tries):
+            g = start + self.displacements[rng.integers(len(self.displacements))]
+            gap = float(np.min(np.hypot(*(self.visited - g).T)))
+            if gap <= self.coverage_mm:
+                return g
+            if gap < best_gap:
+                best, best_gap = g, gap
+        return best
+
+
+def summarize_outcomes(controller: str, outcomes: Sequence[ReachOutcome]) -> dict:
+    """DESIGN §8 JSON of a set of reaches (plus drops and end reasons).
+
+    Goal error and path length are over ALL reaches (a dropped reach's goal error is its last
+    true position before the drop); drops also count as failures in ``success_rate``.
+    """
+    if not outcomes:
+        raise ReachError("no reaches to summarise")
+    err = np.array([o.goal_error_mm for o in outcomes])
+    path = np.array([o.path_length_mm for o in outcomes])
+    ends: dict[str, int] = {}
+    for o in outcomes:
+        ends[o.end] = ends.get(o.end, 0) + 1
+    return {
+        "controller": controller,
+        "goals": len(outcomes),
+        "success_rate": float(np.mean([o.success for o in outcomes])),
+        "goal_error_mm": {"mean": float(err.mean()), "std": float(err.std())},
+        "path_length_mm": {"mean": float(path.mean()), "std": float(path.std())},
+        "ms_per_step": float(np.mean([o.ms_per_step for o in outcomes])),
+        "drops": int(sum(o.dropped for o in outcomes)),
+        "ends": ends,
+        "start_error_mm": {"mean": float(np.mean([o.start_error_mm for o in outcomes]))},
+        "steps": {"mean": float(np.mean([len(o.true_pose) - 1 for o in outcomes]))},
+    }
+
+
+def run_reaches(make_hand: Callable[[int], Hand], make_controller: Callable[[Hand], Controller],
+                estimator, sampler: GoalSampler, goals: int, *, seed: int = 0,
+                max_steps: int = 150, use_glance: bool = False, tolerance_mm: float = 4.0,
+                progress: Callable[[int], None] | None = None) -> list[ReachOutcome]:
+    """``goals`` reaches, each on a fresh hand from ``make_hand(i)`` (seeded per reach)."""
+    rng = np.random.default_rng(seed)
+    outcomes = []
+    for i in range(goals):
+        hand = make_hand(i)
+        try:
+            sample = hand.grasp()
+            start = hand.true_pose()
+            if start is None:
+                raise ReachError(f"{type(hand).__name__} has no true pose")
+            goal = sampler.sample(np.asarray(start), rng)
+            controller = make_controller(hand)
+            outcomes.append(run_reach(hand, controller, estimator, goal, max_steps=max_steps,
+                                      use_glance=use_glance, tolerance_mm=tolerance_mm,
+                                      first_sample=sample))
+        finally:
+            hand.close()
+        if progress is not None:
+            progress(i)
+    return outcomes

@@ -1,0 +1,77 @@
+"""Cost functions: the classes agree with the pure functions; closed forms agree with numpy."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from hapticpose.control.costs import (
+    CHI2_2DOF_95,
+    ExpectedPositionCost,
+    ShootingCost,
+    critic_cost,
+    expected_cost,
+    fused_position_cov,
+    region95_inside,
+    region95_radius_mm,
+    shooting_cost,
+)
+
+
+def _data(seed=0, m=6, h=4):
+    g = torch.Generator().manual_seed(seed)
+    pos = torch.randn((m, h, 2), generator=g) * 5
+    sigma = torch.rand((m, h, 3), generator=g) * 3 + 0.1
+    a = torch.randn((m, h, 2, 2), generator=g)
+    prior = a @ a.transpose(-1, -2) + 0.1 * torch.eye(2)
+    return pos, sigma, prior, torch.tensor([1.0, -2.0])
+
+
+def test_shooting_class_matches_function_and_hand_formula():
+    pos, sigma, _, goal = _data()
+    for w1, w2 in ((1.0, 0.0), (0.8, 0.2)):
+        c = ShootingCost(w1, w2)
+        torch.testing.assert_close(c(pos, sigma, goal), shooting_cost(pos, sigma, goal, w1, w2))
+        manual = (w1 * ((pos - goal) ** 2).sum(-1) + w2 * (sigma[..., 0] ** 2 + sigma[..., 1] ** 2)
+                  ).sum(-1)
+        torch.testing.assert_close(c(pos, sigma, goal), manual)
+    assert not ShootingCost(1.0, 0.0).uses_critic and ShootingCost(0.8, 0.2).uses_critic
+    torch.testing.assert_close(critic_cost(sigma), sigma[..., 0] ** 2 + sigma[..., 1] ** 2)
+
+
+def test_fused_cov_matches_information_form():
+    _, sigma, prior, _ = _data(1)
+    r = sigma[..., :2] ** 2
+    fused = fused_position_cov(prior, r).double().numpy()
+    p, rr = prior.double().numpy(), r.double().numpy()
+    for i in range(p.shape[0]):
+        for t in range(p.shape[1]):
+            ref = np.linalg.inv(np.linalg.inv(p[i, t]) + np.diag(1.0 / rr[i, t]))
+            np.testing.assert_allclose(fused[i, t], ref, rtol=1e-3, atol=1e-4)
+
+
+def test_expected_cost_class_matches_function():
+    pos, sigma, prior, goal = _data(2)
+    c = ExpectedPositionCost(use_critic=True)
+    torch.testing.assert_close(c(pos, prior, sigma, goal),
+                               expected_cost(pos, fused_position_cov(prior, sigma[..., :2] ** 2),
+                                             goal))
+    torch.testing.assert_close(ExpectedPositionCost(False)(pos, prior, sigma, goal),
+                               expected_cost(pos, prior, goal))
+    # E‖p − g‖² by Monte Carlo for one (m, τ) matches ‖μ − g‖² + tr Σ.
+    rng = np.random.default_rng(0)
+    mu, cov = pos[0, 0].double().numpy(), prior[0, 0].double().numpy()
+    samples = rng.multivariate_normal(mu, cov, 200_000)
+    mc = float(((samples - goal.double().numpy()) ** 2).sum(1).mean())
+    closed = float(((mu - goal.double().numpy()) ** 2).sum() + np.trace(cov))
+    assert abs(mc - closed) < 0.02 * closed
+
+
+def test_region95():
+    cov = np.diag([4.0, 1.0])
+    assert abs(region95_radius_mm(cov) - np.sqrt(CHI2_2DOF_95 * 4.0)) < 1e-9
+    full = np.zeros((3, 3))
+    full[:2, :2] = np.diag([1.0, 1.0])
+    full[2, 2] = 1.0
+    assert region95_inside(np.array([1.0, 0.0, 0.0]), full, np.zeros(2), 4.0)      # 1 + 2.45
+    assert not region95_inside(np.array([2.0, 0.0, 0.0]), full, np.zeros(2), 4.0)  # 2 + 2.45
