@@ -1,0 +1,281 @@
+"""What every probabilistic estimator shares: the fusion config and the per-episode model arrays.
+
+The learned models are evaluated once per episode (``ModelSet.measure`` / ``ModelSet.motion``) and
+turned here into the arrays the estimators fuse: measurements z (T, 3) with θ unwrapped, the
+critic covariance split into bias and white parts, motion deltas and their covariances with time
+gaps and missing values handled. Online estimators use the same helpers one step at a time.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields, replace
+from typing import Any
+
+import numpy as np
+
+from hapticpose.data.episode import Episode, wrap_angle
+from hapticpose.errors import HapticposeError
+from hapticpose.factors.error_process import BiasProcess, gap_factors, nominal_dt
+from hapticpose.factors.pose_factors import RobustConfig
+
+
+class EstimatorConfigError(HapticposeError, ValueError):
+    """An estimator option is unknown or out of range."""
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    """How measurements, motion prior, bias and glance are weighted (shared by all estimators).
+
+    Attributes:
+        bias: the measurement-bias process (ρ, τ).
+        robust: robust kernel on the measurement (graph estimators; the particle filter uses a
+            Student-t likelihood instead, see its own config).
+        motion_scale: multiplies the motion-prior covariance Q (calibration knob).
+        measurement_scale: multiplies the critic covariance R.
+        glance_sigma: (3,) standard deviation of the glance prior [mm, mm, rad].
+        unknown_motion_sigma: (3,) per nominal step when the motion prior is missing (NaN) [mm,
+            mm, rad].
+        default_dt_s: nominal step when an episode has a single row.
+    """
+
+    bias: BiasProcess = field(default_factory=BiasProcess)
+    robust: RobustConfig = field(default_factory=RobustConfig)
+    motion_scale: float = 1.0
+    measurement_scale: float = 1.0
+    glance_sigma: tuple[float, float, float] = (0.5, 0.5, 0.01)
+    unknown_motion_sigma: tuple[float, float, float] = (5.0, 5.0, 0.1)
+    default_dt_s: float = 0.11
+
+    def __post_init__(self) -> None:
+        if self.motion_scale <= 0 or self.measurement_scale <= 0:
+            raise EstimatorConfigError("motion_scale and measurement_scale must be > 0")
+        if min(self.glance_sigma) <= 0 or min(self.unknown_motion_sigma) <= 0:
+            raise EstimatorConfigError("glance_sigma and unknown_motion_sigma must be > 0")
+
+    @property
+    def glance_cov(self) -> np.ndarray:
+        """(3, 3) covariance of the glance prior."""
+        return np.diag(np.square(self.glance_sigma))
+
+    @classmethod
+    def from_options(cls, base: FusionConfig | None = None, **options: Any) -> FusionConfig:
+        """Build from flat keyword options (``bias_fraction``, ``bias_tau_s``, ``robust_kernel``,
+        ``robust_threshold``, or any field name); unknown names raise a clear error."""
+        cfg = base or cls()
+        bias_kw = {k[len("bias_"):]: options.pop(k) for k in list(options)
+                   if k in ("bias_fraction", "bias_tau_s", "bias_max_gap_factor")}
+        robust_kw = {k[len("robust_"):]: options.pop(k) for k in list(options)
+                     if k in ("robust_kernel", "robust_threshold")}
+        names = {f.name for f in fields(cls)}
+        unknown = set(options) - names
+        if unknown:
+            raise EstimatorConfigError(f"unknown estimator option(s): {', '.join(sorted(unknown))}")
+        try:
+            if bias_kw:
+                options["bias"] = replace(cfg.bias, **bias_kw)
+            if robust_kw:
+                options["robust"] = replace(cfg.robust, **robust_kw)
+            return replace(cfg, **options)
+        except ValueError as exc:
+            raise EstimatorConfigError(str(exc)) from exc
+
+
+def _check(name: str, arr: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    arr = np.asarray(arr, dtype=np.float64)
+    if arr.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
+    return arr
+
+
+def unwrap_near(theta: float, reference: float) -> float:
+    """``theta`` moved by a multiple of 2π to within π of ``reference``."""
+    return float(reference + wrap_angle(theta - reference))
+
+
+def unwrap_measurements(z: np.ndarray) -> np.ndarray:
+    """z (T, 3) with θ unwrapped along the finite rows (non-finite rows are kept as they are)."""
+    z = np.array(z, dtype=np.float64)
+    ok = np.isfinite(z).all(axis=1)
+    if ok.any():
+        z[ok, 2] = np.unwrap(z[ok, 2])
+    return z
+
+
+@dataclass(frozen=True)
+class EpisodeArrays:
+    """The fused problem of one episode, in graph units (mm, mm, rad; θ unwrapped).
+
+    Attributes:
+        z: (T, 3) measurements; rows with a non-finite entry are missing.
+        R: (T, 3, 3) critic covariance (scaled).
+        delta: (T-1, 3) motion prior; rows without a prior are zero.
+        Q: (T-1, 3, 3) its covariance (scaled, inflated over time gaps and missing rows).
+        gaps: (T-1,) how many nominal steps each interval spans (≥ 1).
+        dt_s: nominal step, seconds.
+    """
+
+    z: np.ndarray
+    R: np.ndarray
+    delta: np.ndarray
+    Q: np.ndarray
+    gaps: np.ndarray
+    dt_s: float
+
+    def __len__(self) -> int:
+        return int(self.z.shape[0])
+
+
+def prepare_arrays(z: np.ndarray, R: np.ndarray, delta: np.ndarray, Q: np.ndarray,
+                   time_s: np.ndarray, cfg: FusionConfig) -> EpisodeArrays:
+    """Check, unwrap, scale and gap-correct raw per-episode model outputs.
+
+    Args:
+        z: (T, 3) measurements [x_mm, y_mm, θ_rad].
+        R: (T, 3, 3) critic covariances.
+        delta: (T-1, 3) motion prior, world frame.
+        Q: (T-1, 3, 3) its covariance.
+        time_s: (T,) step times, seconds.
+        cfg: fusion config.
+    """
+    z = _check("z", z, (np.shape(z)[0], 3))
+    T = z.shape[0]
+    R = _check("R", R, (T, 3, 3)).copy()
+    delta = _check("delta", delta, (max(T - 1, 0), 3)).copy()
+    Q = _check("Q", Q, (max(T - 1, 0), 3, 3)).copy()
+    time_s = _check("time", time_s, (T,))
+    bad_R = ~np.isfinite(R).all(axis=(1, 2))
+    z = unwrap_measurements(z)
+    z[bad_R] = np.nan
+    R[bad_R] = np.eye(3)
+    R *= cfg.measurement_scale
+    dt = nominal_dt(time_s, cfg.default_dt_s)
+    gaps = gap_factors(np.diff(time_s), dt, cfg.bias.max_gap_factor)
+    bad_d = ~(np.isfinite(delta).all(axis=1) & np.isfinite(Q).all(axis=(1, 2)))
+    delta[bad_d] = 0.0
+    delta[:, 2] = wrap_angle(delta[:, 2])
+    Q[bad_d] = np.diag(np.square(cfg.unknown_motion_sigma))
+    Q = Q * cfg.motion_scale * gaps[:, None, None]
+    return EpisodeArrays(z=z, R=R, delta=delta, Q=Q, gaps=gaps, dt_s=dt)
+
+
+def model_arrays(models: Any, episode: Episode, glance: np.ndarray | None,
+                 cfg: FusionConfig) -> EpisodeArrays:
+    """Evaluate the learned models on a whole episode in one batch and prepare the arrays.
+
+    Args:
+        models: a `hapticpose.estimation.models.ModelSet`.
+        episode: the episode (its pose is not used).
+        glance: (3,) true pose of row 0, passed to the models only when their feature set uses it.
+        cfg: fusion config.
+    """
+    g = glance if getattr(models.feature_set, "glance", False) else None
+    z, R = models.measure(episode.features, g)
+    if len(episode) > 1:
+        delta, Q = models.motion(episode.features, episode.action)
+    else:
+        delta, Q = np.zeros((0, 3)), np.zeros((0, 3, 3))
+    return prepare_arrays(z, R, delta, Q, episode.time, cfg)
+
+
+def check_glance(glance: np.ndarray | None) -> np.ndarray | None:
+    """Validate an optional (3,) glance."""
+    if glance is None:
+        return None
+    glance = np.asarray(glance, dtype=np.float64)
+    if glance.shape != (3,) or not np.isfinite(glance).all():
+        raise ValueError(f"glance must be a finite (3,) pose, got shape {glance.shape}")
+    return glance
+
+
+def wrap_trajectory_mean(mean: np.ndarray) -> np.ndarray:
+    """(T, 3) with θ wrapped to [-π, π)."""
+    mean = np.array(mean, dtype=np.float64)
+    mean[:, 2] = wrap_angle(mean[:, 2])
+    return mean
+
+
+@dataclass
+class OnlineStep:
+    """The model outputs of one online step (graph units, θ of z not yet unwrapped).
+
+    Attributes:
+        z: (3,) measurement, or NaN (3,) when the sample was unusable.
+        R: (3, 3) critic covariance (scaled).
+        delta: (3,) motion prior from the previous step, ``None`` at the first step.
+        Q: (3, 3) its covariance (scaled, gap-inflated), ``None`` at the first step.
+        gap: nominal steps since the previous sample (1 when no time is given).
+    """
+
+    z: np.ndarray
+    R: np.ndarray
+    delta: np.ndarray | None
+    Q: np.ndarray | None
+    gap: float
+
+
+class OnlineModelInputs:
+    """Keeps the observation window of an online estimator and evaluates the models per step.
+
+    The window holds the last ``w`` usable rows, oldest first, padded at the episode start by
+    repeating row 0 (the ModelSet contract). A sample with a non-finite value is not pushed into
+    the window: its measurement is skipped and its motion prior replaced by an uninformative one.
+    """
+
+    def __init__(self, models: Any, cfg: FusionConfig):
+        """Args: models: a ``ModelSet``; cfg: fusion config."""
+        self.models = models
+        self.cfg = cfg
+        self.window_len = int(models.window)
+        self.reset(None)
+
+    def reset(self, glance: np.ndarray | None) -> None:
+        """Start an episode."""
+        self.glance = check_glance(glance)
+        self.window: np.ndarray | None = None
+        self.last_time: float | None = None
+        self.steps = 0
+
+    def push(self, features: np.ndarray, action: np.ndarray | None,
+             time_s: float | None = None) -> OnlineStep:
+        """Evaluate the models on one incoming sample.
+
+        Args:
+            features: (6,) haptic features.
+            action: (2,) action applied since the previous step, or ``None``.
+            time_s: sample time, seconds (``None``: one nominal step after the previous sample).
+        """
+        features = np.asarray(features, dtype=np.float64)
+        if features.shape != (6,):
+            raise ValueError(f"features must have shape (6,), got {features.shape}")
+        gap = 1.0
+        if time_s is not None and self.last_time is not None:
+            gap = float(gap_factors(np.array([time_s - self.last_time]), self.cfg.default_dt_s,
+                                    self.cfg.bias.max_gap_factor)[0])
+        if time_s is not None:
+            self.last_time = float(time_s)
+        usable = bool(np.isfinite(features).all()) and (
+            action is None or bool(np.isfinite(action).all()))
+        first = self.steps == 0
+        self.steps += 1
+        unknown_Q = np.diag(np.square(self.cfg.unknown_motion_sigma)) * gap
+        if not usable:
+            return OnlineStep(np.full(3, np.nan), np.eye(3), None if first else np.zeros(3),
+                              None if first else unknown_Q, gap)
+        g = self.glance if getattr(self.models.feature_set, "glance", False) else None
+        delta = Q = None
+        if self.window is None:
+            self.window = np.repeat(features[None, :], self.window_len, axis=0)
+            if not first:
+                delta, Q = np.zeros(3), unknown_Q
+        else:
+            act = np.zeros(2) if action is None else np.asarray(action, dtype=np.float64)
+            delta, Q = self.models.motion_step(self.window, features, act)
+            delta = np.array(delta, dtype=np.float64)
+            delta[2] = wrap_angle(delta[2])
+            Q = np.asarray(Q, dtype=np.float64) * self.cfg.motion_scale * gap
+            self.window = np.vstack([self.window[1:], features[None, :]])
+        z, R = self.models.measure_window(self.window, g)
+        return OnlineStep(np.asarray(z, dtype=np.float64),
+                          np.asarray(R, dtype=np.float64) * self.cfg.measurement_scale,
+                          delta, Q, gap)

@@ -1,0 +1,1 @@
+"""Smoothers: batch Levenberg–Marquardt over an episode and the online fixed-lag smoother."""

@@ -1,0 +1,129 @@
+"""Offline smoother: batch Levenberg–Marquardt over a whole episode, covariances from `Marginals`."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import gtsam
+import numpy as np
+
+from hapticpose.data.episode import Episode
+from hapticpose.errors import HapticposeError
+from hapticpose.estimation.base import Smoother
+from hapticpose.estimation.fusion import (
+    EpisodeArrays,
+    FusionConfig,
+    check_glance,
+    model_arrays,
+    wrap_trajectory_mean,
+)
+from hapticpose.estimation.smoothers.graph import glance_on_branch, initial_poses, step_inputs
+from hapticpose.estimation.trajectory import Trajectory
+from hapticpose.factors.pose_factors import bias_key, glance_prior, pose_key, step_factors
+
+
+class SmootherError(HapticposeError):
+    """The smoothing problem is ill-posed (e.g. no measurement and no glance at all)."""
+
+
+@dataclass(frozen=True)
+class BatchSmootherConfig:
+    """Batch smoother settings.
+
+    Attributes:
+        fusion: shared fusion config.
+        max_iterations: Levenberg–Marquardt iteration cap (the problem is linear apart from the
+            robust kernel, so a few suffice).
+        relative_error_tol: LM stopping tolerance.
+    """
+
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+    max_iterations: int = 20
+    relative_error_tol: float = 1e-6
+
+
+def build_graph(arrays: EpisodeArrays, cfg: FusionConfig, glance: np.ndarray | None
+                ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+    """The episode's factor graph and its linearisation point.
+
+    Args:
+        arrays: the episode's prepared arrays (T rows).
+        cfg: fusion config.
+        glance: (3,) prior on the first pose, or ``None``.
+    """
+    graph = gtsam.NonlinearFactorGraph()
+    for t, inputs in enumerate(step_inputs(arrays, cfg)):
+        graph.push_back(step_factors(t, inputs, cfg.robust))
+    if glance is not None:
+        graph.add(glance_prior(glance_on_branch(glance, arrays), cfg.glance_cov))
+    values = gtsam.Values()
+    for t, s in enumerate(initial_poses(arrays, glance)):
+        values.insert(pose_key(t), gtsam.Point3(*s))
+        if cfg.bias.enabled:
+            values.insert(bias_key(t), gtsam.Point3(0.0, 0.0, 0.0))
+    return graph, values
+
+
+def smooth_arrays(arrays: EpisodeArrays, cfg: BatchSmootherConfig,
+                  glance: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Smooth one episode given its model arrays.
+
+    Args:
+        arrays: prepared arrays (`hapticpose.estimation.fusion.prepare_arrays`).
+        cfg: smoother config.
+        glance: (3,) true pose of row 0, or ``None``.
+
+    Returns:
+        ``(mean (T, 3) θ wrapped, cov (T, 3, 3))``.
+
+    Raises:
+        SmootherError: the poses are not determined (no measurement and no glance).
+    """
+    glance = check_glance(glance)
+    T = len(arrays)
+    if glance is None and not np.isfinite(arrays.z).all(axis=1).any():
+        raise SmootherError(f"episode of {T} rows has no usable measurement and no glance")
+    graph, values = build_graph(arrays, cfg.fusion, glance)
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(cfg.max_iterations)
+    params.setRelativeErrorTol(cfg.relative_error_tol)
+    result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+    try:
+        marginals = gtsam.Marginals(graph, result)
+    except RuntimeError as exc:  # IndeterminantLinearSystem
+        raise SmootherError(f"smoother covariance is undetermined: {exc}") from exc
+    mean = np.empty((T, 3))
+    cov = np.empty((T, 3, 3))
+    for t in range(T):
+        mean[t] = result.atPoint3(pose_key(t))
+        cov[t] = marginals.marginalCovariance(pose_key(t))
+    return wrap_trajectory_mean(mean), 0.5 * (cov + cov.transpose(0, 2, 1))
+
+
+class BatchSmoother(Smoother):
+    """Factor-graph smoother over a logged episode (non-causal)."""
+
+    causal = False
+
+    def __init__(self, models: Any, cfg: BatchSmootherConfig | None = None):
+        """Args: models: a trained ``ModelSet``; cfg: smoother config."""
+        self.models = models
+        self.cfg = cfg or BatchSmootherConfig()
+
+    @classmethod
+    def from_models(cls, models: Any, *, seed: int = 0, **options: Any) -> BatchSmoother:
+        """Build with fusion options (see `FusionConfig.from_options`); ``seed`` is unused
+        (the smoother is deterministic)."""
+        del seed
+        fusion = FusionConfig.from_options(**options)
+        return cls(models, BatchSmootherConfig(fusion=fusion))
+
+    def estimate(self, episode: Episode, glance: np.ndarray | None = None) -> Trajectory:
+        """Smooth ``episode`` (models evaluated once, in one batch)."""
+        start = time.perf_counter()
+        arrays = model_arrays(self.models, episode, check_glance(glance), self.cfg.fusion)
+        mean, cov = smooth_arrays(arrays, self.cfg, glance)
+        ms = 1e3 * (time.perf_counter() - start) / len(episode)
+        return Trajectory(mean=mean, cov=cov, ms_per_step=ms)

@@ -1,0 +1,207 @@
+"""Online fixed-lag smoother: `gtsam.IncrementalFixedLagSmoother` over the pose + bias chain.
+
+Each step adds the new pose (and bias) variable with its measurement, motion-prior, bias-chain
+(and, at step 0, glance) factors, updates iSAM2, and returns the newest pose's estimate with its
+marginal covariance — a causal estimate. Variables older than the lag (seconds) are marginalised.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import gtsam
+import numpy as np
+
+from hapticpose.data.episode import Episode
+from hapticpose.estimation.base import Filter
+from hapticpose.estimation.fusion import (
+    EstimatorConfigError,
+    FusionConfig,
+    OnlineModelInputs,
+    check_glance,
+    unwrap_near,
+    wrap_angle,
+)
+from hapticpose.estimation.trajectory import Trajectory
+from hapticpose.factors.error_process import ar1_link_covariances, split_covariance
+from hapticpose.factors.pose_factors import (
+    StepInputs,
+    bias_key,
+    glance_prior,
+    pose_key,
+    step_factors,
+)
+
+
+@dataclass(frozen=True)
+class FixedLagConfig:
+    """Fixed-lag smoother settings.
+
+    Attributes:
+        fusion: shared fusion config.
+        lag_s: smoother lag, seconds (variables older than this are marginalised).
+        relinearize_threshold: iSAM2 relinearisation threshold (the robust kernel is the only
+            nonlinearity).
+    """
+
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+    lag_s: float = 2.0
+    relinearize_threshold: float = 0.01
+
+    def __post_init__(self) -> None:
+        if self.lag_s <= 0:
+            raise EstimatorConfigError(f"lag_s must be > 0, got {self.lag_s}")
+
+
+class FixedLagCore:
+    """The fixed-lag smoother on arrays: one `step` per (z, R, delta, Q) — no learned models."""
+
+    def __init__(self, cfg: FixedLagConfig):
+        """Args: cfg: settings."""
+        self.cfg = cfg
+        self.reset(None)
+
+    def reset(self, glance: np.ndarray | None = None) -> None:
+        """Start an episode, with the glance (3,) as a prior on the first pose when given."""
+        self.glance = check_glance(glance)
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(self.cfg.relinearize_threshold)
+        params.relinearizeSkip = 1
+        self.smoother = gtsam.IncrementalFixedLagSmoother(self.cfg.lag_s, params)
+        self.t = 0
+        self.clock_s = 0.0
+        self.mean: np.ndarray | None = None
+        self.bias = np.zeros(3)
+        self.last_z_theta: float | None = None
+        self.prev_B: np.ndarray | None = None
+
+    def step(self, z: np.ndarray, R: np.ndarray, delta: np.ndarray | None,
+             Q: np.ndarray | None, gap: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+        """Fuse one step.
+
+        Args:
+            z: (3,) measurement [x_mm, y_mm, θ_rad] (any θ branch), non-finite to skip it.
+            R: (3, 3) critic covariance.
+            delta: (3,) motion prior since the previous step (``None`` at step 0).
+            Q: (3, 3) its covariance (already gap-inflated).
+            gap: nominal steps since the previous step (≥ 1), for the bias chain.
+
+        Returns:
+            ``(mean (3,) θ wrapped, cov (3, 3))`` of the newest pose.
+        """
+        fusion = self.cfg.fusion
+        t = self.t
+        if t > 0 and (delta is None or Q is None):
+            raise ValueError("delta and Q are required after the first step")
+        z = np.array(z, dtype=np.float64)
+        R = np.asarray(R, dtype=np.float64)
+        finite = bool(np.isfinite(z).all() and np.isfinite(R).all())
+        if finite:
+            ref = self.last_z_theta if self.last_z_theta is not None else (
+                self.glance[2] if self.glance is not None else z[2])
+            z[2] = unwrap_near(z[2], ref)
+            self.last_z_theta = float(z[2])
+        else:
+            z[:] = np.nan
+            R = np.eye(3)
+        prior = link = None
+        phi = 1.0
+        if fusion.bias.enabled:
+            B, W = split_covariance(R, fusion.bias.fraction)
+            if not finite:  # the critic gave nothing: keep the bias process where it was
+                B = self.prev_B if self.prev_B is not None else B
+            if t == 0:
+                prior = B
+            else:
+                phi = float(fusion.bias.phi(gap * fusion.default_dt_s))
+                link = ar1_link_covariances(np.stack([self.prev_B, B]), np.array([phi]))[0]
+            self.prev_B = B
+        else:
+            W = R
+        inputs = StepInputs(z=z, white_cov=W, bias_prior_cov=prior,
+                            delta=None if t == 0 else np.asarray(delta, dtype=np.float64),
+                            motion_cov=None if t == 0 else np.asarray(Q, dtype=np.float64),
+                            bias_phi=phi, bias_link_cov=link)
+        graph = step_factors(t, inputs, fusion.robust)
+        if t == 0 and self.glance is not None:
+            g = self.glance.copy()
+            if finite:
+                g[2] = unwrap_near(g[2], z[2])
+            graph.add(glance_prior(g, fusion.glance_cov))
+        values = gtsam.Values()
+        stamps = gtsam.FixedLagSmootherKeyTimestampMap()
+        if t == 0:
+            if self.glance is not None:
+                guess = self.glance.copy()
+                if finite:
+                    guess[2] = unwrap_near(guess[2], z[2])
+            elif finite:
+                guess = z.copy()
+            else:  # nothing determines the first pose: a vague prior keeps iSAM2 solvable
+                guess = np.zeros(3)
+                graph.add(glance_prior(guess, np.diag([1e6, 1e6, 10.0])))
+        else:
+            guess = self.mean + inputs.delta
+        self.clock_s += self.cfg.fusion.default_dt_s * (gap if t > 0 else 0.0)
+        values.insert(pose_key(t), gtsam.Point3(*guess))
+        stamps.insert((pose_key(t), self.clock_s))
+        if fusion.bias.enabled:
+            values.insert(bias_key(t), gtsam.Point3(*(self.bias * phi)))
+            stamps.insert((bias_key(t), self.clock_s))
+        self.smoother.update(graph, values, stamps)
+        mean = np.asarray(self.smoother.calculateEstimatePoint3(pose_key(t)), dtype=np.float64)
+        cov = np.asarray(self.smoother.marginalCovariance(pose_key(t)), dtype=np.float64)
+        if fusion.bias.enabled:
+            self.bias = np.asarray(self.smoother.calculateEstimatePoint3(bias_key(t)))
+        self.mean = mean
+        self.t += 1
+        out = mean.copy()
+        out[2] = wrap_angle(out[2])
+        return out, 0.5 * (cov + cov.T)
+
+
+class FixedLagSmoother(Filter):
+    """Causal fixed-lag smoother with the learned models (``step`` per incoming sample)."""
+
+    causal = True
+
+    def __init__(self, models: Any, cfg: FixedLagConfig | None = None):
+        """Args: models: a trained ``ModelSet``; cfg: settings."""
+        self.models = models
+        self.cfg = cfg or FixedLagConfig()
+        self.core = FixedLagCore(self.cfg)
+        self.inputs = OnlineModelInputs(models, self.cfg.fusion)
+
+    @classmethod
+    def from_models(cls, models: Any, *, seed: int = 0, lag_s: float = 2.0,
+                    **options: Any) -> FixedLagSmoother:
+        """Build with a lag (s) and fusion options; ``seed`` is unused (deterministic)."""
+        del seed
+        return cls(models, FixedLagConfig(fusion=FusionConfig.from_options(**options),
+                                          lag_s=float(lag_s)))
+
+    def reset(self, glance: np.ndarray | None = None) -> None:
+        """Start a new episode."""
+        self.core.reset(glance)
+        self.inputs.reset(glance)
+
+    def step(self, features: np.ndarray, action: np.ndarray | None,
+             time_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Fuse one sample: (6,) features, (2,) action (``None`` first), optional time (s)."""
+        s = self.inputs.push(features, action, time_s)
+        return self.core.step(s.z, s.R, s.delta, s.Q, s.gap)
+
+    def estimate(self, episode: Episode, glance: np.ndarray | None = None) -> Trajectory:
+        """Run causally over ``episode`` (one `step` per row)."""
+        self.reset(glance)
+        T = len(episode)
+        mean = np.empty((T, 3))
+        cov = np.empty((T, 3, 3))
+        start = time.perf_counter()
+        for t in range(T):
+            mean[t], cov[t] = self.step(episode.features[t], None if t == 0 else
+                                        episode.action[t - 1], float(episode.time[t]))
+        ms = 1e3 * (time.perf_counter() - start) / T
+        return Trajectory(mean=mean, cov=cov, ms_per_step=ms)

@@ -1,0 +1,111 @@
+"""The correlated measurement-error model: a slowly varying bias as a Gaussian Markov chain.
+
+The observation model's error is mostly a bias that drifts slowly within an episode (lag-1
+autocorrelation 0.97 on cyl30). We split the critic covariance R_t into a bias part B_t = ρ R_t
+and a white part W_t = (1 − ρ) R_t, and model the bias as a first-order Gauss–Markov (AR(1))
+process with correlation time τ, so b_{t+1} = φ b_t + w_t, φ = exp(−Δt / τ).
+
+In the graph this is one prior ``b_0 ~ N(0, B_0)`` and, per step, the linear factor
+``b_{t+1} − φ_t b_t ~ N(0, (1 − φ_t²) B_{t+1})`` (exact AR(1), so the filtering and smoothing
+marginals are exact too; a chain of built-in random-walk links with unary priors has the same
+interior precision but doubles the variance near its ends — at the newest node, where a filter
+reads it). A time gap just lowers φ_t.
+
+Pure numpy; no GTSAM.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class BiasProcess:
+    """Parameters of the measurement-bias process.
+
+    Attributes:
+        fraction: ρ in [0, 1): share of the critic covariance that is slowly varying bias
+            (0 disables the bias state: the critic covariance is then white noise).
+        tau_s: correlation time τ of the bias, seconds.
+        max_gap_factor: a time gap of k nominal steps inflates the motion-prior covariance by
+            k (capped at this factor) and lowers the bias link's φ to exp(−k Δt/τ).
+    """
+
+    fraction: float = 0.9
+    tau_s: float = 10.0
+    max_gap_factor: float = 50.0
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.fraction < 1.0:
+            raise ValueError(f"BiasProcess.fraction must be in [0, 1), got {self.fraction}")
+        if self.tau_s <= 0:
+            raise ValueError(f"BiasProcess.tau_s must be > 0 s, got {self.tau_s}")
+        if self.max_gap_factor < 1:
+            raise ValueError(f"BiasProcess.max_gap_factor must be >= 1, got {self.max_gap_factor}")
+
+    @property
+    def enabled(self) -> bool:
+        """Whether a bias state is used at all."""
+        return self.fraction > 0.0
+
+    def phi(self, dt_s: float | np.ndarray) -> np.ndarray:
+        """AR(1) coefficient φ = exp(−Δt/τ) for steps of ``dt_s`` seconds."""
+        return np.exp(-np.asarray(dt_s, dtype=np.float64) / self.tau_s)
+
+
+def split_covariance(R: np.ndarray, fraction: float) -> tuple[np.ndarray, np.ndarray]:
+    """Split critic covariances into bias and white parts.
+
+    Args:
+        R: (T, 3, 3) critic covariance [mm², mm², rad²].
+        fraction: ρ.
+
+    Returns:
+        ``(B, W)``: (T, 3, 3) each, B = ρ R, W = (1 − ρ) R.
+    """
+    R = np.asarray(R, dtype=np.float64)
+    return fraction * R, (1.0 - fraction) * R
+
+
+def gap_factors(dt_s: np.ndarray, nominal_dt_s: float, max_factor: float) -> np.ndarray:
+    """How many nominal steps each interval spans (≥ 1, ≤ ``max_factor``).
+
+    Args:
+        dt_s: (T-1,) step lengths, seconds.
+        nominal_dt_s: the nominal step, seconds (> 0).
+        max_factor: cap.
+
+    Returns:
+        (T-1,) factors.
+    """
+    dt_s = np.asarray(dt_s, dtype=np.float64)
+    return np.clip(dt_s / nominal_dt_s, 1.0, max_factor)
+
+
+def ar1_link_covariances(B: np.ndarray, phi: np.ndarray) -> np.ndarray:
+    """Covariance of ``b_{t+1} − φ_t b_t`` for each interval.
+
+    Args:
+        B: (T, 3, 3) bias marginal covariance per step.
+        phi: (T-1,) AR(1) coefficient of each interval, in (0, 1).
+
+    Returns:
+        (T-1, 3, 3) ``(1 − φ_t²) B_{t+1}``.
+    """
+    B = np.asarray(B, dtype=np.float64)
+    phi = np.asarray(phi, dtype=np.float64)
+    if phi.shape != (B.shape[0] - 1,):
+        raise ValueError(f"phi must have shape ({B.shape[0] - 1},), got {phi.shape}")
+    if ((phi <= 0) | (phi >= 1)).any():
+        raise ValueError("phi must be in (0, 1)")
+    return B[1:] * (1.0 - phi ** 2)[:, None, None]
+
+
+def nominal_dt(time_s: np.ndarray, default_s: float = 0.11) -> float:
+    """Median step of a time column (``default_s`` when it has fewer than two rows)."""
+    time_s = np.asarray(time_s, dtype=np.float64)
+    if time_s.shape[0] < 2:
+        return default_s
+    return float(np.median(np.diff(time_s)))

@@ -1,0 +1,158 @@
+"""Factors of the pose graph, built from arrays: learned measurement, motion prior, glance, bias.
+
+Variables (all `gtsam.Point3` = ``[x_mm, y_mm, θ_rad]`` with θ unwrapped along the episode):
+``s_t`` the object pose, and, when the bias model is on, ``c_t = −b_t`` the negated measurement
+bias. Both learned models are additive in the world frame (the observation error, and the motion
+prior's ``s_{t+1} − s_t``), so R² × S¹ with an unwrapped angle is exact and every factor is a
+GTSAM built-in (`PriorFactorPoint3`, `BetweenFactorPoint3`) with a per-step full covariance:
+
+- measurement ``z_t = s_t + b_t + v_t``: ``BetweenFactorPoint3(c_t, s_t, z_t)`` (s − c = z), noise
+  W_t (the white part of the critic covariance) under a robust kernel; without a bias state it is
+  ``PriorFactorPoint3(s_t, z_t)`` with the whole critic covariance;
+- motion prior: ``BetweenFactorPoint3(s_t, s_{t+1}, Δ_t)`` with the transition uncertainty Q_t;
+- bias chain (exact AR(1), see `hapticpose.factors.error_process`): zero-mean
+  ``PriorFactorPoint3(c_0)`` and, per step, the linear factor ``c_{t+1} − φ c_t = 0`` — a
+  GTSAM `JacobianFactor` inside a `LinearContainerFactor` (C++; exact for vector variables,
+  linearised at 0), because no built-in nonlinear factor scales a neighbour by φ;
+- glance: ``PriorFactorPoint3(s_0, glance)``.
+
+No Python `CustomFactor` is needed: nothing here must be relinearised through a learned model.
+(Since c = −b, the AR(1) chain on c is the same chain as on b.)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from hapticpose.factors.noise import gaussian, robust
+
+_ZERO3 = np.zeros(3)
+
+
+def pose_key(t: int) -> int:
+    """GTSAM key of the pose at step ``t``."""
+    return gtsam.symbol("s", t)
+
+
+def bias_key(t: int) -> int:
+    """GTSAM key of the negated bias at step ``t``."""
+    return gtsam.symbol("c", t)
+
+
+@dataclass(frozen=True)
+class RobustConfig:
+    """Robust kernel on the measurement factor.
+
+    Attributes:
+        kernel: ``huber``, ``cauchy`` or ``none``.
+        threshold: kernel parameter in σ of the whitened residual.
+    """
+
+    kernel: str = "huber"
+    threshold: float = 3.0
+
+
+def measurement_factor(t: int, z: np.ndarray, cov: np.ndarray, *, with_bias: bool,
+                       robust_cfg: RobustConfig) -> gtsam.NonlinearFactor:
+    """The learned measurement of step ``t``.
+
+    Args:
+        t: step index.
+        z: (3,) measured pose (θ already unwrapped to the graph's branch).
+        cov: (3, 3) its white-noise covariance.
+        with_bias: whether ``c_t`` exists.
+        robust_cfg: the robust kernel.
+    """
+    noise = robust(gaussian(cov), robust_cfg.kernel, robust_cfg.threshold)
+    z = np.asarray(z, dtype=np.float64)
+    if with_bias:
+        return gtsam.BetweenFactorPoint3(bias_key(t), pose_key(t), z, noise)
+    return gtsam.PriorFactorPoint3(pose_key(t), z, noise)
+
+
+def motion_factor(t: int, delta: np.ndarray, cov: np.ndarray) -> gtsam.NonlinearFactor:
+    """The learned motion prior from step ``t`` to ``t + 1``: (3,) delta, (3, 3) covariance."""
+    return gtsam.BetweenFactorPoint3(pose_key(t), pose_key(t + 1),
+                                     np.asarray(delta, dtype=np.float64), gaussian(cov))
+
+
+def glance_prior(glance: np.ndarray, cov: np.ndarray, t: int = 0) -> gtsam.NonlinearFactor:
+    """The initial glance as a prior on ``s_t``: (3,) pose, (3, 3) covariance."""
+    return gtsam.PriorFactorPoint3(pose_key(t), np.asarray(glance, dtype=np.float64),
+                                   gaussian(cov))
+
+
+def bias_prior(t: int, cov: np.ndarray) -> gtsam.NonlinearFactor:
+    """Zero-mean prior on ``c_t`` (the start of the bias chain): (3, 3) covariance."""
+    return gtsam.PriorFactorPoint3(bias_key(t), _ZERO3, gaussian(cov))
+
+
+def whitening(cov: np.ndarray) -> np.ndarray:
+    """(3, 3) matrix W with W cov Wᵀ = I (inverse of the lower Cholesky factor)."""
+    noise = gaussian(cov)
+    return np.asarray(noise.R(), dtype=np.float64)
+
+
+def bias_link(t: int, phi: float, cov: np.ndarray) -> gtsam.NonlinearFactor:
+    """AR(1) link ``c_{t+1} − φ c_t ~ N(0, cov)`` between steps ``t`` and ``t + 1``.
+
+    Args:
+        t: step index of the older variable.
+        phi: AR(1) coefficient of the interval, in (0, 1].
+        cov: (3, 3) innovation covariance.
+    """
+    W = whitening(cov)
+    lin = gtsam.JacobianFactor(bias_key(t), -phi * W, bias_key(t + 1), W, np.zeros(3),
+                               gtsam.noiseModel.Unit.Create(3))
+    point = gtsam.Values()
+    point.insert(bias_key(t), gtsam.Point3(0.0, 0.0, 0.0))
+    point.insert(bias_key(t + 1), gtsam.Point3(0.0, 0.0, 0.0))
+    return gtsam.LinearContainerFactor(lin, point)
+
+
+@dataclass(frozen=True)
+class StepInputs:
+    """Everything the graph needs about one step (arrays in graph units, θ unwrapped).
+
+    Attributes:
+        z: (3,) measurement, or non-finite to skip it (a NaN sample).
+        white_cov: (3, 3) white measurement covariance.
+        bias_prior_cov: (3, 3) prior of the bias at step 0 (``None`` without a bias state).
+        delta: (3,) motion prior from the previous step (``None`` at step 0).
+        motion_cov: (3, 3) its covariance.
+        bias_phi: AR(1) coefficient of the bias link from the previous step.
+        bias_link_cov: (3, 3) its innovation covariance (``None`` without a bias state).
+    """
+
+    z: np.ndarray
+    white_cov: np.ndarray
+    bias_prior_cov: np.ndarray | None = None
+    delta: np.ndarray | None = None
+    motion_cov: np.ndarray | None = None
+    bias_phi: float = 1.0
+    bias_link_cov: np.ndarray | None = None
+
+    @property
+    def with_bias(self) -> bool:
+        """Whether the step has a bias variable."""
+        return self.bias_prior_cov is not None or self.bias_link_cov is not None
+
+
+def step_factors(t: int, inputs: StepInputs, robust_cfg: RobustConfig
+                 ) -> gtsam.NonlinearFactorGraph:
+    """The factors that step ``t`` adds to the graph (used by the batch and fixed-lag smoothers)."""
+    graph = gtsam.NonlinearFactorGraph()
+    with_bias = inputs.with_bias
+    if t > 0:
+        graph.add(motion_factor(t - 1, inputs.delta, inputs.motion_cov))
+        if with_bias:
+            graph.add(bias_link(t - 1, inputs.bias_phi, inputs.bias_link_cov))
+    elif with_bias:
+        graph.add(bias_prior(t, inputs.bias_prior_cov))
+    if np.isfinite(inputs.z).all():
+        graph.add(measurement_factor(t, inputs.z, inputs.white_cov, with_bias=with_bias,
+                                     robust_cfg=robust_cfg))
+    return graph
