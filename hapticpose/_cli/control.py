@@ -1,8 +1,56 @@
-"""``hapticpose reach`` (placeholder until the controllers land)."""
+"""``hapticpose reach``: closed-loop goal reaching in the simulator (DESIGN §8)."""
 
-from hapticpose._cli.stub import add_unbuilt
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from hapticpose._cli.common import stdout_console, write_json
 
 
 def register(sub) -> None:  # noqa: ANN001
     """Add the ``reach`` command."""
-    add_unbuilt(sub, "reach", "closed-loop goal reaching in the simulator", "control")
+    from hapticpose.control.names import CONTROLLERS
+
+    p = sub.add_parser("reach", help="closed-loop goal reaching in the simulator")
+    p.add_argument("--models", required=True, type=Path, help="model-set directory")
+    p.add_argument("--object", required=True, help="simulated object (e.g. cyl30)")
+    p.add_argument("--goals", type=int, default=50, help="number of random goals")
+    p.add_argument("--controller", required=True, choices=CONTROLLERS)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", default=None, help="write the summary JSON here ('-' = stdout)")
+    p.add_argument("--plots", type=Path, default=None, help="directory for per-reach plots")
+    p.add_argument("--estimator", default="pf", choices=("pf", "fixed-lag"),
+                   help="online estimator feeding the controller")
+    p.add_argument("--samples", type=int, default=1000, help="MPC sample count m")
+    p.add_argument("--horizon", type=int, default=10, help="MPC horizon H")
+    p.add_argument("--max-steps", type=int, default=150, help="step budget per reach")
+    p.add_argument("--data", nargs="*", type=Path, default=(),
+                   help="episodes defining the goal workspace (default: the training data)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Parse → `ReachConfig` → `reach`."""
+    from hapticpose.control.reach import ReachConfig, reach
+
+    cfg = ReachConfig(models=args.models, object_name=args.object, goals=args.goals,
+                      controller=args.controller, seed=args.seed, estimator=args.estimator,
+                      samples=args.samples, horizon=args.horizon, max_steps=args.max_steps,
+                      workspace_data=tuple(args.data))
+    summary, outcomes = reach(cfg)
+    if args.plots is not None:
+        from hapticpose.control.plots import plot_reaches
+
+        plot_reaches(outcomes, args.plots, f"{args.object}_{args.controller}")
+    if args.json is not None:
+        write_json(summary, args.json)
+    if args.json != "-":
+        con = stdout_console()
+        con.print(f"{summary['controller']} on {args.object}: {summary['goals']} goals, "
+                  f"success {100 * summary['success_rate']:.0f}%, goal error "
+                  f"{summary['goal_error_mm']['mean']:.1f} ± {summary['goal_error_mm']['std']:.1f}"
+                  f" mm, path {summary['path_length_mm']['mean']:.1f} ± "
+                  f"{summary['path_length_mm']['std']:.1f} mm, {summary['ms_per_step']:.1f} ms/step,"
+                  f" drops {summary['drops']}")
+    return 0

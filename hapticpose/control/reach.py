@@ -1,0 +1,201 @@
+"""``hapticpose reach``: closed-loop goal reaching in the simulator, as one library call.
+
+`reach(cfg)` loads the model set, builds the online estimator and the controller, samples goals
+from the workspace data (see `hapticpose.control.runner`), runs the reaches on `SimHand` and
+returns DESIGN §8's JSON summary (and the per-reach outcomes for plots).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from hapticpose.control.base import Controller
+from hapticpose.control.haptic_servo import HapticServo, ServoConfig
+from hapticpose.control.mpc import MPCConfig, RandomShootingMPC
+from hapticpose.control.mpc_cov import CovarianceAwareMPC, MPCCovConfig
+from hapticpose.control.names import CONTROLLERS
+from hapticpose.control.open_loop import OpenLoop
+from hapticpose.control.rollout import ModelSetRolloutModel, RolloutModel
+from hapticpose.control.runner import (
+    GoalSampler,
+    ReachError,
+    ReachOutcome,
+    run_reaches,
+    summarize_outcomes,
+)
+from hapticpose.control.visual import VisualMPC, VisualServo
+from hapticpose.data.episode import Episode
+from hapticpose.drivers.base import Hand
+
+
+
+@dataclass(frozen=True)
+class ReachConfig:
+    """One ``hapticpose reach`` run.
+
+    Attributes:
+        models: model-set directory (``hapticpose train --out``).
+        object_name: simulated object.
+        goals: number of reaches (one fresh grasp each).
+        controller: one of `CONTROLLERS`.
+        seed: seeds the goals, the hands (seed·1000 + i), the estimator and the controller.
+        estimator: online estimator feeding the controller (``pf`` or ``fixed-lag``).
+        samples: m for the MPC variants.
+        horizon: H for the MPC variants.
+        max_steps: step budget per reach (10 Hz steps).
+        tolerance_mm: success radius.
+        goal_epsilon_mm: ε at which OL/HS/MPC/MPC-Critic/VS/MPC-Vis stop (mean within ε).
+        workspace_data: episode paths (store or published) whose visited positions define the
+            goal workspace; empty → the model set's training data; if that is unknown, fresh
+            random-action episodes are collected in the simulator with a seed of its own.
+        workspace_episodes: how many to collect in that last case.
+    """
+
+    models: Path
+    object_name: str
+    goals: int = 50
+    controller: str = "mpc-cov"
+    seed: int = 0
+    estimator: str = "pf"
+    samples: int = 1000
+    horizon: int = 10
+    max_steps: int = 150
+    tolerance_mm: float = 4.0
+    goal_epsilon_mm: float = 2.0
+    workspace_data: tuple[Path, ...] = field(default_factory=tuple)
+    workspace_episodes: int = 20
+
+    def __post_init__(self) -> None:
+        if self.controller not in CONTROLLERS:
+            raise ReachError(f"unknown controller {self.controller!r}; valid: "
+                             f"{', '.join(CONTROLLERS)}")
+        if self.goals < 1:
+            raise ReachError("--goals must be ≥ 1")
+
+
+def make_controller(name: str, model: RolloutModel, hand: Hand, *, seed: int = 0,
+                    samples: int = 1000, horizon: int = 10, goal_epsilon_mm: float = 2.0,
+                    tolerance_mm: float = 4.0, initial_features: np.ndarray | None = None,
+                    max_steps: int = 150) -> Controller:
+    """Build controller ``name`` (one of `CONTROLLERS`) for ``hand``."""
+    low, high = hand.action_low, hand.action_high
+    servo = ServoConfig(goal_epsilon_mm=goal_epsilon_mm)
+    plain = MPCConfig(samples=samples, horizon=horizon, w1=1.0, w2=0.0,
+                      goal_epsilon_mm=goal_epsilon_mm, seed=seed)
+    critic = MPCConfig(samples=samples, horizon=horizon, w1=0.8, w2=0.2,
+                       goal_epsilon_mm=goal_epsilon_mm, seed=seed)
+    if name == "hs":
+        return HapticServo(servo, low, high)
+    if name == "vs":
+        return VisualServo(hand, servo, low, high)
+    if name == "mpc":
+        return RandomShootingMPC(model, plain, low, high)
+    if name == "mpc-critic":
+        return RandomShootingMPC(model, critic, low, high)
+    if name == "mpc-vis":
+        return VisualMPC(hand, model, plain, low, high)
+    if name == "mpc-cov":
+        return CovarianceAwareMPC(model, MPCCovConfig(samples=samples, horizon=horizon,
+                                                      tolerance_mm=tolerance_mm, seed=seed),
+                                  low, high)
+    if name == "ol":
+        if initial_features is None:
+            raise ReachError("OL needs the mean initial grasp features (workspace episodes)")
+        return OpenLoop(RandomShootingMPC(model, critic, low, high), model, initial_features,
+                        max_steps=max_steps)
+    raise ReachError(f"unknown controller {name!r}; valid: {', '.join(CONTROLLERS)}")
+
+
+def _manifest_data_paths(manifest: dict) -> list[Path]:
+    """Data paths the model set says it was trained on (whatever key the trainer used)."""
+    found: list[Path] = []
+    for key in ("data", "data_paths", "sources", "training_data"):
+        val = manifest.get(key)
+        if isinstance(val, str):
+            val = [val]
+        if isinstance(val, list):
+            found += [Path(v) for v in val if isinstance(v, str) and Path(v).exists()]
+        if found:
+            break
+    return found
+
+
+def workspace_episodes(cfg: ReachConfig, manifest: dict) -> tuple[list[Episode], str]:
+    """Episodes whose visited poses define the goal workspace, and where they came from."""
+    from hapticpose.data import load_episodes
+
+    paths = list(cfg.workspace_data) or _manifest_data_paths(manifest)
+    if paths:
+        eps = [ep for ep in load_episodes(paths).episodes if ep.object == cfg.object_name] \
+            or list(load_episodes(paths).episodes)
+        if eps:
+            return eps, "data: " + ", ".join(str(p) for p in paths)
+    from hapticpose.drivers.sim.collect import collect_episodes
+
+    eps = collect_episodes(cfg.object_name, cfg.workspace_episodes, seed=10_000 + cfg.seed)
+    return list(eps), f"{cfg.workspace_episodes} fresh random-action sim episodes"
+
+
+def reach(cfg: ReachConfig, progress: bool = True) -> tuple[dict, list[ReachOutcome]]:
+    """Run ``cfg.goals`` reaches; returns the JSON summary and the outcomes."""
+    import torch
+
+    from hapticpose.drivers.sim import SimHand
+    from hapticpose.estimation.models import ModelSet
+    from hapticpose.estimation.registry import make_estimator
+
+    torch.set_num_threads(1)
+    models = ModelSet.load(cfg.models)
+    model = ModelSetRolloutModel(models)
+    episodes, source = workspace_episodes(cfg, getattr(models, "manifest", {}) or {})
+    sampler = GoalSampler.from_episodes(episodes)
+    initial = np.mean([ep.features[0] for ep in episodes], axis=0)
+    estimator = make_estimator(cfg.estimator, models, seed=cfg.seed)
+    use_glance = bool(getattr(models.feature_set, "glance", False))
+
+    def make_hand(i: int) -> Hand:
+        return SimHand(cfg.object_name, seed=cfg.seed * 1000 + i)
+
+    def make_ctrl(hand: Hand) -> Controller:
+        return make_controller(cfg.controller, model, hand, seed=cfg.seed,
+                               samples=cfg.samples, horizon=cfg.horizon,
+                               goal_epsilon_mm=cfg.goal_epsilon_mm,
+                               tolerance_mm=cfg.tolerance_mm, initial_features=initial,
+                               max_steps=cfg.max_steps)
+
+    t0 = time.perf_counter()
+    if progress:
+        from rich.progress import Progress
+
+        with Progress(transient=True, console=_stderr()) as bar:
+            task = bar.add_task(f"reach {cfg.controller} {cfg.object_name}", total=cfg.goals)
+            outcomes = run_reaches(make_hand, make_ctrl, estimator, sampler, cfg.goals,
+                                   seed=cfg.seed, max_steps=cfg.max_steps,
+                                   use_glance=use_glance, tolerance_mm=cfg.tolerance_mm,
+                                   progress=lambda _i: bar.advance(task))
+    else:
+        outcomes = run_reaches(make_hand, make_ctrl, estimator, sampler, cfg.goals,
+                               seed=cfg.seed, max_steps=cfg.max_steps, use_glance=use_glance,
+                               tolerance_mm=cfg.tolerance_mm)
+    summary = summarize_outcomes(cfg.controller, outcomes)
+    summary.update({"object": cfg.object_name, "estimator": cfg.estimator,
+                    "samples": cfg.samples, "horizon": cfg.horizon, "seed": cfg.seed,
+                    "goal_workspace": {"source": source, **sampler.info},
+                    "wall_s": time.perf_counter() - t0})
+    return summary, outcomes
+
+
+def _stderr():  # noqa: ANN202
+    from rich.console import Console
+
+    return Console(stderr=True)
+
+
+def reach_many(configs: Sequence[ReachConfig]) -> list[dict]:
+    """Run several configs (the Table III benchmark)."""
+    return [reach(c)[0] for c in configs]
