@@ -1,0 +1,230 @@
+"""Particle filter over the object pose with a Rao-Blackwellised measurement bias.
+
+Particles carry the pose s (3,); each also carries the mean of its bias b given its pose path
+(a per-particle Kalman filter; the covariance is shared because the bias model is linear). The
+proposal is the learned motion prior; weights are log-space Student-t likelihoods of the
+measurement z = s + b + v; systematic resampling when the effective sample size drops, then
+roughening; θ is averaged on the circle; when the measurement has been far from every particle for
+several steps the filter re-seeds part of the cloud around it (weight-collapse recovery).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from hapticpose.data.episode import Episode, wrap_angle
+from hapticpose.estimation.base import Filter
+from hapticpose.estimation.filters import pf_core
+from hapticpose.estimation.fusion import (
+    EstimatorConfigError,
+    FusionConfig,
+    OnlineModelInputs,
+    check_glance,
+)
+from hapticpose.estimation.trajectory import Trajectory
+from hapticpose.factors.error_process import split_covariance
+
+
+@dataclass(frozen=True)
+class ParticleFilterConfig:
+    """Particle-filter settings.
+
+    Attributes:
+        fusion: shared fusion config (bias process, scales, glance).
+        n_particles: number of particles.
+        student_nu: degrees of freedom of the Student-t likelihood (``None``: Gaussian).
+        ess_threshold: resample when ESS < this × N.
+        roughening: roughening scale (0 disables).
+        collapse_mahalanobis2: a step counts as collapsed when even the closest particle is
+            farther than this (squared Mahalanobis, 3 dof; 25 ≈ p < 2e-5).
+        collapse_patience: consecutive collapsed steps before re-seeding.
+        reseed_fraction: share of particles re-seeded around the measurement.
+    """
+
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+    n_particles: int = 2000
+    student_nu: float | None = 5.0
+    ess_threshold: float = 0.5
+    roughening: float = 0.05
+    collapse_mahalanobis2: float = 25.0
+    collapse_patience: int = 3
+    reseed_fraction: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.n_particles < 2:
+            raise EstimatorConfigError(f"n_particles must be >= 2, got {self.n_particles}")
+        if self.student_nu is not None and self.student_nu <= 0:
+            raise EstimatorConfigError(f"student_nu must be > 0, got {self.student_nu}")
+        if not 0 < self.ess_threshold <= 1 or not 0 < self.reseed_fraction <= 1:
+            raise EstimatorConfigError("ess_threshold and reseed_fraction must be in (0, 1]")
+
+
+class ParticleFilterCore:
+    """The particle filter on arrays: one `step` per (z, R, delta, Q); no learned models."""
+
+    def __init__(self, cfg: ParticleFilterConfig, rng: np.random.Generator):
+        """Args: cfg: settings; rng: the generator every draw comes from."""
+        self.cfg = cfg
+        self.rng = rng
+        self.reset(None)
+
+    def reset(self, glance: np.ndarray | None = None) -> None:
+        """Start an episode (glance (3,) as the first pose's prior when given)."""
+        self.glance = check_glance(glance)
+        self.particles: np.ndarray | None = None
+        self.bias = np.zeros((self.cfg.n_particles, 3))
+        self.bias_cov = np.zeros((3, 3))
+        self.log_weights = np.full(self.cfg.n_particles, -np.log(self.cfg.n_particles))
+        self.prev_B: np.ndarray | None = None
+        self.collapsed_steps = 0
+        self.resamples = 0
+        self.reseeds = 0
+
+    def _split(self, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if self.cfg.fusion.bias.enabled:
+            return split_covariance(R, self.cfg.fusion.bias.fraction)
+        return np.zeros((3, 3)), R
+
+    def step(self, z: np.ndarray, R: np.ndarray, delta: np.ndarray | None,
+             Q: np.ndarray | None, gap: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+        """Fuse one step.
+
+        Args:
+            z: (3,) measurement, non-finite to skip it.
+            R: (3, 3) critic covariance.
+            delta: (3,) motion prior since the previous step (``None`` at the first).
+            Q: (3, 3) its covariance.
+            gap: nominal steps since the previous step.
+
+        Returns:
+            ``(mean (3,), cov (3, 3))`` of the pose.
+        """
+        cfg, rng = self.cfg, self.rng
+        z = np.asarray(z, dtype=np.float64)
+        R = np.asarray(R, dtype=np.float64)
+        finite = bool(np.isfinite(z).all() and np.isfinite(R).all())
+        B, W = self._split(R) if finite else (self.prev_B if self.prev_B is not None
+                                                else np.zeros((3, 3)), None)
+        if self.particles is None:
+            self._initialise(z if finite else None, R if finite else None, B)
+            if self.particles is None:  # nothing to start from yet
+                raise ValueError("the first step needs a finite measurement or a glance")
+            if self.glance is None and finite:  # proposal was the posterior: no reweighting
+                res = pf_core.innovations(z, self.particles, self.bias)
+                self.bias, self.bias_cov = pf_core.bias_update(self.bias, self.bias_cov, res, W)
+                self.prev_B = B
+                return pf_core.weighted_mean_cov(self.particles, self.log_weights)
+        else:
+            if delta is None or Q is None:
+                raise ValueError("delta and Q are required after the first step")
+            self.particles = pf_core.predict(self.particles, delta, Q, rng)
+            if cfg.fusion.bias.enabled:
+                phi = float(cfg.fusion.bias.phi(gap * cfg.fusion.default_dt_s))
+                self.bias, self.bias_cov = pf_core.bias_predict(self.bias, self.bias_cov, phi,
+                                                                B)
+        if finite:
+            self._update(z, W)
+            self.prev_B = B
+        return pf_core.weighted_mean_cov(self.particles, self.log_weights)
+
+    def _initialise(self, z: np.ndarray | None, R: np.ndarray | None, B: np.ndarray) -> None:
+        n = self.cfg.n_particles
+        if self.glance is not None:
+            self.particles = pf_core.sample_gaussian(self.glance, self.cfg.fusion.glance_cov, n,
+                                                     self.rng)
+            if z is not None:
+                self.particles[:, 2] = self.glance[2] + wrap_angle(self.particles[:, 2] -
+                                                                   self.glance[2])
+        elif z is not None:
+            self.particles = pf_core.sample_gaussian(z, R, n, self.rng)
+        else:
+            return
+        self.particles[:, 2] = wrap_angle(self.particles[:, 2])
+        self.bias = np.zeros((n, 3))
+        self.bias_cov = np.array(B, dtype=np.float64)
+
+    def _update(self, z: np.ndarray, W: np.ndarray) -> None:
+        cfg = self.cfg
+        res = pf_core.innovations(z, self.particles, self.bias)
+        S = self.bias_cov + W
+        m2 = pf_core.mahalanobis2(res, S)
+        if m2.min() > cfg.collapse_mahalanobis2:
+            self.collapsed_steps += 1
+        else:
+            self.collapsed_steps = 0
+        if self.collapsed_steps >= cfg.collapse_patience:
+            self._reseed(z, S)
+            res = pf_core.innovations(z, self.particles, self.bias)
+            self.collapsed_steps = 0
+        ll = pf_core.log_likelihood(res, S, cfg.student_nu)
+        self.log_weights = pf_core.normalize_log_weights(self.log_weights + ll)
+        self.bias, self.bias_cov = pf_core.bias_update(self.bias, self.bias_cov, res, W)
+        if pf_core.effective_sample_size(self.log_weights) < cfg.ess_threshold * cfg.n_particles:
+            idx = pf_core.systematic_resample(np.exp(self.log_weights), self.rng)
+            self.particles = pf_core.roughen(self.particles[idx], cfg.roughening, self.rng)
+            self.bias = self.bias[idx]
+            self.log_weights = np.full(cfg.n_particles, -np.log(cfg.n_particles))
+            self.resamples += 1
+
+    def _reseed(self, z: np.ndarray, S: np.ndarray) -> None:
+        """Move the lowest-weight share of particles to s = z − m + noise (S)."""
+        n = self.cfg.n_particles
+        k = max(1, int(round(self.cfg.reseed_fraction * n)))
+        worst = np.argsort(self.log_weights)[:k]
+        self.particles[worst] = pf_core.sample_gaussian(z - self.bias[worst], S, k, self.rng)
+        self.particles[worst, 2] = wrap_angle(self.particles[worst, 2])
+        self.log_weights[worst] = np.log(np.mean(np.exp(self.log_weights)))
+        self.log_weights = pf_core.normalize_log_weights(self.log_weights)
+        self.reseeds += 1
+
+
+class ParticleFilter(Filter):
+    """Causal particle filter with the learned models: ``ParticleFilter(models, cfg, rng)``."""
+
+    causal = True
+
+    def __init__(self, models: Any, cfg: ParticleFilterConfig | None = None,
+                 rng: np.random.Generator | None = None):
+        """Args: models: a trained ``ModelSet``; cfg: settings; rng: random generator
+        (default: ``np.random.default_rng(0)``)."""
+        self.models = models
+        self.cfg = cfg or ParticleFilterConfig()
+        self.rng = rng if rng is not None else np.random.default_rng(0)
+        self.core = ParticleFilterCore(self.cfg, self.rng)
+        self.inputs = OnlineModelInputs(models, self.cfg.fusion)
+
+    @classmethod
+    def from_models(cls, models: Any, *, seed: int = 0, n_particles: int = 2000,
+                    student_nu: float | None = 5.0, **options: Any) -> ParticleFilter:
+        """Build with a seed, particle count, likelihood tail and fusion options."""
+        cfg = ParticleFilterConfig(fusion=FusionConfig.from_options(**options),
+                                   n_particles=int(n_particles), student_nu=student_nu)
+        return cls(models, cfg, np.random.default_rng(seed))
+
+    def reset(self, glance: np.ndarray | None = None) -> None:
+        """Start a new episode."""
+        self.core.reset(glance)
+        self.inputs.reset(glance)
+
+    def step(self, features: np.ndarray, action: np.ndarray | None,
+             time_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Fuse one sample: (6,) features, (2,) action (``None`` first), optional time (s)."""
+        s = self.inputs.push(features, action, time_s)
+        return self.core.step(s.z, s.R, s.delta, s.Q, s.gap)
+
+    def estimate(self, episode: Episode, glance: np.ndarray | None = None) -> Trajectory:
+        """Run causally over ``episode`` (one `step` per row)."""
+        self.reset(glance)
+        T = len(episode)
+        mean = np.empty((T, 3))
+        cov = np.empty((T, 3, 3))
+        start = time.perf_counter()
+        for t in range(T):
+            mean[t], cov[t] = self.step(episode.features[t], None if t == 0 else
+                                        episode.action[t - 1], float(episode.time[t]))
+        ms = 1e3 * (time.perf_counter() - start) / T
+        return Trajectory(mean=mean, cov=cov, ms_per_step=ms)

@@ -1,0 +1,177 @@
+"""Unscented Kalman filter baseline (filterpy) with the same learned models and bias state.
+
+State [s, b] (6,) with the AR(1) bias (or s (3,) alone when the bias is off); the motion prior
+drives s, the measurement is z = s + b + v. Gaussian throughout (no robust kernel): the baseline
+the particle filter and the smoothers are compared with. θ residuals and means are wrapped.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from filterpy.kalman import MerweScaledSigmaPoints
+from filterpy.kalman import UnscentedKalmanFilter as _FilterpyUKF
+
+from hapticpose.data.episode import Episode, wrap_angle
+from hapticpose.estimation.base import Filter
+from hapticpose.estimation.fusion import FusionConfig, OnlineModelInputs, check_glance
+from hapticpose.estimation.trajectory import Trajectory
+from hapticpose.factors.error_process import split_covariance
+
+
+@dataclass(frozen=True)
+class UKFConfig:
+    """UKF settings: fusion config and the Merwe sigma-point parameters."""
+
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+    alpha: float = 0.5
+    beta: float = 2.0
+    kappa: float = 0.0
+
+
+def _residual_theta_at(index: int):  # noqa: ANN202
+    def residual(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        d = np.asarray(a, dtype=np.float64) - b
+        d[index] = wrap_angle(d[index])
+        return d
+    return residual
+
+
+def _state_mean(n: int):  # noqa: ANN202
+    def mean_fn(sigmas: np.ndarray, Wm: np.ndarray) -> np.ndarray:
+        x = Wm @ sigmas
+        x[2] = np.arctan2(Wm @ np.sin(sigmas[:, 2]), Wm @ np.cos(sigmas[:, 2]))
+        return x
+    return mean_fn
+
+
+class UKFCore:
+    """The UKF on arrays: one `step` per (z, R, delta, Q)."""
+
+    def __init__(self, cfg: UKFConfig):
+        """Args: cfg: settings."""
+        self.cfg = cfg
+        self.dim = 6 if cfg.fusion.bias.enabled else 3
+        self.reset(None)
+
+    def reset(self, glance: np.ndarray | None = None) -> None:
+        """Start an episode."""
+        self.glance = check_glance(glance)
+        pts = MerweScaledSigmaPoints(self.dim, self.cfg.alpha, self.cfg.beta, self.cfg.kappa,
+                                     subtract=_residual_theta_at(2))
+        self.ukf = _FilterpyUKF(dim_x=self.dim, dim_z=3, dt=1.0, hx=self._hx, fx=self._fx,
+                                points=pts, residual_x=_residual_theta_at(2),
+                                residual_z=_residual_theta_at(2), x_mean_fn=_state_mean(self.dim),
+                                z_mean_fn=_state_mean(3))
+        self.started = False
+        self._delta = np.zeros(3)
+        self._phi = 1.0
+
+    def _fx(self, x: np.ndarray, dt: float) -> np.ndarray:
+        out = np.array(x, dtype=np.float64)
+        out[:3] += self._delta
+        out[2] = wrap_angle(out[2])
+        if self.dim == 6:
+            out[3:] *= self._phi
+        return out
+
+    def _hx(self, x: np.ndarray) -> np.ndarray:
+        z = np.array(x[:3], dtype=np.float64)
+        if self.dim == 6:
+            z += x[3:]
+        z[2] = wrap_angle(z[2])
+        return z
+
+    def step(self, z: np.ndarray, R: np.ndarray, delta: np.ndarray | None,
+             Q: np.ndarray | None, gap: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+        """Fuse one step; returns ``(mean (3,), cov (3, 3))`` of the pose."""
+        fusion = self.cfg.fusion
+        z = np.asarray(z, dtype=np.float64)
+        R = np.asarray(R, dtype=np.float64)
+        finite = bool(np.isfinite(z).all() and np.isfinite(R).all())
+        if fusion.bias.enabled:
+            B, W = split_covariance(R, fusion.bias.fraction) if finite else (self._B, None)
+        else:
+            B, W = None, R
+        if not self.started:
+            if self.glance is None and not finite:
+                raise ValueError("the first step needs a finite measurement or a glance")
+            x = np.zeros(self.dim)
+            P = np.zeros((self.dim, self.dim))
+            if self.glance is not None:
+                x[:3], P[:3, :3] = self.glance, fusion.glance_cov
+                if self.dim == 6:
+                    P[3:, 3:] = B
+            else:  # exact posterior of a flat pose prior after the first measurement
+                x[:3] = z
+                P[:3, :3] = R
+                if self.dim == 6:
+                    P[:3, 3:] = P[3:, :3] = -B
+                    P[3:, 3:] = B
+            self.ukf.x, self.ukf.P = x, P
+            self.started = True
+            skip_update = self.glance is None
+        else:
+            self._delta = np.asarray(delta, dtype=np.float64)
+            Qx = np.zeros((self.dim, self.dim))
+            Qx[:3, :3] = Q
+            if self.dim == 6:
+                self._phi = float(fusion.bias.phi(gap * fusion.default_dt_s))
+                Qx[3:, 3:] = (1.0 - self._phi ** 2) * B
+            self.ukf.Q = Qx
+            self.ukf.predict()
+            skip_update = False
+        if fusion.bias.enabled:
+            self._B = B
+        if finite and not skip_update:
+            self.ukf.update(z, R=W)
+        x = np.array(self.ukf.x[:3])
+        x[2] = wrap_angle(x[2])
+        P = np.array(self.ukf.P[:3, :3])
+        return x, 0.5 * (P + P.T)
+
+
+class UnscentedKalmanFilter(Filter):
+    """Causal UKF baseline with the learned models."""
+
+    causal = True
+
+    def __init__(self, models: Any, cfg: UKFConfig | None = None):
+        """Args: models: a trained ``ModelSet``; cfg: settings."""
+        self.models = models
+        self.cfg = cfg or UKFConfig()
+        self.core = UKFCore(self.cfg)
+        self.inputs = OnlineModelInputs(models, self.cfg.fusion)
+
+    @classmethod
+    def from_models(cls, models: Any, *, seed: int = 0, **options: Any) -> UnscentedKalmanFilter:
+        """Build with fusion options; ``seed`` is unused (deterministic)."""
+        del seed
+        return cls(models, UKFConfig(fusion=FusionConfig.from_options(**options)))
+
+    def reset(self, glance: np.ndarray | None = None) -> None:
+        """Start a new episode."""
+        self.core.reset(glance)
+        self.inputs.reset(glance)
+
+    def step(self, features: np.ndarray, action: np.ndarray | None,
+             time_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Fuse one sample: (6,) features, (2,) action (``None`` first), optional time (s)."""
+        s = self.inputs.push(features, action, time_s)
+        return self.core.step(s.z, s.R, s.delta, s.Q, s.gap)
+
+    def estimate(self, episode: Episode, glance: np.ndarray | None = None) -> Trajectory:
+        """Run causally over ``episode``."""
+        self.reset(glance)
+        T = len(episode)
+        mean = np.empty((T, 3))
+        cov = np.empty((T, 3, 3))
+        start = time.perf_counter()
+        for t in range(T):
+            mean[t], cov[t] = self.step(episode.features[t], None if t == 0 else
+                                        episode.action[t - 1], float(episode.time[t]))
+        ms = 1e3 * (time.perf_counter() - start) / T
+        return Trajectory(mean=mean, cov=cov, ms_per_step=ms)
