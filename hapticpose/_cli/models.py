@@ -1,10 +1,99 @@
-"""``hapticpose train / estimate / evaluate`` (placeholders until the learned models land)."""
+"""``hapticpose train / estimate / evaluate`` (DESIGN.md §8)."""
 
-from hapticpose._cli.stub import add_unbuilt
+from __future__ import annotations
+
+import argparse
+
+from hapticpose._cli.common import stderr_console, stdout_console, write_json
 
 
-def register(sub) -> None:  # noqa: ANN001
+def register(sub: argparse._SubParsersAction) -> None:
     """Add the model commands."""
-    add_unbuilt(sub, "train", "train observation, critic and transition models", "learned models")
-    add_unbuilt(sub, "estimate", "estimate poses of episodes", "learned models")
-    add_unbuilt(sub, "evaluate", "evaluate estimators against the true pose", "learned models")
+    p = sub.add_parser("train", help="train observation, critic and transition models")
+    p.add_argument("--data", nargs="+", required=True, metavar="PATH")
+    p.add_argument("--object", default=None, metavar="NAME")
+    p.add_argument("--features", type=int, default=7, metavar="N", help="feature set 1-9")
+    p.add_argument("--observation", choices=("gp", "mlp", "lstm"), default="lstm")
+    p.add_argument("--transition", choices=("gp", "mlp", "lstm"), default="mlp")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--epochs", type=int, default=0, help="max epochs of Γ (0: default)")
+    p.add_argument("--out", required=True, metavar="DIR")
+    p.set_defaults(func=_train)
+
+    p = sub.add_parser("estimate", help="estimate poses of episodes")
+    p.add_argument("--models", required=True, metavar="DIR")
+    p.add_argument("--data", nargs="+", required=True, metavar="PATH")
+    p.add_argument("--estimator", default="observation",
+                   help="observation|ukf|pf|smoother|fixed-lag")
+    p.add_argument("--glance", action="store_true", help="give the true pose of row 0")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, metavar="FILE.npz")
+    p.set_defaults(func=_estimate)
+
+    p = sub.add_parser("evaluate", help="evaluate estimators against the true pose")
+    p.add_argument("--models", required=True, metavar="DIR")
+    p.add_argument("--data", nargs="+", required=True, metavar="PATH")
+    p.add_argument("--estimators", default="observation",
+                   help="comma-separated list (observation,ukf,pf,smoother,fixed-lag)")
+    p.add_argument("--glance", action="store_true", help="give the true pose of row 0")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", default=None, metavar="FILE")
+    p.add_argument("--plots", default=None, metavar="DIR")
+    p.set_defaults(func=_evaluate)
+
+
+def _train(a: argparse.Namespace) -> int:
+    from hapticpose._cli.common import CliError
+    from hapticpose.estimation.training import TrainConfig, train
+
+    if a.transition != "mlp":
+        from hapticpose.estimation.transition import BACKENDS
+
+        if a.transition not in BACKENDS:
+            raise CliError(f"--transition {a.transition} is not built yet; use mlp")
+    cfg = TrainConfig(data=a.data, out=a.out, object=a.object, features=a.features,
+                      observation=a.observation, transition=a.transition, seed=a.seed,
+                      epochs=a.epochs)
+    _, report = train(cfg)
+    val = report["validation_observation"]
+    err = stderr_console()
+    err.print(f"trained in {report['timings']['total_s']:.1f} s → {a.out}", highlight=False)
+    err.print(f"split {report['split']['episodes']}; validation (observation only): "
+              f"{val['position_rmse_mm']:.2f} mm, {val['orientation_rmse_deg']:.2f}°, "
+              f"NEES {val['nees']:.2f}, coverage95 {val['coverage95']:.3f}; "
+              f"motion prior kept: {report['motion']['kept']}", highlight=False)
+    return 0
+
+
+def _estimate(a: argparse.Namespace) -> int:
+    from hapticpose.estimation.evaluation import EstimateConfig, estimate
+
+    info = estimate(EstimateConfig(models=a.models, data=a.data, estimator=a.estimator,
+                                   glance=a.glance, seed=a.seed, out=a.out))
+    stderr_console().print(f"{info['episodes']} episodes, {info['rows']} rows → {info['out']}",
+                           highlight=False)
+    return 1 if info["bad_files"] else 0
+
+
+def _evaluate(a: argparse.Namespace) -> int:
+    from rich.table import Table
+
+    from hapticpose.estimation.evaluation import EvaluateConfig, evaluate
+
+    names = [n.strip() for n in a.estimators.split(",") if n.strip()]
+    res = evaluate(EvaluateConfig(models=a.models, data=a.data, estimators=names,
+                                  glance=a.glance, seed=a.seed, json=a.json, plots=a.plots))
+    t = Table(title=f"feature set {res['features']}, {res['episodes']} episodes, {res['rows']} "
+                    f"rows ({res['excluded']} training episodes excluded)"
+                    + (", with glance" if res["glance"] else ""))
+    for col in ("estimator", "pos RMSE mm", "per-axis mm", "θ RMSE °", "NEES", "coverage95",
+                "ms/step"):
+        t.add_column(col, justify="left" if col == "estimator" else "right")
+    for name, m in res["results"].items():
+        t.add_row(name, f"{m['position_rmse_mm']:.2f}", f"{m['position_rmse_per_axis_mm']:.2f}",
+                  f"{m['orientation_rmse_deg']:.2f}", f"{m['nees']:.2f}",
+                  f"{m['coverage95']:.3f}", f"{m['ms_per_step']:.3f}")
+    stdout_console().print(t)
+    if a.json:
+        write_json(res, a.json)
+    return 0

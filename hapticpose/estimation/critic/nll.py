@@ -1,0 +1,215 @@
+"""A critic that predicts per-axis σ of Γ's error with a Gaussian NLL head, then is calibrated.
+
+Trained on the *critic* split role (episodes Γ never saw, so its residuals are honest
+out-of-sample errors), on the residual e = s − Γ(x) per axis (θ wrapped). The predicted σ are then
+multiplied per axis by a calibration factor fitted on the *validation* role so that each axis'
+normalised squared error averages 1 (hence NEES ≈ 3 for the diagonal R_t).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from hapticpose.data.episode import Episode, wrap_angle
+from hapticpose.data.features import FeatureSet
+from hapticpose.estimation.base import Critic
+from hapticpose.estimation.observation.base import (
+    ModelFileError,
+    WindowObservationModel,
+    component_feature_set,
+    read_component,
+    save_component,
+)
+from hapticpose.estimation.observation.neural import encode_glance, torch_encode_glance
+from hapticpose.estimation.observation.nets import (
+    FitConfig,
+    NetConfig,
+    WindowNet,
+    fit_network,
+    run_batched,
+    seed_torch,
+    to_tensor,
+)
+from hapticpose.estimation.observation.windows import (
+    ModelInputError,
+    Standardizer,
+    check_array,
+    episode_glances,
+    episode_poses,
+    episode_windows,
+    make_windows,
+)
+
+#: σ floors per axis (mm, mm, rad): a critic must never claim better than the tracker itself.
+SIGMA_FLOOR = np.array([0.3, 0.3, np.radians(0.3)])
+
+
+def residuals(observation: WindowObservationModel, episodes: Sequence[Episode]
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Γ's errors on ``episodes``: (windows (N, w, 6), e = s − Γ (N, 3) θ wrapped, glance)."""
+    windows = episode_windows(episodes, observation.window)
+    glance = episode_glances(episodes) if observation.feature_set.glance else None
+    err = episode_poses(episodes) - observation.predict_windows(windows, glance)
+    err[:, 2] = wrap_angle(err[:, 2])
+    return windows, err, glance
+
+
+def calibration_scale(err: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+    """Per-axis factor c with mean((e / (c σ))²) = 1: (N, 3) errors and σ → (3,)."""
+    return np.sqrt(np.mean((err / sigma) ** 2, axis=0))
+
+
+class NLLCritic(Critic):
+    """Window (+ glance) → per-axis σ of Γ's error; R_t = diag(σ²).
+
+    Attributes:
+        feature_set, window: as the observation model it criticises.
+        calibration: (3,) per-axis factors applied to the network's σ (1 before calibration).
+    """
+
+    backend = "nll"
+
+    def __init__(self, feature_set: FeatureSet, window: int = 5, net: NetConfig | None = None,
+                 fit: FitConfig | None = None):
+        self.feature_set = feature_set
+        self.window = int(window)
+        self.net_config = net or NetConfig(kind="mlp", hidden=(64, 64), dropout=0.1)
+        self.fit_config = fit or FitConfig(epochs=30, batch_size=512, lr=2e-3,
+                                           weight_decay=1e-4, patience=5)
+        self.err_scale = np.ones(3)
+        self.calibration = np.ones(3)
+        self.net: WindowNet | None = None
+        self.info: dict = {}
+
+    def fit(self, observation: WindowObservationModel, episodes: Sequence[Episode], *,
+            seed: int = 0, progress: bool = False) -> NLLCritic:
+        """Train on Γ's residuals over ``episodes`` (the critic role)."""
+        windows, err, glance = residuals(observation, episodes)
+        self.err_scale = np.maximum(np.sqrt(np.mean(err ** 2, axis=0)), SIGMA_FLOOR)
+        cols = list(self.feature_set.columns)
+        scaler = Standardizer.fit(windows[:, -1, :][:, cols])
+        extra = None if glance is None else Standardizer.fit(encode_glance(glance))
+        seed_torch(seed)
+        self.net = WindowNet(self.net_config, cols, self.window, scaler.mean, scaler.scale, 3,
+                             None if extra is None else extra.mean,
+                             None if extra is None else extra.scale)
+        # Hold out 20% of the critic episodes (whole episodes: errors are autocorrelated) to stop.
+        rng = np.random.default_rng(seed)
+        order = rng.permutation(len(episodes))
+        n_val = max(1, len(episodes) // 5) if len(episodes) >= 2 else 0
+        lengths = np.array([len(ep) for ep in episodes])
+        starts = np.concatenate([[0], np.cumsum(lengths)])
+        is_val = np.zeros(starts[-1], bool)
+        for i in order[:n_val]:
+            is_val[starts[i]:starts[i + 1]] = True
+        target = err / self.err_scale
+        tensors = [to_tensor(windows), to_tensor(target)]
+        if glance is not None:
+            tensors.append(to_tensor(encode_glance(glance)))
+        train = tuple(t[torch.as_tensor(~is_val)] for t in tensors)
+        val = tuple(t[torch.as_tensor(is_val)] for t in tensors) if is_val.any() else None
+
+        def loss(net, batch):  # noqa: ANN001, ANN202
+            x, e, g = batch if len(batch) == 3 else (*batch, None)
+            log_sigma = net(x, g)
+            return (log_sigma + 0.5 * (e * torch.exp(-log_sigma)) ** 2).sum(-1).mean()
+
+        hist = fit_network(self.net, loss, train, val, self.fit_config, seed,
+                           label="critic", progress=progress)
+        self.info = {"epochs": hist["epochs"], "best_epoch": hist["best_epoch"],
+                     "train_rows": int(windows.shape[0])}
+        return self
+
+    def calibrate(self, observation: WindowObservationModel, episodes: Sequence[Episode]
+                  ) -> np.ndarray:
+        """Fit the per-axis calibration on ``episodes`` (validation role); returns it (3,)."""
+        self.calibration = np.ones(3)
+        windows, err, glance = residuals(observation, episodes)
+        self.calibration = calibration_scale(err, self.sigma_windows(windows, glance))
+        return self.calibration
+
+    # --- prediction ---------------------------------------------------------------------------
+    def sigma_windows(self, windows: np.ndarray, glance: np.ndarray | None = None) -> np.ndarray:
+        """Per-axis σ (N, 3) [mm, mm, rad] of a batch of (N, w, 6) windows (+ (N, 3) glance)."""
+        windows = check_array("windows", windows, (None, self.window, 6))
+        extra = None
+        if self.feature_set.glance:
+            if glance is None:
+                raise ModelInputError("this critic's feature set needs the glance")
+            extra = encode_glance(check_array("glance", glance, (windows.shape[0], 3)))
+        log_sigma = run_batched(self.net, windows, extra)
+        return np.maximum(np.exp(log_sigma) * self.err_scale * self.calibration, SIGMA_FLOOR)
+
+    def torch_sigma(self, windows: torch.Tensor, glance: torch.Tensor | None = None
+                    ) -> torch.Tensor:
+        """Torch form of `sigma_windows`: (B, w, 6) [+ (B, 3)] → (B, 3), no grad."""
+        with torch.no_grad():
+            extra = None if glance is None else torch_encode_glance(glance.float())
+            log_sigma = self.net(windows.float(), extra)
+            scale = torch.as_tensor(self.err_scale * self.calibration, dtype=torch.float32)
+            sigma = torch.maximum(torch.exp(log_sigma) * scale,
+                                  torch.as_tensor(SIGMA_FLOOR, dtype=torch.float32))
+        return sigma.to(windows.dtype)
+
+    def covariance(self, features: np.ndarray, glance: np.ndarray | None = None) -> np.ndarray:
+        """R_t (T, 3, 3) = diag(σ²) for one episode's (T, 6) features."""
+        features = check_array("features", features, (None, 6))
+        g = None
+        if glance is not None and self.feature_set.glance:
+            g = np.repeat(check_array("glance", glance, (3,))[None], features.shape[0], axis=0)
+        sigma = self.sigma_windows(make_windows(features, self.window), g)
+        return diag_cov(sigma)
+
+    # --- persistence --------------------------------------------------------------------------
+    def save(self, directory: Path) -> None:
+        """Write the component directory."""
+        arrays = {f"net.{k}": v.detach().cpu().numpy() for k, v in self.net.state_dict().items()}
+        arrays |= {"err_scale": self.err_scale, "calibration": self.calibration}
+        config = {"net": self.net_config.to_json(), "fit": dataclasses.asdict(self.fit_config),
+                  "info": self.info}
+        save_component(Path(directory), "critic", self.backend, self.feature_set, self.window,
+                       config, arrays)
+
+    @classmethod
+    def load(cls, directory: Path) -> NLLCritic:
+        """Read a component directory written by `save`."""
+        manifest, arrays = read_component(Path(directory), "critic")
+        fs = component_feature_set(manifest, Path(directory))
+        try:
+            cfg = manifest["config"]
+            critic = cls(fs, int(manifest["window"]), NetConfig.from_json(cfg["net"]),
+                         FitConfig(**cfg["fit"]))
+            critic.err_scale = np.asarray(arrays["err_scale"], np.float64)
+            critic.calibration = np.asarray(arrays["calibration"], np.float64)
+            em = arrays.get("net.extra_mean")
+            has_extra = em is not None and em.size > 0
+            critic.net = WindowNet(critic.net_config, fs.columns, critic.window,
+                                   arrays["net.in_mean"], arrays["net.in_scale"], 3,
+                                   em if has_extra else None,
+                                   arrays["net.extra_scale"] if has_extra else None)
+            critic.net.load_state_dict({k[4:]: torch.as_tensor(v) for k, v in arrays.items()
+                                        if k.startswith("net.")})
+        except (KeyError, TypeError, RuntimeError) as exc:
+            raise ModelFileError(f"{directory}: critic weights do not fit the manifest "
+                                 f"({exc})") from None
+        critic.net.eval()
+        critic.info = manifest["config"].get("info", {})
+        return critic
+
+
+def diag_cov(sigma: np.ndarray) -> np.ndarray:
+    """(N, 3) per-axis σ → (N, 3, 3) diagonal covariances."""
+    cov = np.zeros(sigma.shape + (3,))
+    idx = np.arange(3)
+    cov[:, idx, idx] = sigma ** 2
+    return cov
+
+
+def load_critic(directory: Path) -> NLLCritic:
+    """Load a saved critic."""
+    return NLLCritic.load(directory)

@@ -1,0 +1,191 @@
+"""`estimate` and `evaluate`: run any registered estimator over episodes and score it.
+
+Generic over `hapticpose.estimation.registry`: an estimator is built with
+``make_estimator(name, models, seed=seed)`` and asked for ``estimate(episode, glance)``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hapticpose.data import load_episodes
+from hapticpose.data.episode import Episode
+from hapticpose.errors import HapticposeError
+from hapticpose.estimation.metrics import summarize_errors
+from hapticpose.estimation.models import ModelSet
+from hapticpose.estimation.registry import ESTIMATORS, make_estimator
+from hapticpose.estimation.trajectory import Trajectory
+
+
+class EvaluationError(HapticposeError):
+    """Estimation or evaluation cannot run (no episodes, unknown or unbuilt estimator...)."""
+
+
+@dataclass
+class EstimateConfig:
+    """Options of ``hapticpose estimate``."""
+
+    models: str = ""
+    data: list[str] = field(default_factory=list)
+    estimator: str = "observation"
+    glance: bool = False
+    seed: int = 0
+    out: str = ""
+
+
+@dataclass
+class EvaluateConfig:
+    """Options of ``hapticpose evaluate``.
+
+    Attributes:
+        plot_every: draw a 95% ellipse every this many steps in the path plots.
+        max_plots: at most this many episodes are plotted per estimator.
+    """
+
+    models: str = ""
+    data: list[str] = field(default_factory=list)
+    estimators: list[str] = field(default_factory=lambda: ["observation"])
+    glance: bool = False
+    seed: int = 0
+    json: str | None = None
+    plots: str | None = None
+    plot_every: int = 25
+    max_plots: int = 6
+    progress: bool = True
+
+
+def build_estimator(name: str, models: ModelSet, seed: int) -> Any:
+    """Registry lookup with one-line errors for unknown or not-yet-built estimators."""
+    if name not in ESTIMATORS:
+        raise EvaluationError(f"unknown estimator {name!r}; valid: {', '.join(ESTIMATORS)}")
+    try:
+        return make_estimator(name, models, seed=seed)
+    except ImportError as exc:
+        raise EvaluationError(f"estimator {name!r} is not available ({exc})") from None
+
+
+def run_estimator(estimator: Any, episodes: Sequence[Episode], glance: bool,
+                  label: str = "", progress: bool = False) -> list[Trajectory]:
+    """Estimate every episode; ``ms_per_step`` of each trajectory is its wall time per row."""
+    out = []
+    prog = None
+    if progress and len(episodes) > 1:
+        from rich.console import Console
+        from rich.progress import Progress
+
+        prog = Progress(console=Console(stderr=True), transient=True)
+        prog.start()
+        task = prog.add_task(f"estimating ({label})", total=len(episodes))
+    try:
+        for ep in episodes:
+            g = None
+            if glance:
+                if ep.pose is None:
+                    raise EvaluationError(f"{ep.source or ep.name}: --glance needs the true pose "
+                                          f"of row 0, this episode has none")
+                g = np.array(ep.pose[0])
+            t0 = time.perf_counter()
+            traj = estimator.estimate(ep, glance=g)
+            ms = (time.perf_counter() - t0) * 1e3 / max(len(ep), 1)
+            if len(traj) != len(ep):
+                raise EvaluationError(f"estimator returned {len(traj)} rows for {len(ep)} "
+                                      f"rows of {ep.name}")
+            out.append(Trajectory(traj.mean, traj.cov, ms))
+            if prog:
+                prog.advance(task)
+    finally:
+        if prog:
+            prog.stop()
+    return out
+
+
+def _check_glance(models: ModelSet, glance: bool) -> None:
+    if models.feature_set.glance and not glance:
+        raise EvaluationError(f"the models use feature set {models.feature_set.number} "
+                              f"({models.feature_set.name}): pass --glance")
+
+
+def estimate(cfg: EstimateConfig) -> dict[str, Any]:
+    """Estimate every episode below ``cfg.data`` and write the npz of DESIGN.md §8."""
+    from hapticpose.data.store import atomic_write_bytes
+
+    models = ModelSet.load(cfg.models)
+    _check_glance(models, cfg.glance)
+    result = load_episodes(cfg.data)
+    episodes = result.episodes
+    if not episodes:
+        raise EvaluationError(f"no episodes below {', '.join(cfg.data)}")
+    est = build_estimator(cfg.estimator, models, cfg.seed)
+    trajs = run_estimator(est, episodes, cfg.glance, cfg.estimator, progress=True)
+    offsets = np.concatenate([[0], np.cumsum([len(t) for t in trajs])]).astype(np.int64)
+    import io
+
+    buf = io.BytesIO()
+    np.savez(buf, source=np.array([str(Path(ep.source).absolute()) if ep.source else ep.name
+                                   for ep in episodes]),
+             offsets=offsets,
+             mean=np.concatenate([t.mean for t in trajs]).astype(np.float64),
+             cov=np.concatenate([t.cov for t in trajs]).astype(np.float64))
+    atomic_write_bytes(Path(cfg.out), buf.getvalue())
+    return {"episodes": len(episodes), "rows": int(offsets[-1]), "out": cfg.out,
+            "bad_files": len(result.errors)}
+
+
+def evaluation_episodes(models: ModelSet, paths: Sequence[str]) -> tuple[list[Episode], int]:
+    """Episodes below ``paths`` with a true pose, minus those the models were fitted on.
+
+    Returns:
+        ``(episodes, excluded)``.
+    """
+    result = load_episodes(list(paths))
+    used = models.training_hashes()
+    keep = [ep for ep in result.episodes if ep.pose is not None and ep.content_hash not in used]
+    excluded = sum(1 for ep in result.episodes if ep.content_hash in used)
+    return keep, excluded
+
+
+def score(trajs: Sequence[Trajectory], episodes: Sequence[Episode]) -> dict[str, float]:
+    """Pooled metrics (DESIGN.md §8) of trajectories against the episodes' true poses."""
+    mean = np.concatenate([t.mean for t in trajs])
+    cov = np.concatenate([t.cov for t in trajs])
+    truth = np.concatenate([ep.pose for ep in episodes])
+    rows = max(len(truth), 1)
+    ms = sum(t.ms_per_step * len(t) for t in trajs) / rows
+    return summarize_errors(mean, cov, truth, ms)
+
+
+def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
+    """Evaluate each estimator on the held-out episodes below ``cfg.data``.
+
+    Returns:
+        ``{"features", "episodes", "rows", "excluded", "results": {name: metrics}}``.
+    """
+    models = ModelSet.load(cfg.models)
+    _check_glance(models, cfg.glance)
+    episodes, excluded = evaluation_episodes(models, cfg.data)
+    if not episodes:
+        raise EvaluationError(f"no held-out episodes with a true pose below "
+                              f"{', '.join(cfg.data)} ({excluded} excluded as training data)")
+    results: dict[str, Any] = {}
+    all_trajs: dict[str, list[Trajectory]] = {}
+    for name in cfg.estimators:
+        est = build_estimator(name, models, cfg.seed)
+        trajs = run_estimator(est, episodes, cfg.glance, name, progress=cfg.progress)
+        results[name] = score(trajs, episodes)
+        all_trajs[name] = trajs
+    out = {"features": models.feature_set.number, "episodes": len(episodes),
+           "rows": int(sum(len(ep) for ep in episodes)), "excluded": excluded,
+           "glance": cfg.glance, "results": results}
+    if cfg.plots:
+        from hapticpose.estimation.plots import plot_trajectories
+
+        for name, trajs in all_trajs.items():
+            plot_trajectories(Path(cfg.plots) / name, episodes, trajs, name,
+                              every=cfg.plot_every, max_episodes=cfg.max_plots)
+    return out

@@ -1,0 +1,14 @@
+"""Γ as a fully connected network over the flattened window (the paper's FC-NN, with a window)."""
+
+from __future__ import annotations
+
+from hapticpose.estimation.observation.neural import NeuralObservationModel
+from hapticpose.estimation.observation.nets import FitConfig, NetConfig
+
+
+class MLPObservationModel(NeuralObservationModel):
+    """MLP backend: 2 × 256 ReLU, dropout 0.1, AdamW, early stopping on validation."""
+
+    backend = "mlp"
+    default_net = NetConfig(kind="mlp", hidden=(256, 256), dropout=0.1)
+    default_fit = FitConfig(epochs=40, batch_size=256, lr=2e-3, weight_decay=1e-5, patience=6)

@@ -1,0 +1,249 @@
+"""Torch networks shared by the learned models (MLP over a flattened window, LSTM over a window).
+
+Every network takes RAW windows ``(B, w, 6)`` of ``[q1, q2, L1, L2, F1, F2]``: the column
+selection and the input standardisation live in buffers of the network, so the torch path used by
+MPC rollouts and the numpy path used by the estimators are the same computation.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+from torch import nn
+
+
+@dataclass
+class NetConfig:
+    """Architecture of a window network.
+
+    Attributes:
+        kind: ``mlp`` or ``lstm``.
+        hidden: MLP hidden widths, or (for the LSTM) the head widths after the recurrent layers.
+        lstm_hidden: LSTM state size.
+        lstm_layers: stacked LSTM layers.
+        dropout: dropout probability in the hidden layers.
+    """
+
+    kind: str = "mlp"
+    hidden: tuple[int, ...] = (256, 256)
+    lstm_hidden: int = 64
+    lstm_layers: int = 1
+    dropout: float = 0.1
+
+    def to_json(self) -> dict:
+        """JSON-able dict."""
+        d = asdict(self)
+        d["hidden"] = list(self.hidden)
+        return d
+
+    @classmethod
+    def from_json(cls, d: dict) -> NetConfig:
+        """Inverse of `to_json`."""
+        d = dict(d)
+        d["hidden"] = tuple(d.get("hidden", ()))
+        return cls(**d)
+
+
+def _mlp(in_dim: int, hidden: Sequence[int], out_dim: int, dropout: float) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for h in hidden:
+        layers += [nn.Linear(in_dim, h), nn.ReLU()]
+        if dropout > 0:
+            layers.append(nn.Dropout(dropout))
+        in_dim = h
+    layers.append(nn.Linear(in_dim, out_dim))
+    return nn.Sequential(*layers)
+
+
+class WindowNet(nn.Module):
+    """Raw window (B, w, 6) [+ extra (B, e)] → (B, out_dim), standardisation inside.
+
+    Args:
+        config: architecture.
+        columns: feature columns used (indices into the 6 raw features).
+        window: w, rows per window.
+        in_mean, in_scale: (len(columns),) standardisation of the selected columns.
+        out_dim: output width.
+        extra_mean, extra_scale: (e,) standardisation of the extra input (e.g. the glance), or
+            empty arrays for none.
+    """
+
+    def __init__(self, config: NetConfig, columns: Sequence[int], window: int,
+                 in_mean: np.ndarray, in_scale: np.ndarray, out_dim: int,
+                 extra_mean: np.ndarray | None = None, extra_scale: np.ndarray | None = None):
+        super().__init__()
+        self.config = config
+        self.window = int(window)
+        self.out_dim = int(out_dim)
+        d = len(columns)
+        extra_mean = np.zeros(0) if extra_mean is None else np.asarray(extra_mean)
+        extra_scale = np.ones(0) if extra_scale is None else np.asarray(extra_scale)
+        self.extra_dim = int(extra_mean.shape[0])
+        f32 = torch.float32
+        self.register_buffer("columns", torch.as_tensor(list(columns), dtype=torch.long))
+        self.register_buffer("in_mean", torch.as_tensor(in_mean, dtype=f32))
+        self.register_buffer("in_scale", torch.as_tensor(in_scale, dtype=f32))
+        self.register_buffer("extra_mean", torch.as_tensor(extra_mean, dtype=f32))
+        self.register_buffer("extra_scale", torch.as_tensor(extra_scale, dtype=f32))
+        if config.kind == "mlp":
+            self.body = _mlp(d * self.window + self.extra_dim, config.hidden, out_dim,
+                             config.dropout)
+            self.lstm = None
+        elif config.kind == "lstm":
+            self.lstm = nn.LSTM(d, config.lstm_hidden, num_layers=config.lstm_layers,
+                                batch_first=True,
+                                dropout=config.dropout if config.lstm_layers > 1 else 0.0)
+            self.body = _mlp(config.lstm_hidden + self.extra_dim, config.hidden, out_dim,
+                             config.dropout)
+        else:
+            raise ValueError(f"unknown network kind {config.kind!r} (mlp or lstm)")
+
+    def forward(self, window: torch.Tensor, extra: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, w, 6) raw window [+ (B, e) raw extra] → (B, out_dim)."""
+        x = (window.index_select(-1, self.columns) - self.in_mean) / self.in_scale
+        if self.lstm is None:
+            h = x.reshape(x.shape[0], -1)
+        else:
+            out, _ = self.lstm(x)
+            h = out[:, -1]
+        if self.extra_dim:
+            if extra is None:
+                raise ValueError("this network needs its extra input (e.g. the glance)")
+            h = torch.cat([h, (extra - self.extra_mean) / self.extra_scale], dim=-1)
+        return self.body(h)
+
+
+@dataclass
+class FitConfig:
+    """Optimisation settings shared by the torch models.
+
+    Attributes:
+        epochs: maximum epochs.
+        batch_size: rows per step.
+        lr: Adam learning rate.
+        weight_decay: L2 penalty (AdamW style).
+        patience: epochs without validation improvement before stopping.
+        max_train_rows: subsample the training rows per epoch to at most this many (speed).
+    """
+
+    epochs: int = 40
+    batch_size: int = 256
+    lr: float = 2e-3
+    weight_decay: float = 1e-5
+    patience: int = 6
+    max_train_rows: int = 0
+    extra: dict = field(default_factory=dict)
+
+
+def fit_network(net: nn.Module, loss_fn: Callable[[nn.Module, tuple], torch.Tensor],
+                train: tuple[torch.Tensor, ...], val: tuple[torch.Tensor, ...] | None,
+                cfg: FitConfig, seed: int, label: str = "training",
+                progress: bool = True) -> dict:
+    """Minibatch Adam with early stopping on the validation loss; restores the best weights.
+
+    Args:
+        net: the network (trained in place).
+        loss_fn: ``loss_fn(net, batch_tensors) -> scalar``; batches are row slices of ``train``.
+        train: tensors sharing their first dimension.
+        val: validation tensors (same layout) or ``None`` (then the training loss decides).
+        cfg: optimisation settings.
+        seed: seeds the initial shuffle order (the caller seeds the weights).
+        label: progress-bar label.
+        progress: show a rich progress bar on stderr.
+
+    Returns:
+        ``{"epochs": n, "best_epoch": i, "train_loss": [...], "val_loss": [...]}``.
+    """
+    gen = torch.Generator().manual_seed(int(seed))
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(cfg.epochs, 1))
+    n = train[0].shape[0]
+    best, best_state, best_epoch, stale = float("inf"), None, -1, 0
+    hist = {"train_loss": [], "val_loss": []}
+    prog = _progress(progress)
+    task = prog.add_task(label, total=cfg.epochs) if prog else None
+    try:
+        for epoch in range(cfg.epochs):
+            net.train()
+            perm = torch.randperm(n, generator=gen)
+            if cfg.max_train_rows and n > cfg.max_train_rows:
+                perm = perm[:cfg.max_train_rows]
+            total, count = 0.0, 0
+            for i in range(0, perm.shape[0], cfg.batch_size):
+                idx = perm[i:i + cfg.batch_size]
+                loss = loss_fn(net, tuple(t[idx] for t in train))
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                total += loss.item() * idx.shape[0]
+                count += idx.shape[0]
+            sched.step()
+            hist["train_loss"].append(total / max(count, 1))
+            net.eval()
+            with torch.no_grad():
+                score = (_batched_loss(net, loss_fn, val, 8192) if val is not None
+                         else hist["train_loss"][-1])
+            hist["val_loss"].append(score)
+            if score < best - 1e-6:
+                best, best_epoch, stale = score, epoch, 0
+                best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
+            else:
+                stale += 1
+            if prog:
+                prog.update(task, advance=1, description=f"{label} val {score:.4f}")
+            if stale >= cfg.patience:
+                break
+    finally:
+        if prog:
+            prog.stop()
+    if best_state is not None:
+        net.load_state_dict(best_state)
+    net.eval()
+    hist.update(epochs=len(hist["train_loss"]), best_epoch=best_epoch)
+    return hist
+
+
+def _batched_loss(net: nn.Module, loss_fn: Callable, tensors: tuple, chunk: int) -> float:
+    n = tensors[0].shape[0]
+    total = 0.0
+    for i in range(0, n, chunk):
+        part = tuple(t[i:i + chunk] for t in tensors)
+        total += float(loss_fn(net, part)) * part[0].shape[0]
+    return total / max(n, 1)
+
+
+def _progress(enabled: bool):  # noqa: ANN202
+    if not enabled:
+        return None
+    from rich.console import Console
+    from rich.progress import Progress
+
+    prog = Progress(console=Console(stderr=True), transient=True)
+    prog.start()
+    return prog
+
+
+def seed_torch(seed: int) -> None:
+    """Seed torch's global generator (weight initialisation, dropout)."""
+    torch.manual_seed(int(seed))
+
+
+def to_tensor(x: np.ndarray | None) -> torch.Tensor | None:
+    """float32 tensor of an array (``None`` stays ``None``)."""
+    return None if x is None else torch.tensor(np.asarray(x), dtype=torch.float32)
+
+
+def run_batched(net: nn.Module, window: np.ndarray, extra: np.ndarray | None = None,
+                chunk: int = 16384) -> np.ndarray:
+    """Evaluate ``net`` without gradients over (N, w, 6) windows in chunks → (N, out) float64."""
+    out = []
+    with torch.no_grad():
+        for i in range(0, window.shape[0], chunk):
+            e = None if extra is None else to_tensor(extra[i:i + chunk])
+            out.append(net(to_tensor(window[i:i + chunk]), e).double().numpy())
+    if not out:
+        return np.zeros((0, net.out_dim))
+    return np.concatenate(out, axis=0)

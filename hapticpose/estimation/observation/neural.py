@@ -1,0 +1,167 @@
+"""`NeuralObservationModel`: Γ as a torch network over a raw window (the MLP and LSTM backends)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import torch
+
+from hapticpose.data.episode import Episode, wrap_angle
+from hapticpose.data.features import FeatureSet
+from hapticpose.estimation.observation.base import WindowObservationModel
+from hapticpose.estimation.observation.nets import (
+    FitConfig,
+    NetConfig,
+    WindowNet,
+    fit_network,
+    run_batched,
+    seed_torch,
+    to_tensor,
+)
+from hapticpose.estimation.observation.windows import (
+    PoseCoder,
+    Standardizer,
+    episode_glances,
+    episode_poses,
+    episode_windows,
+)
+
+
+def encode_glance(glance: np.ndarray) -> np.ndarray:
+    """(N, 3) glance pose → (N, 4) network input [x, y, cos θ, sin θ] (θ may cross ±π)."""
+    return np.column_stack([glance[:, :2], np.cos(glance[:, 2]), np.sin(glance[:, 2])])
+
+
+def torch_encode_glance(glance: torch.Tensor) -> torch.Tensor:
+    """Torch form of `encode_glance`."""
+    return torch.cat([glance[:, :2], torch.cos(glance[:, 2:3]), torch.sin(glance[:, 2:3])], -1)
+
+
+class NeuralObservationModel(WindowObservationModel):
+    """Γ as a `WindowNet`; the output is [x̃, ỹ, cos θ, sin θ] (standardised position).
+
+    With a glance set the network predicts the pose RELATIVE to the glance (s_t − s_0, θ wrapped)
+    from the window and the glance, so it cannot simply memorise absolute poses of training
+    episodes from the glance.
+    """
+
+    backend = "neural"
+    default_net = NetConfig()
+    default_fit = FitConfig()
+
+    def __init__(self, feature_set: FeatureSet, window: int = 5, net: NetConfig | None = None,
+                 fit: FitConfig | None = None):
+        super().__init__(feature_set, window)
+        self.net_config = net or dataclasses.replace(self.default_net)
+        self.fit_config = fit or dataclasses.replace(self.default_fit)
+        self.net: WindowNet | None = None
+        self.coder: PoseCoder | None = None
+
+    # --- targets ------------------------------------------------------------------------------
+    def _targets(self, pose: np.ndarray, glance: np.ndarray | None) -> np.ndarray:
+        if glance is None:
+            return pose
+        rel = pose - glance
+        rel[:, 2] = wrap_angle(rel[:, 2])
+        return rel
+
+    def _build(self, windows: np.ndarray, target_pose: np.ndarray, glance: np.ndarray | None
+               ) -> None:
+        cols = list(self.feature_set.columns)
+        rows = windows[:, -1, :][:, cols]
+        scaler = Standardizer.fit(rows)
+        self.coder = PoseCoder.fit(target_pose)
+        extra = None
+        if glance is not None:
+            extra = Standardizer.fit(encode_glance(glance))
+        self.net = WindowNet(self.net_config, cols, self.window, scaler.mean, scaler.scale, 4,
+                             None if extra is None else extra.mean,
+                             None if extra is None else extra.scale)
+
+    def _loss(self):  # noqa: ANN202
+        w = torch.tensor([1.0, 1.0, 0.5 / self.coder.theta_scale ** 2,
+                          0.5 / self.coder.theta_scale ** 2])
+
+        def loss(net, batch):  # noqa: ANN001, ANN202
+            x, y, g = batch if len(batch) == 3 else (*batch, None)
+            return (((net(x, g) - y) ** 2) * w).sum(-1).mean()
+
+        return loss
+
+    def _fit(self, episodes: list[Episode], validation: list[Episode], seed: int,
+             progress: bool) -> None:
+        seed_torch(seed)
+        windows = episode_windows(episodes, self.window)
+        pose = episode_poses(episodes)
+        glance = episode_glances(episodes) if self.feature_set.glance else None
+        target = self._targets(pose, glance)
+        self._build(windows, target, glance)
+        train = [to_tensor(windows), to_tensor(self.coder.encode(target))]
+        if glance is not None:
+            train.append(to_tensor(encode_glance(glance)))
+        val = None
+        if validation:
+            vw = episode_windows(validation, self.window)
+            vg = episode_glances(validation) if glance is not None else None
+            val = [to_tensor(vw),
+                   to_tensor(self.coder.encode(self._targets(episode_poses(validation), vg)))]
+            if vg is not None:
+                val.append(to_tensor(encode_glance(vg)))
+        hist = fit_network(self.net, self._loss(), tuple(train),
+                           None if val is None else tuple(val), self.fit_config, seed,
+                           label=f"observation {self.backend}", progress=progress)
+        self.info = {"epochs": hist["epochs"], "best_epoch": hist["best_epoch"],
+                     "best_val_loss": min(hist["val_loss"]) if hist["val_loss"] else None}
+
+    # --- prediction ---------------------------------------------------------------------------
+    def predict_windows(self, windows: np.ndarray, glance: np.ndarray | None = None
+                        ) -> np.ndarray:
+        """(N, w, 6) [+ (N, 3)] → (N, 3) ``[x_mm, y_mm, θ_rad]``."""
+        windows, glance = self.check_inputs(windows, glance)
+        extra = None if glance is None else encode_glance(glance)
+        pose = self.coder.decode(run_batched(self.net, windows, extra))
+        if glance is not None:
+            pose = pose + glance
+            pose[:, 2] = wrap_angle(pose[:, 2])
+        return pose
+
+    def torch_predict(self, windows: torch.Tensor, glance: torch.Tensor | None = None
+                      ) -> torch.Tensor:
+        """(B, w, 6) [+ (B, 3)] torch → (B, 3) torch, no grad; same numbers as numpy."""
+        with torch.no_grad():
+            extra = None if glance is None else torch_encode_glance(glance.float())
+            out = self.net(windows.float(), extra)
+            xy = out[:, :2] * torch.as_tensor(self.coder.xy_scale, dtype=out.dtype) + \
+                torch.as_tensor(self.coder.xy_mean, dtype=out.dtype)
+            th = torch.atan2(out[:, 3], out[:, 2])
+            pose = torch.cat([xy, th[:, None]], dim=-1)
+            if glance is not None:
+                pose = pose + glance.to(pose.dtype)
+                pose[:, 2] = torch.remainder(pose[:, 2] + np.pi, 2 * np.pi) - np.pi
+        return pose.to(windows.dtype)
+
+    # --- persistence --------------------------------------------------------------------------
+    def _state(self) -> tuple[dict, dict[str, np.ndarray]]:
+        arrays = {f"net.{k}": v.detach().cpu().numpy() for k, v in self.net.state_dict().items()}
+        arrays |= {f"coder.{k}": v for k, v in self.coder.to_arrays().items()}
+        config = {"net": self.net_config.to_json(), "fit": {k: v for k, v in
+                                                           vars(self.fit_config).items()}}
+        return config, arrays
+
+    @classmethod
+    def _from_state(cls, fs: FeatureSet, window: int, config: dict,
+                    arrays: dict[str, np.ndarray]) -> NeuralObservationModel:
+        model = cls(fs, window, NetConfig.from_json(config["net"]), FitConfig(**config["fit"]))
+        model.coder = PoseCoder.from_arrays(arrays, "coder.")
+        extra_mean = arrays.get("net.extra_mean")
+        model.net = WindowNet(model.net_config, fs.columns, window, arrays["net.in_mean"],
+                              arrays["net.in_scale"], 4,
+                              extra_mean if extra_mean is not None and extra_mean.size else None,
+                              arrays.get("net.extra_scale") if extra_mean is not None
+                              and extra_mean.size else None)
+        state = {k[4:]: torch.as_tensor(v) for k, v in arrays.items() if k.startswith("net.")}
+        model.net.load_state_dict(state)
+        model.net.eval()
+        model.info = config.get("info", {})
+        return model

@@ -1,0 +1,142 @@
+"""Shared helpers of the learned models: causal windows, standardisation, pose encoding."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from hapticpose.data.episode import Episode, wrap_angle
+from hapticpose.errors import HapticposeError
+
+
+class ModelInputError(HapticposeError, ValueError):
+    """An array handed to a learned model has the wrong shape or is not finite."""
+
+
+def check_array(name: str, value: np.ndarray, shape: tuple[int | None, ...]) -> np.ndarray:
+    """Return ``value`` as float64 after checking its shape (``None`` = any) and finiteness.
+
+    Raises:
+        ModelInputError: wrong number of dimensions, wrong size, or a non-finite value.
+    """
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
+        want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
+        raise ModelInputError(f"{name} must have shape {want}, got {arr.shape}")
+    if not np.isfinite(arr).all():
+        raise ModelInputError(f"{name} has a non-finite value")
+    return arr
+
+
+def make_windows(features: np.ndarray, window: int) -> np.ndarray:
+    """Causal sliding windows of one episode, padded at the start by repeating row 0.
+
+    Args:
+        features: (T, d) rows of one episode.
+        window: w ≥ 1.
+
+    Returns:
+        (T, w, d): element ``[t]`` holds rows ``t-w+1 .. t`` (oldest first).
+    """
+    features = np.asarray(features)
+    if features.ndim != 2:
+        raise ModelInputError(f"features must have shape (T, d), got {features.shape}")
+    n = features.shape[0]
+    idx = np.arange(n)[:, None] + np.arange(-window + 1, 1)[None, :]
+    return features[np.clip(idx, 0, None)]
+
+
+def episode_windows(episodes: Sequence[Episode], window: int) -> np.ndarray:
+    """Windows of every row of several episodes, concatenated: (N, w, 6)."""
+    return np.concatenate([make_windows(ep.features, window) for ep in episodes], axis=0)
+
+
+def episode_glances(episodes: Sequence[Episode]) -> np.ndarray:
+    """The glance (true pose of row 0) repeated for every row: (N, 3)."""
+    return np.concatenate([np.repeat(ep.pose[:1], len(ep), axis=0) for ep in episodes], axis=0)
+
+
+def episode_poses(episodes: Sequence[Episode]) -> np.ndarray:
+    """True poses of every row: (N, 3) [x_mm, y_mm, θ_rad]."""
+    return np.concatenate([ep.pose for ep in episodes], axis=0)
+
+
+@dataclass
+class Standardizer:
+    """Per-column affine scaling ``(x - mean) / scale`` fitted on training rows.
+
+    Attributes:
+        mean: (d,) column means.
+        scale: (d,) column standard deviations (floored so constant columns stay finite).
+    """
+
+    mean: np.ndarray
+    scale: np.ndarray
+
+    @classmethod
+    def fit(cls, rows: np.ndarray, floor: float = 1e-6) -> Standardizer:
+        """Fit on (N, d) rows."""
+        rows = np.asarray(rows, dtype=np.float64).reshape(-1, np.shape(rows)[-1])
+        return cls(rows.mean(axis=0), np.maximum(rows.std(axis=0), floor))
+
+    def transform(self, x: np.ndarray) -> np.ndarray:
+        """Scale an array whose last axis has d columns."""
+        return (x - self.mean) / self.scale
+
+    def inverse(self, z: np.ndarray) -> np.ndarray:
+        """Undo `transform`."""
+        return z * self.scale + self.mean
+
+
+def circular_mean(theta_rad: np.ndarray) -> float:
+    """Circular mean of angles (rad)."""
+    return float(np.arctan2(np.mean(np.sin(theta_rad)), np.mean(np.cos(theta_rad))))
+
+
+@dataclass
+class PoseCoder:
+    """Pose ↔ network target: standardised (x, y) and (cos, sin) of θ, so θ may cross ±π.
+
+    Attributes:
+        xy_mean: (2,) mm.
+        xy_scale: (2,) mm.
+        theta_scale: rad; the θ loss weight is 1/theta_scale² so a standardised θ error counts
+            as much as a standardised position error.
+    """
+
+    xy_mean: np.ndarray
+    xy_scale: np.ndarray
+    theta_scale: float
+
+    @classmethod
+    def fit(cls, pose: np.ndarray) -> PoseCoder:
+        """Fit on (N, 3) training poses."""
+        pose = check_array("pose", pose, (None, 3))
+        mu = circular_mean(pose[:, 2])
+        theta_scale = float(max(np.sqrt(np.mean(wrap_angle(pose[:, 2] - mu) ** 2)), 0.05))
+        return cls(pose[:, :2].mean(axis=0), np.maximum(pose[:, :2].std(axis=0), 1e-3),
+                   theta_scale)
+
+    def encode(self, pose: np.ndarray) -> np.ndarray:
+        """(N, 3) pose → (N, 4) target [x̃, ỹ, cos θ, sin θ]."""
+        xy = (pose[:, :2] - self.xy_mean) / self.xy_scale
+        return np.column_stack([xy, np.cos(pose[:, 2]), np.sin(pose[:, 2])])
+
+    def decode(self, out: np.ndarray) -> np.ndarray:
+        """(N, 4) network output → (N, 3) pose [x_mm, y_mm, θ_rad]."""
+        xy = out[:, :2] * self.xy_scale + self.xy_mean
+        return np.column_stack([xy, np.arctan2(out[:, 3], out[:, 2])])
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """Arrays for a weights file."""
+        return {"xy_mean": self.xy_mean, "xy_scale": self.xy_scale,
+                "theta_scale": np.array([self.theta_scale])}
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray], prefix: str = "") -> PoseCoder:
+        """Inverse of `to_arrays`."""
+        return cls(np.asarray(arrays[prefix + "xy_mean"], np.float64),
+                   np.asarray(arrays[prefix + "xy_scale"], np.float64),
+                   float(np.asarray(arrays[prefix + "theta_scale"])[0]))

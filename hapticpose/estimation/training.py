@@ -1,0 +1,204 @@
+"""`train(cfg)`: fit Γ, the critic, the transition model and the motion prior; save a ModelSet.
+
+Split (episode-wise, `hapticpose.data.split_episodes` with the run's seed):
+    train       Γ, transition model, motion prior
+    critic      the critic (episodes Γ never saw, so its residuals are honest)
+    validation  early stopping of Γ / transition / motion, calibration of the critic and of Q
+    test        untouched (what `evaluate` reports on)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hapticpose.data import SplitConfig, feature_set, load_episodes, split_episodes
+from hapticpose.data.episode import Episode
+from hapticpose.errors import HapticposeError
+from hapticpose.estimation.critic.nll import NLLCritic, residuals
+from hapticpose.estimation.metrics import CHI2_95_3DOF
+from hapticpose.estimation.models import ModelSet
+from hapticpose.estimation.motion import GammaDifferenceMotion, OdometryMotionPrior, motion_errors
+from hapticpose.estimation.observation import BACKENDS as OBSERVATION_BACKENDS
+from hapticpose.estimation.transition import BACKENDS as TRANSITION_BACKENDS
+
+
+class TrainingError(HapticposeError):
+    """Training cannot start (no data, no poses, unknown backend...)."""
+
+
+@dataclass
+class TrainConfig:
+    """Options of ``hapticpose train``.
+
+    Attributes:
+        data: files or directories of episodes.
+        out: model set directory to write.
+        object: keep only this object (``None``: every object found).
+        features: feature combination 1–9.
+        observation: ``gp``, ``mlp`` or ``lstm``.
+        transition: transition backend.
+        seed: seeds the split and every initialisation.
+        window: observation window w.
+        history: transition history k.
+        split_by: ``episode`` or ``plan``.
+        epochs: override the observation model's maximum epochs (0: backend default).
+        motion_forms: which motion-prior forms to measure; the better (10-step position RMSE on
+            validation) is kept.
+        threads: torch threads for training (0: leave torch's default).
+        progress: progress bars on stderr.
+    """
+
+    data: list[str] = field(default_factory=list)
+    out: str = ""
+    object: str | None = None
+    features: int = 7
+    observation: str = "lstm"
+    transition: str = "mlp"
+    seed: int = 0
+    window: int = 5
+    history: int = 2
+    split_by: str = "episode"
+    epochs: int = 0
+    motion_forms: tuple[str, ...] = ("odometry", "gamma-difference")
+    threads: int = 0
+    progress: bool = True
+
+
+def load_training_episodes(paths: Sequence[str], object_name: str | None) -> list[Episode]:
+    """Unique episodes with a true pose below ``paths`` (optionally one object)."""
+    result = load_episodes(list(paths), objects=[object_name] if object_name else None)
+    eps = [ep for ep in result.episodes if ep.pose is not None]
+    if not eps:
+        what = f" of object {object_name!r}" if object_name else ""
+        raise TrainingError(f"no episodes{what} with a true pose below {', '.join(paths)}")
+    return eps
+
+
+def observation_metrics(models: ModelSet, episodes: Sequence[Episode]) -> dict[str, float]:
+    """Observation-only accuracy and consistency over ``episodes`` (rows pooled)."""
+    from hapticpose.estimation.metrics import summarize_errors
+
+    zs, rs, ts = [], [], []
+    for ep in episodes:
+        z, r = models.measure(ep.features, ep.pose[0] if models.feature_set.glance else None)
+        zs.append(z)
+        rs.append(r)
+        ts.append(ep.pose)
+    return summarize_errors(np.concatenate(zs), np.concatenate(rs), np.concatenate(ts))
+
+
+def train(cfg: TrainConfig, episodes: Sequence[Episode] | None = None
+          ) -> tuple[ModelSet, dict[str, Any]]:
+    """Train every model, save the set to ``cfg.out`` and return it with a report.
+
+    Args:
+        cfg: options.
+        episodes: already loaded episodes (skips loading ``cfg.data``; used by benchmarks).
+
+    Returns:
+        ``(models, report)``; the report is also stored in the manifest.
+    """
+    import torch
+
+    if cfg.observation not in OBSERVATION_BACKENDS:
+        raise TrainingError(f"unknown observation backend {cfg.observation!r}; valid: "
+                            f"{', '.join(OBSERVATION_BACKENDS)}")
+    if cfg.transition not in TRANSITION_BACKENDS:
+        raise TrainingError(f"unknown transition backend {cfg.transition!r}; valid: "
+                            f"{', '.join(TRANSITION_BACKENDS)}")
+    try:
+        fs = feature_set(cfg.features)
+    except KeyError as exc:
+        raise TrainingError(str(exc.args[0])) from None
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    t_start = time.perf_counter()
+    eps = list(episodes) if episodes is not None else load_training_episodes(cfg.data, cfg.object)
+    if cfg.object:
+        eps = [ep for ep in eps if ep.object == cfg.object]
+    roles = split_episodes(eps, SplitConfig(by=cfg.split_by, seed=cfg.seed))
+    for role in ("train", "critic", "validation"):
+        if not roles[role]:
+            raise TrainingError(f"too few episodes ({len(eps)}) for a {role} role")
+    timings: dict[str, float] = {}
+
+    t = time.perf_counter()
+    obs = OBSERVATION_BACKENDS[cfg.observation](fs, cfg.window)
+    if cfg.epochs and hasattr(obs, "fit_config"):
+        obs.fit_config.epochs = cfg.epochs
+    obs.fit(roles["train"], seed=cfg.seed, validation=roles["validation"],
+            progress=cfg.progress)
+    timings["observation_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    critic = NLLCritic(fs, cfg.window).fit(obs, roles["critic"], seed=cfg.seed,
+                                           progress=cfg.progress)
+    calibration = critic.calibrate(obs, roles["validation"])
+    timings["critic_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    transition = TRANSITION_BACKENDS[cfg.transition](cfg.history)
+    transition.fit(roles["train"], seed=cfg.seed, validation=roles["validation"],
+                   progress=cfg.progress)
+    timings["transition_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    candidates = {}
+    if "odometry" in cfg.motion_forms:
+        odo = OdometryMotionPrior(fs, cfg.history).fit(roles["train"], seed=cfg.seed,
+                                                       validation=roles["validation"],
+                                                       progress=cfg.progress)
+        odo.calibrate(roles["validation"])
+        candidates["odometry"] = odo
+    if "gamma-difference" in cfg.motion_forms:
+        gd = GammaDifferenceMotion(obs)
+        gd.fit_variance(roles["train"][:20])
+        gd.calibrate(roles["validation"])
+        candidates["gamma-difference"] = gd
+    motion_report = {name: motion_errors(p, roles["validation"]) for name, p in
+                     candidates.items()}
+    best = min(candidates, key=lambda n: motion_report[n].get("10", motion_report[n]["1"])
+               ["position_rmse_mm"])
+    timings["motion_s"] = time.perf_counter() - t
+    timings["total_s"] = time.perf_counter() - t_start
+
+    models = ModelSet(fs, cfg.window, cfg.history, obs, critic, transition, candidates[best])
+    val_metrics = observation_metrics(models, roles["validation"])
+    report = {
+        "config": {k: (list(v) if isinstance(v, tuple) else v)
+                   for k, v in dataclasses.asdict(cfg).items()},
+        "split": {"by": cfg.split_by, "seed": cfg.seed,
+                  "episodes": {r: len(v) for r, v in roles.items()},
+                  "rows": {r: int(sum(len(e) for e in v)) for r, v in roles.items()}},
+        "timings": timings,
+        "critic_calibration": calibration.tolist(),
+        "validation_observation": val_metrics,
+        "motion": {"kept": best, "validation": motion_report},
+        "observation_info": obs.info, "critic_info": critic.info,
+        "transition_info": transition.info,
+    }
+    models.manifest = {
+        "data": {"paths": [str(Path(p).absolute()) for p in cfg.data],
+                 "objects": sorted({ep.object for ep in eps}),
+                 "roles": {r: [ep.content_hash for ep in v] for r, v in roles.items()}},
+        "training": report,
+    }
+    if cfg.out:
+        models.save(cfg.out)
+    return models, report
+
+
+def coverage_of(err: np.ndarray, sigma: np.ndarray) -> float:
+    """Fraction of rows with diagonal-Gaussian NEES below the 95% χ² (3 dof) bound."""
+    return float(np.mean(np.sum((err / sigma) ** 2, axis=1) <= CHI2_95_3DOF))
+
+
+__all__ = ["TrainConfig", "TrainingError", "load_training_episodes", "observation_metrics",
+           "residuals", "train"]

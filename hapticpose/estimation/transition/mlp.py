@@ -1,0 +1,167 @@
+"""Transition model in feature space, delta form, as an ensemble of MLPs (`DeltaNet`).
+
+x_{t+1} = x_t + f(x_{t-k..t}, a_t). Each member predicts a mean and a log-variance of the
+standardised change; the ensemble's variance is the mean member variance plus the spread of the
+member means (aleatoric + epistemic).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from hapticpose.data.episode import Episode
+from hapticpose.estimation.base import TransitionModel
+from hapticpose.estimation.observation.base import ModelFileError, read_component, save_component
+from hapticpose.estimation.observation.nets import FitConfig, fit_network, seed_torch, to_tensor
+from hapticpose.estimation.observation.windows import (
+    ModelInputError,
+    Standardizer,
+    check_array,
+    make_windows,
+)
+from hapticpose.estimation.transition.nets import DeltaNet, mean_var_loss
+
+#: Rows trimmed from the end of ``drop`` episodes: the object is falling there.
+DROP_TRIM_ROWS = 3
+
+
+def transition_samples(episodes: Sequence[Episode], history: int
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(hist (N, k+1, 6), action (N, 2), delta (N, 6)) of every usable step, drops trimmed."""
+    hs, acts, deltas = [], [], []
+    for ep in episodes:
+        n = len(ep) - (DROP_TRIM_ROWS if ep.end_reason == "drop" else 0)
+        if n < 2:
+            continue
+        f = ep.features[:n]
+        hs.append(make_windows(f, history + 1)[:-1])
+        acts.append(ep.action[:n - 1])
+        deltas.append(np.diff(f, axis=0))
+    if not hs:
+        raise ModelInputError("no transitions to train on (episodes too short)")
+    return np.concatenate(hs), np.concatenate(acts), np.concatenate(deltas)
+
+
+@dataclass
+class TransitionConfig:
+    """Ensemble settings."""
+
+    members: int = 3
+    hidden: tuple[int, ...] = (128, 128)
+    dropout: float = 0.0
+
+
+class MLPTransition(TransitionModel):
+    """Ensemble of `DeltaNet` MLPs over the last k+1 rows (all six features) and the action."""
+
+    backend = "mlp"
+
+    def __init__(self, history: int = 2, config: TransitionConfig | None = None,
+                 fit: FitConfig | None = None):
+        self.history = int(history)
+        self.config = config or TransitionConfig()
+        self.fit_config = fit or FitConfig(epochs=25, batch_size=512, lr=2e-3,
+                                           weight_decay=1e-5, patience=4, max_train_rows=20000)
+        self.delta_scale = np.ones(6)
+        self.members: list[DeltaNet] = []
+        self.info: dict = {}
+
+    def fit(self, episodes: Sequence[Episode], *, seed: int = 0,
+            validation: Sequence[Episode] | None = None, progress: bool = False
+            ) -> MLPTransition:
+        """Train each member (different seeds) on ``episodes``; ``validation`` stops early."""
+        hist, act, delta = transition_samples(episodes, self.history)
+        self.delta_scale = Standardizer.fit(delta).scale
+        stats = DeltaNet.fit_stats(hist, act, range(6))
+        train = (to_tensor(hist), to_tensor(act), to_tensor(delta / self.delta_scale))
+        val = None
+        if validation:
+            vh, va, vd = transition_samples(validation, self.history)
+            val = (to_tensor(vh), to_tensor(va), to_tensor(vd / self.delta_scale))
+
+        def loss(net, batch):  # noqa: ANN001, ANN202
+            h, a, d = batch
+            return mean_var_loss(net(h, a), d)
+
+        self.members, epochs = [], []
+        for m in range(self.config.members):
+            seed_torch(seed * 1000 + m)
+            net = DeltaNet(self.history + 1, range(6), stats, self.config.hidden, 12,
+                           self.config.dropout)
+            h = fit_network(net, loss, train, val, self.fit_config, seed * 1000 + m,
+                            label=f"transition {m + 1}/{self.config.members}",
+                            progress=progress)
+            epochs.append(h["epochs"])
+            self.members.append(net)
+        self.info = {"epochs": epochs, "train_rows": int(hist.shape[0])}
+        return self
+
+    # --- prediction ---------------------------------------------------------------------------
+    def torch_predict(self, history: torch.Tensor, action: torch.Tensor
+                      ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, k+1, 6), (B, 2) torch → (mean (B, 6), var (B, 6)) of x_{t+1} − x_t, no grad."""
+        with torch.no_grad():
+            h, a = history.float(), action.float()
+            outs = torch.stack([net(h, a) for net in self.members])     # (E, B, 12)
+            scale = torch.as_tensor(self.delta_scale, dtype=torch.float32)
+            means = outs[..., :6] * scale
+            var = (torch.exp(outs[..., 6:]) * scale ** 2).mean(0) + means.var(0, unbiased=False)
+            mean = means.mean(0)
+        return mean.to(history.dtype), var.to(history.dtype)
+
+    def predict_delta(self, history: np.ndarray, action: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray]:
+        """(N, k+1, 6), (N, 2) → (mean (N, 6), var (N, 6)) of x_{t+1} − x_t."""
+        history = check_array("history", history, (None, self.history + 1, 6))
+        action = check_array("action", action, (history.shape[0], 2))
+        means, vars_ = [], []
+        for i in range(0, history.shape[0], 16384):
+            m, v = self.torch_predict(torch.as_tensor(history[i:i + 16384]),
+                                      torch.as_tensor(action[i:i + 16384]))
+            means.append(m.numpy())
+            vars_.append(v.numpy())
+        if not means:
+            return np.zeros((0, 6)), np.zeros((0, 6))
+        return np.concatenate(means), np.concatenate(vars_)
+
+    # --- persistence --------------------------------------------------------------------------
+    def save(self, directory: Path) -> None:
+        """Write the component directory."""
+        arrays = {"delta_scale": self.delta_scale}
+        for m, net in enumerate(self.members):
+            arrays |= {f"m{m}.{k}": v.detach().cpu().numpy() for k, v in net.state_dict().items()}
+        config = {"history": self.history, "ensemble": dataclasses.asdict(self.config),
+                  "fit": dataclasses.asdict(self.fit_config), "info": self.info}
+        save_component(Path(directory), "transition", self.backend, None, self.history + 1,
+                       config, arrays)
+
+    @classmethod
+    def load(cls, directory: Path) -> MLPTransition:
+        """Read a component directory written by `save`."""
+        manifest, arrays = read_component(Path(directory), "transition")
+        try:
+            cfg = manifest["config"]
+            ens = cfg["ensemble"] | {"hidden": tuple(cfg["ensemble"]["hidden"])}
+            model = cls(int(cfg["history"]), TransitionConfig(**ens), FitConfig(**cfg["fit"]))
+            model.delta_scale = np.asarray(arrays["delta_scale"], np.float64)
+            for m in range(model.config.members):
+                state = {k.split(".", 1)[1]: torch.as_tensor(v) for k, v in arrays.items()
+                         if k.startswith(f"m{m}.")}
+                stats = {k: state[k].numpy() for k in ("diff_mean", "diff_scale", "cur_mean",
+                                                       "cur_scale", "act_mean", "act_scale")}
+                net = DeltaNet(model.history + 1, range(6), stats, model.config.hidden, 12,
+                               model.config.dropout)
+                net.load_state_dict(state)
+                net.eval()
+                model.members.append(net)
+        except (KeyError, TypeError, RuntimeError) as exc:
+            raise ModelFileError(f"{directory}: transition weights do not fit the manifest "
+                                 f"({exc})") from None
+        model.info = cfg.get("info", {})
+        return model

@@ -1,0 +1,79 @@
+"""`DeltaNet`: a network on a short raw history that sees row differences explicitly.
+
+Row-to-row changes of the features are tiny next to their spread (a step moves q by about 3e-4
+against a std of 0.08), so a network fed standardised raw rows must learn fine differences of
+large numbers. `DeltaNet` computes the differences itself and standardises them on their own
+scale, alongside the current row and the action. Used by the transition model (feature change)
+and the haptic-odometry motion prior (pose change).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+from hapticpose.estimation.observation.nets import _mlp
+from hapticpose.estimation.observation.windows import Standardizer
+
+
+class DeltaNet(nn.Module):
+    """Raw history (B, rows, 6) + action (B, 2) → (B, out_dim).
+
+    Args:
+        rows: history rows (oldest first); ``rows - 1`` differences are formed.
+        columns: feature columns used.
+        stats: ``{"diff_mean", "diff_scale", "cur_mean", "cur_scale", "act_mean", "act_scale"}``
+            arrays (per selected column / per action component).
+        hidden: MLP widths.
+        out_dim: output width.
+        dropout: dropout probability.
+    """
+
+    def __init__(self, rows: int, columns: Sequence[int], stats: dict[str, np.ndarray],
+                 hidden: Sequence[int], out_dim: int, dropout: float = 0.0):
+        super().__init__()
+        self.rows = int(rows)
+        self.out_dim = int(out_dim)
+        self.hidden = tuple(int(h) for h in hidden)
+        self.dropout = float(dropout)
+        self.register_buffer("columns", torch.as_tensor(list(columns), dtype=torch.long))
+        for key in ("diff_mean", "diff_scale", "cur_mean", "cur_scale", "act_mean", "act_scale"):
+            self.register_buffer(key, torch.as_tensor(np.asarray(stats[key]),
+                                                      dtype=torch.float32))
+        d = len(columns)
+        self.body = _mlp(d * (self.rows - 1) + d + 2, self.hidden, out_dim, dropout)
+
+    @staticmethod
+    def fit_stats(history: np.ndarray, action: np.ndarray, columns: Sequence[int]
+                  ) -> dict[str, np.ndarray]:
+        """Standardisation statistics from training (N, rows, 6) histories and (N, 2) actions."""
+        h = history[:, :, list(columns)]
+        diff = Standardizer.fit((h[:, 1:] - h[:, :-1]).reshape(-1, h.shape[-1]))
+        cur = Standardizer.fit(h[:, -1])
+        act = Standardizer.fit(action)
+        return {"diff_mean": diff.mean, "diff_scale": diff.scale, "cur_mean": cur.mean,
+                "cur_scale": cur.scale, "act_mean": act.mean, "act_scale": act.scale}
+
+    def forward(self, history: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """(B, rows, 6), (B, 2) → (B, out_dim)."""
+        h = history.index_select(-1, self.columns)
+        diff = ((h[:, 1:] - h[:, :-1]) - self.diff_mean) / self.diff_scale
+        cur = (h[:, -1] - self.cur_mean) / self.cur_scale
+        act = (action - self.act_mean) / self.act_scale
+        return self.body(torch.cat([diff.reshape(h.shape[0], -1), cur, act], dim=-1))
+
+
+def mean_var_loss(out: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """MSE on the mean half of ``out`` plus Gaussian NLL of the log-variance half.
+
+    The mean is detached inside the NLL term, so the variance head cannot trade accuracy of the
+    mean for a larger variance (the mean is trained by the MSE alone).
+    """
+    k = target.shape[-1]
+    mean, log_var = out[:, :k], out[:, k:]
+    mse = ((mean - target) ** 2).sum(-1)
+    nll = 0.5 * (log_var + (target - mean.detach()) ** 2 * torch.exp(-log_var)).sum(-1)
+    return (mse + nll).mean()
