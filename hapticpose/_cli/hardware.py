@@ -1,11 +1,246 @@
-"""``hapticpose hand / record / emulate`` (placeholders until the drivers land)."""
+"""``hapticpose hand probe``, ``hapticpose record`` and ``hapticpose emulate dynamixel|flx|hand``."""
 
-from hapticpose._cli.stub import add_unbuilt
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from dataclasses import dataclass, field
+
+from hapticpose._cli.common import CliError, stderr_console, write_json
 
 
-def register(sub) -> None:  # noqa: ANN001
-    """Add the hardware commands."""
-    add_unbuilt(sub, "hand", "talk to a real hand (hand probe)", "hardware drivers")
-    add_unbuilt(sub, "record", "record episodes from a real hand", "hardware drivers")
-    add_unbuilt(sub, "emulate", "run a Dynamixel or FlX emulator on a pseudo-terminal",
-                "hardware drivers")
+@dataclass
+class ProbeConfig:
+    """Options of ``hand probe``."""
+
+    port: str
+    protocol: float = 2.0
+    ids: tuple[int, ...] = (1, 2)
+    baudrate: int = 1_000_000
+    latency_timer_ms: float = 16.0
+    retries: int = 2
+    json: bool = False
+
+
+@dataclass
+class RecordCliConfig:
+    """Options of ``record`` (``None``: take the value from the TOML's [record] table)."""
+
+    config: str
+    out: str
+    episodes: int | None = None
+    steps: int | None = None
+    seed: int | None = None
+    rosbag: str | None = None
+
+
+@dataclass
+class EmulateConfig:
+    """Options of ``emulate``."""
+
+    device: str
+    protocol: float = 2.0
+    ids: tuple[int, ...] = (1, 2)
+    model: str | None = None
+    rate_hz: float = 100.0
+    link_dir: str | None = None
+    write_config: str | None = None
+    seed: int = 0
+    duration_s: float | None = None
+    extra: dict = field(default_factory=dict)
+
+
+def _ids(text: str) -> tuple[int, ...]:
+    try:
+        ids = tuple(int(t) for t in text.split(",") if t.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--ids takes comma-separated integers, got {text!r}")
+    if not ids:
+        raise argparse.ArgumentTypeError("--ids is empty")
+    return ids
+
+
+def _protocol(text: str) -> float:
+    if text not in ("1", "2", "1.0", "2.0"):
+        raise argparse.ArgumentTypeError(f"--protocol must be 1 or 2, got {text!r}")
+    return float(text)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``hand``, ``record`` and ``emulate``."""
+    hand = sub.add_parser("hand", help="talk to a real hand's servos (hand probe)")
+    hsub = hand.add_subparsers(dest="hand_command", required=True, metavar="{probe}")
+    p = hsub.add_parser("probe", help="ping the servos and read each once")
+    p.add_argument("--port", required=True)
+    p.add_argument("--protocol", type=_protocol, default=2.0, help="Dynamixel protocol, 1 or 2")
+    p.add_argument("--ids", type=_ids, default=(1, 2), help="servo IDs, e.g. 1,2")
+    p.add_argument("--baud", type=int, default=1_000_000)
+    p.add_argument("--latency-ms", type=float, default=16.0,
+                   help="USB adapter latency timer (sets the reply timeout)")
+    p.add_argument("--retries", type=int, default=2)
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.set_defaults(func=lambda a: hand_probe(ProbeConfig(
+        a.port, a.protocol, a.ids, a.baud, a.latency_ms, a.retries, a.json)))
+
+    r = sub.add_parser("record", help="record episodes from a real (or emulated) hand")
+    r.add_argument("--config", required=True, metavar="HAND.toml")
+    r.add_argument("--out", required=True, metavar="DIR")
+    r.add_argument("--episodes", type=int, default=None)
+    r.add_argument("--steps", type=int, default=None)
+    r.add_argument("--seed", type=int, default=None)
+    r.add_argument("--rosbag", default=None, metavar="DIR", help="also export a ROS 2 bag")
+    r.set_defaults(func=lambda a: record(RecordCliConfig(a.config, a.out, a.episodes, a.steps,
+                                                         a.seed, a.rosbag)))
+
+    e = sub.add_parser("emulate", help="run a Dynamixel bus or FlX sensor emulator on a pty")
+    e.add_argument("device", choices=("dynamixel", "flx", "hand"))
+    e.add_argument("--protocol", type=_protocol, default=2.0)
+    e.add_argument("--ids", type=_ids, default=(1, 2))
+    e.add_argument("--model", default=None, help="servo model (default XM430-W350 / MX-28)")
+    e.add_argument("--rate-hz", type=float, default=100.0, help="FlX sample rate")
+    e.add_argument("--link-dir", default=None, help="directory for the stable port symlinks")
+    e.add_argument("--write-config", default=None, metavar="HAND.toml",
+                   help="(hand) write a hand config pointing at the emulators")
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    e.set_defaults(func=lambda a: emulate(EmulateConfig(
+        a.device, a.protocol, a.ids, a.model, a.rate_hz, a.link_dir, a.write_config, a.seed,
+        a.duration)))
+
+
+def hand_probe(cfg: ProbeConfig) -> int:
+    """Run the probe and print its result."""
+    from hapticpose.drivers.dynamixel.bus import BusConfig, probe
+
+    result = probe(BusConfig(port=cfg.port, protocol=cfg.protocol, baudrate=cfg.baudrate,
+                             ids=cfg.ids, latency_timer_ms=cfg.latency_timer_ms,
+                             retries=cfg.retries))
+    if cfg.json:
+        write_json(result, None)
+    else:
+        for s in result["servos"]:
+            print(f"servo {s['id']}: model {s['model_number']}, position {s['position']}, "
+                  f"load {s['load']}")
+        print(f"{result['ms_per_cycle']:.2f} ms per read cycle")
+    return 0
+
+
+def record(cfg: RecordCliConfig) -> int:
+    """Record episodes as the TOML and the options say."""
+    import tomllib
+    from pathlib import Path
+
+    from rich.progress import Progress
+
+    from hapticpose.drivers.hardware_hand import HardwareHand, load_hand_config
+    from hapticpose.drivers.recorder import RecordConfig, record_episodes
+
+    hand_cfg = load_hand_config(cfg.config)
+    if hand_cfg.session_dir is None:
+        # Each recording run is a session with its own offset calibration, kept beside the data.
+        hand_cfg.session_dir = str(Path(cfg.out) / "sessions" / time.strftime("%Y-%m-%d_%H-%M-%S"))
+    table = tomllib.loads(Path(cfg.config).read_text()).get("record", {})
+    known = {"episodes", "steps", "seed", "name_prefix", "rosbag", "fsync"}
+    bad = sorted(set(table) - known)
+    if bad:
+        raise CliError(f"{cfg.config} [record]: unknown key(s) {', '.join(bad)}")
+    rec = RecordConfig(out=cfg.out, **table)
+    for key in ("episodes", "steps", "seed", "rosbag"):
+        if getattr(cfg, key) is not None:
+            setattr(rec, key, getattr(cfg, key))
+    if rec.episodes < 1 or rec.steps < 1:
+        raise CliError("--episodes and --steps must be >= 1")
+    err = stderr_console()
+    with HardwareHand(hand_cfg) as hand, Progress(console=err, transient=True) as prog:
+        hand.open()
+        task = prog.add_task("recording episodes", total=rec.episodes)
+        eps = record_episodes(hand, rec, hand_cfg.object, None,
+                              progress=lambda done, _n: prog.update(task, completed=done))
+    for ep in eps:
+        err.print(f"{ep.name}: {len(ep)} steps, ended {ep.end_reason}", highlight=False)
+    err.print(f"wrote {len(eps)} episodes to {cfg.out}", highlight=False)
+    return 0
+
+
+def emulate(cfg: EmulateConfig) -> int:
+    """Run emulators until Ctrl-C (or ``--duration``), printing their port paths."""
+    import numpy as np
+
+    from hapticpose.drivers.emulators import (
+        DynamixelEmulator,
+        FlxEmulator,
+        ServoSpec,
+        default_servos,
+    )
+
+    devices = []
+    try:
+        if cfg.device in ("dynamixel", "hand"):
+            servos = default_servos(cfg.protocol, cfg.ids)
+            if cfg.model:
+                servos = [ServoSpec(**{**s.__dict__, "model": cfg.model}) for s in servos]
+            try:
+                dxl = DynamixelEmulator(cfg.protocol, servos, link_dir=cfg.link_dir).start()
+            except (ValueError, KeyError) as exc:
+                raise CliError(f"emulate: {exc}") from None
+            devices.append(dxl)
+            print(f"dynamixel (Protocol {cfg.protocol:g}, ids {','.join(map(str, cfg.ids))}): "
+                  f"{dxl.path}", flush=True)
+        if cfg.device in ("flx", "hand"):
+            flx = FlxEmulator(rate_hz=cfg.rate_hz, rng=np.random.default_rng(cfg.seed),
+                              link_dir=cfg.link_dir).start()
+            devices.append(flx)
+            print(f"flx ({cfg.rate_hz:g} Hz): {flx.path}", flush=True)
+        if cfg.write_config:
+            if cfg.device != "hand":
+                raise CliError("--write-config needs the 'hand' emulator")
+            _write_hand_toml(cfg, devices[0].path, devices[1].path)
+            print(f"hand config: {cfg.write_config}", flush=True)
+        print("running; Ctrl-C to stop", file=sys.stderr, flush=True)
+        t_end = None if cfg.duration_s is None else time.monotonic() + cfg.duration_s
+        while t_end is None or time.monotonic() < t_end:
+            time.sleep(0.1)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        for d in devices:
+            d.stop()
+    return 0
+
+
+def _write_hand_toml(cfg: EmulateConfig, dxl_path: str, flx_path: str) -> None:
+    from pathlib import Path
+
+    ids = list(cfg.ids)
+    text = f"""# Hand config for the emulators started by `hapticpose emulate hand`.
+object = "emulated"
+control_period_s = 0.05
+closing_load = 100
+overload_limit = 600
+
+[bus]
+port = "{dxl_path}"
+protocol = {int(cfg.protocol)}
+baudrate = 1000000
+ids = {ids}
+latency_timer_ms = 1.0
+retries = 2
+
+[flx]
+port = "{flx_path}"
+baudrate = 115200
+
+[[fingers]]
+servo_id = {ids[0]}
+load_sign = 1
+
+[[fingers]]
+servo_id = {ids[1]}
+load_sign = -1
+
+[record]
+episodes = 1
+steps = 20
+"""
+    Path(cfg.write_config).write_text(text)

@@ -111,12 +111,14 @@ class ServoState:
         ids: (n,) servo IDs in bus order.
         position: (n,) raw present position.
         load: (n,) signed load (X: Present Current; 1.0: signed Present Load).
+        raw_load: (n,) the load register as stored (unsigned).
     """
 
     time: float
     ids: tuple[int, ...]
     position: np.ndarray
     load: np.ndarray
+    raw_load: np.ndarray
 
 
 def _le_bytes(value: int, size: int) -> list[int]:
@@ -455,17 +457,18 @@ class DynamixelBus:
             data = {sid: replies[sid][0] for sid in ids}
         else:
             data = {sid: self._read_bytes(sid, *blocks[sid]) for sid in ids}
-        pos, load = [], []
+        pos, load, raw_load = [], [], []
         for sid in ids:
             t = self.tables[sid]
             start = t.state_block[0]
             pa, ps = t.address(Register.PRESENT_POSITION)
             la, ls = t.address(Register.PRESENT_LOAD)
             pos.append(_from_le(data[sid][pa - start:pa - start + ps], signed=ps == 4))
-            load.append(decode_load(_from_le(data[sid][la - start:la - start + ls]),
-                                    t.load_encoding))
+            raw = _from_le(data[sid][la - start:la - start + ls])
+            raw_load.append(raw)
+            load.append(decode_load(raw, t.load_encoding))
         return ServoState(time.monotonic(), ids, np.array(pos, dtype=np.int64),
-                          np.array(load, dtype=np.int64))
+                          np.array(load, dtype=np.int64), np.array(raw_load, dtype=np.int64))
 
     def write(self, reg: Register, values: dict[int, int], *, raise_hardware: bool = True) -> None:
         """Write raw ``values`` (``{id: value}``) to ``reg``.
@@ -537,3 +540,20 @@ def _make_port_handler(sdk: Any, cfg: BusConfig) -> Any:
     port = ConfiguredPortHandler(cfg.port)
     port.baudrate = cfg.baudrate
     return port
+
+
+def probe(config: BusConfig) -> dict[str, Any]:
+    """PING every servo and read each once (``hapticpose hand probe``).
+
+    Returns:
+        ``{"servos": [{"id", "model_number", "position", "load"}], "ms_per_cycle"}`` with raw
+        register values; ``ms_per_cycle`` is the time of the one read cycle of all servos.
+    """
+    with DynamixelBus(config) as bus:
+        t0 = time.perf_counter()
+        state = bus.read_state()
+        ms = (time.perf_counter() - t0) * 1e3
+        servos = [{"id": int(sid), "model_number": int(bus.tables[sid].model_number),
+                   "position": int(state.position[k]), "load": int(state.raw_load[k])}
+                  for k, sid in enumerate(state.ids)]
+    return {"servos": servos, "ms_per_cycle": round(ms, 3)}

@@ -56,6 +56,9 @@ class ServoSpec:
         overload_load: |load| above which the servo flags Overload and drops torque
             (``None``: never).
         compliance: fraction of a goal past contact that the finger really moves.
+        tendon_taut_position: raw position where the slack tendon becomes taut and a small
+            load ``tendon_load`` appears (what offset calibration looks for); ``None``: never.
+        tendon_load: that load.
     """
 
     servo_id: int
@@ -67,6 +70,8 @@ class ServoSpec:
     load_sign: int = 1
     overload_load: float | None = None
     compliance: float = 0.25
+    tendon_taut_position: int | None = None
+    tendon_load: float = 20.0
 
 
 @dataclass
@@ -134,9 +139,11 @@ class EmulatedServo:
         """Signed load from the contact model."""
         c = self.spec.contact_position
         pressed = 0.0 if c is None else max(0.0, self.position - c)
+        taut = self.spec.tendon_taut_position
+        base = self.spec.tendon_load if taut is not None and self.position >= taut else 0.0
         if not self.get(Register.TORQUE_ENABLE):
-            pressed = 0.0
-        return self.spec.load_sign * self.spec.stiffness * pressed
+            return 0.0
+        return self.spec.load_sign * (base + self.spec.stiffness * pressed)
 
     def update(self) -> None:
         """Advance the physics to now and refresh the present-value registers."""
@@ -344,5 +351,6 @@ def default_servos(protocol: float, ids: tuple[int, ...] = (1, 2)) -> list[Servo
     """Two fingers of the hand, XM430-W350 on 2.0 or MX-28 on 1.0, opposite load signs."""
     model = "XM430-W350" if protocol == 2.0 else "MX-28"
     return [ServoSpec(servo_id=i, model=model, position=1024, contact_position=1400,
-                      stiffness=4.0, load_sign=1 if k % 2 == 0 else -1)
+                      stiffness=4.0, load_sign=1 if k % 2 == 0 else -1,
+                      tendon_taut_position=1200, tendon_load=20.0)
             for k, i in enumerate(ids)]

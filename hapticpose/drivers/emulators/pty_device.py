@@ -31,6 +31,7 @@ class PtyDevice(abc.ABC):
                  tick_s: float | None = None):
         self._own_dir = link_dir is None
         self.link_dir = Path(link_dir or tempfile.mkdtemp(prefix="hapticpose-emu-"))
+        self.link_dir.mkdir(parents=True, exist_ok=True)
         self.path = str(self.link_dir / name)
         self.tick_s = tick_s
         self._master = -1

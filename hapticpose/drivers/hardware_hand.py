@@ -1,0 +1,480 @@
+"""`HardwareHand`: the real two-finger hand (Dynamixel servos + FlX-finger Arduino) as a `Hand`.
+
+Features come out in the published data's units: q = normalised servo position (raw / full
+scale, absolute), L = signed servo load × the finger's sign, F = FlX counts relative to the
+episode start. Each session calibrates the actuator zero offsets (where each tendon becomes
+taut) and stores them in the session directory, because sessions differ (the published data
+has offsets 0.12/0.18, 0.12/0.32 and 0.01/0.33). Config is TOML read with `tomllib`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hapticpose.data.store import atomic_write_json
+from hapticpose.drivers.base import EpisodeEnded, Hand, HapticSample
+from hapticpose.drivers.dynamixel.bus import BusConfig, DynamixelBus, ServoState
+from hapticpose.drivers.dynamixel.errors import DynamixelError, ServoHardwareError
+from hapticpose.drivers.flx.reader import FlxConfig, FlxReader
+from hapticpose.errors import HapticposeError
+
+
+class HandError(HapticposeError):
+    """The hand cannot do what was asked (grasp not reached, calibration failed, bad config)."""
+
+
+class HandConfigError(HandError, ValueError):
+    """A bad hand configuration file or field."""
+
+
+@dataclass
+class FingerConfig:
+    """One finger's actuator.
+
+    Attributes:
+        servo_id: its Dynamixel ID.
+        direction: +1 if raw position grows as the finger closes, -1 otherwise.
+        load_sign: multiplies the servo's signed load (the published fingers' signs are opposite).
+        max_travel: normalised closing travel allowed past the zero offset.
+    """
+
+    servo_id: int
+    direction: int = 1
+    load_sign: int = 1
+    max_travel: float = 0.6
+
+
+@dataclass
+class HandConfig:
+    """Everything `HardwareHand` needs.
+
+    Attributes:
+        bus: the servo bus.
+        fingers: the two fingers, finger 1 first.
+        flx: the FlX sensor (``None``: forces read as 0, for a rig without the pads).
+        object: name of the grasped object (recorded with every episode).
+        control_period_s: one `apply` step (the published data: about 0.11 s).
+        closing_load: |load| each finger closes to in `grasp`.
+        overload_limit: |load| that triggers the overload stop (both tendons released).
+        drop_load: both |load| below this after a grasp means the object fell (``None``: off).
+        grasp_step: normalised increment per grasp iteration.
+        grasp_timeout_s: give up closing after this long.
+        taut_load: |load| that marks a taut tendon during offset calibration.
+        calibration_step: normalised increment per calibration iteration.
+        session_dir: where the session's calibration is stored (``None``: not stored).
+        motor_offsets: (2,) normalised zero offsets, if known (skips calibration).
+    """
+
+    bus: BusConfig
+    fingers: tuple[FingerConfig, FingerConfig]
+    flx: FlxConfig | None = None
+    object: str = "unknown"
+    control_period_s: float = 0.1
+    closing_load: float = 100.0
+    overload_limit: float = 600.0
+    drop_load: float | None = None
+    grasp_step: float = 0.01
+    grasp_timeout_s: float = 10.0
+    taut_load: float = 10.0
+    calibration_step: float = 0.005
+    session_dir: str | None = None
+    motor_offsets: tuple[float, float] | None = None
+
+    def validate(self) -> None:
+        """Raise `HandConfigError` on inconsistent fields."""
+        if len(self.fingers) != 2:
+            raise HandConfigError(f"the hand has two fingers, config lists {len(self.fingers)}")
+        ids = tuple(f.servo_id for f in self.fingers)
+        if tuple(self.bus.ids) != ids:
+            raise HandConfigError(f"bus.ids {tuple(self.bus.ids)} must list the fingers' servo "
+                                  f"IDs {ids} in finger order")
+        for f in self.fingers:
+            if f.direction not in (1, -1) or f.load_sign not in (1, -1):
+                raise HandConfigError(f"finger servo {f.servo_id}: direction and load_sign must "
+                                      f"be +1 or -1")
+        if not 0 < self.closing_load < self.overload_limit:
+            raise HandConfigError(f"need 0 < closing_load ({self.closing_load}) < "
+                                  f"overload_limit ({self.overload_limit})")
+        if self.control_period_s <= 0 or self.grasp_step <= 0 or self.calibration_step <= 0:
+            raise HandConfigError("control_period_s, grasp_step and calibration_step must be > 0")
+
+
+def _build(cls: type, data: dict[str, Any], where: str) -> Any:
+    names = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(names))
+    if unknown:
+        raise HandConfigError(f"{where}: unknown key(s) {', '.join(unknown)} "
+                              f"(known: {', '.join(names)})")
+    try:
+        return cls(**data)
+    except TypeError as exc:
+        raise HandConfigError(f"{where}: {exc}") from None
+
+
+def hand_config_from_dict(data: dict[str, Any], where: str = "hand config") -> HandConfig:
+    """Build a `HandConfig` from the TOML table layout (see ``examples/hand.toml``)."""
+    d = dict(data)
+    d.pop("record", None)  # the recorder's own table
+    try:
+        bus = dict(d.pop("bus"))
+        fingers = d.pop("fingers")
+    except KeyError as exc:
+        raise HandConfigError(f"{where}: missing table [{exc.args[0]}]") from None
+    if "ids" in bus:
+        bus["ids"] = tuple(int(i) for i in bus["ids"])
+    if "protocol" in bus:
+        bus["protocol"] = float(bus["protocol"])
+    if "models" in bus:
+        bus["models"] = {int(k): v for k, v in bus["models"].items()}
+    cfg = _build(HandConfig, {
+        **d,
+        "bus": _build(BusConfig, bus, f"{where} [bus]"),
+        "fingers": tuple(_build(FingerConfig, f, f"{where} [[fingers]]") for f in fingers),
+        "flx": _build(FlxConfig, d["flx"], f"{where} [flx]") if "flx" in d else None,
+    }, where)
+    if cfg.motor_offsets is not None:
+        cfg.motor_offsets = (float(cfg.motor_offsets[0]), float(cfg.motor_offsets[1]))
+    try:
+        cfg.bus.validate()
+    except HapticposeError as exc:
+        raise HandConfigError(f"{where} [bus]: {exc}") from None
+    cfg.validate()
+    return cfg
+
+
+def load_hand_config(path: str | Path) -> HandConfig:
+    """Read a hand TOML file.
+
+    Raises:
+        HandConfigError: missing file, bad TOML or bad fields (the message names the file).
+    """
+    p = Path(path)
+    try:
+        data = tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise HandConfigError(f"{p}: no such hand config file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise HandConfigError(f"{p}: bad TOML ({exc})") from None
+    return hand_config_from_dict(data, str(p))
+
+
+def normalise_position(raw: np.ndarray, position_max: np.ndarray, direction: np.ndarray
+                       ) -> np.ndarray:
+    """(2,) raw positions → normalised [0, 1] closing positions."""
+    raw = np.asarray(raw, dtype=np.float64)
+    q = raw / position_max
+    return np.where(direction > 0, q, 1.0 - q)
+
+
+def raw_position(q: np.ndarray, position_max: np.ndarray, direction: np.ndarray) -> np.ndarray:
+    """Inverse of `normalise_position`, rounded and clipped to the servo's range."""
+    q = np.asarray(q, dtype=np.float64)
+    raw = np.where(direction > 0, q, 1.0 - q) * position_max
+    return np.clip(np.round(raw), 0, position_max).astype(np.int64)
+
+
+@dataclass
+class SyncedReading:
+    """One synchronised reading with its timing, for the recorder.
+
+    Attributes:
+        sample: the features.
+        servo_time: monotonic time at the middle of the bus read, s.
+        sensor_time: monotonic time the FlX sample arrived (``nan`` without a sensor), s.
+        raw_position: (2,) raw servo positions; raw_load: (2,) signed raw loads.
+    """
+
+    sample: HapticSample
+    servo_time: float
+    sensor_time: float
+    raw_position: np.ndarray
+    raw_load: np.ndarray
+
+
+class HardwareHand(Hand):
+    """The real hand: servos on a `DynamixelBus` and the FlX pads on an `FlxReader`.
+
+    Args:
+        config: see `HandConfig`.
+        bus: an open bus to use instead of opening one from the config (tests).
+        flx: a started reader to use instead of starting one from the config.
+    """
+
+    def __init__(self, config: HandConfig, *, bus: DynamixelBus | None = None,
+                 flx: FlxReader | None = None):
+        config.validate()
+        self.config = config
+        self._own_bus = bus is None
+        self._own_flx = flx is None
+        self.bus = bus or DynamixelBus(config.bus)
+        self.flx = flx
+        if self.flx is None and config.flx is not None:
+            self.flx = FlxReader(config.flx)
+        self._direction = np.array([f.direction for f in config.fingers])
+        self._load_sign = np.array([f.load_sign for f in config.fingers], dtype=np.float64)
+        self.offsets: np.ndarray | None = (None if config.motor_offsets is None
+                                           else np.asarray(config.motor_offsets, dtype=float))
+        self.setpoint = np.zeros(2)
+        self._t0: float | None = None
+        self._f0 = np.zeros(2)
+        self._ended: str | None = None
+        self._next_step = 0.0
+        self.last: SyncedReading | None = None
+        self.overload_stops = 0
+        self._opened = False
+
+    # ------------------------------------------------------------------ lifecycle
+    def open(self) -> HardwareHand:
+        """Open the bus and the sensor, enable torque, load or run the offset calibration."""
+        if self._opened:
+            return self
+        if not self.bus.is_open:
+            self.bus.open()
+        if self.flx is not None and self._own_flx:
+            self.flx.start()
+        self._position_max = np.array([self.bus.tables[f.servo_id].position_max
+                                       for f in self.config.fingers], dtype=np.float64)
+        self.bus.set_torque(True)
+        self._opened = True
+        if self.offsets is None:
+            self.offsets = self._load_session_offsets()
+        return self
+
+    def close(self) -> None:  # noqa: D102
+        try:
+            if self._opened and self.bus.is_open:
+                try:
+                    self.release()
+                except HapticposeError:
+                    pass
+        finally:
+            if self._own_bus:
+                self.bus.close()
+            if self.flx is not None and self._own_flx:
+                self.flx.stop()
+            self._opened = False
+
+    def _require_open(self) -> None:
+        if not self._opened:
+            self.open()
+
+    # ------------------------------------------------------------------ calibration
+    @property
+    def session_file(self) -> Path | None:
+        """Where this session's calibration lives."""
+        d = self.config.session_dir
+        return None if d is None else Path(d) / "session.json"
+
+    def _load_session_offsets(self) -> np.ndarray | None:
+        p = self.session_file
+        if p is None or not p.exists():
+            return None
+        try:
+            data = json.loads(p.read_text())
+            return np.asarray(data["motor_offsets"], dtype=np.float64).reshape(2)
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise HandError(f"{p}: unreadable session calibration ({exc})") from None
+
+    def calibrate_offsets(self) -> np.ndarray:
+        """Close each finger from open until its tendon is taut; that position is its zero offset.
+
+        Returns:
+            (2,) normalised offsets, also stored in ``session_dir/session.json``.
+
+        Raises:
+            HandError: a tendon never became taut within the finger's travel.
+        """
+        self._require_open()
+        cfg = self.config
+        state = self.bus.read_state()
+        q_start = normalise_position(state.position, self._position_max, self._direction)
+        offsets = np.zeros(2)
+        for k, finger in enumerate(cfg.fingers):
+            q = q_start[k]
+            q_end = min(1.0, q_start[k] + finger.max_travel)
+            while True:
+                state = self.bus.read_state()
+                if abs(state.load[k]) >= cfg.taut_load:
+                    offsets[k] = normalise_position(state.position, self._position_max,
+                                                    self._direction)[k]
+                    break
+                if q >= q_end:
+                    self._open_fingers()
+                    raise HandError(f"calibration: servo {finger.servo_id}'s tendon never "
+                                    f"reached |load| {cfg.taut_load} within {finger.max_travel} "
+                                    f"of travel")
+                q += cfg.calibration_step
+                goal = raw_position(np.array([q, q]), self._position_max, self._direction)[k]
+                self.bus.write_goal_positions({finger.servo_id: int(goal)})
+                time.sleep(cfg.control_period_s / 4)
+        self.offsets = offsets
+        self.setpoint = offsets.copy()
+        self._open_fingers()
+        if self.session_file is not None:
+            atomic_write_json(self.session_file, {
+                "motor_offsets": offsets.tolist(), "calibrated_at": time.time(),
+                "bus": {"port": cfg.bus.port, "protocol": cfg.bus.protocol,
+                        "ids": list(cfg.bus.ids)},
+                "closing_load": cfg.closing_load})
+        return offsets
+
+    @property
+    def settings(self) -> dict[str, float]:
+        """Session constants recorded with each episode (published columns 9–11)."""
+        off = self.offsets if self.offsets is not None else np.full(2, np.nan)
+        return {"motor_offset_1": float(off[0]), "motor_offset_2": float(off[1]),
+                "closing_load": float(self.config.closing_load)}
+
+    # ------------------------------------------------------------------ reading
+    def _read_synced(self) -> SyncedReading:
+        t_start = time.monotonic()
+        try:
+            state: ServoState = self.bus.read_state()
+        except ServoHardwareError as exc:
+            if "overload" in exc.faults:
+                self.overload_stop()
+            raise
+        servo_time = 0.5 * (t_start + state.time)
+        if self.flx is not None:
+            fs = self.flx.latest()
+            force = np.asarray(fs.frame.counts, dtype=np.float64)
+            sensor_time = fs.host_time
+        else:
+            force, sensor_time = np.zeros(2), float("nan")
+        q = normalise_position(state.position, self._position_max, self._direction)
+        load = state.load.astype(np.float64) * self._load_sign
+        t = 0.0 if self._t0 is None else servo_time - self._t0
+        sample = HapticSample(time=t, q=q, load=load, force=force - self._f0)
+        self.last = SyncedReading(sample, servo_time, sensor_time, state.position.copy(),
+                                  state.load.copy())
+        return self.last
+
+    def read(self) -> HapticSample:  # noqa: D102
+        self._require_open()
+        return self._read_synced().sample
+
+    # ------------------------------------------------------------------ motion
+    def _write_setpoint(self, *, raise_hardware: bool = True) -> None:
+        raw = raw_position(self.setpoint, self._position_max, self._direction)
+        self.bus.write_goal_positions({f.servo_id: int(r) for f, r in
+                                       zip(self.config.fingers, raw)},
+                                      raise_hardware=raise_hardware)
+
+    def _open_fingers(self) -> None:
+        if self.offsets is not None:
+            self.setpoint = self.offsets.copy()
+            self._write_setpoint(raise_hardware=False)
+
+    def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        lo = np.asarray(self.offsets, dtype=np.float64)
+        hi = np.minimum(1.0, lo + np.array([f.max_travel for f in self.config.fingers]))
+        return lo, hi
+
+    def overload_stop(self) -> None:
+        """Release both tendons now (go to the zero offsets; torque off if that fails)."""
+        self.overload_stops += 1
+        self._ended = "load"
+        try:
+            if self.offsets is None:
+                raise HandError("no offsets")
+            self._open_fingers()
+        except HapticposeError:
+            try:
+                self.bus.set_torque(False)
+            except DynamixelError:
+                pass
+
+    def grasp(self) -> HapticSample:
+        """Zero the pads, open, then close both fingers until each reaches ``closing_load``.
+
+        Raises:
+            HandError: the closing load was not reached within ``grasp_timeout_s``.
+            EpisodeEnded: a load passed ``overload_limit`` while closing (tendons released).
+        """
+        self._require_open()
+        cfg = self.config
+        if self.offsets is None:
+            self.calibrate_offsets()
+        self._ended = None
+        self._f0 = np.zeros(2)
+        self._t0 = None
+        self._open_fingers()
+        time.sleep(cfg.control_period_s)
+        if self.flx is not None:
+            self.flx.zero()
+        lo, hi = self._bounds()
+        deadline = time.monotonic() + cfg.grasp_timeout_s
+        while True:
+            r = self._read_synced()
+            load = np.abs(r.raw_load)
+            if (load > cfg.overload_limit).any():
+                self.overload_stop()
+                raise EpisodeEnded("load", f"overload while grasping: |load| {load.tolist()} > "
+                                           f"{cfg.overload_limit}")
+            closing = load < cfg.closing_load
+            if not closing.any():
+                break
+            if time.monotonic() > deadline or (self.setpoint[closing] >= hi[closing]).all():
+                self._open_fingers()
+                raise HandError(f"grasp: closing load {cfg.closing_load} not reached "
+                                f"(loads {load.tolist()}) within {cfg.grasp_timeout_s:g} s / "
+                                f"the fingers' travel")
+            self.setpoint = np.clip(self.setpoint + cfg.grasp_step * closing, lo, hi)
+            self._write_setpoint()
+            time.sleep(cfg.control_period_s / 4)
+        self._t0 = r.servo_time
+        self._f0 = r.sample.force.copy()
+        self._next_step = time.monotonic() + cfg.control_period_s
+        return self._read_synced().sample
+
+    def apply(self, action: np.ndarray) -> HapticSample:  # noqa: D102
+        self._require_open()
+        a = self.clip_action(action)
+        if self._ended is not None:
+            raise EpisodeEnded(self._ended)
+        if self._t0 is None:
+            raise HandError("apply() before grasp()")
+        lo, hi = self._bounds()
+        self.setpoint = np.clip(self.setpoint + a, lo, hi)
+        try:
+            self._write_setpoint()
+            delay = self._next_step - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            self._next_step = max(self._next_step + self.config.control_period_s,
+                                  time.monotonic())
+            r = self._read_synced()
+        except ServoHardwareError as exc:
+            if "overload" in exc.faults:
+                if self._ended is None:
+                    self.overload_stop()
+                raise EpisodeEnded("load", str(exc)) from None
+            raise
+        load = np.abs(r.raw_load)
+        if (load > self.config.overload_limit).any():
+            self.overload_stop()
+            raise EpisodeEnded("load", f"overload stop: |load| {load.tolist()} > "
+                                       f"{self.config.overload_limit}; both tendons released")
+        if self.config.drop_load is not None and (load < self.config.drop_load).all():
+            self._ended = "drop"
+            self._open_fingers()
+            raise EpisodeEnded("drop", f"object dropped: |load| {load.tolist()} < "
+                                       f"{self.config.drop_load}")
+        return r.sample
+
+    def release(self) -> None:  # noqa: D102
+        if self._opened:
+            self._open_fingers()
+        self._ended = self._ended or "ok"
+
+    @property
+    def end_reason(self) -> str | None:  # noqa: D102
+        return self._ended
