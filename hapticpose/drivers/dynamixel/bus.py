@@ -276,6 +276,19 @@ class DynamixelBus:
             f"to {what} after {p.retries + 1} attempts (Protocol {p.protocol}, {p.baudrate} baud)",
             servo_id=sid, kind=kind)
 
+    def _is_command_error(self, error: int) -> bool:
+        if self.config.protocol == 1.0:
+            return bool(error & ~P1_HARDWARE_BITS & 0x7F)
+        return bool(error & 0x7F)
+
+    def _check_stuffing(self, sid: int, payload: list[int]) -> None:
+        # dynamixel_sdk 4.1.0's txPacket discards addStuffing's result when stuffing changes the
+        # length, so an instruction whose bytes contain FF FF FD would go out unstuffed and be
+        # misread by the servo. Refuse it rather than send a wrong packet.
+        if self.config.protocol == 2.0 and b"\xff\xff\xfd" in bytes(p & 0xFF for p in payload):
+            raise BusConfigError(f"servo {sid}: the bytes to write contain FF FF FD, which "
+                                 f"dynamixel_sdk 4.1.0 does not byte-stuff; refusing to send")
+
     def _check_error_byte(self, sid: int, error: int, *, raise_hardware: bool = True) -> None:
         if not error:
             return
@@ -328,7 +341,8 @@ class DynamixelBus:
                     kind = self._count_failure(COMM_RX_CORRUPT)
                     continue
                 data, result, error = out
-                if result == COMM_SUCCESS and len(data) != size:
+                if result == COMM_SUCCESS and len(data) != size \
+                        and not self._is_command_error(error):
                     result = COMM_RX_CORRUPT
                 if result != COMM_SUCCESS:
                     kind = self._count_failure(result)
@@ -342,6 +356,7 @@ class DynamixelBus:
     def _write_bytes(self, sid: int, address: int, data: list[int], *,
                      raise_hardware: bool = True) -> None:
         """Individual WRITE with a status reply, with retries."""
+        self._check_stuffing(sid, [address & 0xFF, address >> 8, *data])
         with self._lock:
             kind = "timeout"
             for attempt in self._attempts():
@@ -381,7 +396,8 @@ class DynamixelBus:
                     if out is None:
                         out = ([], COMM_RX_CORRUPT, 0)
                     data, res, error = out
-                    if res == COMM_SUCCESS and len(data) != size:
+                    if res == COMM_SUCCESS and len(data) != size \
+                            and not self._is_command_error(error):
                         res = COMM_RX_CORRUPT
                     if res != COMM_SUCCESS:
                         kind, bad = self._count_failure(res), sid
@@ -502,6 +518,8 @@ class DynamixelBus:
             param: list[int] = []
             for sid, v in items.items():
                 param += [sid] + _le_bytes(v, size)
+            self._check_stuffing(next(iter(items)), [addr & 0xFF, addr >> 8, size & 0xFF,
+                                                     size >> 8, *param])
             with self._lock:
                 self.stats.transactions += 1
                 result = self._sdk_call(self._ph.syncWriteTxOnly, self._port, addr, size,
