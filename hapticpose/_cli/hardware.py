@@ -237,7 +237,7 @@ load_sign = 1
 
 [[fingers]]
 servo_id = {ids[1]}
-load_sign = -1
+load_sign = 1
 
 [record]
 episodes = 1

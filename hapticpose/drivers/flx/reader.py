@@ -290,6 +290,8 @@ class FlxReader:
 
     def send(self, command: str) -> None:
         """Send a host command (`COMMANDS` key)."""
+        import termios
+
         import serial
 
         with self._ser_lock:
@@ -299,7 +301,7 @@ class FlxReader:
             try:
                 ser.write(COMMANDS[command])
                 ser.flush()
-            except (serial.SerialException, OSError) as exc:
+            except (serial.SerialException, OSError, termios.error) as exc:
                 raise FlxError(f"FlX sensor on {self.config.port}: write failed ({exc})") from None
 
     def zero(self) -> tuple[int, int]:
