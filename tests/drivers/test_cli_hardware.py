@@ -1,0 +1,86 @@
+"""``hapticpose hand probe``, ``record`` and ``emulate`` against the emulators."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from hapticpose.cli import main
+from hapticpose.data import EpisodeStore
+
+
+def test_probe_json(dxl, capsys):
+    proto = str(int(dxl.protocol))
+    rc = main(["hand", "probe", "--port", dxl.path, "--protocol", proto, "--ids", "1,2",
+               "--latency-ms", "10", "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 0
+    assert set(out) == {"servos", "ms_per_cycle"}
+    assert [set(s) for s in out["servos"]] == [{"id", "model_number", "position", "load"}] * 2
+    assert out["servos"][1]["model_number"] == dxl.servos[2].table.model_number
+    assert out["servos"][0]["position"] == 1024
+
+
+@pytest.mark.parametrize("args, msg", [
+    (["--port", "/nonexistent/ttyUSB7"], "cannot open /nonexistent/ttyUSB7"),
+    (["--ids", "1,9"], "servo 9 .*no reply to PING"),
+    (["--wrong-protocol"], "answers Protocol"),
+])
+def test_probe_errors(dxl, capsys, args, msg):
+    import re
+
+    proto = int(dxl.protocol)
+    base = {"--port": dxl.path, "--protocol": str(proto), "--ids": "1,2"}
+    if args == ["--wrong-protocol"]:
+        base["--protocol"] = "1" if proto == 2 else "2"
+        args = []
+    for k in range(0, len(args), 2):
+        base[args[k]] = args[k + 1]
+    argv = ["hand", "probe", "--json", "--latency-ms", "5", "--retries", "1"]
+    for k, v in base.items():
+        argv += [k, v]
+    rc = main(argv)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 1
+    assert len(err) == 1 and re.search(msg, err[0]), err
+
+
+def test_record_cli_on_emulated_hand(dxl, flx, tmp_path, capsys):
+    from hapticpose._cli.hardware import EmulateConfig, _write_hand_toml
+
+    toml = tmp_path / "hand.toml"
+    _write_hand_toml(EmulateConfig("hand", protocol=dxl.protocol, write_config=str(toml)),
+                     dxl.path, flx.path)
+    text = toml.read_text().replace("latency_timer_ms = 1.0", "latency_timer_ms = 10.0")
+    toml.write_text(text.replace("control_period_s = 0.05", "control_period_s = 0.02"))
+    out = tmp_path / "store"
+    rc = main(["record", "--config", str(toml), "--out", str(out), "--episodes", "2",
+               "--steps", "6", "--seed", "3"])
+    assert rc == 0, capsys.readouterr().err
+    eps = EpisodeStore(out).load()
+    assert len(eps) == 2 and all(len(e) == 6 for e in eps)
+    assert eps[0].settings["closing_load"] == 100.0
+    assert 0 < eps[0].settings["motor_offset_1"] < 1
+    assert list((out / "sessions").glob("*/session.json"))
+
+
+def test_record_bad_config(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[bus]\nport = 3\n")
+    rc = main(["record", "--config", str(bad), "--out", str(tmp_path / "o")])
+    assert rc == 1
+    assert "missing table [fingers]" in capsys.readouterr().err
+
+
+def test_emulate_prints_paths_and_stops(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, "-m", "hapticpose", "emulate", "hand", "--link-dir", str(tmp_path),
+         "--write-config", str(tmp_path / "h.toml"), "--duration", "0.5"],
+        capture_output=True, text=True, timeout=30)
+    assert proc.returncode == 0, proc.stderr
+    assert f"{tmp_path}/dxl" in proc.stdout and f"{tmp_path}/flx" in proc.stdout
+    assert (tmp_path / "h.toml").exists()
+    assert not (tmp_path / "dxl").exists()  # cleaned up on exit
