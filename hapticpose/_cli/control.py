@@ -51,6 +51,6 @@ def run(args: argparse.Namespace) -> int:
                   f"success {100 * summary['success_rate']:.0f}%, goal error "
                   f"{summary['goal_error_mm']['mean']:.1f} ± {summary['goal_error_mm']['std']:.1f}"
                   f" mm, path {summary['path_length_mm']['mean']:.1f} ± "
-                  f"{summary['path_length_mm']['std']:.1f} mm, {summary['ms_per_step']:.1f} ms/step,"
-                  f" drops {summary['drops']}")
+                  f"{summary['path_length_mm']['std']:.1f} mm, "
+                  f"{summary['ms_per_step']:.1f} ms/step, drops {summary['drops']}")
     return 0

@@ -66,7 +66,8 @@ def fused_position_cov(prior: torch.Tensor, measurement_var: torch.Tensor) -> to
     s[..., 1, 1] += measurement_var[..., 1]
     a, b, c, d = s[..., 0, 0], s[..., 0, 1], s[..., 1, 0], s[..., 1, 1]
     det = torch.clamp(a * d - b * c, min=1e-12)
-    inv = torch.stack([torch.stack([d, -b], -1), torch.stack([-c, a], -1)], -2) / det[..., None, None]
+    adj = torch.stack([torch.stack([d, -b], -1), torch.stack([-c, a], -1)], -2)
+    inv = adj / det[..., None, None]
     return prior - prior @ inv @ prior
 
 
@@ -82,7 +83,7 @@ def expected_cost(position: torch.Tensor, cov: torch.Tensor, goal: torch.Tensor)
 
 
 def region95_radius_mm(cov_position: np.ndarray) -> float:
-    """Radius (mm) of the smallest disc around the mean that holds the 95% ellipse of a (2, 2) cov."""
+    """Radius (mm) of the smallest disc about the mean holding the 95% ellipse of a (2, 2) cov."""
     cov_position = np.asarray(cov_position, dtype=np.float64)
     if cov_position.shape != (2, 2):
         raise ValueError(f"cov_position must have shape (2, 2), got {cov_position.shape}")
@@ -106,7 +107,7 @@ def region95_inside(mean: np.ndarray, cov: np.ndarray, goal_mm: np.ndarray,
 
 @dataclass(frozen=True)
 class ShootingCost:
-    """`shooting_cost` with its weights: MPC is ``ShootingCost(1, 0)``, MPC-Critic ``(0.8, 0.2)``."""
+    """`shooting_cost` with weights: MPC is ``ShootingCost(1, 0)``, MPC-Critic ``(0.8, 0.2)``."""
 
     w1: float = 1.0
     w2: float = 0.0
@@ -118,6 +119,7 @@ class ShootingCost:
 
     def __call__(self, position: torch.Tensor, sigma: torch.Tensor, goal: torch.Tensor
                  ) -> torch.Tensor:
+        """Evaluate the cost, (m,)."""
         return shooting_cost(position, sigma, goal, self.w1, self.w2)
 
 
@@ -129,5 +131,6 @@ class ExpectedPositionCost:
 
     def __call__(self, position: torch.Tensor, prior_cov: torch.Tensor, sigma: torch.Tensor,
                  goal: torch.Tensor) -> torch.Tensor:
+        """Evaluate the cost, (m,)."""
         cov = fused_position_cov(prior_cov, sigma[..., :2] ** 2) if self.use_critic else prior_cov
         return expected_cost(position, cov, goal)

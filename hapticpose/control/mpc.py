@@ -80,6 +80,7 @@ class ModelPredictiveController(Controller):
         self.last_cost: float = float("nan")
 
     def reset(self, goal_mm: np.ndarray, glance: np.ndarray | None = None) -> None:
+        """See `Controller.reset`."""
         goal = np.asarray(goal_mm, dtype=np.float64)
         if goal.shape != (2,):
             raise ValueError(f"goal_mm must have shape (2,), got {goal.shape}")
@@ -142,10 +143,12 @@ class RandomShootingMPC(ModelPredictiveController):
         return actions, costs
 
     def act(self, features: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
+        """See `Controller.act`."""
         self.check_belief(features, mean, cov)
         self.buffer.push(features)
         actions, costs = self.plan(self.buffer.tensor(), mean)
         return actions[int(torch.argmin(costs)), 0].numpy().astype(np.float64)
 
     def done(self, mean: np.ndarray, cov: np.ndarray) -> bool:
+        """See `Controller.done`."""
         return bool(np.hypot(*(np.asarray(mean)[:2] - self.goal_mm)) < self.cfg.goal_epsilon_mm)

@@ -85,6 +85,7 @@ class CovarianceAwareMPC(ModelPredictiveController):
         self._radius_history: list[float] = []
 
     def reset(self, goal_mm: np.ndarray, glance: np.ndarray | None = None) -> None:
+        """See `Controller.reset`."""
         super().reset(goal_mm, glance)
         self.nominal = torch.clamp(torch.zeros((self.cfg.horizon, 2)), self.low, self.high)
         self._radius_history = []
@@ -105,7 +106,8 @@ class CovarianceAwareMPC(ModelPredictiveController):
     def score(self, buffer: torch.Tensor, actions: torch.Tensor, mean: np.ndarray,
               cov: np.ndarray) -> torch.Tensor:
         """(m,) expected cost of each sequence."""
-        res = rollout(self.model, buffer, actions, self.glance, with_critic=self.cfg.use_critic)
+        res = rollout(self.model, buffer, actions, self.glance, with_critic=self.cfg.use_critic,
+                      with_var=self.cfg.use_transition_var)
         position = res.pose[..., :2] + self.position_shift(buffer, mean, True)
         m, h = actions.shape[:2]
         prior = torch.as_tensor(np.asarray(cov[:2, :2], dtype=np.float32)).expand(m, h, 2, 2)
@@ -120,6 +122,7 @@ class CovarianceAwareMPC(ModelPredictiveController):
         return costs
 
     def act(self, features: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
+        """See `Controller.act`."""
         self.check_belief(features, mean, cov)
         self.buffer.push(features)
         actions = self.sample()
@@ -133,6 +136,7 @@ class CovarianceAwareMPC(ModelPredictiveController):
         return action.numpy().astype(np.float64)
 
     def done(self, mean: np.ndarray, cov: np.ndarray) -> bool:
+        """See `Controller.done`."""
         if region95_inside(mean, cov, self.goal_mm, self.cfg.tolerance_mm):
             return True
         d = float(np.hypot(*(np.asarray(mean)[:2] - self.goal_mm)))

@@ -38,6 +38,7 @@ class OpenLoop(Controller):
         self._next = 0
 
     def reset(self, goal_mm: np.ndarray, glance: np.ndarray | None = None) -> None:
+        """See `Controller.reset`."""
         self.planner.reset(goal_mm, glance)
         g = None if glance is None else torch.as_tensor(
             np.asarray(glance, dtype=np.float32)).reshape(1, 3)
@@ -60,6 +61,7 @@ class OpenLoop(Controller):
             rows = np.concatenate([rows[1:], (rows[-1] + delta.numpy())[None]], axis=0)
 
     def act(self, features: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
+        """See `Controller.act`."""
         if self._next >= len(self.plan):
             return np.zeros(2)
         a = self.plan[self._next]
@@ -67,4 +69,5 @@ class OpenLoop(Controller):
         return a
 
     def done(self, mean: np.ndarray, cov: np.ndarray) -> bool:
+        """See `Controller.done`."""
         return self._next >= len(self.plan)

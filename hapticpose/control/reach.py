@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from hapticpose.control.base import Controller
-from hapticpose.control.haptic_servo import HapticServo, ServoConfig
+from hapticpose.control.haptic_servo import HapticServo, ServoConfig, servo_signs
 from hapticpose.control.mpc import MPCConfig, RandomShootingMPC
 from hapticpose.control.mpc_cov import CovarianceAwareMPC, MPCCovConfig
 from hapticpose.control.names import CONTROLLERS
@@ -31,7 +31,6 @@ from hapticpose.control.runner import (
 from hapticpose.control.visual import VisualMPC, VisualServo
 from hapticpose.data.episode import Episode
 from hapticpose.drivers.base import Hand
-
 
 
 @dataclass(frozen=True)
@@ -81,10 +80,15 @@ class ReachConfig:
 def make_controller(name: str, model: RolloutModel, hand: Hand, *, seed: int = 0,
                     samples: int = 1000, horizon: int = 10, goal_epsilon_mm: float = 2.0,
                     tolerance_mm: float = 4.0, initial_features: np.ndarray | None = None,
-                    max_steps: int = 150) -> Controller:
-    """Build controller ``name`` (one of `CONTROLLERS`) for ``hand``."""
+                    max_steps: int = 150, servo_signs: tuple[float, float] = (1.0, 1.0)
+                    ) -> Controller:
+    """Build controller ``name`` (one of `CONTROLLERS`) for ``hand``.
+
+    ``servo_signs``: the HS/VS matrix signs for the hand's frame (`haptic_servo.servo_signs`).
+    """
     low, high = hand.action_low, hand.action_high
-    servo = ServoConfig(goal_epsilon_mm=goal_epsilon_mm)
+    servo = ServoConfig(goal_epsilon_mm=goal_epsilon_mm, sign_x=servo_signs[0],
+                        sign_y=servo_signs[1])
     plain = MPCConfig(samples=samples, horizon=horizon, w1=1.0, w2=0.0,
                       goal_epsilon_mm=goal_epsilon_mm, seed=seed)
     critic = MPCConfig(samples=samples, horizon=horizon, w1=0.8, w2=0.2,
@@ -112,17 +116,9 @@ def make_controller(name: str, model: RolloutModel, hand: Hand, *, seed: int = 0
 
 
 def _manifest_data_paths(manifest: dict) -> list[Path]:
-    """Data paths the model set says it was trained on (whatever key the trainer used)."""
-    found: list[Path] = []
-    for key in ("data", "data_paths", "sources", "training_data"):
-        val = manifest.get(key)
-        if isinstance(val, str):
-            val = [val]
-        if isinstance(val, list):
-            found += [Path(v) for v in val if isinstance(v, str) and Path(v).exists()]
-        if found:
-            break
-    return found
+    """Data paths the model set was trained on (``manifest["data"]["paths"]``), if they exist."""
+    paths = (manifest.get("data") or {}).get("paths") or []
+    return [Path(v) for v in paths if isinstance(v, str) and Path(v).exists()]
 
 
 def workspace_episodes(cfg: ReachConfig, manifest: dict) -> tuple[list[Episode], str]:
@@ -135,10 +131,12 @@ def workspace_episodes(cfg: ReachConfig, manifest: dict) -> tuple[list[Episode],
             or list(load_episodes(paths).episodes)
         if eps:
             return eps, "data: " + ", ".join(str(p) for p in paths)
-    from hapticpose.drivers.sim.collect import collect_episodes
+    from hapticpose.drivers.sim.collect import CollectConfig, iter_episodes
 
-    eps = collect_episodes(cfg.object_name, cfg.workspace_episodes, seed=10_000 + cfg.seed)
-    return list(eps), f"{cfg.workspace_episodes} fresh random-action sim episodes"
+    eps = list(iter_episodes(CollectConfig(object_name=cfg.object_name,
+                                           episodes=cfg.workspace_episodes,
+                                           seed=10_000 + cfg.seed, progress=False)))
+    return eps, f"{cfg.workspace_episodes} fresh random-action sim episodes"
 
 
 def reach(cfg: ReachConfig, progress: bool = True) -> tuple[dict, list[ReachOutcome]]:
@@ -155,6 +153,7 @@ def reach(cfg: ReachConfig, progress: bool = True) -> tuple[dict, list[ReachOutc
     episodes, source = workspace_episodes(cfg, getattr(models, "manifest", {}) or {})
     sampler = GoalSampler.from_episodes(episodes)
     initial = np.mean([ep.features[0] for ep in episodes], axis=0)
+    signs = servo_signs(episodes)
     estimator = make_estimator(cfg.estimator, models, seed=cfg.seed)
     use_glance = bool(getattr(models.feature_set, "glance", False))
 
@@ -166,7 +165,7 @@ def reach(cfg: ReachConfig, progress: bool = True) -> tuple[dict, list[ReachOutc
                                samples=cfg.samples, horizon=cfg.horizon,
                                goal_epsilon_mm=cfg.goal_epsilon_mm,
                                tolerance_mm=cfg.tolerance_mm, initial_features=initial,
-                               max_steps=cfg.max_steps)
+                               max_steps=cfg.max_steps, servo_signs=signs)
 
     t0 = time.perf_counter()
     if progress:
@@ -186,6 +185,7 @@ def reach(cfg: ReachConfig, progress: bool = True) -> tuple[dict, list[ReachOutc
     summary.update({"object": cfg.object_name, "estimator": cfg.estimator,
                     "samples": cfg.samples, "horizon": cfg.horizon, "seed": cfg.seed,
                     "goal_workspace": {"source": source, **sampler.info},
+                    "servo_signs": list(signs),
                     "wall_s": time.perf_counter() - t0})
     return summary, outcomes
 

@@ -42,6 +42,11 @@ class RolloutModel(abc.ABC):
         """(B, 6) variance of the feature change, or ``None`` when the model has none."""
         return None
 
+    def transition_with_var(self, history: torch.Tensor, action: torch.Tensor
+                            ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Mean and variance together (override when one model pass gives both)."""
+        return self.transition(history, action), self.transition_var(history, action)
+
     @abc.abstractmethod
     def observe(self, window: torch.Tensor, glance: torch.Tensor | None = None) -> torch.Tensor:
         """Γ: (B, w, 6) (and (B, 3) glance for glance feature sets) → (B, 3) pose."""
@@ -73,21 +78,36 @@ class ModelSetRolloutModel(RolloutModel):
         self._has_std = callable(getattr(models, "torch_transition_std", None))
 
     def transition(self, history: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """See `RolloutModel.transition`."""
         return self.models.torch_transition(history, action)
 
     def transition_var(self, history: torch.Tensor, action: torch.Tensor) -> torch.Tensor | None:
+        """See `RolloutModel.transition_var`."""
         if not self._has_std:
             return None
         std = self.models.torch_transition_std(history, action)
         return None if std is None else std * std
 
+    def transition_with_var(self, history: torch.Tensor, action: torch.Tensor
+                            ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """See `RolloutModel.transition_with_var`."""
+        # ModelSet's torch_transition and torch_transition_std each run the whole ensemble;
+        # its transition model's torch_predict returns both from one pass.
+        inner = getattr(getattr(self.models, "transition", None), "torch_predict", None)
+        if callable(inner):
+            mean, var = inner(history, action)
+            return mean, var
+        return super().transition_with_var(history, action)
+
     def observe(self, window: torch.Tensor, glance: torch.Tensor | None = None) -> torch.Tensor:
+        """See `RolloutModel.observe`."""
         if self.uses_glance:
             return self.models.torch_observe(window, glance)
         return self.models.torch_observe(window)
 
     def critic_sigma(self, window: torch.Tensor, glance: torch.Tensor | None = None
                      ) -> torch.Tensor:
+        """See `RolloutModel.critic_sigma`."""
         if self.uses_glance:
             try:
                 return self.models.torch_critic_sigma(window, glance)
@@ -107,7 +127,8 @@ class RolloutResult:
 
 
 def rollout(model: RolloutModel, buffer: torch.Tensor, actions: torch.Tensor,
-            glance: torch.Tensor | None = None, *, with_critic: bool = True) -> RolloutResult:
+            glance: torch.Tensor | None = None, *, with_critic: bool = True,
+            with_var: bool = False) -> RolloutResult:
     """Propagate m action sequences H steps with the transition model; Γ and critic on every state.
 
     The transition model is called H times on batches of m (it is autoregressive); Γ and the critic
@@ -119,6 +140,7 @@ def rollout(model: RolloutModel, buffer: torch.Tensor, actions: torch.Tensor,
         actions: (m, H, 2) action sequences.
         glance: (3,) the initial glance for glance feature sets, else ``None``.
         with_critic: skip the critic (sigma is zeros) when the cost does not use it.
+        with_var: accumulate the transition variance (else feature_var is zeros).
 
     Returns:
         The `RolloutResult`.
@@ -139,8 +161,11 @@ def rollout(model: RolloutModel, buffer: torch.Tensor, actions: torch.Tensor,
             end = length + tau
             hist = traj[:, end - k1:end]
             a = actions[:, tau]
-            traj[:, end] = traj[:, end - 1] + model.transition(hist, a)
-            v = model.transition_var(hist, a)
+            if with_var:
+                delta, v = model.transition_with_var(hist, a)
+            else:
+                delta, v = model.transition(hist, a), None
+            traj[:, end] = traj[:, end - 1] + delta
             if v is not None:
                 acc = acc + v
                 var[:, tau] = acc

@@ -1,4 +1,4 @@
-"""Closed-loop goal reaching: grasp, estimate online, act until done/budget/drop, score on the truth.
+"""Closed-loop goal reaching: grasp, estimate online, act until done/budget/drop, score the truth.
 
 One reach: ``hand.grasp()``, then per step the online estimator fuses the sample, the controller
 (fed by the estimator's belief) picks an action, the hand applies it. The reach ends when the

@@ -32,6 +32,7 @@ class VisualServo(HapticServo):
         self.hand = hand
 
     def position(self, mean: np.ndarray) -> np.ndarray:
+        """(2,) the true position (the simulator stands in for the camera)."""
         return _true_pose(self.hand)[:2]
 
 
@@ -48,7 +49,9 @@ class VisualMPC(RandomShootingMPC):
         self.hand = hand
 
     def act(self, features: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
+        """See `Controller.act`."""
         return super().act(features, _true_pose(self.hand), cov)
 
     def done(self, mean: np.ndarray, cov: np.ndarray) -> bool:
+        """See `Controller.done`."""
         return super().done(_true_pose(self.hand), cov)

@@ -136,8 +136,8 @@ def test_visual_servo_uses_truth_not_belief():
 
 
 def test_mpc_cov_prefers_confident_states_and_stops_on_region():
-    """Two goals at equal distance; MPC-cov's cost ranks the low-σ path cheaper; and it does not stop
-    while the 95% region is wider than the tolerance."""
+    """Two goals at equal distance: MPC-cov's cost ranks the low-σ path cheaper; it does not
+    stop while the 95% region is wider than the tolerance."""
     model = LinearToyModel(sigma_slope=2.0)
     ctrl = CovarianceAwareMPC(model, MPCCovConfig(samples=50), LOW, HIGH)
     ctrl.reset(np.array([0.0, 0.0]))
@@ -158,7 +158,7 @@ def test_rollout_matches_stepwise_loop():
     actions = torch.rand((7, 5, 2), generator=gen) * 0.03 - 0.01
     buf = torch.zeros((model.buffer_length, 6))
     buf[:, 0] = 0.05
-    res = rollout(model, buf, actions)
+    res = rollout(model, buf, actions, with_var=True)
     for i in range(7):
         x = buf[-1].clone()
         var = torch.zeros(6)

@@ -82,7 +82,8 @@ class ToyHand(Hand):
         a = self.clip_action(action)
         self.x[:2] += a + self.rng.normal(0.0, self.noise_mm / GAIN_MM, 2)
         self.t += 0.1
-        if self.drop_radius_mm is not None and np.hypot(*self.true_pose()[:2]) > self.drop_radius_mm:
+        r = float(np.hypot(*self.true_pose()[:2]))
+        if self.drop_radius_mm is not None and r > self.drop_radius_mm:
             self._end = "drop"
             raise EpisodeEnded("drop")
         return self._sample()

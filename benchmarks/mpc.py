@@ -1,0 +1,171 @@
+"""Benchmark: one MPC step (m = 1000, H = 10, estimator update included) vs pytorch_mppi.
+
+Replays the features of a logged episode through the online estimator and a controller (the
+actions are computed, not applied — this times the decision, not the hand), and times
+``estimator.step + controller.act`` per step. In the same run, pytorch_mppi's `MPPI` is driven
+with the same learned models (transition in feature space, Γ + critic on every predicted state,
+the MPC-Critic cost), the same sample count and horizon, and the same estimator update.
+
+    /work/venv/bin/python benchmarks/mpc.py --models DIR [--data PATH] [--steps 40]
+
+pytorch_mppi is a benchmark-only extra (``pip install pytorch_mppi``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def _episode(args: argparse.Namespace):  # noqa: ANN202
+    from hapticpose.data import load_episodes
+
+    if args.data:
+        eps = [e for e in load_episodes(args.data).episodes if len(e.time) > args.steps + 5]
+        if eps:
+            return eps[0]
+    from hapticpose.drivers.sim.collect import CollectConfig, iter_episodes
+
+    for ep in iter_episodes(CollectConfig(object_name=args.object, episodes=20, seed=args.seed,
+                                          progress=False)):
+        if len(ep.time) > args.steps + 5:
+            return ep
+    raise SystemExit("no episode long enough to benchmark")
+
+
+def _time_loop(estimator, decide, episode, steps: int, warmup: int = 3) -> tuple[list, list]:
+    """Per-step (total ms, estimator ms) for ``steps`` steps after ``warmup``."""
+    estimator.reset(glance=None)
+    total, est = [], []
+    prev = None
+    for t in range(steps + warmup):
+        f = episode.features[t]
+        t0 = time.perf_counter()
+        mean, cov = estimator.step(f, prev)
+        t1 = time.perf_counter()
+        decide(f, mean, cov)
+        t2 = time.perf_counter()
+        prev = episode.action[t]
+        if t >= warmup:
+            total.append(1000 * (t2 - t0))
+            est.append(1000 * (t1 - t0))
+    return total, est
+
+
+def _pytorch_mppi(model, goal: torch.Tensor, samples: int, horizon: int, low, high, seed: int):
+    """pytorch_mppi's MPPI over the same RolloutModel; returns decide(features, mean, cov)."""
+    from pytorch_mppi import MPPI
+
+    from hapticpose.control.rollout import FeatureBuffer
+
+    length, k1, w = model.buffer_length, model.history + 1, model.window
+    nx = length * 6
+    shift = torch.zeros(2)
+
+    def dynamics(state: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        s = state.view(-1, length, 6)
+        nxt = s[:, -1] + model.transition(s[:, -k1:], u)
+        return torch.cat([s[:, 1:], nxt[:, None]], 1).reshape(-1, nx)
+
+    def running_cost(state: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        win = state.view(-1, length, 6)[:, -w:]
+        pos = model.observe(win)[:, :2] + shift
+        sig = model.critic_sigma(win)
+        return 0.8 * ((pos - goal) ** 2).sum(-1) + 0.2 * (sig[:, 0] ** 2 + sig[:, 1] ** 2)
+
+    span = torch.as_tensor(high - low, dtype=torch.float32)
+    torch.manual_seed(seed)
+    ctrl = MPPI(dynamics, running_cost, nx, noise_sigma=torch.diag((0.3 * span) ** 2),
+                num_samples=samples, horizon=horizon, lambda_=1.0,
+                u_min=torch.as_tensor(low, dtype=torch.float32),
+                u_max=torch.as_tensor(high, dtype=torch.float32), device="cpu")
+    buf = FeatureBuffer(length)
+
+    def decide(f, mean, cov):  # noqa: ANN001, ANN202
+        buf.push(f)
+        b = buf.tensor()
+        with torch.inference_mode():
+            shift.copy_(torch.as_tensor(mean[:2], dtype=torch.float32)
+                        - model.observe(b[-w:].unsqueeze(0))[0, :2])
+            return ctrl.command(b.reshape(-1)).numpy()
+
+    return decide
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Print ms per MPC step for our controllers and pytorch_mppi."""
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--models", required=True, type=Path)
+    p.add_argument("--data", nargs="*", type=Path, default=())
+    p.add_argument("--object", default="cyl30")
+    p.add_argument("--estimator", default="pf")
+    p.add_argument("--samples", type=int, default=1000)
+    p.add_argument("--horizon", type=int, default=10)
+    p.add_argument("--steps", type=int, default=40)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+
+    from hapticpose.control.mpc import MPCConfig, RandomShootingMPC
+    from hapticpose.control.mpc_cov import CovarianceAwareMPC, MPCCovConfig
+    from hapticpose.control.rollout import ModelSetRolloutModel
+    from hapticpose.drivers.base import Hand
+    from hapticpose.estimation.models import ModelSet
+    from hapticpose.estimation.registry import make_estimator
+
+    models = ModelSet.load(args.models)
+    if getattr(models.feature_set, "glance", False):
+        raise SystemExit("benchmark a non-glance model set (the replay has no glance)")
+    model = ModelSetRolloutModel(models)
+    episode = _episode(args)
+    estimator = make_estimator(args.estimator, models, seed=args.seed)
+    low, high = Hand.action_low, Hand.action_high
+    goal = episode.pose[0, :2] + np.array([8.0, 4.0])
+    m, h = args.samples, args.horizon
+
+    ctrls = {
+        "MPC-Critic (ours, random shooting)": RandomShootingMPC(
+            model, MPCConfig(samples=m, horizon=h, w1=0.8, w2=0.2, seed=args.seed), low, high),
+        "MPC-cov (ours, MPPI + expected cost)": CovarianceAwareMPC(
+            model, MPCCovConfig(samples=m, horizon=h, seed=args.seed), low, high),
+    }
+    rows = []
+    est_only = []
+    for name, c in ctrls.items():
+        c.reset(goal)
+        total, est = _time_loop(estimator, c.act, episode, args.steps)
+        rows.append((name, total))
+        est_only += est
+    try:
+        decide = _pytorch_mppi(model, torch.as_tensor(goal, dtype=torch.float32), m, h, low, high,
+                               args.seed)
+        total, est = _time_loop(estimator, decide, episode, args.steps)
+        rows.append(("pytorch_mppi MPPI (MPC-Critic cost)", total))
+        est_only += est
+    except ImportError:
+        print("pytorch_mppi not installed: pip install pytorch_mppi", file=sys.stderr)
+
+    print(f"one control step, m = {m}, H = {h}, estimator '{args.estimator}' update included, "
+          f"torch threads {args.threads}, {args.steps} steps of '{episode.name}'")
+    print(f"  estimator update alone: median {statistics.median(est_only):.2f} ms")
+    print(f"  {'controller':40s} {'median ms':>10s} {'mean ms':>9s} {'p90 ms':>8s}  target ≤ 20 ms")
+    for name, t in rows:
+        print(f"  {name:40s} {statistics.median(t):10.2f} {np.mean(t):9.2f} "
+              f"{np.quantile(t, 0.9):8.2f}  {'OK' if statistics.median(t) <= 20 else 'MISS'}")
+    if len(rows) == 3:
+        ref = statistics.median(rows[2][1])
+        for name, t in rows[:2]:
+            print(f"  speed-up of {name} over pytorch_mppi: {ref / statistics.median(t):.2f}× "
+                  "(target ≥ 1.5×)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
