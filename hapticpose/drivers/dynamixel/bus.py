@@ -8,6 +8,7 @@ every write gets a status packet whose error bits are checked). Timeouts and ret
 
 from __future__ import annotations
 
+import select
 import threading
 import time
 from dataclasses import dataclass, field
@@ -554,6 +555,17 @@ def _make_port_handler(sdk: Any, cfg: BusConfig) -> Any:
             else:
                 self.packet_timeout = (self.tx_time_per_byte * packet_length
                                        + 2.0 * cfg.latency_timer_ms + 2.0)
+
+        def readPort(self, length):  # noqa: N802, ANN001, ANN202 - SDK API name
+            # The SDK polls a non-blocking port in a tight loop until its timeout; waiting in
+            # select() for the first byte (≤ 1 ms at a time) gives the CPU back meanwhile.
+            data = self.ser.read(length)
+            if not data and self.packet_timeout > 0:
+                remaining_ms = self.packet_timeout - self.getTimeSinceStart()
+                if remaining_ms > 0:
+                    select.select([self.ser.fileno()], [], [], min(remaining_ms, 1.0) / 1e3)
+                    data = self.ser.read(length)
+            return data
 
     port = ConfiguredPortHandler(cfg.port)
     port.baudrate = cfg.baudrate
