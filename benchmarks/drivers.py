@@ -88,7 +88,8 @@ def bench(protocol: float, cycles: int, latency_ms: float, in_process: bool) -> 
             "ms_median": float(statistics.median(ms)), "ms_p99": float(np.percentile(ms, 99)),
             "ms_max": float(ms.max()), "retries": stats.retries, "timeouts": stats.timeouts,
             "corrupt": stats.corrupt, "failed_cycles": failed,
-            "latency_timer_ms": latency_ms, "emulators": "in-process" if in_process else "child process"}
+            "latency_timer_ms": latency_ms,
+            "emulators": "in-process" if in_process else "child process"}
 
 
 def main() -> None:
@@ -107,7 +108,8 @@ def main() -> None:
     for r in results:
         ok = "meets" if r["hz"] >= 50 else "MISSES"
         print(f"Protocol {r['protocol']:.1f}: {r['hz']:.0f} Hz full read cycle (2 servos + FlX), "
-              f"median {r['ms_median']:.2f} ms, p99 {r['ms_p99']:.2f} ms, max {r['ms_max']:.2f} ms, "
+              f"median {r['ms_median']:.2f} ms, p99 {r['ms_p99']:.2f} ms, "
+              f"max {r['ms_max']:.2f} ms, "
               f"{r['retries']} retries / {r['timeouts']} timeouts / {r['corrupt']} corrupt / "
               f"{r['failed_cycles']} failed cycles over {r['cycles']} cycles "
               f"({r['emulators']} emulators, latency timer {r['latency_timer_ms']:g} ms) — "

@@ -1,4 +1,4 @@
-"""``hapticpose hand probe``, ``hapticpose record`` and ``hapticpose emulate dynamixel|flx|hand``."""
+"""``hapticpose hand probe``, ``record`` and ``emulate dynamixel|flx|hand``."""
 
 from __future__ import annotations
 
@@ -55,7 +55,8 @@ def _ids(text: str) -> tuple[int, ...]:
     try:
         ids = tuple(int(t) for t in text.split(",") if t.strip())
     except ValueError:
-        raise argparse.ArgumentTypeError(f"--ids takes comma-separated integers, got {text!r}")
+        raise argparse.ArgumentTypeError(
+            f"--ids takes comma-separated integers, got {text!r}") from None
     if not ids:
         raise argparse.ArgumentTypeError("--ids is empty")
     return ids

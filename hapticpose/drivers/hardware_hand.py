@@ -13,7 +13,7 @@ import dataclasses
 import json
 import time
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -365,7 +365,7 @@ class HardwareHand(Hand):
     def _write_setpoint(self, *, raise_hardware: bool = True) -> None:
         raw = raw_position(self.setpoint, self._position_max, self._direction)
         self.bus.write_goal_positions({f.servo_id: int(r) for f, r in
-                                       zip(self.config.fingers, raw)},
+                                       zip(self.config.fingers, raw, strict=True)},
                                       raise_hardware=raise_hardware)
 
     def _open_fingers(self) -> None:

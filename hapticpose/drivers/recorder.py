@@ -329,7 +329,8 @@ def export_rosbag(episodes: list[Episode], path: str | Path) -> Path:
     ts = get_typestore(Stores.ROS2_HUMBLE)
     arr_t, str_t = "std_msgs/msg/Float64MultiArray", "std_msgs/msg/String"
     Arr, Str = ts.types[arr_t], ts.types[str_t]
-    Layout, Dim = ts.types["std_msgs/msg/MultiArrayLayout"], ts.types["std_msgs/msg/MultiArrayDimension"]
+    Layout = ts.types["std_msgs/msg/MultiArrayLayout"]
+    Dim = ts.types["std_msgs/msg/MultiArrayDimension"]
     with Writer(p, version=8) as w:
         conns = {topic: w.add_connection(topic, arr_t, typestore=ts) for topic in ROSBAG_TOPICS}
         marker = w.add_connection("/hapticpose/episode", str_t, typestore=ts)
@@ -341,7 +342,7 @@ def export_rosbag(episodes: list[Episode], path: str | Path) -> Path:
                 if values is None:
                     continue
                 dim = [Dim(label=key, size=values.shape[1], stride=values.shape[1])]
-                for row, t in zip(values, ep.time):
+                for row, t in zip(values, ep.time, strict=True):
                     msg = Arr(layout=Layout(dim=dim, data_offset=0),
                               data=np.ascontiguousarray(row, dtype=np.float64))
                     w.write(conns[topic], t0 + int(round(t * 1e9)), ts.serialize_cdr(msg, arr_t))

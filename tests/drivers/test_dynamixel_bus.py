@@ -49,7 +49,7 @@ def test_p2_sync_read_bytes(protocol, dxl, bus):
     assert rx(dxl) == [p2_packet(0xFE, 0x82, bytes([126, 0, 10, 0, 1, 2]))]
     replies = tx(dxl)
     assert len(replies) == 2
-    for sid, reply in zip((1, 2), replies):
+    for sid, reply in zip((1, 2), replies, strict=True):
         mem = dxl.servos[sid].memory
         assert reply == p2_status(sid, 0, bytes(mem[126:136]))
     assert state.position.tolist() == [1024, 1024]

@@ -51,7 +51,8 @@ def _run(emu, bus, replies: list[bytes]):
     return state
 
 
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=40, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(st.lists(st.binary(min_size=0, max_size=40), min_size=1, max_size=6))
 def test_random_replies(fuzz_rig, replies):
     emu, bus = fuzz_rig
@@ -60,7 +61,8 @@ def test_random_replies(fuzz_rig, replies):
         assert state.position.shape == (2,)
 
 
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=40, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(st.lists(st.tuples(st.integers(0, 64), st.integers(0, 255)), min_size=1, max_size=3))
 def test_bit_flipped_replies_never_give_a_wrong_value(fuzz_rig, flips):
     emu, bus = fuzz_rig

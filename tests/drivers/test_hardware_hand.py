@@ -88,7 +88,7 @@ def test_calibrate_grasp_steps_and_overload_stop(dxl, flx, tmp_path):
 
         s = hand.grasp()
         assert (np.abs(s.load) >= cfg.closing_load).all()
-        assert s.load[0] > 0 > s.load[1]  # mirrored servos: opposite signs, as in the published data
+        assert s.load[0] > 0 > s.load[1]  # mirrored servos: opposite signs, as published
         assert s.force == pytest.approx([0, 0], abs=3)  # relative to the episode start
 
         before = hand.setpoint.copy()

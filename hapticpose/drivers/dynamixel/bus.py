@@ -11,7 +11,7 @@ from __future__ import annotations
 import select
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -302,8 +302,9 @@ class DynamixelBus:
             cmd = error & ~P1_HARDWARE_BITS & 0x7F
             if cmd:
                 faults = decode_bits(cmd, P1_ERROR_BITS)
-                raise ServoCommandError(f"servo {sid} rejected the instruction: {', '.join(faults)}",
-                                        servo_id=sid, faults=faults)
+                raise ServoCommandError(
+                    f"servo {sid} rejected the instruction: {', '.join(faults)}",
+                    servo_id=sid, faults=faults)
             return
         number = error & 0x7F
         if number:
@@ -435,7 +436,8 @@ class DynamixelBus:
                 if kind == "timeout" and self._answers_protocol(sid, other):
                     raise WrongProtocolError(
                         f"servo {sid} on {self.config.port} answers Protocol {other}, not the "
-                        f"configured Protocol {self.config.protocol}", servo_id=sid, kind="protocol")
+                        f"configured Protocol {self.config.protocol}", servo_id=sid,
+                        kind="protocol")
                 raise self._comm_error(sid, kind, "PING")
         # A 2.0 PING reply's alert bit must not stop detection: faults surface on the next read.
         self._check_error_byte(sid, error, raise_hardware=False)

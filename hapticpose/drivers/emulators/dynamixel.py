@@ -122,7 +122,7 @@ class EmulatedServo:
         return int.from_bytes(self.memory[addr:addr + size], "little")
 
     def set_hardware_error(self, bits: int) -> None:
-        """Flag hardware faults (table bits of the protocol); the servo drops torque like a real one."""
+        """Flag hardware faults (the protocol's bits); the servo drops torque like a real one."""
         self.error_bits = bits
         if Register.HARDWARE_ERROR_STATUS in self.table.registers:
             self._set(Register.HARDWARE_ERROR_STATUS, bits)

@@ -156,8 +156,8 @@ class PtyDevice(abc.ABC):
     def on_bytes(self, data: bytes) -> None:
         """Bytes the client sent."""
 
-    def on_tick(self) -> None:
+    def on_tick(self) -> None:  # noqa: B027 - optional hook
         """Called every ``tick_s`` seconds (streaming devices)."""
 
-    def on_reconnect(self) -> None:
+    def on_reconnect(self) -> None:  # noqa: B027 - optional hook
         """Called after `reconnect` (a real device reboots when plugged in)."""

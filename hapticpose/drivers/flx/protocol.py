@@ -1,11 +1,11 @@
-"""The FlX-finger line protocol (firmware ``flx_finger.ino``): framed, checksummed ASCII lines.
+r"""The FlX-finger line protocol (firmware ``flx_finger.ino``): framed, checksummed ASCII lines.
 
 Device → host, one line per sample (NMEA-style framing, XOR checksum of the bytes between
 ``$`` and ``*`` as two upper-case hex digits)::
 
-    $FLX,<seq>,<t_ms>,<raw1>,<raw2>,<base1>,<base2>*<CS>\\n     a sample of both FSRs
-    $FLXB,<base1>,<base2>,<reason>*<CS>\\n                      baseline report (boot/zero/query)
-    $FLXI,<firmware>,<rate_hz>*<CS>\\n                          identity, sent at boot
+    $FLX,<seq>,<t_ms>,<raw1>,<raw2>,<base1>,<base2>*<CS>\n     a sample of both FSRs
+    $FLXB,<base1>,<base2>,<reason>*<CS>\n                      baseline report (boot/zero/query)
+    $FLXI,<firmware>,<rate_hz>*<CS>\n                          identity, sent at boot
 
 Host → device, one byte + newline: ``Z`` zero the baseline now, ``B`` report the baseline,
 ``I`` report identity. The firmware never zeroes on its own (the original zeroed 5 s after boot,
@@ -84,7 +84,7 @@ def _encode(tag: str, values: tuple[int, ...]) -> bytes:
     fields = FRAME_FIELDS[tag]
     if len(values) != len(fields):
         raise ValueError(f"{tag} takes {len(fields)} fields, got {len(values)}")
-    for (name, lo, hi), v in zip(fields, values):
+    for (name, lo, hi), v in zip(fields, values, strict=True):
         if not lo <= int(v) <= hi:
             raise ValueError(f"{tag}.{name}={v} outside {lo}..{hi}")
     payload = ",".join([tag, *(str(int(v)) for v in values)]).encode("ascii")
@@ -136,7 +136,7 @@ def parse_line(line: bytes) -> FlxFrame | FlxStatus:
     if len(parts) - 1 != len(fields):
         raise FlxFrameError(f"{tag} needs {len(fields)} fields, got {len(parts) - 1}")
     values = {}
-    for (name, lo, hi), text in zip(fields, parts[1:]):
+    for (name, lo, hi), text in zip(fields, parts[1:], strict=True):
         if not text.isdigit() or len(text) > 10:
             raise FlxFrameError(f"{tag}.{name} is not a non-negative integer: {text[:12]!r}")
         v = int(text)
