@@ -42,7 +42,8 @@ class CollectConfig:
         out: the store directory.
         seed: seeds the hand and the action plans (same seed → identical store content).
         max_steps: an episode that neither drops nor overloads ends ``ok`` after this many steps.
-        hold_steps: (lo, hi) inclusive range of steps a primitive is held.
+        hold_steps: (lo, hi) range of steps a primitive is held, drawn log-uniformly (the
+            published plans hold an action for 4 / 18 / 84 steps at the 10/50/90th percentile).
         jitter: std of the per-step action noise (the published plans have about 3e-4).
         jitter_probability: fraction of held segments that carry the jitter.
         progress: show a progress bar on stderr.
@@ -54,7 +55,7 @@ class CollectConfig:
     out: str = ""
     seed: int = 0
     max_steps: int = 800
-    hold_steps: tuple[int, int] = (10, 120)
+    hold_steps: tuple[int, int] = (4, 120)
     jitter: float = 3e-4
     jitter_probability: float = 0.3
     progress: bool = True
@@ -76,7 +77,7 @@ def random_actions(rng: np.random.Generator, cfg: CollectConfig) -> Iterator[np.
     weights /= weights.sum()
     while True:
         base = prims[rng.choice(len(prims), p=weights)]
-        hold = int(rng.integers(cfg.hold_steps[0], cfg.hold_steps[1] + 1))
+        hold = int(np.exp(rng.uniform(np.log(cfg.hold_steps[0]), np.log(cfg.hold_steps[1] + 1))))
         noisy = rng.random() < cfg.jitter_probability
         for _ in range(hold):
             a = base + (rng.normal(0.0, cfg.jitter, 2) if noisy else 0.0)

@@ -41,6 +41,7 @@ class SimConfig:
         load_hysteresis_units: half-width of the gearbox friction play on the load, units.
         closing_load_units: grasp closes until both |loads| reach this (published: 80).
         overload_units: |load| at which the rig stops the episode (``load``).
+        tendon_offset_std: std of the per-grasp change of ``q_offset`` (tendon slack), normalised.
         grasp_rate: normalised set-point increase per control step while grasping.
         grasp_max_steps: give up closing after this many control steps.
         settle_steps: control steps after the grasp before the episode starts (not logged).
@@ -65,9 +66,10 @@ class SimConfig:
     load_noise_units: float = 2.0
     load_hysteresis_units: float = 5.0
     closing_load_units: float = 80.0
-    overload_units: float = 160.0
-    grasp_rate: float = 0.008
-    grasp_max_steps: int = 150
+    overload_units: float = 175.0
+    tendon_offset_std: float = 0.01
+    grasp_rate: float = 0.0016
+    grasp_max_steps: int = 400
     settle_steps: int = 5
     grasp_attempts: int = 5
     pose_noise_mm: float = 2.5
@@ -79,14 +81,18 @@ class SimConfig:
     fsr: FsrConfig = field(default_factory=FsrConfig)
 
 
-def servo_position(spool_m: np.ndarray, cfg: SimConfig) -> np.ndarray:
-    """(2,) normalised servo positions (unquantised) from spool travel (2,), metres."""
-    return np.asarray(cfg.q_offset) + np.asarray(spool_m) / cfg.tendon_m_per_unit
+def servo_position(spool_m: np.ndarray, q_offset: np.ndarray, tendon_m_per_unit: float) -> np.ndarray:
+    """(2,) normalised servo positions (unquantised) from spool travel (2,), metres.
+
+    ``q_offset`` (2,) is the servo position at which each tendon is just taut.
+    """
+    return np.asarray(q_offset) + np.asarray(spool_m) / tendon_m_per_unit
 
 
-def spool_command(setpoint: np.ndarray, cfg: SimConfig) -> np.ndarray:
-    """(2,) spool position command, metres, from normalised servo set-points (2,)."""
-    return (np.asarray(setpoint) - np.asarray(cfg.q_offset)) * cfg.tendon_m_per_unit
+def spool_command(setpoint: np.ndarray, q_offset: np.ndarray, tendon_m_per_unit: float) -> np.ndarray:
+    """(2,) spool position command, metres, from normalised servo set-points (2,); inverse of
+    `servo_position`."""
+    return (np.asarray(setpoint) - np.asarray(q_offset)) * tendon_m_per_unit
 
 
 def quantise(value: np.ndarray, quantum: float) -> np.ndarray:
@@ -140,7 +146,8 @@ class SimHand(Hand):
         for k, bodies in enumerate(finger_bodies, 1):
             self._finger_of_geom[np.isin(m.geom_bodyid, bodies)] = k
         self.sensor = FlxSensor(self.config.fsr, self.rng)
-        self._setpoint = np.asarray(self.config.q_offset, dtype=np.float64).copy()
+        self._q_offset = np.asarray(self.config.q_offset, dtype=np.float64).copy()
+        self._setpoint = self._q_offset.copy()
         self._sample: HapticSample | None = None
         self._ended: str | None = "ok"
         self._time = 0.0
@@ -160,9 +167,9 @@ class SimHand(Hand):
 
     def _set_ctrl(self) -> None:
         lo, hi = self.model.actuator_ctrlrange[:, 0], self.model.actuator_ctrlrange[:, 1]
-        self.data.ctrl[:] = np.clip(spool_command(self._setpoint, self.config), lo, hi)
+        self.data.ctrl[:] = np.clip(spool_command(self._setpoint, self._q_offset, self.config.tendon_m_per_unit), lo, hi)
         # Set-points beyond the actuator range are held where the servo can go.
-        self._setpoint = servo_position(self.data.ctrl[:2], self.config)
+        self._setpoint = servo_position(self.data.ctrl[:2], self._q_offset, self.config.tendon_m_per_unit)
 
     def tension_n(self) -> np.ndarray:
         """(2,) servo tendon tensions, N (noise-free actuator forces)."""
@@ -191,7 +198,7 @@ class SimHand(Hand):
     def _measure(self) -> HapticSample:
         cfg = self.config
         spool = self.data.qpos[self._spool_qadr]
-        q = quantise(servo_position(spool, cfg), cfg.q_quantum)
+        q = quantise(servo_position(spool, self._q_offset, cfg.tendon_m_per_unit), cfg.q_quantum)
         tension_units = self.tension_n() * cfg.load_units_per_newton
         self._load_state = play_operator(self._load_state, tension_units, cfg.load_hysteresis_units)
         load = np.round(np.asarray(cfg.load_sign) * (self._load_state
@@ -234,7 +241,10 @@ class SimHand(Hand):
         d.qpos[self._rest_qadr] = self._rest_qpos
         m.opt.gravity[:] = 0.0
         m.dof_damping[self._obj_dadr] = cfg.grasp_damping
-        self._setpoint = np.asarray(cfg.q_offset, dtype=np.float64).copy()
+        # Tendon slack differs a little from grasp to grasp (cable creep, knot seating): the
+        # servo position at which each tendon is taut is redrawn, so angles → pose changes too.
+        self._q_offset = np.asarray(cfg.q_offset) + self.rng.normal(0.0, cfg.tendon_offset_std, 2)
+        self._setpoint = self._q_offset.copy()
         self._set_ctrl()
         mujoco.mj_forward(m, d)
         self._load_state = np.zeros(2)
@@ -246,7 +256,18 @@ class SimHand(Hand):
                 self._setpoint = self._setpoint + np.where(closed, 0.0, cfg.grasp_rate)
                 self._set_ctrl()
                 self._step(self._substeps)
-                closed |= self.tension_n() * cfg.load_units_per_newton >= cfg.closing_load_units
+                reached = self.tension_n() * cfg.load_units_per_newton >= cfg.closing_load_units
+                # A finger that reached the closing load holds where its servo is now (the rig
+                # stops raising the set-point; the servo settles where it stands).
+                newly = reached & ~closed
+                if newly.any():
+                    # Hold the present tension: set-point = position + tension / servo stiffness.
+                    kp = self.model.actuator_gainprm[:2, 0]
+                    hold = servo_position(self.data.qpos[self._spool_qadr] + self.tension_n() / kp,
+                                          self._q_offset, cfg.tendon_m_per_unit)
+                    self._setpoint = np.where(newly, hold, self._setpoint)
+                    self._set_ctrl()
+                closed |= reached
                 if closed.all():
                     break
         finally:
@@ -301,7 +322,7 @@ class SimHand(Hand):
 
     def _open(self) -> None:
         # The rig's overload stop: release both tendons (no further simulation needed).
-        self._setpoint = np.asarray(self.config.q_offset, dtype=np.float64) - 0.1
+        self._setpoint = self._q_offset - 0.1
         self._set_ctrl()
 
     def release(self) -> None:

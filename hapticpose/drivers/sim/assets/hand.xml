@@ -20,7 +20,7 @@
 -->
 <mujoco model="hapticpose_hand">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="0.002" gravity="0 9.81 0" integrator="implicitfast" cone="pyramidal">
+  <option timestep="0.002" gravity="0 9.81 0" integrator="implicitfast" cone="elliptic" impratio="10">
     <flag energy="disable"/>
   </option>
 
@@ -47,16 +47,16 @@
 
   <worldbody>
     <light pos="0 0.1 0.5" dir="0 0 -1"/>
-    <body name="palm" pos="0 0.06 0">
+    <body name="palm" pos="0 0.04 0">
       <geom name="palm" type="box" size="0.07 0.008 0.012" pos="0 -0.008 0" rgba="0.2 0.2 0.22 1"/>
 
       <!-- finger 1 (-x side); joint axis -z so a positive angle flexes toward +x; the pad hinge
            turns the other way: a positive pad angle is the pad pressed outward by a contact -->
-      <body name="f1_proximal" pos="-0.032 0 0">
-        <joint name="f1_proximal" class="link" axis="0 0 -1" range="-0.6 1.6" stiffness="0.03" springref="-0.65"/>
-        <geom name="f1_proximal" class="link" size="0.006 0.03 0.01" pos="0 0.03 0"/>
-        <body name="f1_distal" pos="0 0.06 0">
-          <joint name="f1_distal" class="link" axis="0 0 -1" range="0 1.6" stiffness="0.08" springref="-0.2"/>
+      <body name="f1_proximal" pos="-0.045 0 0">
+        <joint name="f1_proximal" class="link" axis="0 0 -1" range="-1.0 1.6" stiffness="0.03" springref="-1.05"/>
+        <geom name="f1_proximal" class="link" size="0.006 0.04 0.01" pos="0 0.04 0"/>
+        <body name="f1_distal" pos="0 0.08 0">
+          <joint name="f1_distal" class="link" axis="0 0 -1" range="0 0.8" stiffness="0.2" springref="-0.1"/>
           <geom name="f1_distal" class="link" size="0.006 0.025 0.01" pos="0 0.025 0"/>
           <body name="f1_pad" pos="0.006 0.004 0">
             <joint name="f1_pad" class="pad" axis="0 0 1"/>
@@ -66,11 +66,11 @@
       </body>
 
       <!-- finger 2 (+x side), mirror image -->
-      <body name="f2_proximal" pos="0.032 0 0">
-        <joint name="f2_proximal" class="link" axis="0 0 1" range="-0.6 1.6" stiffness="0.03" springref="-0.65"/>
-        <geom name="f2_proximal" class="link" size="0.006 0.03 0.01" pos="0 0.03 0"/>
-        <body name="f2_distal" pos="0 0.06 0">
-          <joint name="f2_distal" class="link" axis="0 0 1" range="0 1.6" stiffness="0.08" springref="-0.2"/>
+      <body name="f2_proximal" pos="0.045 0 0">
+        <joint name="f2_proximal" class="link" axis="0 0 1" range="-1.0 1.6" stiffness="0.03" springref="-1.05"/>
+        <geom name="f2_proximal" class="link" size="0.006 0.04 0.01" pos="0 0.04 0"/>
+        <body name="f2_distal" pos="0 0.08 0">
+          <joint name="f2_distal" class="link" axis="0 0 1" range="0 0.8" stiffness="0.2" springref="-0.1"/>
           <geom name="f2_distal" class="link" size="0.006 0.025 0.01" pos="0 0.025 0"/>
           <body name="f2_pad" pos="-0.006 0.004 0">
             <joint name="f2_pad" class="pad" axis="0 0 -1"/>
@@ -94,12 +94,12 @@
 
   <tendon>
     <!-- length = wound - r1*proximal - r2*distal (r1 10 mm, r2 3.5 mm); taut (limit active) at 0.0035 = r1*0.35 -->
-    <fixed name="f1_tendon" limited="true" range="-0.2 0.0035" solreflimit="0.006 1">
+    <fixed name="f1_tendon" limited="true" range="-0.2 0.0035" solreflimit="-20000 -300">
       <joint joint="f1_spool" coef="1"/>
       <joint joint="f1_proximal" coef="-0.010"/>
       <joint joint="f1_distal" coef="-0.0035"/>
     </fixed>
-    <fixed name="f2_tendon" limited="true" range="-0.2 0.0035" solreflimit="0.006 1">
+    <fixed name="f2_tendon" limited="true" range="-0.2 0.0035" solreflimit="-20000 -300">
       <joint joint="f2_spool" coef="1"/>
       <joint joint="f2_proximal" coef="-0.010"/>
       <joint joint="f2_distal" coef="-0.0035"/>
