@@ -248,3 +248,63 @@ def test_mixed_models_on_p2_fall_back_to_individual_reads():
         with DynamixelBus(BusConfig(port=emu.path, latency_timer_ms=2.0)) as b:
             assert b.tables[2] is MODELS_BY_NAME["XM540-W270"]
             assert b.read_state().position.tolist() == [1024, 1024]
+
+
+def test_flooding_port_cannot_hang_the_sdk(protocol):
+    """A device that streams header-like bytes forever: the SDK's loop must still end."""
+    import os
+    import threading
+    import tty
+
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    stop = threading.Event()
+    # An invalid ID (0xFF) after a valid-looking header: the SDK drops one byte and loops.
+    junk = (b"\xff\xff\xfd\x00\xff" if protocol == 2.0 else b"\xff\xff\xff\xff") * 64
+
+    os.set_blocking(master, False)
+
+    def flood():
+        while not stop.is_set():
+            try:
+                os.write(master, junk)
+            except BlockingIOError:
+                time.sleep(0.0002)
+            except OSError:
+                break
+
+    t = threading.Thread(target=flood, daemon=True)
+    t.start()
+    try:
+        cfg = BusConfig(port=os.ttyname(slave), protocol=protocol, ids=(1,),
+                        latency_timer_ms=2.0, retries=1)
+        t0 = time.monotonic()
+        with pytest.raises(ServoCommError):
+            DynamixelBus(cfg).open()
+        assert time.monotonic() - t0 < 2.0
+    finally:
+        stop.set()
+        t.join(2)
+        os.close(master)
+        os.close(slave)
+
+
+def test_p1_sync_write_and_p2_broadcast_ping_in_the_emulator(protocol, dxl, bus):
+    import dynamixel_sdk as sdk
+
+    if protocol == 2.0:
+        ph = sdk.PacketHandler(2.0)
+        found, result = ph.broadcastPing(bus._port)
+        assert result == 0 and sorted(found) == [1, 2]
+        return
+    bus.set_torque(True)
+    gw = sdk.GroupSyncWrite(bus._port, sdk.PacketHandler(1.0), 30, 2)
+    gw.addParam(1, [0x10, 0x02])
+    gw.addParam(2, [0x20, 0x03])
+    bus._port.is_using = False
+    assert gw.txPacket() == 0
+    deadline = time.monotonic() + 1.0
+    while dxl.goal_positions() != {1: 0x210, 2: 0x320} and time.monotonic() < deadline:
+        time.sleep(0.002)
+    assert dxl.goal_positions() == {1: 0x210, 2: 0x320}
+    assert rx(dxl)[-1] == p1_packet(0xFE, 0x83, bytes([30, 2, 1, 0x10, 0x02, 2, 0x20, 0x03]))

@@ -256,7 +256,7 @@ class DynamixelBus:
             return fn(*args)
         except self._serial_errors as exc:
             raise PortError(f"{self.config.port}: link lost ({exc})") from None
-        except (IndexError, ValueError, TypeError, KeyError):
+        except (IndexError, ValueError, TypeError, KeyError, ReplyOverrun):
             # The SDK indexes into short or garbled status packets without checking.
             return None
 
@@ -546,6 +546,14 @@ class DynamixelBus:
         self.write(Register.GOAL_POSITION, goals, raise_hardware=raise_hardware)
 
 
+#: Extra time past the reply timeout after which a port that keeps streaming is cut off, ms.
+REPLY_OVERRUN_MS = 20.0
+
+
+class ReplyOverrun(Exception):  # noqa: N818 - internal signal, never escapes the bus
+    """Raised inside the SDK's receive loop to end it; `DynamixelBus` counts it as corrupt."""
+
+
 def _make_port_handler(sdk: Any, cfg: BusConfig) -> Any:
     """A `dynamixel_sdk.PortHandler` whose packet timeout comes from ``cfg``, not module globals."""
 
@@ -559,6 +567,11 @@ def _make_port_handler(sdk: Any, cfg: BusConfig) -> Any:
                                        + 2.0 * cfg.latency_timer_ms + 2.0)
 
         def readPort(self, length):  # noqa: N802, ANN001, ANN202 - SDK API name
+            # The SDK checks its timeout only while bytes are missing: a port that keeps
+            # streaming bytes that never form a valid packet would keep it looping forever.
+            if self.packet_timeout > 0 and \
+                    self.getTimeSinceStart() > self.packet_timeout + REPLY_OVERRUN_MS:
+                raise ReplyOverrun(f"{cfg.port}: bytes keep arriving without a valid reply")
             # The SDK polls a non-blocking port in a tight loop until its timeout; waiting in
             # select() for the first byte (≤ 1 ms at a time) gives the CPU back meanwhile.
             data = self.ser.read(length)

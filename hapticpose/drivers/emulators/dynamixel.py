@@ -8,6 +8,7 @@ through `DynamixelFaults`. Every packet in and out is kept in `trace` for byte-l
 
 from __future__ import annotations
 
+import collections
 import threading
 import time
 from dataclasses import dataclass, field
@@ -182,6 +183,7 @@ class DynamixelEmulator(PtyDevice):
         faults: faults to inject (mutable while running).
         link_dir: where the stable port symlink goes (temp dir by default).
         firmware_version: what a 2.0 PING reports.
+        trace_limit: packets kept in `trace` (the oldest are forgotten).
 
     Attributes:
         trace: list of ``("rx" | "tx", bytes)``: instruction packets received, replies sent.
@@ -190,7 +192,7 @@ class DynamixelEmulator(PtyDevice):
 
     def __init__(self, protocol: float, servos: list[ServoSpec], *,
                  faults: DynamixelFaults | None = None, link_dir: str | Path | None = None,
-                 firmware_version: int = 46):
+                 firmware_version: int = 46, trace_limit: int = 10000):
         if protocol not in (1.0, 2.0):
             raise ValueError(f"protocol must be 1.0 or 2.0, got {protocol}")
         self.protocol = float(protocol)
@@ -198,7 +200,7 @@ class DynamixelEmulator(PtyDevice):
         self.faults = faults or DynamixelFaults()
         self.firmware_version = firmware_version
         self.parser = PacketParser(self.protocol)
-        self.trace: list[tuple[str, bytes]] = []
+        self.trace: collections.deque[tuple[str, bytes]] = collections.deque(maxlen=trace_limit)
         self.stats = {"packets": 0, "replies": 0, "dropped": 0, "corrupted": 0, "garbage": 0}
         self.lock = threading.Lock()
         super().__init__(link_dir=link_dir, name="dxl", tick_s=None)
