@@ -84,3 +84,26 @@ def test_emulate_prints_paths_and_stops(tmp_path):
     assert f"{tmp_path}/dxl" in proc.stdout and f"{tmp_path}/flx" in proc.stdout
     assert (tmp_path / "h.toml").exists()
     assert not (tmp_path / "dxl").exists()  # cleaned up on exit
+
+
+@pytest.mark.parametrize("argv, want", [
+    (["dynamixel", "--protocol", "1", "--ids", "3,4"], ["Protocol 1, ids 3,4", "/dxl"]),
+    (["dynamixel", "--model", "XM540-W270"], ["Protocol 2", "/dxl"]),
+    (["flx", "--rate-hz", "60"], ["flx (60 Hz)", "/flx"]),
+])
+def test_emulate_each_device(tmp_path, argv, want):
+    proc = subprocess.run(
+        [sys.executable, "-m", "hapticpose", "emulate", *argv, "--link-dir", str(tmp_path),
+         "--duration", "0.3"], capture_output=True, text=True, timeout=30)
+    assert proc.returncode == 0, proc.stderr
+    for w in want:
+        assert w in proc.stdout
+
+
+def test_emulate_bad_model(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, "-m", "hapticpose", "emulate", "dynamixel", "--protocol", "1",
+         "--model", "XM430-W350", "--link-dir", str(tmp_path), "--duration", "0.1"],
+        capture_output=True, text=True, timeout=30)
+    assert proc.returncode == 1
+    assert "speaks Protocol 2.0, not 1.0" in proc.stderr

@@ -308,3 +308,16 @@ def test_p1_sync_write_and_p2_broadcast_ping_in_the_emulator(protocol, dxl, bus)
         time.sleep(0.002)
     assert dxl.goal_positions() == {1: 0x210, 2: 0x320}
     assert rx(dxl)[-1] == p1_packet(0xFE, 0x83, bytes([30, 2, 1, 0x10, 0x02, 2, 0x20, 0x03]))
+
+
+def test_reboot_clears_a_hardware_error(protocol, dxl, bus):
+    dxl.set_hardware_error(1, 0x20)
+    with pytest.raises(ServoHardwareError):
+        bus.read_state()
+    if protocol == 1.0:
+        with pytest.raises(BusConfigError, match="REBOOT needs Protocol 2.0"):
+            bus.reboot(1)
+        return
+    bus.reboot(1)
+    assert bus.read_state().position.shape == (2,)
+    assert dxl.torque()[1] == 0  # comes back with torque off, like the real servo

@@ -535,6 +535,32 @@ class DynamixelBus:
             addr, size = spans[sid]
             self._write_bytes(sid, addr, _le_bytes(v, size), raise_hardware=raise_hardware)
 
+    def reboot(self, sid: int) -> None:
+        """REBOOT a Protocol 2.0 servo: clears its hardware error (it comes back torque off).
+
+        Raises:
+            BusConfigError: on Protocol 1.0 (no REBOOT instruction).
+        """
+        if self.config.protocol != 2.0:
+            raise BusConfigError(f"servo {sid}: REBOOT needs Protocol 2.0; power-cycle 1.0 servos")
+        with self._lock:
+            kind = "timeout"
+            for attempt in self._attempts():
+                if attempt:
+                    self.stats.retries += 1
+                self.stats.transactions += 1
+                out = self._sdk_call(self._ph.reboot, self._port, sid)
+                if out is None:
+                    kind = self._count_failure(COMM_RX_CORRUPT)
+                    continue
+                result, error = out
+                if result == COMM_SUCCESS:
+                    break
+                kind = self._count_failure(result)
+            else:
+                raise self._comm_error(sid, kind, "REBOOT")
+        self._check_error_byte(sid, error, raise_hardware=False)
+
     def set_torque(self, enabled: bool, ids: tuple[int, ...] | None = None) -> None:
         """Torque on/off for ``ids`` (default all)."""
         ids = tuple(ids or self.config.ids)
