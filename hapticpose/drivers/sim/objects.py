@@ -50,7 +50,7 @@ class ObjectSpec:
     circle_radius_mm: float | None = None
     mass_kg: float = 0.03
     friction: float = 0.7
-    solref: tuple[float, float] = (0.004, 1.0)
+    solref: tuple[float, float] = (0.008, 1.0)
     solimp: tuple[float, float, float] = (0.95, 0.99, 0.001)
     theta_relative: bool = False
     grasp_y_mm: float = 140.0

@@ -42,7 +42,9 @@ class SimConfig:
         closing_load_units: grasp closes until both |loads| reach this (published: 80).
         overload_units: |load| at which the rig stops the episode (``load``).
         tendon_offset_std: std of the per-grasp change of ``q_offset`` (tendon slack), normalised.
-        grasp_rate: normalised set-point increase per control step while grasping.
+        grasp_rate: normalised set-point increase per control step near the closing load.
+        grasp_rate_fast: the same while the load is below ``grasp_slow_below × closing load``.
+        grasp_slow_below: fraction of the closing load where closing slows down.
         grasp_max_steps: give up closing after this many control steps.
         settle_steps: control steps after the grasp before the episode starts (not logged).
         grasp_attempts: re-try a failed grasp this often before raising.
@@ -69,6 +71,8 @@ class SimConfig:
     overload_units: float = 175.0
     tendon_offset_std: float = 0.01
     grasp_rate: float = 0.0016
+    grasp_rate_fast: float = 0.006
+    grasp_slow_below: float = 0.5
     grasp_max_steps: int = 400
     settle_steps: int = 5
     grasp_attempts: int = 5
@@ -253,7 +257,11 @@ class SimHand(Hand):
         try:
             for _ in range(cfg.grasp_max_steps):
                 # Each finger closes until its own load reaches the closing load.
-                self._setpoint = self._setpoint + np.where(closed, 0.0, cfg.grasp_rate)
+                # Fast until the fingers meet resistance, then slowly up to the closing load.
+                load = self.tension_n() * cfg.load_units_per_newton
+                rate = np.where(load < cfg.grasp_slow_below * cfg.closing_load_units,
+                                cfg.grasp_rate_fast, cfg.grasp_rate)
+                self._setpoint = self._setpoint + np.where(closed, 0.0, rate)
                 self._set_ctrl()
                 self._step(self._substeps)
                 reached = self.tension_n() * cfg.load_units_per_newton >= cfg.closing_load_units

@@ -20,13 +20,13 @@
 -->
 <mujoco model="hapticpose_hand">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="0.002" gravity="0 9.81 0" integrator="implicitfast" cone="elliptic" impratio="10">
+  <option timestep="0.004" gravity="0 9.81 0" integrator="implicitfast" cone="elliptic" impratio="10">
     <flag energy="disable"/>
   </option>
 
   <default>
     <geom contype="1" conaffinity="2" condim="3" friction="0.7 0.005 0.0001"
-          solref="0.004 1" solimp="0.95 0.99 0.001"/>
+          solref="0.008 1" solimp="0.95 0.99 0.001"/>
     <default class="link">
       <geom type="box" rgba="0.35 0.38 0.42 1" density="1200"/>
       <joint type="hinge" axis="0 0 1" armature="2e-5" damping="0.004"/>
