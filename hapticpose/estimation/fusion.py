@@ -19,6 +19,16 @@ from hapticpose.factors.error_process import BiasProcess, gap_factors, nominal_d
 from hapticpose.factors.pose_factors import RobustConfig
 
 
+#: Defaults calibrated on the *validation* role (17 episodes) of cyl30, feature set 7, seed-0
+#: episode-wise split (LSTM Γ + NLL critic, odometry motion prior): the normalised observation
+#: error's autocorrelation gives ρ ≈ lag-1 correlation ≈ 0.95 and per-axis τ from the lag-50
+#: decay (x 12 s, y ≈ 20 s, θ 6 s); the motion scale is the smallest that brings the smoother's
+#: coverage95 on those episodes near 0.88 with and without the glance. Test episodes never used.
+CALIBRATED_BIAS_FRACTION = 0.95
+CALIBRATED_BIAS_TAU_S = (12.0, 20.0, 6.0)
+CALIBRATED_MOTION_SCALE = (12.0, 12.0, 4.0)
+
+
 class EstimatorConfigError(HapticposeError, ValueError):
     """An estimator option is unknown or out of range."""
 
@@ -31,7 +41,10 @@ class FusionConfig:
         bias: the measurement-bias process (ρ, τ).
         robust: robust kernel on the measurement (graph estimators; the particle filter uses a
             Student-t likelihood instead, see its own config).
-        motion_scale: multiplies the motion-prior covariance Q (calibration knob).
+        motion_scale: multiplies the motion-prior covariance Q, one factor or one per axis
+            (x, y, θ) (applied as D Q D, D = diag(√scale)). The odometry error is correlated
+            over steps, so a per-step Q that is right for one step is overconfident over the tens
+            of steps the smoother integrates; calibrated on validation episodes.
         measurement_scale: multiplies the critic covariance R.
         glance_sigma: (3,) standard deviation of the glance prior [mm, mm, rad].
         unknown_motion_sigma: (3,) per nominal step when the motion prior is missing (NaN) [mm,
@@ -39,19 +52,25 @@ class FusionConfig:
         default_dt_s: nominal step when an episode has a single row.
     """
 
-    bias: BiasProcess = field(default_factory=BiasProcess)
+    bias: BiasProcess = field(default_factory=lambda: BiasProcess(CALIBRATED_BIAS_FRACTION,
+                                                                  CALIBRATED_BIAS_TAU_S))
     robust: RobustConfig = field(default_factory=RobustConfig)
-    motion_scale: float = 1.0
+    motion_scale: float | tuple[float, float, float] = CALIBRATED_MOTION_SCALE
     measurement_scale: float = 1.0
     glance_sigma: tuple[float, float, float] = (0.5, 0.5, 0.01)
     unknown_motion_sigma: tuple[float, float, float] = (5.0, 5.0, 0.1)
     default_dt_s: float = 0.11
 
     def __post_init__(self) -> None:
-        if self.motion_scale <= 0 or self.measurement_scale <= 0:
+        if np.min(self.motion_scale) <= 0 or self.measurement_scale <= 0:
             raise EstimatorConfigError("motion_scale and measurement_scale must be > 0")
         if min(self.glance_sigma) <= 0 or min(self.unknown_motion_sigma) <= 0:
             raise EstimatorConfigError("glance_sigma and unknown_motion_sigma must be > 0")
+
+    def scale_motion(self, Q: np.ndarray) -> np.ndarray:
+        """Q (..., 3, 3) scaled by `motion_scale` (D Q D)."""
+        d = np.sqrt(np.broadcast_to(np.asarray(self.motion_scale, dtype=np.float64), (3,)))
+        return np.asarray(Q) * (d[:, None] * d[None, :])
 
     @property
     def glance_cov(self) -> np.ndarray:
@@ -155,7 +174,7 @@ def prepare_arrays(z: np.ndarray, R: np.ndarray, delta: np.ndarray, Q: np.ndarra
     delta[bad_d] = 0.0
     delta[:, 2] = wrap_angle(delta[:, 2])
     Q[bad_d] = np.diag(np.square(cfg.unknown_motion_sigma))
-    Q = Q * cfg.motion_scale * gaps[:, None, None]
+    Q = cfg.scale_motion(Q) * gaps[:, None, None]
     return EpisodeArrays(z=z, R=R, delta=delta, Q=Q, gaps=gaps, dt_s=dt)
 
 
@@ -172,7 +191,7 @@ def model_arrays(models: Any, episode: Episode, glance: np.ndarray | None,
     g = glance if getattr(models.feature_set, "glance", False) else None
     z, R = models.measure(episode.features, g)
     if len(episode) > 1:
-        delta, Q = models.motion(episode.features, episode.action)
+        delta, Q = models.motion(episode.features, episode.action, g)
     else:
         delta, Q = np.zeros((0, 3)), np.zeros((0, 3, 3))
     return prepare_arrays(z, R, delta, Q, episode.time, cfg)
@@ -270,12 +289,34 @@ class OnlineModelInputs:
                 delta, Q = np.zeros(3), unknown_Q
         else:
             act = np.zeros(2) if action is None else np.asarray(action, dtype=np.float64)
-            delta, Q = self.models.motion_step(self.window, features, act)
+            delta, Q = self.models.motion_step(self.window, features, act, g)
             delta = np.array(delta, dtype=np.float64)
             delta[2] = wrap_angle(delta[2])
-            Q = np.asarray(Q, dtype=np.float64) * self.cfg.motion_scale * gap
+            Q = self.cfg.scale_motion(np.asarray(Q, dtype=np.float64)) * gap
             self.window = np.vstack([self.window[1:], features[None, :]])
         z, R = self.models.measure_window(self.window, g)
         return OnlineStep(np.asarray(z, dtype=np.float64),
                           np.asarray(R, dtype=np.float64) * self.cfg.measurement_scale,
                           delta, Q, gap)
+
+
+def run_causal(core: Any, arrays: EpisodeArrays) -> tuple[np.ndarray, np.ndarray]:
+    """Run an online core (``step(z, R, delta, Q, gap)``) over an episode's batch arrays.
+
+    The batch model outputs are causal (row t uses rows ≤ t), so this gives the same estimates as
+    feeding the samples one by one through the filter's ``step`` — only without a learned-model
+    call per step.
+
+    Returns:
+        ``(mean (T, 3) θ wrapped, cov (T, 3, 3))``.
+    """
+    T = len(arrays)
+    mean = np.empty((T, 3))
+    cov = np.empty((T, 3, 3))
+    for t in range(T):
+        if t == 0:
+            mean[t], cov[t] = core.step(arrays.z[0], arrays.R[0], None, None, 1.0)
+        else:
+            mean[t], cov[t] = core.step(arrays.z[t], arrays.R[t], arrays.delta[t - 1],
+                                        arrays.Q[t - 1], float(arrays.gaps[t - 1]))
+    return wrap_trajectory_mean(mean), cov

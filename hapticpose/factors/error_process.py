@@ -28,19 +28,20 @@ class BiasProcess:
     Attributes:
         fraction: ρ in [0, 1): share of the critic covariance that is slowly varying bias
             (0 disables the bias state: the critic covariance is then white noise).
-        tau_s: correlation time τ of the bias, seconds.
+        tau_s: correlation time τ of the bias, seconds: one for all axes or one per axis
+            (x, y, θ) — on cyl30 the θ error decorrelates about twice as fast as x.
         max_gap_factor: a time gap of k nominal steps inflates the motion-prior covariance by
             k (capped at this factor) and lowers the bias link's φ to exp(−k Δt/τ).
     """
 
     fraction: float = 0.9
-    tau_s: float = 10.0
+    tau_s: float | tuple[float, float, float] = 10.0
     max_gap_factor: float = 50.0
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.fraction < 1.0:
             raise ValueError(f"BiasProcess.fraction must be in [0, 1), got {self.fraction}")
-        if self.tau_s <= 0:
+        if np.min(self.tau_s) <= 0 or np.shape(self.tau_s) not in ((), (3,)):
             raise ValueError(f"BiasProcess.tau_s must be > 0 s, got {self.tau_s}")
         if self.max_gap_factor < 1:
             raise ValueError(f"BiasProcess.max_gap_factor must be >= 1, got {self.max_gap_factor}")
@@ -51,8 +52,9 @@ class BiasProcess:
         return self.fraction > 0.0
 
     def phi(self, dt_s: float | np.ndarray) -> np.ndarray:
-        """AR(1) coefficient φ = exp(−Δt/τ) for steps of ``dt_s`` seconds."""
-        return np.exp(-np.asarray(dt_s, dtype=np.float64) / self.tau_s)
+        """Per-axis AR(1) coefficients φ = exp(−Δt/τ): shape ``dt_s.shape + (3,)``."""
+        tau = np.broadcast_to(np.asarray(self.tau_s, dtype=np.float64), (3,))
+        return np.exp(-np.asarray(dt_s, dtype=np.float64)[..., None] / tau)
 
 
 def split_covariance(R: np.ndarray, fraction: float) -> tuple[np.ndarray, np.ndarray]:
@@ -89,18 +91,18 @@ def ar1_link_covariances(B: np.ndarray, phi: np.ndarray) -> np.ndarray:
 
     Args:
         B: (T, 3, 3) bias marginal covariance per step.
-        phi: (T-1,) AR(1) coefficient of each interval, in (0, 1).
+        phi: (T-1, 3) per-axis AR(1) coefficients Φ = diag(φ) of each interval, in (0, 1).
 
     Returns:
-        (T-1, 3, 3) ``(1 − φ_t²) B_{t+1}``.
+        (T-1, 3, 3) ``B_{t+1} − Φ B_{t+1} Φ`` (so a stationary B stays the marginal).
     """
     B = np.asarray(B, dtype=np.float64)
     phi = np.asarray(phi, dtype=np.float64)
-    if phi.shape != (B.shape[0] - 1,):
-        raise ValueError(f"phi must have shape ({B.shape[0] - 1},), got {phi.shape}")
+    if phi.shape != (B.shape[0] - 1, 3):
+        raise ValueError(f"phi must have shape ({B.shape[0] - 1}, 3), got {phi.shape}")
     if ((phi <= 0) | (phi >= 1)).any():
         raise ValueError("phi must be in (0, 1)")
-    return B[1:] * (1.0 - phi ** 2)[:, None, None]
+    return B[1:] * (1.0 - phi[:, :, None] * phi[:, None, :])
 
 
 def nominal_dt(time_s: np.ndarray, default_s: float = 0.11) -> float:

@@ -22,7 +22,7 @@ No Python `CustomFactor` is needed: nothing here must be relinearised through a 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
@@ -96,16 +96,16 @@ def whitening(cov: np.ndarray) -> np.ndarray:
     return np.asarray(noise.R(), dtype=np.float64)
 
 
-def bias_link(t: int, phi: float, cov: np.ndarray) -> gtsam.NonlinearFactor:
-    """AR(1) link ``c_{t+1} − φ c_t ~ N(0, cov)`` between steps ``t`` and ``t + 1``.
+def bias_link(t: int, phi: np.ndarray, cov: np.ndarray) -> gtsam.NonlinearFactor:
+    """AR(1) link ``c_{t+1} − Φ c_t ~ N(0, cov)`` between steps ``t`` and ``t + 1``.
 
     Args:
         t: step index of the older variable.
-        phi: AR(1) coefficient of the interval, in (0, 1].
+        phi: (3,) per-axis coefficients Φ = diag(φ) of the interval, in (0, 1].
         cov: (3, 3) innovation covariance.
     """
     W = whitening(cov)
-    lin = gtsam.JacobianFactor(bias_key(t), -phi * W, bias_key(t + 1), W, np.zeros(3),
+    lin = gtsam.JacobianFactor(bias_key(t), -W * np.asarray(phi, dtype=np.float64)[None, :], bias_key(t + 1), W, np.zeros(3),
                                gtsam.noiseModel.Unit.Create(3))
     point = gtsam.Values()
     point.insert(bias_key(t), gtsam.Point3(0.0, 0.0, 0.0))
@@ -123,7 +123,7 @@ class StepInputs:
         bias_prior_cov: (3, 3) prior of the bias at step 0 (``None`` without a bias state).
         delta: (3,) motion prior from the previous step (``None`` at step 0).
         motion_cov: (3, 3) its covariance.
-        bias_phi: AR(1) coefficient of the bias link from the previous step.
+        bias_phi: (3,) per-axis AR(1) coefficients of the bias link from the previous step.
         bias_link_cov: (3, 3) its innovation covariance (``None`` without a bias state).
     """
 
@@ -132,7 +132,7 @@ class StepInputs:
     bias_prior_cov: np.ndarray | None = None
     delta: np.ndarray | None = None
     motion_cov: np.ndarray | None = None
-    bias_phi: float = 1.0
+    bias_phi: np.ndarray = field(default_factory=lambda: np.ones(3))
     bias_link_cov: np.ndarray | None = None
 
     @property

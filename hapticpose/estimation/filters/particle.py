@@ -23,6 +23,8 @@ from hapticpose.estimation.fusion import (
     EstimatorConfigError,
     FusionConfig,
     OnlineModelInputs,
+    model_arrays,
+    run_causal,
     check_glance,
 )
 from hapticpose.estimation.trajectory import Trajectory
@@ -36,23 +38,32 @@ class ParticleFilterConfig:
     Attributes:
         fusion: shared fusion config (bias process, scales, glance).
         n_particles: number of particles.
-        student_nu: degrees of freedom of the Student-t likelihood (``None``: Gaussian).
+        student_nu: degrees of freedom of the Student-t likelihood (``None``: Gaussian). 30
+            keeps a Gaussian core (on cyl30 validation ν = 5 cost 0.15 mm and 0.05 of coverage)
+            while the log-weight of an outlier still grows only logarithmically in its distance.
         ess_threshold: resample when ESS < this × N.
         roughening: roughening scale (0 disables).
         collapse_mahalanobis2: a step counts as collapsed when even the closest particle is
             farther than this (squared Mahalanobis, 3 dof; 25 ≈ p < 2e-5).
         collapse_patience: consecutive collapsed steps before re-seeding.
         reseed_fraction: share of particles re-seeded around the measurement.
+        proposal: ``optimal`` (the locally optimal Gaussian proposal given the measurement,
+            which the linear measurement model allows; far fewer resamples) or ``prior`` (the
+            bootstrap proposal from the motion prior alone).
+        proposal_gate_m2: squared Mahalanobis distance beyond which a measurement is not used
+            in the proposal (16.3 = χ²₃ 0.999).
     """
 
     fusion: FusionConfig = field(default_factory=FusionConfig)
     n_particles: int = 2000
-    student_nu: float | None = 5.0
+    student_nu: float | None = 30.0
     ess_threshold: float = 0.5
     roughening: float = 0.05
     collapse_mahalanobis2: float = 25.0
     collapse_patience: int = 3
     reseed_fraction: float = 0.5
+    proposal: str = "optimal"
+    proposal_gate_m2: float = 16.3
 
     def __post_init__(self) -> None:
         if self.n_particles < 2:
@@ -61,6 +72,9 @@ class ParticleFilterConfig:
             raise EstimatorConfigError(f"student_nu must be > 0, got {self.student_nu}")
         if not 0 < self.ess_threshold <= 1 or not 0 < self.reseed_fraction <= 1:
             raise EstimatorConfigError("ess_threshold and reseed_fraction must be in (0, 1]")
+        if self.proposal not in ("optimal", "prior"):
+            raise EstimatorConfigError(f"proposal must be 'optimal' or 'prior', got "
+                                       f"{self.proposal!r}")
 
 
 class ParticleFilterCore:
@@ -118,14 +132,22 @@ class ParticleFilterCore:
                 self.bias, self.bias_cov = pf_core.bias_update(self.bias, self.bias_cov, res, W)
                 self.prev_B = B
                 return pf_core.weighted_mean_cov(self.particles, self.log_weights)
+            if finite:  # glance prior: weight by the first measurement
+                res = pf_core.innovations(z, self.particles, self.bias)
+                m2 = pf_core.mahalanobis2(res, self.bias_cov + W)
+                self.log_weights = pf_core.normalize_log_weights(
+                    self.log_weights + pf_core.log_likelihood_m2(m2, cfg.student_nu))
         else:
             if delta is None or Q is None:
                 raise ValueError("delta and Q are required after the first step")
-            self.particles = pf_core.predict(self.particles, delta, Q, rng)
             if cfg.fusion.bias.enabled:
-                phi = float(cfg.fusion.bias.phi(gap * cfg.fusion.default_dt_s))
+                phi = cfg.fusion.bias.phi(gap * cfg.fusion.default_dt_s)
                 self.bias, self.bias_cov = pf_core.bias_predict(self.bias, self.bias_cov, phi,
                                                                 B)
+            if finite:
+                self._propose_and_weight(z, W, delta, Q)
+            else:
+                self.particles = pf_core.predict(self.particles, delta, Q, rng)
         if finite:
             self._update(z, W)
             self.prev_B = B
@@ -136,9 +158,6 @@ class ParticleFilterCore:
         if self.glance is not None:
             self.particles = pf_core.sample_gaussian(self.glance, self.cfg.fusion.glance_cov, n,
                                                      self.rng)
-            if z is not None:
-                self.particles[:, 2] = self.glance[2] + wrap_angle(self.particles[:, 2] -
-                                                                   self.glance[2])
         elif z is not None:
             self.particles = pf_core.sample_gaussian(z, R, n, self.rng)
         else:
@@ -147,21 +166,31 @@ class ParticleFilterCore:
         self.bias = np.zeros((n, 3))
         self.bias_cov = np.array(B, dtype=np.float64)
 
-    def _update(self, z: np.ndarray, W: np.ndarray) -> None:
+    def _propose_and_weight(self, z: np.ndarray, W: np.ndarray, delta: np.ndarray,
+                            Q: np.ndarray) -> None:
         cfg = self.cfg
-        res = pf_core.innovations(z, self.particles, self.bias)
         S = self.bias_cov + W
-        m2 = pf_core.mahalanobis2(res, S)
+        if cfg.proposal == "optimal":
+            self.particles, m2 = pf_core.optimal_proposal(
+                self.particles, delta, Q, z, self.bias, S, self.rng, cfg.proposal_gate_m2)
+        else:
+            self.particles = pf_core.predict(self.particles, delta, Q, self.rng)
+            m2 = pf_core.mahalanobis2(pf_core.innovations(z, self.particles, self.bias), S)
         if m2.min() > cfg.collapse_mahalanobis2:
             self.collapsed_steps += 1
         else:
             self.collapsed_steps = 0
         if self.collapsed_steps >= cfg.collapse_patience:
             self._reseed(z, S)
-            res = pf_core.innovations(z, self.particles, self.bias)
+            m2 = pf_core.mahalanobis2(pf_core.innovations(z, self.particles, self.bias), S)
             self.collapsed_steps = 0
-        ll = pf_core.log_likelihood(res, S, cfg.student_nu)
+        ll = pf_core.log_likelihood_m2(m2, cfg.student_nu)
         self.log_weights = pf_core.normalize_log_weights(self.log_weights + ll)
+
+    def _update(self, z: np.ndarray, W: np.ndarray) -> None:
+        """Bias Kalman update by each particle's residual, then ESS-triggered resampling."""
+        cfg = self.cfg
+        res = pf_core.innovations(z, self.particles, self.bias)
         self.bias, self.bias_cov = pf_core.bias_update(self.bias, self.bias_cov, res, W)
         if pf_core.effective_sample_size(self.log_weights) < cfg.ess_threshold * cfg.n_particles:
             idx = pf_core.systematic_resample(np.exp(self.log_weights), self.rng)
@@ -199,7 +228,7 @@ class ParticleFilter(Filter):
 
     @classmethod
     def from_models(cls, models: Any, *, seed: int = 0, n_particles: int = 2000,
-                    student_nu: float | None = 5.0, **options: Any) -> ParticleFilter:
+                    student_nu: float | None = 30.0, **options: Any) -> ParticleFilter:
         """Build with a seed, particle count, likelihood tail and fusion options."""
         cfg = ParticleFilterConfig(fusion=FusionConfig.from_options(**options),
                                    n_particles=int(n_particles), student_nu=student_nu)
@@ -217,7 +246,17 @@ class ParticleFilter(Filter):
         return self.core.step(s.z, s.R, s.delta, s.Q, s.gap)
 
     def estimate(self, episode: Episode, glance: np.ndarray | None = None) -> Trajectory:
-        """Run causally over ``episode`` (one `step` per row)."""
+        """Run causally over ``episode``: the models are evaluated in one causal batch, then
+        the filter steps through the rows (same estimates as calling `step` per sample)."""
+        start = time.perf_counter()
+        self.reset(glance)
+        arrays = model_arrays(self.models, episode, self.inputs.glance, self.cfg.fusion)
+        mean, cov = run_causal(self.core, arrays)
+        ms = 1e3 * (time.perf_counter() - start) / len(episode)
+        return Trajectory(mean=mean, cov=cov, ms_per_step=ms)
+
+    def estimate_online(self, episode: Episode, glance: np.ndarray | None = None) -> Trajectory:
+        """Run over ``episode`` one `step` per row, as a control loop would (models per step)."""
         self.reset(glance)
         T = len(episode)
         mean = np.empty((T, 3))

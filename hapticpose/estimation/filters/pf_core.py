@@ -34,7 +34,10 @@ def _jittered(cov: np.ndarray) -> np.ndarray:
 
 def predict(particles: np.ndarray, delta: np.ndarray, Q: np.ndarray,
             rng: np.random.Generator) -> np.ndarray:
-    """Motion-prior proposal: s_i + Δ + w_i, w_i ~ N(0, Q), θ wrapped.
+    """Motion-prior proposal: s_i + Δ + w_i, w_i ~ N(0, Q).
+
+    Particle θ is left on its branch (not wrapped): every function here wraps θ differences
+    itself, so wrapping each particle every step would only cost time.
 
     Args:
         particles: (N, 3).
@@ -46,16 +49,60 @@ def predict(particles: np.ndarray, delta: np.ndarray, Q: np.ndarray,
         (N, 3) new particles.
     """
     particles = _check_particles(particles)
-    out = sample_gaussian(particles + np.asarray(delta, dtype=np.float64), Q,
-                          particles.shape[0], rng)
-    out[:, 2] = wrap_angle(out[:, 2])
-    return out
+    return sample_gaussian(particles + np.asarray(delta, dtype=np.float64), Q,
+                           particles.shape[0], rng)
 
 
-def bias_predict(bias: np.ndarray, bias_cov: np.ndarray, phi: float, B: np.ndarray
+def optimal_proposal(particles: np.ndarray, delta: np.ndarray, Q: np.ndarray, z: np.ndarray,
+                     bias: np.ndarray, S: np.ndarray, rng: np.random.Generator,
+                     gate_m2: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
+    """Locally optimal proposal for z = s + m_i + e, e ~ N(0, S), with the motion prior N(s_i + Δ, Q).
+
+    Each particle moves to a draw of p(s_t | s_{t−1,i}, z_t) = N(μ_i, Σ), Σ = (Q⁻¹ + S⁻¹)⁻¹,
+    μ_i = ŝ_i + K r_i with ŝ_i = s_i + Δ, r_i = z − ŝ_i − m_i (θ wrapped), K = Q (Q + S)⁻¹; its
+    weight grows by the predictive likelihood of r_i under Q + S (returned as the squared
+    Mahalanobis distance). Particles whose r_i is beyond ``gate_m2`` (an implausible, probably
+    outlying measurement) keep the plain motion-prior draw, so one bad measurement cannot drag
+    the cloud; the heavy-tailed weight then decides.
+
+    Args:
+        particles: (N, 3) previous poses.
+        delta: (3,) motion prior.
+        Q: (3, 3) its covariance.
+        z: (3,) measurement.
+        bias: (N, 3) predicted bias means.
+        S: (3, 3) predicted bias covariance + white measurement covariance.
+        rng: random generator.
+        gate_m2: squared Mahalanobis gate for using the measurement in the proposal.
+
+    Returns:
+        ``(particles (N, 3), m2 (N,))``: new particles and the predictive squared Mahalanobis
+        distances of their residuals under Q + S.
+    """
+    particles = _check_particles(particles)
+    predicted = particles + np.asarray(delta, dtype=np.float64)
+    r = innovations(z, predicted, bias)
+    Q = _jittered(Q)
+    total = _jittered(Q + S)
+    m2 = mahalanobis2(r, total)
+    K = Q @ np.linalg.inv(total)
+    Sigma = Q - K @ Q
+    use = m2 <= gate_m2
+    mean = predicted + np.where(use[:, None], r @ K.T, 0.0)
+    L_post = np.linalg.cholesky(_jittered(Sigma))
+    L_prior = np.linalg.cholesky(Q)
+    noise = rng.standard_normal(particles.shape)
+    out = mean + np.where(use[:, None], noise @ L_post.T, noise @ L_prior.T)
+    return out, m2
+
+
+def bias_predict(bias: np.ndarray, bias_cov: np.ndarray, phi: np.ndarray, B: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray]:
-    """AR(1) bias prediction: means φ m_i, covariance φ² P + (1 − φ²) B."""
-    return phi * bias, phi ** 2 * bias_cov + (1.0 - phi ** 2) * np.asarray(B)
+    """AR(1) bias prediction with Φ = diag(phi (3,)): means Φ m_i, covariance
+    Φ P Φ + B − Φ B Φ (B the stationary bias covariance of the new step)."""
+    phi = np.asarray(phi, dtype=np.float64)
+    outer = phi[:, None] * phi[None, :]
+    return bias * phi, outer * bias_cov + (1.0 - outer) * np.asarray(B)
 
 
 def innovations(z: np.ndarray, particles: np.ndarray, bias: np.ndarray) -> np.ndarray:
@@ -68,16 +115,21 @@ def innovations(z: np.ndarray, particles: np.ndarray, bias: np.ndarray) -> np.nd
 def log_likelihood(residuals: np.ndarray, S: np.ndarray, nu: float | None) -> np.ndarray:
     """Log-density of residuals (N, 3) under N(0, S) (``nu`` None) or a Student-t with ``nu``
     degrees of freedom and scale S; constants shared by all particles are dropped."""
-    S_inv = np.linalg.inv(_jittered(S))
-    m2 = np.einsum("ni,ij,nj->n", residuals, S_inv, residuals)
+    return log_likelihood_m2(mahalanobis2(residuals, S), nu)
+
+
+def log_likelihood_m2(m2: np.ndarray, nu: float | None) -> np.ndarray:
+    """`log_likelihood` from precomputed squared Mahalanobis distances (N,)."""
     if nu is None:
         return -0.5 * m2
     return -0.5 * (nu + 3.0) * np.log1p(m2 / nu)
 
 
 def mahalanobis2(residuals: np.ndarray, S: np.ndarray) -> np.ndarray:
-    """(N,) squared Mahalanobis distances of residuals under S."""
-    return np.einsum("ni,ij,nj->n", residuals, np.linalg.inv(_jittered(S)), residuals)
+    """(N,) squared Mahalanobis distances of residuals under S (via its Cholesky factor)."""
+    L_inv = np.linalg.inv(np.linalg.cholesky(_jittered(S)))
+    white = residuals @ L_inv.T
+    return np.sum(white * white, axis=1)
 
 
 def bias_update(bias: np.ndarray, bias_cov: np.ndarray, residuals: np.ndarray, W: np.ndarray
@@ -139,9 +191,7 @@ def roughen(particles: np.ndarray, scale: float, rng: np.random.Generator) -> np
         return particles
     n = particles.shape[0]
     spread = np.ptp(particles, axis=0)
-    out = particles + rng.standard_normal(particles.shape) * (scale * spread * n ** (-1.0 / 3.0))
-    out[:, 2] = wrap_angle(out[:, 2])
-    return out
+    return particles + rng.standard_normal(particles.shape) * (scale * spread * n ** (-1.0 / 3.0))
 
 
 def weighted_mean_cov(particles: np.ndarray, log_weights: np.ndarray

@@ -17,7 +17,13 @@ from filterpy.kalman import UnscentedKalmanFilter as _FilterpyUKF
 
 from hapticpose.data.episode import Episode, wrap_angle
 from hapticpose.estimation.base import Filter
-from hapticpose.estimation.fusion import FusionConfig, OnlineModelInputs, check_glance
+from hapticpose.estimation.fusion import (
+    FusionConfig,
+    OnlineModelInputs,
+    check_glance,
+    model_arrays,
+    run_causal,
+)
 from hapticpose.estimation.trajectory import Trajectory
 from hapticpose.factors.error_process import split_covariance
 
@@ -68,7 +74,7 @@ class UKFCore:
                                 z_mean_fn=_state_mean(3))
         self.started = False
         self._delta = np.zeros(3)
-        self._phi = 1.0
+        self._phi = np.ones(3)
 
     def _fx(self, x: np.ndarray, dt: float) -> np.ndarray:
         out = np.array(x, dtype=np.float64)
@@ -119,8 +125,8 @@ class UKFCore:
             Qx = np.zeros((self.dim, self.dim))
             Qx[:3, :3] = Q
             if self.dim == 6:
-                self._phi = float(fusion.bias.phi(gap * fusion.default_dt_s))
-                Qx[3:, 3:] = (1.0 - self._phi ** 2) * B
+                self._phi = fusion.bias.phi(gap * fusion.default_dt_s)
+                Qx[3:, 3:] = (1.0 - self._phi[:, None] * self._phi[None, :]) * B
             self.ukf.Q = Qx
             self.ukf.predict()
             skip_update = False
@@ -164,7 +170,17 @@ class UnscentedKalmanFilter(Filter):
         return self.core.step(s.z, s.R, s.delta, s.Q, s.gap)
 
     def estimate(self, episode: Episode, glance: np.ndarray | None = None) -> Trajectory:
-        """Run causally over ``episode``."""
+        """Run causally over ``episode``: the models are evaluated in one causal batch, then
+        the filter steps through the rows (same estimates as calling `step` per sample)."""
+        start = time.perf_counter()
+        self.reset(glance)
+        arrays = model_arrays(self.models, episode, self.inputs.glance, self.cfg.fusion)
+        mean, cov = run_causal(self.core, arrays)
+        ms = 1e3 * (time.perf_counter() - start) / len(episode)
+        return Trajectory(mean=mean, cov=cov, ms_per_step=ms)
+
+    def estimate_online(self, episode: Episode, glance: np.ndarray | None = None) -> Trajectory:
+        """Run over ``episode`` one `step` per row, as a control loop would (models per step)."""
         self.reset(glance)
         T = len(episode)
         mean = np.empty((T, 3))

@@ -20,6 +20,8 @@ from hapticpose.estimation.fusion import (
     EstimatorConfigError,
     FusionConfig,
     OnlineModelInputs,
+    model_arrays,
+    run_causal,
     check_glance,
     unwrap_near,
     wrap_angle,
@@ -107,7 +109,7 @@ class FixedLagCore:
             z[:] = np.nan
             R = np.eye(3)
         prior = link = None
-        phi = 1.0
+        phi = np.ones(3)
         if fusion.bias.enabled:
             B, W = split_covariance(R, fusion.bias.fraction)
             if not finite:  # the critic gave nothing: keep the bias process where it was
@@ -115,8 +117,8 @@ class FixedLagCore:
             if t == 0:
                 prior = B
             else:
-                phi = float(fusion.bias.phi(gap * fusion.default_dt_s))
-                link = ar1_link_covariances(np.stack([self.prev_B, B]), np.array([phi]))[0]
+                phi = fusion.bias.phi(gap * fusion.default_dt_s)
+                link = ar1_link_covariances(np.stack([self.prev_B, B]), phi[None])[0]
             self.prev_B = B
         else:
             W = R
@@ -194,7 +196,17 @@ class FixedLagSmoother(Filter):
         return self.core.step(s.z, s.R, s.delta, s.Q, s.gap)
 
     def estimate(self, episode: Episode, glance: np.ndarray | None = None) -> Trajectory:
-        """Run causally over ``episode`` (one `step` per row)."""
+        """Run causally over ``episode``: the models are evaluated in one causal batch, then
+        the filter steps through the rows (same estimates as calling `step` per sample)."""
+        start = time.perf_counter()
+        self.reset(glance)
+        arrays = model_arrays(self.models, episode, self.inputs.glance, self.cfg.fusion)
+        mean, cov = run_causal(self.core, arrays)
+        ms = 1e3 * (time.perf_counter() - start) / len(episode)
+        return Trajectory(mean=mean, cov=cov, ms_per_step=ms)
+
+    def estimate_online(self, episode: Episode, glance: np.ndarray | None = None) -> Trajectory:
+        """Run over ``episode`` one `step` per row, as a control loop would (models per step)."""
         self.reset(glance)
         T = len(episode)
         mean = np.empty((T, 3))

@@ -25,13 +25,13 @@ def step_inputs(arrays: EpisodeArrays, cfg: FusionConfig) -> list[StepInputs]:
             bias_prior_cov=B[0] if B is not None and t == 0 else None,
             delta=arrays.delta[t - 1] if t > 0 else None,
             motion_cov=arrays.Q[t - 1] if t > 0 else None,
-            bias_phi=float(phi[t - 1]) if phi is not None and t > 0 else 1.0,
+            bias_phi=phi[t - 1] if phi is not None and t > 0 else np.ones(3),
             bias_link_cov=link[t - 1] if link is not None and t > 0 else None))
     return out
 
 
 def bias_phis(arrays: EpisodeArrays, cfg: FusionConfig) -> np.ndarray:
-    """(T-1,) AR(1) coefficient of each interval (gaps lower it)."""
+    """(T-1, 3) per-axis AR(1) coefficients of each interval (gaps lower them)."""
     return np.asarray(cfg.bias.phi(arrays.gaps * arrays.dt_s), dtype=np.float64)
 
 
