@@ -255,7 +255,10 @@ def record_episode(hand: Hand, recorder: EpisodeRecorder, name: str, object_name
 
     ``settings`` default to the hand's ``settings`` after the grasp (calibrated offsets).
     """
-    sample = hand.grasp()
+    try:
+        sample = hand.grasp()
+    except EpisodeEnded as exc:
+        raise RecorderError(f"episode {name}: the grasp failed ({exc})") from None
     if settings is None:
         settings = dict(getattr(hand, "settings", {}) or {})
     settings = {k: float(v) for k, v in settings.items() if math.isfinite(float(v))}

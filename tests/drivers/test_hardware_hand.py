@@ -181,3 +181,30 @@ def test_closed_loop_haptic_servo(dxl, flx, tmp_path):
         # The loop drove the estimate towards the goal.
         final = geometry @ (s.q - q0) + np.array([0.0, 30.0])
         assert np.hypot(*(final - [3.0, 40.0])) < np.hypot(*([0.0, 30.0] - np.array([3.0, 40.0])))
+
+
+def test_servo_lost_mid_recording_keeps_the_journal_for_recovery(dxl, flx, tmp_path):
+    from hapticpose.data import EpisodeStore
+    from hapticpose.drivers.dynamixel.errors import ServoCommError
+    from hapticpose.drivers.recorder import EpisodeRecorder, random_policy, record_episode
+
+    cfg = hand_config(dxl, flx, tmp_path)
+    cfg.bus.retries = 1
+    rec = EpisodeRecorder(tmp_path / "store", fsync=False)
+
+    def pull_servo_2(k):
+        if k == 4:
+            dxl.faults.silent_ids = {2}
+
+    with HardwareHand(cfg) as hand:
+        hand.open()
+        with pytest.raises(ServoCommError, match="servo 2"):
+            record_episode(hand, rec, "ep0", "cyl30",
+                           random_policy(hand.action_low, hand.action_high),
+                           np.random.default_rng(0), 50, on_step=pull_servo_2)
+        dxl.faults.silent_ids = set()
+    assert len(rec.leftover_journals()) == 1
+    (ep,) = rec.recover()
+    assert len(ep) == 5 and ep.end_reason == "unknown"
+    assert ep.settings["closing_load"] == 100.0
+    assert len(EpisodeStore(tmp_path / "store").load()) == 1
