@@ -16,7 +16,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--observation", choices=("gp", "mlp", "lstm"), default="lstm")
     p.add_argument("--transition", choices=("gp", "mlp", "lstm"), default="mlp")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--epochs", type=int, default=0, help="max epochs of Γ (0: default)")
+    p.add_argument("--epochs", type=int, default=0, help="cap the epochs of every network (0: defaults)")
     p.add_argument("--out", required=True, metavar="DIR")
     p.set_defaults(func=_train)
 

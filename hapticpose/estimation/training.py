@@ -48,7 +48,7 @@ class TrainConfig:
         window: observation window w.
         history: transition history k.
         split_by: ``episode`` or ``plan``.
-        epochs: override the observation model's maximum epochs (0: backend default).
+        epochs: cap the maximum epochs of every network (0: each backend's default).
         motion_forms: which motion-prior forms to measure; the better (10-step position RMSE on
             validation) is kept.
         threads: torch threads for training (0: leave torch's default).
@@ -131,20 +131,22 @@ def train(cfg: TrainConfig, episodes: Sequence[Episode] | None = None
 
     t = time.perf_counter()
     obs = OBSERVATION_BACKENDS[cfg.observation](fs, cfg.window)
-    if cfg.epochs and hasattr(obs, "fit_config"):
-        obs.fit_config.epochs = cfg.epochs
+    _cap_epochs(obs, cfg.epochs)
     obs.fit(roles["train"], seed=cfg.seed, validation=roles["validation"],
             progress=cfg.progress)
     timings["observation_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    critic = NLLCritic(fs, cfg.window).fit(obs, roles["critic"], seed=cfg.seed,
+    critic = NLLCritic(fs, cfg.window)
+    _cap_epochs(critic, cfg.epochs)
+    critic = critic.fit(obs, roles["critic"], seed=cfg.seed,
                                            progress=cfg.progress)
     calibration = critic.calibrate(obs, roles["validation"])
     timings["critic_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
     transition = TRANSITION_BACKENDS[cfg.transition](cfg.history)
+    _cap_epochs(transition, cfg.epochs)
     transition.fit(roles["train"], seed=cfg.seed, validation=roles["validation"],
                    progress=cfg.progress)
     timings["transition_s"] = time.perf_counter() - t
@@ -152,9 +154,10 @@ def train(cfg: TrainConfig, episodes: Sequence[Episode] | None = None
     t = time.perf_counter()
     candidates = {}
     if "odometry" in cfg.motion_forms:
-        odo = OdometryMotionPrior(fs, cfg.history).fit(roles["train"], seed=cfg.seed,
-                                                       validation=roles["validation"],
-                                                       progress=cfg.progress)
+        odo = OdometryMotionPrior(fs, cfg.history)
+        _cap_epochs(odo, cfg.epochs)
+        odo.fit(roles["train"], seed=cfg.seed, validation=roles["validation"],
+                progress=cfg.progress)
         odo.calibrate(roles["validation"])
         candidates["odometry"] = odo
     if "gamma-difference" in cfg.motion_forms:
@@ -193,6 +196,12 @@ def train(cfg: TrainConfig, episodes: Sequence[Episode] | None = None
     if cfg.out:
         models.save(cfg.out)
     return models, report
+
+
+def _cap_epochs(model: Any, epochs: int) -> None:
+    fit = getattr(model, "fit_config", None)
+    if epochs and fit is not None:
+        fit.epochs = min(fit.epochs, epochs)
 
 
 def coverage_of(err: np.ndarray, sigma: np.ndarray) -> float:

@@ -129,6 +129,9 @@ class LocalGPObservationModel(WindowObservationModel):
 
     def _fit(self, episodes: list[Episode], validation: list[Episode], seed: int,
              progress: bool) -> None:
+        import warnings
+
+        from sklearn.exceptions import ConvergenceWarning
         from sklearn.gaussian_process import GaussianProcessRegressor
         from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
 
@@ -148,7 +151,10 @@ class LocalGPObservationModel(WindowObservationModel):
             WhiteKernel(0.1, (1e-4, 1e1))
         gpr = GaussianProcessRegressor(kernel, normalize_y=False, random_state=int(seed),
                                        n_restarts_optimizer=0)
-        gpr.fit(xs[sub], ys[sub])
+        with warnings.catch_warnings():
+            # Irrelevant inputs drive their length scale to the bound: expected, not a problem.
+            warnings.simplefilter("ignore", ConvergenceWarning)
+            gpr.fit(xs[sub], ys[sub])
         k = gpr.kernel_
         self.signal_var = float(k.k1.k1.constant_value)
         self.length_scale = np.atleast_1d(np.asarray(k.k1.k2.length_scale, dtype=np.float64))

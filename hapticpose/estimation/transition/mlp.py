@@ -122,8 +122,8 @@ class MLPTransition(TransitionModel):
         action = check_array("action", action, (history.shape[0], 2))
         means, vars_ = [], []
         for i in range(0, history.shape[0], 16384):
-            m, v = self.torch_predict(torch.as_tensor(history[i:i + 16384]),
-                                      torch.as_tensor(action[i:i + 16384]))
+            m, v = self.torch_predict(torch.tensor(history[i:i + 16384]),
+                                      torch.tensor(action[i:i + 16384]))
             means.append(m.numpy())
             vars_.append(v.numpy())
         if not means:
