@@ -110,6 +110,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=40)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--fp32", action="store_true", help="float32 networks (default bf16 autocast)")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
 
@@ -123,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
     models = ModelSet.load(args.models)
     if getattr(models.feature_set, "glance", False):
         raise SystemExit("benchmark a non-glance model set (the replay has no glance)")
-    model = ModelSetRolloutModel(models)
+    model = ModelSetRolloutModel(models, bf16=not args.fp32)
     episode = _episode(args)
     estimator = make_estimator(args.estimator, models, seed=args.seed)
     low, high = Hand.action_low, Hand.action_high

@@ -53,6 +53,7 @@ class ReachConfig:
             goal workspace; empty → the model set's training data; if that is unknown, fresh
             random-action episodes are collected in the simulator with a seed of its own.
         workspace_episodes: how many to collect in that last case.
+        bf16: run the networks of the MPC rollouts in bfloat16 autocast (state kept float32).
     """
 
     models: Path
@@ -68,6 +69,7 @@ class ReachConfig:
     goal_epsilon_mm: float = 2.0
     workspace_data: tuple[Path, ...] = field(default_factory=tuple)
     workspace_episodes: int = 20
+    bf16: bool = True
 
     def __post_init__(self) -> None:
         if self.controller not in CONTROLLERS:
@@ -149,7 +151,7 @@ def reach(cfg: ReachConfig, progress: bool = True) -> tuple[dict, list[ReachOutc
 
     torch.set_num_threads(1)
     models = ModelSet.load(cfg.models)
-    model = ModelSetRolloutModel(models)
+    model = ModelSetRolloutModel(models, bf16=cfg.bf16)
     episodes, source = workspace_episodes(cfg, getattr(models, "manifest", {}) or {})
     sampler = GoalSampler.from_episodes(episodes)
     initial = np.mean([ep.features[0] for ep in episodes], axis=0)

@@ -65,28 +65,43 @@ class RolloutModel(abc.ABC):
 class ModelSetRolloutModel(RolloutModel):
     """`RolloutModel` over a trained `hapticpose.estimation.models.ModelSet` (its torch functions).
 
+    With ``bf16=True`` the networks run under bfloat16 autocast (AMX/AVX-512-BF16 matmuls are
+    about 4× faster than float32 here), while the state stays float32: the rollout accumulates
+    feature deltas in float32, and Γ's output is decoded to millimetres in float32 (a bfloat16
+    pose would be quantised to 1 mm at y ≈ 130 mm). `tests/control` checks bf16 against float32.
+
     Args:
         models: a loaded ModelSet (duck-typed: ``window``, ``history``, ``torch_transition``,
             ``torch_observe``, ``torch_critic_sigma`` and optionally ``torch_transition_std``).
+        bf16: run the networks in bfloat16 autocast.
     """
 
-    def __init__(self, models: Any):
+    def __init__(self, models: Any, bf16: bool = False):
         self.models = models
         self.window = int(models.window)
         self.history = int(models.history)
         self.uses_glance = bool(getattr(models.feature_set, "glance", False))
         self._has_std = callable(getattr(models, "torch_transition_std", None))
+        self.bf16 = bool(bf16)
+        obs = getattr(models, "observation", None)
+        # Neural Γ (net + pose coder) can be decoded in float32 after a bf16 network pass.
+        self._net_observe = obs is not None and hasattr(obs, "net") and hasattr(obs, "coder")
+
+    def _autocast(self):  # noqa: ANN202
+        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16)
 
     def transition(self, history: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """See `RolloutModel.transition`."""
-        return self.models.torch_transition(history, action)
+        with self._autocast():
+            return self.models.torch_transition(history, action).float()
 
     def transition_var(self, history: torch.Tensor, action: torch.Tensor) -> torch.Tensor | None:
         """See `RolloutModel.transition_var`."""
         if not self._has_std:
             return None
-        std = self.models.torch_transition_std(history, action)
-        return None if std is None else std * std
+        with self._autocast():
+            std = self.models.torch_transition_std(history, action)
+        return None if std is None else std.float() ** 2
 
     def transition_with_var(self, history: torch.Tensor, action: torch.Tensor
                             ) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -95,25 +110,46 @@ class ModelSetRolloutModel(RolloutModel):
         # its transition model's torch_predict returns both from one pass.
         inner = getattr(getattr(self.models, "transition", None), "torch_predict", None)
         if callable(inner):
-            mean, var = inner(history, action)
-            return mean, var
+            with self._autocast():
+                mean, var = inner(history, action)
+            return mean.float(), var.float()
         return super().transition_with_var(history, action)
 
     def observe(self, window: torch.Tensor, glance: torch.Tensor | None = None) -> torch.Tensor:
         """See `RolloutModel.observe`."""
-        if self.uses_glance:
-            return self.models.torch_observe(window, glance)
-        return self.models.torch_observe(window)
+        if self.bf16 and self._net_observe:
+            return self._observe_bf16(window, glance if self.uses_glance else None)
+        with self._autocast():
+            if self.uses_glance:
+                return self.models.torch_observe(window, glance).float()
+            return self.models.torch_observe(window).float()
+
+    def _observe_bf16(self, window: torch.Tensor, glance: torch.Tensor | None) -> torch.Tensor:
+        from hapticpose.estimation.observation.neural import torch_encode_glance
+
+        obs = self.models.observation
+        with torch.no_grad():
+            extra = None if glance is None else torch_encode_glance(glance.float())
+            with self._autocast():
+                out = obs.net(window.float(), extra)
+            out = out.float()
+            # Γ's decoding (NeuralObservationModel.torch_predict), kept in float32.
+            xy = out[:, :2] * torch.as_tensor(obs.coder.xy_scale, dtype=torch.float32) + \
+                torch.as_tensor(obs.coder.xy_mean, dtype=torch.float32)
+            th = torch.atan2(out[:, 3], out[:, 2])
+            pose = torch.cat([xy, th[:, None]], dim=-1)
+            if glance is not None:
+                pose = pose + glance.float()
+                pose[:, 2] = torch.remainder(pose[:, 2] + np.pi, 2 * np.pi) - np.pi
+        return pose
 
     def critic_sigma(self, window: torch.Tensor, glance: torch.Tensor | None = None
                      ) -> torch.Tensor:
         """See `RolloutModel.critic_sigma`."""
-        if self.uses_glance:
-            try:
-                return self.models.torch_critic_sigma(window, glance)
-            except TypeError:
-                pass
-        return self.models.torch_critic_sigma(window)
+        with self._autocast():
+            if self.uses_glance:
+                return self.models.torch_critic_sigma(window, glance).float()
+            return self.models.torch_critic_sigma(window).float()
 
 
 @dataclass(frozen=True)

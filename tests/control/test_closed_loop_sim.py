@@ -1,0 +1,64 @@
+"""Closed loop in the simulator: a few goals with small m on quickly trained models (slow)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("mujoco")
+
+
+@pytest.fixture(scope="module")
+def sim_models(tmp_path_factory):
+    from hapticpose.data import EpisodeStore
+    from hapticpose.drivers.sim.collect import CollectConfig, iter_episodes
+    from hapticpose.estimation.training import TrainConfig, train
+
+    root = tmp_path_factory.mktemp("sim")
+    eps = list(iter_episodes(CollectConfig(object_name="cyl30", episodes=40, seed=7,
+                                           progress=False)))
+    EpisodeStore(root / "data").write(eps)
+    train(TrainConfig(data=[str(root / "data")], out=str(root / "models"), features=7,
+                      observation="mlp", transition="mlp", epochs=15, progress=False))
+    return root / "models", root / "data"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("controller", ["mpc-cov", "mpc-critic"])
+def test_goal_distance_shrinks_in_the_simulator(sim_models, controller):
+    from hapticpose.control.reach import ReachConfig, reach
+
+    models, data = sim_models
+    summary, outcomes = reach(ReachConfig(models=models, object_name="cyl30", goals=4,
+                                          controller=controller, samples=128, max_steps=80,
+                                          workspace_data=(data,)), progress=False)
+    assert summary["goals"] == 4
+    start = np.array([o.start_error_mm for o in outcomes])
+    final = np.array([o.goal_error_mm for o in outcomes])
+    # On average the true distance to the goal must shrink clearly (not just wander).
+    assert final.mean() < 0.7 * start.mean(), (start, final)
+    for o in outcomes:
+        assert np.all(o.actions >= -0.015 - 1e-9) and np.all(o.actions <= 0.02 + 1e-9)
+
+
+@pytest.mark.slow
+def test_bf16_rollout_agrees_with_float32(sim_models):
+    import torch
+
+    from hapticpose.control.rollout import ModelSetRolloutModel, rollout
+    from hapticpose.data import load_episodes
+    from hapticpose.estimation.models import ModelSet
+
+    models_dir, data = sim_models
+    ms = ModelSet.load(models_dir)
+    ep = load_episodes([data]).episodes[0]
+    buf = torch.as_tensor(ep.features[:5], dtype=torch.float32)
+    acts = torch.rand((256, 10, 2), generator=torch.Generator().manual_seed(0)) * 0.035 - 0.015
+    r32 = rollout(ModelSetRolloutModel(ms), buf, acts, with_var=True)
+    r16 = rollout(ModelSetRolloutModel(ms, bf16=True), buf, acts, with_var=True)
+    # float32 Γ through the same windows as torch_observe
+    win = buf.unsqueeze(0)
+    torch.testing.assert_close(ModelSetRolloutModel(ms).observe(win), ms.torch_observe(win))
+    pos_err = (r32.pose[..., :2] - r16.pose[..., :2]).abs()
+    assert float(pos_err.median()) < 0.3 and float(pos_err.max()) < 2.0
+    assert float((r32.sigma - r16.sigma).abs().max()) < 0.1 * float(r32.sigma.abs().max())
