@@ -145,7 +145,7 @@ class ParticleFilterCore:
                 self.bias, self.bias_cov = pf_core.bias_predict(self.bias, self.bias_cov, phi,
                                                                 B)
             if finite:
-                self._propose_and_weight(z, W, delta, Q)
+                self._propose_and_weight(z, B, W, delta, Q)
             else:
                 self.particles = pf_core.predict(self.particles, delta, Q, rng)
         if finite:
@@ -166,8 +166,8 @@ class ParticleFilterCore:
         self.bias = np.zeros((n, 3))
         self.bias_cov = np.array(B, dtype=np.float64)
 
-    def _propose_and_weight(self, z: np.ndarray, W: np.ndarray, delta: np.ndarray,
-                            Q: np.ndarray) -> None:
+    def _propose_and_weight(self, z: np.ndarray, B: np.ndarray, W: np.ndarray,
+                            delta: np.ndarray, Q: np.ndarray) -> None:
         cfg = self.cfg
         S = self.bias_cov + W
         if cfg.proposal == "optimal":
@@ -181,7 +181,7 @@ class ParticleFilterCore:
         else:
             self.collapsed_steps = 0
         if self.collapsed_steps >= cfg.collapse_patience:
-            self._reseed(z, S)
+            self._reseed(z, B + W)
             m2 = pf_core.mahalanobis2(pf_core.innovations(z, self.particles, self.bias), S)
             self.collapsed_steps = 0
         ll = pf_core.log_likelihood_m2(m2, cfg.student_nu)
@@ -190,8 +190,9 @@ class ParticleFilterCore:
     def _update(self, z: np.ndarray, W: np.ndarray) -> None:
         """Bias Kalman update by each particle's residual, then ESS-triggered resampling."""
         cfg = self.cfg
-        res = pf_core.innovations(z, self.particles, self.bias)
-        self.bias, self.bias_cov = pf_core.bias_update(self.bias, self.bias_cov, res, W)
+        if self.collapsed_steps == 0:  # a measurement no particle explains must not teach the bias
+            res = pf_core.innovations(z, self.particles, self.bias)
+            self.bias, self.bias_cov = pf_core.bias_update(self.bias, self.bias_cov, res, W)
         if pf_core.effective_sample_size(self.log_weights) < cfg.ess_threshold * cfg.n_particles:
             idx = pf_core.systematic_resample(np.exp(self.log_weights), self.rng)
             self.particles = pf_core.roughen(self.particles[idx], cfg.roughening, self.rng)
@@ -199,13 +200,14 @@ class ParticleFilterCore:
             self.log_weights = np.full(cfg.n_particles, -np.log(cfg.n_particles))
             self.resamples += 1
 
-    def _reseed(self, z: np.ndarray, S: np.ndarray) -> None:
-        """Move the lowest-weight share of particles to s = z − m + noise (S)."""
+    def _reseed(self, z: np.ndarray, R: np.ndarray) -> None:
+        """Move the lowest-weight share of particles to the measurement: s ~ N(z, R) with the
+        bias reset to its prior mean (R = the full critic covariance, bias + white)."""
         n = self.cfg.n_particles
         k = max(1, int(round(self.cfg.reseed_fraction * n)))
         worst = np.argsort(self.log_weights)[:k]
-        self.particles[worst] = pf_core.sample_gaussian(z - self.bias[worst], S, k, self.rng)
-        self.particles[worst, 2] = wrap_angle(self.particles[worst, 2])
+        self.particles[worst] = pf_core.sample_gaussian(z, R, k, self.rng)
+        self.bias[worst] = 0.0
         self.log_weights[worst] = np.log(np.mean(np.exp(self.log_weights)))
         self.log_weights = pf_core.normalize_log_weights(self.log_weights)
         self.reseeds += 1

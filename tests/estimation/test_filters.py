@@ -1,0 +1,168 @@
+"""Particle filter (pure functions and class) and UKF against the exact Kalman filter."""
+
+import numpy as np
+import pytest
+from filterpy.monte_carlo import systematic_resample as filterpy_systematic
+from reference import kalman_rts, make_synthetic
+
+from hapticpose.estimation.filters import pf_core
+from hapticpose.estimation.filters.particle import ParticleFilterConfig, ParticleFilterCore
+from hapticpose.estimation.filters.ukf import UKFConfig, UKFCore
+from hapticpose.estimation.fusion import EstimatorConfigError, FusionConfig, prepare_arrays, run_causal
+from hapticpose.factors.error_process import BiasProcess
+
+
+def _fusion(fraction):
+    return FusionConfig(bias=BiasProcess(fraction=fraction, tau_s=10.0), motion_scale=1.0)
+
+
+def _arrays(syn, cfg, z=None, time=None):
+    return prepare_arrays(syn.z if z is None else z, syn.R, syn.delta, syn.Q,
+                          syn.time if time is None else time, cfg)
+
+
+def _pf(fraction, seed=0, **kw):
+    cfg = ParticleFilterConfig(fusion=_fusion(fraction), **kw)
+    return ParticleFilterCore(cfg, np.random.default_rng(seed))
+
+
+# --- pure functions -------------------------------------------------------------------------
+def test_systematic_resample_agrees_with_filterpy():
+    rng = np.random.default_rng(0)
+    w = rng.random(500)
+    w /= w.sum()
+    offset = 0.3141
+    ours = pf_core.systematic_indices(w, (offset + np.arange(500)) / 500)
+
+    state = np.random.get_state()
+    try:
+        np.random.seed(0)
+        u = np.random.random()
+        np.random.seed(0)
+        theirs = filterpy_systematic(w)
+    finally:
+        np.random.set_state(state)
+    np.testing.assert_array_equal(pf_core.systematic_indices(w, (u + np.arange(500)) / 500),
+                                  theirs)
+    assert ours.min() >= 0 and ours.max() < 500
+
+
+def test_ess_and_log_weight_normalisation():
+    lw = np.log(np.array([1.0, 1.0, 1.0, 1.0]))
+    assert pf_core.effective_sample_size(lw) == pytest.approx(4.0)
+    lw = np.array([0.0, -1e4, -1e4, -1e4])  # would underflow in linear space
+    assert pf_core.effective_sample_size(lw) == pytest.approx(1.0)
+    assert np.exp(pf_core.normalize_log_weights(np.array([-1000.0, -1001.0]))).sum() == \
+        pytest.approx(1.0)
+
+
+def test_circular_mean_across_pi():
+    p = np.zeros((4, 3))
+    p[:, 2] = [np.pi - 0.1, -np.pi + 0.1, np.pi - 0.05, -np.pi + 0.05]
+    mean, cov = pf_core.weighted_mean_cov(p, np.zeros(4))
+    assert abs(abs(mean[2]) - np.pi) < 1e-9
+    assert cov[2, 2] == pytest.approx(np.mean(np.array([0.1, 0.1, 0.05, 0.05]) ** 2))
+
+
+def test_student_t_is_heavier_tailed_than_gaussian():
+    r = np.array([[1.0, 0, 0], [10.0, 0, 0]])
+    g = pf_core.log_likelihood(r, np.eye(3), None)
+    t = pf_core.log_likelihood(r, np.eye(3), 5.0)
+    assert (g[0] - g[1]) > 4 * (t[0] - t[1])
+
+
+def test_optimal_proposal_is_the_gaussian_posterior():
+    rng = np.random.default_rng(1)
+    n = 200_000
+    prev = np.zeros((n, 3))
+    Q, S = np.diag([1.0, 2.0, 0.1]), np.diag([2.0, 1.0, 0.1])
+    z = np.array([3.0, -3.0, 0.3])
+    out, m2 = pf_core.optimal_proposal(prev, np.zeros(3), Q, z, np.zeros((n, 3)), S, rng)
+    post_cov = np.linalg.inv(np.linalg.inv(Q) + np.linalg.inv(S))
+    np.testing.assert_allclose(out.mean(0), post_cov @ np.linalg.solve(S, z), atol=0.01)
+    np.testing.assert_allclose(np.cov(out.T), post_cov, atol=0.01)
+    assert m2[0] == pytest.approx(z @ np.linalg.solve(Q + S, z))
+
+
+# --- the filters against the Kalman filter ----------------------------------------------------
+@pytest.mark.parametrize("fraction", [0.0, 0.9])
+def test_particle_filter_approaches_kalman_filter(fraction):
+    syn = make_synthetic(300, np.random.default_rng(1), fraction=fraction)
+    xf, Pf, _, _ = kalman_rts(syn)
+    mean, cov = run_causal(_pf(fraction, student_nu=None), _arrays(syn, _fusion(fraction)))
+    sd = np.sqrt(np.diagonal(Pf, 0, 1, 2))
+    z = (mean - xf) / sd
+    # Monte-Carlo error of 2,000 particles (larger without the bias: a narrow posterior)
+    assert np.sqrt(np.mean(z ** 2)) < (0.1 if fraction else 0.25)
+    ratio = np.diagonal(cov, 0, 1, 2) / np.diagonal(Pf, 0, 1, 2)
+    assert 0.85 < np.median(ratio) < 1.15
+
+
+@pytest.mark.parametrize("fraction", [0.0, 0.9])
+def test_ukf_matches_kalman_filter(fraction):
+    syn = make_synthetic(300, np.random.default_rng(1), fraction=fraction)
+    xf, Pf, _, _ = kalman_rts(syn)
+    mean, cov = run_causal(UKFCore(UKFConfig(fusion=_fusion(fraction))),
+                           _arrays(syn, _fusion(fraction)))
+    assert np.abs(mean - xf).max() < 1e-5
+    np.testing.assert_allclose(cov, Pf, rtol=1e-5, atol=1e-12)
+
+
+def test_same_seed_same_result_and_different_seed_differs():
+    syn = make_synthetic(100, np.random.default_rng(2), fraction=0.9)
+    a = run_causal(_pf(0.9, seed=7), _arrays(syn, _fusion(0.9)))[0]
+    b = run_causal(_pf(0.9, seed=7), _arrays(syn, _fusion(0.9)))[0]
+    c = run_causal(_pf(0.9, seed=8), _arrays(syn, _fusion(0.9)))[0]
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
+
+
+@pytest.mark.parametrize("make", ["pf", "ukf"])
+def test_theta_near_pi_wraps(make):
+    syn = make_synthetic(150, np.random.default_rng(4), fraction=0.9, theta0=np.pi - 0.02)
+    xf, _, _, _ = kalman_rts(syn)
+    z = syn.z.copy()
+    z[:, 2] = (z[:, 2] + np.pi) % (2 * np.pi) - np.pi
+    core = _pf(0.9, student_nu=None) if make == "pf" else UKFCore(UKFConfig(fusion=_fusion(0.9)))
+    mean, _ = run_causal(core, _arrays(syn, _fusion(0.9), z=z))
+    err = (mean[:, 2] - xf[:, 2] + np.pi) % (2 * np.pi) - np.pi
+    assert np.abs(err).max() < (0.02 if make == "pf" else 1e-5)
+    assert (np.abs(mean[:, 2]) <= np.pi).all()
+
+
+@pytest.mark.parametrize("make", ["pf", "ukf"])
+def test_nan_gap_and_jump_do_not_corrupt_filters(make):
+    syn = make_synthetic(300, np.random.default_rng(5), fraction=0.9)
+    z = syn.z.copy()
+    z[50] = np.nan
+    z[120] += [80.0, -80.0, 1.0]
+    time = syn.time.copy()
+    time[200:] += 3.0
+    core = _pf(0.9) if make == "pf" else UKFCore(UKFConfig(fusion=_fusion(0.9)))
+    mean, cov = run_causal(core, _arrays(syn, _fusion(0.9), z=z, time=time))
+    assert np.isfinite(mean).all() and np.isfinite(cov).all()
+    if make == "pf":  # heavy tail + gated proposal: the jump barely moves the PF
+        clean, _ = run_causal(_pf(0.9), _arrays(syn, _fusion(0.9)))
+        assert np.abs(mean[120, :2] - clean[120, :2]).max() < 3.0
+    assert np.abs(mean[-1, :2] - syn.s[-1, :2]).max() < 15.0
+
+
+def test_particle_filter_recovers_from_weight_collapse():
+    syn = make_synthetic(200, np.random.default_rng(6), fraction=0.9)
+    z = syn.z.copy()
+    s = syn.s.copy()
+    z[100:] += [60.0, 0.0, 0.0]   # the object really slipped: every later row is shifted
+    s[100:] += [60.0, 0.0, 0.0]
+    core = _pf(0.9)
+    mean, _ = run_causal(core, _arrays(syn, _fusion(0.9), z=z))
+    assert core.reseeds >= 1
+    assert np.abs(mean[-1, 0] - s[-1, 0]) < 15.0
+
+
+def test_bad_config_is_a_clear_error():
+    with pytest.raises(EstimatorConfigError):
+        ParticleFilterConfig(n_particles=1)
+    with pytest.raises(EstimatorConfigError, match="unknown estimator option"):
+        FusionConfig.from_options(bogus=1)
+    cfg = FusionConfig.from_options(bias_fraction=0.5, robust_kernel="cauchy", motion_scale=2.0)
+    assert cfg.bias.fraction == 0.5 and cfg.robust.kernel == "cauchy"

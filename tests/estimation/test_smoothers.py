@@ -1,0 +1,130 @@
+"""Batch and fixed-lag smoothers against the exact RTS smoother / Kalman filter, and edge cases."""
+
+import numpy as np
+import pytest
+from reference import kalman_rts, make_synthetic
+
+from hapticpose.estimation.fusion import FusionConfig, prepare_arrays, run_causal
+from hapticpose.estimation.smoothers.batch import (
+    BatchSmootherConfig,
+    SmootherError,
+    smooth_arrays,
+)
+from hapticpose.estimation.smoothers.fixed_lag import FixedLagConfig, FixedLagCore
+from hapticpose.factors.error_process import BiasProcess
+from hapticpose.factors.pose_factors import RobustConfig
+
+
+def _cfg(fraction, kernel="none", **kw):
+    bias = BiasProcess(fraction=fraction, tau_s=10.0)
+    return FusionConfig(bias=bias, robust=RobustConfig(kernel, 3.0), motion_scale=1.0, **kw)
+
+
+def _arrays(syn, cfg):
+    return prepare_arrays(syn.z, syn.R, syn.delta, syn.Q, syn.time, cfg)
+
+
+@pytest.mark.parametrize("fraction", [0.0, 0.9])
+def test_batch_smoother_matches_rts(fraction):
+    syn = make_synthetic(300, np.random.default_rng(1), fraction=fraction)
+    _, _, xs, Ps = kalman_rts(syn)
+    cfg = _cfg(fraction)
+    mean, cov = smooth_arrays(_arrays(syn, cfg), BatchSmootherConfig(fusion=cfg))
+    sd = np.sqrt(np.diagonal(Ps, 0, 1, 2))
+    assert np.abs((mean - xs) / sd).max() < 1e-3
+    np.testing.assert_allclose(cov, Ps, rtol=1e-4, atol=1e-9)
+
+
+def test_batch_smoother_with_glance_matches_rts():
+    syn = make_synthetic(200, np.random.default_rng(2), fraction=0.9)
+    cfg = _cfg(0.9)
+    _, _, xs, Ps = kalman_rts(syn, glance=syn.s[0], glance_cov=cfg.glance_cov)
+    mean, cov = smooth_arrays(_arrays(syn, cfg), BatchSmootherConfig(fusion=cfg), syn.s[0])
+    assert np.abs(mean - xs).max() < 1e-3
+    np.testing.assert_allclose(cov, Ps, rtol=1e-4, atol=1e-9)
+
+
+def test_fixed_lag_matches_kalman_filter_over_a_long_run():
+    # 2,000 steps with a 1 s lag: many marginalisations (gtsam #1795/#2567 territory).
+    syn = make_synthetic(2000, np.random.default_rng(3), fraction=0.9)
+    xf, Pf, _, _ = kalman_rts(syn)
+    cfg = _cfg(0.9)
+    core = FixedLagCore(FixedLagConfig(fusion=cfg, lag_s=1.0))
+    mean, cov = run_causal(core, _arrays(syn, cfg))
+    sd = np.sqrt(np.diagonal(Pf, 0, 1, 2))
+    assert np.abs((mean - xf) / sd).max() < 1e-3
+    np.testing.assert_allclose(cov, Pf, rtol=1e-3, atol=1e-9)
+
+
+def test_theta_near_pi_wraps_in_both_smoothers():
+    syn = make_synthetic(150, np.random.default_rng(4), fraction=0.9, theta0=np.pi - 0.02)
+    cfg = _cfg(0.9)
+    wrapped = syn.z.copy()
+    wrapped[:, 2] = (wrapped[:, 2] + np.pi) % (2 * np.pi) - np.pi
+    assert (np.abs(np.diff(wrapped[:, 2])) > np.pi).any()  # the data really crosses ±π
+    unwrapped_syn = syn
+    _, _, xs, _ = kalman_rts(unwrapped_syn)
+    arrays = prepare_arrays(wrapped, syn.R, syn.delta, syn.Q, syn.time, cfg)
+    mean, _ = smooth_arrays(arrays, BatchSmootherConfig(fusion=cfg))
+    err = (mean[:, 2] - xs[:, 2] + np.pi) % (2 * np.pi) - np.pi
+    assert np.abs(err).max() < 1e-3
+    assert (mean[:, 2] >= -np.pi).all() and (mean[:, 2] < np.pi).all()
+    fl, _ = run_causal(FixedLagCore(FixedLagConfig(fusion=cfg)), arrays)
+    xf, _, _, _ = kalman_rts(unwrapped_syn)
+    err = (fl[:, 2] - xf[:, 2] + np.pi) % (2 * np.pi) - np.pi
+    assert np.abs(err).max() < 1e-3
+
+
+def _corrupted(syn, jump=True):
+    z = syn.z.copy()
+    z[50] = np.nan                 # a NaN sample
+    if jump:
+        z[120] += [80.0, -80.0, 1.0]   # a jump the robust kernel must reject
+    time = syn.time.copy()
+    time[200:] += 3.0              # a 3 s gap in time
+    return z, time
+
+
+def _smooth(syn, kernel, jump):
+    cfg = _cfg(0.9, kernel)
+    z, time = _corrupted(syn, jump)
+    return smooth_arrays(prepare_arrays(z, syn.R, syn.delta, syn.Q, time, cfg),
+                         BatchSmootherConfig(fusion=cfg))
+
+
+def test_nan_gap_and_jump_do_not_corrupt_the_smoother():
+    syn = make_synthetic(300, np.random.default_rng(5), fraction=0.9)
+    mean, cov = _smooth(syn, "huber", jump=True)
+    assert np.isfinite(mean).all() and np.isfinite(cov).all()
+    assert np.linalg.eigvalsh(cov).min() > 0
+    # The NaN row and the gap leave the estimate close to the truth there.
+    _, _, xs, Ps = kalman_rts(syn)
+    assert np.abs(mean[:, :2] - syn.s[:, :2]).max() < 6 * np.sqrt(Ps[:, 0, 0].max())
+    # The jump moves the robust estimate much less than a plain Gaussian one.
+    base, _ = _smooth(syn, "huber", jump=False)
+    robust_dev = np.abs(mean[110:131, :2] - base[110:131, :2]).max()
+    plain, _ = _smooth(syn, "none", jump=True)
+    plain_base, _ = _smooth(syn, "none", jump=False)
+    plain_dev = np.abs(plain[110:131, :2] - plain_base[110:131, :2]).max()
+    assert robust_dev < 0.3 * plain_dev
+
+
+def test_nan_gap_and_jump_do_not_corrupt_the_fixed_lag_smoother():
+    syn = make_synthetic(300, np.random.default_rng(5), fraction=0.9)
+    z, time = _corrupted(syn)
+    cfg = _cfg(0.9, "huber")
+    mean, cov = run_causal(FixedLagCore(FixedLagConfig(fusion=cfg)),
+                           prepare_arrays(z, syn.R, syn.delta, syn.Q, time, cfg))
+    clean, _ = run_causal(FixedLagCore(FixedLagConfig(fusion=cfg)), _arrays(syn, cfg))
+    assert np.isfinite(mean).all() and np.isfinite(cov).all()
+    assert np.abs(mean[120, :2] - clean[120, :2]).max() < 3.0
+    assert np.abs(mean[-1, :2] - syn.s[-1, :2]).max() < 15.0
+
+
+def test_no_measurement_and_no_glance_is_a_clear_error():
+    syn = make_synthetic(20, np.random.default_rng(6), fraction=0.9)
+    cfg = _cfg(0.9)
+    z = np.full_like(syn.z, np.nan)
+    with pytest.raises(SmootherError, match="no usable measurement"):
+        smooth_arrays(prepare_arrays(z, syn.R, syn.delta, syn.Q, syn.time, cfg),
+                      BatchSmootherConfig(fusion=cfg))
