@@ -23,7 +23,8 @@ from hapticpose.data.store import atomic_write_json
 from hapticpose.drivers.base import EpisodeEnded, Hand, HapticSample
 from hapticpose.drivers.dynamixel.bus import BusConfig, DynamixelBus, ServoState
 from hapticpose.drivers.dynamixel.errors import DynamixelError, ServoHardwareError
-from hapticpose.drivers.flx.reader import FlxConfig, FlxReader
+from hapticpose.drivers.flx.protocol import FlxError
+from hapticpose.drivers.flx.reader import FlxCalibration, FlxConfig, FlxReader
 from hapticpose.errors import HapticposeError
 
 
@@ -230,6 +231,7 @@ class HardwareHand(Hand):
         self.last: SyncedReading | None = None
         self.overload_stops = 0
         self._opened = False
+        self.flx_calibration: FlxCalibration | None = None
 
     # ------------------------------------------------------------------ lifecycle
     def open(self) -> HardwareHand:
@@ -246,6 +248,11 @@ class HardwareHand(Hand):
         self._opened = True
         if self.offsets is None:
             self.offsets = self._load_session_offsets()
+        p = self.session_file
+        if p is not None and p.exists():
+            v_o = json.loads(p.read_text()).get("flx_v_o")
+            if v_o is not None:
+                self.flx_calibration = FlxCalibration(tuple(map(float, v_o)))
         return self
 
     def close(self) -> None:  # noqa: D102
@@ -318,20 +325,52 @@ class HardwareHand(Hand):
         self.offsets = offsets
         self.setpoint = offsets.copy()
         self._open_fingers()
-        if self.session_file is not None:
-            atomic_write_json(self.session_file, {
-                "motor_offsets": offsets.tolist(), "calibrated_at": time.time(),
-                "bus": {"port": cfg.bus.port, "protocol": cfg.bus.protocol,
-                        "ids": list(cfg.bus.ids)},
-                "closing_load": cfg.closing_load})
+        self._update_session({
+            "motor_offsets": offsets.tolist(), "calibrated_at": time.time(),
+            "bus": {"port": cfg.bus.port, "protocol": cfg.bus.protocol, "ids": list(cfg.bus.ids)},
+            "closing_load": cfg.closing_load})
         return offsets
+
+    def _update_session(self, entries: dict[str, Any]) -> None:
+        p = self.session_file
+        if p is None:
+            return
+        data: dict[str, Any] = {}
+        if p.exists():
+            try:
+                data = json.loads(p.read_text())
+            except (OSError, ValueError) as exc:
+                raise HandError(f"{p}: unreadable session file ({exc})") from None
+        data.update(entries)
+        atomic_write_json(p, data)
+
+    def calibrate_flx_reference(self, duration_s: float = 1.0, mass_g: float = 100.0
+                                ) -> FlxCalibration:
+        """The FlX 100 g reference calibration: V_o of each pad with ``mass_g`` resting on it.
+
+        Zero the pads first (no load), then place the reference mass on both and call this. V_o
+        goes into the session file and into every episode's settings (``flx_v_o_1/2``).
+
+        Raises:
+            FlxError: no sensor, or a pad that does not respond to the mass.
+        """
+        self._require_open()
+        if self.flx is None:
+            raise FlxError("this hand has no FlX sensor configured")
+        self.flx_calibration = self.flx.calibrate_reference(duration_s, mass_g)
+        self._update_session({"flx_v_o": list(self.flx_calibration.v_o),
+                              "flx_reference_mass_g": mass_g})
+        return self.flx_calibration
 
     @property
     def settings(self) -> dict[str, float]:
         """Session constants recorded with each episode (published columns 9–11)."""
         off = self.offsets if self.offsets is not None else np.full(2, np.nan)
-        return {"motor_offset_1": float(off[0]), "motor_offset_2": float(off[1]),
-                "closing_load": float(self.config.closing_load)}
+        out = {"motor_offset_1": float(off[0]), "motor_offset_2": float(off[1]),
+               "closing_load": float(self.config.closing_load)}
+        if self.flx_calibration is not None:
+            out["flx_v_o_1"], out["flx_v_o_2"] = map(float, self.flx_calibration.v_o)
+        return out
 
     # ------------------------------------------------------------------ reading
     def _read_synced(self) -> SyncedReading:

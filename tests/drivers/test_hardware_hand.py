@@ -208,3 +208,21 @@ def test_servo_lost_mid_recording_keeps_the_journal_for_recovery(dxl, flx, tmp_p
     assert len(ep) == 5 and ep.end_reason == "unknown"
     assert ep.settings["closing_load"] == 100.0
     assert len(EpisodeStore(tmp_path / "store").load()) == 1
+
+
+def test_flx_reference_calibration_is_stored_with_the_session(dxl, flx, tmp_path):
+    cfg = hand_config(dxl, flx, tmp_path)
+    with HardwareHand(cfg) as hand:
+        hand.open()
+        hand.calibrate_offsets()
+        hand.flx.zero()
+        flx.force_counts[:] = [70, 90]  # the 100 g reference on both pads
+        time.sleep(0.05)
+        cal = hand.calibrate_flx_reference(duration_s=0.2)
+        flx.force_counts[:] = 0
+        assert cal.v_o == pytest.approx((70, 90), abs=2)
+    stored = json.loads((tmp_path / "session" / "session.json").read_text())
+    assert stored["flx_v_o"] == pytest.approx(list(cal.v_o)) and "motor_offsets" in stored
+    with HardwareHand(cfg) as hand:
+        hand.open()
+        assert hand.settings["flx_v_o_2"] == pytest.approx(cal.v_o[1])

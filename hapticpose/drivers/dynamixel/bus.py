@@ -382,7 +382,7 @@ class DynamixelBus:
                          ) -> dict[int, tuple[list[int], int]]:
         """Protocol 2.0 SYNC_READ; returns ``{id: (data, error_byte)}``. Retries the whole read."""
         with self._lock:
-            kind, bad = "timeout", ids[0]
+            kind, failed = "timeout", []
             for attempt in self._attempts():
                 if attempt:
                     self.stats.retries += 1
@@ -402,12 +402,18 @@ class DynamixelBus:
                             and not self._is_command_error(error):
                         res = COMM_RX_CORRUPT
                     if res != COMM_SUCCESS:
-                        kind, bad = self._count_failure(res), sid
+                        kind = self._count_failure(res)
+                        failed.append(sid)
                         break
                     replies[sid] = (list(data), error)
                 else:
                     return replies
-            raise self._comm_error(bad, kind, f"SYNC_READ {size} bytes at {address}")
+            # Name the servo that failed most often (a reply cut short by a slow host can make
+            # a healthy servo miss once), and every servo that failed at all.
+            worst = max(dict.fromkeys(failed or [ids[0]]), key=failed.count)
+            others = sorted(set(failed) - {worst})
+            also = f"; also failed: servo {', '.join(map(str, others))}" if others else ""
+            raise self._comm_error(worst, kind, f"SYNC_READ {size} bytes at {address}{also}")
 
     # ------------------------------------------------------------------ public API
     def ping(self, sid: int) -> int:

@@ -42,6 +42,7 @@ class FlxConfig:
         port: serial device (``/dev/ttyUSB1`` or an emulator's pty).
         baudrate: the firmware's rate (115200).
         read_timeout_s: pyserial read timeout (bounds how fast `stop` returns).
+        write_timeout_s: pyserial write timeout for host commands.
         reconnect_interval_s: wait between attempts to reopen a lost port.
         buffer_size: samples kept in the ring buffer.
         max_age_s: `latest` refuses samples older than this.
@@ -51,6 +52,7 @@ class FlxConfig:
     port: str
     baudrate: int = 115200
     read_timeout_s: float = 0.02
+    write_timeout_s: float = 0.5
     reconnect_interval_s: float = 0.1
     buffer_size: int = 512
     max_age_s: float = 0.25
@@ -176,7 +178,7 @@ class FlxReader:
         try:
             ser = serial.Serial(self.config.port, self.config.baudrate,
                                 timeout=self.config.read_timeout_s,
-                                write_timeout=self.config.read_timeout_s)
+                                write_timeout=self.config.write_timeout_s)
         except (serial.SerialException, OSError, ValueError):
             return False
         with self._ser_lock:
@@ -299,8 +301,8 @@ class FlxReader:
             if ser is None:
                 raise FlxError(f"FlX sensor on {self.config.port} is disconnected")
             try:
+                # No flush(): tcdrain has no timeout and would hang on a stalled USB device.
                 ser.write(COMMANDS[command])
-                ser.flush()
             except (serial.SerialException, OSError, termios.error) as exc:
                 raise FlxError(f"FlX sensor on {self.config.port}: write failed ({exc})") from None
 
