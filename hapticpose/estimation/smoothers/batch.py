@@ -127,3 +127,64 @@ class BatchSmoother(Smoother):
         mean, cov = smooth_arrays(arrays, self.cfg, glance)
         ms = 1e3 * (time.perf_counter() - start) / len(episode)
         return Trajectory(mean=mean, cov=cov, ms_per_step=ms)
+
+
+@dataclass(frozen=True)
+class SmoothFileConfig:
+    """``hapticpose smooth``: one logged episode file through the batch smoother.
+
+    Attributes:
+        log: episode file (published pickle or the project's store ``.npz``).
+        models: trained model directory.
+        out: output ``.npz`` path (default: ``<log stem>.smoothed.npz`` in the working directory).
+        glance: use the logged true pose of row 0 as the initial glance.
+        options: fusion options (`FusionConfig.from_options`).
+    """
+
+    log: str
+    models: str
+    out: str | None = None
+    glance: bool = False
+    options: dict = field(default_factory=dict)
+
+
+def smooth_file(cfg: SmoothFileConfig) -> dict[str, Any]:
+    """Smooth one logged episode and write ``time`` (T,), ``mean`` (T, 3) [x_mm, y_mm, θ_rad],
+    ``cov`` (T, 3, 3) and ``source`` to an npz (atomically).
+
+    Returns:
+        A summary: rows, output path, wall time, and the metrics when the log has a true pose.
+    """
+    import io
+    from pathlib import Path
+
+    from hapticpose.data.loader import read_any_episode
+    from hapticpose.data.store import atomic_write_bytes
+    from hapticpose.estimation.metrics import summarize_errors
+    from hapticpose.estimation.models import ModelSet
+
+    path = Path(cfg.log).absolute()
+    if not path.is_file():
+        raise SmootherError(f"{path}: no such episode file")
+    episode = read_any_episode(path)
+    models = ModelSet.load(cfg.models)
+    glance = None
+    if cfg.glance or models.feature_set.glance:
+        if episode.pose is None:
+            raise SmootherError(f"{path}: the glance needs the logged true pose of row 0, "
+                                f"this episode has none")
+        glance = np.array(episode.pose[0])
+    smoother = BatchSmoother.from_models(models, **cfg.options)
+    start = time.perf_counter()
+    traj = smoother.estimate(episode, glance)
+    wall_s = time.perf_counter() - start
+    out = Path(cfg.out) if cfg.out else Path.cwd() / f"{path.stem}.smoothed.npz"
+    buf = io.BytesIO()
+    np.savez(buf, source=np.array(str(path)), time=episode.time, mean=traj.mean, cov=traj.cov)
+    atomic_write_bytes(out, buf.getvalue())
+    summary: dict[str, Any] = {"source": str(path), "rows": len(episode), "out": str(out),
+                               "wall_s": wall_s, "glance": glance is not None}
+    if episode.pose is not None:
+        summary["metrics"] = summarize_errors(traj.mean, traj.cov, episode.pose,
+                                              1e3 * wall_s / len(episode))
+    return summary
