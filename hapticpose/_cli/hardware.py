@@ -187,12 +187,12 @@ def emulate(cfg: EmulateConfig) -> int:
                 raise CliError(f"emulate: {exc}") from None
             devices.append(dxl)
             print(f"dynamixel (Protocol {cfg.protocol:g}, ids {','.join(map(str, cfg.ids))}): "
-                  f"{dxl.path}", flush=True)
+                  f"{dxl.path} (-> {dxl.device_path})", flush=True)
         if cfg.device in ("flx", "hand"):
             flx = FlxEmulator(rate_hz=cfg.rate_hz, rng=np.random.default_rng(cfg.seed),
                               link_dir=cfg.link_dir).start()
             devices.append(flx)
-            print(f"flx ({cfg.rate_hz:g} Hz): {flx.path}", flush=True)
+            print(f"flx ({cfg.rate_hz:g} Hz): {flx.path} (-> {flx.device_path})", flush=True)
         if cfg.write_config:
             if cfg.device != "hand":
                 raise CliError("--write-config needs the 'hand' emulator")
