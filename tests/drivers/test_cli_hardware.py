@@ -107,3 +107,26 @@ def test_emulate_bad_model(tmp_path):
         capture_output=True, text=True, timeout=30)
     assert proc.returncode == 1
     assert "speaks Protocol 2.0, not 1.0" in proc.stderr
+
+
+def test_emulate_runs_until_ctrl_c(tmp_path):
+    import signal
+    import time
+
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "hapticpose", "emulate", "flx", "--link-dir", str(tmp_path)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    try:
+        line = proc.stdout.readline()  # the path is printed once the pty is up
+        assert f"{tmp_path}/flx" in line
+        time.sleep(0.3)
+        assert proc.poll() is None  # still running
+        proc.send_signal(signal.SIGINT)
+        proc.communicate(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0
+    assert not (tmp_path / "flx").exists()
