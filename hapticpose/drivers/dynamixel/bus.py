@@ -60,6 +60,7 @@ class BusConfig:
         timeout_ms: per-packet reply timeout; ``None`` uses the SDK formula
             (bytes × byte time + 2 × latency + 2 ms).
         retries: extra attempts after a timeout or corrupt reply (each one is counted).
+        retry_flush_ms: before a retry, wait this long and discard any late reply.
     """
 
     port: str
@@ -70,6 +71,7 @@ class BusConfig:
     latency_timer_ms: float = 16.0
     timeout_ms: float | None = None
     retries: int = 2
+    retry_flush_ms: float = 2.0
 
     def validate(self) -> None:
         """Raise `BusConfigError` on a bad field."""
@@ -260,6 +262,17 @@ class DynamixelBus:
             # The SDK indexes into short or garbled status packets without checking.
             return None
 
+    def _before_retry(self) -> None:
+        # A late reply to the failed attempt must not be taken as the answer to the retry:
+        # wait for it to arrive, then discard it.
+        self.stats.retries += 1
+        if self.config.retry_flush_ms > 0:
+            time.sleep(self.config.retry_flush_ms / 1e3)
+        try:
+            self._port.clearPort()
+        except self._serial_errors as exc:
+            raise PortError(f"{self.config.port}: link lost ({exc})") from None
+
     def _attempts(self) -> range:
         return range(self.config.retries + 1)
 
@@ -336,7 +349,7 @@ class DynamixelBus:
             kind = "timeout"
             for attempt in self._attempts():
                 if attempt:
-                    self.stats.retries += 1
+                    self._before_retry()
                 self.stats.transactions += 1
                 out = self._sdk_call(self._ph.readTxRx, self._port, sid, address, size)
                 if out is None:
@@ -363,7 +376,7 @@ class DynamixelBus:
             kind = "timeout"
             for attempt in self._attempts():
                 if attempt:
-                    self.stats.retries += 1
+                    self._before_retry()
                 self.stats.transactions += 1
                 out = self._sdk_call(self._ph.writeTxRx, self._port, sid, address, len(data), data)
                 if out is None:
@@ -385,7 +398,7 @@ class DynamixelBus:
             kind, failed = "timeout", []
             for attempt in self._attempts():
                 if attempt:
-                    self.stats.retries += 1
+                    self._before_retry()
                 self.stats.transactions += 1
                 result = self._sdk_call(self._ph.syncReadTx, self._port, address, size,
                                         list(ids), len(ids), False)
@@ -427,7 +440,7 @@ class DynamixelBus:
             kind = "timeout"
             for attempt in self._attempts():
                 if attempt:
-                    self.stats.retries += 1
+                    self._before_retry()
                 self.stats.transactions += 1
                 out = self._sdk_call(self._ph.ping, self._port, sid)
                 if out is None:
@@ -553,7 +566,7 @@ class DynamixelBus:
             kind = "timeout"
             for attempt in self._attempts():
                 if attempt:
-                    self.stats.retries += 1
+                    self._before_retry()
                 self.stats.transactions += 1
                 out = self._sdk_call(self._ph.reboot, self._port, sid)
                 if out is None:
