@@ -1,11 +1,17 @@
 """Speed of the MuJoCo hand: control steps/s, physics steps/s, real-time factor, 500-step episode.
 
 Usage: python benchmarks/sim.py [--object NAME] [--steps 500] [--repeats 3] [--collect 10]
+       python benchmarks/sim.py --observation SIM_TRAIN SIM_TEST [--real DIR]
 
 The 500-step episode is a grasp followed by 500 control steps of a rolling back-and-forth plan
 (re-grasping if the object drops, so exactly 500 steps are timed). Wall and CPU (process) time
 are both printed: the machine is shared, and CPU time is the steadier figure. ``--collect``
 also times `iter_episodes` (the `sim collect` protocol) on that many episodes.
+
+``--observation`` instead measures how hard the simulated data is: a per-step sklearn MLP from
+the six features (set 7) to the pose, trained on one store and scored on another (episode-wise
+by construction: different seeds), and the same model on the published cyl30 data with a seeded
+episode-wise 75/25 split, so the two figures can be compared.
 """
 
 from __future__ import annotations
@@ -50,6 +56,62 @@ def time_episode(object_name: str, steps: int, seed: int) -> dict:
             "real_time_factor": sim_time / wall, "regrasps": regrasps}
 
 
+def _xy_theta(episodes) -> tuple[np.ndarray, np.ndarray]:  # noqa: ANN001
+    x = np.concatenate([e.features for e in episodes])
+    y = np.concatenate([e.pose for e in episodes])
+    # θ as (cos, sin) so the regression never sees the wrap.
+    return x, np.column_stack([y[:, :2], np.cos(y[:, 2]), np.sin(y[:, 2])])
+
+
+def observation_rmse(train, test, seed: int = 0) -> dict:  # noqa: ANN001
+    """Per-step MLP (features set 7 → pose) trained on ``train``, scored on ``test`` episodes."""
+    from sklearn.neural_network import MLPRegressor
+    from sklearn.preprocessing import StandardScaler
+
+    xtr, ytr = _xy_theta(train)
+    xte, yte = _xy_theta(test)
+    sx, sy = StandardScaler().fit(xtr), StandardScaler().fit(ytr)
+    mlp = MLPRegressor(hidden_layer_sizes=(64, 64), max_iter=300, early_stopping=True,
+                       random_state=seed).fit(sx.transform(xtr), sy.transform(ytr))
+    pred = sy.inverse_transform(mlp.predict(sx.transform(xte)))
+    err = np.linalg.norm(pred[:, :2] - yte[:, :2], axis=1)
+    dth = np.arctan2(pred[:, 3], pred[:, 2]) - np.arctan2(yte[:, 3], yte[:, 2])
+    dth = (dth + np.pi) % (2 * np.pi) - np.pi
+    base = np.linalg.norm(yte[:, :2] - ytr[:, :2].mean(axis=0), axis=1)
+    return {"train_rows": len(xtr), "test_rows": len(xte),
+            "position_rmse_mm": float(np.sqrt(np.mean(err**2))),
+            "position_rmse_per_axis_mm": float(np.sqrt(np.mean(err**2)) / np.sqrt(2)),
+            "orientation_rmse_deg": float(np.degrees(np.sqrt(np.mean(dth**2)))),
+            "constant_baseline_rmse_mm": float(np.sqrt(np.mean(base**2)))}
+
+
+def _print_obs(label: str, r: dict) -> None:
+    print(f"  {label}: {r['train_rows']} train / {r['test_rows']} test rows: position RMSE "
+          f"{r['position_rmse_mm']:.2f} mm Euclidean ({r['position_rmse_per_axis_mm']:.2f} mm "
+          f"per axis), θ RMSE {r['orientation_rmse_deg']:.2f}°; predicting the mean: "
+          f"{r['constant_baseline_rmse_mm']:.2f} mm")
+
+
+def observation_check(train_dir: str, test_dir: str, real_dir: str | None) -> dict:
+    """Print and return the observation-model figures on sim data (and on the real cyl30)."""
+    from hapticpose.data import DEFAULT_DATA_DIR, load_episodes
+
+    out = {"sim": observation_rmse(load_episodes([train_dir]).episodes,
+                                   load_episodes([test_dir]).episodes)}
+    print("per-step MLP(64, 64) on features set 7 (q, L, F) → pose:")
+    _print_obs("simulated", out["sim"])
+    real = real_dir or str(DEFAULT_DATA_DIR / "rollout_plans" / "cyl30")
+    from pathlib import Path
+
+    if Path(real).exists():
+        eps = load_episodes([real]).episodes
+        order = np.random.default_rng(0).permutation(len(eps))
+        cut = int(0.75 * len(eps))
+        out["real"] = observation_rmse([eps[i] for i in order[:cut]], [eps[i] for i in order[cut:]])
+        _print_obs(f"published ({Path(real).name}, episode-wise 75/25)", out["real"])
+    return out
+
+
 def main(argv: list[str] | None = None) -> dict:
     """Run the benchmark and print the figures; returns them."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -57,7 +119,12 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--steps", type=int, default=500)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--collect", type=int, default=10, help="episodes for the collection timing (0: skip)")
+    ap.add_argument("--observation", nargs=2, metavar=("SIM_TRAIN", "SIM_TEST"), default=None,
+                    help="measure the observation model on two simulated stores instead")
+    ap.add_argument("--real", default=None, help="published data folder for --observation")
     args = ap.parse_args(argv)
+    if args.observation:
+        return observation_check(*args.observation, args.real)
     runs = [time_episode(args.object, args.steps, seed) for seed in range(args.repeats)]
     best = min(runs, key=lambda r: r["episode_wall_s"])
     print(f"object {args.object}, {args.steps}-step episode, best of {args.repeats} "

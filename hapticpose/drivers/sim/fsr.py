@@ -45,7 +45,7 @@ class FsrConfig:
     """
 
     preload_n: tuple[float, float] = (0.30, 0.42)
-    transmission_n_per_rad: float = 8.0
+    transmission_n_per_rad: float = 11.0
     conductance_1n_s: float = 1.0e-4
     exponent: float = 0.9
     actuation_force_n: float = 0.05

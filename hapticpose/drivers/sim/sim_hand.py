@@ -45,6 +45,7 @@ class SimConfig:
         grasp_rate: normalised set-point increase per control step near the closing load.
         grasp_rate_fast: the same while the load is below ``grasp_slow_below × closing load``.
         grasp_slow_below: fraction of the closing load where closing slows down.
+        grasp_speed_spread: relative std of each finger's closing speed, drawn per grasp.
         grasp_max_steps: give up closing after this many control steps.
         settle_steps: control steps after the grasp before the episode starts (not logged).
         grasp_attempts: re-try a failed grasp this often before raising.
@@ -73,6 +74,7 @@ class SimConfig:
     grasp_rate: float = 0.0016
     grasp_rate_fast: float = 0.006
     grasp_slow_below: float = 0.5
+    grasp_speed_spread: float = 0.06
     grasp_max_steps: int = 400
     settle_steps: int = 5
     grasp_attempts: int = 5
@@ -254,13 +256,16 @@ class SimHand(Hand):
         self._load_state = np.zeros(2)
         self.sensor.zero(self.pad_deflection_rad())
         closed = np.zeros(2, dtype=bool)
+        # The two servos never close at quite the same speed: the first finger to touch pushes
+        # the object off-centre before the other arrives (the published first x has 2.6 mm std).
+        speed = np.clip(1.0 + self.rng.normal(0.0, cfg.grasp_speed_spread, 2), 0.3, 2.0)
         try:
             for _ in range(cfg.grasp_max_steps):
                 # Each finger closes until its own load reaches the closing load.
                 # Fast until the fingers meet resistance, then slowly up to the closing load.
                 load = self.tension_n() * cfg.load_units_per_newton
                 rate = np.where(load < cfg.grasp_slow_below * cfg.closing_load_units,
-                                cfg.grasp_rate_fast, cfg.grasp_rate)
+                                cfg.grasp_rate_fast, cfg.grasp_rate) * speed
                 self._setpoint = self._setpoint + np.where(closed, 0.0, rate)
                 self._set_ctrl()
                 self._step(self._substeps)
