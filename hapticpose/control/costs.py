@@ -82,6 +82,27 @@ def expected_cost(position: torch.Tensor, cov: torch.Tensor, goal: torch.Tensor)
     return (dist2 + trace).sum(-1)
 
 
+def support_penalty(features: torch.Tensor, low: torch.Tensor, high: torch.Tensor,
+                    weight_mm2: float) -> torch.Tensor:
+    """Cost of predicted features leaving the band the logged data held the object in, (m,).
+
+    ``weight_mm2 · Σ_τ Σ_j (excess_τj / width_j)²`` where ``excess`` is how far feature j is
+    outside [low_j, high_j] and ``width = high − low``: leaving the band by 10% of its width costs
+    ``weight_mm2 / 100`` mm², like a goal distance. Columns with ``low = −inf, high = inf`` are
+    free.
+
+    Args:
+        features: (m, H, 6) predicted features.
+        low: (6,) lower edge (e.g. the 2% quantile of the loads in held rows).
+        high: (6,) upper edge.
+        weight_mm2: weight.
+    """
+    width = torch.where(torch.isfinite(high - low), high - low, torch.ones_like(high))
+    excess = torch.relu(low - features) + torch.relu(features - high)
+    excess = torch.where(torch.isfinite(excess), excess, torch.zeros_like(excess))
+    return weight_mm2 * ((excess / width) ** 2).sum(-1).sum(-1)
+
+
 def region95_radius_mm(cov_position: np.ndarray) -> float:
     """Radius (mm) of the smallest disc about the mean holding the 95% ellipse of a (2, 2) cov."""
     cov_position = np.asarray(cov_position, dtype=np.float64)

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from hapticpose.control.base import Controller
-from hapticpose.control.costs import ShootingCost
+from hapticpose.control.costs import ShootingCost, support_penalty
 from hapticpose.control.rollout import FeatureBuffer, RolloutModel, rollout
 
 
@@ -75,6 +75,8 @@ class ModelPredictiveController(Controller):
         self.goal = torch.zeros(2)
         self.goal_mm = np.zeros(2)
         self.glance: torch.Tensor | None = None
+        #: Optional (low (6,), high (6,), weight mm²): penalise leaving the data's feature band.
+        self.feature_band: tuple[torch.Tensor, torch.Tensor, float] | None = None
         #: (H, 2) predicted positions of the last chosen sequence (for plots and tests).
         self.last_plan: np.ndarray | None = None
         self.last_cost: float = float("nan")
@@ -90,6 +92,17 @@ class ModelPredictiveController(Controller):
             np.asarray(glance, dtype=np.float32).reshape(3))
         self.buffer.reset()
         self.last_plan = None
+
+    def set_feature_band(self, low: np.ndarray, high: np.ndarray, weight_mm2: float) -> None:
+        """Add `support_penalty` to the cost (keep predicted loads where the data held it)."""
+        self.feature_band = (torch.as_tensor(np.asarray(low, np.float32)),
+                             torch.as_tensor(np.asarray(high, np.float32)), float(weight_mm2))
+
+    def band_cost(self, features: torch.Tensor) -> torch.Tensor | float:
+        """`support_penalty` of predicted (m, H, 6) features, or 0 without a band."""
+        if self.feature_band is None:
+            return 0.0
+        return support_penalty(features, *self.feature_band)
 
     def uniform_actions(self, n: int, horizon: int) -> torch.Tensor:
         """(n, H, 2) actions uniform within the bounds."""
@@ -136,7 +149,7 @@ class RandomShootingMPC(ModelPredictiveController):
         res = rollout(self.model, buffer, actions, self.glance, with_critic=self.cost.uses_critic)
         shift = self.position_shift(buffer, mean, self.cfg.correct_bias)
         position = res.pose[..., :2] + shift
-        costs = self.cost(position, res.sigma, self.goal)
+        costs = self.cost(position, res.sigma, self.goal) + self.band_cost(res.features)
         best = int(torch.argmin(costs))
         self.last_plan = position[best].numpy().astype(np.float64)
         self.last_cost = float(costs[best])

@@ -115,7 +115,7 @@ class CovarianceAwareMPC(ModelPredictiveController):
             jac = observe_jacobian(self.model, buffer, self.glance)[:2]        # (2, 6)
             # J diag(v) Jᵀ for every (m, H): einsum keeps it one batched op.
             prior = prior + torch.einsum("ij,mhj,kj->mhik", jac, res.feature_var, jac)
-        costs = self.cost(position, prior, res.sigma, self.goal)
+        costs = self.cost(position, prior, res.sigma, self.goal) + self.band_cost(res.features)
         best = int(torch.argmin(costs))
         self.last_plan = position[best].numpy().astype(np.float64)
         self.last_cost = float(costs[best])

@@ -54,6 +54,10 @@ class ReachConfig:
             random-action episodes are collected in the simulator with a seed of its own.
         workspace_episodes: how many to collect in that last case.
         bf16: run the networks of the MPC rollouts in bfloat16 autocast (state kept float32).
+        band_controllers: MPC variants whose cost also keeps the predicted actuator loads inside
+            the band the workspace data held the object in (`feature_band`; drops and overloads
+            happen outside it).
+        band_weight_mm2: weight of that penalty (`costs.support_penalty`).
     """
 
     models: Path
@@ -70,6 +74,8 @@ class ReachConfig:
     workspace_data: tuple[Path, ...] = field(default_factory=tuple)
     workspace_episodes: int = 20
     bf16: bool = True
+    band_controllers: tuple[str, ...] = ("mpc-cov",)
+    band_weight_mm2: float = 1000.0
 
     def __post_init__(self) -> None:
         if self.controller not in CONTROLLERS:
@@ -123,6 +129,27 @@ def _manifest_data_paths(manifest: dict) -> list[Path]:
     return [Path(v) for v in paths if isinstance(v, str) and Path(v).exists()]
 
 
+def feature_band(episodes: Sequence[Episode], trim_end_steps: int = 10,
+                 quantiles: tuple[float, float] = (0.02, 0.98)) -> tuple[np.ndarray, np.ndarray]:
+    """(low (6,), high (6,)): the 2–98% band of the actuator loads in rows with the object held.
+
+    Rows within ``trim_end_steps`` of a drop/overload end are left out; angles and FlX readings
+    are unconstrained (±inf).
+    """
+    rows = []
+    for ep in episodes:
+        f = ep.features
+        if ep.end_reason in ("drop", "load"):
+            f = f[:max(len(f) - trim_end_steps, 0)]
+        rows.append(f)
+    x = np.concatenate(rows) if rows else np.zeros((0, 6))
+    low, high = np.full(6, -np.inf), np.full(6, np.inf)
+    if len(x):
+        low[2:4] = np.quantile(x[:, 2:4], quantiles[0], axis=0)
+        high[2:4] = np.quantile(x[:, 2:4], quantiles[1], axis=0)
+    return low, high
+
+
 def workspace_episodes(cfg: ReachConfig, manifest: dict) -> tuple[list[Episode], str]:
     """Episodes whose visited poses define the goal workspace, and where they came from."""
     from hapticpose.data import load_episodes
@@ -162,12 +189,19 @@ def reach(cfg: ReachConfig, progress: bool = True) -> tuple[dict, list[ReachOutc
     def make_hand(i: int) -> Hand:
         return SimHand(cfg.object_name, seed=cfg.seed * 1000 + i)
 
+    band = feature_band(episodes)
+
     def make_ctrl(hand: Hand) -> Controller:
-        return make_controller(cfg.controller, model, hand, seed=cfg.seed,
+        ctrl = make_controller(cfg.controller, model, hand, seed=cfg.seed,
                                samples=cfg.samples, horizon=cfg.horizon,
                                goal_epsilon_mm=cfg.goal_epsilon_mm,
                                tolerance_mm=cfg.tolerance_mm, initial_features=initial,
                                max_steps=cfg.max_steps, servo_signs=signs)
+        if cfg.controller in cfg.band_controllers:
+            target = ctrl.planner if isinstance(ctrl, OpenLoop) else ctrl
+            if hasattr(target, "set_feature_band"):
+                target.set_feature_band(band[0], band[1], cfg.band_weight_mm2)
+        return ctrl
 
     t0 = time.perf_counter()
     if progress:
@@ -188,6 +222,8 @@ def reach(cfg: ReachConfig, progress: bool = True) -> tuple[dict, list[ReachOutc
                     "samples": cfg.samples, "horizon": cfg.horizon, "seed": cfg.seed,
                     "goal_workspace": {"source": source, **sampler.info},
                     "servo_signs": list(signs),
+                    "load_band": ([band[0][2:4].tolist(), band[1][2:4].tolist()]
+                                  if cfg.controller in cfg.band_controllers else None),
                     "wall_s": time.perf_counter() - t0})
     return summary, outcomes
 

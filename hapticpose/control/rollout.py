@@ -83,6 +83,8 @@ class ModelSetRolloutModel(RolloutModel):
         self.uses_glance = bool(getattr(models.feature_set, "glance", False))
         self._has_std = callable(getattr(models, "torch_transition_std", None))
         self.bf16 = bool(bf16)
+        self.fused = FusedDeltaEnsemble.try_build(
+            getattr(models, "transition", None), torch.bfloat16 if self.bf16 else torch.float32)
         obs = getattr(models, "observation", None)
         # Neural Γ (net + pose coder) can be decoded in float32 after a bf16 network pass.
         self._net_observe = obs is not None and hasattr(obs, "net") and hasattr(obs, "coder")
@@ -92,6 +94,8 @@ class ModelSetRolloutModel(RolloutModel):
 
     def transition(self, history: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """See `RolloutModel.transition`."""
+        if self.fused is not None:
+            return self.fused(history, action)[0]
         with self._autocast():
             return self.models.torch_transition(history, action).float()
 
@@ -108,6 +112,8 @@ class ModelSetRolloutModel(RolloutModel):
         """See `RolloutModel.transition_with_var`."""
         # ModelSet's torch_transition and torch_transition_std each run the whole ensemble;
         # its transition model's torch_predict returns both from one pass.
+        if self.fused is not None:
+            return self.fused(history, action)
         inner = getattr(getattr(self.models, "transition", None), "torch_predict", None)
         if callable(inner):
             with self._autocast():
@@ -150,6 +156,79 @@ class ModelSetRolloutModel(RolloutModel):
             if self.uses_glance:
                 return self.models.torch_critic_sigma(window, glance).float()
             return self.models.torch_critic_sigma(window).float()
+
+
+class FusedDeltaEnsemble:
+    """The MLP transition ensemble evaluated with one batched matmul per layer over its members.
+
+    `MLPTransition.torch_predict` loops over E member networks (about 20 small ops each); at
+    B = 1000 the op overhead, not the arithmetic, dominates a rollout. This evaluates the same
+    members (their own weights, their shared input standardisation) as (E, B, ·) `baddbmm`s and
+    combines them exactly as `MLPTransition.torch_predict` does (mean of member means; mean
+    member variance plus the members' spread). Built only when the members have that structure
+    (Linear/ReLU/Dropout bodies, identical standardisation); `tests/control` checks it against
+    ``torch_predict``.
+    """
+
+    _STATS = ("diff_mean", "diff_scale", "cur_mean", "cur_scale", "act_mean", "act_scale")
+
+    def __init__(self, transition: Any, dtype: torch.dtype = torch.float32):
+        members = list(transition.members)
+        first = members[0]
+        self.columns = first.columns
+        self.stats = {k: getattr(first, k).float() for k in self._STATS}
+        self.delta_scale = torch.as_tensor(np.asarray(transition.delta_scale), dtype=torch.float32)
+        self.dtype = dtype
+        self.layers: list[tuple[torch.Tensor, torch.Tensor] | None] = []
+        bodies = [list(m.body) for m in members]
+        for layer_group in zip(*bodies, strict=True):
+            kind = type(layer_group[0])
+            if kind is torch.nn.Linear:
+                w = torch.stack([m.weight.detach().T for m in layer_group]).to(dtype)
+                b = torch.stack([m.bias.detach()[None] for m in layer_group]).to(dtype)
+                self.layers.append((w, b))
+            elif kind is torch.nn.ReLU:
+                self.layers.append(None)
+            elif kind is not torch.nn.Dropout:
+                raise TypeError(f"unsupported layer {kind.__name__}")
+
+    @classmethod
+    def try_build(cls, transition: Any, dtype: torch.dtype = torch.float32
+                  ) -> FusedDeltaEnsemble | None:
+        """The fused ensemble, or ``None`` when ``transition`` is not an MLP ensemble like that."""
+        members = getattr(transition, "members", None)
+        if not members or not hasattr(transition, "delta_scale"):
+            return None
+        try:
+            first = members[0]
+            for m in members[1:]:
+                for k in cls._STATS + ("columns",):
+                    if not torch.equal(getattr(m, k), getattr(first, k)):
+                        return None
+            if any(m.training for m in members):
+                return None
+            return cls(transition, dtype)
+        except (AttributeError, TypeError, ValueError):
+            return None
+
+    def __call__(self, history: torch.Tensor, action: torch.Tensor
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, k+1, 6), (B, 2) → (mean (B, 6), var (B, 6)) float32."""
+        st = self.stats
+        with torch.no_grad():
+            h = history.float().index_select(-1, self.columns)
+            diff = ((h[:, 1:] - h[:, :-1]) - st["diff_mean"]) / st["diff_scale"]
+            cur = (h[:, -1] - st["cur_mean"]) / st["cur_scale"]
+            act = (action.float() - st["act_mean"]) / st["act_scale"]
+            x = torch.cat([diff.reshape(h.shape[0], -1), cur, act], dim=-1).to(self.dtype)
+            x = x.unsqueeze(0).expand(len(self.layers) and self.layers[0][0].shape[0], -1, -1)
+            for layer in self.layers:
+                x = torch.relu(x) if layer is None else torch.baddbmm(layer[1], x, layer[0])
+            outs = x.float()
+            means = outs[..., :6] * self.delta_scale
+            var = (torch.exp(outs[..., 6:]) * self.delta_scale ** 2).mean(0) + \
+                means.var(0, unbiased=False)
+            return means.mean(0), var
 
 
 @dataclass(frozen=True)

@@ -163,15 +163,22 @@ class GoalSampler:
 
     @classmethod
     def from_episodes(cls, episodes: Sequence[Episode], goal_min_mm: float = 6.0,
-                      goal_max_mm: float = 15.0, coverage_mm: float = 1.5) -> GoalSampler:
+                      goal_max_mm: float = 15.0, coverage_mm: float = 1.5,
+                      trim_end_steps: int = 10) -> GoalSampler:
         """Pool displacements and visited positions of ``episodes``.
 
-        ``goal_max_mm`` is lowered to the 90th percentile of the displacements the data reached,
-        so goals stay within what random actions did from a grasp.
+        The last ``trim_end_steps`` rows of episodes that ended in a drop or overload are left
+        out (the object is falling or being squeezed there, not held). ``goal_max_mm`` is lowered
+        to the 90th percentile of the displacements the data reached, so goals stay within what
+        random actions did from a grasp.
         """
         disp, vis = [], []
         for ep in episodes:
+            if ep.pose is None:
+                continue
             p = np.asarray(ep.pose[:, :2], dtype=np.float64)
+            if getattr(ep, "end_reason", None) in ("drop", "load"):
+                p = p[:max(len(p) - trim_end_steps, 0)]
             if len(p) < 2 or not np.isfinite(p).all():
                 continue
             disp.append(p[1:] - p[0])

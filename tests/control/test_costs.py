@@ -75,3 +75,39 @@ def test_region95():
     full[2, 2] = 1.0
     assert region95_inside(np.array([1.0, 0.0, 0.0]), full, np.zeros(2), 4.0)      # 1 + 2.45
     assert not region95_inside(np.array([2.0, 0.0, 0.0]), full, np.zeros(2), 4.0)  # 2 + 2.45
+
+
+def test_support_penalty():
+    from hapticpose.control.costs import support_penalty
+
+    low = torch.tensor([-float("inf"), -float("inf"), -100.0, 20.0, -float("inf"), -float("inf")])
+    high = torch.tensor([float("inf"), float("inf"), -20.0, 100.0, float("inf"), float("inf")])
+    f = torch.zeros((3, 2, 6))
+    f[:, :, 2], f[:, :, 3] = -50.0, 50.0          # inside: free
+    f[1, 1, 3] = 108.0                             # 10% of the 80-unit width above the band
+    f[2, 0, 0] = 1e6                               # unconstrained column
+    pen = support_penalty(f, low, high, 1000.0)
+    torch.testing.assert_close(pen, torch.tensor([0.0, 10.0, 0.0]))
+
+
+def test_band_keeps_mpc_inside_loads():
+    """With a band on feature 1 (the toy's y), MPC stops short of a goal outside the band."""
+    from hapticpose.control.mpc import MPCConfig, RandomShootingMPC
+    from hapticpose.drivers.base import Hand
+    from tests.control.toy import LinearToyModel
+
+    ctrl = RandomShootingMPC(LinearToyModel(), MPCConfig(samples=500), Hand.action_low,
+                             Hand.action_high)
+    low = np.full(6, -np.inf)
+    high = np.full(6, np.inf)
+    high[1] = 0.05                                  # y ≤ 5 mm in toy units
+    low[1] = -0.05
+    ctrl.set_feature_band(low, high, 1e5)
+    ctrl.reset(np.array([0.0, 20.0]))
+    feats, ys = np.zeros(6), []
+    for _ in range(20):
+        a = ctrl.act(feats, np.array([feats[0] * 100, feats[1] * 100, 0.0]), np.eye(3))
+        feats = feats.copy()
+        feats[:2] += a
+        ys.append(feats[1] * 100)
+    assert max(ys) < 6.0 and ys[-1] > 3.0
