@@ -321,3 +321,24 @@ def test_reboot_clears_a_hardware_error(protocol, dxl, bus):
     bus.reboot(1)
     assert bus.read_state().position.shape == (2,)
     assert dxl.torque()[1] == 0  # comes back with torque off, like the real servo
+
+
+def test_late_reply_is_discarded_not_taken_for_the_next_answer(protocol, dxl):
+    """A reply arriving after the timeout must not answer the retry or the next read."""
+    cfg = bus_config(dxl, latency_timer_ms=2.0, retries=2, retry_flush_ms=100.0)
+    with DynamixelBus(cfg) as b:
+        b.set_torque(False)
+        mem = dxl.servos[1].memory
+        addr = dxl.servos[1].table.address(Register.GOAL_POSITION)[0]
+        size = dxl.servos[1].table.address(Register.GOAL_POSITION)[1]
+        mem[addr:addr + size] = (111).to_bytes(size, "little")
+        dxl.faults.late_replies, dxl.faults.late_by_s = 1, 0.06  # far past the ~6 ms timeout
+        # Change the register while the late reply (saying 111) is in flight.
+        import threading
+        threading.Timer(0.03, lambda: mem.__setitem__(slice(addr, addr + size),
+                                                      (222).to_bytes(size, "little"))).start()
+        got = b._read_bytes(1, addr, size)
+        assert int.from_bytes(bytes(got), "little") == 222
+        assert b.stats.retries == 1 and dxl.stats["late"] == 1
+        # ...and nothing stale is left for the next transaction.
+        assert int.from_bytes(bytes(b._read_bytes(1, addr, size)), "little") == 222

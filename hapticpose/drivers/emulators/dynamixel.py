@@ -84,12 +84,15 @@ class DynamixelFaults:
         corrupt_replies: the next N status packets get a wrong CRC / checksum.
         silent_ids: servos that never answer (missing from the bus).
         garbage_replies: replace the next status packets by these raw byte strings.
+        late_replies: the next N status packets are sent ``late_by_s`` late (past the timeout).
     """
 
     drop_replies: int = 0
     corrupt_replies: int = 0
     silent_ids: set[int] = field(default_factory=set)
     garbage_replies: list[bytes] = field(default_factory=list)
+    late_replies: int = 0
+    late_by_s: float = 0.02
 
 
 class EmulatedServo:
@@ -201,7 +204,8 @@ class DynamixelEmulator(PtyDevice):
         self.firmware_version = firmware_version
         self.parser = PacketParser(self.protocol)
         self.trace: collections.deque[tuple[str, bytes]] = collections.deque(maxlen=trace_limit)
-        self.stats = {"packets": 0, "replies": 0, "dropped": 0, "corrupted": 0, "garbage": 0}
+        self.stats = {"packets": 0, "replies": 0, "dropped": 0, "corrupted": 0, "garbage": 0,
+                      "late": 0}
         self.lock = threading.Lock()
         super().__init__(link_dir=link_dir, name="dxl", tick_s=None)
 
@@ -237,6 +241,13 @@ class DynamixelEmulator(PtyDevice):
             reply = reply[:-1] + bytes([reply[-1] ^ 0x5A])
         self.trace.append(("tx", reply))
         self.stats["replies"] += 1
+        if f.late_replies > 0:
+            f.late_replies -= 1
+            self.stats["late"] += 1
+            timer = threading.Timer(f.late_by_s, self.write, args=(reply,))
+            timer.daemon = True
+            timer.start()
+            return
         self.write(reply)
 
     def _answering(self, sid: int) -> EmulatedServo | None:
