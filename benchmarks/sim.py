@@ -114,11 +114,13 @@ def observation_check(train_dir: str, test_dir: str, real_dir: str | None) -> di
 
 def main(argv: list[str] | None = None) -> dict:
     """Run the benchmark and print the figures; returns them."""
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--object", default="cyl30")
     ap.add_argument("--steps", type=int, default=500)
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--collect", type=int, default=10, help="episodes for the collection timing (0: skip)")
+    ap.add_argument("--collect", type=int, default=10,
+                    help="episodes for the collection timing (0: skip)")
     ap.add_argument("--observation", nargs=2, metavar=("SIM_TRAIN", "SIM_TEST"), default=None,
                     help="measure the observation model on two simulated stores instead")
     ap.add_argument("--real", default=None, help="published data folder for --observation")

@@ -1,4 +1,4 @@
-"""Tests of the FlX pad / FSR model: monotonic map, quantisation, calibration, hysteresis, seeding."""
+"""Tests of the FlX pad / FSR model: monotonic map, calibration, hysteresis, seeding."""
 
 from __future__ import annotations
 
@@ -79,6 +79,6 @@ def test_class_and_pure_functions_agree_without_noise() -> None:
     cfg = FsrConfig(hysteresis_n=0.0, drift_n_per_step=0.0, adc_noise_counts=0.0)
     s = FlxSensor(cfg, np.random.default_rng(0))
     d = np.array([0.02, 0.07])
-    expected = np.floor(adc_counts(fsr_force_n(d, np.asarray(cfg.preload_n), cfg.transmission_n_per_rad),
-                                   s.gain, cfg))
+    force = fsr_force_n(d, np.asarray(cfg.preload_n), cfg.transmission_n_per_rad)
+    expected = np.floor(adc_counts(force, s.gain, cfg))
     np.testing.assert_array_equal(s.raw(d), expected)

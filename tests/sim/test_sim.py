@@ -9,7 +9,13 @@ mujoco = pytest.importorskip("mujoco")
 
 from hapticpose.data import EpisodeStore  # noqa: E402
 from hapticpose.drivers import EpisodeEnded, ReplayHand  # noqa: E402
-from hapticpose.drivers.sim import OBJECTS, CollectConfig, UnknownObjectError, collect, iter_episodes  # noqa: E402
+from hapticpose.drivers.sim import (  # noqa: E402
+    OBJECTS,
+    CollectConfig,
+    UnknownObjectError,
+    collect,
+    iter_episodes,
+)
 from hapticpose.drivers.sim.collect import run_episode  # noqa: E402
 from hapticpose.drivers.sim.objects import object_spec, scene_xml, set_object_mass  # noqa: E402
 from hapticpose.drivers.sim.sim_hand import SimConfig, SimHand, SimulationError  # noqa: E402
@@ -21,7 +27,8 @@ PUBLISHED_MAX = np.array([0.66, 0.66, 23.0, 198.0, 441.0, 577.0])
 
 
 def _warnings(data) -> dict[str, int]:  # noqa: ANN001
-    return {mujoco.mjtWarning(i).name: int(w.number) for i, w in enumerate(data.warning) if w.number}
+    return {mujoco.mjtWarning(i).name: int(w.number)
+            for i, w in enumerate(data.warning) if w.number}
 
 
 @pytest.mark.parametrize("name", list(OBJECTS))
@@ -114,7 +121,7 @@ def test_same_seed_same_episode_and_different_seed_differs() -> None:
     b = list(iter_episodes(cfg))
     c = list(iter_episodes(CollectConfig(object_name="cyl30", episodes=2, seed=8, max_steps=120,
                                          progress=False)))
-    for ea, eb in zip(a, b):
+    for ea, eb in zip(a, b, strict=True):
         np.testing.assert_array_equal(ea.features, eb.features)
         np.testing.assert_array_equal(ea.pose, eb.pose)
         np.testing.assert_array_equal(ea.action, eb.action)
@@ -147,7 +154,7 @@ def test_store_round_trip_and_replay_reproduces_the_logged_episode(tmp_path) -> 
     collect(cfg)
     loaded = EpisodeStore(tmp_path / "store").load()
     assert [e.name for e in loaded] == [e.name for e in originals]
-    for orig, back in zip(originals, loaded):
+    for orig, back in zip(originals, loaded, strict=True):
         for key in ("time", "features", "action", "pose", "setpoint"):
             np.testing.assert_array_equal(getattr(orig, key), getattr(back, key))
         assert back.end_reason == orig.end_reason and back.object == "cyl30"

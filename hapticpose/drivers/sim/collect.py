@@ -132,7 +132,8 @@ def iter_episodes(cfg: CollectConfig) -> Iterator[Episode]:
     plan_rng = np.random.default_rng(plan_seed)
     try:
         for i in range(cfg.episodes):
-            yield run_episode(hand, plan_rng, cfg, f"sim/{cfg.object_name}/seed{cfg.seed}/ep{i:04d}")
+            name = f"sim/{cfg.object_name}/seed{cfg.seed}/ep{i:04d}"
+            yield run_episode(hand, plan_rng, cfg, name)
     finally:
         hand.close()
 

@@ -145,12 +145,16 @@ class FlxSensor:
         actual = adc_counts(pre + w, self.gain, self.cfg) - adc_counts(pre, self.gain, self.cfg)
         return nominal / actual
 
+    def _force(self, deflection_rad: np.ndarray) -> np.ndarray:
+        return fsr_force_n(deflection_rad, np.asarray(self.cfg.preload_n),
+                           self.cfg.transmission_n_per_rad)
+
     def raw(self, deflection_rad: np.ndarray) -> np.ndarray:
         """(2,) one raw 10-bit reading (integers as float) for pad deflections (2,), rad.
 
         Advances the hysteresis, drift and noise state.
         """
-        force = fsr_force_n(deflection_rad, np.asarray(self.cfg.preload_n), self.cfg.transmission_n_per_rad)
+        force = self._force(deflection_rad)
         self._hyst = play_operator(self._hyst, force, self.cfg.hysteresis_n)
         self._drift = self._drift + self.rng.normal(0.0, self.cfg.drift_n_per_step, 2)
         counts = adc_counts(np.maximum(self._hyst + self._drift, 0.0), self.gain, self.cfg)
@@ -158,12 +162,12 @@ class FlxSensor:
         return np.clip(np.floor(counts), 0, ADC_MAX)
 
     def zero(self, deflection_rad: np.ndarray, samples: int = 5) -> None:
-        """Take the baseline (mean of ``samples`` raw readings), as the firmware does with the hand open.
+        """Take the baseline: the mean of ``samples`` raw readings (the firmware, hand open).
 
         Resets the drift: creep restarts from each zeroing.
         """
         self._drift = np.zeros(2)
-        self._hyst = fsr_force_n(deflection_rad, np.asarray(self.cfg.preload_n), self.cfg.transmission_n_per_rad)
+        self._hyst = self._force(deflection_rad)
         self._baseline = np.mean([self.raw(deflection_rad) for _ in range(samples)], axis=0)
 
     def read(self, deflection_rad: np.ndarray) -> np.ndarray:

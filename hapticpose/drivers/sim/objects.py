@@ -1,4 +1,4 @@
-"""The paper's objects as prismatic MuJoCo bodies, and the scene generator that adds one to the hand.
+"""The paper's objects as prismatic MuJoCo bodies, and the scene generator adding one to the hand.
 
 Every object is a prism (axis along z) free in the hand's plane: slide x, slide y, hinge z.
 Non-convex outlines (the crescent, the arbitrary shape) are unions of convex mesh prisms, because
@@ -65,9 +65,10 @@ def _ellipse(a_mm: float, b_mm: float, n: int = 32) -> np.ndarray:
 def _crescent_parts(r_out_mm: float, r_in_mm: float, offset_mm: float, parts: int) -> tuple:
     """Outer disc minus an offset inner disc, cut into ``parts`` convex quads along the arc.
 
-    The inner disc's centre is ``offset_mm`` along +x; the horns point to +x. Each part spans
-    the same angle on the outer and on the inner arc, so it is convex (its inner edge is a chord,
-    which cuts at most the sagitta of the inner arc: under 1 mm for 10 parts).
+    The inner disc's centre is ``offset_mm`` along +x; the horns point to +x (the table turns the
+    crescent by 90° at the grasp, horns toward the fingertips, so both pads press its back).
+    Each part spans the same angle on the outer and on the inner arc, so it is convex (its inner
+    edge is a chord, which cuts at most the sagitta of the inner arc: under 1 mm for 10 parts).
     """
     x_int = (r_out_mm**2 - r_in_mm**2 + offset_mm**2) / (2.0 * offset_mm)
     y_int = np.sqrt(r_out_mm**2 - x_int**2)
@@ -77,9 +78,11 @@ def _crescent_parts(r_out_mm: float, r_in_mm: float, offset_mm: float, parts: in
     psis = np.linspace(psi0, 2.0 * np.pi - psi0, parts + 1)
     out = []
     for i in range(parts):
-        po = [r_out_mm * np.array([np.cos(p), np.sin(p)]) for p in np.linspace(phis[i], phis[i + 1], 4)]
-        pi0 = np.array([offset_mm, 0.0]) + r_in_mm * np.array([np.cos(psis[i]), np.sin(psis[i])])
-        pi1 = np.array([offset_mm, 0.0]) + r_in_mm * np.array([np.cos(psis[i + 1]), np.sin(psis[i + 1])])
+        po = [r_out_mm * np.array([np.cos(p), np.sin(p)])
+              for p in np.linspace(phis[i], phis[i + 1], 4)]
+        centre = np.array([offset_mm, 0.0])
+        pi0 = centre + r_in_mm * np.array([np.cos(psis[i]), np.sin(psis[i])])
+        pi1 = centre + r_in_mm * np.array([np.cos(psis[i + 1]), np.sin(psis[i + 1])])
         pts = np.array(po + [pi1, pi0])
         # Drop coincident tip points (the horns), which would make a degenerate hull.
         keep = [pts[0]]
@@ -118,16 +121,20 @@ OBJECTS: dict[str, ObjectSpec] = {
                    circle_radius_mm=15.0, mass_kg=0.04, friction=1.4, theta_relative=True,
                    grasp_y_mm=140.0),
         ObjectSpec("sqr", "square prism 20 x 20 mm",
-                   outline=(np.array([[-10.0, -10.0], [10.0, -10.0], [10.0, 10.0], [-10.0, 10.0]]),),
+                   outline=(np.array([[-10.0, -10.0], [10.0, -10.0], [10.0, 10.0],
+                                      [-10.0, 10.0]]),),
                    mass_kg=0.02, grasp_y_mm=140.0),
-        ObjectSpec("ellipse", "elliptical prism, semi-axes r1 = 40 mm (along y at theta 0), r2 = 20 mm",
+        ObjectSpec("ellipse",
+                   "elliptical prism, semi-axes r1 = 40 mm (along y at theta 0), r2 = 20 mm",
                    outline=(_ellipse(20.0, 40.0),), mass_kg=0.05, grasp_y_mm=135.0),
         ObjectSpec("crescent", "crescent prism, r_out = 50 mm, r_in = 40 mm (10 convex parts)",
                    outline=_shift_to_centroid(_crescent_parts(50.0, 40.0, 20.0, 10)),
-                   mass_kg=0.04, grasp_y_mm=135.0, theta0_rad=0.0),
-        ObjectSpec("blob", "arbitrary shape: an irregular pentagon with a 12 mm bump (2 convex parts)",
+                   mass_kg=0.04, grasp_y_mm=140.0, theta0_rad=float(np.pi / 2)),
+        ObjectSpec("blob",
+                   "arbitrary shape: an irregular pentagon with a 12 mm bump (2 convex parts)",
                    outline=_shift_to_centroid((
-                       np.array([[-14.0, -12.0], [12.0, -15.0], [17.0, 6.0], [2.0, 16.0], [-15.0, 8.0]]),
+                       np.array([[-14.0, -12.0], [12.0, -15.0], [17.0, 6.0], [2.0, 16.0],
+                                 [-15.0, 8.0]]),
                        np.array([[12.0, -8.0], [22.0, -4.0], [22.0, 6.0], [15.0, 4.0]]))),
                    mass_kg=0.025, grasp_y_mm=140.0),
     )
@@ -158,8 +165,9 @@ def object_xml(spec: ObjectSpec) -> tuple[str, str]:
     assets, geoms = [], []
     h = PRISM_HALF_HEIGHT_M
     if spec.circle_radius_mm is not None:
-        geoms.append(f'<geom name="object_0" type="cylinder" size="{spec.circle_radius_mm / 1000:g} {h:g}" '
-                     f'{contact} rgba="0.2 0.5 0.8 1"/>')
+        r = spec.circle_radius_mm / 1000.0
+        geoms.append(f'<geom name="object_0" type="cylinder" size="{r:g} {h:g}" {contact} '
+                     f'rgba="0.2 0.5 0.8 1"/>')
     else:
         for i, poly in enumerate(spec.outline):
             xy = np.asarray(poly, dtype=np.float64) / 1000.0
@@ -169,13 +177,13 @@ def object_xml(spec: ObjectSpec) -> tuple[str, str]:
                          f'rgba="0.2 0.5 0.8 1"/>')
     n = len(geoms)
     # Mass is spread over the parts by MuJoCo from density; set the total explicitly.
-    body = (f'<body name="object" pos="0 0 0">\n'
-            f'  <joint name="object_x" type="slide" axis="1 0 0" damping="0.02"/>\n'
-            f'  <joint name="object_y" type="slide" axis="0 1 0" damping="0.02"/>\n'
-            f'  <joint name="object_theta" type="hinge" axis="0 0 1" damping="2e-5"/>\n'
+    body = ('<body name="object" pos="0 0 0">\n'
+            '  <joint name="object_x" type="slide" axis="1 0 0" damping="0.02"/>\n'
+            '  <joint name="object_y" type="slide" axis="0 1 0" damping="0.02"/>\n'
+            '  <joint name="object_theta" type="hinge" axis="0 0 1" damping="2e-5"/>\n'
             + "".join(f"  {g}\n" for g in geoms) +
-            f'  <site name="object_centre" size="0.002"/>\n'
-            f'</body>')
+            '  <site name="object_centre" size="0.002"/>\n'
+            '</body>')
     del n
     return "\n".join(assets), body
 

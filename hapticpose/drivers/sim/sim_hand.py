@@ -87,7 +87,8 @@ class SimConfig:
     fsr: FsrConfig = field(default_factory=FsrConfig)
 
 
-def servo_position(spool_m: np.ndarray, q_offset: np.ndarray, tendon_m_per_unit: float) -> np.ndarray:
+def servo_position(spool_m: np.ndarray, q_offset: np.ndarray,
+                   tendon_m_per_unit: float) -> np.ndarray:
     """(2,) normalised servo positions (unquantised) from spool travel (2,), metres.
 
     ``q_offset`` (2,) is the servo position at which each tendon is just taut.
@@ -95,9 +96,9 @@ def servo_position(spool_m: np.ndarray, q_offset: np.ndarray, tendon_m_per_unit:
     return np.asarray(q_offset) + np.asarray(spool_m) / tendon_m_per_unit
 
 
-def spool_command(setpoint: np.ndarray, q_offset: np.ndarray, tendon_m_per_unit: float) -> np.ndarray:
-    """(2,) spool position command, metres, from normalised servo set-points (2,); inverse of
-    `servo_position`."""
+def spool_command(setpoint: np.ndarray, q_offset: np.ndarray,
+                  tendon_m_per_unit: float) -> np.ndarray:
+    """(2,) spool position command, metres, from normalised set-points (2,) (`servo_position`⁻¹)."""
     return (np.asarray(setpoint) - np.asarray(q_offset)) * tendon_m_per_unit
 
 
@@ -107,7 +108,7 @@ def quantise(value: np.ndarray, quantum: float) -> np.ndarray:
 
 
 def _taut_proximal_angle(model, finger: int) -> float:  # noqa: ANN001
-    """Proximal angle (rad) at which finger's tendon is just taut with the spool at 0, distal at 0."""
+    """Proximal angle (rad) at which the tendon is just taut (spool at 0, distal at 0)."""
     tid = model.tendon(f"f{finger}_tendon").id
     prox = model.joint(f"f{finger}_proximal").id
     adr, num = model.tendon_adr[tid], model.tendon_num[tid]
@@ -138,8 +139,9 @@ class SimHand(Hand):
             raise SimulationError("control_period_s is shorter than the MuJoCo timestep")
         self._gravity = self.model.opt.gravity.copy()
         m = self.model
-        self._obj_qadr = np.array([m.joint(n).qposadr[0] for n in ("object_x", "object_y", "object_theta")])
-        self._obj_dadr = np.array([m.joint(n).dofadr[0] for n in ("object_x", "object_y", "object_theta")])
+        obj_joints = ("object_x", "object_y", "object_theta")
+        self._obj_qadr = np.array([m.joint(n).qposadr[0] for n in obj_joints])
+        self._obj_dadr = np.array([m.joint(n).dofadr[0] for n in obj_joints])
         self._obj_damping = m.dof_damping[self._obj_dadr].copy()
         self._spool_qadr = np.array([m.joint(f"f{i}_spool").qposadr[0] for i in (1, 2)])
         self._rest_qadr = np.array([m.joint(f"f{i}_proximal").qposadr[0] for i in (1, 2)])
@@ -147,7 +149,8 @@ class SimHand(Hand):
         self._pad_qadr = np.array([m.joint(f"f{i}_pad").qposadr[0] for i in (1, 2)])
         obj_body = m.body("object").id
         self._object_geoms = np.flatnonzero(m.geom_bodyid == obj_body)
-        finger_bodies = [[m.body(f"f{i}_{p}").id for p in ("proximal", "distal", "pad")] for i in (1, 2)]
+        finger_bodies = [[m.body(f"f{i}_{p}").id for p in ("proximal", "distal", "pad")]
+                         for i in (1, 2)]
         self._finger_of_geom = np.zeros(m.ngeom, dtype=np.int64)
         for k, bodies in enumerate(finger_bodies, 1):
             self._finger_of_geom[np.isin(m.geom_bodyid, bodies)] = k
@@ -167,15 +170,17 @@ class SimHand(Hand):
     # ----------------------------------------------------------------------------- physics
     def _step(self, n: int) -> None:
         mujoco.mj_step(self.model, self.data, nstep=n)
-        bad = [(mujoco.mjtWarning(i).name, w.number) for i, w in enumerate(self.data.warning) if w.number]
+        bad = [(mujoco.mjtWarning(i).name, w.number)
+               for i, w in enumerate(self.data.warning) if w.number]
         if bad:
             raise SimulationError(f"MuJoCo warnings in scene {self.object_name!r}: {bad}")
 
     def _set_ctrl(self) -> None:
         lo, hi = self.model.actuator_ctrlrange[:, 0], self.model.actuator_ctrlrange[:, 1]
-        self.data.ctrl[:] = np.clip(spool_command(self._setpoint, self._q_offset, self.config.tendon_m_per_unit), lo, hi)
+        per_unit = self.config.tendon_m_per_unit
+        self.data.ctrl[:] = np.clip(spool_command(self._setpoint, self._q_offset, per_unit), lo, hi)
         # Set-points beyond the actuator range are held where the servo can go.
-        self._setpoint = servo_position(self.data.ctrl[:2], self._q_offset, self.config.tendon_m_per_unit)
+        self._setpoint = servo_position(self.data.ctrl[:2], self._q_offset, per_unit)
 
     def tension_n(self) -> np.ndarray:
         """(2,) servo tendon tensions, N (noise-free actuator forces)."""
@@ -192,7 +197,8 @@ class SimHand(Hand):
             return np.zeros(2, dtype=bool)
         g1 = self.data.contact.geom1[:n]
         g2 = self.data.contact.geom2[:n]
-        f = np.where(np.isin(g1, self._object_geoms), self._finger_of_geom[g2], self._finger_of_geom[g1])
+        f = np.where(np.isin(g1, self._object_geoms), self._finger_of_geom[g2],
+                     self._finger_of_geom[g1])
         return np.array([(f == 1).any(), (f == 2).any()])
 
     def object_pose_world(self) -> np.ndarray:
@@ -230,11 +236,13 @@ class SimHand(Hand):
                 self._time = 0.0
                 self._steps = 0
                 self._no_contact = 0
-                self._theta_ref = float(self.data.qpos[self._obj_qadr[2]]) if self.spec.theta_relative else 0.0
+                theta = float(self.data.qpos[self._obj_qadr[2]])
+                self._theta_ref = theta if self.spec.theta_relative else 0.0
                 self._sample = None
                 self._sample = self._measure()
                 return self._sample
-        raise SimulationError(f"could not grasp {self.object_name!r} in {cfg.grasp_attempts} attempts")
+        raise SimulationError(
+            f"could not grasp {self.object_name!r} in {cfg.grasp_attempts} attempts")
 
     def _try_grasp(self) -> bool:
         cfg, m, d = self.config, self.model, self.data
