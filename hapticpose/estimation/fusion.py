@@ -25,6 +25,7 @@ from hapticpose.factors.pose_factors import RobustConfig
 #: decay (x 12 s, y ≈ 20 s, θ 6 s); the motion scale is the smallest that brings the smoother's
 #: coverage95 on those episodes near 0.88 with and without the glance. Test episodes never used.
 CALIBRATED_BIAS_FRACTION = 0.95
+CALIBRATED_CONSTANT_FRACTION = 0.0
 CALIBRATED_BIAS_TAU_S = (12.0, 20.0, 6.0)
 CALIBRATED_MOTION_SCALE = (12.0, 12.0, 4.0)
 
@@ -52,8 +53,9 @@ class FusionConfig:
         default_dt_s: nominal step when an episode has a single row.
     """
 
-    bias: BiasProcess = field(default_factory=lambda: BiasProcess(CALIBRATED_BIAS_FRACTION,
-                                                                  CALIBRATED_BIAS_TAU_S))
+    bias: BiasProcess = field(default_factory=lambda: BiasProcess(
+        fraction=CALIBRATED_BIAS_FRACTION, constant_fraction=CALIBRATED_CONSTANT_FRACTION,
+        tau_s=CALIBRATED_BIAS_TAU_S))
     robust: RobustConfig = field(default_factory=RobustConfig)
     motion_scale: float | tuple[float, float, float] = CALIBRATED_MOTION_SCALE
     measurement_scale: float = 1.0
@@ -83,7 +85,8 @@ class FusionConfig:
         ``robust_threshold``, or any field name); unknown names raise a clear error."""
         cfg = base or cls()
         bias_kw = {k[len("bias_"):]: options.pop(k) for k in list(options)
-                   if k in ("bias_fraction", "bias_tau_s", "bias_max_gap_factor")}
+                   if k in ("bias_fraction", "bias_constant_fraction", "bias_tau_s",
+                            "bias_max_gap_factor")}
         robust_kw = {k[len("robust_"):]: options.pop(k) for k in list(options)
                      if k in ("robust_kernel", "robust_threshold")}
         names = {f.name for f in fields(cls)}
@@ -166,7 +169,12 @@ def prepare_arrays(z: np.ndarray, R: np.ndarray, delta: np.ndarray, Q: np.ndarra
     bad_R = ~np.isfinite(R).all(axis=(1, 2))
     z = unwrap_measurements(z)
     z[bad_R] = np.nan
-    R[bad_R] = np.eye(3)
+    if bad_R.all():
+        R[:] = np.eye(3)
+    elif bad_R.any():  # carry the nearest earlier critic output (the first one at the start)
+        good = np.flatnonzero(~bad_R)
+        src = good[np.clip(np.searchsorted(good, np.arange(T), side="right") - 1, 0, None)]
+        R = R[src]
     R *= cfg.measurement_scale
     dt = nominal_dt(time_s, cfg.default_dt_s)
     gaps = gap_factors(np.diff(time_s), dt, cfg.bias.max_gap_factor)

@@ -11,6 +11,11 @@ marginals are exact too; a chain of built-in random-walk links with unary priors
 interior precision but doubles the variance near its ends — at the newest node, where a filter
 reads it). A time gap just lowers φ_t.
 
+Optionally part of the bias is constant over the episode, κ ~ N(0, ρ_c R_0): the measured bias
+is then κ + b_t, and the chain becomes (b_{t+1} − κ) − Φ(b_t − κ) ... written on the total bias
+d_t = κ + b_t as ``d_{t+1} − Φ d_t − (I − Φ) κ ~ N(0, ·)`` with ``d_0 − κ ~ N(0, ρ R_0)``. With a
+glance, d_0 = z_0 − s_0 is nearly known, and its constant part stays known for the whole episode.
+
 Pure numpy; no GTSAM.
 """
 
@@ -26,8 +31,12 @@ class BiasProcess:
     """Parameters of the measurement-bias process.
 
     Attributes:
-        fraction: ρ in [0, 1): share of the critic covariance that is slowly varying bias
-            (0 disables the bias state: the critic covariance is then white noise).
+        fraction: ρ in [0, 1): share of the critic covariance that is the slowly varying AR(1)
+            bias (0 disables the bias state: the critic covariance is then white noise).
+        constant_fraction: ρ_c: share that is constant over an episode (a bias that never
+            decays: on cyl30 about half the error variance is each episode's mean error). Needs
+            ``fraction > 0``; the white part is 1 − ρ − ρ_c. Its covariance is ρ_c R_0 (R at
+            the first usable step, so batch and online estimators agree).
         tau_s: correlation time τ of the bias, seconds: one for all axes or one per axis
             (x, y, θ) — on cyl30 the θ error decorrelates about twice as fast as x.
         max_gap_factor: a time gap of k nominal steps inflates the motion-prior covariance by
@@ -35,12 +44,18 @@ class BiasProcess:
     """
 
     fraction: float = 0.9
+    constant_fraction: float = 0.0
     tau_s: float | tuple[float, float, float] = 10.0
     max_gap_factor: float = 50.0
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.fraction < 1.0:
             raise ValueError(f"BiasProcess.fraction must be in [0, 1), got {self.fraction}")
+        if self.constant_fraction < 0 or self.fraction + self.constant_fraction >= 1.0:
+            raise ValueError("BiasProcess: need constant_fraction >= 0 and "
+                             "fraction + constant_fraction < 1")
+        if self.constant_fraction > 0 and self.fraction <= 0:
+            raise ValueError("BiasProcess.constant_fraction needs fraction > 0")
         if np.min(self.tau_s) <= 0 or np.shape(self.tau_s) not in ((), (3,)):
             raise ValueError(f"BiasProcess.tau_s must be > 0 s, got {self.tau_s}")
         if self.max_gap_factor < 1:
@@ -50,6 +65,17 @@ class BiasProcess:
     def enabled(self) -> bool:
         """Whether a bias state is used at all."""
         return self.fraction > 0.0
+
+    @property
+    def has_constant(self) -> bool:
+        """Whether the episode-constant bias component is modelled."""
+        return self.constant_fraction > 0.0
+
+    def split(self, R: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Split critic covariances R (..., 3, 3) into (constant, AR(1), white) parts."""
+        R = np.asarray(R, dtype=np.float64)
+        white = 1.0 - self.fraction - self.constant_fraction
+        return self.constant_fraction * R, self.fraction * R, white * R
 
     def phi(self, dt_s: float | np.ndarray) -> np.ndarray:
         """Per-axis AR(1) coefficients φ = exp(−Δt/τ): shape ``dt_s.shape + (3,)``."""

@@ -32,6 +32,11 @@ from hapticpose.factors.noise import gaussian, robust
 _ZERO3 = np.zeros(3)
 
 
+def constant_key() -> int:
+    """GTSAM key of the episode-constant (negated) bias κ."""
+    return gtsam.symbol("k", 0)
+
+
 def pose_key(t: int) -> int:
     """GTSAM key of the pose at step ``t``."""
     return gtsam.symbol("s", t)
@@ -85,9 +90,27 @@ def glance_prior(glance: np.ndarray, cov: np.ndarray, t: int = 0) -> gtsam.Nonli
                                    gaussian(cov))
 
 
-def bias_prior(t: int, cov: np.ndarray) -> gtsam.NonlinearFactor:
-    """Zero-mean prior on ``c_t`` (the start of the bias chain): (3, 3) covariance."""
-    return gtsam.PriorFactorPoint3(bias_key(t), _ZERO3, gaussian(cov))
+def bias_prior(t: int, cov: np.ndarray, with_constant: bool = False) -> gtsam.NonlinearFactor:
+    """Start of the bias chain: ``c_t ~ N(0, cov)``, or ``c_t − κ ~ N(0, cov)`` when the
+    constant component κ is modelled (then c is the total negated bias)."""
+    if not with_constant:
+        return gtsam.PriorFactorPoint3(bias_key(t), _ZERO3, gaussian(cov))
+    W = whitening(cov)
+    lin = gtsam.JacobianFactor(bias_key(t), W, constant_key(), -W, np.zeros(3),
+                               gtsam.noiseModel.Unit.Create(3))
+    return gtsam.LinearContainerFactor(lin, _zero_values(bias_key(t), constant_key()))
+
+
+def constant_prior(cov: np.ndarray) -> gtsam.NonlinearFactor:
+    """Zero-mean prior of the episode-constant bias κ: (3, 3) covariance."""
+    return gtsam.PriorFactorPoint3(constant_key(), _ZERO3, gaussian(cov))
+
+
+def _zero_values(*keys: int) -> gtsam.Values:
+    point = gtsam.Values()
+    for k in keys:
+        point.insert(k, gtsam.Point3(0.0, 0.0, 0.0))
+    return point
 
 
 def whitening(cov: np.ndarray) -> np.ndarray:
@@ -96,21 +119,29 @@ def whitening(cov: np.ndarray) -> np.ndarray:
     return np.asarray(noise.R(), dtype=np.float64)
 
 
-def bias_link(t: int, phi: np.ndarray, cov: np.ndarray) -> gtsam.NonlinearFactor:
-    """AR(1) link ``c_{t+1} − Φ c_t ~ N(0, cov)`` between steps ``t`` and ``t + 1``.
+def bias_link(t: int, phi: np.ndarray, cov: np.ndarray, with_constant: bool = False
+              ) -> gtsam.NonlinearFactor:
+    """AR(1) link ``c_{t+1} − Φ c_t ~ N(0, cov)`` between steps ``t`` and ``t + 1`` (with the
+    constant component: ``c_{t+1} − Φ c_t − (I − Φ) κ ~ N(0, cov)``).
 
     Args:
         t: step index of the older variable.
         phi: (3,) per-axis coefficients Φ = diag(φ) of the interval, in (0, 1].
         cov: (3, 3) innovation covariance.
+        with_constant: whether κ exists.
     """
     W = whitening(cov)
-    lin = gtsam.JacobianFactor(bias_key(t), -W * np.asarray(phi, dtype=np.float64)[None, :], bias_key(t + 1), W, np.zeros(3),
-                               gtsam.noiseModel.Unit.Create(3))
-    point = gtsam.Values()
-    point.insert(bias_key(t), gtsam.Point3(0.0, 0.0, 0.0))
-    point.insert(bias_key(t + 1), gtsam.Point3(0.0, 0.0, 0.0))
-    return gtsam.LinearContainerFactor(lin, point)
+    phi = np.asarray(phi, dtype=np.float64)
+    unit = gtsam.noiseModel.Unit.Create(3)
+    if with_constant:
+        lin = gtsam.JacobianFactor(bias_key(t), -W * phi[None, :], bias_key(t + 1), W,
+                                   constant_key(), -W * (1.0 - phi)[None, :], np.zeros(3), unit)
+        keys = (bias_key(t), bias_key(t + 1), constant_key())
+    else:
+        lin = gtsam.JacobianFactor(bias_key(t), -W * phi[None, :], bias_key(t + 1), W,
+                                   np.zeros(3), unit)
+        keys = (bias_key(t), bias_key(t + 1))
+    return gtsam.LinearContainerFactor(lin, _zero_values(*keys))
 
 
 @dataclass(frozen=True)
@@ -125,6 +156,9 @@ class StepInputs:
         motion_cov: (3, 3) its covariance.
         bias_phi: (3,) per-axis AR(1) coefficients of the bias link from the previous step.
         bias_link_cov: (3, 3) its innovation covariance (``None`` without a bias state).
+        constant_prior_cov: (3, 3) prior of the episode-constant bias κ, given at step 0 when
+            it is modelled (``None`` otherwise).
+        with_constant: whether κ exists (every bias factor then involves it).
     """
 
     z: np.ndarray
@@ -134,6 +168,8 @@ class StepInputs:
     motion_cov: np.ndarray | None = None
     bias_phi: np.ndarray = field(default_factory=lambda: np.ones(3))
     bias_link_cov: np.ndarray | None = None
+    constant_prior_cov: np.ndarray | None = None
+    with_constant: bool = False
 
     @property
     def with_bias(self) -> bool:
@@ -149,9 +185,12 @@ def step_factors(t: int, inputs: StepInputs, robust_cfg: RobustConfig
     if t > 0:
         graph.add(motion_factor(t - 1, inputs.delta, inputs.motion_cov))
         if with_bias:
-            graph.add(bias_link(t - 1, inputs.bias_phi, inputs.bias_link_cov))
+            graph.add(bias_link(t - 1, inputs.bias_phi, inputs.bias_link_cov,
+                                inputs.with_constant))
     elif with_bias:
-        graph.add(bias_prior(t, inputs.bias_prior_cov))
+        graph.add(bias_prior(t, inputs.bias_prior_cov, inputs.with_constant))
+        if inputs.with_constant:
+            graph.add(constant_prior(inputs.constant_prior_cov))
     if np.isfinite(inputs.z).all():
         graph.add(measurement_factor(t, inputs.z, inputs.white_cov, with_bias=with_bias,
                                      robust_cfg=robust_cfg))

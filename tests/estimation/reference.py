@@ -24,11 +24,14 @@ class Synthetic:
     time: np.ndarray
     phi: float
     fraction: float
+    constant_fraction: float = 0.0
 
 
 def make_synthetic(T: int, rng: np.random.Generator, *, fraction: float = 0.9, tau_s: float = 10.0,
-                   dt: float = 0.11, theta0: float = 0.0) -> Synthetic:
-    """Pose random walk, AR(1) bias with marginal variance ρ R, white noise (1 − ρ) R."""
+                   dt: float = 0.11, theta0: float = 0.0, constant_fraction: float = 0.0
+                   ) -> Synthetic:
+    """Pose random walk, AR(1) bias with marginal variance ρ R, a constant bias ρ_c R, white
+    noise (1 − ρ − ρ_c) R."""
     steps = rng.normal(0.0, STEP_SIGMA, (T - 1, 3))
     s = np.vstack([np.array([0.0, 0.0, theta0]), theta0 * 0 + np.cumsum(steps, 0) +
                    np.array([0.0, 0.0, theta0])])
@@ -41,11 +44,12 @@ def make_synthetic(T: int, rng: np.random.Generator, *, fraction: float = 0.9, t
     b[0] = rng.normal(0.0, bias_sd)
     for t in range(1, T):
         b[t] = phi * b[t - 1] + rng.normal(0.0, bias_sd * np.sqrt(1 - phi ** 2))
-    white_sd = np.sqrt((1 - fraction) * total_var)
-    z = s + b + rng.normal(0.0, white_sd, (T, 3))
+    white_sd = np.sqrt((1 - fraction - constant_fraction) * total_var)
+    kappa = rng.normal(0.0, np.sqrt(constant_fraction * total_var))
+    z = s + b + kappa + rng.normal(0.0, white_sd, (T, 3))
     R = np.tile(np.diag(total_var), (T, 1, 1))
     return Synthetic(s=s, z=z, R=R, delta=delta, Q=Q, time=np.arange(T) * dt, phi=phi,
-                     fraction=fraction)
+                     fraction=fraction, constant_fraction=constant_fraction)
 
 
 def kalman_rts(syn: Synthetic, glance: np.ndarray | None = None, glance_cov: np.ndarray | None = None,
@@ -56,13 +60,14 @@ def kalman_rts(syn: Synthetic, glance: np.ndarray | None = None, glance_cov: np.
         ``(filter_mean (T,3), filter_cov (T,3,3), smooth_mean (T,3), smooth_cov (T,3,3))`` of s.
     """
     T = syn.z.shape[0]
-    rho, phi = syn.fraction, syn.phi
+    rho, phi, rc = syn.fraction, syn.phi, syn.constant_fraction
     nb = 3 if rho > 0 else 0
-    n = 3 + nb
+    nc = 3 if rc > 0 else 0
+    n = 3 + nb + nc
     F = np.eye(n)
     if nb:
-        F[3:, 3:] *= phi
-    H = np.hstack([np.eye(3), np.eye(3)]) if nb else np.eye(3)
+        F[3:6, 3:6] *= phi
+    H = np.hstack([np.eye(3)] * (n // 3))
     x = np.zeros(n)
     P = np.zeros((n, n))
     if glance is None:
@@ -71,7 +76,9 @@ def kalman_rts(syn: Synthetic, glance: np.ndarray | None = None, glance_cov: np.
         x[:3] = glance
         P[:3, :3] = glance_cov
     if nb:
-        P[3:, 3:] = rho * syn.R[0]
+        P[3:6, 3:6] = rho * syn.R[0]
+    if nc:
+        P[6:9, 6:9] = rc * syn.R[0]
     xs_f, Ps_f, xs_p, Ps_p = [], [], [], []
     for t in range(T):
         if t > 0:
@@ -80,11 +87,11 @@ def kalman_rts(syn: Synthetic, glance: np.ndarray | None = None, glance_cov: np.
             Qf = np.zeros((n, n))
             Qf[:3, :3] = syn.Q[t - 1]
             if nb:
-                Qf[3:, 3:] = (1 - phi ** 2) * rho * syn.R[t]
+                Qf[3:6, 3:6] = (1 - phi ** 2) * rho * syn.R[t]
             P = F @ P @ F.T + Qf
         xs_p.append(x.copy())
         Ps_p.append(P.copy())
-        Rw = (1 - rho) * syn.R[t]
+        Rw = (1 - rho - rc) * syn.R[t]
         S = H @ P @ H.T + Rw
         K = P @ H.T @ np.linalg.inv(S)
         x = x + K @ (syn.z[t] - H @ x)

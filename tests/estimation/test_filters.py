@@ -12,8 +12,9 @@ from hapticpose.estimation.fusion import EstimatorConfigError, FusionConfig, pre
 from hapticpose.factors.error_process import BiasProcess
 
 
-def _fusion(fraction):
-    return FusionConfig(bias=BiasProcess(fraction=fraction, tau_s=10.0), motion_scale=1.0)
+def _fusion(fraction, constant=0.0):
+    return FusionConfig(bias=BiasProcess(fraction=fraction, tau_s=10.0,
+                                         constant_fraction=constant), motion_scale=1.0)
 
 
 def _arrays(syn, cfg, z=None, time=None):
@@ -108,6 +109,26 @@ def test_ukf_matches_kalman_filter(fraction):
     np.testing.assert_allclose(cov, Pf, rtol=1e-5, atol=1e-12)
 
 
+@pytest.mark.parametrize("glance", [False, True])
+def test_filters_with_constant_bias_component_match_kalman(glance):
+    syn = make_synthetic(300, np.random.default_rng(7), fraction=0.45, constant_fraction=0.45)
+    fusion = _fusion(0.45, 0.45)
+    g = syn.s[0] if glance else None
+    xf, Pf, _, _ = kalman_rts(syn, glance=g, glance_cov=fusion.glance_cov)
+    ukf = UKFCore(UKFConfig(fusion=fusion))
+    ukf.reset(g)
+    mean, cov = run_causal(ukf, _arrays(syn, fusion))
+    assert np.abs(mean - xf).max() < 1e-5
+    np.testing.assert_allclose(cov, Pf, rtol=1e-5, atol=1e-12)
+    pf = ParticleFilterCore(ParticleFilterConfig(fusion=fusion, student_nu=None),
+                            np.random.default_rng(0))
+    pf.reset(g)
+    mean, cov = run_causal(pf, _arrays(syn, fusion))
+    sd = np.sqrt(np.diagonal(Pf, 0, 1, 2))
+    assert np.sqrt(np.mean(((mean - xf) / sd) ** 2)) < 0.15
+    assert 0.8 < np.median(np.diagonal(cov, 0, 1, 2) / np.diagonal(Pf, 0, 1, 2)) < 1.2
+
+
 def test_same_seed_same_result_and_different_seed_differs():
     syn = make_synthetic(100, np.random.default_rng(2), fraction=0.9)
     a = run_causal(_pf(0.9, seed=7), _arrays(syn, _fusion(0.9)))[0]
@@ -120,13 +141,15 @@ def test_same_seed_same_result_and_different_seed_differs():
 @pytest.mark.parametrize("make", ["pf", "ukf"])
 def test_theta_near_pi_wraps(make):
     syn = make_synthetic(150, np.random.default_rng(4), fraction=0.9, theta0=np.pi - 0.02)
-    xf, _, _, _ = kalman_rts(syn)
+    xf, Pf, _, _ = kalman_rts(syn)
     z = syn.z.copy()
     z[:, 2] = (z[:, 2] + np.pi) % (2 * np.pi) - np.pi
     core = _pf(0.9, student_nu=None) if make == "pf" else UKFCore(UKFConfig(fusion=_fusion(0.9)))
     mean, _ = run_causal(core, _arrays(syn, _fusion(0.9), z=z))
     err = (mean[:, 2] - xf[:, 2] + np.pi) % (2 * np.pi) - np.pi
-    assert np.abs(err).max() < (0.02 if make == "pf" else 1e-5)
+    # A wrap bug would show as ~2π; the PF's Monte-Carlo error stays well inside its σ.
+    tol = 0.5 * np.sqrt(Pf[:, 2, 2]) if make == "pf" else 1e-5
+    assert (np.abs(err) < tol).all()
     assert (np.abs(mean[:, 2]) <= np.pi).all()
 
 

@@ -15,8 +15,8 @@ from hapticpose.factors.error_process import BiasProcess
 from hapticpose.factors.pose_factors import RobustConfig
 
 
-def _cfg(fraction, kernel="none", **kw):
-    bias = BiasProcess(fraction=fraction, tau_s=10.0)
+def _cfg(fraction, kernel="none", constant=0.0, **kw):
+    bias = BiasProcess(fraction=fraction, tau_s=10.0, constant_fraction=constant)
     return FusionConfig(bias=bias, robust=RobustConfig(kernel, 3.0), motion_scale=1.0, **kw)
 
 
@@ -33,6 +33,22 @@ def test_batch_smoother_matches_rts(fraction):
     sd = np.sqrt(np.diagonal(Ps, 0, 1, 2))
     assert np.abs((mean - xs) / sd).max() < 1e-3
     np.testing.assert_allclose(cov, Ps, rtol=1e-4, atol=1e-9)
+
+
+@pytest.mark.parametrize("glance", [False, True])
+def test_constant_bias_component_matches_rts_and_kalman(glance):
+    syn = make_synthetic(300, np.random.default_rng(7), fraction=0.45, constant_fraction=0.45)
+    cfg = _cfg(0.45, constant=0.45)
+    g = syn.s[0] if glance else None
+    xf, Pf, xs, Ps = kalman_rts(syn, glance=g, glance_cov=cfg.glance_cov)
+    mean, cov = smooth_arrays(_arrays(syn, cfg), BatchSmootherConfig(fusion=cfg), g)
+    assert np.abs((mean - xs) / np.sqrt(np.diagonal(Ps, 0, 1, 2))).max() < 1e-3
+    np.testing.assert_allclose(cov, Ps, rtol=1e-4, atol=1e-9)
+    core = FixedLagCore(FixedLagConfig(fusion=cfg, lag_s=1.0))
+    core.reset(g)
+    fmean, fcov = run_causal(core, _arrays(syn, cfg))
+    assert np.abs((fmean - xf) / np.sqrt(np.diagonal(Pf, 0, 1, 2))).max() < 1e-3
+    np.testing.assert_allclose(fcov, Pf, rtol=1e-3, atol=1e-9)
 
 
 def test_batch_smoother_with_glance_matches_rts():

@@ -28,7 +28,6 @@ from hapticpose.estimation.fusion import (
     check_glance,
 )
 from hapticpose.estimation.trajectory import Trajectory
-from hapticpose.factors.error_process import split_covariance
 
 
 @dataclass(frozen=True)
@@ -90,18 +89,36 @@ class ParticleFilterCore:
         """Start an episode (glance (3,) as the first pose's prior when given)."""
         self.glance = check_glance(glance)
         self.particles: np.ndarray | None = None
-        self.bias = np.zeros((self.cfg.n_particles, 3))
-        self.bias_cov = np.zeros((3, 3))
+        self.bias = np.zeros((self.cfg.n_particles, self.bias_dim))
+        self.bias_cov = np.zeros((self.bias_dim, self.bias_dim))
         self.log_weights = np.full(self.cfg.n_particles, -np.log(self.cfg.n_particles))
         self.prev_B: np.ndarray | None = None
         self.collapsed_steps = 0
         self.resamples = 0
         self.reseeds = 0
 
+    @property
+    def bias_dim(self) -> int:
+        """Dimension of the per-particle bias state: 3 (AR(1)) or 6 (constant + AR(1))."""
+        return 6 if self.cfg.fusion.bias.has_constant else 3
+
     def _split(self, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        if self.cfg.fusion.bias.enabled:
-            return split_covariance(R, self.cfg.fusion.bias.fraction)
-        return np.zeros((3, 3)), R
+        """(stationary bias-state covariance (d, d), white covariance (3, 3))."""
+        if not self.cfg.fusion.bias.enabled:
+            return np.zeros((3, 3)), R
+        Bc, Ba, W = self.cfg.fusion.bias.split(R)
+        if not self.cfg.fusion.bias.has_constant:
+            return Ba, W
+        B = np.zeros((6, 6))
+        B[:3, :3], B[3:, 3:] = Bc, Ba
+        return B, W
+
+    def _phi(self, gap: float) -> np.ndarray:
+        phi = self.cfg.fusion.bias.phi(gap * self.cfg.fusion.default_dt_s)
+        return np.concatenate([np.ones(3), phi]) if self.bias_dim == 6 else phi
+
+    def _measured(self) -> tuple[np.ndarray, np.ndarray]:
+        return pf_core.measured_bias(self.bias), pf_core.measured_bias_cov(self.bias_cov)
 
     def step(self, z: np.ndarray, R: np.ndarray, delta: np.ndarray | None,
              Q: np.ndarray | None, gap: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
@@ -121,29 +138,29 @@ class ParticleFilterCore:
         z = np.asarray(z, dtype=np.float64)
         R = np.asarray(R, dtype=np.float64)
         finite = bool(np.isfinite(z).all() and np.isfinite(R).all())
-        B, W = self._split(R) if finite else (self.prev_B if self.prev_B is not None
-                                                else np.zeros((3, 3)), None)
+        B, W = self._split(R) if finite else (
+            self.prev_B if self.prev_B is not None else np.zeros((self.bias_dim,) * 2), None)
         if self.particles is None:
             self._initialise(z if finite else None, R if finite else None, B)
             if self.particles is None:  # nothing to start from yet
                 raise ValueError("the first step needs a finite measurement or a glance")
             if self.glance is None and finite:  # proposal was the posterior: no reweighting
-                res = pf_core.innovations(z, self.particles, self.bias)
+                res = pf_core.innovations(z, self.particles, self._measured()[0])
                 self.bias, self.bias_cov = pf_core.bias_update(self.bias, self.bias_cov, res, W)
                 self.prev_B = B
                 return pf_core.weighted_mean_cov(self.particles, self.log_weights)
             if finite:  # glance prior: weight by the first measurement
-                res = pf_core.innovations(z, self.particles, self.bias)
-                m2 = pf_core.mahalanobis2(res, self.bias_cov + W)
+                mb, mP = self._measured()
+                res = pf_core.innovations(z, self.particles, mb)
+                m2 = pf_core.mahalanobis2(res, mP + W)
                 self.log_weights = pf_core.normalize_log_weights(
                     self.log_weights + pf_core.log_likelihood_m2(m2, cfg.student_nu))
         else:
             if delta is None or Q is None:
                 raise ValueError("delta and Q are required after the first step")
             if cfg.fusion.bias.enabled:
-                phi = cfg.fusion.bias.phi(gap * cfg.fusion.default_dt_s)
-                self.bias, self.bias_cov = pf_core.bias_predict(self.bias, self.bias_cov, phi,
-                                                                B)
+                self.bias, self.bias_cov = pf_core.bias_predict(self.bias, self.bias_cov,
+                                                                self._phi(gap), B)
             if finite:
                 self._propose_and_weight(z, B, W, delta, Q)
             else:
@@ -163,26 +180,28 @@ class ParticleFilterCore:
         else:
             return
         self.particles[:, 2] = wrap_angle(self.particles[:, 2])
-        self.bias = np.zeros((n, 3))
+        self.bias = np.zeros((n, self.bias_dim))
         self.bias_cov = np.array(B, dtype=np.float64)
 
     def _propose_and_weight(self, z: np.ndarray, B: np.ndarray, W: np.ndarray,
                             delta: np.ndarray, Q: np.ndarray) -> None:
         cfg = self.cfg
-        S = self.bias_cov + W
+        mb, mP = self._measured()
+        S = mP + W
         if cfg.proposal == "optimal":
             self.particles, m2 = pf_core.optimal_proposal(
-                self.particles, delta, Q, z, self.bias, S, self.rng, cfg.proposal_gate_m2)
+                self.particles, delta, Q, z, mb, S, self.rng, cfg.proposal_gate_m2)
         else:
             self.particles = pf_core.predict(self.particles, delta, Q, self.rng)
-            m2 = pf_core.mahalanobis2(pf_core.innovations(z, self.particles, self.bias), S)
+            m2 = pf_core.mahalanobis2(pf_core.innovations(z, self.particles, mb), S)
         if m2.min() > cfg.collapse_mahalanobis2:
             self.collapsed_steps += 1
         else:
             self.collapsed_steps = 0
         if self.collapsed_steps >= cfg.collapse_patience:
-            self._reseed(z, B + W)
-            m2 = pf_core.mahalanobis2(pf_core.innovations(z, self.particles, self.bias), S)
+            self._reseed(z, pf_core.measured_bias_cov(B) + W)
+            m2 = pf_core.mahalanobis2(
+                pf_core.innovations(z, self.particles, pf_core.measured_bias(self.bias)), S)
             self.collapsed_steps = 0
         ll = pf_core.log_likelihood_m2(m2, cfg.student_nu)
         self.log_weights = pf_core.normalize_log_weights(self.log_weights + ll)
@@ -191,7 +210,7 @@ class ParticleFilterCore:
         """Bias Kalman update by each particle's residual, then ESS-triggered resampling."""
         cfg = self.cfg
         if self.collapsed_steps == 0:  # a measurement no particle explains must not teach the bias
-            res = pf_core.innovations(z, self.particles, self.bias)
+            res = pf_core.innovations(z, self.particles, pf_core.measured_bias(self.bias))
             self.bias, self.bias_cov = pf_core.bias_update(self.bias, self.bias_cov, res, W)
         if pf_core.effective_sample_size(self.log_weights) < cfg.ess_threshold * cfg.n_particles:
             idx = pf_core.systematic_resample(np.exp(self.log_weights), self.rng)

@@ -98,8 +98,8 @@ def optimal_proposal(particles: np.ndarray, delta: np.ndarray, Q: np.ndarray, z:
 
 def bias_predict(bias: np.ndarray, bias_cov: np.ndarray, phi: np.ndarray, B: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray]:
-    """AR(1) bias prediction with Φ = diag(phi (3,)): means Φ m_i, covariance
-    Φ P Φ + B − Φ B Φ (B the stationary bias covariance of the new step)."""
+    """Bias prediction with Φ = diag(phi (d,)): means Φ β_i, covariance Φ P Φ + B − Φ B Φ
+    (B (d, d) the stationary covariance of the new step; φ = 1 keeps a block constant)."""
     phi = np.asarray(phi, dtype=np.float64)
     outer = phi[:, None] * phi[None, :]
     return bias * phi, outer * bias_cov + (1.0 - outer) * np.asarray(B)
@@ -134,15 +134,44 @@ def mahalanobis2(residuals: np.ndarray, S: np.ndarray) -> np.ndarray:
 
 def bias_update(bias: np.ndarray, bias_cov: np.ndarray, residuals: np.ndarray, W: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray]:
-    """Kalman update of every particle's bias by its residual (measurement z = s + b + v, v ~ W).
+    """Kalman update of every particle's bias state by its residual.
+
+    The bias state stacks k blocks of 3 (k = 1: the AR(1) bias; k = 2: the episode-constant
+    bias and the AR(1) bias); the measurement sees their sum, z = s + H β + v, H = [I … I],
+    v ~ N(0, W).
+
+    Args:
+        bias: (N, 3k) per-particle means β_i.
+        bias_cov: (3k, 3k) their shared covariance.
+        residuals: (N, 3) z − s_i − H β_i.
+        W: (3, 3) white measurement covariance.
 
     Returns:
-        ``(bias (N, 3), bias_cov (3, 3))``.
+        ``(bias (N, 3k), bias_cov (3k, 3k))``.
     """
-    S = bias_cov + W
-    K = bias_cov @ np.linalg.inv(_jittered(S))
-    cov = (np.eye(3) - K) @ bias_cov
+    H = measurement_matrix(bias.shape[1])
+    S = H @ bias_cov @ H.T + W
+    K = bias_cov @ H.T @ np.linalg.inv(_jittered(S))
+    cov = (np.eye(bias.shape[1]) - K @ H) @ bias_cov
     return bias + residuals @ K.T, 0.5 * (cov + cov.T)
+
+
+def measurement_matrix(bias_dim: int) -> np.ndarray:
+    """(3, bias_dim) H = [I … I]: the measured bias is the sum of the 3-blocks."""
+    if bias_dim % 3:
+        raise ValueError(f"bias state dimension must be a multiple of 3, got {bias_dim}")
+    return np.tile(np.eye(3), (1, bias_dim // 3))
+
+
+def measured_bias(bias: np.ndarray) -> np.ndarray:
+    """(N, 3) H β_i of (N, 3k) bias states."""
+    return bias.reshape(bias.shape[0], -1, 3).sum(axis=1)
+
+
+def measured_bias_cov(bias_cov: np.ndarray) -> np.ndarray:
+    """(3, 3) H P Hᵀ."""
+    H = measurement_matrix(bias_cov.shape[0])
+    return H @ bias_cov @ H.T
 
 
 def normalize_log_weights(log_weights: np.ndarray) -> np.ndarray:

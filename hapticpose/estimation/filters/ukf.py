@@ -25,7 +25,6 @@ from hapticpose.estimation.fusion import (
     run_causal,
 )
 from hapticpose.estimation.trajectory import Trajectory
-from hapticpose.factors.error_process import split_covariance
 
 
 @dataclass(frozen=True)
@@ -55,12 +54,19 @@ def _state_mean(n: int):  # noqa: ANN202
 
 
 class UKFCore:
-    """The UKF on arrays: one `step` per (z, R, delta, Q)."""
+    """The UKF on arrays: one `step` per (z, R, delta, Q).
+
+    State: the pose (3,), then the AR(1) bias (3,) and the episode-constant bias (3,) when they
+    are modelled.
+    """
 
     def __init__(self, cfg: UKFConfig):
         """Args: cfg: settings."""
         self.cfg = cfg
-        self.dim = 6 if cfg.fusion.bias.enabled else 3
+        bias = cfg.fusion.bias
+        self.bias_dim = (3 if bias.enabled else 0) + (3 if bias.enabled and bias.has_constant
+                                                       else 0)
+        self.dim = 3 + self.bias_dim
         self.reset(None)
 
     def reset(self, glance: np.ndarray | None = None) -> None:
@@ -74,22 +80,34 @@ class UKFCore:
                                 z_mean_fn=_state_mean(3))
         self.started = False
         self._delta = np.zeros(3)
-        self._phi = np.ones(3)
+        self._phi = np.ones(self.bias_dim)
+        self._B: np.ndarray | None = None
 
     def _fx(self, x: np.ndarray, dt: float) -> np.ndarray:
         out = np.array(x, dtype=np.float64)
         out[:3] += self._delta
         out[2] = wrap_angle(out[2])
-        if self.dim == 6:
-            out[3:] *= self._phi
+        out[3:] *= self._phi
         return out
 
     def _hx(self, x: np.ndarray) -> np.ndarray:
         z = np.array(x[:3], dtype=np.float64)
-        if self.dim == 6:
-            z += x[3:]
+        for k in range(3, self.dim, 3):
+            z += x[k:k + 3]
         z[2] = wrap_angle(z[2])
         return z
+
+    def _bias_cov(self, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(stationary bias-state covariance (d, d), white covariance (3, 3))."""
+        bias = self.cfg.fusion.bias
+        if not bias.enabled:
+            return np.zeros((0, 0)), R
+        Bc, Ba, W = bias.split(R)
+        B = np.zeros((self.bias_dim, self.bias_dim))
+        B[:3, :3] = Ba
+        if self.bias_dim == 6:
+            B[3:, 3:] = Bc
+        return B, W
 
     def step(self, z: np.ndarray, R: np.ndarray, delta: np.ndarray | None,
              Q: np.ndarray | None, gap: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
@@ -98,40 +116,42 @@ class UKFCore:
         z = np.asarray(z, dtype=np.float64)
         R = np.asarray(R, dtype=np.float64)
         finite = bool(np.isfinite(z).all() and np.isfinite(R).all())
-        if fusion.bias.enabled:
-            B, W = split_covariance(R, fusion.bias.fraction) if finite else (self._B, None)
+        if finite:
+            B, W = self._bias_cov(R)
         else:
-            B, W = None, R
+            B, W = (self._B if self._B is not None else np.zeros((self.bias_dim,) * 2)), None
         if not self.started:
             if self.glance is None and not finite:
                 raise ValueError("the first step needs a finite measurement or a glance")
             x = np.zeros(self.dim)
             P = np.zeros((self.dim, self.dim))
+            P[3:, 3:] = B
             if self.glance is not None:
                 x[:3], P[:3, :3] = self.glance, fusion.glance_cov
-                if self.dim == 6:
-                    P[3:, 3:] = B
             else:  # exact posterior of a flat pose prior after the first measurement
                 x[:3] = z
                 P[:3, :3] = R
-                if self.dim == 6:
-                    P[:3, 3:] = P[3:, :3] = -B
-                    P[3:, 3:] = B
+                for k in range(3, self.dim, 3):
+                    P[:3, k:k + 3] = P[k:k + 3, :3] = -B[k - 3:k, k - 3:k]
             self.ukf.x, self.ukf.P = x, P
             self.started = True
             skip_update = self.glance is None
+            if not skip_update:  # filterpy's update needs the sigma points a predict makes
+                self._delta, self._phi = np.zeros(3), np.ones(self.bias_dim)
+                self.ukf.Q = np.zeros((self.dim, self.dim))
+                self.ukf.predict()
         else:
             self._delta = np.asarray(delta, dtype=np.float64)
             Qx = np.zeros((self.dim, self.dim))
             Qx[:3, :3] = Q
-            if self.dim == 6:
-                self._phi = fusion.bias.phi(gap * fusion.default_dt_s)
+            if self.bias_dim:
+                phi = fusion.bias.phi(gap * fusion.default_dt_s)
+                self._phi = np.concatenate([phi, np.ones(self.bias_dim - 3)])
                 Qx[3:, 3:] = (1.0 - self._phi[:, None] * self._phi[None, :]) * B
             self.ukf.Q = Qx
             self.ukf.predict()
             skip_update = False
-        if fusion.bias.enabled:
-            self._B = B
+        self._B = B
         if finite and not skip_update:
             self.ukf.update(z, R=W)
         x = np.array(self.ukf.x[:3])

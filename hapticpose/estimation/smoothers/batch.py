@@ -21,7 +21,13 @@ from hapticpose.estimation.fusion import (
 )
 from hapticpose.estimation.smoothers.graph import glance_on_branch, initial_poses, step_inputs
 from hapticpose.estimation.trajectory import Trajectory
-from hapticpose.factors.pose_factors import bias_key, glance_prior, pose_key, step_factors
+from hapticpose.factors.pose_factors import (
+    bias_key,
+    constant_key,
+    glance_prior,
+    pose_key,
+    step_factors,
+)
 
 
 class SmootherError(HapticposeError):
@@ -63,6 +69,8 @@ def build_graph(arrays: EpisodeArrays, cfg: FusionConfig, glance: np.ndarray | N
         values.insert(pose_key(t), gtsam.Point3(*s))
         if cfg.bias.enabled:
             values.insert(bias_key(t), gtsam.Point3(0.0, 0.0, 0.0))
+    if cfg.bias.enabled and cfg.bias.has_constant:
+        values.insert(constant_key(), gtsam.Point3(0.0, 0.0, 0.0))
     return graph, values
 
 

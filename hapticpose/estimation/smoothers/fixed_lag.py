@@ -27,10 +27,11 @@ from hapticpose.estimation.fusion import (
     wrap_angle,
 )
 from hapticpose.estimation.trajectory import Trajectory
-from hapticpose.factors.error_process import ar1_link_covariances, split_covariance
+from hapticpose.factors.error_process import ar1_link_covariances
 from hapticpose.factors.pose_factors import (
     StepInputs,
     bias_key,
+    constant_key,
     glance_prior,
     pose_key,
     step_factors,
@@ -108,10 +109,13 @@ class FixedLagCore:
         else:
             z[:] = np.nan
             R = np.eye(3)
-        prior = link = None
+        prior = link = const_prior = None
+        const = fusion.bias.enabled and fusion.bias.has_constant
         phi = np.ones(3)
         if fusion.bias.enabled:
-            B, W = split_covariance(R, fusion.bias.fraction)
+            Bc, B, W = fusion.bias.split(R)
+            if t == 0 and const:
+                const_prior = Bc
             if not finite:  # the critic gave nothing: keep the bias process where it was
                 B = self.prev_B if self.prev_B is not None else B
             if t == 0:
@@ -125,7 +129,8 @@ class FixedLagCore:
         inputs = StepInputs(z=z, white_cov=W, bias_prior_cov=prior,
                             delta=None if t == 0 else np.asarray(delta, dtype=np.float64),
                             motion_cov=None if t == 0 else np.asarray(Q, dtype=np.float64),
-                            bias_phi=phi, bias_link_cov=link)
+                            bias_phi=phi, bias_link_cov=link,
+                            constant_prior_cov=const_prior, with_constant=const)
         graph = step_factors(t, inputs, fusion.robust)
         if t == 0 and self.glance is not None:
             g = self.glance.copy()
@@ -152,6 +157,10 @@ class FixedLagCore:
         if fusion.bias.enabled:
             values.insert(bias_key(t), gtsam.Point3(*(self.bias * phi)))
             stamps.insert((bias_key(t), self.clock_s))
+        if const:  # κ touches every step: keep it inside the lag window for the whole episode
+            if t == 0:
+                values.insert(constant_key(), gtsam.Point3(0.0, 0.0, 0.0))
+            stamps.insert((constant_key(), self.clock_s))
         self.smoother.update(graph, values, stamps)
         mean = np.asarray(self.smoother.calculateEstimatePoint3(pose_key(t)), dtype=np.float64)
         cov = np.asarray(self.smoother.marginalCovariance(pose_key(t)), dtype=np.float64)

@@ -5,19 +5,22 @@ from __future__ import annotations
 import numpy as np
 
 from hapticpose.estimation.fusion import EpisodeArrays, FusionConfig, unwrap_near
-from hapticpose.factors.error_process import ar1_link_covariances, split_covariance
+from hapticpose.factors.error_process import ar1_link_covariances
 from hapticpose.factors.pose_factors import StepInputs
 
 
 def step_inputs(arrays: EpisodeArrays, cfg: FusionConfig) -> list[StepInputs]:
     """One `StepInputs` per row of ``arrays`` (bias split, chain covariances, motion prior)."""
     T = len(arrays)
+    const = cfg.bias.enabled and cfg.bias.has_constant
     if cfg.bias.enabled:
-        B, W = split_covariance(arrays.R, cfg.bias.fraction)
+        Bc, B, W = cfg.bias.split(arrays.R)
         phi = bias_phis(arrays, cfg)
         link = ar1_link_covariances(B, phi)
+        ok = np.isfinite(arrays.z).all(axis=1)
+        first = int(np.argmax(ok)) if ok.any() else 0
     else:
-        B, W, phi, link = None, arrays.R, None, None
+        Bc, B, W, phi, link, first = None, None, arrays.R, None, None, 0
     out = []
     for t in range(T):
         out.append(StepInputs(
@@ -26,7 +29,9 @@ def step_inputs(arrays: EpisodeArrays, cfg: FusionConfig) -> list[StepInputs]:
             delta=arrays.delta[t - 1] if t > 0 else None,
             motion_cov=arrays.Q[t - 1] if t > 0 else None,
             bias_phi=phi[t - 1] if phi is not None and t > 0 else np.ones(3),
-            bias_link_cov=link[t - 1] if link is not None and t > 0 else None))
+            bias_link_cov=link[t - 1] if link is not None and t > 0 else None,
+            constant_prior_cov=Bc[first] if const and t == 0 else None,
+            with_constant=const))
     return out
 
 
