@@ -78,7 +78,26 @@ def observation_rmse(train, test, seed: int = 0) -> dict:  # noqa: ANN001
     dth = np.arctan2(pred[:, 3], pred[:, 2]) - np.arctan2(yte[:, 3], yte[:, 2])
     dth = (dth + np.pi) % (2 * np.pi) - np.pi
     base = np.linalg.norm(yte[:, :2] - ytr[:, :2].mean(axis=0), axis=1)
+    # How much of the error is a slowly varying per-episode bias (DESIGN §4 measured this on the
+    # published data): autocorrelation of the x/y error within episodes, and the RMSE left once
+    # each episode's mean error is removed.
+    bounds = np.cumsum([0] + [len(e) for e in test])
+    exy = pred[:, :2] - yte[:, :2]
+    spans = list(zip(bounds[:-1], bounds[1:], strict=True))
+    centred = np.concatenate([exy[a:b] - exy[a:b].mean(axis=0) for a, b in spans])
+
+    def autocorr(lag: int) -> float:
+        num = den = 0.0
+        for a, b in spans:
+            e = exy[a:b] - exy.mean(axis=0)
+            if b - a > lag:
+                num += float((e[lag:] * e[:-lag]).sum())
+            den += float((e * e).sum())
+        return num / den
+
     return {"train_rows": len(xtr), "test_rows": len(xte),
+            "error_autocorrelation_lag1": autocorr(1), "error_autocorrelation_lag20": autocorr(20),
+            "episode_mean_removed_rmse_mm": float(np.sqrt(np.mean(np.sum(centred**2, axis=1)))),
             "position_rmse_mm": float(np.sqrt(np.mean(err**2))),
             "position_rmse_per_axis_mm": float(np.sqrt(np.mean(err**2)) / np.sqrt(2)),
             "orientation_rmse_deg": float(np.degrees(np.sqrt(np.mean(dth**2)))),
@@ -89,7 +108,9 @@ def _print_obs(label: str, r: dict) -> None:
     print(f"  {label}: {r['train_rows']} train / {r['test_rows']} test rows: position RMSE "
           f"{r['position_rmse_mm']:.2f} mm Euclidean ({r['position_rmse_per_axis_mm']:.2f} mm "
           f"per axis), θ RMSE {r['orientation_rmse_deg']:.2f}°; predicting the mean: "
-          f"{r['constant_baseline_rmse_mm']:.2f} mm")
+          f"{r['constant_baseline_rmse_mm']:.2f} mm; error autocorrelation lag 1 "
+          f"{r['error_autocorrelation_lag1']:.2f}, lag 20 {r['error_autocorrelation_lag20']:.2f}; "
+          f"with each episode's mean error removed {r['episode_mean_removed_rmse_mm']:.2f} mm")
 
 
 def observation_check(train_dir: str, test_dir: str, real_dir: str | None) -> dict:
