@@ -1,0 +1,80 @@
+"""Goal sampling from the data's workspace, the load band, the HS signs and the summary JSON."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from hapticpose.control.haptic_servo import servo_signs
+from hapticpose.control.reach import feature_band
+from hapticpose.control.runner import GoalSampler, ReachError, summarize_outcomes
+from hapticpose.data.episode import Episode
+from tests.control.toy import ToyFilter, ToyHand
+
+
+def _episode(i: int, path: np.ndarray, end: str = "ok", loads=(-80.0, 80.0)) -> Episode:
+    n = len(path)
+    feats = np.zeros((n, 6))
+    feats[:, 2], feats[:, 3] = loads
+    pose = np.column_stack([path, np.zeros(n)])
+    act = np.zeros((n, 2))
+    act[:-1, 0] = np.diff(path[:, 0]) / 100 + np.diff(path[:, 1]) / 100
+    act[:-1, 1] = -np.diff(path[:, 0]) / 100 + np.diff(path[:, 1]) / 100
+    return Episode(name=f"e{i}", object="toy", time=np.arange(n) * 0.1, features=feats,
+                   action=act, pose=pose, end_reason=end)
+
+
+def test_goals_come_from_the_data_and_skip_falling_rows():
+    rng = np.random.default_rng(0)
+    eps = []
+    for i in range(5):
+        line = np.column_stack([np.linspace(0, 12, 40), np.zeros(40)])
+        fall = np.column_stack([np.full(10, 12.0), -np.linspace(5, 60, 10)])   # falling away
+        eps.append(_episode(i, np.vstack([line, fall]), end="drop"))
+    sampler = GoalSampler.from_episodes(eps, goal_min_mm=6.0, goal_max_mm=15.0)
+    for _ in range(50):
+        g = sampler.sample(np.array([0.0, 0.0]), rng)
+        assert 6.0 - 1e-9 <= np.hypot(*g) <= 15.0 + 1e-9
+        assert abs(g[1]) < 1e-9            # never a point of the fall
+    with pytest.raises(ReachError):
+        GoalSampler.from_episodes([_episode(0, np.zeros((30, 2)))])
+
+
+def test_feature_band_is_the_held_loads():
+    eps = [_episode(0, np.zeros((50, 2)), loads=(-90.0, 70.0)),
+           _episode(1, np.zeros((50, 2)), end="load", loads=(-60.0, 110.0))]
+    low, high = feature_band(eps)
+    assert np.isinf(low[[0, 1, 4, 5]]).all() and np.isinf(high[[0, 1, 4, 5]]).all()
+    assert -90.0 <= low[2] <= high[2] <= -60.0 and 70.0 <= low[3] <= high[3] <= 110.0
+
+
+def test_servo_signs_from_data():
+    rng = np.random.default_rng(1)
+
+    def ep(jac):
+        act = rng.uniform(-0.015, 0.02, (60, 2))
+        pose = np.zeros((60, 3))
+        pose[1:, :2] = np.cumsum(act[:-1] @ np.asarray(jac).T, axis=0)
+        return Episode(name="j", object="toy", time=np.arange(60) * 0.1,
+                       features=np.zeros((60, 6)), action=act, pose=pose)
+
+    assert servo_signs([ep([[100, -100], [100, 100]])]) == (1.0, 1.0)     # the paper's frame
+    assert servo_signs([ep([[100, -100], [-100, -100]])]) == (1.0, -1.0)  # y mirrored (the sim)
+
+
+def test_summary_has_the_design_keys():
+    from hapticpose.control.haptic_servo import HapticServo, ServoConfig
+    from hapticpose.control.runner import run_reach
+    from hapticpose.drivers.base import Hand
+
+    outs = [run_reach(ToyHand(), HapticServo(ServoConfig(), Hand.action_low, Hand.action_high),
+                      ToyFilter(), np.array([g, 0.0]), max_steps=100) for g in (5.0, 8.0)]
+    js = summarize_outcomes("hs", outs)
+    for key in ("controller", "goals", "success_rate", "goal_error_mm", "path_length_mm",
+                "ms_per_step"):
+        assert key in js
+    assert js["goals"] == 2 and set(js["goal_error_mm"]) == {"mean", "std"}
+    assert js["success_rate"] == 1.0
+    for o in outs:   # a path is at least the straight line it covered, and no wild detour
+        straight = np.hypot(*(o.true_pose[-1, :2] - o.true_pose[0, :2]))
+        assert straight - 1e-9 <= o.path_length_mm <= 2.0 * o.start_error_mm
