@@ -123,7 +123,7 @@ def concatenated(episodes: list[Episode], rows: int) -> Episode:
         total += take
         if total >= rows:
             break
-    time_s, feats, act, pose = (np.concatenate(x) for x in zip(*parts))
+    time_s, feats, act, pose = (np.concatenate(x) for x in zip(*parts, strict=True))
     return Episode(name=f"concat{rows}", object="cyl30", time=time_s, features=feats,
                    action=act, pose=pose)
 

@@ -18,7 +18,6 @@ from hapticpose.errors import HapticposeError
 from hapticpose.factors.error_process import BiasProcess, gap_factors, nominal_dt
 from hapticpose.factors.pose_factors import RobustConfig
 
-
 #: Defaults calibrated on the *validation* role (17 episodes) of cyl30, feature set 7, seed-0
 #: episode-wise split (LSTM Γ + NLL critic, odometry motion prior): the normalised observation
 #: error's autocorrelation gives ρ ≈ lag-1 correlation ≈ 0.95 and per-axis τ from the lag-50
@@ -81,8 +80,11 @@ class FusionConfig:
 
     @classmethod
     def from_options(cls, base: FusionConfig | None = None, **options: Any) -> FusionConfig:
-        """Build from flat keyword options (``bias_fraction``, ``bias_tau_s``, ``robust_kernel``,
-        ``robust_threshold``, or any field name); unknown names raise a clear error."""
+        """Build from flat keyword options; unknown names raise a clear error.
+
+        Names: ``bias_fraction``, ``bias_constant_fraction``, ``bias_tau_s``,
+        ``robust_kernel``, ``robust_threshold``, or any field name.
+        """
         cfg = base or cls()
         bias_kw = {k[len("bias_"):]: options.pop(k) for k in list(options)
                    if k in ("bias_fraction", "bias_constant_fraction", "bias_tau_s",
@@ -116,7 +118,7 @@ def unwrap_near(theta: float, reference: float) -> float:
 
 
 def unwrap_measurements(z: np.ndarray) -> np.ndarray:
-    """z (T, 3) with θ unwrapped along the finite rows (non-finite rows are kept as they are)."""
+    """Z (T, 3) with θ unwrapped along the finite rows (non-finite rows are kept as they are)."""
     z = np.array(z, dtype=np.float64)
     ok = np.isfinite(z).all(axis=1)
     if ok.any():

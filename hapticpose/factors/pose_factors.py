@@ -91,8 +91,11 @@ def glance_prior(glance: np.ndarray, cov: np.ndarray, t: int = 0) -> gtsam.Nonli
 
 
 def bias_prior(t: int, cov: np.ndarray, with_constant: bool = False) -> gtsam.NonlinearFactor:
-    """Start of the bias chain: ``c_t ~ N(0, cov)``, or ``c_t − κ ~ N(0, cov)`` when the
-    constant component κ is modelled (then c is the total negated bias)."""
+    """Start of the bias chain: ``c_t ~ N(0, cov)``.
+
+    With the constant component κ it is ``c_t − κ ~ N(0, cov)`` (c is then the total negated
+    bias).
+    """
     if not with_constant:
         return gtsam.PriorFactorPoint3(bias_key(t), _ZERO3, gaussian(cov))
     W = whitening(cov)
@@ -121,8 +124,9 @@ def whitening(cov: np.ndarray) -> np.ndarray:
 
 def bias_link(t: int, phi: np.ndarray, cov: np.ndarray, with_constant: bool = False
               ) -> gtsam.NonlinearFactor:
-    """AR(1) link ``c_{t+1} − Φ c_t ~ N(0, cov)`` between steps ``t`` and ``t + 1`` (with the
-    constant component: ``c_{t+1} − Φ c_t − (I − Φ) κ ~ N(0, cov)``).
+    """AR(1) link ``c_{t+1} − Φ c_t ~ N(0, cov)`` between steps ``t`` and ``t + 1``.
+
+    With the constant component: ``c_{t+1} − Φ c_t − (I − Φ) κ ~ N(0, cov)``.
 
     Args:
         t: step index of the older variable.

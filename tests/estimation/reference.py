@@ -52,7 +52,8 @@ def make_synthetic(T: int, rng: np.random.Generator, *, fraction: float = 0.9, t
                      fraction=fraction, constant_fraction=constant_fraction)
 
 
-def kalman_rts(syn: Synthetic, glance: np.ndarray | None = None, glance_cov: np.ndarray | None = None,
+def kalman_rts(syn: Synthetic, glance: np.ndarray | None = None,
+               glance_cov: np.ndarray | None = None,
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Exact KF and RTS smoother on the state [s, b] (6,) (bias dropped when fraction = 0).
 

@@ -8,7 +8,12 @@ from reference import kalman_rts, make_synthetic
 from hapticpose.estimation.filters import pf_core
 from hapticpose.estimation.filters.particle import ParticleFilterConfig, ParticleFilterCore
 from hapticpose.estimation.filters.ukf import UKFConfig, UKFCore
-from hapticpose.estimation.fusion import EstimatorConfigError, FusionConfig, prepare_arrays, run_causal
+from hapticpose.estimation.fusion import (
+    EstimatorConfigError,
+    FusionConfig,
+    prepare_arrays,
+    run_causal,
+)
 from hapticpose.factors.error_process import BiasProcess
 
 

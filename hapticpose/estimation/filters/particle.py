@@ -23,9 +23,9 @@ from hapticpose.estimation.fusion import (
     EstimatorConfigError,
     FusionConfig,
     OnlineModelInputs,
+    check_glance,
     model_arrays,
     run_causal,
-    check_glance,
 )
 from hapticpose.estimation.trajectory import Trajectory
 
@@ -220,8 +220,11 @@ class ParticleFilterCore:
             self.resamples += 1
 
     def _reseed(self, z: np.ndarray, R: np.ndarray) -> None:
-        """Move the lowest-weight share of particles to the measurement: s ~ N(z, R) with the
-        bias reset to its prior mean (R = the full critic covariance, bias + white)."""
+        """Move the lowest-weight share of particles to the measurement.
+
+        They get s ~ N(z, R) with the bias reset to its prior mean (R = the full critic
+        covariance, bias + white).
+        """
         n = self.cfg.n_particles
         k = max(1, int(round(self.cfg.reseed_fraction * n)))
         worst = np.argsort(self.log_weights)[:k]
@@ -239,8 +242,13 @@ class ParticleFilter(Filter):
 
     def __init__(self, models: Any, cfg: ParticleFilterConfig | None = None,
                  rng: np.random.Generator | None = None):
-        """Args: models: a trained ``ModelSet``; cfg: settings; rng: random generator
-        (default: ``np.random.default_rng(0)``)."""
+        """Build from models, settings and a generator.
+
+        Args:
+            models: a trained ``ModelSet``.
+            cfg: settings.
+            rng: random generator (default: ``np.random.default_rng(0)``).
+        """
         self.models = models
         self.cfg = cfg or ParticleFilterConfig()
         self.rng = rng if rng is not None else np.random.default_rng(0)
@@ -267,8 +275,11 @@ class ParticleFilter(Filter):
         return self.core.step(s.z, s.R, s.delta, s.Q, s.gap)
 
     def estimate(self, episode: Episode, glance: np.ndarray | None = None) -> Trajectory:
-        """Run causally over ``episode``: the models are evaluated in one causal batch, then
-        the filter steps through the rows (same estimates as calling `step` per sample)."""
+        """Run causally over ``episode``.
+
+        The models are evaluated in one causal batch, then the filter steps through the rows
+        (the same estimates as calling `step` per sample).
+        """
         start = time.perf_counter()
         self.reset(glance)
         arrays = model_arrays(self.models, episode, self.inputs.glance, self.cfg.fusion)

@@ -56,7 +56,7 @@ def predict(particles: np.ndarray, delta: np.ndarray, Q: np.ndarray,
 def optimal_proposal(particles: np.ndarray, delta: np.ndarray, Q: np.ndarray, z: np.ndarray,
                      bias: np.ndarray, S: np.ndarray, rng: np.random.Generator,
                      gate_m2: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
-    """Locally optimal proposal for z = s + m_i + e, e ~ N(0, S), with the motion prior N(s_i + Δ, Q).
+    """Locally optimal proposal for z = s + m_i + e, e ~ N(0, S), motion prior N(s_i + Δ, Q).
 
     Each particle moves to a draw of p(s_t | s_{t−1,i}, z_t) = N(μ_i, Σ), Σ = (Q⁻¹ + S⁻¹)⁻¹,
     μ_i = ŝ_i + K r_i with ŝ_i = s_i + Δ, r_i = z − ŝ_i − m_i (θ wrapped), K = Q (Q + S)⁻¹; its
@@ -98,8 +98,10 @@ def optimal_proposal(particles: np.ndarray, delta: np.ndarray, Q: np.ndarray, z:
 
 def bias_predict(bias: np.ndarray, bias_cov: np.ndarray, phi: np.ndarray, B: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray]:
-    """Bias prediction with Φ = diag(phi (d,)): means Φ β_i, covariance Φ P Φ + B − Φ B Φ
-    (B (d, d) the stationary covariance of the new step; φ = 1 keeps a block constant)."""
+    """Bias prediction with Φ = diag(phi (d,)): means Φ β_i, covariance Φ P Φ + B − Φ B Φ.
+
+    B (d, d) is the stationary covariance of the new step; φ = 1 keeps a block constant.
+    """
     phi = np.asarray(phi, dtype=np.float64)
     outer = phi[:, None] * phi[None, :]
     return bias * phi, outer * bias_cov + (1.0 - outer) * np.asarray(B)
@@ -113,8 +115,10 @@ def innovations(z: np.ndarray, particles: np.ndarray, bias: np.ndarray) -> np.nd
 
 
 def log_likelihood(residuals: np.ndarray, S: np.ndarray, nu: float | None) -> np.ndarray:
-    """Log-density of residuals (N, 3) under N(0, S) (``nu`` None) or a Student-t with ``nu``
-    degrees of freedom and scale S; constants shared by all particles are dropped."""
+    """Log-density of residuals (N, 3) under N(0, S), or Student-t (``nu`` dof, scale S).
+
+    ``nu`` None gives the Gaussian; constants shared by all particles are dropped.
+    """
     return log_likelihood_m2(mahalanobis2(residuals, S), nu)
 
 
@@ -213,8 +217,11 @@ def systematic_indices(weights: np.ndarray, positions: np.ndarray) -> np.ndarray
 
 
 def roughen(particles: np.ndarray, scale: float, rng: np.random.Generator) -> np.ndarray:
-    """Roughening after resampling (Gordon et al. 1993): jitter each axis by ``scale`` × the
-    cloud's spread × N^(−1/3), so duplicated particles separate."""
+    """Roughening after resampling (Gordon et al. 1993).
+
+    Jitters each axis by ``scale`` × the cloud's spread × N^(−1/3), so duplicated particles
+    separate.
+    """
     particles = _check_particles(particles)
     if scale <= 0:
         return particles

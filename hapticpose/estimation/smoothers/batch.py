@@ -1,4 +1,4 @@
-"""Offline smoother: batch Levenberg–Marquardt over a whole episode, covariances from `Marginals`."""
+"""Offline smoother: batch Levenberg–Marquardt over an episode, covariances from `Marginals`."""
 
 from __future__ import annotations
 
@@ -122,8 +122,10 @@ class BatchSmoother(Smoother):
 
     @classmethod
     def from_models(cls, models: Any, *, seed: int = 0, **options: Any) -> BatchSmoother:
-        """Build with fusion options (see `FusionConfig.from_options`); ``seed`` is unused
-        (the smoother is deterministic)."""
+        """Build with fusion options (see `FusionConfig.from_options`).
+
+        ``seed`` is unused: the smoother is deterministic.
+        """
         del seed
         fusion = FusionConfig.from_options(**options)
         return cls(models, BatchSmootherConfig(fusion=fusion))
@@ -157,8 +159,9 @@ class SmoothFileConfig:
 
 
 def smooth_file(cfg: SmoothFileConfig) -> dict[str, Any]:
-    """Smooth one logged episode and write ``time`` (T,), ``mean`` (T, 3) [x_mm, y_mm, θ_rad],
-    ``cov`` (T, 3, 3) and ``source`` to an npz (atomically).
+    """Smooth one logged episode and write it to an npz (atomically).
+
+    Arrays: ``time`` (T,), ``mean`` (T, 3) [x_mm, y_mm, θ_rad], ``cov`` (T, 3, 3), ``source``.
 
     Returns:
         A summary: rows, output path, wall time, and the metrics when the log has a true pose.

@@ -20,9 +20,9 @@ from hapticpose.estimation.fusion import (
     EstimatorConfigError,
     FusionConfig,
     OnlineModelInputs,
+    check_glance,
     model_arrays,
     run_causal,
-    check_glance,
     unwrap_near,
     wrap_angle,
 )
@@ -205,8 +205,11 @@ class FixedLagSmoother(Filter):
         return self.core.step(s.z, s.R, s.delta, s.Q, s.gap)
 
     def estimate(self, episode: Episode, glance: np.ndarray | None = None) -> Trajectory:
-        """Run causally over ``episode``: the models are evaluated in one causal batch, then
-        the filter steps through the rows (same estimates as calling `step` per sample)."""
+        """Run causally over ``episode``.
+
+        The models are evaluated in one causal batch, then the filter steps through the rows
+        (the same estimates as calling `step` per sample).
+        """
         start = time.perf_counter()
         self.reset(glance)
         arrays = model_arrays(self.models, episode, self.inputs.glance, self.cfg.fusion)
