@@ -213,3 +213,46 @@ def test_action_is_clipped_and_checked() -> None:
         np.testing.assert_allclose(hand.setpoint - sp0, 0.08 * np.array([0.02, -0.015]), atol=1e-12)
         with pytest.raises(ValueError, match="shape"):
             hand.apply(np.zeros(3))
+
+
+def _pose_fit_error_mm(train, test, columns) -> float:  # noqa: ANN001
+    from sklearn.neighbors import KNeighborsRegressor
+    from sklearn.preprocessing import StandardScaler
+
+    xtr = np.concatenate([e.features[:, columns] for e in train])
+    xte = np.concatenate([e.features[:, columns] for e in test])
+    ytr = np.concatenate([e.pose[:, :2] for e in train])
+    yte = np.concatenate([e.pose[:, :2] for e in test])
+    sc = StandardScaler().fit(xtr)
+    knn = KNeighborsRegressor(n_neighbors=10).fit(sc.transform(xtr), ytr)
+    err = np.linalg.norm(knn.predict(sc.transform(xte)) - yte, axis=1)
+    return float(np.sqrt(np.mean(err**2)))
+
+
+def test_pose_is_not_a_fixed_function_of_the_actuator_angles() -> None:
+    """Sliding, rolling, tendon slack and noise: angles alone leave millimetres of error."""
+    cfg = CollectConfig(object_name="cyl30", episodes=14, seed=21, max_steps=200, progress=False)
+    eps = list(iter_episodes(cfg))
+    rmse = _pose_fit_error_mm(eps[:10], eps[10:], [0, 1])
+    assert 1.5 < rmse < 40.0  # mm; the upper bound only catches a broken fit
+    # The other features carry information: using all six does better than angles alone.
+    assert _pose_fit_error_mm(eps[:10], eps[10:], [0, 1, 2, 3, 4, 5]) < rmse * 1.05
+
+
+@pytest.mark.slow
+def test_per_step_observation_model_lands_in_the_real_data_regime() -> None:
+    """A per-step MLP on set 7: a few mm (the published cyl30 gives about 6 mm), not near zero."""
+    import importlib.util
+    import pathlib
+
+    spec = importlib.util.spec_from_file_location(
+        "bench_sim", pathlib.Path(__file__).resolve().parents[2] / "benchmarks" / "sim.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    train = list(iter_episodes(CollectConfig(object_name="cyl30", episodes=80, seed=31,
+                                             progress=False)))
+    test = list(iter_episodes(CollectConfig(object_name="cyl30", episodes=20, seed=32,
+                                            progress=False)))
+    r = bench.observation_rmse(train, test)
+    assert 2.5 < r["position_rmse_mm"] < 15.0
+    assert r["position_rmse_mm"] < 0.5 * r["constant_baseline_rmse_mm"]
