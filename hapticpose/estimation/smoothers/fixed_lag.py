@@ -50,7 +50,7 @@ class FixedLagConfig:
     """
 
     fusion: FusionConfig = field(default_factory=FusionConfig)
-    lag_s: float = 2.0
+    lag_s: float = 1.0
     relinearize_threshold: float = 0.01
 
     def __post_init__(self) -> None:
@@ -186,7 +186,7 @@ class FixedLagSmoother(Filter):
         self.inputs = OnlineModelInputs(models, self.cfg.fusion)
 
     @classmethod
-    def from_models(cls, models: Any, *, seed: int = 0, lag_s: float = 2.0,
+    def from_models(cls, models: Any, *, seed: int = 0, lag_s: float = 1.0,
                     **options: Any) -> FixedLagSmoother:
         """Build with a lag (s) and fusion options; ``seed`` is unused (deterministic)."""
         del seed
