@@ -56,3 +56,19 @@ def run(args: argparse.Namespace) -> int:
                   f"{summary['path_length_mm']['std']:.1f} mm, "
                   f"{summary['ms_per_step']:.1f} ms/step, drops {summary['drops']}")
     return 0
+
+
+def print_reach_table(summaries: list[dict]) -> None:
+    """Print `reach` summaries (DESIGN §8 JSON), one row per controller."""
+    from rich.table import Table
+
+    t = Table(title="goal reaching in the simulator (success: true final position within 4 mm)")
+    for col in ("controller", "goals", "success", "goal error mm", "path mm", "drops",
+                "ms/step"):
+        t.add_column(col, justify="left" if col == "controller" else "right")
+    for s in summaries:
+        t.add_row(s["controller"], str(s["goals"]), f"{100 * s['success_rate']:.0f}%",
+                  f"{s['goal_error_mm']['mean']:.1f} ± {s['goal_error_mm']['std']:.1f}",
+                  f"{s['path_length_mm']['mean']:.1f} ± {s['path_length_mm']['std']:.1f}",
+                  str(s.get("drops", "")), f"{s['ms_per_step']:.1f}")
+    stdout_console().print(t)

@@ -16,7 +16,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--observation", choices=("gp", "mlp", "lstm"), default="lstm")
     p.add_argument("--transition", choices=("gp", "mlp", "lstm"), default="mlp")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--epochs", type=int, default=0, help="cap the epochs of every network (0: defaults)")
+    p.add_argument("--epochs", type=int, default=0,
+                   help="cap the epochs of every network (0: defaults)")
     p.add_argument("--out", required=True, metavar="DIR")
     p.set_defaults(func=_train)
 
@@ -76,16 +77,24 @@ def _estimate(a: argparse.Namespace) -> int:
 
 
 def _evaluate(a: argparse.Namespace) -> int:
-    from rich.table import Table
-
     from hapticpose.estimation.evaluation import EvaluateConfig, evaluate
 
     names = [n.strip() for n in a.estimators.split(",") if n.strip()]
     res = evaluate(EvaluateConfig(models=a.models, data=a.data, estimators=names,
                                   glance=a.glance, seed=a.seed, json=a.json, plots=a.plots))
+    print_evaluation_table(res)
+    if a.json:
+        write_json(res, a.json)
+    return 0
+
+
+def print_evaluation_table(res: dict) -> None:
+    """Print an `evaluate` result (DESIGN §8 JSON) as one row per estimator."""
+    from rich.table import Table
+
     t = Table(title=f"feature set {res['features']}, {res['episodes']} episodes, {res['rows']} "
-                    f"rows ({res['excluded']} training episodes excluded)"
-                    + (", with glance" if res["glance"] else ""))
+                    f"rows ({res.get('excluded', 0)} training episodes excluded)"
+                    + (", with glance" if res.get("glance") else ""))
     for col in ("estimator", "pos RMSE mm", "per-axis mm", "θ RMSE °", "NEES", "coverage95",
                 "ms/step"):
         t.add_column(col, justify="left" if col == "estimator" else "right")
@@ -94,6 +103,3 @@ def _evaluate(a: argparse.Namespace) -> int:
                   f"{m['orientation_rmse_deg']:.2f}", f"{m['nees']:.2f}",
                   f"{m['coverage95']:.3f}", f"{m['ms_per_step']:.3f}")
     stdout_console().print(t)
-    if a.json:
-        write_json(res, a.json)
-    return 0
