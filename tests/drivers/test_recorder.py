@@ -114,6 +114,7 @@ def test_kill_9_mid_episode_then_recovery(tmp_path):
 
 
 def test_rosbag_export_round_trip(tmp_path):
+    pytest.importorskip("rosbags", reason="the optional 'ros' extra is not installed")
     from rosbags.rosbag2 import Reader
     from rosbags.typesys import Stores, get_typestore
 
