@@ -75,3 +75,13 @@ def test_core_imports_without_vendor_sdks():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]"
+
+
+def test_backends_resolve_lazily_from_the_drivers_package():
+    code = ("import sys, hapticpose.drivers as d;"
+            "before = 'serial' in sys.modules or 'mujoco' in sys.modules;"
+            "names = (d.HardwareHand.__name__, d.SimHand.__name__);"
+            "print(before, 'mujoco' in sys.modules, *names)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["False", "True", "HardwareHand", "SimHand"]
