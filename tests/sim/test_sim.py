@@ -35,8 +35,8 @@ def _warnings(data) -> dict[str, int]:  # noqa: ANN001
 def test_every_scene_loads_and_steps_one_second_without_warnings(name: str) -> None:
     spec = object_spec(name)
     model = mujoco.MjModel.from_xml_string(scene_xml(spec))
-    set_object_mass(model, spec)
-    assert model.body("object").mass[0] == pytest.approx(spec.mass_kg)
+    # The compiled mass is the table's (from a density; nothing is scaled after compiling).
+    assert model.body("object").mass[0] == pytest.approx(spec.mass_kg, rel=1e-5)
     data = mujoco.MjData(model)
     data.qpos[model.joint("object_y").qposadr[0]] = spec.grasp_y_mm / 1000.0
     data.ctrl[:] = 0.004  # close the fingers while it falls: contacts happen
@@ -50,6 +50,60 @@ def test_hand_model_alone_loads() -> None:
 
     model = mujoco.MjModel.from_xml_path(str(HAND_XML))
     assert model.nu == 2 and model.ntendon == 2
+
+
+def test_checked_in_scene_file_is_the_generated_one_and_matches_the_simhand_model() -> None:
+    """assets/scene.xml (cyl30) stands alone, is up to date, and is SimHand's model."""
+    from hapticpose.drivers.sim.objects import ASSET_DIR, SCENE_FILE, scene_file_xml
+
+    path = ASSET_DIR / SCENE_FILE
+    assert path.read_text() == scene_file_xml(object_spec("cyl30")), \
+        "assets/scene.xml is stale: rewrite it with scene_file_xml(object_spec('cyl30'))"
+    spec = object_spec("cyl30")
+    alone = mujoco.MjModel.from_xml_path(str(path))
+    used = SimHand("cyl30", seed=0).model
+    assert (alone.nq, alone.nv, alone.ngeom, alone.nu) == (used.nq, used.nv, used.ngeom, used.nu)
+    assert alone.body("object").mass[0] == pytest.approx(spec.mass_kg, rel=1e-5)
+    for key in ("body_mass", "body_inertia", "body_subtreemass", "dof_invweight0", "geom_size"):
+        np.testing.assert_array_equal(getattr(alone, key), getattr(used, key), err_msg=key)
+    # From the keyframe, closing the fingers for 1 s does the same in both models.
+    runs = []
+    for model in (alone, used):
+        data = mujoco.MjData(model)
+        data.qpos[:] = alone.key_qpos[0]
+        data.ctrl[:] = 0.004
+        mujoco.mj_step(model, data, nstep=int(round(1.0 / model.opt.timestep)))
+        assert _warnings(data) == {}
+        runs.append(data.qpos.copy())
+    np.testing.assert_array_equal(runs[0], runs[1])
+
+
+def test_set_object_mass_recomputes_the_derived_constants() -> None:
+    """Scaling the mass after compiling gives the model a compiled heavier object would have."""
+    import dataclasses
+
+    spec = object_spec("sqr")
+    heavy = dataclasses.replace(spec, mass_kg=2.5 * spec.mass_kg)
+    scaled = mujoco.MjModel.from_xml_string(scene_xml(spec))
+    set_object_mass(scaled, heavy)
+    compiled = mujoco.MjModel.from_xml_string(scene_xml(heavy))
+    for key in ("body_mass", "body_inertia", "body_subtreemass", "dof_invweight0"):
+        np.testing.assert_allclose(getattr(scaled, key), getattr(compiled, key), rtol=1e-6,
+                                   err_msg=key)
+
+
+@pytest.mark.parametrize("name", list(OBJECTS))
+def test_every_object_has_a_stand_alone_scene(name: str, tmp_path) -> None:  # noqa: ANN001
+    from hapticpose.drivers.sim.objects import HAND_XML, scene_file_xml
+
+    spec = object_spec(name)
+    path = tmp_path / f"scene_{name}.xml"
+    path.write_text(scene_file_xml(spec, str(HAND_XML)))
+    model = mujoco.MjModel.from_xml_path(str(path))
+    assert model.body("object").mass[0] == pytest.approx(spec.mass_kg, rel=1e-5)
+    data = mujoco.MjData(model)
+    mujoco.mj_resetDataKeyframe(model, data, 0)
+    assert data.qpos[model.joint("object_y").qposadr[0]] == pytest.approx(spec.grasp_y_mm / 1e3)
 
 
 @pytest.mark.parametrize("name", list(OBJECTS))

@@ -16,7 +16,7 @@ import numpy as np
 
 from hapticpose.drivers.base import EpisodeEnded, Hand, HapticSample
 from hapticpose.drivers.sim.fsr import FlxSensor, FsrConfig, play_operator
-from hapticpose.drivers.sim.objects import object_spec, scene_xml, set_object_mass
+from hapticpose.drivers.sim.objects import object_spec, scene_xml
 from hapticpose.errors import HapticposeError
 
 
@@ -131,8 +131,9 @@ class SimHand(Hand):
         self.spec = object_spec(object_name)
         self.object_name = object_name
         self.rng = np.random.default_rng(seed)
+        # The scene compiles the object's mass from a density (no post-hoc scaling, which would
+        # leave the solver's derived constants stale).
         self.model = mujoco.MjModel.from_xml_string(scene_xml(self.spec))
-        set_object_mass(self.model, self.spec)
         self.data = mujoco.MjData(self.model)
         self._substeps = int(round(self.config.control_period_s / self.model.opt.timestep))
         if self._substeps < 1:
