@@ -226,7 +226,11 @@ protocol = {int(cfg.protocol)}
 baudrate = 1000000
 ids = {ids}
 latency_timer_ms = 1.0
-retries = 2
+# The emulator is a Python process sharing the CPU: on a busy machine it can be descheduled for
+# tens of ms (measured: 40% of 2-episode recordings failed at load 7 on 2 cores with the real
+# servo's timeout, none with the emulator at a higher priority), so be generous.
+retries = 4
+timeout_ms = 50.0
 
 [flx]
 port = "{flx_path}"
