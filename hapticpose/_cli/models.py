@@ -44,14 +44,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _train(a: argparse.Namespace) -> int:
-    from hapticpose._cli.common import CliError
     from hapticpose.estimation.training import TrainConfig, train
 
-    if a.transition != "mlp":
-        from hapticpose.estimation.transition import BACKENDS
-
-        if a.transition not in BACKENDS:
-            raise CliError(f"--transition {a.transition} is not built yet; use mlp")
     cfg = TrainConfig(data=a.data, out=a.out, object=a.object, features=a.features,
                       observation=a.observation, transition=a.transition, seed=a.seed,
                       epochs=a.epochs)

@@ -1,9 +1,11 @@
 """Transition models in feature space (delta form) with an uncertainty."""
 
+from hapticpose.estimation.transition.gp import GPTransition
+from hapticpose.estimation.transition.lstm import LSTMTransition
 from hapticpose.estimation.transition.mlp import MLPTransition, transition_samples
 
 #: Backend name → class (the ``--transition`` choices).
-BACKENDS = {"mlp": MLPTransition}
+BACKENDS = {"mlp": MLPTransition, "lstm": LSTMTransition, "gp": GPTransition}
 
 
 def load_transition(directory):  # noqa: ANN001, ANN201
@@ -23,4 +25,5 @@ def load_transition(directory):  # noqa: ANN001, ANN201
     return BACKENDS[backend].load(directory)
 
 
-__all__ = ["BACKENDS", "MLPTransition", "load_transition", "transition_samples"]
+__all__ = ["BACKENDS", "GPTransition", "LSTMTransition", "MLPTransition", "load_transition",
+           "transition_samples"]

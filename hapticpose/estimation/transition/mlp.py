@@ -50,11 +50,19 @@ def transition_samples(episodes: Sequence[Episode], history: int
 
 @dataclass
 class TransitionConfig:
-    """Ensemble settings."""
+    """Ensemble settings.
+
+    Attributes:
+        members: networks in the ensemble.
+        hidden: MLP widths (the whole network for the MLP, the head for the LSTM).
+        dropout: dropout probability in the MLP layers.
+        lstm_hidden: LSTM state size (LSTM backend only).
+    """
 
     members: int = 3
     hidden: tuple[int, ...] = (128, 128)
     dropout: float = 0.0
+    lstm_hidden: int = 64
 
 
 class MLPTransition(TransitionModel):
@@ -92,8 +100,7 @@ class MLPTransition(TransitionModel):
         self.members, epochs = [], []
         for m in range(self.config.members):
             seed_torch(seed * 1000 + m)
-            net = DeltaNet(self.history + 1, range(6), stats, self.config.hidden, 12,
-                           self.config.dropout)
+            net = self._new_net(stats)
             h = fit_network(net, loss, train, val, self.fit_config, seed * 1000 + m,
                             label=f"transition {m + 1}/{self.config.members}",
                             progress=progress)
@@ -101,6 +108,16 @@ class MLPTransition(TransitionModel):
             self.members.append(net)
         self.info = {"epochs": epochs, "train_rows": int(hist.shape[0])}
         return self
+
+    def _new_net(self, stats: dict[str, np.ndarray]) -> torch.nn.Module:
+        """One untrained member: (B, k+1, 6), (B, 2) → (B, 12) [mean, log-variance]."""
+        return DeltaNet(self.history + 1, range(6), stats, self.config.hidden, 12,
+                        self.config.dropout)
+
+    @staticmethod
+    def _stats_from_state(state: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
+        return {k: state[k].numpy() for k in ("diff_mean", "diff_scale", "cur_mean",
+                                              "cur_scale", "act_mean", "act_scale")}
 
     # --- prediction ---------------------------------------------------------------------------
     def torch_predict(self, history: torch.Tensor, action: torch.Tensor
@@ -145,6 +162,9 @@ class MLPTransition(TransitionModel):
     def load(cls, directory: Path) -> MLPTransition:
         """Read a component directory written by `save`."""
         manifest, arrays = read_component(Path(directory), "transition")
+        if manifest.get("backend") != cls.backend:
+            raise ModelFileError(f"{directory}: a {manifest.get('backend')!r} transition model, "
+                                 f"not {cls.backend!r}")
         try:
             cfg = manifest["config"]
             ens = cfg["ensemble"] | {"hidden": tuple(cfg["ensemble"]["hidden"])}
@@ -153,10 +173,7 @@ class MLPTransition(TransitionModel):
             for m in range(model.config.members):
                 state = {k.split(".", 1)[1]: torch.as_tensor(v) for k, v in arrays.items()
                          if k.startswith(f"m{m}.")}
-                stats = {k: state[k].numpy() for k in ("diff_mean", "diff_scale", "cur_mean",
-                                                       "cur_scale", "act_mean", "act_scale")}
-                net = DeltaNet(model.history + 1, range(6), stats, model.config.hidden, 12,
-                               model.config.dropout)
+                net = model._new_net(model._stats_from_state(state))
                 net.load_state_dict(state)
                 net.eval()
                 model.members.append(net)

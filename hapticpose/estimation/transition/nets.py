@@ -77,3 +77,54 @@ def mean_var_loss(out: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     mse = ((mean - target) ** 2).sum(-1)
     nll = 0.5 * (log_var + (target - mean.detach()) ** 2 * torch.exp(-log_var)).sum(-1)
     return (mse + nll).mean()
+
+
+class LSTMDeltaNet(nn.Module):
+    """LSTM over the k row differences of a raw history, then an MLP head with the action.
+
+    Each of the ``rows - 1`` LSTM steps sees ``[standardised x_i − x_{i-1}, standardised x_i]``
+    (12 values, oldest first); the last hidden state is joined with the standardised action and
+    goes through the head. Its standardisation buffers carry an ``s_`` prefix, so nothing mistakes
+    it for a `DeltaNet` (whose fused evaluation in ``control/rollout.py`` relies on that layout).
+
+    Args:
+        rows: history rows k + 1 (≥ 2).
+        columns: feature columns used.
+        stats: the `DeltaNet.fit_stats` dictionary.
+        hidden: head widths.
+        out_dim: output width.
+        dropout: dropout probability in the head.
+        lstm_hidden: LSTM state size.
+    """
+
+    STATS = ("diff_mean", "diff_scale", "cur_mean", "cur_scale", "act_mean", "act_scale")
+
+    def __init__(self, rows: int, columns: Sequence[int], stats: dict[str, np.ndarray],
+                 hidden: Sequence[int], out_dim: int, dropout: float = 0.0,
+                 lstm_hidden: int = 64):
+        super().__init__()
+        if rows < 2:
+            raise ValueError(f"an LSTM transition needs ≥ 2 history rows, got {rows}")
+        self.rows = int(rows)
+        self.out_dim = int(out_dim)
+        self.register_buffer("s_columns", torch.as_tensor(list(columns), dtype=torch.long))
+        for key in self.STATS:
+            self.register_buffer("s_" + key, torch.as_tensor(np.asarray(stats[key]),
+                                                             dtype=torch.float32))
+        d = len(columns)
+        self.lstm = nn.LSTM(2 * d, int(lstm_hidden), batch_first=True)
+        self.body = _mlp(int(lstm_hidden) + 2, tuple(int(h) for h in hidden), out_dim, dropout)
+
+    @classmethod
+    def stats_from_state(cls, state: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
+        """The ``stats`` dictionary stored in a state dict."""
+        return {k: state["s_" + k].numpy() for k in cls.STATS}
+
+    def forward(self, history: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """(B, rows, 6), (B, 2) → (B, out_dim)."""
+        h = history.index_select(-1, self.s_columns)
+        diff = ((h[:, 1:] - h[:, :-1]) - self.s_diff_mean) / self.s_diff_scale
+        cur = (h[:, 1:] - self.s_cur_mean) / self.s_cur_scale
+        out, _ = self.lstm(torch.cat([diff, cur], dim=-1))
+        act = (action - self.s_act_mean) / self.s_act_scale
+        return self.body(torch.cat([out[:, -1], act], dim=-1))
