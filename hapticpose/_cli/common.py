@@ -22,10 +22,18 @@ def stderr_console():  # noqa: ANN201
 
 
 def stdout_console():  # noqa: ANN201
-    """A rich console on stdout."""
+    """A rich console on stdout.
+
+    Piped to a file or CI log there is no terminal width to respect; rich would assume 80 columns
+    and truncate the tables' names, so use 120 unless ``COLUMNS`` says otherwise.
+    """
+    import os
+    import sys
+
     from rich.console import Console
 
-    return Console()
+    width = None if sys.stdout.isatty() or "COLUMNS" in os.environ else 120
+    return Console(width=width)
 
 
 def write_json(obj: Any, path: str | None) -> None:
