@@ -27,6 +27,9 @@ def register(sub) -> None:  # noqa: ANN001
     p.add_argument("--max-steps", type=int, default=150, help="step budget per reach")
     p.add_argument("--fp32", action="store_true",
                    help="run rollout networks in float32 (default: bfloat16 autocast)")
+    p.add_argument("--gamma", default="exact", choices=("exact", "linear"),
+                   help="Γ on the MPC predictions: the network on every predicted window, or "
+                        "its first-order expansion about the current one (faster)")
     p.add_argument("--data", nargs="*", type=Path, default=(),
                    help="episodes defining the goal workspace (default: the training data)")
     p.set_defaults(func=run)
@@ -39,7 +42,8 @@ def run(args: argparse.Namespace) -> int:
     cfg = ReachConfig(models=args.models, object_name=args.object, goals=args.goals,
                       controller=args.controller, seed=args.seed, estimator=args.estimator,
                       samples=args.samples, horizon=args.horizon, max_steps=args.max_steps,
-                      workspace_data=tuple(args.data), bf16=not args.fp32)
+                      workspace_data=tuple(args.data), bf16=not args.fp32,
+                      gamma=args.gamma)
     summary, outcomes = reach(cfg)
     if args.plots is not None:
         from hapticpose.control.plots import plot_reaches

@@ -17,7 +17,13 @@ import torch
 
 from hapticpose.control.base import Controller
 from hapticpose.control.costs import ShootingCost, support_penalty
-from hapticpose.control.rollout import FeatureBuffer, RolloutModel, rollout
+from hapticpose.control.rollout import (
+    FeatureBuffer,
+    GammaLinearization,
+    RolloutModel,
+    linearize_observe,
+    rollout,
+)
 
 
 @dataclass(frozen=True)
@@ -31,6 +37,9 @@ class MPCConfig:
         w2: weight of the critic's expected squared error.
         goal_epsilon_mm: the reach ends when the believed position is this close to the goal.
         correct_bias: shift Γ predictions by (belief mean − Γ now); False gives the paper's raw Γ.
+        gamma: ``exact`` runs Γ's network on all m × H predicted windows; ``linear`` uses its
+            first-order expansion about the current window (`rollout.linearize_observe`), re-taken
+            every control step — ~100× cheaper for an LSTM Γ. The critic is exact either way.
         seed: seed of the action sampler.
     """
 
@@ -40,11 +49,22 @@ class MPCConfig:
     w2: float = 0.0
     goal_epsilon_mm: float = 2.0
     correct_bias: bool = True
+    gamma: str = "exact"
     seed: int = 0
 
     def __post_init__(self) -> None:
         if self.samples < 1 or self.horizon < 1:
             raise ValueError("MPCConfig: samples and horizon must be ≥ 1")
+        check_gamma(self.gamma)
+
+
+GAMMA_MODES = ("exact", "linear")
+
+
+def check_gamma(mode: str) -> None:
+    """Raise on an unknown Γ mode (see `MPCConfig.gamma`)."""
+    if mode not in GAMMA_MODES:
+        raise ValueError(f"gamma must be one of {GAMMA_MODES}, got {mode!r}")
 
 
 #: The paper's two random-shooting variants.
@@ -109,11 +129,17 @@ class ModelPredictiveController(Controller):
         u = torch.rand((n, horizon, 2), generator=self.generator)
         return self.low + u * (self.high - self.low)
 
-    def position_shift(self, buffer: torch.Tensor, mean: np.ndarray, correct: bool
-                       ) -> torch.Tensor:
+    def linearize(self, buffer: torch.Tensor, mode: str) -> GammaLinearization | None:
+        """Γ's expansion about the current window when ``mode == "linear"``, else ``None``."""
+        return linearize_observe(self.model, buffer, self.glance) if mode == "linear" else None
+
+    def position_shift(self, buffer: torch.Tensor, mean: np.ndarray, correct: bool,
+                       gamma: GammaLinearization | None = None) -> torch.Tensor:
         """(2,) added to Γ's predicted positions so that Γ(now) + shift = the belief mean."""
         if not correct:
             return torch.zeros(2)
+        if gamma is not None:
+            return torch.as_tensor(np.asarray(mean[:2], dtype=np.float32)) - gamma.pose[:2]
         with torch.inference_mode():
             g = None if self.glance is None else self.glance.reshape(1, 3)
             now = self.model.observe(buffer[-self.model.window:].unsqueeze(0), g)[0, :2]
@@ -146,8 +172,10 @@ class RandomShootingMPC(ModelPredictiveController):
     def plan(self, buffer: torch.Tensor, mean: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         """Sample, roll out and score; returns ``(actions (m, H, 2), costs (m,))``."""
         actions = self.uniform_actions(self.cfg.samples, self.cfg.horizon)
-        res = rollout(self.model, buffer, actions, self.glance, with_critic=self.cost.uses_critic)
-        shift = self.position_shift(buffer, mean, self.cfg.correct_bias)
+        lin = self.linearize(buffer, self.cfg.gamma)
+        res = rollout(self.model, buffer, actions, self.glance, with_critic=self.cost.uses_critic,
+                      gamma=lin)
+        shift = self.position_shift(buffer, mean, self.cfg.correct_bias, lin)
         position = res.pose[..., :2] + shift
         costs = self.cost(position, res.sigma, self.goal) + self.band_cost(res.features)
         best = int(torch.argmin(costs))

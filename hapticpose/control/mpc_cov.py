@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from hapticpose.control.costs import ExpectedPositionCost, region95_inside, region95_radius_mm
-from hapticpose.control.mpc import ModelPredictiveController
+from hapticpose.control.mpc import ModelPredictiveController, check_gamma
 from hapticpose.control.rollout import RolloutModel, observe_jacobian, rollout
 
 
@@ -44,6 +44,7 @@ class MPCCovConfig:
             has not shrunk for ``patience`` steps (an estimator that can never be that sure would
             otherwise keep pushing the object until the step budget runs out).
         patience: steps, see ``stop_mean_mm``.
+        gamma: ``exact`` or ``linear`` Γ on the predicted windows (see `MPCConfig.gamma`).
         seed: sampler seed.
     """
 
@@ -57,6 +58,7 @@ class MPCCovConfig:
     use_transition_var: bool = True
     stop_mean_mm: float = 1.0
     patience: int = 10
+    gamma: str = "exact"
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -64,6 +66,7 @@ class MPCCovConfig:
             raise ValueError("MPCCovConfig: samples must be ≥ 3 and horizon ≥ 1")
         if not 0.0 <= self.explore_fraction <= 1.0:
             raise ValueError("MPCCovConfig: explore_fraction must be in [0, 1]")
+        check_gamma(self.gamma)
 
 
 class CovarianceAwareMPC(ModelPredictiveController):
@@ -106,13 +109,15 @@ class CovarianceAwareMPC(ModelPredictiveController):
     def score(self, buffer: torch.Tensor, actions: torch.Tensor, mean: np.ndarray,
               cov: np.ndarray) -> torch.Tensor:
         """(m,) expected cost of each sequence."""
+        lin = self.linearize(buffer, self.cfg.gamma)
         res = rollout(self.model, buffer, actions, self.glance, with_critic=self.cfg.use_critic,
-                      with_var=self.cfg.use_transition_var)
-        position = res.pose[..., :2] + self.position_shift(buffer, mean, True)
+                      with_var=self.cfg.use_transition_var, gamma=lin)
+        position = res.pose[..., :2] + self.position_shift(buffer, mean, True, lin)
         m, h = actions.shape[:2]
         prior = torch.as_tensor(np.asarray(cov[:2, :2], dtype=np.float32)).expand(m, h, 2, 2)
         if self.cfg.use_transition_var and bool((res.feature_var > 0).any()):
-            jac = observe_jacobian(self.model, buffer, self.glance)[:2]        # (2, 6)
+            jac = (observe_jacobian(self.model, buffer, self.glance) if lin is None
+                   else lin.newest_row)[:2]                                    # (2, 6)
             # J diag(v) Jᵀ for every (m, H): einsum keeps it one batched op.
             prior = prior + torch.einsum("ij,mhj,kj->mhik", jac, res.feature_var, jac)
         costs = self.cost(position, prior, res.sigma, self.goal) + self.band_cost(res.features)

@@ -58,6 +58,8 @@ class ReachConfig:
             the band the workspace data held the object in (`feature_band`; drops and overloads
             happen outside it).
         band_weight_mm2: weight of that penalty (`costs.support_penalty`).
+        gamma: Γ on the MPC variants' predicted windows: ``exact`` (the network on all m × H) or
+            ``linear`` (its expansion about the current window, `MPCConfig.gamma`).
     """
 
     models: Path
@@ -76,6 +78,7 @@ class ReachConfig:
     bf16: bool = True
     band_controllers: tuple[str, ...] = ("mpc-cov",)
     band_weight_mm2: float = 1000.0
+    gamma: str = "exact"
 
     def __post_init__(self) -> None:
         if self.controller not in CONTROLLERS:
@@ -88,19 +91,21 @@ class ReachConfig:
 def make_controller(name: str, model: RolloutModel, hand: Hand, *, seed: int = 0,
                     samples: int = 1000, horizon: int = 10, goal_epsilon_mm: float = 2.0,
                     tolerance_mm: float = 4.0, initial_features: np.ndarray | None = None,
-                    max_steps: int = 150, servo_signs: tuple[float, float] = (1.0, 1.0)
-                    ) -> Controller:
+                    max_steps: int = 150, servo_signs: tuple[float, float] = (1.0, 1.0),
+                    gamma: str = "exact") -> Controller:
     """Build controller ``name`` (one of `CONTROLLERS`) for ``hand``.
 
     ``servo_signs``: the HS/VS matrix signs for the hand's frame (`haptic_servo.servo_signs`).
+    ``gamma``: Γ on the MPC variants' predicted windows, ``exact`` or ``linear``
+    (`MPCConfig.gamma`).
     """
     low, high = hand.action_low, hand.action_high
     servo = ServoConfig(goal_epsilon_mm=goal_epsilon_mm, sign_x=servo_signs[0],
                         sign_y=servo_signs[1])
     plain = MPCConfig(samples=samples, horizon=horizon, w1=1.0, w2=0.0,
-                      goal_epsilon_mm=goal_epsilon_mm, seed=seed)
+                      goal_epsilon_mm=goal_epsilon_mm, gamma=gamma, seed=seed)
     critic = MPCConfig(samples=samples, horizon=horizon, w1=0.8, w2=0.2,
-                       goal_epsilon_mm=goal_epsilon_mm, seed=seed)
+                       goal_epsilon_mm=goal_epsilon_mm, gamma=gamma, seed=seed)
     if name == "hs":
         return HapticServo(servo, low, high)
     if name == "vs":
@@ -113,7 +118,8 @@ def make_controller(name: str, model: RolloutModel, hand: Hand, *, seed: int = 0
         return VisualMPC(hand, model, plain, low, high)
     if name == "mpc-cov":
         return CovarianceAwareMPC(model, MPCCovConfig(samples=samples, horizon=horizon,
-                                                      tolerance_mm=tolerance_mm, seed=seed),
+                                                      tolerance_mm=tolerance_mm, gamma=gamma,
+                                                      seed=seed),
                                   low, high)
     if name == "ol":
         if initial_features is None:
@@ -196,7 +202,7 @@ def reach(cfg: ReachConfig, progress: bool = True) -> tuple[dict, list[ReachOutc
                                samples=cfg.samples, horizon=cfg.horizon,
                                goal_epsilon_mm=cfg.goal_epsilon_mm,
                                tolerance_mm=cfg.tolerance_mm, initial_features=initial,
-                               max_steps=cfg.max_steps, servo_signs=signs)
+                               max_steps=cfg.max_steps, servo_signs=signs, gamma=cfg.gamma)
         if cfg.controller in cfg.band_controllers:
             target = ctrl.planner if isinstance(ctrl, OpenLoop) else ctrl
             if hasattr(target, "set_feature_band"):
@@ -220,6 +226,7 @@ def reach(cfg: ReachConfig, progress: bool = True) -> tuple[dict, list[ReachOutc
     summary = summarize_outcomes(cfg.controller, outcomes)
     summary.update({"object": cfg.object_name, "estimator": cfg.estimator,
                     "samples": cfg.samples, "horizon": cfg.horizon, "seed": cfg.seed,
+                    "gamma": cfg.gamma,
                     "goal_workspace": {"source": source, **sampler.info},
                     "servo_signs": list(signs),
                     "load_band": ([band[0][2:4].tolist(), band[1][2:4].tolist()]

@@ -56,6 +56,11 @@ class RolloutModel(abc.ABC):
                      ) -> torch.Tensor:
         """The critic: (B, w, 6) → (B, 3) per-axis σ of Γ's error (mm, mm, rad)."""
 
+    def observe_float32(self, window: torch.Tensor, glance: torch.Tensor | None = None
+                        ) -> torch.Tensor:
+        """Γ in full float32 (for finite differences); defaults to `observe`."""
+        return self.observe(window, glance)
+
     @property
     def buffer_length(self) -> int:
         """Rows of feature history a rollout starts from: max(w, k + 1)."""
@@ -95,7 +100,7 @@ class ModelSetRolloutModel(RolloutModel):
     def transition(self, history: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """See `RolloutModel.transition`."""
         if self.fused is not None:
-            return self.fused(history, action)[0]
+            return self.fused(history, action, with_var=False)[0]
         with self._autocast():
             return self.models.torch_transition(history, action).float()
 
@@ -126,6 +131,14 @@ class ModelSetRolloutModel(RolloutModel):
         if self.bf16 and self._net_observe:
             return self._observe_bf16(window, glance if self.uses_glance else None)
         with self._autocast():
+            if self.uses_glance:
+                return self.models.torch_observe(window, glance).float()
+            return self.models.torch_observe(window).float()
+
+    def observe_float32(self, window: torch.Tensor, glance: torch.Tensor | None = None
+                        ) -> torch.Tensor:
+        """See `RolloutModel.observe_float32` (no autocast)."""
+        with torch.no_grad():
             if self.uses_glance:
                 return self.models.torch_observe(window, glance).float()
             return self.models.torch_observe(window).float()
@@ -168,6 +181,10 @@ class FusedDeltaEnsemble:
     member variance plus the members' spread). Built only when the members have that structure
     (Linear/ReLU/Dropout bodies, identical standardisation); `tests/control` checks it against
     ``torch_predict``.
+
+    The input standardisation is folded into the first layer, which runs in float32 on the raw
+    inputs with the members' weights side by side (one ``addmm``); the later layers run in
+    ``dtype``. At B = 1000 this is 1.1 ms per call against 1.7 ms with the standardisation ops.
     """
 
     _STATS = ("diff_mean", "diff_scale", "cur_mean", "cur_scale", "act_mean", "act_scale")
@@ -191,6 +208,28 @@ class FusedDeltaEnsemble:
                 self.layers.append(None)
             elif kind is not torch.nn.Dropout:
                 raise TypeError(f"unsupported layer {kind.__name__}")
+        if not self.layers or self.layers[0] is None:
+            raise TypeError("the first body layer must be Linear")
+        self._first = [(m.weight.detach().T.float(), m.bias.detach().float())
+                       for m in (next(iter(b)) for b in bodies)]
+        self._folded: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+
+    def _folded_first(self, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """First layer with the standardisation folded in, members side by side, for k diffs.
+
+        Returns ``(W (k·d + d + 2, E·H0), b (E·H0,))`` such that raw ``[Δh, h_t, a] @ W + b``
+        equals every member's first layer on the standardised input.
+        """
+        if k not in self._folded:
+            st, d = self.stats, len(self.columns)
+            mean = torch.cat([torch.broadcast_to(st["diff_mean"], (k, d)).reshape(-1),
+                              st["cur_mean"].reshape(-1), st["act_mean"].reshape(-1)])
+            scale = torch.cat([torch.broadcast_to(st["diff_scale"], (k, d)).reshape(-1),
+                               st["cur_scale"].reshape(-1), st["act_scale"].reshape(-1)])
+            ws = [w / scale[:, None] for w, _ in self._first]
+            bs = [b - (mean / scale) @ w for w, b in self._first]
+            self._folded[k] = (torch.cat(ws, 1).contiguous(), torch.cat(bs))
+        return self._folded[k]
 
     @classmethod
     def try_build(cls, transition: Any, dtype: torch.dtype = torch.float32
@@ -211,24 +250,88 @@ class FusedDeltaEnsemble:
         except (AttributeError, TypeError, ValueError):
             return None
 
-    def __call__(self, history: torch.Tensor, action: torch.Tensor
-                 ) -> tuple[torch.Tensor, torch.Tensor]:
-        """(B, k+1, 6), (B, 2) → (mean (B, 6), var (B, 6)) float32."""
-        st = self.stats
+    def __call__(self, history: torch.Tensor, action: torch.Tensor, with_var: bool = True
+                 ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(B, k+1, 6), (B, 2) → (mean (B, 6), var (B, 6) or ``None``) float32.
+
+        The member spread is written out as a mean of squares: ``Tensor.var`` over the short
+        member dimension (E = 3) took 1.9 ms at B = 1000, more than the three layers together.
+        """
         with torch.no_grad():
             h = history.float().index_select(-1, self.columns)
-            diff = ((h[:, 1:] - h[:, :-1]) - st["diff_mean"]) / st["diff_scale"]
-            cur = (h[:, -1] - st["cur_mean"]) / st["cur_scale"]
-            act = (action.float() - st["act_mean"]) / st["act_scale"]
-            x = torch.cat([diff.reshape(h.shape[0], -1), cur, act], dim=-1).to(self.dtype)
-            x = x.unsqueeze(0).expand(len(self.layers) and self.layers[0][0].shape[0], -1, -1)
-            for layer in self.layers:
+            b = h.shape[0]
+            w0, b0 = self._folded_first(h.shape[1] - 1)
+            raw = torch.cat([(h[:, 1:] - h[:, :-1]).reshape(b, -1), h[:, -1], action.float()],
+                            dim=-1)
+            n_members = self.layers[0][0].shape[0]
+            x = torch.addmm(b0, raw, w0).view(b, n_members, -1).transpose(0, 1).to(self.dtype)
+            for layer in self.layers[1:]:
                 x = torch.relu(x) if layer is None else torch.baddbmm(layer[1], x, layer[0])
             outs = x.float()
             means = outs[..., :6] * self.delta_scale
-            var = (torch.exp(outs[..., 6:]) * self.delta_scale ** 2).mean(0) + \
-                means.var(0, unbiased=False)
-            return means.mean(0), var
+            mean = means.mean(0)
+            if not with_var:
+                return mean, None
+            logvar = outs[..., 6:].contiguous()
+            spread = ((means - mean) ** 2).mean(0)
+            var = torch.exp(logvar).mean(0) * self.delta_scale ** 2 + spread
+            return mean, var
+
+
+@dataclass(frozen=True)
+class GammaLinearization:
+    """First-order Taylor expansion of Γ about the current window.
+
+    Γ(W) ≈ pose + Σ_{r,c} jacobian[:, r, c] (W − base)[r, c].
+
+    Attributes:
+        pose: (3,) Γ(base) ``[x_mm, y_mm, θ_rad]``.
+        jacobian: (3, w, 6) ∂Γ/∂W (per unit of each raw feature).
+        base: (w, 6) the window it was taken at (the newest w buffer rows).
+    """
+
+    pose: torch.Tensor
+    jacobian: torch.Tensor
+    base: torch.Tensor
+
+    def __call__(self, windows: torch.Tensor) -> torch.Tensor:
+        """(B, w, 6) windows → (B, 3) linearised Γ (one (B, 6w) × (6w, 3) matmul)."""
+        d = (windows - self.base).reshape(windows.shape[0], -1)
+        return self.pose + d @ self.jacobian.reshape(3, -1).T
+
+    @property
+    def newest_row(self) -> torch.Tensor:
+        """(3, 6) ∂Γ/∂(newest row): maps a feature variance of the newest row to pose."""
+        return self.jacobian[:, -1]
+
+
+def linearize_observe(model: RolloutModel, buffer: torch.Tensor,
+                      glance: torch.Tensor | None = None, rel_step: float = 1e-3
+                      ) -> GammaLinearization:
+    """Γ and its Jacobian w.r.t. every entry of the current window, by central differences.
+
+    One float32 Γ call on 1 + 2·6w windows (61 for w = 5). Steps are relative to each entry's
+    magnitude (columns differ in scale by orders of magnitude: angles vs load units).
+
+    Args:
+        model: the models.
+        buffer: (L, 6) feature history; the newest ``model.window`` rows are the window.
+        glance: (3,) glance for glance feature sets.
+        rel_step: step as a fraction of max(|entry|, 1).
+    """
+    w = model.window
+    with torch.inference_mode():
+        base = buffer[-w:].float()
+        n = w * 6
+        step = (rel_step * torch.clamp(base.abs(), min=1.0)).reshape(n)
+        batch = base.reshape(1, n).repeat(1 + 2 * n, 1)
+        idx = torch.arange(n)
+        batch[1 + idx, idx] += step
+        batch[1 + n + idx, idx] -= step
+        g = None if glance is None else glance.reshape(1, 3).expand(1 + 2 * n, 3)
+        out = model.observe_float32(batch.reshape(-1, w, 6), g)
+        jac = ((out[1:1 + n] - out[1 + n:]) / (2 * step[:, None])).T.reshape(3, w, 6)
+        return GammaLinearization(pose=out[0], jacobian=jac.contiguous(), base=base)
 
 
 @dataclass(frozen=True)
@@ -243,11 +346,14 @@ class RolloutResult:
 
 def rollout(model: RolloutModel, buffer: torch.Tensor, actions: torch.Tensor,
             glance: torch.Tensor | None = None, *, with_critic: bool = True,
-            with_var: bool = False) -> RolloutResult:
+            with_var: bool = False, gamma: GammaLinearization | None = None) -> RolloutResult:
     """Propagate m action sequences H steps with the transition model; Γ and critic on every state.
 
     The transition model is called H times on batches of m (it is autoregressive); Γ and the critic
-    are then called once each on all m × H predicted windows.
+    are then called once each on all m × H predicted windows. With ``gamma`` (a
+    `linearize_observe` of the current window) Γ on the predicted windows is its first-order
+    expansion, one matmul instead of m × H network passes (an LSTM Γ on 10,000 windows costs
+    ~100 ms of CPU; the expansion ~1 ms); the critic is still evaluated exactly.
 
     Args:
         model: the models.
@@ -256,6 +362,7 @@ def rollout(model: RolloutModel, buffer: torch.Tensor, actions: torch.Tensor,
         glance: (3,) the initial glance for glance feature sets, else ``None``.
         with_critic: skip the critic (sigma is zeros) when the cost does not use it.
         with_var: accumulate the transition variance (else feature_var is zeros).
+        gamma: linearised Γ to use instead of the network (``None``: the network).
 
     Returns:
         The `RolloutResult`.
@@ -287,7 +394,10 @@ def rollout(model: RolloutModel, buffer: torch.Tensor, actions: torch.Tensor,
         # (m, L+H-w+1, 6, w) sliding windows; the last H end at the predicted rows.
         windows = traj.unfold(1, w, 1)[:, -horizon:].permute(0, 1, 3, 2).reshape(m * horizon, w, 6)
         g = None if glance is None else glance.reshape(1, 3).expand(m * horizon, 3)
-        pose = model.observe(windows, g).reshape(m, horizon, 3)
+        if gamma is None:
+            pose = model.observe(windows, g).reshape(m, horizon, 3)
+        else:
+            pose = gamma(windows.float()).reshape(m, horizon, 3)
         if with_critic:
             sigma = model.critic_sigma(windows, g).reshape(m, horizon, 3)
         else:

@@ -10,7 +10,12 @@ from hapticpose.control.haptic_servo import HapticServo, ServoConfig, servo_acti
 from hapticpose.control.mpc import MPCConfig, RandomShootingMPC
 from hapticpose.control.mpc_cov import CovarianceAwareMPC, MPCCovConfig
 from hapticpose.control.open_loop import OpenLoop
-from hapticpose.control.rollout import FeatureBuffer, observe_jacobian, rollout
+from hapticpose.control.rollout import (
+    FeatureBuffer,
+    linearize_observe,
+    observe_jacobian,
+    rollout,
+)
 from hapticpose.control.runner import run_reach
 from hapticpose.control.visual import VisualMPC, VisualServo
 from hapticpose.drivers.base import Hand
@@ -20,15 +25,18 @@ LOW, HIGH = Hand.action_low, Hand.action_high
 GOAL = np.array([9.0, -6.0])
 
 
-def make(kind: str, seed: int = 0, samples: int = 300, model=None, hand=None):
+def make(kind: str, seed: int = 0, samples: int = 300, model=None, hand=None,
+         gamma: str = "exact"):
     model = model or LinearToyModel(sigma_slope=0.2, transition_std=0.5)
     if kind == "mpc":
-        return RandomShootingMPC(model, MPCConfig(samples=samples, seed=seed), LOW, HIGH)
-    if kind == "mpc-critic":
-        return RandomShootingMPC(model, MPCConfig(samples=samples, w1=0.8, w2=0.2, seed=seed),
+        return RandomShootingMPC(model, MPCConfig(samples=samples, seed=seed, gamma=gamma),
                                  LOW, HIGH)
+    if kind == "mpc-critic":
+        return RandomShootingMPC(model, MPCConfig(samples=samples, w1=0.8, w2=0.2, seed=seed,
+                                                  gamma=gamma), LOW, HIGH)
     if kind == "mpc-cov":
-        return CovarianceAwareMPC(model, MPCCovConfig(samples=samples, seed=seed), LOW, HIGH)
+        return CovarianceAwareMPC(model, MPCCovConfig(samples=samples, seed=seed, gamma=gamma),
+                                  LOW, HIGH)
     if kind == "ol":
         planner = RandomShootingMPC(model, MPCConfig(samples=samples, w1=0.8, w2=0.2, seed=seed),
                                     LOW, HIGH)
@@ -56,9 +64,18 @@ def test_model_based_controllers_reach_the_toy_goal(kind):
 
 
 @pytest.mark.parametrize("kind", ["mpc", "mpc-critic", "mpc-cov"])
-def test_best_predicted_cost_goes_down(kind):
+def test_linear_gamma_variants_reach_the_toy_goal(kind):
+    # The toy Γ is linear, so its expansion is exact: same behaviour as the network path.
     hand = ToyHand()
-    ctrl = make(kind)
+    out = run_reach(hand, make(kind, gamma="linear"), ToyFilter(), GOAL, max_steps=60)
+    assert out.end == "done" and out.success and 4 <= len(out.actions) <= 20
+
+
+@pytest.mark.parametrize("gamma", ["exact", "linear"])
+@pytest.mark.parametrize("kind", ["mpc", "mpc-critic", "mpc-cov"])
+def test_best_predicted_cost_goes_down(kind, gamma):
+    hand = ToyHand()
+    ctrl = make(kind, gamma=gamma)
     filt = ToyFilter()
     sample = hand.grasp()
     ctrl.reset(GOAL)
@@ -174,6 +191,19 @@ def test_rollout_matches_stepwise_loop():
     expected = torch.zeros((3, 6))
     expected[0, 0] = expected[1, 1] = GAIN_MM
     torch.testing.assert_close(jac, expected, atol=1e-2, rtol=1e-3)
+    lin = linearize_observe(model, buf)
+    torch.testing.assert_close(lin.newest_row, expected, atol=1e-2, rtol=1e-3)
+    assert float(lin.jacobian[:, :-1].abs().max()) < 1e-2     # Γ reads only the newest row
+    res_lin = rollout(model, buf, actions, with_var=True, gamma=lin)
+    torch.testing.assert_close(res_lin.pose, res.pose, atol=1e-3, rtol=1e-4)
+    torch.testing.assert_close(res_lin.sigma, res.sigma)
+
+
+def test_unknown_gamma_mode_is_refused():
+    with pytest.raises(ValueError):
+        MPCConfig(gamma="cubic")
+    with pytest.raises(ValueError):
+        MPCCovConfig(gamma="cubic")
 
 
 def test_feature_buffer_pads_with_row_zero():

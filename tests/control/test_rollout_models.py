@@ -1,0 +1,79 @@
+"""The rollout fast paths against the models' own torch code: fused ensemble, linearised Γ."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from hapticpose.control.rollout import FusedDeltaEnsemble, linearize_observe
+from hapticpose.estimation.transition.mlp import MLPTransition
+from tests.control.toy import LinearToyModel
+
+
+def _ensemble(seed: int = 0) -> tuple[MLPTransition, torch.Tensor, torch.Tensor]:
+    """An untrained 3-member MLP ensemble with data-like standardisation, and inputs."""
+    rng = np.random.default_rng(seed)
+    scale = np.array([0.1, 0.1, 50.0, 50.0, 30.0, 30.0])
+    offset = np.array([0.25, 0.25, -90.0, 90.0, 70.0, 50.0])
+    hist = (rng.standard_normal((512, 3, 6)) * scale + offset).astype(np.float32)
+    hist[:, 1:] = hist[:, :1] + np.cumsum(rng.standard_normal((512, 2, 6)) * 0.05 * scale, 1)
+    act = rng.uniform(-0.015, 0.02, (512, 2)).astype(np.float32)
+    stats = {"diff_mean": np.full(6, 0.01), "diff_scale": 0.05 * scale,
+             "cur_mean": offset, "cur_scale": scale,
+             "act_mean": np.array([0.002, 0.003]), "act_scale": np.array([0.01, 0.01])}
+    tr = MLPTransition(history=2)
+    tr.delta_scale = 0.05 * scale
+    torch.manual_seed(seed)
+    tr.members = [tr._new_net(stats).eval() for _ in range(3)]
+    for net in tr.members:
+        with torch.no_grad():
+            net.body[-1].weight.mul_(0.3)        # keep the log-variances moderate
+    return tr, torch.as_tensor(hist), torch.as_tensor(act)
+
+
+def test_fused_ensemble_matches_torch_predict():
+    tr, hist, act = _ensemble()
+    ref_mean, ref_var = tr.torch_predict(hist, act)
+    fused = FusedDeltaEnsemble.try_build(tr, torch.float32)
+    assert fused is not None
+    mean, var = fused(hist, act)
+    torch.testing.assert_close(mean, ref_mean, rtol=1e-4, atol=1e-5 * float(ref_mean.abs().max()))
+    torch.testing.assert_close(var, ref_var, rtol=1e-4, atol=1e-5 * float(ref_var.abs().max()))
+    assert fused(hist, act, with_var=False)[1] is None
+    # bf16 hidden layers: within a percent of the output scale.
+    m16, v16 = FusedDeltaEnsemble(tr, torch.bfloat16)(hist, act)
+    assert float((m16 - ref_mean).abs().max()) < 0.02 * float(ref_mean.abs().max())
+    assert float(((v16 - ref_var) / ref_var).abs().median()) < 0.05
+
+
+def test_fused_ensemble_refuses_other_structures():
+    tr, _, _ = _ensemble()
+    tr.members[1].train()
+    assert FusedDeltaEnsemble.try_build(tr) is None
+    assert FusedDeltaEnsemble.try_build(object()) is None
+
+
+class _QuadraticGamma(LinearToyModel):
+    """Γ_x = 100·(newest q1) + 50·(q1 two rows back)²: a known Jacobian that uses older rows."""
+
+    def observe(self, window, glance=None):
+        out = super().observe(window, glance)
+        out[:, 0] = out[:, 0] + 50.0 * window[:, -3, 0] ** 2
+        return out
+
+
+def test_linearisation_has_the_known_jacobian():
+    model = _QuadraticGamma()
+    buf = torch.zeros((model.buffer_length, 6))
+    buf[:, 0] = torch.tensor([0.2, 0.3, 0.4])
+    lin = linearize_observe(model, buf)
+    expected = torch.zeros((3, 3, 6))
+    expected[0, -1, 0] = expected[1, -1, 1] = 100.0
+    expected[0, -3, 0] = 100.0 * 0.2                       # d(50 q²)/dq at q = 0.2
+    torch.testing.assert_close(lin.jacobian, expected, atol=1e-2, rtol=1e-3)
+    torch.testing.assert_close(lin.pose, model.observe(buf[None])[0])
+    # The expansion is exact to first order: error ∝ step² (50·δ² for a δ change of q1 at -3).
+    moved = buf.clone()
+    moved[0, 0] += 0.01
+    err = float((lin(moved[None]) - model.observe(moved[None]))[0, 0].abs())
+    assert abs(err - 50.0 * 0.01 ** 2) < 1e-3
