@@ -135,11 +135,18 @@ def test_closing_grasps_and_holds_the_cylinder() -> None:
 def test_opening_drops_the_object() -> None:
     with SimHand("cyl30", seed=1) as hand:
         hand.grasp()
+        before = hand.true_pose()
         with pytest.raises(EpisodeEnded) as end:
             for _ in range(300):
+                before = hand.true_pose()
                 hand.apply(np.array([-0.015, -0.015]))
         assert end.value.reason == "drop"
         assert hand.end_reason == "drop"
+        # The final row is taken as the object starts to fall (the published last-step jump of
+        # a drop has a median of 7 mm), not after it has fallen out of the hand.
+        jump = np.linalg.norm(hand.true_pose()[:2] - before[:2])
+        assert jump < 25.0
+        assert hand.read().time <= hand.step_index * 0.1 + 1e-9
         with pytest.raises(EpisodeEnded):
             hand.apply(np.zeros(2))  # over is over
 
@@ -155,7 +162,10 @@ def test_squeezing_past_the_threshold_ends_with_load() -> None:
 
 
 def test_rolling_moves_the_object_sideways_and_turns_it() -> None:
-    """Differential actuation rolls the object on the pads (x and θ change, both ways)."""
+    """Differential actuation rolls the object on the pads (x and θ change, both ways).
+
+    θ follows the published convention: rolling toward +x turns it negative.
+    """
     with SimHand("cyl30", seed=4) as hand:
         hand.grasp()
         x0 = hand.true_pose()
@@ -166,7 +176,7 @@ def test_rolling_moves_the_object_sideways_and_turns_it() -> None:
             hand.apply(np.array([-0.01, 0.01]))
         x2 = hand.true_pose()
     assert x1[0] - x0[0] > 10.0 and x2[0] - x1[0] < -20.0  # mm, toward +x then -x
-    assert x1[2] - x0[2] > 0.1 and x2[2] - x1[2] < -0.2  # rad, it rolls
+    assert x1[2] - x0[2] < -0.1 and x2[2] - x1[2] > 0.2  # rad, it rolls
 
 
 def test_same_seed_same_episode_and_different_seed_differs() -> None:

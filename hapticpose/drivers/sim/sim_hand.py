@@ -53,15 +53,18 @@ class SimConfig:
         theta_noise_rad: std of the object's placement angle, rad.
         workspace_x_mm: (lo, hi) object x outside which the object counts as dropped.
         workspace_y_mm: (lo, hi) object y outside which the object counts as dropped.
-        drop_no_contact_steps: control steps without finger contact that count as a drop.
+        drop_contact_lost_s: the object touched by fewer than both fingers this long counts as
+            a drop (checked within the control step, so the final row is taken as the object
+            starts to fall, like the rig's: published last-step jump of a drop about 7 mm).
+        drop_check_period_s: how often within a control step the drop condition is checked.
         grasp_damping: object joint damping while the object is handed over (before the grasp).
         fsr: FlX sensor parameters.
     """
 
     control_period_s: float = 0.1
     setpoint_per_action: float = 0.08
-    tendon_m_per_unit: float = 0.05
-    q_offset: tuple[float, float] = (0.14, 0.14)
+    tendon_m_per_unit: float = 0.0415
+    q_offset: tuple[float, float] = (0.102, 0.102)
     q_quantum: float = 3.256e-4
     stale_probability: float = 0.118
     load_units_per_newton: float = 4.0
@@ -82,7 +85,8 @@ class SimConfig:
     theta_noise_rad: float = 0.05
     workspace_x_mm: tuple[float, float] = (-100.0, 100.0)
     workspace_y_mm: tuple[float, float] = (60.0, 190.0)
-    drop_no_contact_steps: int = 2
+    drop_contact_lost_s: float = 0.06
+    drop_check_period_s: float = 0.008
     grasp_damping: float = 3.0
     fsr: FsrConfig = field(default_factory=FsrConfig)
 
@@ -138,6 +142,8 @@ class SimHand(Hand):
         self._substeps = int(round(self.config.control_period_s / self.model.opt.timestep))
         if self._substeps < 1:
             raise SimulationError("control_period_s is shorter than the MuJoCo timestep")
+        self._check_substeps = max(1, int(round(self.config.drop_check_period_s
+                                                / self.model.opt.timestep)))
         self._gravity = self.model.opt.gravity.copy()
         m = self.model
         obj_joints = ("object_x", "object_y", "object_theta")
@@ -155,6 +161,7 @@ class SimHand(Hand):
         self._finger_of_geom = np.zeros(m.ngeom, dtype=np.int64)
         for k, bodies in enumerate(finger_bodies, 1):
             self._finger_of_geom[np.isin(m.geom_bodyid, bodies)] = k
+        self._finger_of_geom_list = self._finger_of_geom.tolist()
         self.sensor = FlxSensor(self.config.fsr, self.rng)
         self._q_offset = np.asarray(self.config.q_offset, dtype=np.float64).copy()
         self._setpoint = self._q_offset.copy()
@@ -162,15 +169,21 @@ class SimHand(Hand):
         self._ended: str | None = "ok"
         self._time = 0.0
         self._steps = 0
-        self._no_contact = 0
+        self._substeps_done = 0
+        self._lost_s = 0.0
         self._theta_ref = 0.0
         self._load_state = np.zeros(2)
         self._last_q = np.zeros(2)
         self._last_load = np.zeros(2)
 
     # ----------------------------------------------------------------------------- physics
-    def _step(self, n: int) -> None:
+    def _step(self, n: int, check: bool = True) -> None:
         mujoco.mj_step(self.model, self.data, nstep=n)
+        if check:
+            self._check_warnings()
+
+    def _check_warnings(self) -> None:
+        # The counters are cumulative, so one check after a batch of steps sees every warning.
         bad = [(mujoco.mjtWarning(i).name, w.number)
                for i, w in enumerate(self.data.warning) if w.number]
         if bad:
@@ -196,11 +209,17 @@ class SimHand(Hand):
         n = self.data.ncon
         if n == 0:
             return np.zeros(2, dtype=bool)
-        g1 = self.data.contact.geom1[:n]
-        g2 = self.data.contact.geom2[:n]
-        f = np.where(np.isin(g1, self._object_geoms), self._finger_of_geom[g2],
-                     self._finger_of_geom[g1])
+        # Every contact pairs an object geom (finger 0 in the table) with a hand geom (the hand
+        # never collides with itself), so the fingers touched are the table's values.
+        f = self._finger_of_geom[self.data.contact.geom[:n]]
         return np.array([(f == 1).any(), (f == 2).any()])
+
+    def _both_fingers_touch(self) -> bool:
+        # `finger_contacts().all()` without numpy's per-call overhead (checked many times a step).
+        n = self.data.ncon
+        touched = set(self._finger_of_geom_list[k] for k in
+                      self.data.contact.geom[:n].ravel().tolist()) if n else set()
+        return 1 in touched and 2 in touched
 
     def object_pose_world(self) -> np.ndarray:
         """(3,) object pose in the world frame ``[x_mm, y_mm, theta_rad]`` (θ not re-referenced)."""
@@ -236,7 +255,8 @@ class SimHand(Hand):
                 self._ended = None
                 self._time = 0.0
                 self._steps = 0
-                self._no_contact = 0
+                self._substeps_done = 0
+                self._lost_s = 0.0
                 theta = float(self.data.qpos[self._obj_qadr[2]])
                 self._theta_ref = theta if self.spec.theta_relative else 0.0
                 self._sample = None
@@ -318,8 +338,11 @@ class SimHand(Hand):
 
         Raises:
             EpisodeEnded: ``load`` when a |load| reaches ``overload_units`` (the tendons are then
-                released), ``drop`` when the object left the workspace or lost finger contact for
-                ``drop_no_contact_steps`` steps. `read` returns the final sample.
+                released); ``drop`` when the object left the workspace or was touched by fewer
+                than both fingers for ``drop_contact_lost_s`` (checked every
+                ``drop_check_period_s``; the step then ends early, at the moment of the
+                detection, as the rig's logging stopped when the object fell). `read` returns the
+                final sample.
         """
         if self._ended is not None:
             raise EpisodeEnded(self._ended, f"episode already ended ({self._ended})")
@@ -327,15 +350,25 @@ class SimHand(Hand):
         cfg = self.config
         self._setpoint = self._setpoint + cfg.setpoint_per_action * a
         self._set_ctrl()
-        self._step(self._substeps)
+        dropped = False
+        done = 0
+        dt = self.model.opt.timestep
+        while done < self._substeps:
+            n = min(self._check_substeps, self._substeps - done)
+            self._step(n, check=False)
+            done += n
+            self._lost_s = 0.0 if self._both_fingers_touch() else self._lost_s + n * dt
+            if self._lost_s >= cfg.drop_contact_lost_s - 1e-9 or not self._in_workspace():
+                dropped = True
+                break
+        self._check_warnings()
         self._steps += 1
-        self._time = self._steps * cfg.control_period_s
+        self._substeps_done += done
+        self._time = self._substeps_done * dt
         self._sample = self._measure()
-        contact = self.finger_contacts()
-        self._no_contact = 0 if contact.any() else self._no_contact + 1
         if np.abs(self._sample.load).max() >= cfg.overload_units:
             self._ended = "load"
-        elif not self._in_workspace() or self._no_contact >= cfg.drop_no_contact_steps:
+        elif dropped:
             self._ended = "drop"
         if self._ended is not None:
             self._open()
@@ -354,13 +387,17 @@ class SimHand(Hand):
         self._open()
 
     def true_pose(self) -> np.ndarray | None:
-        """(3,) ``[x_mm, y_mm, theta_rad]`` in the hand frame (x lateral, y along the fingers).
+        """(3,) ``[x_mm, y_mm, theta_rad]`` in the published data's convention.
 
-        θ is relative to the episode's first row for the cylinders (as in the published data),
-        absolute otherwise; wrapped to [-π, π).
+        x lateral, y along the fingers (the MuJoCo frame, in mm); θ turns the other way than
+        MuJoCo's right-handed angle about z, as in the published data, whose recording code
+        swapped the tracker's x and y but kept its angle (there, rolling toward +x turns θ
+        negative: −0.12°/step for action (0.01, −0.01) on cyl30). θ is relative to the episode's
+        first row for the cylinders (as in the published data), absolute otherwise; wrapped to
+        [-π, π).
         """
         p = self.object_pose_world()
-        p[2] = (p[2] - self._theta_ref + np.pi) % (2.0 * np.pi) - np.pi
+        p[2] = (-(p[2] - self._theta_ref) + np.pi) % (2.0 * np.pi) - np.pi
         return p
 
     @property
