@@ -59,7 +59,7 @@ def bench_bare(T: int = 300, n: int = 2000) -> dict[str, float]:
     rng = np.random.default_rng(0)
     truth, y = random_walk_data(T, rng)
     cfg = ParticleFilterConfig(fusion=FusionConfig(bias=BiasProcess(fraction=0.0),
-                                                   motion_scale=1.0),
+                                                   motion_scale=1.0, measurement_scale=1.0),
                                n_particles=n, student_nu=None, proposal="prior", roughening=0.0)
     core = ParticleFilterCore(cfg, np.random.default_rng(1))
     R, Q, d = np.eye(3), 0.09 * np.eye(3), np.zeros(3)

@@ -19,14 +19,21 @@ from hapticpose.factors.error_process import BiasProcess, gap_factors, nominal_d
 from hapticpose.factors.pose_factors import RobustConfig
 
 #: Defaults calibrated on the *validation* role (17 episodes) of cyl30, feature set 7, seed-0
-#: episode-wise split (LSTM Γ + NLL critic, odometry motion prior): the normalised observation
-#: error's autocorrelation gives ρ ≈ lag-1 correlation ≈ 0.95 and per-axis τ from the lag-50
-#: decay (x 12 s, y ≈ 20 s, θ 6 s); the motion scale is the smallest that brings the smoother's
-#: coverage95 on those episodes near 0.88 with and without the glance. Test episodes never used.
+#: episode-wise split (LSTM Γ + NLL critic, odometry motion prior); test episodes never used for
+#: the choice. The normalised observation error's autocorrelation gives ρ ≈ lag-1 correlation ≈
+#: 0.95 and per-axis τ from the lag-50 decay (x 12 s, y ≈ 20 s, θ 6 s). The measurement and
+#: motion scales were then picked on a grid (measurement 1–4, motion (3,3,1)–(24,24,8)) as the
+#: pair whose batch smoother reaches the nominal coverage95 ≈ 0.95 on those episodes (0.96
+#: without, 0.93 with the glance) at the lowest RMSE: the AR(1) bias understates how long the
+#: observation error persists, so the critic covariance is inflated ×3 for fusion, and the
+#: odometry covariance ×(6, 6, 2) for its correlation over the steps the estimators integrate.
+#: Measured with `/tmp`-only scripts over `make_estimator(..., **options)`; see the issue-4
+#: report for the grid.
 CALIBRATED_BIAS_FRACTION = 0.95
 CALIBRATED_CONSTANT_FRACTION = 0.0
 CALIBRATED_BIAS_TAU_S = (12.0, 20.0, 6.0)
-CALIBRATED_MOTION_SCALE = (12.0, 12.0, 4.0)
+CALIBRATED_MOTION_SCALE = (6.0, 6.0, 2.0)
+CALIBRATED_MEASUREMENT_SCALE = 3.0
 
 
 class EstimatorConfigError(HapticposeError, ValueError):
@@ -45,7 +52,9 @@ class FusionConfig:
             (x, y, θ) (applied as D Q D, D = diag(√scale)). The odometry error is correlated
             over steps, so a per-step Q that is right for one step is overconfident over the tens
             of steps the smoother integrates; calibrated on validation episodes.
-        measurement_scale: multiplies the critic covariance R.
+        measurement_scale: multiplies the critic covariance R before fusion (calibrated: the
+            critic is calibrated for the observation model alone, white; fused over many steps
+            its error is more persistent than the AR(1) bias assumes).
         glance_sigma: (3,) standard deviation of the glance prior [mm, mm, rad].
         unknown_motion_sigma: (3,) per nominal step when the motion prior is missing (NaN) [mm,
             mm, rad].
@@ -57,7 +66,7 @@ class FusionConfig:
         tau_s=CALIBRATED_BIAS_TAU_S))
     robust: RobustConfig = field(default_factory=RobustConfig)
     motion_scale: float | tuple[float, float, float] = CALIBRATED_MOTION_SCALE
-    measurement_scale: float = 1.0
+    measurement_scale: float = CALIBRATED_MEASUREMENT_SCALE
     glance_sigma: tuple[float, float, float] = (0.5, 0.5, 0.01)
     unknown_motion_sigma: tuple[float, float, float] = (5.0, 5.0, 0.1)
     default_dt_s: float = 0.11

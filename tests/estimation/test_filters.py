@@ -19,7 +19,8 @@ from hapticpose.factors.error_process import BiasProcess
 
 def _fusion(fraction, constant=0.0):
     return FusionConfig(bias=BiasProcess(fraction=fraction, tau_s=10.0,
-                                         constant_fraction=constant), motion_scale=1.0)
+                                         constant_fraction=constant), motion_scale=1.0,
+                        measurement_scale=1.0)
 
 
 def _arrays(syn, cfg, z=None, time=None):
@@ -194,3 +195,24 @@ def test_bad_config_is_a_clear_error():
         FusionConfig.from_options(bogus=1)
     cfg = FusionConfig.from_options(bias_fraction=0.5, robust_kernel="cauchy", motion_scale=2.0)
     assert cfg.bias.fraction == 0.5 and cfg.robust.kernel == "cauchy"
+
+
+def test_reseed_after_a_slip_keeps_the_learned_bias():
+    """With a glance the bias is known; after a slip the re-seeded cloud must keep it.
+
+    Re-seeding with the bias reset to zero puts the cloud on the biased measurement (an error
+    of the whole bias, 12 mm here) for the rest of the episode.
+    """
+    syn = make_synthetic(260, np.random.default_rng(8), fraction=0.9, tau_s=100.0)
+    z = syn.z + [12.0, -12.0, 0.0]  # a large but slowly varying bias
+    s = syn.s.copy()
+    z[100:] += [60.0, 0.0, 0.0]    # the object slipped
+    s[100:] += [60.0, 0.0, 0.0]
+    cfg = ParticleFilterConfig(fusion=FusionConfig(
+        bias=BiasProcess(fraction=0.9, tau_s=100.0), motion_scale=1.0, measurement_scale=1.0))
+    core = ParticleFilterCore(cfg, np.random.default_rng(0))
+    core.reset(syn.s[0])
+    mean, _ = run_causal(core, _arrays(syn, cfg.fusion, z=z))
+    assert core.reseeds >= 1
+    err = np.linalg.norm(mean[130:, :2] - s[130:, :2], axis=1)
+    assert np.sqrt(np.mean(err ** 2)) < 5.0

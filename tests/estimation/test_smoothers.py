@@ -17,7 +17,8 @@ from hapticpose.factors.pose_factors import RobustConfig
 
 def _cfg(fraction, kernel="none", constant=0.0, **kw):
     bias = BiasProcess(fraction=fraction, tau_s=10.0, constant_fraction=constant)
-    return FusionConfig(bias=bias, robust=RobustConfig(kernel, 3.0), motion_scale=1.0, **kw)
+    return FusionConfig(bias=bias, robust=RobustConfig(kernel, 3.0), motion_scale=1.0,
+                       measurement_scale=1.0, **kw)
 
 
 def _arrays(syn, cfg):

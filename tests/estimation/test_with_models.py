@@ -9,7 +9,7 @@ from hapticpose.estimation.base import Filter, Smoother
 from hapticpose.estimation.fusion import EstimatorConfigError
 from hapticpose.estimation.registry import make_estimator
 
-OPTIONS = dict(bias_fraction=0.9, bias_tau_s=10.0, motion_scale=1.0)
+OPTIONS = dict(bias_fraction=0.9, bias_tau_s=10.0, motion_scale=1.0, measurement_scale=1.0)
 
 
 @pytest.mark.parametrize("name", ["pf", "fixed-lag", "ukf"])

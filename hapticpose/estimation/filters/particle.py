@@ -199,7 +199,7 @@ class ParticleFilterCore:
         else:
             self.collapsed_steps = 0
         if self.collapsed_steps >= cfg.collapse_patience:
-            self._reseed(z, pf_core.measured_bias_cov(B) + W)
+            self._reseed(z, mP + W)
             m2 = pf_core.mahalanobis2(
                 pf_core.innovations(z, self.particles, pf_core.measured_bias(self.bias)), S)
             self.collapsed_steps = 0
@@ -219,17 +219,25 @@ class ParticleFilterCore:
             self.log_weights = np.full(cfg.n_particles, -np.log(cfg.n_particles))
             self.resamples += 1
 
-    def _reseed(self, z: np.ndarray, R: np.ndarray) -> None:
-        """Move the lowest-weight share of particles to the measurement.
+    def _reseed(self, z: np.ndarray, S: np.ndarray) -> None:
+        """Move the lowest-weight share of particles to the measurement, keeping the bias.
 
-        They get s ~ N(z, R) with the bias reset to its prior mean (R = the full critic
-        covariance, bias + white).
+        A collapse means the pose left the cloud (a slip), so the re-seeded particles take the
+        bias of donors drawn from the current weighted cloud and poses s ~ N(z − H β_donor, S),
+        S = the predicted measured-bias covariance + the white covariance. (Resetting their
+        bias to its prior mean instead would throw away what the filter has learned about the
+        bias — with a glance, nearly all of it — and the particles sitting on the biased
+        measurement would then explain it best and take over.)
         """
         n = self.cfg.n_particles
         k = max(1, int(round(self.cfg.reseed_fraction * n)))
         worst = np.argsort(self.log_weights)[:k]
-        self.particles[worst] = pf_core.sample_gaussian(z, R, k, self.rng)
-        self.bias[worst] = 0.0
+        weights = np.exp(pf_core.normalize_log_weights(self.log_weights))
+        donors = pf_core.systematic_resample(weights, self.rng)[
+            self.rng.permutation(n)[:k]]
+        self.bias[worst] = self.bias[donors]
+        centre = np.asarray(z, dtype=np.float64) - pf_core.measured_bias(self.bias[worst])
+        self.particles[worst] = pf_core.sample_gaussian(centre, S, k, self.rng)
         self.log_weights[worst] = np.log(np.mean(np.exp(self.log_weights)))
         self.log_weights = pf_core.normalize_log_weights(self.log_weights)
         self.reseeds += 1
