@@ -23,6 +23,7 @@ import torch
 
 from hapticpose.data.features import FeatureSet, feature_set
 from hapticpose.data.store import atomic_write_json
+from hapticpose.estimation.base import TransitionModel
 from hapticpose.estimation.critic.nll import NLLCritic, diag_cov
 from hapticpose.estimation.motion import (
     GammaDifferenceMotion,
@@ -36,7 +37,6 @@ from hapticpose.estimation.observation.base import (
 )
 from hapticpose.estimation.observation.windows import ModelInputError, check_array
 from hapticpose.estimation.transition import load_transition
-from hapticpose.estimation.transition.mlp import MLPTransition
 
 MODELSET_FORMAT = "hapticpose-modelset"
 MODELSET_VERSION = 1
@@ -59,7 +59,7 @@ class ModelSet:
 
     def __init__(self, feature_set: FeatureSet, window: int, history: int,
                  observation: WindowObservationModel, critic: NLLCritic,
-                 transition: MLPTransition, motion_prior: MotionPrior,
+                 transition: TransitionModel, motion_prior: MotionPrior,
                  manifest: dict[str, Any] | None = None):
         if observation.window != window or critic.window != window:
             raise ValueError("observation, critic and ModelSet windows differ")
@@ -278,6 +278,7 @@ class ModelSet:
 
 
 def _check_torch(t: torch.Tensor, shape: tuple[int | None, ...], name: str) -> None:
-    if t.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, t.shape)):
+    if t.ndim != len(shape) or any(s is not None and s != a
+                                   for s, a in zip(shape, t.shape, strict=True)):
         want = "(" + ", ".join("B" if s is None else str(s) for s in shape) + ")"
         raise ModelInputError(f"{name} must have shape {want}, got {tuple(t.shape)}")

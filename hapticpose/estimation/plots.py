@@ -39,7 +39,7 @@ def plot_trajectories(directory: Path, episodes: Sequence[Episode],
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     written = []
-    for i, (ep, tr) in enumerate(zip(episodes, trajectories)):
+    for i, (ep, tr) in enumerate(zip(episodes, trajectories, strict=False)):
         if i >= max_episodes:
             break
         fig = plt.figure(figsize=(12, 6))

@@ -51,3 +51,19 @@ def test_clear_errors(store, tmp_path, capsys):
     assert main(["train", "--data", str(store), "--features", "12", "--out",
                  str(tmp_path / "x")]) == 1
     assert "unknown feature set" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("transition", ["lstm", "gp"])
+def test_train_other_transition_backends(store, tmp_path, transition):
+    from hapticpose.estimation.models import ModelSet
+    from hapticpose.estimation.transition import BACKENDS
+
+    models = tmp_path / transition
+    assert main(["train", "--data", str(store), "--features", "5", "--observation", "mlp",
+                 "--transition", transition, "--epochs", "2", "--out", str(models)]) == 0
+    loaded = ModelSet.load(models)
+    assert isinstance(loaded.transition, BACKENDS[transition])
+    ep = synthetic_episodes(n=1, rows=12, seed=99)[0]
+    hist = np.stack([ep.features[i:i + 3] for i in range(9)])
+    mean, var = loaded.transition.predict_delta(hist, ep.action[2:11])
+    assert mean.shape == (9, 6) and np.all(var > 0)

@@ -77,9 +77,10 @@ def test_save_load_identical(trained, tmp_path):
     models, _, out, eps = trained
     loaded = ModelSet.load(out)
     ep = eps[3]
-    for a, b in zip(models.measure(ep.features), loaded.measure(ep.features)):
+    for a, b in zip(models.measure(ep.features), loaded.measure(ep.features), strict=True):
         np.testing.assert_array_equal(a, b)
-    for a, b in zip(models.motion(ep.features, ep.action), loaded.motion(ep.features, ep.action)):
+    for a, b in zip(models.motion(ep.features, ep.action), loaded.motion(ep.features, ep.action),
+                    strict=True):
         np.testing.assert_array_equal(a, b)
     roles = loaded.manifest["data"]["roles"]
     assert set(roles) == {"train", "critic", "validation", "test"}
@@ -91,7 +92,7 @@ def test_critic_calibrated_on_validation(trained):
     models, report, _, eps = trained
     roles = models.manifest["data"]["roles"]
     val = [ep for ep in eps if ep.content_hash in set(roles["validation"])]
-    zs, rs, ts = zip(*[(*models.measure(ep.features), ep.pose) for ep in val])
+    zs, rs, ts = zip(*[(*models.measure(ep.features), ep.pose) for ep in val], strict=True)
     err = np.concatenate(zs) - np.concatenate(ts)
     sig = np.sqrt(np.einsum("tii->ti", np.concatenate(rs)))
     # Per-axis normalised squared error is 1 on validation by construction (floors aside).

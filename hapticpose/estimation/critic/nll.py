@@ -25,7 +25,6 @@ from hapticpose.estimation.observation.base import (
     read_component,
     save_component,
 )
-from hapticpose.estimation.observation.neural import encode_glance, torch_encode_glance
 from hapticpose.estimation.observation.nets import (
     FitConfig,
     NetConfig,
@@ -35,6 +34,7 @@ from hapticpose.estimation.observation.nets import (
     seed_torch,
     to_tensor,
 )
+from hapticpose.estimation.observation.neural import encode_glance, torch_encode_glance
 from hapticpose.estimation.observation.windows import (
     ModelInputError,
     Standardizer,

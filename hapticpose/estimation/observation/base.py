@@ -1,4 +1,4 @@
-"""`WindowObservationModel`: the shared machinery of every Γ backend (windows, glance, save/load)."""
+"""`WindowObservationModel`: the machinery shared by every Γ backend (windows, glance, saving)."""
 
 from __future__ import annotations
 
@@ -12,9 +12,9 @@ import numpy as np
 
 from hapticpose.data.episode import Episode
 from hapticpose.data.features import FeatureSet, feature_set
+from hapticpose.errors import HapticposeError
 from hapticpose.estimation.base import ObservationModel
 from hapticpose.estimation.observation.windows import ModelInputError, check_array, make_windows
-from hapticpose.errors import HapticposeError
 
 COMPONENT_MANIFEST = "component.json"
 

@@ -52,7 +52,8 @@ def local_gp_predict(queries: np.ndarray, train_x: np.ndarray, train_y: np.ndarr
         train_x: (M, d) training inputs in the same space.
         train_y: (M, o) zero-mean training targets.
         tree: a `scipy.spatial.cKDTree` over ``train_x``.
-        signal_var, noise_var: kernel variances.
+        signal_var: kernel signal variance.
+        noise_var: kernel noise variance.
         neighbours: k.
         chunk: queries per batched solve.
 

@@ -1,0 +1,136 @@
+"""Speed and motion-prior figures of the learned models on cyl30 (printed, not asserted).
+
+* full training time (observation + critic + transition + motion prior) through `train()`;
+* LSTM Γ at batch 1 (ms/step, 1 torch thread) and batched (steps/s, 2 threads);
+* `ModelSet.measure_window` (Γ + critic) at batch 1;
+* local GP ms/query (batch 1 and batched);
+* motion prior on the TEST role: 1/10/50/100-step integrated error of both forms vs zero motion;
+* transition model one-step error in feature space vs the zero-change baseline.
+
+    nice python benchmarks/models.py --seed 0 --out /work/models/bench_cyl30_s0
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+import torch
+
+
+def _time_per_call(fn, n: int) -> float:  # noqa: ANN001
+    fn()
+    t0 = time.perf_counter()
+    for _ in range(n):
+        fn()
+    return (time.perf_counter() - t0) / n
+
+
+def main() -> None:
+    """Run every measurement and print it."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default="/tmp/hapticpose_bench_models")
+    ap.add_argument("--observation", default="lstm")
+    ap.add_argument("--threads", type=int, default=2, help="torch threads for training")
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+
+    from hapticpose.data import DEFAULT_DATA_DIR, SplitConfig, feature_set, split_episodes
+    from hapticpose.estimation.motion import GammaDifferenceMotion, motion_errors
+    from hapticpose.estimation.observation import LocalGPObservationModel
+    from hapticpose.estimation.observation.windows import episode_windows
+    from hapticpose.estimation.training import TrainConfig, load_training_episodes, train
+    from hapticpose.estimation.transition import transition_samples
+
+    report: dict = {}
+    data = str(DEFAULT_DATA_DIR / "rollout_plans" / "cyl30")
+    eps = load_training_episodes([data], None)
+    torch.set_num_threads(args.threads)
+    t0 = time.perf_counter()
+    models, rep = train(TrainConfig(data=[data], out=args.out, features=7,
+                                    observation=args.observation, seed=args.seed,
+                                    threads=args.threads, progress=False), episodes=eps)
+    report["training_wall_s"] = time.perf_counter() - t0
+    report["training_timings_s"] = rep["timings"]
+    print(f"full training (Γ {args.observation} + critic + transition + motion), cyl30 set 7, "
+          f"{args.threads} threads: {report['training_wall_s']:.1f} s wall "
+          f"({', '.join(f'{k} {v:.1f}' for k, v in rep['timings'].items())})")
+
+    roles = split_episodes(eps, SplitConfig(by="episode", seed=args.seed))
+    test = roles["test"]
+    wins = episode_windows(test, models.window)
+    torch.set_num_threads(1)
+    one = torch.as_tensor(wins[:1])
+    report["lstm_batch1_ms"] = 1e3 * _time_per_call(lambda: models.torch_observe(one), 500)
+    report["measure_window_ms"] = 1e3 * _time_per_call(lambda: models.measure_window(wins[7]),
+                                                       300)
+    report["motion_step_ms"] = 1e3 * _time_per_call(
+        lambda: models.motion_step(wins[7], test[0].features[8], test[0].action[7]), 300)
+    torch.set_num_threads(2)
+    big = torch.as_tensor(np.concatenate([wins] * max(1, 100000 // len(wins)))[:100000])
+    dt = _time_per_call(lambda: models.torch_observe(big), 3)
+    report["lstm_batched_steps_per_s"] = big.shape[0] / dt
+    print(f"LSTM Γ batch 1 (1 thread): {report['lstm_batch1_ms']:.3f} ms/step; "
+          f"measure_window (Γ + critic): {report['measure_window_ms']:.3f} ms; "
+          f"motion_step: {report['motion_step_ms']:.3f} ms; batched 100k windows (2 threads): "
+          f"{report['lstm_batched_steps_per_s']:.0f} steps/s")
+
+    torch.set_num_threads(1)
+    gp = LocalGPObservationModel(feature_set(7), models.window)
+    t0 = time.perf_counter()
+    gp.fit(roles["train"], seed=args.seed)
+    report["gp_fit_s"] = time.perf_counter() - t0
+    report["gp_batch1_ms_per_query"] = 1e3 * _time_per_call(
+        lambda: gp.predict_windows(wins[11:12]), 200)
+    t0 = time.perf_counter()
+    gp.predict_windows(wins[:4000])
+    report["gp_batched_ms_per_query"] = 1e3 * (time.perf_counter() - t0) / 4000
+    print(f"local GP (k=100): fit {report['gp_fit_s']:.1f} s; "
+          f"{report['gp_batch1_ms_per_query']:.2f} ms/query at batch 1, "
+          f"{report['gp_batched_ms_per_query']:.3f} ms/query batched")
+
+    gd = GammaDifferenceMotion(models.observation)
+    gd.fit_variance(roles["train"][:20])
+    gd.calibrate(roles["validation"])
+    forms = {"odometry": models.motion_prior if models.motion_prior.form == "odometry" else None,
+             "gamma-difference": gd}
+    report["motion_test"] = {}
+    print("motion prior, TEST role, integrated from the true start "
+          "(position mm / orientation deg / NEES):")
+    for name, prior in forms.items():
+        if prior is None:
+            continue
+        errs = motion_errors(prior, test)
+        report["motion_test"][name] = errs
+        row = "; ".join(f"{h} steps {e['position_rmse_mm']:.2f} mm / "
+                        f"{e['orientation_rmse_deg']:.2f}° / {e['nees']:.1f}"
+                        for h, e in errs.items())
+        print(f"  {name:17s} {row}")
+    zero = "; ".join(f"{h} steps {e['zero_position_rmse_mm']:.2f} mm / "
+                     f"{e['zero_orientation_rmse_deg']:.2f}°"
+                     for h, e in report["motion_test"]["odometry"].items())
+    print(f"  {'zero motion':17s} {zero}")
+
+    hist, act, delta = transition_samples(test, models.history)
+    mean, var = models.transition.predict_delta(hist, act)
+    rmse = np.sqrt(np.mean((mean - delta) ** 2, axis=0))
+    zero_rmse = np.sqrt(np.mean(delta ** 2, axis=0))
+    nees = float(np.mean(np.sum((mean - delta) ** 2 / var, axis=1)))
+    report["transition_test"] = {"rmse": rmse.tolist(), "zero_rmse": zero_rmse.tolist(),
+                                 "nees": nees}
+    names = ("q1", "q2", "L1", "L2", "F1", "F2")
+    print("transition one-step RMSE on TEST (model vs zero change): " + ", ".join(
+        f"{n} {a:.3g}/{b:.3g}" for n, a, b in zip(names, rmse, zero_rmse, strict=True))
+        + f"; NEES {nees:.1f} (6 dof)")
+    if args.json:
+        from hapticpose.data.store import atomic_write_json
+
+        atomic_write_json(__import__("pathlib").Path(args.json), report)
+    print(json.dumps({k: v for k, v in report.items() if not isinstance(v, dict)}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
