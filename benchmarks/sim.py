@@ -2,6 +2,7 @@
 
 Usage: python benchmarks/sim.py [--object NAME] [--steps 500] [--repeats 3] [--collect 10]
        python benchmarks/sim.py --observation SIM_TRAIN SIM_TEST [--real DIR]
+       python benchmarks/sim.py --realism N [--real DIR]
 
 The 500-step episode is a grasp followed by 500 control steps of a rolling back-and-forth plan
 (re-grasping if the object drops, so exactly 500 steps are timed). Wall and CPU (process) time
@@ -12,6 +13,10 @@ also times `iter_episodes` (the `sim collect` protocol) on that many episodes.
 the six features (set 7) to the pose, trained on one store and scored on another (episode-wise
 by construction: different seeds), and the same model on the published cyl30 data with a seeded
 episode-wise 75/25 split, so the two figures can be compared.
+
+``--realism N`` prints the behaviour figures the assets README quotes (rolling and squeezing
+rates, first-row pose, workspace, end reasons, drop detection, servo lag) for N simulated cyl30
+episodes (``sim collect`` protocol, seed 1) beside the same figures of the published cyl30.
 """
 
 from __future__ import annotations
@@ -133,6 +138,83 @@ def observation_check(train_dir: str, test_dir: str, real_dir: str | None) -> di
     return out
 
 
+def _action_rows(episodes, action) -> np.ndarray:  # noqa: ANN001
+    """(N, 5) ``[d|L1|, d|L2|, dx_mm, dθ_rad, setpoint − q1]`` of the rows applying ``action``.
+
+    The last three rows of each episode (a falling object) are left out.
+    """
+    out = []
+    for e in episodes:
+        a = np.round(e.action[:-1], 3)
+        m = np.all(np.abs(a - np.asarray(action)) < 1e-3, axis=1)
+        m[-3:] = False
+        dl = np.diff(np.abs(e.features[:, 2:4]), axis=0)
+        dx = np.diff(e.pose[:, 0])
+        dth = np.diff(np.unwrap(e.pose[:, 2]))
+        lag = (e.setpoint[:-1, 0] - e.features[:-1, 0]) if e.setpoint is not None else \
+            np.full(len(dx), np.nan)
+        out.append(np.column_stack([dl, dx, dth, lag])[m])
+    return np.concatenate(out) if out else np.zeros((0, 5))
+
+
+def realism(episodes) -> dict:  # noqa: ANN001
+    """Figures comparing a set of episodes with the published behaviour (same code for both)."""
+    lens = np.array([len(e) for e in episodes])
+    ends: dict[str, int] = {}
+    for e in episodes:
+        ends[e.end_reason] = ends.get(e.end_reason, 0) + 1
+    pose = np.concatenate([e.pose for e in episodes])
+    first = np.array([e.pose[0, :2] for e in episodes])
+    q0 = np.array([e.features[0, :2] for e in episodes])
+    roll = _action_rows(episodes, (0.01, -0.01))
+    squeeze = _action_rows(episodes, (0.01, 0.01))
+    drops = [e for e in episodes if e.end_reason == "drop" and len(e) >= 3]
+    jump = [float(np.linalg.norm(e.pose[-1, :2] - e.pose[-2, :2])) for e in drops]
+    loads = np.concatenate([np.abs(e.features[:, 2:4]) for e in episodes])
+    dx = np.concatenate([e.pose[:, 0] - e.pose[0, 0] for e in episodes])
+    dth = np.concatenate([np.unwrap(e.pose[:, 2]) - e.pose[0, 2] for e in episodes])
+    return {
+        "episodes": len(episodes), "rows": int(lens.sum()), "mean_length": float(lens.mean()),
+        "ends": ends,
+        "x_p1_p99_mm": np.percentile(pose[:, 0], [1, 99]).tolist(),
+        "y_p1_p99_mm": np.percentile(pose[:, 1], [1, 99]).tolist(),
+        "first_x_mean_std_mm": [float(first[:, 0].mean()), float(first[:, 0].std())],
+        "first_y_mean_std_mm": [float(first[:, 1].mean()), float(first[:, 1].std())],
+        "first_q_mean_std": [float(q0.mean()), float(q0.std())],
+        "roll_dx_mm_per_step": float(roll[:, 2].mean()),
+        "roll_dtheta_deg_per_step": float(np.degrees(roll[:, 3].mean())),
+        "roll_dload_per_step": [float(roll[:, 0].mean()), float(roll[:, 1].mean())],
+        "squeeze_dload_per_step": float(squeeze[:, :2].mean()) if len(squeeze) else float("nan"),
+        "servo_lag_median": float(np.nanmedian(roll[:, 4])) if len(roll) else float("nan"),
+        "load_p50_p90": np.percentile(loads, [50, 90]).tolist(),
+        "drop_last_jump_median_mm": float(np.median(jump)) if jump else float("nan"),
+        "corr_dx_dtheta": float(np.corrcoef(dx, dth)[0, 1]),
+    }
+
+
+def realism_check(n: int, real_dir: str | None, seed: int = 1) -> dict:
+    """Print the `realism` figures of ``n`` simulated cyl30 episodes beside the published cyl30."""
+    from pathlib import Path
+
+    from hapticpose.data import DEFAULT_DATA_DIR, load_episodes
+
+    t0 = time.process_time()
+    sim = list(iter_episodes(CollectConfig(object_name="cyl30", episodes=n, seed=seed,
+                                           progress=False)))
+    out = {"sim": realism(sim), "sim_cpu_s": time.process_time() - t0}
+    real = Path(real_dir or DEFAULT_DATA_DIR / "rollout_plans" / "cyl30")
+    if real.exists():
+        out["published"] = realism(load_episodes([real]).episodes)
+    keys = list(out["sim"])
+    print(f"{'figure':28s} {'simulated cyl30':>34s} {'published cyl30':>34s}")
+    for k in keys:
+        vals = [out[w][k] if w in out else "" for w in ("sim", "published")]
+        fmt = [(f"{v:.4g}" if isinstance(v, float) else
+                (" ".join(f"{x:.4g}" for x in v) if isinstance(v, list) else str(v))) for v in vals]
+        print(f"{k:28s} {fmt[0]:>34s} {fmt[1]:>34s}")
+    return out
+
+
 def main(argv: list[str] | None = None) -> dict:
     """Run the benchmark and print the figures; returns them."""
     ap = argparse.ArgumentParser(description=__doc__,
@@ -144,10 +226,15 @@ def main(argv: list[str] | None = None) -> dict:
                     help="episodes for the collection timing (0: skip)")
     ap.add_argument("--observation", nargs=2, metavar=("SIM_TRAIN", "SIM_TEST"), default=None,
                     help="measure the observation model on two simulated stores instead")
-    ap.add_argument("--real", default=None, help="published data folder for --observation")
+    ap.add_argument("--real", default=None,
+                    help="published data folder for --observation / --realism")
+    ap.add_argument("--realism", type=int, default=0, metavar="N",
+                    help="compare N simulated cyl30 episodes with the published cyl30 instead")
     args = ap.parse_args(argv)
     if args.observation:
         return observation_check(*args.observation, args.real)
+    if args.realism:
+        return realism_check(args.realism, args.real)
     runs = [time_episode(args.object, args.steps, seed) for seed in range(args.repeats)]
     best = min(runs, key=lambda r: r["episode_wall_s"])
     print(f"object {args.object}, {args.steps}-step episode, best of {args.repeats} "
