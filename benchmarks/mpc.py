@@ -6,7 +6,8 @@ actions are computed, not applied — this times the decision, not the hand), an
 with the same learned models (transition in feature space, Γ + critic on every predicted state,
 the MPC-Critic cost), the same sample count and horizon, and the same estimator update.
 
-    /work/venv/bin/python benchmarks/mpc.py --models DIR [--data PATH] [--steps 40]
+    /work/venv/bin/python benchmarks/mpc.py --models DIR [--data PATH] [--steps 40] \
+        [--gamma linear,exact]
 
 pytorch_mppi is a benchmark-only extra (``pip install pytorch_mppi``).
 """
@@ -66,15 +67,20 @@ def _time_loop(estimator, decide, episode, steps: int, warmup: int = 3
     return total, est, cpu
 
 
-def _pytorch_mppi(model, goal: torch.Tensor, samples: int, horizon: int, low, high, seed: int):
-    """pytorch_mppi's MPPI over the same RolloutModel; returns decide(features, mean, cov)."""
+def _pytorch_mppi(model, goal: torch.Tensor, samples: int, horizon: int, low, high, seed: int,
+                  gamma: str = "exact"):
+    """pytorch_mppi's MPPI over the same RolloutModel; returns decide(features, mean, cov).
+
+    ``gamma="linear"`` gives it the same linearised Γ as our controllers (re-taken every step).
+    """
     from pytorch_mppi import MPPI
 
-    from hapticpose.control.rollout import FeatureBuffer
+    from hapticpose.control.rollout import FeatureBuffer, linearize_observe
 
     length, k1, w = model.buffer_length, model.history + 1, model.window
     nx = length * 6
     shift = torch.zeros(2)
+    lin: list = [None]
 
     def dynamics(state: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         s = state.view(-1, length, 6)
@@ -83,7 +89,7 @@ def _pytorch_mppi(model, goal: torch.Tensor, samples: int, horizon: int, low, hi
 
     def running_cost(state: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         win = state.view(-1, length, 6)[:, -w:]
-        pos = model.observe(win)[:, :2] + shift
+        pos = (model.observe(win) if lin[0] is None else lin[0](win))[:, :2] + shift
         sig = model.critic_sigma(win)
         return 0.8 * ((pos - goal) ** 2).sum(-1) + 0.2 * (sig[:, 0] ** 2 + sig[:, 1] ** 2)
 
@@ -99,8 +105,12 @@ def _pytorch_mppi(model, goal: torch.Tensor, samples: int, horizon: int, low, hi
         buf.push(f)
         b = buf.tensor()
         with torch.inference_mode():
-            shift.copy_(torch.as_tensor(mean[:2], dtype=torch.float32)
-                        - model.observe(b[-w:].unsqueeze(0))[0, :2])
+            if gamma == "linear":
+                lin[0] = linearize_observe(model, b)
+                now = lin[0].pose[:2]
+            else:
+                now = model.observe(b[-w:].unsqueeze(0))[0, :2]
+            shift.copy_(torch.as_tensor(mean[:2], dtype=torch.float32) - now)
             return ctrl.command(b.reshape(-1)).numpy()
 
     return decide
@@ -119,6 +129,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--fp32", action="store_true", help="float32 networks (default bf16 autocast)")
+    p.add_argument("--gamma", default="linear,exact",
+                   help="Γ modes to time, comma-separated (exact: the network on every "
+                        "predicted window; linear: its expansion about the current window)")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
 
@@ -139,27 +152,31 @@ def main(argv: list[str] | None = None) -> int:
     goal = episode.pose[0, :2] + np.array([8.0, 4.0])
     m, h = args.samples, args.horizon
 
-    ctrls = {
-        "MPC-Critic (ours, random shooting)": RandomShootingMPC(
-            model, MPCConfig(samples=m, horizon=h, w1=0.8, w2=0.2, seed=args.seed), low, high),
-        "MPC-cov (ours, MPPI + expected cost)": CovarianceAwareMPC(
-            model, MPCCovConfig(samples=m, horizon=h, seed=args.seed), low, high),
-    }
-    rows = []
+    rows: list[tuple[str, str, list, list]] = []     # (Γ mode, name, wall ms, CPU ms)
     est_only = []
-    for name, c in ctrls.items():
-        c.reset(goal)
-        total, est, cpu = _time_loop(estimator, c.act, episode, args.steps)
-        rows.append((name, total, cpu))
-        est_only += est
-    try:
-        decide = _pytorch_mppi(model, torch.as_tensor(goal, dtype=torch.float32), m, h, low, high,
-                               args.seed)
+    for mode in args.gamma.split(","):
+        ctrls = {
+            "MPC-Critic (ours, random shooting)": RandomShootingMPC(
+                model, MPCConfig(samples=m, horizon=h, w1=0.8, w2=0.2, gamma=mode,
+                                 seed=args.seed), low, high),
+            "MPC-cov (ours, MPPI + expected cost)": CovarianceAwareMPC(
+                model, MPCCovConfig(samples=m, horizon=h, gamma=mode, seed=args.seed),
+                low, high),
+        }
+        for name, c in ctrls.items():
+            c.reset(goal)
+            total, est, cpu = _time_loop(estimator, c.act, episode, args.steps)
+            rows.append((mode, name, total, cpu))
+            est_only += est
+        try:
+            decide = _pytorch_mppi(model, torch.as_tensor(goal, dtype=torch.float32), m, h, low,
+                                   high, args.seed, gamma=mode)
+        except ImportError:
+            print("pytorch_mppi not installed: pip install pytorch_mppi", file=sys.stderr)
+            continue
         total, est, cpu = _time_loop(estimator, decide, episode, args.steps)
-        rows.append(("pytorch_mppi MPPI (MPC-Critic cost)", total, cpu))
+        rows.append((mode, "pytorch_mppi MPPI (MPC-Critic cost)", total, cpu))
         est_only += est
-    except ImportError:
-        print("pytorch_mppi not installed: pip install pytorch_mppi", file=sys.stderr)
 
     import os
 
@@ -167,18 +184,22 @@ def main(argv: list[str] | None = None) -> int:
           f"torch threads {args.threads}, {'float32' if args.fp32 else 'bf16 autocast'} networks,"
           f" {args.steps} steps of '{episode.name}', load average {os.getloadavg()[0]:.1f}")
     print(f"  estimator update alone: median {statistics.median(est_only):.2f} ms wall")
-    print(f"  {'controller':40s} {'wall med':>9s} {'wall p90':>9s} {'CPU med':>8s}  "
+    print(f"  {'Γ':6s} {'controller':40s} {'wall med':>9s} {'wall p90':>9s} {'CPU med':>8s}  "
           "target ≤ 20 ms")
-    for name, t, c in rows:
+    for mode, name, t, c in rows:
         verdict = "OK" if statistics.median(t) <= 20 else (
             "OK on CPU time" if statistics.median(c) <= 20 else "MISS")
-        print(f"  {name:40s} {statistics.median(t):9.2f} {np.quantile(t, 0.9):9.2f} "
+        print(f"  {mode:6s} {name:40s} {statistics.median(t):9.2f} {np.quantile(t, 0.9):9.2f} "
               f"{statistics.median(c):8.2f}  {verdict}")
-    if len(rows) == 3:
-        ref, ref_c = statistics.median(rows[2][1]), statistics.median(rows[2][2])
-        for name, t, c in rows[:2]:
-            print(f"  speed-up of {name} over pytorch_mppi: {ref / statistics.median(t):.2f}× "
-                  f"wall, {ref_c / statistics.median(c):.2f}× CPU (target ≥ 1.5×)")
+    for mode in args.gamma.split(","):
+        ref = [r for r in rows if r[0] == mode and r[1].startswith("pytorch_mppi")]
+        if not ref:
+            continue
+        ref_t, ref_c = statistics.median(ref[0][2]), statistics.median(ref[0][3])
+        for _, name, t, c in (r for r in rows if r[0] == mode and r is not ref[0]):
+            print(f"  Γ {mode}: speed-up of {name} over pytorch_mppi: "
+                  f"{ref_t / statistics.median(t):.2f}× wall, {ref_c / statistics.median(c):.2f}× "
+                  "CPU (target ≥ 1.5×)")
     return 0
 
 

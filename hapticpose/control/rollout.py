@@ -90,6 +90,8 @@ class ModelSetRolloutModel(RolloutModel):
         self.bf16 = bool(bf16)
         self.fused = FusedDeltaEnsemble.try_build(
             getattr(models, "transition", None), torch.bfloat16 if self.bf16 else torch.float32)
+        self.fused_critic = FoldedWindowMLP.try_build_critic(
+            getattr(models, "critic", None), torch.bfloat16 if self.bf16 else torch.float32)
         obs = getattr(models, "observation", None)
         # Neural Γ (net + pose coder) can be decoded in float32 after a bf16 network pass.
         self._net_observe = obs is not None and hasattr(obs, "net") and hasattr(obs, "coder")
@@ -165,10 +167,81 @@ class ModelSetRolloutModel(RolloutModel):
     def critic_sigma(self, window: torch.Tensor, glance: torch.Tensor | None = None
                      ) -> torch.Tensor:
         """See `RolloutModel.critic_sigma`."""
+        if self.fused_critic is not None and not self.uses_glance:
+            return self.fused_critic.sigma(window)
         with self._autocast():
             if self.uses_glance:
                 return self.models.torch_critic_sigma(window, glance).float()
             return self.models.torch_critic_sigma(window).float()
+
+
+class FoldedWindowMLP:
+    """A window MLP (`WindowNet`, kind ``mlp``, no extra input) with its input map folded in.
+
+    The column selection and standardisation ``(W[:, cols] − mean) / scale`` are linear, so they
+    fold into the first layer: raw (B, w, 6) windows are flattened and hit one float32 ``addmm``
+    (unused columns get zero weights); the later layers run in ``dtype``. For the critic on
+    m × H = 10,000 windows this is 1.5 ms of CPU against 2.6 ms for the module under bf16 autocast.
+    `tests/control` checks it against the critic's ``torch_sigma``.
+    """
+
+    def __init__(self, net: Any, dtype: torch.dtype = torch.float32):
+        lins = [m for m in net.body if isinstance(m, torch.nn.Linear)]
+        kinds = {type(m) for m in net.body}
+        if not lins or not kinds <= {torch.nn.Linear, torch.nn.ReLU, torch.nn.Dropout}:
+            raise TypeError("not a Linear/ReLU/Dropout MLP")
+        w, cols = int(net.window), net.columns.long()
+        mean = net.in_mean.float().repeat(w)
+        scale = net.in_scale.float().repeat(w)
+        first = lins[0].weight.detach().float().T                     # (w·d, H0)
+        folded = torch.zeros((w * 6, first.shape[1]))
+        rows = (torch.arange(w)[:, None] * 6 + cols[None]).reshape(-1)
+        folded[rows] = first / scale[:, None]
+        self.window = w
+        self.w0 = folded.contiguous()
+        self.b0 = lins[0].bias.detach().float() - (mean / scale) @ first
+        self.rest = [(m.weight.detach().T.contiguous().to(dtype), m.bias.detach().to(dtype))
+                     for m in lins[1:]]
+        self.dtype = dtype
+        self.sigma_scale: torch.Tensor | None = None
+        self.sigma_floor: torch.Tensor | None = None
+
+    @classmethod
+    def try_build_critic(cls, critic: Any, dtype: torch.dtype = torch.float32
+                         ) -> FoldedWindowMLP | None:
+        """For an `NLLCritic` whose net is such an MLP (else ``None``)."""
+        net = getattr(critic, "net", None)
+        if net is None or getattr(net, "lstm", 1) is not None or getattr(net, "extra_dim", 1):
+            return None
+        if net.training:
+            return None
+        try:
+            from hapticpose.estimation.critic.nll import SIGMA_FLOOR
+
+            out = cls(net, dtype)
+            out.sigma_scale = torch.as_tensor(
+                np.asarray(critic.err_scale) * np.asarray(critic.calibration), dtype=torch.float32)
+            out.sigma_floor = torch.as_tensor(SIGMA_FLOOR, dtype=torch.float32)
+            return out
+        except (AttributeError, TypeError, ValueError):
+            return None
+
+    def __call__(self, windows: torch.Tensor) -> torch.Tensor:
+        """(B, w, 6) raw windows → (B, out) float32 network output."""
+        with torch.no_grad():
+            x = torch.addmm(self.b0, windows.float().reshape(windows.shape[0], -1), self.w0)
+            x = x.relu_().to(self.dtype)
+            for i, (w, b) in enumerate(self.rest):
+                x = torch.addmm(b, x, w)
+                if i < len(self.rest) - 1:
+                    x = x.relu_()
+            return x.float()
+
+    def sigma(self, windows: torch.Tensor) -> torch.Tensor:
+        """The critic's σ: max(exp(out)·scale, floor), (B, 3) (as `NLLCritic.torch_sigma`)."""
+        if self.sigma_scale is None or self.sigma_floor is None:
+            raise TypeError("built without the critic's scales (use try_build_critic)")
+        return torch.maximum(torch.exp(self(windows)) * self.sigma_scale, self.sigma_floor)
 
 
 class FusedDeltaEnsemble:
@@ -208,8 +281,8 @@ class FusedDeltaEnsemble:
                 self.layers.append(None)
             elif kind is not torch.nn.Dropout:
                 raise TypeError(f"unsupported layer {kind.__name__}")
-        if not self.layers or self.layers[0] is None:
-            raise TypeError("the first body layer must be Linear")
+        if len(self.layers) < 3 or self.layers[0] is None or self.layers[1] is not None:
+            raise TypeError("the body must start Linear, ReLU")
         self._first = [(m.weight.detach().T.float(), m.bias.detach().float())
                        for m in (next(iter(b)) for b in bodies)]
         self._folded: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
@@ -264,8 +337,9 @@ class FusedDeltaEnsemble:
             raw = torch.cat([(h[:, 1:] - h[:, :-1]).reshape(b, -1), h[:, -1], action.float()],
                             dim=-1)
             n_members = self.layers[0][0].shape[0]
-            x = torch.addmm(b0, raw, w0).view(b, n_members, -1).transpose(0, 1).to(self.dtype)
-            for layer in self.layers[1:]:
+            x = torch.addmm(b0, raw, w0).relu_().to(self.dtype)
+            x = x.view(b, n_members, -1).transpose(0, 1).contiguous()
+            for layer in self.layers[2:]:
                 x = torch.relu(x) if layer is None else torch.baddbmm(layer[1], x, layer[0])
             outs = x.float()
             means = outs[..., :6] * self.delta_scale

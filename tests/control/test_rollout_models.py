@@ -77,3 +77,34 @@ def test_linearisation_has_the_known_jacobian():
     moved[0, 0] += 0.01
     err = float((lin(moved[None]) - model.observe(moved[None]))[0, 0].abs())
     assert abs(err - 50.0 * 0.01 ** 2) < 1e-3
+
+
+def test_folded_critic_matches_torch_sigma():
+    from hapticpose.control.rollout import FoldedWindowMLP
+    from hapticpose.estimation.critic.nll import NLLCritic
+    from hapticpose.estimation.observation.nets import NetConfig, WindowNet
+
+    rng = np.random.default_rng(1)
+    cols = [0, 1, 2, 3]                          # a feature set without the FlX columns
+    scale = np.array([0.1, 0.1, 50.0, 50.0])
+    offset = np.array([0.25, 0.25, -90.0, 90.0])
+    torch.manual_seed(1)
+    net = WindowNet(NetConfig(kind="mlp", hidden=(32, 32)), cols, 5, offset, scale, 3).eval()
+    critic = NLLCritic.__new__(NLLCritic)
+    critic.net = net
+    critic.err_scale = np.array([3.0, 2.0, 0.05])
+    critic.calibration = np.array([1.1, 0.9, 1.0])
+    windows = torch.as_tensor(rng.standard_normal((256, 5, 6)) * 30.0, dtype=torch.float32)
+    windows[..., :2] = windows[..., :2] / 300.0 + 0.25
+    ref = critic.torch_sigma(windows)
+    folded = FoldedWindowMLP.try_build_critic(critic, torch.float32)
+    assert folded is not None
+    torch.testing.assert_close(folded.sigma(windows), ref, rtol=1e-4, atol=1e-5)
+    # FlX columns (4, 5) are unused: changing them changes nothing.
+    moved = windows.clone()
+    moved[..., 4:] += 100.0
+    torch.testing.assert_close(folded.sigma(moved), ref, rtol=1e-4, atol=1e-5)
+    b16 = FoldedWindowMLP.try_build_critic(critic, torch.bfloat16).sigma(windows)
+    assert float(((b16 - ref) / ref).abs().max()) < 0.05
+    net.lstm = torch.nn.LSTM(4, 8)               # an LSTM critic is not folded
+    assert FoldedWindowMLP.try_build_critic(critic) is None
