@@ -20,10 +20,12 @@ from hapticpose.drivers.sim.collect import run_episode  # noqa: E402
 from hapticpose.drivers.sim.objects import object_spec, scene_xml, set_object_mass  # noqa: E402
 from hapticpose.drivers.sim.sim_hand import SimConfig, SimHand, SimulationError  # noqa: E402
 
-#: Ranges of the published data (all objects, min/max of ``features``), with a small margin
-#: for the positions; loads and FlX counts must stay inside the published extremes.
-PUBLISHED_MIN = np.array([0.0, 0.0, -195.0, 0.0, -144.0, -144.0])
-PUBLISHED_MAX = np.array([0.66, 0.66, 23.0, 198.0, 441.0, 577.0])
+#: Min / max of ``features`` in the published data, cyl30 alone and all five objects (measured
+#: with `load_episodes`; `test_published_ranges_are_the_datasets` re-measures them).
+PUBLISHED_CYL30_MIN = np.array([0.0022, 0.0042, -193.0, 0.0, -26.0, -144.0])
+PUBLISHED_CYL30_MAX = np.array([0.5677, 0.518, 15.0, 195.0, 322.0, 383.0])
+PUBLISHED_MIN = np.array([0.0022, 0.0042, -195.0, -2.0, -240.0, -364.0])
+PUBLISHED_MAX = np.array([0.6881, 0.6667, 36.0, 198.0, 479.0, 577.0])
 
 
 def _warnings(data) -> dict[str, int]:  # noqa: ANN001
@@ -197,7 +199,7 @@ def test_features_stay_within_the_published_ranges_and_units() -> None:
     eps = list(iter_episodes(CollectConfig(object_name="cyl30", episodes=4, seed=5, max_steps=400,
                                            progress=False)))
     feats = np.concatenate([e.features for e in eps])
-    assert (feats >= PUBLISHED_MIN).all() and (feats <= PUBLISHED_MAX).all()
+    assert (feats >= PUBLISHED_CYL30_MIN).all() and (feats <= PUBLISHED_CYL30_MAX).all()
     # Loads and FlX counts are integers; positions are on the servo's quantisation grid.
     np.testing.assert_array_equal(feats[:, 2:], np.round(feats[:, 2:]))
     grid = feats[:, :2] / 3.256e-4
@@ -209,6 +211,32 @@ def test_features_stay_within_the_published_ranges_and_units() -> None:
     steps = np.concatenate([np.all(np.diff(e.features[:, :2], axis=0) == 0, axis=1) for e in eps])
     assert 0.03 < steps.mean() < 0.3
     assert feats[:, 4:].std(axis=0).min() > 2.0
+
+
+@pytest.mark.parametrize("name", [n for n in OBJECTS if n != "cyl30"])
+def test_every_objects_features_stay_within_the_published_ranges(name: str) -> None:
+    eps = list(iter_episodes(CollectConfig(object_name=name, episodes=2, seed=5, max_steps=200,
+                                           progress=False)))
+    feats = np.concatenate([e.features for e in eps])
+    assert (feats >= PUBLISHED_MIN).all() and (feats <= PUBLISHED_MAX).all()
+
+
+@pytest.mark.realdata
+@pytest.mark.slow
+def test_published_ranges_are_the_datasets(real_data_dir) -> None:  # noqa: ANN001
+    from hapticpose.data import load_episodes
+
+    lo, hi = [], []
+    for obj in ("cyl30", "cyl20", "sqr", "ellipse", "crescent"):
+        f = np.concatenate([e.features for e in
+                            load_episodes([real_data_dir / "rollout_plans" / obj]).episodes])
+        lo.append(f.min(axis=0))
+        hi.append(f.max(axis=0))
+        if obj == "cyl30":
+            np.testing.assert_allclose(lo[0], PUBLISHED_CYL30_MIN, atol=1e-4)
+            np.testing.assert_allclose(hi[0], PUBLISHED_CYL30_MAX, atol=1e-4)
+    np.testing.assert_allclose(np.min(lo, axis=0), PUBLISHED_MIN, atol=1e-4)
+    np.testing.assert_allclose(np.max(hi, axis=0), PUBLISHED_MAX, atol=1e-4)
 
 
 def test_store_round_trip_and_replay_reproduces_the_logged_episode(tmp_path) -> None:  # noqa: ANN001
