@@ -252,6 +252,25 @@ class OnlineStep:
     gap: float
 
 
+def sample_features(sample: Any, time_s: float | None = None
+                    ) -> tuple[np.ndarray, float | None]:
+    """``(features (6,), time_s)`` of an online sample.
+
+    Args:
+        sample: a (6,) array ``[q1, q2, L1, L2, F1, F2]`` or any object with ``.features`` (6,)
+            and optionally ``.time`` (s) (duck-typed, so estimation never imports the drivers).
+        time_s: explicit time, seconds; overrides the sample's.
+    """
+    if hasattr(sample, "features"):
+        if time_s is None and getattr(sample, "time", None) is not None:
+            time_s = float(sample.time)
+        sample = sample.features
+    features = np.asarray(sample, dtype=np.float64)
+    if features.shape != (6,):
+        raise ValueError(f"features must have shape (6,), got {features.shape}")
+    return features, time_s
+
+
 class OnlineModelInputs:
     """Keeps the observation window of an online estimator and evaluates the models per step.
 
@@ -274,18 +293,18 @@ class OnlineModelInputs:
         self.last_time: float | None = None
         self.steps = 0
 
-    def push(self, features: np.ndarray, action: np.ndarray | None,
+    def push(self, features: Any, action: np.ndarray | None,
              time_s: float | None = None) -> OnlineStep:
         """Evaluate the models on one incoming sample.
 
         Args:
-            features: (6,) haptic features.
+            features: (6,) haptic features, or a sample with ``.features`` (6,) and ``.time``
+                (s) — a `hapticpose.drivers.HapticSample` as ``Hand.read()`` returns it.
             action: (2,) action applied since the previous step, or ``None``.
-            time_s: sample time, seconds (``None``: one nominal step after the previous sample).
+            time_s: sample time, seconds (``None``: the sample's own ``.time`` if it has one,
+                else one nominal step after the previous sample).
         """
-        features = np.asarray(features, dtype=np.float64)
-        if features.shape != (6,):
-            raise ValueError(f"features must have shape (6,), got {features.shape}")
+        features, time_s = sample_features(features, time_s)
         gap = 1.0
         if time_s is not None and self.last_time is not None:
             gap = float(gap_factors(np.array([time_s - self.last_time]), self.cfg.default_dt_s,

@@ -276,9 +276,12 @@ class ParticleFilter(Filter):
         self.core.reset(glance)
         self.inputs.reset(glance)
 
-    def step(self, features: np.ndarray, action: np.ndarray | None,
+    def step(self, features: Any, action: np.ndarray | None,
              time_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Fuse one sample: (6,) features, (2,) action (``None`` first), optional time (s)."""
+        """Fuse one sample: (6,) features or a ``HapticSample``, (2,) action (``None`` first).
+
+        ``time_s`` (s) defaults to the sample's own time, if it has one.
+        """
         s = self.inputs.push(features, action, time_s)
         return self.core.step(s.z, s.R, s.delta, s.Q, s.gap)
 

@@ -1,0 +1,147 @@
+"""DESIGN.md §8 contracts of ``estimate`` / ``evaluate`` with a real (tiny) trained model set.
+
+Causal estimators use no row after t; ``--glance`` uses the true pose of row 0 and nothing
+else; the npz has the documented keys, shapes and dtypes; ``--plots`` writes one figure per
+episode; the online ``step`` takes a ``HapticSample`` as ``Hand.read()`` returns it.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from hapticpose.cli import main
+from hapticpose.data import EpisodeStore
+from hapticpose.drivers.base import HapticSample
+from hapticpose.estimation.evaluation import run_estimator
+from hapticpose.estimation.models import ModelSet
+from hapticpose.estimation.registry import make_estimator
+from tests.models.synth import synthetic_episodes
+
+CAUSAL = ["observation", "pf", "fixed-lag", "ukf"]
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """(store dir, models dir, episodes) of a 16-episode synthetic store and an MLP model set."""
+    import torch
+
+    torch.set_num_threads(1)
+    root = tmp_path_factory.mktemp("contracts")
+    eps = synthetic_episodes(n=16, rows=40, seed=11)
+    EpisodeStore(root / "eps").write(eps)
+    models = root / "models"
+    assert main(["train", "--data", str(root / "eps"), "--features", "7", "--observation",
+                 "mlp", "--epochs", "2", "--seed", "2", "--out", str(models)]) == 0
+    return root / "eps", models, eps
+
+
+@pytest.fixture(scope="module")
+def model_set(trained):
+    return ModelSet.load(trained[1])
+
+
+@pytest.mark.parametrize("name", ["pf", "fixed-lag", "smoother"])
+def test_estimate_npz_contract(trained, tmp_path, name):
+    store, models, eps = trained
+    out = tmp_path / f"{name}.npz"
+    assert main(["estimate", "--models", str(models), "--data", str(store), "--estimator", name,
+                 "--seed", "1", "--out", str(out)]) == 0
+    with np.load(out, allow_pickle=False) as z:
+        assert set(z.files) == {"source", "offsets", "mean", "cov"}
+        assert z["source"].shape == (len(eps),) and z["source"].dtype.kind == "U"
+        assert all(s.startswith("/") for s in z["source"])
+        assert z["offsets"].dtype == np.int64 and z["offsets"].shape == (len(eps) + 1,)
+        assert z["offsets"][0] == 0 and z["offsets"][-1] == 40 * len(eps)
+        assert z["mean"].dtype == np.float64 and z["mean"].shape == (40 * len(eps), 3)
+        assert z["cov"].dtype == np.float64 and z["cov"].shape == (40 * len(eps), 3, 3)
+        assert np.isfinite(z["mean"]).all() and np.isfinite(z["cov"]).all()
+        assert (np.abs(z["mean"][:, 2]) <= np.pi + 1e-9).all()
+        eig = np.linalg.eigvalsh(z["cov"])
+        assert (eig > 0).all()
+
+
+@pytest.mark.parametrize("name", CAUSAL)
+def test_causal_estimators_use_no_later_row(model_set, trained, name):
+    """Estimates of a prefix equal the full run's first rows (to the float32 networks' last
+    bits, which depend on the batch size)."""
+    ep = trained[2][3]
+    full = make_estimator(name, model_set, seed=4).estimate(ep)
+    for k in (1, 7, 23):
+        part = make_estimator(name, model_set, seed=4).estimate(ep.slice(0, k))
+        np.testing.assert_allclose(part.mean, full.mean[:k], rtol=0, atol=1e-5)
+        np.testing.assert_allclose(part.cov, full.cov[:k], rtol=1e-5, atol=1e-9)
+
+
+def test_the_smoother_is_not_causal(synthetic, fake_models):
+    """The prefix check can fail: the smoother's row 6 moves when later rows are added.
+
+    (Fake models with an independent odometry: the tiny trained set keeps the Γ-difference
+    motion prior, which agrees exactly with its measurements, so nothing would move there.)
+    """
+    from conftest import episode_from_synthetic
+
+    ep = episode_from_synthetic(synthetic)
+    full = make_estimator("smoother", fake_models).estimate(ep)
+    part = make_estimator("smoother", fake_models).estimate(ep.slice(0, 7))
+    assert np.abs(part.mean[6, :2] - full.mean[6, :2]).max() > 1e-3
+    for name in ("pf", "fixed-lag"):
+        full = make_estimator(name, fake_models, seed=1).estimate(ep)
+        part = make_estimator(name, fake_models, seed=1).estimate(ep.slice(0, 7))
+        np.testing.assert_allclose(part.mean, full.mean[:7], rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("name", CAUSAL + ["smoother"])
+def test_glance_uses_only_the_true_pose_of_row_zero(model_set, trained, name):
+    ep = trained[2][5]
+    rng = np.random.default_rng(0)
+    scrambled = replace(ep, pose=np.vstack([ep.pose[:1],
+                                            rng.normal(0.0, 50.0, (len(ep) - 1, 3))]))
+    a = run_estimator(make_estimator(name, model_set, seed=2), [ep], glance=True)[0]
+    b = run_estimator(make_estimator(name, model_set, seed=2), [scrambled], glance=True)[0]
+    np.testing.assert_array_equal(a.mean, b.mean)
+    np.testing.assert_array_equal(a.cov, b.cov)
+    c = run_estimator(make_estimator(name, model_set, seed=2), [ep], glance=False)[0]
+    if name != "observation":  # and the glance does change the estimate
+        assert np.abs(a.mean[0] - c.mean[0]).max() > 1e-6
+
+
+@pytest.mark.parametrize("name", ["pf", "fixed-lag"])
+def test_online_step_takes_a_haptic_sample(model_set, trained, name):
+    ep = trained[2][2]
+    a = make_estimator(name, model_set, seed=3)
+    b = make_estimator(name, model_set, seed=3)
+    a.reset(None)
+    b.reset(None)
+    for t in range(12):
+        f = ep.features[t]
+        sample = HapticSample(time=float(ep.time[t]), q=f[:2], load=f[2:4], force=f[4:])
+        act = None if t == 0 else ep.action[t - 1]
+        ma, ca = a.step(sample, act)
+        mb, cb = b.step(f, act, float(ep.time[t]))
+        np.testing.assert_array_equal(ma, mb)
+        np.testing.assert_array_equal(ca, cb)
+    with pytest.raises(ValueError, match="shape"):
+        a.step(np.zeros(5), None)
+
+
+def test_evaluate_json_and_plots(trained, tmp_path):
+    store, models, _ = trained
+    js = tmp_path / "ev.json"
+    plots = tmp_path / "plots"
+    assert main(["evaluate", "--models", str(models), "--data", str(store), "--estimators",
+                 "observation,pf,fixed-lag,smoother", "--glance", "--json", str(js),
+                 "--plots", str(plots)]) == 0
+    res = json.loads(js.read_text())
+    assert set(res) >= {"features", "episodes", "rows", "results"}
+    assert list(res["results"]) == ["observation", "pf", "fixed-lag", "smoother"]
+    for m in res["results"].values():
+        assert set(m) == {"position_rmse_mm", "position_rmse_per_axis_mm",
+                          "orientation_rmse_deg", "nees", "coverage95", "ms_per_step"}
+        assert np.isclose(m["position_rmse_per_axis_mm"], m["position_rmse_mm"] / np.sqrt(2))
+        assert 0.0 <= m["coverage95"] <= 1.0
+    for name in ("pf", "smoother"):
+        assert len(list((plots / name).glob("*.png"))) == res["episodes"]
