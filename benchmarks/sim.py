@@ -180,7 +180,7 @@ def realism(episodes) -> dict:  # noqa: ANN001
         "y_p1_p99_mm": np.percentile(pose[:, 1], [1, 99]).tolist(),
         "first_x_mean_std_mm": [float(first[:, 0].mean()), float(first[:, 0].std())],
         "first_y_mean_std_mm": [float(first[:, 1].mean()), float(first[:, 1].std())],
-        "first_q_mean_std": [float(q0.mean()), float(q0.std())],
+        "first_q_mean": q0.mean(axis=0).tolist(), "first_q_std": q0.std(axis=0).tolist(),
         "roll_dx_mm_per_step": float(roll[:, 2].mean()),
         "roll_dtheta_deg_per_step": float(np.degrees(roll[:, 3].mean())),
         "roll_dload_per_step": [float(roll[:, 0].mean()), float(roll[:, 1].mean())],

@@ -73,7 +73,7 @@ class SimConfig:
     load_hysteresis_units: float = 5.0
     closing_load_units: float = 80.0
     overload_units: float = 175.0
-    tendon_offset_std: float = 0.01
+    tendon_offset_std: float = 0.015
     grasp_rate: float = 0.0016
     grasp_rate_fast: float = 0.006
     grasp_slow_below: float = 0.5
