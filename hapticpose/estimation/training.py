@@ -51,6 +51,7 @@ class TrainConfig:
         epochs: cap the maximum epochs of every network (0: each backend's default).
         motion_forms: which motion-prior forms to measure; the better (10-step position RMSE on
             validation) is kept.
+        members: networks averaged in Γ (0: the backend's default; ignored by the GP).
         threads: torch threads for training (0: leave torch's default).
         progress: progress bars on stderr.
     """
@@ -67,6 +68,7 @@ class TrainConfig:
     split_by: str = "episode"
     epochs: int = 0
     motion_forms: tuple[str, ...] = ("odometry", "gamma-difference")
+    members: int = 0
     threads: int = 0
     progress: bool = True
 
@@ -130,7 +132,8 @@ def train(cfg: TrainConfig, episodes: Sequence[Episode] | None = None
     timings: dict[str, float] = {}
 
     t = time.perf_counter()
-    obs = OBSERVATION_BACKENDS[cfg.observation](fs, cfg.window)
+    kwargs = {"members": cfg.members} if cfg.members and cfg.observation != "gp" else {}
+    obs = OBSERVATION_BACKENDS[cfg.observation](fs, cfg.window, **kwargs)
     _cap_epochs(obs, cfg.epochs)
     obs.fit(roles["train"], seed=cfg.seed, validation=roles["validation"],
             progress=cfg.progress)

@@ -6,14 +6,17 @@ budget, so the default is one 64-unit layer + a 128-unit head (measured in bench
 
 from __future__ import annotations
 
-from hapticpose.estimation.observation.neural import NeuralObservationModel
 from hapticpose.estimation.observation.nets import FitConfig, NetConfig
+from hapticpose.estimation.observation.neural import NeuralObservationModel
 
 
 class LSTMObservationModel(NeuralObservationModel):
-    """LSTM backend: 1 × 64 LSTM, 128-unit ReLU head, AdamW, early stopping on validation."""
+    """LSTM backend: 3 averaged members of 1 × 64 LSTM + 128-unit ReLU head, early stopping."""
 
     backend = "lstm"
     default_net = NetConfig(kind="lstm", hidden=(128,), lstm_hidden=64, lstm_layers=1,
                             dropout=0.1)
     default_fit = FitConfig(epochs=40, batch_size=256, lr=3e-3, weight_decay=1e-5, patience=6)
+    #: Three members averaged: measured −5% position RMSE on cyl30 (early stopping on a small
+    #: validation role makes single networks noisy).
+    default_members = 3

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
-from hapticpose.estimation.observation.neural import NeuralObservationModel
 from hapticpose.estimation.observation.nets import FitConfig, NetConfig
+from hapticpose.estimation.observation.neural import NeuralObservationModel
 
 
 class MLPObservationModel(NeuralObservationModel):
-    """MLP backend: 2 × 256 ReLU, dropout 0.1, AdamW, early stopping on validation."""
+    """MLP backend: 3 averaged members of 2 × 256 ReLU, dropout 0.1, early stopping."""
 
     backend = "mlp"
     default_net = NetConfig(kind="mlp", hidden=(256, 256), dropout=0.1)
     default_fit = FitConfig(epochs=40, batch_size=256, lr=2e-3, weight_decay=1e-5, patience=6)
+    default_members = 3

@@ -116,6 +116,22 @@ class WindowNet(nn.Module):
         return self.body(h)
 
 
+class EnsembleNet(nn.Module):
+    """The mean output of several `WindowNet` members (same inputs, different seeds).
+
+    Averaging (x̃, ỹ, cos θ, sin θ) outputs gives the mean position and the circular mean of θ.
+    """
+
+    def __init__(self, members: Sequence[WindowNet]):
+        super().__init__()
+        self.members = nn.ModuleList(members)
+        self.out_dim = members[0].out_dim
+
+    def forward(self, window: torch.Tensor, extra: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, w, 6) [+ (B, e)] → (B, out_dim), the members' mean."""
+        return torch.stack([m(window, extra) for m in self.members]).mean(0)
+
+
 @dataclass
 class FitConfig:
     """Optimisation settings shared by the torch models.

@@ -11,6 +11,7 @@ from hapticpose.data.episode import Episode, wrap_angle
 from hapticpose.data.features import FeatureSet
 from hapticpose.estimation.observation.base import WindowObservationModel
 from hapticpose.estimation.observation.nets import (
+    EnsembleNet,
     FitConfig,
     NetConfig,
     WindowNet,
@@ -49,13 +50,17 @@ class NeuralObservationModel(WindowObservationModel):
     backend = "neural"
     default_net = NetConfig()
     default_fit = FitConfig()
+    default_members = 1
 
     def __init__(self, feature_set: FeatureSet, window: int = 5, net: NetConfig | None = None,
-                 fit: FitConfig | None = None):
+                 fit: FitConfig | None = None, members: int | None = None):
         super().__init__(feature_set, window)
+        self.members = int(members or self.default_members)
+        if self.members < 1:
+            raise ValueError(f"members must be ≥ 1, got {self.members}")
         self.net_config = net or dataclasses.replace(self.default_net)
         self.fit_config = fit or dataclasses.replace(self.default_fit)
-        self.net: WindowNet | None = None
+        self.net: EnsembleNet | None = None
         self.coder: PoseCoder | None = None
 
     # --- targets ------------------------------------------------------------------------------
@@ -75,9 +80,13 @@ class NeuralObservationModel(WindowObservationModel):
         extra = None
         if glance is not None:
             extra = Standardizer.fit(encode_glance(glance))
-        self.net = WindowNet(self.net_config, cols, self.window, scaler.mean, scaler.scale, 4,
-                             None if extra is None else extra.mean,
-                             None if extra is None else extra.scale)
+        self._stats = (cols, scaler, extra)
+
+    def _member(self) -> WindowNet:
+        cols, scaler, extra = self._stats
+        return WindowNet(self.net_config, cols, self.window, scaler.mean, scaler.scale, 4,
+                         None if extra is None else extra.mean,
+                         None if extra is None else extra.scale)
 
     def _loss(self):  # noqa: ANN202
         w = torch.tensor([1.0, 1.0, 0.5 / self.coder.theta_scale ** 2,
@@ -91,7 +100,6 @@ class NeuralObservationModel(WindowObservationModel):
 
     def _fit(self, episodes: list[Episode], validation: list[Episode], seed: int,
              progress: bool) -> None:
-        seed_torch(seed)
         windows = episode_windows(episodes, self.window)
         pose = episode_poses(episodes)
         glance = episode_glances(episodes) if self.feature_set.glance else None
@@ -108,11 +116,21 @@ class NeuralObservationModel(WindowObservationModel):
                    to_tensor(self.coder.encode(self._targets(episode_poses(validation), vg)))]
             if vg is not None:
                 val.append(to_tensor(encode_glance(vg)))
-        hist = fit_network(self.net, self._loss(), tuple(train),
-                           None if val is None else tuple(val), self.fit_config, seed,
-                           label=f"observation {self.backend}", progress=progress)
-        self.info = {"epochs": hist["epochs"], "best_epoch": hist["best_epoch"],
-                     "best_val_loss": min(hist["val_loss"]) if hist["val_loss"] else None}
+        nets, hists = [], []
+        for i in range(self.members):
+            member_seed = seed if i == 0 else seed * 1000 + i
+            seed_torch(member_seed)
+            net = self._member()
+            hists.append(fit_network(net, self._loss(), tuple(train),
+                                     None if val is None else tuple(val), self.fit_config,
+                                     member_seed, progress=progress,
+                                     label=f"observation {self.backend} {i + 1}/{self.members}"))
+            nets.append(net)
+        self.net = EnsembleNet(nets).eval()
+        self.info = {"members": self.members, "epochs": [h["epochs"] for h in hists],
+                     "best_epoch": [h["best_epoch"] for h in hists],
+                     "best_val_loss": [min(h["val_loss"]) if h["val_loss"] else None
+                                       for h in hists]}
 
     # --- prediction ---------------------------------------------------------------------------
     def predict_windows(self, windows: np.ndarray, glance: np.ndarray | None = None
@@ -145,21 +163,29 @@ class NeuralObservationModel(WindowObservationModel):
     def _state(self) -> tuple[dict, dict[str, np.ndarray]]:
         arrays = {f"net.{k}": v.detach().cpu().numpy() for k, v in self.net.state_dict().items()}
         arrays |= {f"coder.{k}": v for k, v in self.coder.to_arrays().items()}
-        config = {"net": self.net_config.to_json(), "fit": {k: v for k, v in
-                                                           vars(self.fit_config).items()}}
+        config = {"net": self.net_config.to_json(), "fit": dataclasses.asdict(self.fit_config),
+                  "members": self.members}
         return config, arrays
 
     @classmethod
     def _from_state(cls, fs: FeatureSet, window: int, config: dict,
                     arrays: dict[str, np.ndarray]) -> NeuralObservationModel:
-        model = cls(fs, window, NetConfig.from_json(config["net"]), FitConfig(**config["fit"]))
+        members = int(config.get("members", 1))
+        model = cls(fs, window, NetConfig.from_json(config["net"]), FitConfig(**config["fit"]),
+                    members=members)
         model.coder = PoseCoder.from_arrays(arrays, "coder.")
-        extra_mean = arrays.get("net.extra_mean")
-        model.net = WindowNet(model.net_config, fs.columns, window, arrays["net.in_mean"],
-                              arrays["net.in_scale"], 4,
-                              extra_mean if extra_mean is not None and extra_mean.size else None,
-                              arrays.get("net.extra_scale") if extra_mean is not None
-                              and extra_mean.size else None)
+        if "members" not in config:
+            # Saved before ensembles: one bare WindowNet under "net.".
+            arrays = {("net.members.0." + k[4:] if k.startswith("net.") else k): v
+                      for k, v in arrays.items()}
+        p = "net.members.0."
+        extra_mean = arrays.get(p + "extra_mean")
+        has_extra = extra_mean is not None and extra_mean.size > 0
+        nets = [WindowNet(model.net_config, fs.columns, window, arrays[p + "in_mean"],
+                          arrays[p + "in_scale"], 4, extra_mean if has_extra else None,
+                          arrays[p + "extra_scale"] if has_extra else None)
+                for _ in range(members)]
+        model.net = EnsembleNet(nets)
         state = {k[4:]: torch.as_tensor(v) for k, v in arrays.items() if k.startswith("net.")}
         model.net.load_state_dict(state)
         model.net.eval()

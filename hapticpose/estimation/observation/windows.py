@@ -22,7 +22,8 @@ def check_array(name: str, value: np.ndarray, shape: tuple[int | None, ...]) -> 
         ModelInputError: wrong number of dimensions, wrong size, or a non-finite value.
     """
     arr = np.asarray(value, dtype=np.float64)
-    if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
+    if arr.ndim != len(shape) or any(s is not None and s != a
+                                     for s, a in zip(shape, arr.shape, strict=True)):
         want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
         raise ModelInputError(f"{name} must have shape {want}, got {arr.shape}")
     if not np.isfinite(arr).all():
@@ -101,7 +102,7 @@ class PoseCoder:
 
     Attributes:
         xy_mean: (2,) mm.
-        xy_scale: (2,) mm.
+        xy_scale: (2,) mm, equal for x and y.
         theta_scale: rad; the θ loss weight is 1/theta_scale² so a standardised θ error counts
             as much as a standardised position error.
     """
@@ -116,8 +117,10 @@ class PoseCoder:
         pose = check_array("pose", pose, (None, 3))
         mu = circular_mean(pose[:, 2])
         theta_scale = float(max(np.sqrt(np.mean(wrap_angle(pose[:, 2] - mu) ** 2)), 0.05))
-        return cls(pose[:, :2].mean(axis=0), np.maximum(pose[:, :2].std(axis=0), 1e-3),
-                   theta_scale)
+        # One scale for x and y (the RMS of both): the loss is then proportional to the
+        # Euclidean error in mm, the metric, instead of favouring the axis with less spread.
+        xy_scale = float(max(np.sqrt(np.mean(pose[:, :2].var(axis=0))), 1e-3))
+        return cls(pose[:, :2].mean(axis=0), np.full(2, xy_scale), theta_scale)
 
     def encode(self, pose: np.ndarray) -> np.ndarray:
         """(N, 3) pose → (N, 4) target [x̃, ỹ, cos θ, sin θ]."""
