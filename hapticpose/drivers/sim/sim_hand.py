@@ -63,8 +63,8 @@ class SimConfig:
 
     control_period_s: float = 0.1
     setpoint_per_action: float = 0.08
-    tendon_m_per_unit: float = 0.0415
-    q_offset: tuple[float, float] = (0.102, 0.102)
+    tendon_m_per_unit: float = 0.043
+    q_offset: tuple[float, float] = (0.094, 0.094)
     q_quantum: float = 3.256e-4
     stale_probability: float = 0.118
     load_units_per_newton: float = 4.0

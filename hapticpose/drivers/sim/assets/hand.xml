@@ -94,12 +94,12 @@
 
   <tendon>
     <!-- length = wound - r1*proximal - r2*distal (r1 10 mm, r2 3.5 mm); taut (limit active) at 0.0035 = r1*0.35 -->
-    <fixed name="f1_tendon" limited="true" range="-0.2 0.0035" solreflimit="-20000 -300">
+    <fixed name="f1_tendon" limited="true" range="-0.2 0.0035" solreflimit="-900 -60">
       <joint joint="f1_spool" coef="1"/>
       <joint joint="f1_proximal" coef="-0.010"/>
       <joint joint="f1_distal" coef="-0.0035"/>
     </fixed>
-    <fixed name="f2_tendon" limited="true" range="-0.2 0.0035" solreflimit="-20000 -300">
+    <fixed name="f2_tendon" limited="true" range="-0.2 0.0035" solreflimit="-900 -60">
       <joint joint="f2_spool" coef="1"/>
       <joint joint="f2_proximal" coef="-0.010"/>
       <joint joint="f2_distal" coef="-0.0035"/>
