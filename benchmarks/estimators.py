@@ -26,6 +26,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import argparse  # noqa: E402
 import time  # noqa: E402
+from typing import Any  # noqa: E402
 
 import numpy as np  # noqa: E402
 
@@ -64,19 +65,20 @@ def bench_bare(T: int = 300, n: int = 2000) -> dict[str, float]:
     core = ParticleFilterCore(cfg, np.random.default_rng(1))
     R, Q, d = np.eye(3), 0.09 * np.eye(3), np.zeros(3)
     core.step(y[0], R, None, None)
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     ours = np.empty((T, 3))
     for t in range(1, T):
         ours[t] = core.step(y[t], R, d, Q)[0]
     ours_ms = 1e3 * (time.perf_counter() - start) / (T - 1)
     out = {"ours_ms_per_step": ours_ms,
+           "ours_cpu_ms_per_step": 1e3 * (time.process_time() - cpu) / (T - 1),
            "ours_rmse": _rmse(ours[1:], truth[1:])}
     try:
         import particles
         from particles import distributions as dists
         from particles import state_space_models as ssm
     except ImportError:
-        out["particles_ms_per_step"] = float("nan")
+        out["particles_ms_per_step"] = out["particles_cpu_ms_per_step"] = float("nan")
         return out
 
     class RandomWalk3D(ssm.StateSpaceModel):
@@ -93,24 +95,31 @@ def bench_bare(T: int = 300, n: int = 2000) -> dict[str, float]:
     alg = particles.SMC(fk=fk, N=n, resampling="systematic", ESSrmin=0.5,
                         collect=[], store_history=False, verbose=False)
     means = []
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     for _ in alg:
         means.append(np.average(alg.X, weights=alg.W, axis=0))
     theirs_ms = 1e3 * (time.perf_counter() - start) / T
     out["particles_ms_per_step"] = theirs_ms
+    out["particles_cpu_ms_per_step"] = 1e3 * (time.process_time() - cpu) / T
     out["particles_rmse"] = _rmse(np.array(means)[1:], truth[1:])
     return out
 
 
-def _time_filter(est, episode: Episode, online: bool) -> float:
+def _time_filter(est, episode: Episode, online: bool) -> tuple[float, float]:
+    """Best of two runs after a warm-up: (wall ms/step, process CPU ms/step).
+
+    CPU time is the figure that survives a shared machine (wall time counts the waits for a
+    core); on an idle machine with one thread the two agree.
+    """
     run = est.estimate_online if online else est.estimate
     run(episode)  # warm-up
-    best = np.inf
+    best, best_cpu = np.inf, np.inf
     for _ in range(2):
-        start = time.perf_counter()
+        start, cpu = time.perf_counter(), time.process_time()
         run(episode)
         best = min(best, 1e3 * (time.perf_counter() - start) / len(episode))
-    return best
+        best_cpu = min(best_cpu, 1e3 * (time.process_time() - cpu) / len(episode))
+    return best, best_cpu
 
 
 def concatenated(episodes: list[Episode], rows: int) -> Episode:
@@ -128,8 +137,11 @@ def concatenated(episodes: list[Episode], rows: int) -> Episode:
                    action=act, pose=pose)
 
 
-def bench_models(models_dir: str) -> dict[str, float]:
-    """Per-step times of the estimators with the learned models (torch on one thread)."""
+def bench_models(models_dir: str) -> dict[str, tuple[float, float]]:
+    """Per-step times of the estimators with the learned models (torch on one thread).
+
+    Every entry but ``episode_rows`` is ``(wall, process CPU)``.
+    """
     import torch
 
     from hapticpose.estimation.models import ModelSet
@@ -141,7 +153,7 @@ def bench_models(models_dir: str) -> dict[str, float]:
     eps.sort(key=len, reverse=True)
     long_ep = concatenated(eps, 1000)
     ep = eps[0]
-    out: dict[str, float] = {"episode_rows": float(len(ep))}
+    out: dict[str, Any] = {"episode_rows": float(len(ep))}
     pf = ParticleFilter.from_models(models, seed=0, n_particles=2000)
     out["pf_online_ms_per_step"] = _time_filter(pf, ep, online=True)
     out["pf_batch_ms_per_step"] = _time_filter(pf, ep, online=False)
@@ -152,19 +164,21 @@ def bench_models(models_dir: str) -> dict[str, float]:
     out["ukf_online_ms_per_step"] = _time_filter(ukf, ep, online=True)
     # Model evaluation alone, per step (what the online filters pay on top of their core).
     w = np.repeat(ep.features[:1], models.window, axis=0)
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     for t in range(1, 201):
         models.measure_window(w, None)
         models.motion_step(w, ep.features[t], ep.action[t - 1])
-    out["models_online_ms_per_step"] = 1e3 * (time.perf_counter() - start) / 200
+    out["models_online_ms_per_step"] = (1e3 * (time.perf_counter() - start) / 200,
+                                        1e3 * (time.process_time() - cpu) / 200)
     sm = make_estimator("smoother", models)
     sm.estimate(long_ep)
-    best = np.inf
+    best, best_cpu = np.inf, np.inf
     for _ in range(3):
-        start = time.perf_counter()
+        start, cpu = time.perf_counter(), time.process_time()
         sm.estimate(long_ep)
         best = min(best, time.perf_counter() - start)
-    out["smooth_1000_steps_s"] = best
+        best_cpu = min(best_cpu, time.process_time() - cpu)
+    out["smooth_1000_steps_s"] = (best, best_cpu)
     return out
 
 
@@ -186,27 +200,34 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--skip-models", action="store_true")
     a = p.parse_args(argv)
     bare = bench_bare()
-    print("bare PF, 3-D random walk, 2,000 particles, bootstrap proposal")
-    print(f"  ours       {bare['ours_ms_per_step']:.3f} ms/step   (RMSE {bare['ours_rmse']:.3f})")
+    print("bare PF, 3-D random walk, 2,000 particles, bootstrap proposal (wall / CPU ms per step)")
+    print(f"  ours       {bare['ours_ms_per_step']:.3f} / {bare['ours_cpu_ms_per_step']:.3f}"
+          f"   (RMSE {bare['ours_rmse']:.3f})")
     if np.isfinite(bare["particles_ms_per_step"]):
-        print(f"  particles  {bare['particles_ms_per_step']:.3f} ms/step   "
-              f"(RMSE {bare['particles_rmse']:.3f})")
+        print(f"  particles  {bare['particles_ms_per_step']:.3f} / "
+              f"{bare['particles_cpu_ms_per_step']:.3f}   (RMSE {bare['particles_rmse']:.3f})")
         print(f"  ratio ours/particles = "
-              f"{bare['ours_ms_per_step'] / bare['particles_ms_per_step']:.2f} (target <= 0.5)")
+              f"{bare['ours_ms_per_step'] / bare['particles_ms_per_step']:.2f} wall, "
+              f"{bare['ours_cpu_ms_per_step'] / bare['particles_cpu_ms_per_step']:.2f} CPU "
+              f"(target <= 0.5)")
     else:
-        print("  particles  not installed (pip install particles)")
+        print("  particles  not installed (pip install --no-deps particles; see pyproject)")
     if not a.skip_models:
         m = bench_models(a.models)
+
+        def f(key: str) -> str:
+            return f"{m[key][0]:.3f} / {m[key][1]:.3f}"
+
         print(f"learned models ({a.models}), torch 1 thread, episode of "
-              f"{int(m['episode_rows'])} rows")
+              f"{int(m['episode_rows'])} rows; wall / CPU")
         print(f"  model evaluation alone (measure_window + motion_step): "
-              f"{m['models_online_ms_per_step']:.3f} ms/step")
-        print(f"  PF 2,000 particles: online step {m['pf_online_ms_per_step']:.3f} ms "
-              f"(target <= 2), batch-causal {m['pf_batch_ms_per_step']:.3f} ms/step")
-        print(f"  fixed-lag: online step {m['fixed_lag_online_ms_per_step']:.3f} ms "
-              f"(target <= 3), batch-causal {m['fixed_lag_batch_ms_per_step']:.3f} ms/step")
-        print(f"  UKF: online step {m['ukf_online_ms_per_step']:.3f} ms")
-        print(f"  smoothing a 1,000-step episode: {m['smooth_1000_steps_s']:.3f} s (target <= 1)")
+              f"{f('models_online_ms_per_step')} ms/step")
+        print(f"  PF 2,000 particles: online step {f('pf_online_ms_per_step')} ms (target <= 2),"
+              f" batch-causal {f('pf_batch_ms_per_step')} ms/step")
+        print(f"  fixed-lag: online step {f('fixed_lag_online_ms_per_step')} ms (target <= 3), "
+              f"batch-causal {f('fixed_lag_batch_ms_per_step')} ms/step")
+        print(f"  UKF: online step {f('ukf_online_ms_per_step')} ms")
+        print(f"  smoothing a 1,000-step episode: {f('smooth_1000_steps_s')} s (target <= 1)")
     if not a.skip_accuracy:
         for label, res in accuracy(a.models).items():
             print(f"accuracy, cyl30 test split, {label}: {res['episodes']} episodes, "

@@ -216,3 +216,22 @@ def test_reseed_after_a_slip_keeps_the_learned_bias():
     assert core.reseeds >= 1
     err = np.linalg.norm(mean[130:, :2] - s[130:, :2], axis=1)
     assert np.sqrt(np.mean(err ** 2)) < 5.0
+
+
+def test_fast_wrap_agrees_with_wrap_angle():
+    from hapticpose.data.episode import wrap_angle
+
+    x = np.random.default_rng(3).uniform(-40.0, 40.0, 5000)
+    d = pf_core.wrap_fast(x) - wrap_angle(x)
+    assert np.all(np.isclose(d, 0.0, atol=1e-12) | np.isclose(np.abs(d), 2 * np.pi))
+    assert np.abs(pf_core.wrap_fast(x)).max() <= np.pi + 1e-12
+
+
+def test_mean_of_a_cloud_straddling_pi_is_circular():
+    rng = np.random.default_rng(4)
+    theta = np.pi - 0.05 + rng.normal(0.0, 0.03, 4000)
+    particles = np.column_stack([rng.normal(size=4000), rng.normal(size=4000), theta])
+    particles[::2, 2] -= 2 * np.pi  # half the cloud on the other branch
+    mean, cov = pf_core.weighted_mean_cov(particles, np.zeros(4000))
+    assert abs(mean[2] - (np.pi - 0.05)) < 3e-3
+    assert np.sqrt(cov[2, 2]) == pytest.approx(0.03, rel=0.1)
