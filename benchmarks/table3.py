@@ -6,7 +6,8 @@ as ``hapticpose reach``) on models trained on simulated data of that object (``s
 keeps what finished; ``--resume`` skips cells already in the JSON.
 
     /work/venv/bin/python benchmarks/table3.py --models cyl30=DIR ellipse=DIR crescent=DIR \
-        [--goals 50] [--controllers ol,hs,...] [--samples 1000] [--json results.json]
+        [--goals 50] [--controllers ol,hs,...] [--samples 1000] [--gamma linear] \
+        [--json results.json] [--resume]
 """
 
 from __future__ import annotations
@@ -33,7 +34,8 @@ ORDER = ("ol", "hs", "mpc", "mpc-critic", "mpc-cov", "vs", "mpc-vis")
 def print_table(results: dict) -> None:
     """Print our figures beside the paper's."""
     print(f"{'object':9s} {'method':11s} | {'goal err mm':>13s} {'path mm':>13s} {'success':>8s}"
-          f" {'drops':>5s} {'ms/step':>7s} | paper: {'err':>4s} {'path':>5s} {'succ':>5s}")
+          f" {'drops':>5s} {'ms/step':>7s} {'s/goal':>6s} | paper: {'err':>4s} {'path':>5s}"
+          f" {'succ':>5s}")
     for obj, cells in results.items():
         for ctrl in ORDER:
             r = cells.get(ctrl)
@@ -45,7 +47,8 @@ def print_table(results: dict) -> None:
             print(f"{obj:9s} {ctrl:11s} | {r['goal_error_mm']['mean']:5.1f} ± "
                   f"{r['goal_error_mm']['std']:4.1f} {r['path_length_mm']['mean']:6.1f} ± "
                   f"{r['path_length_mm']['std']:4.1f} {100 * r['success_rate']:7.0f}% "
-                  f"{r['drops']:5d} {r['ms_per_step']:7.1f} |        {paper}   "
+                  f"{r['drops']:5d} {r['ms_per_step']:7.1f} "
+                  f"{r.get('wall_s', float('nan')) / r['goals']:6.1f} |        {paper}   "
                   f"(n={r['goals']})")
 
 
@@ -59,6 +62,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--horizon", type=int, default=10)
     p.add_argument("--max-steps", type=int, default=150)
     p.add_argument("--estimator", default="pf")
+    p.add_argument("--gamma", default="linear", choices=("exact", "linear"),
+                   help="Γ on the MPC predictions (exact costs ~100 ms more per step with an "
+                        "LSTM Γ)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--data", nargs="*", default=(), help="OBJECT=PATH goal-workspace data")
     p.add_argument("--json", type=Path, default=Path("table3_results.json"))
@@ -84,13 +90,14 @@ def main(argv: list[str] | None = None) -> int:
             cfg = ReachConfig(models=Path(mdir), object_name=obj, goals=args.goals,
                               controller=ctrl, seed=args.seed, estimator=args.estimator,
                               samples=args.samples, horizon=args.horizon,
-                              max_steps=args.max_steps,
+                              max_steps=args.max_steps, gamma=args.gamma,
                               workspace_data=(Path(data[obj]),) if obj in data else ())
             summary, _ = reach(cfg)
             results.setdefault(obj, {})[ctrl] = summary
             atomic_write_json(args.json, results)
             print(f"{obj} {ctrl}: success {100 * summary['success_rate']:.0f}% "
-                  f"({summary['goals']} goals, {summary['wall_s']:.0f} s)", file=sys.stderr,
+                  f"({summary['goals']} goals, {summary['wall_s']:.0f} s, "
+                  f"{summary['wall_s'] / summary['goals']:.1f} s per goal)", file=sys.stderr,
                   flush=True)
     print_table(results)
     return 0

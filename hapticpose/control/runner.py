@@ -8,10 +8,12 @@ controller says it is done, the step budget runs out, or the object drops / over
 Goals ("random reachable goals from the workspace the collected data covers"): for a reach that
 starts at true position p_0, a displacement d is drawn from the displacements p_t − p_0 observed
 inside the workspace episodes (e.g. the training episodes from ``sim collect``), restricted to
-``goal_min_mm ≤ ‖d‖ ≤ goal_max_mm``; the goal p_0 + d is accepted only if it lies within
-``coverage_mm`` of a position visited in those episodes. So every goal is a move the random-action
-data made from a comparable grasp, inside the covered workspace. The true start is used only to
-place the goal, never by a haptic controller.
+``goal_min_mm ≤ ‖d‖ ≤ goal_max_mm``; the goal p_0 + d is accepted only if positions of at least
+``min_episodes`` different episodes lie within ``coverage_mm`` of it (a spot that a single random
+episode reached once is the fringe of the data, not covered workspace: on sim cyl30 such goals sat
+at the workspace's far y edge, where Γ extrapolates and no controller got there). So every goal is
+a move the random-action data made from a comparable grasp, inside the covered workspace. The true
+start is used only to place the goal, never by a haptic controller.
 """
 
 from __future__ import annotations
@@ -148,10 +150,13 @@ class GoalSampler:
     """Draws reachable goals from the workspace covered by logged episodes (see module docstring).
 
     Args:
-        episodes: episodes with a true pose (e.g. the ``sim collect`` training data).
+        displacements: (N, 2) candidate goal displacements (mm).
+        visited: (V, 2) visited positions (mm).
         goal_min_mm: shortest goal displacement (> the 4 mm tolerance, so no reach starts solved).
         goal_max_mm: longest displacement (capped by what the data shows, see `from_episodes`).
-        coverage_mm: a goal must be this close to a visited position.
+        coverage_mm: a goal must be this close to visited positions ...
+        visited_episode: (V,) episode index of each visited position (``None``: all distinct).
+        min_episodes: ... of at least this many different episodes.
     """
 
     displacements: np.ndarray
@@ -160,11 +165,13 @@ class GoalSampler:
     goal_max_mm: float = 15.0
     coverage_mm: float = 1.5
     info: dict = field(default_factory=dict)
+    visited_episode: np.ndarray | None = None
+    min_episodes: int = 1
 
     @classmethod
     def from_episodes(cls, episodes: Sequence[Episode], goal_min_mm: float = 6.0,
                       goal_max_mm: float = 15.0, coverage_mm: float = 1.5,
-                      trim_end_steps: int = 10) -> GoalSampler:
+                      trim_end_steps: int = 10, min_episodes: int = 3) -> GoalSampler:
         """Pool displacements and visited positions of ``episodes``.
 
         The last ``trim_end_steps`` rows of episodes that ended in a drop or overload are left
@@ -172,7 +179,7 @@ class GoalSampler:
         to the 90th percentile of the displacements the data reached, so goals stay within what
         random actions did from a grasp.
         """
-        disp, vis = [], []
+        disp, vis, owner = [], [], []
         for ep in episodes:
             if ep.pose is None:
                 continue
@@ -183,6 +190,7 @@ class GoalSampler:
                 continue
             disp.append(p[1:] - p[0])
             vis.append(p)
+            owner.append(np.full(len(p), len(owner)))
         if not disp:
             raise ReachError("no workspace episodes with a true pose to sample goals from")
         d = np.concatenate(disp)
@@ -194,22 +202,34 @@ class GoalSampler:
             raise ReachError(f"workspace episodes never moved {goal_min_mm}–{gmax:.1f} mm from "
                              "their grasp: no reachable goals")
         info = {"episodes": len(disp), "displacement_p90_mm": p90, "goal_min_mm": goal_min_mm,
-                "goal_max_mm": gmax, "candidates": int(keep.sum())}
+                "goal_max_mm": gmax, "candidates": int(keep.sum()), "coverage_mm": coverage_mm,
+                "min_episodes": int(min_episodes)}
         return cls(displacements=d[keep], visited=np.concatenate(vis), goal_min_mm=goal_min_mm,
-                   goal_max_mm=gmax, coverage_mm=coverage_mm, info=info)
+                   goal_max_mm=gmax, coverage_mm=coverage_mm, info=info,
+                   visited_episode=np.concatenate(owner), min_episodes=int(min_episodes))
+
+    def support(self, goal_mm: np.ndarray) -> int:
+        """How many different episodes visited within ``coverage_mm`` of ``goal_mm``."""
+        near = np.hypot(*(self.visited - np.asarray(goal_mm, dtype=np.float64)[:2]).T) \
+            <= self.coverage_mm
+        if self.visited_episode is None:
+            return int(near.sum())
+        return int(np.unique(self.visited_episode[near]).size)
 
     def sample(self, start_mm: np.ndarray, rng: np.random.Generator, tries: int = 200
                ) -> np.ndarray:
         """(2,) a goal for a reach starting at true position ``start_mm``."""
         start = np.asarray(start_mm, dtype=np.float64)[:2]
-        best, best_gap = None, np.inf
+        best, best_key = None, (-1, -np.inf)
         for _ in range(tries):
             g = start + self.displacements[rng.integers(len(self.displacements))]
-            gap = float(np.min(np.hypot(*(self.visited - g).T)))
-            if gap <= self.coverage_mm:
+            n = self.support(g)
+            if n >= self.min_episodes:
                 return g
-            if gap < best_gap:
-                best, best_gap = g, gap
+            # fallback: the best-supported candidate, then the nearest to the data
+            key = (n, -float(np.min(np.hypot(*(self.visited - g).T))))
+            if key > best_key:
+                best, best_key = g, key
         return best
 
 

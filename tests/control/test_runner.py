@@ -40,6 +40,21 @@ def test_goals_come_from_the_data_and_skip_falling_rows():
         GoalSampler.from_episodes([_episode(0, np.zeros((30, 2)))])
 
 
+def test_goals_need_the_support_of_several_episodes():
+    rng = np.random.default_rng(1)
+    eps = [_episode(i, np.column_stack([np.linspace(0, 8, 30), np.zeros(30)])) for i in range(3)]
+    # one lone episode that wandered to y = 10 mm: its end is not covered workspace
+    eps.append(_episode(3, np.column_stack([np.zeros(30), np.linspace(0, 10, 30)])))
+    sampler = GoalSampler.from_episodes(eps, goal_min_mm=6.0, goal_max_mm=15.0)
+    assert sampler.support(np.array([7.0, 0.0])) == 3
+    assert sampler.support(np.array([0.0, 9.0])) == 1
+    for _ in range(40):
+        g = sampler.sample(np.zeros(2), rng)
+        assert abs(g[1]) < 1e-9 and g[0] >= 6.0 - 1e-9       # never the lone episode's end
+    loose = GoalSampler.from_episodes(eps, goal_min_mm=6.0, goal_max_mm=15.0, min_episodes=1)
+    assert any(loose.sample(np.zeros(2), rng)[1] > 5.0 for _ in range(80))
+
+
 def test_feature_band_is_the_held_loads():
     eps = [_episode(0, np.zeros((50, 2)), loads=(-90.0, 70.0)),
            _episode(1, np.zeros((50, 2)), end="load", loads=(-60.0, 110.0))]
