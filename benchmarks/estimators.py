@@ -12,9 +12,11 @@ Prints:
 
 Usage::
 
-    python benchmarks/estimators.py --models /work/models/cyl30_set7_lstm_s0 [--skip-accuracy]
+    python benchmarks/estimators.py --models /work/models/cyl30_set7_lstm [--skip-accuracy]
 
-The `particles` comparison needs ``pip install particles`` (the ``bench`` extra).
+The `particles` comparison needs the ``bench`` extra: ``pip install numba && pip install --no-deps
+particles`` (particles 0.4 pins numpy<2 but runs on 2.4.6). Times are wall and process CPU:
+on a shared machine the CPU figure is the one that means something.
 """
 
 from __future__ import annotations
@@ -195,7 +197,7 @@ def accuracy(models_dir: str) -> dict[str, dict]:
 def main(argv: list[str] | None = None) -> None:
     """Run and print every benchmark."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--models", default="/work/models/cyl30_set7_lstm_s0")
+    p.add_argument("--models", default="/work/models/cyl30_set7_lstm")
     p.add_argument("--skip-accuracy", action="store_true")
     p.add_argument("--skip-models", action="store_true")
     a = p.parse_args(argv)
