@@ -170,7 +170,8 @@ def realism(episodes) -> dict:  # noqa: ANN001
     squeeze = _action_rows(episodes, (0.01, 0.01))
     drops = [e for e in episodes if e.end_reason == "drop" and len(e) >= 3]
     jump = [float(np.linalg.norm(e.pose[-1, :2] - e.pose[-2, :2])) for e in drops]
-    loads = np.concatenate([np.abs(e.features[:, 2:4]) for e in episodes])
+    feats = np.concatenate([e.features for e in episodes])
+    loads = np.abs(feats[:, 2:4])
     dx = np.concatenate([e.pose[:, 0] - e.pose[0, 0] for e in episodes])
     dth = np.concatenate([np.unwrap(e.pose[:, 2]) - e.pose[0, 2] for e in episodes])
     return {
@@ -187,6 +188,9 @@ def realism(episodes) -> dict:  # noqa: ANN001
         "squeeze_dload_per_step": float(squeeze[:, :2].mean()) if len(squeeze) else float("nan"),
         "servo_lag_median": float(np.nanmedian(roll[:, 4])) if len(roll) else float("nan"),
         "load_p50_p90": np.percentile(loads, [50, 90]).tolist(),
+        "force1_p1_p50_p99": np.percentile(feats[:, 4], [1, 50, 99]).tolist(),
+        "force2_p1_p50_p99": np.percentile(feats[:, 5], [1, 50, 99]).tolist(),
+        "q_p1_p99": np.percentile(feats[:, :2], [1, 99]).tolist(),
         "drop_last_jump_median_mm": float(np.median(jump)) if jump else float("nan"),
         "corr_dx_dtheta": float(np.corrcoef(dx, dth)[0, 1]),
     }
