@@ -187,12 +187,16 @@ def measurement_matrix(bias_dim: int) -> np.ndarray:
 
 
 def measured_bias(bias: np.ndarray) -> np.ndarray:
-    """(N, 3) H β_i of (N, 3k) bias states."""
+    """(N, 3) H β_i of (N, 3k) bias states (the array itself when k = 1: do not modify it)."""
+    if bias.shape[1] == 3:
+        return bias
     return bias.reshape(bias.shape[0], -1, 3).sum(axis=1)
 
 
 def measured_bias_cov(bias_cov: np.ndarray) -> np.ndarray:
     """(3, 3) H P Hᵀ."""
+    if bias_cov.shape[0] == 3:
+        return bias_cov
     H = measurement_matrix(bias_cov.shape[0])
     return H @ bias_cov @ H.T
 
@@ -206,7 +210,7 @@ def normalize_log_weights(log_weights: np.ndarray) -> np.ndarray:
 def effective_sample_size(log_weights: np.ndarray) -> float:
     """ESS = 1 / Σ w² of normalised weights."""
     w = np.exp(normalize_log_weights(log_weights))
-    return float(1.0 / np.sum(w * w))
+    return float(1.0 / np.dot(w, w))
 
 
 def systematic_resample(weights: np.ndarray, rng: np.random.Generator) -> np.ndarray:
