@@ -82,3 +82,22 @@ def test_class_and_pure_functions_agree_without_noise() -> None:
     force = fsr_force_n(d, np.asarray(cfg.preload_n), cfg.transmission_n_per_rad)
     expected = np.floor(adc_counts(force, s.gain, cfg))
     np.testing.assert_array_equal(s.raw(d), expected)
+
+
+def test_contact_spread_changes_the_pressed_reading_from_grasp_to_grasp() -> None:
+    """Each zeroing (grasp) redraws where the object seats on the pad; the open pad is unchanged."""
+    quiet = dict(hysteresis_n=0.0, drift_n_per_step=0.0, adc_noise_counts=0.0)
+
+    def pressed_per_grasp(spread: float) -> np.ndarray:
+        s = FlxSensor(FsrConfig(contact_spread=spread, **quiet), np.random.default_rng(4))
+        out = []
+        for _ in range(30):
+            s.zero(np.zeros(2))
+            assert np.all(s.read(np.zeros(2)) == 0)  # open pad: the baseline itself
+            out.append(s.read(np.full(2, 0.03)))
+        return np.array(out)
+
+    fixed, spread = pressed_per_grasp(0.0), pressed_per_grasp(0.35)
+    assert fixed.std(axis=0).max() == 0.0
+    rel = spread.std(axis=0) / spread.mean(axis=0)
+    assert (rel > 0.15).all() and (rel < 0.7).all()

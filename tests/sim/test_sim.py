@@ -327,8 +327,14 @@ def test_pose_is_not_a_fixed_function_of_the_actuator_angles() -> None:
     eps = list(iter_episodes(cfg))
     rmse = _pose_fit_error_mm(eps[:10], eps[10:], [0, 1])
     assert 1.5 < rmse < 40.0  # mm; the upper bound only catches a broken fit
-    # The other features carry information: using all six does better than angles alone.
-    assert _pose_fit_error_mm(eps[:10], eps[10:], [0, 1, 2, 3, 4, 5]) < rmse * 1.05
+    # Loads and FlX counts carry pose information on their own (published cyl30, 10 training
+    # episodes, the same kNN: 19.3 mm vs 31.9 mm for predicting the mean). All six together need
+    # not beat the angles with so few episodes: on the published data they do not either
+    # (12.2 vs 10.3 mm), since per-episode load and FlX offsets mislead a nearest-neighbour fit.
+    ytr = np.concatenate([e.pose[:, :2] for e in eps[:10]])
+    yte = np.concatenate([e.pose[:, :2] for e in eps[10:]])
+    mean_rmse = float(np.sqrt(np.mean(np.sum((yte - ytr.mean(axis=0)) ** 2, axis=1))))
+    assert _pose_fit_error_mm(eps[:10], eps[10:], [2, 3, 4, 5]) < 0.8 * mean_rmse
 
 
 @pytest.mark.slow

@@ -42,6 +42,9 @@ class FsrConfig:
         drift_n_per_step: std of the per-step random-walk baseline drift (creep), N.
         adc_noise_counts: std of the ADC noise, counts.
         reference_mass_kg: calibration weight (the paper's 100 g).
+        contact_spread: relative std (log-normal) of the pad-to-FSR transmission, drawn per
+            grasp at each zeroing: where the object seats on the pad changes how hard the bulge
+            presses the FSR.
     """
 
     preload_n: tuple[float, float] = (0.30, 0.42)
@@ -55,6 +58,7 @@ class FsrConfig:
     drift_n_per_step: float = 0.0015
     adc_noise_counts: float = 1.2
     reference_mass_kg: float = 0.1
+    contact_spread: float = 0.35
 
 
 def fsr_force_n(deflection_rad: np.ndarray, preload_n: np.ndarray,
@@ -125,6 +129,7 @@ class FlxSensor:
     _hyst: np.ndarray = field(init=False)
     _drift: np.ndarray = field(init=False)
     _baseline: np.ndarray = field(init=False)
+    _contact: np.ndarray = field(init=False)
 
     def __post_init__(self) -> None:
         self.gain = np.exp(self.rng.normal(0.0, self.cfg.sensitivity_spread, 2))
@@ -132,6 +137,7 @@ class FlxSensor:
         self._hyst = np.asarray(self.cfg.preload_n, dtype=np.float64).copy()
         self._drift = np.zeros(2)
         self._baseline = np.zeros(2)
+        self._contact = np.ones(2)
 
     def reference_calibration(self) -> np.ndarray:
         """(2,) scale per finger so a 100 g weight reads what the nominal finger reads.
@@ -147,7 +153,7 @@ class FlxSensor:
 
     def _force(self, deflection_rad: np.ndarray) -> np.ndarray:
         return fsr_force_n(deflection_rad, np.asarray(self.cfg.preload_n),
-                           self.cfg.transmission_n_per_rad)
+                           self.cfg.transmission_n_per_rad * self._contact)
 
     def raw(self, deflection_rad: np.ndarray) -> np.ndarray:
         """(2,) one raw 10-bit reading (integers as float) for pad deflections (2,), rad.
@@ -167,6 +173,8 @@ class FlxSensor:
         Resets the drift: creep restarts from each zeroing.
         """
         self._drift = np.zeros(2)
+        if self.cfg.contact_spread > 0.0:
+            self._contact = np.exp(self.rng.normal(0.0, self.cfg.contact_spread, 2))
         self._hyst = self._force(deflection_rad)
         self._baseline = np.mean([self.raw(deflection_rad) for _ in range(samples)], axis=0)
 
