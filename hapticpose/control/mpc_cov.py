@@ -38,6 +38,8 @@ class MPCCovConfig:
         explore_fraction: share of the m samples drawn uniformly within the bounds.
         temperature: λ as a fraction of (median − min) of the step's costs.
         tolerance_mm: goal radius the 95% region must fit in (the 4 mm success criterion).
+        region_margin_mm: the region must fit in ``tolerance_mm − region_margin_mm`` (a margin
+            for the estimator's own miscalibration; 0 = exactly the criterion).
         use_critic: fuse the critic's R_τ into Σ_τ.
         use_transition_var: add the transition model's variance (through Γ's Jacobian).
         stop_mean_mm: the reach also ends once the mean is this close AND the 95% region radius
@@ -54,6 +56,7 @@ class MPCCovConfig:
     explore_fraction: float = 0.1
     temperature: float = 0.1
     tolerance_mm: float = 4.0
+    region_margin_mm: float = 0.0
     use_critic: bool = True
     use_transition_var: bool = True
     stop_mean_mm: float = 1.0
@@ -142,7 +145,8 @@ class CovarianceAwareMPC(ModelPredictiveController):
 
     def done(self, mean: np.ndarray, cov: np.ndarray) -> bool:
         """See `Controller.done`."""
-        if region95_inside(mean, cov, self.goal_mm, self.cfg.tolerance_mm):
+        if region95_inside(mean, cov, self.goal_mm,
+                           self.cfg.tolerance_mm - self.cfg.region_margin_mm):
             return True
         d = float(np.hypot(*(np.asarray(mean)[:2] - self.goal_mm)))
         self._radius_history.append(region95_radius_mm(np.asarray(cov)[:2, :2]))

@@ -60,6 +60,7 @@ class ReachConfig:
         band_weight_mm2: weight of that penalty (`costs.support_penalty`).
         gamma: Γ on the MPC variants' predicted windows: ``exact`` (the network on all m × H) or
             ``linear`` (its expansion about the current window, `MPCConfig.gamma`).
+        region_margin_mm: MPC-cov stops when the 95% region fits in tolerance − this.
     """
 
     models: Path
@@ -79,6 +80,7 @@ class ReachConfig:
     band_controllers: tuple[str, ...] = ("mpc-cov",)
     band_weight_mm2: float = 1000.0
     gamma: str = "exact"
+    region_margin_mm: float = 0.0
 
     def __post_init__(self) -> None:
         if self.controller not in CONTROLLERS:
@@ -92,12 +94,12 @@ def make_controller(name: str, model: RolloutModel, hand: Hand, *, seed: int = 0
                     samples: int = 1000, horizon: int = 10, goal_epsilon_mm: float = 2.0,
                     tolerance_mm: float = 4.0, initial_features: np.ndarray | None = None,
                     max_steps: int = 150, servo_signs: tuple[float, float] = (1.0, 1.0),
-                    gamma: str = "exact") -> Controller:
+                    gamma: str = "exact", region_margin_mm: float = 0.0) -> Controller:
     """Build controller ``name`` (one of `CONTROLLERS`) for ``hand``.
 
     ``servo_signs``: the HS/VS matrix signs for the hand's frame (`haptic_servo.servo_signs`).
     ``gamma``: Γ on the MPC variants' predicted windows, ``exact`` or ``linear``
-    (`MPCConfig.gamma`).
+    (`MPCConfig.gamma`). ``region_margin_mm``: MPC-cov's stop margin (`MPCCovConfig`).
     """
     low, high = hand.action_low, hand.action_high
     servo = ServoConfig(goal_epsilon_mm=goal_epsilon_mm, sign_x=servo_signs[0],
@@ -119,6 +121,7 @@ def make_controller(name: str, model: RolloutModel, hand: Hand, *, seed: int = 0
     if name == "mpc-cov":
         return CovarianceAwareMPC(model, MPCCovConfig(samples=samples, horizon=horizon,
                                                       tolerance_mm=tolerance_mm, gamma=gamma,
+                                                      region_margin_mm=region_margin_mm,
                                                       seed=seed),
                                   low, high)
     if name == "ol":
@@ -202,7 +205,8 @@ def reach(cfg: ReachConfig, progress: bool = True) -> tuple[dict, list[ReachOutc
                                samples=cfg.samples, horizon=cfg.horizon,
                                goal_epsilon_mm=cfg.goal_epsilon_mm,
                                tolerance_mm=cfg.tolerance_mm, initial_features=initial,
-                               max_steps=cfg.max_steps, servo_signs=signs, gamma=cfg.gamma)
+                               max_steps=cfg.max_steps, servo_signs=signs, gamma=cfg.gamma,
+                               region_margin_mm=cfg.region_margin_mm)
         if cfg.controller in cfg.band_controllers:
             target = ctrl.planner if isinstance(ctrl, OpenLoop) else ctrl
             if hasattr(target, "set_feature_band"):
