@@ -191,6 +191,8 @@ def realism(episodes) -> dict:  # noqa: ANN001
         "force1_p1_p50_p99": np.percentile(feats[:, 4], [1, 50, 99]).tolist(),
         "force2_p1_p50_p99": np.percentile(feats[:, 5], [1, 50, 99]).tolist(),
         "q_p1_p99": np.percentile(feats[:, :2], [1, 99]).tolist(),
+        "first_force_mean": np.mean([e.features[0, 4:6] for e in episodes], axis=0).tolist(),
+        "first_force_std": np.std([e.features[0, 4:6] for e in episodes], axis=0).tolist(),
         "drop_last_jump_median_mm": float(np.median(jump)) if jump else float("nan"),
         "corr_dx_dtheta": float(np.corrcoef(dx, dth)[0, 1]),
     }
