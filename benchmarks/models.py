@@ -36,6 +36,8 @@ def main() -> None:
     ap.add_argument("--observation", default="lstm")
     ap.add_argument("--threads", type=int, default=2, help="torch threads for training")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--models", default=None,
+                    help="measure an already trained set-7 model set instead of training one")
     args = ap.parse_args()
 
     from hapticpose.data import DEFAULT_DATA_DIR, SplitConfig, feature_set, split_episodes
@@ -45,19 +47,36 @@ def main() -> None:
     from hapticpose.estimation.training import TrainConfig, load_training_episodes, train
     from hapticpose.estimation.transition import transition_samples
 
-    report: dict = {}
+    report: dict = {"loadavg_start": __import__("os").getloadavg()}
+    print(f"machine load average at start (1/5/15 min): {report['loadavg_start']} on "
+          f"{__import__('os').cpu_count()} CPUs — timings under contention are upper bounds")
     data = str(DEFAULT_DATA_DIR / "rollout_plans" / "cyl30")
     eps = load_training_episodes([data], None)
     torch.set_num_threads(args.threads)
-    t0 = time.perf_counter()
-    models, rep = train(TrainConfig(data=[data], out=args.out, features=7,
-                                    observation=args.observation, seed=args.seed,
-                                    threads=args.threads, progress=False), episodes=eps)
-    report["training_wall_s"] = time.perf_counter() - t0
-    report["training_timings_s"] = rep["timings"]
-    print(f"full training (Γ {args.observation} + critic + transition + motion), cyl30 set 7, "
-          f"{args.threads} threads: {report['training_wall_s']:.1f} s wall "
-          f"({', '.join(f'{k} {v:.1f}' for k, v in rep['timings'].items())})")
+    if args.models:
+        from hapticpose.estimation.models import ModelSet
+
+        models = ModelSet.load(args.models)
+        rep = models.manifest["training"]
+        if rep["config"]["seed"] != args.seed:
+            raise SystemExit(f"{args.models} was trained with seed {rep['config']['seed']}; "
+                             f"pass --seed {rep['config']['seed']}")
+        report["training_timings_s"] = rep["timings"]
+        print(f"(training not re-run) {args.models}: its manifest's train() timings: "
+              f"{', '.join(f'{k} {v:.1f}' for k, v in rep['timings'].items())} s")
+    else:
+        t0 = time.perf_counter()
+        c0 = time.process_time()
+        models, rep = train(TrainConfig(data=[data], out=args.out, features=7,
+                                        observation=args.observation, seed=args.seed,
+                                        threads=args.threads, progress=False), episodes=eps)
+        report["training_wall_s"] = time.perf_counter() - t0
+        report["training_cpu_s"] = time.process_time() - c0
+        report["training_timings_s"] = rep["timings"]
+        print(f"full training (Γ {args.observation} + critic + transition + motion), cyl30 set 7,"
+              f" {args.threads} threads: {report['training_wall_s']:.1f} s wall, "
+              f"{report['training_cpu_s']:.1f} s CPU "
+              f"({', '.join(f'{k} {v:.1f}' for k, v in rep['timings'].items())})")
 
     roles = split_episodes(eps, SplitConfig(by="episode", seed=args.seed))
     test = roles["test"]
@@ -125,6 +144,8 @@ def main() -> None:
     print("transition one-step RMSE on TEST (model vs zero change): " + ", ".join(
         f"{n} {a:.3g}/{b:.3g}" for n, a, b in zip(names, rmse, zero_rmse, strict=True))
         + f"; NEES {nees:.1f} (6 dof)")
+    report["loadavg_end"] = __import__("os").getloadavg()
+    print(f"load average at the end: {report['loadavg_end']}")
     if args.json:
         from hapticpose.data.store import atomic_write_json
 
