@@ -11,6 +11,10 @@ from hapticpose.drivers.base import EpisodeEnded, Hand, HapticSample
 class ReplayHand(Hand):
     """Replays an episode row by row; actions given to `apply` are ignored (the log's are used).
 
+    `apply` past the last row raises `EpisodeEnded` with the log's end reason; a log that ended
+    ``ok`` ends as ``drop`` (`EpisodeEnded` only knows ``drop`` / ``load``: the hand has nothing
+    more to give), while `end_reason` after `release` stays ``ok``.
+
     Args:
         episode: the logged episode.
     """
