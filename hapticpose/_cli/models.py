@@ -39,7 +39,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--glance", action="store_true", help="give the true pose of row 0")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", default=None, metavar="FILE")
-    p.add_argument("--plots", default=None, metavar="DIR")
+    p.add_argument("--plots", default=None, metavar="DIR",
+                   help="write per-episode figures: path with 95%% ellipses, error and ±2σ")
+    p.add_argument("--plot-every", type=int, default=25, metavar="N",
+                   help="a 95%% ellipse every N steps in the path plots (default 25)")
+    p.add_argument("--plot-episodes", type=int, default=6, metavar="N",
+                   help="plot the first N episodes per estimator (0: every episode; default 6)")
     p.set_defaults(func=_evaluate)
 
 
@@ -75,7 +80,8 @@ def _evaluate(a: argparse.Namespace) -> int:
 
     names = [n.strip() for n in a.estimators.split(",") if n.strip()]
     res = evaluate(EvaluateConfig(models=a.models, data=a.data, estimators=names,
-                                  glance=a.glance, seed=a.seed, json=a.json, plots=a.plots))
+                                  glance=a.glance, seed=a.seed, json=a.json, plots=a.plots,
+                                  plot_every=a.plot_every, max_plots=a.plot_episodes))
     print_evaluation_table(res)
     if a.json:
         write_json(res, a.json)

@@ -44,8 +44,8 @@ class EvaluateConfig:
     """Options of ``hapticpose evaluate``.
 
     Attributes:
-        plot_every: draw a 95% ellipse every this many steps in the path plots.
-        max_plots: at most this many episodes are plotted per estimator.
+        plot_every: draw a 95% ellipse every this many steps in the path plots (≥ 1).
+        max_plots: at most this many episodes are plotted per estimator (0: every episode).
     """
 
     models: str = ""
@@ -166,6 +166,9 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
     Returns:
         ``{"features", "episodes", "rows", "excluded", "results": {name: metrics}}``.
     """
+    if cfg.plot_every < 1 or cfg.max_plots < 0:
+        raise EvaluationError(f"--plot-every must be >= 1 and --plot-episodes >= 0, got "
+                              f"{cfg.plot_every} and {cfg.max_plots}")
     models = ModelSet.load(cfg.models)
     _check_glance(models, cfg.glance)
     episodes, excluded = evaluation_episodes(models, cfg.data)
@@ -187,5 +190,6 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
 
         for name, trajs in all_trajs.items():
             plot_trajectories(Path(cfg.plots) / name, episodes, trajs, name,
-                              every=cfg.plot_every, max_episodes=cfg.max_plots)
+                              every=cfg.plot_every,
+                              max_episodes=cfg.max_plots or len(episodes))
     return out

@@ -134,7 +134,7 @@ def test_evaluate_json_and_plots(trained, tmp_path):
     plots = tmp_path / "plots"
     assert main(["evaluate", "--models", str(models), "--data", str(store), "--estimators",
                  "observation,pf,fixed-lag,smoother", "--glance", "--json", str(js),
-                 "--plots", str(plots)]) == 0
+                 "--plots", str(plots), "--plot-every", "10", "--plot-episodes", "0"]) == 0
     res = json.loads(js.read_text())
     assert set(res) >= {"features", "episodes", "rows", "results"}
     assert list(res["results"]) == ["observation", "pf", "fixed-lag", "smoother"]
@@ -145,3 +145,10 @@ def test_evaluate_json_and_plots(trained, tmp_path):
         assert 0.0 <= m["coverage95"] <= 1.0
     for name in ("pf", "smoother"):
         assert len(list((plots / name).glob("*.png"))) == res["episodes"]
+
+
+def test_bad_plot_options_are_one_line_errors(trained, tmp_path, capsys):
+    store, models, _ = trained
+    assert main(["evaluate", "--models", str(models), "--data", str(store), "--plots",
+                 str(tmp_path / "p"), "--plot-every", "0"]) == 1
+    assert "--plot-every" in capsys.readouterr().err
