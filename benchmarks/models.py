@@ -5,7 +5,8 @@
 * `ModelSet.measure_window` (Γ + critic) at batch 1;
 * local GP ms/query (batch 1 and batched);
 * motion prior on the TEST role: 1/10/50/100-step integrated error of both forms vs zero motion;
-* transition model one-step error in feature space vs the zero-change baseline.
+* transition model one-step error in feature space vs the zero-change baseline (the set's own
+  backend, and with ``--transitions lstm,gp`` those backends fitted on the same train role).
 
     nice python benchmarks/models.py --seed 0 --out /work/models/bench_cyl30_s0
 """
@@ -36,6 +37,8 @@ def main() -> None:
     ap.add_argument("--observation", default="lstm")
     ap.add_argument("--threads", type=int, default=2, help="torch threads for training")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--transitions", default="",
+                    help="also fit these transition backends (e.g. lstm,gp) and compare")
     ap.add_argument("--models", default=None,
                     help="measure an already trained set-7 model set instead of training one")
     args = ap.parse_args()
@@ -45,6 +48,7 @@ def main() -> None:
     from hapticpose.estimation.observation import LocalGPObservationModel
     from hapticpose.estimation.observation.windows import episode_windows
     from hapticpose.estimation.training import TrainConfig, load_training_episodes, train
+    from hapticpose.estimation.transition import BACKENDS as TRANSITION_BACKENDS
     from hapticpose.estimation.transition import transition_samples
 
     report: dict = {"loadavg_start": __import__("os").getloadavg()}
@@ -96,6 +100,21 @@ def main() -> None:
           f"measure_window (Γ + critic): {report['measure_window_ms']:.3f} ms; "
           f"motion_step: {report['motion_step_ms']:.3f} ms; batched 100k windows (2 threads): "
           f"{report['lstm_batched_steps_per_s']:.0f} steps/s")
+    net = getattr(models.observation, "net", None)
+    if net is not None and len(getattr(net, "members", ())) > 1:
+        from hapticpose.estimation.observation.nets import EnsembleNet
+
+        single = EnsembleNet([net.members[0]]).eval()
+        torch.set_num_threads(1)
+        with torch.no_grad():
+            report["lstm_1member_batch1_ms"] = 1e3 * _time_per_call(
+                lambda: single(one.float()), 500)
+            torch.set_num_threads(2)
+            dt = _time_per_call(lambda: single(big.float()), 3)
+        report["lstm_1member_batched_steps_per_s"] = big.shape[0] / dt
+        print(f"  the same Γ with 1 of its {len(net.members)} members (network only): "
+              f"{report['lstm_1member_batch1_ms']:.3f} ms/step at batch 1, "
+              f"{report['lstm_1member_batched_steps_per_s']:.0f} steps/s batched")
 
     torch.set_num_threads(1)
     gp = LocalGPObservationModel(feature_set(7), models.window)
@@ -134,16 +153,31 @@ def main() -> None:
     print(f"  {'zero motion':17s} {zero}")
 
     hist, act, delta = transition_samples(test, models.history)
-    mean, var = models.transition.predict_delta(hist, act)
-    rmse = np.sqrt(np.mean((mean - delta) ** 2, axis=0))
     zero_rmse = np.sqrt(np.mean(delta ** 2, axis=0))
-    nees = float(np.mean(np.sum((mean - delta) ** 2 / var, axis=1)))
-    report["transition_test"] = {"rmse": rmse.tolist(), "zero_rmse": zero_rmse.tolist(),
-                                 "nees": nees}
     names = ("q1", "q2", "L1", "L2", "F1", "F2")
-    print("transition one-step RMSE on TEST (model vs zero change): " + ", ".join(
-        f"{n} {a:.3g}/{b:.3g}" for n, a, b in zip(names, rmse, zero_rmse, strict=True))
-        + f"; NEES {nees:.1f} (6 dof)")
+    candidates = {f"{models.transition.backend} (in the set)": models.transition}
+    for backend in [b for b in args.transitions.split(",") if b]:
+        model = TRANSITION_BACKENDS[backend](models.history)
+        t0 = time.perf_counter()
+        model.fit(roles["train"], seed=args.seed, validation=roles["validation"])
+        report[f"transition_{backend}_fit_s"] = time.perf_counter() - t0
+        candidates[f"{backend} (fit {report[f'transition_{backend}_fit_s']:.0f} s)"] = model
+    print("transition one-step RMSE on TEST, model/zero change, and NEES (6 dof):")
+    report["transition_test"] = {}
+    for label, model in candidates.items():
+        t0 = time.perf_counter()
+        mean, var = model.predict_delta(hist, act)
+        ms = 1e3 * (time.perf_counter() - t0) / hist.shape[0]
+        rmse = np.sqrt(np.mean((mean - delta) ** 2, axis=0))
+        nees = float(np.mean(np.sum((mean - delta) ** 2 / var, axis=1)))
+        report["transition_test"][label] = {"rmse": rmse.tolist(),
+                                            "zero_rmse": zero_rmse.tolist(), "nees": nees,
+                                            "ms_per_row_batched": ms}
+        print(f"  {label:24s} " + ", ".join(
+            f"{n} {a / b:.2f}" for n, a, b in zip(names, rmse, zero_rmse, strict=True))
+            + f"; NEES {nees:.1f}; {ms:.4f} ms/row batched")
+    print("  zero-change RMSE: " + ", ".join(
+        f"{n} {b:.3g}" for n, b in zip(names, zero_rmse, strict=True)))
     report["loadavg_end"] = __import__("os").getloadavg()
     print(f"load average at the end: {report['loadavg_end']}")
     if args.json:
