@@ -160,3 +160,31 @@ def test_corrupted_component_is_a_clear_error(tmp_path, episodes):
         load_observation(d)
     with pytest.raises(ModelFileError, match="missing"):
         load_observation(tmp_path / "nothing")
+
+
+@pytest.mark.parametrize("backend", ["mlp", "lstm"])
+@pytest.mark.parametrize("number", [7, 9])
+def test_fused_small_batch_path_equals_member_mean(episodes, backend, number):
+    """Batches ≤ fused_max_batch use the block-diagonal fused ensemble: same numbers."""
+    from hapticpose.estimation.observation.neural import encode_glance
+
+    fs = feature_set(number)
+    model = BACKENDS[backend](fs, 5, fit=FitConfig(epochs=2, batch_size=128), members=3)
+    model.fit(episodes[:6], seed=0)
+    net = model.net
+    ep = episodes[21]
+    win = torch.as_tensor(make_windows(ep.features, 5)[:8], dtype=torch.float32)
+    extra = None
+    if fs.glance:
+        extra = torch.as_tensor(encode_glance(np.repeat(ep.pose[:1], 8, 0)), dtype=torch.float32)
+    with torch.no_grad():
+        fused = net(win, extra)
+        loop = torch.stack([m(win, extra) for m in net.members]).mean(0)
+    assert net._fused and net._fused[0] is not None
+    np.testing.assert_allclose(fused.numpy(), loop.numpy(), rtol=1e-5, atol=1e-5)
+    # the big-batch path (member loop) and a single row agree with the fused rows
+    big = net(torch.cat([win] * 4), None if extra is None else torch.cat([extra] * 4))
+    np.testing.assert_allclose(big[:8].detach().numpy(), fused.numpy(), rtol=1e-5, atol=1e-5)
+    net.train()
+    assert not net._fused
+    net.eval()

@@ -120,16 +120,142 @@ class EnsembleNet(nn.Module):
     """The mean output of several `WindowNet` members (same inputs, different seeds).
 
     Averaging (x̃, ỹ, cos θ, sin θ) outputs gives the mean position and the circular mean of θ.
+    In eval mode, batches of at most ``fused_max_batch`` rows go through `FusedWindowEnsemble`
+    (the same numbers from one wide network): at batch 1 the per-op overhead of E separate
+    members, not their arithmetic, is the cost. Larger batches loop over the members, which
+    does E times less arithmetic than the block-diagonal fused form.
     """
+
+    fused_max_batch = 16
 
     def __init__(self, members: Sequence[WindowNet]):
         super().__init__()
         self.members = nn.ModuleList(members)
         self.out_dim = members[0].out_dim
+        self._fused: list = []          # a plain list, so the fused copy is not in state_dict
+
+    def train(self, mode: bool = True) -> EnsembleNet:
+        """Switch mode; any fused copy is dropped (the weights may change)."""
+        self._fused.clear()
+        return super().train(mode)
+
+    def load_state_dict(self, *args, **kwargs):  # noqa: ANN002, ANN003, ANN201, D102
+        self._fused.clear()
+        return super().load_state_dict(*args, **kwargs)
 
     def forward(self, window: torch.Tensor, extra: torch.Tensor | None = None) -> torch.Tensor:
         """(B, w, 6) [+ (B, e)] → (B, out_dim), the members' mean."""
+        if (not self.training and len(self.members) > 1
+                and window.shape[0] <= self.fused_max_batch):
+            if not self._fused:
+                self._fused.append(FusedWindowEnsemble.try_build(list(self.members)))
+            if self._fused[0] is not None:
+                return self._fused[0](window, extra)
         return torch.stack([m(window, extra) for m in self.members]).mean(0)
+
+
+class FusedWindowEnsemble(nn.Module):
+    """E `WindowNet` members evaluated as one network with block-diagonal weights.
+
+    The LSTM members become one LSTM with E·H state (each gate's rows stacked member by member,
+    recurrent weights block-diagonal); every head layer becomes block-diagonal (the shared extra
+    input, e.g. the glance, feeds all blocks); the member average is folded into the last
+    layer. Exactly the members' mean up to float rounding; built only for eval.
+    """
+
+    def __init__(self, members: Sequence[WindowNet]):
+        super().__init__()
+        first = members[0]
+        e = len(members)
+        for key in ("columns", "in_mean", "in_scale", "extra_mean", "extra_scale"):
+            self.register_buffer(key, getattr(first, key).clone())
+        self.extra_dim = first.extra_dim
+        self.lstm = None
+        if first.lstm is not None:
+            h = first.lstm.hidden_size
+            d = first.lstm.input_size
+            lstm = nn.LSTM(d, e * h, num_layers=1, batch_first=True)
+            with torch.no_grad():
+                for name in ("weight_ih_l0", "weight_hh_l0", "bias_ih_l0", "bias_hh_l0"):
+                    getattr(lstm, name).zero_()
+                for i, m in enumerate(members):
+                    for g in range(4):
+                        rows = slice(g * e * h + i * h, g * e * h + (i + 1) * h)
+                        src = slice(g * h, (g + 1) * h)
+                        lstm.weight_ih_l0[rows] = m.lstm.weight_ih_l0[src]
+                        lstm.weight_hh_l0[rows, i * h:(i + 1) * h] = m.lstm.weight_hh_l0[src]
+                        lstm.bias_ih_l0[rows] = m.lstm.bias_ih_l0[src]
+                        lstm.bias_hh_l0[rows] = m.lstm.bias_hh_l0[src]
+            self.lstm = lstm
+            per, shared = h, self.extra_dim
+        else:
+            per, shared = 0, first.body[0].in_features
+        bodies = [[layer for layer in m.body if not isinstance(layer, nn.Dropout)]
+                  for m in members]
+        layers: list[nn.Module] = []
+        for j, group in enumerate(zip(*bodies, strict=True)):
+            if isinstance(group[0], nn.ReLU):
+                layers.append(nn.ReLU())
+                continue
+            out = group[0].out_features
+            in_per = per if j == 0 else group[0].in_features
+            in_shared = shared if j == 0 else 0
+            w = torch.zeros(e * out, e * in_per + in_shared)
+            b = torch.cat([g.bias.detach() for g in group])
+            for i, g in enumerate(group):
+                wi = g.weight.detach()
+                w[i * out:(i + 1) * out, i * in_per:(i + 1) * in_per] = wi[:, :in_per]
+                w[i * out:(i + 1) * out, e * in_per:] = wi[:, in_per:]
+            layers.append([w, b])
+        # fold the member average into the last linear layer
+        w, b = layers[-1]
+        out = w.shape[0] // e
+        avg = torch.cat([torch.eye(out) / e] * e, dim=1)
+        layers[-1] = [avg @ w, avg @ b]
+        mods = []
+        for layer in layers:
+            if isinstance(layer, list):
+                lin = nn.Linear(layer[0].shape[1], layer[0].shape[0])
+                with torch.no_grad():
+                    lin.weight.copy_(layer[0])
+                    lin.bias.copy_(layer[1])
+                mods.append(lin)
+            else:
+                mods.append(layer)
+        self.body = nn.Sequential(*mods)
+        self.eval()
+
+    @classmethod
+    def try_build(cls, members: Sequence[WindowNet]) -> FusedWindowEnsemble | None:
+        """The fused network, or ``None`` when the members do not share inputs/structure."""
+        first = members[0]
+        try:
+            for m in members[1:]:
+                for key in ("columns", "in_mean", "in_scale", "extra_mean", "extra_scale"):
+                    if not torch.equal(getattr(m, key), getattr(first, key)):
+                        return None
+            if first.lstm is not None and first.lstm.num_layers != 1:
+                return None
+            if any(not isinstance(layer, nn.Linear | nn.ReLU | nn.Dropout)
+                   for m in members for layer in m.body):
+                return None
+            return cls(members)
+        except (AttributeError, TypeError, ValueError, RuntimeError):
+            return None
+
+    def forward(self, window: torch.Tensor, extra: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, w, 6) raw window [+ (B, e) raw extra] → (B, out_dim), the members' mean."""
+        x = (window.index_select(-1, self.columns) - self.in_mean) / self.in_scale
+        if self.lstm is None:
+            h = x.reshape(x.shape[0], -1)
+        else:
+            out, _ = self.lstm(x)
+            h = out[:, -1]
+        if self.extra_dim:
+            if extra is None:
+                raise ValueError("this network needs its extra input (e.g. the glance)")
+            h = torch.cat([h, (extra - self.extra_mean) / self.extra_scale], dim=-1)
+        return self.body(h)
 
 
 @dataclass
