@@ -18,6 +18,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--epochs", type=int, default=0,
                    help="cap the epochs of every network (0: defaults)")
+    p.add_argument("--members", type=int, default=0, metavar="M",
+                   help="networks averaged in an MLP/LSTM Γ (0: the backend's default, 3); "
+                        "1 is about 3x faster to train and to run batched, about 5%% less "
+                        "accurate")
     p.add_argument("--out", required=True, metavar="DIR")
     p.set_defaults(func=_train)
 
@@ -53,7 +57,7 @@ def _train(a: argparse.Namespace) -> int:
 
     cfg = TrainConfig(data=a.data, out=a.out, object=a.object, features=a.features,
                       observation=a.observation, transition=a.transition, seed=a.seed,
-                      epochs=a.epochs)
+                      epochs=a.epochs, members=a.members)
     _, report = train(cfg)
     val = report["validation_observation"]
     err = stderr_console()

@@ -115,6 +115,8 @@ def train(cfg: TrainConfig, episodes: Sequence[Episode] | None = None
     if cfg.transition not in TRANSITION_BACKENDS:
         raise TrainingError(f"unknown transition backend {cfg.transition!r}; valid: "
                             f"{', '.join(TRANSITION_BACKENDS)}")
+    if cfg.members < 0:
+        raise TrainingError(f"members must be ≥ 0 (0: the backend's default), got {cfg.members}")
     try:
         fs = feature_set(cfg.features)
     except KeyError as exc:

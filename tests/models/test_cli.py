@@ -51,6 +51,9 @@ def test_clear_errors(store, tmp_path, capsys):
     assert main(["train", "--data", str(store), "--features", "12", "--out",
                  str(tmp_path / "x")]) == 1
     assert "unknown feature set" in capsys.readouterr().err
+    assert main(["train", "--data", str(store), "--members", "-1", "--out",
+                 str(tmp_path / "y")]) == 1
+    assert "members must be" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("transition", ["lstm", "gp"])
