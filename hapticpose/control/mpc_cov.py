@@ -39,7 +39,10 @@ class MPCCovConfig:
         temperature: λ as a fraction of (median − min) of the step's costs.
         tolerance_mm: goal radius the 95% region must fit in (the 4 mm success criterion).
         region_margin_mm: the region must fit in ``tolerance_mm − region_margin_mm`` (a margin
-            for the estimator's own miscalibration; 0 = exactly the criterion).
+            for the estimator's own miscalibration; 0 = exactly the criterion). 1 mm: chosen on
+            seed-1 goals of sim cyl30 (feature set 9), where with 0 the reach stopped with the
+            belief 2 mm from the goal and the truth at 2.5–4.3 mm (88% → 90%, goal error
+            3.1 → 2.5 mm); the reported seed-0 figures were not used to choose it.
         use_critic: fuse the critic's R_τ into Σ_τ.
         use_transition_var: add the transition model's variance (through Γ's Jacobian).
         stop_mean_mm: the reach also ends once the mean is this close AND the 95% region radius
@@ -56,7 +59,7 @@ class MPCCovConfig:
     explore_fraction: float = 0.1
     temperature: float = 0.1
     tolerance_mm: float = 4.0
-    region_margin_mm: float = 0.0
+    region_margin_mm: float = 1.0
     use_critic: bool = True
     use_transition_var: bool = True
     stop_mean_mm: float = 1.0

@@ -80,7 +80,7 @@ class ReachConfig:
     band_controllers: tuple[str, ...] = ("mpc-cov",)
     band_weight_mm2: float = 1000.0
     gamma: str = "exact"
-    region_margin_mm: float = 0.0
+    region_margin_mm: float = 1.0
 
     def __post_init__(self) -> None:
         if self.controller not in CONTROLLERS:
@@ -94,7 +94,7 @@ def make_controller(name: str, model: RolloutModel, hand: Hand, *, seed: int = 0
                     samples: int = 1000, horizon: int = 10, goal_epsilon_mm: float = 2.0,
                     tolerance_mm: float = 4.0, initial_features: np.ndarray | None = None,
                     max_steps: int = 150, servo_signs: tuple[float, float] = (1.0, 1.0),
-                    gamma: str = "exact", region_margin_mm: float = 0.0) -> Controller:
+                    gamma: str = "exact", region_margin_mm: float = 1.0) -> Controller:
     """Build controller ``name`` (one of `CONTROLLERS`) for ``hand``.
 
     ``servo_signs``: the HS/VS matrix signs for the hand's frame (`haptic_servo.servo_signs`).

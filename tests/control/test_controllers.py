@@ -169,6 +169,15 @@ def test_mpc_cov_prefers_confident_states_and_stops_on_region():
     assert ctrl.done(np.zeros(3), np.diag([1.0, 1.0, 1e-3]))   # radius 2.45 mm
 
 
+@pytest.mark.parametrize("margin, done", [(0.0, True), (1.0, False)])
+def test_mpc_cov_stop_margin(margin, done):
+    """Mean 1.5 mm off, 95% radius 2.45 mm: inside 4 mm, not inside 4 − 1 mm."""
+    ctrl = CovarianceAwareMPC(LinearToyModel(), MPCCovConfig(samples=10, region_margin_mm=margin),
+                              LOW, HIGH)
+    ctrl.reset(np.array([1.5, 0.0]))
+    assert ctrl.done(np.zeros(3), np.diag([1.0, 1.0, 1e-3])) is done
+
+
 def test_rollout_matches_stepwise_loop():
     model = LinearToyModel(sigma_slope=0.3, transition_std=0.2)
     gen = torch.Generator().manual_seed(0)
