@@ -108,12 +108,13 @@ def run_demo(cfg: DemoConfig) -> int:
 
 
 def _collect(cfg: DemoConfig, store_dir: Path) -> None:
-    from hapticpose.data import EpisodeStore
+    import shutil
+
     from hapticpose.drivers.sim.collect import CollectConfig, collect
 
-    if EpisodeStore.is_store(store_dir) and \
-            len(EpisodeStore(store_dir).manifest()["episodes"]) >= cfg.episodes:
-        return  # a previous demo run collected the same seeded episodes
+    # Always collect afresh (about 10 s): a store left by an earlier run may come from an older
+    # simulator or other settings, and models trained on it would not match this run's hand.
+    shutil.rmtree(store_dir, ignore_errors=True)
     collect(CollectConfig(object_name=cfg.object, episodes=cfg.episodes, out=str(store_dir),
                           seed=cfg.seed))
 
