@@ -29,6 +29,8 @@ class DemoConfig:
         controllers: controllers compared in the reaching stage.
         estimators: estimators compared in the estimation stage.
         seed: seeds every stage.
+        epochs: cap on every network's training epochs (0: each backend's default); for quick
+            checks, not for results.
     """
 
     data: list[str] | None = None
@@ -39,6 +41,7 @@ class DemoConfig:
     controllers: tuple[str, ...] = ("hs", "mpc-cov")
     estimators: tuple[str, ...] = ("observation", "ukf", "pf", "fixed-lag", "smoother")
     seed: int = 0
+    epochs: int = 0
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -54,9 +57,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--goals", type=int, default=DemoConfig.goals,
                    help="goals per controller (0 skips reaching)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--epochs", type=int, default=0,
+                   help="cap every network's training epochs (0: defaults; quick checks only)")
     p.set_defaults(func=lambda a: run_demo(DemoConfig(
         data=a.data, object=a.object, out=a.out, episodes=a.episodes, goals=a.goals,
-        seed=a.seed)))
+        seed=a.seed, epochs=a.epochs)))
 
 
 def run_demo(cfg: DemoConfig) -> int:
@@ -124,7 +129,8 @@ def _train(cfg: DemoConfig, data: list[str], models_dir: Path) -> dict:
     from hapticpose.estimation.training import TrainConfig, train
 
     _, report = train(TrainConfig(data=list(data), out=str(models_dir), object=cfg.object,
-                                  features=7, observation="lstm", seed=cfg.seed))
+                                  features=7, observation="lstm", seed=cfg.seed,
+                                  epochs=cfg.epochs))
     val = report["validation_observation"]
     stdout_console().print(
         f"trained in {report['timings']['total_s']:.1f} s → {models_dir}; validation "
