@@ -34,12 +34,19 @@ class LocalGPConfig:
         rows: how many of the window's last rows are inputs (1 = the current row, as the paper).
         hyper_rows: subsample size for the hyperparameter fit.
         chunk: queries solved together (memory ≈ chunk × k² × 8 bytes).
+        glance_input: feed the glance to the kernel as well (sets 8, 9). Off by default: the
+            glance is constant within an episode, so the marginal likelihood gives it a short
+            length scale that tells training episodes apart; on a new episode the neighbours
+            are then chosen by glance and the prediction collapses towards the glance (cyl30
+            set 9, seed-0 split, test role: 19.5 mm). With it off, the GP predicts the pose
+            relative to the glance from the haptic features only (validation 5.65 mm).
     """
 
     neighbours: int = 100
     rows: int = 1
     hyper_rows: int = 1500
     chunk: int = 512
+    glance_input: bool = False
 
 
 def local_gp_predict(queries: np.ndarray, train_x: np.ndarray, train_y: np.ndarray,
@@ -117,7 +124,7 @@ class LocalGPObservationModel(WindowObservationModel):
     def _inputs(self, windows: np.ndarray, glance: np.ndarray | None) -> np.ndarray:
         cols = list(self.feature_set.columns)
         x = windows[:, -self.config.rows:, :][:, :, cols].reshape(windows.shape[0], -1)
-        if glance is not None:
+        if glance is not None and self.config.glance_input:
             x = np.column_stack([x, encode_glance(glance)])
         return x
 
@@ -204,7 +211,8 @@ class LocalGPObservationModel(WindowObservationModel):
     @classmethod
     def _from_state(cls, fs: FeatureSet, window: int, config: dict,
                     arrays: dict[str, np.ndarray]) -> LocalGPObservationModel:
-        model = cls(fs, window, LocalGPConfig(**config["gp"]))
+        # saves from before `glance_input` existed fed the glance to the kernel
+        model = cls(fs, window, LocalGPConfig(**({"glance_input": True} | config["gp"])))
         model.signal_var = float(config["signal_var"])
         model.noise_var = float(config["noise_var"])
         model.length_scale = np.asarray(arrays["length_scale"], np.float64)
