@@ -38,7 +38,8 @@ def _check_array(
     if arr.dtype.kind not in "fiu":
         raise DatasetError(f"{name} must be numeric, got dtype {arr.dtype}", path=source)
     arr = arr.astype(np.float64, copy=False)
-    if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape, strict=True)):
+    if arr.ndim != len(shape) or any(s is not None and s != a
+                                     for s, a in zip(shape, arr.shape, strict=True)):
         want = "(" + ", ".join("T" if s is None else str(s) for s in shape) + ")"
         raise DatasetError(f"{name} must have shape {want}, got {arr.shape}", path=source)
     # One reduction on the common (valid) path; locate the bad row only when there is one.

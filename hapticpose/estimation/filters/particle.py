@@ -10,24 +10,19 @@ several steps the filter re-seeds part of the cloud around it (weight-collapse r
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from hapticpose.data.episode import Episode, wrap_angle
-from hapticpose.estimation.base import Filter
+from hapticpose.data.episode import wrap_angle
 from hapticpose.estimation.filters import pf_core
 from hapticpose.estimation.fusion import (
     EstimatorConfigError,
     FusionConfig,
-    OnlineModelInputs,
     check_glance,
-    model_arrays,
-    run_causal,
 )
-from hapticpose.estimation.trajectory import Trajectory
+from hapticpose.estimation.online import FusedFilter
 
 
 @dataclass(frozen=True)
@@ -243,7 +238,7 @@ class ParticleFilterCore:
         self.reseeds += 1
 
 
-class ParticleFilter(Filter):
+class ParticleFilter(FusedFilter):
     """Causal particle filter with the learned models: ``ParticleFilter(models, cfg, rng)``."""
 
     causal = True
@@ -261,7 +256,7 @@ class ParticleFilter(Filter):
         self.cfg = cfg or ParticleFilterConfig()
         self.rng = rng if rng is not None else np.random.default_rng(0)
         self.core = ParticleFilterCore(self.cfg, self.rng)
-        self.inputs = OnlineModelInputs(models, self.cfg.fusion)
+        self._connect()
 
     @classmethod
     def from_models(cls, models: Any, *, seed: int = 0, n_particles: int = 2000,
@@ -270,43 +265,3 @@ class ParticleFilter(Filter):
         cfg = ParticleFilterConfig(fusion=FusionConfig.from_options(**options),
                                    n_particles=int(n_particles), student_nu=student_nu)
         return cls(models, cfg, np.random.default_rng(seed))
-
-    def reset(self, glance: np.ndarray | None = None) -> None:
-        """Start a new episode."""
-        self.core.reset(glance)
-        self.inputs.reset(glance)
-
-    def step(self, features: Any, action: np.ndarray | None,
-             time_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Fuse one sample: (6,) features or a ``HapticSample``, (2,) action (``None`` first).
-
-        ``time_s`` (s) defaults to the sample's own time, if it has one.
-        """
-        s = self.inputs.push(features, action, time_s)
-        return self.core.step(s.z, s.R, s.delta, s.Q, s.gap)
-
-    def estimate(self, episode: Episode, glance: np.ndarray | None = None) -> Trajectory:
-        """Run causally over ``episode``.
-
-        The models are evaluated in one causal batch, then the filter steps through the rows
-        (the same estimates as calling `step` per sample).
-        """
-        start = time.perf_counter()
-        self.reset(glance)
-        arrays = model_arrays(self.models, episode, self.inputs.glance, self.cfg.fusion)
-        mean, cov = run_causal(self.core, arrays)
-        ms = 1e3 * (time.perf_counter() - start) / len(episode)
-        return Trajectory(mean=mean, cov=cov, ms_per_step=ms)
-
-    def estimate_online(self, episode: Episode, glance: np.ndarray | None = None) -> Trajectory:
-        """Run over ``episode`` one `step` per row, as a control loop would (models per step)."""
-        self.reset(glance)
-        T = len(episode)
-        mean = np.empty((T, 3))
-        cov = np.empty((T, 3, 3))
-        start = time.perf_counter()
-        for t in range(T):
-            mean[t], cov[t] = self.step(episode.features[t], None if t == 0 else
-                                        episode.action[t - 1], float(episode.time[t]))
-        ms = 1e3 * (time.perf_counter() - start) / T
-        return Trajectory(mean=mean, cov=cov, ms_per_step=ms)

@@ -7,7 +7,6 @@ the particle filter and the smoothers are compared with. θ residuals and means 
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -15,16 +14,12 @@ import numpy as np
 from filterpy.kalman import MerweScaledSigmaPoints
 from filterpy.kalman import UnscentedKalmanFilter as _FilterpyUKF
 
-from hapticpose.data.episode import Episode, wrap_angle
-from hapticpose.estimation.base import Filter
+from hapticpose.data.episode import wrap_angle
 from hapticpose.estimation.fusion import (
     FusionConfig,
-    OnlineModelInputs,
     check_glance,
-    model_arrays,
-    run_causal,
 )
-from hapticpose.estimation.trajectory import Trajectory
+from hapticpose.estimation.online import FusedFilter
 
 
 @dataclass(frozen=True)
@@ -160,7 +155,7 @@ class UKFCore:
         return x, 0.5 * (P + P.T)
 
 
-class UnscentedKalmanFilter(Filter):
+class UnscentedKalmanFilter(FusedFilter):
     """Causal UKF baseline with the learned models."""
 
     causal = True
@@ -170,50 +165,10 @@ class UnscentedKalmanFilter(Filter):
         self.models = models
         self.cfg = cfg or UKFConfig()
         self.core = UKFCore(self.cfg)
-        self.inputs = OnlineModelInputs(models, self.cfg.fusion)
+        self._connect()
 
     @classmethod
     def from_models(cls, models: Any, *, seed: int = 0, **options: Any) -> UnscentedKalmanFilter:
         """Build with fusion options; ``seed`` is unused (deterministic)."""
         del seed
         return cls(models, UKFConfig(fusion=FusionConfig.from_options(**options)))
-
-    def reset(self, glance: np.ndarray | None = None) -> None:
-        """Start a new episode."""
-        self.core.reset(glance)
-        self.inputs.reset(glance)
-
-    def step(self, features: Any, action: np.ndarray | None,
-             time_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Fuse one sample: (6,) features or a ``HapticSample``, (2,) action (``None`` first).
-
-        ``time_s`` (s) defaults to the sample's own time, if it has one.
-        """
-        s = self.inputs.push(features, action, time_s)
-        return self.core.step(s.z, s.R, s.delta, s.Q, s.gap)
-
-    def estimate(self, episode: Episode, glance: np.ndarray | None = None) -> Trajectory:
-        """Run causally over ``episode``.
-
-        The models are evaluated in one causal batch, then the filter steps through the rows
-        (the same estimates as calling `step` per sample).
-        """
-        start = time.perf_counter()
-        self.reset(glance)
-        arrays = model_arrays(self.models, episode, self.inputs.glance, self.cfg.fusion)
-        mean, cov = run_causal(self.core, arrays)
-        ms = 1e3 * (time.perf_counter() - start) / len(episode)
-        return Trajectory(mean=mean, cov=cov, ms_per_step=ms)
-
-    def estimate_online(self, episode: Episode, glance: np.ndarray | None = None) -> Trajectory:
-        """Run over ``episode`` one `step` per row, as a control loop would (models per step)."""
-        self.reset(glance)
-        T = len(episode)
-        mean = np.empty((T, 3))
-        cov = np.empty((T, 3, 3))
-        start = time.perf_counter()
-        for t in range(T):
-            mean[t], cov[t] = self.step(episode.features[t], None if t == 0 else
-                                        episode.action[t - 1], float(episode.time[t]))
-        ms = 1e3 * (time.perf_counter() - start) / T
-        return Trajectory(mean=mean, cov=cov, ms_per_step=ms)

@@ -7,26 +7,20 @@ marginal covariance — a causal estimate. Variables older than the lag (seconds
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field
 from typing import Any
 
 import gtsam
 import numpy as np
 
-from hapticpose.data.episode import Episode
-from hapticpose.estimation.base import Filter
 from hapticpose.estimation.fusion import (
     EstimatorConfigError,
     FusionConfig,
-    OnlineModelInputs,
     check_glance,
-    model_arrays,
-    run_causal,
     unwrap_near,
     wrap_angle,
 )
-from hapticpose.estimation.trajectory import Trajectory
+from hapticpose.estimation.online import FusedFilter
 from hapticpose.factors.error_process import ar1_link_covariances
 from hapticpose.factors.pose_factors import (
     StepInputs,
@@ -173,7 +167,7 @@ class FixedLagCore:
         return out, 0.5 * (cov + cov.T)
 
 
-class FixedLagSmoother(Filter):
+class FixedLagSmoother(FusedFilter):
     """Causal fixed-lag smoother with the learned models (``step`` per incoming sample)."""
 
     causal = True
@@ -183,7 +177,7 @@ class FixedLagSmoother(Filter):
         self.models = models
         self.cfg = cfg or FixedLagConfig()
         self.core = FixedLagCore(self.cfg)
-        self.inputs = OnlineModelInputs(models, self.cfg.fusion)
+        self._connect()
 
     @classmethod
     def from_models(cls, models: Any, *, seed: int = 0, lag_s: float = 1.0,
@@ -192,43 +186,3 @@ class FixedLagSmoother(Filter):
         del seed
         return cls(models, FixedLagConfig(fusion=FusionConfig.from_options(**options),
                                           lag_s=float(lag_s)))
-
-    def reset(self, glance: np.ndarray | None = None) -> None:
-        """Start a new episode."""
-        self.core.reset(glance)
-        self.inputs.reset(glance)
-
-    def step(self, features: Any, action: np.ndarray | None,
-             time_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Fuse one sample: (6,) features or a ``HapticSample``, (2,) action (``None`` first).
-
-        ``time_s`` (s) defaults to the sample's own time, if it has one.
-        """
-        s = self.inputs.push(features, action, time_s)
-        return self.core.step(s.z, s.R, s.delta, s.Q, s.gap)
-
-    def estimate(self, episode: Episode, glance: np.ndarray | None = None) -> Trajectory:
-        """Run causally over ``episode``.
-
-        The models are evaluated in one causal batch, then the filter steps through the rows
-        (the same estimates as calling `step` per sample).
-        """
-        start = time.perf_counter()
-        self.reset(glance)
-        arrays = model_arrays(self.models, episode, self.inputs.glance, self.cfg.fusion)
-        mean, cov = run_causal(self.core, arrays)
-        ms = 1e3 * (time.perf_counter() - start) / len(episode)
-        return Trajectory(mean=mean, cov=cov, ms_per_step=ms)
-
-    def estimate_online(self, episode: Episode, glance: np.ndarray | None = None) -> Trajectory:
-        """Run over ``episode`` one `step` per row, as a control loop would (models per step)."""
-        self.reset(glance)
-        T = len(episode)
-        mean = np.empty((T, 3))
-        cov = np.empty((T, 3, 3))
-        start = time.perf_counter()
-        for t in range(T):
-            mean[t], cov[t] = self.step(episode.features[t], None if t == 0 else
-                                        episode.action[t - 1], float(episode.time[t]))
-        ms = 1e3 * (time.perf_counter() - start) / T
-        return Trajectory(mean=mean, cov=cov, ms_per_step=ms)

@@ -1,0 +1,79 @@
+"""What every online estimator shares: the learned models in, one fused pose per sample out.
+
+A backend (particle filter, UKF, fixed-lag smoother) supplies a *core*, a pure state machine
+``core.reset(glance)`` / ``core.step(z, R, delta, Q, gap) -> (mean (3,), cov (3, 3))`` on arrays,
+and this class feeds it from the learned models: per sample for a control loop (`step`), or in
+one causal model batch for a logged episode (`estimate`, the same estimates, faster).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+
+from hapticpose.data.episode import Episode
+from hapticpose.estimation.base import Filter
+from hapticpose.estimation.fusion import OnlineModelInputs, model_arrays, run_causal
+from hapticpose.estimation.trajectory import Trajectory
+
+
+class FusedFilter(Filter):
+    """An online estimator made of the learned models' inputs and a backend's array core.
+
+    Subclasses set ``self.models``, ``self.cfg`` (with a ``fusion`` field), ``self.core`` and
+    call `_connect` once they are built.
+    """
+
+    causal = True
+    models: Any
+    cfg: Any
+    core: Any
+    inputs: OnlineModelInputs
+
+    def _connect(self) -> None:
+        self.inputs = OnlineModelInputs(self.models, self.cfg.fusion)
+
+    def reset(self, glance: np.ndarray | None = None) -> None:
+        """Start a new episode (``glance``: the (3,) true first pose [mm, mm, rad], if known)."""
+        self.core.reset(glance)
+        self.inputs.reset(glance)
+
+    def step(self, features: Any, action: np.ndarray | None,
+             time_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Fuse one sample: (6,) features or a ``HapticSample``, (2,) action (``None`` first).
+
+        ``time_s`` (s) defaults to the sample's own time, if it has one.
+
+        Returns:
+            ``(mean (3,), cov (3, 3))`` of the current pose in [mm, mm, rad].
+        """
+        s = self.inputs.push(features, action, time_s)
+        return self.core.step(s.z, s.R, s.delta, s.Q, s.gap)
+
+    def estimate(self, episode: Episode, glance: np.ndarray | None = None) -> Trajectory:
+        """Run causally over ``episode``.
+
+        The models are evaluated in one causal batch, then the core steps through the rows
+        (the same estimates as calling `step` per sample).
+        """
+        start = time.perf_counter()
+        self.reset(glance)
+        arrays = model_arrays(self.models, episode, self.inputs.glance, self.cfg.fusion)
+        mean, cov = run_causal(self.core, arrays)
+        ms = 1e3 * (time.perf_counter() - start) / len(episode)
+        return Trajectory(mean=mean, cov=cov, ms_per_step=ms)
+
+    def estimate_online(self, episode: Episode, glance: np.ndarray | None = None) -> Trajectory:
+        """Run over ``episode`` one `step` per row, as a control loop would (models per step)."""
+        self.reset(glance)
+        T = len(episode)
+        mean = np.empty((T, 3))
+        cov = np.empty((T, 3, 3))
+        start = time.perf_counter()
+        for t in range(T):
+            mean[t], cov[t] = self.step(episode.features[t], None if t == 0 else
+                                        episode.action[t - 1], float(episode.time[t]))
+        ms = 1e3 * (time.perf_counter() - start) / T
+        return Trajectory(mean=mean, cov=cov, ms_per_step=ms)
