@@ -67,6 +67,35 @@ def local_gp_predict(queries: np.ndarray, train_x: np.ndarray, train_y: np.ndarr
     Returns:
         ``(mean (N, o), var (N,))``.
     """
+    with _one_blas_thread():
+        return _local_gp_predict(queries, train_x, train_y, tree, signal_var, noise_var,
+                                 neighbours, chunk)
+
+
+_BLAS: list = []
+
+
+def _one_blas_thread():  # noqa: ANN202
+    """A context limiting BLAS to one thread.
+
+    Its 100 × 100 solves gain nothing from threads, and on a shared machine OpenBLAS's waiting
+    threads made a query 20-40× slower (24 ms vs 0.65 ms).
+    """
+    import contextlib
+
+    import scipy.linalg  # noqa: F401  (load scipy's BLAS before the controller looks)
+    try:  # a dependency of scikit-learn, which the GP needs anyway
+        from threadpoolctl import ThreadpoolController
+    except ImportError:  # pragma: no cover
+        return contextlib.nullcontext()
+    if not _BLAS:
+        _BLAS.append(ThreadpoolController())
+    return _BLAS[0].limit(limits=1, user_api="blas")
+
+
+def _local_gp_predict(queries: np.ndarray, train_x: np.ndarray, train_y: np.ndarray,
+                      tree, signal_var: float, noise_var: float, neighbours: int,  # noqa: ANN001
+                      chunk: int) -> tuple[np.ndarray, np.ndarray]:
     k = min(neighbours, train_x.shape[0])
     means, vars_ = [], []
     for i in range(0, queries.shape[0], chunk):
