@@ -112,8 +112,8 @@ def main() -> None:
         for seed in [int(s) for s in args.seeds.split(",")]:
             tests = {o: split_episodes(eps, SplitConfig(by="episode", seed=seed))["test"]
                      for o, eps in data.items()}
-            for number in [int(s) for s in args.sets.split(",")]:
-                for m in models:
+            for m in models:        # backend outermost: a cut-short run has whole rows
+                for number in [int(s) for s in args.sets.split(",")]:
                     for obj in objects:
                         key = f"{obj}/{number}/{m}/{seed}"
                         if key in results:
