@@ -188,3 +188,15 @@ def test_fused_small_batch_path_equals_member_mean(episodes, backend, number):
     net.train()
     assert not net._fused
     net.eval()
+
+
+def test_gp_glance_is_offset_not_kernel_input(episodes):
+    """Sets 8/9: the local GP predicts the pose relative to the glance from the features only."""
+    fs = feature_set(9)
+    model = LocalGPObservationModel(fs, 5, LocalGPConfig(neighbours=20, hyper_rows=100))
+    model.fit(episodes[:6], seed=0)
+    assert model._train_x.shape[1] == len(fs.columns)
+    ep = episodes[20]
+    shifted = ep.pose[0] + np.array([5.0, -3.0, 0.0])
+    np.testing.assert_allclose(model.predict(ep.features, shifted)[:, :2],
+                               model.predict(ep.features, ep.pose[0])[:, :2] + [5.0, -3.0])
