@@ -469,14 +469,29 @@ def rollout(model: RolloutModel, buffer: torch.Tensor, actions: torch.Tensor,
         windows = traj.unfold(1, w, 1)[:, -horizon:].permute(0, 1, 3, 2).reshape(m * horizon, w, 6)
         g = None if glance is None else glance.reshape(1, 3).expand(m * horizon, 3)
         if gamma is None:
-            pose = model.observe(windows, g).reshape(m, horizon, 3)
+            pose = _chunked(model.observe, windows, g).reshape(m, horizon, 3)
         else:
             pose = gamma(windows.float()).reshape(m, horizon, 3)
         if with_critic:
-            sigma = model.critic_sigma(windows, g).reshape(m, horizon, 3)
+            sigma = _chunked(model.critic_sigma, windows, g).reshape(m, horizon, 3)
         else:
             sigma = torch.zeros((m, horizon, 3), dtype=buffer.dtype)
     return RolloutResult(features=traj[:, length:], pose=pose, sigma=sigma, feature_var=var)
+
+
+#: Windows per network call in `rollout`: an LSTM Γ on 10,000 windows in one call took 166 ms of
+#: CPU, in chunks of 2,000 95 ms (the critic MLP 2.4 → 2.0 ms).
+ROLLOUT_CHUNK = 2048
+
+
+def _chunked(fn, windows: torch.Tensor, glance: torch.Tensor | None) -> torch.Tensor:
+    """``fn(windows, glance)`` over row chunks of `ROLLOUT_CHUNK`, concatenated."""
+    n = windows.shape[0]
+    if n <= ROLLOUT_CHUNK:
+        return fn(windows, glance)
+    return torch.cat([fn(windows[i:i + ROLLOUT_CHUNK],
+                         None if glance is None else glance[i:i + ROLLOUT_CHUNK])
+                      for i in range(0, n, ROLLOUT_CHUNK)])
 
 
 def observe_jacobian(model: RolloutModel, buffer: torch.Tensor,
