@@ -79,7 +79,10 @@ class NeuralObservationModel(WindowObservationModel):
         self.coder = PoseCoder.fit(target_pose)
         extra = None
         if glance is not None:
-            extra = Standardizer.fit(encode_glance(glance))
+            # floor 0.1 (mm, or unit cos/sin): where the glance does not vary in training (the
+            # cylinders' θ is 0 at row 0) a 1e-6 floor turned another object's glance θ into
+            # inputs of ~1e5 and transferred predictions of ~1e6 mm
+            extra = Standardizer.fit(encode_glance(glance), floor=0.1)
         self._stats = (cols, scaler, extra)
 
     def _member(self) -> WindowNet:
