@@ -29,6 +29,8 @@ class DemoConfig:
         controllers: controllers compared in the reaching stage.
         estimators: estimators compared in the estimation stage.
         seed: seeds every stage.
+        reach_features: feature set of the models the reaching stage runs on (9: with the
+            glance, which the simulator knows).
         epochs: cap on every network's training epochs (0: each backend's default); for quick
             checks, not for results.
     """
@@ -42,6 +44,7 @@ class DemoConfig:
     estimators: tuple[str, ...] = ("observation", "ukf", "pf", "fixed-lag", "smoother")
     seed: int = 0
     epochs: int = 0
+    reach_features: int = 9
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -94,10 +97,14 @@ def run_demo(cfg: DemoConfig) -> int:
 
     if cfg.goals > 0:
         reach_models = models_dir
-        if cfg.data is not None:
-            con.rule("4a. train models on simulated data for closed-loop reaching")
-            reach_models = out / "sim_models"
-            _train(cfg, [str(sim_data)], reach_models)
+        if cfg.data is not None or cfg.reach_features != 7:
+            # Reaching runs in the simulator, so it needs models of the simulated hand; with the
+            # glance set (9) the simulator's known first pose anchors the estimate, which is what
+            # lets the covariance-aware MPC stop on its 95% region (benchmarks/table3.py).
+            con.rule(f"4a. train feature-set-{cfg.reach_features} models on simulated data "
+                     "for closed-loop reaching")
+            reach_models = out / "reach_models"
+            _train(cfg, [str(sim_data)], reach_models, features=cfg.reach_features)
         con.rule(f"4. reach {cfg.goals} random goals in the simulator")
         report["reach"] = _reach(cfg, reach_models, out)
 
@@ -124,12 +131,12 @@ def _collect(cfg: DemoConfig, store_dir: Path) -> None:
                           seed=cfg.seed))
 
 
-def _train(cfg: DemoConfig, data: list[str], models_dir: Path) -> dict:
+def _train(cfg: DemoConfig, data: list[str], models_dir: Path, features: int = 7) -> dict:
     from hapticpose._cli.common import stdout_console
     from hapticpose.estimation.training import TrainConfig, train
 
     _, report = train(TrainConfig(data=list(data), out=str(models_dir), object=cfg.object,
-                                  features=7, observation="lstm", seed=cfg.seed,
+                                  features=features, observation="lstm", seed=cfg.seed,
                                   epochs=cfg.epochs))
     val = report["validation_observation"]
     stdout_console().print(
