@@ -152,11 +152,18 @@ def save_component(directory: Path, role: str, backend: str, fs: FeatureSet | No
     atomic_write_json(directory / COMPONENT_MANIFEST, manifest)
 
 
-def read_component(directory: Path, role: str) -> tuple[dict, dict[str, np.ndarray]]:
+def read_component(directory: Path, role: str, backend: str | None = None
+                   ) -> tuple[dict, dict[str, np.ndarray]]:
     """Read and verify one component written by `save_component`.
 
+    Args:
+        directory: the component directory.
+        role: the role it must have (``observation``, ``transition``, ...).
+        backend: when given, the backend it must have been written by.
+
     Raises:
-        ModelFileError: missing/unparsable manifest, wrong role, missing or corrupted weights.
+        ModelFileError: missing/unparsable manifest, wrong role or backend, missing or
+            corrupted weights.
     """
     import hashlib
 
@@ -173,6 +180,9 @@ def read_component(directory: Path, role: str) -> tuple[dict, dict[str, np.ndarr
     if not isinstance(manifest, dict) or manifest.get("role") != role:
         raise ModelFileError(f"{mpath}: expected a {role} model, found "
                              f"{manifest.get('role') if isinstance(manifest, dict) else '?'}")
+    if backend is not None and manifest.get("backend") != backend:
+        raise ModelFileError(f"{directory}: a {manifest.get('backend')!r} {role} model, "
+                             f"not {backend!r}")
     try:
         wname = manifest["weights"]["file"]
         want = manifest["weights"]["sha256"]

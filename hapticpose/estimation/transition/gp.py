@@ -225,10 +225,7 @@ class GPTransition(TransitionModel):
     @classmethod
     def load(cls, directory: Path) -> GPTransition:
         """Read a component directory written by `save`."""
-        manifest, arrays = read_component(Path(directory), "transition")
-        if manifest.get("backend") != cls.backend:
-            raise ModelFileError(f"{directory}: a {manifest.get('backend')!r} transition model, "
-                                 f"not {cls.backend!r}")
+        manifest, arrays = read_component(Path(directory), "transition", backend=cls.backend)
         try:
             cfg = manifest["config"]
             model = cls(int(cfg["history"]), GPTransitionConfig(**cfg["gp"]))
