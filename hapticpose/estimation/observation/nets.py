@@ -58,6 +58,26 @@ def _mlp(in_dim: int, hidden: Sequence[int], out_dim: int, dropout: float) -> nn
     return nn.Sequential(*layers)
 
 
+def _window_forward(net: nn.Module, window: torch.Tensor, extra: torch.Tensor | None
+                    ) -> torch.Tensor:
+    """The forward pass shared by `WindowNet` and its fused ensemble (same buffers and parts).
+
+    Standardise the selected columns, encode the window (flattened for an MLP, the last LSTM
+    output otherwise), append the standardised extra input, apply the head.
+    """
+    x = (window.index_select(-1, net.columns) - net.in_mean) / net.in_scale
+    if net.lstm is None:
+        h = x.reshape(x.shape[0], -1)
+    else:
+        out, _ = net.lstm(x)
+        h = out[:, -1]
+    if net.extra_dim:
+        if extra is None:
+            raise ValueError("this network needs its extra input (e.g. the glance)")
+        h = torch.cat([h, (extra - net.extra_mean) / net.extra_scale], dim=-1)
+    return net.body(h)
+
+
 class WindowNet(nn.Module):
     """Raw window (B, w, 6) [+ extra (B, e)] → (B, out_dim), standardisation inside.
 
@@ -103,17 +123,7 @@ class WindowNet(nn.Module):
 
     def forward(self, window: torch.Tensor, extra: torch.Tensor | None = None) -> torch.Tensor:
         """(B, w, 6) raw window [+ (B, e) raw extra] → (B, out_dim)."""
-        x = (window.index_select(-1, self.columns) - self.in_mean) / self.in_scale
-        if self.lstm is None:
-            h = x.reshape(x.shape[0], -1)
-        else:
-            out, _ = self.lstm(x)
-            h = out[:, -1]
-        if self.extra_dim:
-            if extra is None:
-                raise ValueError("this network needs its extra input (e.g. the glance)")
-            h = torch.cat([h, (extra - self.extra_mean) / self.extra_scale], dim=-1)
-        return self.body(h)
+        return _window_forward(self, window, extra)
 
 
 class EnsembleNet(nn.Module):
@@ -245,17 +255,7 @@ class FusedWindowEnsemble(nn.Module):
 
     def forward(self, window: torch.Tensor, extra: torch.Tensor | None = None) -> torch.Tensor:
         """(B, w, 6) raw window [+ (B, e) raw extra] → (B, out_dim), the members' mean."""
-        x = (window.index_select(-1, self.columns) - self.in_mean) / self.in_scale
-        if self.lstm is None:
-            h = x.reshape(x.shape[0], -1)
-        else:
-            out, _ = self.lstm(x)
-            h = out[:, -1]
-        if self.extra_dim:
-            if extra is None:
-                raise ValueError("this network needs its extra input (e.g. the glance)")
-            h = torch.cat([h, (extra - self.extra_mean) / self.extra_scale], dim=-1)
-        return self.body(h)
+        return _window_forward(self, window, extra)
 
 
 @dataclass
