@@ -120,13 +120,8 @@ def print_table1(results: dict, models: list[str]) -> None:
         print(f"{number:>3} " + " ".join(f"{c:<44}" for c in cells))
 
 
-def main() -> None:
-    """Run (or resume) the table and print it."""
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", default="0,1,2")
-    ap.add_argument("--sets", default="1,2,3,4,5,6,7,8,9")
-    ap.add_argument("--models", default="lstm,mlp,gp")
-    ap.add_argument("--out", default="table1.json")
+def add_budget_args(ap: argparse.ArgumentParser) -> None:
+    """The training-budget options Tables I and II share (printed in their headers)."""
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--members", type=int, default=1,
                     help="networks averaged per MLP/LSTM (train's default is 3; 1 keeps the "
@@ -134,6 +129,16 @@ def main() -> None:
     ap.add_argument("--epochs", type=int, default=0,
                     help="cap the epochs of every network (0: the backends' defaults)")
     ap.add_argument("--print-only", action="store_true")
+
+
+def main() -> None:
+    """Run (or resume) the table and print it."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", default="0,1,2")
+    ap.add_argument("--sets", default="1,2,3,4,5,6,7,8,9")
+    ap.add_argument("--models", default="lstm,mlp,gp")
+    ap.add_argument("--out", default="table1.json")
+    add_budget_args(ap)
     args = ap.parse_args()
     import torch
 

@@ -19,7 +19,14 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from table1 import fit_and_score, load_object, load_results, save_results, summarise  # noqa: E402
+from table1 import (  # noqa: E402
+    add_budget_args,
+    fit_and_score,
+    load_object,
+    load_results,
+    save_results,
+    summarise,
+)
 
 #: The paper's Table II: (object, comb) → (GP, FC-NN, LSTM) as (mm per axis, deg).
 PAPER_TABLE2 = {
@@ -88,11 +95,7 @@ def main() -> None:
     ap.add_argument("--models", default="lstm,mlp,gp")
     ap.add_argument("--sets", default="7,9")
     ap.add_argument("--out", default="table2.json")
-    ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--members", type=int, default=1, help="networks averaged per MLP/LSTM")
-    ap.add_argument("--epochs", type=int, default=0,
-                    help="cap the epochs of every network (0: the backends' defaults)")
-    ap.add_argument("--print-only", action="store_true")
+    add_budget_args(ap)
     args = ap.parse_args()
     import torch
 
