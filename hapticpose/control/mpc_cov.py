@@ -124,8 +124,10 @@ class CovarianceAwareMPC(ModelPredictiveController):
         if self.cfg.use_transition_var and bool((res.feature_var > 0).any()):
             jac = (observe_jacobian(self.model, buffer, self.glance) if lin is None
                    else lin.newest_row)[:2]                                    # (2, 6)
-            # J diag(v) Jᵀ for every (m, H): einsum keeps it one batched op.
-            prior = prior + torch.einsum("ij,mhj,kj->mhik", jac, res.feature_var, jac)
+            # J diag(v) Jᵀ for every (m, H) as one (m·H, 6) × (6, 4) product, column (i, k)
+            # holding J_i ∘ J_k (the einsum form took 0.9 ms at m·H = 10,000).
+            outer = (jac[:, None, :] * jac[None, :, :]).reshape(4, 6).T
+            prior = prior + (res.feature_var.reshape(m * h, 6) @ outer).reshape(m, h, 2, 2)
         costs = self.cost(position, prior, res.sigma, self.goal) + self.band_cost(res.features)
         best = int(torch.argmin(costs))
         self.last_plan = position[best].numpy().astype(np.float64)

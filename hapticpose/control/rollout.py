@@ -245,64 +245,82 @@ class FoldedWindowMLP:
 
 
 class FusedDeltaEnsemble:
-    """The MLP transition ensemble evaluated with one batched matmul per layer over its members.
+    """The MLP transition ensemble evaluated as one wide network over its members.
 
     `MLPTransition.torch_predict` loops over E member networks (about 20 small ops each); at
-    B = 1000 the op overhead, not the arithmetic, dominates a rollout. This evaluates the same
-    members (their own weights, their shared input standardisation) as (E, B, ·) `baddbmm`s and
-    combines them exactly as `MLPTransition.torch_predict` does (mean of member means; mean
-    member variance plus the members' spread). Built only when the members have that structure
-    (Linear/ReLU/Dropout bodies, identical standardisation); `tests/control` checks it against
-    ``torch_predict``.
+    B = 1000 the op overhead and the memory traffic, not the arithmetic, dominate a rollout. Here
+    the members' first layers sit side by side (one (in, E·H) product on the shared input), the
+    later layers are block-diagonal, so activations stay one (B, E·H) array in ``dtype`` from the
+    first layer to the last, and every Linear + ReLU is one `DenseLayer` call (oneDNN's fused op on
+    prepacked bf16 weights). Block-diagonal layers do E times the arithmetic of the members'
+    own, which AMX absorbs (at B = 1000, E = 3, H = 128: 0.55 ms per call against 1.1 ms for the
+    per-member batched matmuls with their transposes and casts). For the mean alone, the member
+    average is folded into the last layer. The combination is `MLPTransition.torch_predict`'s
+    (mean of member means; mean member variance plus the members' spread); built only when the
+    members have that structure (Linear/ReLU/Dropout bodies, identical standardisation);
+    `tests/control` checks it against ``torch_predict``.
 
-    The input standardisation is folded into the first layer, which runs in float32 on the raw
-    inputs with the members' weights side by side (one ``addmm``); the later layers run in
-    ``dtype``. At B = 1000 this is 1.1 ms per call against 1.7 ms with the standardisation ops.
+    The input standardisation runs in float32 (20 numbers a row) before the cast to ``dtype``.
     """
 
     _STATS = ("diff_mean", "diff_scale", "cur_mean", "cur_scale", "act_mean", "act_scale")
 
-    def __init__(self, transition: Any, dtype: torch.dtype = torch.float32):
+    def __init__(self, transition: Any, dtype: torch.dtype = torch.float32, fused: bool = True):
+        from hapticpose.control.dense import DenseLayer, block_diagonal
+
         members = list(transition.members)
         first = members[0]
         self.columns = first.columns
         self.stats = {k: getattr(first, k).float() for k in self._STATS}
         self.delta_scale = torch.as_tensor(np.asarray(transition.delta_scale), dtype=torch.float32)
         self.dtype = dtype
-        self.layers: list[tuple[torch.Tensor, torch.Tensor] | None] = []
-        bodies = [list(m.body) for m in members]
-        for layer_group in zip(*bodies, strict=True):
-            kind = type(layer_group[0])
-            if kind is torch.nn.Linear:
-                w = torch.stack([m.weight.detach().T for m in layer_group]).to(dtype)
-                b = torch.stack([m.bias.detach()[None] for m in layer_group]).to(dtype)
-                self.layers.append((w, b))
-            elif kind is torch.nn.ReLU:
-                self.layers.append(None)
-            elif kind is not torch.nn.Dropout:
-                raise TypeError(f"unsupported layer {kind.__name__}")
-        if len(self.layers) < 3 or self.layers[0] is None or self.layers[1] is not None:
-            raise TypeError("the body must start Linear, ReLU")
-        self._first = [(m.weight.detach().T.float(), m.bias.detach().float())
-                       for m in (next(iter(b)) for b in bodies)]
-        self._folded: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+        self.n_members = len(members)
+        lins = [[m for m in net.body if isinstance(m, torch.nn.Linear)] for net in members]
+        for net in members:
+            kinds = [type(m) for m in net.body if not isinstance(m, torch.nn.Dropout)]
+            want = [torch.nn.Linear, torch.nn.ReLU] * (len(kinds) // 2) + [torch.nn.Linear]
+            if kinds != want or len(kinds) < 3:
+                raise TypeError("the bodies must be Linear, ReLU, ..., Linear")
+        depth = len(lins[0])
+        if any(len(group) != depth for group in lins):
+            raise TypeError("members differ in depth")
+        w = lambda lin: lin.weight.detach().float().T      # noqa: E731  (in, out)
+        b = lambda lin: lin.bias.detach().float()          # noqa: E731
+        self.layers = [DenseLayer(torch.cat([w(g[0]) for g in lins], 1),
+                                  torch.cat([b(g[0]) for g in lins]), True, dtype, fused)]
+        for j in range(1, depth - 1):
+            self.layers.append(DenseLayer(block_diagonal([w(g[j]) for g in lins]),
+                                          torch.cat([b(g[j]) for g in lins]), True, dtype, fused))
+        last = [g[-1] for g in lins]
+        if int(last[0].out_features) != 12:
+            raise TypeError("the members must output 6 means and 6 log-variances")
+        # Means and log-variances as two contiguous (B, E·6) outputs: exp over a strided view
+        # of one (B, E, 12) output took 0.6 ms at B = 1000, the three layers together 0.45.
+        self.out_means = DenseLayer(block_diagonal([w(lin)[:, :6] for lin in last]),
+                                    torch.cat([b(lin)[:6] for lin in last]), False, dtype, fused)
+        self.out_logvars = DenseLayer(block_diagonal([w(lin)[:, 6:] for lin in last]),
+                                      torch.cat([b(lin)[6:] for lin in last]), False, dtype,
+                                      fused)
+        e = self.n_members
+        self.out_mean = DenseLayer(torch.cat([w(lin)[:, :6] / e for lin in last], 0),
+                                   torch.stack([b(lin)[:6] for lin in last]).mean(0), False,
+                                   dtype, fused)
+        # (E·6, 6) member average as a matmul: a mean over the middle axis of (B, E, 6) took
+        # 40 µs a call at B = 1000, three times per call.
+        self._average = torch.cat([torch.eye(6) / e] * e, 0)
+        self._all_columns = bool(torch.equal(self.columns, torch.arange(6)))
+        self._input_stats: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
 
-    def _folded_first(self, k: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """First layer with the standardisation folded in, members side by side, for k diffs.
-
-        Returns ``(W (k·d + d + 2, E·H0), b (E·H0,))`` such that raw ``[Δh, h_t, a] @ W + b``
-        equals every member's first layer on the standardised input.
-        """
-        if k not in self._folded:
+    def _standardiser(self, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(mean, scale)`` of the raw input ``[Δh (k diffs), h_t, a]`` (k·d + d + 2,)."""
+        if k not in self._input_stats:
             st, d = self.stats, len(self.columns)
             mean = torch.cat([torch.broadcast_to(st["diff_mean"], (k, d)).reshape(-1),
                               st["cur_mean"].reshape(-1), st["act_mean"].reshape(-1)])
             scale = torch.cat([torch.broadcast_to(st["diff_scale"], (k, d)).reshape(-1),
                                st["cur_scale"].reshape(-1), st["act_scale"].reshape(-1)])
-            ws = [w / scale[:, None] for w, _ in self._first]
-            bs = [b - (mean / scale) @ w for w, b in self._first]
-            self._folded[k] = (torch.cat(ws, 1).contiguous(), torch.cat(bs))
-        return self._folded[k]
+            self._input_stats[k] = (mean, scale)
+        return self._input_stats[k]
 
     @classmethod
     def try_build(cls, transition: Any, dtype: torch.dtype = torch.float32
@@ -328,28 +346,29 @@ class FusedDeltaEnsemble:
         """(B, k+1, 6), (B, 2) → (mean (B, 6), var (B, 6) or ``None``) float32.
 
         The member spread is written out as a mean of squares: ``Tensor.var`` over the short
-        member dimension (E = 3) took 1.9 ms at B = 1000, more than the three layers together.
+        member dimension (E = 3) took 1.9 ms at B = 1000, more than the layers together.
         """
         with torch.no_grad():
-            h = history.float().index_select(-1, self.columns)
+            h = history.float()
+            if not self._all_columns:
+                h = h.index_select(-1, self.columns)
             b = h.shape[0]
-            w0, b0 = self._folded_first(h.shape[1] - 1)
+            mean_in, scale_in = self._standardiser(h.shape[1] - 1)
             raw = torch.cat([(h[:, 1:] - h[:, :-1]).reshape(b, -1), h[:, -1], action.float()],
                             dim=-1)
-            n_members = self.layers[0][0].shape[0]
-            x = torch.addmm(b0, raw, w0).relu_().to(self.dtype)
-            x = x.view(b, n_members, -1).transpose(0, 1).contiguous()
-            for layer in self.layers[2:]:
-                x = torch.relu(x) if layer is None else torch.baddbmm(layer[1], x, layer[0])
-            outs = x.float()
-            means = outs[..., :6] * self.delta_scale
-            mean = means.mean(0)
+            x = ((raw - mean_in) / scale_in).to(self.dtype)
+            for layer in self.layers:
+                x = layer(x)
             if not with_var:
-                return mean, None
-            logvar = outs[..., 6:].contiguous()
-            spread = ((means - mean) ** 2).mean(0)
-            var = torch.exp(logvar).mean(0) * self.delta_scale ** 2 + spread
-            return mean, var
+                return self.out_mean(x).float() * self.delta_scale, None
+            e = self.n_members
+            means = self.out_means(x).float()                      # (B, E·6), standardised
+            mean = means @ self._average
+            dev = (means.view(b, e, 6) - mean[:, None]).view(b, e * 6)
+            spread = (dev * dev) @ self._average
+            member_var = torch.exp(self.out_logvars(x).float()) @ self._average
+            scale2 = self.delta_scale ** 2
+            return mean * self.delta_scale, (member_var + spread) * scale2
 
 
 @dataclass(frozen=True)

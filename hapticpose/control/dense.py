@@ -1,0 +1,84 @@
+"""Dense layers for the rollout hot path: oneDNN's fused linear + ReLU on prepacked bf16 weights.
+
+A rollout calls the transition ensemble H times on m = 1,000 rows. At that size, with bfloat16
+on AMX, the matmuls are cheap (a 1000 × 384 × 384 product takes ~0.3 ms) and what costs is the
+memory traffic around them: a separate ReLU pass over a bf16 activation took 0.11 ms, converting
+an fp32 activation to bf16 0.14 ms, (E, B, H) transposes for batched member matmuls as much again.
+`DenseLayer` keeps activations in the working dtype from the first layer to the last and, for
+bf16, runs ``torch.ops.mkldnn._linear_pointwise`` (the op torch's own inductor emits for CPU
+linear + ReLU) on a weight reordered once into oneDNN's blocked layout. Where that op is missing
+(another torch build) it falls back to ``addmm`` + ``relu_`` with the same numbers.
+
+Shapes: ``x (B, in) → (B, out)``; weights are given as ``(in, out)``.
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+def _fused_op():  # noqa: ANN202
+    """The oneDNN linear + pointwise op, or ``None`` when this torch build lacks it."""
+    if not torch.backends.mkldnn.is_available():
+        return None
+    ops = getattr(torch.ops, "mkldnn", None)
+    try:
+        return ops._linear_pointwise, ops._reorder_linear_weight
+    except (AttributeError, RuntimeError):
+        return None
+
+
+class DenseLayer:
+    """``act(x @ w + b)`` in one dtype, ReLU fused for bf16 when the oneDNN op is available.
+
+    Args:
+        weight: (in, out) float weights.
+        bias: (out,) float bias.
+        relu: apply ReLU after the affine map.
+        dtype: working dtype (``torch.bfloat16`` or ``torch.float32``); inputs must already be in
+            it (``__call__`` does not convert, so the caller decides where conversions happen).
+        fused: use the oneDNN op when available (False: always ``addmm``, for tests).
+    """
+
+    def __init__(self, weight: torch.Tensor, bias: torch.Tensor, relu: bool,
+                 dtype: torch.dtype = torch.bfloat16, fused: bool = True):
+        if weight.ndim != 2 or bias.shape != (weight.shape[1],):
+            raise ValueError(f"weight (in, out) and bias (out,) expected, got "
+                             f"{tuple(weight.shape)} and {tuple(bias.shape)}")
+        self.in_dim, self.out_dim = int(weight.shape[0]), int(weight.shape[1])
+        self.relu = bool(relu)
+        self.dtype = dtype
+        self.weight = weight.detach().to(dtype).contiguous()             # (in, out)
+        self.bias = bias.detach().to(dtype).contiguous()
+        self._op = None
+        op = _fused_op() if fused and dtype == torch.bfloat16 else None
+        if op is not None:
+            linear, reorder = op
+            try:
+                # oneDNN wants (out, in); the batch-size hint only picks the blocking.
+                packed = reorder(self.weight.T.contiguous(), 1000)
+                probe = torch.zeros((2, self.in_dim), dtype=dtype)
+                linear(probe, packed, self.bias, "relu" if self.relu else "none", [], "")
+                self._op, self._packed = linear, packed
+            except (RuntimeError, TypeError):
+                self._op = None
+
+    @property
+    def fused(self) -> bool:
+        """Whether the oneDNN path is in use."""
+        return self._op is not None
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, in) in ``dtype`` → (B, out) in ``dtype``."""
+        if x.dtype != self.dtype or x.ndim != 2 or x.shape[1] != self.in_dim:
+            raise ValueError(f"DenseLayer expects ({'B'}, {self.in_dim}) {self.dtype}, got "
+                             f"{tuple(x.shape)} {x.dtype}")
+        if self._op is not None:
+            return self._op(x, self._packed, self.bias, "relu" if self.relu else "none", [], "")
+        y = torch.addmm(self.bias, x, self.weight)
+        return y.relu_() if self.relu else y
+
+
+def block_diagonal(blocks: list[torch.Tensor]) -> torch.Tensor:
+    """(E blocks of (in_i, out_i)) → (Σ in_i, Σ out_i) with the blocks on the diagonal."""
+    return torch.block_diag(*[b.detach().float() for b in blocks])
