@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from hapticpose.control.rollout import FusedDeltaEnsemble, linearize_observe
@@ -108,3 +109,28 @@ def test_folded_critic_matches_torch_sigma():
     assert float(((b16 - ref) / ref).abs().max()) < 0.05
     net.lstm = torch.nn.LSTM(4, 8)               # an LSTM critic is not folded
     assert FoldedWindowMLP.try_build_critic(critic) is None
+
+
+def test_dense_layer_fused_path_matches_addmm():
+    from hapticpose.control.dense import DenseLayer
+
+    gen = torch.Generator().manual_seed(3)
+    w, b = torch.randn((40, 24), generator=gen), torch.randn(24, generator=gen)
+    x = torch.randn((300, 40), generator=gen)
+    ref = torch.relu(x @ w + b)
+    for dtype in (torch.float32, torch.bfloat16):
+        for fused in (True, False):
+            layer = DenseLayer(w, b, True, dtype, fused=fused)
+            out = layer(x.to(dtype)).float()
+            tol = 1e-5 if dtype == torch.float32 else 0.03 * float(ref.abs().max())
+            assert float((out - ref).abs().max()) < tol, (dtype, fused, layer.fused)
+    plain = DenseLayer(w, b, False, torch.bfloat16)
+    fused_out = plain(x.to(torch.bfloat16))
+    unfused_out = DenseLayer(w, b, False, torch.bfloat16, fused=False)(x.to(torch.bfloat16))
+    # the oneDNN op and addmm accumulate in float32: at most an output rounding apart
+    assert float((fused_out.float() - unfused_out.float()).abs().max()) < 0.02 * float(
+        unfused_out.float().abs().max())
+    with pytest.raises(ValueError, match="expects"):
+        plain(x)                                  # float32 input to a bf16 layer
+    with pytest.raises(ValueError, match="weight"):
+        DenseLayer(w, b[:3], True)
