@@ -266,7 +266,7 @@ class FusedDeltaEnsemble:
     _STATS = ("diff_mean", "diff_scale", "cur_mean", "cur_scale", "act_mean", "act_scale")
 
     def __init__(self, transition: Any, dtype: torch.dtype = torch.float32, fused: bool = True):
-        from hapticpose.control.dense import DenseLayer, block_diagonal
+        from hapticpose.estimation.dense import DenseLayer, block_diagonal
 
         members = list(transition.members)
         first = members[0]
