@@ -22,6 +22,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="networks averaged in an MLP/LSTM Γ (0: the backend's default, 3); "
                         "1 is about 3x faster to train and to run batched, about 5%% less "
                         "accurate")
+    p.add_argument("--relative-angles", action="store_true",
+                   help="MLP/LSTM Γ takes the actuator angles relative to the episode's first "
+                        "row (removes the angle baseline that drifts between sessions; "
+                        "cyl30 validation: about 14%% less position error); prediction then "
+                        "needs that row, which the control rollouts do not pass yet")
     p.add_argument("--out", required=True, metavar="DIR")
     p.set_defaults(func=_train)
 
@@ -57,7 +62,8 @@ def _train(a: argparse.Namespace) -> int:
 
     cfg = TrainConfig(data=a.data, out=a.out, object=a.object, features=a.features,
                       observation=a.observation, transition=a.transition, seed=a.seed,
-                      epochs=a.epochs, members=a.members)
+                      epochs=a.epochs, members=a.members,
+                      relative_angles=a.relative_angles)
     _, report = train(cfg)
     val = report["validation_observation"]
     err = stderr_console()

@@ -86,6 +86,15 @@ class ModelSet:
         g = check_array("glance", glance, (3,))
         return np.repeat(g[None], n, axis=0)
 
+    def _start(self, start: np.ndarray | None, n: int) -> dict[str, np.ndarray]:
+        """``{"start": (n, 6)}`` for a Γ with inputs relative to the episode start, else ``{}``."""
+        if not getattr(self.observation, "needs_start", False):
+            return {}
+        if start is None:
+            raise ModelInputError("these models take the actuator angles relative to the "
+                                  "episode's first row: pass start, that (6,) feature row")
+        return {"start": np.repeat(check_array("start", start, (6,))[None], n, axis=0)}
+
     # --- batch, one episode -------------------------------------------------------------------
     def measure(self, features: np.ndarray, glance: np.ndarray | None = None
                 ) -> tuple[np.ndarray, np.ndarray]:
@@ -103,7 +112,8 @@ class ModelSet:
         features = check_array("features", features, (None, 6))
         windows = make_windows(features, self.window)
         g = self._glance(glance, features.shape[0])
-        z = self.observation.predict_windows(windows, g)
+        z = self.observation.predict_windows(windows, g, **self._start(features[0],
+                                                                       features.shape[0]))
         return z, diag_cov(self.critic.sigma_windows(windows, g))
 
     def motion(self, features: np.ndarray, action: np.ndarray,
@@ -130,12 +140,16 @@ class ModelSet:
         return delta, diag_cov(np.sqrt(var))
 
     # --- online, one step ---------------------------------------------------------------------
-    def measure_window(self, window: np.ndarray, glance: np.ndarray | None = None
-                       ) -> tuple[np.ndarray, np.ndarray]:
-        """(w, 6) last rows (oldest first, start padded with row 0) → (z (3,), R (3, 3))."""
+    def measure_window(self, window: np.ndarray, glance: np.ndarray | None = None,
+                       start: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(w, 6) last rows (oldest first, start padded with row 0) → (z (3,), R (3, 3)).
+
+        ``start``: the episode's first (6,) feature row, required when Γ takes inputs relative
+        to it (``observation.needs_start``).
+        """
         window = check_array("window", window, (self.window, 6))
         g = self._glance(glance, 1)
-        z = self.observation.predict_windows(window[None], g)[0]
+        z = self.observation.predict_windows(window[None], g, **self._start(start, 1))[0]
         return z, diag_cov(self.critic.sigma_windows(window[None], g))[0]
 
     def motion_step(self, window_prev: np.ndarray, features_now: np.ndarray,
@@ -163,14 +177,16 @@ class ModelSet:
         _check_torch(history, (None, self.history + 1, 6), "history")
         return torch.sqrt(self.transition.torch_predict(history, action)[1])
 
-    def torch_observe(self, window: torch.Tensor, glance: torch.Tensor | None = None
-                      ) -> torch.Tensor:
-        """Γ on (B, w, 6) windows [+ (B, 3) glance] → (B, 3)."""
+    def torch_observe(self, window: torch.Tensor, glance: torch.Tensor | None = None,
+                      start: torch.Tensor | None = None) -> torch.Tensor:
+        """Γ on (B, w, 6) windows [+ (B, 3) glance] [+ (B, 6) episode start rows] → (B, 3)."""
         _check_torch(window, (None, self.window, 6), "window")
         if self.feature_set.glance and glance is None:
             raise ModelInputError("these models need the glance: pass glance (B, 3)")
-        return self.observation.torch_predict(window, glance if self.feature_set.glance
-                                              else None)
+        g = glance if self.feature_set.glance else None
+        if getattr(self.observation, "needs_start", False):
+            return self.observation.torch_predict(window, g, start)
+        return self.observation.torch_predict(window, g)
 
     def torch_critic_sigma(self, window: torch.Tensor, glance: torch.Tensor | None = None
                            ) -> torch.Tensor:

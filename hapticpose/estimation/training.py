@@ -26,6 +26,7 @@ from hapticpose.estimation.metrics import CHI2_95_3DOF
 from hapticpose.estimation.models import ModelSet
 from hapticpose.estimation.motion import GammaDifferenceMotion, OdometryMotionPrior, motion_errors
 from hapticpose.estimation.observation import BACKENDS as OBSERVATION_BACKENDS
+from hapticpose.estimation.observation.neural import ANGLE_COLUMNS
 from hapticpose.estimation.transition import BACKENDS as TRANSITION_BACKENDS
 
 
@@ -53,6 +54,13 @@ class TrainConfig:
             validation) is kept.
         members: networks averaged in Γ (0: the backend's default; ignored by the GP).
         threads: torch threads for training (0: leave torch's default).
+        relative_angles: Γ takes the actuator angles relative to the episode's first row
+            (q − q_0 + training mean of q_0; MLP / LSTM only): removes the angle baseline that
+            drifts between recording sessions. On cyl30 validation (1-member LSTM, 3 seeds, two
+            splits) it cut position RMSE 13–15% and orientation 20–25%. Off by default because
+            prediction then needs the episode's first feature row (``start``), which the
+            control rollouts do not pass yet. The Γ-difference motion form is not measured
+            with it (odometry is kept).
         progress: progress bars on stderr.
     """
 
@@ -70,6 +78,7 @@ class TrainConfig:
     motion_forms: tuple[str, ...] = ("odometry", "gamma-difference")
     members: int = 0
     threads: int = 0
+    relative_angles: bool = False
     progress: bool = True
 
 
@@ -135,6 +144,11 @@ def train(cfg: TrainConfig, episodes: Sequence[Episode] | None = None
 
     t = time.perf_counter()
     kwargs = {"members": cfg.members} if cfg.members and cfg.observation != "gp" else {}
+    if cfg.relative_angles:
+        if cfg.observation == "gp":
+            raise TrainingError("relative angles are an option of the mlp and lstm observation "
+                                "models, not of the local GP")
+        kwargs["start_relative"] = ANGLE_COLUMNS
     obs = OBSERVATION_BACKENDS[cfg.observation](fs, cfg.window, **kwargs)
     _cap_epochs(obs, cfg.epochs)
     obs.fit(roles["train"], seed=cfg.seed, validation=roles["validation"],
@@ -165,7 +179,8 @@ def train(cfg: TrainConfig, episodes: Sequence[Episode] | None = None
                 progress=cfg.progress)
         odo.calibrate(roles["validation"])
         candidates["odometry"] = odo
-    if "gamma-difference" in cfg.motion_forms:
+    # Γ-difference rows carry no episode start, which a start-relative Γ needs.
+    if "gamma-difference" in cfg.motion_forms and not getattr(obs, "needs_start", False):
         gd = GammaDifferenceMotion(obs)
         gd.fit_variance(roles["train"][:20])
         gd.calibrate(roles["validation"])

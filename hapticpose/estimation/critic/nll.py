@@ -43,6 +43,7 @@ from hapticpose.estimation.observation.windows import (
     episode_poses,
     episode_windows,
     make_windows,
+    start_kwargs,
 )
 
 #: σ floors per axis (mm, mm, rad): a critic must never claim better than the tracker itself.
@@ -54,7 +55,8 @@ def residuals(observation: WindowObservationModel, episodes: Sequence[Episode]
     """Γ's errors on ``episodes``: (windows (N, w, 6), e = s − Γ (N, 3) θ wrapped, glance)."""
     windows = episode_windows(episodes, observation.window)
     glance = episode_glances(episodes) if observation.feature_set.glance else None
-    err = episode_poses(episodes) - observation.predict_windows(windows, glance)
+    err = episode_poses(episodes) - observation.predict_windows(
+        windows, glance, **start_kwargs(observation, episodes))
     err[:, 2] = wrap_angle(err[:, 2])
     return windows, err, glance
 

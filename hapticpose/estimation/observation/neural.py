@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 
 import numpy as np
 import torch
+from torch import nn
 
 from hapticpose.data.episode import Episode, wrap_angle
 from hapticpose.data.features import FeatureSet
@@ -21,12 +23,20 @@ from hapticpose.estimation.observation.nets import (
     to_tensor,
 )
 from hapticpose.estimation.observation.windows import (
+    ModelInputError,
     PoseCoder,
     Standardizer,
+    check_array,
     episode_glances,
     episode_poses,
+    episode_starts,
     episode_windows,
+    relative_to_start,
 )
+
+#: Feature columns of the ``start_relative`` option as `hapticpose train --relative-angles` sets
+#: it: the actuator angles q1, q2.
+ANGLE_COLUMNS = (0, 1)
 
 
 def encode_glance(glance: np.ndarray) -> np.ndarray:
@@ -39,12 +49,36 @@ def torch_encode_glance(glance: torch.Tensor) -> torch.Tensor:
     return torch.cat([glance[:, :2], torch.cos(glance[:, 2:3]), torch.sin(glance[:, 2:3])], -1)
 
 
+class _NeedsStart(nn.Module):
+    """Γ's ensemble behind a guard, for start-relative models.
+
+    Code that runs ``model.net`` directly passes raw windows without the episode's first row;
+    for a start-relative Γ that would give wrong poses silently, so the guard raises instead.
+    The ensemble itself is ``self.ensemble`` (saved under the same names as an unguarded one).
+    """
+
+    def __init__(self, ensemble: EnsembleNet):
+        super().__init__()
+        self.ensemble = ensemble
+
+    def forward(self, window: torch.Tensor, extra: torch.Tensor | None = None) -> torch.Tensor:
+        """Refuses: use ``predict_windows`` / ``torch_predict`` with ``start``."""
+        raise ModelInputError("this Γ takes the actuator angles relative to the episode's first "
+                              "row: call predict_windows / torch_predict with start=(N, 6), "
+                              "not its network directly")
+
+
 class NeuralObservationModel(WindowObservationModel):
     """Γ as a `WindowNet`; the output is [x̃, ỹ, cos θ, sin θ] (standardised position).
 
     With a glance set the network predicts the pose RELATIVE to the glance (s_t − s_0, θ wrapped)
     from the window and the glance, so it cannot simply memorise absolute poses of training
     episodes from the glance.
+
+    With ``start_relative`` columns (e.g. the actuator angles, `ANGLE_COLUMNS`) those inputs are
+    taken relative to the episode's first feature row, ``x − x_0 + base`` (``base`` the training
+    mean of x_0): the actuator-angle baseline drifts between recording sessions (a calibration
+    step, see the dataset README). Prediction then needs ``start``, the episode's first row.
     """
 
     backend = "neural"
@@ -53,15 +87,49 @@ class NeuralObservationModel(WindowObservationModel):
     default_members = 1
 
     def __init__(self, feature_set: FeatureSet, window: int = 5, net: NetConfig | None = None,
-                 fit: FitConfig | None = None, members: int | None = None):
+                 fit: FitConfig | None = None, members: int | None = None,
+                 start_relative: Sequence[int] = ()):
         super().__init__(feature_set, window)
         self.members = int(members or self.default_members)
         if self.members < 1:
             raise ValueError(f"members must be ≥ 1, got {self.members}")
+        self.start_relative = tuple(int(c) for c in start_relative)
+        if any(c < 0 or c > 5 for c in self.start_relative) or \
+                len(set(self.start_relative)) != len(self.start_relative):
+            raise ValueError(f"start_relative must be distinct feature columns 0..5, got "
+                             f"{self.start_relative}")
+        #: (len(start_relative),) training mean of the episodes' first rows in those columns.
+        self.start_base: np.ndarray | None = None
         self.net_config = net or dataclasses.replace(self.default_net)
         self.fit_config = fit or dataclasses.replace(self.default_fit)
         self.net: EnsembleNet | None = None
         self.coder: PoseCoder | None = None
+
+    @property
+    def needs_start(self) -> bool:
+        """Whether prediction needs the episode's first feature row (``start``)."""
+        return bool(self.start_relative)
+
+    def _ensemble(self) -> EnsembleNet:
+        return self.net.ensemble if isinstance(self.net, _NeedsStart) else self.net
+
+    def _set_net(self, ensemble: EnsembleNet) -> None:
+        self.net = _NeedsStart(ensemble).eval() if self.needs_start else ensemble.eval()
+
+    def _relative(self, windows, start):  # noqa: ANN001, ANN202 - numpy or torch
+        """Windows with the start-relative columns shifted (unchanged when there are none)."""
+        if not self.needs_start:
+            return windows
+        if start is None:
+            raise ModelInputError(
+                "this Γ was trained with the actuator angles relative to the episode's first row "
+                "(--relative-angles): pass start, the episode's first (6,) feature row per window")
+        if isinstance(start, np.ndarray) or not hasattr(start, "clone"):
+            start = check_array("start", start, (windows.shape[0], 6))
+        elif tuple(start.shape) != (windows.shape[0], 6):
+            raise ModelInputError(f"start must have shape ({windows.shape[0]}, 6), got "
+                                  f"{tuple(start.shape)}")
+        return relative_to_start(windows, start, self.start_relative, self.start_base)
 
     # --- targets ------------------------------------------------------------------------------
     def _targets(self, pose: np.ndarray, glance: np.ndarray | None) -> np.ndarray:
@@ -104,6 +172,10 @@ class NeuralObservationModel(WindowObservationModel):
     def _fit(self, episodes: list[Episode], validation: list[Episode], seed: int,
              progress: bool) -> None:
         windows = episode_windows(episodes, self.window)
+        if self.needs_start:
+            self.start_base = np.mean([ep.features[0, list(self.start_relative)]
+                                       for ep in episodes], axis=0)
+            windows = self._relative(windows, episode_starts(episodes))
         pose = episode_poses(episodes)
         glance = episode_glances(episodes) if self.feature_set.glance else None
         target = self._targets(pose, glance)
@@ -114,6 +186,8 @@ class NeuralObservationModel(WindowObservationModel):
         val = None
         if validation:
             vw = episode_windows(validation, self.window)
+            if self.needs_start:
+                vw = self._relative(vw, episode_starts(validation))
             vg = episode_glances(validation) if glance is not None else None
             val = [to_tensor(vw),
                    to_tensor(self.coder.encode(self._targets(episode_poses(validation), vg)))]
@@ -129,30 +203,50 @@ class NeuralObservationModel(WindowObservationModel):
                                      member_seed, progress=progress,
                                      label=f"observation {self.backend} {i + 1}/{self.members}"))
             nets.append(net)
-        self.net = EnsembleNet(nets).eval()
+        self._set_net(EnsembleNet(nets))
         self.info = {"members": self.members, "epochs": [h["epochs"] for h in hists],
                      "best_epoch": [h["best_epoch"] for h in hists],
                      "best_val_loss": [min(h["val_loss"]) if h["val_loss"] else None
                                        for h in hists]}
 
     # --- prediction ---------------------------------------------------------------------------
-    def predict_windows(self, windows: np.ndarray, glance: np.ndarray | None = None
-                        ) -> np.ndarray:
-        """(N, w, 6) [+ (N, 3)] → (N, 3) ``[x_mm, y_mm, θ_rad]``."""
+    def predict(self, features: np.ndarray, glance: np.ndarray | None = None) -> np.ndarray:
+        """Causal poses of one episode: (T, 6) features [+ (3,) glance] → (T, 3)."""
+        if not self.needs_start:
+            return super().predict(features, glance)
+        from hapticpose.estimation.observation.windows import make_windows
+
+        features = check_array("features", features, (None, 6))
+        g = None
+        if self.feature_set.glance:
+            if glance is None:
+                raise ModelInputError(f"feature set {self.feature_set.number} needs the glance")
+            g = np.repeat(check_array("glance", glance, (3,))[None], features.shape[0], axis=0)
+        start = np.repeat(features[:1], features.shape[0], axis=0)
+        return self.predict_windows(make_windows(features, self.window), g, start)
+
+    def predict_windows(self, windows: np.ndarray, glance: np.ndarray | None = None,
+                        start: np.ndarray | None = None) -> np.ndarray:
+        """(N, w, 6) [+ (N, 3) glance] [+ (N, 6) start] → (N, 3) ``[x_mm, y_mm, θ_rad]``.
+
+        ``start`` (the first feature row of each window's episode) is required by start-relative
+        models (`needs_start`) and ignored by the others.
+        """
         windows, glance = self.check_inputs(windows, glance)
+        windows = self._relative(windows, start)
         extra = None if glance is None else encode_glance(glance)
-        pose = self.coder.decode(run_batched(self.net, windows, extra))
+        pose = self.coder.decode(run_batched(self._ensemble(), windows, extra))
         if glance is not None:
             pose = pose + glance
             pose[:, 2] = wrap_angle(pose[:, 2])
         return pose
 
-    def torch_predict(self, windows: torch.Tensor, glance: torch.Tensor | None = None
-                      ) -> torch.Tensor:
-        """(B, w, 6) [+ (B, 3)] torch → (B, 3) torch, no grad; same numbers as numpy."""
+    def torch_predict(self, windows: torch.Tensor, glance: torch.Tensor | None = None,
+                      start: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, w, 6) [+ (B, 3)] [+ (B, 6) start] torch → (B, 3) torch, no grad; as numpy."""
         with torch.no_grad():
             extra = None if glance is None else torch_encode_glance(glance.float())
-            out = self.net(windows.float(), extra)
+            out = self._ensemble()(self._relative(windows.float(), start), extra)
             xy = out[:, :2] * torch.as_tensor(self.coder.xy_scale, dtype=out.dtype) + \
                 torch.as_tensor(self.coder.xy_mean, dtype=out.dtype)
             th = torch.atan2(out[:, 3], out[:, 2])
@@ -164,18 +258,25 @@ class NeuralObservationModel(WindowObservationModel):
 
     # --- persistence --------------------------------------------------------------------------
     def _state(self) -> tuple[dict, dict[str, np.ndarray]]:
-        arrays = {f"net.{k}": v.detach().cpu().numpy() for k, v in self.net.state_dict().items()}
+        arrays = {f"net.{k}": v.detach().cpu().numpy()
+                  for k, v in self._ensemble().state_dict().items()}
         arrays |= {f"coder.{k}": v for k, v in self.coder.to_arrays().items()}
         config = {"net": self.net_config.to_json(), "fit": dataclasses.asdict(self.fit_config),
                   "members": self.members}
+        if self.needs_start:
+            config["start_relative"] = list(self.start_relative)
+            arrays["start_base"] = np.asarray(self.start_base, dtype=np.float64)
         return config, arrays
 
     @classmethod
     def _from_state(cls, fs: FeatureSet, window: int, config: dict,
                     arrays: dict[str, np.ndarray]) -> NeuralObservationModel:
         members = int(config.get("members", 1))
+        # Saved before the start-relative option: no "start_relative" (raw inputs).
         model = cls(fs, window, NetConfig.from_json(config["net"]), FitConfig(**config["fit"]),
-                    members=members)
+                    members=members, start_relative=config.get("start_relative", ()))
+        if model.needs_start:
+            model.start_base = np.asarray(arrays["start_base"], np.float64)
         model.coder = PoseCoder.from_arrays(arrays, "coder.")
         if "members" not in config:
             # Saved before ensembles: one bare WindowNet under "net.".
@@ -188,9 +289,9 @@ class NeuralObservationModel(WindowObservationModel):
                           arrays[p + "in_scale"], 4, extra_mean if has_extra else None,
                           arrays[p + "extra_scale"] if has_extra else None)
                 for _ in range(members)]
-        model.net = EnsembleNet(nets)
+        ensemble = EnsembleNet(nets)
         state = {k[4:]: torch.as_tensor(v) for k, v in arrays.items() if k.startswith("net.")}
-        model.net.load_state_dict(state)
-        model.net.eval()
+        ensemble.load_state_dict(state)
+        model._set_net(ensemble)
         model.info = config.get("info", {})
         return model

@@ -59,6 +59,54 @@ def episode_glances(episodes: Sequence[Episode]) -> np.ndarray:
     return np.concatenate([np.repeat(ep.pose[:1], len(ep), axis=0) for ep in episodes], axis=0)
 
 
+def episode_starts(episodes: Sequence[Episode]) -> np.ndarray:
+    """The first feature row of each row's episode: (N, 6) (the start-relative Γ's reference)."""
+    return np.concatenate([np.repeat(ep.features[:1], len(ep), axis=0) for ep in episodes],
+                          axis=0)
+
+
+def start_kwargs(observation: object, episodes: Sequence[Episode]) -> dict[str, np.ndarray]:
+    """``{"start": episode_starts(episodes)}`` when Γ takes inputs relative to the episode start.
+
+    For callers of ``predict_windows`` over whole episodes (critic residuals, evaluation): the
+    other Γ backends take no ``start`` argument.
+    """
+    if getattr(observation, "needs_start", False):
+        return {"start": episode_starts(episodes)}
+    return {}
+
+
+def relative_to_start(windows: np.ndarray, start: np.ndarray, columns: Sequence[int],
+                      base: np.ndarray) -> np.ndarray:
+    """Replace ``columns`` of each window by ``x − x_start + base`` (numpy or torch).
+
+    The actuator angles' baseline drifts between sessions (cyl30: the first-row q rises by ~0.06
+    over the recording days for the same grasp); taking them relative to the episode's first row
+    removes it. ``base`` (the training mean of the first rows) keeps the inputs in the range the
+    input standardisation was fitted on.
+
+    Args:
+        windows: (N, w, 6) raw windows.
+        start: (N, 6) first feature row of each window's episode.
+        columns: feature columns (indices into the 6) to take relative.
+        base: (len(columns),) added back after the subtraction.
+
+    Returns:
+        (N, w, 6), a new array / tensor.
+    """
+    cols = list(columns)
+    if hasattr(windows, "clone"):  # torch
+        import torch
+
+        out = windows.clone()
+        b = torch.as_tensor(np.asarray(base), dtype=windows.dtype)
+        out[:, :, cols] = windows[:, :, cols] - start[:, None, cols].to(windows.dtype) + b
+        return out
+    out = np.array(windows, dtype=np.float64, copy=True)
+    out[:, :, cols] = out[:, :, cols] - np.asarray(start)[:, None, cols] + np.asarray(base)
+    return out
+
+
 def episode_poses(episodes: Sequence[Episode]) -> np.ndarray:
     """True poses of every row: (N, 3) [x_mm, y_mm, θ_rad]."""
     return np.concatenate([ep.pose for ep in episodes], axis=0)
