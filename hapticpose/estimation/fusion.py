@@ -290,6 +290,8 @@ class OnlineModelInputs:
         """Start an episode."""
         self.glance = check_glance(glance)
         self.window: np.ndarray | None = None
+        #: the episode's first usable feature row, for a Γ relative to it (``needs_start``)
+        self.start: np.ndarray | None = None
         self.last_time: float | None = None
         self.steps = 0
 
@@ -323,6 +325,7 @@ class OnlineModelInputs:
         delta = Q = None
         if self.window is None:
             self.window = np.repeat(features[None, :], self.window_len, axis=0)
+            self.start = np.array(features, dtype=np.float64)
             if not first:
                 delta, Q = np.zeros(3), unknown_Q
         else:
@@ -332,7 +335,9 @@ class OnlineModelInputs:
             delta[2] = wrap_angle(delta[2])
             Q = self.cfg.scale_motion(np.asarray(Q, dtype=np.float64)) * gap
             self.window = np.vstack([self.window[1:], features[None, :]])
-        z, R = self.models.measure_window(self.window, g)
+        needs_start = getattr(getattr(self.models, "observation", None), "needs_start", False)
+        z, R = self.models.measure_window(self.window, g,
+                                          **({"start": self.start} if needs_start else {}))
         return OnlineStep(np.asarray(z, dtype=np.float64),
                           np.asarray(R, dtype=np.float64) * self.cfg.measurement_scale,
                           delta, Q, gap)

@@ -20,6 +20,7 @@ class ObservationOnly(Filter):
     def __init__(self, models: Any):
         self.models = models
         self._window: np.ndarray | None = None
+        self._start: np.ndarray | None = None
         self._glance: np.ndarray | None = None
 
     @classmethod
@@ -39,6 +40,7 @@ class ObservationOnly(Filter):
     def reset(self, glance: np.ndarray | None = None) -> None:
         """Start a new episode."""
         self._window = None
+        self._start = None
         self._glance = None if glance is None else np.asarray(glance, dtype=np.float64)
 
     def step(self, features: np.ndarray, action: np.ndarray | None
@@ -47,6 +49,9 @@ class ObservationOnly(Filter):
         row = np.asarray(features, dtype=np.float64).reshape(1, 6)
         if self._window is None:
             self._window = np.repeat(row, self.models.window, axis=0)
+            self._start = row[0]  # the episode's first row, for a Γ relative to it
         else:
             self._window = np.vstack([self._window[1:], row])
+        if getattr(getattr(self.models, "observation", None), "needs_start", False):
+            return self.models.measure_window(self._window, self._glance, start=self._start)
         return self.models.measure_window(self._window, self._glance)
