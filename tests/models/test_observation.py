@@ -190,6 +190,37 @@ def test_fused_small_batch_path_equals_member_mean(episodes, backend, number):
     net.eval()
 
 
+@pytest.mark.parametrize("backend", ["mlp", "lstm"])
+@pytest.mark.parametrize("number", [7, 9])
+def test_bf16_kernel_matches_float32_members(episodes, backend, number):
+    """The large-batch bf16 kernel gives the members' mean to bf16 rounding, in chunks too."""
+    from hapticpose.estimation.observation.nets import BF16WindowKernel, run_batched
+    from hapticpose.estimation.observation.neural import encode_glance
+
+    fs = feature_set(number)
+    model = BACKENDS[backend](fs, 5, fit=FitConfig(epochs=2, batch_size=128), members=3)
+    model.fit(episodes[:6], seed=0)
+    net = model.net
+    ep = episodes[21]
+    windows = make_windows(ep.features, 5)
+    extra = encode_glance(np.repeat(ep.pose[:1], len(windows), 0)) if fs.glance else None
+    ref = run_batched(net, windows, extra)
+    kernel = net.bf16_kernel()
+    assert isinstance(kernel, BF16WindowKernel) and net.bf16_kernel() is kernel
+    kernel.chunk = 64                                   # several chunks and a ragged last one
+    fast = run_batched(net, windows, extra, precision="bfloat16")
+    err = np.abs(fast - ref)
+    scale = np.abs(ref).max()
+    assert err.max() < 0.03 * scale and np.sqrt((err ** 2).mean()) < 0.005 * scale
+    with pytest.raises(ValueError, match="window must have shape"):
+        kernel(torch.zeros((4, 3, 6)))
+    with pytest.raises(ValueError, match="precision"):
+        run_batched(net, windows, extra, precision="float16")
+    net.train()
+    assert net.bf16_kernel() is None and not net._fused
+    net.eval()
+
+
 def test_gp_glance_is_offset_not_kernel_input(episodes):
     """Sets 8/9: the local GP predicts the pose relative to the glance from the features only."""
     fs = feature_set(9)
