@@ -102,6 +102,8 @@ def _pytorch_mppi(model, goal: torch.Tensor, samples: int, horizon: int, low, hi
     buf = FeatureBuffer(length)
 
     def decide(f, mean, cov):  # noqa: ANN001, ANN202
+        if buf.empty:
+            model.begin_episode(f)
         buf.push(f)
         b = buf.tensor()
         with torch.inference_mode():

@@ -124,6 +124,16 @@ class ModelPredictiveController(Controller):
             return 0.0
         return support_penalty(features, *self.feature_band)
 
+    def push(self, features: np.ndarray) -> None:
+        """Append the newest (6,) feature row.
+
+        The first row of a reach also starts the episode in the models (a start-relative Γ
+        takes its inputs relative to it).
+        """
+        if self.buffer.empty:
+            self.model.begin_episode(features)
+        self.buffer.push(features)
+
     def uniform_actions(self, n: int, horizon: int) -> torch.Tensor:
         """(n, H, 2) actions uniform within the bounds."""
         u = torch.rand((n, horizon, 2), generator=self.generator)
@@ -186,7 +196,7 @@ class RandomShootingMPC(ModelPredictiveController):
     def act(self, features: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
         """See `Controller.act`."""
         self.check_belief(features, mean, cov)
-        self.buffer.push(features)
+        self.push(features)
         actions, costs = self.plan(self.buffer.tensor(), mean)
         return actions[int(torch.argmin(costs)), 0].numpy().astype(np.float64)
 

@@ -137,7 +137,7 @@ class CovarianceAwareMPC(ModelPredictiveController):
     def act(self, features: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
         """See `Controller.act`."""
         self.check_belief(features, mean, cov)
-        self.buffer.push(features)
+        self.push(features)
         actions = self.sample()
         costs = self.score(self.buffer.tensor(), actions, mean, cov)
         spread = torch.clamp(torch.median(costs) - costs.min(), min=1e-6)

@@ -46,6 +46,7 @@ class OpenLoop(Controller):
         rows = np.repeat(self.initial_features[None], length, axis=0)
         eye = np.eye(3)
         self.plan, self._next = [], 0
+        self.model.begin_episode(self.initial_features)
         for _ in range(self.max_steps):
             buf = torch.as_tensor(rows, dtype=torch.float32)
             with torch.inference_mode():

@@ -61,6 +61,13 @@ class RolloutModel(abc.ABC):
         """Γ in full float32 (for finite differences); defaults to `observe`."""
         return self.observe(window, glance)
 
+    def begin_episode(self, first_row: np.ndarray) -> None:  # noqa: B027 - optional hook
+        """Called by the controllers with the episode's first (6,) feature row.
+
+        Models whose Γ takes inputs relative to it (``--relative-angles``) keep it; the default
+        ignores it.
+        """
+
     @property
     def buffer_length(self) -> int:
         """Rows of feature history a rollout starts from: max(w, k + 1)."""
@@ -95,6 +102,26 @@ class ModelSetRolloutModel(RolloutModel):
         obs = getattr(models, "observation", None)
         # Neural Γ (net + pose coder) can be decoded in float32 after a bf16 network pass.
         self._net_observe = obs is not None and hasattr(obs, "net") and hasattr(obs, "coder")
+        self.needs_start = bool(getattr(obs, "needs_start", False))
+        self._start: torch.Tensor | None = None
+
+    def begin_episode(self, first_row: np.ndarray) -> None:
+        """See `RolloutModel.begin_episode` (kept when Γ is start-relative)."""
+        row = np.asarray(first_row, dtype=np.float32)
+        if row.shape != (6,):
+            raise ValueError(f"first_row must have shape (6,), got {row.shape}")
+        self._start = torch.as_tensor(row)
+
+    def _start_rows(self, n: int) -> dict[str, torch.Tensor]:
+        """``{"start": (n, 6)}`` for a start-relative Γ, else ``{}``."""
+        if not self.needs_start:
+            return {}
+        if self._start is None:
+            from hapticpose.estimation.observation.windows import ModelInputError
+
+            raise ModelInputError("this Γ takes the actuator angles relative to the episode's "
+                                  "first row: call begin_episode(first_row) before observing")
+        return {"start": self._start.expand(n, 6)}
 
     def _autocast(self):  # noqa: ANN202
         return torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16)
@@ -133,26 +160,32 @@ class ModelSetRolloutModel(RolloutModel):
         if self.bf16 and self._net_observe:
             return self._observe_bf16(window, glance if self.uses_glance else None)
         with self._autocast():
-            if self.uses_glance:
-                return self.models.torch_observe(window, glance).float()
-            return self.models.torch_observe(window).float()
+            g = glance if self.uses_glance else None
+            return self.models.torch_observe(window, g, **self._start_rows(len(window))).float()
 
     def observe_float32(self, window: torch.Tensor, glance: torch.Tensor | None = None
                         ) -> torch.Tensor:
         """See `RolloutModel.observe_float32` (no autocast)."""
         with torch.no_grad():
-            if self.uses_glance:
-                return self.models.torch_observe(window, glance).float()
-            return self.models.torch_observe(window).float()
+            g = glance if self.uses_glance else None
+            return self.models.torch_observe(window, g, **self._start_rows(len(window))).float()
 
     def _observe_bf16(self, window: torch.Tensor, glance: torch.Tensor | None) -> torch.Tensor:
         from hapticpose.estimation.observation.neural import torch_encode_glance
 
         obs = self.models.observation
+        net = obs._ensemble() if hasattr(obs, "_ensemble") else obs.net
         with torch.no_grad():
             extra = None if glance is None else torch_encode_glance(glance.float())
-            with self._autocast():
-                out = obs.net(window.float(), extra)
+            window = window.float()
+            if self.needs_start:
+                window = obs._relative(window, self._start_rows(len(window))["start"])
+            kernel = net.bf16_kernel() if hasattr(net, "bf16_kernel") else None
+            if kernel is not None and len(window) > getattr(net, "fused_max_batch", 16):
+                out = kernel(window, extra)
+            else:
+                with self._autocast():
+                    out = net(window, extra)
             out = out.float()
             # Γ's decoding (NeuralObservationModel.torch_predict), kept in float32.
             xy = out[:, :2] * torch.as_tensor(obs.coder.xy_scale, dtype=torch.float32) + \

@@ -134,3 +134,34 @@ def test_dense_layer_fused_path_matches_addmm():
         plain(x)                                  # float32 input to a bf16 layer
     with pytest.raises(ValueError, match="weight"):
         DenseLayer(w, b[:3], True)
+
+
+def test_rollout_model_passes_the_episode_start_to_a_start_relative_gamma():
+    """MPC rollouts of a --relative-angles set: float32, bf16 and the controller's first push."""
+    from hapticpose.control.mpc import MPCConfig, RandomShootingMPC
+    from hapticpose.control.rollout import ModelSetRolloutModel
+    from hapticpose.estimation.observation.windows import ModelInputError, make_windows
+    from hapticpose.estimation.training import TrainConfig, train
+    from tests.models.test_start_relative import synthetic_episodes
+
+    eps = synthetic_episodes(n=24, rows=30, seed=8)
+    models, _ = train(TrainConfig(features=7, observation="lstm", epochs=2, members=3,
+                                  relative_angles=True, progress=False), episodes=eps)
+    ep = eps[2]
+    windows = torch.as_tensor(make_windows(ep.features, 5), dtype=torch.float32)
+    start = torch.tensor(ep.features[:1], dtype=torch.float32).expand(len(windows), 6)
+    ref = models.torch_observe(windows, start=start)
+    for bf16 in (False, True):
+        model = ModelSetRolloutModel(models, bf16=bf16)
+        with pytest.raises(ModelInputError, match="begin_episode"):
+            model.observe(windows)
+        model.begin_episode(ep.features[0])
+        big = torch.cat([windows] * 3)                      # > fused_max_batch: bf16 kernel
+        out = model.observe(big)[:len(windows)]
+        tol = 1e-4 if not bf16 else 0.5                     # mm; bf16 rounding
+        assert float((out[:, :2] - ref[:, :2]).abs().max()) < tol
+    ctrl = RandomShootingMPC(ModelSetRolloutModel(models), MPCConfig(samples=16, horizon=3),
+                             np.array([-0.015, -0.015]), np.array([0.02, 0.02]))
+    ctrl.reset(ep.pose[0, :2] + 5.0)
+    ctrl.act(ep.features[0], ep.pose[0], np.eye(3))
+    np.testing.assert_array_equal(ctrl.model._start.numpy(), ep.features[0].astype(np.float32))
