@@ -168,7 +168,7 @@ def bench_models(models_dir: str) -> dict[str, tuple[float, float]]:
     w = np.repeat(ep.features[:1], models.window, axis=0)
     start, cpu = time.perf_counter(), time.process_time()
     for t in range(1, 201):
-        models.measure_window(w, None)
+        models.measure_window(w, None, start=ep.features[0])
         models.motion_step(w, ep.features[t], ep.action[t - 1])
     out["models_online_ms_per_step"] = (1e3 * (time.perf_counter() - start) / 200,
                                         1e3 * (time.process_time() - cpu) / 200)

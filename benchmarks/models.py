@@ -29,6 +29,17 @@ def _time_per_call(fn, n: int) -> float:  # noqa: ANN001
     return (time.perf_counter() - t0) / n
 
 
+def _median_time(fn, n: int) -> float:  # noqa: ANN001
+    """Median seconds per call over ``n`` calls after one warm-up (the box's speed varies)."""
+    fn()
+    times = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
 def main() -> None:
     """Run every measurement and print it."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -46,7 +57,7 @@ def main() -> None:
     from hapticpose.data import DEFAULT_DATA_DIR, SplitConfig, feature_set, split_episodes
     from hapticpose.estimation.motion import GammaDifferenceMotion, motion_errors
     from hapticpose.estimation.observation import LocalGPObservationModel
-    from hapticpose.estimation.observation.windows import episode_windows
+    from hapticpose.estimation.observation.windows import episode_starts, episode_windows
     from hapticpose.estimation.training import TrainConfig, load_training_episodes, train
     from hapticpose.estimation.transition import BACKENDS as TRANSITION_BACKENDS
     from hapticpose.estimation.transition import transition_samples
@@ -85,34 +96,69 @@ def main() -> None:
     roles = split_episodes(eps, SplitConfig(by="episode", seed=args.seed))
     test = roles["test"]
     wins = episode_windows(test, models.window)
+    starts = episode_starts(test)
+    row0 = test[0].features[0]
+    needs_start = getattr(models.observation, "needs_start", False)
+
+    def start_of(rows: np.ndarray) -> dict:
+        return {"start": torch.as_tensor(rows, dtype=torch.float32)} if needs_start else {}
+
     torch.set_num_threads(1)
     one = torch.as_tensor(wins[:1])
-    report["lstm_batch1_ms"] = 1e3 * _time_per_call(lambda: models.torch_observe(one), 500)
-    report["measure_window_ms"] = 1e3 * _time_per_call(lambda: models.measure_window(wins[7]),
-                                                       300)
+    s1 = start_of(starts[:1])
+    report["lstm_batch1_ms"] = 1e3 * _time_per_call(lambda: models.torch_observe(one, **s1),
+                                                    500)
+    report["measure_window_ms"] = 1e3 * _time_per_call(
+        lambda: models.measure_window(wins[7], start=row0), 300)
     report["motion_step_ms"] = 1e3 * _time_per_call(
         lambda: models.motion_step(wins[7], test[0].features[8], test[0].action[7]), 300)
     torch.set_num_threads(2)
-    big = torch.as_tensor(np.concatenate([wins] * max(1, 100000 // len(wins)))[:100000])
-    dt = _time_per_call(lambda: models.torch_observe(big), 3)
+    reps = max(1, 100000 // len(wins) + 1)
+    big = torch.as_tensor(np.concatenate([wins] * reps)[:100000])
+    big_start = np.concatenate([starts] * reps)[:100000]
+    sb = start_of(big_start)
+    dt = _median_time(lambda: models.torch_observe(big, **sb), 5)
     report["lstm_batched_steps_per_s"] = big.shape[0] / dt
     print(f"LSTM Γ batch 1 (1 thread): {report['lstm_batch1_ms']:.3f} ms/step; "
           f"measure_window (Γ + critic): {report['measure_window_ms']:.3f} ms; "
-          f"motion_step: {report['motion_step_ms']:.3f} ms; batched 100k windows (2 threads): "
-          f"{report['lstm_batched_steps_per_s']:.0f} steps/s")
-    net = getattr(models.observation, "net", None)
+          f"motion_step: {report['motion_step_ms']:.3f} ms; batched 100k windows (2 threads, "
+          f"float32, median of 5): {report['lstm_batched_steps_per_s']:.0f} steps/s")
+    obs = models.observation
+    if hasattr(obs, "predict_windows") and hasattr(obs, "coder"):
+        from hapticpose.estimation.observation.nets import run_batched
+
+        ens = obs._ensemble() if hasattr(obs, "_ensemble") else obs.net
+        rel = obs._relative(big.numpy(), big_start) if needs_start else big.numpy()
+        kernel = ens.bf16_kernel() if hasattr(ens, "bf16_kernel") else None
+        if kernel is not None:
+            dt = _median_time(lambda: run_batched(ens, rel, precision="bfloat16"), 5)
+            report["lstm_batched_bf16_steps_per_s"] = big.shape[0] / dt
+            # what bf16 costs in accuracy: the same test windows both ways, decoded to mm
+            n = len(wins)
+            f32 = obs.coder.decode(run_batched(ens, rel[:n]))
+            b16 = obs.coder.decode(run_batched(ens, rel[:n], precision="bfloat16"))
+            diff = np.hypot(*(f32[:, :2] - b16[:, :2]).T)
+            report["bf16_vs_float32_mm"] = {"rms": float(np.sqrt(np.mean(diff ** 2))),
+                                            "max": float(diff.max())}
+            print(f"  bf16 kernel (run_batched(..., precision='bfloat16'), 2 threads, median of "
+                  f"5): {report['lstm_batched_bf16_steps_per_s']:.0f} steps/s; on the {n} test "
+                  f"windows it moves Γ by {report['bf16_vs_float32_mm']['rms']:.3f} mm RMS, "
+                  f"{report['bf16_vs_float32_mm']['max']:.3f} mm max")
+    net = ens if hasattr(obs, "coder") else getattr(obs, "net", None)
     if net is not None and len(getattr(net, "members", ())) > 1:
         from hapticpose.estimation.observation.nets import EnsembleNet
 
         single = EnsembleNet([net.members[0]]).eval()
+        one_rel = torch.as_tensor(rel[:1], dtype=torch.float32)
+        big_rel = torch.as_tensor(rel, dtype=torch.float32)
         torch.set_num_threads(1)
         with torch.no_grad():
             report["lstm_1member_batch1_ms"] = 1e3 * _time_per_call(
-                lambda: single(one.float()), 500)
+                lambda: single(one_rel), 500)
             torch.set_num_threads(2)
-            dt = _time_per_call(lambda: single(big.float()), 3)
+            dt = _median_time(lambda: single(big_rel), 5)
         report["lstm_1member_batched_steps_per_s"] = big.shape[0] / dt
-        print(f"  the same Γ with 1 of its {len(net.members)} members (network only): "
+        print(f"  the same Γ with 1 of its {len(net.members)} members (network only, float32): "
               f"{report['lstm_1member_batch1_ms']:.3f} ms/step at batch 1, "
               f"{report['lstm_1member_batched_steps_per_s']:.0f} steps/s batched")
 
@@ -130,9 +176,11 @@ def main() -> None:
           f"{report['gp_batch1_ms_per_query']:.2f} ms/query at batch 1, "
           f"{report['gp_batched_ms_per_query']:.3f} ms/query batched")
 
-    gd = GammaDifferenceMotion(models.observation)
-    gd.fit_variance(roles["train"][:20])
-    gd.calibrate(roles["validation"])
+    gd = None
+    if not needs_start:          # Γ-difference rows carry no episode start (see train())
+        gd = GammaDifferenceMotion(models.observation)
+        gd.fit_variance(roles["train"][:20])
+        gd.calibrate(roles["validation"])
     forms = {"odometry": models.motion_prior if models.motion_prior.form == "odometry" else None,
              "gamma-difference": gd}
     report["motion_test"] = {}

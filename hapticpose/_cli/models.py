@@ -22,11 +22,15 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="networks averaged in an MLP/LSTM Γ (0: the backend's default, 3); "
                         "1 is about 3x faster to train and to run batched, about 5%% less "
                         "accurate")
-    p.add_argument("--relative-angles", action="store_true",
-                   help="MLP/LSTM Γ takes the actuator angles relative to the episode's first "
-                        "row (removes the angle baseline that drifts between sessions; "
-                        "cyl30 validation: about 14%% less position error); prediction then "
-                        "needs that row, which the control rollouts do not pass yet")
+    angles = p.add_mutually_exclusive_group()
+    angles.add_argument("--relative-angles", dest="relative_angles", action="store_const",
+                        const=True, default=None,
+                        help="MLP/LSTM Γ takes the actuator angles relative to the episode's "
+                             "first row (the default for mlp and lstm: removes the angle "
+                             "baseline that drifts between sessions; cyl30 validation: about "
+                             "14%% less position error)")
+    angles.add_argument("--raw-angles", dest="relative_angles", action="store_const",
+                        const=False, help="feed Γ the raw actuator angles (the paper's input)")
     p.add_argument("--out", required=True, metavar="DIR")
     p.set_defaults(func=_train)
 

@@ -57,10 +57,10 @@ class TrainConfig:
         relative_angles: Γ takes the actuator angles relative to the episode's first row
             (q − q_0 + training mean of q_0; MLP / LSTM only): removes the angle baseline that
             drifts between recording sessions. On cyl30 validation (1-member LSTM, 3 seeds, two
-            splits) it cut position RMSE 13–15% and orientation 20–25%. Off by default because
-            prediction then needs the episode's first feature row (``start``), which the
-            control rollouts do not pass yet. The Γ-difference motion form is not measured
-            with it (odometry is kept).
+            splits) it cut position RMSE 13–15% and orientation 20–25%. ``None`` (default):
+            on for the MLP and LSTM, off for the local GP. Prediction then needs the episode's
+            first feature row (``start``; the estimators and controllers keep it). The
+            Γ-difference motion form is not measured with it (odometry is kept).
         progress: progress bars on stderr.
     """
 
@@ -78,7 +78,7 @@ class TrainConfig:
     motion_forms: tuple[str, ...] = ("odometry", "gamma-difference")
     members: int = 0
     threads: int = 0
-    relative_angles: bool = False
+    relative_angles: bool | None = None
     progress: bool = True
 
 
@@ -144,7 +144,10 @@ def train(cfg: TrainConfig, episodes: Sequence[Episode] | None = None
 
     t = time.perf_counter()
     kwargs = {"members": cfg.members} if cfg.members and cfg.observation != "gp" else {}
-    if cfg.relative_angles:
+    relative = cfg.relative_angles if cfg.relative_angles is not None else \
+        cfg.observation != "gp"
+    cfg = dataclasses.replace(cfg, relative_angles=relative)     # the report says which
+    if relative:
         if cfg.observation == "gp":
             raise TrainingError("relative angles are an option of the mlp and lstm observation "
                                 "models, not of the local GP")

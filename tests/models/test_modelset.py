@@ -38,7 +38,7 @@ def test_api_shapes_and_online_matches_batch(trained):
     assert np.all(np.linalg.eigvalsh(r) > 0) and np.all(np.linalg.eigvalsh(q) > 0)
     win = make_windows(ep.features, models.window)
     for t in (0, 1, 7, len(ep) - 2):
-        zt, rt = models.measure_window(win[t])
+        zt, rt = models.measure_window(win[t], start=ep.features[0])
         np.testing.assert_allclose(zt, z[t], atol=1e-4)
         np.testing.assert_allclose(rt, r[t], rtol=1e-4)
         dt, qt = models.motion_step(win[t], ep.features[t + 1], ep.action[t])
@@ -59,7 +59,9 @@ def test_torch_functions_agree_with_numpy(trained):
     ep = eps[2]
     win = make_windows(ep.features, models.window)
     z, r = models.measure(ep.features)
-    np.testing.assert_allclose(models.torch_observe(torch.as_tensor(win)).numpy(), z, atol=1e-4)
+    start = torch.tensor(np.repeat(ep.features[:1], len(win), 0))
+    np.testing.assert_allclose(models.torch_observe(torch.as_tensor(win), start=start).numpy(),
+                               z, atol=1e-4)
     sig = models.torch_critic_sigma(torch.as_tensor(win)).numpy()
     np.testing.assert_allclose(sig ** 2, np.einsum("tii->ti", r), rtol=1e-4)
     hist = make_windows(ep.features, models.history + 1)
@@ -172,7 +174,8 @@ def test_glance_set_requires_glance(tmp_path):
     assert z.shape == (len(ep), 3)
     win = make_windows(ep.features, 5)
     g = torch.as_tensor(np.repeat(ep.pose[:1], len(ep), 0))
-    np.testing.assert_allclose(models.torch_observe(torch.as_tensor(win), g).numpy(), z,
+    start = torch.tensor(np.repeat(ep.features[:1], len(ep), 0))
+    np.testing.assert_allclose(models.torch_observe(torch.as_tensor(win), g, start).numpy(), z,
                                atol=1e-4)
     loaded = ModelSet.load(tmp_path / "g")
     np.testing.assert_array_equal(loaded.measure(ep.features, ep.pose[0])[0], z)
