@@ -231,3 +231,17 @@ def test_gp_glance_is_offset_not_kernel_input(episodes):
     shifted = ep.pose[0] + np.array([5.0, -3.0, 0.0])
     np.testing.assert_allclose(model.predict(ep.features, shifted)[:, :2],
                                model.predict(ep.features, ep.pose[0])[:, :2] + [5.0, -3.0])
+
+
+def test_wide_kernel_in_float32_equals_the_members(episodes):
+    """With dtype float32 the wide kernel is the members' mean to float rounding."""
+    from hapticpose.estimation.observation.nets import BF16WindowKernel
+
+    model = BACKENDS["lstm"](feature_set(7), 5, fit=FitConfig(epochs=1, batch_size=128),
+                             members=3)
+    model.fit(episodes[:4], seed=1)
+    win = torch.as_tensor(make_windows(episodes[9].features, 5), dtype=torch.float32)
+    kernel = BF16WindowKernel(list(model.net.members), dtype=torch.float32)
+    with torch.no_grad():
+        loop = torch.stack([m(win) for m in model.net.members]).mean(0)
+    np.testing.assert_allclose(kernel(win).numpy(), loop.numpy(), rtol=1e-5, atol=1e-5)

@@ -290,12 +290,15 @@ class BF16WindowKernel:
         members: `WindowNet` members with identical inputs (1-layer LSTM or MLP, Linear/ReLU/
             Dropout heads).
         chunk: rows per pass.
+        dtype: working dtype; ``torch.float32`` gives the members' float32 numbers (tests, and
+            batch-1 use, where it is ~0.18 ms against 0.31 for the fused ``nn.LSTM``).
     """
 
-    def __init__(self, members: Sequence[WindowNet], chunk: int = 2048):
+    def __init__(self, members: Sequence[WindowNet], chunk: int = 2048,
+                 dtype: torch.dtype = torch.bfloat16):
         from hapticpose.estimation.dense import DenseLayer, block_diagonal
 
-        bf = torch.bfloat16
+        bf = self.dtype = dtype
         first = members[0]
         e = len(members)
         self.chunk = int(chunk)
@@ -382,7 +385,7 @@ class BF16WindowKernel:
         return outs[0] if len(outs) == 1 else torch.cat(outs)
 
     def _forward(self, window: torch.Tensor, extra: torch.Tensor | None) -> torch.Tensor:
-        bf = torch.bfloat16
+        bf = self.dtype
         z = (window.float().index_select(-1, self.columns) - self.in_mean) / self.in_scale
         if self.lstm_hidden:
             z = z.to(bf)
