@@ -128,6 +128,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--samples", type=int, default=1000)
     p.add_argument("--horizon", type=int, default=10)
     p.add_argument("--steps", type=int, default=40)
+    p.add_argument("--rounds", type=int, default=5,
+                   help="rounds; each runs every controller for --steps steps, in turn")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--fp32", action="store_true", help="float32 networks (default bf16 autocast)")
@@ -155,9 +157,10 @@ def main(argv: list[str] | None = None) -> int:
     m, h = args.samples, args.horizon
 
     rows: list[tuple[str, str, list, list]] = []     # (Γ mode, name, wall ms, CPU ms)
+    per_round: dict[tuple[str, str], list[float]] = {}  # median wall ms of each round
     est_only = []
     for mode in args.gamma.split(","):
-        ctrls = {
+        deciders = {
             "MPC-Critic (ours, random shooting)": RandomShootingMPC(
                 model, MPCConfig(samples=m, horizon=h, w1=0.8, w2=0.2, gamma=mode,
                                  seed=args.seed), low, high),
@@ -165,26 +168,34 @@ def main(argv: list[str] | None = None) -> int:
                 model, MPCCovConfig(samples=m, horizon=h, gamma=mode, seed=args.seed),
                 low, high),
         }
-        for name, c in ctrls.items():
-            c.reset(goal)
-            total, est, cpu = _time_loop(estimator, c.act, episode, args.steps)
-            rows.append((mode, name, total, cpu))
-            est_only += est
         try:
-            decide = _pytorch_mppi(model, torch.as_tensor(goal, dtype=torch.float32), m, h, low,
-                                   high, args.seed, gamma=mode)
+            deciders["pytorch_mppi MPPI (MPC-Critic cost)"] = _pytorch_mppi(
+                model, torch.as_tensor(goal, dtype=torch.float32), m, h, low, high, args.seed,
+                gamma=mode)
         except ImportError:
             print("pytorch_mppi not installed: pip install pytorch_mppi", file=sys.stderr)
-            continue
-        total, est, cpu = _time_loop(estimator, decide, episode, args.steps)
-        rows.append((mode, "pytorch_mppi MPPI (MPC-Critic cost)", total, cpu))
-        est_only += est
+        timed: dict[str, tuple[list, list]] = {name: ([], []) for name in deciders}
+        # Rounds interleave the controllers: this box's speed drifts by ±30-50 % over tens of
+        # seconds, and a ratio is only meaningful between runs that saw the same conditions.
+        for _ in range(args.rounds):
+            for name, d in deciders.items():
+                if hasattr(d, "reset"):
+                    d.reset(goal)
+                total, est, cpu = _time_loop(estimator, getattr(d, "act", d), episode,
+                                             args.steps)
+                timed[name][0].extend(total)
+                timed[name][1].extend(cpu)
+                per_round.setdefault((mode, name), []).append(statistics.median(total))
+                est_only += est
+        for name, (total, cpu) in timed.items():
+            rows.append((mode, name, total, cpu))
 
     import os
 
     print(f"one control step, m = {m}, H = {h}, estimator '{args.estimator}' update included, "
           f"torch threads {args.threads}, {'float32' if args.fp32 else 'bf16 autocast'} networks,"
-          f" {args.steps} steps of '{episode.name}', load average {os.getloadavg()[0]:.1f}")
+          f" {args.rounds} rounds × {args.steps} steps of '{episode.name}', load average "
+          f"{os.getloadavg()[0]:.1f}")
     print(f"  estimator update alone: median {statistics.median(est_only):.2f} ms wall")
     print(f"  {'Γ':6s} {'controller':40s} {'wall med':>9s} {'wall p90':>9s} {'CPU med':>8s}  "
           "target ≤ 20 ms")
@@ -198,10 +209,15 @@ def main(argv: list[str] | None = None) -> int:
         if not ref:
             continue
         ref_t, ref_c = statistics.median(ref[0][2]), statistics.median(ref[0][3])
+        ref_rounds = per_round[(mode, ref[0][1])]
         for _, name, t, c in (r for r in rows if r[0] == mode and r is not ref[0]):
+            ratios = [a / b for a, b in zip(ref_rounds, per_round[(mode, name)], strict=True)]
             print(f"  Γ {mode}: speed-up of {name} over pytorch_mppi: "
                   f"{ref_t / statistics.median(t):.2f}× wall, {ref_c / statistics.median(c):.2f}× "
-                  "CPU (target ≥ 1.5×)")
+                  f"CPU; per round {min(ratios):.2f}–{max(ratios):.2f}× (target ≥ 1.5×)")
+    print("  per-round medians (wall ms): " + "; ".join(
+        f"{name.split(' (')[0]} [{mode}] " + ", ".join(f"{v:.1f}" for v in vals)
+        for (mode, name), vals in per_round.items()))
     return 0
 
 

@@ -421,9 +421,13 @@ class GammaLinearization:
     base: torch.Tensor
 
     def __call__(self, windows: torch.Tensor) -> torch.Tensor:
-        """(B, w, 6) windows → (B, 3) linearised Γ (one (B, 6w) × (6w, 3) matmul)."""
-        d = (windows - self.base).reshape(windows.shape[0], -1)
-        return self.pose + d @ self.jacobian.reshape(3, -1).T
+        """(B, w, 6) windows → (B, 3) linearised Γ (one (B, 6w) × (6w, 3) ``addmm``).
+
+        ``pose + (W − base)·J = (pose − base·J) + W·J``: no (B, w, 6) difference is formed.
+        """
+        jac = self.jacobian.reshape(3, -1).T                                   # (6w, 3)
+        offset = self.pose - self.base.reshape(-1) @ jac
+        return torch.addmm(offset, windows.reshape(windows.shape[0], -1), jac)
 
     @property
     def newest_row(self) -> torch.Tensor:
@@ -525,7 +529,9 @@ def rollout(model: RolloutModel, buffer: torch.Tensor, actions: torch.Tensor,
         else:
             pose = gamma(windows.float()).reshape(m, horizon, 3)
         if with_critic:
-            sigma = _chunked(model.critic_sigma, windows, g).reshape(m, horizon, 3)
+            # the critic is an MLP: one call on all m × H windows (chunks only added op
+            # overhead: 2.5 vs 3.7 ms at 10,000 windows)
+            sigma = model.critic_sigma(windows, g).reshape(m, horizon, 3)
         else:
             sigma = torch.zeros((m, horizon, 3), dtype=buffer.dtype)
     return RolloutResult(features=traj[:, length:], pose=pose, sigma=sigma, feature_var=var)
