@@ -129,21 +129,19 @@ def main() -> None:
 
         ens = obs._ensemble() if hasattr(obs, "_ensemble") else obs.net
         rel = obs._relative(big.numpy(), big_start) if needs_start else big.numpy()
-        kernel = ens.bf16_kernel() if hasattr(ens, "bf16_kernel") else None
-        if kernel is not None:
-            dt = _median_time(lambda: run_batched(ens, rel, precision="bfloat16"), 5)
-            report["lstm_batched_bf16_steps_per_s"] = big.shape[0] / dt
-            # what bf16 costs in accuracy: the same test windows both ways, decoded to mm
-            n = len(wins)
-            f32 = obs.coder.decode(run_batched(ens, rel[:n]))
-            b16 = obs.coder.decode(run_batched(ens, rel[:n], precision="bfloat16"))
-            diff = np.hypot(*(f32[:, :2] - b16[:, :2]).T)
-            report["bf16_vs_float32_mm"] = {"rms": float(np.sqrt(np.mean(diff ** 2))),
-                                            "max": float(diff.max())}
-            print(f"  bf16 kernel (run_batched(..., precision='bfloat16'), 2 threads, median of "
-                  f"5): {report['lstm_batched_bf16_steps_per_s']:.0f} steps/s; on the {n} test "
-                  f"windows it moves Γ by {report['bf16_vs_float32_mm']['rms']:.3f} mm RMS, "
-                  f"{report['bf16_vs_float32_mm']['max']:.3f} mm max")
+        dt = _median_time(lambda: run_batched(ens, rel, precision="bfloat16"), 5)
+        report["lstm_batched_bf16_steps_per_s"] = big.shape[0] / dt
+        # what bf16 costs in accuracy: the same test windows both ways, decoded to mm
+        n = len(wins)
+        f32 = obs.coder.decode(run_batched(ens, rel[:n]))
+        b16 = obs.coder.decode(run_batched(ens, rel[:n], precision="bfloat16"))
+        diff = np.hypot(*(f32[:, :2] - b16[:, :2]).T)
+        report["bf16_vs_float32_mm"] = {"rms": float(np.sqrt(np.mean(diff ** 2))),
+                                        "max": float(diff.max())}
+        print(f"  bf16 path (run_batched(..., precision='bfloat16'), 2 threads, median of 5): "
+              f"{report['lstm_batched_bf16_steps_per_s']:.0f} steps/s; on the {n} test windows "
+              f"it moves Γ by {report['bf16_vs_float32_mm']['rms']:.3f} mm RMS, "
+              f"{report['bf16_vs_float32_mm']['max']:.3f} mm max")
     net = ens if hasattr(obs, "coder") else getattr(obs, "net", None)
     if net is not None and len(getattr(net, "members", ())) > 1:
         from hapticpose.estimation.observation.nets import EnsembleNet

@@ -180,12 +180,8 @@ class ModelSetRolloutModel(RolloutModel):
             window = window.float()
             if self.needs_start:
                 window = obs._relative(window, self._start_rows(len(window))["start"])
-            kernel = net.bf16_kernel() if hasattr(net, "bf16_kernel") else None
-            if kernel is not None and len(window) > getattr(net, "fused_max_batch", 16):
-                out = kernel(window, extra)
-            else:
-                with self._autocast():
-                    out = net(window, extra)
+            with self._autocast():
+                out = net(window, extra)
             out = out.float()
             # Γ's decoding (NeuralObservationModel.torch_predict), kept in float32.
             xy = out[:, :2] * torch.as_tensor(obs.coder.xy_scale, dtype=torch.float32) + \

@@ -156,7 +156,7 @@ def test_rollout_model_passes_the_episode_start_to_a_start_relative_gamma():
         with pytest.raises(ModelInputError, match="begin_episode"):
             model.observe(windows)
         model.begin_episode(ep.features[0])
-        big = torch.cat([windows] * 3)                      # > fused_max_batch: bf16 kernel
+        big = torch.cat([windows] * 3)                      # > fused_max_batch
         out = model.observe(big)[:len(windows)]
         tol = 1e-4 if not bf16 else 0.5                     # mm; bf16 rounding
         assert float((out[:, :2] - ref[:, :2]).abs().max()) < tol

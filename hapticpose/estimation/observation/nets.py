@@ -153,28 +153,14 @@ class EnsembleNet(nn.Module):
         self._fused.clear()
         return super().load_state_dict(*args, **kwargs)
 
-    def bf16_kernel(self) -> BF16WindowKernel | None:
-        """The members as a `BF16WindowKernel` (large-batch bf16 path), built once per eval."""
-        if self.training:
-            return None
-        for k in self._fused:
-            if isinstance(k, BF16WindowKernel):
-                return k
-        kernel = BF16WindowKernel.try_build(self)
-        if kernel is not None:
-            self._fused.append(kernel)
-        return kernel
-
     def forward(self, window: torch.Tensor, extra: torch.Tensor | None = None) -> torch.Tensor:
         """(B, w, 6) [+ (B, e)] → (B, out_dim), the members' mean."""
         if (not self.training and len(self.members) > 1
                 and window.shape[0] <= self.fused_max_batch):
-            fused = [k for k in self._fused if not isinstance(k, BF16WindowKernel)]
-            if not fused:
-                fused = [FusedWindowEnsemble.try_build(list(self.members))]
-                self._fused.append(fused[0])
-            if fused[0] is not None:
-                return fused[0](window, extra)
+            if not self._fused:
+                self._fused.append(FusedWindowEnsemble.try_build(list(self.members)))
+            if self._fused[0] is not None:
+                return self._fused[0](window, extra)
         return torch.stack([m(window, extra) for m in self.members]).mean(0)
 
 
@@ -272,142 +258,9 @@ class FusedWindowEnsemble(nn.Module):
         return _window_forward(self, window, extra)
 
 
-class BF16WindowKernel:
-    """E `WindowNet` members as one wide bfloat16 network for large batches (throughput path).
-
-    The same structure as `FusedWindowEnsemble` — the members' LSTMs side by side with
-    block-diagonal recurrent weights, block-diagonal head layers, the member average folded into
-    the last layer — but written out step by step on `DenseLayer` (bf16 matmuls on AMX, ReLU
-    fused, activations kept in bf16) instead of an ``nn.LSTM``: oneDNN's LSTM ran at ~90k
-    windows/s for the 3 members of the default Γ, this at ~140k on 2 cores. The gates are laid
-    out gate-major ``[i | f | o | g]`` over all members, so one sigmoid covers three gates of every
-    member. Inputs are standardised in float32 before the cast; the output is float32. bf16
-    rounding moves Γ by ~0.03 mm RMS (`tests/models` bounds it); the float32 `EnsembleNet` stays
-    the default for estimation. Rows are processed in chunks of ``chunk`` (the gate activations
-    of a chunk stay in cache).
-
-    Args:
-        members: `WindowNet` members with identical inputs (1-layer LSTM or MLP, Linear/ReLU/
-            Dropout heads).
-        chunk: rows per pass.
-        dtype: working dtype; ``torch.float32`` gives the members' float32 numbers (tests, and
-            batch-1 use, where it is ~0.18 ms against 0.31 for the fused ``nn.LSTM``).
-    """
-
-    def __init__(self, members: Sequence[WindowNet], chunk: int = 2048,
-                 dtype: torch.dtype = torch.bfloat16):
-        from hapticpose.estimation.dense import DenseLayer, block_diagonal
-
-        bf = self.dtype = dtype
-        first = members[0]
-        e = len(members)
-        self.chunk = int(chunk)
-        self.window = first.window
-        self.out_dim = first.out_dim
-        self.extra_dim = first.extra_dim
-        for key in ("columns", "in_mean", "in_scale", "extra_mean", "extra_scale"):
-            setattr(self, key, getattr(first, key).detach().clone())
-        self.lstm_hidden = 0
-        per = 0
-        if first.lstm is not None:
-            h = first.lstm.hidden_size
-            self.lstm_hidden = h
-            gates = (0, 1, 3, 2)                  # torch's i, f, g, o → i, f, o, g
-
-            def gate_major(mats: list[torch.Tensor]) -> list[torch.Tensor]:
-                return [m[k * h:(k + 1) * h] for k in gates for m in mats]
-
-            w_ih = torch.cat([w.T for w in gate_major(
-                [m.lstm.weight_ih_l0.detach().float() for m in members])], 1)
-            bias = torch.cat(gate_major([(m.lstm.bias_ih_l0 + m.lstm.bias_hh_l0).detach().float()
-                                         for m in members]))
-            w_hh = torch.zeros((e * h, 4 * e * h))
-            for g_index, k in enumerate(gates):
-                for i, m in enumerate(members):
-                    col = g_index * e * h + i * h
-                    w_hh[i * h:(i + 1) * h, col:col + h] = \
-                        m.lstm.weight_hh_l0.detach().float()[k * h:(k + 1) * h].T
-            self.input_gates = DenseLayer(w_ih, bias, False, bf)
-            # [x_t | h] @ [W_ih; W_hh]: concatenating the (B, d + E·H) input is cheaper than
-            # adding two (B, 4·E·H) gate products.
-            self.gates = DenseLayer(torch.cat([w_ih, w_hh], 0), bias, False, bf)
-            self.hidden_dim = e * h
-            per = h
-        lins = [[layer for layer in m.body if isinstance(layer, nn.Linear)] for m in members]
-        self.head: list = []
-        for j in range(len(lins[0])):
-            group = [g[j] for g in lins]
-            ws = [lin.weight.detach().float().T for lin in group]           # (in, out) each
-            bs = [lin.bias.detach().float() for lin in group]
-            if j == 0 and per:                    # [h of every member | shared extra]
-                w = torch.cat([block_diagonal([x[:per] for x in ws]),
-                               torch.cat([x[per:] for x in ws], 1)], 0)
-            elif j == 0:                          # flattened window (+ extra), shared by all
-                w = torch.cat(ws, 1)
-            else:
-                w = block_diagonal(ws)
-            b = torch.cat(bs)
-            if j == len(lins[0]) - 1:             # fold the member average
-                out = group[0].out_features
-                avg = torch.cat([torch.eye(out) / e] * e, 0)               # (E·out, out)
-                w, b = w @ avg, b @ avg
-                self.head.append(DenseLayer(w, b, False, bf))
-            else:
-                self.head.append(DenseLayer(w, b, True, bf))
-
-    @classmethod
-    def try_build(cls, net: nn.Module) -> BF16WindowKernel | None:
-        """The kernel of an `EnsembleNet` / `WindowNet` in eval mode, or ``None`` if unsupported."""
-        members = list(getattr(net, "members", [net]))
-        if not members or any(not isinstance(m, WindowNet) or m.training for m in members):
-            return None
-        if FusedWindowEnsemble.try_build(members) is None:     # same structural conditions
-            return None
-        try:
-            return cls(members)
-        except (TypeError, ValueError, RuntimeError):
-            return None
-
-    def __call__(self, window: torch.Tensor, extra: torch.Tensor | None = None) -> torch.Tensor:
-        """(B, w, 6) raw windows [+ (B, e) raw extra] → (B, out_dim) float32, the members' mean."""
-        if window.ndim != 3 or window.shape[1:] != (self.window, 6):
-            raise ValueError(f"window must have shape (B, {self.window}, 6), got "
-                             f"{tuple(window.shape)}")
-        if self.extra_dim and (extra is None or tuple(extra.shape) != (window.shape[0],
-                                                                        self.extra_dim)):
-            raise ValueError(f"this network needs its extra input (B, {self.extra_dim})")
-        with torch.no_grad():
-            outs = [self._forward(window[i:i + self.chunk],
-                                  None if extra is None else extra[i:i + self.chunk])
-                    for i in range(0, window.shape[0], self.chunk)]
-        if not outs:
-            return torch.zeros((0, self.out_dim))
-        return outs[0] if len(outs) == 1 else torch.cat(outs)
-
-    def _forward(self, window: torch.Tensor, extra: torch.Tensor | None) -> torch.Tensor:
-        bf = self.dtype
-        z = (window.float().index_select(-1, self.columns) - self.in_mean) / self.in_scale
-        if self.lstm_hidden:
-            z = z.to(bf)
-            eh = self.hidden_dim
-            h = c = None
-            for t in range(z.shape[1]):
-                gates = (self.input_gates(z[:, t].contiguous()) if h is None
-                         else self.gates(torch.cat([z[:, t], h], dim=-1)))
-                sig = torch.sigmoid(gates[:, :3 * eh])
-                cand = torch.tanh(gates[:, 3 * eh:])
-                i, f, o = sig[:, :eh], sig[:, eh:2 * eh], sig[:, 2 * eh:]
-                c = i * cand if c is None else f * c + i * cand
-                h = o * torch.tanh(c)
-            x = h
-        else:
-            x = z.reshape(z.shape[0], -1).to(bf)
-        if self.extra_dim:
-            ex = ((extra.float() - self.extra_mean) / self.extra_scale).to(bf)
-            x = torch.cat([x, ex], dim=-1)
-        for layer in self.head:
-            x = layer(x)
-        return x.float()
+#: Rows per bf16 chunk in `run_batched`: with bf16 autocast the 3-member LSTM Γ ran at 216k
+#: windows/s on 2 cores in chunks of 2,048 and 159k in chunks of 16,384 (cache).
+BF16_CHUNK = 2048
 
 
 @dataclass
@@ -534,20 +387,20 @@ def run_batched(net: nn.Module, window: np.ndarray, extra: np.ndarray | None = N
                 chunk: int = 16384, precision: str = "float32") -> np.ndarray:
     """Evaluate ``net`` without gradients over (N, w, 6) windows in chunks → (N, out) float64.
 
-    ``precision="bfloat16"`` runs an `EnsembleNet`'s `BF16WindowKernel` (throughput path, ~0.05
-    mm RMS from the float32 numbers for the default LSTM Γ); float32 otherwise or when the net
-    has no such kernel.
+    ``precision="bfloat16"`` is the throughput path: bf16 autocast (AMX matmuls, oneDNN's bf16
+    LSTM) in chunks of `BF16_CHUNK` rows, ~2.5x the float32 rate for the default 3-member LSTM Γ
+    on 2 cores at ~0.07 mm RMS from its float32 poses (``benchmarks/models.py`` prints both).
     """
     if precision not in ("float32", "bfloat16"):
         raise ValueError(f"precision must be float32 or bfloat16, got {precision!r}")
-    kernel = net.bf16_kernel() if precision == "bfloat16" and hasattr(net, "bf16_kernel") \
-        else None
-    fn = kernel if kernel is not None else net
+    bf16 = precision == "bfloat16"
+    if bf16:
+        chunk = min(chunk, BF16_CHUNK)
     out = []
-    with torch.no_grad():
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
         for i in range(0, window.shape[0], chunk):
             e = None if extra is None else to_tensor(extra[i:i + chunk])
-            out.append(fn(to_tensor(window[i:i + chunk]), e).double().numpy())
+            out.append(net(to_tensor(window[i:i + chunk]), e).double().numpy())
     if not out:
         return np.zeros((0, net.out_dim))
     return np.concatenate(out, axis=0)
