@@ -54,11 +54,15 @@ def test_bf16_rollout_agrees_with_float32(sim_models):
     ep = load_episodes([data]).episodes[0]
     buf = torch.as_tensor(ep.features[:5], dtype=torch.float32)
     acts = torch.rand((256, 10, 2), generator=torch.Generator().manual_seed(0)) * 0.035 - 0.015
-    r32 = rollout(ModelSetRolloutModel(ms), buf, acts, with_var=True)
-    r16 = rollout(ModelSetRolloutModel(ms, bf16=True), buf, acts, with_var=True)
+    m32, m16 = ModelSetRolloutModel(ms), ModelSetRolloutModel(ms, bf16=True)
+    for m in (m32, m16):
+        m.begin_episode(ep.features[0])          # the default Γ is start-relative
+    r32 = rollout(m32, buf, acts, with_var=True)
+    r16 = rollout(m16, buf, acts, with_var=True)
     # float32 Γ through the same windows as torch_observe
     win = buf.unsqueeze(0)
-    torch.testing.assert_close(ModelSetRolloutModel(ms).observe(win), ms.torch_observe(win))
+    start = torch.tensor(ep.features[:1], dtype=torch.float32)
+    torch.testing.assert_close(m32.observe(win), ms.torch_observe(win, start=start))
     pos_err = (r32.pose[..., :2] - r16.pose[..., :2]).abs()
     assert float(pos_err.median()) < 0.3 and float(pos_err.max()) < 2.0
     assert float((r32.sigma - r16.sigma).abs().max()) < 0.1 * float(r32.sigma.abs().max())
