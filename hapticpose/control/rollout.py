@@ -229,7 +229,7 @@ class FoldedWindowMLP:
         self.window = w
         self.w0 = folded.contiguous()
         self.b0 = lins[0].bias.detach().float() - (mean / scale) @ first
-        from hapticpose.estimation.dense import DenseLayer
+        from hapticpose.control.dense import DenseLayer
 
         # later layers: ReLU fused into oneDNN's bf16 linear (12 % less than addmm + relu_)
         self.rest = [DenseLayer(m.weight.detach().float().T, m.bias.detach().float(),
@@ -296,7 +296,7 @@ class FusedDeltaEnsemble:
     _STATS = ("diff_mean", "diff_scale", "cur_mean", "cur_scale", "act_mean", "act_scale")
 
     def __init__(self, transition: Any, dtype: torch.dtype = torch.float32, fused: bool = True):
-        from hapticpose.estimation.dense import DenseLayer, block_diagonal
+        from hapticpose.control.dense import DenseLayer, block_diagonal
 
         members = list(transition.members)
         first = members[0]

@@ -112,7 +112,7 @@ def test_folded_critic_matches_torch_sigma():
 
 
 def test_dense_layer_fused_path_matches_addmm():
-    from hapticpose.estimation.dense import DenseLayer
+    from hapticpose.control.dense import DenseLayer
 
     gen = torch.Generator().manual_seed(3)
     w, b = torch.randn((40, 24), generator=gen), torch.randn(24, generator=gen)
