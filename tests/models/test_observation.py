@@ -164,8 +164,10 @@ def test_corrupted_component_is_a_clear_error(tmp_path, episodes):
 
 @pytest.mark.parametrize("backend", ["mlp", "lstm"])
 @pytest.mark.parametrize("number", [7, 9])
-def test_fused_small_batch_path_equals_member_mean(episodes, backend, number):
-    """Batches ≤ fused_max_batch use the block-diagonal fused ensemble: same numbers."""
+def test_ensemble_fast_paths_agree_with_member_mean(episodes, backend, number):
+    """Batches ≤ fused_max_batch use the block-diagonal fused ensemble: same numbers; the
+    bf16 batched path gives them to bf16 rounding, in chunks."""
+    from hapticpose.estimation.observation import nets
     from hapticpose.estimation.observation.neural import encode_glance
 
     fs = feature_set(number)
@@ -185,33 +187,18 @@ def test_fused_small_batch_path_equals_member_mean(episodes, backend, number):
     # the big-batch path (member loop) and a single row agree with the fused rows
     big = net(torch.cat([win] * 4), None if extra is None else torch.cat([extra] * 4))
     np.testing.assert_allclose(big[:8].detach().numpy(), fused.numpy(), rtol=1e-5, atol=1e-5)
+    windows = make_windows(ep.features, 5)
+    ex = encode_glance(np.repeat(ep.pose[:1], len(windows), 0)) if fs.glance else None
+    ref = nets.run_batched(net, windows, ex)
+    fast = nets.run_batched(net, windows, ex, chunk=64, precision="bfloat16")
+    err, scale = np.abs(fast - ref), np.abs(ref).max()
+    assert fast.shape == ref.shape and 0 < err.max() < 0.05 * scale
+    assert np.sqrt((err ** 2).mean()) < 0.01 * scale
+    with pytest.raises(ValueError, match="precision"):
+        nets.run_batched(net, windows, ex, precision="float16")
     net.train()
     assert not net._fused
     net.eval()
-
-
-@pytest.mark.parametrize("backend", ["mlp", "lstm"])
-@pytest.mark.parametrize("number", [7, 9])
-def test_bf16_batched_path_is_close_to_float32(episodes, backend, number):
-    """run_batched(precision="bfloat16") gives the float32 outputs to bf16 rounding, in chunks."""
-    from hapticpose.estimation.observation import nets
-    from hapticpose.estimation.observation.neural import encode_glance
-
-    fs = feature_set(number)
-    model = BACKENDS[backend](fs, 5, fit=FitConfig(epochs=2, batch_size=128), members=3)
-    model.fit(episodes[:6], seed=0)
-    ep = episodes[21]
-    windows = make_windows(ep.features, 5)
-    extra = encode_glance(np.repeat(ep.pose[:1], len(windows), 0)) if fs.glance else None
-    ref = nets.run_batched(model.net, windows, extra)
-    fast = nets.run_batched(model.net, windows, extra, chunk=64, precision="bfloat16")
-    err = np.abs(fast - ref)
-    scale = np.abs(ref).max()
-    assert fast.shape == ref.shape
-    assert err.max() < 0.05 * scale and np.sqrt((err ** 2).mean()) < 0.01 * scale
-    assert err.max() > 0                           # it did run in bf16
-    with pytest.raises(ValueError, match="precision"):
-        nets.run_batched(model.net, windows, extra, precision="float16")
 
 
 def test_gp_glance_is_offset_not_kernel_input(episodes):

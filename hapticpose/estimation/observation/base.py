@@ -95,7 +95,12 @@ class WindowObservationModel(ObservationModel):
             if glance is None:
                 raise ModelInputError(f"feature set {self.feature_set.number} needs the glance")
             g = np.repeat(check_array("glance", glance, (3,))[None], features.shape[0], axis=0)
-        return self.predict_windows(make_windows(features, self.window), g)
+        return self.predict_windows(make_windows(features, self.window), g,
+                                    **self._episode_inputs(features))
+
+    def _episode_inputs(self, features: np.ndarray) -> dict[str, np.ndarray]:
+        """Extra per-window inputs taken from the whole (T, 6) episode (none by default)."""
+        return {}
 
     def torch_predict(self, windows, glance=None):  # noqa: ANN001, ANN201
         """Torch form of `predict_windows`: (B, w, 6) [+ (B, 3)] → (B, 3), no grad.

@@ -210,20 +210,11 @@ class NeuralObservationModel(WindowObservationModel):
                                        for h in hists]}
 
     # --- prediction ---------------------------------------------------------------------------
-    def predict(self, features: np.ndarray, glance: np.ndarray | None = None) -> np.ndarray:
-        """Causal poses of one episode: (T, 6) features [+ (3,) glance] → (T, 3)."""
+    def _episode_inputs(self, features: np.ndarray) -> dict[str, np.ndarray]:
+        """``start``: the episode's first row for every window, when Γ is start-relative."""
         if not self.needs_start:
-            return super().predict(features, glance)
-        from hapticpose.estimation.observation.windows import make_windows
-
-        features = check_array("features", features, (None, 6))
-        g = None
-        if self.feature_set.glance:
-            if glance is None:
-                raise ModelInputError(f"feature set {self.feature_set.number} needs the glance")
-            g = np.repeat(check_array("glance", glance, (3,))[None], features.shape[0], axis=0)
-        start = np.repeat(features[:1], features.shape[0], axis=0)
-        return self.predict_windows(make_windows(features, self.window), g, start)
+            return {}
+        return {"start": np.repeat(features[:1], features.shape[0], axis=0)}
 
     def predict_windows(self, windows: np.ndarray, glance: np.ndarray | None = None,
                         start: np.ndarray | None = None) -> np.ndarray:
