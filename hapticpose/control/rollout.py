@@ -171,27 +171,10 @@ class ModelSetRolloutModel(RolloutModel):
             return self.models.torch_observe(window, g, **self._start_rows(len(window))).float()
 
     def _observe_bf16(self, window: torch.Tensor, glance: torch.Tensor | None) -> torch.Tensor:
-        from hapticpose.estimation.observation.neural import torch_encode_glance
-
-        obs = self.models.observation
-        net = obs._ensemble() if hasattr(obs, "_ensemble") else obs.net
-        with torch.no_grad():
-            extra = None if glance is None else torch_encode_glance(glance.float())
-            window = window.float()
-            if self.needs_start:
-                window = obs._relative(window, self._start_rows(len(window))["start"])
-            with self._autocast():
-                out = net(window, extra)
-            out = out.float()
-            # Γ's decoding (NeuralObservationModel.torch_predict), kept in float32.
-            xy = out[:, :2] * torch.as_tensor(obs.coder.xy_scale, dtype=torch.float32) + \
-                torch.as_tensor(obs.coder.xy_mean, dtype=torch.float32)
-            th = torch.atan2(out[:, 3], out[:, 2])
-            pose = torch.cat([xy, th[:, None]], dim=-1)
-            if glance is not None:
-                pose = pose + glance.float()
-                pose[:, 2] = torch.remainder(pose[:, 2] + np.pi, 2 * np.pi) - np.pi
-        return pose
+        """Γ's network in bf16, its decoding in float32 (`NeuralObservationModel.torch_predict`)."""
+        return self.models.observation.torch_predict(
+            window.float(), None if glance is None else glance.float(), bf16=True,
+            **self._start_rows(len(window)))
 
     def critic_sigma(self, window: torch.Tensor, glance: torch.Tensor | None = None
                      ) -> torch.Tensor:

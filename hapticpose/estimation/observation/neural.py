@@ -233,11 +233,17 @@ class NeuralObservationModel(WindowObservationModel):
         return pose
 
     def torch_predict(self, windows: torch.Tensor, glance: torch.Tensor | None = None,
-                      start: torch.Tensor | None = None) -> torch.Tensor:
-        """(B, w, 6) [+ (B, 3)] [+ (B, 6) start] torch → (B, 3) torch, no grad; as numpy."""
+                      start: torch.Tensor | None = None, bf16: bool = False) -> torch.Tensor:
+        """(B, w, 6) [+ (B, 3)] [+ (B, 6) start] torch → (B, 3) torch, no grad; as numpy.
+
+        ``bf16``: the network pass under bfloat16 autocast (the MPC rollouts); the decoding to
+        millimetres stays float32 (a bf16 pose would be quantised to 1 mm at y ≈ 130 mm).
+        """
         with torch.no_grad():
             extra = None if glance is None else torch_encode_glance(glance.float())
-            out = self._ensemble()(self._relative(windows.float(), start), extra)
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                out = self._ensemble()(self._relative(windows.float(), start), extra)
+            out = out.float()
             xy = out[:, :2] * torch.as_tensor(self.coder.xy_scale, dtype=out.dtype) + \
                 torch.as_tensor(self.coder.xy_mean, dtype=out.dtype)
             th = torch.atan2(out[:, 3], out[:, 2])
