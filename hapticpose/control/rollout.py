@@ -278,7 +278,7 @@ class FusedDeltaEnsemble:
 
     _STATS = ("diff_mean", "diff_scale", "cur_mean", "cur_scale", "act_mean", "act_scale")
 
-    def __init__(self, transition: Any, dtype: torch.dtype = torch.float32, fused: bool = True):
+    def __init__(self, transition: Any, dtype: torch.dtype = torch.float32):
         from hapticpose.control.dense import DenseLayer, block_diagonal
 
         members = list(transition.members)
@@ -300,24 +300,23 @@ class FusedDeltaEnsemble:
         w = lambda lin: lin.weight.detach().float().T      # noqa: E731  (in, out)
         b = lambda lin: lin.bias.detach().float()          # noqa: E731
         self.layers = [DenseLayer(torch.cat([w(g[0]) for g in lins], 1),
-                                  torch.cat([b(g[0]) for g in lins]), True, dtype, fused)]
+                                  torch.cat([b(g[0]) for g in lins]), True, dtype)]
         for j in range(1, depth - 1):
             self.layers.append(DenseLayer(block_diagonal([w(g[j]) for g in lins]),
-                                          torch.cat([b(g[j]) for g in lins]), True, dtype, fused))
+                                          torch.cat([b(g[j]) for g in lins]), True, dtype))
         last = [g[-1] for g in lins]
         if int(last[0].out_features) != 12:
             raise TypeError("the members must output 6 means and 6 log-variances")
         # Means and log-variances as two contiguous (B, E·6) outputs: exp over a strided view
         # of one (B, E, 12) output took 0.6 ms at B = 1000, the three layers together 0.45.
         self.out_means = DenseLayer(block_diagonal([w(lin)[:, :6] for lin in last]),
-                                    torch.cat([b(lin)[:6] for lin in last]), False, dtype, fused)
+                                    torch.cat([b(lin)[:6] for lin in last]), False, dtype)
         self.out_logvars = DenseLayer(block_diagonal([w(lin)[:, 6:] for lin in last]),
-                                      torch.cat([b(lin)[6:] for lin in last]), False, dtype,
-                                      fused)
+                                      torch.cat([b(lin)[6:] for lin in last]), False, dtype)
         e = self.n_members
         self.out_mean = DenseLayer(torch.cat([w(lin)[:, :6] / e for lin in last], 0),
                                    torch.stack([b(lin)[:6] for lin in last]).mean(0), False,
-                                   dtype, fused)
+                                   dtype)
         # (E·6, 6) member average as a matmul: a mean over the middle axis of (B, E, 6) took
         # 40 µs a call at B = 1000, three times per call.
         self._average = torch.cat([torch.eye(6) / e] * e, 0)

@@ -388,8 +388,9 @@ def run_batched(net: nn.Module, window: np.ndarray, extra: np.ndarray | None = N
     """Evaluate ``net`` without gradients over (N, w, 6) windows in chunks → (N, out) float64.
 
     ``precision="bfloat16"`` is the throughput path: bf16 autocast (AMX matmuls, oneDNN's bf16
-    LSTM) in chunks of `BF16_CHUNK` rows, ~2.5x the float32 rate for the default 3-member LSTM Γ
-    on 2 cores at ~0.07 mm RMS from its float32 poses (``benchmarks/models.py`` prints both).
+    LSTM) in chunks of `BF16_CHUNK` rows, about twice the float32 rate for the default 3-member
+    LSTM Γ on 2 cores at ~0.08 mm RMS from its float32 poses (``benchmarks/models.py`` prints
+    both).
     """
     if precision not in ("float32", "bfloat16"):
         raise ValueError(f"precision must be float32 or bfloat16, got {precision!r}")
