@@ -12,6 +12,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 
@@ -69,13 +70,48 @@ def _window_forward(net: nn.Module, window: torch.Tensor, extra: torch.Tensor | 
     if net.lstm is None:
         h = x.reshape(x.shape[0], -1)
     else:
-        out, _ = net.lstm(x)
-        h = out[:, -1]
+        h = lstm_last_output(net.lstm, x)
     if net.extra_dim:
         if extra is None:
             raise ValueError("this network needs its extra input (e.g. the glance)")
         h = torch.cat([h, (extra - net.extra_mean) / net.extra_scale], dim=-1)
-    return net.body(h)
+    return run_sequential(net.body, h)
+
+
+def lstm_last_output(lstm: nn.LSTM, x: torch.Tensor) -> torch.Tensor:
+    """``lstm(x)[0][:, -1]`` for a batch-first (B, T, d) input and a zero initial state: (B, H).
+
+    The same `torch.lstm` kernel call that `nn.LSTM.forward` makes, without its per-call
+    argument handling: at batch 1 that handling was ~10 % of Γ's LSTM time (the oneDNN kernel
+    itself ~200 µs). Anything but a plain unidirectional, batch-first LSTM uses the module.
+    """
+    if lstm.bidirectional or lstm.proj_size or not lstm.batch_first or x.ndim != 3:
+        return lstm(x)[0][:, -1]
+    lstm._update_flat_weights()  # what the module does first: re-read replaced parameters
+    h0 = x.new_zeros((lstm.num_layers, x.shape[0], lstm.hidden_size))
+    out = torch.lstm(x, (h0, h0), lstm._flat_weights, lstm.bias, lstm.num_layers,
+                     float(lstm.dropout), lstm.training, False, True)[0]
+    return out[:, -1]
+
+
+def run_sequential(body: nn.Sequential, h: torch.Tensor) -> torch.Tensor:
+    """``body(h)`` for an eval-mode head of Linear / ReLU / Dropout layers, as plain functions.
+
+    The same kernels as the modules (so the same numbers), without `nn.Module.__call__` per
+    layer: at batch 1 that dispatch costs about as much as a small layer's matmul. A training
+    head (dropout active) or any other layer type runs as the module.
+    """
+    if body.training:
+        return body(h)
+    for layer in body:
+        kind = type(layer)
+        if kind is nn.Linear:
+            h = F.linear(h, layer.weight, layer.bias)
+        elif kind is nn.ReLU:
+            h = torch.relu(h)
+        elif kind is not nn.Dropout:
+            h = layer(h)
+    return h
 
 
 class WindowNet(nn.Module):
@@ -380,7 +416,9 @@ def seed_torch(seed: int) -> None:
 
 def to_tensor(x: np.ndarray | None) -> torch.Tensor | None:
     """float32 tensor of an array (``None`` stays ``None``)."""
-    return None if x is None else torch.tensor(np.asarray(x), dtype=torch.float32)
+    # numpy's cast then `from_numpy` (always a copy, like `torch.tensor`): the same rounding,
+    # 1.6 µs instead of 4.7 µs for a (1, 5, 6) window — four such calls per filter step.
+    return None if x is None else torch.from_numpy(np.array(x, dtype=np.float32))
 
 
 def run_batched(net: nn.Module, window: np.ndarray, extra: np.ndarray | None = None,
@@ -395,6 +433,9 @@ def run_batched(net: nn.Module, window: np.ndarray, extra: np.ndarray | None = N
     if precision not in ("float32", "bfloat16"):
         raise ValueError(f"precision must be float32 or bfloat16, got {precision!r}")
     bf16 = precision == "bfloat16"
+    if not bf16 and 0 < window.shape[0] <= chunk:  # one chunk, e.g. an online filter's batch 1
+        with torch.no_grad():
+            return net(to_tensor(window), to_tensor(extra)).double().numpy()
     if bf16:
         chunk = min(chunk, BF16_CHUNK)
     out = []

@@ -1,0 +1,50 @@
+"""The batch-1 paths of the learned models give the same numbers as the modules they shortcut."""
+
+import numpy as np
+import torch
+
+from hapticpose.estimation.observation.nets import (
+    EnsembleNet,
+    NetConfig,
+    WindowNet,
+    lstm_last_output,
+    run_batched,
+    run_sequential,
+)
+
+
+def _lstm_net(seed, extra=0):
+    torch.manual_seed(seed)
+    return WindowNet(NetConfig(kind="lstm", hidden=(32,), lstm_hidden=16, dropout=0.1),
+                     [0, 1, 4, 5], 5, np.zeros(4), np.ones(4), 4,
+                     np.zeros(extra) if extra else None, np.ones(extra) if extra else None).eval()
+
+
+def test_functional_lstm_and_head_equal_the_modules_bit_for_bit():
+    net = _lstm_net(0)
+    x = torch.randn(7, 5, 4)
+    h = torch.randn(7, 16)
+    with torch.no_grad():
+        torch.testing.assert_close(lstm_last_output(net.lstm, x), net.lstm(x)[0][:, -1],
+                                   rtol=0, atol=0)
+        torch.testing.assert_close(run_sequential(net.body, h), net.body(h), rtol=0, atol=0)
+    net.train()  # dropout active: the module itself runs
+    torch.manual_seed(1)
+    a = run_sequential(net.body, h)
+    torch.manual_seed(1)
+    torch.testing.assert_close(a, net.body(h), rtol=0, atol=0)
+
+
+def test_run_batched_single_chunk_equals_the_chunked_loop():
+    ens = EnsembleNet([_lstm_net(s, extra=4) for s in range(3)]).eval()
+    rng = np.random.default_rng(0)
+    windows, extra = rng.normal(size=(40, 5, 6)), rng.normal(size=(40, 4))
+    single = np.concatenate([run_batched(ens, windows[i:i + 8], extra[i:i + 8])
+                             for i in range(0, 40, 8)])
+    np.testing.assert_array_equal(single, run_batched(ens, windows, extra, chunk=8))
+    with torch.no_grad():  # batch 1 (the fused network) against the members' mean
+        ref = torch.stack([m(torch.tensor(windows[:1], dtype=torch.float32),
+                             torch.tensor(extra[:1], dtype=torch.float32))
+                           for m in ens.members]).mean(0).double().numpy()
+    np.testing.assert_allclose(run_batched(ens, windows[:1], extra[:1]), ref, rtol=1e-5,
+                               atol=1e-6)
