@@ -235,3 +235,29 @@ def test_mean_of_a_cloud_straddling_pi_is_circular():
     mean, cov = pf_core.weighted_mean_cov(particles, np.zeros(4000))
     assert abs(mean[2] - (np.pi - 0.05)) < 3e-3
     assert np.sqrt(cov[2, 2]) == pytest.approx(0.03, rel=0.1)
+
+
+def test_rows_times_is_the_row_product_bit_for_bit_and_column_major():
+    rng = np.random.default_rng(5)
+    x = rng.normal(size=(2000, 3))
+    for A in (rng.normal(size=(3, 3)), rng.normal(size=(6, 3))):
+        for rows in (x, np.asfortranarray(x)):
+            out = pf_core.rows_times(rows, A)
+            np.testing.assert_array_equal(out, x @ A.T)
+            assert out.flags.f_contiguous
+
+
+def test_filter_keeps_its_particles_column_major_and_layout_does_not_change_numbers():
+    syn = make_synthetic(80, np.random.default_rng(6), fraction=0.9)
+    cfg = ParticleFilterConfig(fusion=_fusion(0.9), n_particles=500)
+    core = ParticleFilterCore(cfg, np.random.default_rng(0))
+    run_causal(core, _arrays(syn, cfg.fusion))
+    assert core.resamples > 0  # the resampled arrays are column-major again too
+    assert core.particles.flags.f_contiguous and core.bias.flags.f_contiguous
+    p, b = core.particles, core.bias
+    args = (np.ones(3), 0.1 * np.eye(3), np.zeros(3), b, np.eye(3))
+    a = pf_core.optimal_proposal(p, *args, np.random.default_rng(1))
+    c = pf_core.optimal_proposal(np.ascontiguousarray(p), *args[:3],
+                                 np.ascontiguousarray(b), args[4], np.random.default_rng(1))
+    np.testing.assert_array_equal(a[0], c[0])
+    np.testing.assert_allclose(a[1], c[1], rtol=1e-14)

@@ -84,7 +84,8 @@ class ParticleFilterCore:
         """Start an episode (glance (3,) as the first pose's prior when given)."""
         self.glance = check_glance(glance)
         self.particles: np.ndarray | None = None
-        self.bias = np.zeros((self.cfg.n_particles, self.bias_dim))
+        # (N, ·) state arrays are column-major: pf_core's fast layout (its module docstring)
+        self.bias = np.zeros((self.cfg.n_particles, self.bias_dim), order="F")
         self.bias_cov = np.zeros((self.bias_dim, self.bias_dim))
         self.log_weights = np.full(self.cfg.n_particles, -np.log(self.cfg.n_particles))
         self.prev_B: np.ndarray | None = None
@@ -175,7 +176,7 @@ class ParticleFilterCore:
         else:
             return
         self.particles[:, 2] = wrap_angle(self.particles[:, 2])
-        self.bias = np.zeros((n, self.bias_dim))
+        self.bias = np.zeros((n, self.bias_dim), order="F")
         self.bias_cov = np.array(B, dtype=np.float64)
 
     def _propose_and_weight(self, z: np.ndarray, B: np.ndarray, W: np.ndarray,
@@ -209,8 +210,9 @@ class ParticleFilterCore:
             self.bias, self.bias_cov = pf_core.bias_update(self.bias, self.bias_cov, res, W)
         if pf_core.effective_sample_size(self.log_weights) < cfg.ess_threshold * cfg.n_particles:
             idx = pf_core.systematic_resample(np.exp(self.log_weights), self.rng)
-            self.particles = pf_core.roughen(self.particles[idx], cfg.roughening, self.rng)
-            self.bias = self.bias[idx]
+            self.particles = np.asfortranarray(
+                pf_core.roughen(self.particles[idx], cfg.roughening, self.rng))
+            self.bias = np.asfortranarray(self.bias[idx])
             self.log_weights = np.full(cfg.n_particles, -np.log(cfg.n_particles))
             self.resamples += 1
 
