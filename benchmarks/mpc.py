@@ -118,6 +118,10 @@ def _pytorch_mppi(model, goal: torch.Tensor, samples: int, horizon: int, low, hi
     return decide
 
 
+REF_FAST = "pytorch_mppi MPPI (MPC-Critic cost, our fast layers)"
+REF_STOCK = "pytorch_mppi MPPI (MPC-Critic cost, models' own torch)"
+
+
 def main(argv: list[str] | None = None) -> int:
     """Print ms per MPC step for our controllers and pytorch_mppi."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -150,6 +154,7 @@ def main(argv: list[str] | None = None) -> int:
     if getattr(models.feature_set, "glance", False):
         raise SystemExit("benchmark a non-glance model set (the replay has no glance)")
     model = ModelSetRolloutModel(models, bf16=not args.fp32)
+    stock = ModelSetRolloutModel(models, bf16=not args.fp32, fast_layers=False)
     episode = _episode(args)
     estimator = make_estimator(args.estimator, models, seed=args.seed)
     low, high = Hand.action_low, Hand.action_high
@@ -169,9 +174,13 @@ def main(argv: list[str] | None = None) -> int:
                 low, high),
         }
         try:
-            deciders["pytorch_mppi MPPI (MPC-Critic cost)"] = _pytorch_mppi(
-                model, torch.as_tensor(goal, dtype=torch.float32), m, h, low, high, args.seed,
-                gamma=mode)
+            # pytorch_mppi twice: on our rollout layers (the same kernels as our controllers, so
+            # only the sampler and loop differ) and on the models' own torch code (the models as
+            # a pytorch_mppi user would call them).
+            for label, rollout_model in ((REF_FAST, model), (REF_STOCK, stock)):
+                deciders[label] = _pytorch_mppi(
+                    rollout_model, torch.as_tensor(goal, dtype=torch.float32), m, h, low, high,
+                    args.seed, gamma=mode)
         except ImportError:
             print("pytorch_mppi not installed: pip install pytorch_mppi", file=sys.stderr)
         timed: dict[str, tuple[list, list]] = {name: ([], []) for name in deciders}
@@ -197,26 +206,26 @@ def main(argv: list[str] | None = None) -> int:
           f" {args.rounds} rounds × {args.steps} steps of '{episode.name}', load average "
           f"{os.getloadavg()[0]:.1f}")
     print(f"  estimator update alone: median {statistics.median(est_only):.2f} ms wall")
-    print(f"  {'Γ':6s} {'controller':40s} {'wall med':>9s} {'wall p90':>9s} {'CPU med':>8s}  "
+    print(f"  {'Γ':6s} {'controller':55s} {'wall med':>9s} {'wall p90':>9s} {'CPU med':>8s}  "
           "target ≤ 20 ms")
     for mode, name, t, c in rows:
         verdict = "OK" if statistics.median(t) <= 20 else (
             "OK on CPU time" if statistics.median(c) <= 20 else "MISS")
-        print(f"  {mode:6s} {name:40s} {statistics.median(t):9.2f} {np.quantile(t, 0.9):9.2f} "
+        print(f"  {mode:6s} {name:55s} {statistics.median(t):9.2f} {np.quantile(t, 0.9):9.2f} "
               f"{statistics.median(c):8.2f}  {verdict}")
     for mode in args.gamma.split(","):
-        ref = [r for r in rows if r[0] == mode and r[1].startswith("pytorch_mppi")]
-        if not ref:
-            continue
-        ref_t, ref_c = statistics.median(ref[0][2]), statistics.median(ref[0][3])
-        ref_rounds = per_round[(mode, ref[0][1])]
-        for _, name, t, c in (r for r in rows if r[0] == mode and r is not ref[0]):
-            ratios = [a / b for a, b in zip(ref_rounds, per_round[(mode, name)], strict=True)]
-            print(f"  Γ {mode}: speed-up of {name} over pytorch_mppi: "
-                  f"{ref_t / statistics.median(t):.2f}× wall, {ref_c / statistics.median(c):.2f}× "
-                  f"CPU; per round {min(ratios):.2f}–{max(ratios):.2f}× (target ≥ 1.5×)")
+        refs = [r for r in rows if r[0] == mode and r[1].startswith("pytorch_mppi")]
+        for ref in refs:
+            ref_t, ref_c = statistics.median(ref[2]), statistics.median(ref[3])
+            ref_rounds = per_round[(mode, ref[1])]
+            for _, name, t, c in (r for r in rows if r[0] == mode and r not in refs):
+                ratios = [a / b for a, b in zip(ref_rounds, per_round[(mode, name)], strict=True)]
+                print(f"  Γ {mode}: {name.split(' (')[0]} over {ref[1]}: "
+                      f"{ref_t / statistics.median(t):.2f}× wall, "
+                      f"{ref_c / statistics.median(c):.2f}× CPU; per round "
+                      f"{min(ratios):.2f}–{max(ratios):.2f}× (target ≥ 1.5×)")
     print("  per-round medians (wall ms): " + "; ".join(
-        f"{name.split(' (')[0]} [{mode}] " + ", ".join(f"{v:.1f}" for v in vals)
+        f"{name} [{mode}] " + ", ".join(f"{v:.1f}" for v in vals)
         for (mode, name), vals in per_round.items()))
     return 0
 

@@ -86,19 +86,23 @@ class ModelSetRolloutModel(RolloutModel):
         models: a loaded ModelSet (duck-typed: ``window``, ``history``, ``torch_transition``,
             ``torch_observe``, ``torch_critic_sigma`` and optionally ``torch_transition_std``).
         bf16: run the networks in bfloat16 autocast.
+        fast_layers: evaluate an MLP transition ensemble as `FusedDeltaEnsemble` and an MLP
+            critic as `FoldedWindowMLP` when their structure allows (False: always the models'
+            own torch code, e.g. to benchmark a controller on the models as they ship).
     """
 
-    def __init__(self, models: Any, bf16: bool = False):
+    def __init__(self, models: Any, bf16: bool = False, fast_layers: bool = True):
         self.models = models
         self.window = int(models.window)
         self.history = int(models.history)
         self.uses_glance = bool(getattr(models.feature_set, "glance", False))
         self._has_std = callable(getattr(models, "torch_transition_std", None))
         self.bf16 = bool(bf16)
+        dtype = torch.bfloat16 if self.bf16 else torch.float32
         self.fused = FusedDeltaEnsemble.try_build(
-            getattr(models, "transition", None), torch.bfloat16 if self.bf16 else torch.float32)
+            getattr(models, "transition", None), dtype) if fast_layers else None
         self.fused_critic = FoldedWindowMLP.try_build_critic(
-            getattr(models, "critic", None), torch.bfloat16 if self.bf16 else torch.float32)
+            getattr(models, "critic", None), dtype) if fast_layers else None
         obs = getattr(models, "observation", None)
         # Neural Γ (net + pose coder) can be decoded in float32 after a bf16 network pass.
         self._net_observe = obs is not None and hasattr(obs, "net") and hasattr(obs, "coder")
@@ -190,11 +194,14 @@ class ModelSetRolloutModel(RolloutModel):
 class FoldedWindowMLP:
     """A window MLP (`WindowNet`, kind ``mlp``, no extra input) with its input map folded in.
 
-    The column selection and standardisation ``(W[:, cols] − mean) / scale`` are linear, so they
-    fold into the first layer: raw (B, w, 6) windows are flattened and hit one float32 ``addmm``
-    (unused columns get zero weights); the later layers run in ``dtype``. For the critic on
-    m × H = 10,000 windows this is 1.5 ms of CPU against 2.6 ms for the module under bf16 autocast.
-    `tests/control` checks it against the critic's ``torch_sigma``.
+    The column selection and standardisation ``(W[:, cols] − mean) / scale`` are linear: raw
+    (B, w, 6) windows are flattened, centred by the training means in float32 (unused columns by
+    0), cast to ``dtype`` and hit a first layer whose weights carry the 1 / scale (unused columns
+    get zero rows); every layer is a `DenseLayer`. Centring before the cast keeps bf16's
+    quantisation to ~0.2 % of the deviation, not of the raw value (a load of 300 units would
+    otherwise round by ±1). For the critic on m × H = 10,000 windows this took 1.2 ms against 1.7
+    for a float32 first layer and 2.6 for the module under bf16 autocast. `tests/control` checks
+    it against the critic's ``torch_sigma``.
     """
 
     def __init__(self, net: Any, dtype: torch.dtype = torch.float32):
@@ -206,17 +213,19 @@ class FoldedWindowMLP:
         mean = net.in_mean.float().repeat(w)
         scale = net.in_scale.float().repeat(w)
         first = lins[0].weight.detach().float().T                     # (w·d, H0)
-        folded = torch.zeros((w * 6, first.shape[1]))
         rows = (torch.arange(w)[:, None] * 6 + cols[None]).reshape(-1)
+        folded = torch.zeros((w * 6, first.shape[1]))
         folded[rows] = first / scale[:, None]
+        self.centre = torch.zeros(w * 6)
+        self.centre[rows] = mean
         self.window = w
-        self.w0 = folded.contiguous()
-        self.b0 = lins[0].bias.detach().float() - (mean / scale) @ first
         from hapticpose.control.dense import DenseLayer
 
+        n = len(lins)
+        self.layers = [DenseLayer(folded, lins[0].bias.detach().float(), n > 1, dtype)]
         # later layers: ReLU fused into oneDNN's bf16 linear (12 % less than addmm + relu_)
-        self.rest = [DenseLayer(m.weight.detach().float().T, m.bias.detach().float(),
-                                i < len(lins) - 2, dtype) for i, m in enumerate(lins[1:])]
+        self.layers += [DenseLayer(m.weight.detach().float().T, m.bias.detach().float(),
+                                   i < n - 2, dtype) for i, m in enumerate(lins[1:])]
         self.dtype = dtype
         self.sigma_scale: torch.Tensor | None = None
         self.sigma_floor: torch.Tensor | None = None
@@ -244,9 +253,8 @@ class FoldedWindowMLP:
     def __call__(self, windows: torch.Tensor) -> torch.Tensor:
         """(B, w, 6) raw windows → (B, out) float32 network output."""
         with torch.no_grad():
-            x = torch.addmm(self.b0, windows.float().reshape(windows.shape[0], -1), self.w0)
-            x = x.relu_().to(self.dtype)
-            for layer in self.rest:
+            x = (windows.float().reshape(windows.shape[0], -1) - self.centre).to(self.dtype)
+            for layer in self.layers:
                 x = layer(x)
             return x.float()
 
@@ -273,7 +281,8 @@ class FusedDeltaEnsemble:
     members have that structure (Linear/ReLU/Dropout bodies, identical standardisation);
     `tests/control` checks it against ``torch_predict``.
 
-    The input standardisation runs in float32 (20 numbers a row) before the cast to ``dtype``.
+    The input map (history differences, column selection, standardisation) is one float32
+    affine map (`_input_map`) before the cast to ``dtype``.
     """
 
     _STATS = ("diff_mean", "diff_scale", "cur_mean", "cur_scale", "act_mean", "act_scale")
@@ -307,32 +316,52 @@ class FusedDeltaEnsemble:
         last = [g[-1] for g in lins]
         if int(last[0].out_features) != 12:
             raise TypeError("the members must output 6 means and 6 log-variances")
-        # Means and log-variances as two contiguous (B, E·6) outputs: exp over a strided view
-        # of one (B, E, 12) output took 0.6 ms at B = 1000, the three layers together 0.45.
-        self.out_means = DenseLayer(block_diagonal([w(lin)[:, :6] for lin in last]),
-                                    torch.cat([b(lin)[:6] for lin in last]), False, dtype)
-        self.out_logvars = DenseLayer(block_diagonal([w(lin)[:, 6:] for lin in last]),
-                                      torch.cat([b(lin)[6:] for lin in last]), False, dtype)
         e = self.n_members
+        # One (B, E·6 + E·6) output layer: the member means, then the log-variances.
+        self.out_both = DenseLayer(
+            torch.cat([block_diagonal([w(lin)[:, :6] for lin in last]),
+                       block_diagonal([w(lin)[:, 6:] for lin in last])], 1),
+            torch.cat([b(lin)[:6] for lin in last] + [b(lin)[6:] for lin in last]), False, dtype)
         self.out_mean = DenseLayer(torch.cat([w(lin)[:, :6] / e for lin in last], 0),
                                    torch.stack([b(lin)[:6] for lin in last]).mean(0), False,
                                    dtype)
-        # (E·6, 6) member average as a matmul: a mean over the middle axis of (B, E, 6) took
-        # 40 µs a call at B = 1000, three times per call.
-        self._average = torch.cat([torch.eye(6) / e] * e, 0)
-        self._all_columns = bool(torch.equal(self.columns, torch.arange(6)))
-        self._input_stats: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+        # (E·6, 6) member averages with the output scale folded in: the delta-unit mean is
+        # means @ average·s, the second moment (exp(logvar) + means²) @ average·s².
+        average = torch.cat([torch.eye(6) / e] * e, 0)
+        self._average_s = (average * self.delta_scale).contiguous()
+        self._average_s2 = (average * self.delta_scale ** 2).contiguous()
+        self._input_maps: dict[int, tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = {}
 
-    def _standardiser(self, k: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(mean, scale)`` of the raw input ``[Δh (k diffs), h_t, a]`` (k·d + d + 2,)."""
-        if k not in self._input_stats:
-            st, d = self.stats, len(self.columns)
+    def _input_map(self, k: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(offset, A_h, A_a)``: the standardised input is ``offset + h·A_h + a·A_a``.
+
+        The network reads ``[(Δh of k diffs), h_t, a]`` standardised, with h the selected columns
+        of the (k+1, 6) history. Differences, column selection and standardisation are all
+        linear, so they fold into one float32 (6(k+1), n_in) matrix on the flattened history
+        (unused columns get zero rows): 2 ``addmm`` instead of the ~8 ops (select, subtract,
+        concatenate, standardise) that took ~0.1 ms a call at B = 1000.
+        """
+        if k not in self._input_maps:
+            st, cols = self.stats, self.columns.long()
+            d = len(cols)
             mean = torch.cat([torch.broadcast_to(st["diff_mean"], (k, d)).reshape(-1),
                               st["cur_mean"].reshape(-1), st["act_mean"].reshape(-1)])
             scale = torch.cat([torch.broadcast_to(st["diff_scale"], (k, d)).reshape(-1),
                                st["cur_scale"].reshape(-1), st["act_scale"].reshape(-1)])
-            self._input_stats[k] = (mean, scale)
-        return self._input_stats[k]
+            raw = torch.zeros(((k + 1) * 6, k * d + d))     # flattened history → [Δh, h_t]
+            for j in range(k):
+                for c_out, c in enumerate(cols.tolist()):
+                    raw[(j + 1) * 6 + c, j * d + c_out] += 1.0
+                    raw[j * 6 + c, j * d + c_out] -= 1.0
+            for c_out, c in enumerate(cols.tolist()):
+                raw[k * 6 + c, k * d + c_out] = 1.0
+            n_h = k * d + d
+            a_h = torch.zeros(((k + 1) * 6, n_h + 2))
+            a_h[:, :n_h] = raw / scale[:n_h]
+            a_a = torch.zeros((2, n_h + 2))
+            a_a[0, n_h], a_a[1, n_h + 1] = 1.0 / scale[n_h], 1.0 / scale[n_h + 1]
+            self._input_maps[k] = (-mean / scale, a_h.contiguous(), a_a)
+        return self._input_maps[k]
 
     @classmethod
     def try_build(cls, transition: Any, dtype: torch.dtype = torch.float32
@@ -357,30 +386,28 @@ class FusedDeltaEnsemble:
                  ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """(B, k+1, 6), (B, 2) → (mean (B, 6), var (B, 6) or ``None``) float32.
 
-        The member spread is written out as a mean of squares: ``Tensor.var`` over the short
-        member dimension (E = 3) took 1.9 ms at B = 1000, more than the layers together.
+        The member spread is written out as E[m²] − E[m]² over the member means (``Tensor.var``
+        over the short member dimension took 1.9 ms at B = 1000, more than the layers together);
+        in float32 on outputs of order one this loses ~1e-7 of the variance.
         """
         with torch.no_grad():
-            h = history.float()
-            if not self._all_columns:
-                h = h.index_select(-1, self.columns)
-            b = h.shape[0]
-            mean_in, scale_in = self._standardiser(h.shape[1] - 1)
-            raw = torch.cat([(h[:, 1:] - h[:, :-1]).reshape(b, -1), h[:, -1], action.float()],
-                            dim=-1)
-            x = ((raw - mean_in) / scale_in).to(self.dtype)
+            b = history.shape[0]
+            offset, a_h, a_a = self._input_map(history.shape[1] - 1)
+            x = torch.addmm(offset, history.float().reshape(b, -1), a_h)
+            x = torch.addmm(x, action.float(), a_a).to(self.dtype)
             for layer in self.layers:
                 x = layer(x)
             if not with_var:
                 return self.out_mean(x).float() * self.delta_scale, None
-            e = self.n_members
-            means = self.out_means(x).float()                      # (B, E·6), standardised
-            mean = means @ self._average
-            dev = (means.view(b, e, 6) - mean[:, None]).view(b, e * 6)
-            spread = (dev * dev) @ self._average
-            member_var = torch.exp(self.out_logvars(x).float()) @ self._average
-            scale2 = self.delta_scale ** 2
-            return mean * self.delta_scale, (member_var + spread) * scale2
+            out = self.out_both(x).float()
+            e6 = 6 * self.n_members
+            means = out[:, :e6]
+            # exp over the whole contiguous output: on the strided log-variance half it was
+            # 4× slower (56 vs 14 µs at B = 1000) than on twice the numbers contiguous.
+            member_var = torch.exp(out)[:, e6:]
+            mean = means @ self._average_s
+            second = torch.addcmul(member_var, means, means) @ self._average_s2
+            return mean, torch.addcmul(second, mean, mean, value=-1.0)
 
 
 @dataclass(frozen=True)
@@ -487,7 +514,6 @@ def rollout(model: RolloutModel, buffer: torch.Tensor, actions: torch.Tensor,
         traj = torch.empty((m, length + horizon, 6), dtype=buffer.dtype)
         traj[:, :length] = buffer
         var = torch.zeros((m, horizon, 6), dtype=buffer.dtype)
-        acc = torch.zeros((m, 6), dtype=buffer.dtype)
         for tau in range(horizon):
             end = length + tau
             hist = traj[:, end - k1:end]
@@ -496,10 +522,11 @@ def rollout(model: RolloutModel, buffer: torch.Tensor, actions: torch.Tensor,
                 delta, v = model.transition_with_var(hist, a)
             else:
                 delta, v = model.transition(hist, a), None
-            traj[:, end] = traj[:, end - 1] + delta
-            if v is not None:
-                acc = acc + v
-                var[:, tau] = acc
+            torch.add(traj[:, end - 1], delta, out=traj[:, end])
+            if v is not None and tau:
+                torch.add(var[:, tau - 1], v, out=var[:, tau])
+            elif v is not None:
+                var[:, 0] = v
         # (m, L+H-w+1, 6, w) sliding windows; the last H end at the predicted rows.
         windows = traj.unfold(1, w, 1)[:, -horizon:].permute(0, 1, 3, 2).reshape(m * horizon, w, 6)
         g = None if glance is None else glance.reshape(1, 3).expand(m * horizon, 3)
