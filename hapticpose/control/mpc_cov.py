@@ -121,7 +121,9 @@ class CovarianceAwareMPC(ModelPredictiveController):
         position = res.pose[..., :2] + self.position_shift(buffer, mean, True, lin)
         m, h = actions.shape[:2]
         prior = torch.as_tensor(np.asarray(cov[:2, :2], dtype=np.float32)).expand(m, h, 2, 2)
-        if self.cfg.use_transition_var and bool((res.feature_var > 0).any()):
+        # variances accumulate over τ, so the last step is > 0 wherever any is (a tenth of the
+        # numbers to scan)
+        if self.cfg.use_transition_var and bool((res.feature_var[:, -1] > 0).any()):
             jac = (observe_jacobian(self.model, buffer, self.glance) if lin is None
                    else lin.newest_row)[:2]                                    # (2, 6)
             # J diag(v) Jᵀ for every (m, H) as one (m·H, 6) × (6, 4) product, column (i, k)
