@@ -84,7 +84,7 @@ class ModelSet:
             raise ModelInputError(f"these models use feature set {self.feature_set.number} "
                                   f"({self.feature_set.name}): the initial glance is required")
         g = check_array("glance", glance, (3,))
-        return np.repeat(g[None], n, axis=0)
+        return g[None] if n == 1 else np.repeat(g[None], n, axis=0)
 
     def _start(self, start: np.ndarray | None, n: int) -> dict[str, np.ndarray]:
         """``{"start": (n, 6)}`` for a Γ with inputs relative to the episode start, else ``{}``."""
@@ -93,7 +93,8 @@ class ModelSet:
         if start is None:
             raise ModelInputError("these models take the actuator angles relative to the "
                                   "episode's first row: pass start, that (6,) feature row")
-        return {"start": np.repeat(check_array("start", start, (6,))[None], n, axis=0)}
+        start = check_array("start", start, (6,))[None]
+        return {"start": start if n == 1 else np.repeat(start, n, axis=0)}
 
     # --- batch, one episode -------------------------------------------------------------------
     def measure(self, features: np.ndarray, glance: np.ndarray | None = None
@@ -147,10 +148,11 @@ class ModelSet:
         ``start``: the episode's first (6,) feature row, required when Γ takes inputs relative
         to it (``observation.needs_start``).
         """
-        window = check_array("window", window, (self.window, 6))
+        windows = check_array("window", window, (self.window, 6))[None]
         g = self._glance(glance, 1)
-        z = self.observation.predict_windows(window[None], g, **self._start(start, 1))[0]
-        return z, diag_cov(self.critic.sigma_windows(window[None], g))[0]
+        # checked once here, not again by Γ and the critic (this runs every filter step)
+        z = self.observation.predict_checked(windows, g, **self._start(start, 1))[0]
+        return z, diag_cov(self.critic._sigma(windows, g))[0]
 
     def motion_step(self, window_prev: np.ndarray, features_now: np.ndarray,
                     action: np.ndarray, glance: np.ndarray | None = None
@@ -159,11 +161,12 @@ class ModelSet:
         window_prev = check_array("window_prev", window_prev, (self.window, 6))
         now = check_array("features_now", features_now, (6,))
         action = check_array("action", action, (2,))
-        rows = np.vstack([window_prev, now[None]])[-self.motion_prior.rows:]
+        rows = np.concatenate((window_prev[self.window + 1 - self.motion_prior.rows:],
+                               now[None]))
         g = None
         if isinstance(self.motion_prior, GammaDifferenceMotion):
             g = self._glance(glance, 1)
-        delta, var = self.motion_prior.delta_rows(rows[None], action[None], g)
+        delta, var = self.motion_prior._calibrated(rows[None], action[None], g)
         return delta[0], diag_cov(np.sqrt(var))[0]
 
     # --- torch, batched, no grad --------------------------------------------------------------

@@ -85,6 +85,11 @@ class MotionPrior(abc.ABC):
         """Calibrated (delta (N, 3) [dx_mm, dy_mm, dθ_rad], var (N, 3)) of a batch."""
         rows = check_array("rows", rows, (None, self.rows, 6))
         action = check_array("action", action, (rows.shape[0], 2))
+        return self._calibrated(rows, action, glance)
+
+    def _calibrated(self, rows: np.ndarray, action: np.ndarray, glance: np.ndarray | None
+                    ) -> tuple[np.ndarray, np.ndarray]:
+        """`delta_rows` on checked inputs (the online filter checks its rows once)."""
         delta, var = self._raw(rows, action, glance)
         return delta, np.maximum(var * self.calibration ** 2, VAR_FLOOR)
 
@@ -187,12 +192,14 @@ class OdometryMotionPrior(MotionPrior):
 
     def _raw(self, rows: np.ndarray, action: np.ndarray, glance: np.ndarray | None
              ) -> tuple[np.ndarray, np.ndarray]:
-        outs = []
         with torch.no_grad():
-            for i in range(0, rows.shape[0], 16384):
-                outs.append(self.net(to_tensor(rows[i:i + 16384]),
-                                     to_tensor(action[i:i + 16384])).double().numpy())
-        out = np.concatenate(outs) if outs else np.zeros((0, 6))
+            if 0 < rows.shape[0] <= 16384:  # one chunk, e.g. an online filter's batch 1
+                out = self.net(to_tensor(rows), to_tensor(action)).double().numpy()
+            else:
+                outs = [self.net(to_tensor(rows[i:i + 16384]),
+                                 to_tensor(action[i:i + 16384])).double().numpy()
+                        for i in range(0, rows.shape[0], 16384)]
+                out = np.concatenate(outs) if outs else np.zeros((0, 6))
         return out[:, :3] * self.delta_scale, np.exp(out[:, 3:]) * self.delta_scale ** 2
 
     def save(self, directory: Path) -> None:

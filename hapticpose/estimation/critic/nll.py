@@ -139,11 +139,15 @@ class NLLCritic(Critic):
     def sigma_windows(self, windows: np.ndarray, glance: np.ndarray | None = None) -> np.ndarray:
         """Per-axis σ (N, 3) [mm, mm, rad] of a batch of (N, w, 6) windows (+ (N, 3) glance)."""
         windows = check_array("windows", windows, (None, self.window, 6))
-        extra = None
         if self.feature_set.glance:
             if glance is None:
                 raise ModelInputError("this critic's feature set needs the glance")
-            extra = encode_glance(check_array("glance", glance, (windows.shape[0], 3)))
+            glance = check_array("glance", glance, (windows.shape[0], 3))
+        return self._sigma(windows, glance if self.feature_set.glance else None)
+
+    def _sigma(self, windows: np.ndarray, glance: np.ndarray | None) -> np.ndarray:
+        """`sigma_windows` on checked (N, w, 6) windows and (N, 3) glance (``None``: no glance)."""
+        extra = None if glance is None else encode_glance(glance)
         log_sigma = run_batched(self.net, windows, extra)
         return np.maximum(np.exp(log_sigma) * self.err_scale * self.calibration, SIGMA_FLOOR)
 
@@ -206,9 +210,11 @@ class NLLCritic(Critic):
 
 def diag_cov(sigma: np.ndarray) -> np.ndarray:
     """(N, 3) per-axis σ → (N, 3, 3) diagonal covariances."""
+    sigma = np.asarray(sigma)
     cov = np.zeros(sigma.shape + (3,))
-    idx = np.arange(3)
-    cov[:, idx, idx] = sigma ** 2
+    # the diagonal as a strided view of the flat 3 × 3 blocks: no index arrays (this runs twice
+    # per filter step, where every numpy call counts)
+    cov.reshape(sigma.shape[0], 9)[:, ::4] = sigma ** 2
     return cov
 
 

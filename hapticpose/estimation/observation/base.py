@@ -87,6 +87,15 @@ class WindowObservationModel(ObservationModel):
             glance = None
         return windows, glance
 
+    def predict_checked(self, windows: np.ndarray, glance: np.ndarray | None = None,
+                        **inputs: np.ndarray) -> np.ndarray:
+        """`predict_windows` for inputs the caller has already checked like `check_inputs`.
+
+        The default checks again; backends whose checks cost per call (the online filters call
+        this every step) skip them. ``inputs``: backend extras such as ``start``.
+        """
+        return self.predict_windows(windows, glance, **inputs)
+
     def predict(self, features: np.ndarray, glance: np.ndarray | None = None) -> np.ndarray:
         """Causal poses of one episode: (T, 6) features [+ (3,) glance] → (T, 3)."""
         features = check_array("features", features, (None, 6))

@@ -224,6 +224,11 @@ class NeuralObservationModel(WindowObservationModel):
         models (`needs_start`) and ignored by the others.
         """
         windows, glance = self.check_inputs(windows, glance)
+        return self.predict_checked(windows, glance, start)
+
+    def predict_checked(self, windows: np.ndarray, glance: np.ndarray | None = None,
+                        start: np.ndarray | None = None) -> np.ndarray:
+        """`predict_windows` without `check_inputs` (the caller checked): (N, 3)."""
         windows = self._relative(windows, start)
         extra = None if glance is None else encode_glance(glance)
         pose = self.coder.decode(run_batched(self._ensemble(), windows, extra))

@@ -94,7 +94,7 @@ def relative_to_start(windows: np.ndarray, start: np.ndarray, columns: Sequence[
     Returns:
         (N, w, 6), a new array / tensor.
     """
-    cols = list(columns)
+    cols = _columns_index(columns)
     if hasattr(windows, "clone"):  # torch
         import torch
 
@@ -105,6 +105,14 @@ def relative_to_start(windows: np.ndarray, start: np.ndarray, columns: Sequence[
     out = np.array(windows, dtype=np.float64, copy=True)
     out[:, :, cols] = out[:, :, cols] - np.asarray(start)[:, None, cols] + np.asarray(base)
     return out
+
+
+def _columns_index(columns: Sequence[int]) -> list[int] | slice:
+    """Columns as a slice if contiguous (indexing then gives a view, not a gather), else a list."""
+    cols = [int(c) for c in columns]
+    if cols and cols == list(range(cols[0], cols[-1] + 1)):
+        return slice(cols[0], cols[-1] + 1)
+    return cols
 
 
 def episode_poses(episodes: Sequence[Episode]) -> np.ndarray:
@@ -177,8 +185,10 @@ class PoseCoder:
 
     def decode(self, out: np.ndarray) -> np.ndarray:
         """(N, 4) network output → (N, 3) pose [x_mm, y_mm, θ_rad]."""
-        xy = out[:, :2] * self.xy_scale + self.xy_mean
-        return np.column_stack([xy, np.arctan2(out[:, 3], out[:, 2])])
+        pose = np.empty((out.shape[0], 3))
+        pose[:, :2] = out[:, :2] * self.xy_scale + self.xy_mean
+        pose[:, 2] = np.arctan2(out[:, 3], out[:, 2])
+        return pose
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """Arrays for a weights file."""

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from hapticpose.estimation.observation.nets import _mlp
+from hapticpose.estimation.observation.nets import _mlp, run_sequential
 from hapticpose.estimation.observation.windows import Standardizer
 
 
@@ -63,7 +63,8 @@ class DeltaNet(nn.Module):
         diff = ((h[:, 1:] - h[:, :-1]) - self.diff_mean) / self.diff_scale
         cur = (h[:, -1] - self.cur_mean) / self.cur_scale
         act = (action - self.act_mean) / self.act_scale
-        return self.body(torch.cat([diff.reshape(h.shape[0], -1), cur, act], dim=-1))
+        return run_sequential(self.body, torch.cat([diff.reshape(h.shape[0], -1), cur, act],
+                                                   dim=-1))
 
 
 def mean_var_loss(out: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -127,4 +128,4 @@ class LSTMDeltaNet(nn.Module):
         cur = (h[:, 1:] - self.s_cur_mean) / self.s_cur_scale
         out, _ = self.lstm(torch.cat([diff, cur], dim=-1))
         act = (action - self.s_act_mean) / self.s_act_scale
-        return self.body(torch.cat([out[:, -1], act], dim=-1))
+        return run_sequential(self.body, torch.cat([out[:, -1], act], dim=-1))
