@@ -4,7 +4,11 @@ Replays the features of a logged episode through the online estimator and a cont
 actions are computed, not applied — this times the decision, not the hand), and times
 ``estimator.step + controller.act`` per step. In the same run, pytorch_mppi's `MPPI` is driven
 with the same learned models (transition in feature space, Γ + critic on every predicted state,
-the MPC-Critic cost), the same sample count and horizon, and the same estimator update.
+the MPC-Critic cost), the same sample count and horizon, and the same estimator update — twice:
+through the models' own torch code (`ModelSetRolloutModel(..., fast_layers=False)`: the models as
+a pytorch_mppi user would call them), and through our rollout layers (the fused transition
+ensemble and folded critic that our controllers use, so that only the sampler and its loop
+differ). Each speed-up is printed against both.
 
     /work/venv/bin/python benchmarks/mpc.py --models DIR [--data PATH] [--steps 40] \
         [--gamma linear,exact]
