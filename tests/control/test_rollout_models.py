@@ -47,6 +47,29 @@ def test_fused_ensemble_matches_torch_predict():
     assert float(((v16 - ref_var) / ref_var).abs().median()) < 0.05
 
 
+def test_fused_ensemble_folds_a_column_subset():
+    """Members reading only some feature columns: the folded input map ignores the others."""
+    from hapticpose.estimation.transition.nets import DeltaNet
+
+    tr, hist, act = _ensemble(seed=2)
+    cols = [0, 2, 3, 5]
+    torch.manual_seed(2)
+    stats = {k: np.asarray(getattr(tr.members[0], k))[:len(cols)] if k.startswith(("diff", "cur"))
+             else np.asarray(getattr(tr.members[0], k)) for k in FusedDeltaEnsemble._STATS}
+    tr.members = [DeltaNet(3, cols, stats, (32, 32), 12).eval() for _ in range(3)]
+    for net in tr.members:
+        with torch.no_grad():
+            net.body[-1].weight.mul_(0.3)        # keep the log-variances moderate
+    ref_mean, ref_var = tr.torch_predict(hist, act)
+    fused = FusedDeltaEnsemble.try_build(tr, torch.float32)
+    mean, var = fused(hist, act)
+    torch.testing.assert_close(mean, ref_mean, rtol=1e-4, atol=1e-5 * float(ref_mean.abs().max()))
+    torch.testing.assert_close(var, ref_var, rtol=1e-4, atol=1e-5 * float(ref_var.abs().max()))
+    moved = hist.clone()
+    moved[..., [1, 4]] += 100.0
+    torch.testing.assert_close(fused(moved, act)[0], mean)
+
+
 def test_fused_ensemble_refuses_other_structures():
     tr, _, _ = _ensemble()
     tr.members[1].train()
