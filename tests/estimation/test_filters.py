@@ -261,3 +261,14 @@ def test_filter_keeps_its_particles_column_major_and_layout_does_not_change_numb
                                  np.ascontiguousarray(b), args[4], np.random.default_rng(1))
     np.testing.assert_array_equal(a[0], c[0])
     np.testing.assert_allclose(a[1], c[1], rtol=1e-14)
+
+
+def test_mean_cov_and_ess_of_weights_agree_with_the_log_weight_forms():
+    rng = np.random.default_rng(7)
+    particles = rng.normal(size=(300, 3))
+    lw = pf_core.normalize_log_weights(rng.normal(size=300))
+    for a, b in zip(pf_core.weighted_mean_cov(particles, lw),
+                    pf_core.mean_cov(particles, np.exp(lw)), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-15)
+    assert pf_core.effective_sample_size_of_weights(np.exp(lw)) == \
+        pytest.approx(pf_core.effective_sample_size(lw), rel=1e-13)

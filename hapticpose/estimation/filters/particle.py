@@ -87,8 +87,10 @@ class ParticleFilterCore:
         # (N, ·) state arrays are column-major: pf_core's fast layout (its module docstring)
         self.bias = np.zeros((self.cfg.n_particles, self.bias_dim), order="F")
         self.bias_cov = np.zeros((self.bias_dim, self.bias_dim))
+        #: (N,) log-weights, normalised after every change (so exp gives the weights directly)
         self.log_weights = np.full(self.cfg.n_particles, -np.log(self.cfg.n_particles))
         self.prev_B: np.ndarray | None = None
+        self._phis: dict[float, np.ndarray] = {}
         self.collapsed_steps = 0
         self.resamples = 0
         self.reseeds = 0
@@ -110,8 +112,10 @@ class ParticleFilterCore:
         return B, W
 
     def _phi(self, gap: float) -> np.ndarray:
-        phi = self.cfg.fusion.bias.phi(gap * self.cfg.fusion.default_dt_s)
-        return np.concatenate([np.ones(3), phi]) if self.bias_dim == 6 else phi
+        if gap not in self._phis:  # nearly always the one nominal gap: computed once
+            phi = self.cfg.fusion.bias.phi(gap * self.cfg.fusion.default_dt_s)
+            self._phis[gap] = np.concatenate([np.ones(3), phi]) if self.bias_dim == 6 else phi
+        return self._phis[gap]
 
     def _measured(self) -> tuple[np.ndarray, np.ndarray]:
         return pf_core.measured_bias(self.bias), pf_core.measured_bias_cov(self.bias_cov)
@@ -144,7 +148,7 @@ class ParticleFilterCore:
                 res = pf_core.innovations(z, self.particles, self._measured()[0])
                 self.bias, self.bias_cov = pf_core.bias_update(self.bias, self.bias_cov, res, W)
                 self.prev_B = B
-                return pf_core.weighted_mean_cov(self.particles, self.log_weights)
+                return pf_core.mean_cov(self.particles, np.exp(self.log_weights))
             if finite:  # glance prior: weight by the first measurement
                 mb, mP = self._measured()
                 res = pf_core.innovations(z, self.particles, mb)
@@ -161,10 +165,13 @@ class ParticleFilterCore:
                 self._propose_and_weight(z, B, W, delta, Q)
             else:
                 self.particles = pf_core.predict(self.particles, delta, Q, rng)
+        weights = None
         if finite:
-            self._update(z, W)
+            weights = self._update(z, W)
             self.prev_B = B
-        return pf_core.weighted_mean_cov(self.particles, self.log_weights)
+        # the log-weights are normalised: their exp are the weights (one exp per step, not three)
+        return pf_core.mean_cov(self.particles,
+                                np.exp(self.log_weights) if weights is None else weights)
 
     def _initialise(self, z: np.ndarray | None, R: np.ndarray | None, B: np.ndarray) -> None:
         n = self.cfg.n_particles
@@ -202,19 +209,27 @@ class ParticleFilterCore:
         ll = pf_core.log_likelihood_m2(m2, cfg.student_nu)
         self.log_weights = pf_core.normalize_log_weights(self.log_weights + ll)
 
-    def _update(self, z: np.ndarray, W: np.ndarray) -> None:
-        """Bias Kalman update by each particle's residual, then ESS-triggered resampling."""
+    def _update(self, z: np.ndarray, W: np.ndarray) -> np.ndarray:
+        """Bias Kalman update by each particle's residual, then ESS-triggered resampling.
+
+        Returns:
+            (N,) the weights after it (exp of the normalised log-weights).
+        """
         cfg = self.cfg
         if self.collapsed_steps == 0:  # a measurement no particle explains must not teach the bias
             res = pf_core.innovations(z, self.particles, pf_core.measured_bias(self.bias))
             self.bias, self.bias_cov = pf_core.bias_update(self.bias, self.bias_cov, res, W)
-        if pf_core.effective_sample_size(self.log_weights) < cfg.ess_threshold * cfg.n_particles:
-            idx = pf_core.systematic_resample(np.exp(self.log_weights), self.rng)
+        weights = np.exp(self.log_weights)
+        if pf_core.effective_sample_size_of_weights(weights) < \
+                cfg.ess_threshold * cfg.n_particles:
+            idx = pf_core.systematic_resample(weights, self.rng)
             self.particles = np.asfortranarray(
                 pf_core.roughen(self.particles[idx], cfg.roughening, self.rng))
             self.bias = np.asfortranarray(self.bias[idx])
             self.log_weights = np.full(cfg.n_particles, -np.log(cfg.n_particles))
+            weights = np.exp(self.log_weights)
             self.resamples += 1
+        return weights
 
     def _reseed(self, z: np.ndarray, S: np.ndarray) -> None:
         """Move the lowest-weight share of particles to the measurement, keeping the bias.

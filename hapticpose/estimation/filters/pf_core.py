@@ -19,6 +19,8 @@ import numpy as np
 from hapticpose.data.episode import wrap_angle
 
 _TWO_PI = 2.0 * np.pi
+_EYE3 = np.eye(3)
+_EYE3.flags.writeable = False
 
 
 def wrap_fast(angle_rad: np.ndarray) -> np.ndarray:
@@ -55,8 +57,11 @@ def sample_gaussian(mean: np.ndarray, cov: np.ndarray, n: int, rng: np.random.Ge
 
 
 def _jittered(cov: np.ndarray) -> np.ndarray:
-    cov = 0.5 * (np.asarray(cov, dtype=np.float64) + np.asarray(cov, dtype=np.float64).T)
-    return cov + 1e-12 * max(1.0, float(np.trace(cov))) * np.eye(cov.shape[0])
+    cov = np.asarray(cov, dtype=np.float64)
+    cov = 0.5 * (cov + cov.T)
+    n = cov.shape[0]
+    eye = _EYE3 if n == 3 else np.eye(n)  # four calls per step: no new identity each time
+    return cov + 1e-12 * max(1.0, float(np.trace(cov))) * eye
 
 
 def predict(particles: np.ndarray, delta: np.ndarray, Q: np.ndarray,
@@ -224,8 +229,12 @@ def normalize_log_weights(log_weights: np.ndarray) -> np.ndarray:
 
 def effective_sample_size(log_weights: np.ndarray) -> float:
     """ESS = 1 / Σ w² of normalised weights."""
-    w = np.exp(normalize_log_weights(log_weights))
-    return float(1.0 / np.dot(w, w))
+    return effective_sample_size_of_weights(np.exp(normalize_log_weights(log_weights)))
+
+
+def effective_sample_size_of_weights(weights: np.ndarray) -> float:
+    """ESS = 1 / Σ w² of (N,) normalised linear weights."""
+    return float(1.0 / np.dot(weights, weights))
 
 
 def systematic_resample(weights: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -275,7 +284,12 @@ def weighted_mean_cov(particles: np.ndarray, log_weights: np.ndarray
     Returns:
         ``(mean (3,), cov (3, 3))``.
     """
-    w = np.exp(normalize_log_weights(log_weights))
+    return mean_cov(particles, np.exp(normalize_log_weights(log_weights)))
+
+
+def mean_cov(particles: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`weighted_mean_cov` from (N,) normalised linear weights: ``(mean (3,), cov (3, 3))``."""
+    w = weights
     mean = np.empty(3)
     mean[:2] = w @ particles[:, :2]
     # θ: weighted mean of the deviations from a reference particle, wrapped — the circular mean
