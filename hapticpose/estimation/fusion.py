@@ -8,6 +8,7 @@ gaps and missing values handled. Online estimators use the same helpers one step
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
@@ -79,8 +80,22 @@ class FusionConfig:
 
     def scale_motion(self, Q: np.ndarray) -> np.ndarray:
         """Q (..., 3, 3) scaled by `motion_scale` (D Q D)."""
+        return np.asarray(Q) * self._motion_scale_outer
+
+    @functools.cached_property
+    def _motion_scale_outer(self) -> np.ndarray:
+        """(3, 3) d dᵀ, d = √motion_scale: computed once, as the online filters scale every step."""
         d = np.sqrt(np.broadcast_to(np.asarray(self.motion_scale, dtype=np.float64), (3,)))
-        return np.asarray(Q) * (d[:, None] * d[None, :])
+        outer = d[:, None] * d[None, :]
+        outer.flags.writeable = False
+        return outer
+
+    @functools.cached_property
+    def unknown_motion_cov(self) -> np.ndarray:
+        """(3, 3) covariance of one nominal step without a motion prior (read-only)."""
+        cov = np.diag(np.square(self.unknown_motion_sigma))
+        cov.flags.writeable = False
+        return cov
 
     @property
     def glance_cov(self) -> np.ndarray:
@@ -317,7 +332,7 @@ class OnlineModelInputs:
             action is None or bool(np.isfinite(action).all()))
         first = self.steps == 0
         self.steps += 1
-        unknown_Q = np.diag(np.square(self.cfg.unknown_motion_sigma)) * gap
+        unknown_Q = self.cfg.unknown_motion_cov * gap
         if not usable:
             return OnlineStep(np.full(3, np.nan), np.eye(3), None if first else np.zeros(3),
                               None if first else unknown_Q, gap)
@@ -333,8 +348,10 @@ class OnlineModelInputs:
             delta, Q = self.models.motion_step(self.window, features, act, g)
             delta = np.array(delta, dtype=np.float64)
             delta[2] = wrap_angle(delta[2])
-            Q = self.cfg.scale_motion(np.asarray(Q, dtype=np.float64)) * gap
-            self.window = np.vstack([self.window[1:], features[None, :]])
+            Q = self.cfg.scale_motion(np.asarray(Q, dtype=np.float64))
+            if gap != 1.0:  # × 1.0 would change no number: skipped at the nominal gap
+                Q = Q * gap
+            self.window = np.concatenate((self.window[1:], features[None, :]))
         needs_start = getattr(getattr(self.models, "observation", None), "needs_start", False)
         z, R = self.models.measure_window(self.window, g,
                                           **({"start": self.start} if needs_start else {}))
