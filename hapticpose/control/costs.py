@@ -51,6 +51,26 @@ def shooting_cost(position: torch.Tensor, sigma: torch.Tensor, goal: torch.Tenso
     return cost.sum(-1)
 
 
+def fused_position_entries(p: torch.Tensor, q: torch.Tensor, s: torch.Tensor,
+                           var_x: torch.Tensor, var_y: torch.Tensor
+                           ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Entries ``(c00, c01, c11)`` of (P⁻¹ + R⁻¹)⁻¹ = P − P(P+R)⁻¹P, P = [[p, q], [q, s]].
+
+    All arguments have one shape (any); R = diag(var_x, var_y). Written out entry by entry
+    (batched 2 × 2 matmuls over the m × H = 10,000 predictions cost 1.3 ms; these ~20
+    elementwise ops 0.15 ms).
+    """
+    a = p + var_x
+    d = s + var_y
+    inv_det = 1.0 / torch.clamp(a * d - q * q, min=1e-12)
+    # M = (P + R)⁻¹ P, then P − P M (symmetric).
+    m00 = (d * p - q * q) * inv_det
+    m01 = (d * q - q * s) * inv_det
+    m10 = (a * q - q * p) * inv_det
+    m11 = (a * s - q * q) * inv_det
+    return p - (p * m00 + q * m10), q - (p * m01 + q * m11), s - (q * m01 + s * m11)
+
+
 def fused_position_cov(prior: torch.Tensor, measurement_var: torch.Tensor) -> torch.Tensor:
     """Posterior position covariance after fusing a measurement: (P⁻¹ + R⁻¹)⁻¹ = P − P(P+R)⁻¹P.
 
@@ -60,21 +80,10 @@ def fused_position_cov(prior: torch.Tensor, measurement_var: torch.Tensor) -> to
         measurement_var: (..., 2) diagonal of the critic's R (σ_x², σ_y²).
 
     Returns:
-        (..., 2, 2) covariance, written out entry by entry (batched 2 × 2 matmuls over the
-        m × H = 10,000 predictions cost 1.3 ms; these ~20 elementwise ops 0.15 ms).
+        (..., 2, 2) covariance (`fused_position_entries` stacked).
     """
-    p, q, s = prior[..., 0, 0], prior[..., 0, 1], prior[..., 1, 1]
-    a = p + measurement_var[..., 0]
-    d = s + measurement_var[..., 1]
-    inv_det = 1.0 / torch.clamp(a * d - q * q, min=1e-12)
-    # M = (P + R)⁻¹ P, then P − P M (symmetric).
-    m00 = (d * p - q * q) * inv_det
-    m01 = (d * q - q * s) * inv_det
-    m10 = (a * q - q * p) * inv_det
-    m11 = (a * s - q * q) * inv_det
-    c00 = p - (p * m00 + q * m10)
-    c01 = q - (p * m01 + q * m11)
-    c11 = s - (q * m01 + s * m11)
+    c00, c01, c11 = fused_position_entries(prior[..., 0, 0], prior[..., 0, 1], prior[..., 1, 1],
+                                           measurement_var[..., 0], measurement_var[..., 1])
     return torch.stack([torch.stack([c00, c01], -1), torch.stack([c01, c11], -1)], -2)
 
 
@@ -162,3 +171,23 @@ class ExpectedPositionCost:
         """Evaluate the cost, (m,)."""
         cov = fused_position_cov(prior_cov, sigma[..., :2] ** 2) if self.use_critic else prior_cov
         return expected_cost(position, cov, goal)
+
+    def from_entries(self, position: torch.Tensor, prior_entries: torch.Tensor,
+                     sigma: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        """The same cost from the prior's (3, m, H) entries ``[P00, P01, P11]``, (m,).
+
+        Only the trace of the fused covariance enters the cost, and three contiguous (m, H)
+        planes avoid the strided (m, H, 2, 2) reads and stacks of `__call__` (0.4 ms at
+        m × H = 10,000). `tests/control` checks that both agree.
+        """
+        _check(position, goal)
+        if prior_entries.shape != (3,) + tuple(position.shape[:2]):
+            raise ValueError(f"prior_entries must have shape (3, m, H), got "
+                             f"{tuple(prior_entries.shape)}")
+        p, q, s = prior_entries
+        if self.use_critic:
+            var = sigma[..., :2] ** 2
+            c00, _, c11 = fused_position_entries(p, q, s, var[..., 0], var[..., 1])
+        else:
+            c00, c11 = p, s
+        return (((position - goal) ** 2).sum(-1) + c00 + c11).sum(-1)

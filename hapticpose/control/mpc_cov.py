@@ -120,17 +120,21 @@ class CovarianceAwareMPC(ModelPredictiveController):
                       with_var=self.cfg.use_transition_var, gamma=lin)
         position = res.pose[..., :2] + self.position_shift(buffer, mean, True, lin)
         m, h = actions.shape[:2]
-        prior = torch.as_tensor(np.asarray(cov[:2, :2], dtype=np.float32)).expand(m, h, 2, 2)
+        belief = torch.as_tensor(np.asarray([cov[0, 0], cov[0, 1], cov[1, 1]], np.float32))
+        # the prior's entries [P00, P01, P11] as (3, m, H) planes (see `from_entries`)
+        prior = belief[:, None, None].expand(3, m, h)
         # variances accumulate over τ, so the last step is > 0 wherever any is (a tenth of the
         # numbers to scan)
         if self.cfg.use_transition_var and bool((res.feature_var[:, -1] > 0).any()):
             jac = (observe_jacobian(self.model, buffer, self.glance) if lin is None
                    else lin.newest_row)[:2]                                    # (2, 6)
-            # J diag(v) Jᵀ for every (m, H) as one (m·H, 6) × (6, 4) product, column (i, k)
-            # holding J_i ∘ J_k (the einsum form took 0.9 ms at m·H = 10,000).
-            outer = (jac[:, None, :] * jac[None, :, :]).reshape(4, 6).T
-            prior = prior + (res.feature_var.reshape(m * h, 6) @ outer).reshape(m, h, 2, 2)
-        costs = self.cost(position, prior, res.sigma, self.goal) + self.band_cost(res.features)
+            # J diag(v) Jᵀ for every (m, H) as one (3, 6) × (6, m·H) product, row (i, k) holding
+            # J_i ∘ J_k (the einsum form took 0.9 ms at m·H = 10,000).
+            outer = torch.stack([jac[0] * jac[0], jac[0] * jac[1], jac[1] * jac[1]])  # (3, 6)
+            prior = torch.addmm(belief[:, None], outer, res.feature_var.reshape(m * h, 6).T
+                                ).reshape(3, m, h)
+        costs = self.cost.from_entries(position, prior, res.sigma, self.goal) + \
+            self.band_cost(res.features)
         best = int(torch.argmin(costs))
         self.last_plan = position[best].numpy().astype(np.float64)
         self.last_cost = float(costs[best])

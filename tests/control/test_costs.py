@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from hapticpose.control.costs import (
@@ -58,6 +59,13 @@ def test_expected_cost_class_matches_function():
                                              goal))
     torch.testing.assert_close(ExpectedPositionCost(False)(pos, prior, sigma, goal),
                                expected_cost(pos, prior, goal))
+    entries = torch.stack([prior[..., 0, 0], prior[..., 0, 1], prior[..., 1, 1]])
+    for critic in (True, False):
+        cost = ExpectedPositionCost(critic)
+        torch.testing.assert_close(cost.from_entries(pos, entries, sigma, goal),
+                                   cost(pos, prior, sigma, goal))
+    with pytest.raises(ValueError):
+        c.from_entries(pos, entries[:2], sigma, goal)
     # E‖p − g‖² by Monte Carlo for one (m, τ) matches ‖μ − g‖² + tr Σ.
     rng = np.random.default_rng(0)
     mu, cov = pos[0, 0].double().numpy(), prior[0, 0].double().numpy()
