@@ -272,3 +272,22 @@ def test_mean_cov_and_ess_of_weights_agree_with_the_log_weight_forms():
         np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-15)
     assert pf_core.effective_sample_size_of_weights(np.exp(lw)) == \
         pytest.approx(pf_core.effective_sample_size(lw), rel=1e-13)
+
+
+def test_small_linear_algebra_agrees_with_numpy():
+    rng = np.random.default_rng(8)
+    for scale in (1e-6, 1.0, 1e4):
+        M = rng.normal(size=(3, 3))
+        A = scale * (M @ M.T + 0.1 * np.eye(3))
+        L = pf_core.cholesky(A)
+        np.testing.assert_allclose(L, np.linalg.cholesky(A), rtol=1e-12, atol=0)
+        np.testing.assert_allclose(pf_core.inv_lower(L), np.linalg.inv(L), rtol=1e-11)
+        np.testing.assert_allclose(pf_core.inv_spd(A), np.linalg.inv(A), rtol=1e-9)
+        J = pf_core._jittered(A + 1e-3 * scale * M)  # the 3 × 3 path against the general one
+        S = 0.5 * ((A + 1e-3 * scale * M) + (A + 1e-3 * scale * M).T)
+        np.testing.assert_array_equal(J, S + 1e-12 * max(1.0, np.trace(S)) * np.eye(3))
+    for bad in (np.diag([1.0, -1.0, 1.0]), np.full((3, 3), np.nan)):
+        with pytest.raises(np.linalg.LinAlgError):
+            pf_core.cholesky(bad)
+    A6 = np.eye(6) * 2.0  # other sizes go to np.linalg
+    np.testing.assert_array_equal(pf_core.cholesky(A6), np.linalg.cholesky(A6))

@@ -14,13 +14,13 @@ against 3.5 µs (`rows_times`). The numbers do not depend on the layout.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from hapticpose.data.episode import wrap_angle
 
 _TWO_PI = 2.0 * np.pi
-_EYE3 = np.eye(3)
-_EYE3.flags.writeable = False
 
 
 def wrap_fast(angle_rad: np.ndarray) -> np.ndarray:
@@ -52,16 +52,72 @@ def _check_particles(particles: np.ndarray) -> np.ndarray:
 def sample_gaussian(mean: np.ndarray, cov: np.ndarray, n: int, rng: np.random.Generator
                     ) -> np.ndarray:
     """(n, 3) draws of N(mean, cov); ``mean`` (3,) or (n, 3), ``cov`` (3, 3)."""
-    L = np.linalg.cholesky(_jittered(cov))
+    L = cholesky(_jittered(cov))
     return np.asarray(mean, dtype=np.float64) + rows_times(rng.standard_normal((n, 3)), L)
 
 
 def _jittered(cov: np.ndarray) -> np.ndarray:
+    """(cov + covᵀ) / 2 + 1e-12 · max(1, tr) · I: symmetric and safely positive definite."""
     cov = np.asarray(cov, dtype=np.float64)
+    if cov.shape == (3, 3):
+        (a, b, c), (d, e, f), (g, h, i) = cov.tolist()
+        a, e, i = 0.5 * (a + a), 0.5 * (e + e), 0.5 * (i + i)
+        b, c, f = 0.5 * (b + d), 0.5 * (c + g), 0.5 * (f + h)
+        jitter = 1e-12 * max(1.0, a + e + i)
+        return np.array([[a + jitter, b, c], [b, e + jitter, f], [c, f, i + jitter]])
     cov = 0.5 * (cov + cov.T)
-    n = cov.shape[0]
-    eye = _EYE3 if n == 3 else np.eye(n)  # four calls per step: no new identity each time
-    return cov + 1e-12 * max(1.0, float(np.trace(cov))) * eye
+    return cov + 1e-12 * max(1.0, float(np.trace(cov))) * np.eye(cov.shape[0])
+
+
+# 3 × 3 linear algebra on Python floats. np.linalg's per-call machinery, not the arithmetic, is
+# the cost at 3 × 3: inside a filter step a cholesky + inv pair took ~55 µs, and the step needs
+# two Cholesky factors and three inverses. Same formulas as LAPACK's unblocked routines, so the
+# factors agree with np.linalg's to rounding (tested); other sizes use np.linalg.
+def cholesky(A: np.ndarray) -> np.ndarray:
+    """Lower Cholesky factor L (L Lᵀ = A) of a symmetric positive-definite (n, n) A.
+
+    Reads the lower triangle, like `np.linalg.cholesky`, and like it raises
+    `np.linalg.LinAlgError` when A is not positive definite (or not finite).
+    """
+    A = np.asarray(A, dtype=np.float64)
+    if A.shape != (3, 3):
+        return np.linalg.cholesky(A)
+    (a00, _, _), (a10, a11, _), (a20, a21, a22) = A.tolist()
+    if not a00 > 0.0:
+        raise np.linalg.LinAlgError("Matrix is not positive definite")
+    l00 = math.sqrt(a00)
+    l10, l20 = a10 / l00, a20 / l00
+    d1 = a11 - l10 * l10
+    if not d1 > 0.0:
+        raise np.linalg.LinAlgError("Matrix is not positive definite")
+    l11 = math.sqrt(d1)
+    l21 = (a21 - l20 * l10) / l11
+    d2 = a22 - (l20 * l20 + l21 * l21)
+    if not d2 > 0.0:
+        raise np.linalg.LinAlgError("Matrix is not positive definite")
+    return np.array([[l00, 0.0, 0.0], [l10, l11, 0.0], [l20, l21, math.sqrt(d2)]])
+
+
+def inv_lower(L: np.ndarray) -> np.ndarray:
+    """Inverse of a lower-triangular (n, n) L with a non-zero diagonal."""
+    L = np.asarray(L, dtype=np.float64)
+    if L.shape != (3, 3):
+        return np.linalg.inv(L)
+    (l00, _, _), (l10, l11, _), (l20, l21, l22) = L.tolist()
+    i00, i11, i22 = 1.0 / l00, 1.0 / l11, 1.0 / l22
+    i10 = -(l10 * i00) * i11
+    i21 = -(l21 * i11) * i22
+    i20 = -(l20 * i00 + l21 * i10) * i22
+    return np.array([[i00, 0.0, 0.0], [i10, i11, 0.0], [i20, i21, i22]])
+
+
+def inv_spd(A: np.ndarray) -> np.ndarray:
+    """Inverse of a symmetric positive-definite (n, n) A (through its Cholesky factor at 3 × 3)."""
+    A = np.asarray(A, dtype=np.float64)
+    if A.shape != (3, 3):
+        return np.linalg.inv(A)
+    L_inv = inv_lower(cholesky(A))
+    return L_inv.T @ L_inv
 
 
 def predict(particles: np.ndarray, delta: np.ndarray, Q: np.ndarray,
@@ -116,16 +172,17 @@ def optimal_proposal(particles: np.ndarray, delta: np.ndarray, Q: np.ndarray, z:
     r = innovations(z, predicted, bias)
     Q = _jittered(Q)
     total = _jittered(Q + S)
-    white = rows_times(r, np.linalg.inv(np.linalg.cholesky(total)))
+    L_inv = inv_lower(cholesky(total))
+    white = rows_times(r, L_inv)
     m2 = np.einsum("ij,ij->i", white, white)
-    K = Q @ np.linalg.inv(total)
+    K = Q @ (L_inv.T @ L_inv)  # Q (Q + S)⁻¹ from the factor already at hand
     Sigma = Q - K @ Q
     use = m2 <= gate_m2
     noise = rng.standard_normal(particles.shape)
-    L_post = np.linalg.cholesky(_jittered(Sigma))
+    L_post = cholesky(_jittered(Sigma))
     if use.all():  # the usual case: one fused affine map for every particle
         return predicted + rows_times(r, K) + rows_times(noise, L_post), m2
-    L_prior = np.linalg.cholesky(Q)
+    L_prior = cholesky(Q)
     mean = predicted + np.where(use[:, None], rows_times(r, K), 0.0)
     out = mean + np.where(use[:, None], rows_times(noise, L_post), rows_times(noise, L_prior))
     return out, m2
@@ -166,7 +223,7 @@ def log_likelihood_m2(m2: np.ndarray, nu: float | None) -> np.ndarray:
 
 def mahalanobis2(residuals: np.ndarray, S: np.ndarray) -> np.ndarray:
     """(N,) squared Mahalanobis distances of residuals under S (via its Cholesky factor)."""
-    L_inv = np.linalg.inv(np.linalg.cholesky(_jittered(S)))
+    L_inv = inv_lower(cholesky(_jittered(S)))
     white = rows_times(residuals, L_inv)
     return np.einsum("ij,ij->i", white, white)
 
@@ -189,12 +246,12 @@ def bias_update(bias: np.ndarray, bias_cov: np.ndarray, residuals: np.ndarray, W
         ``(bias (N, 3k), bias_cov (3k, 3k))``.
     """
     if bias.shape[1] == 3:  # H = I: skip the block products (this runs every step)
-        K = bias_cov @ np.linalg.inv(_jittered(bias_cov + W))
+        K = bias_cov @ inv_spd(_jittered(bias_cov + W))
         cov = bias_cov - K @ bias_cov
         return bias + rows_times(residuals, K), 0.5 * (cov + cov.T)
     H = measurement_matrix(bias.shape[1])
     S = H @ bias_cov @ H.T + W
-    K = bias_cov @ H.T @ np.linalg.inv(_jittered(S))
+    K = bias_cov @ H.T @ inv_spd(_jittered(S))
     cov = (np.eye(bias.shape[1]) - K @ H) @ bias_cov
     return bias + rows_times(residuals, K), 0.5 * (cov + cov.T)
 
