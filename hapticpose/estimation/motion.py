@@ -193,8 +193,8 @@ class OdometryMotionPrior(MotionPrior):
     def _raw(self, rows: np.ndarray, action: np.ndarray, glance: np.ndarray | None
              ) -> tuple[np.ndarray, np.ndarray]:
         with torch.no_grad():
-            if 0 < rows.shape[0] <= 16384:  # one chunk, e.g. an online filter's batch 1
-                out = self.net(to_tensor(rows), to_tensor(action)).double().numpy()
+            if 0 < rows.shape[0] <= 16384 and hasattr(self.net, "numpy_forward"):  # one chunk
+                out = self.net.numpy_forward(rows, action)
             else:
                 outs = [self.net(to_tensor(rows[i:i + 16384]),
                                  to_tensor(action[i:i + 16384])).double().numpy()

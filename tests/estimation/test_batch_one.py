@@ -48,3 +48,35 @@ def test_run_batched_single_chunk_equals_the_chunked_loop():
                            for m in ens.members]).mean(0).double().numpy()
     np.testing.assert_allclose(run_batched(ens, windows[:1], extra[:1]), ref, rtol=1e-5,
                                atol=1e-6)
+
+
+def _torch_eval(net, *arrays):
+    with torch.no_grad():
+        return net(*[None if a is None else torch.tensor(a, dtype=torch.float32)
+                     for a in arrays]).double().numpy()
+
+
+def test_numpy_standardisation_gives_the_torch_numbers_bit_for_bit():
+    rng = np.random.default_rng(1)
+    windows, extra = 10 * rng.normal(size=(3, 5, 6)), rng.normal(size=(3, 4))
+    torch.manual_seed(2)
+    for net in (_lstm_net(0, extra=4),
+                WindowNet(NetConfig(kind="mlp", hidden=(16, 16)), [1, 2, 3], 5,
+                          rng.normal(size=3), rng.random(3) + 0.5, 3).eval()):
+        e = extra if net.extra_dim else None
+        np.testing.assert_array_equal(run_batched(net, windows, e), _torch_eval(net, windows, e))
+    ens = EnsembleNet([_lstm_net(s, extra=4) for s in range(3)]).eval()
+    np.testing.assert_array_equal(run_batched(ens, windows[:1], extra[:1]),
+                                  _torch_eval(ens, windows[:1], extra[:1]))
+
+
+def test_delta_net_numpy_forward_equals_forward():
+    from hapticpose.estimation.transition.nets import DeltaNet
+
+    rng = np.random.default_rng(3)
+    history, action = rng.normal(size=(4, 4, 6)), rng.normal(size=(4, 2))
+    stats = DeltaNet.fit_stats(rng.normal(size=(50, 4, 6)), rng.normal(size=(50, 2)), [0, 1, 4])
+    torch.manual_seed(4)
+    net = DeltaNet(4, [0, 1, 4], stats, (32, 32), 6).eval()
+    np.testing.assert_array_equal(net.numpy_forward(history, action),
+                                  _torch_eval(net, history, action))

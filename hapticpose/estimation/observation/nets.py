@@ -67,15 +67,43 @@ def _window_forward(net: nn.Module, window: torch.Tensor, extra: torch.Tensor | 
     output otherwise), append the standardised extra input, apply the head.
     """
     x = (window.index_select(-1, net.columns) - net.in_mean) / net.in_scale
-    if net.lstm is None:
-        h = x.reshape(x.shape[0], -1)
-    else:
-        h = lstm_last_output(net.lstm, x)
     if net.extra_dim:
         if extra is None:
             raise ValueError("this network needs its extra input (e.g. the glance)")
-        h = torch.cat([h, (extra - net.extra_mean) / net.extra_scale], dim=-1)
+        extra = (extra - net.extra_mean) / net.extra_scale
+    return _standardized_forward(net, x, extra)
+
+
+def _standardized_forward(net: nn.Module, x: torch.Tensor, extra: torch.Tensor | None
+                          ) -> torch.Tensor:
+    """`_window_forward` after the standardisation: (B, w, d) [+ (B, e)] → (B, out_dim)."""
+    h = x.reshape(x.shape[0], -1) if net.lstm is None else lstm_last_output(net.lstm, x)
+    if net.extra_dim:
+        h = torch.cat([h, extra], dim=-1)
     return run_sequential(net.body, h)
+
+
+def _numpy_window_forward(net: nn.Module, window: np.ndarray, extra: np.ndarray | None
+                          ) -> np.ndarray:
+    """``net(to_tensor(window), to_tensor(extra)).double().numpy()`` for eval window networks.
+
+    The standardisation runs in numpy float32: the same IEEE float32 subtract and divide as
+    torch's, so the same numbers, but numpy calls instead of torch dispatches (1.7× faster at
+    batch 1: 8.9 against 15.3 µs for a (1, 5, 6) window, isolated; a filter step does this
+    for Γ and the critic). Other networks, and training mode, run the module.
+    """
+    target = net._fused_for(window.shape[0]) if isinstance(net, EnsembleNet) else net
+    if not isinstance(target, WindowNet | FusedWindowEnsemble) or target.training:
+        return net(to_tensor(window), to_tensor(extra)).double().numpy()
+    x = (window[..., target.columns.numpy()].astype(np.float32) - target.in_mean.numpy()) \
+        / target.in_scale.numpy()
+    e = None
+    if target.extra_dim:
+        if extra is None:
+            raise ValueError("this network needs its extra input (e.g. the glance)")
+        e = torch.from_numpy((np.asarray(extra).astype(np.float32) - target.extra_mean.numpy())
+                             / target.extra_scale.numpy())
+    return _standardized_forward(target, torch.from_numpy(x), e).double().numpy()
 
 
 def lstm_last_output(lstm: nn.LSTM, x: torch.Tensor) -> torch.Tensor:
@@ -191,13 +219,18 @@ class EnsembleNet(nn.Module):
 
     def forward(self, window: torch.Tensor, extra: torch.Tensor | None = None) -> torch.Tensor:
         """(B, w, 6) [+ (B, e)] → (B, out_dim), the members' mean."""
-        if (not self.training and len(self.members) > 1
-                and window.shape[0] <= self.fused_max_batch):
-            if not self._fused:
-                self._fused.append(FusedWindowEnsemble.try_build(list(self.members)))
-            if self._fused[0] is not None:
-                return self._fused[0](window, extra)
+        fused = self._fused_for(window.shape[0])
+        if fused is not None:
+            return fused(window, extra)
         return torch.stack([m(window, extra) for m in self.members]).mean(0)
+
+    def _fused_for(self, batch: int) -> FusedWindowEnsemble | None:
+        """The fused network that evaluates a batch of ``batch`` rows, or ``None`` (members)."""
+        if self.training or len(self.members) < 2 or batch > self.fused_max_batch:
+            return None
+        if not self._fused:
+            self._fused.append(FusedWindowEnsemble.try_build(list(self.members)))
+        return self._fused[0]
 
 
 class FusedWindowEnsemble(nn.Module):
@@ -435,7 +468,7 @@ def run_batched(net: nn.Module, window: np.ndarray, extra: np.ndarray | None = N
     bf16 = precision == "bfloat16"
     if not bf16 and 0 < window.shape[0] <= chunk:  # one chunk, e.g. an online filter's batch 1
         with torch.no_grad():
-            return net(to_tensor(window), to_tensor(extra)).double().numpy()
+            return _numpy_window_forward(net, np.asarray(window), extra)
     if bf16:
         chunk = min(chunk, BF16_CHUNK)
     out = []

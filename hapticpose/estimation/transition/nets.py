@@ -66,6 +66,27 @@ class DeltaNet(nn.Module):
         return run_sequential(self.body, torch.cat([diff.reshape(h.shape[0], -1), cur, act],
                                                    dim=-1))
 
+    def numpy_forward(self, history: np.ndarray, action: np.ndarray) -> np.ndarray:
+        """`forward` of float64 (B, rows, 6), (B, 2) arrays in eval mode → (B, out_dim) float64.
+
+        No grad. The differences and standardisation run in numpy float32 — the same IEEE
+        float32 operations as `forward` on ``to_tensor`` inputs, so the same numbers — since at
+        batch 1 a dozen small torch dispatches were most of the motion prior's time per filter
+        step (~13 of its ~20 torch calls).
+        """
+        if self.training:
+            with torch.no_grad():
+                return self(torch.from_numpy(np.array(history, dtype=np.float32)),
+                            torch.from_numpy(np.array(action, dtype=np.float32))).double().numpy()
+        h = np.asarray(history)[:, :, self.columns.numpy()].astype(np.float32)
+        diff = ((h[:, 1:] - h[:, :-1]) - self.diff_mean.numpy()) / self.diff_scale.numpy()
+        cur = (h[:, -1] - self.cur_mean.numpy()) / self.cur_scale.numpy()
+        act = (np.asarray(action).astype(np.float32) - self.act_mean.numpy()) / \
+            self.act_scale.numpy()
+        x = np.concatenate([diff.reshape(h.shape[0], -1), cur, act], axis=-1)
+        with torch.no_grad():
+            return run_sequential(self.body, torch.from_numpy(x)).double().numpy()
+
 
 def mean_var_loss(out: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """MSE on the mean half of ``out`` plus Gaussian NLL of the log-variance half.
