@@ -8,7 +8,10 @@ the MPC-Critic cost), the same sample count and horizon, and the same estimator 
 through the models' own torch code (`ModelSetRolloutModel(..., fast_layers=False)`: the models as
 a pytorch_mppi user would call them), and through our rollout layers (the fused transition
 ensemble and folded critic that our controllers use, so that only the sampler and its loop
-differ). Each speed-up is printed against both.
+differ). Each speed-up is printed against both. Our controllers are timed twice: with the
+estimator in this process (update, then decision) and with it in a child process
+(`EstimatorProcess`: its update overlaps the controller's rollout, as ``hapticpose reach
+--estimator-process`` runs; ``--no-estimator-process`` skips these rows).
 
     /work/venv/bin/python benchmarks/mpc.py --models DIR [--data PATH] [--steps 40] \
         [--gamma linear,exact]
@@ -69,6 +72,31 @@ def _time_loop(estimator, decide, episode, steps: int, warmup: int = 3
             est.append(1000 * (t1 - t0))
             cpu.append(1000 * (c2 - c0))
     return total, est, cpu
+
+
+def _time_overlapped(process, controller, episode, steps: int, warmup: int = 3
+                     ) -> tuple[list, list]:
+    """Per-step wall ms of submit → ``controller.prepare`` → collect → act (estimator process).
+
+    The step is the same work as in `_time_loop`, with the estimator's update running in its
+    child process while the controller rolls out (what ``hapticpose reach
+    --estimator-process`` does). CPU time is not reported: the child's is not this process's.
+    """
+    process.reset(None)
+    total = []
+    prev = None
+    for t in range(steps + warmup):
+        f = episode.features[t]
+        t0 = time.perf_counter()
+        process.submit(f, prev)
+        controller.prepare(f)
+        mean, cov = process.collect()
+        controller.act(f, mean, cov)
+        t1 = time.perf_counter()
+        prev = episode.action[t]
+        if t >= warmup:
+            total.append(1000 * (t1 - t0))
+    return total, [float("nan")] * len(total)
 
 
 def _pytorch_mppi(model, goal: torch.Tensor, samples: int, horizon: int, low, high, seed: int,
@@ -141,6 +169,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--fp32", action="store_true", help="float32 networks (default bf16 autocast)")
+    p.add_argument("--no-estimator-process", action="store_true",
+                   help="skip the rows with the estimator in a child process (overlapped)")
     p.add_argument("--gamma", default="linear,exact",
                    help="Γ modes to time, comma-separated (exact: the network on every "
                         "predicted window; linear: its expansion about the current window)")
@@ -164,6 +194,12 @@ def main(argv: list[str] | None = None) -> int:
     low, high = Hand.action_low, Hand.action_high
     goal = episode.pose[0, :2] + np.array([8.0, 4.0])
     m, h = args.samples, args.horizon
+    process = None
+    if not args.no_estimator_process:
+        from hapticpose.control.estimator_process import EstimatorProcess
+
+        process = EstimatorProcess(args.models, args.estimator, seed=args.seed,
+                                   threads=args.threads)
 
     rows: list[tuple[str, str, list, list]] = []     # (Γ mode, name, wall ms, CPU ms)
     per_round: dict[tuple[str, str], list[float]] = {}  # median wall ms of each round
@@ -187,6 +223,17 @@ def main(argv: list[str] | None = None) -> int:
                     args.seed, gamma=mode)
         except ImportError:
             print("pytorch_mppi not installed: pip install pytorch_mppi", file=sys.stderr)
+        if process is not None:
+            overlapped = {
+                "MPC-Critic (ours, estimator process)": RandomShootingMPC(
+                    model, MPCConfig(samples=m, horizon=h, w1=0.8, w2=0.2, gamma=mode,
+                                     seed=args.seed), low, high),
+                "MPC-cov (ours, estimator process)": CovarianceAwareMPC(
+                    model, MPCCovConfig(samples=m, horizon=h, gamma=mode, seed=args.seed),
+                    low, high)}
+            # ours first, the pytorch_mppi references last (the ratio lines read them)
+            deciders = {**{k: v for k, v in deciders.items() if "(ours" in k}, **overlapped,
+                        **{k: v for k, v in deciders.items() if "(ours" not in k}}
         timed: dict[str, tuple[list, list]] = {name: ([], []) for name in deciders}
         # Rounds interleave the controllers: this box's speed drifts by ±30-50 % over tens of
         # seconds, and a ratio is only meaningful between runs that saw the same conditions.
@@ -194,8 +241,12 @@ def main(argv: list[str] | None = None) -> int:
             for name, d in deciders.items():
                 if hasattr(d, "reset"):
                     d.reset(goal)
-                total, est, cpu = _time_loop(estimator, getattr(d, "act", d), episode,
-                                             args.steps)
+                if "estimator process" in name:
+                    total, cpu = _time_overlapped(process, d, episode, args.steps)
+                    est = []
+                else:
+                    total, est, cpu = _time_loop(estimator, getattr(d, "act", d), episode,
+                                                 args.steps)
                 timed[name][0].extend(total)
                 timed[name][1].extend(cpu)
                 per_round.setdefault((mode, name), []).append(statistics.median(total))
@@ -212,6 +263,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  estimator update alone: median {statistics.median(est_only):.2f} ms wall")
     print(f"  {'Γ':6s} {'controller':55s} {'wall med':>9s} {'wall p90':>9s} {'CPU med':>8s}  "
           "target ≤ 20 ms")
+    if process is not None:
+        process.close()
     for mode, name, t, c in rows:
         verdict = "OK" if statistics.median(t) <= 20 else (
             "OK on CPU time" if statistics.median(c) <= 20 else "MISS")
@@ -224,7 +277,7 @@ def main(argv: list[str] | None = None) -> int:
             ref_rounds = per_round[(mode, ref[1])]
             for _, name, t, c in (r for r in rows if r[0] == mode and r not in refs):
                 ratios = [a / b for a, b in zip(ref_rounds, per_round[(mode, name)], strict=True)]
-                print(f"  Γ {mode}: {name.split(' (')[0]} over {ref[1]}: "
+                print(f"  Γ {mode}: {name} over {ref[1].replace('pytorch_mppi MPPI ', '')}: "
                       f"{ref_t / statistics.median(t):.2f}× wall, "
                       f"{ref_c / statistics.median(c):.2f}× CPU; per round "
                       f"{min(ratios):.2f}–{max(ratios):.2f}× (target ≥ 1.5×)")

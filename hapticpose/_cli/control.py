@@ -32,6 +32,9 @@ def register(sub) -> None:  # noqa: ANN001
                         "its first-order expansion about the current one (faster)")
     p.add_argument("--data", nargs="*", type=Path, default=(),
                    help="episodes defining the goal workspace (default: the training data)")
+    p.add_argument("--estimator-process", action="store_true",
+                   help="run the estimator in a child process, overlapping its update with the "
+                        "MPC rollout (uses a second core)")
     p.set_defaults(func=run)
 
 
@@ -43,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
                       controller=args.controller, seed=args.seed, estimator=args.estimator,
                       samples=args.samples, horizon=args.horizon, max_steps=args.max_steps,
                       workspace_data=tuple(args.data), bf16=not args.fp32,
-                      gamma=args.gamma)
+                      gamma=args.gamma, estimator_process=args.estimator_process)
     summary, outcomes = reach(cfg)
     if args.plots is not None:
         from hapticpose.control.plots import plot_reaches

@@ -22,6 +22,14 @@ class Controller(abc.ABC):
     def act(self, features: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
         """The next (2,) action given the (6,) current features and the belief."""
 
+    def prepare(self, features: np.ndarray) -> None:  # noqa: B027 - optional hook
+        """Start the next `act` on these (6,) features before the belief is known (optional).
+
+        A controller whose work mostly does not depend on the belief (the MPCs' rollouts) does
+        it here, while the estimator updates elsewhere (`EstimatorProcess`); `act` with the same
+        features then only scores. The default does nothing.
+        """
+
     def done(self, mean: np.ndarray, cov: np.ndarray) -> bool:
         """Whether the controller believes the goal is reached (default: never)."""
         return False

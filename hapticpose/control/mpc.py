@@ -21,9 +21,27 @@ from hapticpose.control.rollout import (
     FeatureBuffer,
     GammaLinearization,
     RolloutModel,
+    RolloutResult,
     linearize_observe,
     rollout,
 )
+
+
+@dataclass(frozen=True)
+class Proposal:
+    """One step's candidate sequences, rolled out (what `prepare` does before the belief).
+
+    Attributes:
+        buffer: (L, 6) the feature history they start from.
+        actions: (m, H, 2) the sequences.
+        gamma: Γ's linearisation about the current window (``None`` for exact Γ).
+        result: their `RolloutResult`.
+    """
+
+    buffer: torch.Tensor
+    actions: torch.Tensor
+    gamma: GammaLinearization | None
+    result: RolloutResult
 
 
 @dataclass(frozen=True)
@@ -100,6 +118,7 @@ class ModelPredictiveController(Controller):
         #: (H, 2) predicted positions of the last chosen sequence (for plots and tests).
         self.last_plan: np.ndarray | None = None
         self.last_cost: float = float("nan")
+        self._prepared: tuple[np.ndarray, Proposal] | None = None
 
     def reset(self, goal_mm: np.ndarray, glance: np.ndarray | None = None) -> None:
         """See `Controller.reset`."""
@@ -112,6 +131,7 @@ class ModelPredictiveController(Controller):
             np.asarray(glance, dtype=np.float32).reshape(3))
         self.buffer.reset()
         self.last_plan = None
+        self._prepared = None
 
     def set_feature_band(self, low: np.ndarray, high: np.ndarray, weight_mm2: float) -> None:
         """Add `support_penalty` to the cost (keep predicted loads where the data held it)."""
@@ -133,6 +153,28 @@ class ModelPredictiveController(Controller):
         if self.buffer.empty:
             self.model.begin_episode(features)
         self.buffer.push(features)
+
+    def propose(self, buffer: torch.Tensor) -> Proposal:
+        """Sample candidate sequences and roll them out: the step's belief-free work."""
+        raise NotImplementedError
+
+    def prepare(self, features: np.ndarray) -> None:
+        """See `Controller.prepare`: push the row and roll out now; `act` then only scores."""
+        f = np.array(features, dtype=np.float64)
+        if f.shape != (6,):
+            raise ValueError(f"features must have shape (6,), got {f.shape}")
+        self.push(f)
+        self._prepared = (f, self.propose(self.buffer.tensor()))
+
+    def take_proposal(self, features: np.ndarray) -> Proposal:
+        """The proposal `prepare` made for ``features``, else push them and propose now."""
+        prepared, self._prepared = self._prepared, None
+        if prepared is not None and np.array_equal(prepared[0], features):
+            return prepared[1]
+        if prepared is not None:
+            raise ValueError("act() got other features than the last prepare()")
+        self.push(features)
+        return self.propose(self.buffer.tensor())
 
     def uniform_actions(self, n: int, horizon: int) -> torch.Tensor:
         """(n, H, 2) actions uniform within the bounds."""
@@ -179,26 +221,31 @@ class RandomShootingMPC(ModelPredictiveController):
         self.cfg = cfg
         self.cost = ShootingCost(cfg.w1, cfg.w2)
 
-    def plan(self, buffer: torch.Tensor, mean: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
-        """Sample, roll out and score; returns ``(actions (m, H, 2), costs (m,))``."""
+    def propose(self, buffer: torch.Tensor) -> Proposal:
+        """Uniform sequences, rolled out (Γ / critic on every predicted state)."""
         actions = self.uniform_actions(self.cfg.samples, self.cfg.horizon)
         lin = self.linearize(buffer, self.cfg.gamma)
         res = rollout(self.model, buffer, actions, self.glance, with_critic=self.cost.uses_critic,
                       gamma=lin)
-        shift = self.position_shift(buffer, mean, self.cfg.correct_bias, lin)
+        return Proposal(buffer, actions, lin, res)
+
+    def plan(self, proposal: Proposal, mean: np.ndarray) -> torch.Tensor:
+        """Score a proposal against the belief mean; returns the (m,) costs."""
+        res = proposal.result
+        shift = self.position_shift(proposal.buffer, mean, self.cfg.correct_bias, proposal.gamma)
         position = res.pose[..., :2] + shift
         costs = self.cost(position, res.sigma, self.goal) + self.band_cost(res.features)
         best = int(torch.argmin(costs))
         self.last_plan = position[best].numpy().astype(np.float64)
         self.last_cost = float(costs[best])
-        return actions, costs
+        return costs
 
     def act(self, features: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
         """See `Controller.act`."""
         self.check_belief(features, mean, cov)
-        self.push(features)
-        actions, costs = self.plan(self.buffer.tensor(), mean)
-        return actions[int(torch.argmin(costs)), 0].numpy().astype(np.float64)
+        proposal = self.take_proposal(features)
+        costs = self.plan(proposal, mean)
+        return proposal.actions[int(torch.argmin(costs)), 0].numpy().astype(np.float64)
 
     def done(self, mean: np.ndarray, cov: np.ndarray) -> bool:
         """See `Controller.done`."""

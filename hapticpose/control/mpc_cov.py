@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from hapticpose.control.costs import ExpectedPositionCost, region95_inside, region95_radius_mm
-from hapticpose.control.mpc import ModelPredictiveController, check_gamma
+from hapticpose.control.mpc import ModelPredictiveController, Proposal, check_gamma
 from hapticpose.control.rollout import RolloutModel, observe_jacobian, rollout
 
 
@@ -112,12 +112,21 @@ class CovarianceAwareMPC(ModelPredictiveController):
         actions[1] = 0.0
         return torch.maximum(torch.minimum(actions, self.high), self.low)
 
-    def score(self, buffer: torch.Tensor, actions: torch.Tensor, mean: np.ndarray,
-              cov: np.ndarray) -> torch.Tensor:
-        """(m,) expected cost of each sequence."""
+    def propose(self, buffer: torch.Tensor) -> Proposal:
+        """`sample`, rolled out with the transition variance."""
+        return self.roll_out(buffer, self.sample())
+
+    def roll_out(self, buffer: torch.Tensor, actions: torch.Tensor) -> Proposal:
+        """Given (m, H, 2) sequences rolled out from the (L, 6) ``buffer``."""
         lin = self.linearize(buffer, self.cfg.gamma)
         res = rollout(self.model, buffer, actions, self.glance, with_critic=self.cfg.use_critic,
                       with_var=self.cfg.use_transition_var, gamma=lin)
+        return Proposal(buffer, actions, lin, res)
+
+    def score(self, proposal: Proposal, mean: np.ndarray, cov: np.ndarray) -> torch.Tensor:
+        """(m,) expected cost of each sequence of ``proposal`` under the belief."""
+        buffer, actions, lin, res = (proposal.buffer, proposal.actions, proposal.gamma,
+                                     proposal.result)
         position = res.pose[..., :2] + self.position_shift(buffer, mean, True, lin)
         m, h = actions.shape[:2]
         belief = torch.as_tensor(np.asarray([cov[0, 0], cov[0, 1], cov[1, 1]], np.float32))
@@ -143,9 +152,9 @@ class CovarianceAwareMPC(ModelPredictiveController):
     def act(self, features: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
         """See `Controller.act`."""
         self.check_belief(features, mean, cov)
-        self.push(features)
-        actions = self.sample()
-        costs = self.score(self.buffer.tensor(), actions, mean, cov)
+        proposal = self.take_proposal(features)
+        actions = proposal.actions
+        costs = self.score(proposal, mean, cov)
         spread = torch.clamp(torch.median(costs) - costs.min(), min=1e-6)
         weights = torch.softmax(-(costs - costs.min()) / (self.cfg.temperature * spread), dim=0)
         # A convex combination of in-bounds sequences stays in bounds.

@@ -61,6 +61,8 @@ class ReachConfig:
         gamma: Γ on the MPC variants' predicted windows: ``exact`` (the network on all m × H) or
             ``linear`` (its expansion about the current window, `MPCConfig.gamma`).
         region_margin_mm: MPC-cov stops when the 95% region fits in tolerance − this.
+        estimator_process: run the estimator in a child process (`EstimatorProcess`), so that
+            its update overlaps the controller's rollout (`Controller.prepare`).
     """
 
     models: Path
@@ -81,6 +83,7 @@ class ReachConfig:
     band_weight_mm2: float = 1000.0
     gamma: str = "exact"
     region_margin_mm: float = 1.0
+    estimator_process: bool = False
 
     def __post_init__(self) -> None:
         if self.controller not in CONTROLLERS:
@@ -192,7 +195,12 @@ def reach(cfg: ReachConfig, progress: bool = True) -> tuple[dict, list[ReachOutc
     sampler = GoalSampler.from_episodes(episodes)
     initial = np.mean([ep.features[0] for ep in episodes], axis=0)
     signs = servo_signs(episodes)
-    estimator = make_estimator(cfg.estimator, models, seed=cfg.seed)
+    if cfg.estimator_process:
+        from hapticpose.control.estimator_process import EstimatorProcess
+
+        estimator = EstimatorProcess(cfg.models, cfg.estimator, seed=cfg.seed)
+    else:
+        estimator = make_estimator(cfg.estimator, models, seed=cfg.seed)
     use_glance = bool(getattr(models.feature_set, "glance", False))
 
     def make_hand(i: int) -> Hand:
@@ -214,23 +222,28 @@ def reach(cfg: ReachConfig, progress: bool = True) -> tuple[dict, list[ReachOutc
         return ctrl
 
     t0 = time.perf_counter()
-    if progress:
-        from rich.progress import Progress
+    try:
+        if progress:
+            from rich.progress import Progress
 
-        with Progress(transient=True, console=_stderr()) as bar:
-            task = bar.add_task(f"reach {cfg.controller} {cfg.object_name}", total=cfg.goals)
+            with Progress(transient=True, console=_stderr()) as bar:
+                task = bar.add_task(f"reach {cfg.controller} {cfg.object_name}",
+                                    total=cfg.goals)
+                outcomes = run_reaches(make_hand, make_ctrl, estimator, sampler, cfg.goals,
+                                       seed=cfg.seed, max_steps=cfg.max_steps,
+                                       use_glance=use_glance, tolerance_mm=cfg.tolerance_mm,
+                                       progress=lambda _i: bar.advance(task))
+        else:
             outcomes = run_reaches(make_hand, make_ctrl, estimator, sampler, cfg.goals,
                                    seed=cfg.seed, max_steps=cfg.max_steps,
-                                   use_glance=use_glance, tolerance_mm=cfg.tolerance_mm,
-                                   progress=lambda _i: bar.advance(task))
-    else:
-        outcomes = run_reaches(make_hand, make_ctrl, estimator, sampler, cfg.goals,
-                               seed=cfg.seed, max_steps=cfg.max_steps, use_glance=use_glance,
-                               tolerance_mm=cfg.tolerance_mm)
+                                   use_glance=use_glance, tolerance_mm=cfg.tolerance_mm)
+    finally:
+        if cfg.estimator_process:
+            estimator.close()
     summary = summarize_outcomes(cfg.controller, outcomes)
     summary.update({"object": cfg.object_name, "estimator": cfg.estimator,
                     "samples": cfg.samples, "horizon": cfg.horizon, "seed": cfg.seed,
-                    "gamma": cfg.gamma,
+                    "gamma": cfg.gamma, "estimator_process": cfg.estimator_process,
                     "goal_workspace": {"source": source, **sampler.info},
                     "servo_signs": list(signs),
                     "load_band": ([band[0][2:4].tolist(), band[1][2:4].tolist()]

@@ -91,7 +91,8 @@ def run_reach(hand: Hand, controller: Controller, estimator, goal_mm: np.ndarray
     Args:
         hand: the hand (must know its true pose, for scoring).
         controller: any `Controller`.
-        estimator: an online `hapticpose.estimation.base.Filter`.
+        estimator: an online `hapticpose.estimation.base.Filter`; one with ``submit`` /
+            ``collect`` (`EstimatorProcess`) updates while the controller `prepare`s.
         goal_mm: (2,) goal.
         max_steps: step budget.
         use_glance: give the estimator and controller the true pose at the grasp (feature sets
@@ -107,6 +108,9 @@ def run_reach(hand: Hand, controller: Controller, estimator, goal_mm: np.ndarray
     glance = np.asarray(start, dtype=np.float64) if use_glance else None
     estimator.reset(glance=glance)
     controller.reset(goal, glance)
+    # an estimator that updates elsewhere (`EstimatorProcess`) overlaps the controller's work
+    overlapped = callable(getattr(estimator, "submit", None)) and \
+        callable(getattr(estimator, "collect", None))
     truth, means, covs, actions = [np.asarray(start, float)], [], [], []
     elapsed = 0.0
     n_timed = 0
@@ -131,7 +135,13 @@ def run_reach(hand: Hand, controller: Controller, estimator, goal_mm: np.ndarray
         actions.append(action)
         truth.append(np.asarray(hand.true_pose(), float))
         t0 = time.perf_counter()
-        mean, cov = estimator.step(sample.features, action)
+        if overlapped:
+            # the controller's rollout runs while the estimator process updates
+            estimator.submit(sample.features, action)
+            controller.prepare(sample.features)
+            mean, cov = estimator.collect()
+        else:
+            mean, cov = estimator.step(sample.features, action)
         elapsed += time.perf_counter() - t0
         n_timed += 1
         means.append(mean)

@@ -162,7 +162,7 @@ def test_mpc_cov_prefers_confident_states_and_stops_on_region():
     hold = torch.zeros((2, 10, 2))
     hold[1, :, 1] = 0.01   # moves to |y| > 0 where the critic is unsure
     hold[0, :, 0] = 0.01   # same distance in x where it is sure
-    costs = ctrl.score(buf, hold, np.zeros(3), np.eye(3))
+    costs = ctrl.score(ctrl.roll_out(buf, hold), np.zeros(3), np.eye(3))
     assert costs[0] < costs[1]
     wide = np.diag([4.0, 4.0, 1e-3])     # 95% radius 4.9 mm > 4 mm
     assert not ctrl.done(np.zeros(3), wide)
