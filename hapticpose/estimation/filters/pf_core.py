@@ -33,6 +33,14 @@ def wrap_fast(angle_rad: np.ndarray) -> np.ndarray:
     return angle_rad - _TWO_PI * np.rint(angle_rad * (1.0 / _TWO_PI))
 
 
+def _wrap_in_place(angle_rad: np.ndarray) -> None:
+    """`wrap_fast` written into a float64 array or column view: same numbers, one temporary."""
+    turns = angle_rad * (1.0 / _TWO_PI)
+    np.rint(turns, out=turns)
+    turns *= _TWO_PI
+    angle_rad -= turns
+
+
 def rows_times(x: np.ndarray, A: np.ndarray) -> np.ndarray:
     """``x @ A.T`` for (N, k) rows and a (m, k) matrix → (N, m), column-major.
 
@@ -202,7 +210,7 @@ def bias_predict(bias: np.ndarray, bias_cov: np.ndarray, phi: np.ndarray, B: np.
 def innovations(z: np.ndarray, particles: np.ndarray, bias: np.ndarray) -> np.ndarray:
     """(N, 3) residuals z − s_i − m_i, θ wrapped."""
     r = np.asarray(z, dtype=np.float64) - particles - bias
-    r[:, 2] = wrap_fast(r[:, 2])
+    _wrap_in_place(r[:, 2])
     return r
 
 
@@ -355,6 +363,6 @@ def mean_cov(particles: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np
     dth = wrap_fast(particles[:, 2] - ref)
     mean[2] = float(wrap_angle(ref + w @ dth))
     dev = particles - mean
-    dev[:, 2] = wrap_fast(dev[:, 2])
+    _wrap_in_place(dev[:, 2])
     cov = (dev * w[:, None]).T @ dev
     return mean, 0.5 * (cov + cov.T)
