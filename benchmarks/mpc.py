@@ -31,30 +31,36 @@ import numpy as np
 import torch
 
 
-def _episode(args: argparse.Namespace):  # noqa: ANN202
+def _episodes(args: argparse.Namespace) -> list:
+    """Episodes of ``--data`` (or fresh sim ones); the first is replayed, all give the band."""
     from hapticpose.data import load_episodes
 
     if args.data:
         eps = [e for e in load_episodes(args.data).episodes if len(e.time) > args.steps + 5]
         if eps:
-            return eps[0]
+            return eps
     from hapticpose.drivers.sim.collect import CollectConfig, iter_episodes
 
-    for ep in iter_episodes(CollectConfig(object_name=args.object, episodes=20, seed=args.seed,
-                                          progress=False)):
-        if len(ep.time) > args.steps + 5:
-            return ep
-    raise SystemExit("no episode long enough to benchmark")
+    eps = [ep for ep in iter_episodes(CollectConfig(object_name=args.object, episodes=20,
+                                                    seed=args.seed, progress=False))
+           if len(ep.time) > args.steps + 5]
+    if not eps:
+        raise SystemExit("no episode long enough to benchmark")
+    return eps
 
 
-def _time_loop(estimator, decide, episode, steps: int, warmup: int = 3
+def _episode(args: argparse.Namespace):  # noqa: ANN202
+    return _episodes(args)[0]
+
+
+def _time_loop(estimator, decide, episode, steps: int, warmup: int = 3, glance=None
                ) -> tuple[list, list, list]:
     """Per-step (wall ms, estimator wall ms, process CPU ms) for ``steps`` steps after ``warmup``.
 
     The CPU time of this process is reported beside the wall time because the benchmark box is
     shared: with one torch thread, CPU time is what the step costs on a core of its own.
     """
-    estimator.reset(glance=None)
+    estimator.reset(glance=glance)
     total, est, cpu = [], [], []
     prev = None
     for t in range(steps + warmup):
@@ -74,7 +80,7 @@ def _time_loop(estimator, decide, episode, steps: int, warmup: int = 3
     return total, est, cpu
 
 
-def _time_overlapped(process, controller, episode, steps: int, warmup: int = 3
+def _time_overlapped(process, controller, episode, steps: int, warmup: int = 3, glance=None
                      ) -> tuple[list, list]:
     """Per-step wall ms of submit → ``controller.prepare`` → collect → act (estimator process).
 
@@ -82,7 +88,7 @@ def _time_overlapped(process, controller, episode, steps: int, warmup: int = 3
     child process while the controller rolls out (what ``hapticpose reach
     --estimator-process`` does). CPU time is not reported: the child's is not this process's.
     """
-    process.reset(None)
+    process.reset(glance)
     total = []
     prev = None
     for t in range(steps + warmup):
@@ -100,10 +106,11 @@ def _time_overlapped(process, controller, episode, steps: int, warmup: int = 3
 
 
 def _pytorch_mppi(model, goal: torch.Tensor, samples: int, horizon: int, low, high, seed: int,
-                  gamma: str = "exact"):
+                  gamma: str = "exact", glance: torch.Tensor | None = None):
     """pytorch_mppi's MPPI over the same RolloutModel; returns decide(features, mean, cov).
 
-    ``gamma="linear"`` gives it the same linearised Γ as our controllers (re-taken every step).
+    ``gamma="linear"`` gives it the same linearised Γ as our controllers (re-taken every step);
+    ``glance`` (3,) is passed to Γ and the critic for glance feature sets.
     """
     from pytorch_mppi import MPPI
 
@@ -121,8 +128,9 @@ def _pytorch_mppi(model, goal: torch.Tensor, samples: int, horizon: int, low, hi
 
     def running_cost(state: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         win = state.view(-1, length, 6)[:, -w:]
-        pos = (model.observe(win) if lin[0] is None else lin[0](win))[:, :2] + shift
-        sig = model.critic_sigma(win)
+        g = None if glance is None else glance.reshape(1, 3).expand(len(win), 3)
+        pos = (model.observe(win, g) if lin[0] is None else lin[0](win))[:, :2] + shift
+        sig = model.critic_sigma(win, g)
         return 0.8 * ((pos - goal) ** 2).sum(-1) + 0.2 * (sig[:, 0] ** 2 + sig[:, 1] ** 2)
 
     span = torch.as_tensor(high - low, dtype=torch.float32)
@@ -140,10 +148,11 @@ def _pytorch_mppi(model, goal: torch.Tensor, samples: int, horizon: int, low, hi
         b = buf.tensor()
         with torch.inference_mode():
             if gamma == "linear":
-                lin[0] = linearize_observe(model, b)
+                lin[0] = linearize_observe(model, b, glance)
                 now = lin[0].pose[:2]
             else:
-                now = model.observe(b[-w:].unsqueeze(0))[0, :2]
+                now = model.observe(b[-w:].unsqueeze(0),
+                                    None if glance is None else glance.reshape(1, 3))[0, :2]
             shift.copy_(torch.as_tensor(mean[:2], dtype=torch.float32) - now)
             return ctrl.command(b.reshape(-1)).numpy()
 
@@ -179,17 +188,21 @@ def main(argv: list[str] | None = None) -> int:
 
     from hapticpose.control.mpc import MPCConfig, RandomShootingMPC
     from hapticpose.control.mpc_cov import CovarianceAwareMPC, MPCCovConfig
+    from hapticpose.control.reach import ReachConfig, feature_band
     from hapticpose.control.rollout import ModelSetRolloutModel
     from hapticpose.drivers.base import Hand
     from hapticpose.estimation.models import ModelSet
     from hapticpose.estimation.registry import make_estimator
 
     models = ModelSet.load(args.models)
-    if getattr(models.feature_set, "glance", False):
-        raise SystemExit("benchmark a non-glance model set (the replay has no glance)")
     model = ModelSetRolloutModel(models, bf16=not args.fp32)
     stock = ModelSetRolloutModel(models, bf16=not args.fp32, fast_layers=False)
-    episode = _episode(args)
+    episodes = _episodes(args)
+    episode = episodes[0]
+    # glance feature sets (8/9) get the replayed episode's true first pose, as a reach does
+    glance = episode.pose[0].copy() if getattr(models.feature_set, "glance", False) else None
+    glance_t = None if glance is None else torch.as_tensor(glance, dtype=torch.float32)
+    band = feature_band(episodes)
     estimator = make_estimator(args.estimator, models, seed=args.seed)
     low, high = Hand.action_low, Hand.action_high
     goal = episode.pose[0, :2] + np.array([8.0, 4.0])
@@ -220,7 +233,7 @@ def main(argv: list[str] | None = None) -> int:
             for label, rollout_model in ((REF_FAST, model), (REF_STOCK, stock)):
                 deciders[label] = _pytorch_mppi(
                     rollout_model, torch.as_tensor(goal, dtype=torch.float32), m, h, low, high,
-                    args.seed, gamma=mode)
+                    args.seed, gamma=mode, glance=glance_t)
         except ImportError:
             print("pytorch_mppi not installed: pip install pytorch_mppi", file=sys.stderr)
         if process is not None:
@@ -234,19 +247,22 @@ def main(argv: list[str] | None = None) -> int:
             # ours first, the pytorch_mppi references last (the ratio lines read them)
             deciders = {**{k: v for k, v in deciders.items() if "(ours" in k}, **overlapped,
                         **{k: v for k, v in deciders.items() if "(ours" not in k}}
+        for name, d in deciders.items():
+            if "MPC-cov" in name:      # as `hapticpose reach` sets MPC-cov up
+                d.set_feature_band(band[0], band[1], ReachConfig.band_weight_mm2)
         timed: dict[str, tuple[list, list]] = {name: ([], []) for name in deciders}
         # Rounds interleave the controllers: this box's speed drifts by ±30-50 % over tens of
         # seconds, and a ratio is only meaningful between runs that saw the same conditions.
         for _ in range(args.rounds):
             for name, d in deciders.items():
                 if hasattr(d, "reset"):
-                    d.reset(goal)
+                    d.reset(goal, glance)
                 if "estimator process" in name:
-                    total, cpu = _time_overlapped(process, d, episode, args.steps)
+                    total, cpu = _time_overlapped(process, d, episode, args.steps, glance=glance)
                     est = []
                 else:
                     total, est, cpu = _time_loop(estimator, getattr(d, "act", d), episode,
-                                                 args.steps)
+                                                 args.steps, glance=glance)
                 timed[name][0].extend(total)
                 timed[name][1].extend(cpu)
                 per_round.setdefault((mode, name), []).append(statistics.median(total))

@@ -113,10 +113,18 @@ def support_penalty(features: torch.Tensor, low: torch.Tensor, high: torch.Tenso
         high: (6,) upper edge.
         weight_mm2: weight.
     """
-    width = torch.where(torch.isfinite(high - low), high - low, torch.ones_like(high))
-    excess = torch.relu(low - features) + torch.relu(features - high)
-    excess = torch.where(torch.isfinite(excess), excess, torch.zeros_like(excess))
-    return weight_mm2 * ((excess / width) ** 2).sum(-1).sum(-1)
+    # only the bounded columns (the loads): 0.57 → 0.2 ms at m × H = 10,000 with the
+    # excess written as |f − clamp(f, low, high)|
+    cols = torch.nonzero(torch.isfinite(low) | torch.isfinite(high)).flatten()
+    if len(cols) == 0:
+        return torch.zeros(features.shape[0], dtype=features.dtype)
+    lo, hi = low[cols], high[cols]
+    span = hi - lo
+    inv_width = 1.0 / torch.where(torch.isfinite(span), span, torch.ones_like(span))
+    f = features.index_select(-1, cols)
+    # an infinite prediction is not penalised (as an unbounded column is not)
+    excess = torch.nan_to_num((f - torch.clamp(f, lo, hi)).abs_(), posinf=0.0, neginf=0.0)
+    return weight_mm2 * (excess.mul_(inv_width).square_()).sum((-2, -1))
 
 
 def region95_radius_mm(cov_position: np.ndarray) -> float:

@@ -68,14 +68,19 @@ class DenseLayer:
         """Whether the oneDNN path is in use."""
         return self._op is not None
 
-    def __call__(self, x: torch.Tensor) -> torch.Tensor:
-        """(B, in) in ``dtype`` → (B, out) in ``dtype``."""
+    def __call__(self, x: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, in) in ``dtype`` → (B, out) in ``dtype``; ``bias`` (out,) replaces the layer's."""
         if x.dtype != self.dtype or x.ndim != 2 or x.shape[1] != self.in_dim:
             raise ValueError(f"DenseLayer expects ({'B'}, {self.in_dim}) {self.dtype}, got "
                              f"{tuple(x.shape)} {x.dtype}")
+        if bias is None:
+            bias = self.bias
+        elif bias.shape != (self.out_dim,) or bias.dtype != self.dtype:
+            raise ValueError(f"bias must be ({self.out_dim},) {self.dtype}, got "
+                             f"{tuple(bias.shape)} {bias.dtype}")
         if self._op is not None:
-            return self._op(x, self._packed, self.bias, "relu" if self.relu else "none", [], "")
-        y = torch.addmm(self.bias, x, self.weight)
+            return self._op(x, self._packed, bias, "relu" if self.relu else "none", [], "")
+        y = torch.addmm(bias, x, self.weight)
         return y.relu_() if self.relu else y
 
 

@@ -185,6 +185,10 @@ class ModelSetRolloutModel(RolloutModel):
         """See `RolloutModel.critic_sigma`."""
         if self.fused_critic is not None and not self.uses_glance:
             return self.fused_critic.sigma(window)
+        if self.fused_critic is not None and glance is not None and len(glance) and \
+                (glance.stride(0) == 0 or bool((glance == glance[:1]).all())):
+            # a rollout's windows share the reach's glance (an expanded row)
+            return self.fused_critic.sigma(window, glance[0])
         with self._autocast():
             if self.uses_glance:
                 return self.models.torch_critic_sigma(window, glance).float()
@@ -197,11 +201,13 @@ class FoldedWindowMLP:
     The column selection and standardisation ``(W[:, cols] − mean) / scale`` are linear: raw
     (B, w, 6) windows are flattened, centred by the training means in float32 (unused columns by
     0), cast to ``dtype`` and hit a first layer whose weights carry the 1 / scale (unused columns
-    get zero rows); every layer is a `DenseLayer`. Centring before the cast keeps bf16's
-    quantisation to ~0.2 % of the deviation, not of the raw value (a load of 300 units would
-    otherwise round by ±1). For the critic on m × H = 10,000 windows this took 1.2 ms against 1.7
-    for a float32 first layer and 2.6 for the module under bf16 autocast. `tests/control` checks
-    it against the critic's ``torch_sigma``.
+    get zero rows); every layer is a `DenseLayer`. A network with an extra input (the glance of
+    feature sets 8/9) gets it as one row for all windows (a rollout's windows share the reach's
+    glance): its share of the first layer is a bias, computed once per glance. Centring before
+    the cast keeps bf16's quantisation to ~0.2 % of the deviation, not of the raw value (a load
+    of 300 units would otherwise round by ±1). For the critic on m × H = 10,000 windows this
+    took 1.2 ms against 1.7 for a float32 first layer and 2.6 for the module under bf16
+    autocast. `tests/control` checks it against the critic's ``torch_sigma``.
     """
 
     def __init__(self, net: Any, dtype: torch.dtype = torch.float32):
@@ -215,14 +221,24 @@ class FoldedWindowMLP:
         first = lins[0].weight.detach().float().T                     # (w·d, H0)
         rows = (torch.arange(w)[:, None] * 6 + cols[None]).reshape(-1)
         folded = torch.zeros((w * 6, first.shape[1]))
-        folded[rows] = first / scale[:, None]
+        if not getattr(net, "extra_dim", 0):
+            folded[rows] = first / scale[:, None]
         self.centre = torch.zeros(w * 6)
         self.centre[rows] = mean
         self.window = w
         from hapticpose.control.dense import DenseLayer
 
         n = len(lins)
-        self.layers = [DenseLayer(folded, lins[0].bias.detach().float(), n > 1, dtype)]
+        self.extra_dim = int(getattr(net, "extra_dim", 0))
+        if self.extra_dim:
+            # the first layer's input is [window (w·d), standardised extra (e)]
+            self.extra_weight = lins[0].weight.detach().float()[:, w * len(cols):].T   # (e, H0)
+            self.extra_mean = net.extra_mean.float()
+            self.extra_scale = net.extra_scale.float()
+            folded[rows] = first[:w * len(cols)] / scale[:, None]
+        self.bias0 = lins[0].bias.detach().float()
+        self._glance_bias: tuple[torch.Tensor, torch.Tensor] | None = None
+        self.layers = [DenseLayer(folded, self.bias0, n > 1, dtype)]
         # later layers: ReLU fused into oneDNN's bf16 linear (12 % less than addmm + relu_)
         self.layers += [DenseLayer(m.weight.detach().float().T, m.bias.detach().float(),
                                    i < n - 2, dtype) for i, m in enumerate(lins[1:])]
@@ -235,7 +251,7 @@ class FoldedWindowMLP:
                          ) -> FoldedWindowMLP | None:
         """For an `NLLCritic` whose net is such an MLP (else ``None``)."""
         net = getattr(critic, "net", None)
-        if net is None or getattr(net, "lstm", 1) is not None or getattr(net, "extra_dim", 1):
+        if net is None or getattr(net, "lstm", 1) is not None:
             return None
         if net.training:
             return None
@@ -250,19 +266,37 @@ class FoldedWindowMLP:
         except (AttributeError, TypeError, ValueError):
             return None
 
-    def __call__(self, windows: torch.Tensor) -> torch.Tensor:
-        """(B, w, 6) raw windows → (B, out) float32 network output."""
+    def _first_bias(self, glance: torch.Tensor | None) -> torch.Tensor | None:
+        """The first layer's bias with the glance's share, (H0,) in ``dtype`` (cached)."""
+        if not self.extra_dim:
+            return None
+        if glance is None or glance.shape != (3,):
+            raise ValueError("this network needs one (3,) glance for all windows")
+        if self._glance_bias is None or not torch.equal(self._glance_bias[0], glance):
+            from hapticpose.estimation.observation.neural import torch_encode_glance
+
+            extra = (torch_encode_glance(glance.float().reshape(1, 3))[0] - self.extra_mean) \
+                / self.extra_scale
+            self._glance_bias = (glance.clone(),
+                                 (self.bias0 + extra @ self.extra_weight).to(self.dtype))
+        return self._glance_bias[1]
+
+    def __call__(self, windows: torch.Tensor, glance: torch.Tensor | None = None
+                 ) -> torch.Tensor:
+        """(B, w, 6) raw windows [+ the (3,) glance] → (B, out) float32 network output."""
         with torch.no_grad():
             x = (windows.float().reshape(windows.shape[0], -1) - self.centre).to(self.dtype)
-            for layer in self.layers:
+            x = self.layers[0](x, self._first_bias(glance))
+            for layer in self.layers[1:]:
                 x = layer(x)
             return x.float()
 
-    def sigma(self, windows: torch.Tensor) -> torch.Tensor:
+    def sigma(self, windows: torch.Tensor, glance: torch.Tensor | None = None) -> torch.Tensor:
         """The critic's σ: max(exp(out)·scale, floor), (B, 3) (as `NLLCritic.torch_sigma`)."""
         if self.sigma_scale is None or self.sigma_floor is None:
             raise TypeError("built without the critic's scales (use try_build_critic)")
-        return torch.maximum(torch.exp(self(windows)) * self.sigma_scale, self.sigma_floor)
+        return torch.maximum(torch.exp(self(windows, glance)) * self.sigma_scale,
+                             self.sigma_floor)
 
 
 class FusedDeltaEnsemble:

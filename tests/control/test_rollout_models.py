@@ -134,6 +134,33 @@ def test_folded_critic_matches_torch_sigma():
     assert FoldedWindowMLP.try_build_critic(critic) is None
 
 
+def test_folded_critic_takes_the_glance_as_a_bias():
+    """A glance critic (feature sets 8/9): one glance row for all windows, as in a rollout."""
+    from hapticpose.control.rollout import FoldedWindowMLP
+    from hapticpose.estimation.critic.nll import NLLCritic
+    from hapticpose.estimation.observation.nets import NetConfig, WindowNet
+
+    rng = np.random.default_rng(2)
+    scale = np.array([0.1, 0.1, 50.0, 50.0, 30.0, 30.0])
+    offset = np.array([0.25, 0.25, -90.0, 90.0, 70.0, 50.0])
+    torch.manual_seed(2)
+    net = WindowNet(NetConfig(kind="mlp", hidden=(32, 32)), range(6), 5, offset, scale, 3,
+                    np.array([0.0, 120.0, 0.5, 0.5]), np.array([20.0, 20.0, 0.5, 0.5])).eval()
+    critic = NLLCritic.__new__(NLLCritic)
+    critic.net = net
+    critic.err_scale = np.array([3.0, 2.0, 0.05])
+    critic.calibration = np.array([1.0, 1.0, 1.0])
+    windows = torch.as_tensor(rng.standard_normal((128, 5, 6)) * scale + offset,
+                              dtype=torch.float32)
+    folded = FoldedWindowMLP.try_build_critic(critic, torch.float32)
+    for glance in (torch.tensor([3.0, 125.0, 0.2]), torch.tensor([-8.0, 110.0, -1.0])):
+        ref = critic.torch_sigma(windows, glance.expand(128, 3))
+        torch.testing.assert_close(folded.sigma(windows, glance), ref, rtol=1e-4, atol=1e-5)
+    assert not torch.allclose(folded.sigma(windows, torch.tensor([3.0, 125.0, 0.2])), ref)
+    with pytest.raises(ValueError, match="glance"):
+        folded.sigma(windows)
+
+
 def test_dense_layer_fused_path_matches_addmm():
     from hapticpose.control.dense import DenseLayer
 
