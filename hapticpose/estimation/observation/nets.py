@@ -103,7 +103,8 @@ def _numpy_window_forward(net: nn.Module, window: np.ndarray, extra: np.ndarray 
             raise ValueError("this network needs its extra input (e.g. the glance)")
         e = torch.from_numpy((np.asarray(extra).astype(np.float32) - target.extra_mean.numpy())
                              / target.extra_scale.numpy())
-    return _standardized_forward(target, torch.from_numpy(x), e).double().numpy()
+    # numpy's float32 → float64 cast: exact either way, one torch dispatch fewer than .double()
+    return _standardized_forward(target, torch.from_numpy(x), e).numpy().astype(np.float64)
 
 
 def lstm_last_output(lstm: nn.LSTM, x: torch.Tensor) -> torch.Tensor:
@@ -111,15 +112,29 @@ def lstm_last_output(lstm: nn.LSTM, x: torch.Tensor) -> torch.Tensor:
 
     The same `torch.lstm` kernel call that `nn.LSTM.forward` makes, without its per-call
     argument handling: at batch 1 that handling was ~10 % of Γ's LSTM time (the oneDNN kernel
-    itself ~200 µs). Anything but a plain unidirectional, batch-first LSTM uses the module.
+    itself ~200 µs). Its re-check of the flat weight list is skipped too (18 µs inside a filter
+    step): `nn.LSTM` keeps that list in sync when a weight is assigned, and the check is only
+    for parametrised weights, which these networks do not use. Without gradients the zero
+    initial state is cached (16 µs per step to allocate; `torch.lstm` does not write it).
+    Anything but a plain unidirectional, batch-first LSTM uses the module.
     """
     if lstm.bidirectional or lstm.proj_size or not lstm.batch_first or x.ndim != 3:
         return lstm(x)[0][:, -1]
-    lstm._update_flat_weights()  # what the module does first: re-read replaced parameters
-    h0 = x.new_zeros((lstm.num_layers, x.shape[0], lstm.hidden_size))
+    shape = (lstm.num_layers, x.shape[0], lstm.hidden_size)
+    if torch.is_grad_enabled():
+        h0 = x.new_zeros(shape)
+    else:
+        key = (shape, x.dtype, x.device, torch.is_inference_mode_enabled())
+        h0 = _ZERO_STATES.get(key)
+        if h0 is None:
+            h0 = _ZERO_STATES.setdefault(key, x.new_zeros(shape))
     out = torch.lstm(x, (h0, h0), lstm._flat_weights, lstm.bias, lstm.num_layers,
                      float(lstm.dropout), lstm.training, False, True)[0]
-    return out[:, -1]
+    return out.select(1, -1)
+
+
+#: Zero LSTM states by (shape, dtype, device, inference mode), for gradient-free calls.
+_ZERO_STATES: dict[tuple, torch.Tensor] = {}
 
 
 def run_sequential(body: nn.Sequential, h: torch.Tensor) -> torch.Tensor:
