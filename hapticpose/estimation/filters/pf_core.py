@@ -185,11 +185,11 @@ def optimal_proposal(particles: np.ndarray, delta: np.ndarray, Q: np.ndarray, z:
     m2 = np.einsum("ij,ij->i", white, white)
     K = Q @ (L_inv.T @ L_inv)  # Q (Q + S)⁻¹ from the factor already at hand
     Sigma = Q - K @ Q
-    use = m2 <= gate_m2
     noise = rng.standard_normal(particles.shape)
     L_post = cholesky(_jittered(Sigma))
-    if use.all():  # the usual case: one fused affine map for every particle
+    if m2.max() <= gate_m2:  # the usual case (no particle gated): one affine map for all
         return predicted + rows_times(r, K) + rows_times(noise, L_post), m2
+    use = m2 <= gate_m2
     L_prior = cholesky(Q)
     mean = predicted + np.where(use[:, None], rows_times(r, K), 0.0)
     out = mean + np.where(use[:, None], rows_times(noise, L_post), rows_times(noise, L_prior))
