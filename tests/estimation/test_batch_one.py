@@ -80,3 +80,17 @@ def test_delta_net_numpy_forward_equals_forward():
     net = DeltaNet(4, [0, 1, 4], stats, (32, 32), 6).eval()
     np.testing.assert_array_equal(net.numpy_forward(history, action),
                                   _torch_eval(net, history, action))
+
+
+def test_cached_zero_state_does_not_leak_into_gradient_or_inference_calls():
+    net = _lstm_net(5)
+    x = torch.randn(2, 5, 4)
+    with torch.inference_mode():
+        a = lstm_last_output(net.lstm, x)
+    with torch.no_grad():
+        b = lstm_last_output(net.lstm, x)
+    torch.testing.assert_close(a, b, rtol=0, atol=0)
+    net.train()
+    out = lstm_last_output(net.lstm, x.requires_grad_())  # grad mode: a fresh state, backward
+    out.sum().backward()
+    assert x.grad is not None and net.lstm.weight_hh_l0.grad is not None
