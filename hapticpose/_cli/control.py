@@ -35,6 +35,8 @@ def register(sub) -> None:  # noqa: ANN001
     p.add_argument("--estimator-process", action="store_true",
                    help="run the estimator in a child process, overlapping its update with the "
                         "MPC rollout (uses a second core)")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch threads for the MPC rollouts (2 uses both cores of a 2-core CPU)")
     p.set_defaults(func=run)
 
 
@@ -46,7 +48,8 @@ def run(args: argparse.Namespace) -> int:
                       controller=args.controller, seed=args.seed, estimator=args.estimator,
                       samples=args.samples, horizon=args.horizon, max_steps=args.max_steps,
                       workspace_data=tuple(args.data), bf16=not args.fp32,
-                      gamma=args.gamma, estimator_process=args.estimator_process)
+                      gamma=args.gamma, estimator_process=args.estimator_process,
+                      threads=args.threads)
     summary, outcomes = reach(cfg)
     if args.plots is not None:
         from hapticpose.control.plots import plot_reaches

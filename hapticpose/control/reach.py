@@ -63,6 +63,10 @@ class ReachConfig:
         region_margin_mm: MPC-cov stops when the 95% region fits in tolerance − this.
         estimator_process: run the estimator in a child process (`EstimatorProcess`), so that
             its update overlaps the controller's rollout (`Controller.prepare`).
+        threads: torch threads for the rollouts. 2 on the 2-core machine made an MPC-cov step
+            ~0.8× as long when nothing else ran (`benchmarks/mpc.py --threads 2`), but ~15×
+            as long while another job kept the second core busy (each parallel section waits
+            for a descheduled thread), so the default stays 1.
     """
 
     models: Path
@@ -84,6 +88,7 @@ class ReachConfig:
     gamma: str = "exact"
     region_margin_mm: float = 1.0
     estimator_process: bool = False
+    threads: int = 1
 
     def __post_init__(self) -> None:
         if self.controller not in CONTROLLERS:
@@ -91,6 +96,8 @@ class ReachConfig:
                              f"{', '.join(CONTROLLERS)}")
         if self.goals < 1:
             raise ReachError("--goals must be ≥ 1")
+        if self.threads < 1:
+            raise ReachError("--threads must be ≥ 1")
 
 
 def make_controller(name: str, model: RolloutModel, hand: Hand, *, seed: int = 0,
@@ -188,7 +195,7 @@ def reach(cfg: ReachConfig, progress: bool = True) -> tuple[dict, list[ReachOutc
     from hapticpose.estimation.models import ModelSet
     from hapticpose.estimation.registry import make_estimator
 
-    torch.set_num_threads(1)
+    torch.set_num_threads(cfg.threads)
     models = ModelSet.load(cfg.models)
     model = ModelSetRolloutModel(models, bf16=cfg.bf16)
     episodes, source = workspace_episodes(cfg, getattr(models, "manifest", {}) or {})
@@ -244,6 +251,7 @@ def reach(cfg: ReachConfig, progress: bool = True) -> tuple[dict, list[ReachOutc
     summary.update({"object": cfg.object_name, "estimator": cfg.estimator,
                     "samples": cfg.samples, "horizon": cfg.horizon, "seed": cfg.seed,
                     "gamma": cfg.gamma, "estimator_process": cfg.estimator_process,
+                    "threads": cfg.threads,
                     "goal_workspace": {"source": source, **sampler.info},
                     "servo_signs": list(signs),
                     "load_band": ([band[0][2:4].tolist(), band[1][2:4].tolist()]
