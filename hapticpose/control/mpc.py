@@ -10,6 +10,7 @@ about Γ's slowly varying bias), not by Γ alone.
 
 from __future__ import annotations
 
+import abc
 from dataclasses import dataclass
 
 import numpy as np
@@ -154,9 +155,9 @@ class ModelPredictiveController(Controller):
             self.model.begin_episode(features)
         self.buffer.push(features)
 
+    @abc.abstractmethod
     def propose(self, buffer: torch.Tensor) -> Proposal:
         """Sample candidate sequences and roll them out: the step's belief-free work."""
-        raise NotImplementedError
 
     def prepare(self, features: np.ndarray) -> None:
         """See `Controller.prepare`: push the row and roll out now; `act` then only scores."""
