@@ -196,7 +196,7 @@ class ModelSetRolloutModel(RolloutModel):
 
 
 class FoldedWindowMLP:
-    """A window MLP (`WindowNet`, kind ``mlp``, no extra input) with its input map folded in.
+    """A window MLP (`WindowNet`, kind ``mlp``) with its input map folded in.
 
     The column selection and standardisation ``(W[:, cols] − mean) / scale`` are linear: raw
     (B, w, 6) windows are flattened, centred by the training means in float32 (unused columns by
@@ -221,8 +221,8 @@ class FoldedWindowMLP:
         first = lins[0].weight.detach().float().T                     # (w·d, H0)
         rows = (torch.arange(w)[:, None] * 6 + cols[None]).reshape(-1)
         folded = torch.zeros((w * 6, first.shape[1]))
-        if not getattr(net, "extra_dim", 0):
-            folded[rows] = first / scale[:, None]
+        # the first layer's input is [window (w·d), standardised extra (e) if any]
+        folded[rows] = first[:w * len(cols)] / scale[:, None]
         self.centre = torch.zeros(w * 6)
         self.centre[rows] = mean
         self.window = w
@@ -231,11 +231,9 @@ class FoldedWindowMLP:
         n = len(lins)
         self.extra_dim = int(getattr(net, "extra_dim", 0))
         if self.extra_dim:
-            # the first layer's input is [window (w·d), standardised extra (e)]
-            self.extra_weight = lins[0].weight.detach().float()[:, w * len(cols):].T   # (e, H0)
+            self.extra_weight = first[w * len(cols):]                                 # (e, H0)
             self.extra_mean = net.extra_mean.float()
             self.extra_scale = net.extra_scale.float()
-            folded[rows] = first[:w * len(cols)] / scale[:, None]
         self.bias0 = lins[0].bias.detach().float()
         self._glance_bias: tuple[torch.Tensor, torch.Tensor] | None = None
         self.layers = [DenseLayer(folded, self.bias0, n > 1, dtype)]
