@@ -94,3 +94,23 @@ def test_cached_zero_state_does_not_leak_into_gradient_or_inference_calls():
     out = lstm_last_output(net.lstm, x.requires_grad_())  # grad mode: a fresh state, backward
     out.sum().backward()
     assert x.grad is not None and net.lstm.weight_hh_l0.grad is not None
+
+
+def test_numpy_buffer_views_follow_in_place_updates_replacements_and_copies():
+    import copy
+
+    from hapticpose.estimation.observation.nets import numpy_buffers
+
+    net = _lstm_net(6)
+    (mean,) = numpy_buffers(net, ("in_mean",))
+    with torch.no_grad():
+        net.in_mean.add_(1.0)  # in place (as load_state_dict does): the view shows it
+    np.testing.assert_array_equal(numpy_buffers(net, ("in_mean",))[0], np.ones(4))
+    assert np.shares_memory(mean, net.in_mean.numpy())
+    net.in_mean = torch.full((4,), 2.0)  # a new tensor: new views
+    np.testing.assert_array_equal(numpy_buffers(net, ("in_mean",))[0], np.full(4, 2.0))
+    twin = copy.deepcopy(net)
+    with torch.no_grad():
+        twin.in_mean.fill_(3.0)
+    np.testing.assert_array_equal(numpy_buffers(twin, ("in_mean",))[0], np.full(4, 3.0))
+    np.testing.assert_array_equal(numpy_buffers(net, ("in_mean",))[0], np.full(4, 2.0))

@@ -7,6 +7,7 @@ MPC rollouts and the numpy path used by the estimators are the same computation.
 
 from __future__ import annotations
 
+import weakref
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 
@@ -95,14 +96,14 @@ def _numpy_window_forward(net: nn.Module, window: np.ndarray, extra: np.ndarray 
     target = net._fused_for(window.shape[0]) if isinstance(net, EnsembleNet) else net
     if not isinstance(target, WindowNet | FusedWindowEnsemble) or target.training:
         return net(to_tensor(window), to_tensor(extra)).double().numpy()
-    x = (window[..., target.columns.numpy()].astype(np.float32) - target.in_mean.numpy()) \
-        / target.in_scale.numpy()
+    columns, in_mean, in_scale, extra_mean, extra_scale = numpy_buffers(
+        target, ("columns", "in_mean", "in_scale", "extra_mean", "extra_scale"))
+    x = (window[..., columns].astype(np.float32) - in_mean) / in_scale
     e = None
     if target.extra_dim:
         if extra is None:
             raise ValueError("this network needs its extra input (e.g. the glance)")
-        e = torch.from_numpy((np.asarray(extra).astype(np.float32) - target.extra_mean.numpy())
-                             / target.extra_scale.numpy())
+        e = torch.from_numpy((np.asarray(extra).astype(np.float32) - extra_mean) / extra_scale)
     # numpy's float32 → float64 cast: exact either way, one torch dispatch fewer than .double()
     return _standardized_forward(target, torch.from_numpy(x), e).numpy().astype(np.float64)
 
@@ -137,6 +138,27 @@ def lstm_last_output(lstm: nn.LSTM, x: torch.Tensor) -> torch.Tensor:
 _ZERO_STATES: dict[tuple, torch.Tensor] = {}
 
 
+def numpy_buffers(module: nn.Module, names: tuple[str, ...]) -> tuple[np.ndarray, ...]:
+    """Views of ``module``'s (CPU) buffers ``names`` as numpy arrays, kept while they are unchanged.
+
+    A filter step read 16 buffers through ``Tensor.numpy()`` and ``nn.Module.__getattr__``
+    (~95 µs per step under cProfile). The views share the buffers' memory, so in-place updates
+    (``load_state_dict``) show in them; a replaced buffer (``.to()``, assignment) is a new
+    tensor and re-makes them. Kept outside the module, so copies and pickles never carry them.
+    """
+    buffers = module._buffers
+    tensors = tuple(buffers[n] for n in names)
+    cached = _NUMPY_VIEWS.get(module)
+    if cached is None or cached[0] != names or any(
+            a is not b for a, b in zip(cached[1], tensors, strict=True)):
+        cached = (names, tensors, tuple(t.detach().numpy() for t in tensors))
+        _NUMPY_VIEWS[module] = cached
+    return cached[2]
+
+
+_NUMPY_VIEWS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
 def run_sequential(body: nn.Sequential, h: torch.Tensor) -> torch.Tensor:
     """``body(h)`` for an eval-mode head of Linear / ReLU / Dropout layers, as plain functions.
 
@@ -148,8 +170,9 @@ def run_sequential(body: nn.Sequential, h: torch.Tensor) -> torch.Tensor:
         return body(h)
     for layer in body:
         kind = type(layer)
-        if kind is nn.Linear:
-            h = F.linear(h, layer.weight, layer.bias)
+        if kind is nn.Linear:  # _parameters: the same tensors, without Module.__getattr__
+            p = layer._parameters
+            h = F.linear(h, p["weight"], p["bias"])
         elif kind is nn.ReLU:
             h = torch.relu(h)
         elif kind is not nn.Dropout:

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from hapticpose.estimation.observation.nets import _mlp, run_sequential
+from hapticpose.estimation.observation.nets import _mlp, numpy_buffers, run_sequential
 from hapticpose.estimation.observation.windows import Standardizer
 
 
@@ -78,11 +78,13 @@ class DeltaNet(nn.Module):
             with torch.no_grad():
                 return self(torch.from_numpy(np.array(history, dtype=np.float32)),
                             torch.from_numpy(np.array(action, dtype=np.float32))).double().numpy()
-        h = np.asarray(history)[:, :, self.columns.numpy()].astype(np.float32)
-        diff = ((h[:, 1:] - h[:, :-1]) - self.diff_mean.numpy()) / self.diff_scale.numpy()
-        cur = (h[:, -1] - self.cur_mean.numpy()) / self.cur_scale.numpy()
-        act = (np.asarray(action).astype(np.float32) - self.act_mean.numpy()) / \
-            self.act_scale.numpy()
+        columns, diff_mean, diff_scale, cur_mean, cur_scale, act_mean, act_scale = \
+            numpy_buffers(self, ("columns", "diff_mean", "diff_scale", "cur_mean", "cur_scale",
+                                 "act_mean", "act_scale"))
+        h = np.asarray(history)[:, :, columns].astype(np.float32)
+        diff = ((h[:, 1:] - h[:, :-1]) - diff_mean) / diff_scale
+        cur = (h[:, -1] - cur_mean) / cur_scale
+        act = (np.asarray(action).astype(np.float32) - act_mean) / act_scale
         x = np.concatenate([diff.reshape(h.shape[0], -1), cur, act], axis=-1)
         with torch.no_grad():
             return run_sequential(self.body, torch.from_numpy(x)).double().numpy()
