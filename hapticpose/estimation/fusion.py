@@ -332,17 +332,16 @@ class OnlineModelInputs:
             action is None or bool(np.isfinite(action).all()))
         first = self.steps == 0
         self.steps += 1
-        unknown_Q = self.cfg.unknown_motion_cov * gap
         if not usable:
             return OnlineStep(np.full(3, np.nan), np.eye(3), None if first else np.zeros(3),
-                              None if first else unknown_Q, gap)
+                              None if first else self.cfg.unknown_motion_cov * gap, gap)
         g = self.glance if getattr(self.models.feature_set, "glance", False) else None
         delta = Q = None
         if self.window is None:
             self.window = np.repeat(features[None, :], self.window_len, axis=0)
             self.start = np.array(features, dtype=np.float64)
             if not first:
-                delta, Q = np.zeros(3), unknown_Q
+                delta, Q = np.zeros(3), self.cfg.unknown_motion_cov * gap
         else:
             act = np.zeros(2) if action is None else np.asarray(action, dtype=np.float64)
             delta, Q = self.models.motion_step(self.window, features, act, g)

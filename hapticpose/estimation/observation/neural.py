@@ -224,12 +224,19 @@ class NeuralObservationModel(WindowObservationModel):
         models (`needs_start`) and ignored by the others.
         """
         windows, glance = self.check_inputs(windows, glance)
-        return self.predict_checked(windows, glance, start)
+        return self._predict_shifted(self._relative(windows, start), glance)
 
     def predict_checked(self, windows: np.ndarray, glance: np.ndarray | None = None,
                         start: np.ndarray | None = None) -> np.ndarray:
-        """`predict_windows` without `check_inputs` (the caller checked): (N, 3)."""
-        windows = self._relative(windows, start)
+        """`predict_windows` without `check_inputs` (the caller checked, ``start`` too): (N, 3)."""
+        if self.needs_start and start is not None:  # checked: shift without checking again
+            shifted = relative_to_start(windows, start, self.start_relative, self.start_base)
+        else:
+            shifted = self._relative(windows, start)
+        return self._predict_shifted(shifted, glance)
+
+    def _predict_shifted(self, windows: np.ndarray, glance: np.ndarray | None) -> np.ndarray:
+        """Poses (N, 3) of checked windows already taken relative to the start (when needed)."""
         extra = None if glance is None else encode_glance(glance)
         pose = self.coder.decode(run_batched(self._ensemble(), windows, extra))
         if glance is not None:
