@@ -52,7 +52,7 @@ def test_bf16_rollout_agrees_with_float32(sim_models):
     models_dir, data = sim_models
     ms = ModelSet.load(models_dir)
     ep = load_episodes([data]).episodes[0]
-    buf = torch.as_tensor(ep.features[:5], dtype=torch.float32)
+    buf = torch.tensor(ep.features[:5], dtype=torch.float32)
     acts = torch.rand((256, 10, 2), generator=torch.Generator().manual_seed(0)) * 0.035 - 0.015
     m32, m16 = ModelSetRolloutModel(ms), ModelSetRolloutModel(ms, bf16=True)
     for m in (m32, m16):
