@@ -217,15 +217,22 @@ def main(argv: list[str] | None = None) -> int:
     rows: list[tuple[str, str, list, list]] = []     # (Γ mode, name, wall ms, CPU ms)
     per_round: dict[tuple[str, str], list[float]] = {}  # median wall ms of each round
     est_only = []
+    def ours(mode: str) -> tuple:
+        """(MPC-Critic, MPC-cov) for Γ mode ``mode``; MPC-cov with the load band, as in reach."""
+        cov = CovarianceAwareMPC(model, MPCCovConfig(samples=m, horizon=h, gamma=mode,
+                                                     seed=args.seed), low, high)
+        cov.set_feature_band(band[0], band[1], ReachConfig.band_weight_mm2)
+        return RandomShootingMPC(model, MPCConfig(samples=m, horizon=h, w1=0.8, w2=0.2,
+                                                  gamma=mode, seed=args.seed), low, high), cov
+
     for mode in args.gamma.split(","):
-        deciders = {
-            "MPC-Critic (ours, random shooting)": RandomShootingMPC(
-                model, MPCConfig(samples=m, horizon=h, w1=0.8, w2=0.2, gamma=mode,
-                                 seed=args.seed), low, high),
-            "MPC-cov (ours, MPPI + expected cost)": CovarianceAwareMPC(
-                model, MPCCovConfig(samples=m, horizon=h, gamma=mode, seed=args.seed),
-                low, high),
-        }
+        critic, cov = ours(mode)
+        deciders = {"MPC-Critic (ours, random shooting)": critic,
+                    "MPC-cov (ours, MPPI + expected cost)": cov}
+        if process is not None:
+            critic, cov = ours(mode)
+            deciders |= {"MPC-Critic (ours, estimator process)": critic,
+                         "MPC-cov (ours, estimator process)": cov}
         try:
             # pytorch_mppi twice: on our rollout layers (the same kernels as our controllers, so
             # only the sampler and loop differ) and on the models' own torch code (the models as
@@ -236,20 +243,6 @@ def main(argv: list[str] | None = None) -> int:
                     args.seed, gamma=mode, glance=glance_t)
         except ImportError:
             print("pytorch_mppi not installed: pip install pytorch_mppi", file=sys.stderr)
-        if process is not None:
-            overlapped = {
-                "MPC-Critic (ours, estimator process)": RandomShootingMPC(
-                    model, MPCConfig(samples=m, horizon=h, w1=0.8, w2=0.2, gamma=mode,
-                                     seed=args.seed), low, high),
-                "MPC-cov (ours, estimator process)": CovarianceAwareMPC(
-                    model, MPCCovConfig(samples=m, horizon=h, gamma=mode, seed=args.seed),
-                    low, high)}
-            # ours first, the pytorch_mppi references last (the ratio lines read them)
-            deciders = {**{k: v for k, v in deciders.items() if "(ours" in k}, **overlapped,
-                        **{k: v for k, v in deciders.items() if "(ours" not in k}}
-        for name, d in deciders.items():
-            if "MPC-cov" in name:      # as `hapticpose reach` sets MPC-cov up
-                d.set_feature_band(band[0], band[1], ReachConfig.band_weight_mm2)
         timed: dict[str, tuple[list, list]] = {name: ([], []) for name in deciders}
         # Rounds interleave the controllers: this box's speed drifts by ±30-50 % over tens of
         # seconds, and a ratio is only meaningful between runs that saw the same conditions.

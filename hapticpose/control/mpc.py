@@ -162,9 +162,7 @@ class ModelPredictiveController(Controller):
     def prepare(self, features: np.ndarray) -> None:
         """See `Controller.prepare`: push the row and roll out now; `act` then only scores."""
         f = np.array(features, dtype=np.float64)
-        if f.shape != (6,):
-            raise ValueError(f"features must have shape (6,), got {f.shape}")
-        self.push(f)
+        self.push(f)                           # checks the (6,) shape
         self._prepared = (f, self.propose(self.buffer.tensor()))
 
     def take_proposal(self, features: np.ndarray) -> Proposal:
