@@ -7,6 +7,7 @@ returns DESIGN §8's JSON summary (and the per-reach outcomes for plots).
 
 from __future__ import annotations
 
+import contextlib
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -229,24 +230,19 @@ def reach(cfg: ReachConfig, progress: bool = True) -> tuple[dict, list[ReachOutc
         return ctrl
 
     t0 = time.perf_counter()
-    try:
+    with contextlib.ExitStack() as stack:
+        if cfg.estimator_process:
+            stack.callback(estimator.close)
+        advance = None
         if progress:
             from rich.progress import Progress
 
-            with Progress(transient=True, console=_stderr()) as bar:
-                task = bar.add_task(f"reach {cfg.controller} {cfg.object_name}",
-                                    total=cfg.goals)
-                outcomes = run_reaches(make_hand, make_ctrl, estimator, sampler, cfg.goals,
-                                       seed=cfg.seed, max_steps=cfg.max_steps,
-                                       use_glance=use_glance, tolerance_mm=cfg.tolerance_mm,
-                                       progress=lambda _i: bar.advance(task))
-        else:
-            outcomes = run_reaches(make_hand, make_ctrl, estimator, sampler, cfg.goals,
-                                   seed=cfg.seed, max_steps=cfg.max_steps,
-                                   use_glance=use_glance, tolerance_mm=cfg.tolerance_mm)
-    finally:
-        if cfg.estimator_process:
-            estimator.close()
+            bar = stack.enter_context(Progress(transient=True, console=_stderr()))
+            task = bar.add_task(f"reach {cfg.controller} {cfg.object_name}", total=cfg.goals)
+            advance = lambda _i: bar.advance(task)  # noqa: E731
+        outcomes = run_reaches(make_hand, make_ctrl, estimator, sampler, cfg.goals,
+                               seed=cfg.seed, max_steps=cfg.max_steps, use_glance=use_glance,
+                               tolerance_mm=cfg.tolerance_mm, progress=advance)
     summary = summarize_outcomes(cfg.controller, outcomes)
     summary.update({"object": cfg.object_name, "estimator": cfg.estimator,
                     "samples": cfg.samples, "horizon": cfg.horizon, "seed": cfg.seed,
