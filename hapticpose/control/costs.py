@@ -93,9 +93,13 @@ def expected_cost(position: torch.Tensor, cov: torch.Tensor, goal: torch.Tensor)
     if cov.shape != position.shape + (2,):
         raise ValueError(f"cov must have shape {tuple(position.shape) + (2,)}, "
                          f"got {tuple(cov.shape)}")
-    dist2 = ((position - goal) ** 2).sum(-1)
-    trace = cov[..., 0, 0] + cov[..., 1, 1]
-    return (dist2 + trace).sum(-1)
+    return _expected_from_diagonal(position, cov[..., 0, 0], cov[..., 1, 1], goal)
+
+
+def _expected_from_diagonal(position: torch.Tensor, var_x: torch.Tensor, var_y: torch.Tensor,
+                            goal: torch.Tensor) -> torch.Tensor:
+    """Σ_τ [‖μ_τ − p_g‖² + Σ_xx + Σ_yy], (m,), from the covariance's (m, H) diagonal."""
+    return (((position - goal) ** 2).sum(-1) + var_x + var_y).sum(-1)
 
 
 def support_penalty(features: torch.Tensor, low: torch.Tensor, high: torch.Tensor,
@@ -198,4 +202,4 @@ class ExpectedPositionCost:
             c00, _, c11 = fused_position_entries(p, q, s, var[..., 0], var[..., 1])
         else:
             c00, c11 = p, s
-        return (((position - goal) ** 2).sum(-1) + c00 + c11).sum(-1)
+        return _expected_from_diagonal(position, c00, c11, goal)

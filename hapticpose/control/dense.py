@@ -71,7 +71,7 @@ class DenseLayer:
     def __call__(self, x: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
         """(B, in) in ``dtype`` → (B, out) in ``dtype``; ``bias`` (out,) replaces the layer's."""
         if x.dtype != self.dtype or x.ndim != 2 or x.shape[1] != self.in_dim:
-            raise ValueError(f"DenseLayer expects ({'B'}, {self.in_dim}) {self.dtype}, got "
+            raise ValueError(f"DenseLayer expects (B, {self.in_dim}) {self.dtype}, got "
                              f"{tuple(x.shape)} {x.dtype}")
         if bias is None:
             bias = self.bias
