@@ -25,6 +25,7 @@ import numpy as np
 from hapticpose.data.episode import Episode
 from hapticpose.errors import HapticposeError
 from hapticpose.estimation.base import Filter
+from hapticpose.estimation.online import estimate_by_steps
 from hapticpose.estimation.trajectory import Trajectory
 
 
@@ -171,13 +172,7 @@ class EstimatorProcess(Filter):
 
     def estimate(self, episode: Episode, glance: np.ndarray | None = None) -> Trajectory:
         """Step through a logged episode (as a control loop would)."""
-        self.reset(glance)
-        mean = np.empty((len(episode), 3))
-        cov = np.empty((len(episode), 3, 3))
-        for t in range(len(episode)):
-            mean[t], cov[t] = self.step(episode.features[t],
-                                        None if t == 0 else episode.action[t - 1])
-        return Trajectory(mean=mean, cov=cov)
+        return estimate_by_steps(self, episode, glance)
 
     def close(self) -> None:
         """Stop the child (idempotent)."""

@@ -67,13 +67,23 @@ class FusedFilter(Filter):
 
     def estimate_online(self, episode: Episode, glance: np.ndarray | None = None) -> Trajectory:
         """Run over ``episode`` one `step` per row, as a control loop would (models per step)."""
-        self.reset(glance)
-        T = len(episode)
-        mean = np.empty((T, 3))
-        cov = np.empty((T, 3, 3))
-        start = time.perf_counter()
-        for t in range(T):
-            mean[t], cov[t] = self.step(episode.features[t], None if t == 0 else
-                                        episode.action[t - 1], float(episode.time[t]))
-        ms = 1e3 * (time.perf_counter() - start) / T
-        return Trajectory(mean=mean, cov=cov, ms_per_step=ms)
+        return estimate_by_steps(self, episode, glance)
+
+
+def estimate_by_steps(estimator: Any, episode: Episode, glance: np.ndarray | None = None
+                      ) -> Trajectory:
+    """``estimator.reset(glance)``, then one ``step(features, action, time_s)`` per row.
+
+    Any online estimator with that step API (`FusedFilter`, the control loop's
+    `EstimatorProcess`); the trajectory carries the measured wall time per step.
+    """
+    estimator.reset(glance)
+    T = len(episode)
+    mean = np.empty((T, 3))
+    cov = np.empty((T, 3, 3))
+    start = time.perf_counter()
+    for t in range(T):
+        mean[t], cov[t] = estimator.step(episode.features[t], None if t == 0 else
+                                         episode.action[t - 1], float(episode.time[t]))
+    ms = 1e3 * (time.perf_counter() - start) / T
+    return Trajectory(mean=mean, cov=cov, ms_per_step=ms)

@@ -79,6 +79,9 @@ def test_process_gives_the_in_process_estimates(model_dir):
                 got = remote.collect()
                 np.testing.assert_array_equal(got[0], want[0])
                 np.testing.assert_array_equal(got[1], want[1])
+        remote_traj, local_traj = remote.estimate(episode), local.estimate_online(episode)
+        np.testing.assert_array_equal(remote_traj.mean, local_traj.mean)
+        np.testing.assert_array_equal(remote_traj.cov, local_traj.cov)
         with pytest.raises(EstimatorProcessError, match="collect"):
             remote.submit(episode.features[0], None)
             remote.submit(episode.features[1], episode.action[0])
