@@ -96,7 +96,7 @@ def run_estimator(estimator: Any, episodes: Sequence[Episode], glance: bool,
             if len(traj) != len(ep):
                 raise EvaluationError(f"estimator returned {len(traj)} rows for {len(ep)} "
                                       f"rows of {ep.name}")
-            out.append(Trajectory(traj.mean, traj.cov, ms))
+            out.append(Trajectory(traj.mean, traj.cov, ms, traj.gated))
             if prog:
                 prog.advance(task)
     finally:
@@ -126,12 +126,21 @@ def estimate(cfg: EstimateConfig) -> dict[str, Any]:
     offsets = np.concatenate([[0], np.cumsum([len(t) for t in trajs])]).astype(np.int64)
     import io
 
+    arrays: dict[str, np.ndarray] = {
+        "source": np.array([str(Path(ep.source).absolute()) if ep.source else ep.name
+                            for ep in episodes]),
+        "offsets": offsets,
+        "time": np.concatenate([ep.time for ep in episodes]).astype(np.float64),
+        "mean": np.concatenate([t.mean for t in trajs]).astype(np.float64),
+        "cov": np.concatenate([t.cov for t in trajs]).astype(np.float64),
+        "gated": np.concatenate([t.gated for t in trajs]).astype(bool),
+    }
+    if any(ep.pose is not None for ep in episodes):
+        arrays["truth"] = np.concatenate(
+            [ep.pose if ep.pose is not None else np.full((len(ep), 3), np.nan)
+             for ep in episodes]).astype(np.float64)
     buf = io.BytesIO()
-    np.savez(buf, source=np.array([str(Path(ep.source).absolute()) if ep.source else ep.name
-                                   for ep in episodes]),
-             offsets=offsets,
-             mean=np.concatenate([t.mean for t in trajs]).astype(np.float64),
-             cov=np.concatenate([t.cov for t in trajs]).astype(np.float64))
+    np.savez(buf, **arrays)
     atomic_write_bytes(Path(cfg.out), buf.getvalue())
     return {"episodes": len(episodes), "rows": int(offsets[-1]), "out": cfg.out,
             "bad_files": len(result.errors)}

@@ -41,6 +41,8 @@ from hapticpose.estimation.transition import load_transition
 MODELSET_FORMAT = "hapticpose-modelset"
 MODELSET_VERSION = 1
 MANIFEST_NAME = "manifest.json"
+CALIBRATION_NAME = "calibration.json"
+ENVELOPE_NAME = "envelope.json"
 
 
 class ModelSet:
@@ -55,12 +57,18 @@ class ModelSet:
         transition: f in feature space.
         motion_prior: the pose motion prior (`OdometryMotionPrior` or `GammaDifferenceMotion`).
         manifest: the saved manifest (training data hashes per role, metrics, versions).
+        calibration: the estimators' fusion parameters fitted on this set's own validation role
+            (JSON-able dict, saved as ``calibration.json``), or None for an uncalibrated set.
+        envelope: the training range of every feature (JSON-able dict, saved as
+            ``envelope.json``), used to gate samples far outside it, or None.
     """
 
     def __init__(self, feature_set: FeatureSet, window: int, history: int,
                  observation: WindowObservationModel, critic: NLLCritic,
                  transition: TransitionModel, motion_prior: MotionPrior,
-                 manifest: dict[str, Any] | None = None):
+                 manifest: dict[str, Any] | None = None,
+                 calibration: dict[str, Any] | None = None,
+                 envelope: dict[str, Any] | None = None):
         if observation.window != window or critic.window != window:
             raise ValueError("observation, critic and ModelSet windows differ")
         if transition.history != history:
@@ -75,6 +83,8 @@ class ModelSet:
         self.transition = transition
         self.motion_prior = motion_prior
         self.manifest = dict(manifest or {})
+        self.calibration = calibration
+        self.envelope = envelope
 
     # --- helpers ------------------------------------------------------------------------------
     def _glance(self, glance: np.ndarray | None, n: int) -> np.ndarray | None:
@@ -228,6 +238,11 @@ class ModelSet:
             "motion_prior": motion_entry,
         })
         self.manifest = manifest
+        for name, value in ((CALIBRATION_NAME, self.calibration), (ENVELOPE_NAME, self.envelope)):
+            if value is not None:
+                atomic_write_json(d / name, value)
+            elif (d / name).exists():
+                (d / name).unlink()
         atomic_write_json(d / MANIFEST_NAME, manifest)
 
     @classmethod
@@ -288,7 +303,20 @@ class ModelSet:
             prior.calibration = np.asarray(entry["calibration"], np.float64)
         else:
             raise ModelFileError(f"{mpath}: unknown motion prior form {form!r}")
-        return cls(fs, window, history, observation, critic, transition, prior, manifest)
+        extras: dict[str, dict[str, Any] | None] = {}
+        for key, name in (("calibration", CALIBRATION_NAME), ("envelope", ENVELOPE_NAME)):
+            path = d / name
+            extras[key] = None
+            if path.is_file():
+                try:
+                    value = json.loads(path.read_text())
+                except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+                    raise ModelFileError(f"{path}: not valid JSON ({exc})") from None
+                if not isinstance(value, dict):
+                    raise ModelFileError(f"{path}: expected a JSON object")
+                extras[key] = value
+        return cls(fs, window, history, observation, critic, transition, prior, manifest,
+                   **extras)
 
     def training_hashes(self) -> set[str]:
         """Content hashes of every episode used to fit or calibrate (train/critic/validation)."""

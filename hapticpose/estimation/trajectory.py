@@ -15,11 +15,14 @@ class Trajectory:
         mean: (T, 3) ``[x_mm, y_mm, theta_rad]``, θ wrapped to [-π, π).
         cov: (T, 3, 3) covariance in [mm, mm, rad] units, symmetric positive definite.
         ms_per_step: wall time per step of the estimator that made it (0 if not measured).
+        gated: (T,) bool, rows whose sample the estimator treated as missing (a glitch, a value
+            outside the training envelope); all False when nothing was gated.
     """
 
     mean: np.ndarray
     cov: np.ndarray
     ms_per_step: float = 0.0
+    gated: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         mean = np.asarray(self.mean, dtype=np.float64)
@@ -29,8 +32,14 @@ class Trajectory:
         if cov.shape != (mean.shape[0], 3, 3):
             raise ValueError(f"Trajectory.cov must have shape ({mean.shape[0]}, 3, 3), "
                              f"got {cov.shape}")
+        gated = (np.zeros(mean.shape[0], dtype=bool) if self.gated is None
+                 else np.asarray(self.gated, dtype=bool))
+        if gated.shape != (mean.shape[0],):
+            raise ValueError(f"Trajectory.gated must have shape ({mean.shape[0]},), "
+                             f"got {gated.shape}")
         object.__setattr__(self, "mean", mean)
         object.__setattr__(self, "cov", cov)
+        object.__setattr__(self, "gated", gated)
 
     def __len__(self) -> int:
         return int(self.mean.shape[0])

@@ -51,7 +51,13 @@ def test_estimate_npz_contract(trained, tmp_path, name):
     assert main(["estimate", "--models", str(models), "--data", str(store), "--estimator", name,
                  "--seed", "1", "--out", str(out)]) == 0
     with np.load(out, allow_pickle=False) as z:
-        assert set(z.files) == {"source", "offsets", "mean", "cov"}
+        assert set(z.files) == {"source", "offsets", "time", "mean", "cov", "gated", "truth"}
+        assert z["time"].dtype == np.float64 and z["time"].shape == (40 * len(eps),)
+        assert z["gated"].dtype == bool and z["gated"].shape == (40 * len(eps),)
+        for e, ep in enumerate(eps):
+            rows = slice(z["offsets"][e], z["offsets"][e + 1])
+            np.testing.assert_array_equal(z["time"][rows], ep.time)
+            np.testing.assert_array_equal(z["truth"][rows], ep.pose)
         assert z["source"].shape == (len(eps),) and z["source"].dtype.kind == "U"
         assert all(s.startswith("/") for s in z["source"])
         assert z["offsets"].dtype == np.int64 and z["offsets"].shape == (len(eps) + 1,)

@@ -191,7 +191,11 @@ def smooth_file(cfg: SmoothFileConfig) -> dict[str, Any]:
     wall_s = time.perf_counter() - start
     out = Path(cfg.out) if cfg.out else Path.cwd() / f"{path.stem}.smoothed.npz"
     buf = io.BytesIO()
-    np.savez(buf, source=np.array(str(path)), time=episode.time, mean=traj.mean, cov=traj.cov)
+    arrays = {"source": np.array(str(path)), "time": episode.time, "mean": traj.mean,
+              "cov": traj.cov, "gated": traj.gated}
+    if episode.pose is not None:
+        arrays["truth"] = episode.pose
+    np.savez(buf, **arrays)
     atomic_write_bytes(out, buf.getvalue())
     summary: dict[str, Any] = {"source": str(path), "rows": len(episode), "out": str(out),
                                "wall_s": wall_s, "glance": glance is not None}
