@@ -31,8 +31,23 @@ def register(sub: argparse._SubParsersAction) -> None:
                              "14%% less position error)")
     angles.add_argument("--raw-angles", dest="relative_angles", action="store_const",
                         const=False, help="feed Γ the raw actuator angles (the paper's input)")
+    p.add_argument("--no-calibrate", dest="calibrate", action="store_false",
+                   help="skip fitting the estimators' calibration on the validation role "
+                        "(the estimators then warn and use uncalibrated defaults)")
     p.add_argument("--out", required=True, metavar="DIR")
     p.set_defaults(func=_train)
+
+    p = sub.add_parser("calibrate", help="re-fit the estimators' calibration on labelled "
+                                         "episodes (no retraining); writes a copy")
+    p.add_argument("--models", required=True, metavar="DIR", help="model set (not modified)")
+    p.add_argument("--data", nargs="+", required=True, metavar="PATH",
+                   help="labelled episodes of the new session, object or simulator")
+    p.add_argument("--out", required=True, metavar="DIR2", help="the calibrated copy")
+    p.add_argument("--estimators", default="pf,fixed-lag,smoother",
+                   help="estimators scored before and after (comma-separated)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", default=None, metavar="FILE")
+    p.set_defaults(func=_calibrate)
 
     p = sub.add_parser("estimate", help="estimate poses of episodes")
     p.add_argument("--models", required=True, metavar="DIR")
@@ -67,7 +82,7 @@ def _train(a: argparse.Namespace) -> int:
     cfg = TrainConfig(data=a.data, out=a.out, object=a.object, features=a.features,
                       observation=a.observation, transition=a.transition, seed=a.seed,
                       epochs=a.epochs, members=a.members,
-                      relative_angles=a.relative_angles)
+                      relative_angles=a.relative_angles, calibrate=a.calibrate)
     _, report = train(cfg)
     val = report["validation_observation"]
     err = stderr_console()
@@ -76,6 +91,33 @@ def _train(a: argparse.Namespace) -> int:
               f"{val['position_rmse_mm']:.2f} mm, {val['orientation_rmse_deg']:.2f}°, "
               f"NEES {val['nees']:.2f}, coverage95 {val['coverage95']:.3f}; "
               f"motion prior kept: {report['motion']['kept']}", highlight=False)
+    if "calibration_s" in report["timings"]:
+        err.print(f"estimators calibrated on the validation role in "
+                  f"{report['timings']['calibration_s']:.1f} s", highlight=False)
+    return 0
+
+
+def _calibrate(a: argparse.Namespace) -> int:
+    from rich.table import Table
+
+    from hapticpose.estimation.calibration import RecalibrateConfig, recalibrate
+
+    names = [n.strip() for n in a.estimators.split(",") if n.strip()]
+    res = recalibrate(RecalibrateConfig(models=a.models, data=a.data, out=a.out,
+                                        estimators=names, seed=a.seed))
+    t = Table(title=f"calibration on {res['episodes']} episodes, {res['rows']} rows "
+                    f"({res['calibration_s']:.1f} s) → {res['out']}")
+    for col in ("estimator", "RMSE mm before", "after", "coverage95 before", "after",
+                "NEES before", "after"):
+        t.add_column(col, justify="left" if col == "estimator" else "right")
+    for name in names:
+        b, f = res["before"][name], res["after"][name]
+        t.add_row(name, f"{b['position_rmse_mm']:.2f}", f"{f['position_rmse_mm']:.2f}",
+                  f"{b['coverage95']:.3f}", f"{f['coverage95']:.3f}", f"{b['nees']:.2f}",
+                  f"{f['nees']:.2f}")
+    stdout_console().print(t)
+    if a.json:
+        write_json(res, a.json)
     return 0
 
 
@@ -109,11 +151,14 @@ def print_evaluation_table(res: dict) -> None:
     t = Table(title=f"feature set {res['features']}, {res['episodes']} episodes, {res['rows']} "
                     f"rows ({res.get('excluded', 0)} training episodes excluded)"
                     + (", with glance" if res.get("glance") else ""))
-    for col in ("estimator", "pos RMSE mm", "per-axis mm", "θ RMSE °", "NEES", "coverage95",
-                "ms/step"):
+    for col in ("estimator", "pos RMSE mm", "per-axis mm", "θ RMSE °", "NEES", "cov95",
+                "cov95 pos", "cov95 θ", "loglik", "σ rank ρ", "σ top/bottom", "ms/step"):
         t.add_column(col, justify="left" if col == "estimator" else "right")
     for name, m in res["results"].items():
         t.add_row(name, f"{m['position_rmse_mm']:.2f}", f"{m['position_rmse_per_axis_mm']:.2f}",
                   f"{m['orientation_rmse_deg']:.2f}", f"{m['nees']:.2f}",
-                  f"{m['coverage95']:.3f}", f"{m['ms_per_step']:.3f}")
+                  f"{m['coverage95']:.3f}", f"{m['coverage95_position']:.3f}",
+                  f"{m['coverage95_orientation']:.3f}", f"{m['loglik']:.2f}",
+                  f"{m['sigma_spearman']:.2f}", f"{m['sigma_ratio_top_bottom_fifth']:.2f}",
+                  f"{m['ms_per_step']:.3f}")
     stdout_console().print(t)

@@ -166,7 +166,9 @@ def score(trajs: Sequence[Trajectory], episodes: Sequence[Episode]) -> dict[str,
     truth = np.concatenate([ep.pose for ep in episodes])
     rows = max(len(truth), 1)
     ms = sum(t.ms_per_step * len(t) for t in trajs) / rows
-    return summarize_errors(mean, cov, truth, ms)
+    out = summarize_errors(mean, cov, truth, ms)
+    out["gated_rows"] = int(sum(int(t.gated.sum()) for t in trajs))
+    return out
 
 
 def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:

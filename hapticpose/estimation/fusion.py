@@ -16,26 +16,8 @@ import numpy as np
 
 from hapticpose.data.episode import Episode, wrap_angle
 from hapticpose.errors import HapticposeError
-from hapticpose.factors.error_process import BiasProcess, gap_factors, nominal_dt
+from hapticpose.factors.error_process import BiasProcess, gap_factors, nominal_dt, scale_axes
 from hapticpose.factors.pose_factors import RobustConfig
-
-#: Defaults calibrated on the *validation* role (17 episodes) of cyl30, feature set 7, seed-0
-#: episode-wise split (LSTM Γ + NLL critic, odometry motion prior); test episodes never used for
-#: the choice. The normalised observation error's autocorrelation gives ρ ≈ lag-1 correlation ≈
-#: 0.95 and per-axis τ from the lag-50 decay (x 12 s, y ≈ 20 s, θ 6 s). The measurement and
-#: motion scales were then picked on a grid (measurement 1–4, motion (3,3,1)–(24,24,8)) as the
-#: pair whose batch smoother reaches the nominal coverage95 ≈ 0.95 on those episodes (0.96
-#: without, 0.93 with the glance) at the lowest RMSE: the AR(1) bias understates how long the
-#: observation error persists, so the critic covariance is inflated ×3 for fusion, and the
-#: odometry covariance ×(6, 6, 2) for its correlation over the steps the estimators integrate.
-#: Measured with `/tmp`-only scripts over `make_estimator(..., **options)`; see the issue-4
-#: report for the grid.
-CALIBRATED_BIAS_FRACTION = 0.95
-CALIBRATED_CONSTANT_FRACTION = 0.0
-CALIBRATED_BIAS_TAU_S = (12.0, 20.0, 6.0)
-CALIBRATED_MOTION_SCALE = (6.0, 6.0, 2.0)
-CALIBRATED_MEASUREMENT_SCALE = 3.0
-
 
 class EstimatorConfigError(HapticposeError, ValueError):
     """An estimator option is unknown or out of range."""
@@ -52,31 +34,63 @@ class FusionConfig:
         motion_scale: multiplies the motion-prior covariance Q, one factor or one per axis
             (x, y, θ) (applied as D Q D, D = diag(√scale)). The odometry error is correlated
             over steps, so a per-step Q that is right for one step is overconfident over the tens
-            of steps the smoother integrates; calibrated on validation episodes.
-        measurement_scale: multiplies the critic covariance R before fusion (calibrated: the
-            critic is calibrated for the observation model alone, white; fused over many steps
-            its error is more persistent than the AR(1) bias assumes).
+            of steps an estimator integrates.
+        measurement_scale: multiplies the critic covariance R before fusion, one factor or one
+            per axis (D R D): the critic is calibrated for the observation model alone; fused
+            over many steps its error is more persistent than the bias process assumes.
+
+    The defaults are structural (no data behind them); a trained model set carries the values
+    fitted on its own validation role (`hapticpose.estimation.calibration`), which
+    `fusion_config_for` reads.
         glance_sigma: (3,) standard deviation of the glance prior [mm, mm, rad].
         unknown_motion_sigma: (3,) per nominal step when the motion prior is missing (NaN) [mm,
             mm, rad].
         default_dt_s: nominal step when an episode has a single row.
     """
 
-    bias: BiasProcess = field(default_factory=lambda: BiasProcess(
-        fraction=CALIBRATED_BIAS_FRACTION, constant_fraction=CALIBRATED_CONSTANT_FRACTION,
-        tau_s=CALIBRATED_BIAS_TAU_S))
+    bias: BiasProcess = field(default_factory=BiasProcess)
     robust: RobustConfig = field(default_factory=RobustConfig)
-    motion_scale: float | tuple[float, float, float] = CALIBRATED_MOTION_SCALE
-    measurement_scale: float = CALIBRATED_MEASUREMENT_SCALE
+    motion_scale: float | tuple[float, float, float] = 1.0
+    measurement_scale: float | tuple[float, float, float] = 1.0
     glance_sigma: tuple[float, float, float] = (0.5, 0.5, 0.01)
     unknown_motion_sigma: tuple[float, float, float] = (5.0, 5.0, 0.1)
     default_dt_s: float = 0.11
 
     def __post_init__(self) -> None:
-        if np.min(self.motion_scale) <= 0 or self.measurement_scale <= 0:
-            raise EstimatorConfigError("motion_scale and measurement_scale must be > 0")
+        for name in ("motion_scale", "measurement_scale"):
+            value = getattr(self, name)
+            if np.shape(value) not in ((), (3,)) or not np.all(np.isfinite(value)) \
+                    or np.min(value) <= 0:
+                raise EstimatorConfigError(f"{name} must be > 0, one number or one per axis, "
+                                           f"got {value!r}")
         if min(self.glance_sigma) <= 0 or min(self.unknown_motion_sigma) <= 0:
             raise EstimatorConfigError("glance_sigma and unknown_motion_sigma must be > 0")
+
+    def scale_measurement(self, R: np.ndarray) -> np.ndarray:
+        """R (..., 3, 3) scaled by `measurement_scale` (D R D)."""
+        if np.ndim(self.measurement_scale) == 0:
+            return np.asarray(R) * self.measurement_scale
+        return scale_axes(R, self.measurement_scale)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-able parameters (the form a model set's calibration stores)."""
+        def plain(v: Any) -> Any:
+            return [float(x) for x in v] if np.ndim(v) else float(v)
+
+        return {"bias_fraction": plain(self.bias.fraction),
+                "bias_constant_fraction": plain(self.bias.constant_fraction),
+                "bias_tau_s": plain(self.bias.tau_s),
+                "motion_scale": plain(self.motion_scale),
+                "measurement_scale": plain(self.measurement_scale)}
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any], base: FusionConfig | None = None
+                  ) -> FusionConfig:
+        """Inverse of `to_dict` (lists become per-axis tuples); unknown keys are an error."""
+        def tup(v: Any) -> Any:
+            return tuple(float(x) for x in v) if isinstance(v, (list, tuple)) else float(v)
+
+        return cls.from_options(base, **{k: tup(v) for k, v in values.items()})
 
     def scale_motion(self, Q: np.ndarray) -> np.ndarray:
         """Q (..., 3, 3) scaled by `motion_scale` (D Q D)."""
@@ -127,6 +141,36 @@ class FusionConfig:
             return replace(cfg, **options)
         except ValueError as exc:
             raise EstimatorConfigError(str(exc)) from exc
+
+
+class UncalibratedWarning(UserWarning):
+    """A model set without a fitted calibration: the estimators use structural defaults."""
+
+
+def fusion_config_for(models: Any, estimator: str) -> FusionConfig:
+    """The fusion parameters a model set's calibration holds for ``estimator``.
+
+    Args:
+        models: a ``ModelSet`` (its ``calibration`` dict, or None).
+        estimator: registry name (``pf``, ``fixed-lag``, ``ukf``, ``smoother``).
+
+    Returns:
+        The calibrated config, or the structural defaults with an `UncalibratedWarning` when the
+        set has no calibration for that estimator (run ``hapticpose calibrate`` on it).
+    """
+    import warnings
+
+    calibration = getattr(models, "calibration", None) or {}
+    entry = calibration.get("estimators", {}).get(estimator)
+    if entry is None:
+        warnings.warn(f"this model set has no calibration for the {estimator!r} estimator: "
+                      f"using uncalibrated defaults (run `hapticpose calibrate`)",
+                      UncalibratedWarning, stacklevel=2)
+        return FusionConfig()
+    try:
+        return FusionConfig.from_dict(entry["fusion"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise EstimatorConfigError(f"calibration of {estimator!r}: {exc}") from None
 
 
 def _check(name: str, arr: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
@@ -201,7 +245,7 @@ def prepare_arrays(z: np.ndarray, R: np.ndarray, delta: np.ndarray, Q: np.ndarra
         good = np.flatnonzero(~bad_R)
         src = good[np.clip(np.searchsorted(good, np.arange(T), side="right") - 1, 0, None)]
         R = R[src]
-    R *= cfg.measurement_scale
+    R = cfg.scale_measurement(R)
     dt = nominal_dt(time_s, cfg.default_dt_s)
     gaps = gap_factors(np.diff(time_s), dt, cfg.bias.max_gap_factor)
     bad_d = ~(np.isfinite(delta).all(axis=1) & np.isfinite(Q).all(axis=(1, 2)))
@@ -355,7 +399,7 @@ class OnlineModelInputs:
         z, R = self.models.measure_window(self.window, g,
                                           **({"start": self.start} if needs_start else {}))
         return OnlineStep(np.asarray(z, dtype=np.float64),
-                          np.asarray(R, dtype=np.float64) * self.cfg.measurement_scale,
+                          self.cfg.scale_measurement(np.asarray(R, dtype=np.float64)),
                           delta, Q, gap)
 
 

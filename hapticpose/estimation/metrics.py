@@ -9,6 +9,9 @@ from hapticpose.data.episode import wrap_angle
 
 #: 95% quantile of χ² with 3 degrees of freedom.
 CHI2_95_3DOF = float(chi2.ppf(0.95, 3))
+#: 95% quantiles of χ² with 2 (position) and 1 (orientation) degrees of freedom.
+CHI2_95_2DOF = float(chi2.ppf(0.95, 2))
+CHI2_95_1DOF = float(chi2.ppf(0.95, 1))
 
 
 def pose_error(estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
@@ -72,15 +75,71 @@ def coverage95(estimate: np.ndarray, cov: np.ndarray, truth: np.ndarray) -> floa
     return float(np.mean(nees(estimate, cov, truth) <= CHI2_95_3DOF))
 
 
+def position_coverage95(estimate: np.ndarray, cov: np.ndarray, truth: np.ndarray) -> float:
+    """Fraction of rows whose true position lies in the estimate's 95% position region (2 dof)."""
+    err = pose_error(estimate, truth)[:, :2]
+    cov = np.asarray(cov, dtype=np.float64)[:, :2, :2]
+    m2 = np.einsum("ni,ni->n", err, np.linalg.solve(cov, err[:, :, None])[:, :, 0])
+    return float(np.mean(m2 <= CHI2_95_2DOF))
+
+
+def orientation_coverage95(estimate: np.ndarray, cov: np.ndarray, truth: np.ndarray) -> float:
+    """Fraction of rows whose true θ lies in the estimate's 95% interval (1 dof, wrapped)."""
+    err = pose_error(estimate, truth)[:, 2]
+    var = np.asarray(cov, dtype=np.float64)[:, 2, 2]
+    return float(np.mean(err ** 2 / var <= CHI2_95_1DOF))
+
+
+def mean_log_likelihood(estimate: np.ndarray, cov: np.ndarray, truth: np.ndarray) -> float:
+    """Mean Gaussian log-density of the true pose under the estimate (θ error wrapped).
+
+    Units: log of a density in mm⁻² rad⁻¹ (comparable between estimators on the same rows).
+    """
+    err = pose_error(estimate, truth)
+    cov = np.asarray(cov, dtype=np.float64)
+    _, logdet = np.linalg.slogdet(cov)
+    m2 = np.einsum("ni,ni->n", err, np.linalg.solve(cov, err[:, :, None])[:, :, 0])
+    return float(np.mean(-0.5 * (m2 + logdet + 3.0 * np.log(2.0 * np.pi))))
+
+
+def sigma_error_ranking(estimate: np.ndarray, cov: np.ndarray, truth: np.ndarray
+                        ) -> tuple[float, float]:
+    """How well the position σ ranks the position error.
+
+    Returns:
+        ``(spearman, ratio)``: Spearman rank correlation between σ_p = √(tr Σ_pos) and the
+        Euclidean position error, and the position RMSE of the highest-σ fifth of rows over
+        that of the lowest-σ fifth (1: σ says nothing).
+    """
+    from scipy.stats import spearmanr
+
+    err = np.linalg.norm(pose_error(estimate, truth)[:, :2], axis=1)
+    sigma = np.sqrt(np.trace(np.asarray(cov, dtype=np.float64)[:, :2, :2], axis1=1, axis2=2))
+    if err.size < 10 or np.ptp(sigma) == 0:
+        return 0.0, 1.0
+    rho = float(spearmanr(sigma, err).statistic)
+    order = np.argsort(sigma, kind="stable")
+    k = max(err.size // 5, 1)
+    low = np.sqrt(np.mean(err[order[:k]] ** 2))
+    high = np.sqrt(np.mean(err[order[-k:]] ** 2))
+    return rho, float(high / low) if low > 0 else float("inf")
+
+
 def summarize_errors(estimate: np.ndarray, cov: np.ndarray, truth: np.ndarray,
                      ms_per_step: float = 0.0) -> dict[str, float]:
     """All metrics of DESIGN.md §8 in one dict (the ``evaluate`` JSON's per-estimator entry)."""
     n = nees(estimate, cov, truth)
+    rank = sigma_error_ranking(estimate, cov, truth)
     return {
         "position_rmse_mm": position_rmse_mm(estimate, truth),
         "position_rmse_per_axis_mm": position_rmse_per_axis_mm(estimate, truth),
         "orientation_rmse_deg": orientation_rmse_deg(estimate, truth),
         "nees": float(np.mean(n)),
         "coverage95": float(np.mean(n <= CHI2_95_3DOF)),
+        "coverage95_position": position_coverage95(estimate, cov, truth),
+        "coverage95_orientation": orientation_coverage95(estimate, cov, truth),
+        "loglik": mean_log_likelihood(estimate, cov, truth),
+        "sigma_spearman": rank[0],
+        "sigma_ratio_top_bottom_fifth": rank[1],
         "ms_per_step": float(ms_per_step),
     }

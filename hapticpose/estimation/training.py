@@ -61,6 +61,8 @@ class TrainConfig:
             on for the MLP and LSTM, off for the local GP. Prediction then needs the episode's
             first feature row (``start``; the estimators and controllers keep it). The
             Γ-difference motion form is not measured with it (odometry is kept).
+        calibrate: fit the estimators' fusion parameters on the validation role and store them
+            with the set (`hapticpose.estimation.calibration`).
         progress: progress bars on stderr.
     """
 
@@ -79,6 +81,7 @@ class TrainConfig:
     members: int = 0
     threads: int = 0
     relative_angles: bool | None = None
+    calibrate: bool = True
     progress: bool = True
 
 
@@ -196,6 +199,15 @@ def train(cfg: TrainConfig, episodes: Sequence[Episode] | None = None
     timings["total_s"] = time.perf_counter() - t_start
 
     models = ModelSet(fs, cfg.window, cfg.history, obs, critic, transition, candidates[best])
+    if cfg.calibrate:
+        from hapticpose.estimation.calibration import CalibrationConfig, fit_calibration
+
+        t = time.perf_counter()
+        models.calibration = fit_calibration(models, roles["validation"],
+                                             cfg=CalibrationConfig(seed=cfg.seed),
+                                             progress=cfg.progress)
+        timings["calibration_s"] = time.perf_counter() - t
+        timings["total_s"] = time.perf_counter() - t_start
     val_metrics = observation_metrics(models, roles["validation"])
     report = {
         "config": {k: (list(v) if isinstance(v, tuple) else v)

@@ -32,30 +32,38 @@ class BiasProcess:
 
     Attributes:
         fraction: ρ in [0, 1): share of the critic covariance that is the slowly varying AR(1)
-            bias (0 disables the bias state: the critic covariance is then white noise).
+            bias, one for all axes or one per axis (x, y, θ) (0 disables the bias state: the
+            critic covariance is then white noise).
         constant_fraction: ρ_c: share that is constant over an episode (a bias that never
-            decays: on cyl30 about half the error variance is each episode's mean error). Needs
-            ``fraction > 0``; the white part is 1 − ρ − ρ_c. Its covariance is ρ_c R_0 (R at
-            the first usable step, so batch and online estimators agree).
+            decays), one or per axis. Needs ``fraction > 0``; the white part is 1 − ρ − ρ_c.
+            Its covariance is ρ_c R_0 (R at the first usable step, so batch and online
+            estimators agree).
         tau_s: correlation time τ of the bias, seconds: one for all axes or one per axis
             (x, y, θ) — on cyl30 the θ error decorrelates about twice as fast as x.
         max_gap_factor: a time gap of k nominal steps inflates the motion-prior covariance by
             k (capped at this factor) and lowers the bias link's φ to exp(−k Δt/τ).
     """
 
-    fraction: float = 0.9
-    constant_fraction: float = 0.0
+    fraction: float | tuple[float, float, float] = 0.9
+    constant_fraction: float | tuple[float, float, float] = 0.0
     tau_s: float | tuple[float, float, float] = 10.0
     max_gap_factor: float = 50.0
 
     def __post_init__(self) -> None:
-        if not 0.0 <= self.fraction < 1.0:
+        for name in ("fraction", "constant_fraction"):
+            if np.shape(getattr(self, name)) not in ((), (3,)):
+                raise ValueError(f"BiasProcess.{name} must be one number or one per axis")
+        rho = np.asarray(self.fraction, dtype=np.float64)
+        rho_c = np.asarray(self.constant_fraction, dtype=np.float64)
+        if not ((rho >= 0.0) & (rho < 1.0)).all():
             raise ValueError(f"BiasProcess.fraction must be in [0, 1), got {self.fraction}")
-        if self.constant_fraction < 0 or self.fraction + self.constant_fraction >= 1.0:
+        if (rho_c < 0).any() or (rho + rho_c >= 1.0).any():
             raise ValueError("BiasProcess: need constant_fraction >= 0 and "
                              "fraction + constant_fraction < 1")
-        if self.constant_fraction > 0 and self.fraction <= 0:
+        if (rho_c > 0).any() and not (rho > 0).all():
             raise ValueError("BiasProcess.constant_fraction needs fraction > 0")
+        if (rho > 0).any() and not (rho > 0).all():
+            raise ValueError("BiasProcess.fraction must be > 0 on every axis or 0 on all")
         if np.min(self.tau_s) <= 0 or np.shape(self.tau_s) not in ((), (3,)):
             raise ValueError(f"BiasProcess.tau_s must be > 0 s, got {self.tau_s}")
         if self.max_gap_factor < 1:
@@ -64,23 +72,37 @@ class BiasProcess:
     @property
     def enabled(self) -> bool:
         """Whether a bias state is used at all."""
-        return self.fraction > 0.0
+        return bool(np.all(np.asarray(self.fraction) > 0.0))
 
     @property
     def has_constant(self) -> bool:
         """Whether the episode-constant bias component is modelled."""
-        return self.constant_fraction > 0.0
+        return bool(np.any(np.asarray(self.constant_fraction) > 0.0))
 
     def split(self, R: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Split critic covariances R (..., 3, 3) into (constant, AR(1), white) parts."""
+        """Split critic covariances R (..., 3, 3) into (constant, AR(1), white) parts.
+
+        Per-axis shares scale R as D R D with D = diag(√share), so each part stays symmetric
+        positive semi-definite and, for a diagonal R, takes exactly that share of each axis.
+        """
         R = np.asarray(R, dtype=np.float64)
-        white = 1.0 - self.fraction - self.constant_fraction
-        return self.constant_fraction * R, self.fraction * R, white * R
+        if np.ndim(self.fraction) == 0 and np.ndim(self.constant_fraction) == 0:
+            white = 1.0 - self.fraction - self.constant_fraction
+            return self.constant_fraction * R, self.fraction * R, white * R
+        rho = np.broadcast_to(np.asarray(self.fraction, dtype=np.float64), (3,))
+        rho_c = np.broadcast_to(np.asarray(self.constant_fraction, dtype=np.float64), (3,))
+        return (scale_axes(R, rho_c), scale_axes(R, rho), scale_axes(R, 1.0 - rho - rho_c))
 
     def phi(self, dt_s: float | np.ndarray) -> np.ndarray:
         """Per-axis AR(1) coefficients φ = exp(−Δt/τ): shape ``dt_s.shape + (3,)``."""
         tau = np.broadcast_to(np.asarray(self.tau_s, dtype=np.float64), (3,))
         return np.exp(-np.asarray(dt_s, dtype=np.float64)[..., None] / tau)
+
+
+def scale_axes(cov: np.ndarray, scale: np.ndarray | float) -> np.ndarray:
+    """D cov D with D = diag(√scale): covariances (..., 3, 3) scaled per axis (x, y, θ)."""
+    d = np.sqrt(np.broadcast_to(np.asarray(scale, dtype=np.float64), (3,)))
+    return np.asarray(cov, dtype=np.float64) * (d[:, None] * d[None, :])
 
 
 def split_covariance(R: np.ndarray, fraction: float) -> tuple[np.ndarray, np.ndarray]:

@@ -20,6 +20,7 @@ from hapticpose.estimation.filters import pf_core
 from hapticpose.estimation.fusion import (
     EstimatorConfigError,
     FusionConfig,
+    fusion_config_for,
     check_glance,
 )
 from hapticpose.estimation.online import FusedFilter
@@ -277,8 +278,18 @@ class ParticleFilter(FusedFilter):
 
     @classmethod
     def from_models(cls, models: Any, *, seed: int = 0, n_particles: int = 2000,
-                    student_nu: float | None = 30.0, **options: Any) -> ParticleFilter:
-        """Build with a seed, particle count, likelihood tail and fusion options."""
-        cfg = ParticleFilterConfig(fusion=FusionConfig.from_options(**options),
+                    student_nu: float | None | str = "calibrated",
+                    **options: Any) -> ParticleFilter:
+        """Build with a seed, particle count, likelihood tail and fusion options.
+
+        ``student_nu="calibrated"`` takes the tail fitted with the model set's calibration
+        (the structural default 30 when the set has none); a number or None (Gaussian) overrides.
+        """
+        fusion = FusionConfig.from_options(fusion_config_for(models, "pf"), **options)
+        if student_nu == "calibrated":
+            entry = ((getattr(models, "calibration", None) or {}).get("estimators", {})
+                     .get("pf", {}))
+            student_nu = entry.get("student_nu", 30.0) if entry else 30.0
+        cfg = ParticleFilterConfig(fusion=fusion,
                                    n_particles=int(n_particles), student_nu=student_nu)
         return cls(models, cfg, np.random.default_rng(seed))

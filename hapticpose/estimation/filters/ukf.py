@@ -17,6 +17,7 @@ from filterpy.kalman import UnscentedKalmanFilter as _FilterpyUKF
 from hapticpose.data.episode import wrap_angle
 from hapticpose.estimation.fusion import (
     FusionConfig,
+    fusion_config_for,
     check_glance,
 )
 from hapticpose.estimation.online import FusedFilter
@@ -171,4 +172,5 @@ class UnscentedKalmanFilter(FusedFilter):
     def from_models(cls, models: Any, *, seed: int = 0, **options: Any) -> UnscentedKalmanFilter:
         """Build with fusion options; ``seed`` is unused (deterministic)."""
         del seed
-        return cls(models, UKFConfig(fusion=FusionConfig.from_options(**options)))
+        fusion = FusionConfig.from_options(fusion_config_for(models, "ukf"), **options)
+        return cls(models, UKFConfig(fusion=fusion))

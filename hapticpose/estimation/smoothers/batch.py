@@ -15,6 +15,7 @@ from hapticpose.estimation.base import Smoother
 from hapticpose.estimation.fusion import (
     EpisodeArrays,
     FusionConfig,
+    fusion_config_for,
     check_glance,
     model_arrays,
     wrap_trajectory_mean,
@@ -127,7 +128,7 @@ class BatchSmoother(Smoother):
         ``seed`` is unused: the smoother is deterministic.
         """
         del seed
-        fusion = FusionConfig.from_options(**options)
+        fusion = FusionConfig.from_options(fusion_config_for(models, "smoother"), **options)
         return cls(models, BatchSmootherConfig(fusion=fusion))
 
     def estimate(self, episode: Episode, glance: np.ndarray | None = None) -> Trajectory:

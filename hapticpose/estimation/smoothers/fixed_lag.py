@@ -16,6 +16,7 @@ import numpy as np
 from hapticpose.estimation.fusion import (
     EstimatorConfigError,
     FusionConfig,
+    fusion_config_for,
     check_glance,
     unwrap_near,
     wrap_angle,
@@ -184,5 +185,6 @@ class FixedLagSmoother(FusedFilter):
                     **options: Any) -> FixedLagSmoother:
         """Build with a lag (s) and fusion options; ``seed`` is unused (deterministic)."""
         del seed
-        return cls(models, FixedLagConfig(fusion=FusionConfig.from_options(**options),
+        fusion = FusionConfig.from_options(fusion_config_for(models, "fixed-lag"), **options)
+        return cls(models, FixedLagConfig(fusion=fusion,
                                           lag_s=float(lag_s)))

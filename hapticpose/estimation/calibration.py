@@ -1,0 +1,672 @@
+"""Fit the estimators' fusion parameters on a model set's own labelled episodes.
+
+Every estimator fuses the same linear-Gaussian model per axis a ∈ (x, y, θ):
+
+    z_t = s_t + d_t + v_t,              v_t ~ N(0, (1 − ρ − ρ_c) m r_t)       (white part)
+    s_{t+1} = s_t + δ_t + w_t,          w_t ~ N(0, q Q_t)                       (motion prior)
+    d_{t+1} = φ_t d_t + (1 − φ_t) κ + u_t,  u_t ~ N(0, ρ m r_{t+1} (1 − φ_t²)), φ_t = e^{−Δt/τ}
+    κ ~ N(0, ρ_c m r_0),  d_0 − κ ~ N(0, ρ m r_0)                                (bias process)
+
+with r_t the critic's variance and Q_t the motion prior's, both evaluated once per episode. The
+five parameters per axis θ_a = (m, q, ρ, ρ_c, τ) are chosen to maximise the log-likelihood of
+the true pose under the estimate (θ error wrapped) on labelled episodes the networks were not
+fitted on — the smoother's marginals (RTS) for ``smoother``, the filter's (Kalman) for the
+causal estimators. (Optionally the measurements' own innovation log-likelihood is added.) An
+episode-wise cross-fit then measures how much that fit understates the error of unseen
+episodes and inflates the noise variances by it (`crossfit_inflation`). With a diagonal critic
+and the motion covariance's diagonal the axes decouple, so each axis is searched on its own, and
+the exact Kalman/RTS recursions run for many candidate parameters and episodes at once (numpy,
+batched). This is the surrogate of the full estimator passes; `check_surrogate` runs the real
+estimators at the fitted and at perturbed calibrations to show that it picks the same optimum.
+
+The particle filter's Student-t likelihood tail ν is fitted by maximum likelihood on the filter's
+normalised innovations at the fitted parameters.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from hapticpose.data.episode import Episode, wrap_angle
+from hapticpose.errors import HapticposeError
+from hapticpose.estimation.fusion import FusionConfig, prepare_arrays
+from hapticpose.factors.error_process import BiasProcess
+
+#: Calibration file layout version (inside the model set's ``calibration.json``).
+CALIBRATION_VERSION = 1
+#: Estimators whose output at t uses rows ≤ t: they share the filter's calibration.
+CAUSAL_ESTIMATORS = ("pf", "fixed-lag", "ukf")
+#: Search box per parameter, in the search's coordinates (log for scales and τ).
+_BOUNDS = {
+    "log_m": (np.log(0.05), np.log(50.0)),
+    "log_q": (np.log(0.05), np.log(400.0)),
+    "rho": (0.02, 0.97),
+    "rho_c_share": (0.01, 0.95),      # ρ_c as a share of what ρ leaves: ρ_c = share (1 − ρ)
+    "log_tau": (np.log(0.3), np.log(300.0)),
+}
+_NAMES = tuple(_BOUNDS)
+#: start of the search per axis (x, y, θ): (m, q, ρ, ρ_c, τ_s)
+_START = np.array([[3.0, 6.0, 0.9, 0.05, 10.0], [3.0, 6.0, 0.9, 0.05, 10.0],
+                   [3.0, 2.0, 0.9, 0.05, 6.0]])
+_DIFFUSE_VAR = 1e8          # prior variance of s_0 without a glance (mm², rad²): uninformative
+
+
+class CalibrationError(HapticposeError):
+    """Calibration cannot be fitted (no labelled episodes, wrong feature set, …)."""
+
+
+@dataclass(frozen=True)
+class CalibrationConfig:
+    """How the calibration is searched.
+
+    Attributes:
+        population: candidates per cross-entropy iteration (evaluated in one batched pass).
+        elite: candidates kept to refit the search distribution.
+        iterations: cross-entropy iterations per estimator kind (all axes side by side).
+        refit_iterations: iterations of each half's refit in the cross-fitted consistency
+            check (0 disables it).
+        innovation_weight: weight of the measurements' innovation log-likelihood added to the
+            criterion (0: the estimate's log-likelihood of the truth alone). It steadies fits on
+            very few episodes of a well-specified model; on the published data, whose odometry
+            error is correlated over steps, it pulls toward the generative fit and costs accuracy.
+        seed: seed of the search (same seed, same calibration).
+        max_rows: cap on the rows used (whole episodes, in content-hash order).
+    """
+
+    population: int = 32
+    elite: int = 6
+    iterations: int = 10
+    refit_iterations: int = 4
+    innovation_weight: float = 0.0
+    seed: int = 0
+    max_rows: int = 12000
+
+    def __post_init__(self) -> None:
+        if self.population < 4 or not 2 <= self.elite < self.population:
+            raise CalibrationError("CalibrationConfig: need population >= 4 and "
+                                   "2 <= elite < population")
+        if self.iterations < 1 or self.max_rows < 10:
+            raise CalibrationError("CalibrationConfig: iterations >= 1 and max_rows >= 10")
+
+
+@dataclass(frozen=True)
+class StackedArrays:
+    """Every (axis, glance mode, episode) of a calibration problem as one row, padded to T.
+
+    Attributes:
+        z: (R, T) measurements (NaN: missing or padding).
+        r: (R, T) critic variances (unscaled).
+        delta: (R, T) motion prior into row t (row 0: 0).
+        q: (R, T) its variance (unscaled, gap-inflated; row 0: 0).
+        dt: (R, T) time since the previous row, s (row 0: 0).
+        truth: (R, T) true value (θ: wrapped).
+        valid: (R, T) bool, real rows (not padding).
+        axis: (R,) 0, 1, 2 for x, y, θ.
+        glance: (R,) bool, whether the true value of row 0 is fused as a prior.
+        glance_value: (R,) that value (θ on the measurements' unwrapped branch).
+        glance_var: (R,) its variance.
+        first: (R,) index of the first usable measurement.
+        episode: (R,) index of the row's episode.
+    """
+
+    z: np.ndarray
+    r: np.ndarray
+    delta: np.ndarray
+    q: np.ndarray
+    dt: np.ndarray
+    truth: np.ndarray
+    valid: np.ndarray
+    axis: np.ndarray
+    glance: np.ndarray
+    glance_value: np.ndarray
+    glance_var: np.ndarray
+    first: np.ndarray
+    episode: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.z.shape[0])
+
+    def subset(self, rows: np.ndarray) -> StackedArrays:
+        """The rows selected by a (R,) bool mask, trimmed to their longest length."""
+        T = int(self.valid[rows].sum(axis=1).max())
+        return StackedArrays(**{k: (v[rows][:, :T] if v.ndim == 2 else v[rows])
+                                for k, v in self.__dict__.items()})
+
+
+def stacked_arrays(models: Any, episodes: Sequence[Episode], glance_modes: Sequence[bool],
+                   glance_sigma: Sequence[float]) -> StackedArrays:
+    """The calibration rows of labelled episodes, the models evaluated once per episode.
+
+    Args:
+        models: the ``ModelSet``.
+        episodes: labelled episodes.
+        glance_modes: the glance modes to stack (False: none; True: the true first pose).
+        glance_sigma: (3,) glance standard deviation per axis [mm, mm, rad].
+
+    Raises:
+        CalibrationError: an episode has no true pose.
+    """
+    unit = FusionConfig()
+    per_ep = []
+    for ep in episodes:
+        if ep.pose is None:
+            raise CalibrationError(f"{ep.source or ep.name}: calibration needs the true pose")
+        g = ep.pose[0] if models.feature_set.glance else None
+        z, R = models.measure(ep.features, g)
+        if len(ep) > 1:
+            delta, Q = models.motion(ep.features, ep.action, g)
+        else:
+            delta, Q = np.zeros((0, 3)), np.zeros((0, 3, 3))
+        per_ep.append((prepare_arrays(z, R, delta, Q, ep.time, unit), ep.pose))
+    T = max(len(a) for a, _ in per_ep)
+    rows = [(axis, mode, e, a, pose) for axis in range(3) for mode in glance_modes
+            for e, (a, pose) in enumerate(per_ep)]
+    n = len(rows)
+    out = {k: np.zeros((n, T)) for k in ("r", "delta", "q", "dt", "truth")}
+    out["r"][:] = 1.0
+    z = np.full((n, T), np.nan)
+    valid = np.zeros((n, T), dtype=bool)
+    axis_ = np.zeros(n, dtype=np.int64)
+    glance = np.zeros(n, dtype=bool)
+    gval = np.zeros(n)
+    gvar = np.ones(n)
+    first = np.zeros(n, dtype=np.int64)
+    episode = np.array([row[2] for row in rows], dtype=np.int64)
+    for i, (axis, mode, _, a, pose) in enumerate(rows):
+        k = len(a)
+        z[i, :k] = a.z[:, axis]
+        out["r"][i, :k] = a.R[:, axis, axis]
+        out["delta"][i, 1:k] = a.delta[:, axis]
+        out["q"][i, 1:k] = a.Q[:, axis, axis]
+        out["dt"][i, 1:k] = a.gaps * a.dt_s
+        out["truth"][i, :k] = pose[:, axis]
+        valid[i, :k] = True
+        ok = np.isfinite(a.z).all(axis=1)
+        first[i] = int(np.argmax(ok)) if ok.any() else 0
+        axis_[i], glance[i] = axis, mode
+        gvar[i] = float(glance_sigma[axis]) ** 2
+        gval[i] = pose[0, axis]
+        if axis == 2 and ok.any():
+            gval[i] = a.z[first[i], 2] + wrap_angle(pose[0, 2] - a.z[first[i], 2])
+    return StackedArrays(z=z, valid=valid, axis=axis_, glance=glance, glance_value=gval,
+                         glance_var=gvar, first=first, episode=episode, **out)
+
+
+def _tile(a: np.ndarray, n: int) -> np.ndarray:
+    """(R, …) → (n·R, …): candidates outermost."""
+    return np.tile(a, (n,) + (1,) * (a.ndim - 1))
+
+
+def kalman_rows(arrays: StackedArrays, params: np.ndarray, *, smooth: bool
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Exact Kalman filter (or RTS smoother) of every row for many candidate parameters.
+
+    The state is (s, d, κ): pose, total bias, episode-constant bias. Its symmetric covariance is
+    kept as its six entries, each an (N,) array over candidates × rows, so a step is a handful
+    of elementwise operations (the RTS gain's 3 × 3 inverse in closed form).
+
+    Args:
+        arrays: R stacked rows padded to T steps.
+        params: (P, 3, 5) candidates: per axis ``(m, q, ρ, ρ_c, τ)``.
+        smooth: the RTS smoother's marginals instead of the filter's.
+
+    Returns:
+        ``(mean (P, R, T), var (P, R, T), innovation² / S (P, R, T), NaN where no update)``.
+    """
+    params = np.asarray(params, dtype=np.float64)
+    P = params.shape[0]
+    R_, T = arrays.z.shape
+    per_row = params[:, arrays.axis, :].reshape(P * R_, 5)      # (N, 5)
+    m, q, rho, rho_c, tau = (per_row[:, i] for i in range(5))
+    z, r, delta = _tile(arrays.z, P), _tile(arrays.r, P), _tile(arrays.delta, P)
+    qv, dt = _tile(arrays.q, P), _tile(arrays.dt, P)
+    N = P * R_
+    r_first = r[np.arange(N), _tile(arrays.first, P)]
+    white = ((1.0 - rho - rho_c) * m)[:, None] * r
+    bias_var = (rho * m)[:, None] * r
+    phi = np.exp(-dt / tau[:, None])
+    c0 = rho_c * m * r_first
+    glance = _tile(arrays.glance, P)
+    xs = np.where(glance, _tile(arrays.glance_value, P), 0.0)
+    xd = np.zeros(N)
+    xk = np.zeros(N)
+    a = np.where(glance, _tile(arrays.glance_var, P), _DIFFUSE_VAR)
+    b = np.zeros(N)
+    c = np.zeros(N)
+    d = c0 + bias_var[:, 0]
+    e = c0.copy()
+    f = c0.copy()
+    keep_f = np.empty((T, 9, N))       # filtered (xs, xd, xk, a, b, c, d, e, f)
+    keep_p = np.empty((T, 9, N))       # predicted
+    nis = np.full((N, T), np.nan)
+    first_row = _tile(arrays.first, P)
+    innov_ll = np.zeros(N)
+    for t in range(T):
+        if t > 0:
+            ph = phi[:, t]
+            ps = 1.0 - ph
+            xs = xs + delta[:, t]
+            xd = ph * xd + ps * xk
+            a = a + q * qv[:, t]
+            b = ph * b + ps * c
+            d = ph * ph * d + 2.0 * ph * ps * e + ps * ps * f + bias_var[:, t] * (1.0 - ph * ph)
+            e = ph * e + ps * f
+        keep_p[t] = (xs, xd, xk, a, b, c, d, e, f)
+        zt = z[:, t]
+        ok = np.isfinite(zt)
+        if ok.any():
+            hs, hd, hk = a + b, b + d, c + e
+            S = hs + hd + white[:, t]
+            innov = np.where(ok, zt - xs - xd, 0.0)
+            w = np.where(ok, 1.0 / S, 0.0)
+            g = innov * w
+            xs, xd, xk = xs + hs * g, xd + hd * g, xk + hk * g
+            a, b, c = a - hs * hs * w, b - hs * hd * w, c - hs * hk * w
+            d, e, f = d - hd * hd * w, e - hd * hk * w, f - hk * hk * w
+            nis[ok, t] = innov[ok] ** 2 / S[ok]
+            # the first update of a row without a glance has a diffuse S: no information
+            scored = ok & ((t > first_row) | glance)
+            innov_ll += np.where(scored, -0.5 * (innov * g + np.log(2.0 * np.pi * S)), 0.0)
+        keep_f[t] = (xs, xd, xk, a, b, c, d, e, f)
+    if not smooth:
+        mean, var = keep_f[:, 0], keep_f[:, 3]
+    else:
+        mean = np.empty((T, N))
+        var = np.empty((T, N))
+        sx = keep_f[-1, :3].copy()
+        sc = keep_f[-1, 3:].copy()
+        mean[-1], var[-1] = sx[0], sc[0]
+        for t in range(T - 2, -1, -1):
+            fx, fc = keep_f[t, :3], keep_f[t, 3:]
+            px, pc = keep_p[t + 1, :3], keep_p[t + 1, 3:]
+            ph = phi[:, t + 1]
+            ps = 1.0 - ph
+            fa, fb, fcc, fd, fe, ff = fc
+            # M = C_f Fᵀ: its columns are C_f times the rows of F
+            M = ((fa, ph * fb + ps * fcc, fcc),
+                 (fb, ph * fd + ps * fe, fe),
+                 (fcc, ph * fe + ps * ff, ff))
+            G = _times_sym_inverse(M, pc)
+            dx = sx - px
+            sx = fx + np.array([G[i][0] * dx[0] + G[i][1] * dx[1] + G[i][2] * dx[2]
+                                for i in range(3)])
+            sc = fc + _sandwich(G, sc - pc)
+            mean[t], var[t] = sx[0], sc[0]
+    shape = (P, R_, T)
+    kalman_rows.innovation_log_likelihood = innov_ll.reshape(P, R_)   # the last call's (P, R)
+    return (mean.T.reshape(shape), np.maximum(var.T, 1e-300).reshape(shape), nis.reshape(shape))
+
+
+def _times_sym_inverse(M: tuple, S: np.ndarray) -> list[list[np.ndarray]]:
+    """M S⁻¹ for 3 × 3 M (rows of (N,) arrays) and symmetric S (six (N,) entries)."""
+    A, B, C, D, E, F = S
+    i00, i01, i02 = D * F - E * E, C * E - B * F, B * E - C * D
+    i11, i12, i22 = A * F - C * C, B * C - A * E, A * D - B * B
+    det = A * i00 + B * i01 + C * i02
+    inv = ((i00, i01, i02), (i01, i11, i12), (i02, i12, i22))
+    return [[(M[i][0] * inv[0][j] + M[i][1] * inv[1][j] + M[i][2] * inv[2][j]) / det
+             for j in range(3)] for i in range(3)]
+
+
+def _sandwich(G: list[list[np.ndarray]], S: np.ndarray) -> np.ndarray:
+    """G S Gᵀ as six entries, for symmetric S given as six (N,) entries."""
+    a, b, c, d, e, f = S
+    full = ((a, b, c), (b, d, e), (c, e, f))
+    GS = [[G[i][0] * full[0][j] + G[i][1] * full[1][j] + G[i][2] * full[2][j]
+           for j in range(3)] for i in range(3)]
+    out = [GS[i][0] * G[j][0] + GS[i][1] * G[j][1] + GS[i][2] * G[j][2]
+           for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))]
+    return np.array(out)
+
+
+def row_log_likelihood(arrays: StackedArrays, mean: np.ndarray, var: np.ndarray
+                       ) -> np.ndarray:
+    """(P, 3) Gaussian log-likelihood of the truth summed per axis over valid steps (θ wrapped).
+
+    Args:
+        arrays: the stacked rows.
+        mean: (P, R, T) estimates.
+        var: (P, R, T) their variances.
+    """
+    err = mean - arrays.truth[None]
+    theta = arrays.axis == 2
+    err[:, theta] = wrap_angle(err[:, theta])
+    ll = np.where(arrays.valid[None], -0.5 * (err ** 2 / var + np.log(2.0 * np.pi * var)), 0.0)
+    per_row = ll.sum(axis=2)                                   # (P, R)
+    return np.stack([per_row[:, arrays.axis == a].sum(axis=1) for a in range(3)], axis=1)
+
+
+def axis_sums(arrays: StackedArrays, per_row: np.ndarray) -> np.ndarray:
+    """(P, R) per-row values summed per axis → (P, 3)."""
+    return np.stack([per_row[:, arrays.axis == a].sum(axis=1) for a in range(3)], axis=1)
+
+
+def axis_nees(arrays: StackedArrays, params: np.ndarray, smooth: bool) -> np.ndarray:
+    """(3,) mean normalised squared error e²/var per axis over the valid steps."""
+    per_ep = episode_nees(arrays, params, smooth)
+    steps = episode_steps(arrays)
+    return np.where(steps > 0, per_ep * steps, 0.0).sum(axis=1) / np.maximum(steps.sum(axis=1), 1)
+
+
+def episode_steps(arrays: StackedArrays) -> np.ndarray:
+    """(3, E) valid steps per axis and episode (all glance modes together)."""
+    E = int(arrays.episode.max()) + 1
+    out = np.zeros((3, E))
+    np.add.at(out, (arrays.axis, arrays.episode), arrays.valid.sum(axis=1))
+    return out
+
+
+def episode_nees(arrays: StackedArrays, params: np.ndarray, smooth: bool) -> np.ndarray:
+    """(3, E) mean normalised squared error per axis and episode (NaN: episode absent)."""
+    mean, var, _ = kalman_rows(arrays, params[None], smooth=smooth)
+    err = mean[0] - arrays.truth
+    theta = arrays.axis == 2
+    err[theta] = wrap_angle(err[theta])
+    ratio = np.where(arrays.valid, err ** 2 / var[0], 0.0).sum(axis=1)
+    E = int(arrays.episode.max()) + 1
+    total = np.zeros((3, E))
+    np.add.at(total, (arrays.axis, arrays.episode), ratio)
+    steps = episode_steps(arrays)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(steps > 0, total / steps, np.nan)
+
+
+def crossfit_inflation(arrays: StackedArrays, params: np.ndarray, *, smooth: bool,
+                       cfg: CalibrationConfig, rng: np.random.Generator) -> np.ndarray:
+    """(3,) per-axis variance inflation for consistency on episodes the fit has not seen.
+
+    The episodes are split in two halves; each half's parameters (refit from ``params``) score
+    the other half's episodes. Each held-out episode gives the ratio of its normalised squared
+    error to the fitting half's; the inflation is the upper one-standard-error bound of their
+    row-weighted mean — how much a calibration fitted on a finite set of episodes may
+    understate the error of new ones, given how much episodes differ. It is applied to every
+    noise variance (which scales the posterior covariance by the same factor). Never below 1.
+    """
+    n_ep = int(arrays.episode.max()) + 1
+    if cfg.refit_iterations <= 0 or n_ep < 4:
+        return np.ones(3)
+    halves = [arrays.episode % 2 == 0, arrays.episode % 2 == 1]
+    ratios, weights = [], []
+    for fit_rows, test_rows in (halves, halves[::-1]):
+        part = arrays.subset(fit_rows)
+        p_half, _ = search(part, smooth=smooth, start=params, cfg=cfg, rng=rng,
+                           iterations=cfg.refit_iterations, spread=1.0 / 16.0)
+        in_sample = axis_nees(part, p_half, smooth)
+        held = episode_nees(arrays, p_half, smooth)                  # (3, E)
+        steps = episode_steps(arrays)
+        cols = np.unique(arrays.episode[test_rows])
+        ratios.append(held[:, cols] / in_sample[:, None])
+        weights.append(steps[:, cols])
+    r = np.concatenate(ratios, axis=1)
+    w = np.concatenate(weights, axis=1)
+    w = w / w.sum(axis=1, keepdims=True)
+    mean = (w * r).sum(axis=1)
+    n_eff = 1.0 / (w ** 2).sum(axis=1)
+    se = np.sqrt((w * (r - mean[:, None]) ** 2).sum(axis=1) / np.maximum(n_eff - 1.0, 1.0))
+    return np.maximum(1.0, mean + se)
+
+
+def _decode(u: np.ndarray) -> np.ndarray:
+    """(..., 5) search coordinates → (..., 5) parameters (m, q, ρ, ρ_c, τ)."""
+    rho = u[..., 2]
+    return np.stack([np.exp(u[..., 0]), np.exp(u[..., 1]), rho, u[..., 3] * (1.0 - rho),
+                     np.exp(u[..., 4])], axis=-1)
+
+
+def _encode(p: np.ndarray) -> np.ndarray:
+    rho = p[..., 2]
+    return np.stack([np.log(p[..., 0]), np.log(p[..., 1]), rho, p[..., 3] / (1.0 - rho),
+                     np.log(p[..., 4])], axis=-1)
+
+
+def search(arrays: StackedArrays, *, smooth: bool, start: np.ndarray, cfg: CalibrationConfig,
+           rng: np.random.Generator, iterations: int | None = None, spread: float = 0.25
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """Cross-entropy search of the per-axis parameters (the axes are independent problems,
+    searched side by side in one batched pass per iteration).
+
+    Args:
+        arrays: the stacked rows (all axes and glance modes).
+        smooth: fit the smoother's marginals (else the filter's).
+        start: (3, 5) initial parameters.
+        cfg: search settings.
+        rng: the search's randomness.
+        iterations: override of ``cfg.iterations`` (a refit).
+        spread: initial standard deviation of the search, as a share of each bound's width.
+
+    Returns:
+        ``(params (3, 5), log-likelihood per valid step (3,))``.
+    """
+    lo = np.array([_BOUNDS[n][0] for n in _NAMES])
+    hi = np.array([_BOUNDS[n][1] for n in _NAMES])
+    mu = np.clip(_encode(start), lo, hi)                       # (3, 5)
+    sd = np.broadcast_to((hi - lo) * spread, (3, 5)).copy()
+    steps = np.array([arrays.valid[arrays.axis == a].sum() for a in range(3)])
+
+    def objective(u: np.ndarray) -> np.ndarray:                # (P, 3, 5) → (P, 3)
+        mean, var, _ = kalman_rows(arrays, _decode(u), smooth=smooth)
+        f = row_log_likelihood(arrays, mean, var)
+        if cfg.innovation_weight:
+            f = f + cfg.innovation_weight * axis_sums(arrays,
+                                                      kalman_rows.innovation_log_likelihood)
+        return np.where(np.isfinite(f), f, -np.inf)
+
+    best_u = mu.copy()
+    best_f = objective(mu[None])[0]
+    for _ in range(cfg.iterations if iterations is None else iterations):
+        u = np.clip(mu[None] + sd[None] * rng.standard_normal((cfg.population - 1, 3, 5)),
+                    lo, hi)
+        u = np.concatenate([best_u[None], u])
+        f = objective(u)
+        order = np.argsort(-f, axis=0)                         # (P, 3)
+        for a in range(3):
+            if f[order[0, a], a] > best_f[a]:
+                best_u[a], best_f[a] = u[order[0, a], a], f[order[0, a], a]
+            elite = u[order[:cfg.elite, a], a]
+            mu[a] = elite.mean(axis=0)
+            sd[a] = np.maximum(elite.std(axis=0), (hi - lo) * 1e-3)
+    return _decode(best_u), best_f / np.maximum(steps, 1)
+
+
+def student_nu_mle(nis: np.ndarray) -> float | None:
+    """ML Student-t degrees of freedom of normalised innovations (None: Gaussian is best).
+
+    The particle filter's likelihood is a Student-t with the innovation covariance S as its
+    *scale*, so the fit is in that form: x = y/√S ~ t_ν(0, 1).
+
+    Args:
+        nis: (n,) squared normalised innovations y²/S (one axis each).
+    """
+    from scipy.special import gammaln
+
+    nis = np.asarray(nis, dtype=np.float64)
+    nis = nis[np.isfinite(nis)]
+    if nis.size < 20:
+        return None
+    grid = np.array([2.0, 3.0, 4.0, 5.0, 7.0, 10.0, 15.0, 20.0, 30.0, 50.0, 100.0])
+
+    def ll(nu: float) -> float:
+        return float(np.sum(gammaln((nu + 1) / 2) - gammaln(nu / 2) - 0.5 * np.log(nu * np.pi)
+                            - (nu + 1) / 2 * np.log1p(nis / nu)))
+
+    gauss = float(np.sum(-0.5 * (nis + np.log(2 * np.pi))))
+    scores = [ll(nu) for nu in grid]
+    k = int(np.argmax(scores))
+    return None if gauss >= scores[k] else float(grid[k])
+
+
+def _fusion_from_params(params: np.ndarray, base: FusionConfig) -> FusionConfig:
+    """(3, 5) per-axis parameters → a FusionConfig."""
+    from dataclasses import replace
+
+    m, q, rho, rho_c, tau = (tuple(float(v) for v in params[:, i]) for i in range(5))
+    bias = BiasProcess(fraction=rho, constant_fraction=rho_c, tau_s=tau,
+                       max_gap_factor=base.bias.max_gap_factor)
+    return replace(base, bias=bias, motion_scale=q, measurement_scale=m)
+
+
+def fit_calibration(models: Any, episodes: Sequence[Episode], *,
+                    cfg: CalibrationConfig | None = None, role: str = "validation",
+                    progress: bool = False) -> dict[str, Any]:
+    """Fit every estimator's fusion parameters on labelled episodes.
+
+    Args:
+        models: the ``ModelSet`` to calibrate (not modified).
+        episodes: labelled episodes the networks were not fitted on (the validation role).
+        cfg: search settings.
+        role: name of the episodes' role, recorded in the result.
+        progress: print one line per fitted estimator kind to stderr.
+
+    Returns:
+        The calibration dict to store as ``models.calibration``:
+        ``{"version", "criterion", "fitted_on", "search", "estimators": {name: {"fusion": {...}}
+        (+ "student_nu" for pf)}, "validation": {kind: {"loglik_per_step", ...}}, "wall_s"}``.
+
+    Raises:
+        CalibrationError: no labelled episodes.
+    """
+    cfg = cfg or CalibrationConfig()
+    eps = sorted((ep for ep in episodes if ep.pose is not None), key=lambda e: e.content_hash)
+    if not eps:
+        raise CalibrationError("calibration needs labelled episodes (with a true pose); none "
+                               "given")
+    kept, rows = [], 0
+    for ep in eps:
+        if rows and rows + len(ep) > cfg.max_rows:
+            continue
+        kept.append(ep)
+        rows += len(ep)
+    t0 = time.perf_counter()
+    base = FusionConfig()
+    glance_modes = (True,) if models.feature_set.glance else (False, True)
+    arrays = stacked_arrays(models, kept, glance_modes, base.glance_sigma)
+    seq = np.random.SeedSequence(cfg.seed)
+    result: dict[str, Any] = {
+        "version": CALIBRATION_VERSION,
+        "criterion": "log-likelihood of the true pose (θ wrapped) under the estimate, on "
+                     "episodes the networks were not fitted on, + innovation log-likelihood × "
+                     f"{cfg.innovation_weight:g}; exact per-axis Kalman filter / RTS smoother "
+                     "surrogate; variances inflated by an episode-wise cross-fit",
+        "fitted_on": {"role": role, "episodes": len(kept), "rows": rows,
+                      "glance_modes": list(glance_modes),
+                      "hashes": [ep.content_hash for ep in kept]},
+        "search": {"population": cfg.population, "elite": cfg.elite,
+                   "iterations": cfg.iterations, "refit_iterations": cfg.refit_iterations,
+                   "innovation_weight": cfg.innovation_weight, "seed": cfg.seed},
+        "estimators": {}, "validation": {},
+    }
+    for (kind, smooth), child in zip((("causal", False), ("smoother", True)),
+                                     seq.spawn(2), strict=True):
+        rng = np.random.default_rng(child)
+        params, ll = search(arrays, smooth=smooth, start=_START, cfg=cfg, rng=rng)
+        inflation = crossfit_inflation(arrays, params, smooth=smooth, cfg=cfg, rng=rng)
+        params[:, :2] *= inflation[:, None]
+        fusion = _fusion_from_params(params, base)
+        result["validation"][kind] = {"loglik_per_step": float(ll.sum()),
+                                      "loglik_per_step_axes": [float(v) for v in ll],
+                                      "crossfit_inflation": [float(v) for v in inflation],
+                                      "nees_per_axis": axis_nees(arrays, params, smooth).tolist()}
+        if smooth:
+            result["estimators"]["smoother"] = {"fusion": fusion.to_dict()}
+        else:
+            _, _, nis = kalman_rows(arrays, params[None], smooth=False)
+            nu = student_nu_mle(nis[0][arrays.valid])
+            for name in CAUSAL_ESTIMATORS:
+                result["estimators"][name] = {"fusion": fusion.to_dict()}
+            result["estimators"]["pf"]["student_nu"] = nu
+        if progress:
+            import sys
+
+            print(f"calibrated {kind}: log-likelihood {ll.sum():.3f} per step "
+                  f"({time.perf_counter() - t0:.1f} s)", file=sys.stderr)
+    result["wall_s"] = time.perf_counter() - t0
+    return result
+
+
+@dataclass(frozen=True)
+class RecalibrateConfig:
+    """Options of ``hapticpose calibrate``.
+
+    Attributes:
+        models: the model set to read (never modified).
+        data: files or directories of labelled episodes.
+        out: the calibrated copy to write (must not be ``models`` nor inside it).
+        estimators: estimators scored before and after.
+        seed: seed of the search and of the particle filter.
+        progress: progress on stderr.
+    """
+
+    models: str
+    data: Sequence[str]
+    out: str
+    estimators: Sequence[str] = ("pf", "fixed-lag", "smoother")
+    seed: int = 0
+    progress: bool = True
+
+
+def recalibrate(cfg: RecalibrateConfig) -> dict[str, Any]:
+    """Re-fit only the calibration of a model set on labelled episodes; write a copy.
+
+    The networks are not retrained. Before/after figures are on the same episodes (the ones
+    the calibration is fitted on).
+
+    Returns:
+        ``{"models", "out", "episodes", "rows", "calibration_s", "before": {name: metrics},
+        "after": {name: metrics}}``.
+
+    Raises:
+        CalibrationError: ``out`` would overwrite the input set, no labelled episodes, or the
+            models need the glance and an episode has no pose.
+    """
+    from pathlib import Path
+
+    from hapticpose.data.loader import load_episodes
+    from hapticpose.estimation.evaluation import build_estimator, run_estimator, score
+    from hapticpose.estimation.models import ModelSet
+
+    src, dst = Path(cfg.models).resolve(), Path(cfg.out).resolve()
+    if dst == src or src in dst.parents:
+        raise CalibrationError(f"{cfg.out}: --out must be a new directory, not the input model "
+                               f"set {cfg.models} or a folder inside it")
+    if dst.exists() and not dst.is_dir():
+        raise CalibrationError(f"{cfg.out}: exists and is not a directory")
+    models = ModelSet.load(src)
+    episodes = [ep for ep in load_episodes(list(cfg.data)).episodes if ep.pose is not None]
+    if not episodes:
+        raise CalibrationError(f"no labelled episodes (with a true pose) below "
+                               f"{', '.join(cfg.data)}")
+    glance = bool(models.feature_set.glance)
+
+    def scores(ms: Any) -> dict[str, Any]:
+        import warnings
+
+        out = {}
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)
+            for name in cfg.estimators:
+                est = build_estimator(name, ms, cfg.seed)
+                out[name] = score(run_estimator(est, episodes, glance, name,
+                                                progress=cfg.progress), episodes)
+        return out
+
+    before = scores(models)
+    t0 = time.perf_counter()
+    models.calibration = fit_calibration(models, episodes,
+                                         cfg=CalibrationConfig(seed=cfg.seed),
+                                         role="calibrate: " + ", ".join(map(str, cfg.data)),
+                                         progress=cfg.progress)
+    wall = time.perf_counter() - t0
+    after = scores(models)
+    models.save(dst)
+    return {"models": str(src), "out": str(dst), "episodes": len(episodes),
+            "rows": int(sum(len(e) for e in episodes)), "calibration_s": wall,
+            "before": before, "after": after}
+
+
+__all__ = ["RecalibrateConfig", "recalibrate", "CAUSAL_ESTIMATORS", "CalibrationConfig", "CalibrationError", "StackedArrays",
+           "fit_calibration", "kalman_rows", "search", "stacked_arrays", "student_nu_mle"]

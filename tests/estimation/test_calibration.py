@@ -1,0 +1,202 @@
+"""The calibration: its surrogate is the estimators' exact model, it recovers known parameters,
+the fitted smoother beats the filter where the answer is known, and it lives in the model set."""
+
+from __future__ import annotations
+
+import hashlib
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+
+from conftest import FakeModels, episode_from_synthetic  # noqa: E402
+from reference import kalman_rts, make_synthetic  # noqa: E402
+
+from hapticpose.estimation.calibration import (  # noqa: E402
+    CalibrationConfig,
+    CalibrationError,
+    fit_calibration,
+    kalman_rows,
+    row_log_likelihood,
+    stacked_arrays,
+    student_nu_mle,
+)
+from hapticpose.estimation.fusion import FusionConfig, fusion_config_for  # noqa: E402
+from hapticpose.estimation.metrics import nees, position_rmse_mm  # noqa: E402
+from hapticpose.estimation.registry import make_estimator  # noqa: E402
+
+FAST = CalibrationConfig(refit_iterations=0, seed=3)
+
+
+class ScaledFakeModels(FakeModels):
+    """FakeModels whose critic and motion covariances are off by known factors (what the
+    calibration must find), carrying a calibration like a ModelSet."""
+
+    def __init__(self, R, Q, m_true: float, q_true: float):
+        super().__init__(np.asarray(R) / m_true, np.asarray(Q) / q_true)
+        self.calibration = None
+
+
+def _episodes(n, T, seed, **kw):
+    rng = np.random.default_rng(seed)
+    syns = [make_synthetic(T, rng, **kw) for _ in range(n)]
+    return syns, [episode_from_synthetic(s) for s in syns]
+
+
+@pytest.mark.parametrize("constant_fraction", [0.0, 0.2])
+def test_surrogate_equals_independent_kalman_and_rts(constant_fraction):
+    syns, eps = _episodes(1, 60, 0, fraction=0.6, tau_s=4.0, constant_fraction=constant_fraction)
+    syn = syns[0]
+    models = FakeModels(syn.R[0], syn.Q[0])
+    arrays = stacked_arrays(models, eps, (False,), FusionConfig().glance_sigma)
+    rc = max(constant_fraction, 1e-6)        # the surrogate keeps a (tiny) constant state
+    params = np.array([[1.0, 1.0, 0.6, rc, 4.0]] * 3)[None]
+    syn.constant_fraction = rc
+    xf, Pf, xs, Ps = kalman_rts(syn)
+    for smooth, (ref_mean, ref_cov) in ((False, (xf, Pf)), (True, (xs, Ps))):
+        mean, var, _ = kalman_rows(arrays, params, smooth=smooth)
+        for axis in range(3):
+            # the 1e8 diffuse prior of s_0 costs a few digits at the first step
+            np.testing.assert_allclose(mean[0, axis], ref_mean[:, axis], rtol=1e-6, atol=1e-6)
+            np.testing.assert_allclose(var[0, axis], ref_cov[:, axis, axis], rtol=1e-5)
+
+
+def test_surrogate_equals_gtsam_smoother_and_fixed_lag():
+    syns, eps = _episodes(1, 80, 1, fraction=0.7, tau_s=3.0, constant_fraction=0.15)
+    syn, ep = syns[0], eps[0]
+    models = FakeModels(syn.R[0], syn.Q[0])
+    p = np.array([[1.5, 2.0, 0.7, 0.15, 3.0], [1.2, 0.7, 0.6, 0.2, 6.0],
+                  [2.0, 1.0, 0.8, 0.1, 2.0]])
+    fusion = FusionConfig.from_options(
+        bias_fraction=tuple(p[:, 2]), bias_constant_fraction=tuple(p[:, 3]),
+        bias_tau_s=tuple(p[:, 4]), motion_scale=tuple(p[:, 1]),
+        measurement_scale=tuple(p[:, 0]), robust_kernel="none")
+    arrays = stacked_arrays(models, [ep], (False,), fusion.glance_sigma)
+    models.calibration = {"estimators": {n: {"fusion": fusion.to_dict()}
+                                         for n in ("smoother", "fixed-lag")}}
+    for name, smooth in (("smoother", True), ("fixed-lag", False)):
+        traj = make_estimator(name, models, robust_kernel="none").estimate(ep)
+        mean, var, _ = kalman_rows(arrays, p[None], smooth=smooth)
+        for axis in range(3):
+            got = np.unwrap(traj.mean[:, 2]) if axis == 2 else traj.mean[:, axis]
+            np.testing.assert_allclose(mean[0, axis], got, rtol=1e-5, atol=1e-4)
+            np.testing.assert_allclose(var[0, axis], traj.cov[:, axis, axis], rtol=1e-4)
+
+
+def _heldout_loglik(models, eps, params, smooth):
+    arrays = stacked_arrays(models, eps, (False,), FusionConfig().glance_sigma)
+    mean, var, _ = kalman_rows(arrays, params[None], smooth=smooth)
+    return float(row_log_likelihood(arrays, mean, var).sum() / arrays.valid.sum() * 3)
+
+
+def test_fit_generalises_like_the_truth_and_smoother_beats_filter():
+    syns, eps = _episodes(40, 120, 2, fraction=0.6, tau_s=3.0, constant_fraction=0.2)
+    train, test = eps[:20], eps[20:]
+    # the critic reports a fifth of the true variance, the motion prior an eighth
+    models = ScaledFakeModels(syns[0].R[0], syns[0].Q[0], m_true=5.0, q_true=8.0)
+    cal = fit_calibration(models, train, cfg=CalibrationConfig(seed=3))
+    truth = np.array([[5.0, 8.0, 0.6, 0.2, 3.0]] * 3)
+    default = np.array([[1.0, 1.0, 0.9, 0.0001, 10.0]] * 3)
+    for kind, smooth in (("smoother", True), ("fixed-lag", False)):
+        f = cal["estimators"][kind]["fusion"]
+        fitted = np.stack([f["measurement_scale"], f["motion_scale"], f["bias_fraction"],
+                           f["bias_constant_fraction"], f["bias_tau_s"]], axis=1)
+        ll_fit = _heldout_loglik(models, test, fitted, smooth)
+        # on episodes it never saw, the fitted calibration is about as good as the true one
+        # and far better than the structural defaults
+        ll_truth = _heldout_loglik(models, test, truth, smooth)
+        ll_default = _heldout_loglik(models, test, default, smooth)
+        gap = ll_truth - ll_default     # (the cross-fit inflation costs a little likelihood)
+        assert gap > 0.5
+        assert ll_fit > ll_default + 0.7 * gap, (kind, ll_fit, ll_truth, ll_default)
+    models.calibration = cal
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")       # calibrated: no UncalibratedWarning
+        results = {}
+        for name in ("smoother", "fixed-lag", "pf"):
+            est = make_estimator(name, models, seed=0)
+            trajs = [est.estimate(ep) for ep in test]
+            mean = np.concatenate([t.mean for t in trajs])
+            cov = np.concatenate([t.cov for t in trajs])
+            truth_rows = np.concatenate([ep.pose for ep in test])
+            results[name] = (position_rmse_mm(mean, truth_rows),
+                             float(np.mean(nees(mean, cov, truth_rows))))
+    assert results["smoother"][0] <= min(results["fixed-lag"][0], results["pf"][0]) + 0.05
+    for name, (_, n) in results.items():
+        assert 1.8 < n < 4.5, (name, results)
+
+
+def test_uncalibrated_set_warns_and_bad_calibration_is_an_error():
+    syns, eps = _episodes(1, 20, 4)
+    models = FakeModels(syns[0].R[0], syns[0].Q[0])
+    with pytest.warns(UserWarning, match="no calibration"):
+        fusion_config_for(models, "smoother")
+    models.calibration = {"estimators": {"smoother": {"fusion": {"bias_fraction": 2.0}}}}
+    with pytest.raises(Exception, match="calibration of 'smoother'"):
+        fusion_config_for(models, "smoother")
+    with pytest.raises(CalibrationError, match="labelled"):
+        fit_calibration(models, [eps[0].__class__(name="x", object="o", time=eps[0].time,
+                                                  features=eps[0].features,
+                                                  action=eps[0].action)])
+
+
+def test_student_nu_fits_heavy_tails_and_keeps_gaussian():
+    rng = np.random.default_rng(5)
+    assert student_nu_mle(rng.standard_normal(20000) ** 2) in (None, 50.0, 100.0)
+    nu = student_nu_mle(rng.standard_t(3.0, 20000) ** 2)
+    assert nu is not None and 2.0 <= nu <= 5.0
+
+
+def test_same_seed_same_calibration():
+    syns, eps = _episodes(4, 60, 6, fraction=0.5)
+    models = FakeModels(syns[0].R[0], syns[0].Q[0])
+    a = fit_calibration(models, eps, cfg=FAST)
+    b = fit_calibration(models, eps, cfg=FAST)
+    assert a["estimators"] == b["estimators"]
+
+
+def _tree_hash(root: Path) -> str:
+    h = hashlib.sha256()
+    for p in sorted(root.rglob("*")):
+        h.update(str(p.relative_to(root)).encode())
+        if p.is_file():
+            h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+def test_calibration_round_trip_and_calibrate_leaves_dir_untouched(tmp_path):
+    import torch
+
+    from hapticpose.cli import main
+    from hapticpose.data.store import EpisodeStore
+    from hapticpose.estimation.models import ModelSet
+
+    sys.path.insert(0, str(Path(__file__).parents[1] / "models"))
+    from synth import synthetic_episodes
+
+    torch.set_num_threads(1)
+    EpisodeStore(tmp_path / "eps").write(synthetic_episodes(n=16, rows=40, seed=11))
+    models_dir = tmp_path / "models"
+    assert main(["train", "--data", str(tmp_path / "eps"), "--features", "7", "--observation",
+                 "mlp", "--epochs", "2", "--seed", "2", "--out", str(models_dir)]) == 0
+    ms = ModelSet.load(models_dir)
+    assert ms.calibration is not None and set(ms.calibration["estimators"]) >= {
+        "pf", "fixed-lag", "ukf", "smoother"}
+    assert (models_dir / "calibration.json").is_file()
+    for name in ("smoother", "pf"):
+        assert fusion_config_for(ms, name) == FusionConfig.from_dict(
+            ms.calibration["estimators"][name]["fusion"])
+    before = _tree_hash(models_dir)
+    out = tmp_path / "recal"
+    assert main(["calibrate", "--models", str(models_dir), "--data", str(tmp_path / "eps"),
+                 "--estimators", "smoother", "--out", str(out)]) == 0
+    assert _tree_hash(models_dir) == before
+    recal = ModelSet.load(out)
+    assert recal.calibration["fitted_on"]["role"].startswith("calibrate")
+    assert main(["calibrate", "--models", str(models_dir), "--data", str(tmp_path / "eps"),
+                 "--out", str(models_dir)]) != 0
+    assert _tree_hash(models_dir) == before
