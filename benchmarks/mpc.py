@@ -114,7 +114,8 @@ def _pytorch_mppi(model, goal: torch.Tensor, samples: int, horizon: int, low, hi
     """
     from pytorch_mppi import MPPI
 
-    from hapticpose.control.rollout import FeatureBuffer, linearize_observe
+    from hapticpose.control.feature_buffer import FeatureBuffer
+    from hapticpose.control.linearize import linearize_observe
 
     length, k1, w = model.buffer_length, model.history + 1, model.window
     nx = length * 6
@@ -189,7 +190,7 @@ def main(argv: list[str] | None = None) -> int:
     from hapticpose.control.mpc import MPCConfig, RandomShootingMPC
     from hapticpose.control.mpc_cov import CovarianceAwareMPC, MPCCovConfig
     from hapticpose.control.reach import ReachConfig, feature_band
-    from hapticpose.control.rollout import ModelSetRolloutModel
+    from hapticpose.control.modelset_rollout import ModelSetRolloutModel
     from hapticpose.drivers.base import Hand
     from hapticpose.estimation.models import ModelSet
     from hapticpose.estimation.registry import make_estimator

@@ -62,8 +62,7 @@ def _serve(conn: Any, models_dir: str, name: str, seed: int, options: dict,
                 reply = None
             elif kind == "step":
                 features, action, time_s = message[1:]
-                reply = (estimator.step(features, action) if time_s is None
-                         else estimator.step(features, action, time_s))
+                reply = estimator.step(features, action, time_s)
             else:
                 raise ValueError(f"unknown message {kind!r}")
         except BaseException:  # noqa: BLE001 - reported to the parent, which raises

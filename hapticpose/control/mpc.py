@@ -18,14 +18,9 @@ import torch
 
 from hapticpose.control.base import Controller
 from hapticpose.control.costs import ShootingCost, support_penalty
-from hapticpose.control.rollout import (
-    FeatureBuffer,
-    GammaLinearization,
-    RolloutModel,
-    RolloutResult,
-    linearize_observe,
-    rollout,
-)
+from hapticpose.control.feature_buffer import FeatureBuffer
+from hapticpose.control.linearize import GammaLinearization, linearize_observe
+from hapticpose.control.rollout import RolloutModel, RolloutResult, rollout
 
 
 @dataclass(frozen=True)
@@ -35,13 +30,13 @@ class Proposal:
     Attributes:
         buffer: (L, 6) the feature history they start from.
         actions: (m, H, 2) the sequences.
-        gamma: Γ's linearisation about the current window (``None`` for exact Γ).
+        linear_gamma: Γ's linearisation about the current window (``None`` for exact Γ).
         result: their `RolloutResult`.
     """
 
     buffer: torch.Tensor
     actions: torch.Tensor
-    gamma: GammaLinearization | None
+    linear_gamma: GammaLinearization | None
     result: RolloutResult
 
 
@@ -185,12 +180,13 @@ class ModelPredictiveController(Controller):
         return linearize_observe(self.model, buffer, self.glance) if mode == "linear" else None
 
     def position_shift(self, buffer: torch.Tensor, mean: np.ndarray, correct: bool,
-                       gamma: GammaLinearization | None = None) -> torch.Tensor:
+                       linear_gamma: GammaLinearization | None = None) -> torch.Tensor:
         """(2,) added to Γ's predicted positions so that Γ(now) + shift = the belief mean."""
         if not correct:
             return torch.zeros(2)
-        if gamma is not None:
-            return torch.as_tensor(np.asarray(mean[:2], dtype=np.float32)) - gamma.pose[:2]
+        if linear_gamma is not None:
+            return torch.as_tensor(np.asarray(mean[:2], dtype=np.float32)) - \
+                linear_gamma.pose[:2]
         with torch.inference_mode():
             g = None if self.glance is None else self.glance.reshape(1, 3)
             now = self.model.observe(buffer[-self.model.window:].unsqueeze(0), g)[0, :2]
@@ -225,13 +221,14 @@ class RandomShootingMPC(ModelPredictiveController):
         actions = self.uniform_actions(self.cfg.samples, self.cfg.horizon)
         lin = self.linearize(buffer, self.cfg.gamma)
         res = rollout(self.model, buffer, actions, self.glance, with_critic=self.cost.uses_critic,
-                      gamma=lin)
+                      linear_gamma=lin)
         return Proposal(buffer, actions, lin, res)
 
     def plan(self, proposal: Proposal, mean: np.ndarray) -> torch.Tensor:
         """Score a proposal against the belief mean; returns the (m,) costs."""
         res = proposal.result
-        shift = self.position_shift(proposal.buffer, mean, self.cfg.correct_bias, proposal.gamma)
+        shift = self.position_shift(proposal.buffer, mean, self.cfg.correct_bias,
+                                    proposal.linear_gamma)
         position = res.pose[..., :2] + shift
         costs = self.cost(position, res.sigma, self.goal) + self.band_cost(res.features)
         best = int(torch.argmin(costs))

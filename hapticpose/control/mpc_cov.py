@@ -24,7 +24,8 @@ import torch
 
 from hapticpose.control.costs import ExpectedPositionCost, region95_inside, region95_radius_mm
 from hapticpose.control.mpc import ModelPredictiveController, Proposal, check_gamma
-from hapticpose.control.rollout import RolloutModel, observe_jacobian, rollout
+from hapticpose.control.linearize import observe_jacobian
+from hapticpose.control.rollout import RolloutModel, rollout
 
 
 @dataclass(frozen=True)
@@ -120,12 +121,12 @@ class CovarianceAwareMPC(ModelPredictiveController):
         """Given (m, H, 2) sequences rolled out from the (L, 6) ``buffer``."""
         lin = self.linearize(buffer, self.cfg.gamma)
         res = rollout(self.model, buffer, actions, self.glance, with_critic=self.cfg.use_critic,
-                      with_var=self.cfg.use_transition_var, gamma=lin)
+                      with_var=self.cfg.use_transition_var, linear_gamma=lin)
         return Proposal(buffer, actions, lin, res)
 
     def score(self, proposal: Proposal, mean: np.ndarray, cov: np.ndarray) -> torch.Tensor:
         """(m,) expected cost of each sequence of ``proposal`` under the belief."""
-        buffer, actions, lin, res = (proposal.buffer, proposal.actions, proposal.gamma,
+        buffer, actions, lin, res = (proposal.buffer, proposal.actions, proposal.linear_gamma,
                                      proposal.result)
         position = res.pose[..., :2] + self.position_shift(buffer, mean, True, lin)
         m, h = actions.shape[:2]

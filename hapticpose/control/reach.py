@@ -17,11 +17,12 @@ import numpy as np
 
 from hapticpose.control.base import Controller
 from hapticpose.control.haptic_servo import HapticServo, ServoConfig, servo_signs
+from hapticpose.control.modelset_rollout import ModelSetRolloutModel
 from hapticpose.control.mpc import MPCConfig, RandomShootingMPC
 from hapticpose.control.mpc_cov import CovarianceAwareMPC, MPCCovConfig
 from hapticpose.control.names import CONTROLLERS
 from hapticpose.control.open_loop import OpenLoop
-from hapticpose.control.rollout import ModelSetRolloutModel, RolloutModel
+from hapticpose.control.rollout import RolloutModel
 from hapticpose.control.runner import (
     GoalSampler,
     ReachError,

@@ -42,6 +42,15 @@ class ObservationModel(abc.ABC):
     def save(self, directory: Path) -> None:
         """Write weights and a JSON manifest to ``directory`` (no pickle)."""
 
+    @property
+    def needs_start(self) -> bool:
+        """Whether prediction needs ``start``, the episode's first (6,) feature row.
+
+        True for a Γ whose inputs are relative to that row (``--relative-angles``); callers then
+        pass ``start=`` to the window predictions.
+        """
+        return False
+
 
 class Critic(abc.ABC):
     """C: haptic features → the observation model's expected error, as a covariance R_t."""
@@ -95,16 +104,41 @@ class Filter(Estimator):
         """Start a new episode (with the initial glance as a prior when given)."""
 
     @abc.abstractmethod
-    def step(self, features: np.ndarray, action: np.ndarray | None
-             ) -> tuple[np.ndarray, np.ndarray]:
+    def step(self, features: np.ndarray, action: np.ndarray | None,
+             time_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Fuse one sample.
 
         Args:
             features: (6,) haptic features of this step.
             action: (2,) the action applied since the previous step (``None`` at the first).
+            time_s: the sample's time (s), or ``None`` (one nominal step after the previous).
 
         Returns:
             ``(mean (3,), cov (3, 3))`` of the current pose.
+        """
+
+
+class OnlineCore(abc.ABC):
+    """An online estimator's state machine on arrays (no learned models): `FusedFilter` feeds it."""
+
+    @abc.abstractmethod
+    def reset(self, glance: np.ndarray | None = None) -> None:
+        """Start an episode (glance (3,) as the first pose's prior when given)."""
+
+    @abc.abstractmethod
+    def step(self, z: np.ndarray, R: np.ndarray, delta: np.ndarray | None,
+             Q: np.ndarray | None, gap: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+        """Fuse one step.
+
+        Args:
+            z: (3,) measurement [mm, mm, rad], non-finite to skip it.
+            R: (3, 3) its covariance.
+            delta: (3,) motion prior since the previous step (``None`` at the first).
+            Q: (3, 3) its covariance (``None`` at the first).
+            gap: nominal steps since the previous step.
+
+        Returns:
+            ``(mean (3,), cov (3, 3))`` of the pose.
         """
 
 

@@ -16,6 +16,7 @@ import numpy as np
 
 from hapticpose.data.episode import Episode, wrap_angle
 from hapticpose.errors import HapticposeError
+from hapticpose.estimation.contracts import EstimationModels
 from hapticpose.factors.error_process import BiasProcess, gap_factors, nominal_dt
 from hapticpose.factors.pose_factors import RobustConfig
 
@@ -212,7 +213,7 @@ def prepare_arrays(z: np.ndarray, R: np.ndarray, delta: np.ndarray, Q: np.ndarra
     return EpisodeArrays(z=z, R=R, delta=delta, Q=Q, gaps=gaps, dt_s=dt)
 
 
-def model_arrays(models: Any, episode: Episode, glance: np.ndarray | None,
+def model_arrays(models: EstimationModels, episode: Episode, glance: np.ndarray | None,
                  cfg: FusionConfig) -> EpisodeArrays:
     """Evaluate the learned models on a whole episode in one batch and prepare the arrays.
 
@@ -294,7 +295,7 @@ class OnlineModelInputs:
     the window: its measurement is skipped and its motion prior replaced by an uninformative one.
     """
 
-    def __init__(self, models: Any, cfg: FusionConfig):
+    def __init__(self, models: EstimationModels, cfg: FusionConfig):
         """Args: models: a ``ModelSet``; cfg: fusion config."""
         self.models = models
         self.cfg = cfg
@@ -351,9 +352,7 @@ class OnlineModelInputs:
             if gap != 1.0:  # × 1.0 would change no number: skipped at the nominal gap
                 Q = Q * gap
             self.window = np.concatenate((self.window[1:], features[None, :]))
-        needs_start = getattr(getattr(self.models, "observation", None), "needs_start", False)
-        z, R = self.models.measure_window(self.window, g,
-                                          **({"start": self.start} if needs_start else {}))
+        z, R = self.models.measure_window(self.window, g, self.start)
         return OnlineStep(np.asarray(z, dtype=np.float64),
                           np.asarray(R, dtype=np.float64) * self.cfg.measurement_scale,
                           delta, Q, gap)

@@ -98,7 +98,7 @@ class ModelSet:
 
     def _start(self, start: np.ndarray | None, n: int) -> dict[str, np.ndarray]:
         """``{"start": (n, 6)}`` for a Γ with inputs relative to the episode start, else ``{}``."""
-        if not getattr(self.observation, "needs_start", False):
+        if not self.observation.needs_start:
             return {}
         if start is None:
             raise ModelInputError("these models take the actuator angles relative to the "
@@ -197,9 +197,7 @@ class ModelSet:
         if self.feature_set.glance and glance is None:
             raise ModelInputError("these models need the glance: pass glance (B, 3)")
         g = glance if self.feature_set.glance else None
-        if getattr(self.observation, "needs_start", False):
-            return self.observation.torch_predict(window, g, start)
-        return self.observation.torch_predict(window, g)
+        return self.observation.torch_predict(window, g, start)
 
     def torch_critic_sigma(self, window: torch.Tensor, glance: torch.Tensor | None = None
                            ) -> torch.Tensor:

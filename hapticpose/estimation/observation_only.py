@@ -9,6 +9,7 @@ import numpy as np
 
 from hapticpose.data.episode import Episode
 from hapticpose.estimation.base import Filter
+from hapticpose.estimation.contracts import EstimationModels
 from hapticpose.estimation.trajectory import Trajectory
 
 
@@ -17,14 +18,14 @@ class ObservationOnly(Filter):
 
     causal = True
 
-    def __init__(self, models: Any):
+    def __init__(self, models: EstimationModels):
         self.models = models
         self._window: np.ndarray | None = None
         self._start: np.ndarray | None = None
         self._glance: np.ndarray | None = None
 
     @classmethod
-    def from_models(cls, models: Any, *, seed: int = 0, **options: Any) -> ObservationOnly:
+    def from_models(cls, models: EstimationModels, *, seed: int = 0, **options: Any) -> ObservationOnly:
         """Build from a `ModelSet` (``seed`` and options are unused: it is deterministic)."""
         if options:
             raise TypeError(f"observation estimator takes no options, got {sorted(options)}")
@@ -43,15 +44,13 @@ class ObservationOnly(Filter):
         self._start = None
         self._glance = None if glance is None else np.asarray(glance, dtype=np.float64)
 
-    def step(self, features: np.ndarray, action: np.ndarray | None
-             ) -> tuple[np.ndarray, np.ndarray]:
-        """Push one (6,) row into the window and return (z (3,), R (3, 3))."""
+    def step(self, features: np.ndarray, action: np.ndarray | None,
+             time_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Push one (6,) row into the window and return (z (3,), R (3, 3)) (time unused)."""
         row = np.asarray(features, dtype=np.float64).reshape(1, 6)
         if self._window is None:
             self._window = np.repeat(row, self.models.window, axis=0)
             self._start = row[0]  # the episode's first row, for a Γ relative to it
         else:
             self._window = np.vstack([self._window[1:], row])
-        if getattr(getattr(self.models, "observation", None), "needs_start", False):
-            return self.models.measure_window(self._window, self._glance, start=self._start)
-        return self.models.measure_window(self._window, self._glance)
+        return self.models.measure_window(self._window, self._glance, self._start)

@@ -1,7 +1,7 @@
 """What every online estimator shares: the learned models in, one fused pose per sample out.
 
-A backend (particle filter, UKF, fixed-lag smoother) supplies a *core*, a pure state machine
-``core.reset(glance)`` / ``core.step(z, R, delta, Q, gap) -> (mean (3,), cov (3, 3))`` on arrays,
+A backend (particle filter, UKF, fixed-lag smoother) supplies a *core* (`OnlineCore`), a pure
+state machine ``core.reset(glance)`` / ``core.step(z, R, delta, Q, gap) -> (mean, cov)`` on arrays,
 and this class feeds it from the learned models: per sample for a control loop (`step`), or in
 one causal model batch for a logged episode (`estimate`, the same estimates, faster).
 """
@@ -14,9 +14,12 @@ from typing import Any
 import numpy as np
 
 from hapticpose.data.episode import Episode
-from hapticpose.estimation.base import Filter
+from hapticpose.estimation.base import Filter, OnlineCore
+from hapticpose.estimation.contracts import EstimationModels
 from hapticpose.estimation.fusion import OnlineModelInputs, model_arrays, run_causal
 from hapticpose.estimation.trajectory import Trajectory
+
+__all__ = ["EstimationModels", "FusedFilter", "OnlineCore", "estimate_by_steps"]
 
 
 class FusedFilter(Filter):
@@ -27,9 +30,9 @@ class FusedFilter(Filter):
     """
 
     causal = True
-    models: Any
-    cfg: Any
-    core: Any
+    models: EstimationModels
+    cfg: Any  # the backend's config dataclass; it has a ``fusion: FusionConfig`` field
+    core: OnlineCore
     inputs: OnlineModelInputs
 
     def _connect(self) -> None:
@@ -70,12 +73,12 @@ class FusedFilter(Filter):
         return estimate_by_steps(self, episode, glance)
 
 
-def estimate_by_steps(estimator: Any, episode: Episode, glance: np.ndarray | None = None
+def estimate_by_steps(estimator: Filter, episode: Episode, glance: np.ndarray | None = None
                       ) -> Trajectory:
     """``estimator.reset(glance)``, then one ``step(features, action, time_s)`` per row.
 
-    Any online estimator with that step API (`FusedFilter`, the control loop's
-    `EstimatorProcess`); the trajectory carries the measured wall time per step.
+    Any `Filter` (`FusedFilter`, the control loop's `EstimatorProcess`); the trajectory carries
+    the measured wall time per step.
     """
     estimator.reset(glance)
     T = len(episode)

@@ -8,7 +8,11 @@ added or rewritten, and importing it costs nothing. Each class implements `Estim
 from __future__ import annotations
 
 import importlib
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from hapticpose.estimation.base import Estimator
+    from hapticpose.estimation.contracts import EstimationModels
 
 ESTIMATORS: dict[str, str] = {
     "observation": "hapticpose.estimation.observation_only:ObservationOnly",
@@ -32,6 +36,7 @@ def estimator_class(name: str) -> type:
     return getattr(importlib.import_module(module), cls)
 
 
-def make_estimator(name: str, models: Any, *, seed: int = 0, **options: Any) -> Any:
-    """Build the estimator ``name`` from a trained model set."""
+def make_estimator(name: str, models: EstimationModels, *, seed: int = 0, **options: Any
+                   ) -> Estimator:
+    """Build the estimator ``name`` from a trained model set (a `Filter` when it is online)."""
     return estimator_class(name).from_models(models, seed=seed, **options)

@@ -183,7 +183,7 @@ def train(cfg: TrainConfig, episodes: Sequence[Episode] | None = None
         odo.calibrate(roles["validation"])
         candidates["odometry"] = odo
     # Γ-difference rows carry no episode start, which a start-relative Γ needs.
-    if "gamma-difference" in cfg.motion_forms and not getattr(obs, "needs_start", False):
+    if "gamma-difference" in cfg.motion_forms and not obs.needs_start:
         gd = GammaDifferenceMotion(obs)
         gd.fit_variance(roles["train"][:20])
         gd.calibrate(roles["validation"])

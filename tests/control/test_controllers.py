@@ -203,7 +203,7 @@ def test_rollout_matches_stepwise_loop():
     lin = linearize_observe(model, buf)
     torch.testing.assert_close(lin.newest_row, expected, atol=1e-2, rtol=1e-3)
     assert float(lin.jacobian[:, :-1].abs().max()) < 1e-2     # Γ reads only the newest row
-    res_lin = rollout(model, buf, actions, with_var=True, gamma=lin)
+    res_lin = rollout(model, buf, actions, with_var=True, linear_gamma=lin)
     torch.testing.assert_close(res_lin.pose, res.pose, atol=1e-3, rtol=1e-4)
     torch.testing.assert_close(res_lin.sigma, res.sigma)
 

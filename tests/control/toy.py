@@ -105,7 +105,7 @@ class ToyFilter(Filter):
     def reset(self, glance=None):
         pass
 
-    def step(self, features, action):
+    def step(self, features, action, time_s=None):
         f = np.asarray(features)
         return np.array([f[0] * GAIN_MM, f[1] * GAIN_MM, 0.0]) + self.offset, self.cov.copy()
 

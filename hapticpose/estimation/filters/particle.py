@@ -22,7 +22,7 @@ from hapticpose.estimation.fusion import (
     FusionConfig,
     check_glance,
 )
-from hapticpose.estimation.online import FusedFilter
+from hapticpose.estimation.online import EstimationModels, FusedFilter, OnlineCore
 
 
 @dataclass(frozen=True)
@@ -71,7 +71,7 @@ class ParticleFilterConfig:
                                        f"{self.proposal!r}")
 
 
-class ParticleFilterCore:
+class ParticleFilterCore(OnlineCore):
     """The particle filter on arrays: one `step` per (z, R, delta, Q); no learned models."""
 
     def __init__(self, cfg: ParticleFilterConfig, rng: np.random.Generator):
@@ -260,7 +260,7 @@ class ParticleFilter(FusedFilter):
 
     causal = True
 
-    def __init__(self, models: Any, cfg: ParticleFilterConfig | None = None,
+    def __init__(self, models: EstimationModels, cfg: ParticleFilterConfig | None = None,
                  rng: np.random.Generator | None = None):
         """Build from models, settings and a generator.
 
@@ -276,7 +276,7 @@ class ParticleFilter(FusedFilter):
         self._connect()
 
     @classmethod
-    def from_models(cls, models: Any, *, seed: int = 0, n_particles: int = 2000,
+    def from_models(cls, models: EstimationModels, *, seed: int = 0, n_particles: int = 2000,
                     student_nu: float | None = 30.0, **options: Any) -> ParticleFilter:
         """Build with a seed, particle count, likelihood tail and fusion options."""
         cfg = ParticleFilterConfig(fusion=FusionConfig.from_options(**options),

@@ -19,7 +19,7 @@ from hapticpose.estimation.fusion import (
     FusionConfig,
     check_glance,
 )
-from hapticpose.estimation.online import FusedFilter
+from hapticpose.estimation.online import EstimationModels, FusedFilter, OnlineCore
 
 
 @dataclass(frozen=True)
@@ -48,7 +48,7 @@ def _state_mean(n: int):  # noqa: ANN202
     return mean_fn
 
 
-class UKFCore:
+class UKFCore(OnlineCore):
     """The UKF on arrays: one `step` per (z, R, delta, Q).
 
     State: the pose (3,), then the AR(1) bias (3,) and the episode-constant bias (3,) when they
@@ -160,7 +160,7 @@ class UnscentedKalmanFilter(FusedFilter):
 
     causal = True
 
-    def __init__(self, models: Any, cfg: UKFConfig | None = None):
+    def __init__(self, models: EstimationModels, cfg: UKFConfig | None = None):
         """Args: models: a trained ``ModelSet``; cfg: settings."""
         self.models = models
         self.cfg = cfg or UKFConfig()
@@ -168,7 +168,7 @@ class UnscentedKalmanFilter(FusedFilter):
         self._connect()
 
     @classmethod
-    def from_models(cls, models: Any, *, seed: int = 0, **options: Any) -> UnscentedKalmanFilter:
+    def from_models(cls, models: EstimationModels, *, seed: int = 0, **options: Any) -> UnscentedKalmanFilter:
         """Build with fusion options; ``seed`` is unused (deterministic)."""
         del seed
         return cls(models, UKFConfig(fusion=FusionConfig.from_options(**options)))

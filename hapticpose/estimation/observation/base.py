@@ -62,13 +62,15 @@ class WindowObservationModel(ObservationModel):
 
     # --- prediction ---------------------------------------------------------------------------
     @abc.abstractmethod
-    def predict_windows(self, windows: np.ndarray, glance: np.ndarray | None = None
-                        ) -> np.ndarray:
+    def predict_windows(self, windows: np.ndarray, glance: np.ndarray | None = None,
+                        start: np.ndarray | None = None) -> np.ndarray:
         """Poses of a batch of windows.
 
         Args:
             windows: (N, w, 6) raw features, oldest row first.
             glance: (N, 3) pose of row 0 of each window's episode (glance sets only).
+            start: (N, 6) first feature row of each window's episode; required when
+                `needs_start`, ignored otherwise.
 
         Returns:
             (N, 3) ``[x_mm, y_mm, θ_rad]``.
@@ -88,13 +90,13 @@ class WindowObservationModel(ObservationModel):
         return windows, glance
 
     def predict_checked(self, windows: np.ndarray, glance: np.ndarray | None = None,
-                        **inputs: np.ndarray) -> np.ndarray:
+                        start: np.ndarray | None = None) -> np.ndarray:
         """`predict_windows` for inputs the caller has already checked like `check_inputs`.
 
         The default checks again; backends whose checks cost per call (the online filters call
-        this every step) skip them. ``inputs``: backend extras such as ``start``.
+        this every step) skip them.
         """
-        return self.predict_windows(windows, glance, **inputs)
+        return self.predict_windows(windows, glance, start)
 
     def predict(self, features: np.ndarray, glance: np.ndarray | None = None) -> np.ndarray:
         """Causal poses of one episode: (T, 6) features [+ (3,) glance] → (T, 3)."""
@@ -111,15 +113,16 @@ class WindowObservationModel(ObservationModel):
         """Extra per-window inputs taken from the whole (T, 6) episode (none by default)."""
         return {}
 
-    def torch_predict(self, windows, glance=None):  # noqa: ANN001, ANN201
-        """Torch form of `predict_windows`: (B, w, 6) [+ (B, 3)] → (B, 3), no grad.
+    def torch_predict(self, windows, glance=None, start=None):  # noqa: ANN001, ANN201
+        """Torch form of `predict_windows`: (B, w, 6) [+ (B, 3)] [+ (B, 6)] → (B, 3), no grad.
 
         The default goes through numpy; neural backends override it with the network itself.
         """
         import torch
 
         g = None if glance is None else glance.detach().double().cpu().numpy()
-        out = self.predict_windows(windows.detach().double().cpu().numpy(), g)
+        s = None if start is None else start.detach().double().cpu().numpy()
+        out = self.predict_windows(windows.detach().double().cpu().numpy(), g, s)
         return torch.as_tensor(out, dtype=windows.dtype)
 
     # --- persistence --------------------------------------------------------------------------

@@ -207,9 +207,9 @@ class LocalGPObservationModel(WindowObservationModel):
         self._train_y = np.ascontiguousarray(train_y)
         self._tree = cKDTree(self._train_x)
 
-    def predict_windows(self, windows: np.ndarray, glance: np.ndarray | None = None
-                        ) -> np.ndarray:
-        """(N, w, 6) [+ (N, 3)] → (N, 3) ``[x_mm, y_mm, θ_rad]``."""
+    def predict_windows(self, windows: np.ndarray, glance: np.ndarray | None = None,
+                        start: np.ndarray | None = None) -> np.ndarray:
+        """(N, w, 6) [+ (N, 3)] → (N, 3) ``[x_mm, y_mm, θ_rad]`` (``start`` unused)."""
         pose, _ = self.predict_windows_var(windows, glance)
         return pose
 

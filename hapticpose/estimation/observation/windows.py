@@ -4,11 +4,15 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from hapticpose.data.episode import Episode, wrap_angle
 from hapticpose.errors import HapticposeError
+
+if TYPE_CHECKING:
+    from hapticpose.estimation.base import ObservationModel
 
 
 class ModelInputError(HapticposeError, ValueError):
@@ -65,13 +69,14 @@ def episode_starts(episodes: Sequence[Episode]) -> np.ndarray:
                           axis=0)
 
 
-def start_kwargs(observation: object, episodes: Sequence[Episode]) -> dict[str, np.ndarray]:
+def start_kwargs(observation: ObservationModel, episodes: Sequence[Episode]
+                 ) -> dict[str, np.ndarray]:
     """``{"start": episode_starts(episodes)}`` when Γ takes inputs relative to the episode start.
 
-    For callers of ``predict_windows`` over whole episodes (critic residuals, evaluation): the
-    other Γ backends take no ``start`` argument.
+    For callers of ``predict_windows`` over whole episodes (critic residuals, evaluation); the
+    starts are not built for a Γ that ignores them.
     """
-    if getattr(observation, "needs_start", False):
+    if observation.needs_start:
         return {"start": episode_starts(episodes)}
     return {}
 

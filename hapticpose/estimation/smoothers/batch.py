@@ -12,6 +12,7 @@ import numpy as np
 from hapticpose.data.episode import Episode
 from hapticpose.errors import HapticposeError
 from hapticpose.estimation.base import Smoother
+from hapticpose.estimation.contracts import EstimationModels
 from hapticpose.estimation.fusion import (
     EpisodeArrays,
     FusionConfig,
@@ -115,13 +116,14 @@ class BatchSmoother(Smoother):
 
     causal = False
 
-    def __init__(self, models: Any, cfg: BatchSmootherConfig | None = None):
+    def __init__(self, models: EstimationModels, cfg: BatchSmootherConfig | None = None):
         """Args: models: a trained ``ModelSet``; cfg: smoother config."""
         self.models = models
         self.cfg = cfg or BatchSmootherConfig()
 
     @classmethod
-    def from_models(cls, models: Any, *, seed: int = 0, **options: Any) -> BatchSmoother:
+    def from_models(cls, models: EstimationModels, *, seed: int = 0, **options: Any
+                    ) -> BatchSmoother:
         """Build with fusion options (see `FusionConfig.from_options`).
 
         ``seed`` is unused: the smoother is deterministic.

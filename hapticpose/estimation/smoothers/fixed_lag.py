@@ -20,7 +20,7 @@ from hapticpose.estimation.fusion import (
     unwrap_near,
     wrap_angle,
 )
-from hapticpose.estimation.online import FusedFilter
+from hapticpose.estimation.online import EstimationModels, FusedFilter, OnlineCore
 from hapticpose.factors.error_process import ar1_link_covariances
 from hapticpose.factors.pose_factors import (
     StepInputs,
@@ -52,7 +52,7 @@ class FixedLagConfig:
             raise EstimatorConfigError(f"lag_s must be > 0, got {self.lag_s}")
 
 
-class FixedLagCore:
+class FixedLagCore(OnlineCore):
     """The fixed-lag smoother on arrays: one `step` per (z, R, delta, Q) — no learned models."""
 
     def __init__(self, cfg: FixedLagConfig):
@@ -172,7 +172,7 @@ class FixedLagSmoother(FusedFilter):
 
     causal = True
 
-    def __init__(self, models: Any, cfg: FixedLagConfig | None = None):
+    def __init__(self, models: EstimationModels, cfg: FixedLagConfig | None = None):
         """Args: models: a trained ``ModelSet``; cfg: settings."""
         self.models = models
         self.cfg = cfg or FixedLagConfig()
@@ -180,7 +180,7 @@ class FixedLagSmoother(FusedFilter):
         self._connect()
 
     @classmethod
-    def from_models(cls, models: Any, *, seed: int = 0, lag_s: float = 1.0,
+    def from_models(cls, models: EstimationModels, *, seed: int = 0, lag_s: float = 1.0,
                     **options: Any) -> FixedLagSmoother:
         """Build with a lag (s) and fusion options; ``seed`` is unused (deterministic)."""
         del seed

@@ -1,0 +1,131 @@
+"""`ModelSetRolloutModel`: the `RolloutModel` of a trained model set (its torch functions)."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from hapticpose.control.fused_layers import FoldedWindowMLP, FusedDeltaEnsemble
+from hapticpose.control.rollout import RolloutModel
+from hapticpose.estimation.contracts import ControlModels
+
+
+class ModelSetRolloutModel(RolloutModel):
+    """`RolloutModel` over a trained `hapticpose.estimation.models.ModelSet` (its torch functions).
+
+    With ``bf16=True`` the networks run under bfloat16 autocast (AMX/AVX-512-BF16 matmuls are
+    about 4× faster than float32 here), while the state stays float32: the rollout accumulates
+    feature deltas in float32, and Γ's output is decoded to millimetres in float32 (a bfloat16
+    pose would be quantised to 1 mm at y ≈ 130 mm). `tests/control` checks bf16 against float32.
+
+    Args:
+        models: a loaded ModelSet (any `ControlModels`).
+        bf16: run the networks in bfloat16 autocast.
+        fast_layers: evaluate an MLP transition ensemble as `FusedDeltaEnsemble` and an MLP
+            critic as `FoldedWindowMLP` when their structure allows (False: always the models'
+            own torch code, e.g. to benchmark a controller on the models as they ship).
+    """
+
+    def __init__(self, models: ControlModels, bf16: bool = False, fast_layers: bool = True):
+        self.models = models
+        self.window = int(models.window)
+        self.history = int(models.history)
+        self.uses_glance = bool(models.feature_set.glance)
+        self._has_std = callable(getattr(models, "torch_transition_std", None))
+        self.bf16 = bool(bf16)
+        dtype = torch.bfloat16 if self.bf16 else torch.float32
+        self.fused = FusedDeltaEnsemble.try_build(
+            models.transition, dtype) if fast_layers else None
+        self.fused_critic = FoldedWindowMLP.try_build_critic(
+            models.critic, dtype) if fast_layers else None
+        obs = models.observation
+        # Neural Γ (net + pose coder) can be decoded in float32 after a bf16 network pass.
+        self._net_observe = hasattr(obs, "net") and hasattr(obs, "coder")
+        self.needs_start = bool(obs.needs_start)
+        self._start: torch.Tensor | None = None
+
+    def begin_episode(self, first_row: np.ndarray) -> None:
+        """See `RolloutModel.begin_episode` (kept when Γ is start-relative)."""
+        row = np.asarray(first_row, dtype=np.float32)
+        if row.shape != (6,):
+            raise ValueError(f"first_row must have shape (6,), got {row.shape}")
+        self._start = torch.as_tensor(row)
+
+    def _start_rows(self, n: int) -> dict[str, torch.Tensor]:
+        """``{"start": (n, 6)}`` for a start-relative Γ, else ``{}``."""
+        if not self.needs_start:
+            return {}
+        if self._start is None:
+            from hapticpose.estimation.observation.windows import ModelInputError
+
+            raise ModelInputError("this Γ takes the actuator angles relative to the episode's "
+                                  "first row: call begin_episode(first_row) before observing")
+        return {"start": self._start.expand(n, 6)}
+
+    def _autocast(self):  # noqa: ANN202
+        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16)
+
+    def transition(self, history: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """See `RolloutModel.transition`."""
+        if self.fused is not None:
+            return self.fused(history, action, with_var=False)[0]
+        with self._autocast():
+            return self.models.torch_transition(history, action).float()
+
+    def transition_var(self, history: torch.Tensor, action: torch.Tensor) -> torch.Tensor | None:
+        """See `RolloutModel.transition_var`."""
+        if not self._has_std:
+            return None
+        with self._autocast():
+            std = self.models.torch_transition_std(history, action)
+        return None if std is None else std.float() ** 2
+
+    def transition_with_var(self, history: torch.Tensor, action: torch.Tensor
+                            ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """See `RolloutModel.transition_with_var`."""
+        # ModelSet's torch_transition and torch_transition_std each run the whole ensemble;
+        # its transition model's torch_predict returns both from one pass.
+        if self.fused is not None:
+            return self.fused(history, action)
+        inner = getattr(getattr(self.models, "transition", None), "torch_predict", None)
+        if callable(inner):
+            with self._autocast():
+                mean, var = inner(history, action)
+            return mean.float(), var.float()
+        return super().transition_with_var(history, action)
+
+    def observe(self, window: torch.Tensor, glance: torch.Tensor | None = None) -> torch.Tensor:
+        """See `RolloutModel.observe`."""
+        if self.bf16 and self._net_observe:
+            return self._observe_bf16(window, glance if self.uses_glance else None)
+        with self._autocast():
+            g = glance if self.uses_glance else None
+            return self.models.torch_observe(window, g, **self._start_rows(len(window))).float()
+
+    def observe_float32(self, window: torch.Tensor, glance: torch.Tensor | None = None
+                        ) -> torch.Tensor:
+        """See `RolloutModel.observe_float32` (no autocast)."""
+        with torch.no_grad():
+            g = glance if self.uses_glance else None
+            return self.models.torch_observe(window, g, **self._start_rows(len(window))).float()
+
+    def _observe_bf16(self, window: torch.Tensor, glance: torch.Tensor | None) -> torch.Tensor:
+        """Γ's network in bf16, its decoding in float32 (`NeuralObservationModel.torch_predict`)."""
+        return self.models.observation.torch_predict(
+            window.float(), None if glance is None else glance.float(), bf16=True,
+            **self._start_rows(len(window)))
+
+    def critic_sigma(self, window: torch.Tensor, glance: torch.Tensor | None = None
+                     ) -> torch.Tensor:
+        """See `RolloutModel.critic_sigma`."""
+        if self.fused_critic is not None and not self.uses_glance:
+            return self.fused_critic.sigma(window)
+        if self.fused_critic is not None and glance is not None and len(glance) and \
+                (glance.stride(0) == 0 or bool((glance == glance[:1]).all())):
+            # a rollout's windows share the reach's glance (an expanded row)
+            return self.fused_critic.sigma(window, glance[0])
+        with self._autocast():
+            if self.uses_glance:
+                return self.models.torch_critic_sigma(window, glance).float()
+            return self.models.torch_critic_sigma(window).float()
+
