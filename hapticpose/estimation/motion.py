@@ -218,7 +218,8 @@ class OdometryMotionPrior(MotionPrior):
         fs = component_feature_set(manifest, Path(directory))
         try:
             cfg = manifest["config"]
-            prior = cls(fs, int(cfg["history"]), tuple(cfg["hidden"]), FitConfig(**cfg["fit"]))
+            prior = cls(fs, int(cfg["history"]), tuple(cfg["hidden"]),
+                        FitConfig.from_json(cfg["fit"]))
             prior.delta_scale = np.asarray(arrays["delta_scale"], np.float64)
             prior.calibration = np.asarray(arrays["calibration"], np.float64)
             state = {k[4:]: torch.as_tensor(v) for k, v in arrays.items()

@@ -25,7 +25,8 @@ class ObservationOnly(Filter):
         self._glance: np.ndarray | None = None
 
     @classmethod
-    def from_models(cls, models: EstimationModels, *, seed: int = 0, **options: Any) -> ObservationOnly:
+    def from_models(cls, models: EstimationModels, *, seed: int = 0, **options: Any
+                    ) -> ObservationOnly:
         """Build from a `ModelSet` (``seed`` and options are unused: it is deterministic)."""
         if options:
             raise TypeError(f"observation estimator takes no options, got {sorted(options)}")

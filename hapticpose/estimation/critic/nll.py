@@ -189,7 +189,7 @@ class NLLCritic(Critic):
         try:
             cfg = manifest["config"]
             critic = cls(fs, int(manifest["window"]), NetConfig.from_json(cfg["net"]),
-                         FitConfig(**cfg["fit"]))
+                         FitConfig.from_json(cfg["fit"]))
             critic.err_scale = np.asarray(arrays["err_scale"], np.float64)
             critic.calibration = np.asarray(arrays["calibration"], np.float64)
             em = arrays.get("net.extra_mean")

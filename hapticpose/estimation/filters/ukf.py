@@ -168,7 +168,8 @@ class UnscentedKalmanFilter(FusedFilter):
         self._connect()
 
     @classmethod
-    def from_models(cls, models: EstimationModels, *, seed: int = 0, **options: Any) -> UnscentedKalmanFilter:
+    def from_models(cls, models: EstimationModels, *, seed: int = 0, **options: Any
+                    ) -> UnscentedKalmanFilter:
         """Build with fusion options; ``seed`` is unused (deterministic)."""
         del seed
         return cls(models, UKFConfig(fusion=FusionConfig.from_options(**options)))

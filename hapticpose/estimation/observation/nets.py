@@ -2,14 +2,14 @@
 
 Every network takes RAW windows ``(B, w, 6)`` of ``[q1, q2, L1, L2, F1, F2]``: the column
 selection and the input standardisation live in buffers of the network, so the torch path used by
-MPC rollouts and the numpy path used by the estimators are the same computation.
+MPC rollouts and the numpy path used by the estimators are the same computation. Evaluating them
+without gradients is `net_eval`; training them is `fitting` (both re-exported here).
 """
 
 from __future__ import annotations
 
-import weakref
-from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
@@ -49,7 +49,10 @@ class NetConfig:
         return cls(**d)
 
 
-def _mlp(in_dim: int, hidden: Sequence[int], out_dim: int, dropout: float) -> nn.Sequential:
+
+def mlp_layers(in_dim: int, hidden: Sequence[int], out_dim: int, dropout: float
+               ) -> nn.Sequential:
+    """Linear → ReLU [→ Dropout] per hidden width, then a Linear to ``out_dim``."""
     layers: list[nn.Module] = []
     for h in hidden:
         layers += [nn.Linear(in_dim, h), nn.ReLU()]
@@ -58,6 +61,7 @@ def _mlp(in_dim: int, hidden: Sequence[int], out_dim: int, dropout: float) -> nn
         in_dim = h
     layers.append(nn.Linear(in_dim, out_dim))
     return nn.Sequential(*layers)
+
 
 
 def _window_forward(net: nn.Module, window: torch.Tensor, extra: torch.Tensor | None
@@ -84,40 +88,16 @@ def _standardized_forward(net: nn.Module, x: torch.Tensor, extra: torch.Tensor |
     return run_sequential(net.body, h)
 
 
-def _numpy_window_forward(net: nn.Module, window: np.ndarray, extra: np.ndarray | None
-                          ) -> np.ndarray:
-    """``net(to_tensor(window), to_tensor(extra)).double().numpy()`` for eval window networks.
-
-    The standardisation runs in numpy float32: the same IEEE float32 subtract and divide as
-    torch's, so the same numbers, but numpy calls instead of torch dispatches (1.7× faster at
-    batch 1: 8.9 against 15.3 µs for a (1, 5, 6) window, isolated; a filter step does this
-    for Γ and the critic). Other networks, and training mode, run the module.
-    """
-    target = net._fused_for(window.shape[0]) if isinstance(net, EnsembleNet) else net
-    if not isinstance(target, WindowNet | FusedWindowEnsemble) or target.training:
-        return net(to_tensor(window), to_tensor(extra)).double().numpy()
-    columns, in_mean, in_scale, extra_mean, extra_scale = numpy_buffers(
-        target, ("columns", "in_mean", "in_scale", "extra_mean", "extra_scale"))
-    x = (window[..., columns].astype(np.float32) - in_mean) / in_scale
-    e = None
-    if target.extra_dim:
-        if extra is None:
-            raise ValueError("this network needs its extra input (e.g. the glance)")
-        e = torch.from_numpy((np.asarray(extra).astype(np.float32) - extra_mean) / extra_scale)
-    # numpy's float32 → float64 cast: exact either way, one torch dispatch fewer than .double()
-    return _standardized_forward(target, torch.from_numpy(x), e).numpy().astype(np.float64)
-
 
 def lstm_last_output(lstm: nn.LSTM, x: torch.Tensor) -> torch.Tensor:
     """``lstm(x)[0][:, -1]`` for a batch-first (B, T, d) input and a zero initial state: (B, H).
 
     The same `torch.lstm` kernel call that `nn.LSTM.forward` makes, without its per-call
-    argument handling: at batch 1 that handling was ~10 % of Γ's LSTM time (the oneDNN kernel
-    itself ~200 µs). Its re-check of the flat weight list is skipped too (18 µs inside a filter
-    step): `nn.LSTM` keeps that list in sync when a weight is assigned, and the check is only
-    for parametrised weights, which these networks do not use. Without gradients the zero
-    initial state is cached (16 µs per step to allocate; `torch.lstm` does not write it).
-    Anything but a plain unidirectional, batch-first LSTM uses the module.
+    argument handling (a visible share of a batch-1 step). Its re-check of the flat weight list
+    is skipped too: `nn.LSTM` keeps that list in sync when a weight is assigned, and the check is
+    only for parametrised weights, which these networks do not use. Without gradients the zero
+    initial state is cached (`torch.lstm` does not write it). Anything but a plain
+    unidirectional, batch-first LSTM uses the module.
     """
     if lstm.bidirectional or lstm.proj_size or not lstm.batch_first or x.ndim != 3:
         return lstm(x)[0][:, -1]
@@ -136,27 +116,6 @@ def lstm_last_output(lstm: nn.LSTM, x: torch.Tensor) -> torch.Tensor:
 
 #: Zero LSTM states by (shape, dtype, device, inference mode), for gradient-free calls.
 _ZERO_STATES: dict[tuple, torch.Tensor] = {}
-
-
-def numpy_buffers(module: nn.Module, names: tuple[str, ...]) -> tuple[np.ndarray, ...]:
-    """Views of ``module``'s (CPU) buffers ``names`` as numpy arrays, kept while they are unchanged.
-
-    A filter step read 16 buffers through ``Tensor.numpy()`` and ``nn.Module.__getattr__``
-    (~95 µs per step under cProfile). The views share the buffers' memory, so in-place updates
-    (``load_state_dict``) show in them; a replaced buffer (``.to()``, assignment) is a new
-    tensor and re-makes them. Kept outside the module, so copies and pickles never carry them.
-    """
-    buffers = module._buffers
-    tensors = tuple(buffers[n] for n in names)
-    cached = _NUMPY_VIEWS.get(module)
-    if cached is None or cached[0] != names or any(
-            a is not b for a, b in zip(cached[1], tensors, strict=True)):
-        cached = (names, tensors, tuple(t.detach().numpy() for t in tensors))
-        _NUMPY_VIEWS[module] = cached
-    return cached[2]
-
-
-_NUMPY_VIEWS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
 def run_sequential(body: nn.Sequential, h: torch.Tensor) -> torch.Tensor:
@@ -178,6 +137,7 @@ def run_sequential(body: nn.Sequential, h: torch.Tensor) -> torch.Tensor:
         elif kind is not nn.Dropout:
             h = layer(h)
     return h
+
 
 
 class WindowNet(nn.Module):
@@ -211,14 +171,14 @@ class WindowNet(nn.Module):
         self.register_buffer("extra_mean", torch.as_tensor(extra_mean, dtype=f32))
         self.register_buffer("extra_scale", torch.as_tensor(extra_scale, dtype=f32))
         if config.kind == "mlp":
-            self.body = _mlp(d * self.window + self.extra_dim, config.hidden, out_dim,
+            self.body = mlp_layers(d * self.window + self.extra_dim, config.hidden, out_dim,
                              config.dropout)
             self.lstm = None
         elif config.kind == "lstm":
             self.lstm = nn.LSTM(d, config.lstm_hidden, num_layers=config.lstm_layers,
                                 batch_first=True,
                                 dropout=config.dropout if config.lstm_layers > 1 else 0.0)
-            self.body = _mlp(config.lstm_hidden + self.extra_dim, config.hidden, out_dim,
+            self.body = mlp_layers(config.lstm_hidden + self.extra_dim, config.hidden, out_dim,
                              config.dropout)
         else:
             raise ValueError(f"unknown network kind {config.kind!r} (mlp or lstm)")
@@ -365,155 +325,18 @@ class FusedWindowEnsemble(nn.Module):
         return _window_forward(self, window, extra)
 
 
-#: Rows per bf16 chunk in `run_batched`: with bf16 autocast the 3-member LSTM Γ ran at 216k
-#: windows/s on 2 cores in chunks of 2,048 and 159k in chunks of 16,384 (cache).
-BF16_CHUNK = 2048
+
+def __getattr__(name: str):  # noqa: ANN202 - the old import paths of the split-out names
+    """``from hapticpose.estimation.observation.nets import X`` for names that moved."""
+    import importlib
+
+    home = _MOVED.get(name)
+    if home is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(importlib.import_module(home), name)
 
 
-@dataclass
-class FitConfig:
-    """Optimisation settings shared by the torch models.
-
-    Attributes:
-        epochs: maximum epochs.
-        batch_size: rows per step.
-        lr: Adam learning rate.
-        weight_decay: L2 penalty (AdamW style).
-        patience: epochs without validation improvement before stopping.
-        max_train_rows: subsample the training rows per epoch to at most this many (speed).
-    """
-
-    epochs: int = 40
-    batch_size: int = 256
-    lr: float = 2e-3
-    weight_decay: float = 1e-5
-    patience: int = 6
-    max_train_rows: int = 0
-    extra: dict = field(default_factory=dict)
-
-
-def fit_network(net: nn.Module, loss_fn: Callable[[nn.Module, tuple], torch.Tensor],
-                train: tuple[torch.Tensor, ...], val: tuple[torch.Tensor, ...] | None,
-                cfg: FitConfig, seed: int, label: str = "training",
-                progress: bool = True) -> dict:
-    """Minibatch Adam with early stopping on the validation loss; restores the best weights.
-
-    Args:
-        net: the network (trained in place).
-        loss_fn: ``loss_fn(net, batch_tensors) -> scalar``; batches are row slices of ``train``.
-        train: tensors sharing their first dimension.
-        val: validation tensors (same layout) or ``None`` (then the training loss decides).
-        cfg: optimisation settings.
-        seed: seeds the initial shuffle order (the caller seeds the weights).
-        label: progress-bar label.
-        progress: show a rich progress bar on stderr.
-
-    Returns:
-        ``{"epochs": n, "best_epoch": i, "train_loss": [...], "val_loss": [...]}``.
-    """
-    gen = torch.Generator().manual_seed(int(seed))
-    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(cfg.epochs, 1))
-    n = train[0].shape[0]
-    best, best_state, best_epoch, stale = float("inf"), None, -1, 0
-    hist = {"train_loss": [], "val_loss": []}
-    prog = _progress(progress)
-    task = prog.add_task(label, total=cfg.epochs) if prog else None
-    try:
-        for epoch in range(cfg.epochs):
-            net.train()
-            perm = torch.randperm(n, generator=gen)
-            if cfg.max_train_rows and n > cfg.max_train_rows:
-                perm = perm[:cfg.max_train_rows]
-            total, count = 0.0, 0
-            for i in range(0, perm.shape[0], cfg.batch_size):
-                idx = perm[i:i + cfg.batch_size]
-                loss = loss_fn(net, tuple(t[idx] for t in train))
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
-                total += loss.item() * idx.shape[0]
-                count += idx.shape[0]
-            sched.step()
-            hist["train_loss"].append(total / max(count, 1))
-            net.eval()
-            with torch.no_grad():
-                score = (_batched_loss(net, loss_fn, val, 8192) if val is not None
-                         else hist["train_loss"][-1])
-            hist["val_loss"].append(score)
-            if score < best - 1e-6:
-                best, best_epoch, stale = score, epoch, 0
-                best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
-            else:
-                stale += 1
-            if prog:
-                prog.update(task, advance=1, description=f"{label} val {score:.4f}")
-            if stale >= cfg.patience:
-                break
-    finally:
-        if prog:
-            prog.stop()
-    if best_state is not None:
-        net.load_state_dict(best_state)
-    net.eval()
-    hist.update(epochs=len(hist["train_loss"]), best_epoch=best_epoch)
-    return hist
-
-
-def _batched_loss(net: nn.Module, loss_fn: Callable, tensors: tuple, chunk: int) -> float:
-    n = tensors[0].shape[0]
-    total = 0.0
-    for i in range(0, n, chunk):
-        part = tuple(t[i:i + chunk] for t in tensors)
-        total += float(loss_fn(net, part)) * part[0].shape[0]
-    return total / max(n, 1)
-
-
-def _progress(enabled: bool):  # noqa: ANN202
-    if not enabled:
-        return None
-    from rich.console import Console
-    from rich.progress import Progress
-
-    prog = Progress(console=Console(stderr=True), transient=True)
-    prog.start()
-    return prog
-
-
-def seed_torch(seed: int) -> None:
-    """Seed torch's global generator (weight initialisation, dropout)."""
-    torch.manual_seed(int(seed))
-
-
-def to_tensor(x: np.ndarray | None) -> torch.Tensor | None:
-    """float32 tensor of an array (``None`` stays ``None``)."""
-    # numpy's cast then `from_numpy` (always a copy, like `torch.tensor`): the same rounding,
-    # 1.6 µs instead of 4.7 µs for a (1, 5, 6) window — four such calls per filter step.
-    return None if x is None else torch.from_numpy(np.array(x, dtype=np.float32))
-
-
-def run_batched(net: nn.Module, window: np.ndarray, extra: np.ndarray | None = None,
-                chunk: int = 16384, precision: str = "float32") -> np.ndarray:
-    """Evaluate ``net`` without gradients over (N, w, 6) windows in chunks → (N, out) float64.
-
-    ``precision="bfloat16"`` is the throughput path: bf16 autocast (AMX matmuls, oneDNN's bf16
-    LSTM) in chunks of `BF16_CHUNK` rows, about twice the float32 rate for the default 3-member
-    LSTM Γ on 2 cores at ~0.08 mm RMS from its float32 poses (``benchmarks/models.py`` prints
-    both).
-    """
-    if precision not in ("float32", "bfloat16"):
-        raise ValueError(f"precision must be float32 or bfloat16, got {precision!r}")
-    bf16 = precision == "bfloat16"
-    if not bf16 and 0 < window.shape[0] <= chunk:  # one chunk, e.g. an online filter's batch 1
-        with torch.no_grad():
-            return _numpy_window_forward(net, np.asarray(window), extra)
-    if bf16:
-        chunk = min(chunk, BF16_CHUNK)
-    out = []
-    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-        for i in range(0, window.shape[0], chunk):
-            e = None if extra is None else to_tensor(extra[i:i + chunk])
-            out.append(net(to_tensor(window[i:i + chunk]), e).double().numpy())
-    if not out:
-        return np.zeros((0, net.out_dim))
-    return np.concatenate(out, axis=0)
+_MOVED = {name: "hapticpose.estimation.observation.net_eval"
+          for name in ("BF16_CHUNK", "numpy_buffers", "run_batched", "to_tensor")}
+_MOVED |= {name: "hapticpose.estimation.observation.fitting"
+           for name in ("FitConfig", "fit_network", "seed_torch")}

@@ -282,7 +282,8 @@ class NeuralObservationModel(WindowObservationModel):
                     arrays: dict[str, np.ndarray]) -> NeuralObservationModel:
         members = int(config.get("members", 1))
         # Saved before the start-relative option: no "start_relative" (raw inputs).
-        model = cls(fs, window, NetConfig.from_json(config["net"]), FitConfig(**config["fit"]),
+        model = cls(fs, window, NetConfig.from_json(config["net"]),
+                    FitConfig.from_json(config["fit"]),
                     members=members, start_relative=config.get("start_relative", ()))
         if model.needs_start:
             model.start_base = np.asarray(arrays["start_base"], np.float64)

@@ -165,7 +165,8 @@ class MLPTransition(TransitionModel):
         try:
             cfg = manifest["config"]
             ens = cfg["ensemble"] | {"hidden": tuple(cfg["ensemble"]["hidden"])}
-            model = cls(int(cfg["history"]), TransitionConfig(**ens), FitConfig(**cfg["fit"]))
+            model = cls(int(cfg["history"]), TransitionConfig(**ens),
+                        FitConfig.from_json(cfg["fit"]))
             model.delta_scale = np.asarray(arrays["delta_scale"], np.float64)
             for m in range(model.config.members):
                 state = {k.split(".", 1)[1]: torch.as_tensor(v) for k, v in arrays.items()
