@@ -11,13 +11,14 @@ import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "hapticpose"
 
-#: Which project subpackages each subpackage may import (DESIGN.md §2: imports point down only).
+#: Which project subpackages each subpackage may import (imports point down only; errors.py and
+#: provenance.py are leaves every floor may use).
 ALLOWED = {
-    "data": {"data", "errors"},
-    "factors": {"factors", "errors"},
-    "estimation": {"estimation", "data", "factors", "errors"},
-    "drivers": {"drivers", "data", "errors"},
-    "control": {"control", "estimation", "drivers", "data", "factors", "errors"},
+    "data": {"data", "errors", "provenance"},
+    "factors": {"factors", "errors", "provenance"},
+    "estimation": {"estimation", "data", "factors", "errors", "provenance"},
+    "drivers": {"drivers", "data", "errors", "provenance"},
+    "control": {"control", "estimation", "drivers", "data", "factors", "errors", "provenance"},
 }
 #: Vendor SDKs and the only subpackage folders allowed to import each.
 SDK_HOMES = {

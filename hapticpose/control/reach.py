@@ -33,6 +33,7 @@ from hapticpose.control.runner import (
 from hapticpose.control.visual import VisualMPC, VisualServo
 from hapticpose.data.episode import Episode
 from hapticpose.drivers.base import Hand
+from hapticpose.provenance import provenance
 
 
 @dataclass(frozen=True)
@@ -253,7 +254,7 @@ def reach(cfg: ReachConfig, progress: bool = True) -> tuple[dict, list[ReachOutc
                     "servo_signs": list(signs),
                     "load_band": ([band[0][2:4].tolist(), band[1][2:4].tolist()]
                                   if cfg.controller in cfg.band_controllers else None),
-                    "wall_s": time.perf_counter() - t0})
+                    "wall_s": time.perf_counter() - t0, "provenance": provenance()})
     return summary, outcomes
 
 

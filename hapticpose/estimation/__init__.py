@@ -8,11 +8,12 @@ from hapticpose.estimation.base import (
     Estimator,
     Filter,
     ObservationModel,
+    OnlineCore,
     Smoother,
     TransitionModel,
 )
 from hapticpose.estimation.metrics import summarize_errors
 from hapticpose.estimation.trajectory import Trajectory
 
-__all__ = ["Critic", "Estimator", "Filter", "ObservationModel", "Smoother", "TransitionModel",
-           "Trajectory", "summarize_errors"]
+__all__ = ["Critic", "Estimator", "Filter", "ObservationModel", "OnlineCore", "Smoother",
+           "TransitionModel", "Trajectory", "summarize_errors"]

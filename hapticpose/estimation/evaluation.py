@@ -21,6 +21,7 @@ from hapticpose.estimation.metrics import summarize_errors
 from hapticpose.estimation.models import ModelSet
 from hapticpose.estimation.registry import ESTIMATORS, make_estimator
 from hapticpose.estimation.trajectory import Trajectory
+from hapticpose.provenance import provenance
 
 
 class EvaluationError(HapticposeError):
@@ -193,7 +194,7 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
         all_trajs[name] = trajs
     out = {"features": models.feature_set.number, "episodes": len(episodes),
            "rows": int(sum(len(ep) for ep in episodes)), "excluded": excluded,
-           "glance": cfg.glance, "results": results}
+           "glance": cfg.glance, "results": results, "provenance": provenance()}
     if cfg.plots:
         from hapticpose.estimation.plots import plot_trajectories
 

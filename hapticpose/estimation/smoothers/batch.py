@@ -29,6 +29,7 @@ from hapticpose.factors.pose_factors import (
     pose_key,
     step_factors,
 )
+from hapticpose.provenance import provenance
 
 
 class SmootherError(HapticposeError):
@@ -200,7 +201,8 @@ def smooth_file(cfg: SmoothFileConfig) -> dict[str, Any]:
     np.savez(buf, **arrays)
     atomic_write_bytes(out, buf.getvalue())
     summary: dict[str, Any] = {"source": str(path), "rows": len(episode), "out": str(out),
-                               "wall_s": wall_s, "glance": glance is not None}
+                               "wall_s": wall_s, "glance": glance is not None,
+                               "provenance": provenance()}
     if episode.pose is not None:
         summary["metrics"] = summarize_errors(traj.mean, traj.cov, episode.pose,
                                               1e3 * wall_s / len(episode))
