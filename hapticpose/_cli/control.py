@@ -1,4 +1,4 @@
-"""``hapticpose reach``: closed-loop goal reaching in the simulator (DESIGN §8)."""
+"""``hapticpose reach``: closed-loop goal reaching in the simulator (contract in docs/cli.md)."""
 
 from __future__ import annotations
 
@@ -69,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def print_reach_table(summaries: list[dict]) -> None:
-    """Print `reach` summaries (DESIGN §8 JSON), one row per controller."""
+    """Print `reach` summaries (docs/formats.md JSON), one row per controller."""
     from rich.table import Table
 
     t = Table(title="goal reaching in the simulator (success: true final position within 4 mm)")

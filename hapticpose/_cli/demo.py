@@ -165,8 +165,8 @@ def _reach(cfg: DemoConfig, models_dir: Path, out: Path) -> dict:
 
     results = {}
     for name in cfg.controllers:
-        # Linearised Γ on the MPC's predicted windows: ~24 ms per MPC-cov step instead of ~95 ms
-        # with the LSTM on all m × H windows (its accuracy check: benchmarks/mpc.py).
+        # Linearised Γ on the MPC's predicted windows: several times cheaper than the LSTM on all
+        # m × H windows (its speed and accuracy: benchmarks/mpc.py).
         summary, outcomes = reach(ReachConfig(models=models_dir, object_name=cfg.object,
                                               goals=cfg.goals, controller=name, seed=cfg.seed,
                                               gamma="linear"))

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from hapticpose._cli.common import CliError, stderr_console, write_json
 
@@ -48,7 +48,6 @@ class EmulateConfig:
     write_config: str | None = None
     seed: int = 0
     duration_s: float | None = None
-    extra: dict = field(default_factory=dict)
 
 
 def _ids(text: str) -> tuple[int, ...]:

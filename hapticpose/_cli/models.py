@@ -1,4 +1,4 @@
-"""``hapticpose train / estimate / evaluate`` (DESIGN.md §8)."""
+"""``hapticpose train / estimate / evaluate`` (contracts in docs/cli.md)."""
 
 from __future__ import annotations
 
@@ -20,37 +20,28 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="cap the epochs of every network (0: defaults)")
     p.add_argument("--members", type=int, default=0, metavar="M",
                    help="networks averaged in an MLP/LSTM Γ (0: the backend's default, 3); "
-                        "1 is about 3x faster to train and to run batched, about 5%% less "
-                        "accurate")
+                        "1 is faster to train and to run batched, slightly less accurate")
     angles = p.add_mutually_exclusive_group()
     angles.add_argument("--relative-angles", dest="relative_angles", action="store_const",
                         const=True, default=None,
                         help="MLP/LSTM Γ takes the actuator angles relative to the episode's "
                              "first row (the default for mlp and lstm: removes the angle "
-                             "baseline that drifts between sessions; cyl30 validation: about "
-                             "14%% less position error)")
+                             "baseline that drifts between sessions)")
     angles.add_argument("--raw-angles", dest="relative_angles", action="store_const",
                         const=False, help="feed Γ the raw actuator angles (the paper's input)")
     p.add_argument("--out", required=True, metavar="DIR")
     p.set_defaults(func=_train)
 
-    p = sub.add_parser("estimate", help="estimate poses of episodes")
-    p.add_argument("--models", required=True, metavar="DIR")
-    p.add_argument("--data", nargs="+", required=True, metavar="PATH")
+    p = _models_and_data(sub.add_parser("estimate", help="estimate poses of episodes"))
     p.add_argument("--estimator", default="observation",
                    help="observation|ukf|pf|smoother|fixed-lag")
-    p.add_argument("--glance", action="store_true", help="give the true pose of row 0")
-    p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, metavar="FILE.npz")
     p.set_defaults(func=_estimate)
 
-    p = sub.add_parser("evaluate", help="evaluate estimators against the true pose")
-    p.add_argument("--models", required=True, metavar="DIR")
-    p.add_argument("--data", nargs="+", required=True, metavar="PATH")
+    p = _models_and_data(sub.add_parser("evaluate",
+                                        help="evaluate estimators against the true pose"))
     p.add_argument("--estimators", default="observation",
                    help="comma-separated list (observation,ukf,pf,smoother,fixed-lag)")
-    p.add_argument("--glance", action="store_true", help="give the true pose of row 0")
-    p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", default=None, metavar="FILE")
     p.add_argument("--plots", default=None, metavar="DIR",
                    help="write per-episode figures: path with 95%% ellipses, error and ±2σ")
@@ -59,6 +50,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--plot-episodes", type=int, default=6, metavar="N",
                    help="plot the first N episodes per estimator (0: every episode; default 6)")
     p.set_defaults(func=_evaluate)
+
+
+def _models_and_data(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """The arguments `estimate` and `evaluate` share: model set, episodes, glance, seed."""
+    p.add_argument("--models", required=True, metavar="DIR")
+    p.add_argument("--data", nargs="+", required=True, metavar="PATH")
+    p.add_argument("--glance", action="store_true", help="give the true pose of row 0")
+    p.add_argument("--seed", type=int, default=0)
+    return p
 
 
 def _train(a: argparse.Namespace) -> int:
@@ -103,7 +103,7 @@ def _evaluate(a: argparse.Namespace) -> int:
 
 
 def print_evaluation_table(res: dict) -> None:
-    """Print an `evaluate` result (DESIGN §8 JSON) as one row per estimator."""
+    """Print an `evaluate` result (docs/formats.md JSON) as one row per estimator."""
     from rich.table import Table
 
     t = Table(title=f"feature set {res['features']}, {res['episodes']} episodes, {res['rows']} "

@@ -57,8 +57,7 @@ def fused_position_entries(p: torch.Tensor, q: torch.Tensor, s: torch.Tensor,
     """Entries ``(c00, c01, c11)`` of (P⁻¹ + R⁻¹)⁻¹ = P − P(P+R)⁻¹P, P = [[p, q], [q, s]].
 
     All arguments have one shape (any); R = diag(var_x, var_y). Written out entry by entry
-    (batched 2 × 2 matmuls over the m × H = 10,000 predictions cost 1.3 ms; these ~20
-    elementwise ops 0.15 ms).
+    (cheaper than batched 2 × 2 matmuls over the m × H predictions).
     """
     a = p + var_x
     d = s + var_y
@@ -117,8 +116,7 @@ def support_penalty(features: torch.Tensor, low: torch.Tensor, high: torch.Tenso
         high: (6,) upper edge.
         weight_mm2: weight.
     """
-    # only the bounded columns (the loads): 0.57 → 0.2 ms at m × H = 10,000 with the
-    # excess written as |f − clamp(f, low, high)|
+    # only the bounded columns (the loads), the excess written as |f − clamp(f, low, high)|
     cols = torch.nonzero(torch.isfinite(low) | torch.isfinite(high)).flatten()
     if len(cols) == 0:
         return torch.zeros(features.shape[0], dtype=features.dtype)
@@ -189,8 +187,8 @@ class ExpectedPositionCost:
         """The same cost from the prior's (3, m, H) entries ``[P00, P01, P11]``, (m,).
 
         Only the trace of the fused covariance enters the cost, and three contiguous (m, H)
-        planes avoid the strided (m, H, 2, 2) reads and stacks of `__call__` (0.4 ms at
-        m × H = 10,000). `tests/control` checks that both agree.
+        planes avoid the strided (m, H, 2, 2) reads and stacks of `__call__`. `tests/control`
+        checks that both agree.
         """
         _check(position, goal)
         if prior_entries.shape != (3,) + tuple(position.shape[:2]):

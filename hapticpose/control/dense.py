@@ -1,12 +1,10 @@
 """Dense layers for the rollout hot path: oneDNN's fused linear + ReLU on prepacked bf16 weights.
 
 A rollout calls the transition ensemble H times on m = 1,000 rows. At that size, with bfloat16
-on AMX, the matmuls are cheap (a 1000 × 384 × 384 product takes ~0.3 ms) and what costs is the
-memory traffic around them: a separate ReLU pass over a bf16 activation took 0.11 ms, converting
-an fp32 activation to bf16 0.14 ms, (E, B, H) transposes for batched member matmuls as much again.
-`DenseLayer` keeps activations in the working dtype from the first layer to the last and, for
-bf16, runs ``torch.ops.mkldnn._linear_pointwise`` (the op torch's own inductor emits for CPU
-linear + ReLU) on a weight reordered once into oneDNN's blocked layout. Where that op is missing
+on AMX, the matmuls are cheap and what costs is the memory traffic around them (a separate ReLU
+pass, dtype conversions, transposes for batched member matmuls). `DenseLayer` keeps activations
+in the working dtype from the first layer to the last and, for bf16, runs
+``torch.ops.mkldnn._linear_pointwise`` (the op torch's own inductor emits for CPU linear + ReLU) on a weight reordered once into oneDNN's blocked layout. Where that op is missing
 (another torch build) it falls back to ``addmm`` + ``relu_`` with the same numbers.
 
 Shapes: ``x (B, in) → (B, out)``; weights are given as ``(in, out)``.

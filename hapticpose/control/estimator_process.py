@@ -4,12 +4,11 @@ One MPC step is [estimator update] → [sample, linearise Γ, roll out m × H] �
 belief]. The rollout does not need the belief (it enters only the cost), so with the estimator on
 the machine's second core the step takes max(update, rollout) + score instead of their sum:
 `run_reach` submits the new sample here, lets the controller `prepare` its rollout, then collects
-the belief. On the 2-core machine this took the particle-filter update (~2 ms) off an MPC-cov
-step (see `benchmarks/mpc.py`).
+the belief (`benchmarks/mpc.py` measures the saving).
 
 The child builds the estimator from the model directory (`ModelSet.load` + `make_estimator`, the
 same seed), so it gives the same numbers as the estimator in-process; messages are small tuples of
-arrays over a `multiprocessing` pipe (~0.1 ms a round trip). A child that fails or dies raises
+arrays over a `multiprocessing` pipe. A child that fails or dies raises
 `EstimatorProcessError` in the parent with the child's traceback or exit code; nothing hangs.
 """
 

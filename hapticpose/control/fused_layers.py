@@ -20,9 +20,8 @@ class FoldedWindowMLP:
     feature sets 8/9) gets it as one row for all windows (a rollout's windows share the reach's
     glance): its share of the first layer is a bias, computed once per glance. Centring before
     the cast keeps bf16's quantisation to ~0.2 % of the deviation, not of the raw value (a load
-    of 300 units would otherwise round by ±1). For the critic on m × H = 10,000 windows this
-    took 1.2 ms against 1.7 for a float32 first layer and 2.6 for the module under bf16
-    autocast. `tests/control` checks it against the critic's ``torch_sigma``.
+    of 300 units would otherwise round by ±1). Faster on a rollout's m × H windows than the
+    module under bf16 autocast; `tests/control` checks it against the critic's ``torch_sigma``.
     """
 
     def __init__(self, net: Any, dtype: torch.dtype = torch.float32):
@@ -52,7 +51,7 @@ class FoldedWindowMLP:
         self.bias0 = lins[0].bias.detach().float()
         self._glance_bias: tuple[torch.Tensor, torch.Tensor] | None = None
         self.layers = [DenseLayer(folded, self.bias0, n > 1, dtype)]
-        # later layers: ReLU fused into oneDNN's bf16 linear (12 % less than addmm + relu_)
+        # later layers: ReLU fused into oneDNN's bf16 linear (cheaper than addmm + relu_)
         self.layers += [DenseLayer(m.weight.detach().float().T, m.bias.detach().float(),
                                    i < n - 2, dtype) for i, m in enumerate(lins[1:])]
         self.dtype = dtype
@@ -112,7 +111,6 @@ class FoldedWindowMLP:
                              self.sigma_floor)
 
 
-
 class FusedDeltaEnsemble:
     """The MLP transition ensemble evaluated as one wide network over its members.
 
@@ -122,8 +120,8 @@ class FusedDeltaEnsemble:
     later layers are block-diagonal, so activations stay one (B, E·H) array in ``dtype`` from the
     first layer to the last, and every Linear + ReLU is one `DenseLayer` call (oneDNN's fused op on
     prepacked bf16 weights). Block-diagonal layers do E times the arithmetic of the members'
-    own, which AMX absorbs (at B = 1000, E = 3, H = 128: 0.55 ms per call against 1.1 ms for the
-    per-member batched matmuls with their transposes and casts). For the mean alone, the member
+    own, which AMX absorbs (cheaper than per-member batched matmuls with their transposes and
+    casts). For the mean alone, the member
     average is folded into the last layer. The combination is `MLPTransition.torch_predict`'s
     (mean of member means; mean member variance plus the members' spread); built only when the
     members have that structure (Linear/ReLU/Dropout bodies, identical standardisation);
@@ -186,8 +184,8 @@ class FusedDeltaEnsemble:
         The network reads ``[(Δh of k diffs), h_t, a]`` standardised, with h the selected columns
         of the (k+1, 6) history. Differences, column selection and standardisation are all
         linear, so they fold into one float32 (6(k+1), n_in) matrix on the flattened history
-        (unused columns get zero rows): 2 ``addmm`` instead of the ~8 ops (select, subtract,
-        concatenate, standardise) that took ~0.1 ms a call at B = 1000.
+        (unused columns get zero rows): 2 ``addmm`` instead of ~8 ops (select, subtract,
+        concatenate, standardise).
         """
         if k not in self._input_maps:
             st, cols = self.stats, self.columns.long()
@@ -235,8 +233,8 @@ class FusedDeltaEnsemble:
         """(B, k+1, 6), (B, 2) → (mean (B, 6), var (B, 6) or ``None``) float32.
 
         The member spread is written out as E[m²] − E[m]² over the member means (``Tensor.var``
-        over the short member dimension took 1.9 ms at B = 1000, more than the layers together);
-        in float32 on outputs of order one this loses ~1e-7 of the variance.
+        over the short member dimension is slow); in float32 on outputs of order one this loses
+        ~1e-7 of the variance.
         """
         with torch.no_grad():
             b = history.shape[0]
@@ -250,8 +248,7 @@ class FusedDeltaEnsemble:
             out = self.out_both(x).float()
             e6 = 6 * self.n_members
             means = out[:, :e6]
-            # exp over the whole contiguous output: on the strided log-variance half it was
-            # 4× slower (56 vs 14 µs at B = 1000) than on twice the numbers contiguous.
+            # exp over the whole contiguous output: faster than on the strided log-variance half
             member_var = torch.exp(out)[:, e6:]
             mean = means @ self._average_s
             second = torch.addcmul(member_var, means, means) @ self._average_s2

@@ -30,7 +30,7 @@ class GammaLinearization:
 
         ``pose + (W − base)·J = (pose − base·J) + W·J``: no (B, w, 6) difference is formed. The
         product is taken as Jᵀ Wᵀ (and returned as its transposed view): with 3 output columns
-        the (B, 6w) × (6w, 3) form ran at 0.4× the speed (280 vs 114 µs at B = 10,000).
+        the (B, 6w) × (6w, 3) form is much slower.
         """
         jac = self.jacobian.reshape(3, -1)                                     # (3, 6w)
         offset = self.pose - jac @ self.base.reshape(-1)

@@ -13,8 +13,8 @@ from hapticpose.estimation.contracts import ControlModels
 class ModelSetRolloutModel(RolloutModel):
     """`RolloutModel` over a trained `hapticpose.estimation.models.ModelSet` (its torch functions).
 
-    With ``bf16=True`` the networks run under bfloat16 autocast (AMX/AVX-512-BF16 matmuls are
-    about 4× faster than float32 here), while the state stays float32: the rollout accumulates
+    With ``bf16=True`` the networks run under bfloat16 autocast (native bf16 matmuls where the
+    CPU has them), while the state stays float32: the rollout accumulates
     feature deltas in float32, and Γ's output is decoded to millimetres in float32 (a bfloat16
     pose would be quantised to 1 mm at y ≈ 130 mm). `tests/control` checks bf16 against float32.
 

@@ -53,7 +53,7 @@ class MPCConfig:
         correct_bias: shift Γ predictions by (belief mean − Γ now); False gives the paper's raw Γ.
         gamma: ``exact`` runs Γ's network on all m × H predicted windows; ``linear`` uses its
             first-order expansion about the current window (`rollout.linearize_observe`), re-taken
-            every control step — ~100× cheaper for an LSTM Γ. The critic is exact either way.
+            every control step — far cheaper for an LSTM Γ. The critic is exact either way.
         seed: seed of the action sampler.
     """
 
@@ -192,6 +192,13 @@ class ModelPredictiveController(Controller):
             now = self.model.observe(buffer[-self.model.window:].unsqueeze(0), g)[0, :2]
         return torch.as_tensor(np.asarray(mean[:2], dtype=np.float32)) - now
 
+    def keep_best(self, position: torch.Tensor, costs: torch.Tensor) -> torch.Tensor:
+        """Note the cheapest sequence's (H, 2) positions and cost (for plots); returns ``costs``."""
+        best = int(torch.argmin(costs))
+        self.last_plan = position[best].numpy().astype(np.float64)
+        self.last_cost = float(costs[best])
+        return costs
+
     @staticmethod
     def check_belief(features: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> None:
         """Shape checks at the boundary."""
@@ -203,11 +210,8 @@ class ModelPredictiveController(Controller):
 class RandomShootingMPC(ModelPredictiveController):
     """The paper's MPC (``MPC_PLAIN``) and MPC-Critic (``MPC_CRITIC``).
 
-    Args:
-        model: the learned models.
-        cfg: `MPCConfig` (weights, m, H, ε).
-        action_low: (2,) hand action bound.
-        action_high: (2,) hand action bound.
+    ``cfg`` is an `MPCConfig` (weights, m, H, ε); the other arguments are those of
+    `ModelPredictiveController`.
     """
 
     def __init__(self, model: RolloutModel, cfg: MPCConfig, action_low: np.ndarray,
@@ -231,10 +235,7 @@ class RandomShootingMPC(ModelPredictiveController):
                                     proposal.linear_gamma)
         position = res.pose[..., :2] + shift
         costs = self.cost(position, res.sigma, self.goal) + self.band_cost(res.features)
-        best = int(torch.argmin(costs))
-        self.last_plan = position[best].numpy().astype(np.float64)
-        self.last_cost = float(costs[best])
-        return costs
+        return self.keep_best(position, costs)
 
     def act(self, features: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
         """See `Controller.act`."""

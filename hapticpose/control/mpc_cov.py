@@ -40,10 +40,8 @@ class MPCCovConfig:
         temperature: λ as a fraction of (median − min) of the step's costs.
         tolerance_mm: goal radius the 95% region must fit in (the 4 mm success criterion).
         region_margin_mm: the region must fit in ``tolerance_mm − region_margin_mm`` (a margin
-            for the estimator's own miscalibration; 0 = exactly the criterion). 1 mm: chosen on
-            seed-1 goals of sim cyl30 (feature set 9), where with 0 the reach stopped with the
-            belief 2 mm from the goal and the truth at 2.5–4.3 mm (88% → 90%, goal error
-            3.1 → 2.5 mm); the reported seed-0 figures were not used to choose it.
+            for the estimator's own miscalibration; 0 = exactly the criterion). The default 1 mm
+            was chosen on goals other than those of the reported figures.
         use_critic: fuse the critic's R_τ into Σ_τ.
         use_transition_var: add the transition model's variance (through Γ's Jacobian).
         stop_mean_mm: the reach also ends once the mean is this close AND the 95% region radius
@@ -79,11 +77,7 @@ class MPCCovConfig:
 class CovarianceAwareMPC(ModelPredictiveController):
     """MPC-cov: MPPI on the expected cost, stopping on the 95% region.
 
-    Args:
-        model: the learned models.
-        cfg: `MPCCovConfig`.
-        action_low: (2,) hand action bound.
-        action_high: (2,) hand action bound.
+    ``cfg`` is an `MPCCovConfig`; the other arguments are those of `ModelPredictiveController`.
     """
 
     def __init__(self, model: RolloutModel, cfg: MPCCovConfig, action_low: np.ndarray,
@@ -139,16 +133,13 @@ class CovarianceAwareMPC(ModelPredictiveController):
             jac = (observe_jacobian(self.model, buffer, self.glance) if lin is None
                    else lin.newest_row)[:2]                                    # (2, 6)
             # J diag(v) Jᵀ for every (m, H) as one (3, 6) × (6, m·H) product, row (i, k) holding
-            # J_i ∘ J_k (the einsum form took 0.9 ms at m·H = 10,000).
+            # J_i ∘ J_k (cheaper than the einsum form).
             outer = torch.stack([jac[0] * jac[0], jac[0] * jac[1], jac[1] * jac[1]])  # (3, 6)
             prior = torch.addmm(belief[:, None], outer, res.feature_var.reshape(m * h, 6).T
                                 ).reshape(3, m, h)
         costs = self.cost.from_entries(position, prior, res.sigma, self.goal) + \
             self.band_cost(res.features)
-        best = int(torch.argmin(costs))
-        self.last_plan = position[best].numpy().astype(np.float64)
-        self.last_cost = float(costs[best])
-        return costs
+        return self.keep_best(position, costs)
 
     def act(self, features: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
         """See `Controller.act`."""

@@ -2,7 +2,7 @@
 
 `reach(cfg)` loads the model set, builds the online estimator and the controller, samples goals
 from the workspace data (see `hapticpose.control.runner`), runs the reaches on `SimHand` and
-returns DESIGN §8's JSON summary (and the per-reach outcomes for plots).
+returns the JSON summary of docs/formats.md (and the per-reach outcomes for plots).
 """
 
 from __future__ import annotations
@@ -66,10 +66,9 @@ class ReachConfig:
         region_margin_mm: MPC-cov stops when the 95% region fits in tolerance − this.
         estimator_process: run the estimator in a child process (`EstimatorProcess`), so that
             its update overlaps the controller's rollout (`Controller.prepare`).
-        threads: torch threads for the rollouts. 2 on the 2-core machine made an MPC-cov step
-            ~0.8× as long when nothing else ran (`benchmarks/mpc.py --threads 2`), but ~15×
-            as long while another job kept the second core busy (each parallel section waits
-            for a descheduled thread), so the default stays 1.
+        threads: torch threads for the rollouts. More helps only on otherwise idle cores: a busy
+            core makes each parallel section wait for a descheduled thread, so the default is 1
+            (`benchmarks/mpc.py --threads 2` measures it).
     """
 
     models: Path

@@ -24,6 +24,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
+from hapticpose.estimation.lazy import lazy_exports
+
 if TYPE_CHECKING:
     from hapticpose.control.linearize import GammaLinearization
 
@@ -166,22 +168,11 @@ def _chunked(fn, windows: torch.Tensor, glance: torch.Tensor | None) -> torch.Te
                       for i in range(0, n, ROLLOUT_CHUNK)])
 
 
-def __getattr__(name: str):  # noqa: ANN202 - the old import paths of the split-out names
-    """``from hapticpose.control.rollout import X`` for the names that moved to sibling modules."""
-    import importlib
-
-    home = _MOVED.get(name)
-    if home is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    return getattr(importlib.import_module(home), name)
-
-
-_MOVED = {
-    "ModelSetRolloutModel": "hapticpose.control.modelset_rollout",
-    "FoldedWindowMLP": "hapticpose.control.fused_layers",
-    "FusedDeltaEnsemble": "hapticpose.control.fused_layers",
-    "GammaLinearization": "hapticpose.control.linearize",
-    "linearize_observe": "hapticpose.control.linearize",
-    "observe_jacobian": "hapticpose.control.linearize",
-    "FeatureBuffer": "hapticpose.control.feature_buffer",
-}
+# names that moved to the sibling modules, still importable from here
+__getattr__, _ = lazy_exports(__name__, {
+    "hapticpose.control.modelset_rollout": ("ModelSetRolloutModel",),
+    "hapticpose.control.fused_layers": ("FoldedWindowMLP", "FusedDeltaEnsemble"),
+    "hapticpose.control.linearize": ("GammaLinearization", "linearize_observe",
+                                     "observe_jacobian"),
+    "hapticpose.control.feature_buffer": ("FeatureBuffer",),
+})

@@ -244,7 +244,7 @@ class GoalSampler:
 
 
 def summarize_outcomes(controller: str, outcomes: Sequence[ReachOutcome]) -> dict:
-    """DESIGN §8 JSON of a set of reaches (plus drops and end reasons).
+    """The `reach` JSON of a set of reaches (docs/formats.md), plus drops and end reasons.
 
     Goal error and path length are over ALL reaches (a dropped reach's goal error is its last
     true position before the drop); drops also count as failures in ``success_rate``.

@@ -113,7 +113,7 @@ def _check_glance(models: ModelSet, glance: bool) -> None:
 
 
 def estimate(cfg: EstimateConfig) -> dict[str, Any]:
-    """Estimate every episode below ``cfg.data`` and write the npz of DESIGN.md §8."""
+    """Estimate every episode below ``cfg.data`` and write the estimate npz (docs/formats.md)."""
     from hapticpose.data.store import atomic_write_bytes
 
     models = ModelSet.load(cfg.models)
@@ -161,7 +161,7 @@ def evaluation_episodes(models: ModelSet, paths: Sequence[str]) -> tuple[list[Ep
 
 
 def score(trajs: Sequence[Trajectory], episodes: Sequence[Episode]) -> dict[str, float]:
-    """Pooled metrics (DESIGN.md §8) of trajectories against the episodes' true poses."""
+    """Pooled metrics (docs/formats.md) of trajectories against the episodes' true poses."""
     mean = np.concatenate([t.mean for t in trajs])
     cov = np.concatenate([t.cov for t in trajs])
     truth = np.concatenate([ep.pose for ep in episodes])

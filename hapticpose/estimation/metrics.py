@@ -1,4 +1,4 @@
-"""Accuracy and consistency metrics of pose estimates (DESIGN.md §8)."""
+"""Accuracy and consistency metrics of pose estimates (defined in docs/formats.md)."""
 
 from __future__ import annotations
 
@@ -74,7 +74,7 @@ def coverage95(estimate: np.ndarray, cov: np.ndarray, truth: np.ndarray) -> floa
 
 def summarize_errors(estimate: np.ndarray, cov: np.ndarray, truth: np.ndarray,
                      ms_per_step: float = 0.0) -> dict[str, float]:
-    """All metrics of DESIGN.md §8 in one dict (the ``evaluate`` JSON's per-estimator entry)."""
+    """All metrics of docs/formats.md in one dict (the ``evaluate`` JSON's per-estimator entry)."""
     n = nees(estimate, cov, truth)
     return {
         "position_rmse_mm": position_rmse_mm(estimate, truth),

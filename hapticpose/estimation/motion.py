@@ -1,6 +1,6 @@
 """Pose motion prior: the pose change s_{t+1} − s_t over one step, with its covariance Q_t.
 
-Two forms (DESIGN.md §4), both measured by `motion_errors` (benchmarks/models.py prints them):
+Two forms, both measured by `motion_errors` (benchmarks/models.py prints them):
 
 * `OdometryMotionPrior` — "haptic odometry": a `DeltaNet` maps the feature rows t−k..t+1 and the
   action a_t straight to Δs (world frame, θ difference wrapped) with a per-axis log-variance head.
@@ -116,12 +116,7 @@ class MotionPrior(abc.ABC):
             n = trimmed(ep)
             if n <= horizon:
                 continue
-            g = ep.pose[0] if self._needs_glance() else None
-            delta, var = self.motion(ep.features[:n], ep.action[:n], g)
-            true = pose_deltas(ep.pose[:n])
-            cd = np.vstack([np.zeros(3), np.cumsum(delta, 0)])
-            ct = np.vstack([np.zeros(3), np.cumsum(true, 0)])
-            cv = np.vstack([np.zeros(3), np.cumsum(var, 0)])
+            cd, ct, cv = running_sums(self, ep, n)
             errs.append((cd[horizon:] - cd[:-horizon]) - (ct[horizon:] - ct[:-horizon]))
             variances.append(cv[horizon:] - cv[:-horizon])
         if not errs:
@@ -283,6 +278,21 @@ class GammaDifferenceMotion(MotionPrior):
         return d, np.repeat(self.base_var[None], rows.shape[0], axis=0)
 
 
+def running_sums(prior: MotionPrior, ep: Episode, n: int
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The prior's summed steps, the true ones and the summed variances over the first ``n`` rows.
+
+    Returns:
+        Three (n, 3) arrays from 0 at row 0: Σ delta, Σ true delta, Σ var, so that a span
+        t0..t0+h is ``a[t0 + h] − a[t0]``.
+    """
+    g = ep.pose[0] if prior._needs_glance() else None
+    delta, var = prior.motion(ep.features[:n], ep.action[:n], g)
+    zero = np.zeros(3)
+    return tuple(np.vstack([zero, np.cumsum(a, 0)])
+                 for a in (delta, pose_deltas(ep.pose[:n]), var))
+
+
 def motion_errors(prior: MotionPrior, episodes: Sequence[Episode],
                   horizons: Sequence[int] = (1, 10, 50, 100)) -> dict[str, dict[str, float]]:
     """Integrated motion error from a known start, against the zero-motion baseline.
@@ -297,12 +307,7 @@ def motion_errors(prior: MotionPrior, episodes: Sequence[Episode],
     acc: dict[int, list] = {h: [] for h in horizons}
     for ep in episodes:
         n = trimmed(ep)
-        g = ep.pose[0] if prior._needs_glance() else None
-        delta, var = prior.motion(ep.features[:n], ep.action[:n], g)
-        true = pose_deltas(ep.pose[:n])
-        cd = np.vstack([np.zeros(3), np.cumsum(delta, 0)])
-        ct = np.vstack([np.zeros(3), np.cumsum(true, 0)])
-        cv = np.vstack([np.zeros(3), np.cumsum(var, 0)])
+        cd, ct, cv = running_sums(prior, ep, n)
         for h in horizons:
             if n <= h:
                 continue

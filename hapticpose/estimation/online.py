@@ -25,15 +25,25 @@ __all__ = ["EstimationModels", "FusedFilter", "OnlineCore", "estimate_by_steps"]
 class FusedFilter(Filter):
     """An online estimator made of the learned models' inputs and a backend's array core.
 
-    Subclasses set ``self.models``, ``self.cfg`` (with a ``fusion`` field), ``self.core`` and
-    call `_connect` once they are built.
+    A backend names its ``config_class`` (a dataclass with a ``fusion: FusionConfig`` field) and
+    ``core_class`` (built from that config); one whose core needs more (the particle filter's
+    generator) sets ``models``, ``cfg`` and ``core`` itself and calls `_connect`.
     """
 
     causal = True
+    config_class: type
+    core_class: type
     models: EstimationModels
-    cfg: Any  # the backend's config dataclass; it has a ``fusion: FusionConfig`` field
+    cfg: Any  # an instance of config_class
     core: OnlineCore
     inputs: OnlineModelInputs
+
+    def __init__(self, models: EstimationModels, cfg: Any = None):
+        """Args: models: a trained ``ModelSet``; cfg: settings (default: ``config_class()``)."""
+        self.models = models
+        self.cfg = cfg or self.config_class()
+        self.core = self.core_class(self.cfg)
+        self._connect()
 
     def _connect(self) -> None:
         self.inputs = OnlineModelInputs(self.models, self.cfg.fusion)

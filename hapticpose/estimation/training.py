@@ -56,8 +56,7 @@ class TrainConfig:
         threads: torch threads for training (0: leave torch's default).
         relative_angles: Γ takes the actuator angles relative to the episode's first row
             (q − q_0 + training mean of q_0; MLP / LSTM only): removes the angle baseline that
-            drifts between recording sessions. On cyl30 validation (1-member LSTM, 3 seeds, two
-            splits) it cut position RMSE 13–15% and orientation 20–25%. ``None`` (default):
+            drifts between recording sessions (the README gives the measured gain). ``None``:
             on for the MLP and LSTM, off for the local GP. Prediction then needs the episode's
             first feature row (``start``; the estimators and controllers keep it). The
             Γ-difference motion form is not measured with it (odometry is kept).

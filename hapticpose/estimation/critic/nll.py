@@ -25,15 +25,9 @@ from hapticpose.estimation.observation.base import (
     read_component,
     save_component,
 )
-from hapticpose.estimation.observation.nets import (
-    FitConfig,
-    NetConfig,
-    WindowNet,
-    fit_network,
-    run_batched,
-    seed_torch,
-    to_tensor,
-)
+from hapticpose.estimation.observation.fitting import FitConfig, fit_network, seed_torch
+from hapticpose.estimation.observation.net_eval import run_batched, to_tensor
+from hapticpose.estimation.observation.nets import NetConfig, WindowNet
 from hapticpose.estimation.observation.neural import encode_glance, torch_encode_glance
 from hapticpose.estimation.observation.windows import (
     ModelInputError,

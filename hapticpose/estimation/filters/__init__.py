@@ -3,23 +3,10 @@
 The classes are importable from here, loaded on first use (the backends import gtsam).
 """
 
-from __future__ import annotations
+from hapticpose.estimation.lazy import lazy_exports
 
-import importlib
-from typing import Any
-
-_EXPORTS = {
-    "ParticleFilter": "hapticpose.estimation.filters.particle",
-    "ParticleFilterConfig": "hapticpose.estimation.filters.particle",
-    "ParticleFilterCore": "hapticpose.estimation.filters.particle",
-    "UnscentedKalmanFilter": "hapticpose.estimation.filters.ukf",
-    "UKFConfig": "hapticpose.estimation.filters.ukf",
-    "UKFCore": "hapticpose.estimation.filters.ukf",
-}
-__all__ = list(_EXPORTS)
-
-
-def __getattr__(name: str) -> Any:
-    if name not in _EXPORTS:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    return getattr(importlib.import_module(_EXPORTS[name]), name)
+__getattr__, __all__ = lazy_exports(__name__, {
+    "hapticpose.estimation.filters.particle": ("ParticleFilter", "ParticleFilterConfig",
+                                               "ParticleFilterCore"),
+    "hapticpose.estimation.filters.ukf": ("UnscentedKalmanFilter", "UKFConfig", "UKFCore"),
+})

@@ -33,8 +33,8 @@ class ParticleFilterConfig:
         fusion: shared fusion config (bias process, scales, glance).
         n_particles: number of particles.
         student_nu: degrees of freedom of the Student-t likelihood (``None``: Gaussian). 30
-            keeps a Gaussian core (on cyl30 validation ν = 5 cost 0.15 mm and 0.05 of coverage)
-            while the log-weight of an outlier still grows only logarithmically in its distance.
+            keeps a Gaussian core while the log-weight of an outlier still grows only
+            logarithmically in its distance.
         ess_threshold: resample when ESS < this × N.
         roughening: roughening scale (0 disables).
         collapse_mahalanobis2: a step counts as collapsed when even the closest particle is

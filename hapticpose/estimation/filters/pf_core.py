@@ -7,9 +7,9 @@ the same for every particle); ``log_weights`` (N,). Randomness always comes from
 
 Memory layout: every function accepts any (N, 3) array, and the (N, 3) arrays it makes are
 column-major (Fortran order), as the particle filter keeps its particles and biases. With three
-columns a row-major array makes numpy run its inner loops over 3 values: at N = 2,000 an
-``(N, 3) + (3,)`` took 12.7 µs row-major and 4.9 µs column-major, a row-times-matrix product 13.6 µs
-against 3.5 µs (`rows_times`). The numbers do not depend on the layout.
+columns a row-major array makes numpy run its inner loops over 3 values, so elementwise ops and
+row-times-matrix products (`rows_times`) are faster column-major. The numbers do not depend on the
+layout.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ _TWO_PI = 2.0 * np.pi
 def wrap_fast(angle_rad: np.ndarray) -> np.ndarray:
     """Angles wrapped to [−π, π] by rounding.
 
-    9× faster than the modulo of `wrap_angle` on 2,000 values; ±π may stay ±π, which every use
+    Faster than the modulo of `wrap_angle` on particle arrays; ±π may stay ±π, which every use
     here treats alike.
     """
     angle_rad = np.asarray(angle_rad, dtype=np.float64)
@@ -78,9 +78,9 @@ def _jittered(cov: np.ndarray) -> np.ndarray:
 
 
 # 3 × 3 linear algebra on Python floats. np.linalg's per-call machinery, not the arithmetic, is
-# the cost at 3 × 3: inside a filter step a cholesky + inv pair took ~55 µs, and the step needs
-# two Cholesky factors and three inverses. Same formulas as LAPACK's unblocked routines, so the
-# factors agree with np.linalg's to rounding (tested); other sizes use np.linalg.
+# the cost at 3 × 3, and a filter step needs two Cholesky factors and three inverses. Same
+# formulas as LAPACK's unblocked routines, so the factors agree with np.linalg's to rounding
+# (tested); other sizes use np.linalg.
 def cholesky(A: np.ndarray) -> np.ndarray:
     """Lower Cholesky factor L (L Lᵀ = A) of a symmetric positive-definite (n, n) A.
 
@@ -305,9 +305,8 @@ def effective_sample_size_of_weights(weights: np.ndarray) -> float:
 def systematic_resample(weights: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """Systematic resampling indices, the algorithm of `filterpy.monte_carlo.systematic_resample`.
 
-    filterpy's version walks the cumulative sum in a Python loop (about 1 ms at 2,000 particles)
-    and draws its offset from numpy's global generator; this one draws the single offset from
-    ``rng`` and uses `np.searchsorted`, with identical output for the same offset (tested).
+    filterpy's version walks the cumulative sum in a Python loop and draws its offset from
+    numpy's global generator; this one draws the single offset from ``rng`` and uses `np.searchsorted`, with identical output for the same offset (tested).
 
     Args:
         weights: (N,) normalised weights.

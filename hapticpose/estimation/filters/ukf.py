@@ -159,13 +159,8 @@ class UnscentedKalmanFilter(FusedFilter):
     """Causal UKF baseline with the learned models."""
 
     causal = True
-
-    def __init__(self, models: EstimationModels, cfg: UKFConfig | None = None):
-        """Args: models: a trained ``ModelSet``; cfg: settings."""
-        self.models = models
-        self.cfg = cfg or UKFConfig()
-        self.core = UKFCore(self.cfg)
-        self._connect()
+    config_class = UKFConfig
+    core_class = UKFCore
 
     @classmethod
     def from_models(cls, models: EstimationModels, *, seed: int = 0, **options: Any

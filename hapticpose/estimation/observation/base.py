@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from hapticpose.data.episode import Episode
+from hapticpose.data.episode import Episode, wrap_angle
 from hapticpose.data.features import FeatureSet, feature_set
 from hapticpose.errors import HapticposeError
 from hapticpose.estimation.base import ObservationModel
@@ -59,6 +59,15 @@ class WindowObservationModel(ObservationModel):
     def _fit(self, episodes: list[Episode], validation: list[Episode], seed: int,
              progress: bool) -> None:
         """Backend training."""
+
+    @staticmethod
+    def _targets(pose: np.ndarray, glance: np.ndarray | None) -> np.ndarray:
+        """What Γ learns: the (N, 3) pose, or with a glance the pose relative to it (θ wrapped)."""
+        if glance is None:
+            return pose
+        rel = pose - glance
+        rel[:, 2] = wrap_angle(rel[:, 2])
+        return rel
 
     # --- prediction ---------------------------------------------------------------------------
     @abc.abstractmethod

@@ -79,7 +79,7 @@ def _one_blas_thread():  # noqa: ANN202
     """A context limiting BLAS to one thread.
 
     Its 100 × 100 solves gain nothing from threads, and on a shared machine OpenBLAS's waiting
-    threads made a query 20-40× slower (24 ms vs 0.65 ms).
+    threads slow a query down by an order of magnitude.
     """
     import contextlib
 
@@ -157,13 +157,6 @@ class LocalGPObservationModel(WindowObservationModel):
             x = np.column_stack([x, encode_glance(glance)])
         return x
 
-    def _targets(self, pose: np.ndarray, glance: np.ndarray | None) -> np.ndarray:
-        if glance is None:
-            return pose
-        rel = pose - glance
-        rel[:, 2] = wrap_angle(rel[:, 2])
-        return rel
-
     def _fit(self, episodes: list[Episode], validation: list[Episode], seed: int,
              progress: bool) -> None:
         import warnings
@@ -240,8 +233,7 @@ class LocalGPObservationModel(WindowObservationModel):
     @classmethod
     def _from_state(cls, fs: FeatureSet, window: int, config: dict,
                     arrays: dict[str, np.ndarray]) -> LocalGPObservationModel:
-        # saves from before `glance_input` existed fed the glance to the kernel
-        model = cls(fs, window, LocalGPConfig(**({"glance_input": True} | config["gp"])))
+        model = cls(fs, window, LocalGPConfig(**config["gp"]))
         model.signal_var = float(config["signal_var"])
         model.noise_var = float(config["noise_var"])
         model.length_scale = np.asarray(arrays["length_scale"], np.float64)

@@ -17,6 +17,5 @@ class LSTMObservationModel(NeuralObservationModel):
     default_net = NetConfig(kind="lstm", hidden=(128,), lstm_hidden=64, lstm_layers=1,
                             dropout=0.1)
     default_fit = FitConfig(epochs=40, batch_size=256, lr=3e-3, weight_decay=1e-5, patience=6)
-    #: Three members averaged: measured −5% position RMSE on cyl30 (early stopping on a small
-    #: validation role makes single networks noisy).
+    #: Three members averaged: early stopping on a small validation role makes one network noisy.
     default_members = 3

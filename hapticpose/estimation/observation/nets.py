@@ -16,6 +16,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from hapticpose.estimation.lazy import lazy_exports
+
 
 @dataclass
 class NetConfig:
@@ -326,17 +328,9 @@ class FusedWindowEnsemble(nn.Module):
 
 
 
-def __getattr__(name: str):  # noqa: ANN202 - the old import paths of the split-out names
-    """``from hapticpose.estimation.observation.nets import X`` for names that moved."""
-    import importlib
-
-    home = _MOVED.get(name)
-    if home is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    return getattr(importlib.import_module(home), name)
-
-
-_MOVED = {name: "hapticpose.estimation.observation.net_eval"
-          for name in ("BF16_CHUNK", "numpy_buffers", "run_batched", "to_tensor")}
-_MOVED |= {name: "hapticpose.estimation.observation.fitting"
-           for name in ("FitConfig", "fit_network", "seed_torch")}
+# names that moved to the sibling modules, still importable from here
+__getattr__, _ = lazy_exports(__name__, {
+    "hapticpose.estimation.observation.net_eval": ("BF16_CHUNK", "numpy_buffers", "run_batched",
+                                                   "to_tensor"),
+    "hapticpose.estimation.observation.fitting": ("FitConfig", "fit_network", "seed_torch"),
+})

@@ -12,16 +12,9 @@ from torch import nn
 from hapticpose.data.episode import Episode, wrap_angle
 from hapticpose.data.features import FeatureSet
 from hapticpose.estimation.observation.base import WindowObservationModel
-from hapticpose.estimation.observation.nets import (
-    EnsembleNet,
-    FitConfig,
-    NetConfig,
-    WindowNet,
-    fit_network,
-    run_batched,
-    seed_torch,
-    to_tensor,
-)
+from hapticpose.estimation.observation.fitting import FitConfig, fit_network, seed_torch
+from hapticpose.estimation.observation.net_eval import run_batched, to_tensor
+from hapticpose.estimation.observation.nets import EnsembleNet, NetConfig, WindowNet
 from hapticpose.estimation.observation.windows import (
     ModelInputError,
     PoseCoder,
@@ -130,14 +123,6 @@ class NeuralObservationModel(WindowObservationModel):
             raise ModelInputError(f"start must have shape ({windows.shape[0]}, 6), got "
                                   f"{tuple(start.shape)}")
         return relative_to_start(windows, start, self.start_relative, self.start_base)
-
-    # --- targets ------------------------------------------------------------------------------
-    def _targets(self, pose: np.ndarray, glance: np.ndarray | None) -> np.ndarray:
-        if glance is None:
-            return pose
-        rel = pose - glance
-        rel[:, 2] = wrap_angle(rel[:, 2])
-        return rel
 
     def _build(self, windows: np.ndarray, target_pose: np.ndarray, glance: np.ndarray | None
                ) -> None:
@@ -280,18 +265,14 @@ class NeuralObservationModel(WindowObservationModel):
     @classmethod
     def _from_state(cls, fs: FeatureSet, window: int, config: dict,
                     arrays: dict[str, np.ndarray]) -> NeuralObservationModel:
-        members = int(config.get("members", 1))
-        # Saved before the start-relative option: no "start_relative" (raw inputs).
+        members = int(config["members"])
+        # no "start_relative": a Γ on the raw inputs
         model = cls(fs, window, NetConfig.from_json(config["net"]),
                     FitConfig.from_json(config["fit"]),
                     members=members, start_relative=config.get("start_relative", ()))
         if model.needs_start:
             model.start_base = np.asarray(arrays["start_base"], np.float64)
         model.coder = PoseCoder.from_arrays(arrays, "coder.")
-        if "members" not in config:
-            # Saved before ensembles: one bare WindowNet under "net.".
-            arrays = {("net.members.0." + k[4:] if k.startswith("net.") else k): v
-                      for k, v in arrays.items()}
         p = "net.members.0."
         extra_mean = arrays.get(p + "extra_mean")
         has_extra = extra_mean is not None and extra_mean.size > 0

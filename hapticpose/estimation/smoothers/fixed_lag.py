@@ -171,13 +171,8 @@ class FixedLagSmoother(FusedFilter):
     """Causal fixed-lag smoother with the learned models (``step`` per incoming sample)."""
 
     causal = True
-
-    def __init__(self, models: EstimationModels, cfg: FixedLagConfig | None = None):
-        """Args: models: a trained ``ModelSet``; cfg: settings."""
-        self.models = models
-        self.cfg = cfg or FixedLagConfig()
-        self.core = FixedLagCore(self.cfg)
-        self._connect()
+    config_class = FixedLagConfig
+    core_class = FixedLagCore
 
     @classmethod
     def from_models(cls, models: EstimationModels, *, seed: int = 0, lag_s: float = 1.0,

@@ -51,8 +51,8 @@ def fit_rbf_kernel(x: np.ndarray, y: np.ndarray, max_iter: int = 60
                    ) -> tuple[float, np.ndarray, float]:
     """Maximise the GP marginal likelihood of an RBF-ARD + white kernel shared by all outputs.
 
-    Torch autograd + L-BFGS over log-parameters in float64 (scikit-learn's multi-output
-    gradient is about 30× slower here). Bounds as in the observation GP: signal variance
+    Torch autograd + L-BFGS over log-parameters in float64 (much faster than scikit-learn's
+    multi-output gradient). Bounds as in the observation GP: signal variance
     [1e-2, 1e2], length scales [1e-2, 1e3], noise [1e-4, 1e1] (clamped).
 
     Args:
@@ -143,7 +143,7 @@ class GPTransition(TransitionModel):
             x[hyper], y[hyper], self.config.max_iter)
         sup = rng.choice(n, size=min(self.config.support_rows, n), replace=False)
         # torch (its thread setting) for the factorisation: numpy's BLAS threads oversubscribe a
-        # shared 2-core machine badly (a 400² Cholesky took 2.4 s there).
+        # shared machine badly.
         xs = torch.as_tensor(x[sup] / self.length_scale, dtype=torch.float64)
         sq = (xs * xs).sum(1)
         kmat = self.signal_var * torch.exp(-0.5 * (sq[:, None] + sq[None] - 2 * xs @ xs.T)
