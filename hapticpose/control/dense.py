@@ -4,8 +4,9 @@ A rollout calls the transition ensemble H times on m = 1,000 rows. At that size,
 on AMX, the matmuls are cheap and what costs is the memory traffic around them (a separate ReLU
 pass, dtype conversions, transposes for batched member matmuls). `DenseLayer` keeps activations
 in the working dtype from the first layer to the last and, for bf16, runs
-``torch.ops.mkldnn._linear_pointwise`` (the op torch's own inductor emits for CPU linear + ReLU) on a weight reordered once into oneDNN's blocked layout. Where that op is missing
-(another torch build) it falls back to ``addmm`` + ``relu_`` with the same numbers.
+``torch.ops.mkldnn._linear_pointwise`` (the op torch's own inductor emits for CPU linear + ReLU)
+on a weight reordered once into oneDNN's blocked layout. Where that op is missing (another torch
+build) it falls back to ``addmm`` + ``relu_`` with the same numbers.
 
 Shapes: ``x (B, in) → (B, out)``; weights are given as ``(in, out)``.
 """

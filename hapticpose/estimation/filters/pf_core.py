@@ -306,7 +306,8 @@ def systematic_resample(weights: np.ndarray, rng: np.random.Generator) -> np.nda
     """Systematic resampling indices, the algorithm of `filterpy.monte_carlo.systematic_resample`.
 
     filterpy's version walks the cumulative sum in a Python loop and draws its offset from
-    numpy's global generator; this one draws the single offset from ``rng`` and uses `np.searchsorted`, with identical output for the same offset (tested).
+    numpy's global generator; this one draws the single offset from ``rng`` and uses
+    `np.searchsorted`, with identical output for the same offset (tested).
 
     Args:
         weights: (N,) normalised weights.
