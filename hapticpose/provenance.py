@@ -74,9 +74,9 @@ def provenance() -> dict[str, Any]:
     """What this process runs on, as a JSON-able dict (a fresh copy per call).
 
     Keys: ``versions`` {hapticpose, numpy, torch, gtsam, scipy}, ``commit``, ``python``,
-    ``platform``, ``cpu`` {model, machine, cores, features}. ``commit`` is the git HEAD of the source the package runs from (suffixed ``+dirty`` when
-    tracked files are modified), or None outside a checkout; a version is None when that package
-    is not installed.
+    ``platform``, ``cpu`` {model, machine, cores, features}. ``commit`` is the git HEAD of the
+    source the package runs from (suffixed ``+dirty`` when tracked files are modified), or None
+    outside a checkout; a version is None when that package is not installed.
     """
     import copy
 

@@ -1,4 +1,4 @@
-"""The public API: light `import hapticpose`, the names it exports, the README snippet, provenance."""
+"""The public API: light `import hapticpose`, exported names, the README snippet, provenance."""
 
 from __future__ import annotations
 
