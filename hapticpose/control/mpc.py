@@ -41,35 +41,49 @@ class Proposal:
 
 
 @dataclass(frozen=True)
-class MPCConfig:
-    """Random-shooting MPC settings.
+class SamplingConfig:
+    """What every sampling MPC is set with (`MPCConfig`, `MPCCovConfig` add their own).
 
     Attributes:
         samples: m, action sequences per step.
         horizon: H, steps per sequence.
-        w1: weight of the squared goal distance.
-        w2: weight of the critic's expected squared error.
-        goal_epsilon_mm: the reach ends when the believed position is this close to the goal.
-        correct_bias: shift Γ predictions by (belief mean − Γ now); False gives the paper's raw Γ.
         gamma: ``exact`` runs Γ's network on all m × H predicted windows; ``linear`` uses its
-            first-order expansion about the current window (`rollout.linearize_observe`), re-taken
-            every control step — far cheaper for an LSTM Γ. The critic is exact either way.
+            first-order expansion about the current window (`linearize.linearize_observe`),
+            re-taken every control step — far cheaper for an LSTM Γ. The critic is exact either
+            way.
         seed: seed of the action sampler.
     """
 
     samples: int = 1000
     horizon: int = 10
+    gamma: str = "exact"
+    seed: int = 0
+
+    #: the fewest samples the controller works with
+    min_samples = 1
+
+    def __post_init__(self) -> None:
+        if self.samples < self.min_samples or self.horizon < 1:
+            raise ValueError(f"{type(self).__name__}: samples must be ≥ {self.min_samples} and "
+                             f"horizon ≥ 1")
+        check_gamma(self.gamma)
+
+
+@dataclass(frozen=True)
+class MPCConfig(SamplingConfig):
+    """Random-shooting MPC settings (and those of `SamplingConfig`).
+
+    Attributes:
+        w1: weight of the squared goal distance.
+        w2: weight of the critic's expected squared error.
+        goal_epsilon_mm: the reach ends when the believed position is this close to the goal.
+        correct_bias: shift Γ predictions by (belief mean − Γ now); False gives the paper's raw Γ.
+    """
+
     w1: float = 1.0
     w2: float = 0.0
     goal_epsilon_mm: float = 2.0
     correct_bias: bool = True
-    gamma: str = "exact"
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        if self.samples < 1 or self.horizon < 1:
-            raise ValueError("MPCConfig: samples and horizon must be ≥ 1")
-        check_gamma(self.gamma)
 
 
 GAMMA_MODES = ("exact", "linear")

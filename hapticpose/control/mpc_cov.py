@@ -23,18 +23,16 @@ import numpy as np
 import torch
 
 from hapticpose.control.costs import ExpectedPositionCost, region95_inside, region95_radius_mm
-from hapticpose.control.mpc import ModelPredictiveController, Proposal, check_gamma
+from hapticpose.control.mpc import ModelPredictiveController, Proposal, SamplingConfig
 from hapticpose.control.linearize import observe_jacobian
 from hapticpose.control.rollout import RolloutModel, rollout
 
 
 @dataclass(frozen=True)
-class MPCCovConfig:
-    """MPC-cov (MPPI) settings.
+class MPCCovConfig(SamplingConfig):
+    """MPC-cov (MPPI) settings (and those of `SamplingConfig`).
 
     Attributes:
-        samples: m sequences per step.
-        horizon: H.
         noise_fraction: std of the MPPI perturbation as a fraction of the action range.
         explore_fraction: share of the m samples drawn uniformly within the bounds.
         temperature: λ as a fraction of (median − min) of the step's costs.
@@ -48,12 +46,8 @@ class MPCCovConfig:
             has not shrunk for ``patience`` steps (an estimator that can never be that sure would
             otherwise keep pushing the object until the step budget runs out).
         patience: steps, see ``stop_mean_mm``.
-        gamma: ``exact`` or ``linear`` Γ on the predicted windows (see `MPCConfig.gamma`).
-        seed: sampler seed.
     """
 
-    samples: int = 1000
-    horizon: int = 10
     noise_fraction: float = 0.3
     explore_fraction: float = 0.1
     temperature: float = 0.1
@@ -63,15 +57,13 @@ class MPCCovConfig:
     use_transition_var: bool = True
     stop_mean_mm: float = 1.0
     patience: int = 10
-    gamma: str = "exact"
-    seed: int = 0
+
+    min_samples = 3
 
     def __post_init__(self) -> None:
-        if self.samples < 3 or self.horizon < 1:
-            raise ValueError("MPCCovConfig: samples must be ≥ 3 and horizon ≥ 1")
+        super().__post_init__()
         if not 0.0 <= self.explore_fraction <= 1.0:
             raise ValueError("MPCCovConfig: explore_fraction must be in [0, 1]")
-        check_gamma(self.gamma)
 
 
 class CovarianceAwareMPC(ModelPredictiveController):

@@ -12,6 +12,8 @@ import time
 import tty
 from pathlib import Path
 
+from hapticpose.drivers.threads import start_daemon, stop_daemon
+
 
 class PtyDevice(abc.ABC):
     """Runs ``on_bytes``/``on_tick`` in a thread against the master side of a pty.
@@ -98,18 +100,13 @@ class PtyDevice(abc.ABC):
     # ------------------------------------------------------------------ thread
     def start(self) -> PtyDevice:
         """Start the emulator thread; returns self."""
-        if self._thread is None:
-            self._thread = threading.Thread(target=self._run, name=type(self).__name__,
-                                            daemon=True)
-            self._thread.start()
+        self._thread = start_daemon(self._thread, self._run, type(self).__name__)
         return self
 
     def stop(self) -> None:
         """Stop the thread, close the pty and remove the symlink (safe to call twice)."""
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
-            self._thread = None
+        stop_daemon(self._stop, self._thread)
+        self._thread = None
         self.disconnect()
         with contextlib.suppress(FileNotFoundError):
             os.unlink(self.path)

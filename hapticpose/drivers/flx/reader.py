@@ -24,6 +24,7 @@ from hapticpose.drivers.flx.protocol import (
     FlxStatus,
     parse_line,
 )
+from hapticpose.drivers.threads import start_daemon, stop_daemon
 
 
 class FlxStaleError(FlxError):
@@ -154,16 +155,13 @@ class FlxReader:
         if not self._open():
             raise FlxPortError(f"cannot open FlX sensor port {self.config.port}")
         self._stop.clear()
-        self._thread = threading.Thread(target=self._run, name="FlxReader", daemon=True)
-        self._thread.start()
+        self._thread = start_daemon(None, self._run, "FlxReader")
         return self
 
     def stop(self) -> None:
         """Stop the thread and close the port (safe to call twice)."""
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
-            self._thread = None
+        stop_daemon(self._stop, self._thread)
+        self._thread = None
         self._close()
 
     def __enter__(self) -> FlxReader:
