@@ -31,7 +31,6 @@ class ModelSetRolloutModel(RolloutModel):
         self.window = int(models.window)
         self.history = int(models.history)
         self.uses_glance = bool(models.feature_set.glance)
-        self._has_std = callable(getattr(models, "torch_transition_std", None))
         self.bf16 = bool(bf16)
         dtype = torch.bfloat16 if self.bf16 else torch.float32
         self.fused = FusedDeltaEnsemble.try_build(
@@ -74,8 +73,6 @@ class ModelSetRolloutModel(RolloutModel):
 
     def transition_var(self, history: torch.Tensor, action: torch.Tensor) -> torch.Tensor | None:
         """See `RolloutModel.transition_var`."""
-        if not self._has_std:
-            return None
         with self._autocast():
             std = self.models.torch_transition_std(history, action)
         return None if std is None else std.float() ** 2

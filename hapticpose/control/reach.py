@@ -200,7 +200,7 @@ def reach(cfg: ReachConfig, progress: bool = True) -> tuple[dict, list[ReachOutc
     torch.set_num_threads(cfg.threads)
     models = ModelSet.load(cfg.models)
     model = ModelSetRolloutModel(models, bf16=cfg.bf16)
-    episodes, source = workspace_episodes(cfg, getattr(models, "manifest", {}) or {})
+    episodes, source = workspace_episodes(cfg, models.manifest)
     sampler = GoalSampler.from_episodes(episodes)
     initial = np.mean([ep.features[0] for ep in episodes], axis=0)
     signs = servo_signs(episodes)
@@ -210,7 +210,7 @@ def reach(cfg: ReachConfig, progress: bool = True) -> tuple[dict, list[ReachOutc
         estimator = EstimatorProcess(cfg.models, cfg.estimator, seed=cfg.seed)
     else:
         estimator = make_estimator(cfg.estimator, models, seed=cfg.seed)
-    use_glance = bool(getattr(models.feature_set, "glance", False))
+    use_glance = bool(models.feature_set.glance)
 
     def make_hand(i: int) -> Hand:
         return SimHand(cfg.object_name, seed=cfg.seed * 1000 + i)

@@ -16,6 +16,7 @@ from hapticpose.data.features import FeatureSet
 if TYPE_CHECKING:
     import torch
 
+    from hapticpose.estimation.base import Critic, TransitionModel
     from hapticpose.estimation.observation.base import WindowObservationModel
 
 
@@ -54,8 +55,8 @@ class ControlModels(Protocol):
     window: int
     history: int
     observation: WindowObservationModel
-    critic: Any
-    transition: Any
+    critic: Critic
+    transition: TransitionModel
 
     def torch_transition(self, history: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """(B, k+1, 6), (B, 2) → (B, 6) mean feature change."""
