@@ -20,13 +20,16 @@ class FakeModels:
     """A ModelSet stand-in whose 'learned' models are exact functions of the features.
 
     features[:, 0:3] carry the measurement z_t, features[:, 3:6] a cumulative odometry whose
-    differences are the motion prior. Same API as `hapticpose.estimation.models.ModelSet`.
+    differences are the motion prior. The estimators' view of a model set
+    (`hapticpose.estimation.contracts.EstimationModels`).
     """
 
     window = 5
     history = 2
     feature_set = feature_set(7)
     manifest: dict = {}
+    calibration = None
+    envelope = None
 
     def __init__(self, R: np.ndarray, Q: np.ndarray):
         self.R = np.asarray(R, dtype=np.float64)
@@ -39,7 +42,7 @@ class FakeModels:
         d = np.diff(features[:, 3:], axis=0)
         return d, np.repeat(self.Q[None], len(d), axis=0)
 
-    def measure_window(self, window, glance=None):
+    def measure_window(self, window, glance=None, start=None):
         assert window.shape == (self.window, 6)
         return np.array(window[-1, :3]), self.R.copy()
 
