@@ -18,14 +18,9 @@ import torch
 
 from hapticpose.control.base import Controller
 from hapticpose.control.costs import ShootingCost, support_penalty
-from hapticpose.control.rollout import (
-    FeatureBuffer,
-    GammaLinearization,
-    RolloutModel,
-    RolloutResult,
-    linearize_observe,
-    rollout,
-)
+from hapticpose.control.feature_buffer import FeatureBuffer
+from hapticpose.control.linearize import GammaLinearization, linearize_observe
+from hapticpose.control.rollout import RolloutModel, RolloutResult, rollout
 
 
 @dataclass(frozen=True)
@@ -35,46 +30,60 @@ class Proposal:
     Attributes:
         buffer: (L, 6) the feature history they start from.
         actions: (m, H, 2) the sequences.
-        gamma: Γ's linearisation about the current window (``None`` for exact Γ).
+        linear_gamma: Γ's linearisation about the current window (``None`` for exact Γ).
         result: their `RolloutResult`.
     """
 
     buffer: torch.Tensor
     actions: torch.Tensor
-    gamma: GammaLinearization | None
+    linear_gamma: GammaLinearization | None
     result: RolloutResult
 
 
 @dataclass(frozen=True)
-class MPCConfig:
-    """Random-shooting MPC settings.
+class SamplingConfig:
+    """What every sampling MPC is set with (`MPCConfig`, `MPCCovConfig` add their own).
 
     Attributes:
         samples: m, action sequences per step.
         horizon: H, steps per sequence.
-        w1: weight of the squared goal distance.
-        w2: weight of the critic's expected squared error.
-        goal_epsilon_mm: the reach ends when the believed position is this close to the goal.
-        correct_bias: shift Γ predictions by (belief mean − Γ now); False gives the paper's raw Γ.
         gamma: ``exact`` runs Γ's network on all m × H predicted windows; ``linear`` uses its
-            first-order expansion about the current window (`rollout.linearize_observe`), re-taken
-            every control step — ~100× cheaper for an LSTM Γ. The critic is exact either way.
+            first-order expansion about the current window (`linearize.linearize_observe`),
+            re-taken every control step — far cheaper for an LSTM Γ. The critic is exact either
+            way.
         seed: seed of the action sampler.
     """
 
     samples: int = 1000
     horizon: int = 10
+    gamma: str = "exact"
+    seed: int = 0
+
+    #: the fewest samples the controller works with
+    min_samples = 1
+
+    def __post_init__(self) -> None:
+        if self.samples < self.min_samples or self.horizon < 1:
+            raise ValueError(f"{type(self).__name__}: samples must be ≥ {self.min_samples} and "
+                             f"horizon ≥ 1")
+        check_gamma(self.gamma)
+
+
+@dataclass(frozen=True)
+class MPCConfig(SamplingConfig):
+    """Random-shooting MPC settings (and those of `SamplingConfig`).
+
+    Attributes:
+        w1: weight of the squared goal distance.
+        w2: weight of the critic's expected squared error.
+        goal_epsilon_mm: the reach ends when the believed position is this close to the goal.
+        correct_bias: shift Γ predictions by (belief mean − Γ now); False gives the paper's raw Γ.
+    """
+
     w1: float = 1.0
     w2: float = 0.0
     goal_epsilon_mm: float = 2.0
     correct_bias: bool = True
-    gamma: str = "exact"
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        if self.samples < 1 or self.horizon < 1:
-            raise ValueError("MPCConfig: samples and horizon must be ≥ 1")
-        check_gamma(self.gamma)
 
 
 GAMMA_MODES = ("exact", "linear")
@@ -185,16 +194,24 @@ class ModelPredictiveController(Controller):
         return linearize_observe(self.model, buffer, self.glance) if mode == "linear" else None
 
     def position_shift(self, buffer: torch.Tensor, mean: np.ndarray, correct: bool,
-                       gamma: GammaLinearization | None = None) -> torch.Tensor:
+                       linear_gamma: GammaLinearization | None = None) -> torch.Tensor:
         """(2,) added to Γ's predicted positions so that Γ(now) + shift = the belief mean."""
         if not correct:
             return torch.zeros(2)
-        if gamma is not None:
-            return torch.as_tensor(np.asarray(mean[:2], dtype=np.float32)) - gamma.pose[:2]
+        if linear_gamma is not None:
+            return torch.as_tensor(np.asarray(mean[:2], dtype=np.float32)) - \
+                linear_gamma.pose[:2]
         with torch.inference_mode():
             g = None if self.glance is None else self.glance.reshape(1, 3)
             now = self.model.observe(buffer[-self.model.window:].unsqueeze(0), g)[0, :2]
         return torch.as_tensor(np.asarray(mean[:2], dtype=np.float32)) - now
+
+    def keep_best(self, position: torch.Tensor, costs: torch.Tensor) -> torch.Tensor:
+        """Note the cheapest sequence's (H, 2) positions and cost (for plots); returns ``costs``."""
+        best = int(torch.argmin(costs))
+        self.last_plan = position[best].numpy().astype(np.float64)
+        self.last_cost = float(costs[best])
+        return costs
 
     @staticmethod
     def check_belief(features: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> None:
@@ -207,11 +224,8 @@ class ModelPredictiveController(Controller):
 class RandomShootingMPC(ModelPredictiveController):
     """The paper's MPC (``MPC_PLAIN``) and MPC-Critic (``MPC_CRITIC``).
 
-    Args:
-        model: the learned models.
-        cfg: `MPCConfig` (weights, m, H, ε).
-        action_low: (2,) hand action bound.
-        action_high: (2,) hand action bound.
+    ``cfg`` is an `MPCConfig` (weights, m, H, ε); the other arguments are those of
+    `ModelPredictiveController`.
     """
 
     def __init__(self, model: RolloutModel, cfg: MPCConfig, action_low: np.ndarray,
@@ -225,19 +239,17 @@ class RandomShootingMPC(ModelPredictiveController):
         actions = self.uniform_actions(self.cfg.samples, self.cfg.horizon)
         lin = self.linearize(buffer, self.cfg.gamma)
         res = rollout(self.model, buffer, actions, self.glance, with_critic=self.cost.uses_critic,
-                      gamma=lin)
+                      linear_gamma=lin)
         return Proposal(buffer, actions, lin, res)
 
     def plan(self, proposal: Proposal, mean: np.ndarray) -> torch.Tensor:
         """Score a proposal against the belief mean; returns the (m,) costs."""
         res = proposal.result
-        shift = self.position_shift(proposal.buffer, mean, self.cfg.correct_bias, proposal.gamma)
+        shift = self.position_shift(proposal.buffer, mean, self.cfg.correct_bias,
+                                    proposal.linear_gamma)
         position = res.pose[..., :2] + shift
         costs = self.cost(position, res.sigma, self.goal) + self.band_cost(res.features)
-        best = int(torch.argmin(costs))
-        self.last_plan = position[best].numpy().astype(np.float64)
-        self.last_cost = float(costs[best])
-        return costs
+        return self.keep_best(position, costs)
 
     def act(self, features: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
         """See `Controller.act`."""

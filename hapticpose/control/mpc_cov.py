@@ -23,38 +23,31 @@ import numpy as np
 import torch
 
 from hapticpose.control.costs import ExpectedPositionCost, region95_inside, region95_radius_mm
-from hapticpose.control.mpc import ModelPredictiveController, Proposal, check_gamma
-from hapticpose.control.rollout import RolloutModel, observe_jacobian, rollout
+from hapticpose.control.mpc import ModelPredictiveController, Proposal, SamplingConfig
+from hapticpose.control.linearize import observe_jacobian
+from hapticpose.control.rollout import RolloutModel, rollout
 
 
 @dataclass(frozen=True)
-class MPCCovConfig:
-    """MPC-cov (MPPI) settings.
+class MPCCovConfig(SamplingConfig):
+    """MPC-cov (MPPI) settings (and those of `SamplingConfig`).
 
     Attributes:
-        samples: m sequences per step.
-        horizon: H.
         noise_fraction: std of the MPPI perturbation as a fraction of the action range.
         explore_fraction: share of the m samples drawn uniformly within the bounds.
         temperature: λ as a fraction of (median − min) of the step's costs.
         tolerance_mm: goal radius the 95% region must fit in (the 4 mm success criterion).
         region_margin_mm: the region must fit in ``tolerance_mm − region_margin_mm`` (a margin
-            for the estimator's own miscalibration; 0 = exactly the criterion). 1 mm: chosen on
-            seed-1 goals of sim cyl30 (feature set 9), where with 0 the reach stopped with the
-            belief 2 mm from the goal and the truth at 2.5–4.3 mm (88% → 90%, goal error
-            3.1 → 2.5 mm); the reported seed-0 figures were not used to choose it.
+            for the estimator's own miscalibration; 0 = exactly the criterion). The default 1 mm
+            was chosen on goals other than those of the reported figures.
         use_critic: fuse the critic's R_τ into Σ_τ.
         use_transition_var: add the transition model's variance (through Γ's Jacobian).
         stop_mean_mm: the reach also ends once the mean is this close AND the 95% region radius
             has not shrunk for ``patience`` steps (an estimator that can never be that sure would
             otherwise keep pushing the object until the step budget runs out).
         patience: steps, see ``stop_mean_mm``.
-        gamma: ``exact`` or ``linear`` Γ on the predicted windows (see `MPCConfig.gamma`).
-        seed: sampler seed.
     """
 
-    samples: int = 1000
-    horizon: int = 10
     noise_fraction: float = 0.3
     explore_fraction: float = 0.1
     temperature: float = 0.1
@@ -64,25 +57,19 @@ class MPCCovConfig:
     use_transition_var: bool = True
     stop_mean_mm: float = 1.0
     patience: int = 10
-    gamma: str = "exact"
-    seed: int = 0
+
+    min_samples = 3
 
     def __post_init__(self) -> None:
-        if self.samples < 3 or self.horizon < 1:
-            raise ValueError("MPCCovConfig: samples must be ≥ 3 and horizon ≥ 1")
+        super().__post_init__()
         if not 0.0 <= self.explore_fraction <= 1.0:
             raise ValueError("MPCCovConfig: explore_fraction must be in [0, 1]")
-        check_gamma(self.gamma)
 
 
 class CovarianceAwareMPC(ModelPredictiveController):
     """MPC-cov: MPPI on the expected cost, stopping on the 95% region.
 
-    Args:
-        model: the learned models.
-        cfg: `MPCCovConfig`.
-        action_low: (2,) hand action bound.
-        action_high: (2,) hand action bound.
+    ``cfg`` is an `MPCCovConfig`; the other arguments are those of `ModelPredictiveController`.
     """
 
     def __init__(self, model: RolloutModel, cfg: MPCCovConfig, action_low: np.ndarray,
@@ -120,12 +107,12 @@ class CovarianceAwareMPC(ModelPredictiveController):
         """Given (m, H, 2) sequences rolled out from the (L, 6) ``buffer``."""
         lin = self.linearize(buffer, self.cfg.gamma)
         res = rollout(self.model, buffer, actions, self.glance, with_critic=self.cfg.use_critic,
-                      with_var=self.cfg.use_transition_var, gamma=lin)
+                      with_var=self.cfg.use_transition_var, linear_gamma=lin)
         return Proposal(buffer, actions, lin, res)
 
     def score(self, proposal: Proposal, mean: np.ndarray, cov: np.ndarray) -> torch.Tensor:
         """(m,) expected cost of each sequence of ``proposal`` under the belief."""
-        buffer, actions, lin, res = (proposal.buffer, proposal.actions, proposal.gamma,
+        buffer, actions, lin, res = (proposal.buffer, proposal.actions, proposal.linear_gamma,
                                      proposal.result)
         position = res.pose[..., :2] + self.position_shift(buffer, mean, True, lin)
         m, h = actions.shape[:2]
@@ -138,16 +125,13 @@ class CovarianceAwareMPC(ModelPredictiveController):
             jac = (observe_jacobian(self.model, buffer, self.glance) if lin is None
                    else lin.newest_row)[:2]                                    # (2, 6)
             # J diag(v) Jᵀ for every (m, H) as one (3, 6) × (6, m·H) product, row (i, k) holding
-            # J_i ∘ J_k (the einsum form took 0.9 ms at m·H = 10,000).
+            # J_i ∘ J_k (cheaper than the einsum form).
             outer = torch.stack([jac[0] * jac[0], jac[0] * jac[1], jac[1] * jac[1]])  # (3, 6)
             prior = torch.addmm(belief[:, None], outer, res.feature_var.reshape(m * h, 6).T
                                 ).reshape(3, m, h)
         costs = self.cost.from_entries(position, prior, res.sigma, self.goal) + \
             self.band_cost(res.features)
-        best = int(torch.argmin(costs))
-        self.last_plan = position[best].numpy().astype(np.float64)
-        self.last_cost = float(costs[best])
-        return costs
+        return self.keep_best(position, costs)
 
     def act(self, features: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
         """See `Controller.act`."""

@@ -2,7 +2,7 @@
 
 `reach(cfg)` loads the model set, builds the online estimator and the controller, samples goals
 from the workspace data (see `hapticpose.control.runner`), runs the reaches on `SimHand` and
-returns DESIGN §8's JSON summary (and the per-reach outcomes for plots).
+returns the JSON summary of docs/formats.md (and the per-reach outcomes for plots).
 """
 
 from __future__ import annotations
@@ -17,11 +17,12 @@ import numpy as np
 
 from hapticpose.control.base import Controller
 from hapticpose.control.haptic_servo import HapticServo, ServoConfig, servo_signs
+from hapticpose.control.modelset_rollout import ModelSetRolloutModel
 from hapticpose.control.mpc import MPCConfig, RandomShootingMPC
 from hapticpose.control.mpc_cov import CovarianceAwareMPC, MPCCovConfig
 from hapticpose.control.names import CONTROLLERS
 from hapticpose.control.open_loop import OpenLoop
-from hapticpose.control.rollout import ModelSetRolloutModel, RolloutModel
+from hapticpose.control.rollout import RolloutModel
 from hapticpose.control.runner import (
     GoalSampler,
     ReachError,
@@ -32,6 +33,7 @@ from hapticpose.control.runner import (
 from hapticpose.control.visual import VisualMPC, VisualServo
 from hapticpose.data.episode import Episode
 from hapticpose.drivers.base import Hand
+from hapticpose.provenance import provenance
 
 
 @dataclass(frozen=True)
@@ -64,10 +66,9 @@ class ReachConfig:
         region_margin_mm: MPC-cov stops when the 95% region fits in tolerance − this.
         estimator_process: run the estimator in a child process (`EstimatorProcess`), so that
             its update overlaps the controller's rollout (`Controller.prepare`).
-        threads: torch threads for the rollouts. 2 on the 2-core machine made an MPC-cov step
-            ~0.8× as long when nothing else ran (`benchmarks/mpc.py --threads 2`), but ~15×
-            as long while another job kept the second core busy (each parallel section waits
-            for a descheduled thread), so the default stays 1.
+        threads: torch threads for the rollouts. More helps only on otherwise idle cores: a busy
+            core makes each parallel section wait for a descheduled thread, so the default is 1
+            (`benchmarks/mpc.py --threads 2` measures it).
     """
 
     models: Path
@@ -199,7 +200,7 @@ def reach(cfg: ReachConfig, progress: bool = True) -> tuple[dict, list[ReachOutc
     torch.set_num_threads(cfg.threads)
     models = ModelSet.load(cfg.models)
     model = ModelSetRolloutModel(models, bf16=cfg.bf16)
-    episodes, source = workspace_episodes(cfg, getattr(models, "manifest", {}) or {})
+    episodes, source = workspace_episodes(cfg, models.manifest)
     sampler = GoalSampler.from_episodes(episodes)
     initial = np.mean([ep.features[0] for ep in episodes], axis=0)
     signs = servo_signs(episodes)
@@ -209,7 +210,7 @@ def reach(cfg: ReachConfig, progress: bool = True) -> tuple[dict, list[ReachOutc
         estimator = EstimatorProcess(cfg.models, cfg.estimator, seed=cfg.seed)
     else:
         estimator = make_estimator(cfg.estimator, models, seed=cfg.seed)
-    use_glance = bool(getattr(models.feature_set, "glance", False))
+    use_glance = bool(models.feature_set.glance)
 
     def make_hand(i: int) -> Hand:
         return SimHand(cfg.object_name, seed=cfg.seed * 1000 + i)
@@ -252,7 +253,7 @@ def reach(cfg: ReachConfig, progress: bool = True) -> tuple[dict, list[ReachOutc
                     "servo_signs": list(signs),
                     "load_band": ([band[0][2:4].tolist(), band[1][2:4].tolist()]
                                   if cfg.controller in cfg.band_controllers else None),
-                    "wall_s": time.perf_counter() - t0})
+                    "wall_s": time.perf_counter() - t0, "provenance": provenance()})
     return summary, outcomes
 
 

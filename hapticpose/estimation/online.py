@@ -1,7 +1,7 @@
 """What every online estimator shares: the learned models in, one fused pose per sample out.
 
-A backend (particle filter, UKF, fixed-lag smoother) supplies a *core*, a pure state machine
-``core.reset(glance)`` / ``core.step(z, R, delta, Q, gap) -> (mean (3,), cov (3, 3))`` on arrays,
+A backend (particle filter, UKF, fixed-lag smoother) supplies a *core* (`OnlineCore`), a pure
+state machine ``core.reset(glance)`` / ``core.step(z, R, delta, Q, gap) -> (mean, cov)`` on arrays,
 and this class feeds it from the learned models: per sample for a control loop (`step`), or in
 one causal model batch for a logged episode (`estimate`, the same estimates, faster).
 """
@@ -14,23 +14,36 @@ from typing import Any
 import numpy as np
 
 from hapticpose.data.episode import Episode
-from hapticpose.estimation.base import Filter
+from hapticpose.estimation.base import Filter, OnlineCore
+from hapticpose.estimation.contracts import EstimationModels
 from hapticpose.estimation.fusion import OnlineModelInputs, model_arrays, run_causal
 from hapticpose.estimation.trajectory import Trajectory
+
+__all__ = ["EstimationModels", "FusedFilter", "OnlineCore", "estimate_by_steps"]
 
 
 class FusedFilter(Filter):
     """An online estimator made of the learned models' inputs and a backend's array core.
 
-    Subclasses set ``self.models``, ``self.cfg`` (with a ``fusion`` field), ``self.core`` and
-    call `_connect` once they are built.
+    A backend names its ``config_class`` (a dataclass with a ``fusion: FusionConfig`` field) and
+    ``core_class`` (built from that config); one whose core needs more (the particle filter's
+    generator) sets ``models``, ``cfg`` and ``core`` itself and calls `_connect`.
     """
 
     causal = True
-    models: Any
-    cfg: Any
-    core: Any
+    config_class: type
+    core_class: type
+    models: EstimationModels
+    cfg: Any  # an instance of config_class
+    core: OnlineCore
     inputs: OnlineModelInputs
+
+    def __init__(self, models: EstimationModels, cfg: Any = None):
+        """Args: models: a trained ``ModelSet``; cfg: settings (default: ``config_class()``)."""
+        self.models = models
+        self.cfg = cfg or self.config_class()
+        self.core = self.core_class(self.cfg)
+        self._connect()
 
     def _connect(self) -> None:
         self.inputs = OnlineModelInputs(self.models, self.cfg.fusion)
@@ -70,12 +83,12 @@ class FusedFilter(Filter):
         return estimate_by_steps(self, episode, glance)
 
 
-def estimate_by_steps(estimator: Any, episode: Episode, glance: np.ndarray | None = None
+def estimate_by_steps(estimator: Filter, episode: Episode, glance: np.ndarray | None = None
                       ) -> Trajectory:
     """``estimator.reset(glance)``, then one ``step(features, action, time_s)`` per row.
 
-    Any online estimator with that step API (`FusedFilter`, the control loop's
-    `EstimatorProcess`); the trajectory carries the measured wall time per step.
+    Any `Filter` (`FusedFilter`, the control loop's `EstimatorProcess`); the trajectory carries
+    the measured wall time per step.
     """
     estimator.reset(glance)
     T = len(episode)

@@ -23,7 +23,7 @@ from hapticpose.estimation.fusion import (
     fusion_config_for,
     check_glance,
 )
-from hapticpose.estimation.online import FusedFilter
+from hapticpose.estimation.online import EstimationModels, FusedFilter, OnlineCore
 
 
 @dataclass(frozen=True)
@@ -34,8 +34,8 @@ class ParticleFilterConfig:
         fusion: shared fusion config (bias process, scales, glance).
         n_particles: number of particles.
         student_nu: degrees of freedom of the Student-t likelihood (``None``: Gaussian). 30
-            keeps a Gaussian core (on cyl30 validation ν = 5 cost 0.15 mm and 0.05 of coverage)
-            while the log-weight of an outlier still grows only logarithmically in its distance.
+            keeps a Gaussian core while the log-weight of an outlier still grows only
+            logarithmically in its distance.
         ess_threshold: resample when ESS < this × N.
         roughening: roughening scale (0 disables).
         collapse_mahalanobis2: a step counts as collapsed when even the closest particle is
@@ -72,7 +72,7 @@ class ParticleFilterConfig:
                                        f"{self.proposal!r}")
 
 
-class ParticleFilterCore:
+class ParticleFilterCore(OnlineCore):
     """The particle filter on arrays: one `step` per (z, R, delta, Q); no learned models."""
 
     def __init__(self, cfg: ParticleFilterConfig, rng: np.random.Generator):
@@ -261,7 +261,7 @@ class ParticleFilter(FusedFilter):
 
     causal = True
 
-    def __init__(self, models: Any, cfg: ParticleFilterConfig | None = None,
+    def __init__(self, models: EstimationModels, cfg: ParticleFilterConfig | None = None,
                  rng: np.random.Generator | None = None):
         """Build from models, settings and a generator.
 
@@ -277,7 +277,7 @@ class ParticleFilter(FusedFilter):
         self._connect()
 
     @classmethod
-    def from_models(cls, models: Any, *, seed: int = 0, n_particles: int = 2000,
+    def from_models(cls, models: EstimationModels, *, seed: int = 0, n_particles: int = 2000,
                     student_nu: float | None | str = "calibrated",
                     **options: Any) -> ParticleFilter:
         """Build with a seed, particle count, likelihood tail and fusion options.

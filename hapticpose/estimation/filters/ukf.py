@@ -20,7 +20,7 @@ from hapticpose.estimation.fusion import (
     fusion_config_for,
     check_glance,
 )
-from hapticpose.estimation.online import FusedFilter
+from hapticpose.estimation.online import EstimationModels, FusedFilter, OnlineCore
 
 
 @dataclass(frozen=True)
@@ -49,7 +49,7 @@ def _state_mean(n: int):  # noqa: ANN202
     return mean_fn
 
 
-class UKFCore:
+class UKFCore(OnlineCore):
     """The UKF on arrays: one `step` per (z, R, delta, Q).
 
     State: the pose (3,), then the AR(1) bias (3,) and the episode-constant bias (3,) when they
@@ -160,16 +160,12 @@ class UnscentedKalmanFilter(FusedFilter):
     """Causal UKF baseline with the learned models."""
 
     causal = True
-
-    def __init__(self, models: Any, cfg: UKFConfig | None = None):
-        """Args: models: a trained ``ModelSet``; cfg: settings."""
-        self.models = models
-        self.cfg = cfg or UKFConfig()
-        self.core = UKFCore(self.cfg)
-        self._connect()
+    config_class = UKFConfig
+    core_class = UKFCore
 
     @classmethod
-    def from_models(cls, models: Any, *, seed: int = 0, **options: Any) -> UnscentedKalmanFilter:
+    def from_models(cls, models: EstimationModels, *, seed: int = 0, **options: Any
+                    ) -> UnscentedKalmanFilter:
         """Build with fusion options; ``seed`` is unused (deterministic)."""
         del seed
         fusion = FusionConfig.from_options(fusion_config_for(models, "ukf"), **options)

@@ -12,6 +12,7 @@ import numpy as np
 from hapticpose.data.episode import Episode
 from hapticpose.errors import HapticposeError
 from hapticpose.estimation.base import Smoother
+from hapticpose.estimation.contracts import EstimationModels
 from hapticpose.estimation.fusion import (
     EpisodeArrays,
     FusionConfig,
@@ -29,6 +30,7 @@ from hapticpose.factors.pose_factors import (
     pose_key,
     step_factors,
 )
+from hapticpose.provenance import provenance
 
 
 class SmootherError(HapticposeError):
@@ -116,13 +118,14 @@ class BatchSmoother(Smoother):
 
     causal = False
 
-    def __init__(self, models: Any, cfg: BatchSmootherConfig | None = None):
+    def __init__(self, models: EstimationModels, cfg: BatchSmootherConfig | None = None):
         """Args: models: a trained ``ModelSet``; cfg: smoother config."""
         self.models = models
         self.cfg = cfg or BatchSmootherConfig()
 
     @classmethod
-    def from_models(cls, models: Any, *, seed: int = 0, **options: Any) -> BatchSmoother:
+    def from_models(cls, models: EstimationModels, *, seed: int = 0, **options: Any
+                    ) -> BatchSmoother:
         """Build with fusion options (see `FusionConfig.from_options`).
 
         ``seed`` is unused: the smoother is deterministic.
@@ -199,7 +202,8 @@ def smooth_file(cfg: SmoothFileConfig) -> dict[str, Any]:
     np.savez(buf, **arrays)
     atomic_write_bytes(out, buf.getvalue())
     summary: dict[str, Any] = {"source": str(path), "rows": len(episode), "out": str(out),
-                               "wall_s": wall_s, "glance": glance is not None}
+                               "wall_s": wall_s, "glance": glance is not None,
+                               "provenance": provenance()}
     if episode.pose is not None:
         summary["metrics"] = summarize_errors(traj.mean, traj.cov, episode.pose,
                                               1e3 * wall_s / len(episode))

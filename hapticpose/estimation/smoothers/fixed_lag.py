@@ -21,7 +21,7 @@ from hapticpose.estimation.fusion import (
     unwrap_near,
     wrap_angle,
 )
-from hapticpose.estimation.online import FusedFilter
+from hapticpose.estimation.online import EstimationModels, FusedFilter, OnlineCore
 from hapticpose.factors.error_process import ar1_link_covariances
 from hapticpose.factors.pose_factors import (
     StepInputs,
@@ -53,7 +53,7 @@ class FixedLagConfig:
             raise EstimatorConfigError(f"lag_s must be > 0, got {self.lag_s}")
 
 
-class FixedLagCore:
+class FixedLagCore(OnlineCore):
     """The fixed-lag smoother on arrays: one `step` per (z, R, delta, Q) — no learned models."""
 
     def __init__(self, cfg: FixedLagConfig):
@@ -172,16 +172,11 @@ class FixedLagSmoother(FusedFilter):
     """Causal fixed-lag smoother with the learned models (``step`` per incoming sample)."""
 
     causal = True
-
-    def __init__(self, models: Any, cfg: FixedLagConfig | None = None):
-        """Args: models: a trained ``ModelSet``; cfg: settings."""
-        self.models = models
-        self.cfg = cfg or FixedLagConfig()
-        self.core = FixedLagCore(self.cfg)
-        self._connect()
+    config_class = FixedLagConfig
+    core_class = FixedLagCore
 
     @classmethod
-    def from_models(cls, models: Any, *, seed: int = 0, lag_s: float = 1.0,
+    def from_models(cls, models: EstimationModels, *, seed: int = 0, lag_s: float = 1.0,
                     **options: Any) -> FixedLagSmoother:
         """Build with a lag (s) and fusion options; ``seed`` is unused (deterministic)."""
         del seed
