@@ -18,6 +18,7 @@ import numpy as np
 
 from hapticpose.data.episode import Episode, wrap_angle
 from hapticpose.data.errors import DatasetError, UnsafePickleError
+from hapticpose.data.limits import MAX_ROWS, mib, read_limited
 
 
 def _latin1_encode(text: str, encoding: str = "latin1") -> bytes:
@@ -27,18 +28,117 @@ def _latin1_encode(text: str, encoding: str = "latin1") -> bytes:
     return text.encode("latin1")
 
 
-#: Globals a published pickle may reference: numpy array reconstruction and nothing else.
-#: Python-2 numpy pickles name ``numpy.core.multiarray``; numpy 2 moved it to ``numpy._core``.
-_ALLOWED_GLOBALS: dict[tuple[str, str], Any] = {
-    ("numpy.core.multiarray", "_reconstruct"): np._core.multiarray._reconstruct,
-    ("numpy._core.multiarray", "_reconstruct"): np._core.multiarray._reconstruct,
-    ("numpy", "ndarray"): np.ndarray,
-    # Python 3 writes bytes in protocol 2 as _codecs.encode(str, "latin1"); re-saved files use it.
-    ("_codecs", "encode"): _latin1_encode,
-    ("numpy", "dtype"): np.dtype,
-    ("numpy.core.multiarray", "scalar"): np._core.multiarray.scalar,
-    ("numpy._core.multiarray", "scalar"): np._core.multiarray.scalar,
-}
+def _empty_bytes(*args: Any) -> bytes:
+    """``bytes()`` as protocol 0–2 pickles write an empty bytes object (an empty array's data)."""
+    if args:
+        # bytes(n) would allocate n bytes for a few bytes of pickle.
+        raise pickle.UnpicklingError("bytes() is allowed only without arguments")
+    return b""
+
+
+def _safe_dtype(*args: Any) -> np.dtype:
+    """``numpy.dtype(...)`` refusing object dtypes (they would carry arbitrary objects)."""
+    dtype = np.dtype(*args)
+    if dtype.hasobject:
+        raise pickle.UnpicklingError(f"dtype {dtype} holds Python objects")
+    return dtype
+
+
+def _shape(shape: Any) -> tuple[int, ...]:
+    if isinstance(shape, int):
+        shape = (shape,)
+    if not isinstance(shape, tuple) or not all(
+            isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in shape):
+        raise pickle.UnpicklingError(f"array shape must be a tuple of sizes, got {shape!r}")
+    return shape
+
+
+def _nbytes(shape: tuple[int, ...], dtype: np.dtype) -> int:
+    n = dtype.itemsize
+    for d in shape:
+        n *= d
+    return n
+
+
+class _NdarrayType:
+    """Stands for ``numpy.ndarray`` in a pickle: only as the type `_reconstruct` builds.
+
+    Calling ``numpy.ndarray(shape)`` from a pickle would allocate an uninitialised array of any
+    size from a few bytes of input, so the name resolves to this marker instead.
+    """
+
+    def __call__(self, *args: Any, **kwargs: Any) -> Any:
+        raise pickle.UnpicklingError("numpy.ndarray may only name the array type, not be called")
+
+
+_NDARRAY = _NdarrayType()
+
+
+class _Reconstruct:
+    """numpy's ``_reconstruct(ndarray, shape, dtype)`` for one pickle, with an allocation cap.
+
+    numpy's own pickles ask for an empty array and fill it from the file's bytes (``BUILD`` →
+    ``ndarray.__setstate__``, which checks the data length against the shape); a bigger request
+    than the pickle itself can fill is refused before numpy allocates it.
+    """
+
+    def __init__(self, limit: int):
+        self.limit = limit
+
+    def __call__(self, subtype: Any, shape: Any, dtype: Any) -> np.ndarray:
+        if subtype is not _NDARRAY:
+            raise pickle.UnpicklingError("_reconstruct may only build numpy.ndarray")
+        dt = _safe_dtype(dtype)
+        shape = _shape(shape)
+        if _nbytes(shape, dt) > self.limit:
+            raise pickle.UnpicklingError(
+                f"pickle asks numpy for a {shape} {dt} array ({mib(_nbytes(shape, dt))}), more "
+                "than the file holds")
+        return np._core.multiarray._reconstruct(np.ndarray, shape, dt)
+
+
+def _frombuffer(buffer: Any, dtype: Any, shape: Any, order: str) -> np.ndarray:
+    """numpy's protocol-5 ``_frombuffer``: an array over bytes the pickle itself carries."""
+    if not isinstance(buffer, (bytes, bytearray)):
+        raise pickle.UnpicklingError("_frombuffer needs in-band bytes")
+    dt = _safe_dtype(dtype)
+    shape = _shape(shape)
+    if order not in ("C", "F") or _nbytes(shape, dt) != len(buffer):
+        raise pickle.UnpicklingError(f"array of shape {shape} {dt} does not match its "
+                                     f"{len(buffer)} bytes of data")
+    return np.frombuffer(buffer, dtype=dt).reshape(shape, order=order)
+
+
+def _scalar(dtype: Any, data: Any = None) -> Any:
+    """numpy's ``scalar(dtype, bytes)``: one value from its raw bytes."""
+    dt = _safe_dtype(dtype)
+    if not isinstance(data, bytes) or len(data) != dt.itemsize:
+        raise pickle.UnpicklingError(f"numpy scalar of {dt} needs {dt.itemsize} bytes")
+    return np._core.multiarray.scalar(dt, data)
+
+
+def _allowed_globals(limit: int) -> dict[tuple[str, str], Any]:
+    """Globals a published pickle may reference: numpy array reconstruction and nothing else.
+
+    Python-2 numpy pickles name ``numpy.core.multiarray``; numpy 2 moved it to ``numpy._core``.
+    Protocols 0–4 build an array with ``_reconstruct`` + ``__setstate__``, protocol 5 with
+    ``_frombuffer``; Python 3 writes bytes in protocols 0–2 as ``_codecs.encode(str, "latin1")``
+    and an empty one as ``bytes()``.
+    """
+    reconstruct = _Reconstruct(limit)
+    allowed: dict[tuple[str, str], Any] = {
+        ("numpy", "ndarray"): _NDARRAY,
+        ("numpy", "dtype"): _safe_dtype,
+        ("_codecs", "encode"): _latin1_encode,
+        ("__builtin__", "bytes"): _empty_bytes,
+        ("builtins", "bytes"): _empty_bytes,
+    }
+    for core in ("numpy.core", "numpy._core"):
+        allowed[(f"{core}.multiarray", "_reconstruct")] = reconstruct
+        allowed[(f"{core}.multiarray", "scalar")] = _scalar
+        allowed[(f"{core}.numeric", "_frombuffer")] = _frombuffer
+    return allowed
+
 
 #: Columns of the published ``observation`` array.
 OBSERVATION_COLUMNS = {
@@ -48,17 +148,23 @@ OBSERVATION_COLUMNS = {
 _REQUIRED_KEYS = ("observation", "action", "time")
 PICKLE_SUFFIXES = (".pickle", ".pkl")
 
+#: What a corrupt or hostile pickle can raise while it is parsed (the C unpickler and numpy's
+#: array reconstruction); anything else is a bug and keeps its traceback.
+_PARSE_ERRORS = (pickle.UnpicklingError, EOFError, ValueError, TypeError, IndexError, KeyError,
+                 AttributeError, OverflowError)
+
 
 class _RestrictedUnpickler(pickle.Unpickler):
     """An unpickler that resolves only the allow-listed numpy globals."""
 
-    def __init__(self, file: io.BytesIO, path: str):
+    def __init__(self, file: io.BytesIO, path: str, size: int):
         super().__init__(file, encoding="latin1")
         self._path = path
+        self._allowed = _allowed_globals(max(size, 64))
 
     def find_class(self, module: str, name: str) -> Any:  # noqa: D102
         try:
-            return _ALLOWED_GLOBALS[(module, name)]
+            return self._allowed[(module, name)]
         except KeyError:
             raise UnsafePickleError(
                 f"refused to load: pickle asks for {module}.{name}, which is not allowed "
@@ -71,17 +177,20 @@ class _RestrictedUnpickler(pickle.Unpickler):
 def restricted_loads(data: bytes, path: str = "<bytes>") -> Any:
     """Unpickle ``data`` allowing only plain containers, numbers, strings and numpy arrays.
 
+    Any pickle protocol (0–5) is read. An array may not ask for more memory than the pickle
+    holds, and no object dtype is built.
+
     Raises:
         UnsafePickleError: the pickle references any other global (its payload never runs).
-        DatasetError: the bytes are not a complete pickle.
+        DatasetError: the bytes are not a complete pickle, or ask for too big an array.
     """
     try:
-        return _RestrictedUnpickler(io.BytesIO(data), path).load()
+        return _RestrictedUnpickler(io.BytesIO(data), path, len(data)).load()
     except DatasetError:
         raise
     except RecursionError:
         raise DatasetError("not a valid pickle (nesting too deep)", path=path) from None
-    except Exception as exc:  # noqa: BLE001 - any parse failure of foreign bytes is bad input
+    except _PARSE_ERRORS as exc:
         kind = "truncated or corrupt pickle" if data[:1] == b"\x80" else "not a pickle"
         raise DatasetError(f"{kind} ({type(exc).__name__}: {exc})", path=path) from None
 
@@ -131,6 +240,8 @@ def episode_from_payload(payload: Any, path: str, content_hash: str, *,
     n = obs.shape[0]
     if n == 0:
         raise DatasetError("episode has no rows", path=path)
+    if n > MAX_ROWS:
+        raise DatasetError(f"episode has {n} rows, more than the limit of {MAX_ROWS}", path=path)
     for key, arr in (("action", action), ("time", time)):
         if arr.shape[0] != n:
             raise DatasetError(f"key {key!r} has {arr.shape[0]} rows, observation has {n}",
@@ -174,8 +285,6 @@ def read_published_file(path: str | Path) -> Episode:
         DatasetError: the file is missing, unreadable, unsafe, or not a valid episode.
     """
     p = Path(path).absolute()
-    try:
-        data = p.read_bytes()
-    except OSError as exc:
-        raise DatasetError(f"cannot read file ({exc.strerror})", path=str(p)) from None
+    data = read_limited(p)
     return read_published_bytes(data, p)
+

@@ -21,6 +21,14 @@ import numpy as np
 
 from hapticpose.data.episode import Episode
 from hapticpose.data.errors import DatasetError
+from hapticpose.data.limits import (
+    MAX_ARRAY_BYTES,
+    MAX_DECOMPRESSED_BYTES,
+    MAX_MANIFEST_BYTES,
+    MAX_ROWS,
+    mib,
+    read_limited,
+)
 
 STORE_FORMAT = "hapticpose-episode-store"
 STORE_VERSION = 1
@@ -129,67 +137,121 @@ def write_episode_file(path: str | Path, ep: Episode) -> Path:
     return p
 
 
+def _checked_npy(data: bytes, name: str, path: str) -> np.ndarray:
+    """One ``.npy`` member, its header checked against its data before numpy allocates."""
+    import io
+
+    fh = io.BytesIO(data)
+    try:
+        version = np.lib.format.read_magic(fh)
+        if version == (1, 0):
+            shape, fortran, dtype = np.lib.format.read_array_header_1_0(fh)
+        elif version == (2, 0):
+            shape, fortran, dtype = np.lib.format.read_array_header_2_0(fh)
+        else:
+            raise ValueError(f"npy format version {version} is not supported")
+    except (ValueError, SyntaxError, EOFError, TypeError) as exc:
+        raise DatasetError(f"corrupt member {name} ({exc})", path=path) from None
+    if dtype.hasobject:
+        raise DatasetError(f"member {name} holds Python objects (refused)", path=path)
+    need = dtype.itemsize * int(np.prod(shape, dtype=object))
+    if need > MAX_ARRAY_BYTES or need != len(data) - fh.tell():
+        raise DatasetError(f"member {name} declares a {shape} {dtype} array ({mib(need)}) that "
+                           f"its {len(data) - fh.tell()} bytes of data do not match", path=path)
+    arr = np.frombuffer(data, dtype=dtype, offset=fh.tell())
+    return arr.reshape(shape, order="F" if fortran else "C")
+
+
+def _zip_members(data: bytes, path: str) -> dict[str, np.ndarray]:
+    """Members of an ``.npz`` another tool wrote (maybe deflated), sizes checked first.
+
+    The declared uncompressed sizes come from the zip directory; zipfile never inflates a member
+    past its declared size (a lying size fails its CRC), so checking them bounds the memory.
+    """
+    import io
+
+    try:
+        with zipfile.ZipFile(io.BytesIO(data)) as zf:
+            infos = zf.infolist()
+            total = sum(i.file_size for i in infos)
+            if total > MAX_DECOMPRESSED_BYTES:
+                raise DatasetError(f"archive inflates to {mib(total)}, more than the limit of "
+                                   f"{mib(MAX_DECOMPRESSED_BYTES)}", path=path)
+            out = {}
+            for info in infos:
+                if not info.filename.endswith(".npy"):
+                    continue
+                out[info.filename.removesuffix(".npy")] = _checked_npy(
+                    zf.read(info), info.filename, path)
+            return out
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, NotImplementedError, EOFError,
+            ValueError, OSError) as exc:
+        if isinstance(exc, DatasetError):
+            raise
+        raise DatasetError(f"corrupt episode file ({type(exc).__name__}: {exc})",
+                           path=path) from None
+
+
 def read_episode_file(path: str | Path) -> Episode:
     """Read one episode ``.npz`` written by this module.
 
     Raises:
-        DatasetError: not a valid episode file.
+        DatasetError: not a valid episode file, or one beyond the size limits.
     """
     p = Path(path).absolute()
-    try:
-        data = p.read_bytes()
-    except FileNotFoundError:
-        raise DatasetError("file does not exist", path=str(p)) from None
-    except OSError as exc:
-        raise DatasetError(f"cannot read file ({exc.strerror})", path=str(p)) from None
+    data = read_limited(p)
     members = _fast_members(data)
-    if members is None:  # written by another tool, or damaged: let numpy's reader decide
-        try:
-            import io
-
-            with np.load(io.BytesIO(data), allow_pickle=False) as z:
-                members = {k: z[k] for k in z.files}
-        except (OSError, ValueError, zipfile.BadZipFile, EOFError, KeyError) as exc:
-            raise DatasetError(f"corrupt episode file ({type(exc).__name__}: {exc})",
-                               path=str(p)) from None
+    if members is None:  # written by another tool, or damaged: read it member by member
+        members = _zip_members(data, str(p))
     if "metadata_json" not in members or "table" not in members:
         raise DatasetError("not a hapticpose episode file (no table/metadata_json)", path=str(p))
-    try:
-        meta = json.loads(str(members["metadata_json"]))
-    except (json.JSONDecodeError, TypeError) as exc:
-        raise DatasetError(f"corrupt episode metadata ({exc})", path=str(p)) from None
+    text = members["metadata_json"]
+    if text.dtype.kind != "U" or text.ndim != 0:
+        raise DatasetError("episode metadata must be one JSON string", path=str(p))
+    from hapticpose.data.manifest import parse_metadata
+
+    meta = parse_metadata(str(text), str(p))
     table = members["table"]
     if table.dtype.kind != "f":
         raise DatasetError(f"episode table must be float, got {table.dtype}", path=str(p))
-    try:
-        columns = [(str(k), int(w)) for k, w in meta["columns"]]
-        if table.ndim != 2 or table.shape[1] != sum(w for _, w in columns):
-            raise DatasetError(f"table shape {table.shape} does not match columns {columns}",
+    columns = list(meta.columns)
+    if table.ndim != 2 or table.shape[1] != sum(w for _, w in columns):
+        raise DatasetError(f"table shape {table.shape} does not match columns {columns}",
+                           path=str(p))
+    if table.shape[0] > MAX_ROWS:
+        raise DatasetError(f"episode has {table.shape[0]} rows, more than the limit of "
+                           f"{MAX_ROWS}", path=str(p))
+    arrays, start = {}, 0
+    for key, width in columns:
+        if key not in _WIDTHS or _WIDTHS[key] != width or key in arrays:
+            raise DatasetError(f"unknown or repeated column block {key!r} of width {width}",
                                path=str(p))
-        arrays, start = {}, 0
-        for key, width in columns:
-            if key not in _WIDTHS or _WIDTHS[key] != width:
-                raise DatasetError(f"unknown column block {key!r} of width {width}", path=str(p))
-            block = table[:, start:start + width]
-            arrays[key] = block[:, 0] if key == "time" else block
-            start += width
-        missing = [k for k in ("time", "features", "action") if k not in arrays]
-        if missing:
-            raise DatasetError(f"episode file lacks arrays {missing}", path=str(p))
-        return Episode(
-            name=meta["name"], object=meta["object"], end_reason=meta.get("end_reason", "unknown"),
-            settings=meta.get("settings", {}), source=str(p),
-            content_hash=meta.get("content_hash", ""), plan=meta.get("plan"), **arrays,
-        )
-    except (KeyError, TypeError, AttributeError, ValueError) as exc:
-        if isinstance(exc, DatasetError):
-            raise
-        raise DatasetError(f"episode metadata is incomplete ({exc})", path=str(p)) from None
+        block = table[:, start:start + width]
+        arrays[key] = block[:, 0] if key == "time" else block
+        start += width
+    missing = [k for k in ("time", "features", "action") if k not in arrays]
+    if missing:
+        raise DatasetError(f"episode file lacks arrays {missing}", path=str(p))
+    return Episode(name=meta.name, object=meta.object, end_reason=meta.end_reason,
+                   settings=dict(meta.settings), source=str(p), content_hash=meta.content_hash,
+                   plan=meta.plan, **arrays)
 
 
 def _safe_filename(name: str) -> str:
     keep = "".join(c if c.isalnum() or c in "-_." else "_" for c in name.replace("/", "__"))
-    return keep[:180] or "episode"
+    return keep[:150] or "episode"
+
+
+def episode_filename(ep: Episode) -> str:
+    """The store file name of ``ep``: its sanitised name plus a hash of name and content.
+
+    Sanitising maps ``states a``, ``states_a`` and ``states+a`` to one string; the hash keeps
+    their files apart, and an episode written again (same name, same content) reuses its file.
+    """
+    import hashlib
+
+    key = hashlib.sha256(f"{ep.name}\0{ep.content_hash}".encode()).hexdigest()[:16]
+    return f"{_safe_filename(ep.name)}-{key}{EPISODE_SUFFIX}"
 
 
 class EpisodeStore:
@@ -198,7 +260,10 @@ class EpisodeStore:
     Layout::
 
         DIR/manifest.json        {"format", "version", "episodes": [{"file", "name", ...}]}
-        DIR/episodes/<name>.npz
+        DIR/episodes/<name>-<hash>.npz
+
+    Every manifest entry's file must resolve inside DIR (no ``..``, no absolute path, no
+    symlink out); anything else is refused before it is opened.
 
     Args:
         root: the store directory (created on first write).
@@ -215,61 +280,93 @@ class EpisodeStore:
 
     @staticmethod
     def is_store(path: str | Path) -> bool:
-        """Whether ``path`` is a store directory (has a manifest of this format)."""
+        """Whether ``path`` is a store directory (its manifest says this format)."""
         mp = Path(path) / MANIFEST_NAME
-        if not mp.is_file():
-            return False
         try:
-            return json.loads(mp.read_text()).get("format") == STORE_FORMAT
-        except (OSError, json.JSONDecodeError, AttributeError):
+            if not mp.is_file() or mp.stat().st_size > MAX_MANIFEST_BYTES:
+                return False
+            raw = json.loads(mp.read_bytes())
+        except (OSError, json.JSONDecodeError, UnicodeDecodeError):
             return False
+        return isinstance(raw, dict) and raw.get("format") == STORE_FORMAT
+
+    def _validated(self):  # noqa: ANN202 - a StoreManifest (pydantic, imported lazily)
+        from hapticpose.data.manifest import parse_manifest
+
+        mp = str(self.manifest_path)
+        try:
+            size = self.manifest_path.stat().st_size
+            if size > MAX_MANIFEST_BYTES:
+                raise DatasetError(f"manifest is {mib(size)}, more than the limit of "
+                                   f"{mib(MAX_MANIFEST_BYTES)}", path=mp)
+            text = self.manifest_path.read_bytes()
+        except OSError as exc:
+            raise DatasetError(f"unreadable manifest ({exc.strerror})", path=mp) from None
+        return parse_manifest(text, mp)
 
     def manifest(self) -> dict[str, Any]:
-        """The manifest (an empty one when the store does not exist yet)."""
+        """The validated manifest as a dict (an empty one when the store does not exist yet).
+
+        Raises:
+            DatasetError: the manifest is unreadable or of a wrong shape (naming the key).
+        """
         if not self.manifest_path.exists():
             return {"format": STORE_FORMAT, "version": STORE_VERSION, "episodes": []}
-        try:
-            manifest = json.loads(self.manifest_path.read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            raise DatasetError(f"unreadable manifest ({exc})",
-                               path=str(self.manifest_path)) from None
-        if manifest.get("format") != STORE_FORMAT:
-            raise DatasetError("not a hapticpose episode store", path=str(self.manifest_path))
-        if manifest.get("version", 0) > STORE_VERSION:
-            raise DatasetError(f"store version {manifest.get('version')} is newer than this "
-                               f"hapticpose supports ({STORE_VERSION})",
-                               path=str(self.manifest_path))
-        return manifest
+        return self._validated().model_dump()
 
     def write(self, episodes: Iterable[Episode], *, manifest_every: int = 25,
               on_written: Callable[[Episode], None] | None = None) -> list[Path]:
-        """Add episodes (replacing ones of the same name) and rewrite the manifest atomically.
+        """Add episodes and rewrite the manifest atomically.
 
-        The manifest is rewritten every ``manifest_every`` episodes and at the end, so a crash
-        loses at most the entries of the last few files (their ``.npz`` files stay readable).
+        An episode replaces an existing entry of the same name from an earlier write (its file
+        is removed once the new manifest is in place); episodes of one call are all kept, each
+        in its own file (`episode_filename`). The manifest is rewritten every
+        ``manifest_every`` episodes and at the end, so a crash loses at most the entries of the
+        last few files (their ``.npz`` files stay readable).
         """
         manifest = self.manifest()
-        entries = {e["name"]: e for e in manifest["episodes"]}
+        old = {e["name"]: e for e in manifest["episodes"]}
+        new: dict[str, dict[str, Any]] = {}
+        replaced: list[str] = []
         written = []
+
+        def save() -> None:
+            manifest["episodes"] = [*old.values(), *new.values()]
+            atomic_write_json(self.manifest_path, manifest)
+
         for i, ep in enumerate(episodes, 1):
-            fname = _safe_filename(ep.name) + EPISODE_SUFFIX
+            fname = episode_filename(ep)
             path = write_episode_file(self.episode_dir / fname, ep)
             entry = _episode_metadata(ep)
             entry["file"] = f"episodes/{fname}"
-            entries[ep.name] = entry
+            if ep.name in old:
+                replaced.append(old.pop(ep.name)["file"])
+            new[entry["file"]] = entry
             written.append(path)
             if i % manifest_every == 0:
-                manifest["episodes"] = list(entries.values())
-                atomic_write_json(self.manifest_path, manifest)
+                save()
             if on_written is not None:
                 on_written(ep)
-        manifest["episodes"] = list(entries.values())
-        atomic_write_json(self.manifest_path, manifest)
+        save()
+        kept = {e["file"] for e in manifest["episodes"]}
+        for rel in replaced:
+            if rel not in kept:
+                self._resolve(rel, "episodes[]").unlink(missing_ok=True)
         return written
 
+    def _resolve(self, rel: str, where: str) -> Path:
+        from hapticpose.data.manifest import resolve_inside
+
+        return resolve_inside(self.root, rel, where, str(self.manifest_path))
+
     def files(self) -> list[Path]:
-        """Episode files listed in the manifest, in manifest order."""
-        return [self.root / e["file"] for e in self.manifest()["episodes"]]
+        """Episode files listed in the manifest, in manifest order, each inside the store.
+
+        Raises:
+            DatasetError: the manifest is bad, or an entry resolves outside the store.
+        """
+        m = self._validated()
+        return [self._resolve(e.file, f"episodes[{i}].file") for i, e in enumerate(m.episodes)]
 
     def load(self) -> list[Episode]:
         """Load every episode of the store."""
