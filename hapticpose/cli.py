@@ -7,9 +7,11 @@ this module only assembles them and turns hapticpose's own errors into one-line 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
+import signal
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 
 from hapticpose import __version__
 from hapticpose.errors import HapticposeError
@@ -18,9 +20,20 @@ from hapticpose.errors import HapticposeError
 COMMAND_MODULES = ("data", "models", "estimators", "sim", "control", "hardware", "demo")
 
 
+class UsageError(HapticposeError):
+    """A command line argparse refuses (unknown option, missing or out-of-range value)."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a bad command line is one line (`UsageError`), not usage + message."""
+
+    def error(self, message: str) -> None:  # noqa: D102
+        raise UsageError(f"{self.prog}: {message} (see {self.prog} --help)")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    """The full argument parser."""
-    parser = argparse.ArgumentParser(
+    """The full argument parser (sub-parsers inherit its class, so every level is one-line)."""
+    parser = _Parser(
         prog="hapticpose",
         description="Haptic-only object pose estimation and control for underactuated hands.")
     parser.add_argument("--version", action="version", version=f"hapticpose {__version__}")
@@ -30,18 +43,59 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class Terminated(BaseException):
+    """SIGTERM arrived: unwinds like Ctrl-C so temporary files and folders are removed."""
+
+
+@contextlib.contextmanager
+def _terminate_unwinds() -> Iterator[None]:
+    """Turn SIGTERM into `Terminated` (main thread only) for the duration of a command.
+
+    Python's default SIGTERM ends the process without running ``finally`` blocks, which would
+    leave atomic writes' temporary files and the emulators' temporary folders behind.
+    """
+    import os
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    pid = os.getpid()
+
+    def raise_terminated(signum: int, frame: object) -> None:
+        if os.getpid() != pid:  # a forked worker: die the default way, as it would have
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
+            os.kill(os.getpid(), signal.SIGTERM)
+            return
+        raise Terminated
+
+    previous = signal.signal(signal.SIGTERM, raise_terminated)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; returns the exit status."""
     parser = build_parser()
-    args = parser.parse_args(argv)
     try:
-        status = args.func(args)
+        args = parser.parse_args(argv)
+    except UsageError as exc:
+        print(f"hapticpose: error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        with _terminate_unwinds():
+            status = args.func(args)
     except HapticposeError as exc:
         print(f"hapticpose: error: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print("hapticpose: interrupted", file=sys.stderr)
         return 130
+    except Terminated:
+        print("hapticpose: terminated", file=sys.stderr)
+        return 143
     return int(status or 0)
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 from pathlib import Path
@@ -12,6 +13,64 @@ from hapticpose.errors import HapticposeError
 
 class CliError(HapticposeError):
     """A command-line usage problem (bad combination of options, missing prerequisite)."""
+
+
+def int_range(lo: int, hi: int | None = None):  # noqa: ANN201 - an argparse type function
+    """An argparse ``type`` for an integer in ``[lo, hi]`` (``hi`` None: no upper bound)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < lo or (hi is not None and value > hi):
+            want = f"between {lo} and {hi}" if hi is not None else f"at least {lo}"
+            raise argparse.ArgumentTypeError(f"must be {want}, got {value}")
+        return value
+
+    parse.__name__ = "integer"
+    return parse
+
+
+def float_range(lo: float, hi: float | None = None, *, open_lo: bool = False):  # noqa: ANN201
+    """An argparse ``type`` for a finite float ≥ ``lo`` (> ``lo`` with ``open_lo``), ≤ ``hi``."""
+    import math
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        bad_lo = value <= lo if open_lo else value < lo
+        if not math.isfinite(value) or bad_lo or (hi is not None and value > hi):
+            want = (f"{'>' if open_lo else '≥'} {lo:g}" +
+                    (f" and ≤ {hi:g}" if hi is not None else ""))
+            raise argparse.ArgumentTypeError(f"must be a finite number {want}, got {text}")
+        return value
+
+    parse.__name__ = "number"
+    return parse
+
+
+#: Seeds: what numpy's SeedSequence and torch's manual_seed both take.
+SEED = int_range(0, 2**32 - 1)
+#: Counts that may be zero (0 usually meaning "the default").
+COUNT0 = int_range(0)
+#: Counts of at least one.
+COUNT1 = int_range(1)
+
+SKIP_BAD_HELP = ("go on without bad input files (each is listed with its reason); by default a "
+                 "bad file is an error")
+
+
+def print_skipped(errors) -> None:  # noqa: ANN001 - DatasetErrors of a skip_bad load
+    """List every input file a ``--skip-bad`` load left out, with its reason, on stderr."""
+    if not errors:
+        return
+    err = stderr_console()
+    for e in errors:
+        err.print(f"[yellow]skipped bad file:[/yellow] {e}", highlight=False, soft_wrap=True)
+    err.print(f"{len(errors)} bad file{'s' if len(errors) > 1 else ''} skipped", highlight=False)
 
 
 def stderr_console():  # noqa: ANN201
@@ -37,24 +96,14 @@ def stdout_console():  # noqa: ANN201
 
 
 def write_json(obj: Any, path: str | None) -> None:
-    """Write ``obj`` as JSON to ``path`` (``-`` or ``None`` → stdout)."""
-    text = json.dumps(obj, indent=2, sort_keys=False, default=_json_default)
+    """Write ``obj`` as JSON to ``path`` (``-`` or ``None`` → stdout), atomically to a file."""
     if path in (None, "-"):
+        from hapticpose.data.store import json_default
+
+        text = json.dumps(obj, indent=2, sort_keys=False, default=json_default)
         sys.stdout.write(text + "\n")
         sys.stdout.flush()
     else:
-        from hapticpose.data.store import atomic_write_bytes
+        from hapticpose.data.store import atomic_write_json
 
-        atomic_write_bytes(Path(path), (text + "\n").encode())
-
-
-def _json_default(obj: Any) -> Any:
-    import numpy as np
-
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, Path):
-        return str(obj)
-    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+        atomic_write_json(Path(path), obj, sort_keys=False)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from hapticpose._cli.common import stdout_console, write_json
+from hapticpose._cli.common import COUNT1, SEED, stdout_console, write_json
 
 
 def register(sub) -> None:  # noqa: ANN001
@@ -15,16 +15,16 @@ def register(sub) -> None:  # noqa: ANN001
     p = sub.add_parser("reach", help="closed-loop goal reaching in the simulator")
     p.add_argument("--models", required=True, type=Path, help="model-set directory")
     p.add_argument("--object", required=True, help="simulated object (e.g. cyl30)")
-    p.add_argument("--goals", type=int, default=50, help="number of random goals")
+    p.add_argument("--goals", type=COUNT1, default=50, help="number of random goals")
     p.add_argument("--controller", required=True, choices=CONTROLLERS)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=SEED, default=0)
     p.add_argument("--json", default=None, help="write the summary JSON here ('-' = stdout)")
     p.add_argument("--plots", type=Path, default=None, help="directory for per-reach plots")
     p.add_argument("--estimator", default="pf", choices=("pf", "fixed-lag"),
                    help="online estimator feeding the controller")
-    p.add_argument("--samples", type=int, default=1000, help="MPC sample count m")
-    p.add_argument("--horizon", type=int, default=10, help="MPC horizon H")
-    p.add_argument("--max-steps", type=int, default=150, help="step budget per reach")
+    p.add_argument("--samples", type=COUNT1, default=1000, help="MPC sample count m")
+    p.add_argument("--horizon", type=COUNT1, default=10, help="MPC horizon H")
+    p.add_argument("--max-steps", type=COUNT1, default=150, help="step budget per reach")
     p.add_argument("--fp32", action="store_true",
                    help="run rollout networks in float32 (default: bfloat16 autocast)")
     p.add_argument("--gamma", default="exact", choices=("exact", "linear"),
@@ -35,7 +35,7 @@ def register(sub) -> None:  # noqa: ANN001
     p.add_argument("--estimator-process", action="store_true",
                    help="run the estimator in a child process, overlapping its update with the "
                         "MPC rollout (uses a second core)")
-    p.add_argument("--threads", type=int, default=1,
+    p.add_argument("--threads", type=COUNT1, default=1,
                    help="torch threads for the MPC rollouts (2 uses both cores of a 2-core CPU)")
     p.set_defaults(func=run)
 
@@ -43,7 +43,10 @@ def register(sub) -> None:  # noqa: ANN001
 def run(args: argparse.Namespace) -> int:
     """Parse → `ReachConfig` → `reach`."""
     from hapticpose.control.reach import ReachConfig, reach
+    from hapticpose.data import check_outputs
 
+    check_outputs([("--json", args.json, "file"), ("--plots", args.plots, "dir")],
+                  inputs=list(args.data), models=[args.models])
     cfg = ReachConfig(models=args.models, object_name=args.object, goals=args.goals,
                       controller=args.controller, seed=args.seed, estimator=args.estimator,
                       samples=args.samples, horizon=args.horizon, max_steps=args.max_steps,

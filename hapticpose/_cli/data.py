@@ -5,7 +5,13 @@ from __future__ import annotations
 import argparse
 from dataclasses import dataclass, field
 
-from hapticpose._cli.common import CliError, stderr_console, stdout_console, write_json
+from hapticpose._cli.common import (
+    SKIP_BAD_HELP,
+    print_skipped,
+    stderr_console,
+    stdout_console,
+    write_json,
+)
 
 
 @dataclass
@@ -15,6 +21,7 @@ class DataInfoConfig:
     paths: list[str] = field(default_factory=list)
     json: bool = False
     strict: bool = False
+    skip_bad: bool = False
 
 
 @dataclass
@@ -24,6 +31,7 @@ class DataConvertConfig:
     paths: list[str] = field(default_factory=list)
     out: str = ""
     strict: bool = False
+    skip_bad: bool = False
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -33,29 +41,31 @@ def register(sub: argparse._SubParsersAction) -> None:
     info = dsub.add_parser("info", help="summarise episodes below PATH(s)")
     info.add_argument("paths", nargs="+", metavar="PATH")
     info.add_argument("--json", action="store_true", help="print JSON instead of a table")
-    info.add_argument("--strict", action="store_true", help="any bad file is fatal")
-    info.set_defaults(func=lambda a: data_info(DataInfoConfig(a.paths, a.json, a.strict)))
+    info.add_argument("--strict", action="store_true", help=argparse.SUPPRESS)  # the default now
+    info.add_argument("--skip-bad", action="store_true", help=SKIP_BAD_HELP)
+    info.set_defaults(func=lambda a: data_info(DataInfoConfig(a.paths, a.json, a.strict,
+                                                              a.skip_bad)))
     conv = dsub.add_parser("convert", help="published pickles → the project's own store")
     conv.add_argument("paths", nargs="+", metavar="PATH")
     conv.add_argument("--out", required=True, metavar="DIR")
-    conv.add_argument("--strict", action="store_true", help="any bad file is fatal")
-    conv.set_defaults(func=lambda a: data_convert(DataConvertConfig(a.paths, a.out, a.strict)))
+    conv.add_argument("--strict", action="store_true", help=argparse.SUPPRESS)  # the default now
+    conv.add_argument("--skip-bad", action="store_true", help=SKIP_BAD_HELP)
+    conv.set_defaults(func=lambda a: data_convert(DataConvertConfig(a.paths, a.out, a.strict,
+                                                                    a.skip_bad)))
 
 
 def data_info(cfg: DataInfoConfig) -> int:
-    """Summarise the episodes below ``cfg.paths``; exit 1 when bad files were found."""
+    """Summarise the episodes below ``cfg.paths`` (a bad file is an error unless skipped)."""
     from hapticpose.data import load_episodes, summarize
 
-    result = load_episodes(cfg.paths, strict=cfg.strict, progress=None)
+    result = load_episodes(cfg.paths, skip_bad=cfg.skip_bad and not cfg.strict, progress=None)
     summary = summarize(result)
-    err = stderr_console()
-    for e in result.errors:
-        err.print(f"[red]bad file:[/red] {e}", highlight=False, soft_wrap=True)
+    print_skipped(result.errors)
     if cfg.json:
         write_json(summary, None)
     else:
         print_summary_table(summary)
-    return 1 if result.errors else 0
+    return 0
 
 
 def print_summary_table(summary: dict) -> None:
@@ -79,17 +89,12 @@ def print_summary_table(summary: dict) -> None:
 
 def data_convert(cfg: DataConvertConfig) -> int:
     """Convert all episodes below ``cfg.paths`` into an episode store at ``cfg.out``."""
-    from pathlib import Path
+    from hapticpose.data import EpisodeStore, check_output, load_episodes
 
-    from hapticpose.data import EpisodeStore, load_episodes
-
-    out = Path(cfg.out)
-    if out.exists() and not out.is_dir():
-        raise CliError(f"{out}: --out must be a directory")
-    result = load_episodes(cfg.paths, strict=cfg.strict, progress=None)
+    out = check_output(cfg.out, kind="store", inputs=cfg.paths)
+    result = load_episodes(cfg.paths, skip_bad=cfg.skip_bad and not cfg.strict, progress=None)
     err = stderr_console()
-    for e in result.errors:
-        err.print(f"[red]bad file:[/red] {e}", highlight=False, soft_wrap=True)
+    print_skipped(result.errors)
     store = EpisodeStore(out)
     from rich.progress import Progress
 
@@ -97,6 +102,6 @@ def data_convert(cfg: DataConvertConfig) -> int:
         task = prog.add_task("writing episodes", total=len(result.episodes))
         store.write(result.episodes, on_written=lambda _ep: prog.advance(task))
     err.print(f"wrote {len(result.episodes)} episodes to {out} "
-              f"({result.duplicates_skipped} duplicates skipped, {len(result.errors)} bad files)",
-              highlight=False)
-    return 1 if result.errors else 0
+              f"({result.duplicates_skipped} duplicates skipped, {len(result.errors)} bad files "
+              "skipped)", highlight=False)
+    return 0

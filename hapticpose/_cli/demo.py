@@ -15,6 +15,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from hapticpose._cli.common import COUNT0, COUNT1, SEED
+
 
 @dataclass
 class DemoConfig:
@@ -55,12 +57,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "simulated episodes")
     p.add_argument("--object", default="cyl30")
     p.add_argument("--out", default="demo_out", metavar="DIR")
-    p.add_argument("--episodes", type=int, default=DemoConfig.episodes,
+    p.add_argument("--episodes", type=COUNT1, default=DemoConfig.episodes,
                    help="simulated episodes to collect")
-    p.add_argument("--goals", type=int, default=DemoConfig.goals,
+    p.add_argument("--goals", type=COUNT0, default=DemoConfig.goals,
                    help="goals per controller (0 skips reaching)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--epochs", type=int, default=0,
+    p.add_argument("--seed", type=SEED, default=0)
+    p.add_argument("--epochs", type=COUNT0, default=0,
                    help="cap every network's training epochs (0: defaults; quick checks only)")
     p.set_defaults(func=lambda a: run_demo(DemoConfig(
         data=a.data, object=a.object, out=a.out, episodes=a.episodes, goals=a.goals,
@@ -73,8 +75,10 @@ def run_demo(cfg: DemoConfig) -> int:
     from hapticpose._cli.data import print_summary_table
     from hapticpose.data import load_episodes, summarize
 
+    from hapticpose.data import check_output
+
     con = stdout_console()
-    out = Path(cfg.out)
+    out = check_output(cfg.out, kind="dir", inputs=cfg.data or ())
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
     report: dict = {"config": {k: v for k, v in vars(cfg).items()}}

@@ -22,8 +22,14 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _smooth(a: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from hapticpose.data import check_outputs
     from hapticpose.estimation.smoothers.batch import SmoothFileConfig, smooth_file
 
+    out = a.out or Path.cwd() / f"{Path(a.log).stem}.smoothed.npz"
+    check_outputs([("--out", out, "file"), ("--json", a.json, "file")], inputs=[a.log],
+                  models=[a.models])
     summary = smooth_file(SmoothFileConfig(log=a.log, models=a.models, out=a.out,
                                            glance=a.glance))
     err = stderr_console()

@@ -4,7 +4,15 @@ from __future__ import annotations
 
 import argparse
 
-from hapticpose._cli.common import stderr_console, stdout_console, write_json
+from hapticpose._cli.common import (
+    COUNT0,
+    COUNT1,
+    SEED,
+    SKIP_BAD_HELP,
+    stderr_console,
+    stdout_console,
+    write_json,
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -15,8 +23,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--features", type=int, default=7, metavar="N", help="feature set 1-9")
     p.add_argument("--observation", choices=("gp", "mlp", "lstm"), default="lstm")
     p.add_argument("--transition", choices=("gp", "mlp", "lstm"), default="mlp")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--epochs", type=int, default=0,
+    p.add_argument("--seed", type=SEED, default=0)
+    p.add_argument("--epochs", type=COUNT0, default=0,
                    help="cap the epochs of every network (0: defaults)")
     p.add_argument("--members", type=int, default=0, metavar="M",
                    help="networks averaged in an MLP/LSTM Γ (0: the backend's default, 3); "
@@ -32,6 +40,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     angles.add_argument("--raw-angles", dest="relative_angles", action="store_const",
                         const=False, help="feed Γ the raw actuator angles (the paper's input)")
     p.add_argument("--out", required=True, metavar="DIR")
+    p.add_argument("--skip-bad", action="store_true", help=SKIP_BAD_HELP)
     p.set_defaults(func=_train)
 
     p = sub.add_parser("estimate", help="estimate poses of episodes")
@@ -40,8 +49,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--estimator", default="observation",
                    help="observation|ukf|pf|smoother|fixed-lag")
     p.add_argument("--glance", action="store_true", help="give the true pose of row 0")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=SEED, default=0)
     p.add_argument("--out", required=True, metavar="FILE.npz")
+    p.add_argument("--skip-bad", action="store_true", help=SKIP_BAD_HELP)
     p.set_defaults(func=_estimate)
 
     p = sub.add_parser("evaluate", help="evaluate estimators against the true pose")
@@ -50,7 +60,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--estimators", default="observation",
                    help="comma-separated list (observation,ukf,pf,smoother,fixed-lag)")
     p.add_argument("--glance", action="store_true", help="give the true pose of row 0")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=SEED, default=0)
     p.add_argument("--json", default=None, metavar="FILE")
     p.add_argument("--plots", default=None, metavar="DIR",
                    help="write per-episode figures: path with 95%% ellipses, error and ±2σ")
@@ -58,6 +68,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="a 95%% ellipse every N steps in the path plots (default 25)")
     p.add_argument("--plot-episodes", type=int, default=6, metavar="N",
                    help="plot the first N episodes per estimator (0: every episode; default 6)")
+    p.add_argument("--skip-bad", action="store_true", help=SKIP_BAD_HELP)
     p.set_defaults(func=_evaluate)
 
 
@@ -68,9 +79,11 @@ def _train(a: argparse.Namespace) -> int:
                       observation=a.observation, transition=a.transition, seed=a.seed,
                       epochs=a.epochs, members=a.members,
                       relative_angles=a.relative_angles)
+    cfg.skip_bad = a.skip_bad
     _, report = train(cfg)
     val = report["validation_observation"]
     err = stderr_console()
+    _print_skipped_report(report.get("skipped", []))
     err.print(f"trained in {report['timings']['total_s']:.1f} s → {a.out}", highlight=False)
     err.print(f"split {report['split']['episodes']}; validation (observation only): "
               f"{val['position_rmse_mm']:.2f} mm, {val['orientation_rmse_deg']:.2f}°, "
@@ -83,10 +96,22 @@ def _estimate(a: argparse.Namespace) -> int:
     from hapticpose.estimation.evaluation import EstimateConfig, estimate
 
     info = estimate(EstimateConfig(models=a.models, data=a.data, estimator=a.estimator,
-                                   glance=a.glance, seed=a.seed, out=a.out))
+                                   glance=a.glance, seed=a.seed, out=a.out,
+                                   skip_bad=a.skip_bad))
+    _print_skipped_report(info.get("skipped", []))
     stderr_console().print(f"{info['episodes']} episodes, {info['rows']} rows → {info['out']}",
                            highlight=False)
-    return 1 if info["bad_files"] else 0
+    return 0
+
+
+def _print_skipped_report(skipped: list[dict]) -> None:
+    err = stderr_console()
+    for s in skipped:
+        err.print(f"[yellow]skipped bad file:[/yellow] {s['file']}: {s['reason']}",
+                  highlight=False, soft_wrap=True)
+    if skipped:
+        err.print(f"{len(skipped)} bad file{'s' if len(skipped) > 1 else ''} skipped",
+                  highlight=False)
 
 
 def _evaluate(a: argparse.Namespace) -> int:
@@ -95,9 +120,11 @@ def _evaluate(a: argparse.Namespace) -> int:
     names = [n.strip() for n in a.estimators.split(",") if n.strip()]
     res = evaluate(EvaluateConfig(models=a.models, data=a.data, estimators=names,
                                   glance=a.glance, seed=a.seed, json=a.json, plots=a.plots,
-                                  plot_every=a.plot_every, max_plots=a.plot_episodes))
+                                  plot_every=a.plot_every, max_plots=a.plot_episodes,
+                                  skip_bad=a.skip_bad))
+    _print_skipped_report(res.get("skipped", []))
     print_evaluation_table(res)
-    if a.json:
+    if a.json == "-":  # a file was written by evaluate itself, before the plots
         write_json(res, a.json)
     return 0
 

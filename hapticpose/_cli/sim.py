@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from dataclasses import dataclass
 
-from hapticpose._cli.common import CliError, stdout_console
+from hapticpose._cli.common import SEED, CliError, stdout_console
 
 
 @dataclass
@@ -27,7 +27,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--object", required=True, dest="object_name", metavar="NAME")
     c.add_argument("--episodes", required=True, type=int, metavar="N")
     c.add_argument("--out", required=True, metavar="DIR")
-    c.add_argument("--seed", type=int, default=0, metavar="S")
+    c.add_argument("--seed", type=SEED, default=0, metavar="S")
     c.add_argument("--max-steps", type=int, default=800, metavar="T",
                    help="end an episode 'ok' after T steps (default 800)")
     c.set_defaults(func=lambda a: sim_collect(SimCollectArgs(
@@ -47,6 +47,9 @@ def sim_collect(args: SimCollectArgs) -> int:
         raise CliError(f"--episodes must be at least 1, got {args.episodes}")
     if args.max_steps < 1:
         raise CliError(f"--max-steps must be at least 1, got {args.max_steps}")
+    from hapticpose.data import check_output
+
+    check_output(args.out, kind="store")
     reasons: Counter = Counter()
     rows = [0]
 

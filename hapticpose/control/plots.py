@@ -9,6 +9,7 @@ import numpy as np
 
 from hapticpose.control.costs import CHI2_2DOF_95
 from hapticpose.control.runner import ReachOutcome
+from hapticpose.data.outputs import save_figure
 
 
 def ellipse_points(mean: np.ndarray, cov: np.ndarray, n: int = 48) -> np.ndarray:
@@ -48,7 +49,7 @@ def plot_reach(outcome: ReachOutcome, path: Path, title: str = "", every: int = 
     ax.legend(fontsize=7, loc="best")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
     return path
 

@@ -27,3 +27,7 @@ class DatasetError(HapticposeError, ValueError):
 
 class UnsafePickleError(DatasetError):
     """A pickle asked for a global outside the allow-list; its payload was never run."""
+
+
+class OutputPathError(HapticposeError, ValueError):
+    """An output path a command cannot or must not write (checked before the work starts)."""

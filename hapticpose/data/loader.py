@@ -80,24 +80,45 @@ def read_any_episode(path: Path) -> Episode:
     return read_published_file(path)
 
 
-def load_episodes(paths: str | Path | Sequence[str | Path], *, strict: bool = False,
-                  progress: bool | None = None, objects: Sequence[str] | None = None
-                  ) -> LoadResult:
+class BadFilesError(DatasetError):
+    """Some input files are bad and the caller did not ask to skip them.
+
+    Attributes:
+        errors: one `DatasetError` per bad file, each naming it.
+    """
+
+    def __init__(self, errors: Sequence[DatasetError]):
+        self.errors = list(errors)
+        first = self.errors[0]
+        more = len(self.errors) - 1
+        also = f" (and {more} more bad file{'s' if more > 1 else ''})" if more else ""
+        super().__init__(f"{first.reason}{also}; --skip-bad proceeds without bad files",
+                         path=first.path, row=first.row)
+
+
+def load_episodes(paths: str | Path | Sequence[str | Path], *, skip_bad: bool = False,
+                  progress: bool | None = None, objects: Sequence[str] | None = None,
+                  strict: bool | None = None) -> LoadResult:
     """Load all episodes below ``paths``.
 
     Args:
         paths: files or directories (published layout or a store), searched recursively.
-        strict: raise on the first bad file instead of collecting it in ``errors``.
+        skip_bad: collect bad files in ``errors`` and go on with the good ones; by default any
+            bad file is an error (every file is still read, so the error counts them all).
         progress: show a progress bar (default: when there are more than 50 files and stderr is
             a terminal).
         objects: keep only these object names.
+        strict: the former name of ``not skip_bad`` (``strict=False`` skips bad files).
 
     Returns:
         A `LoadResult`.
 
     Raises:
-        DatasetError: a path is missing or empty; with ``strict``, any bad file.
+        DatasetError: a path is missing or empty.
+        BadFilesError: a bad file, unless ``skip_bad``.
     """
+    if strict is not None:
+        skip_bad = not strict
     if isinstance(paths, (str, Path)):
         paths = [paths]
     files = find_episode_files(paths)
@@ -107,8 +128,6 @@ def load_episodes(paths: str | Path | Sequence[str | Path], *, strict: bool = Fa
         try:
             ep = read_any_episode(path)
         except DatasetError as exc:
-            if strict:
-                raise
             result.errors.append(exc)
             continue
         result.files_per_object[ep.object] += 1
@@ -119,7 +138,18 @@ def load_episodes(paths: str | Path | Sequence[str | Path], *, strict: bool = Fa
         seen.add(ep.content_hash)
         if objects is None or ep.object in objects:
             result.episodes.append(ep)
+    if result.errors and not skip_bad:
+        raise BadFilesError(result.errors)
     return result
+
+
+def skipped_files(errors: Sequence[DatasetError]) -> list[dict[str, str]]:
+    """``[{"file", "reason"}]`` of the files a ``skip_bad`` load left out (for reports)."""
+    out = []
+    for e in errors:
+        reason = e.reason if e.row is None else f"row {e.row}: {e.reason}"
+        out.append({"file": e.path or "", "reason": reason})
+    return out
 
 
 def _progress(items: list, enabled: bool | None, label: str) -> Iterable:

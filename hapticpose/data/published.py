@@ -190,6 +190,10 @@ def restricted_loads(data: bytes, path: str = "<bytes>") -> Any:
         raise
     except RecursionError:
         raise DatasetError("not a valid pickle (nesting too deep)", path=path) from None
+    except MemoryError:
+        # The C unpickler allocates a counted bytes/str before reading it: a corrupt length.
+        raise DatasetError("corrupt pickle (a length field asks for more memory than there is)",
+                           path=path) from None
     except _PARSE_ERRORS as exc:
         kind = "truncated or corrupt pickle" if data[:1] == b"\x80" else "not a pickle"
         raise DatasetError(f"{kind} ({type(exc).__name__}: {exc})", path=path) from None

@@ -52,9 +52,20 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
         raise
 
 
-def atomic_write_json(path: Path, obj: Any) -> None:
-    """Write ``obj`` as pretty JSON to ``path`` atomically."""
-    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
+def atomic_write_json(path: Path, obj: Any, *, sort_keys: bool = True) -> None:
+    """Write ``obj`` as pretty JSON to ``path`` atomically (numpy values and paths converted)."""
+    text = json.dumps(obj, indent=2, sort_keys=sort_keys, default=json_default)
+    atomic_write_bytes(Path(path), (text + "\n").encode())
+
+
+def json_default(obj: Any) -> Any:
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
 
 
 def _episode_metadata(ep: Episode) -> dict[str, Any]:

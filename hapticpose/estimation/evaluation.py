@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from hapticpose.data import load_episodes
+from hapticpose.data import check_output, check_outputs, load_episodes, skipped_files
 from hapticpose.data.episode import Episode
 from hapticpose.errors import HapticposeError
 from hapticpose.estimation.metrics import summarize_errors
@@ -37,6 +37,7 @@ class EstimateConfig:
     glance: bool = False
     seed: int = 0
     out: str = ""
+    skip_bad: bool = False
 
 
 @dataclass
@@ -44,8 +45,10 @@ class EvaluateConfig:
     """Options of ``hapticpose evaluate``.
 
     Attributes:
+        json: write the result here (atomically, before any plot), or None.
         plot_every: draw a 95% ellipse every this many steps in the path plots (≥ 1).
         max_plots: at most this many episodes are plotted per estimator (0: every episode).
+        skip_bad: go on without bad input files (listed in the result's ``skipped``).
     """
 
     models: str = ""
@@ -58,6 +61,7 @@ class EvaluateConfig:
     plot_every: int = 25
     max_plots: int = 6
     progress: bool = True
+    skip_bad: bool = False
 
 
 def build_estimator(name: str, models: ModelSet, seed: int) -> Any:
@@ -112,12 +116,16 @@ def _check_glance(models: ModelSet, glance: bool) -> None:
 
 
 def estimate(cfg: EstimateConfig) -> dict[str, Any]:
-    """Estimate every episode below ``cfg.data`` and write the npz of DESIGN.md §8."""
+    """Estimate every episode below ``cfg.data`` and write the npz of DESIGN.md §8.
+
+    The output is checked before anything is loaded (`hapticpose.data.check_output`).
+    """
     from hapticpose.data.store import atomic_write_bytes
 
+    out_path = check_output(cfg.out, inputs=cfg.data, models=[cfg.models])
     models = ModelSet.load(cfg.models)
     _check_glance(models, cfg.glance)
-    result = load_episodes(cfg.data)
+    result = load_episodes(cfg.data, skip_bad=cfg.skip_bad)
     episodes = result.episodes
     if not episodes:
         raise EvaluationError(f"no episodes below {', '.join(cfg.data)}")
@@ -141,18 +149,24 @@ def estimate(cfg: EstimateConfig) -> dict[str, Any]:
              for ep in episodes]).astype(np.float64)
     buf = io.BytesIO()
     np.savez(buf, **arrays)
-    atomic_write_bytes(Path(cfg.out), buf.getvalue())
+    atomic_write_bytes(out_path, buf.getvalue())
     return {"episodes": len(episodes), "rows": int(offsets[-1]), "out": cfg.out,
-            "bad_files": len(result.errors)}
+            "bad_files": len(result.errors), "skipped": skipped_files(result.errors)}
 
 
-def evaluation_episodes(models: ModelSet, paths: Sequence[str]) -> tuple[list[Episode], int]:
+def evaluation_episodes(models: ModelSet, paths: Sequence[str], *, skip_bad: bool = False,
+                        skipped: list | None = None) -> tuple[list[Episode], int]:
     """Episodes below ``paths`` with a true pose, minus those the models were fitted on.
+
+    Args:
+        skip_bad: go on without bad files, appending their `DatasetError` to ``skipped``.
 
     Returns:
         ``(episodes, excluded)``.
     """
-    result = load_episodes(list(paths))
+    result = load_episodes(list(paths), skip_bad=skip_bad)
+    if skipped is not None:
+        skipped.extend(result.errors)
     used = models.training_hashes()
     keep = [ep for ep in result.episodes if ep.pose is not None and ep.content_hash not in used]
     excluded = sum(1 for ep in result.episodes if ep.content_hash in used)
@@ -178,9 +192,13 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
     if cfg.plot_every < 1 or cfg.max_plots < 0:
         raise EvaluationError(f"--plot-every must be >= 1 and --plot-episodes >= 0, got "
                               f"{cfg.plot_every} and {cfg.max_plots}")
+    json_path, plots_path = check_outputs([("--json", cfg.json, "file"),
+                                           ("--plots", cfg.plots, "dir")],
+                                          inputs=cfg.data, models=[cfg.models])
     models = ModelSet.load(cfg.models)
     _check_glance(models, cfg.glance)
-    episodes, excluded = evaluation_episodes(models, cfg.data)
+    bad: list = []
+    episodes, excluded = evaluation_episodes(models, cfg.data, skip_bad=cfg.skip_bad, skipped=bad)
     if not episodes:
         raise EvaluationError(f"no held-out episodes with a true pose below "
                               f"{', '.join(cfg.data)} ({excluded} excluded as training data)")
@@ -194,11 +212,17 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
     out = {"features": models.feature_set.number, "episodes": len(episodes),
            "rows": int(sum(len(ep) for ep in episodes)), "excluded": excluded,
            "glance": cfg.glance, "results": results}
-    if cfg.plots:
+    if bad:
+        out["skipped"] = skipped_files(bad)
+    if json_path is not None:  # the small report first: an interrupted plot run keeps it
+        from hapticpose.data.store import atomic_write_json
+
+        atomic_write_json(json_path, out, sort_keys=False)
+    if plots_path is not None:
         from hapticpose.estimation.plots import plot_trajectories
 
         for name, trajs in all_trajs.items():
-            plot_trajectories(Path(cfg.plots) / name, episodes, trajs, name,
+            plot_trajectories(plots_path / name, episodes, trajs, name,
                               every=cfg.plot_every,
                               max_episodes=cfg.max_plots or len(episodes))
     return out

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from hapticpose.data.episode import Episode, wrap_angle
+from hapticpose.data.outputs import save_figure
 from hapticpose.estimation.trajectory import Trajectory
 
 #: √χ²(0.95, 2 dof): the 95% ellipse of a 2-D Gaussian is this many σ along its axes.
@@ -76,7 +77,7 @@ def plot_trajectories(directory: Path, episodes: Sequence[Episode],
                 a.set_xlabel("time [s]")
         fig.tight_layout()
         path = directory / f"{i:02d}_{_safe(ep.name)}.png"
-        fig.savefig(path, dpi=90)
+        save_figure(fig, path, dpi=90)
         plt.close(fig)
         written.append(path)
     return written

@@ -18,7 +18,14 @@ from typing import Any
 
 import numpy as np
 
-from hapticpose.data import SplitConfig, feature_set, load_episodes, split_episodes
+from hapticpose.data import (
+    SplitConfig,
+    check_output,
+    feature_set,
+    load_episodes,
+    skipped_files,
+    split_episodes,
+)
 from hapticpose.data.episode import Episode
 from hapticpose.errors import HapticposeError
 from hapticpose.estimation.critic.nll import NLLCritic, residuals
@@ -62,6 +69,8 @@ class TrainConfig:
             first feature row (``start``; the estimators and controllers keep it). The
             Γ-difference motion form is not measured with it (odometry is kept).
         progress: progress bars on stderr.
+        skip_bad: go on without bad input files (listed in the report's ``skipped``); by
+            default a bad file is an error.
     """
 
     data: list[str] = field(default_factory=list)
@@ -80,11 +89,21 @@ class TrainConfig:
     threads: int = 0
     relative_angles: bool | None = None
     progress: bool = True
+    skip_bad: bool = False
 
 
-def load_training_episodes(paths: Sequence[str], object_name: str | None) -> list[Episode]:
-    """Unique episodes with a true pose below ``paths`` (optionally one object)."""
-    result = load_episodes(list(paths), objects=[object_name] if object_name else None)
+def load_training_episodes(paths: Sequence[str], object_name: str | None, *,
+                           skip_bad: bool = False, skipped: list | None = None
+                           ) -> list[Episode]:
+    """Unique episodes with a true pose below ``paths`` (optionally one object).
+
+    Args:
+        skip_bad: go on without bad files, appending their `DatasetError` to ``skipped``.
+    """
+    result = load_episodes(list(paths), objects=[object_name] if object_name else None,
+                           skip_bad=skip_bad)
+    if skipped is not None:
+        skipped.extend(result.errors)
     eps = [ep for ep in result.episodes if ep.pose is not None]
     if not eps:
         what = f" of object {object_name!r}" if object_name else ""
@@ -126,6 +145,10 @@ def train(cfg: TrainConfig, episodes: Sequence[Episode] | None = None
                             f"{', '.join(TRANSITION_BACKENDS)}")
     if cfg.members < 0:
         raise TrainingError(f"members must be ≥ 0 (0: the backend's default), got {cfg.members}")
+    if cfg.epochs < 0:
+        raise TrainingError(f"epochs must be ≥ 0 (0: each backend's default), got {cfg.epochs}")
+    if cfg.out:  # before any work: a bad --out is found now, not after training
+        check_output(cfg.out, kind="modelset", inputs=cfg.data)
     try:
         fs = feature_set(cfg.features)
     except KeyError as exc:
@@ -133,7 +156,9 @@ def train(cfg: TrainConfig, episodes: Sequence[Episode] | None = None
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     t_start = time.perf_counter()
-    eps = list(episodes) if episodes is not None else load_training_episodes(cfg.data, cfg.object)
+    bad: list = []
+    eps = list(episodes) if episodes is not None else load_training_episodes(
+        cfg.data, cfg.object, skip_bad=cfg.skip_bad, skipped=bad)
     if cfg.object:
         eps = [ep for ep in eps if ep.object == cfg.object]
     roles = split_episodes(eps, SplitConfig(by=cfg.split_by, seed=cfg.seed))
@@ -209,6 +234,7 @@ def train(cfg: TrainConfig, episodes: Sequence[Episode] | None = None
         "motion": {"kept": best, "validation": motion_report},
         "observation_info": obs.info, "critic_info": critic.info,
         "transition_info": transition.info,
+        "skipped": skipped_files(bad),
     }
     models.manifest = {
         "data": {"paths": [str(Path(p).absolute()) for p in cfg.data],

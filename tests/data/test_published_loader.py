@@ -93,7 +93,9 @@ def test_malicious_pickle_is_refused_and_never_runs(tmp_path):
     assert str(path) in str(info.value) and "system" in str(info.value)
     assert not marker.exists()
     # The summary of a directory with the evil file reports it and does not run it either.
-    result = load_episodes(tmp_path)
+    with pytest.raises(DatasetError, match="posix.system"):
+        load_episodes(tmp_path)
+    result = load_episodes(tmp_path, skip_bad=True)
     assert len(result.errors) == 1 and not marker.exists()
 
 
@@ -158,11 +160,13 @@ def test_some_bad_files_are_reported_good_ones_kept(tmp_path):
     write_published(tmp_path, "cyl30", 1, "good2", published_payload(rows=9, seed=2))
     bad = write_published(tmp_path, "cyl30", 2, "bad", published_payload(rows=8))
     bad.write_bytes(b"garbage")
-    result = load_episodes(tmp_path)
+    result = load_episodes(tmp_path, skip_bad=True)
     assert len(result.episodes) == 2 and len(result.errors) == 1
     assert str(bad) in str(result.errors[0])
-    with pytest.raises(DatasetError):
-        load_episodes(tmp_path, strict=True)
+    # By default a bad file is an error naming it.
+    with pytest.raises(DatasetError, match="skip-bad") as info:
+        load_episodes(tmp_path)
+    assert str(bad) in str(info.value) and info.value.path == str(bad)
 
 
 def test_restricted_loads_allows_numpy_arrays():
@@ -182,14 +186,14 @@ def test_cli_data_info_reports_bad_files_and_exits_nonzero(tmp_path):
     write_published(tmp_path, "cyl30", 1, "good", published_payload(rows=8, seed=1))
     bad = write_published(tmp_path, "cyl30", 1, "bad", published_payload(rows=8, seed=2))
     bad.write_bytes(bad.read_bytes()[:40])
-    proc = _cli("data", "info", str(tmp_path), "--json")
-    assert proc.returncode == 1
+    proc = _cli("data", "info", str(tmp_path), "--json", "--skip-bad")
+    assert proc.returncode == 0
     import json
 
     summary = json.loads(proc.stdout)
     assert summary["episodes"] == 1 and summary["bad_files"] == 1
-    assert str(bad) in proc.stderr
-    strict = _cli("data", "info", str(tmp_path), "--strict")
+    assert str(bad) in proc.stderr and "truncated" in proc.stderr
+    strict = _cli("data", "info", str(tmp_path))
     assert strict.returncode == 1
     lines = [ln for ln in strict.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and str(bad) in lines[0] and lines[0].startswith("hapticpose: error:")

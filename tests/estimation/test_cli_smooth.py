@@ -13,7 +13,7 @@ def test_smooth_writes_the_trajectory(tmp_path, synthetic, fake_models, monkeypa
     monkeypatch.setattr(models_module.ModelSet, "load", classmethod(lambda cls, d: fake_models))
     log = write_episode_file(tmp_path / "ep.npz", episode_from_synthetic(synthetic))
     out = tmp_path / "smoothed.npz"
-    assert main(["smooth", str(log), "--models", str(tmp_path), "--out", str(out)]) == 0
+    assert main(["smooth", str(log), "--models", str(tmp_path / "models"), "--out", str(out)]) == 0
     data = np.load(out, allow_pickle=False)
     assert data["mean"].shape == (len(synthetic.s), 3)
     assert data["cov"].shape == (len(synthetic.s), 3, 3)

@@ -174,9 +174,13 @@ def smooth_file(cfg: SmoothFileConfig) -> dict[str, Any]:
     from hapticpose.estimation.metrics import summarize_errors
     from hapticpose.estimation.models import ModelSet
 
+    from hapticpose.data import check_output
+
     path = Path(cfg.log).absolute()
     if not path.is_file():
         raise SmootherError(f"{path}: no such episode file")
+    out = check_output(cfg.out or Path.cwd() / f"{path.stem}.smoothed.npz", inputs=[path],
+                       models=[cfg.models])
     episode = read_any_episode(path)
     models = ModelSet.load(cfg.models)
     glance = None
@@ -189,7 +193,6 @@ def smooth_file(cfg: SmoothFileConfig) -> dict[str, Any]:
     start = time.perf_counter()
     traj = smoother.estimate(episode, glance)
     wall_s = time.perf_counter() - start
-    out = Path(cfg.out) if cfg.out else Path.cwd() / f"{path.stem}.smoothed.npz"
     buf = io.BytesIO()
     arrays = {"source": np.array(str(path)), "time": episode.time, "mean": traj.mean,
               "cov": traj.cov, "gated": traj.gated}
