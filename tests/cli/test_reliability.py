@@ -1,0 +1,268 @@
+"""Commands never write over their inputs or outside their outputs, check outputs before the work,
+refuse bad files unless --skip-bad, give one-line errors for bad arguments, and leave nothing
+half-written when terminated."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from hapticpose.cli import main
+from hapticpose.data import EpisodeStore, OutputPathError, check_output
+from tests.data.fakes import published_payload, write_published
+from tests.models.synth import synthetic_episodes
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    """A folder with a training store, a held-out store, a model set and one bad pickle."""
+    import torch
+
+    torch.set_num_threads(1)
+    root = tmp_path_factory.mktemp("world")
+    EpisodeStore(root / "train").write(synthetic_episodes(n=16, rows=30, seed=11))
+    EpisodeStore(root / "held").write(synthetic_episodes(n=24, rows=30, seed=12,
+                                                         object_name="held"))
+    assert main(["train", "--data", str(root / "train"), "--features", "7", "--observation",
+                 "mlp", "--members", "1", "--epochs", "1", "--seed", "2",
+                 "--out", str(root / "models")]) == 0
+    bad = write_published(root / "bad", "cyl30", 1, "truncated", published_payload(rows=8))
+    bad.write_bytes(bad.read_bytes()[:50])
+    return root
+
+
+def _snapshot(root: Path) -> dict[str, str]:
+    out = {}
+    for p in sorted(root.rglob("*")):
+        if p.is_file() and not p.is_symlink():
+            out[str(p.relative_to(root))] = hashlib.sha256(p.read_bytes()).hexdigest()
+    return out
+
+
+def _one_line_error(capsys) -> str:
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert len(err) == 1, err
+    assert err[0].startswith("hapticpose: error:")
+    return err[0]
+
+
+def _first_episode(root: Path) -> Path:
+    return sorted((root / "episodes").glob("*.npz"))[0]
+
+
+# ------------------------------------------------------------------ no writes outside --out
+def _commands(w: Path, out: Path) -> dict[str, list[str]]:
+    ep = _first_episode(w / "held")
+    return {
+        "estimate": ["estimate", "--models", str(w / "models"), "--data", str(w / "held"),
+                     "--out", str(out / "est.npz")],
+        "evaluate": ["evaluate", "--models", str(w / "models"), "--data", str(w / "held"),
+                     "--json", str(out / "ev.json"), "--plots", str(out / "plots"),
+                     "--plot-episodes", "1"],
+        "smooth": ["smooth", str(ep), "--models", str(w / "models"), "--out",
+                   str(out / "s.npz"), "--json", str(out / "s.json")],
+        "train": ["train", "--data", str(w / "train"), "--features", "7", "--observation",
+                  "mlp", "--members", "1", "--epochs", "1", "--out", str(out / "m2")],
+        "data convert": ["data", "convert", str(w / "bad"), str(w / "held"), "--skip-bad",
+                         "--out", str(out / "conv")],
+        "sim collect": ["sim", "collect", "--object", "cyl30", "--episodes", "1",
+                        "--max-steps", "10", "--out", str(out / "sim")],
+    }
+
+
+@pytest.mark.parametrize("command", ["estimate", "evaluate", "smooth", "train", "data convert",
+                                     "sim collect"])
+def test_no_command_writes_outside_its_outputs(world, tmp_path, monkeypatch, command):
+    out = world / f"out_{command.replace(' ', '_')}"
+    monkeypatch.chdir(world)  # a stray write to the working directory would show up too
+    before = _snapshot(world)
+    assert main(_commands(world, out)[command]) == 0
+    after = _snapshot(world)
+    changed = {k for k in before if after.get(k) != before[k]}
+    assert not changed, f"{command} changed inputs: {sorted(changed)}"
+    new = set(after) - set(before)
+    assert new and all(k.startswith(out.name + "/") for k in new), sorted(new)
+    assert not [k for k in new if k.endswith(".tmp")]
+
+
+# ------------------------------------------------------------------ outputs over inputs
+def test_estimate_out_naming_an_input_episode_is_refused(world, capsys):
+    ep = _first_episode(world / "held")
+    before = ep.read_bytes()
+    assert main(["estimate", "--models", str(world / "models"), "--data", str(world / "held"),
+                 "--out", str(ep)]) == 1
+    assert "input episode" in _one_line_error(capsys)
+    assert ep.read_bytes() == before
+    assert main(["estimate", "--models", str(world / "models"), "--data", str(ep),
+                 "--out", str(ep)]) == 1
+    assert "one of the command's inputs" in _one_line_error(capsys)
+    assert ep.read_bytes() == before
+
+
+def test_smooth_out_naming_the_model_manifest_is_refused(world, capsys):
+    manifest = world / "models" / "manifest.json"
+    before = manifest.read_bytes()
+    assert main(["smooth", str(_first_episode(world / "held")), "--models",
+                 str(world / "models"), "--out", str(manifest)]) == 1
+    assert "model set" in _one_line_error(capsys)
+    assert manifest.read_bytes() == before
+
+
+def test_train_out_holding_its_data_is_refused(world, capsys):
+    assert main(["train", "--data", str(world / "train"), "--out", str(world)]) == 1
+    assert "not a model set" in _one_line_error(capsys)
+    assert main(["data", "convert", str(world / "held"), "--out", str(world / "held")]) == 1
+    assert "one of the command's inputs" in _one_line_error(capsys)
+    assert main(["data", "convert", str(_first_episode(world / "held")), "--out",
+                 str(world / "held")]) == 1
+    assert "holds the input" in _one_line_error(capsys)
+
+
+@pytest.mark.parametrize("make, message", [
+    (lambda t: str(t / "afile" / "x.npz"), "is not a directory"),
+    (lambda t: str(t), "is a directory"),
+    (lambda t: "", "is empty"),
+    (lambda t: "   ", "is empty"),
+])
+def test_bad_out_is_found_before_any_work(world, tmp_path, capsys, make, message):
+    (tmp_path / "afile").write_text("x")
+    t0 = time.perf_counter()
+    assert main(["estimate", "--models", str(world / "models"), "--data", str(world / "held"),
+                 "--out", make(tmp_path)]) == 1
+    assert message in _one_line_error(capsys)
+    assert time.perf_counter() - t0 < 2.0  # nothing was loaded or estimated
+
+
+def test_check_output_kinds(tmp_path):
+    (tmp_path / "f").write_text("x")
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "mine.txt").write_text("x")
+    with pytest.raises(OutputPathError, match="is a file, expected a directory"):
+        check_output(tmp_path / "f", kind="dir")
+    with pytest.raises(OutputPathError, match="not an episode store"):
+        check_output(tmp_path / "full", kind="store")
+    with pytest.raises(OutputPathError, match="not a model set"):
+        check_output(tmp_path / "full", kind="modelset")
+    with pytest.raises(OutputPathError, match="holds the input"):
+        check_output(tmp_path, kind="dir", inputs=[tmp_path / "full" / "mine.txt"])
+    assert check_output(tmp_path / "new" / "deeper" / "x.npz") == tmp_path / "new" / "deeper" / \
+        "x.npz"
+    (tmp_path / "link").symlink_to(tmp_path / "f")
+    with pytest.raises(OutputPathError, match="inputs"):
+        check_output(tmp_path / "link", inputs=[tmp_path / "f"])
+
+
+def test_same_output_twice_is_refused(world, tmp_path, capsys):
+    same = str(tmp_path / "s.npz")
+    assert main(["smooth", str(_first_episode(world / "held")), "--models",
+                 str(world / "models"), "--out", same, "--json", same]) == 1
+    assert "both name" in _one_line_error(capsys)
+
+
+# ------------------------------------------------------------------ bad files and --skip-bad
+@pytest.mark.parametrize("command", ["train", "estimate", "evaluate", "data info",
+                                     "data convert"])
+def test_bad_files_are_errors_unless_skipped(world, tmp_path, capsys, command):
+    bad = sorted((world / "bad").rglob("*.pickle"))[0]
+    data = [str(world / "held"), str(world / "bad")]
+    args = {
+        "train": ["train", "--data", *data, "--features", "7", "--observation", "mlp",
+                  "--members", "1", "--epochs", "1", "--out", str(tmp_path / "m")],
+        "estimate": ["estimate", "--models", str(world / "models"), "--data", *data,
+                     "--out", str(tmp_path / "e.npz")],
+        "evaluate": ["evaluate", "--models", str(world / "models"), "--data", *data],
+        "data info": ["data", "info", *data],
+        "data convert": ["data", "convert", *data, "--out", str(tmp_path / "c")],
+    }[command]
+    assert main(args) == 1
+    line = _one_line_error(capsys)
+    assert str(bad) in line and "truncated" in line and "--skip-bad" in line
+    assert not list(tmp_path.iterdir())  # nothing written
+    assert main([*args, "--skip-bad"]) == 0
+    err = capsys.readouterr().err
+    assert f"skipped bad file: {bad}" in err.replace("\n", "") and "1 bad file skipped" in err
+
+
+# ------------------------------------------------------------------ argument ranges
+@pytest.mark.parametrize("args, flag", [
+    (["train", "--data", "D", "--out", "O", "--epochs", "-5"], "--epochs"),
+    (["train", "--data", "D", "--out", "O", "--seed", "-1"], "--seed"),
+    (["estimate", "--models", "M", "--data", "D", "--out", "O", "--seed", "x"], "--seed"),
+    (["reach", "--models", "M", "--object", "cyl30", "--controller", "hs", "--goals", "0"],
+     "--goals"),
+    (["reach", "--models", "M", "--object", "cyl30", "--controller", "hs", "--samples", "-3"],
+     "--samples"),
+    (["demo", "--epochs", "-1"], "--epochs"),
+    (["sim", "collect", "--object", "cyl30", "--episodes", "1", "--out", "O", "--seed", "-2"],
+     "--seed"),
+])
+def test_out_of_range_arguments_are_one_line_errors(tmp_path, monkeypatch, capsys, args, flag):
+    monkeypatch.chdir(tmp_path)
+    assert main(args) == 2
+    line = _one_line_error(capsys)
+    assert f"argument {flag}" in line
+    assert not list(tmp_path.iterdir())
+
+
+# ------------------------------------------------------------------ interrupted work
+def _env(**extra) -> dict[str, str]:
+    env = {**os.environ, "PYTHONPATH": str(ROOT), **extra}
+    return env
+
+
+def test_sigterm_during_evaluate_plots_keeps_the_json_and_no_partial_png(world, tmp_path):
+    js, plots = tmp_path / "ev.json", tmp_path / "plots"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "hapticpose", "evaluate", "--models", str(world / "models"),
+         "--data", str(world / "held"), "--estimators", "observation", "--json", str(js),
+         "--plots", str(plots), "--plot-episodes", "0"],
+        env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and proc.poll() is None:
+            if plots.exists() and list(plots.rglob("*.png")):
+                break
+            time.sleep(0.05)
+        assert proc.poll() is None, "evaluate finished before it could be interrupted"
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 143, err
+    assert "terminated" in err and "Traceback" not in err
+    res = json.loads(js.read_text())  # written before the first plot
+    assert set(res["results"]) == {"observation"}
+    files = [p for p in plots.rglob("*") if p.is_file()]
+    assert files and all(p.suffix == ".png" and p.stat().st_size > 0 for p in files), files
+
+
+def test_sigterm_stops_emulate_and_removes_its_temporary_folder(tmp_path):
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    proc = subprocess.Popen([sys.executable, "-m", "hapticpose", "emulate", "flx"],
+                            env=_env(TMPDIR=str(tmp)), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not list(tmp.glob("hapticpose-emu-*")):
+            time.sleep(0.05)
+        assert list(tmp.glob("hapticpose-emu-*")), "emulator did not start"
+        time.sleep(0.3)
+        proc.send_signal(signal.SIGTERM)
+        proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 143
+    assert not list(tmp.iterdir())
