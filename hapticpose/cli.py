@@ -44,12 +44,20 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 class Terminated(BaseException):
-    """SIGTERM arrived: unwinds like Ctrl-C so temporary files and folders are removed."""
+    """SIGTERM (or SIGHUP) arrived: unwinds like Ctrl-C so temporary files and folders go.
+
+    Attributes:
+        signum: the signal number (the exit status is 128 + signum).
+    """
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
 
 
 @contextlib.contextmanager
 def _terminate_unwinds() -> Iterator[None]:
-    """Turn SIGTERM into `Terminated` (main thread only) for the duration of a command.
+    """Turn SIGTERM and SIGHUP into `Terminated` (main thread only) for a command's duration.
 
     Python's default SIGTERM ends the process without running ``finally`` blocks, which would
     leave atomic writes' temporary files and the emulators' temporary folders behind.
@@ -64,16 +72,20 @@ def _terminate_unwinds() -> Iterator[None]:
 
     def raise_terminated(signum: int, frame: object) -> None:
         if os.getpid() != pid:  # a forked worker: die the default way, as it would have
-            signal.signal(signal.SIGTERM, signal.SIG_DFL)
-            os.kill(os.getpid(), signal.SIGTERM)
+            signal.signal(signum, signal.SIG_DFL)
+            os.kill(os.getpid(), signum)
             return
-        raise Terminated
+        raise Terminated(signum)
 
-    previous = signal.signal(signal.SIGTERM, raise_terminated)
+    signums = [signal.SIGTERM] + ([signal.SIGHUP] if hasattr(signal, "SIGHUP") else [])
+    # A signal the caller ignores (nohup) stays ignored.
+    previous = {s: signal.signal(s, raise_terminated) for s in signums
+                if signal.getsignal(s) is not signal.SIG_IGN}
     try:
         yield
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for s, handler in previous.items():
+            signal.signal(s, handler)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -93,9 +105,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("hapticpose: interrupted", file=sys.stderr)
         return 130
-    except Terminated:
-        print("hapticpose: terminated", file=sys.stderr)
-        return 143
+    except Terminated as exc:
+        print(f"hapticpose: terminated ({signal.Signals(exc.signum).name})", file=sys.stderr)
+        return 128 + exc.signum
     return int(status or 0)
 
 
