@@ -112,6 +112,8 @@ def _frombuffer(buffer: Any, dtype: Any, shape: Any, order: str) -> np.ndarray:
 def _scalar(dtype: Any, data: Any = None) -> Any:
     """numpy's ``scalar(dtype, bytes)``: one value from its raw bytes."""
     dt = _safe_dtype(dtype)
+    if isinstance(data, str):  # a Python-2 str, decoded as latin-1 by the unpickler
+        data = data.encode("latin1")
     if not isinstance(data, bytes) or len(data) != dt.itemsize:
         raise pickle.UnpicklingError(f"numpy scalar of {dt} needs {dt.itemsize} bytes")
     return np._core.multiarray.scalar(dt, data)

@@ -8,6 +8,7 @@ crash leaves either the old file or the new one, never half of one.
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import struct
@@ -134,7 +135,7 @@ def _fast_members(data: bytes) -> dict[str, np.ndarray] | None:
             return None
         shape = tuple(int(d) for d in m.groups()[1:] if d)
         arr = np.frombuffer(member, dtype=np.dtype(m.group(1).decode()), offset=10 + hlen)
-        if arr.size != int(np.prod(shape)):
+        if arr.size != math.prod(shape):
             return None
         out[name.removesuffix(".npy")] = arr.reshape(shape)
         pos = start + csize

@@ -276,3 +276,21 @@ def test_too_many_rows_in_a_store_file(tmp_path, monkeypatch):
     monkeypatch.setattr(store_mod, "MAX_ROWS", 10)
     with pytest.raises(DatasetError, match="12 rows, more than the limit of 10"):
         read_episode_file(path)
+
+
+def test_stored_member_with_an_overflowing_shape_is_refused(tmp_path):
+    """A stored (uncompressed) member whose header multiplies out past int64 and has no data."""
+    ep = synthetic_episodes(n=1, rows=5)[0]
+    with zipfile.ZipFile(io.BytesIO(episode_to_npz_bytes(ep))) as zf:
+        meta = zf.read("metadata_json.npy")
+    header = b"{'descr': '<f8', 'fortran_order': False, 'shape': (4294967296, 4294967296), }"
+    header += b" " * (-(len(header) + 11) % 64) + b"\n"
+    table = b"\x93NUMPY\x01\x00" + len(header).to_bytes(2, "little") + header
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_STORED) as zf:
+        zf.writestr("table.npy", table)
+        zf.writestr("metadata_json.npy", meta)
+    path = tmp_path / "overflow.npz"
+    path.write_bytes(buf.getvalue())
+    with pytest.raises(DatasetError, match="do not match"):
+        read_episode_file(path)

@@ -112,3 +112,13 @@ def test_too_large_a_file_is_refused_before_reading(tmp_path, monkeypatch):
     with pytest.raises(DatasetError, match="more than the limit") as info:
         read_published_file(path)
     assert str(path) in str(info.value)
+
+
+def test_python2_numpy_scalar_reads():
+    """A Python-2 pickle of a numpy scalar carries its bytes as a py2 str (latin-1 decoded)."""
+    import struct
+
+    data = (b"\x80\x02cnumpy.core.multiarray\nscalar\nq\x00cnumpy\ndtype\nq\x01U\x02f8K\x00K\x01"
+            b"\x87Rq\x02(K\x03U\x01<NNNJ\xff\xff\xff\xffJ\xff\xff\xff\xffK\x00tbU\x08"
+            + struct.pack("<d", 1.5) + b"\x86R.")
+    assert restricted_loads(data) == 1.5
