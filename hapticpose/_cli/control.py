@@ -54,12 +54,12 @@ def run(args: argparse.Namespace) -> int:
                       gamma=args.gamma, estimator_process=args.estimator_process,
                       threads=args.threads)
     summary, outcomes = reach(cfg)
+    if args.json is not None:  # the small report before the plots: an interrupted run keeps it
+        write_json(summary, args.json)
     if args.plots is not None:
         from hapticpose.control.plots import plot_reaches
 
         plot_reaches(outcomes, args.plots, f"{args.object}_{args.controller}")
-    if args.json is not None:
-        write_json(summary, args.json)
     if args.json != "-":
         con = stdout_console()
         con.print(f"{summary['controller']} on {args.object}: {summary['goals']} goals, "
