@@ -45,10 +45,10 @@ def read_limited(p: Path) -> bytes:
             raise DatasetError(f"file is {mib(size)}, more than the limit of "
                                f"{mib(MAX_FILE_BYTES)} for one episode", path=str(p))
         with p.open("rb") as fh:
-            data = fh.read(MAX_FILE_BYTES + 1)
-        if len(data) > MAX_FILE_BYTES:  # grew since the stat
-            raise DatasetError(f"file is larger than the limit of {mib(MAX_FILE_BYTES)} for "
-                               "one episode", path=str(p))
+            # Ask for what the stat said (+1 to see growth): read(n) allocates n bytes first.
+            data = fh.read(size + 1)
+        if len(data) > size:
+            raise DatasetError("file grew while it was read", path=str(p))
         return data
     except FileNotFoundError:
         raise DatasetError("file does not exist", path=str(p)) from None
