@@ -266,3 +266,11 @@ def test_sigterm_stops_emulate_and_removes_its_temporary_folder(tmp_path):
             proc.kill()
     assert proc.returncode == 143
     assert not list(tmp.iterdir())
+
+
+def test_library_configs_check_the_same_ranges(tmp_path):
+    from hapticpose.estimation.training import TrainConfig, TrainingError, train
+
+    with pytest.raises(TrainingError, match="epochs must be ≥ 0"):
+        train(TrainConfig(data=[str(tmp_path)], out=str(tmp_path / "m"), epochs=-5))
+    assert not (tmp_path / "m").exists()
