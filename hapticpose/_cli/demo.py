@@ -73,9 +73,7 @@ def run_demo(cfg: DemoConfig) -> int:
     """Run every stage, printing each stage's table; returns the exit status."""
     from hapticpose._cli.common import stdout_console, write_json
     from hapticpose._cli.data import print_summary_table
-    from hapticpose.data import load_episodes, summarize
-
-    from hapticpose.data import check_output
+    from hapticpose.data import check_output, load_episodes, summarize
 
     con = stdout_console()
     out = check_output(cfg.out, kind="dir", inputs=cfg.data or ())

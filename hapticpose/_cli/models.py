@@ -6,7 +6,6 @@ import argparse
 
 from hapticpose._cli.common import (
     COUNT0,
-    COUNT1,
     SEED,
     SKIP_BAD_HELP,
     stderr_console,

@@ -274,3 +274,17 @@ def test_library_configs_check_the_same_ranges(tmp_path):
     with pytest.raises(TrainingError, match="epochs must be ≥ 0"):
         train(TrainConfig(data=[str(tmp_path)], out=str(tmp_path / "m"), epochs=-5))
     assert not (tmp_path / "m").exists()
+
+
+def test_range_types():
+    import argparse
+
+    from hapticpose._cli.common import SEED, float_range, int_range
+
+    assert int_range(1, 3)("2") == 2 and SEED("0") == 0
+    for bad, parse in (("0", int_range(1, 3)), ("4", int_range(1, 3)), ("x", int_range(0)),
+                       (str(2**32), SEED), ("nan", float_range(0.0)), ("inf", float_range(0.0)),
+                       ("0", float_range(0.0, open_lo=True)), ("2.5", float_range(0.0, 2.0))):
+        with pytest.raises(argparse.ArgumentTypeError):
+            parse(bad)
+    assert float_range(0.0, open_lo=True)("0.5") == 0.5

@@ -169,12 +169,11 @@ def smooth_file(cfg: SmoothFileConfig) -> dict[str, Any]:
     import io
     from pathlib import Path
 
+    from hapticpose.data import check_output
     from hapticpose.data.loader import read_any_episode
     from hapticpose.data.store import atomic_write_bytes
     from hapticpose.estimation.metrics import summarize_errors
     from hapticpose.estimation.models import ModelSet
-
-    from hapticpose.data import check_output
 
     path = Path(cfg.log).absolute()
     if not path.is_file():
