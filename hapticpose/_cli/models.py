@@ -4,7 +4,14 @@ from __future__ import annotations
 
 import argparse
 
-from hapticpose._cli.common import stderr_console, stdout_console, write_json
+from hapticpose._cli.common import (
+    COUNT0,
+    SEED,
+    SKIP_BAD_HELP,
+    stderr_console,
+    stdout_console,
+    write_json,
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -15,8 +22,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--features", type=int, default=7, metavar="N", help="feature set 1-9")
     p.add_argument("--observation", choices=("gp", "mlp", "lstm"), default="lstm")
     p.add_argument("--transition", choices=("gp", "mlp", "lstm"), default="mlp")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--epochs", type=int, default=0,
+    p.add_argument("--seed", type=SEED, default=0)
+    p.add_argument("--epochs", type=COUNT0, default=0,
                    help="cap the epochs of every network (0: defaults)")
     p.add_argument("--members", type=int, default=0, metavar="M",
                    help="networks averaged in an MLP/LSTM Γ (0: the backend's default, 3); "
@@ -33,6 +40,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="skip fitting the estimators' calibration on the validation role "
                         "(the estimators then warn and use uncalibrated defaults)")
     p.add_argument("--out", required=True, metavar="DIR")
+    p.add_argument("--skip-bad", action="store_true", help=SKIP_BAD_HELP)
     p.set_defaults(func=_train)
 
     p = sub.add_parser("calibrate", help="re-fit the estimators' calibration on labelled "
@@ -51,6 +59,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--estimator", default="observation",
                    help="observation|ukf|pf|smoother|fixed-lag")
     p.add_argument("--out", required=True, metavar="FILE.npz")
+    p.add_argument("--skip-bad", action="store_true", help=SKIP_BAD_HELP)
     p.set_defaults(func=_estimate)
 
     p = _models_and_data(sub.add_parser("evaluate",
@@ -64,6 +73,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="a 95%% ellipse every N steps in the path plots (default 25)")
     p.add_argument("--plot-episodes", type=int, default=6, metavar="N",
                    help="plot the first N episodes per estimator (0: every episode; default 6)")
+    p.add_argument("--skip-bad", action="store_true", help=SKIP_BAD_HELP)
     p.set_defaults(func=_evaluate)
 
 
@@ -72,7 +82,7 @@ def _models_and_data(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p.add_argument("--models", required=True, metavar="DIR")
     p.add_argument("--data", nargs="+", required=True, metavar="PATH")
     p.add_argument("--glance", action="store_true", help="give the true pose of row 0")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=SEED, default=0)
     return p
 
 
@@ -83,9 +93,11 @@ def _train(a: argparse.Namespace) -> int:
                       observation=a.observation, transition=a.transition, seed=a.seed,
                       epochs=a.epochs, members=a.members,
                       relative_angles=a.relative_angles, calibrate=a.calibrate)
+    cfg.skip_bad = a.skip_bad
     _, report = train(cfg)
     val = report["validation_observation"]
     err = stderr_console()
+    _print_skipped_report(report.get("skipped", []))
     err.print(f"trained in {report['timings']['total_s']:.1f} s → {a.out}", highlight=False)
     err.print(f"split {report['split']['episodes']}; validation (observation only): "
               f"{val['position_rmse_mm']:.2f} mm, {val['orientation_rmse_deg']:.2f}°, "
@@ -125,10 +137,22 @@ def _estimate(a: argparse.Namespace) -> int:
     from hapticpose.estimation.evaluation import EstimateConfig, estimate
 
     info = estimate(EstimateConfig(models=a.models, data=a.data, estimator=a.estimator,
-                                   glance=a.glance, seed=a.seed, out=a.out))
+                                   glance=a.glance, seed=a.seed, out=a.out,
+                                   skip_bad=a.skip_bad))
+    _print_skipped_report(info.get("skipped", []))
     stderr_console().print(f"{info['episodes']} episodes, {info['rows']} rows → {info['out']}",
                            highlight=False)
-    return 1 if info["bad_files"] else 0
+    return 0
+
+
+def _print_skipped_report(skipped: list[dict]) -> None:
+    err = stderr_console()
+    for s in skipped:
+        err.print(f"[yellow]skipped bad file:[/yellow] {s['file']}: {s['reason']}",
+                  highlight=False, soft_wrap=True)
+    if skipped:
+        err.print(f"{len(skipped)} bad file{'s' if len(skipped) > 1 else ''} skipped",
+                  highlight=False)
 
 
 def _evaluate(a: argparse.Namespace) -> int:
@@ -137,9 +161,11 @@ def _evaluate(a: argparse.Namespace) -> int:
     names = [n.strip() for n in a.estimators.split(",") if n.strip()]
     res = evaluate(EvaluateConfig(models=a.models, data=a.data, estimators=names,
                                   glance=a.glance, seed=a.seed, json=a.json, plots=a.plots,
-                                  plot_every=a.plot_every, max_plots=a.plot_episodes))
+                                  plot_every=a.plot_every, max_plots=a.plot_episodes,
+                                  skip_bad=a.skip_bad))
+    _print_skipped_report(res.get("skipped", []))
     print_evaluation_table(res)
-    if a.json:
+    if a.json == "-":  # a file was written by evaluate itself, before the plots
         write_json(res, a.json)
     return 0
 

@@ -629,12 +629,13 @@ def recalibrate(cfg: RecalibrateConfig) -> dict[str, Any]:
     from hapticpose.estimation.evaluation import build_estimator, run_estimator, score
     from hapticpose.estimation.models import ModelSet
 
+    from hapticpose.data import check_output
+
     src, dst = Path(cfg.models).resolve(), Path(cfg.out).resolve()
     if dst == src or src in dst.parents:
         raise CalibrationError(f"{cfg.out}: --out must be a new directory, not the input model "
                                f"set {cfg.models} or a folder inside it")
-    if dst.exists() and not dst.is_dir():
-        raise CalibrationError(f"{cfg.out}: exists and is not a directory")
+    check_output(cfg.out, inputs=cfg.data, models=[cfg.models], kind="modelset")
     models = ModelSet.load(src)
     episodes = [ep for ep in load_episodes(list(cfg.data)).episodes if ep.pose is not None]
     if not episodes:
