@@ -1,20 +1,24 @@
 """`ModelSet`: the trained bundle (Γ, critic, transition, motion prior) that estimators consume.
 
-Saved as a directory (see `ModelSet.save`)::
+Saved as a directory, format version 2 (`ModelSet.save`; the full format is in
+``docs/model-set.md``)::
 
-    DIR/manifest.json                 format, version, feature set, window, history, training
-                                      data content hashes per split role, metrics, timings
+    DIR/manifest.json                 format, version, feature set, window, history, components,
+                                      motion prior, provenance, the sha256 of every other file
+                                      and its own, training data hashes per role, metrics
+    DIR/calibration.json              the estimators' fusion parameters (optional)
+    DIR/envelope.json                 the training envelope of every feature (optional)
     DIR/observation/component.json    + weights.safetensors   (Γ)
     DIR/critic/component.json         + weights.safetensors   (C → R_t)
     DIR/transition/component.json     + weights.safetensors   (feature-space f)
     DIR/motion/component.json         + weights.safetensors   (pose motion prior, odometry form)
 
-Nothing is pickled; every weights file's sha256 is checked on load.
+Nothing is pickled; every file's sha256 is checked on load; older formats are read through
+`hapticpose.estimation.upgrade` only.
 """
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
@@ -30,19 +34,17 @@ from hapticpose.estimation.motion import (
     MotionPrior,
     OdometryMotionPrior,
 )
-from hapticpose.estimation.observation.base import (
-    ModelFileError,
-    WindowObservationModel,
-    load_observation,
+from hapticpose.estimation.learned.arrays import ModelInputError, check_array
+from hapticpose.estimation.learned.components import ModelFileError, feature_set_entry
+from hapticpose.estimation.learned.schema import FORMAT_VERSION, MODELSET_FORMAT
+from hapticpose.estimation.learned.setfiles import (
+    CALIBRATION_NAME,
+    ENVELOPE_NAME,
+    MANIFEST_NAME,
 )
-from hapticpose.estimation.observation.windows import ModelInputError, check_array
-from hapticpose.estimation.transition import load_transition
+from hapticpose.estimation.observation.base import WindowObservationModel
 
-MODELSET_FORMAT = "hapticpose-modelset"
-MODELSET_VERSION = 1
-MANIFEST_NAME = "manifest.json"
-CALIBRATION_NAME = "calibration.json"
-ENVELOPE_NAME = "envelope.json"
+MODELSET_VERSION = FORMAT_VERSION
 
 
 class ModelSet:
@@ -85,6 +87,8 @@ class ModelSet:
         self.manifest = dict(manifest or {})
         self.calibration = calibration
         self.envelope = envelope
+        #: The format version the set had on disk (1: loaded read-only through the converters).
+        self.source_version = MODELSET_VERSION
 
     # --- helpers ------------------------------------------------------------------------------
     def _glance(self, glance: np.ndarray | None, n: int) -> np.ndarray | None:
@@ -210,118 +214,191 @@ class ModelSet:
         return self.critic.torch_sigma(window, glance if self.feature_set.glance else None)
 
     # --- persistence --------------------------------------------------------------------------
-    def save(self, directory: str | Path) -> None:
-        """Write the model set to ``directory`` (created; existing components replaced)."""
-        import importlib.metadata
+    @property
+    def sha256(self) -> str | None:
+        """The hash naming this set as saved or loaded (None before the first save)."""
+        return self.manifest.get("sha256")
 
-        d = Path(directory)
-        d.mkdir(parents=True, exist_ok=True)
-        self.observation.save(d / "observation")
-        self.critic.save(d / "critic")
-        self.transition.save(d / "transition")
-        motion_entry: dict[str, Any] = {"form": self.motion_prior.form,
-                                        "calibration": self.motion_prior.calibration.tolist()}
-        if isinstance(self.motion_prior, OdometryMotionPrior):
-            self.motion_prior.save(d / "motion")
-        else:
-            motion_entry["base_var"] = self.motion_prior.base_var.tolist()
-        manifest = dict(self.manifest)
-        manifest.update({
-            "format": MODELSET_FORMAT, "version": MODELSET_VERSION,
-            "hapticpose_version": importlib.metadata.version("hapticpose"),
-            "torch_version": torch.__version__,
-            "feature_set": {"number": self.feature_set.number, "name": self.feature_set.name,
-                            "columns": list(self.feature_set.columns),
-                            "glance": self.feature_set.glance},
-            "window": self.window, "history": self.history,
-            "observation": self.observation.backend, "transition": self.transition.backend,
-            "motion_prior": motion_entry,
-        })
-        self.manifest = manifest
-        for name, value in ((CALIBRATION_NAME, self.calibration), (ENVELOPE_NAME, self.envelope)):
-            if value is not None:
-                atomic_write_json(d / name, value)
-            elif (d / name).exists():
-                (d / name).unlink()
-        atomic_write_json(d / MANIFEST_NAME, manifest)
+    def save(self, directory: str | Path) -> None:
+        """Write the model set to ``directory`` atomically (format version 2, `docs/model-set.md`).
+
+        The set is written into a temporary sibling folder and swapped into place at the end:
+        an existing set at ``directory`` stays whole and loadable until then, and is replaced
+        entirely (never a mix of old and new components).
+
+        Raises:
+            ModelFileError: ``directory`` is a file or a non-empty folder that is not a model
+                set (it is never replaced), or the manifest fails the schema.
+        """
+        from hapticpose.estimation.learned import setfiles
+
+        def fill(tmp: Path) -> dict[str, Any]:
+            self.observation.save(tmp / "observation")
+            self.critic.save(tmp / "critic")
+            self.transition.save(tmp / "transition")
+            motion_entry: dict[str, Any] = {
+                "form": self.motion_prior.form,
+                "calibration": [float(c) for c in self.motion_prior.calibration],
+                "base_var": None}
+            if isinstance(self.motion_prior, OdometryMotionPrior):
+                self.motion_prior.save(tmp / "motion")
+            else:
+                motion_entry["base_var"] = [float(v) for v in self.motion_prior.base_var]
+            for name, value in ((CALIBRATION_NAME, self.calibration),
+                                (ENVELOPE_NAME, self.envelope)):
+                if value is not None:
+                    atomic_write_json(tmp / name, _checked_extra(value, tmp / name))
+            odometry = isinstance(self.motion_prior, OdometryMotionPrior)
+            return {
+                "format": MODELSET_FORMAT, "version": MODELSET_VERSION,
+                "feature_set": feature_set_entry(self.feature_set),
+                "window": self.window, "history": self.history,
+                "components": {
+                    "observation": {"dir": "observation", "backend": self.observation.backend},
+                    "critic": {"dir": "critic", "backend": self.critic.backend},
+                    "transition": {"dir": "transition", "backend": self.transition.backend},
+                    "motion": {"dir": "motion", "backend": "odometry"} if odometry else None},
+                "motion_prior": motion_entry,
+                "calibration": CALIBRATION_NAME if self.calibration is not None else None,
+                "envelope": ENVELOPE_NAME if self.envelope is not None else None,
+                "provenance": setfiles.provenance(),
+                "upgraded": list(self.manifest.get("upgraded", [])),
+                "base": self.manifest.get("base"),
+                "data": dict(self.manifest.get("data", {})),
+                "training": dict(self.manifest.get("training", {})),
+            }
+
+        self.manifest = setfiles.write_set(Path(directory), fill)
 
     @classmethod
     def load(cls, directory: str | Path) -> ModelSet:
-        """Load a model set written by `save`.
+        """Load a model set written by `save`, checked (`docs/model-set.md`).
+
+        Version 2 is verified file by file (hashes over every file, the manifest's own hash,
+        the schema of every JSON file, finite weights, positive scales, consistent shapes and
+        feature sets). A version-1 set (written before this format) is read-only: converted in
+        memory by the same converters as ``hapticpose models upgrade`` and value-checked the
+        same way, but its JSON files carry no hashes; upgrade it to seal it.
 
         Raises:
-            ModelFileError: missing or corrupted files, unknown format/version, or components
-                whose feature set / window disagree with the manifest.
+            ModelFileError: the first problem found, in one line naming the file.
         """
+        from hapticpose.estimation.upgrade import read_document
+
+        d = Path(directory)
+        return cls.from_document(read_document(d), d)
+
+    @classmethod
+    def from_document(cls, doc: Any, directory: Path) -> ModelSet:
+        """Build and check the set held by a `SetDocument` read from ``directory``."""
+        from hapticpose.estimation.learned import schema
+        from hapticpose.estimation.learned.components import parse_component
+        from hapticpose.estimation.observation.base import observation_from_component
+        from hapticpose.estimation.transition import transition_from_component
+
         d = Path(directory)
         mpath = d / MANIFEST_NAME
-        if not d.is_dir():
-            raise ModelFileError(f"{d}: not a directory (expected a model set from "
-                                 f"`hapticpose train`)")
-        if not mpath.is_file():
-            raise ModelFileError(f"{mpath}: missing (not a model set from `hapticpose train`)")
         try:
-            manifest = json.loads(mpath.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise ModelFileError(f"{mpath}: not valid JSON ({exc})") from None
-        if not isinstance(manifest, dict) or manifest.get("format") != MODELSET_FORMAT:
-            raise ModelFileError(f"{mpath}: not a hapticpose model set manifest")
-        if manifest.get("version") != MODELSET_VERSION:
-            raise ModelFileError(f"{mpath}: model set version {manifest.get('version')!r}; "
-                                 f"this hapticpose reads version {MODELSET_VERSION}")
+            man = schema.validate(schema.ModelSetManifest, doc.manifest, str(mpath))
+        except ValueError as exc:
+            raise ModelFileError(str(exc)) from None
         try:
-            fs = feature_set(int(manifest["feature_set"]["number"]))
-            window, history = int(manifest["window"]), int(manifest["history"])
-        except (KeyError, TypeError, ValueError):
-            raise ModelFileError(f"{mpath}: feature_set/window/history missing or invalid") \
+            fs = feature_set(man.feature_set.number)
+        except KeyError:
+            raise ModelFileError(f"{mpath}: unknown feature set {man.feature_set.number}") \
                 from None
-        if list(fs.columns) != list(manifest["feature_set"].get("columns", [])):
+        if list(fs.columns) != man.feature_set.columns or fs.glance != man.feature_set.glance:
             raise ModelFileError(f"{mpath}: feature set {fs.number} columns differ from this "
                                  f"version of hapticpose")
-        observation = load_observation(d / "observation")
-        critic = NLLCritic.load(d / "critic")
-        transition = load_transition(d / "transition")
+
+        def part(ref: Any, role: str) -> tuple[dict, dict[str, np.ndarray], Path]:
+            if ref.dir not in doc.components:
+                raise ModelFileError(f"{d / ref.dir}: missing component")
+            data, blob = doc.components[ref.dir]
+            cm, arrays = parse_component(data, blob, d / ref.dir, role, backend=ref.backend)
+            return cm, arrays, d / ref.dir
+
+        c = man.components
+        observation = observation_from_component(*part(c.observation, "observation"))
+        critic = NLLCritic.from_component(*part(c.critic, "critic"))
+        tm, tarrays, tdir = part(c.transition, "transition")
+        transition = transition_from_component(tm, tarrays, tdir)
         for name, comp in (("observation", observation), ("critic", critic)):
             if comp.feature_set.number != fs.number:
                 raise ModelFileError(f"{d / name}: trained on feature set "
                                      f"{comp.feature_set.number}, manifest says {fs.number}")
-            if comp.window != window:
-                raise ModelFileError(f"{d / name}: window {comp.window}, manifest says {window}")
-        if transition.history != history:
-            raise ModelFileError(f"{d / 'transition'}: history {transition.history}, manifest "
-                                 f"says {history}")
-        entry = manifest.get("motion_prior", {})
-        form = entry.get("form", "odometry")
-        if form == "odometry":
-            prior: MotionPrior = OdometryMotionPrior.load(d / "motion")
+            if comp.window != man.window:
+                raise ModelFileError(f"{d / name}: window {comp.window}, manifest says "
+                                     f"{man.window}")
+        if transition.history != man.history or tm["window"] != man.history + 1:
+            raise ModelFileError(f"{tdir}: history {transition.history}, manifest says "
+                                 f"{man.history}")
+        entry = man.motion_prior
+        if entry.form == "odometry":
+            mm, marrays, mdir = part(c.motion, "motion")
+            prior: MotionPrior = OdometryMotionPrior.from_component(mm, marrays, mdir)
             if prior.feature_set.number != fs.number:
-                raise ModelFileError(f"{d / 'motion'}: trained on feature set "
+                raise ModelFileError(f"{mdir}: trained on feature set "
                                      f"{prior.feature_set.number}, manifest says {fs.number}")
-        elif form == "gamma-difference":
-            prior = GammaDifferenceMotion(observation)
-            prior.base_var = np.asarray(entry["base_var"], np.float64)
-            prior.calibration = np.asarray(entry["calibration"], np.float64)
+            if mm["window"] != prior.rows or prior.rows > man.window + 1:
+                raise ModelFileError(f"{mdir}: {mm['window']} rows per step, history "
+                                     f"{prior.history}: inconsistent with the set's window")
+            if not np.array_equal(prior.calibration, np.asarray(entry.calibration)):
+                raise ModelFileError(f"{mdir}: calibration differs from the manifest's "
+                                     f"motion_prior entry")
         else:
-            raise ModelFileError(f"{mpath}: unknown motion prior form {form!r}")
+            if getattr(observation, "needs_start", False):
+                raise ModelFileError(f"{mpath}: a gamma-difference motion prior needs a Γ "
+                                     f"without start-relative inputs")
+            prior = GammaDifferenceMotion(observation)
+            prior.base_var = np.asarray(entry.base_var, np.float64)
+            prior.calibration = np.asarray(entry.calibration, np.float64)
         extras: dict[str, dict[str, Any] | None] = {}
         for key, name in (("calibration", CALIBRATION_NAME), ("envelope", ENVELOPE_NAME)):
-            path = d / name
-            extras[key] = None
-            if path.is_file():
-                try:
-                    value = json.loads(path.read_text())
-                except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-                    raise ModelFileError(f"{path}: not valid JSON ({exc})") from None
-                if not isinstance(value, dict):
-                    raise ModelFileError(f"{path}: expected a JSON object")
-                extras[key] = value
-        return cls(fs, window, history, observation, critic, transition, prior, manifest,
-                   **extras)
+            value = doc.extras.get(key)
+            extras[key] = None if value is None else _checked_extra(value, d / name)
+        try:
+            models = cls(fs, man.window, man.history, observation, critic, transition, prior,
+                         doc.manifest, **extras)
+        except ValueError as exc:
+            raise ModelFileError(f"{mpath}: components do not fit together ({exc})") from None
+        models.source_version = doc.source_version
+        models._probe(d)
+        return models
+
+    def _probe(self, directory: Path) -> None:
+        """One forward pass of every component on a zero sample: shapes fit, outputs finite."""
+        w = np.zeros((self.window, 6))
+        glance = np.zeros(3) if self.feature_set.glance else None
+        try:
+            z, r = self.measure_window(w, glance, np.zeros(6))
+            d, q = self.motion_step(w, np.zeros(6), np.zeros(2), glance)
+            hist = np.zeros((1, self.history + 1, 6))
+            mean, var = self.transition.predict_delta(hist, np.zeros((1, 2)))
+        except (RuntimeError, ValueError, IndexError) as exc:
+            raise ModelFileError(f"{directory}: the components' weights do not fit together "
+                                 f"({str(exc).splitlines()[0]})") from None
+        for name, out in (("observation", z), ("critic", r), ("motion", q), ("motion", d),
+                          ("transition", mean), ("transition", var)):
+            if not np.isfinite(out).all():
+                raise ModelFileError(f"{directory / name}: a non-finite output on a zero sample")
 
     def training_hashes(self) -> set[str]:
         """Content hashes of every episode used to fit or calibrate (train/critic/validation)."""
         roles = self.manifest.get("data", {}).get("roles", {})
         return {h for r in ("train", "critic", "validation") for h in roles.get(r, [])}
+
+
+def _checked_extra(value: Any, path: Path) -> dict[str, Any]:
+    """``calibration.json`` (finite numbers) / ``envelope.json`` (no NaN) content, checked."""
+    from hapticpose.estimation.learned.schema import non_finite_path
+
+    if not isinstance(value, dict):
+        raise ModelFileError(f"{path}: expected a JSON object")
+    bad = non_finite_path(value, allow_inf=path.name == ENVELOPE_NAME)
+    if bad is not None:
+        raise ModelFileError(f"{path}: key {bad!r} is not a finite number")
+    return value
 
 
 def _check_torch(t: torch.Tensor, shape: tuple[int | None, ...], name: str) -> None:

@@ -27,20 +27,17 @@ import torch
 
 from hapticpose.data.episode import Episode, wrap_angle
 from hapticpose.data.features import FeatureSet
-from hapticpose.estimation.observation.base import (
+from hapticpose.estimation.learned.arrays import ModelInputError, check_array
+from hapticpose.estimation.learned.components import (
     ModelFileError,
-    WindowObservationModel,
     component_feature_set,
     read_component,
     save_component,
 )
-from hapticpose.estimation.observation.nets import FitConfig, fit_network, seed_torch, to_tensor
-from hapticpose.estimation.observation.windows import (
-    ModelInputError,
-    Standardizer,
-    check_array,
-    make_windows,
-)
+from hapticpose.estimation.learned.fitting import FitConfig, fit_network, seed_torch, to_tensor
+from hapticpose.estimation.learned.standardize import Standardizer
+from hapticpose.estimation.observation.base import WindowObservationModel
+from hapticpose.estimation.observation.windows import make_windows
 from hapticpose.estimation.transition.mlp import DROP_TRIM_ROWS
 from hapticpose.estimation.transition.nets import DeltaNet, mean_var_loss
 
@@ -215,6 +212,12 @@ class OdometryMotionPrior(MotionPrior):
     def load(cls, directory: Path) -> OdometryMotionPrior:
         """Read a component directory written by `save`."""
         manifest, arrays = read_component(Path(directory), "motion")
+        return cls.from_component(manifest, arrays, Path(directory))
+
+    @classmethod
+    def from_component(cls, manifest: dict, arrays: dict[str, np.ndarray], directory: Path
+                       ) -> OdometryMotionPrior:
+        """Build the prior from a component checked by `parse_component`."""
         fs = component_feature_set(manifest, Path(directory))
         try:
             cfg = manifest["config"]
@@ -227,9 +230,9 @@ class OdometryMotionPrior(MotionPrior):
                                                    "cur_scale", "act_mean", "act_scale")}
             prior.net = DeltaNet(prior.rows, fs.columns, stats, prior.hidden, 6)
             prior.net.load_state_dict(state)
-        except (KeyError, TypeError, RuntimeError) as exc:
+        except (KeyError, TypeError, ValueError, RuntimeError) as exc:
             raise ModelFileError(f"{directory}: motion weights do not fit the manifest "
-                                 f"({exc})") from None
+                                 f"({str(exc).splitlines()[0]})") from None
         prior.net.eval()
         prior.info = cfg.get("info", {})
         return prior

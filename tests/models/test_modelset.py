@@ -9,12 +9,14 @@ import numpy as np
 import pytest
 import torch
 
+from hapticpose.data.features import feature_set
 from hapticpose.estimation.critic import calibration_scale
 from hapticpose.estimation.models import ModelSet
 from hapticpose.estimation.motion import motion_errors
 from hapticpose.estimation.observation import ModelFileError
 from hapticpose.estimation.observation.windows import ModelInputError, make_windows
 from hapticpose.estimation.training import TrainConfig, train
+from tests.models.sealing import reseal
 from tests.models.synth import synthetic_episodes
 
 
@@ -145,21 +147,29 @@ def test_corrupted_or_mismatched_dirs(trained, tmp_path):
     (d / "manifest.json").write_text(json.dumps(m))
     with pytest.raises(ModelFileError, match="version 99"):
         ModelSet.load(d)
-    m["version"] = 1
-    m["feature_set"] = {"number": 5, "columns": [0, 1, 2, 3], "glance": False}
-    (d / "manifest.json").write_text(json.dumps(m))
+    m["version"] = 2
+    fs5 = feature_set(5)
+    m["feature_set"] = {"number": 5, "name": fs5.name, "columns": list(fs5.columns),
+                        "glance": False}
+    with pytest.raises(ModelFileError, match="manifest.json: changed since"):
+        (d / "manifest.json").write_text(json.dumps(m))
+        ModelSet.load(d)
+    reseal(d, m)
     with pytest.raises(ModelFileError, match="feature set 7, manifest says 5"):
         ModelSet.load(d)
     shutil.rmtree(d)
     d = _copy(out, tmp_path)
     w = d / "critic" / "weights.safetensors"
     w.write_bytes(w.read_bytes()[:100])
+    with pytest.raises(ModelFileError, match="critic.*changed since"):
+        ModelSet.load(d)
+    reseal(d)
     with pytest.raises(ModelFileError, match="critic.*corrupted"):
         ModelSet.load(d)
     shutil.rmtree(d)
     d = _copy(out, tmp_path)
     (d / "transition" / "weights.safetensors").unlink()
-    with pytest.raises(ModelFileError, match="missing weights"):
+    with pytest.raises(ModelFileError, match="transition/weights.safetensors: missing"):
         ModelSet.load(d)
 
 

@@ -112,7 +112,7 @@ def test_raw_model_saves_without_the_option(tmp_path):
     model = BACKENDS["mlp"](feature_set(7), 5, fit=FitConfig(epochs=1)).fit(eps, seed=0)
     model.save(tmp_path / "obs")
     cfg = json.loads((tmp_path / "obs" / "component.json").read_text())["config"]
-    assert "start_relative" not in cfg  # older readers see the same files as before
+    assert cfg["start_relative"] == []  # explicit in format version 2
     loaded = load_observation(tmp_path / "obs")
     assert not loaded.needs_start
     win = make_windows(eps[0].features, 5)

@@ -18,27 +18,19 @@ import torch
 from hapticpose.data.episode import Episode, wrap_angle
 from hapticpose.data.features import FeatureSet
 from hapticpose.estimation.base import Critic
-from hapticpose.estimation.observation.base import (
+from hapticpose.estimation.learned.arrays import ModelInputError, check_array
+from hapticpose.estimation.learned.components import (
     ModelFileError,
-    WindowObservationModel,
     component_feature_set,
     read_component,
     save_component,
 )
-from hapticpose.estimation.observation.nets import (
-    FitConfig,
-    NetConfig,
-    WindowNet,
-    fit_network,
-    run_batched,
-    seed_torch,
-    to_tensor,
-)
+from hapticpose.estimation.learned.fitting import FitConfig, fit_network, seed_torch, to_tensor
+from hapticpose.estimation.learned.standardize import Standardizer
+from hapticpose.estimation.observation.base import WindowObservationModel
+from hapticpose.estimation.observation.nets import NetConfig, WindowNet, run_batched
 from hapticpose.estimation.observation.neural import encode_glance, torch_encode_glance
 from hapticpose.estimation.observation.windows import (
-    ModelInputError,
-    Standardizer,
-    check_array,
     episode_glances,
     episode_poses,
     episode_windows,
@@ -185,6 +177,12 @@ class NLLCritic(Critic):
     def load(cls, directory: Path) -> NLLCritic:
         """Read a component directory written by `save`."""
         manifest, arrays = read_component(Path(directory), "critic")
+        return cls.from_component(manifest, arrays, Path(directory))
+
+    @classmethod
+    def from_component(cls, manifest: dict, arrays: dict[str, np.ndarray], directory: Path
+                       ) -> NLLCritic:
+        """Build the critic from a component checked by `parse_component`."""
         fs = component_feature_set(manifest, Path(directory))
         try:
             cfg = manifest["config"]
@@ -200,9 +198,9 @@ class NLLCritic(Critic):
                                    arrays["net.extra_scale"] if has_extra else None)
             critic.net.load_state_dict({k[4:]: torch.as_tensor(v) for k, v in arrays.items()
                                         if k.startswith("net.")})
-        except (KeyError, TypeError, RuntimeError) as exc:
+        except (KeyError, TypeError, ValueError, RuntimeError) as exc:
             raise ModelFileError(f"{directory}: critic weights do not fit the manifest "
-                                 f"({exc})") from None
+                                 f"({str(exc).splitlines()[0]})") from None
         critic.net.eval()
         critic.info = manifest["config"].get("info", {})
         return critic

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import abc
-import json
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -11,16 +10,19 @@ from typing import Any
 import numpy as np
 
 from hapticpose.data.episode import Episode
-from hapticpose.data.features import FeatureSet, feature_set
-from hapticpose.errors import HapticposeError
+from hapticpose.data.features import FeatureSet
 from hapticpose.estimation.base import ObservationModel
+
+# Re-exported: the component I/O lived here before the move to `learned`.
+from hapticpose.estimation.learned.components import (  # noqa: F401
+    COMPONENT_MANIFEST,
+    ModelFileError,
+    component_feature_set,
+    parse_component,
+    read_component,
+    save_component,
+)
 from hapticpose.estimation.observation.windows import ModelInputError, check_array, make_windows
-
-COMPONENT_MANIFEST = "component.json"
-
-
-class ModelFileError(HapticposeError):
-    """A saved model directory is missing, corrupted, or does not match what is asked for."""
 
 
 class WindowObservationModel(ObservationModel):
@@ -140,105 +142,24 @@ class WindowObservationModel(ObservationModel):
                        self.window, config | {"info": self.info}, arrays)
 
 
-# --- component files (shared by observation, critic, transition and motion models) -----------
-
-def save_component(directory: Path, role: str, backend: str, fs: FeatureSet | None,
-                   window: int, config: dict, arrays: dict[str, np.ndarray]) -> None:
-    """Write one model component: JSON manifest + safetensors weights (+ their sha256)."""
-    import hashlib
-
-    from safetensors.numpy import save
-
-    from hapticpose.data.store import atomic_write_bytes, atomic_write_json
-
-    directory.mkdir(parents=True, exist_ok=True)
-    blob = save({k: np.ascontiguousarray(v) for k, v in arrays.items()})
-    atomic_write_bytes(directory / "weights.safetensors", blob)
-    manifest = {
-        "role": role, "backend": backend, "window": int(window),
-        "feature_set": None if fs is None else {"number": fs.number, "name": fs.name,
-                                                "columns": list(fs.columns),
-                                                "glance": fs.glance},
-        "config": config,
-        "weights": {"file": "weights.safetensors",
-                    "sha256": hashlib.sha256(blob).hexdigest()},
-    }
-    atomic_write_json(directory / COMPONENT_MANIFEST, manifest)
-
-
-def read_component(directory: Path, role: str, backend: str | None = None
-                   ) -> tuple[dict, dict[str, np.ndarray]]:
-    """Read and verify one component written by `save_component`.
-
-    Args:
-        directory: the component directory.
-        role: the role it must have (``observation``, ``transition``, ...).
-        backend: when given, the backend it must have been written by.
-
-    Raises:
-        ModelFileError: missing/unparsable manifest, wrong role or backend, missing or
-            corrupted weights.
-    """
-    import hashlib
-
-    from safetensors.numpy import load
-
-    directory = Path(directory)
-    mpath = directory / COMPONENT_MANIFEST
-    if not mpath.is_file():
-        raise ModelFileError(f"{mpath}: missing (not a saved {role} model)")
-    try:
-        manifest = json.loads(mpath.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ModelFileError(f"{mpath}: not valid JSON ({exc})") from None
-    if not isinstance(manifest, dict) or manifest.get("role") != role:
-        raise ModelFileError(f"{mpath}: expected a {role} model, found "
-                             f"{manifest.get('role') if isinstance(manifest, dict) else '?'}")
-    if backend is not None and manifest.get("backend") != backend:
-        raise ModelFileError(f"{directory}: a {manifest.get('backend')!r} {role} model, "
-                             f"not {backend!r}")
-    try:
-        wname = manifest["weights"]["file"]
-        want = manifest["weights"]["sha256"]
-    except (KeyError, TypeError):
-        raise ModelFileError(f"{mpath}: no 'weights' entry") from None
-    wpath = directory / wname
-    if not wpath.is_file():
-        raise ModelFileError(f"{wpath}: missing weights file")
-    blob = wpath.read_bytes()
-    if hashlib.sha256(blob).hexdigest() != want:
-        raise ModelFileError(f"{wpath}: corrupted (sha256 does not match the manifest)")
-    try:
-        arrays = load(blob)
-    except Exception as exc:  # safetensors raises its own error types
-        raise ModelFileError(f"{wpath}: unreadable safetensors ({exc})") from None
-    return manifest, arrays
-
-
-def component_feature_set(manifest: dict, path: Path) -> FeatureSet:
-    """The feature set a component manifest names, checked against the known sets."""
-    entry = manifest.get("feature_set")
-    try:
-        fs = feature_set(int(entry["number"]))
-    except (KeyError, TypeError, ValueError):
-        raise ModelFileError(f"{path}: manifest has no valid feature_set") from None
-    if list(fs.columns) != list(entry.get("columns", [])) or fs.glance != entry.get("glance"):
-        raise ModelFileError(f"{path}: feature set {fs.number} columns/glance differ from this "
-                             f"version of hapticpose")
-    return fs
-
-
 def load_observation(directory: Path) -> WindowObservationModel:
     """Load any saved observation model (the backend is read from its manifest)."""
+    manifest, arrays = read_component(Path(directory), "observation")
+    return observation_from_component(manifest, arrays, Path(directory))
+
+
+def observation_from_component(manifest: dict, arrays: dict[str, np.ndarray], directory: Path
+                               ) -> WindowObservationModel:
+    """Build Γ from a component checked by `parse_component`."""
     from hapticpose.estimation.observation import BACKENDS
 
-    manifest, arrays = read_component(Path(directory), "observation")
-    backend = manifest.get("backend")
+    backend = manifest["backend"]
     if backend not in BACKENDS:
         raise ModelFileError(f"{directory}: unknown observation backend {backend!r}")
     fs = component_feature_set(manifest, Path(directory))
     try:
         return BACKENDS[backend]._from_state(fs, int(manifest["window"]), manifest["config"],
                                              arrays)
-    except (KeyError, ValueError, RuntimeError) as exc:
-        raise ModelFileError(f"{directory}: weights do not fit the manifest ({exc})") from None
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        raise ModelFileError(f"{directory}: weights do not fit the manifest "
+                             f"({str(exc).splitlines()[0]})") from None

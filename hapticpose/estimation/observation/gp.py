@@ -16,9 +16,9 @@ from hapticpose.data.episode import Episode, wrap_angle
 from hapticpose.data.features import FeatureSet
 from hapticpose.estimation.observation.base import WindowObservationModel
 from hapticpose.estimation.observation.neural import encode_glance
+from hapticpose.estimation.learned.standardize import Standardizer
 from hapticpose.estimation.observation.windows import (
     PoseCoder,
-    Standardizer,
     episode_glances,
     episode_poses,
     episode_windows,
@@ -240,8 +240,7 @@ class LocalGPObservationModel(WindowObservationModel):
     @classmethod
     def _from_state(cls, fs: FeatureSet, window: int, config: dict,
                     arrays: dict[str, np.ndarray]) -> LocalGPObservationModel:
-        # saves from before `glance_input` existed fed the glance to the kernel
-        model = cls(fs, window, LocalGPConfig(**({"glance_input": True} | config["gp"])))
+        model = cls(fs, window, LocalGPConfig(**config["gp"]))
         model.signal_var = float(config["signal_var"])
         model.noise_var = float(config["noise_var"])
         model.length_scale = np.asarray(arrays["length_scale"], np.float64)

@@ -6,7 +6,8 @@ budget, so the default is one 64-unit layer + a 128-unit head (measured in bench
 
 from __future__ import annotations
 
-from hapticpose.estimation.observation.nets import FitConfig, NetConfig
+from hapticpose.estimation.learned.fitting import FitConfig
+from hapticpose.estimation.observation.nets import NetConfig
 from hapticpose.estimation.observation.neural import NeuralObservationModel
 
 

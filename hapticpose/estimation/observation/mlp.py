@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from hapticpose.estimation.observation.nets import FitConfig, NetConfig
+from hapticpose.estimation.learned.fitting import FitConfig
+from hapticpose.estimation.observation.nets import NetConfig
 from hapticpose.estimation.observation.neural import NeuralObservationModel
 
 

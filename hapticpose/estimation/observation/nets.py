@@ -8,13 +8,23 @@ MPC rollouts and the numpy path used by the estimators are the same computation.
 from __future__ import annotations
 
 import weakref
-from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+# Re-exported: these lived here before the move to `learned` and are still imported from here.
+from hapticpose.estimation.learned.fitting import (  # noqa: F401
+    FitConfig,
+    fit_network,
+    seed_torch,
+    to_tensor,
+)
+from hapticpose.estimation.learned.layers import mlp
+from hapticpose.estimation.learned.layers import mlp as _mlp  # noqa: F401
 
 
 @dataclass
@@ -47,17 +57,6 @@ class NetConfig:
         d = dict(d)
         d["hidden"] = tuple(d.get("hidden", ()))
         return cls(**d)
-
-
-def _mlp(in_dim: int, hidden: Sequence[int], out_dim: int, dropout: float) -> nn.Sequential:
-    layers: list[nn.Module] = []
-    for h in hidden:
-        layers += [nn.Linear(in_dim, h), nn.ReLU()]
-        if dropout > 0:
-            layers.append(nn.Dropout(dropout))
-        in_dim = h
-    layers.append(nn.Linear(in_dim, out_dim))
-    return nn.Sequential(*layers)
 
 
 def _window_forward(net: nn.Module, window: torch.Tensor, extra: torch.Tensor | None
@@ -211,14 +210,14 @@ class WindowNet(nn.Module):
         self.register_buffer("extra_mean", torch.as_tensor(extra_mean, dtype=f32))
         self.register_buffer("extra_scale", torch.as_tensor(extra_scale, dtype=f32))
         if config.kind == "mlp":
-            self.body = _mlp(d * self.window + self.extra_dim, config.hidden, out_dim,
+            self.body = mlp(d * self.window + self.extra_dim, config.hidden, out_dim,
                              config.dropout)
             self.lstm = None
         elif config.kind == "lstm":
             self.lstm = nn.LSTM(d, config.lstm_hidden, num_layers=config.lstm_layers,
                                 batch_first=True,
                                 dropout=config.dropout if config.lstm_layers > 1 else 0.0)
-            self.body = _mlp(config.lstm_hidden + self.extra_dim, config.hidden, out_dim,
+            self.body = mlp(config.lstm_hidden + self.extra_dim, config.hidden, out_dim,
                              config.dropout)
         else:
             raise ValueError(f"unknown network kind {config.kind!r} (mlp or lstm)")
@@ -368,128 +367,6 @@ class FusedWindowEnsemble(nn.Module):
 #: Rows per bf16 chunk in `run_batched`: with bf16 autocast the 3-member LSTM Γ ran at 216k
 #: windows/s on 2 cores in chunks of 2,048 and 159k in chunks of 16,384 (cache).
 BF16_CHUNK = 2048
-
-
-@dataclass
-class FitConfig:
-    """Optimisation settings shared by the torch models.
-
-    Attributes:
-        epochs: maximum epochs.
-        batch_size: rows per step.
-        lr: Adam learning rate.
-        weight_decay: L2 penalty (AdamW style).
-        patience: epochs without validation improvement before stopping.
-        max_train_rows: subsample the training rows per epoch to at most this many (speed).
-    """
-
-    epochs: int = 40
-    batch_size: int = 256
-    lr: float = 2e-3
-    weight_decay: float = 1e-5
-    patience: int = 6
-    max_train_rows: int = 0
-    extra: dict = field(default_factory=dict)
-
-
-def fit_network(net: nn.Module, loss_fn: Callable[[nn.Module, tuple], torch.Tensor],
-                train: tuple[torch.Tensor, ...], val: tuple[torch.Tensor, ...] | None,
-                cfg: FitConfig, seed: int, label: str = "training",
-                progress: bool = True) -> dict:
-    """Minibatch Adam with early stopping on the validation loss; restores the best weights.
-
-    Args:
-        net: the network (trained in place).
-        loss_fn: ``loss_fn(net, batch_tensors) -> scalar``; batches are row slices of ``train``.
-        train: tensors sharing their first dimension.
-        val: validation tensors (same layout) or ``None`` (then the training loss decides).
-        cfg: optimisation settings.
-        seed: seeds the initial shuffle order (the caller seeds the weights).
-        label: progress-bar label.
-        progress: show a rich progress bar on stderr.
-
-    Returns:
-        ``{"epochs": n, "best_epoch": i, "train_loss": [...], "val_loss": [...]}``.
-    """
-    gen = torch.Generator().manual_seed(int(seed))
-    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(cfg.epochs, 1))
-    n = train[0].shape[0]
-    best, best_state, best_epoch, stale = float("inf"), None, -1, 0
-    hist = {"train_loss": [], "val_loss": []}
-    prog = _progress(progress)
-    task = prog.add_task(label, total=cfg.epochs) if prog else None
-    try:
-        for epoch in range(cfg.epochs):
-            net.train()
-            perm = torch.randperm(n, generator=gen)
-            if cfg.max_train_rows and n > cfg.max_train_rows:
-                perm = perm[:cfg.max_train_rows]
-            total, count = 0.0, 0
-            for i in range(0, perm.shape[0], cfg.batch_size):
-                idx = perm[i:i + cfg.batch_size]
-                loss = loss_fn(net, tuple(t[idx] for t in train))
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
-                total += loss.item() * idx.shape[0]
-                count += idx.shape[0]
-            sched.step()
-            hist["train_loss"].append(total / max(count, 1))
-            net.eval()
-            with torch.no_grad():
-                score = (_batched_loss(net, loss_fn, val, 8192) if val is not None
-                         else hist["train_loss"][-1])
-            hist["val_loss"].append(score)
-            if score < best - 1e-6:
-                best, best_epoch, stale = score, epoch, 0
-                best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
-            else:
-                stale += 1
-            if prog:
-                prog.update(task, advance=1, description=f"{label} val {score:.4f}")
-            if stale >= cfg.patience:
-                break
-    finally:
-        if prog:
-            prog.stop()
-    if best_state is not None:
-        net.load_state_dict(best_state)
-    net.eval()
-    hist.update(epochs=len(hist["train_loss"]), best_epoch=best_epoch)
-    return hist
-
-
-def _batched_loss(net: nn.Module, loss_fn: Callable, tensors: tuple, chunk: int) -> float:
-    n = tensors[0].shape[0]
-    total = 0.0
-    for i in range(0, n, chunk):
-        part = tuple(t[i:i + chunk] for t in tensors)
-        total += float(loss_fn(net, part)) * part[0].shape[0]
-    return total / max(n, 1)
-
-
-def _progress(enabled: bool):  # noqa: ANN202
-    if not enabled:
-        return None
-    from rich.console import Console
-    from rich.progress import Progress
-
-    prog = Progress(console=Console(stderr=True), transient=True)
-    prog.start()
-    return prog
-
-
-def seed_torch(seed: int) -> None:
-    """Seed torch's global generator (weight initialisation, dropout)."""
-    torch.manual_seed(int(seed))
-
-
-def to_tensor(x: np.ndarray | None) -> torch.Tensor | None:
-    """float32 tensor of an array (``None`` stays ``None``)."""
-    # numpy's cast then `from_numpy` (always a copy, like `torch.tensor`): the same rounding,
-    # 1.6 µs instead of 4.7 µs for a (1, 5, 6) window — four such calls per filter step.
-    return None if x is None else torch.from_numpy(np.array(x, dtype=np.float32))
 
 
 def run_batched(net: nn.Module, window: np.ndarray, extra: np.ndarray | None = None,

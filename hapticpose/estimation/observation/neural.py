@@ -11,22 +11,13 @@ from torch import nn
 
 from hapticpose.data.episode import Episode, wrap_angle
 from hapticpose.data.features import FeatureSet
+from hapticpose.estimation.learned.arrays import ModelInputError, check_array
+from hapticpose.estimation.learned.fitting import FitConfig, fit_network, seed_torch, to_tensor
+from hapticpose.estimation.learned.standardize import Standardizer
 from hapticpose.estimation.observation.base import WindowObservationModel
-from hapticpose.estimation.observation.nets import (
-    EnsembleNet,
-    FitConfig,
-    NetConfig,
-    WindowNet,
-    fit_network,
-    run_batched,
-    seed_torch,
-    to_tensor,
-)
+from hapticpose.estimation.observation.nets import EnsembleNet, NetConfig, WindowNet, run_batched
 from hapticpose.estimation.observation.windows import (
-    ModelInputError,
     PoseCoder,
-    Standardizer,
-    check_array,
     episode_glances,
     episode_poses,
     episode_starts,
@@ -271,26 +262,24 @@ class NeuralObservationModel(WindowObservationModel):
                   for k, v in self._ensemble().state_dict().items()}
         arrays |= {f"coder.{k}": v for k, v in self.coder.to_arrays().items()}
         config = {"net": self.net_config.to_json(), "fit": dataclasses.asdict(self.fit_config),
-                  "members": self.members}
+                  "members": self.members, "start_relative": list(self.start_relative)}
         if self.needs_start:
-            config["start_relative"] = list(self.start_relative)
             arrays["start_base"] = np.asarray(self.start_base, dtype=np.float64)
         return config, arrays
 
     @classmethod
     def _from_state(cls, fs: FeatureSet, window: int, config: dict,
                     arrays: dict[str, np.ndarray]) -> NeuralObservationModel:
-        members = int(config.get("members", 1))
-        # Saved before the start-relative option: no "start_relative" (raw inputs).
+        members = int(config["members"])
         model = cls(fs, window, NetConfig.from_json(config["net"]), FitConfig(**config["fit"]),
-                    members=members, start_relative=config.get("start_relative", ()))
+                    members=members, start_relative=config["start_relative"])
         if model.needs_start:
             model.start_base = np.asarray(arrays["start_base"], np.float64)
+            if model.start_base.shape != (len(model.start_relative),):
+                raise ValueError(f"start_base has shape {model.start_base.shape}")
+        elif "start_base" in arrays:
+            raise ValueError("a start_base array but no start_relative columns")
         model.coder = PoseCoder.from_arrays(arrays, "coder.")
-        if "members" not in config:
-            # Saved before ensembles: one bare WindowNet under "net.".
-            arrays = {("net.members.0." + k[4:] if k.startswith("net.") else k): v
-                      for k, v in arrays.items()}
         p = "net.members.0."
         extra_mean = arrays.get(p + "extra_mean")
         has_extra = extra_mean is not None and extra_mean.size > 0

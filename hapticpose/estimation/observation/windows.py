@@ -1,4 +1,4 @@
-"""Shared helpers of the learned models: causal windows, standardisation, pose encoding."""
+"""Causal windows of episodes and Γ's pose encoding (standardisation lives in `learned`)."""
 
 from __future__ import annotations
 
@@ -8,27 +8,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from hapticpose.data.episode import Episode, wrap_angle
-from hapticpose.errors import HapticposeError
 
-
-class ModelInputError(HapticposeError, ValueError):
-    """An array handed to a learned model has the wrong shape or is not finite."""
-
-
-def check_array(name: str, value: np.ndarray, shape: tuple[int | None, ...]) -> np.ndarray:
-    """Return ``value`` as float64 after checking its shape (``None`` = any) and finiteness.
-
-    Raises:
-        ModelInputError: wrong number of dimensions, wrong size, or a non-finite value.
-    """
-    arr = np.asarray(value, dtype=np.float64)
-    if arr.ndim != len(shape) or any(s is not None and s != a
-                                     for s, a in zip(shape, arr.shape, strict=True)):
-        want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
-        raise ModelInputError(f"{name} must have shape {want}, got {arr.shape}")
-    if not np.isfinite(arr).all():
-        raise ModelInputError(f"{name} has a non-finite value")
-    return arr
+# Re-exported: these lived here before the move to `learned` and are still imported from here.
+from hapticpose.estimation.learned.arrays import ModelInputError, check_array
+from hapticpose.estimation.learned.standardize import Standardizer  # noqa: F401
 
 
 def make_windows(features: np.ndarray, window: int) -> np.ndarray:
@@ -118,33 +101,6 @@ def _columns_index(columns: Sequence[int]) -> list[int] | slice:
 def episode_poses(episodes: Sequence[Episode]) -> np.ndarray:
     """True poses of every row: (N, 3) [x_mm, y_mm, θ_rad]."""
     return np.concatenate([ep.pose for ep in episodes], axis=0)
-
-
-@dataclass
-class Standardizer:
-    """Per-column affine scaling ``(x - mean) / scale`` fitted on training rows.
-
-    Attributes:
-        mean: (d,) column means.
-        scale: (d,) column standard deviations (floored so constant columns stay finite).
-    """
-
-    mean: np.ndarray
-    scale: np.ndarray
-
-    @classmethod
-    def fit(cls, rows: np.ndarray, floor: float = 1e-6) -> Standardizer:
-        """Fit on (N, d) rows."""
-        rows = np.asarray(rows, dtype=np.float64).reshape(-1, np.shape(rows)[-1])
-        return cls(rows.mean(axis=0), np.maximum(rows.std(axis=0), floor))
-
-    def transform(self, x: np.ndarray) -> np.ndarray:
-        """Scale an array whose last axis has d columns."""
-        return (x - self.mean) / self.scale
-
-    def inverse(self, z: np.ndarray) -> np.ndarray:
-        """Undo `transform`."""
-        return z * self.scale + self.mean
 
 
 def circular_mean(theta_rad: np.ndarray) -> float:

@@ -10,20 +10,19 @@ BACKENDS = {"mlp": MLPTransition, "lstm": LSTMTransition, "gp": GPTransition}
 
 def load_transition(directory):  # noqa: ANN001, ANN201
     """Load any saved transition model (the backend is read from its manifest)."""
-    import json
     from pathlib import Path
 
-    from hapticpose.estimation.observation.base import COMPONENT_MANIFEST, ModelFileError
+    from hapticpose.estimation.learned.components import read_component
 
-    path = Path(directory) / COMPONENT_MANIFEST
-    try:
-        backend = json.loads(path.read_text()).get("backend")
-    except (OSError, ValueError, AttributeError):
-        raise ModelFileError(f"{path}: missing or not valid JSON") from None
-    if backend not in BACKENDS:
-        raise ModelFileError(f"{path}: unknown transition backend {backend!r}")
-    return BACKENDS[backend].load(directory)
+    manifest, arrays = read_component(Path(directory), "transition")
+    return transition_from_component(manifest, arrays, Path(directory))
+
+
+def transition_from_component(manifest, arrays, directory):  # noqa: ANN001, ANN201
+    """Build a transition model from a component checked by `parse_component`."""
+    return BACKENDS[manifest["backend"]].from_component(manifest, arrays, directory)
 
 
 __all__ = ["BACKENDS", "GPTransition", "LSTMTransition", "MLPTransition", "load_transition",
+           "transition_from_component",
            "transition_samples"]

@@ -21,8 +21,13 @@ import torch
 
 from hapticpose.data.episode import Episode
 from hapticpose.estimation.base import TransitionModel
-from hapticpose.estimation.observation.base import ModelFileError, read_component, save_component
-from hapticpose.estimation.observation.windows import Standardizer, check_array
+from hapticpose.estimation.learned.arrays import check_array
+from hapticpose.estimation.learned.components import (
+    ModelFileError,
+    read_component,
+    save_component,
+)
+from hapticpose.estimation.learned.standardize import Standardizer
 from hapticpose.estimation.transition.mlp import transition_samples
 from hapticpose.estimation.transition.nets import DeltaNet
 
@@ -226,6 +231,12 @@ class GPTransition(TransitionModel):
     def load(cls, directory: Path) -> GPTransition:
         """Read a component directory written by `save`."""
         manifest, arrays = read_component(Path(directory), "transition", backend=cls.backend)
+        return cls.from_component(manifest, arrays, Path(directory))
+
+    @classmethod
+    def from_component(cls, manifest: dict, arrays: dict[str, np.ndarray], directory: Path
+                       ) -> GPTransition:
+        """Build the model from a component checked by `parse_component`."""
         try:
             cfg = manifest["config"]
             model = cls(int(cfg["history"]), GPTransitionConfig(**cfg["gp"]))
@@ -242,6 +253,6 @@ class GPTransition(TransitionModel):
             model._set_support(xs, alpha, linv)
         except (KeyError, TypeError, ValueError) as exc:
             raise ModelFileError(f"{directory}: transition GP arrays do not fit the manifest "
-                                 f"({exc})") from None
+                                 f"({str(exc).splitlines()[0]})") from None
         model.info = cfg.get("info", {})
         return model

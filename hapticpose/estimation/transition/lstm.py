@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from hapticpose.estimation.observation.nets import FitConfig
+from hapticpose.estimation.learned.fitting import FitConfig
 from hapticpose.estimation.transition.mlp import MLPTransition, TransitionConfig
 from hapticpose.estimation.transition.nets import LSTMDeltaNet
 

@@ -17,14 +17,15 @@ import torch
 
 from hapticpose.data.episode import Episode
 from hapticpose.estimation.base import TransitionModel
-from hapticpose.estimation.observation.base import ModelFileError, read_component, save_component
-from hapticpose.estimation.observation.nets import FitConfig, fit_network, seed_torch, to_tensor
-from hapticpose.estimation.observation.windows import (
-    ModelInputError,
-    Standardizer,
-    check_array,
-    make_windows,
+from hapticpose.estimation.learned.arrays import ModelInputError, check_array
+from hapticpose.estimation.learned.components import (
+    ModelFileError,
+    read_component,
+    save_component,
 )
+from hapticpose.estimation.learned.fitting import FitConfig, fit_network, seed_torch, to_tensor
+from hapticpose.estimation.learned.standardize import Standardizer
+from hapticpose.estimation.observation.windows import make_windows
 from hapticpose.estimation.transition.nets import DeltaNet, mean_var_loss
 
 #: Rows trimmed from the end of ``drop`` episodes: the object is falling there.
@@ -162,6 +163,12 @@ class MLPTransition(TransitionModel):
     def load(cls, directory: Path) -> MLPTransition:
         """Read a component directory written by `save`."""
         manifest, arrays = read_component(Path(directory), "transition", backend=cls.backend)
+        return cls.from_component(manifest, arrays, Path(directory))
+
+    @classmethod
+    def from_component(cls, manifest: dict, arrays: dict[str, np.ndarray], directory: Path
+                       ) -> MLPTransition:
+        """Build the model from a component checked by `parse_component`."""
         try:
             cfg = manifest["config"]
             ens = cfg["ensemble"] | {"hidden": tuple(cfg["ensemble"]["hidden"])}
@@ -174,8 +181,8 @@ class MLPTransition(TransitionModel):
                 net.load_state_dict(state)
                 net.eval()
                 model.members.append(net)
-        except (KeyError, TypeError, RuntimeError) as exc:
+        except (KeyError, TypeError, ValueError, RuntimeError) as exc:
             raise ModelFileError(f"{directory}: transition weights do not fit the manifest "
-                                 f"({exc})") from None
+                                 f"({str(exc).splitlines()[0]})") from None
         model.info = cfg.get("info", {})
         return model

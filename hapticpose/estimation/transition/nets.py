@@ -15,8 +15,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from hapticpose.estimation.observation.nets import _mlp, numpy_buffers, run_sequential
-from hapticpose.estimation.observation.windows import Standardizer
+from hapticpose.estimation.learned.layers import mlp
+from hapticpose.estimation.learned.standardize import Standardizer
+from hapticpose.estimation.observation.nets import numpy_buffers, run_sequential
 
 
 class DeltaNet(nn.Module):
@@ -44,7 +45,7 @@ class DeltaNet(nn.Module):
             self.register_buffer(key, torch.as_tensor(np.asarray(stats[key]),
                                                       dtype=torch.float32))
         d = len(columns)
-        self.body = _mlp(d * (self.rows - 1) + d + 2, self.hidden, out_dim, dropout)
+        self.body = mlp(d * (self.rows - 1) + d + 2, self.hidden, out_dim, dropout)
 
     @staticmethod
     def fit_stats(history: np.ndarray, action: np.ndarray, columns: Sequence[int]
@@ -137,7 +138,7 @@ class LSTMDeltaNet(nn.Module):
                                                              dtype=torch.float32))
         d = len(columns)
         self.lstm = nn.LSTM(2 * d, int(lstm_hidden), batch_first=True)
-        self.body = _mlp(int(lstm_hidden) + 2, tuple(int(h) for h in hidden), out_dim, dropout)
+        self.body = mlp(int(lstm_hidden) + 2, tuple(int(h) for h in hidden), out_dim, dropout)
 
     @classmethod
     def stats_from_state(cls, state: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:

@@ -1,0 +1,32 @@
+"""``hapticpose models upgrade DIR --out DIR2``: convert a model set to the current format."""
+
+from __future__ import annotations
+
+import argparse
+
+from hapticpose._cli.common import stderr_console
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add the ``models`` command group."""
+    p = sub.add_parser("models", help="model-set maintenance (format upgrades)")
+    group = p.add_subparsers(dest="models_command", required=True)
+    u = group.add_parser("upgrade", help="convert a model set of an older format to the "
+                                         "current one (DIR is never modified)")
+    u.add_argument("dir", metavar="DIR", help="the model set to convert")
+    u.add_argument("--out", required=True, metavar="DIR2", help="the converted set's folder")
+    u.add_argument("--calibrate-data", nargs="+", default=None, metavar="PATH",
+                   help="also fit the estimators' calibration on these labelled episodes")
+    u.set_defaults(func=_upgrade)
+
+
+def _upgrade(a: argparse.Namespace) -> int:
+    from hapticpose.estimation.upgrade import upgrade
+
+    info = upgrade(a.dir, a.out, a.calibrate_data)
+    what = ("already the current version: verified copy" if info["from_version"] ==
+            info["to_version"] else f"version {info['from_version']} → {info['to_version']}")
+    stderr_console().print(f"{a.dir} → {info['out']} ({what}"
+                           + (", calibrated" if info["calibrated"] else "")
+                           + f"); sha256 {info['sha256'][:16]}", highlight=False, soft_wrap=True)
+    return 0

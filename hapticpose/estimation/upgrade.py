@@ -1,0 +1,217 @@
+"""Older model-set formats, read and converted: the one place a format change goes through.
+
+Each format version ``v`` below the current one has a reader (its files into a `SetDocument`)
+and a converter to ``v + 1`` in `CONVERTERS`; `read_document` chains them, so `ModelSet.load`
+(read-only, in memory) and ``hapticpose models upgrade`` (to a new folder) convert the same way.
+A converter changes JSON only; weights bytes are copied as they are, so an upgraded set
+predicts exactly what the old one did. A later format (e.g. natively batched ensemble weights)
+adds its converter here, nowhere else.
+
+Version 1 (written by ``hapticpose train`` before version 2): a manifest without hashes over
+its JSON files or schema; components without ``format``/``version``/``layout``, whose configs
+left some keys implicit: a raw-input Γ had no ``start_relative``, a local GP saved before its
+``glance_input`` option fed the glance to the kernel, ``fit`` held an unused ``extra``.
+"""
+
+from __future__ import annotations
+
+import datetime
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from hapticpose.estimation.learned import schema
+from hapticpose.estimation.learned.components import (
+    COMPONENT_MANIFEST,
+    WEIGHTS_FILE,
+    ModelFileError,
+    read_json,
+)
+from hapticpose.estimation.learned.setfiles import (
+    CALIBRATION_NAME,
+    COMPONENT_DIRS,
+    ENVELOPE_NAME,
+    MANIFEST_NAME,
+    SetDocument,
+    manifest_hash,
+    read_manifest,
+    read_v2,
+    write_document,
+    write_set,
+)
+
+
+class UpgradeError(ModelFileError):
+    """A model set that cannot be converted (or an upgrade asked to write over its input)."""
+
+
+# --- version 1 --------------------------------------------------------------------------------
+
+def read_v1(directory: Path, manifest: dict[str, Any]) -> SetDocument:
+    """The files of a version-1 set (its component folders, calibration, envelope)."""
+    d = Path(directory)
+    doc = SetDocument(manifest=manifest, source_version=1)
+    for name in COMPONENT_DIRS:
+        cdir = d / name
+        if not cdir.is_dir():
+            continue
+        mpath, wpath = cdir / COMPONENT_MANIFEST, cdir / WEIGHTS_FILE
+        data = read_json(mpath)
+        if not isinstance(data, dict):
+            raise ModelFileError(f"{mpath}: expected a JSON object")
+        if not wpath.is_file():
+            raise ModelFileError(f"{wpath}: missing weights file")
+        doc.components[name] = (data, wpath.read_bytes())
+    for key, name in (("calibration", CALIBRATION_NAME), ("envelope", ENVELOPE_NAME)):
+        if (d / name).is_file():
+            doc.extras[key] = read_json(d / name)
+    return doc
+
+
+def _component_v1_to_v2(data: dict[str, Any], where: Path) -> dict[str, Any]:
+    """A version-1 ``component.json`` with its implicit keys made explicit."""
+    out = dict(data)
+    out.update(format=schema.COMPONENT_FORMAT, version=2, layout="members")
+    cfg = dict(out["config"]) if isinstance(out.get("config"), dict) else out.get("config")
+    role, backend = data.get("role"), data.get("backend")
+    if isinstance(cfg, dict):
+        if isinstance(cfg.get("fit"), dict):
+            cfg["fit"] = {k: v for k, v in cfg["fit"].items() if k != "extra"}
+        if role == "observation" and backend in ("mlp", "lstm"):
+            if "members" not in cfg:
+                raise UpgradeError(f"{where}: a single-network Γ saved before ensembles (no "
+                                   f"'members'), a format never released; retrain it")
+            cfg.setdefault("start_relative", [])   # version 1 wrote it only when non-empty
+        if role == "observation" and backend == "gp" and isinstance(cfg.get("gp"), dict):
+            cfg["gp"] = {"glance_input": True} | cfg["gp"]   # the meaning before the option
+    out["config"] = cfg
+    return out
+
+
+def _now() -> str:
+    return datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
+
+
+def _v1_to_v2(doc: SetDocument, directory: Path) -> SetDocument:
+    """Version 1 → 2: the manifest gains components, provenance and hashes; components keys."""
+    from hapticpose.estimation.learned.setfiles import _version
+
+    m = doc.manifest
+    motion = m.get("motion_prior") if isinstance(m.get("motion_prior"), dict) else {}
+    form = motion.get("form", "odometry")
+    new = {
+        "format": schema.MODELSET_FORMAT, "version": 2,
+        "feature_set": m.get("feature_set"), "window": m.get("window"),
+        "history": m.get("history"),
+        "components": {
+            "observation": {"dir": "observation", "backend": m.get("observation")},
+            "critic": {"dir": "critic", "backend": "nll"},
+            "transition": {"dir": "transition", "backend": m.get("transition")},
+            "motion": {"dir": "motion", "backend": "odometry"} if form == "odometry" else None},
+        "motion_prior": {"form": form, "calibration": motion.get("calibration"),
+                         "base_var": motion.get("base_var")},
+        "calibration": CALIBRATION_NAME if "calibration" in doc.extras else None,
+        "envelope": ENVELOPE_NAME if "envelope" in doc.extras else None,
+        "files": {},
+        "provenance": {
+            "hapticpose_version": str(m.get("hapticpose_version", "unknown")),
+            "git_commit": None, "python_version": None,
+            "torch_version": m.get("torch_version"), "numpy_version": None,
+            "gtsam_version": None, "cpu": None, "platform": None, "created_utc": None},
+        "upgraded": [{"from_version": 1, "to_version": 2,
+                      "hapticpose_version": _version("hapticpose") or "unknown",
+                      "utc": _now()}],
+        "base": None,
+        "data": m.get("data", {}), "training": m.get("training", {}),
+    }
+    new["sha256"] = manifest_hash(new)
+    components = {name: (_component_v1_to_v2(data, Path(directory) / name / COMPONENT_MANIFEST),
+                         blob) for name, (data, blob) in doc.components.items()}
+    return SetDocument(manifest=new, components=components, extras=dict(doc.extras),
+                       source_version=doc.source_version)
+
+
+#: version → reader of that version's files.
+READERS: dict[int, Callable[[Path, dict[str, Any]], SetDocument]] = {1: read_v1, 2: read_v2}
+#: version v → converter of a version-v document to version v + 1.
+CONVERTERS: dict[int, Callable[[SetDocument, Path], SetDocument]] = {1: _v1_to_v2}
+
+
+def read_document(directory: Path) -> SetDocument:
+    """Read a model set of any known version and convert it to the current one (in memory).
+
+    Raises:
+        ModelFileError: unreadable, of an unknown or newer version, or refused by the checks of
+            its version (hashes, schema).
+    """
+    d = Path(directory)
+    manifest = read_manifest(d)
+    version = manifest.get("version")
+    if type(version) is not int or version not in READERS:
+        newer = type(version) is int and version > schema.FORMAT_VERSION
+        raise ModelFileError(f"{d / MANIFEST_NAME}: model set version {version!r}; this "
+                             f"hapticpose reads versions 1 to {schema.FORMAT_VERSION}"
+                             + ("; upgrade hapticpose" if newer else ""))
+    doc = READERS[version](d, manifest)
+    while version < schema.FORMAT_VERSION:
+        doc = CONVERTERS[version](doc, d)
+        version += 1
+    return doc
+
+
+def _same_or_inside(a: Path, b: Path) -> bool:
+    a, b = a.resolve(), b.resolve()
+    return a == b or b in a.parents or a in b.parents
+
+
+def upgrade(source: str | Path, out: str | Path,
+            calibrate_data: Sequence[str] | None = None) -> dict[str, Any]:
+    """Convert the model set at ``source`` to the current format at ``out``; ``source`` untouched.
+
+    The converted set is loaded and checked before it is written, and read back after.
+
+    Args:
+        source: a model set of any known version.
+        out: the new set's folder (absent, empty, or a model set to replace; not ``source``).
+        calibrate_data: episodes to fit the estimators' calibration on
+            (`hapticpose.estimation.calibration.fit_calibration`), when that module exists.
+
+    Returns:
+        ``{"from_version", "to_version", "out", "sha256", "calibrated"}``.
+
+    Raises:
+        UpgradeError: ``out`` is ``source`` or inside/around it, or calibration is unavailable.
+        ModelFileError: ``source`` is not a readable model set.
+    """
+    from hapticpose.estimation.models import ModelSet
+
+    src, dst = Path(source), Path(out)
+    if _same_or_inside(src, dst):
+        raise UpgradeError(f"{dst}: the upgraded set must go to a new folder, not {src} or "
+                           f"inside it (the source is never modified)")
+    fit = None
+    if calibrate_data:
+        try:
+            from hapticpose.estimation.calibration import fit_calibration as fit
+        except ImportError:
+            raise UpgradeError("--calibrate-data: not available (this hapticpose has no "
+                               "hapticpose.estimation.calibration.fit_calibration)") from None
+    doc = read_document(src)
+    models = ModelSet.from_document(doc, src)      # every check before anything is written
+    if fit is not None:
+        from hapticpose.data import load_episodes
+
+        episodes = [ep for ep in load_episodes(list(calibrate_data)).episodes
+                    if ep.pose is not None]
+        if not episodes:
+            raise UpgradeError(f"--calibrate-data: no episodes with a true pose below "
+                               f"{', '.join(calibrate_data)}")
+        models.calibration = fit(models, episodes)
+        models.manifest = dict(models.manifest) | {"upgraded": doc.manifest["upgraded"]}
+        models.save(dst)
+        manifest = models.manifest
+    else:
+        manifest = write_set(dst, lambda tmp: write_document(tmp, doc))
+    ModelSet.load(dst)
+    return {"from_version": doc.source_version, "to_version": schema.FORMAT_VERSION,
+            "out": str(dst), "sha256": manifest["sha256"], "calibrated": fit is not None}
