@@ -130,6 +130,10 @@ def train(cfg: TrainConfig, episodes: Sequence[Episode] | None = None
         fs = feature_set(cfg.features)
     except KeyError as exc:
         raise TrainingError(str(exc.args[0])) from None
+    if cfg.out:   # refused before the work, not after it (a file, or a folder not a model set)
+        from hapticpose.estimation.learned.setfiles import check_target
+
+        check_target(Path(cfg.out))
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     t_start = time.perf_counter()
