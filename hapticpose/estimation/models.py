@@ -63,6 +63,10 @@ class ModelSet:
             (JSON-able dict, saved as ``calibration.json``), or None for an uncalibrated set.
         envelope: the training range of every feature (JSON-able dict, saved as
             ``envelope.json``), used to gate samples far outside it, or None.
+        source_version: the format version the set had on disk (1: read through the
+            version-1 converter, read-only).
+        sha256: the hash naming the set as saved (``manifest["sha256"]``; a derived set puts
+            its parent's in ``manifest["base"] = {"sha256": ..., "path": ...}``).
     """
 
     def __init__(self, feature_set: FeatureSet, window: int, history: int,
