@@ -411,7 +411,7 @@ def _kill_during_save(tmp_path: Path, target: Path, mode: str) -> None:
         child.stderr.close()
 
 
-@pytest.mark.parametrize("mode", ["3", "swap"])
+@pytest.mark.parametrize("mode", ["swap"])
 def test_kill_during_save_keeps_the_old_set(tmp_path, v2_sets, mode):
     target = tmp_path / "sets" / "lstm7"
     target.parent.mkdir()
@@ -432,7 +432,7 @@ def test_kill_during_save_keeps_the_old_set(tmp_path, v2_sets, mode):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("mode", ["1", "6", "12", "17"])
+@pytest.mark.parametrize("mode", ["1", "3", "6", "12", "17"])
 def test_kill_during_save_at_more_points(tmp_path, v2_sets, mode):
     target = tmp_path / "sets" / "mlp9"
     target.parent.mkdir()
