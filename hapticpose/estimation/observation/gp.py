@@ -16,9 +16,9 @@ from hapticpose.data.episode import Episode, wrap_angle
 from hapticpose.data.features import FeatureSet
 from hapticpose.estimation.observation.base import WindowObservationModel
 from hapticpose.estimation.observation.neural import encode_glance
+from hapticpose.estimation.learned.standardize import Standardizer
 from hapticpose.estimation.observation.windows import (
     PoseCoder,
-    Standardizer,
     episode_glances,
     episode_poses,
     episode_windows,

@@ -13,6 +13,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from hapticpose.estimation.learned.fitting import to_tensor
 from hapticpose.estimation.observation.nets import (
     EnsembleNet,
     FusedWindowEnsemble,
@@ -68,14 +69,6 @@ _NUMPY_VIEWS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 #: Rows per bf16 chunk in `run_batched` (chunks that fit the cache run faster).
 BF16_CHUNK = 2048
-
-
-def to_tensor(x: np.ndarray | None) -> torch.Tensor | None:
-    """float32 tensor of an array (``None`` stays ``None``)."""
-    # numpy's cast then `from_numpy` (always a copy, like `torch.tensor`): the same rounding,
-    # fewer torch dispatches (several calls per filter step)
-    return None if x is None else torch.from_numpy(np.array(x, dtype=np.float32))
-
 
 
 def run_batched(net: nn.Module, window: np.ndarray, extra: np.ndarray | None = None,

@@ -16,6 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from hapticpose.estimation.learned.layers import mlp as mlp_layers
 from hapticpose.estimation.lazy import lazy_exports
 
 
@@ -49,20 +50,6 @@ class NetConfig:
         d = dict(d)
         d["hidden"] = tuple(d.get("hidden", ()))
         return cls(**d)
-
-
-
-def mlp_layers(in_dim: int, hidden: Sequence[int], out_dim: int, dropout: float
-               ) -> nn.Sequential:
-    """Linear → ReLU [→ Dropout] per hidden width, then a Linear to ``out_dim``."""
-    layers: list[nn.Module] = []
-    for h in hidden:
-        layers += [nn.Linear(in_dim, h), nn.ReLU()]
-        if dropout > 0:
-            layers.append(nn.Dropout(dropout))
-        in_dim = h
-    layers.append(nn.Linear(in_dim, out_dim))
-    return nn.Sequential(*layers)
 
 
 
@@ -332,5 +319,5 @@ class FusedWindowEnsemble(nn.Module):
 __getattr__, _ = lazy_exports(__name__, {
     "hapticpose.estimation.observation.net_eval": ("BF16_CHUNK", "numpy_buffers", "run_batched",
                                                    "to_tensor"),
-    "hapticpose.estimation.observation.fitting": ("FitConfig", "fit_network", "seed_torch"),
+    "hapticpose.estimation.learned.fitting": ("FitConfig", "fit_network", "seed_torch"),
 })

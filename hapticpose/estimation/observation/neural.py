@@ -11,15 +11,15 @@ from torch import nn
 
 from hapticpose.data.episode import Episode, wrap_angle
 from hapticpose.data.features import FeatureSet
+from hapticpose.estimation.learned.arrays import ModelInputError, check_array
+from hapticpose.estimation.learned.fitting import FitConfig, fit_network, seed_torch, to_tensor
+from hapticpose.estimation.learned.standardize import Standardizer
 from hapticpose.estimation.observation.base import WindowObservationModel
-from hapticpose.estimation.observation.fitting import FitConfig, fit_network, seed_torch
-from hapticpose.estimation.observation.net_eval import run_batched, to_tensor
+from hapticpose.estimation.learned.fitting import FitConfig, fit_network, seed_torch, to_tensor
+from hapticpose.estimation.observation.net_eval import run_batched
 from hapticpose.estimation.observation.nets import EnsembleNet, NetConfig, WindowNet
 from hapticpose.estimation.observation.windows import (
-    ModelInputError,
     PoseCoder,
-    Standardizer,
-    check_array,
     episode_glances,
     episode_poses,
     episode_starts,
@@ -256,9 +256,8 @@ class NeuralObservationModel(WindowObservationModel):
                   for k, v in self._ensemble().state_dict().items()}
         arrays |= {f"coder.{k}": v for k, v in self.coder.to_arrays().items()}
         config = {"net": self.net_config.to_json(), "fit": dataclasses.asdict(self.fit_config),
-                  "members": self.members}
+                  "members": self.members, "start_relative": list(self.start_relative)}
         if self.needs_start:
-            config["start_relative"] = list(self.start_relative)
             arrays["start_base"] = np.asarray(self.start_base, dtype=np.float64)
         return config, arrays
 
@@ -266,12 +265,14 @@ class NeuralObservationModel(WindowObservationModel):
     def _from_state(cls, fs: FeatureSet, window: int, config: dict,
                     arrays: dict[str, np.ndarray]) -> NeuralObservationModel:
         members = int(config["members"])
-        # no "start_relative": a Γ on the raw inputs
-        model = cls(fs, window, NetConfig.from_json(config["net"]),
-                    FitConfig.from_json(config["fit"]),
-                    members=members, start_relative=config.get("start_relative", ()))
+        model = cls(fs, window, NetConfig.from_json(config["net"]), FitConfig(**config["fit"]),
+                    members=members, start_relative=config["start_relative"])
         if model.needs_start:
             model.start_base = np.asarray(arrays["start_base"], np.float64)
+            if model.start_base.shape != (len(model.start_relative),):
+                raise ValueError(f"start_base has shape {model.start_base.shape}")
+        elif "start_base" in arrays:
+            raise ValueError("a start_base array but no start_relative columns")
         model.coder = PoseCoder.from_arrays(arrays, "coder.")
         p = "net.members.0."
         extra_mean = arrays.get(p + "extra_mean")
