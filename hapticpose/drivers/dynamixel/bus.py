@@ -11,6 +11,7 @@ from __future__ import annotations
 import select
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -33,10 +34,13 @@ from hapticpose.drivers.dynamixel.tables import (
     P2_ERROR_NUMBERS,
     P2_HARDWARE_ERROR_BITS,
     SDK_BAUDRATES,
+    LoadUnit,
+    LoadUnitError,
     ModelTable,
     Register,
     decode_bits,
     decode_load,
+    supported_models,
 )
 
 #: dynamixel_sdk result codes (copied as data so the module imports without the SDK).
@@ -55,6 +59,9 @@ class BusConfig:
         baudrate: one of `SDK_BAUDRATES`.
         ids: servo IDs, finger 1 first.
         models: model name per ID (``{1: "XM430-W350"}``); ``None`` detects by PING.
+        control_table: the table (a model name) to use for a servo whose reported model number
+            hapticpose does not know, e.g. a newer model sharing ``XM430-W350``'s control table
+            (``None``: an unknown model is an error that lists the supported ones).
         latency_timer_ms: the USB adapter's latency timer (FTDI default 16 ms; set it to 1 ms on
             real hardware, emulators answer at once).
         timeout_ms: per-packet reply timeout; ``None`` uses the SDK formula
@@ -68,6 +75,7 @@ class BusConfig:
     baudrate: int = 1_000_000
     ids: tuple[int, ...] = (1, 2)
     models: dict[int, str] | None = None
+    control_table: str | None = None
     latency_timer_ms: float = 16.0
     timeout_ms: float | None = None
     retries: int = 2
@@ -93,6 +101,15 @@ class BusConfig:
             if name not in MODELS_BY_NAME:
                 raise BusConfigError(f"servo {sid}: unknown model {name!r} "
                                      f"(known: {', '.join(sorted(MODELS_BY_NAME))})")
+        if self.control_table is not None:
+            t = MODELS_BY_NAME.get(self.control_table)
+            if t is None:
+                raise BusConfigError(f"control_table {self.control_table!r} is not a supported "
+                                     f"model (known: {', '.join(sorted(MODELS_BY_NAME))})")
+            if t.protocol != self.protocol:
+                raise BusConfigError(f"control_table {t.name} is a Protocol {t.protocol:g} "
+                                     f"table but the bus is configured for Protocol "
+                                     f"{self.protocol:g}")
 
 
 @dataclass
@@ -113,15 +130,16 @@ class ServoState:
         time: ``time.monotonic()`` seconds when the read finished.
         ids: (n,) servo IDs in bus order.
         position: (n,) raw present position.
-        load: (n,) signed load (X: Present Current; 1.0: signed Present Load).
-        raw_load: (n,) the load register as stored (unsigned).
+        load: (n,) signed load counts (Present Current or Present Load, by model; see
+            `ModelTable.load_scale` for the physical unit of one count).
+        load_register: (n,) the load register as stored (unsigned, before decoding).
     """
 
     time: float
     ids: tuple[int, ...]
     position: np.ndarray
     load: np.ndarray
-    raw_load: np.ndarray
+    load_register: np.ndarray
 
 
 def _le_bytes(value: int, size: int) -> list[int]:
@@ -153,6 +171,9 @@ class DynamixelBus:
         self.config = config
         self.stats = BusStats()
         self.tables: dict[int, ModelTable] = {}
+        #: Model number each servo reported at `detect` (differs from its table's when the
+        #: table came from `BusConfig.control_table`).
+        self.reported_models: dict[int, int] = {}
         self._port: Any = None
         self._ph: Any = None
         self._sdk: Any = None
@@ -232,12 +253,24 @@ class DynamixelBus:
 
     def detect(self) -> dict[int, ModelTable]:
         """PING every configured servo and look up its control table."""
-        for sid in self.config.ids:
+        cfg = self.config
+        for sid in cfg.ids:
             number = self.ping(sid)
+            self.reported_models[sid] = number
+            want = (cfg.models or {}).get(sid)
             if number not in MODELS:
-                raise BusConfigError(f"servo {sid} on {self.config.port} reports model number "
-                                     f"{number}, which has no control table in hapticpose")
-            want = (self.config.models or {}).get(sid)
+                # A servo named in `models` or a `control_table` uses that (compatible) table.
+                compatible = want or cfg.control_table
+                if compatible is None:
+                    raise BusConfigError(
+                        f"servo {sid} on {cfg.port} reports model number {number}, which has no "
+                        f"control table in hapticpose; supported (Protocol {cfg.protocol:g}): "
+                        f"{supported_models(cfg.protocol)}; if it shares one of these tables, "
+                        f"name it in the rig TOML's [bus] table, e.g. control_table = "
+                        f"\"{'XM430-W350' if cfg.protocol == 2.0 else 'MX-28'}\" "
+                        f"(hand probe: --control-table)")
+                self.tables[sid] = MODELS_BY_NAME[compatible]
+                continue
             if want and MODELS_BY_NAME[want].model_number != number:
                 raise BusConfigError(f"servo {sid} is a {MODELS[number].name}, config says {want}")
             self.tables[sid] = MODELS[number]
@@ -273,8 +306,28 @@ class DynamixelBus:
         except self._serial_errors as exc:
             raise PortError(f"{self.config.port}: link lost ({exc})") from None
 
-    def _attempts(self) -> range:
-        return range(self.config.retries + 1)
+    def _with_retries(self, attempt: Callable[[], tuple[int, Any]],
+                      exhausted: Callable[[str], Exception]) -> Any:
+        """Run one transaction ``attempt`` until it succeeds, at most ``retries + 1`` times.
+
+        Args:
+            attempt: one try; returns ``(sdk_result, value)``, ``value`` kept on success.
+            exhausted: builds the error to raise from the last failure's kind
+                (``timeout`` / ``corrupt``) once every attempt failed.
+
+        Every attempt is counted in `stats`; before each retry a late reply is flushed.
+        """
+        with self._lock:
+            kind = "timeout"
+            for n in range(self.config.retries + 1):
+                if n:
+                    self._before_retry()
+                self.stats.transactions += 1
+                result, value = attempt()
+                if result == COMM_SUCCESS:
+                    return value
+                kind = self._count_failure(result)
+            raise exhausted(kind)
 
     def _count_failure(self, result: int) -> str:
         if result == COMM_RX_TIMEOUT:
@@ -345,26 +398,18 @@ class DynamixelBus:
     def _read_bytes(self, sid: int, address: int, size: int, *,
                     raise_hardware: bool = True) -> list[int]:
         """Individual READ of ``size`` bytes, with retries; checks the reply's length."""
-        with self._lock:
-            kind = "timeout"
-            for attempt in self._attempts():
-                if attempt:
-                    self._before_retry()
-                self.stats.transactions += 1
-                out = self._sdk_call(self._ph.readTxRx, self._port, sid, address, size)
-                if out is None:
-                    kind = self._count_failure(COMM_RX_CORRUPT)
-                    continue
-                data, result, error = out
-                if result == COMM_SUCCESS and len(data) != size \
-                        and not self._is_command_error(error):
-                    result = COMM_RX_CORRUPT
-                if result != COMM_SUCCESS:
-                    kind = self._count_failure(result)
-                    continue
-                break
-            else:
-                raise self._comm_error(sid, kind, f"READ {size} bytes at {address}")
+
+        def attempt() -> tuple[int, Any]:
+            out = self._sdk_call(self._ph.readTxRx, self._port, sid, address, size)
+            if out is None:
+                return COMM_RX_CORRUPT, None
+            data, result, error = out
+            if result == COMM_SUCCESS and len(data) != size and not self._is_command_error(error):
+                result = COMM_RX_CORRUPT
+            return result, (data, error)
+
+        data, error = self._with_retries(
+            attempt, lambda kind: self._comm_error(sid, kind, f"READ {size} bytes at {address}"))
         self._check_error_byte(sid, error, raise_hardware=raise_hardware)
         return list(data)
 
@@ -372,61 +417,47 @@ class DynamixelBus:
                      raise_hardware: bool = True) -> None:
         """Individual WRITE with a status reply, with retries."""
         self._check_stuffing(sid, [address & 0xFF, address >> 8, *data])
-        with self._lock:
-            kind = "timeout"
-            for attempt in self._attempts():
-                if attempt:
-                    self._before_retry()
-                self.stats.transactions += 1
-                out = self._sdk_call(self._ph.writeTxRx, self._port, sid, address, len(data), data)
-                if out is None:
-                    kind = self._count_failure(COMM_RX_CORRUPT)
-                    continue
-                result, error = out
-                if result != COMM_SUCCESS:
-                    kind = self._count_failure(result)
-                    continue
-                break
-            else:
-                raise self._comm_error(sid, kind, f"WRITE {len(data)} bytes at {address}")
+
+        def attempt() -> tuple[int, Any]:
+            out = self._sdk_call(self._ph.writeTxRx, self._port, sid, address, len(data), data)
+            return (COMM_RX_CORRUPT, None) if out is None else (out[0], out[1])
+
+        error = self._with_retries(
+            attempt,
+            lambda kind: self._comm_error(sid, kind, f"WRITE {len(data)} bytes at {address}"))
         self._check_error_byte(sid, error, raise_hardware=raise_hardware)
 
     def _sync_read_bytes(self, ids: tuple[int, ...], address: int, size: int
                          ) -> dict[int, tuple[list[int], int]]:
         """Protocol 2.0 SYNC_READ; returns ``{id: (data, error_byte)}``. Retries the whole read."""
-        with self._lock:
-            kind, failed = "timeout", []
-            for attempt in self._attempts():
-                if attempt:
-                    self._before_retry()
-                self.stats.transactions += 1
-                result = self._sdk_call(self._ph.syncReadTx, self._port, address, size,
-                                        list(ids), len(ids), False)
-                if result != COMM_SUCCESS:
-                    kind = self._count_failure(COMM_RX_CORRUPT if result is None else result)
-                    continue
-                replies: dict[int, tuple[list[int], int]] = {}
-                for sid in ids:
-                    out = self._sdk_call(self._ph.readRx, self._port, sid, size)
-                    if out is None:
-                        out = ([], COMM_RX_CORRUPT, 0)
-                    data, res, error = out
-                    if res == COMM_SUCCESS and len(data) != size \
-                            and not self._is_command_error(error):
-                        res = COMM_RX_CORRUPT
-                    if res != COMM_SUCCESS:
-                        kind = self._count_failure(res)
-                        failed.append(sid)
-                        break
-                    replies[sid] = (list(data), error)
-                else:
-                    return replies
+        failed: list[int] = []
+
+        def attempt() -> tuple[int, Any]:
+            result = self._sdk_call(self._ph.syncReadTx, self._port, address, size, list(ids),
+                                    len(ids), False)
+            if result != COMM_SUCCESS:
+                return (COMM_RX_CORRUPT if result is None else result), None
+            replies: dict[int, tuple[list[int], int]] = {}
+            for sid in ids:
+                out = self._sdk_call(self._ph.readRx, self._port, sid, size)
+                data, res, error = ([], COMM_RX_CORRUPT, 0) if out is None else out
+                if res == COMM_SUCCESS and len(data) != size and not self._is_command_error(error):
+                    res = COMM_RX_CORRUPT
+                if res != COMM_SUCCESS:
+                    failed.append(sid)
+                    return res, None
+                replies[sid] = (list(data), error)
+            return COMM_SUCCESS, replies
+
+        def exhausted(kind: str) -> Exception:
             # Name the servo that failed most often (a reply cut short by a slow host can make
             # a healthy servo miss once), and every servo that failed at all.
             worst = max(dict.fromkeys(failed or [ids[0]]), key=failed.count)
             others = sorted(set(failed) - {worst})
             also = f"; also failed: servo {', '.join(map(str, others))}" if others else ""
-            raise self._comm_error(worst, kind, f"SYNC_READ {size} bytes at {address}{also}")
+            return self._comm_error(worst, kind, f"SYNC_READ {size} bytes at {address}{also}")
+
+        return self._with_retries(attempt, exhausted)
 
     # ------------------------------------------------------------------ public API
     def ping(self, sid: int) -> int:
@@ -436,28 +467,20 @@ class DynamixelBus:
             WrongProtocolError: it does not answer this protocol but answers the other one.
             ServoCommError: it does not answer at all.
         """
-        with self._lock:
-            kind = "timeout"
-            for attempt in self._attempts():
-                if attempt:
-                    self._before_retry()
-                self.stats.transactions += 1
-                out = self._sdk_call(self._ph.ping, self._port, sid)
-                if out is None:
-                    kind = self._count_failure(COMM_RX_CORRUPT)
-                    continue
-                number, result, error = out
-                if result == COMM_SUCCESS:
-                    break
-                kind = self._count_failure(result)
-            else:
-                other = 1.0 if self.config.protocol == 2.0 else 2.0
-                if kind == "timeout" and self._answers_protocol(sid, other):
-                    raise WrongProtocolError(
-                        f"servo {sid} on {self.config.port} answers Protocol {other}, not the "
-                        f"configured Protocol {self.config.protocol}", servo_id=sid,
-                        kind="protocol")
-                raise self._comm_error(sid, kind, "PING")
+
+        def attempt() -> tuple[int, Any]:
+            out = self._sdk_call(self._ph.ping, self._port, sid)
+            return (COMM_RX_CORRUPT, None) if out is None else (out[1], (out[0], out[2]))
+
+        def exhausted(kind: str) -> Exception:
+            other = 1.0 if self.config.protocol == 2.0 else 2.0
+            if kind == "timeout" and self._answers_protocol(sid, other):
+                return WrongProtocolError(
+                    f"servo {sid} on {self.config.port} answers Protocol {other}, not the "
+                    f"configured Protocol {self.config.protocol}", servo_id=sid, kind="protocol")
+            return self._comm_error(sid, kind, "PING")
+
+        number, error = self._with_retries(attempt, exhausted)
         # A 2.0 PING reply's alert bit must not stop detection: faults surface on the next read.
         self._check_error_byte(sid, error, raise_hardware=False)
         return int(number)
@@ -495,18 +518,18 @@ class DynamixelBus:
             data = {sid: replies[sid][0] for sid in ids}
         else:
             data = {sid: self._read_bytes(sid, *blocks[sid]) for sid in ids}
-        pos, load, raw_load = [], [], []
+        pos, load, register = [], [], []
         for sid in ids:
             t = self.tables[sid]
             start = t.state_block[0]
             pa, ps = t.address(Register.PRESENT_POSITION)
             la, ls = t.address(Register.PRESENT_LOAD)
             pos.append(_from_le(data[sid][pa - start:pa - start + ps], signed=ps == 4))
-            raw = _from_le(data[sid][la - start:la - start + ls])
-            raw_load.append(raw)
-            load.append(decode_load(raw, t.load_encoding))
+            stored = _from_le(data[sid][la - start:la - start + ls])
+            register.append(stored)
+            load.append(decode_load(stored, t.load_encoding))
         return ServoState(time.monotonic(), ids, np.array(pos, dtype=np.int64),
-                          np.array(load, dtype=np.int64), np.array(raw_load, dtype=np.int64))
+                          np.array(load, dtype=np.int64), np.array(register, dtype=np.int64))
 
     def write(self, reg: Register, values: dict[int, int], *, raise_hardware: bool = True) -> None:
         """Write raw ``values`` (``{id: value}``) to ``reg``.
@@ -562,22 +585,12 @@ class DynamixelBus:
         """
         if self.config.protocol != 2.0:
             raise BusConfigError(f"servo {sid}: REBOOT needs Protocol 2.0; power-cycle 1.0 servos")
-        with self._lock:
-            kind = "timeout"
-            for attempt in self._attempts():
-                if attempt:
-                    self._before_retry()
-                self.stats.transactions += 1
-                out = self._sdk_call(self._ph.reboot, self._port, sid)
-                if out is None:
-                    kind = self._count_failure(COMM_RX_CORRUPT)
-                    continue
-                result, error = out
-                if result == COMM_SUCCESS:
-                    break
-                kind = self._count_failure(result)
-            else:
-                raise self._comm_error(sid, kind, "REBOOT")
+
+        def attempt() -> tuple[int, Any]:
+            out = self._sdk_call(self._ph.reboot, self._port, sid)
+            return (COMM_RX_CORRUPT, None) if out is None else (out[0], out[1])
+
+        error = self._with_retries(attempt, lambda kind: self._comm_error(sid, kind, "REBOOT"))
         self._check_error_byte(sid, error, raise_hardware=False)
 
     def set_torque(self, enabled: bool, ids: tuple[int, ...] | None = None) -> None:
@@ -632,18 +645,36 @@ def _make_port_handler(sdk: Any, cfg: BusConfig) -> Any:
     return port
 
 
+def _physical(table: ModelTable, counts: int, unit: LoadUnit) -> float | None:
+    try:
+        return round(table.load_to(counts, unit), 3)
+    except LoadUnitError:
+        return None
+
+
 def probe(config: BusConfig) -> dict[str, Any]:
     """PING every servo and read each once (``hapticpose hand probe``).
 
     Returns:
-        ``{"servos": [{"id", "model_number", "position", "load"}], "ms_per_cycle"}`` with raw
-        register values; ``ms_per_cycle`` is the time of the one read cycle of all servos.
+        ``{"servos": [...], "ms_per_cycle"}``; each servo: ``id``, ``model_number``, ``model``
+        (the control table used), ``position`` (raw), ``load`` (signed counts), ``load_register``
+        (as stored), ``load_kind`` (``current`` / ``load``), ``load_percent`` (percent of stall
+        torque) and ``load_ma`` (mA), each ``None`` when the model's data cannot give it.
+        ``ms_per_cycle`` is the time of the one read cycle of all servos.
     """
     with DynamixelBus(config) as bus:
         t0 = time.perf_counter()
         state = bus.read_state()
         ms = (time.perf_counter() - t0) * 1e3
-        servos = [{"id": int(sid), "model_number": int(bus.tables[sid].model_number),
-                   "position": int(state.position[k]), "load": int(state.raw_load[k])}
-                  for k, sid in enumerate(state.ids)]
+        numbers = dict(bus.reported_models)
+        servos = []
+        for k, sid in enumerate(state.ids):
+            t = bus.tables[sid]
+            counts = int(state.load[k])
+            servos.append({
+                "id": int(sid), "model_number": int(numbers.get(sid, t.model_number)),
+                "model": t.name, "position": int(state.position[k]), "load": counts,
+                "load_register": int(state.load_register[k]), "load_kind": t.load_kind.value,
+                "load_percent": _physical(t, counts, LoadUnit.PERCENT),
+                "load_ma": _physical(t, counts, LoadUnit.MILLIAMPERE)})
     return {"servos": servos, "ms_per_cycle": round(ms, 3)}

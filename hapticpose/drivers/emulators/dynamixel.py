@@ -60,6 +60,8 @@ class ServoSpec:
         tendon_taut_position: raw position where the slack tendon becomes taut and a small
             load ``tendon_load`` appears (what offset calibration looks for); ``None``: never.
         tendon_load: that load.
+        model_number: the model number PING and address 0 report (``None``: the model's own;
+            another value emulates a model hapticpose has no table for, sharing ``model``'s).
     """
 
     servo_id: int
@@ -73,6 +75,7 @@ class ServoSpec:
     compliance: float = 0.25
     tendon_taut_position: int | None = None
     tendon_load: float = 20.0
+    model_number: int | None = None
 
 
 @dataclass
@@ -108,7 +111,9 @@ class EmulatedServo:
         self.position = float(spec.position)
         self.error_bits = 0  # P1: status error bits; P2: Hardware Error Status
         self._last = time.monotonic()
-        self._set(Register.MODEL_NUMBER, self.table.model_number)
+        self.model_number = (self.table.model_number if spec.model_number is None
+                             else int(spec.model_number))
+        self._set(Register.MODEL_NUMBER, self.model_number)
         self.memory[ID_ADDRESS[protocol]] = spec.servo_id
         self._set(Register.GOAL_POSITION, int(spec.position))
         if Register.CURRENT_LIMIT in self.table.registers:
@@ -323,7 +328,7 @@ class DynamixelEmulator(PtyDevice):
 
     def _ping_reply(self, s: EmulatedServo) -> bytes:
         if self.protocol == 2.0:
-            n = s.table.model_number
+            n = s.model_number
             return self._status(s.spec.servo_id, s.status_error(),
                                 bytes([n & 0xFF, n >> 8, self.firmware_version]))
         return self._status(s.spec.servo_id, s.status_error())
