@@ -21,6 +21,7 @@ class ProbeConfig:
     latency_timer_ms: float = 16.0
     retries: int = 2
     json: bool = False
+    control_table: str | None = None
 
 
 @dataclass
@@ -81,8 +82,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="USB adapter latency timer (sets the reply timeout)")
     p.add_argument("--retries", type=int, default=2)
     p.add_argument("--json", action="store_true", help="print JSON")
+    p.add_argument("--control-table", default=None, metavar="MODEL",
+                   help="control table for servos of an unknown model number (a compatible "
+                        "model, e.g. XM430-W350; the rig TOML's [bus] control_table)")
     p.set_defaults(func=lambda a: hand_probe(ProbeConfig(
-        a.port, a.protocol, a.ids, a.baud, a.latency_ms, a.retries, a.json)))
+        a.port, a.protocol, a.ids, a.baud, a.latency_ms, a.retries, a.json, a.control_table)))
 
     r = sub.add_parser("record", help="record episodes from a real (or emulated) hand")
     r.add_argument("--config", required=True, metavar="HAND.toml")
@@ -116,37 +120,39 @@ def hand_probe(cfg: ProbeConfig) -> int:
 
     result = probe(BusConfig(port=cfg.port, protocol=cfg.protocol, baudrate=cfg.baudrate,
                              ids=cfg.ids, latency_timer_ms=cfg.latency_timer_ms,
-                             retries=cfg.retries))
+                             retries=cfg.retries, control_table=cfg.control_table))
     if cfg.json:
         write_json(result, None)
     else:
         for s in result["servos"]:
-            print(f"servo {s['id']}: model {s['model_number']}, position {s['position']}, "
-                  f"load {s['load']}")
+            physical = [f"{s['load_percent']:g} % of stall torque"
+                        if s["load_percent"] is not None else None,
+                        f"{s['load_ma']:g} mA" if s["load_ma"] is not None else None]
+            shown = ", ".join(x for x in physical if x)
+            print(f"servo {s['id']}: {s['model']} (model number {s['model_number']}), position "
+                  f"{s['position']}, load {s['load']} counts" + (f" ({shown})" if shown else ""))
         print(f"{result['ms_per_cycle']:.2f} ms per read cycle")
     return 0
 
 
 def record(cfg: RecordCliConfig) -> int:
     """Record episodes as the TOML and the options say."""
-    import tomllib
     from pathlib import Path
 
     from rich.progress import Progress
 
-    from hapticpose.drivers.hardware_hand import HardwareHand, load_hand_config
+    from hapticpose.drivers.hardware_hand import (
+        HardwareHand,
+        load_hand_config,
+        load_record_table,
+    )
     from hapticpose.drivers.recorder import RecordConfig, record_episodes
 
     hand_cfg = load_hand_config(cfg.config)
     if hand_cfg.session_dir is None:
         # Each recording run is a session with its own offset calibration, kept beside the data.
         hand_cfg.session_dir = str(Path(cfg.out) / "sessions" / time.strftime("%Y-%m-%d_%H-%M-%S"))
-    table = tomllib.loads(Path(cfg.config).read_text()).get("record", {})
-    known = {"episodes", "steps", "seed", "name_prefix", "rosbag", "fsync"}
-    bad = sorted(set(table) - known)
-    if bad:
-        raise CliError(f"{cfg.config} [record]: unknown key(s) {', '.join(bad)}")
-    rec = RecordConfig(out=cfg.out, **table)
+    rec = RecordConfig(out=cfg.out, **load_record_table(cfg.config))
     for key in ("episodes", "steps", "seed", "rosbag"):
         if getattr(cfg, key) is not None:
             setattr(rec, key, getattr(cfg, key))
@@ -213,12 +219,27 @@ def emulate(cfg: EmulateConfig) -> int:
 def _write_hand_toml(cfg: EmulateConfig, dxl_path: str, flx_path: str) -> None:
     from pathlib import Path
 
+    from hapticpose.drivers.dynamixel.tables import MODELS_BY_NAME, LoadUnitError
+    from hapticpose.drivers.emulators import default_servos
+
     ids = list(cfg.ids)
+    # The emulated contact model closes to about 100 load counts; thresholds are physical, so
+    # give them in the emulated model's percent of stall torque.
+    model = MODELS_BY_NAME[cfg.model or default_servos(cfg.protocol, cfg.ids)[0].model]
+    unit = "percent"
+    try:
+        model.load_scale(unit)
+    except LoadUnitError:  # no stall current in its table: Present Current in mA still works
+        unit = "mA"
+    closing, overload, taut = (round(model.load_to(c, unit), 3) for c in (100, 600, 10))
     text = f"""# Hand config for the emulators started by `hapticpose emulate hand`.
 object = "emulated"
 control_period_s = 0.05
-closing_load = 100
-overload_limit = 600
+# Thresholds in {unit} ({model.name}: 100 load counts = {closing} {unit}).
+load_unit = "{unit}"
+closing_load = {closing}
+overload_limit = {overload}
+taut_load = {taut}
 
 [bus]
 port = "{dxl_path}"

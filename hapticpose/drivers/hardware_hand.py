@@ -2,14 +2,16 @@
 
 Features come out in the published data's units: q = normalised servo position (raw / full
 scale, absolute), L = signed servo load × the finger's sign, F = FlX counts relative to the
-episode start. Each session calibrates the actuator zero offsets (where each tendon becomes
+episode start. Thresholds (closing, overload, taut, drop) are physical: percent of the servo's
+stall torque or mA, as ``load_unit`` says, converted per model with its control table (one load
+count means 2.69 mA on an XM430, 1 mA on an XL330, 0.1 % of max torque on an XL430). Each session calibrates the actuator zero offsets (where each tendon becomes
 taut) and stores them in the session directory, because sessions differ (the published data
-has offsets 0.12/0.18, 0.12/0.32 and 0.01/0.33). Config is TOML read with `tomllib`.
+has offsets 0.12/0.18, 0.12/0.32 and 0.01/0.33). Config is TOML read with `tomllib` and
+validated by `hapticpose.drivers.rig_config`.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import time
 import tomllib
@@ -23,6 +25,7 @@ from hapticpose.data.store import atomic_write_json
 from hapticpose.drivers.base import EpisodeEnded, Hand, HapticSample
 from hapticpose.drivers.dynamixel.bus import BusConfig, DynamixelBus, ServoState
 from hapticpose.drivers.dynamixel.errors import DynamixelError, ServoHardwareError
+from hapticpose.drivers.dynamixel.tables import LoadUnit, LoadUnitError
 from hapticpose.drivers.flx.protocol import FlxError
 from hapticpose.drivers.flx.reader import FlxCalibration, FlxConfig, FlxReader
 from hapticpose.errors import HapticposeError
@@ -63,12 +66,14 @@ class HandConfig:
         flx: the FlX sensor (``None``: forces read as 0, for a rig without the pads).
         object: name of the grasped object (recorded with every episode).
         control_period_s: one `apply` step (the published data: about 0.11 s).
-        closing_load: |load| each finger closes to in `grasp`.
+        load_unit: unit of the four load thresholds: ``"percent"`` of the servo's stall torque
+            or ``"mA"`` (`LoadUnit`); each servo's counts are converted with its model's table.
+        closing_load: |load| each finger closes to in `grasp`, in ``load_unit``.
         overload_limit: |load| that triggers the overload stop (both tendons released).
         drop_load: both |load| below this after a grasp means the object fell (``None``: off).
         grasp_step: normalised increment per grasp iteration.
         grasp_timeout_s: give up closing after this long.
-        taut_load: |load| that marks a taut tendon during offset calibration.
+        taut_load: |load| that marks a taut tendon during offset calibration, in ``load_unit``.
         calibration_step: normalised increment per calibration iteration.
         session_dir: where the session's calibration is stored (``None``: not stored).
         motor_offsets: (2,) normalised zero offsets, if known (skips calibration).
@@ -79,12 +84,13 @@ class HandConfig:
     flx: FlxConfig | None = None
     object: str = "unknown"
     control_period_s: float = 0.1
-    closing_load: float = 100.0
-    overload_limit: float = 600.0
+    load_unit: str = LoadUnit.PERCENT.value
+    closing_load: float = 10.0
+    overload_limit: float = 60.0
     drop_load: float | None = None
     grasp_step: float = 0.01
     grasp_timeout_s: float = 10.0
-    taut_load: float = 10.0
+    taut_load: float = 1.0
     calibration_step: float = 0.005
     session_dir: str | None = None
     motor_offsets: tuple[float, float] | None = None
@@ -101,6 +107,9 @@ class HandConfig:
             if f.direction not in (1, -1) or f.load_sign not in (1, -1):
                 raise HandConfigError(f"finger servo {f.servo_id}: direction and load_sign must "
                                       f"be +1 or -1")
+        if self.load_unit not in {u.value for u in LoadUnit}:
+            raise HandConfigError(f"load_unit must be \"percent\" or \"mA\", got "
+                                  f"{self.load_unit!r}")
         if not 0 < self.closing_load < self.overload_limit:
             raise HandConfigError(f"need 0 < closing_load ({self.closing_load}) < "
                                   f"overload_limit ({self.overload_limit})")
@@ -108,63 +117,76 @@ class HandConfig:
             raise HandConfigError("control_period_s, grasp_step and calibration_step must be > 0")
 
 
-def _build(cls: type, data: dict[str, Any], where: str) -> Any:
-    names = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - set(names))
-    if unknown:
-        raise HandConfigError(f"{where}: unknown key(s) {', '.join(unknown)} "
-                              f"(known: {', '.join(names)})")
-    try:
-        return cls(**data)
-    except TypeError as exc:
-        raise HandConfigError(f"{where}: {exc}") from None
-
-
 def hand_config_from_dict(data: dict[str, Any], where: str = "hand config") -> HandConfig:
-    """Build a `HandConfig` from the TOML table layout (see ``examples/hand.toml``)."""
-    d = dict(data)
-    d.pop("record", None)  # the recorder's own table
+    """Build a `HandConfig` from the TOML table layout (see ``examples/hand.toml``).
+
+    Raises:
+        HandConfigError: a key of the wrong type, out of range, missing or unknown, or fields
+            that do not fit together; the message names ``where`` and the key.
+    """
+    from hapticpose.drivers.rig_config import RigConfigError, validate_rig
+
     try:
-        bus = dict(d.pop("bus"))
-        fingers = d.pop("fingers")
-    except KeyError as exc:
-        raise HandConfigError(f"{where}: missing table [{exc.args[0]}]") from None
-    if "ids" in bus:
-        bus["ids"] = tuple(int(i) for i in bus["ids"])
-    if "protocol" in bus:
-        bus["protocol"] = float(bus["protocol"])
-    if "models" in bus:
-        bus["models"] = {int(k): v for k, v in bus["models"].items()}
-    cfg = _build(HandConfig, {
-        **d,
-        "bus": _build(BusConfig, bus, f"{where} [bus]"),
-        "fingers": tuple(_build(FingerConfig, f, f"{where} [[fingers]]") for f in fingers),
-        "flx": _build(FlxConfig, d["flx"], f"{where} [flx]") if "flx" in d else None,
-    }, where)
-    if cfg.motor_offsets is not None:
-        cfg.motor_offsets = (float(cfg.motor_offsets[0]), float(cfg.motor_offsets[1]))
+        rig = validate_rig(data, where)
+    except RigConfigError as exc:
+        raise HandConfigError(str(exc)) from None
+    b = rig.bus
+    bus = BusConfig(port=b.port, protocol=b.protocol, baudrate=b.baudrate, ids=tuple(b.ids),
+                    models=dict(b.models) if b.models is not None else None,
+                    control_table=b.control_table, latency_timer_ms=b.latency_timer_ms,
+                    timeout_ms=b.timeout_ms, retries=b.retries, retry_flush_ms=b.retry_flush_ms)
+    flx = None if rig.flx is None else FlxConfig(**rig.flx.model_dump())
+    fingers = tuple(FingerConfig(**f.model_dump()) for f in rig.fingers)
+    top = rig.model_dump(exclude={"bus", "flx", "fingers", "record", "motor_offsets"})
+    cfg = HandConfig(bus=bus, fingers=fingers, flx=flx, **top,  # type: ignore[arg-type]
+                     motor_offsets=None if rig.motor_offsets is None
+                     else (float(rig.motor_offsets[0]), float(rig.motor_offsets[1])))
     try:
         cfg.bus.validate()
     except HapticposeError as exc:
         raise HandConfigError(f"{where} [bus]: {exc}") from None
-    cfg.validate()
+    try:
+        cfg.validate()
+    except HandConfigError as exc:
+        raise HandConfigError(f"{where}: {exc}") from None
     return cfg
 
 
+def read_rig_toml(path: str | Path) -> dict[str, Any]:
+    """The parsed rig TOML at ``path``.
+
+    Raises:
+        HandConfigError: missing or unreadable file, or bad TOML (the message names the file).
+    """
+    p = Path(path)
+    try:
+        return tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise HandConfigError(f"{p}: no such hand config file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise HandConfigError(f"{p}: cannot read the hand config ({exc})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise HandConfigError(f"{p}: bad TOML ({exc})") from None
+
+
 def load_hand_config(path: str | Path) -> HandConfig:
-    """Read a hand TOML file.
+    """Read and validate a rig TOML file.
 
     Raises:
         HandConfigError: missing file, bad TOML or bad fields (the message names the file).
     """
-    p = Path(path)
+    return hand_config_from_dict(read_rig_toml(path), str(path))
+
+
+def load_record_table(path: str | Path) -> dict[str, Any]:
+    """The validated ``[record]`` table of the rig TOML at ``path`` (``{}`` when absent)."""
+    from hapticpose.drivers.rig_config import RigConfigError, validate_rig
+
     try:
-        data = tomllib.loads(p.read_text())
-    except FileNotFoundError:
-        raise HandConfigError(f"{p}: no such hand config file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise HandConfigError(f"{p}: bad TOML ({exc})") from None
-    return hand_config_from_dict(data, str(p))
+        rig = validate_rig(read_rig_toml(path), str(path))
+    except RigConfigError as exc:
+        raise HandConfigError(str(exc)) from None
+    return {} if rig.record is None else rig.record.model_dump(exclude_unset=True)
 
 
 def normalise_position(raw: np.ndarray, position_max: np.ndarray, direction: np.ndarray
@@ -190,7 +212,9 @@ class SyncedReading:
         sample: the features.
         servo_time: monotonic time at the middle of the bus read, s.
         sensor_time: monotonic time the FlX sample arrived (``nan`` without a sensor), s.
-        raw_position: (2,) raw servo positions; raw_load: (2,) signed raw loads.
+        raw_position: (2,) raw servo positions; raw_load: (2,) signed load counts (the servo's
+            own sign, before the finger's ``load_sign``).
+        load: (2,) |load| of each finger in the config's ``load_unit`` (what thresholds use).
     """
 
     sample: HapticSample
@@ -198,6 +222,7 @@ class SyncedReading:
     sensor_time: float
     raw_position: np.ndarray
     raw_load: np.ndarray
+    load: np.ndarray
 
 
 class HardwareHand(Hand):
@@ -244,6 +269,7 @@ class HardwareHand(Hand):
             self.flx.start()
         self._position_max = np.array([self.bus.tables[f.servo_id].position_max
                                        for f in self.config.fingers], dtype=np.float64)
+        self._load_scale = self.load_scales()
         self.bus.set_torque(True)
         self._opened = True
         if self.offsets is None:
@@ -272,6 +298,27 @@ class HardwareHand(Hand):
     def _require_open(self) -> None:
         if not self._opened:
             self.open()
+
+    def load_scales(self) -> np.ndarray:
+        """(2,) ``load_unit`` per load count of each finger's servo model (bus must be open).
+
+        Raises:
+            HandConfigError: a servo's model cannot give its load in ``load_unit``.
+        """
+        out = []
+        for f in self.config.fingers:
+            table = self.bus.tables[f.servo_id]
+            try:
+                out.append(table.load_scale(self.config.load_unit))
+            except LoadUnitError as exc:
+                raise HandConfigError(f"servo {f.servo_id}: {exc}") from None
+        return np.array(out, dtype=np.float64)
+
+    def _unit(self) -> str:
+        return "%" if self.config.load_unit == LoadUnit.PERCENT.value else " mA"
+
+    def _fmt(self, load: np.ndarray) -> str:
+        return "[" + ", ".join(f"{v:.3g}{self._unit()}" for v in load) + "]"
 
     # ------------------------------------------------------------------ calibration
     @property
@@ -309,15 +356,15 @@ class HardwareHand(Hand):
             q_end = min(1.0, q_start[k] + finger.max_travel)
             while True:
                 state = self.bus.read_state()
-                if abs(state.load[k]) >= cfg.taut_load:
+                if abs(state.load[k]) * self._load_scale[k] >= cfg.taut_load:
                     offsets[k] = normalise_position(state.position, self._position_max,
                                                     self._direction)[k]
                     break
                 if q >= q_end:
                     self._open_fingers()
                     raise HandError(f"calibration: servo {finger.servo_id}'s tendon never "
-                                    f"reached |load| {cfg.taut_load} within {finger.max_travel} "
-                                    f"of travel")
+                                    f"reached |load| {cfg.taut_load:g}{self._unit()} within "
+                                    f"{finger.max_travel} of travel")
                 q += cfg.calibration_step
                 goal = raw_position(np.array([q, q]), self._position_max, self._direction)[k]
                 self.bus.write_goal_positions({finger.servo_id: int(goal)})
@@ -328,7 +375,7 @@ class HardwareHand(Hand):
         self._update_session({
             "motor_offsets": offsets.tolist(), "calibrated_at": time.time(),
             "bus": {"port": cfg.bus.port, "protocol": cfg.bus.protocol, "ids": list(cfg.bus.ids)},
-            "closing_load": cfg.closing_load})
+            "closing_load": cfg.closing_load, "load_unit": cfg.load_unit})
         return offsets
 
     def _update_session(self, entries: dict[str, Any]) -> None:
@@ -366,8 +413,13 @@ class HardwareHand(Hand):
     def settings(self) -> dict[str, float]:
         """Session constants recorded with each episode (published columns 9–11)."""
         off = self.offsets if self.offsets is not None else np.full(2, np.nan)
+        # closing_load in load counts of finger 1's servo, the published data's column 11 unit
+        # (the same units as the load features).
+        scale = getattr(self, "_load_scale", None)
+        closing = (float(self.config.closing_load) if scale is None
+                   else round(float(self.config.closing_load) / float(scale[0]), 3))
         out = {"motor_offset_1": float(off[0]), "motor_offset_2": float(off[1]),
-               "closing_load": float(self.config.closing_load)}
+               "closing_load": closing}
         if self.flx_calibration is not None:
             out["flx_v_o_1"], out["flx_v_o_2"] = map(float, self.flx_calibration.v_o)
         return out
@@ -393,7 +445,8 @@ class HardwareHand(Hand):
         t = 0.0 if self._t0 is None else servo_time - self._t0
         sample = HapticSample(time=t, q=q, load=load, force=force - self._f0)
         self.last = SyncedReading(sample, servo_time, sensor_time, state.position.copy(),
-                                  state.load.copy())
+                                  state.load.copy(),
+                                  np.abs(state.load.astype(np.float64)) * self._load_scale)
         return self.last
 
     def read(self) -> HapticSample:  # noqa: D102
@@ -453,19 +506,19 @@ class HardwareHand(Hand):
         deadline = time.monotonic() + cfg.grasp_timeout_s
         while True:
             r = self._read_synced()
-            load = np.abs(r.raw_load)
+            load = r.load
             if (load > cfg.overload_limit).any():
                 self.overload_stop()
-                raise EpisodeEnded("load", f"overload while grasping: |load| {load.tolist()} > "
-                                           f"{cfg.overload_limit}")
+                raise EpisodeEnded("load", f"overload while grasping: |load| {self._fmt(load)} > "
+                                           f"{cfg.overload_limit:g}{self._unit()}")
             closing = load < cfg.closing_load
             if not closing.any():
                 break
             if time.monotonic() > deadline or (self.setpoint[closing] >= hi[closing]).all():
                 self._open_fingers()
-                raise HandError(f"grasp: closing load {cfg.closing_load} not reached "
-                                f"(loads {load.tolist()}) within {cfg.grasp_timeout_s:g} s / "
-                                f"the fingers' travel")
+                raise HandError(f"grasp: closing load {cfg.closing_load:g}{self._unit()} not "
+                                f"reached (loads {self._fmt(load)}) within "
+                                f"{cfg.grasp_timeout_s:g} s / the fingers' travel")
             self.setpoint = np.clip(self.setpoint + cfg.grasp_step * closing, lo, hi)
             self._write_setpoint()
             time.sleep(cfg.control_period_s / 4)
@@ -497,16 +550,17 @@ class HardwareHand(Hand):
                     self.overload_stop()
                 raise EpisodeEnded("load", str(exc)) from None
             raise
-        load = np.abs(r.raw_load)
+        load = r.load
         if (load > self.config.overload_limit).any():
             self.overload_stop()
-            raise EpisodeEnded("load", f"overload stop: |load| {load.tolist()} > "
-                                       f"{self.config.overload_limit}; both tendons released")
+            raise EpisodeEnded("load", f"overload stop: |load| {self._fmt(load)} > "
+                                       f"{self.config.overload_limit:g}{self._unit()}; both "
+                                       f"tendons released")
         if self.config.drop_load is not None and (load < self.config.drop_load).all():
             self._ended = "drop"
             self._open_fingers()
-            raise EpisodeEnded("drop", f"object dropped: |load| {load.tolist()} < "
-                                       f"{self.config.drop_load}")
+            raise EpisodeEnded("drop", f"object dropped: |load| {self._fmt(load)} < "
+                                       f"{self.config.drop_load:g}{self._unit()}")
         return r.sample
 
     def release(self) -> None:  # noqa: D102

@@ -19,8 +19,11 @@ def test_probe_json(dxl, capsys):
     out = json.loads(capsys.readouterr().out)
     assert rc == 0
     assert set(out) == {"servos", "ms_per_cycle"}
-    assert [set(s) for s in out["servos"]] == [{"id", "model_number", "position", "load"}] * 2
+    assert [set(s) for s in out["servos"]] == [{
+        "id", "model_number", "model", "position", "load", "load_register", "load_kind",
+        "load_percent", "load_ma"}] * 2
     assert out["servos"][1]["model_number"] == dxl.servos[2].table.model_number
+    assert out["servos"][1]["model"] == dxl.servos[2].table.name
     assert out["servos"][0]["position"] == 1024
 
 
@@ -62,7 +65,8 @@ def test_record_cli_on_emulated_hand(dxl, flx, tmp_path, capsys):
     assert rc == 0, capsys.readouterr().err
     eps = EpisodeStore(out).load()
     assert len(eps) == 2 and all(len(e) == 6 for e in eps)
-    assert eps[0].settings["closing_load"] == 100.0
+    # Recorded in load counts (the published column's unit): 100 counts, given as percent.
+    assert eps[0].settings["closing_load"] == pytest.approx(100.0, rel=1e-3)
     assert 0 < eps[0].settings["motor_offset_1"] < 1
     assert list((out / "sessions").glob("*/session.json"))
 
@@ -72,7 +76,8 @@ def test_record_bad_config(tmp_path, capsys):
     bad.write_text("[bus]\nport = 3\n")
     rc = main(["record", "--config", str(bad), "--out", str(tmp_path / "o")])
     assert rc == 1
-    assert "missing table [fingers]" in capsys.readouterr().err
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(bad) in err[0] and "key" in err[0], err
 
 
 def test_emulate_prints_paths_and_stops(tmp_path):

@@ -11,6 +11,7 @@ import pytest
 
 from hapticpose.drivers.base import EpisodeEnded
 from hapticpose.drivers.dynamixel.bus import BusConfig
+from hapticpose.drivers.dynamixel.tables import MODELS_BY_NAME
 from hapticpose.drivers.flx.reader import FlxConfig
 from hapticpose.drivers.hardware_hand import (
     FingerConfig,
@@ -27,11 +28,18 @@ from hapticpose.drivers.hardware_hand import (
 EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "hand.toml"
 
 
+def pct(dxl, counts: float) -> float:
+    """``counts`` load counts of the emulated servos' model in percent of its stall torque."""
+    return MODELS_BY_NAME[dxl.servos[1].spec.model].load_to(counts, "percent")
+
+
 def hand_config(dxl, flx, tmp_path, **kw) -> HandConfig:
+    # The emulated contact model closes to about 100 counts; the thresholds are physical.
     base = dict(bus=BusConfig(port=dxl.path, protocol=dxl.protocol, latency_timer_ms=10.0),
                 fingers=(FingerConfig(1), FingerConfig(2)),
-                flx=FlxConfig(port=flx.path), control_period_s=0.02, closing_load=100.0,
-                overload_limit=600.0, session_dir=str(tmp_path / "session"))
+                flx=FlxConfig(port=flx.path), control_period_s=0.02, load_unit="percent",
+                closing_load=pct(dxl, 100), overload_limit=pct(dxl, 600),
+                taut_load=pct(dxl, 10), session_dir=str(tmp_path / "session"))
     base.update(kw)
     return HandConfig(**base)
 
@@ -58,7 +66,7 @@ def test_example_config_loads():
     ({"closing_load": 900}, "closing_load"),
 ])
 def test_bad_configs(patch, msg):
-    data = {"bus": {"port": "x", "ids": [1, 2]},
+    data = {"load_unit": "percent", "bus": {"port": "x", "ids": [1, 2]},
             "fingers": [{"servo_id": 1}, {"servo_id": 2}], **patch}
     with pytest.raises(HandConfigError, match=msg):
         hand_config_from_dict(data)
@@ -87,7 +95,8 @@ def test_calibrate_grasp_steps_and_overload_stop(dxl, flx, tmp_path):
         assert stored["motor_offsets"] == pytest.approx(offsets.tolist())
 
         s = hand.grasp()
-        assert (np.abs(s.load) >= cfg.closing_load).all()
+        assert (hand.last.load >= cfg.closing_load).all()
+        assert np.abs(s.load) == pytest.approx(hand.last.load / hand.load_scales())
         assert s.load[0] > 0 > s.load[1]  # mirrored servos: opposite signs, as published
         assert s.force == pytest.approx([0, 0], abs=3)  # relative to the episode start
 
@@ -139,7 +148,7 @@ def test_grasp_without_object_fails_clearly(dxl, flx, tmp_path):
     cfg = hand_config(dxl, flx, tmp_path, grasp_timeout_s=0.5, motor_offsets=(0.3, 0.3))
     with HardwareHand(cfg) as hand:
         hand.open()
-        with pytest.raises(HandError, match="closing load 100"):
+        with pytest.raises(HandError, match=r"closing load [0-9.]+% not reached"):
             hand.grasp()
 
 
@@ -161,7 +170,7 @@ def test_closed_loop_haptic_servo(dxl, flx, tmp_path):
     """A few steps of the HS controller on HardwareHand; the emulator sees every goal."""
     from hapticpose.control.haptic_servo import HapticServo, ServoConfig
 
-    cfg = hand_config(dxl, flx, tmp_path, overload_limit=5000.0)
+    cfg = hand_config(dxl, flx, tmp_path, overload_limit=pct(dxl, 5000))
     # A fixed geometric stand-in for the estimator: the object sits between the fingertips,
     # x from the difference of the two actuator angles, y from their mean.
     geometry = np.array([[100.0, -100.0], [50.0, 50.0]])
