@@ -1,12 +1,12 @@
 """`HardwareHand`: the real two-finger hand (Dynamixel servos + FlX-finger Arduino) as a `Hand`.
 
 Features come out in the published data's units: q = normalised servo position (raw / full
-scale, absolute), L = signed servo load × the finger's sign, F = FlX counts relative to the
-episode start. Thresholds (closing, overload, taut, drop) are physical: percent of the servo's
-stall torque or mA, as ``load_unit`` says, converted per model with its control table (one load
-count means 2.69 mA on an XM430, 1 mA on an XL330, 0.1 % of max torque on an XL430). Each session calibrates the actuator zero offsets (where each tendon becomes
-taut) and stores them in the session directory, because sessions differ (the published data
-has offsets 0.12/0.18, 0.12/0.32 and 0.01/0.33). Config is TOML read with `tomllib` and
+scale, absolute), L = signed servo load counts × the finger's sign, F = FlX counts relative
+to the episode start. Thresholds (closing, overload, taut, drop) are physical: percent of the
+servo's stall torque or mA, as ``load_unit`` says, converted per model with its control table
+(one load count is 2.69 mA on an XM430, 1 mA on an XL330, 0.1 % of max torque on an XL430).
+Each session calibrates the actuator zero offsets (where each tendon becomes taut) and stores
+them in the session directory, because sessions differ (the published data has offsets 0.12/0.18, 0.12/0.32 and 0.01/0.33). Config is TOML read with `tomllib` and
 validated by `hapticpose.drivers.rig_config`.
 """
 
@@ -124,12 +124,9 @@ def hand_config_from_dict(data: dict[str, Any], where: str = "hand config") -> H
         HandConfigError: a key of the wrong type, out of range, missing or unknown, or fields
             that do not fit together; the message names ``where`` and the key.
     """
-    from hapticpose.drivers.rig_config import RigConfigError, validate_rig
+    from hapticpose.drivers.rig_config import validate_rig
 
-    try:
-        rig = validate_rig(data, where)
-    except RigConfigError as exc:
-        raise HandConfigError(str(exc)) from None
+    rig = validate_rig(data, where)
     b = rig.bus
     bus = BusConfig(port=b.port, protocol=b.protocol, baudrate=b.baudrate, ids=tuple(b.ids),
                     models=dict(b.models) if b.models is not None else None,
@@ -180,12 +177,9 @@ def load_hand_config(path: str | Path) -> HandConfig:
 
 def load_record_table(path: str | Path) -> dict[str, Any]:
     """The validated ``[record]`` table of the rig TOML at ``path`` (``{}`` when absent)."""
-    from hapticpose.drivers.rig_config import RigConfigError, validate_rig
+    from hapticpose.drivers.rig_config import validate_rig
 
-    try:
-        rig = validate_rig(read_rig_toml(path), str(path))
-    except RigConfigError as exc:
-        raise HandConfigError(str(exc)) from None
+    rig = validate_rig(read_rig_toml(path), str(path))
     return {} if rig.record is None else rig.record.model_dump(exclude_unset=True)
 
 

@@ -12,10 +12,10 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from hapticpose.errors import HapticposeError
+from hapticpose.drivers.hardware_hand import HandConfigError
 
 
-class RigConfigError(HapticposeError, ValueError):
+class RigConfigError(HandConfigError):
     """A rig TOML key of the wrong type, out of range, missing or unknown."""
 
 
@@ -41,7 +41,7 @@ class BusToml(_Table):
     @classmethod
     def _protocol(cls, v: Any) -> float:
         if isinstance(v, bool) or not isinstance(v, int | float) or float(v) not in (1.0, 2.0):
-            raise ValueError(f"protocol must be 1 or 2, got {v!r}")
+            raise ValueError("protocol must be 1 or 2")
         return float(v)
 
     @field_validator("ids")

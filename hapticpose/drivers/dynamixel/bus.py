@@ -95,6 +95,9 @@ class BusConfig:
                 raise BusConfigError(f"servo ID {i} outside 0..252")
         if self.retries < 0:
             raise BusConfigError(f"retries must be >= 0, got {self.retries}")
+        if not self.latency_timer_ms > 0 or not self.retry_flush_ms >= 0:
+            raise BusConfigError(f"latency_timer_ms must be > 0 and retry_flush_ms >= 0, got "
+                                 f"{self.latency_timer_ms} and {self.retry_flush_ms}")
         if self.timeout_ms is not None and not self.timeout_ms > 0:
             raise BusConfigError(f"timeout_ms must be > 0, got {self.timeout_ms}")
         for sid, name in (self.models or {}).items():
