@@ -6,8 +6,9 @@ to the episode start. Thresholds (closing, overload, taut, drop) are physical: p
 servo's stall torque or mA, as ``load_unit`` says, converted per model with its control table
 (one load count is 2.69 mA on an XM430, 1 mA on an XL330, 0.1 % of max torque on an XL430).
 Each session calibrates the actuator zero offsets (where each tendon becomes taut) and stores
-them in the session directory, because sessions differ (the published data has offsets 0.12/0.18, 0.12/0.32 and 0.01/0.33). Config is TOML read with `tomllib` and
-validated by `hapticpose.drivers.rig_config`.
+them in the session directory, because sessions differ (the published data has offsets
+0.12/0.18, 0.12/0.32 and 0.01/0.33). Config is TOML read with `tomllib` and validated by
+`hapticpose.drivers.rig_config`.
 """
 
 from __future__ import annotations
