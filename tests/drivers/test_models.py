@@ -75,12 +75,18 @@ def test_table_is_self_consistent(name):
     ("MX-64(2.0)", -50, -50 * 3.36 / 4100 * 100, -168.0),  # 3.36 mA per count, signed
     ("XL430-W250", 100, 10.0, 130.0),                      # Present Load 0.1 %, 1.3 A stall
     ("XC430-W240", -250, -25.0, -350.0),                   # 1.4 A stall
+    ("MX-28(2.0)", 30, 3.0, 42.0),                         # Present Load, 1.4 A stall
+    ("MX-28", -30, -3.0, None),                            # 1.0: no stall current in table
 ])
 def test_per_model_unit_conversion(name, counts, percent, ma):
     t = MODELS_BY_NAME[name]
     assert t.load_to(counts, "percent") == pytest.approx(percent, rel=1e-9)
-    assert t.load_to(counts, "mA") == pytest.approx(ma, rel=1e-9)
-    assert t.load_from(t.load_to(counts, "mA"), "mA") == pytest.approx(counts)
+    assert t.load_from(t.load_to(counts, "percent"), "percent") == pytest.approx(counts)
+    if ma is None:
+        with pytest.raises(LoadUnitError):
+            t.load_to(counts, "mA")
+    else:
+        assert t.load_to(counts, "mA") == pytest.approx(ma, rel=1e-9)
 
 
 def test_the_same_count_is_not_the_same_load_across_models():
@@ -92,7 +98,7 @@ def test_the_same_count_is_not_the_same_load_across_models():
 
 
 @pytest.mark.parametrize("name, unit", [("XW430-T200", "percent"), ("XD430-T350", "percent"),
-                                        ("MX-28", "mA"), ("MX-28(2.0)", "mA")])
+                                        ("MX-28", "mA"), ("AX-12A", "mA")])
 def test_missing_stall_current_refuses_the_conversion(name, unit):
     with pytest.raises(LoadUnitError, match=f"{re.escape(name)}.*load_unit"):
         MODELS_BY_NAME[name].load_scale(unit)
@@ -243,3 +249,31 @@ def test_a_unit_the_model_cannot_give_is_a_config_error(flx, tmp_path):
                 hand.open()
     finally:
         emu.stop()
+
+
+@pytest.mark.parametrize("model, unit", [("XL430-W250", "percent"), ("XL330-M077", "percent"),
+                                         ("XW430-T333", "mA"), ("MX-28", "percent")])
+def test_emulated_hand_toml_gives_physical_thresholds(tmp_path, model, unit):
+    from hapticpose._cli.hardware import EmulateConfig, _write_hand_toml
+    from hapticpose.drivers.hardware_hand import load_hand_config
+
+    t = MODELS_BY_NAME[model]
+    toml = tmp_path / "hand.toml"
+    _write_hand_toml(EmulateConfig("hand", protocol=t.protocol, model=model,
+                                   write_config=str(toml)), "/dev/null", "/dev/null")
+    cfg = load_hand_config(toml)
+    assert cfg.load_unit == unit
+    assert t.load_from(cfg.closing_load, unit) == pytest.approx(100, abs=0.05)
+    assert t.load_from(cfg.overload_limit, unit) == pytest.approx(600, abs=0.05)
+
+
+def test_probe_text_output_names_model_and_units(capsys):
+    emu = _emulator("XL430-W250", torque=True)
+    try:
+        rc = main(["hand", "probe", "--port", emu.path, "--ids", "1,2", "--latency-ms", "10"])
+        out = capsys.readouterr().out.splitlines()
+    finally:
+        emu.stop()
+    assert rc == 0
+    assert re.match(r"servo 1: XL430-W250 \(model number 1060\), position \d+, load \d+ counts "
+                    r"\([0-9.]+ % of stall torque, [0-9.]+ mA\)", out[0]), out

@@ -9,8 +9,17 @@ from hapticpose.drivers.dynamixel.errors import (
     ServoHardwareError,
     WrongProtocolError,
 )
-from hapticpose.drivers.dynamixel.tables import MODELS, MODELS_BY_NAME, ModelTable, Register
+from hapticpose.drivers.dynamixel.tables import (
+    MODELS,
+    MODELS_BY_NAME,
+    LoadKind,
+    LoadUnit,
+    LoadUnitError,
+    ModelTable,
+    Register,
+    supported_models,
+)
 
-__all__ = ["MODELS", "MODELS_BY_NAME", "BusConfigError", "DynamixelError", "ModelTable",
-           "PortError", "Register", "ServoCommError", "ServoCommandError", "ServoHardwareError",
-           "WrongProtocolError"]
+__all__ = ["MODELS", "MODELS_BY_NAME", "BusConfigError", "DynamixelError", "LoadKind",
+           "LoadUnit", "LoadUnitError", "ModelTable", "PortError", "Register", "ServoCommError",
+           "ServoCommandError", "ServoHardwareError", "WrongProtocolError", "supported_models"]

@@ -210,7 +210,7 @@ MODELS: dict[int, ModelTable] = {t.model_number: t for t in (
     _p2_load("XC430-W150", 1070, 1400, 12.0),
     _p2_load("XC430-W240", 1080, 1400, 12.0),
     _p2_load("2XC430-W250", 1160, 1400, 12.0),
-    _p2_load("MX-28(2.0)", 30, None, None),
+    _p2_load("MX-28(2.0)", 30, 1400, 12.0),
     # Protocol 1.0 (Present Load, 10-bit magnitude + direction bit, about 0.1 % per count)
     _p1("MX-28", 29, 4095), _p1("MX-64", 310, 4095), _p1("MX-106", 320, 4095),
     _p1("RX-28", 28, 1023), _p1("RX-64", 64, 1023), _p1("AX-12A", 12, 1023),
