@@ -277,3 +277,11 @@ def test_probe_text_output_names_model_and_units(capsys):
     assert rc == 0
     assert re.match(r"servo 1: XL430-W250 \(model number 1060\), position \d+, load \d+ counts "
                     r"\([0-9.]+ % of stall torque, [0-9.]+ mA\)", out[0]), out
+
+
+def test_docs_list_every_model_with_its_number():
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[2] / "docs" / "hardware.md").read_text()
+    for t in MODELS.values():
+        assert f"| {t.name} | {t.model_number} |" in text, t.name
