@@ -63,6 +63,24 @@ def _ids(text: str) -> tuple[int, ...]:
     return ids
 
 
+def _number(kind: type, low: float, *, strict: bool) -> object:
+    """An argparse type: ``kind`` (int or float), finite, ``> low`` (strict) or ``>= low``."""
+    import math
+
+    def parse(text: str) -> int | float:
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not math.isfinite(v) or (v <= low if strict else v < low):
+            raise argparse.ArgumentTypeError(f"must be {'>' if strict else '>='} {low:g}, "
+                                             f"got {text!r}")
+        return v
+
+    parse.__name__ = kind.__name__  # argparse names the type in its messages
+    return parse
+
+
 def _protocol(text: str) -> float:
     if text not in ("1", "2", "1.0", "2.0"):
         raise argparse.ArgumentTypeError(f"--protocol must be 1 or 2, got {text!r}")
@@ -77,10 +95,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--port", required=True)
     p.add_argument("--protocol", type=_protocol, default=2.0, help="Dynamixel protocol, 1 or 2")
     p.add_argument("--ids", type=_ids, default=(1, 2), help="servo IDs, e.g. 1,2")
-    p.add_argument("--baud", type=int, default=1_000_000)
-    p.add_argument("--latency-ms", type=float, default=16.0,
+    p.add_argument("--baud", type=_number(int, 0, strict=True), default=1_000_000)
+    p.add_argument("--latency-ms", type=_number(float, 0, strict=True), default=16.0,
                    help="USB adapter latency timer (sets the reply timeout)")
-    p.add_argument("--retries", type=int, default=2)
+    p.add_argument("--retries", type=_number(int, 0, strict=False), default=2)
     p.add_argument("--json", action="store_true", help="print JSON")
     p.add_argument("--control-table", default=None, metavar="MODEL",
                    help="control table for servos of an unknown model number (a compatible "
@@ -91,8 +109,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     r = sub.add_parser("record", help="record episodes from a real (or emulated) hand")
     r.add_argument("--config", required=True, metavar="HAND.toml")
     r.add_argument("--out", required=True, metavar="DIR")
-    r.add_argument("--episodes", type=int, default=None)
-    r.add_argument("--steps", type=int, default=None)
+    r.add_argument("--episodes", type=_number(int, 1, strict=False), default=None)
+    r.add_argument("--steps", type=_number(int, 1, strict=False), default=None)
     r.add_argument("--seed", type=int, default=None)
     r.add_argument("--rosbag", default=None, metavar="DIR", help="also export a ROS 2 bag")
     r.set_defaults(func=lambda a: record(RecordCliConfig(a.config, a.out, a.episodes, a.steps,
@@ -103,12 +121,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--protocol", type=_protocol, default=2.0)
     e.add_argument("--ids", type=_ids, default=(1, 2))
     e.add_argument("--model", default=None, help="servo model (default XM430-W350 / MX-28)")
-    e.add_argument("--rate-hz", type=float, default=100.0, help="FlX sample rate")
+    e.add_argument("--rate-hz", type=_number(float, 0, strict=True), default=100.0,
+                   help="FlX sample rate")
     e.add_argument("--link-dir", default=None, help="directory for the stable port symlinks")
     e.add_argument("--write-config", default=None, metavar="HAND.toml",
                    help="(hand) write a hand config pointing at the emulators")
     e.add_argument("--seed", type=int, default=0)
-    e.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    e.add_argument("--duration", type=_number(float, 0, strict=False), default=None,
+                   help="stop after this many seconds")
     e.set_defaults(func=lambda a: emulate(EmulateConfig(
         a.device, a.protocol, a.ids, a.model, a.rate_hz, a.link_dir, a.write_config, a.seed,
         a.duration)))
@@ -187,10 +207,7 @@ def emulate(cfg: EmulateConfig) -> int:
             servos = default_servos(cfg.protocol, cfg.ids)
             if cfg.model:
                 servos = [ServoSpec(**{**s.__dict__, "model": cfg.model}) for s in servos]
-            try:
-                dxl = DynamixelEmulator(cfg.protocol, servos, link_dir=cfg.link_dir).start()
-            except (ValueError, KeyError) as exc:
-                raise CliError(f"emulate: {exc}") from None
+            dxl = DynamixelEmulator(cfg.protocol, servos, link_dir=cfg.link_dir).start()
             devices.append(dxl)
             print(f"dynamixel (Protocol {cfg.protocol:g}, ids {','.join(map(str, cfg.ids))}): "
                   f"{dxl.path} (-> {dxl.device_path})", flush=True)

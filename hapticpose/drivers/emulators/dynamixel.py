@@ -14,6 +14,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from hapticpose.drivers.dynamixel.errors import BusConfigError
 from hapticpose.drivers.dynamixel.tables import (
     MODELS_BY_NAME,
     ModelTable,
@@ -103,9 +104,13 @@ class EmulatedServo:
 
     def __init__(self, spec: ServoSpec, protocol: float):
         self.spec = spec
+        if spec.model not in MODELS_BY_NAME:
+            raise BusConfigError(f"servo {spec.servo_id}: no control table for model "
+                                 f"{spec.model!r} (known: {', '.join(sorted(MODELS_BY_NAME))})")
         self.table: ModelTable = MODELS_BY_NAME[spec.model]
         if self.table.protocol != protocol:
-            raise ValueError(f"{spec.model} speaks Protocol {self.table.protocol}, not {protocol}")
+            raise BusConfigError(f"{spec.model} speaks Protocol {self.table.protocol}, not "
+                                 f"{protocol}")
         self.protocol = protocol
         self.memory = bytearray(MEMORY_SIZE[protocol])
         self.position = float(spec.position)
