@@ -489,9 +489,15 @@ class DynamixelBus:
         return int(number)
 
     def _answers_protocol(self, sid: int, protocol: float) -> bool:
+        # As many tries as a transaction gets: one late reply must not hide the real cause.
         ph = self._sdk.PacketHandler(protocol)
-        out = self._sdk_call(ph.ping, self._port, sid)
-        return out is not None and out[1] == COMM_SUCCESS
+        for n in range(self.config.retries + 1):
+            if n:
+                self._before_retry()
+            out = self._sdk_call(ph.ping, self._port, sid)
+            if out is not None and out[1] == COMM_SUCCESS:
+                return True
+        return False
 
     def read(self, reg: Register, ids: tuple[int, ...] | None = None) -> dict[int, int]:
         """Raw unsigned value of ``reg`` for each servo (SYNC_READ on 2.0, READ each on 1.0)."""
