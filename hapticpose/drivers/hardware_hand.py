@@ -252,6 +252,8 @@ class HardwareHand(Hand):
         self.overload_stops = 0
         self._opened = False
         self.flx_calibration: FlxCalibration | None = None
+        #: (2,) ``load_unit`` per load count of each finger's servo, known once the bus is open.
+        self._load_scale: np.ndarray | None = None
 
     # ------------------------------------------------------------------ lifecycle
     def open(self) -> HardwareHand:
@@ -406,15 +408,16 @@ class HardwareHand(Hand):
 
     @property
     def settings(self) -> dict[str, float]:
-        """Session constants recorded with each episode (published columns 9–11)."""
+        """Session constants recorded with each episode (published columns 9–11).
+
+        ``closing_load`` is in load counts of finger 1's servo, the published data's unit for
+        that column (the load features' unit); it is known once the hand is open.
+        """
         off = self.offsets if self.offsets is not None else np.full(2, np.nan)
-        # closing_load in load counts of finger 1's servo, the published data's column 11 unit
-        # (the same units as the load features).
-        scale = getattr(self, "_load_scale", None)
-        closing = (float(self.config.closing_load) if scale is None
-                   else round(float(self.config.closing_load) / float(scale[0]), 3))
-        out = {"motor_offset_1": float(off[0]), "motor_offset_2": float(off[1]),
-               "closing_load": closing}
+        out = {"motor_offset_1": float(off[0]), "motor_offset_2": float(off[1])}
+        if self._load_scale is not None:
+            out["closing_load"] = round(float(self.config.closing_load)
+                                        / float(self._load_scale[0]), 3)
         if self.flx_calibration is not None:
             out["flx_v_o_1"], out["flx_v_o_2"] = map(float, self.flx_calibration.v_o)
         return out
