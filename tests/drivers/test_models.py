@@ -285,3 +285,25 @@ def test_docs_list_every_model_with_its_number():
     text = (Path(__file__).resolve().parents[2] / "docs" / "hardware.md").read_text()
     for t in MODELS.values():
         assert f"| {t.name} | {t.model_number} |" in text, t.name
+
+
+def test_rig_control_table_drives_an_unknown_model(flx, tmp_path):
+    from hapticpose.drivers.hardware_hand import hand_config_from_dict
+
+    emu = _emulator("XL430-W250", model_number=4343)
+    doc = {"load_unit": "percent", "closing_load": 5.0, "overload_limit": 60.0,
+           "bus": {"port": emu.path, "ids": [1, 2], "latency_timer_ms": 10.0},
+           "flx": {"port": flx.path}, "fingers": [{"servo_id": 1}, {"servo_id": 2}],
+           "session_dir": str(tmp_path / "s")}
+    try:
+        with pytest.raises(BusConfigError, match=r"model number 4343.*\[bus\] table, e\.g\. "
+                                                 r"control_table ="):
+            with HardwareHand(hand_config_from_dict(doc, "rig.toml")) as hand:
+                hand.open()
+        doc["bus"]["control_table"] = "XL430-W250"
+        with HardwareHand(hand_config_from_dict(doc, "rig.toml")) as hand:
+            hand.open()
+            assert hand.bus.reported_models == {1: 4343, 2: 4343}
+            assert hand.load_scales() == pytest.approx([0.1, 0.1])  # XL430: 0.1 % per count
+    finally:
+        emu.stop()
