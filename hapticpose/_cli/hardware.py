@@ -21,6 +21,7 @@ class ProbeConfig:
     latency_timer_ms: float = 16.0
     retries: int = 2
     json: bool = False
+    control_table: str | None = None
 
 
 @dataclass
@@ -61,6 +62,24 @@ def _ids(text: str) -> tuple[int, ...]:
     return ids
 
 
+def _number(kind: type, low: float, *, strict: bool) -> object:
+    """An argparse type: ``kind`` (int or float), finite, ``> low`` (strict) or ``>= low``."""
+    import math
+
+    def parse(text: str) -> int | float:
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not math.isfinite(v) or (v <= low if strict else v < low):
+            raise argparse.ArgumentTypeError(f"must be {'>' if strict else '>='} {low:g}, "
+                                             f"got {text!r}")
+        return v
+
+    parse.__name__ = kind.__name__  # argparse names the type in its messages
+    return parse
+
+
 def _protocol(text: str) -> float:
     if text not in ("1", "2", "1.0", "2.0"):
         raise argparse.ArgumentTypeError(f"--protocol must be 1 or 2, got {text!r}")
@@ -75,19 +94,22 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--port", required=True)
     p.add_argument("--protocol", type=_protocol, default=2.0, help="Dynamixel protocol, 1 or 2")
     p.add_argument("--ids", type=_ids, default=(1, 2), help="servo IDs, e.g. 1,2")
-    p.add_argument("--baud", type=int, default=1_000_000)
-    p.add_argument("--latency-ms", type=float, default=16.0,
+    p.add_argument("--baud", type=_number(int, 0, strict=True), default=1_000_000)
+    p.add_argument("--latency-ms", type=_number(float, 0, strict=True), default=16.0,
                    help="USB adapter latency timer (sets the reply timeout)")
-    p.add_argument("--retries", type=int, default=2)
+    p.add_argument("--retries", type=_number(int, 0, strict=False), default=2)
     p.add_argument("--json", action="store_true", help="print JSON")
+    p.add_argument("--control-table", default=None, metavar="MODEL",
+                   help="control table for servos of an unknown model number (a compatible "
+                        "model, e.g. XM430-W350; the rig TOML's [bus] control_table)")
     p.set_defaults(func=lambda a: hand_probe(ProbeConfig(
-        a.port, a.protocol, a.ids, a.baud, a.latency_ms, a.retries, a.json)))
+        a.port, a.protocol, a.ids, a.baud, a.latency_ms, a.retries, a.json, a.control_table)))
 
     r = sub.add_parser("record", help="record episodes from a real (or emulated) hand")
     r.add_argument("--config", required=True, metavar="HAND.toml")
     r.add_argument("--out", required=True, metavar="DIR")
-    r.add_argument("--episodes", type=int, default=None)
-    r.add_argument("--steps", type=int, default=None)
+    r.add_argument("--episodes", type=_number(int, 1, strict=False), default=None)
+    r.add_argument("--steps", type=_number(int, 1, strict=False), default=None)
     r.add_argument("--seed", type=int, default=None)
     r.add_argument("--rosbag", default=None, metavar="DIR", help="also export a ROS 2 bag")
     r.set_defaults(func=lambda a: record(RecordCliConfig(a.config, a.out, a.episodes, a.steps,
@@ -98,12 +120,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--protocol", type=_protocol, default=2.0)
     e.add_argument("--ids", type=_ids, default=(1, 2))
     e.add_argument("--model", default=None, help="servo model (default XM430-W350 / MX-28)")
-    e.add_argument("--rate-hz", type=float, default=100.0, help="FlX sample rate")
+    e.add_argument("--rate-hz", type=_number(float, 0, strict=True), default=100.0,
+                   help="FlX sample rate")
     e.add_argument("--link-dir", default=None, help="directory for the stable port symlinks")
     e.add_argument("--write-config", default=None, metavar="HAND.toml",
                    help="(hand) write a hand config pointing at the emulators")
     e.add_argument("--seed", type=int, default=0)
-    e.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    e.add_argument("--duration", type=_number(float, 0, strict=False), default=None,
+                   help="stop after this many seconds")
     e.set_defaults(func=lambda a: emulate(EmulateConfig(
         a.device, a.protocol, a.ids, a.model, a.rate_hz, a.link_dir, a.write_config, a.seed,
         a.duration)))
@@ -115,37 +139,39 @@ def hand_probe(cfg: ProbeConfig) -> int:
 
     result = probe(BusConfig(port=cfg.port, protocol=cfg.protocol, baudrate=cfg.baudrate,
                              ids=cfg.ids, latency_timer_ms=cfg.latency_timer_ms,
-                             retries=cfg.retries))
+                             retries=cfg.retries, control_table=cfg.control_table))
     if cfg.json:
         write_json(result, None)
     else:
         for s in result["servos"]:
-            print(f"servo {s['id']}: model {s['model_number']}, position {s['position']}, "
-                  f"load {s['load']}")
+            physical = [f"{s['load_percent']:g} % of stall torque"
+                        if s["load_percent"] is not None else None,
+                        f"{s['load_ma']:g} mA" if s["load_ma"] is not None else None]
+            shown = ", ".join(x for x in physical if x)
+            print(f"servo {s['id']}: {s['model']} (model number {s['model_number']}), position "
+                  f"{s['position']}, load {s['load']} counts" + (f" ({shown})" if shown else ""))
         print(f"{result['ms_per_cycle']:.2f} ms per read cycle")
     return 0
 
 
 def record(cfg: RecordCliConfig) -> int:
     """Record episodes as the TOML and the options say."""
-    import tomllib
     from pathlib import Path
 
     from rich.progress import Progress
 
-    from hapticpose.drivers.hardware_hand import HardwareHand, load_hand_config
+    from hapticpose.drivers.hardware_hand import (
+        HardwareHand,
+        load_hand_config,
+        load_record_table,
+    )
     from hapticpose.drivers.recorder import RecordConfig, record_episodes
 
     hand_cfg = load_hand_config(cfg.config)
     if hand_cfg.session_dir is None:
         # Each recording run is a session with its own offset calibration, kept beside the data.
         hand_cfg.session_dir = str(Path(cfg.out) / "sessions" / time.strftime("%Y-%m-%d_%H-%M-%S"))
-    table = tomllib.loads(Path(cfg.config).read_text()).get("record", {})
-    known = {"episodes", "steps", "seed", "name_prefix", "rosbag", "fsync"}
-    bad = sorted(set(table) - known)
-    if bad:
-        raise CliError(f"{cfg.config} [record]: unknown key(s) {', '.join(bad)}")
-    rec = RecordConfig(out=cfg.out, **table)
+    rec = RecordConfig(out=cfg.out, **load_record_table(cfg.config))
     for key in ("episodes", "steps", "seed", "rosbag"):
         if getattr(cfg, key) is not None:
             setattr(rec, key, getattr(cfg, key))
@@ -180,10 +206,7 @@ def emulate(cfg: EmulateConfig) -> int:
             servos = default_servos(cfg.protocol, cfg.ids)
             if cfg.model:
                 servos = [ServoSpec(**{**s.__dict__, "model": cfg.model}) for s in servos]
-            try:
-                dxl = DynamixelEmulator(cfg.protocol, servos, link_dir=cfg.link_dir).start()
-            except (ValueError, KeyError) as exc:
-                raise CliError(f"emulate: {exc}") from None
+            dxl = DynamixelEmulator(cfg.protocol, servos, link_dir=cfg.link_dir).start()
             devices.append(dxl)
             print(f"dynamixel (Protocol {cfg.protocol:g}, ids {','.join(map(str, cfg.ids))}): "
                   f"{dxl.path} (-> {dxl.device_path})", flush=True)
@@ -212,12 +235,27 @@ def emulate(cfg: EmulateConfig) -> int:
 def _write_hand_toml(cfg: EmulateConfig, dxl_path: str, flx_path: str) -> None:
     from pathlib import Path
 
+    from hapticpose.drivers.dynamixel.tables import MODELS_BY_NAME, LoadUnitError
+    from hapticpose.drivers.emulators import default_servos
+
     ids = list(cfg.ids)
+    # The emulated contact model closes to about 100 load counts; thresholds are physical, so
+    # give them in the emulated model's percent of stall torque.
+    model = MODELS_BY_NAME[cfg.model or default_servos(cfg.protocol, cfg.ids)[0].model]
+    unit = "percent"
+    try:
+        model.load_scale(unit)
+    except LoadUnitError:  # no stall current in its table: Present Current in mA still works
+        unit = "mA"
+    closing, overload, taut = (round(model.load_to(c, unit), 3) for c in (100, 600, 10))
     text = f"""# Hand config for the emulators started by `hapticpose emulate hand`.
 object = "emulated"
 control_period_s = 0.05
-closing_load = 100
-overload_limit = 600
+# Thresholds in {unit} ({model.name}: 100 load counts = {closing} {unit}).
+load_unit = "{unit}"
+closing_load = {closing}
+overload_limit = {overload}
+taut_load = {taut}
 
 [bus]
 port = "{dxl_path}"
