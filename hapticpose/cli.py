@@ -15,7 +15,8 @@ from hapticpose import __version__
 from hapticpose.errors import HapticposeError
 
 #: Command-group modules under ``hapticpose._cli``, in help order.
-COMMAND_MODULES = ("data", "models", "estimators", "sim", "control", "hardware", "demo")
+COMMAND_MODULES = ("data", "models", "estimators", "sim", "control", "hardware", "export",
+                   "demo")
 
 
 def build_parser() -> argparse.ArgumentParser:

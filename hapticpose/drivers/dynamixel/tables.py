@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass
 
 
@@ -165,3 +166,17 @@ def encode_load(value: int, encoding: LoadEncoding) -> int:
         return value & 0xFFFF
     magnitude = min(1023, abs(int(value)))
     return magnitude | (0x400 if value < 0 else 0)
+
+
+#: Angular range of the raw position register, by its resolution (position_max + 1 counts):
+#: 4096 counts span a full turn (X series, MX), 1024 counts span 300° (RX, AX).
+POSITION_RANGE_RAD: dict[int, float] = {4096: 2.0 * math.pi, 1024: math.radians(300.0)}
+
+
+def radians_per_normalised_unit(table: ModelTable) -> float:
+    """Radians of one normalised position unit (q = raw / position_max, as the data's q).
+
+    ``angle_rad = q × position_max × (range / (position_max + 1))``: q = 1 is the last raw count.
+    """
+    counts = table.position_max + 1
+    return table.position_max * POSITION_RANGE_RAD[counts] / counts
