@@ -25,7 +25,14 @@ SDK_HOMES = {
     "dynamixel_sdk": ("drivers/dynamixel", "drivers/emulators"),
     "serial": ("drivers/flx", "drivers/emulators", "drivers/dynamixel", "drivers/hardware_hand.py"),
     "gtsam": ("factors", "estimation/smoothers", "estimation/filters"),
+    "mcap": ("data/mcap_bag.py",),
+    "mcap_ros2": ("data/mcap_bag.py",),
+    "rerun": ("viz/rerun_view.py",),
+    "gymnasium": ("gym.py",),
 }
+#: Top-level modules that join the floors for users (they may import any floor); no floor, and
+#: no other top-level module but the CLI, may import them.
+TOP_LEVEL = ("hapticpose.gym", "hapticpose.export", "hapticpose.viz")
 
 
 def _modules() -> list[Path]:
@@ -59,6 +66,25 @@ def test_imports_point_down(path):
 
 
 @pytest.mark.parametrize("path", _modules(), ids=lambda p: str(p.relative_to(PACKAGE)))
+def test_top_level_modules_sit_above_the_floors(path):
+    rel = path.relative_to(PACKAGE)
+    if rel.parts[0] in ("_cli", "cli.py") or str(rel) in ("gym.py", "export.py") \
+            or rel.parts[0] == "viz":
+        return
+    for name in _imports(path):
+        assert not any(name == t or name.startswith(t + ".") for t in TOP_LEVEL), \
+            f"{rel} imports {name}: the interop modules sit above every floor"
+
+
+def test_viz_imports_only_the_data_layer():
+    for path in (PACKAGE / "viz").rglob("*.py"):
+        for name in _imports(path):
+            parts = name.split(".")
+            if parts[0] == "hapticpose" and len(parts) > 1:
+                assert parts[1] in ("viz", "data", "errors"), f"{path.name} imports {name}"
+
+
+@pytest.mark.parametrize("path", _modules(), ids=lambda p: str(p.relative_to(PACKAGE)))
 def test_nothing_unpickles(path):
     rel = str(path.relative_to(PACKAGE))
     text = path.read_text()
@@ -71,7 +97,8 @@ def test_nothing_unpickles(path):
 def test_core_imports_without_vendor_sdks():
     code = ("import sys, hapticpose.data, hapticpose.drivers, hapticpose.estimation, "
             "hapticpose.control, hapticpose.cli;"
-            "print(sorted(m for m in ('mujoco','dynamixel_sdk','serial') if m in sys.modules))")
+            "print(sorted(m for m in ('mujoco','dynamixel_sdk','serial','gymnasium','mcap',"
+            "'mcap_ros2','rerun') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]"
