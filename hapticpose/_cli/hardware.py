@@ -155,6 +155,7 @@ def record(cfg: RecordCliConfig) -> int:
     err = stderr_console()
     with HardwareHand(hand_cfg) as hand, Progress(console=err, transient=True) as prog:
         hand.open()
+        rec.joint_rad_per_unit = _joint_rad_per_unit(hand, hand_cfg)
         task = prog.add_task("recording episodes", total=rec.episodes)
         eps = record_episodes(hand, rec, hand_cfg.object, None,
                               progress=lambda done, _n: prog.update(task, completed=done))
@@ -162,6 +163,14 @@ def record(cfg: RecordCliConfig) -> int:
         err.print(f"{ep.name}: {len(ep)} steps, ended {ep.end_reason}", highlight=False)
     err.print(f"wrote {len(eps)} episodes to {cfg.out}", highlight=False)
     return 0
+
+
+def _joint_rad_per_unit(hand, hand_cfg) -> tuple[float, float]:  # noqa: ANN001
+    """Radians per normalised position unit of each finger's servo (the MCAP joint states)."""
+    from hapticpose.drivers.dynamixel.tables import radians_per_normalised_unit
+
+    r = [radians_per_normalised_unit(hand.bus.tables[f.servo_id]) for f in hand_cfg.fingers]
+    return (r[0], r[1])
 
 
 def emulate(cfg: EmulateConfig) -> int:

@@ -4,7 +4,8 @@ Each episode is journalled as JSON lines (``header``, one ``step`` per control s
 flushed and fsync'ed per step, so ``kill -9`` loses at most the step in flight. When the episode
 ends the journal becomes an `EpisodeStore` ``.npz`` (atomic) and is deleted; a journal left by a
 crash is recovered into an episode the next time a recorder starts on the same directory.
-Optional ROS 2 bag export uses ``rosbags`` (imported only when asked for).
+Optional ROS 2 export writes each episode as an MCAP file of typed ROS 2 messages
+(`hapticpose.data.mcap_bag`, the same topics as ``hapticpose export``).
 """
 
 from __future__ import annotations
@@ -234,8 +235,11 @@ class RecordConfig:
         steps: the most steps per episode.
         seed: seed of the random policy.
         name_prefix: episodes are named ``<prefix>_<object>_<time>_itr_<i>``.
-        rosbag: also export every recorded episode to this ROS 2 bag directory.
+        rosbag: also write every recorded episode as ``{i:04d}_{name}.mcap`` (typed ROS 2
+            messages) into this directory.
         fsync: fsync the journal every step.
+        joint_rad_per_unit: (2,) radians per normalised actuator unit for the MCAP joint states
+            (``None``: the X-series resolution, `DEFAULT_JOINT_SERVO`).
     """
 
     out: str
@@ -245,12 +249,18 @@ class RecordConfig:
     name_prefix: str = "rec"
     rosbag: str | None = None
     fsync: bool = True
+    joint_rad_per_unit: tuple[float, float] | None = None
+
+
+#: Called with each sample and the action applied from it (a live view, for instance).
+SampleHook = Callable[[HapticSample, np.ndarray], None]
 
 
 def record_episode(hand: Hand, recorder: EpisodeRecorder, name: str, object_name: str,
                    policy: Policy, rng: np.random.Generator, steps: int,
                    settings: dict[str, float] | None = None,
-                   on_step: Callable[[int], None] | None = None) -> Episode:
+                   on_step: Callable[[int], None] | None = None,
+                   on_sample: SampleHook | None = None) -> Episode:
     """Grasp, run ``policy`` for up to ``steps`` steps, release; journalled as it goes.
 
     ``settings`` default to the hand's ``settings`` after the grasp (calibrated offsets).
@@ -272,6 +282,8 @@ def record_episode(hand: Hand, recorder: EpisodeRecorder, name: str, object_name
                            None if setpoint is None else np.asarray(setpoint, dtype=float))
             if on_step is not None:
                 on_step(k)
+            if on_sample is not None:
+                on_sample(sample, action)
             try:
                 sample = hand.apply(action)
             except EpisodeEnded as exc:
@@ -286,8 +298,11 @@ def record_episode(hand: Hand, recorder: EpisodeRecorder, name: str, object_name
 
 def record_episodes(hand: Hand, cfg: RecordConfig, object_name: str,
                     settings: dict[str, float] | None = None,
-                    progress: Callable[[int, int], None] | None = None) -> list[Episode]:
+                    progress: Callable[[int, int], None] | None = None,
+                    on_sample: SampleHook | None = None) -> list[Episode]:
     """Recover leftover journals, then record ``cfg.episodes`` random-action episodes."""
+    if cfg.rosbag and Path(cfg.rosbag).exists() and not Path(cfg.rosbag).is_dir():
+        raise RecorderError(f"{cfg.rosbag}: --rosbag must be a directory, this is a file")
     recorder = EpisodeRecorder(cfg.out, fsync=cfg.fsync)
     recovered = recorder.recover()
     rng = np.random.default_rng(cfg.seed)
@@ -297,57 +312,45 @@ def record_episodes(hand: Hand, cfg: RecordConfig, object_name: str,
     for i in range(cfg.episodes):
         name = f"{cfg.name_prefix}_{object_name}_{stamp}_itr_{i}"
         out.append(record_episode(hand, recorder, name, object_name, policy, rng, cfg.steps,
-                                  settings))
+                                  settings, on_sample=on_sample))
         if progress is not None:
             progress(i + 1, cfg.episodes)
     if cfg.rosbag:
-        export_rosbag(recovered + out, cfg.rosbag)
+        export_rosbag(recovered + out, cfg.rosbag, cfg.joint_rad_per_unit)
     return out
 
 
-#: Topics of the ROS bag export → (message type, episode field).
-ROSBAG_TOPICS: dict[str, str] = {
-    "/hapticpose/features": "features", "/hapticpose/action": "action",
-    "/hapticpose/pose": "pose",
-}
+#: Servo whose resolution converts normalised positions to radians unless told otherwise.
+DEFAULT_JOINT_SERVO = "XM430-W350"
 
 
-def export_rosbag(episodes: list[Episode], path: str | Path) -> Path:
-    """Write episodes to a ROS 2 bag (sqlite3, format version 8), one message per row.
+def export_rosbag(episodes: list[Episode], path: str | Path,
+                  joint_rad_per_unit: tuple[float, float] | None = None) -> list[Path]:
+    """Write each episode as ``path/{i:04d}_{name}.mcap`` with typed ROS 2 messages.
 
-    Topics carry ``std_msgs/msg/Float64MultiArray``; episodes follow each other in time
-    (1 s apart); ``/hapticpose/episode`` (``std_msgs/msg/String``) marks each start.
+    Topics as `hapticpose.data.mcap_bag` (joint states, haptic samples, truth when known), each
+    file a one-episode MCAP that Foxglove opens and ``hapticpose data convert`` reads back.
 
     Raises:
-        RecorderError: rosbags missing, or the bag directory exists.
+        RecorderError: ``path`` is a file, or one of the files exists already.
     """
-    try:
-        from rosbags.rosbag2 import Writer
-        from rosbags.typesys import Stores, get_typestore
-    except ImportError:
-        raise RecorderError("ROS bag export needs rosbags (pip install rosbags)") from None
+    from hapticpose.data.mcap_bag import write_episode_mcap
+    from hapticpose.drivers.dynamixel.tables import MODELS_BY_NAME, radians_per_normalised_unit
+
     p = Path(path)
-    if p.exists():
-        raise RecorderError(f"{p}: ROS bag directory exists already")
-    ts = get_typestore(Stores.ROS2_HUMBLE)
-    arr_t, str_t = "std_msgs/msg/Float64MultiArray", "std_msgs/msg/String"
-    Arr, Str = ts.types[arr_t], ts.types[str_t]
-    Layout = ts.types["std_msgs/msg/MultiArrayLayout"]
-    Dim = ts.types["std_msgs/msg/MultiArrayDimension"]
-    with Writer(p, version=8) as w:
-        conns = {topic: w.add_connection(topic, arr_t, typestore=ts) for topic in ROSBAG_TOPICS}
-        marker = w.add_connection("/hapticpose/episode", str_t, typestore=ts)
-        t0 = 0
-        for ep in episodes:
-            w.write(marker, t0, ts.serialize_cdr(Str(data=ep.name), str_t))
-            for topic, key in ROSBAG_TOPICS.items():
-                values = getattr(ep, key)
-                if values is None:
-                    continue
-                dim = [Dim(label=key, size=values.shape[1], stride=values.shape[1])]
-                for row, t in zip(values, ep.time, strict=True):
-                    msg = Arr(layout=Layout(dim=dim, data_offset=0),
-                              data=np.ascontiguousarray(row, dtype=np.float64))
-                    w.write(conns[topic], t0 + int(round(t * 1e9)), ts.serialize_cdr(msg, arr_t))
-            t0 += int(round((ep.time[-1] + 1.0) * 1e9))
-    return p
+    if p.exists() and not p.is_dir():
+        raise RecorderError(f"{p}: the ROS 2 export needs a directory, this is a file")
+    if joint_rad_per_unit is None:
+        r = radians_per_normalised_unit(MODELS_BY_NAME[DEFAULT_JOINT_SERVO])
+        joint_rad_per_unit = (r, r)
+    names = [p / f"{i:04d}_{_safe_name(ep.name)}.mcap" for i, ep in enumerate(episodes)]
+    clash = [n for n in names if n.exists()]
+    if clash:
+        raise RecorderError(f"{clash[0]}: exists already")
+    for ep, target in zip(episodes, names, strict=True):
+        write_episode_mcap(target, ep, joint_rad_per_unit)
+    return names
+
+
+def _safe_name(name: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in name)[:180] or "episode"

@@ -58,9 +58,14 @@ def test_record_cli_on_emulated_hand(dxl, flx, tmp_path, capsys):
     toml.write_text(text.replace("control_period_s = 0.05", "control_period_s = 0.02"))
     out = tmp_path / "store"
     rc = main(["record", "--config", str(toml), "--out", str(out), "--episodes", "2",
-               "--steps", "6", "--seed", "3"])
+               "--steps", "6", "--seed", "3", "--rosbag", str(tmp_path / "bag")])
     assert rc == 0, capsys.readouterr().err
     eps = EpisodeStore(out).load()
+    from hapticpose.data.mcap_bag import read_episode_mcap
+
+    bags = sorted((tmp_path / "bag").glob("*.mcap"))
+    assert len(bags) == 2 and read_episode_mcap(bags[0]).episode.name == eps[0].name
+    assert read_episode_mcap(bags[0]).metadata["joint_rad_per_unit"]
     assert len(eps) == 2 and all(len(e) == 6 for e in eps)
     assert eps[0].settings["closing_load"] == 100.0
     assert 0 < eps[0].settings["motor_offset_1"] < 1

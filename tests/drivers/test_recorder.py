@@ -113,24 +113,39 @@ def test_kill_9_mid_episode_then_recovery(tmp_path):
     assert EpisodeRecorder(tmp_path).recover() == []
 
 
-def test_rosbag_export_round_trip(tmp_path):
-    pytest.importorskip("rosbags", reason="the optional 'ros' extra is not installed")
-    from rosbags.rosbag2 import Reader
-    from rosbags.typesys import Stores, get_typestore
+def test_rosbag_export_writes_typed_mcap_that_converts_back(tmp_path):
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
 
-    ep = synthetic_episode(rows=7)
-    export_rosbag([ep], tmp_path / "bag")
-    ts = get_typestore(Stores.ROS2_HUMBLE)
-    got = []
-    with Reader(tmp_path / "bag") as r:
-        counts = {c.topic: c.msgcount for c in r.connections}
-        for conn, _t, raw in r.messages():
-            if conn.topic == "/hapticpose/features":
-                got.append(ts.deserialize_cdr(raw, conn.msgtype).data)
-    assert counts["/hapticpose/features"] == 7 and counts["/hapticpose/pose"] == 7
-    np.testing.assert_array_equal(np.array(got), ep.features)
+    from hapticpose.data.mcap_bag import read_episode_mcap
+
+    src = synthetic_episode(rows=30)
+    cfg = RecordConfig(out=str(tmp_path / "store"), episodes=2, steps=12, fsync=False,
+                       rosbag=str(tmp_path / "bag"), joint_rad_per_unit=(1.5, 2.0))
+    seen = []
+    eps = record_episodes(ReplayHand(src), cfg, "cyl30",
+                          on_sample=lambda s, a: seen.append((s.time, a)))
+    assert len(seen) == 24
+    files = sorted((tmp_path / "bag").iterdir())
+    assert [f.name[:5] for f in files] == ["0000_", "0001_"]
+    with open(files[0], "rb") as fh:
+        items = list(make_reader(fh, decoder_factories=[DecoderFactory()])
+                     .iter_decoded_messages())
+    types = {c.topic: s.name for s, c, _, _ in items}
+    assert types == {"/hapticpose/joint_states": "sensor_msgs/msg/JointState",
+                     "/hapticpose/haptic": "hapticpose_msgs/msg/HapticSample",
+                     "/hapticpose/truth": "geometry_msgs/msg/PoseStamped"}
+    js = [m for _, c, _, m in items if c.topic == "/hapticpose/joint_states"]
+    np.testing.assert_allclose([m.position for m in js], eps[0].features[:, :2] * [1.5, 2.0])
+    for ep, f in zip(eps, files, strict=True):
+        back = read_episode_mcap(f).episode
+        assert (back.name, back.object, back.end_reason) == (ep.name, ep.object, ep.end_reason)
+        np.testing.assert_allclose(back.time, ep.time, atol=1e-9)
+        np.testing.assert_array_equal(back.features, ep.features)
+        np.testing.assert_array_equal(back.action, ep.action)
+        np.testing.assert_allclose(back.pose[:, :2], ep.pose[:, :2], atol=1e-9)
     with pytest.raises(RecorderError, match="exists"):
-        export_rosbag([ep], tmp_path / "bag")
+        export_rosbag(eps, tmp_path / "bag")
 
 
 def test_journal_lines_are_json(tmp_path):
