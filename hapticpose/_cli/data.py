@@ -24,6 +24,7 @@ class DataConvertConfig:
     paths: list[str] = field(default_factory=list)
     out: str = ""
     strict: bool = False
+    topics: str | None = None
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -35,11 +36,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     info.add_argument("--json", action="store_true", help="print JSON instead of a table")
     info.add_argument("--strict", action="store_true", help="any bad file is fatal")
     info.set_defaults(func=lambda a: data_info(DataInfoConfig(a.paths, a.json, a.strict)))
-    conv = dsub.add_parser("convert", help="published pickles → the project's own store")
+    conv = dsub.add_parser("convert", help="published pickles, MCAP files or ROS 2 bags → the "
+                                           "project's own store")
     conv.add_argument("paths", nargs="+", metavar="PATH")
     conv.add_argument("--out", required=True, metavar="DIR")
     conv.add_argument("--strict", action="store_true", help="any bad file is fatal")
-    conv.set_defaults(func=lambda a: data_convert(DataConvertConfig(a.paths, a.out, a.strict)))
+    conv.add_argument("--topics", default=None, metavar="MAP.json",
+                      help="which MCAP / ROS 2 bag topics hold the episode (docs/interop.md)")
+    conv.set_defaults(func=lambda a: data_convert(DataConvertConfig(a.paths, a.out, a.strict,
+                                                                    a.topics)))
 
 
 def data_info(cfg: DataInfoConfig) -> int:
@@ -86,7 +91,7 @@ def data_convert(cfg: DataConvertConfig) -> int:
     out = Path(cfg.out)
     if out.exists() and not out.is_dir():
         raise CliError(f"{out}: --out must be a directory")
-    result = load_episodes(cfg.paths, strict=cfg.strict, progress=None)
+    result = _load_for_convert(cfg)
     err = stderr_console()
     for e in result.errors:
         err.print(f"[red]bad file:[/red] {e}", highlight=False, soft_wrap=True)
@@ -100,3 +105,30 @@ def data_convert(cfg: DataConvertConfig) -> int:
               f"({result.duplicates_skipped} duplicates skipped, {len(result.errors)} bad files)",
               highlight=False)
     return 1 if result.errors else 0
+
+
+def _load_for_convert(cfg: DataConvertConfig):  # noqa: ANN202
+    """Episodes of ``cfg.paths``: MCAP files / ROS 2 bags through the topic map, the rest as
+    published pickles or store episodes."""
+    from hapticpose.data import load_episodes
+    from hapticpose.data.mcap_bag import TopicMap, is_mcap_path, load_bag_episodes
+
+    bags = [p for p in cfg.paths if is_mcap_path(p)]
+    rest = [p for p in cfg.paths if p not in bags]
+    if cfg.topics and not bags:
+        raise CliError("--topics applies to MCAP files or ROS 2 bags; none was given")
+    result = load_episodes(rest, strict=cfg.strict, progress=None) if rest else None
+    if bags:
+        topics = TopicMap.from_json(cfg.topics) if cfg.topics else None
+        from_bags = load_bag_episodes(bags, topics, strict=cfg.strict)
+        if result is None:
+            return from_bags
+        seen = {ep.content_hash for ep in result.episodes}
+        result.files += from_bags.files
+        result.errors += from_bags.errors
+        for ep in from_bags.episodes:
+            if ep.content_hash in seen:
+                result.duplicates_skipped += 1
+            else:
+                result.episodes.append(ep)
+    return result

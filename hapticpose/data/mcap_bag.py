@@ -356,3 +356,48 @@ def is_mcap_path(path: str | Path) -> bool:
     if p.is_file():
         return p.suffix == MCAP_SUFFIX
     return p.is_dir() and any(True for _ in p.rglob(f"*{MCAP_SUFFIX}"))
+
+
+def load_bag_episodes(paths: list[str | Path], topics: TopicMap | None = None, *,
+                      strict: bool = False) -> Any:
+    """Episodes of every MCAP file at or below ``paths`` (one file = one episode).
+
+    Args:
+        paths: MCAP files, or directories (ROS 2 bag directories in MCAP storage) searched
+            recursively.
+        topics: the topic map (default: the topics ``hapticpose export`` and ``record --rosbag``
+            write).
+        strict: raise on the first bad file instead of collecting it.
+
+    Returns:
+        A `hapticpose.data.loader.LoadResult` (duplicates by content skipped).
+
+    Raises:
+        DatasetError: a path holds no MCAP file; with ``strict``, any bad file.
+    """
+    from hapticpose.data.loader import LoadResult
+
+    files: list[Path] = []
+    for raw in paths:
+        found = find_mcap_files(raw)
+        if not found:
+            raise DatasetError(f"no *{MCAP_SUFFIX} files here", path=str(Path(raw).absolute()))
+        files.extend(found)
+    result = LoadResult(files=len(files))
+    seen: set[str] = set()
+    for f in dict.fromkeys(files):
+        try:
+            ep = read_episode_mcap(f, topics).episode
+        except DatasetError as exc:
+            if strict:
+                raise
+            result.errors.append(exc)
+            continue
+        result.files_per_object[ep.object] += 1
+        if ep.content_hash in seen:
+            result.duplicates_skipped += 1
+            result.duplicates_per_object[ep.object] += 1
+            continue
+        seen.add(ep.content_hash)
+        result.episodes.append(ep)
+    return result
