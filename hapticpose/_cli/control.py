@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from hapticpose._cli.common import stdout_console, write_json
+from hapticpose._cli.live import add_rerun_args, log_reaches, open_view
 
 
 def register(sub) -> None:  # noqa: ANN001
@@ -37,6 +38,7 @@ def register(sub) -> None:  # noqa: ANN001
                         "MPC rollout (uses a second core)")
     p.add_argument("--threads", type=int, default=1,
                    help="torch threads for the MPC rollouts (2 uses both cores of a 2-core CPU)")
+    add_rerun_args(p)
     p.set_defaults(func=run)
 
 
@@ -50,7 +52,11 @@ def run(args: argparse.Namespace) -> int:
                       workspace_data=tuple(args.data), bf16=not args.fp32,
                       gamma=args.gamma, estimator_process=args.estimator_process,
                       threads=args.threads)
+    view = open_view(args, "reach")
     summary, outcomes = reach(cfg)
+    if view is not None:
+        with view:
+            log_reaches(view, args.controller, outcomes)
     if args.plots is not None:
         from hapticpose.control.plots import plot_reaches
 

@@ -8,6 +8,7 @@ import time
 from dataclasses import dataclass, field
 
 from hapticpose._cli.common import CliError, stderr_console, write_json
+from hapticpose._cli.live import SampleLogger, add_rerun_args, open_view
 
 
 @dataclass
@@ -90,9 +91,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--episodes", type=int, default=None)
     r.add_argument("--steps", type=int, default=None)
     r.add_argument("--seed", type=int, default=None)
-    r.add_argument("--rosbag", default=None, metavar="DIR", help="also export a ROS 2 bag")
+    r.add_argument("--rosbag", default=None, metavar="DIR",
+                   help="also write each episode as a typed ROS 2 MCAP file into DIR")
+    add_rerun_args(r)
     r.set_defaults(func=lambda a: record(RecordCliConfig(a.config, a.out, a.episodes, a.steps,
-                                                         a.seed, a.rosbag)))
+                                                         a.seed, a.rosbag), open_view(a, "record")))
 
     e = sub.add_parser("emulate", help="run a Dynamixel bus or FlX sensor emulator on a pty")
     e.add_argument("device", choices=("dynamixel", "flx", "hand"))
@@ -127,8 +130,8 @@ def hand_probe(cfg: ProbeConfig) -> int:
     return 0
 
 
-def record(cfg: RecordCliConfig) -> int:
-    """Record episodes as the TOML and the options say."""
+def record(cfg: RecordCliConfig, view=None) -> int:  # noqa: ANN001
+    """Record episodes as the TOML and the options say (streamed to a Rerun ``view`` if given)."""
     import tomllib
     from pathlib import Path
 
@@ -158,7 +161,10 @@ def record(cfg: RecordCliConfig) -> int:
         rec.joint_rad_per_unit = _joint_rad_per_unit(hand, hand_cfg)
         task = prog.add_task("recording episodes", total=rec.episodes)
         eps = record_episodes(hand, rec, hand_cfg.object, None,
-                              progress=lambda done, _n: prog.update(task, completed=done))
+                              progress=lambda done, _n: prog.update(task, completed=done),
+                              on_sample=SampleLogger(view, hand) if view else None)
+    if view is not None:
+        view.close()
     for ep in eps:
         err.print(f"{ep.name}: {len(ep)} steps, ended {ep.end_reason}", highlight=False)
     err.print(f"wrote {len(eps)} episodes to {cfg.out}", highlight=False)

@@ -5,6 +5,13 @@ from __future__ import annotations
 import argparse
 
 from hapticpose._cli.common import stderr_console, stdout_console, write_json
+from hapticpose._cli.live import (
+    ParticleTap,
+    add_rerun_args,
+    log_estimate_file,
+    open_view,
+    trajectory_logger,
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -42,6 +49,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--glance", action="store_true", help="give the true pose of row 0")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, metavar="FILE.npz")
+    add_rerun_args(p)
     p.set_defaults(func=_estimate)
 
     p = sub.add_parser("evaluate", help="evaluate estimators against the true pose")
@@ -58,6 +66,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="a 95%% ellipse every N steps in the path plots (default 25)")
     p.add_argument("--plot-episodes", type=int, default=6, metavar="N",
                    help="plot the first N episodes per estimator (0: every episode; default 6)")
+    add_rerun_args(p)
     p.set_defaults(func=_evaluate)
 
 
@@ -82,8 +91,14 @@ def _train(a: argparse.Namespace) -> int:
 def _estimate(a: argparse.Namespace) -> int:
     from hapticpose.estimation.evaluation import EstimateConfig, estimate
 
+    view = open_view(a, "estimate")
+    tap = ParticleTap() if view is not None else None
     info = estimate(EstimateConfig(models=a.models, data=a.data, estimator=a.estimator,
-                                   glance=a.glance, seed=a.seed, out=a.out))
+                                   glance=a.glance, seed=a.seed, out=a.out,
+                                   observe=tap.attach if tap else None))
+    if view is not None:
+        with view:
+            log_estimate_file(view, a.out, tap, a.estimator)
     stderr_console().print(f"{info['episodes']} episodes, {info['rows']} rows → {info['out']}",
                            highlight=False)
     return 1 if info["bad_files"] else 0
@@ -93,9 +108,15 @@ def _evaluate(a: argparse.Namespace) -> int:
     from hapticpose.estimation.evaluation import EvaluateConfig, evaluate
 
     names = [n.strip() for n in a.estimators.split(",") if n.strip()]
+    view = open_view(a, "evaluate")
+    tap = ParticleTap() if view is not None else None
     res = evaluate(EvaluateConfig(models=a.models, data=a.data, estimators=names,
                                   glance=a.glance, seed=a.seed, json=a.json, plots=a.plots,
-                                  plot_every=a.plot_every, max_plots=a.plot_episodes))
+                                  plot_every=a.plot_every, max_plots=a.plot_episodes,
+                                  observe=tap.attach if tap else None,
+                                  on_result=trajectory_logger(view, tap) if view else None))
+    if view is not None:
+        view.close()
     print_evaluation_table(res)
     if a.json:
         write_json(res, a.json)

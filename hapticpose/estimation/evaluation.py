@@ -7,7 +7,7 @@ Generic over `hapticpose.estimation.registry`: an estimator is built with
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -37,6 +37,8 @@ class EstimateConfig:
     glance: bool = False
     seed: int = 0
     out: str = ""
+    #: called with (name, estimator) once it is built (a live view attaches its taps here)
+    observe: Callable[[str, Any], None] | None = field(default=None, compare=False)
 
 
 @dataclass
@@ -58,6 +60,11 @@ class EvaluateConfig:
     plot_every: int = 25
     max_plots: int = 6
     progress: bool = True
+    #: called with (name, estimator) once it is built (a live view attaches its taps here)
+    observe: Callable[[str, Any], None] | None = field(default=None, compare=False)
+    #: called with (name, episodes, trajectories) after each estimator (a live view logs them)
+    on_result: Callable[[str, Sequence[Episode], list[Trajectory]], None] | None = field(
+        default=None, compare=False)
 
 
 def build_estimator(name: str, models: ModelSet, seed: int) -> Any:
@@ -122,6 +129,8 @@ def estimate(cfg: EstimateConfig) -> dict[str, Any]:
     if not episodes:
         raise EvaluationError(f"no episodes below {', '.join(cfg.data)}")
     est = build_estimator(cfg.estimator, models, cfg.seed)
+    if cfg.observe is not None:
+        cfg.observe(cfg.estimator, est)
     trajs = run_estimator(est, episodes, cfg.glance, cfg.estimator, progress=True)
     offsets = np.concatenate([[0], np.cumsum([len(t) for t in trajs])]).astype(np.int64)
     import io
@@ -188,7 +197,11 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
     all_trajs: dict[str, list[Trajectory]] = {}
     for name in cfg.estimators:
         est = build_estimator(name, models, cfg.seed)
+        if cfg.observe is not None:
+            cfg.observe(name, est)
         trajs = run_estimator(est, episodes, cfg.glance, name, progress=cfg.progress)
+        if cfg.on_result is not None:
+            cfg.on_result(name, episodes, trajs)
         results[name] = score(trajs, episodes)
         all_trajs[name] = trajs
     out = {"features": models.feature_set.number, "episodes": len(episodes),

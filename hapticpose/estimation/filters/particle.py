@@ -10,6 +10,7 @@ several steps the filter re-seeds part of the cloud around it (weight-collapse r
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -78,6 +79,8 @@ class ParticleFilterCore:
         """Args: cfg: settings; rng: the generator every draw comes from."""
         self.cfg = cfg
         self.rng = rng
+        #: Optional observer of every step's (N, 3) particles and (N,) log-weights (a live view).
+        self.step_hook: Callable[[np.ndarray, np.ndarray], None] | None = None
         self.reset(None)
 
     def reset(self, glance: np.ndarray | None = None) -> None:
@@ -120,8 +123,15 @@ class ParticleFilterCore:
     def _measured(self) -> tuple[np.ndarray, np.ndarray]:
         return pf_core.measured_bias(self.bias), pf_core.measured_bias_cov(self.bias_cov)
 
-    def step(self, z: np.ndarray, R: np.ndarray, delta: np.ndarray | None,
-             Q: np.ndarray | None, gap: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    def step(self, *args: Any, **kwargs: Any) -> tuple[np.ndarray, np.ndarray]:
+        """Fuse one step (`_fuse`), then show the particles to `step_hook` when one is set."""
+        out = self._fuse(*args, **kwargs)
+        if self.step_hook is not None:
+            self.step_hook(self.particles, self.log_weights)
+        return out
+
+    def _fuse(self, z: np.ndarray, R: np.ndarray, delta: np.ndarray | None,
+              Q: np.ndarray | None, gap: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
         """Fuse one step.
 
         Args:
