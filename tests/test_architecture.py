@@ -27,6 +27,7 @@ SDK_HOMES = {
     "gtsam": ("factors", "estimation/smoothers", "estimation/filters"),
     "mcap": ("data/mcap_bag.py",),
     "mcap_ros2": ("data/mcap_bag.py",),
+    "rosbags": ("data/mcap_bag.py",),
     "rerun": ("viz/rerun_view.py",),
     "gymnasium": ("gym.py",),
 }

@@ -17,7 +17,9 @@ session settings, the joint scale), so `read_episode_mcap` gives back the same `
 
 Writing uses the ``mcap`` package with a vectorised CDR encoder (`ros2_msgs.CdrLayout`); reading
 uses ``mcap_ros2``'s decoder, so files written by other tools (a lab's ``ros2 bag record -s mcap``)
-read the same way. Both packages are imported inside the functions only.
+read the same way; ROS 2 bag directories (sqlite3 or MCAP storage) are read with ``rosbags`` (the
+optional ``ros`` extra), which takes the message definitions from the bag. All three packages are
+imported inside the functions only.
 """
 
 from __future__ import annotations
@@ -204,10 +206,6 @@ def write_episode_mcap(path: str | Path, episode: Episode, joint_rad_per_unit: A
     return p
 
 
-def _stamp_s(header: Any) -> float:
-    return header.stamp.sec + header.stamp.nanosec * 1e-9
-
-
 def _pose_row(pose: Any) -> list[float]:
     p, q = pose.position, pose.orientation
     yaw = float(msgs.quaternion_yaw(np.array([[q.x, q.y, q.z, q.w]]))[0])
@@ -231,8 +229,68 @@ def read_mcap_metadata(path: str | Path) -> dict[str, str]:
     return {}
 
 
+def _check_role(role: str, topic: str, type_name: str | None, p: Path) -> None:
+    if type_name not in ROLE_TYPES[role]:
+        raise DatasetError(f"topic {topic} has type {type_name}; the {role!r} role takes "
+                           f"{', '.join(ROLE_TYPES[role])}", path=str(p))
+
+
+def _stamp_ns(msg: Any) -> int:
+    return int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+
+
+def _collect_mcap(p: Path, by_topic: dict[str, str], got: dict[str, list]) -> None:
+    """Decode the wanted topics of an MCAP file with mcap_ros2's decoder into ``got``."""
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    try:
+        with open(p, "rb") as fh:
+            reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+            for schema, channel, _, msg in reader.iter_decoded_messages(topics=list(by_topic)):
+                role = by_topic[channel.topic]
+                _check_role(role, channel.topic, schema.name if schema else None, p)
+                got[role].append((_stamp_ns(msg), msg))
+    except (McapError, OSError, ValueError, EOFError, KeyError, struct_error()) as exc:
+        if isinstance(exc, DatasetError):
+            raise
+        raise DatasetError(f"cannot read MCAP ({type(exc).__name__}: {exc})", path=str(p)) \
+            from None
+
+
+def _collect_rosbag(p: Path, by_topic: dict[str, str], got: dict[str, list]) -> None:
+    """Read the wanted topics of a ROS 2 bag directory (sqlite3 or MCAP storage) with rosbags,
+    which takes the message definitions from the bag itself."""
+    try:
+        from rosbags.highlevel import AnyReader
+    except ImportError:
+        raise DatasetError("reading a ROS 2 bag directory needs rosbags: pip install -e "
+                           "'.[ros]' (or convert its .mcap storage file directly)",
+                           path=str(p)) from None
+    try:
+        with AnyReader([p]) as reader:
+            conns = [c for c in reader.connections if c.topic in by_topic]
+            for c in conns:
+                _check_role(by_topic[c.topic], c.topic, c.msgtype, p)
+            for conn, _, raw in reader.messages(connections=conns):
+                msg = reader.deserialize(raw, conn.msgtype)
+                got[by_topic[conn.topic]].append((_stamp_ns(msg), msg))
+    except DatasetError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - rosbags' errors share no base class
+        raise DatasetError(f"cannot read ROS 2 bag ({type(exc).__name__}: {exc})",
+                           path=str(p)) from None
+
+
+def is_rosbag_dir(path: str | Path) -> bool:
+    """Whether ``path`` is a ROS 2 bag directory (it holds a ``metadata.yaml``)."""
+    return (Path(path) / "metadata.yaml").is_file()
+
+
 def read_episode_mcap(path: str | Path, topics: TopicMap | None = None) -> EpisodeMcap:
-    """Read one episode from an MCAP file with ROS 2 messages (ours or a lab's).
+    """Read one episode from an MCAP file with ROS 2 messages (ours or a lab's), or from a
+    ROS 2 bag directory (sqlite3 or MCAP storage; needs rosbags).
 
     Rows are the messages of ``topics.haptic`` (or ``topics.joint_states`` when the file has no
     haptic topic), in stamp order; time is re-based to the first row. The truth is matched to
@@ -241,35 +299,20 @@ def read_episode_mcap(path: str | Path, topics: TopicMap | None = None) -> Episo
     Raises:
         DatasetError: unreadable file, no row topic, or messages that do not fit (names the file).
     """
-    from mcap.exceptions import McapError
-    from mcap.reader import make_reader
-    from mcap_ros2.decoder import DecoderFactory
-
     tm = topics or TopicMap()
     p = Path(path).absolute()
-    if not p.is_file():
+    bag_dir = p.is_dir() and is_rosbag_dir(p)
+    if not p.is_file() and not bag_dir:
         raise DatasetError("file does not exist", path=str(p))
-    meta = read_mcap_metadata(p)
+    meta = {} if bag_dir else read_mcap_metadata(p)
     wanted = {role: getattr(tm, role) for role in ("haptic", "joint_states", "truth")}
     wanted["estimate"] = "/hapticpose/estimate"
     by_topic = {t: r for r, t in wanted.items() if t}
     got: dict[str, list[tuple[int, Any]]] = {r: [] for r in wanted}
-    try:
-        with open(p, "rb") as fh:
-            reader = make_reader(fh, decoder_factories=[DecoderFactory()])
-            for schema, channel, _, msg in reader.iter_decoded_messages(topics=list(by_topic)):
-                role = by_topic[channel.topic]
-                if schema is None or schema.name not in ROLE_TYPES[role]:
-                    raise DatasetError(f"topic {channel.topic} has type "
-                                       f"{schema.name if schema else None}; the {role!r} role "
-                                       f"takes {', '.join(ROLE_TYPES[role])}", path=str(p))
-                got[role].append((msg.header.stamp.sec * 1_000_000_000
-                                  + msg.header.stamp.nanosec, msg))
-    except (McapError, OSError, ValueError, EOFError, KeyError, struct_error()) as exc:
-        if isinstance(exc, DatasetError):
-            raise
-        raise DatasetError(f"cannot read MCAP ({type(exc).__name__}: {exc})", path=str(p)) \
-            from None
+    if bag_dir:
+        _collect_rosbag(p, by_topic, got)
+    else:
+        _collect_mcap(p, by_topic, got)
     for role in got:
         got[role].sort(key=lambda pair: pair[0])
     scale = None
@@ -342,20 +385,24 @@ def struct_error() -> type[Exception]:
 
 
 def find_mcap_files(path: str | Path) -> list[Path]:
-    """MCAP files at ``path``: the file itself, or every ``*.mcap`` below a directory (a ROS 2
-    bag directory holds its storage files and a ``metadata.yaml``), sorted."""
+    """Episode sources at ``path``: the file itself; below a directory, every ROS 2 bag
+    directory (one episode each) and every ``*.mcap`` file outside them, sorted."""
     p = Path(path).absolute()
-    if p.is_file():
+    if p.is_file() or is_rosbag_dir(p):
         return [p]
-    return sorted(f for f in p.rglob(f"*{MCAP_SUFFIX}") if not f.name.startswith("."))
+    bags = sorted(m.parent for m in p.rglob("metadata.yaml"))
+    files = [f for f in p.rglob(f"*{MCAP_SUFFIX}") if not f.name.startswith(".")
+             and not any(b in f.parents for b in bags)]
+    return sorted(bags + files)
 
 
 def is_mcap_path(path: str | Path) -> bool:
-    """Whether ``path`` is an MCAP file or a directory holding MCAP files (a ROS 2 bag)."""
+    """Whether ``path`` is an MCAP file, a ROS 2 bag directory, or a directory holding them."""
     p = Path(path)
     if p.is_file():
         return p.suffix == MCAP_SUFFIX
-    return p.is_dir() and any(True for _ in p.rglob(f"*{MCAP_SUFFIX}"))
+    return p.is_dir() and (is_rosbag_dir(p) or any(True for _ in p.rglob(f"*{MCAP_SUFFIX}"))
+                           or any(True for _ in p.rglob("metadata.yaml")))
 
 
 def load_bag_episodes(paths: list[str | Path], topics: TopicMap | None = None, *,

@@ -100,3 +100,47 @@ def test_bad_bags_and_maps_are_one_line_errors(tmp_path, capsys):
                "--strict"])
     err = capsys.readouterr().err.strip()
     assert rc == 1 and "junk.mcap" in err and "\n" not in err
+
+
+def _db3_bag(path, episode):  # noqa: ANN001
+    """A ROS 2 bag directory in sqlite3 storage, serialised by rosbags' own CDR encoder."""
+    from rosbags.rosbag2 import Writer
+    from rosbags.typesys import Stores, get_typestore, get_types_from_msg
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    ts.register(get_types_from_msg(msgs.HAPTIC_SAMPLE_DEFINITION, msgs.HAPTIC_SAMPLE))
+    T = ts.types
+    with Writer(path, version=9) as w:
+        hc = w.add_connection("/hapticpose/haptic", msgs.HAPTIC_SAMPLE, typestore=ts)
+        tc = w.add_connection("/hapticpose/truth", msgs.POSE_STAMPED, typestore=ts)
+        for t, f, a, p in zip(episode.time, episode.features, episode.action, episode.pose,
+                              strict=True):
+            ns = int(round(t * 1e9)) + 5 * 10**9
+            h = T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](
+                sec=ns // 10**9, nanosec=ns % 10**9), frame_id="hand")
+            m = T[msgs.HAPTIC_SAMPLE](header=h, q=f[0:2].copy(), load=f[2:4].copy(),
+                                      force=f[4:6].copy(), action=a.copy(),
+                                      setpoint=np.zeros(0))
+            w.write(hc, ns, ts.serialize_cdr(m, msgs.HAPTIC_SAMPLE))
+            q = msgs.planar_quaternion(np.array([p[2]]))[0]
+            pose = T["geometry_msgs/msg/Pose"](
+                position=T["geometry_msgs/msg/Point"](x=p[0] / 1000, y=p[1] / 1000, z=0.0),
+                orientation=T["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3]))
+            w.write(tc, ns, ts.serialize_cdr(T[msgs.POSE_STAMPED](header=h, pose=pose),
+                                             msgs.POSE_STAMPED))
+
+
+def test_a_sqlite3_ros2_bag_converts(tmp_path, capsys):
+    pytest.importorskip("rosbags", reason="the optional 'ros' extra is not installed")
+    from tests.interop.conftest import synthetic_episode
+
+    ep = synthetic_episode(15, seed=6)
+    _db3_bag(tmp_path / "bags" / "run1", ep)
+    assert main(["data", "convert", str(tmp_path / "bags"), "--out", str(tmp_path / "st")]) == 0, \
+        capsys.readouterr().err
+    (got,) = EpisodeStore(tmp_path / "st").load()
+    assert got.name == "run1"
+    np.testing.assert_allclose(got.time, ep.time, atol=1e-9)
+    np.testing.assert_array_equal(got.features, ep.features)
+    np.testing.assert_array_equal(got.action, ep.action)
+    np.testing.assert_allclose(got.pose[:, :2], ep.pose[:, :2], atol=1e-9)
