@@ -19,8 +19,13 @@ episode's own clock) and ``row``; reaches use ``step``.
 
 from __future__ import annotations
 
+import functools
+import os
+import shutil
+import sys
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -45,6 +50,34 @@ def require_rerun() -> Any:
     except ImportError:
         raise RerunUnavailableError(f"the Rerun view needs rerun-sdk: {INSTALL_HINT}") from None
     return rerun
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+_F = TypeVar("_F", bound=Callable[..., Any])
+
+
+def _viewer_errors(fn: _F) -> _F:
+    """The SDK's failures (viewer gone, file unwritable) as one-line `RerunUnavailableError`."""
+    @functools.wraps(fn)
+    def wrapped(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return fn(*args, **kwargs)
+        except (RuntimeError, OSError) as exc:
+            raise RerunUnavailableError(f"Rerun view failed ({_first_line(exc)}); without a "
+                                        f"display, use --rerun-save FILE.rrd") from None
+    return wrapped  # type: ignore[return-value]
+
+
+def _viewer_on_path() -> None:
+    """Let ``spawn`` find the viewer installed beside this Python (a venv not on PATH)."""
+    if shutil.which("rerun") is None:
+        here = Path(sys.executable).parent
+        if (here / "rerun").exists():
+            os.environ["PATH"] = f"{here}{os.pathsep}{os.environ.get('PATH', '')}"
 
 
 def ellipse_polygons(mean: np.ndarray, cov: np.ndarray, points: int = 33) -> np.ndarray:
@@ -85,9 +118,11 @@ class RerunView:
             if save is not None:
                 self.rec.save(str(save))
             elif spawn:
+                _viewer_on_path()
                 self.rec.spawn(connect=True)
         except Exception as exc:  # noqa: BLE001 - the SDK raises plain RuntimeErrors
-            raise RerunUnavailableError(f"cannot open the Rerun viewer ({exc})") from None
+            raise RerunUnavailableError(f"cannot open the Rerun viewer "
+                                        f"({_first_line(exc)})") from None
         self._offset_s = 0.0
         self._episodes = 0
 
@@ -107,6 +142,7 @@ class RerunView:
         self.rec.set_time("time", duration=self._offset_s)
         self.rec.log(path, archetype)
 
+    @_viewer_errors
     def log_episode(self, label: str, time_s: np.ndarray, features: np.ndarray | None = None,
                     truth: np.ndarray | None = None, mean: np.ndarray | None = None,
                     cov: np.ndarray | None = None,
@@ -159,6 +195,7 @@ class RerunView:
         self._offset_s += float(t[-1]) + EPISODE_GAP_S
         self._episodes += 1
 
+    @_viewer_errors
     def log_reach(self, label: str, goal_mm: np.ndarray, true_pose: np.ndarray,
                   mean: np.ndarray, cov: np.ndarray, tolerance_mm: float) -> None:
         """Log one closed-loop reach on the ``step`` timeline (goal, paths, ellipses).
@@ -192,6 +229,7 @@ class RerunView:
         self._send("error/goal_distance_mm", idx, rr.Scalars.columns(scalars=err))
         self._episodes += 1
 
+    @_viewer_errors
     def log_sample(self, time_s: float, features: np.ndarray,
                    pose: np.ndarray | None = None) -> None:
         """Log one live sample (a recording in progress) at ``time_s`` of the current episode."""
@@ -208,6 +246,7 @@ class RerunView:
         self._offset_s += float(duration_s) + EPISODE_GAP_S
         self._episodes += 1
 
+    @_viewer_errors
     def close(self) -> None:
         """Flush and close the recording (the .rrd file is complete after this)."""
         try:
