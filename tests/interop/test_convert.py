@@ -1,4 +1,4 @@
-"""`hapticpose data convert` on MCAP files: exported or recorded bags come back as the same episodes."""
+"""`hapticpose data convert` on MCAP files and ROS 2 bags: they come back as the same episodes."""
 
 from __future__ import annotations
 
