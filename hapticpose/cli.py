@@ -18,7 +18,7 @@ from hapticpose.errors import HapticposeError
 
 #: Command-group modules under ``hapticpose._cli``, in help order.
 COMMAND_MODULES = ("data", "models", "model_sets", "estimators", "sim", "control", "hardware",
-                   "demo")
+                   "export", "demo")
 
 
 class UsageError(HapticposeError):

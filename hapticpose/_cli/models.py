@@ -12,6 +12,13 @@ from hapticpose._cli.common import (
     stdout_console,
     write_json,
 )
+from hapticpose._cli.live import (
+    ParticleTap,
+    add_rerun_args,
+    log_estimate_file,
+    open_view,
+    trajectory_logger,
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -60,6 +67,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="observation|ukf|pf|smoother|fixed-lag")
     p.add_argument("--out", required=True, metavar="FILE.npz")
     p.add_argument("--skip-bad", action="store_true", help=SKIP_BAD_HELP)
+    add_rerun_args(p)
     p.set_defaults(func=_estimate)
 
     p = _models_and_data(sub.add_parser("evaluate",
@@ -74,6 +82,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--plot-episodes", type=int, default=6, metavar="N",
                    help="plot the first N episodes per estimator (0: every episode; default 6)")
     p.add_argument("--skip-bad", action="store_true", help=SKIP_BAD_HELP)
+    add_rerun_args(p)
     p.set_defaults(func=_evaluate)
 
 
@@ -136,10 +145,16 @@ def _calibrate(a: argparse.Namespace) -> int:
 def _estimate(a: argparse.Namespace) -> int:
     from hapticpose.estimation.evaluation import EstimateConfig, estimate
 
+    view = open_view(a, "estimate")
+    tap = ParticleTap() if view is not None else None
     info = estimate(EstimateConfig(models=a.models, data=a.data, estimator=a.estimator,
                                    glance=a.glance, seed=a.seed, out=a.out,
-                                   skip_bad=a.skip_bad))
+                                   skip_bad=a.skip_bad,
+                                   observe=tap.attach if tap else None))
     _print_skipped_report(info.get("skipped", []))
+    if view is not None:
+        with view:
+            log_estimate_file(view, a.out, tap, a.estimator)
     stderr_console().print(f"{info['episodes']} episodes, {info['rows']} rows → {info['out']}",
                            highlight=False)
     return 0
@@ -159,11 +174,17 @@ def _evaluate(a: argparse.Namespace) -> int:
     from hapticpose.estimation.evaluation import EvaluateConfig, evaluate
 
     names = [n.strip() for n in a.estimators.split(",") if n.strip()]
+    view = open_view(a, "evaluate")
+    tap = ParticleTap() if view is not None else None
     res = evaluate(EvaluateConfig(models=a.models, data=a.data, estimators=names,
                                   glance=a.glance, seed=a.seed, json=a.json, plots=a.plots,
                                   plot_every=a.plot_every, max_plots=a.plot_episodes,
-                                  skip_bad=a.skip_bad))
+                                  skip_bad=a.skip_bad,
+                                  observe=tap.attach if tap else None,
+                                  on_result=trajectory_logger(view, tap) if view else None))
     _print_skipped_report(res.get("skipped", []))
+    if view is not None:
+        view.close()
     print_evaluation_table(res)
     if a.json == "-":  # a file was written by evaluate itself, before the plots
         write_json(res, a.json)
