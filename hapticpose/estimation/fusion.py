@@ -161,6 +161,7 @@ class EpisodeArrays:
         Q: (T-1, 3, 3) its covariance (scaled, inflated over time gaps and missing rows).
         gaps: (T-1,) how many nominal steps each interval spans (≥ 1).
         dt_s: nominal step, seconds.
+        gated: (T,) bool rows the gate flagged (`hapticpose.estimation.gating`), or None.
     """
 
     z: np.ndarray
@@ -169,6 +170,7 @@ class EpisodeArrays:
     Q: np.ndarray
     gaps: np.ndarray
     dt_s: float
+    gated: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.z.shape[0])
@@ -216,19 +218,35 @@ def model_arrays(models: Any, episode: Episode, glance: np.ndarray | None,
                  cfg: FusionConfig) -> EpisodeArrays:
     """Evaluate the learned models on a whole episode in one batch and prepare the arrays.
 
+    Rows the gate flags (`hapticpose.estimation.gating`) are kept out of the models: the
+    measurement of every window and the motion prior of every step that contains one are
+    missing, and ``gated`` of the result says which rows were flagged.
+
     Args:
         models: a `hapticpose.estimation.models.ModelSet`.
         episode: the episode (its pose is not used).
         glance: (3,) true pose of row 0, passed to the models only when their feature set uses it.
         cfg: fusion config.
     """
+    from hapticpose.estimation import gating
+
     g = glance if getattr(models.feature_set, "glance", False) else None
-    z, R = models.measure(episode.features, g)
+    gate = gating.gate_episode(episode.features, episode.action, episode.time,
+                               gating.envelope_of(models), gating.gate_config_for(models))
+    features = gating.sanitized(episode.features, gate.row_bad)
+    z, R = models.measure(features, g)
     if len(episode) > 1:
-        delta, Q = models.motion(episode.features, episode.action, g)
+        action = gating.sanitized_action(episode.action, gate.action_bad)
+        delta, Q = models.motion(features, action, g)
     else:
         delta, Q = np.zeros((0, 3)), np.zeros((0, 3, 3))
-    return prepare_arrays(z, R, delta, Q, episode.time, cfg)
+    if gate.gated.any():
+        meas, motion = gating.affected(gate.row_bad, gate.action_bad, int(models.window),
+                                       gating.motion_rows_of(models))
+        z, R, delta = np.array(z, dtype=np.float64), np.array(R, dtype=np.float64), \
+            np.array(delta, dtype=np.float64)
+        z[meas], R[meas], delta[motion] = np.nan, np.nan, np.nan
+    return replace(prepare_arrays(z, R, delta, Q, episode.time, cfg), gated=gate.gated)
 
 
 def check_glance(glance: np.ndarray | None) -> np.ndarray | None:
@@ -258,6 +276,7 @@ class OnlineStep:
         delta: (3,) motion prior from the previous step, ``None`` at the first step.
         Q: (3, 3) its covariance (scaled, gap-inflated), ``None`` at the first step.
         gap: nominal steps since the previous sample (1 when no time is given).
+        gated: the gate flagged this sample (`hapticpose.estimation.gating`).
     """
 
     z: np.ndarray
@@ -265,6 +284,7 @@ class OnlineStep:
     delta: np.ndarray | None
     Q: np.ndarray | None
     gap: float
+    gated: bool = False
 
 
 def sample_features(sample: Any, time_s: float | None = None
@@ -290,15 +310,22 @@ class OnlineModelInputs:
     """Keeps the observation window of an online estimator and evaluates the models per step.
 
     The window holds the last ``w`` usable rows, oldest first, padded at the episode start by
-    repeating row 0 (the ModelSet contract). A sample with a non-finite value is not pushed into
-    the window: its measurement is skipped and its motion prior replaced by an uninformative one.
+    repeating row 0 (the ModelSet contract). Every sample passes the gate
+    (`hapticpose.estimation.gating.OnlineGate`, the same rule as the batch path): a gated row is
+    not pushed into the window, and the measurement of the next ``w`` rows (whose windows would
+    contain it) and the motion prior of the steps whose rows contain it are replaced by missing
+    ones; a gated action spoils only its own motion step.
     """
 
     def __init__(self, models: Any, cfg: FusionConfig):
         """Args: models: a ``ModelSet``; cfg: fusion config."""
+        from hapticpose.estimation import gating
+
         self.models = models
         self.cfg = cfg
         self.window_len = int(models.window)
+        self.motion_rows = gating.motion_rows_of(models)
+        self.gate = gating.OnlineGate(gating.envelope_of(models), gating.gate_config_for(models))
         self.reset(None)
 
     def reset(self, glance: np.ndarray | None) -> None:
@@ -309,6 +336,14 @@ class OnlineModelInputs:
         self.start: np.ndarray | None = None
         self.last_time: float | None = None
         self.steps = 0
+        #: usable rows since the last gated one (None: none gated this episode)
+        self.clean_rows: int | None = None
+        self.gate.reset()
+
+    def _missing(self, first: bool, gap: float, gated: bool) -> OnlineStep:
+        return OnlineStep(np.full(3, np.nan), np.eye(3), None if first else np.zeros(3),
+                          None if first else self.cfg.scale_motion(self.cfg.unknown_motion_cov)
+                          * gap, gap, gated)
 
     def push(self, features: Any, action: np.ndarray | None,
              time_s: float | None = None) -> OnlineStep:
@@ -322,41 +357,50 @@ class OnlineModelInputs:
                 else one nominal step after the previous sample).
         """
         features, time_s = sample_features(features, time_s)
+        verdict = self.gate.step(features, action, time_s)
         gap = 1.0
-        if time_s is not None and self.last_time is not None:
-            gap = float(gap_factors(np.array([time_s - self.last_time]), self.cfg.default_dt_s,
-                                    self.cfg.bias.max_gap_factor)[0])
-        if time_s is not None:
+        if time_s is not None and not verdict.time_bad:
+            if self.last_time is not None:
+                gap = float(gap_factors(np.array([time_s - self.last_time]),
+                                        self.cfg.default_dt_s, self.cfg.bias.max_gap_factor)[0])
             self.last_time = float(time_s)
-        usable = bool(np.isfinite(features).all()) and (
-            action is None or bool(np.isfinite(action).all()))
         first = self.steps == 0
         self.steps += 1
-        if not usable:
-            return OnlineStep(np.full(3, np.nan), np.eye(3), None if first else np.zeros(3),
-                              None if first else self.cfg.unknown_motion_cov * gap, gap)
+        if verdict.row_bad:
+            self.clean_rows = 0
+            return self._missing(first, gap, True)
+        if self.clean_rows is not None:
+            self.clean_rows += 1
         g = self.glance if getattr(self.models.feature_set, "glance", False) else None
         delta = Q = None
         if self.window is None:
             self.window = np.repeat(features[None, :], self.window_len, axis=0)
             self.start = np.array(features, dtype=np.float64)
             if not first:
-                delta, Q = np.zeros(3), self.cfg.unknown_motion_cov * gap
+                delta = np.zeros(3)
+                Q = self.cfg.scale_motion(self.cfg.unknown_motion_cov) * gap
         else:
-            act = np.zeros(2) if action is None else np.asarray(action, dtype=np.float64)
-            delta, Q = self.models.motion_step(self.window, features, act, g)
-            delta = np.array(delta, dtype=np.float64)
-            delta[2] = wrap_angle(delta[2])
-            Q = self.cfg.scale_motion(np.asarray(Q, dtype=np.float64))
-            if gap != 1.0:  # × 1.0 would change no number: skipped at the nominal gap
-                Q = Q * gap
+            if verdict.action_bad or (self.clean_rows is not None
+                                      and self.clean_rows < self.motion_rows):
+                delta = np.zeros(3)
+                Q = self.cfg.scale_motion(self.cfg.unknown_motion_cov) * gap
+            else:
+                act = np.zeros(2) if action is None else np.asarray(action, dtype=np.float64)
+                delta, Q = self.models.motion_step(self.window, features, act, g)
+                delta = np.array(delta, dtype=np.float64)
+                delta[2] = wrap_angle(delta[2])
+                Q = self.cfg.scale_motion(np.asarray(Q, dtype=np.float64))
+                if gap != 1.0:  # × 1.0 would change no number: skipped at the nominal gap
+                    Q = Q * gap
             self.window = np.concatenate((self.window[1:], features[None, :]))
+        if self.clean_rows is not None and self.clean_rows < self.window_len:
+            return OnlineStep(np.full(3, np.nan), np.eye(3), delta, Q, gap, verdict.gated)
         needs_start = getattr(getattr(self.models, "observation", None), "needs_start", False)
         z, R = self.models.measure_window(self.window, g,
                                           **({"start": self.start} if needs_start else {}))
         return OnlineStep(np.asarray(z, dtype=np.float64),
                           np.asarray(R, dtype=np.float64) * self.cfg.measurement_scale,
-                          delta, Q, gap)
+                          delta, Q, gap, verdict.gated)
 
 
 def run_causal(core: Any, arrays: EpisodeArrays) -> tuple[np.ndarray, np.ndarray]:

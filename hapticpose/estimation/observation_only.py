@@ -8,20 +8,29 @@ from typing import Any
 import numpy as np
 
 from hapticpose.data.episode import Episode
+from hapticpose.estimation import gating
 from hapticpose.estimation.base import Filter
+from hapticpose.estimation.fusion import FusionConfig, sample_features
 from hapticpose.estimation.trajectory import Trajectory
 
 
 class ObservationOnly(Filter):
-    """z_t = Γ(x_{t−w+1..t}), cov = R_t from the critic. Causal; keeps a window when online."""
+    """z_t = Γ(x_{t−w+1..t}), cov = R_t from the critic. Causal; keeps a window when online.
+
+    Rows whose window holds a gated sample (`hapticpose.estimation.gating`) have no measurement:
+    the estimate holds the last one with its covariance growing by ``unknown_motion_sigma`` per
+    step (the uninformed pose prior before the first one).
+    """
 
     causal = True
 
     def __init__(self, models: Any):
         self.models = models
-        self._window: np.ndarray | None = None
-        self._start: np.ndarray | None = None
-        self._glance: np.ndarray | None = None
+        self.growth = FusionConfig().unknown_motion_cov
+        self.gate = gating.OnlineGate(gating.envelope_of(models), gating.gate_config_for(models))
+        self.prior = gating.pose_prior(self.gate.envelope)
+        gating.warn_without_envelope(models)
+        self.reset(None)
 
     @classmethod
     def from_models(cls, models: Any, *, seed: int = 0, **options: Any) -> ObservationOnly:
@@ -33,25 +42,67 @@ class ObservationOnly(Filter):
     def estimate(self, episode: Episode, glance: np.ndarray | None = None) -> Trajectory:
         """Batch over the whole episode (causal: row t uses rows ≤ t)."""
         t0 = time.perf_counter()
-        z, r = self.models.measure(episode.features, glance)
+        gate = gating.gate_episode(episode.features, episode.action, episode.time,
+                                   self.gate.envelope, self.gate.cfg)
+        z, r = self.models.measure(gating.sanitized(episode.features, gate.row_bad), glance)
+        if gate.row_bad.any():
+            missing, _ = gating.affected(gate.row_bad, gate.action_bad, int(self.models.window),
+                                         2)
+            z, r = np.array(z, dtype=np.float64), np.array(r, dtype=np.float64)
+            last: tuple[np.ndarray, np.ndarray] | None = None
+            held = 0
+            for t in range(len(episode)):
+                if not missing[t]:
+                    last = (z[t].copy(), r[t].copy())
+                    held = 0
+                    continue
+                held += 1
+                z[t], r[t] = (self.prior if last is None else
+                              (last[0], last[1] + held * self.growth))
         ms = (time.perf_counter() - t0) * 1e3 / max(len(episode), 1)
-        return Trajectory(z, r, ms)
+        return Trajectory(z, r, ms, gate.gated)
 
     def reset(self, glance: np.ndarray | None = None) -> None:
         """Start a new episode."""
-        self._window = None
-        self._start = None
+        self._window: np.ndarray | None = None
+        self._start: np.ndarray | None = None
         self._glance = None if glance is None else np.asarray(glance, dtype=np.float64)
+        self._clean: int | None = None
+        self._last: tuple[np.ndarray, np.ndarray] | None = None
+        self._held = 0
+        self.last_gated = False
+        self.gate.reset()
 
-    def step(self, features: np.ndarray, action: np.ndarray | None
-             ) -> tuple[np.ndarray, np.ndarray]:
-        """Push one (6,) row into the window and return (z (3,), R (3, 3))."""
-        row = np.asarray(features, dtype=np.float64).reshape(1, 6)
-        if self._window is None:
-            self._window = np.repeat(row, self.models.window, axis=0)
-            self._start = row[0]  # the episode's first row, for a Γ relative to it
+    def step(self, features: np.ndarray, action: np.ndarray | None,
+             time_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Push one (6,) row into the window and return (z (3,), R (3, 3)).
+
+        A gated row is not pushed; while the window still holds one, the last estimate is held
+        with a growing covariance.
+        """
+        features, time_s = sample_features(features, time_s)
+        verdict = self.gate.step(features, action, time_s)
+        self.last_gated = verdict.gated
+        if not verdict.row_bad:
+            row = features.reshape(1, 6)
+            if self._window is None:
+                self._window = np.repeat(row, self.models.window, axis=0)
+                self._start = row[0]  # the episode's first row, for a Γ relative to it
+            else:
+                self._window = np.vstack([self._window[1:], row])
+            if self._clean is not None:
+                self._clean += 1
         else:
-            self._window = np.vstack([self._window[1:], row])
-        if getattr(getattr(self.models, "observation", None), "needs_start", False):
-            return self.models.measure_window(self._window, self._glance, start=self._start)
-        return self.models.measure_window(self._window, self._glance)
+            self._clean = 0
+        if self._window is not None and (self._clean is None
+                                         or self._clean >= self.models.window):
+            if getattr(getattr(self.models, "observation", None), "needs_start", False):
+                z, r = self.models.measure_window(self._window, self._glance, start=self._start)
+            else:
+                z, r = self.models.measure_window(self._window, self._glance)
+            self._last, self._held = (np.asarray(z, float), np.asarray(r, float)), 0
+            return self._last[0].copy(), self._last[1].copy()
+        self._held += 1
+        if self._last is None:
+            return self.prior[0].copy(), self.prior[1].copy()
+        return self._last[0].copy(), self._last[1] + self._held * self.growth

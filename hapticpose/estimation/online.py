@@ -32,8 +32,15 @@ class FusedFilter(Filter):
     core: Any
     inputs: OnlineModelInputs
 
+    #: whether the gate flagged the last sample passed to `step`
+    last_gated: bool = False
+
     def _connect(self) -> None:
+        from hapticpose.estimation import gating
+
         self.inputs = OnlineModelInputs(self.models, self.cfg.fusion)
+        self.core.pose_prior = gating.pose_prior(self.inputs.gate.envelope)
+        gating.warn_without_envelope(self.models)
 
     def reset(self, glance: np.ndarray | None = None) -> None:
         """Start a new episode (``glance``: the (3,) true first pose [mm, mm, rad], if known)."""
@@ -50,6 +57,7 @@ class FusedFilter(Filter):
             ``(mean (3,), cov (3, 3))`` of the current pose in [mm, mm, rad].
         """
         s = self.inputs.push(features, action, time_s)
+        self.last_gated = s.gated
         return self.core.step(s.z, s.R, s.delta, s.Q, s.gap)
 
     def estimate(self, episode: Episode, glance: np.ndarray | None = None) -> Trajectory:
@@ -63,7 +71,7 @@ class FusedFilter(Filter):
         arrays = model_arrays(self.models, episode, self.inputs.glance, self.cfg.fusion)
         mean, cov = run_causal(self.core, arrays)
         ms = 1e3 * (time.perf_counter() - start) / len(episode)
-        return Trajectory(mean=mean, cov=cov, ms_per_step=ms)
+        return Trajectory(mean=mean, cov=cov, ms_per_step=ms, gated=arrays.gated)
 
     def estimate_online(self, episode: Episode, glance: np.ndarray | None = None) -> Trajectory:
         """Run over ``episode`` one `step` per row, as a control loop would (models per step)."""
@@ -75,15 +83,18 @@ def estimate_by_steps(estimator: Any, episode: Episode, glance: np.ndarray | Non
     """``estimator.reset(glance)``, then one ``step(features, action, time_s)`` per row.
 
     Any online estimator with that step API (`FusedFilter`, the control loop's
-    `EstimatorProcess`); the trajectory carries the measured wall time per step.
+    `EstimatorProcess`); the trajectory carries the measured wall time per step and the rows the
+    estimator's gate flagged (its ``last_gated`` after each step, when it has one).
     """
     estimator.reset(glance)
     T = len(episode)
     mean = np.empty((T, 3))
     cov = np.empty((T, 3, 3))
+    gated = np.zeros(T, dtype=bool)
     start = time.perf_counter()
     for t in range(T):
         mean[t], cov[t] = estimator.step(episode.features[t], None if t == 0 else
                                          episode.action[t - 1], float(episode.time[t]))
+        gated[t] = bool(getattr(estimator, "last_gated", False))
     ms = 1e3 * (time.perf_counter() - start) / T
-    return Trajectory(mean=mean, cov=cov, ms_per_step=ms)
+    return Trajectory(mean=mean, cov=cov, ms_per_step=ms, gated=gated)

@@ -7,7 +7,6 @@ from reference import kalman_rts, make_synthetic
 from hapticpose.estimation.fusion import FusionConfig, prepare_arrays, run_causal
 from hapticpose.estimation.smoothers.batch import (
     BatchSmootherConfig,
-    SmootherError,
     smooth_arrays,
 )
 from hapticpose.estimation.smoothers.fixed_lag import FixedLagConfig, FixedLagCore
@@ -138,10 +137,13 @@ def test_nan_gap_and_jump_do_not_corrupt_the_fixed_lag_smoother():
     assert np.abs(mean[-1, :2] - syn.s[-1, :2]).max() < 15.0
 
 
-def test_no_measurement_and_no_glance_is_a_clear_error():
+def test_no_measurement_and_no_glance_gives_the_uninformed_prior():
     syn = make_synthetic(20, np.random.default_rng(6), fraction=0.9)
     cfg = _cfg(0.9)
     z = np.full_like(syn.z, np.nan)
-    with pytest.raises(SmootherError, match="no usable measurement"):
-        smooth_arrays(prepare_arrays(z, syn.R, syn.delta, syn.Q, syn.time, cfg),
-                      BatchSmootherConfig(fusion=cfg))
+    prior = (np.array([1.0, 2.0, 0.1]), np.diag([400.0, 400.0, 0.5]))
+    mean, cov = smooth_arrays(prepare_arrays(z, syn.R, syn.delta, syn.Q, syn.time, cfg),
+                              BatchSmootherConfig(fusion=cfg), prior=prior)
+    np.testing.assert_allclose(mean[0], prior[0])
+    np.testing.assert_allclose(mean[-1, :2], prior[0][:2] + syn.delta[:, :2].sum(0))
+    assert np.all(np.diff(cov[:, 0, 0]) > 0) and cov[0, 0, 0] == 400.0

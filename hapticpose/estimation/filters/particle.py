@@ -22,6 +22,7 @@ from hapticpose.estimation.fusion import (
     FusionConfig,
     check_glance,
 )
+from hapticpose.estimation.gating import pose_prior
 from hapticpose.estimation.online import FusedFilter
 
 
@@ -78,6 +79,8 @@ class ParticleFilterCore:
         """Args: cfg: settings; rng: the generator every draw comes from."""
         self.cfg = cfg
         self.rng = rng
+        #: (mean (3,), cov (3, 3)) returned while nothing is known (no glance, no measurement)
+        self.pose_prior = pose_prior(None)
         self.reset(None)
 
     def reset(self, glance: np.ndarray | None = None) -> None:
@@ -142,8 +145,8 @@ class ParticleFilterCore:
             self.prev_B if self.prev_B is not None else np.zeros((self.bias_dim,) * 2), None)
         if self.particles is None:
             self._initialise(z if finite else None, R if finite else None, B)
-            if self.particles is None:  # nothing to start from yet
-                raise ValueError("the first step needs a finite measurement or a glance")
+            if self.particles is None:  # nothing to start from yet: the uninformed belief
+                return self.pose_prior[0].copy(), self.pose_prior[1].copy()
             if self.glance is None and finite:  # proposal was the posterior: no reweighting
                 res = pf_core.innovations(z, self.particles, self._measured()[0])
                 self.bias, self.bias_cov = pf_core.bias_update(self.bias, self.bias_cov, res, W)

@@ -19,6 +19,7 @@ from hapticpose.estimation.fusion import (
     FusionConfig,
     check_glance,
 )
+from hapticpose.estimation.gating import pose_prior
 from hapticpose.estimation.online import FusedFilter
 
 
@@ -62,6 +63,8 @@ class UKFCore:
         self.bias_dim = (3 if bias.enabled else 0) + (3 if bias.enabled and bias.has_constant
                                                        else 0)
         self.dim = 3 + self.bias_dim
+        #: (mean (3,), cov (3, 3)) returned while nothing is known (no glance, no measurement)
+        self.pose_prior = pose_prior(None)
         self.reset(None)
 
     def reset(self, glance: np.ndarray | None = None) -> None:
@@ -116,8 +119,8 @@ class UKFCore:
         else:
             B, W = (self._B if self._B is not None else np.zeros((self.bias_dim,) * 2)), None
         if not self.started:
-            if self.glance is None and not finite:
-                raise ValueError("the first step needs a finite measurement or a glance")
+            if self.glance is None and not finite:  # nothing to start from yet
+                return self.pose_prior[0].copy(), self.pose_prior[1].copy()
             x = np.zeros(self.dim)
             P = np.zeros((self.dim, self.dim))
             P[3:, 3:] = B

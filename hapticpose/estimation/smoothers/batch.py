@@ -75,24 +75,34 @@ def build_graph(arrays: EpisodeArrays, cfg: FusionConfig, glance: np.ndarray | N
 
 
 def smooth_arrays(arrays: EpisodeArrays, cfg: BatchSmootherConfig,
-                  glance: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                  glance: np.ndarray | None = None,
+                  prior: tuple[np.ndarray, np.ndarray] | None = None
+                  ) -> tuple[np.ndarray, np.ndarray]:
     """Smooth one episode given its model arrays.
 
     Args:
         arrays: prepared arrays (`hapticpose.estimation.fusion.prepare_arrays`).
         cfg: smoother config.
         glance: (3,) true pose of row 0, or ``None``.
+        prior: ``(mean (3,), cov (3, 3))`` put on the first pose when the episode has neither a
+            usable measurement nor a glance (every row gated), so the belief is the uninformed
+            one instead of an error (default: `hapticpose.estimation.gating.pose_prior`).
 
     Returns:
         ``(mean (T, 3) θ wrapped, cov (T, 3, 3))``.
-
-    Raises:
-        SmootherError: the poses are not determined (no measurement and no glance).
     """
+    from hapticpose.estimation.gating import pose_prior
+
     glance = check_glance(glance)
     T = len(arrays)
-    if glance is None and not np.isfinite(arrays.z).all(axis=1).any():
-        raise SmootherError(f"episode of {T} rows has no usable measurement and no glance")
+    uninformed = glance is None and not np.isfinite(arrays.z).all(axis=1).any()
+    if uninformed:  # no row informs any pose: the prior carried along the motion prior (exact)
+        prior_mean, prior_cov = prior if prior is not None else pose_prior(None)
+        mean = np.asarray(prior_mean, dtype=np.float64) + np.vstack(
+            [np.zeros((1, 3)), np.cumsum(arrays.delta, axis=0)])
+        cov = np.asarray(prior_cov, dtype=np.float64) + np.concatenate(
+            [np.zeros((1, 3, 3)), np.cumsum(arrays.Q, axis=0)])
+        return wrap_trajectory_mean(mean), 0.5 * (cov + cov.transpose(0, 2, 1))
     graph, values = build_graph(arrays, cfg.fusion, glance)
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(cfg.max_iterations)
@@ -126,17 +136,22 @@ class BatchSmoother(Smoother):
 
         ``seed`` is unused: the smoother is deterministic.
         """
+        from hapticpose.estimation.gating import warn_without_envelope
+
         del seed
         fusion = FusionConfig.from_options(**options)
+        warn_without_envelope(models)
         return cls(models, BatchSmootherConfig(fusion=fusion))
 
     def estimate(self, episode: Episode, glance: np.ndarray | None = None) -> Trajectory:
         """Smooth ``episode`` (models evaluated once, in one batch)."""
+        from hapticpose.estimation.gating import envelope_of, pose_prior
+
         start = time.perf_counter()
         arrays = model_arrays(self.models, episode, check_glance(glance), self.cfg.fusion)
-        mean, cov = smooth_arrays(arrays, self.cfg, glance)
+        mean, cov = smooth_arrays(arrays, self.cfg, glance, pose_prior(envelope_of(self.models)))
         ms = 1e3 * (time.perf_counter() - start) / len(episode)
-        return Trajectory(mean=mean, cov=cov, ms_per_step=ms)
+        return Trajectory(mean=mean, cov=cov, ms_per_step=ms, gated=arrays.gated)
 
 
 @dataclass(frozen=True)

@@ -20,6 +20,7 @@ from hapticpose.estimation.fusion import (
     unwrap_near,
     wrap_angle,
 )
+from hapticpose.estimation.gating import pose_prior
 from hapticpose.estimation.online import FusedFilter
 from hapticpose.factors.error_process import ar1_link_covariances
 from hapticpose.factors.pose_factors import (
@@ -58,6 +59,9 @@ class FixedLagCore:
     def __init__(self, cfg: FixedLagConfig):
         """Args: cfg: settings."""
         self.cfg = cfg
+        #: (mean (3,), cov (3, 3)) prior on the first pose when neither a glance nor a
+        #: measurement gives one
+        self.pose_prior = pose_prior(None)
         self.reset(None)
 
     def reset(self, glance: np.ndarray | None = None) -> None:
@@ -140,9 +144,9 @@ class FixedLagCore:
                     guess[2] = unwrap_near(guess[2], z[2])
             elif finite:
                 guess = z.copy()
-            else:  # nothing determines the first pose: a vague prior keeps iSAM2 solvable
-                guess = np.zeros(3)
-                graph.add(glance_prior(guess, np.diag([1e6, 1e6, 10.0])))
+            else:  # nothing determines the first pose: the uninformed prior keeps iSAM2 solvable
+                guess = np.array(self.pose_prior[0], dtype=np.float64)
+                graph.add(glance_prior(guess, self.pose_prior[1]))
         else:
             guess = self.mean + inputs.delta
         self.clock_s += self.cfg.fusion.default_dt_s * (gap if t > 0 else 0.0)
