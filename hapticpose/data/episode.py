@@ -58,7 +58,8 @@ class Episode:
         object: object name (``cyl30``, ``ellipse``, ...).
         time: (T,) seconds from the first row, strictly increasing.
         features: (T, 6) ``[q1, q2, L1, L2, F1, F2]``: normalised actuator positions, servo load
-            units, FlX ADC counts (published data's units).
+            units, FlX ADC counts (published data's units). A non-finite value is a *row*
+            problem (a bad sensor read): the episode loads and the estimators gate that row.
         action: (T, 2) actuator set-point increments applied at step t (normalised units).
         pose: (T, 3) ``[x_mm, y_mm, theta_rad]`` true object pose, θ wrapped to [-π, π), or
             ``None`` when the pose was not tracked.
@@ -89,7 +90,7 @@ class Episode:
         n = time.shape[0]
         if n < 1:
             raise DatasetError("episode has no rows", path=src)
-        features = _check_array("features", self.features, (n, 6), source=src)
+        features = _check_array("features", self.features, (n, 6), source=src, allow_nan=True)
         action = _check_array("action", self.action, (n, 2), source=src)
         pose = None
         if self.pose is not None:

@@ -135,8 +135,8 @@ def episode_from_payload(payload: Any, path: str, content_hash: str, *,
         if arr.shape[0] != n:
             raise DatasetError(f"key {key!r} has {arr.shape[0]} rows, observation has {n}",
                                path=path)
-    bad = ~np.isfinite(obs[:, :12])
-    if bad.any():
+    bad = ~np.isfinite(obs[:, [0, 1, 2, 9, 10, 11]])  # pose and settings: the features' (3..8)
+    if bad.any():                                       # are row problems, gated downstream
         raise DatasetError("observation has a non-finite value", path=path,
                            row=int(np.argwhere(bad)[0][0]))
     setpoint = None

@@ -190,6 +190,7 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
         est = build_estimator(name, models, cfg.seed)
         trajs = run_estimator(est, episodes, cfg.glance, name, progress=cfg.progress)
         results[name] = score(trajs, episodes)
+        results[name]["gated_rows"] = int(sum(int(t.gated.sum()) for t in trajs))
         all_trajs[name] = trajs
     out = {"features": models.feature_set.number, "episodes": len(episodes),
            "rows": int(sum(len(ep) for ep in episodes)), "excluded": excluded,

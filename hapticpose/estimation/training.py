@@ -22,6 +22,7 @@ from hapticpose.data import SplitConfig, feature_set, load_episodes, split_episo
 from hapticpose.data.episode import Episode
 from hapticpose.errors import HapticposeError
 from hapticpose.estimation.critic.nll import NLLCritic, residuals
+from hapticpose.estimation.gating import fit_envelope
 from hapticpose.estimation.metrics import CHI2_95_3DOF
 from hapticpose.estimation.models import ModelSet
 from hapticpose.estimation.motion import GammaDifferenceMotion, OdometryMotionPrior, motion_errors
@@ -136,6 +137,9 @@ def train(cfg: TrainConfig, episodes: Sequence[Episode] | None = None
     eps = list(episodes) if episodes is not None else load_training_episodes(cfg.data, cfg.object)
     if cfg.object:
         eps = [ep for ep in eps if ep.object == cfg.object]
+    # a non-finite feature row loads (the estimators gate it) but would poison a network's loss
+    nonfinite = sum(1 for ep in eps if not np.isfinite(ep.features).all())
+    eps = [ep for ep in eps if np.isfinite(ep.features).all()]
     roles = split_episodes(eps, SplitConfig(by=cfg.split_by, seed=cfg.seed))
     for role in ("train", "critic", "validation"):
         if not roles[role]:
@@ -195,14 +199,16 @@ def train(cfg: TrainConfig, episodes: Sequence[Episode] | None = None
     timings["motion_s"] = time.perf_counter() - t
     timings["total_s"] = time.perf_counter() - t_start
 
-    models = ModelSet(fs, cfg.window, cfg.history, obs, critic, transition, candidates[best])
+    models = ModelSet(fs, cfg.window, cfg.history, obs, critic, transition, candidates[best],
+                      envelope=fit_envelope(roles["train"]))
     val_metrics = observation_metrics(models, roles["validation"])
     report = {
         "config": {k: (list(v) if isinstance(v, tuple) else v)
                    for k, v in dataclasses.asdict(cfg).items()},
         "split": {"by": cfg.split_by, "seed": cfg.seed,
                   "episodes": {r: len(v) for r, v in roles.items()},
-                  "rows": {r: int(sum(len(e) for e in v)) for r, v in roles.items()}},
+                  "rows": {r: int(sum(len(e) for e in v)) for r, v in roles.items()},
+                  "excluded_nonfinite_features": nonfinite},
         "timings": timings,
         "critic_calibration": calibration.tolist(),
         "validation_observation": val_metrics,

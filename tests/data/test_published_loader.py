@@ -113,7 +113,7 @@ def test_corrupt_bytes(tmp_path, mutate, message, row):
 def _bad_payloads():
     base = published_payload(rows=10)
     nan = published_payload(rows=10)
-    nan["observation"][4, 7] = np.nan
+    nan["observation"][4, 0] = np.nan  # the pose: a file problem (a NaN feature is a row one)
     inf = published_payload(rows=10)
     inf["action"][6, 0] = np.inf
     back = published_payload(rows=10)
@@ -199,3 +199,12 @@ def test_cli_missing_path_one_line_error(tmp_path):
     proc = _cli("data", "info", str(tmp_path / "missing"))
     assert proc.returncode == 1
     assert proc.stderr.strip().count("\n") == 0 and "does not exist" in proc.stderr
+
+
+def test_a_nan_or_inf_feature_row_loads_for_the_estimators_to_gate(tmp_path):
+    payload = published_payload(rows=10)
+    payload["observation"][4, 7] = np.nan      # F1: a bad ADC read is a row problem
+    payload["observation"][6, 3] = np.inf      # q1
+    ep = read_published_file(write_published(tmp_path, "cyl30", 1, "s", payload))
+    assert np.isnan(ep.features[4, 4]) and np.isinf(ep.features[6, 0])
+    assert np.isfinite(ep.pose).all()

@@ -106,9 +106,14 @@ def test_episode_validation():
         t[3] = t[2]
         Episode(name="x", object="o", time=t, features=good.features, action=good.action)
     f = good.features.copy()
-    f[7, 1] = np.nan
+    f[7, 1] = np.nan  # a bad sensor read is a row problem: the episode loads, estimators gate it
+    assert np.isnan(Episode(name="x", object="o", time=good.time, features=f,
+                            action=good.action).features[7, 1])
+    p = np.zeros((len(good), 3))
+    p[7, 1] = np.nan
     with pytest.raises(DatasetError, match="row 7"):
-        Episode(name="x", object="o", time=good.time, features=f, action=good.action)
+        Episode(name="x", object="o", time=good.time, features=good.features,
+                action=good.action, pose=p)
     with pytest.raises(DatasetError, match="end reason"):
         Episode(name="x", object="o", time=good.time, features=good.features,
                 action=good.action, end_reason="exploded")
