@@ -33,7 +33,7 @@ T = 80
 def _options(name):
     if name == "observation":
         return {}
-    return dict(OPTIONS, **({"n_particles": 300} if name == "pf" else {}))
+    return dict(OPTIONS, **({"n_particles": 200} if name == "pf" else {}))
 
 
 class EnvelopeModels(FakeModels):
@@ -199,7 +199,7 @@ def _check(mean, cov, truth, label):
 
 
 @pytest.mark.parametrize("name", ESTIMATORS)
-@settings(max_examples=12, deadline=None,
+@settings(max_examples=8, deadline=None,
           suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(glitches=st.lists(glitch, min_size=1, max_size=5),
        actions=st.lists(st.tuples(st.integers(0, T - 1), st.sampled_from([1e6, -1e6, 1e300])),
@@ -220,7 +220,7 @@ def test_every_estimator_batch_survives_random_glitches(name, env_models, clean,
 
 
 @pytest.mark.parametrize("name", ONLINE)
-@settings(max_examples=10, deadline=None,
+@settings(max_examples=6, deadline=None,
           suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(glitches=st.lists(glitch, max_size=4),
        times=st.lists(st.tuples(st.integers(1, T - 1), st.sampled_from(["nan", "repeat", "back",

@@ -179,3 +179,18 @@ def test_glance_set_requires_glance(tmp_path):
                                atol=1e-4)
     loaded = ModelSet.load(tmp_path / "g")
     np.testing.assert_array_equal(loaded.measure(ep.features, ep.pose[0])[0], z)
+
+
+def test_train_fits_the_envelope_on_the_train_role_and_it_round_trips(trained):
+    from hapticpose.estimation.gating import Envelope, gate_rows
+
+    models, report, out, eps = trained
+    env = Envelope.from_dict(models.envelope)
+    assert env.info["episodes"] == report["split"]["episodes"]["train"]
+    assert ModelSet.load(out).envelope == models.envelope
+    assert (out / "envelope.json").is_file()
+    ep = eps[0]
+    assert gate_rows(ep.features, ep.action, ep.time, env).mean() < 0.02
+    bad = np.array(ep.features)
+    bad[10, 0] = 10.0
+    assert gate_rows(bad, ep.action, ep.time, env)[10]
