@@ -241,11 +241,15 @@ def model_arrays(models: Any, episode: Episode, glance: np.ndarray | None,
     else:
         delta, Q = np.zeros((0, 3)), np.zeros((0, 3, 3))
     if gate.gated.any():
+        envelope = gating.envelope_of(models)
         meas, motion = gating.affected(gate.row_bad, gate.action_bad, int(models.window),
                                        gating.motion_rows_of(models))
-        z, R, delta = np.array(z, dtype=np.float64), np.array(R, dtype=np.float64), \
-            np.array(delta, dtype=np.float64)
-        z[meas], R[meas], delta[motion] = np.nan, np.nan, np.nan
+        z, R, delta, Q = (np.array(a, dtype=np.float64) for a in (z, R, delta, Q))
+        z[meas], R[meas] = np.nan, np.nan
+        if envelope is None:  # prepare_arrays: the unknown motion of a missing step
+            delta[motion] = np.nan
+        else:  # the training distribution of one step of pose change
+            delta[motion], Q[motion] = 0.0, envelope.pose_step_cov
     return replace(prepare_arrays(z, R, delta, Q, episode.time, cfg), gated=gate.gated)
 
 
@@ -326,6 +330,9 @@ class OnlineModelInputs:
         self.window_len = int(models.window)
         self.motion_rows = gating.motion_rows_of(models)
         self.gate = gating.OnlineGate(gating.envelope_of(models), gating.gate_config_for(models))
+        #: scaled covariance of one nominal step whose motion prior is missing or gated
+        self.missing_motion_cov = cfg.scale_motion(gating.gated_motion_cov(
+            self.gate.envelope, cfg.unknown_motion_cov))
         self.reset(None)
 
     def reset(self, glance: np.ndarray | None) -> None:
@@ -342,8 +349,7 @@ class OnlineModelInputs:
 
     def _missing(self, first: bool, gap: float, gated: bool) -> OnlineStep:
         return OnlineStep(np.full(3, np.nan), np.eye(3), None if first else np.zeros(3),
-                          None if first else self.cfg.scale_motion(self.cfg.unknown_motion_cov)
-                          * gap, gap, gated)
+                          None if first else self.missing_motion_cov * gap, gap, gated)
 
     def push(self, features: Any, action: np.ndarray | None,
              time_s: float | None = None) -> OnlineStep:
@@ -378,12 +384,12 @@ class OnlineModelInputs:
             self.start = np.array(features, dtype=np.float64)
             if not first:
                 delta = np.zeros(3)
-                Q = self.cfg.scale_motion(self.cfg.unknown_motion_cov) * gap
+                Q = self.missing_motion_cov * gap
         else:
             if verdict.action_bad or (self.clean_rows is not None
                                       and self.clean_rows < self.motion_rows):
                 delta = np.zeros(3)
-                Q = self.cfg.scale_motion(self.cfg.unknown_motion_cov) * gap
+                Q = self.missing_motion_cov * gap
             else:
                 act = np.zeros(2) if action is None else np.asarray(action, dtype=np.float64)
                 delta, Q = self.models.motion_step(self.window, features, act, g)

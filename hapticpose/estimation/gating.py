@@ -18,10 +18,11 @@ online paths gate the same rows.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -32,6 +33,8 @@ ENVELOPE_VERSION = 1
 #: The pose belief when nothing is known (no glance, no usable measurement yet) and the model
 #: set has no envelope: σ 100 mm (the size of the hand's workspace) and π rad, centred at 0.
 DEFAULT_POSE_PRIOR = (np.zeros(3), np.diag([1e4, 1e4, np.pi ** 2]))
+#: Per-step σ of a motion step without a prior when the set has no envelope (mm, mm, rad).
+UNKNOWN_MOTION_SIGMA = (5.0, 5.0, 0.1)
 NO_ENVELOPE_WARNING = ("the model set has no training envelope (envelope.json): only non-finite "
                        "samples and time faults are gated, not out-of-range values or glitches "
                        "(retrain, or add one with `hapticpose models upgrade`)")
@@ -41,7 +44,7 @@ class EnvelopeError(HapticposeError, ValueError):
     """An envelope is malformed (missing keys, wrong shapes, non-finite or inverted ranges)."""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Envelope:
     """The training range of every feature, action and step time.
 
@@ -54,6 +57,8 @@ class Envelope:
         dt_s: nominal step time, seconds (the training median).
         pose_mean: (3,) mean training pose [mm, mm, rad] (the belief when nothing is known).
         pose_cov: (3, 3) its covariance.
+        pose_step_cov: (3, 3) covariance of one nominal step of true pose change (×4: twice
+            the training σ, for the tails), the motion prior of a step whose own is gated.
         info: how it was fitted (rows, quantiles, margins).
     """
 
@@ -65,6 +70,7 @@ class Envelope:
     dt_s: float
     pose_mean: np.ndarray
     pose_cov: np.ndarray
+    pose_step_cov: np.ndarray
     info: dict = field(default_factory=dict)
 
     @classmethod
@@ -81,7 +87,8 @@ class Envelope:
             raise EnvelopeError(f"envelope: version {d.get('version')!r}, this hapticpose reads "
                                 f"{ENVELOPE_VERSION}")
         shapes = {"low": (6,), "high": (6,), "step": (6,), "action_low": (2,),
-                  "action_high": (2,), "dt_s": (), "pose_mean": (3,), "pose_cov": (3, 3)}
+                  "action_high": (2,), "dt_s": (), "pose_mean": (3,), "pose_cov": (3, 3),
+                  "pose_step_cov": (3, 3)}
         arrays = {}
         for key, shape in shapes.items():
             if key not in d:
@@ -98,10 +105,11 @@ class Envelope:
             raise EnvelopeError("envelope: a range has low >= high")
         if (arrays["step"] <= 0).any() or arrays["dt_s"] <= 0:
             raise EnvelopeError("envelope: step and dt_s must be > 0")
-        try:
-            np.linalg.cholesky(arrays["pose_cov"])
-        except np.linalg.LinAlgError:
-            raise EnvelopeError("envelope: pose_cov is not positive definite") from None
+        for key in ("pose_cov", "pose_step_cov"):
+            try:
+                np.linalg.cholesky(arrays[key])
+            except np.linalg.LinAlgError:
+                raise EnvelopeError(f"envelope: {key} is not positive definite") from None
         dt = float(arrays.pop("dt_s"))
         return cls(dt_s=dt, info=dict(d.get("info", {})), **arrays)
 
@@ -113,7 +121,7 @@ class Envelope:
                 "step": self.step.tolist(), "action_low": self.action_low.tolist(),
                 "action_high": self.action_high.tolist(), "dt_s": float(self.dt_s),
                 "pose_mean": self.pose_mean.tolist(), "pose_cov": self.pose_cov.tolist(),
-                "info": dict(self.info)}
+                "pose_step_cov": self.pose_step_cov.tolist(), "info": dict(self.info)}
 
 
 def fit_envelope(episodes: Sequence[Any], *, quantile: float = 0.001, range_margin: float = 3.0,
@@ -137,7 +145,7 @@ def fit_envelope(episodes: Sequence[Any], *, quantile: float = 0.001, range_marg
     Raises:
         EnvelopeError: no finite rows to fit on.
     """
-    feats, steps, acts, dts, poses = [], [], [], [], []
+    feats, steps, acts, dts, poses, pose_steps = [], [], [], [], [], []
     for ep in episodes:
         f = np.asarray(ep.features, dtype=np.float64)
         ok = np.isfinite(f).all(axis=1)
@@ -148,6 +156,11 @@ def fit_envelope(episodes: Sequence[Any], *, quantile: float = 0.001, range_marg
         dts.append(np.diff(np.asarray(ep.time, dtype=np.float64)))
         if getattr(ep, "pose", None) is not None:
             poses.append(np.asarray(ep.pose, dtype=np.float64))
+            # the falling rows at the end of a drop are not motion in the hand
+            keep = len(ep) - (3 if getattr(ep, "end_reason", "") == "drop" else 0)
+            dp = np.diff(poses[-1][:max(keep, 1)], axis=0)
+            dp[:, 2] = (dp[:, 2] + np.pi) % (2 * np.pi) - np.pi
+            pose_steps.append(dp)
     F = np.concatenate(feats) if feats else np.zeros((0, 6))
     if F.shape[0] < 2:
         raise EnvelopeError("envelope: fewer than two finite feature rows to fit on")
@@ -173,11 +186,17 @@ def fit_envelope(episodes: Sequence[Any], *, quantile: float = 0.001, range_marg
         pose_cov = np.cov(dev.T) + np.diag([1.0, 1.0, 1e-4])
     else:
         pose_mean, pose_cov = DEFAULT_POSE_PRIOR
+    dP = np.concatenate(pose_steps) if pose_steps else np.zeros((0, 3))
+    if len(dP) >= 2:
+        pose_step_cov = 4.0 * (dP.T @ dP) / len(dP) + np.diag([1e-4, 1e-4, 1e-8])
+    else:
+        pose_step_cov = np.diag(np.square(UNKNOWN_MOTION_SIGMA))
     env = Envelope(low=lo_q - range_margin * scale, high=hi_q + range_margin * scale, step=step,
                    action_low=a_lo - action_margin * a_span,
                    action_high=a_hi + action_margin * a_span,
                    dt_s=float(np.median(dt)) if len(dt) else 0.11,
                    pose_mean=np.asarray(pose_mean, float), pose_cov=np.asarray(pose_cov, float),
+                   pose_step_cov=pose_step_cov,
                    info={"episodes": len(feats), "rows": int(F.shape[0]), "quantile": quantile,
                          "range_margin": range_margin, "step_quantile": step_quantile,
                          "step_margin": step_margin, "action_margin": action_margin})
@@ -188,6 +207,13 @@ def envelope_of(models: Any) -> Envelope | None:
     """The parsed envelope of a model set (``models.envelope``), or None when it has none."""
     raw = getattr(models, "envelope", None)
     return None if raw is None else Envelope.from_dict(raw)
+
+
+def gated_motion_cov(envelope: Envelope | None, default: np.ndarray) -> np.ndarray:
+    """(3, 3) covariance of one nominal step whose motion prior is gated: the training pose
+    change (`Envelope.pose_step_cov`), or ``default`` (the fusion's unknown motion) without an
+    envelope."""
+    return np.array(default if envelope is None else envelope.pose_step_cov, dtype=np.float64)
 
 
 def pose_prior(envelope: Envelope | None) -> tuple[np.ndarray, np.ndarray]:
@@ -211,12 +237,11 @@ class GateConfig:
     columns: tuple[int, ...] = (0, 1, 2, 3, 4, 5)
 
 
-@dataclass(frozen=True)
-class GateState:
+class GateState(NamedTuple):
     """What the online rule remembers between samples (immutable; `gate_step` returns a new one).
 
     Attributes:
-        ref: (6,) last accepted feature row, or None.
+        ref: the last accepted row's gated columns (floats), or None.
         ref_clock: its clock (nominal steps since the episode start).
         run: consecutive deviating rows that agree with each other.
         run_row: the last deviating row, or None.
@@ -226,18 +251,17 @@ class GateState:
         rows: samples seen.
     """
 
-    ref: np.ndarray | None = None
+    ref: tuple | None = None
     ref_clock: float = 0.0
     run: int = 0
-    run_row: np.ndarray | None = None
+    run_row: tuple | None = None
     run_clock: float = 0.0
     last_time: float | None = None
     clock: float = 0.0
     rows: int = 0
 
 
-@dataclass(frozen=True)
-class Verdict:
+class Verdict(NamedTuple):
     """The gate's decision on one sample.
 
     Attributes:
@@ -276,8 +300,10 @@ def gate_step(state: GateState, features: np.ndarray, action: np.ndarray | None,
     Returns:
         ``(new state, verdict)``.
     """
-    x = np.asarray(features, dtype=np.float64)[list(cfg.columns)]
-    dt_s = envelope.dt_s if envelope is not None else None
+    # plain floats: this runs every online filter step, where numpy's per-call cost dominates
+    rule = _rule(envelope, cfg)
+    row = np.asarray(features, dtype=np.float64).tolist()
+    x = tuple(row[c] for c in cfg.columns)
     time_bad = False
     last_time = state.last_time
     step_gap = 1.0
@@ -286,42 +312,69 @@ def gate_step(state: GateState, features: np.ndarray, action: np.ndarray | None,
         if not math.isfinite(t) or (last_time is not None and t <= last_time):
             time_bad = True
         else:
-            if last_time is not None and dt_s is not None:
-                step_gap = max((t - last_time) / dt_s, 1.0)
+            if last_time is not None and rule.dt_s is not None:
+                step_gap = max((t - last_time) / rule.dt_s, 1.0)
             last_time = t
     clock = state.clock + (step_gap if state.rows else 0.0)
     action_bad = False
     if action is not None:
-        a = np.asarray(action, dtype=np.float64)
-        action_bad = not bool(np.isfinite(a).all()) or (envelope is not None and bool(
-            ((a < envelope.action_low) | (a > envelope.action_high)).any()))
+        a = np.asarray(action, dtype=np.float64).tolist()
+        action_bad = not all(math.isfinite(v) for v in a) or (rule.a_low is not None and any(
+            v < lo or v > hi for v, lo, hi in zip(a, rule.a_low, rule.a_high, strict=True)))
     base = GateState(state.ref, state.ref_clock, state.run, state.run_row, state.run_clock,
                      last_time, clock, state.rows + 1)
     reason = "time" if time_bad else ""
-    if not reason and not np.isfinite(x).all():
+    if not reason and not all(math.isfinite(v) for v in x):
         reason = "non-finite"
-    if not reason and envelope is not None:
-        cols = list(cfg.columns)
-        if ((x < envelope.low[cols]) | (x > envelope.high[cols])).any():
-            reason = "range"
+    if not reason and rule.low is not None and any(
+            v < lo or v > hi for v, lo, hi in zip(x, rule.low, rule.high, strict=True)):
+        reason = "range"
     if reason:
         return base, Verdict(True, action_bad, time_bad, reason)
-    if envelope is None or state.ref is None:
-        return _accept(base, x), Verdict(False, action_bad, False, "action" if action_bad else "")
-    step = envelope.step[list(cfg.columns)]
-    if not (np.abs(x - state.ref) > step * math.sqrt(max(clock - state.ref_clock, 1.0))).any():
-        return _accept(base, x), Verdict(False, action_bad, False, "action" if action_bad else "")
+    ok = Verdict(False, action_bad, False, "action" if action_bad else "")
+    if rule.step is None or state.ref is None:
+        return _accept(base, x), ok
+    if not _jumps(x, state.ref, rule.step, clock - state.ref_clock):
+        return _accept(base, x), ok
     run = 1
-    if state.run_row is not None and not (np.abs(x - state.run_row) > step * math.sqrt(
-            max(clock - state.run_clock, 1.0))).any():
+    if state.run_row is not None and not _jumps(x, state.run_row, rule.step,
+                                                clock - state.run_clock):
         run = state.run + 1
     if run > cfg.max_burst:  # the change persisted: it is real, take it as the new reference
-        return _accept(base, x), Verdict(False, action_bad, False, "action" if action_bad else "")
+        return _accept(base, x), ok
     new = GateState(state.ref, state.ref_clock, run, x, clock, last_time, clock, base.rows)
     return new, Verdict(True, action_bad, False, "jump")
 
 
-def _accept(state: GateState, x: np.ndarray) -> GateState:
+def _jumps(x: tuple, ref: tuple, step: tuple, steps: float) -> bool:
+    """Whether some |x − ref| exceeds step × √steps (steps ≥ 1)."""
+    k = math.sqrt(steps) if steps > 1.0 else 1.0
+    return any(abs(v - r) > s * k for v, r, s in zip(x, ref, step, strict=True))
+
+
+@dataclass(frozen=True)
+class _Rule:
+    """An envelope's numbers for `gate_step`'s columns, as Python floats (None: no envelope)."""
+
+    low: tuple | None
+    high: tuple | None
+    step: tuple | None
+    a_low: tuple | None
+    a_high: tuple | None
+    dt_s: float | None
+
+
+@functools.lru_cache(maxsize=64)
+def _rule(envelope: Envelope | None, cfg: GateConfig) -> _Rule:
+    if envelope is None:
+        return _Rule(None, None, None, None, None, None)
+    cols = list(cfg.columns)
+    return _Rule(tuple(envelope.low[cols].tolist()), tuple(envelope.high[cols].tolist()),
+                 tuple(envelope.step[cols].tolist()), tuple(envelope.action_low.tolist()),
+                 tuple(envelope.action_high.tolist()), float(envelope.dt_s))
+
+
+def _accept(state: GateState, x: tuple) -> GateState:
     return GateState(x, state.clock, 0, None, 0.0, state.last_time, state.clock, state.rows)
 
 

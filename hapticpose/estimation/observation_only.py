@@ -18,16 +18,16 @@ class ObservationOnly(Filter):
     """z_t = Γ(x_{t−w+1..t}), cov = R_t from the critic. Causal; keeps a window when online.
 
     Rows whose window holds a gated sample (`hapticpose.estimation.gating`) have no measurement:
-    the estimate holds the last one with its covariance growing by ``unknown_motion_sigma`` per
-    step (the uninformed pose prior before the first one).
+    the estimate holds the last one with its covariance growing by one step of the training pose
+    change per row (`gating.gated_motion_cov`; the uninformed pose prior before the first one).
     """
 
     causal = True
 
     def __init__(self, models: Any):
         self.models = models
-        self.growth = FusionConfig().unknown_motion_cov
         self.gate = gating.OnlineGate(gating.envelope_of(models), gating.gate_config_for(models))
+        self.growth = gating.gated_motion_cov(self.gate.envelope, FusionConfig().unknown_motion_cov)
         self.prior = gating.pose_prior(self.gate.envelope)
         gating.warn_without_envelope(models)
         self.reset(None)
