@@ -44,22 +44,28 @@ def glitched(ep: Episode, kind: str, at: int) -> tuple[Episode, int]:
 
 def check_glitch_recovery(models, episodes, estimators=ESTIMATORS, recover_steps=20,
                           n_particles=2000):
+    """Finite, PSD, bounded, gated, and back within 15 % of the clean error (the particle
+    filter's error curves averaged over three seeds: one run's Monte-Carlo spread is that large)."""
     for name in estimators:
-        est = make_estimator(name, models, seed=0,
-                             **({"n_particles": n_particles} if name == "pf" else {}))
+        ests = [make_estimator(name, models, seed=seed,
+                               **({"n_particles": n_particles} if name == "pf" else {}))
+                for seed in ((0, 1, 2) if name == "pf" else (0,))]
         for ep in episodes:
-            clean = est.estimate(ep)
-            e_clean = np.linalg.norm(clean.mean[:, :2] - ep.pose[:, :2], axis=1)
+            e_clean = np.mean([np.linalg.norm(est.estimate(ep).mean[:, :2] - ep.pose[:, :2],
+                                              axis=1) for est in ests], axis=0)
             for kind in GLITCHES:
                 at = len(ep) // 3
                 g, end = glitched(ep, kind, at)
-                traj = est.estimate(g)
-                label = (name, ep.name, kind)
-                assert np.isfinite(traj.mean).all() and np.isfinite(traj.cov).all(), label
-                assert np.linalg.eigvalsh(traj.cov).min() > 0, label
-                assert traj.gated[at:end].all(), label
-                err = np.linalg.norm(traj.mean[:, :2] - ep.pose[:, :2], axis=1)
-                assert err.max() < 200.0, (label, err.max())
+                errs = []
+                for est in ests:
+                    traj = est.estimate(g)
+                    label = (name, ep.name, kind)
+                    assert np.isfinite(traj.mean).all() and np.isfinite(traj.cov).all(), label
+                    assert np.linalg.eigvalsh(traj.cov).min() > 0, label
+                    assert traj.gated[at:end].all(), label
+                    errs.append(np.linalg.norm(traj.mean[:, :2] - ep.pose[:, :2], axis=1))
+                    assert errs[-1].max() < 200.0, (label, errs[-1].max())
+                err = np.mean(errs, axis=0)
                 # 10-step mean errors from `recover_steps` after the glitch on: back within 15 %
                 k = np.ones(10) / 10
                 after = slice(end + recover_steps, end + recover_steps + 40)
