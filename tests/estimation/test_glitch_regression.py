@@ -42,17 +42,33 @@ def glitched(ep: Episode, kind: str, at: int) -> tuple[Episode, int]:
                    action=ep.action, pose=ep.pose), end
 
 
+def _errors(episode, truth, estimators):
+    """(T,) position error of ``episode``'s estimate, averaged over ``estimators``."""
+    return np.mean([np.linalg.norm(est.estimate(episode).mean[:, :2] - truth[:, :2], axis=1)
+                    for est in estimators], axis=0)
+
+
 def check_glitch_recovery(models, episodes, estimators=ESTIMATORS, recover_steps=20,
                           n_particles=2000):
-    """Finite, PSD, bounded, gated, and back within 15 % of the clean error (the particle
-    filter's error curves averaged over three seeds: one run's Monte-Carlo spread is that large)."""
+    """Finite, PSD, bounded, gated, and back within 15 % of the clean error.
+
+    The particle filter's error curves are averaged over three seeds, and its tolerance adds the
+    Monte-Carlo spread measured between two such averages on the clean episode (one run's spread
+    is about 15 % by itself).
+    """
+    k = np.ones(10) / 10
     for name in estimators:
-        ests = [make_estimator(name, models, seed=seed,
-                               **({"n_particles": n_particles} if name == "pf" else {}))
-                for seed in ((0, 1, 2) if name == "pf" else (0,))]
+        def build(seed):
+            return make_estimator(name, models, seed=seed,
+                                  **({"n_particles": n_particles} if name == "pf" else {}))
+        ests = [build(seed) for seed in ((0, 1, 2) if name == "pf" else (0,))]
         for ep in episodes:
-            e_clean = np.mean([np.linalg.norm(est.estimate(ep).mean[:, :2] - ep.pose[:, :2],
-                                              axis=1) for est in ests], axis=0)
+            e_clean = _errors(ep, ep.pose, ests)
+            spread = np.zeros(len(ep) - 9)
+            if name == "pf":
+                other = np.convolve(_errors(ep, ep.pose, [build(s) for s in (3, 4, 5)]), k,
+                                    "valid")
+                spread = np.abs(other - np.convolve(e_clean, k, "valid"))
             for kind in GLITCHES:
                 at = len(ep) // 3
                 g, end = glitched(ep, kind, at)
@@ -67,11 +83,12 @@ def check_glitch_recovery(models, episodes, estimators=ESTIMATORS, recover_steps
                     assert errs[-1].max() < 200.0, (label, errs[-1].max())
                 err = np.mean(errs, axis=0)
                 # 10-step mean errors from `recover_steps` after the glitch on: back within 15 %
-                k = np.ones(10) / 10
                 after = slice(end + recover_steps, end + recover_steps + 40)
                 e_g = np.convolve(err, k, "valid")[after]
                 e_c = np.convolve(e_clean, k, "valid")[after]
-                assert (e_g <= 1.15 * e_c + 0.3).all(), (label, float(np.max(e_g - e_c)))
+                noise = float(spread[after].max())
+                assert (e_g <= 1.15 * e_c + 0.3 + noise).all(), (label, float(np.max(e_g - e_c)),
+                                                                 noise)
 
 
 @pytest.fixture(scope="module")
