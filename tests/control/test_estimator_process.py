@@ -97,11 +97,13 @@ def test_process_errors_are_raised_not_hung(model_dir, tmp_path):
     with pytest.raises(EstimatorProcessError, match="start"):
         EstimatorProcess(tmp_path / "no-models", "pf")
     remote = EstimatorProcess(directory, "pf", timeout_s=20)
+    # a call that fails in the child (a glance that is not a (3,) pose) is reported with the
+    # child's traceback, and the process keeps serving
+    with pytest.raises(EstimatorProcessError, match="glance"):
+        remote.reset(np.zeros(2))
     remote.reset(None)
-    # a step that fails in the child (no measurement and no glance at the first step) is
-    # reported with the child's traceback, and the process keeps serving
-    with pytest.raises(EstimatorProcessError, match="first step"):
-        remote.step(np.full(6, np.nan), None)
+    mean, cov = remote.step(np.full(6, np.nan), None)   # gated: the uninformed prior, no error
+    assert np.isfinite(mean).all() and np.linalg.eigvalsh(cov).min() > 0
     remote.reset(None)
     remote.step(episode.features[0], None)
     remote._process.kill()                                   # an unplugged worker
