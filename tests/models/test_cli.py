@@ -34,7 +34,7 @@ def test_train_evaluate_estimate(store, tmp_path, capsys):
     assert res["features"] == 7
     assert set(res["results"]["observation"]) == {
         "position_rmse_mm", "position_rmse_per_axis_mm", "orientation_rmse_deg", "nees",
-        "coverage95", "ms_per_step"}
+        "coverage95", "ms_per_step", "gated_rows"}
     assert list((tmp_path / "plots" / "observation").glob("*.png"))
     out = tmp_path / "est.npz"
     assert main(["estimate", "--models", str(models), "--data", str(store), "--estimator",
