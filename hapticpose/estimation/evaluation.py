@@ -224,6 +224,7 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
         if cfg.on_result is not None:
             cfg.on_result(name, episodes, trajs)
         results[name] = score(trajs, episodes)
+        results[name]["gated_rows"] = int(sum(int(t.gated.sum()) for t in trajs))
         all_trajs[name] = trajs
     out = {"features": models.feature_set.number, "episodes": len(episodes),
            "rows": int(sum(len(ep) for ep in episodes)), "excluded": excluded,

@@ -20,6 +20,7 @@ from hapticpose.estimation.fusion import (
     fusion_config_for,
     check_glance,
 )
+from hapticpose.estimation.gating import pose_prior
 from hapticpose.estimation.online import EstimationModels, FusedFilter, OnlineCore
 
 
@@ -63,6 +64,8 @@ class UKFCore(OnlineCore):
         self.bias_dim = (3 if bias.enabled else 0) + (3 if bias.enabled and bias.has_constant
                                                        else 0)
         self.dim = 3 + self.bias_dim
+        #: (mean (3,), cov (3, 3)) returned while nothing is known (no glance, no measurement)
+        self.pose_prior = pose_prior(None)
         self.reset(None)
 
     def reset(self, glance: np.ndarray | None = None) -> None:
@@ -117,8 +120,8 @@ class UKFCore(OnlineCore):
         else:
             B, W = (self._B if self._B is not None else np.zeros((self.bias_dim,) * 2)), None
         if not self.started:
-            if self.glance is None and not finite:
-                raise ValueError("the first step needs a finite measurement or a glance")
+            if self.glance is None and not finite:  # nothing to start from yet
+                return self.pose_prior[0].copy(), self.pose_prior[1].copy()
             x = np.zeros(self.dim)
             P = np.zeros((self.dim, self.dim))
             P[3:, 3:] = B
