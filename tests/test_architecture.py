@@ -15,9 +15,9 @@ PACKAGE = Path(__file__).resolve().parents[1] / "hapticpose"
 ALLOWED = {
     "data": {"data", "errors"},
     "factors": {"factors", "errors"},
-    "estimation": {"estimation", "data", "factors", "errors"},
-    "drivers": {"drivers", "data", "errors"},
-    "control": {"control", "estimation", "drivers", "data", "factors", "errors"},
+    "estimation": {"estimation", "data", "factors", "errors", "parallel"},
+    "drivers": {"drivers", "data", "errors", "parallel"},
+    "control": {"control", "estimation", "drivers", "data", "factors", "errors", "parallel"},
 }
 #: Vendor SDKs and the only subpackage folders allowed to import each.
 SDK_HOMES = {
@@ -25,6 +25,9 @@ SDK_HOMES = {
     "dynamixel_sdk": ("drivers/dynamixel", "drivers/emulators"),
     "serial": ("drivers/flx", "drivers/emulators", "drivers/dynamixel", "drivers/hardware_hand.py"),
     "gtsam": ("factors", "estimation/smoothers", "estimation/filters"),
+    "dask": ("parallel.py",),
+    "distributed": ("parallel.py",),
+    "joblib": ("parallel.py",),
 }
 
 
@@ -64,7 +67,7 @@ def test_nothing_unpickles(path):
     text = path.read_text()
     assert "allow_pickle=True" not in text, rel
     if rel != "data/published.py":
-        for pattern in ("pickle.load(", "pickle.loads(", "torch.load(", "joblib"):
+        for pattern in ("pickle.load(", "pickle.loads(", "torch.load(", "joblib.load("):
             assert pattern not in text, f"{rel} uses {pattern}"
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 
 from hapticpose._cli.common import stderr_console, stdout_console, write_json
+from hapticpose._cli.parallel_args import add_parallel_arguments, parallel_config
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -42,6 +43,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--glance", action="store_true", help="give the true pose of row 0")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, metavar="FILE.npz")
+    add_parallel_arguments(p)
     p.set_defaults(func=_estimate)
 
     p = sub.add_parser("evaluate", help="evaluate estimators against the true pose")
@@ -58,6 +60,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="a 95%% ellipse every N steps in the path plots (default 25)")
     p.add_argument("--plot-episodes", type=int, default=6, metavar="N",
                    help="plot the first N episodes per estimator (0: every episode; default 6)")
+    add_parallel_arguments(p)
     p.set_defaults(func=_evaluate)
 
 
@@ -83,9 +86,13 @@ def _estimate(a: argparse.Namespace) -> int:
     from hapticpose.estimation.evaluation import EstimateConfig, estimate
 
     info = estimate(EstimateConfig(models=a.models, data=a.data, estimator=a.estimator,
-                                   glance=a.glance, seed=a.seed, out=a.out))
-    stderr_console().print(f"{info['episodes']} episodes, {info['rows']} rows → {info['out']}",
-                           highlight=False)
+                                   glance=a.glance, seed=a.seed, out=a.out,
+                                   parallel=parallel_config(a)))
+    err = stderr_console()
+    for s in info.get("skipped", []):
+        err.print(f"skipped {s['episode']}: {s['error']}", highlight=False, markup=False)
+    err.print(f"{info['episodes']} episodes, {info['rows']} rows → {info['out']}",
+              highlight=False)
     return 1 if info["bad_files"] else 0
 
 
@@ -95,7 +102,11 @@ def _evaluate(a: argparse.Namespace) -> int:
     names = [n.strip() for n in a.estimators.split(",") if n.strip()]
     res = evaluate(EvaluateConfig(models=a.models, data=a.data, estimators=names,
                                   glance=a.glance, seed=a.seed, json=a.json, plots=a.plots,
-                                  plot_every=a.plot_every, max_plots=a.plot_episodes))
+                                  plot_every=a.plot_every, max_plots=a.plot_episodes,
+                                  parallel=parallel_config(a)))
+    for s in res.get("skipped", []):
+        stderr_console().print(f"skipped {s['episode']}: {s['error']}", highlight=False,
+                               markup=False)
     print_evaluation_table(res)
     if a.json:
         write_json(res, a.json)

@@ -6,6 +6,8 @@ import argparse
 from dataclasses import dataclass
 
 from hapticpose._cli.common import CliError, stdout_console
+from hapticpose._cli.parallel_args import add_parallel_arguments, parallel_config
+from hapticpose.parallel import ParallelConfig
 
 
 @dataclass
@@ -17,6 +19,7 @@ class SimCollectArgs:
     out: str
     seed: int = 0
     max_steps: int = 800
+    parallel: ParallelConfig | None = None
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -30,8 +33,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--seed", type=int, default=0, metavar="S")
     c.add_argument("--max-steps", type=int, default=800, metavar="T",
                    help="end an episode 'ok' after T steps (default 800)")
+    add_parallel_arguments(c)
     c.set_defaults(func=lambda a: sim_collect(SimCollectArgs(
-        a.object_name, a.episodes, a.out, a.seed, a.max_steps)))
+        a.object_name, a.episodes, a.out, a.seed, a.max_steps, parallel_config(a))))
     o = ssub.add_parser("objects", help="list the simulated objects")
     o.set_defaults(func=lambda a: sim_objects())
 
@@ -56,7 +60,7 @@ def sim_collect(args: SimCollectArgs) -> int:
 
     cfg = CollectConfig(object_name=args.object_name, episodes=args.episodes, out=args.out,
                         seed=args.seed, max_steps=args.max_steps)
-    collect(cfg, on_episode=count)
+    collect(cfg, on_episode=count, parallel=args.parallel)
     ends = ", ".join(f"{k} {v}" for k, v in sorted(reasons.items()))
     print(f"wrote {args.episodes} episodes, {rows[0]} rows of {args.object_name} to {args.out} "
           f"(ends: {ends})")

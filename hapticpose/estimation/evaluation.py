@@ -21,6 +21,7 @@ from hapticpose.estimation.metrics import summarize_errors
 from hapticpose.estimation.models import ModelSet
 from hapticpose.estimation.registry import ESTIMATORS, make_estimator
 from hapticpose.estimation.trajectory import Trajectory
+from hapticpose.parallel import Failure, ParallelConfig, path_stamp, process_cache, run_tasks
 
 
 class EvaluationError(HapticposeError):
@@ -37,6 +38,7 @@ class EstimateConfig:
     glance: bool = False
     seed: int = 0
     out: str = ""
+    parallel: ParallelConfig = field(default_factory=ParallelConfig)
 
 
 @dataclass
@@ -46,6 +48,8 @@ class EvaluateConfig:
     Attributes:
         plot_every: draw a 95% ellipse every this many steps in the path plots (≥ 1).
         max_plots: at most this many episodes are plotted per estimator (0: every episode).
+        parallel: where the episodes run (`ParallelConfig`; its ``progress`` is overridden by
+            ``progress``).
     """
 
     models: str = ""
@@ -58,10 +62,15 @@ class EvaluateConfig:
     plot_every: int = 25
     max_plots: int = 6
     progress: bool = True
+    parallel: ParallelConfig = field(default_factory=ParallelConfig)
 
 
-def build_estimator(name: str, models: ModelSet, seed: int) -> Any:
-    """Registry lookup with one-line errors for unknown or not-yet-built estimators."""
+def build_estimator(name: str, models: ModelSet, seed: int | np.random.Generator) -> Any:
+    """Registry lookup with one-line errors for unknown or not-yet-built estimators.
+
+    ``seed`` may be a Generator (`episode_rng`): the randomised estimators pass it to
+    ``np.random.default_rng``, which returns a Generator unchanged.
+    """
     if name not in ESTIMATORS:
         raise EvaluationError(f"unknown estimator {name!r}; valid: {', '.join(ESTIMATORS)}")
     try:
@@ -105,6 +114,126 @@ def run_estimator(estimator: Any, episodes: Sequence[Episode], glance: bool,
     return out
 
 
+def episode_rng(run_seed: int, content_hash: str) -> np.random.Generator:
+    """The generator of one episode: seeded by the run's seed and the episode's content.
+
+    ``SeedSequence([run_seed, int(content_hash, 16)])``: an episode draws the same numbers
+    whichever worker runs it and whatever ran before it.
+    """
+    try:
+        h = int(content_hash, 16)
+    except ValueError:
+        raise EvaluationError(f"episode content hash {content_hash!r} is not hexadecimal") \
+            from None
+    return np.random.default_rng(np.random.SeedSequence([int(run_seed), h]))
+
+
+@dataclass(frozen=True)
+class EpisodeTask:
+    """One estimator on one episode, as sent to a worker (paths and options only).
+
+    Attributes:
+        models: absolute model-set directory.
+        estimator: registry name.
+        source: absolute episode file.
+        content_hash: the episode's hash (the worker checks it read the same content).
+        glance: give the true pose of row 0.
+        seed: the run's seed (see `episode_rng`).
+        episode: the already-loaded episode, for the in-process sequential loop only.
+    """
+
+    models: str
+    estimator: str
+    source: str
+    content_hash: str
+    glance: bool
+    seed: int
+    episode: Episode | None = field(default=None, compare=False, repr=False)
+
+
+def _models_key(path: str) -> tuple:
+    manifest = Path(path) / "manifest.json"
+    return "models", path_stamp(manifest if manifest.exists() else path)
+
+
+def _cached_models(path: str) -> ModelSet:
+    return process_cache(_models_key(path), lambda: ModelSet.load(path))
+
+
+def _task_episode(task: EpisodeTask) -> Episode:
+    if task.episode is not None:
+        return task.episode
+    from hapticpose.data.loader import read_any_episode
+
+    ep = read_any_episode(Path(task.source))
+    if ep.content_hash != task.content_hash:
+        raise EvaluationError(f"{task.source}: this worker reads different content than the "
+                              f"run's machine (changed since the run started, or not the same "
+                              f"shared path)")
+    return ep
+
+
+def estimate_episode(task: EpisodeTask) -> Trajectory:
+    """Run one `EpisodeTask` (in a worker or in this process); the estimator is built fresh.
+
+    ``ms_per_step`` is the episode's wall time per row.
+    """
+    models = _cached_models(task.models)
+    ep = _task_episode(task)
+    est = build_estimator(task.estimator, models, episode_rng(task.seed, ep.content_hash))
+    return run_estimator(est, [ep], task.glance, task.estimator)[0]
+
+
+def _episode_name(ep: Episode) -> str:
+    return str(ep.source or ep.name)
+
+
+def estimate_all(models_dir: str, names: Sequence[str], episodes: Sequence[Episode],
+                 glance: bool, seed: int, parallel: ParallelConfig,
+                 models: ModelSet | None = None
+                 ) -> tuple[dict[str, list[Trajectory | None]], list[Failure]]:
+    """Every estimator of ``names`` on every episode, through `hapticpose.parallel`.
+
+    Each episode gets its own generator (`episode_rng`) and a fresh estimator, so the result is
+    the same bit for bit for any ``--jobs`` or cluster (timings excepted).
+
+    Args:
+        models_dir: the model-set directory (workers load it once each).
+        names: registry names.
+        episodes: episodes read from files (``source`` set).
+        glance: give the true pose of row 0.
+        seed: the run's seed.
+        parallel: backend and options.
+        models: the set already loaded here (reused by the sequential loop).
+
+    Returns:
+        ``({name: trajectories in episode order, None where skipped}, failures)``; a failure's
+        ``index`` is the episode's index.
+    """
+    for ep in episodes:
+        if not ep.source:
+            raise EvaluationError(f"episode {ep.name} has no source file; the batch commands "
+                                  f"run on episode files")
+    models_dir = str(Path(models_dir).absolute())
+    local = parallel.backend == "sequential"
+    if local and models is not None:
+        process_cache(_models_key(models_dir), lambda: models)
+    for name in names:
+        if name not in ESTIMATORS:
+            raise EvaluationError(f"unknown estimator {name!r}; valid: {', '.join(ESTIMATORS)}")
+    tasks = [EpisodeTask(models_dir, name, str(Path(ep.source).absolute()), ep.content_hash,
+                         glance, seed, ep if local else None)
+             for name in names for ep in episodes]
+    labels = [f"{_episode_name(ep)} ({name})" for name in names for ep in episodes]
+    label = f"estimating ({', '.join(names)})"
+    outcome = run_tasks(estimate_episode, tasks, labels, parallel, label=label,
+                        paths=[models_dir] + sorted({t.source for t in tasks}))
+    n = len(episodes)
+    out = {name: outcome.values[k * n:(k + 1) * n] for k, name in enumerate(names)}
+    failures = [Failure(f.index % n, f.name, f.error) for f in outcome.failures]
+    return out, failures
+
+
 def _check_glance(models: ModelSet, glance: bool) -> None:
     if models.feature_set.glance and not glance:
         raise EvaluationError(f"the models use feature set {models.feature_set.number} "
@@ -121,8 +250,14 @@ def estimate(cfg: EstimateConfig) -> dict[str, Any]:
     episodes = result.episodes
     if not episodes:
         raise EvaluationError(f"no episodes below {', '.join(cfg.data)}")
-    est = build_estimator(cfg.estimator, models, cfg.seed)
-    trajs = run_estimator(est, episodes, cfg.glance, cfg.estimator, progress=True)
+    per_name, failures = estimate_all(cfg.models, [cfg.estimator], episodes, cfg.glance,
+                                      cfg.seed, cfg.parallel, models)
+    bad = {f.index for f in failures}
+    episodes = [ep for i, ep in enumerate(episodes) if i not in bad]
+    if not episodes:
+        raise EvaluationError(f"every episode failed; first: {failures[0].name}: "
+                              f"{failures[0].error}")
+    trajs = [t for t in per_name[cfg.estimator] if t is not None]
     offsets = np.concatenate([[0], np.cumsum([len(t) for t in trajs])]).astype(np.int64)
     import io
 
@@ -143,7 +278,8 @@ def estimate(cfg: EstimateConfig) -> dict[str, Any]:
     np.savez(buf, **arrays)
     atomic_write_bytes(Path(cfg.out), buf.getvalue())
     return {"episodes": len(episodes), "rows": int(offsets[-1]), "out": cfg.out,
-            "bad_files": len(result.errors)}
+            "bad_files": len(result.errors),
+            "skipped": [{"episode": f.name, "error": f.error} for f in failures]}
 
 
 def evaluation_episodes(models: ModelSet, paths: Sequence[str]) -> tuple[list[Episode], int]:
@@ -184,16 +320,29 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
     if not episodes:
         raise EvaluationError(f"no held-out episodes with a true pose below "
                               f"{', '.join(cfg.data)} ({excluded} excluded as training data)")
+    from dataclasses import replace
+
+    parallel = replace(cfg.parallel, progress=cfg.progress)
+    per_name, failures = estimate_all(cfg.models, cfg.estimators, episodes, cfg.glance,
+                                      cfg.seed, parallel, models)
+    # an episode one estimator failed on is dropped for all, so the scores stay comparable
+    bad = {f.index for f in failures}
+    if len(bad) == len(episodes):
+        raise EvaluationError(f"every episode failed; first: {failures[0].name}: "
+                              f"{failures[0].error}")
+    keep = [i for i in range(len(episodes)) if i not in bad]
+    episodes = [episodes[i] for i in keep]
     results: dict[str, Any] = {}
     all_trajs: dict[str, list[Trajectory]] = {}
     for name in cfg.estimators:
-        est = build_estimator(name, models, cfg.seed)
-        trajs = run_estimator(est, episodes, cfg.glance, name, progress=cfg.progress)
+        trajs = [per_name[name][i] for i in keep]
         results[name] = score(trajs, episodes)
         all_trajs[name] = trajs
     out = {"features": models.feature_set.number, "episodes": len(episodes),
            "rows": int(sum(len(ep) for ep in episodes)), "excluded": excluded,
            "glance": cfg.glance, "results": results}
+    if failures:
+        out["skipped"] = [{"episode": f.name, "error": f.error} for f in failures]
     if cfg.plots:
         from hapticpose.estimation.plots import plot_trajectories
 

@@ -18,6 +18,7 @@ import numpy as np
 from hapticpose.data.episode import Episode
 from hapticpose.data.store import EpisodeStore
 from hapticpose.drivers.base import EpisodeEnded
+from hapticpose.parallel import ParallelConfig, imap
 
 if TYPE_CHECKING:
     from hapticpose.drivers.sim.sim_hand import SimConfig
@@ -122,41 +123,72 @@ def run_episode(hand, rng: np.random.Generator, cfg: CollectConfig, name: str) -
     )
 
 
-def iter_episodes(cfg: CollectConfig) -> Iterator[Episode]:
-    """Simulated episodes of ``cfg`` one by one (one hand, one seed, deterministic)."""
+def episode_seeds(seed: int, index: int) -> tuple[int, np.random.Generator]:
+    """The hand seed and plan generator of episode ``index`` of a run seeded ``seed``.
+
+    Spawned from ``SeedSequence([seed, index])``: an episode is the same whichever worker
+    simulates it and however many episodes come before it.
+    """
+    hand_seed, plan_seed = np.random.SeedSequence([int(seed), int(index)]).spawn(2)
+    return int(hand_seed.generate_state(1)[0]), np.random.default_rng(plan_seed)
+
+
+@dataclass(frozen=True)
+class EpisodeJob:
+    """Episode ``index`` of a collection run, as sent to a worker."""
+
+    cfg: CollectConfig
+    index: int
+
+
+def episode_name(cfg: CollectConfig, index: int) -> str:
+    """The name of episode ``index`` (``sim/<object>/seed<S>/ep<index>``)."""
+    return f"sim/{cfg.object_name}/seed{cfg.seed}/ep{index:04d}"
+
+
+def simulate_episode(job: EpisodeJob) -> Episode:
+    """Simulate one episode on a fresh hand with the episode's own seeds."""
     from hapticpose.drivers.sim.sim_hand import SimHand
 
-    seq = np.random.SeedSequence(cfg.seed)
-    hand_seed, plan_seed = seq.spawn(2)
-    hand = SimHand(cfg.object_name, int(hand_seed.generate_state(1)[0]), cfg.sim_config)
-    plan_rng = np.random.default_rng(plan_seed)
+    hand_seed, plan_rng = episode_seeds(job.cfg.seed, job.index)
+    hand = SimHand(job.cfg.object_name, hand_seed, job.cfg.sim_config)
     try:
-        for i in range(cfg.episodes):
-            name = f"sim/{cfg.object_name}/seed{cfg.seed}/ep{i:04d}"
-            yield run_episode(hand, plan_rng, cfg, name)
+        return run_episode(hand, plan_rng, job.cfg, episode_name(job.cfg, job.index))
     finally:
         hand.close()
 
 
-def collect(cfg: CollectConfig, on_episode: Callable[[Episode], None] | None = None) -> list[Path]:
-    """Record ``cfg.episodes`` episodes into the store at ``cfg.out``.
+def iter_episodes(cfg: CollectConfig, parallel: ParallelConfig | None = None
+                  ) -> Iterator[Episode]:
+    """Simulated episodes of ``cfg`` in index order, each seeded by (seed, index).
+
+    Args:
+        cfg: the collection.
+        parallel: where the episodes are simulated (default: this process, no progress bar);
+            the episodes are the same for any choice.
+    """
+    parallel = parallel or ParallelConfig(progress=False)
+    jobs = [EpisodeJob(cfg, i) for i in range(cfg.episodes)]
+    names = [episode_name(cfg, i) for i in range(cfg.episodes)]
+    for _, ep in imap(simulate_episode, jobs, names, parallel,
+                      label=f"sim collect {cfg.object_name}"):
+        yield ep
+
+
+def collect(cfg: CollectConfig, on_episode: Callable[[Episode], None] | None = None,
+            parallel: ParallelConfig | None = None) -> list[Path]:
+    """Record ``cfg.episodes`` episodes into the store at ``cfg.out``, in index order.
+
+    Args:
+        cfg: the collection (``cfg.progress`` shows one bar across all workers).
+        on_episode: called with each episode once written.
+        parallel: ``--jobs`` / ``--scheduler`` (default: this process).
 
     Returns:
         Paths of the episode files written.
     """
+    from dataclasses import replace
+
+    parallel = replace(parallel or ParallelConfig(), progress=cfg.progress)
     store = EpisodeStore(Path(cfg.out))
-    if not cfg.progress:
-        return store.write(iter_episodes(cfg), manifest_every=1, on_written=on_episode)
-    from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-    with Progress(TextColumn(f"sim collect {cfg.object_name}"), BarColumn(), MofNCompleteColumn(),
-                  TimeElapsedColumn(), console=Console(stderr=True), transient=False) as bar:
-        task = bar.add_task("episodes", total=cfg.episodes)
-
-        def done(ep: Episode) -> None:
-            bar.advance(task)
-            if on_episode is not None:
-                on_episode(ep)
-
-        return store.write(iter_episodes(cfg), manifest_every=1, on_written=done)
+    return store.write(iter_episodes(cfg, parallel), manifest_every=1, on_written=on_episode)

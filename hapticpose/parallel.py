@@ -1,0 +1,436 @@
+"""Run independent tasks in order: in this process, on local worker processes, or on Dask.
+
+One engine for every batch command (``estimate``, ``evaluate``, ``smooth``, ``sim collect``,
+the training sweeps). joblib is the front end; ``jobs > 1`` uses its local process backend
+(loky), ``scheduler`` its Dask backend on an existing ``distributed`` cluster, and ``jobs == 1``
+the plain loop in this process, which is the reference the others reproduce bit for bit.
+
+A task is a small picklable value (paths and configs, never torch or GTSAM objects) and the task
+function a module-level function; results come back in task order whatever the backend. Each
+task runs with ``threads`` torch/BLAS threads (one by default: two threads on a busy core are
+far slower than one, and the same thread count keeps the float results identical). Objects a
+worker builds once (a model set) go through `process_cache`.
+
+joblib, distributed and threadpoolctl are imported lazily: ``import hapticpose`` stays light.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from hapticpose.errors import HapticposeError
+
+#: Environment variables that cap OpenMP/BLAS threads in a worker before those libraries load.
+THREAD_ENV = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS",
+              "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS")
+
+
+class ParallelError(HapticposeError):
+    """The run cannot be distributed (bad options, unreachable cluster, paths workers lack)."""
+
+
+class TaskError(ParallelError):
+    """A task failed; the message names the task (its episode) and the error."""
+
+
+class WorkerDiedError(ParallelError):
+    """A local worker process died (killed, out of memory, crashed) while running a task."""
+
+
+@dataclass(frozen=True)
+class ParallelConfig:
+    """Where and how to run a batch of tasks.
+
+    Attributes:
+        jobs: local worker processes (1: the sequential loop in this process).
+        scheduler: address of a Dask ``distributed`` scheduler (``tcp://host:8786``); when set,
+            ``jobs`` must stay 1 and the cluster's workers run the tasks.
+        threads: torch/BLAS threads per task (also applied to the sequential loop, so its
+            floats match the workers').
+        progress: one progress bar on stderr across all workers.
+        skip_bad: a failing task is listed and skipped instead of stopping the run.
+    """
+
+    jobs: int = 1
+    scheduler: str | None = None
+    threads: int = 1
+    progress: bool = True
+    skip_bad: bool = False
+
+    def __post_init__(self) -> None:
+        if isinstance(self.jobs, bool) or not isinstance(self.jobs, int) or self.jobs < 1:
+            raise ParallelError(f"--jobs must be an integer >= 1, got {self.jobs!r}")
+        if isinstance(self.threads, bool) or not isinstance(self.threads, int) \
+                or self.threads < 1:
+            raise ParallelError(f"threads per worker must be an integer >= 1, got "
+                                f"{self.threads!r}")
+        if self.scheduler is not None and not str(self.scheduler).strip():
+            raise ParallelError("--scheduler needs an address such as tcp://host:8786")
+        if self.scheduler and self.jobs != 1:
+            raise ParallelError("give either --jobs N (local processes) or --scheduler ADDRESS "
+                                "(a Dask cluster), not both")
+
+    @property
+    def backend(self) -> str:
+        """``"sequential"``, ``"loky"`` (local processes) or ``"dask"``."""
+        if self.scheduler:
+            return "dask"
+        return "sequential" if self.jobs == 1 else "loky"
+
+
+@dataclass(frozen=True)
+class Failure:
+    """A task that failed under ``skip_bad``: its index, name and one-line error."""
+
+    index: int
+    name: str
+    error: str
+
+
+@dataclass
+class Outcome:
+    """All results in task order (``None`` where a task failed) and the failures."""
+
+    values: list[Any] = field(default_factory=list)
+    failures: list[Failure] = field(default_factory=list)
+
+
+# ----------------------------------------------------------------------------- per process
+_CACHE: dict[Any, Any] = {}
+
+
+def process_cache(key: Any, build: Callable[[], Any]) -> Any:
+    """The object cached under ``key`` in this process, built by ``build()`` on first use.
+
+    Workers keep it between tasks (a model set is loaded once per worker); put something that
+    changes with the content (a file's mtime) in ``key`` so a long-lived Dask worker does not
+    serve a stale object.
+    """
+    if key not in _CACHE:
+        _CACHE[key] = build()
+    return _CACHE[key]
+
+
+def path_stamp(path: str | Path) -> tuple[str, int]:
+    """``(absolute path, mtime in ns)``, a cache key that changes when the file is rewritten."""
+    p = Path(path).absolute()
+    return str(p), p.stat().st_mtime_ns
+
+
+def _set_torch_threads(threads: int) -> None:
+    torch = sys.modules.get("torch")
+    if torch is not None and torch.get_num_threads() != threads:
+        torch.set_num_threads(threads)
+
+
+def _limit_worker_threads(threads: int) -> None:
+    """Cap this worker process's threads (env for libraries not loaded yet, then the loaded)."""
+    for var in THREAD_ENV:
+        os.environ[var] = str(threads)
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(threads)
+    _set_torch_threads(threads)
+
+
+def _worker_call(fn: Callable[[Any], Any], task: Any, index: int, threads: int,
+                 marker_dir: str | None) -> tuple[int, bool, Any]:
+    """Run one task in a worker: ``(index, True, value)`` or ``(index, False, error line)``."""
+    _limit_worker_threads(threads)
+    marker = Path(marker_dir) / str(index) if marker_dir else None
+    if marker is not None:
+        marker.write_text(str(os.getpid()))
+    try:
+        value = fn(task)
+    except Exception as exc:  # noqa: BLE001 - any task error becomes one line naming the task
+        return index, False, error_line(exc)
+    finally:
+        _set_torch_threads(threads)  # the task may have imported torch
+        if marker is not None:
+            marker.unlink(missing_ok=True)
+    return index, True, value
+
+
+def error_line(exc: BaseException) -> str:
+    """One line for an exception (hapticpose errors as they are, others with their type)."""
+    text = " ".join(str(exc).split())
+    if isinstance(exc, HapticposeError):
+        return text
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
+def missing_paths(paths: Sequence[str]) -> list[str]:
+    """The paths of ``paths`` this process cannot stat (run on every worker at the start)."""
+    missing = []
+    for p in paths:
+        try:
+            os.stat(p)
+        except OSError:
+            missing.append(p)
+    return missing
+
+
+@contextmanager
+def _sequential_threads(threads: int) -> Iterator[None]:
+    """Cap BLAS/torch threads in this process for the sequential loop, restored after."""
+    from threadpoolctl import threadpool_limits
+
+    torch = sys.modules.get("torch")
+    before = torch.get_num_threads() if torch is not None else None
+    env = {var: os.environ.get(var) for var in THREAD_ENV}
+    if torch is None:  # a task that imports torch starts its thread pool at this size
+        os.environ.update({var: str(threads) for var in THREAD_ENV})
+    with threadpool_limits(threads):
+        try:
+            yield
+        finally:
+            for var, value in env.items():
+                if value is None:
+                    os.environ.pop(var, None)
+                else:
+                    os.environ[var] = value
+            torch = sys.modules.get("torch")
+            if torch is not None and before is not None:
+                torch.set_num_threads(before)
+
+
+# ----------------------------------------------------------------------------- the engine
+def imap(fn: Callable[[Any], Any], tasks: Sequence[Any], names: Sequence[str],
+         cfg: ParallelConfig, *, label: str = "tasks", paths: Sequence[str] = (),
+         failures: list[Failure] | None = None) -> Iterator[tuple[int, Any]]:
+    """Run ``fn(task)`` for every task; yield ``(index, result)`` in task order.
+
+    Args:
+        fn: a module-level function (workers import it by name).
+        tasks: picklable task values.
+        names: one name per task (the episode's file), used in every message.
+        cfg: backend, threads, progress, skip_bad.
+        label: progress-bar text.
+        paths: files or folders every worker must see (checked before the first task).
+        failures: with ``cfg.skip_bad``, failed tasks are appended here and not yielded.
+
+    Raises:
+        TaskError: a task raised (without ``skip_bad``): ``"<name>: <error>"``.
+        WorkerDiedError: a local worker process died; names the episode(s) it was running.
+        ParallelError: the cluster is unreachable or a worker cannot see ``paths``.
+    """
+    if len(names) != len(tasks):
+        raise ParallelError(f"{len(tasks)} tasks but {len(names)} names")
+    paths = [str(Path(p).absolute()) for p in paths]
+    missing = missing_paths(paths)
+    if missing:
+        raise ParallelError(f"{missing[0]}: no such file or directory")
+    if failures is None:
+        failures = []
+    with _progress(cfg.progress and len(tasks) > 1, label, len(tasks)) as advance:
+        if cfg.backend == "sequential":
+            results = _run_sequential(fn, tasks, cfg.threads)
+        elif cfg.backend == "loky":
+            results = _run_loky(fn, tasks, names, cfg)
+        else:
+            results = _run_dask(fn, tasks, cfg, paths)
+        yield from _in_order(results, names, cfg.skip_bad, failures, advance)
+
+
+def run_tasks(fn: Callable[[Any], Any], tasks: Sequence[Any], names: Sequence[str],
+              cfg: ParallelConfig, *, label: str = "tasks", paths: Sequence[str] = ()
+              ) -> Outcome:
+    """`imap` collected: every result in task order (``None`` at skipped failures)."""
+    out = Outcome(values=[None] * len(tasks))
+    for i, value in imap(fn, tasks, names, cfg, label=label, paths=paths,
+                         failures=out.failures):
+        out.values[i] = value
+    return out
+
+
+def _in_order(results: Iterator[tuple[int, bool, Any]], names: Sequence[str], skip_bad: bool,
+              failures: list[Failure], advance: Callable[[], None]
+              ) -> Iterator[tuple[int, Any]]:
+    """Reorder completed results into task order; failures raise or are recorded."""
+    pending: dict[int, tuple[bool, Any]] = {}
+    nxt = 0
+    for index, ok, value in results:
+        advance()
+        pending[index] = (ok, value)
+        while nxt in pending:
+            ok, value = pending.pop(nxt)
+            if ok:
+                yield nxt, value
+            elif skip_bad:
+                failures.append(Failure(nxt, names[nxt], value))
+            else:
+                raise TaskError(f"{names[nxt]}: {value}")
+            nxt += 1
+
+
+def _run_sequential(fn: Callable[[Any], Any], tasks: Sequence[Any], threads: int
+                    ) -> Iterator[tuple[int, bool, Any]]:
+    with _sequential_threads(threads):
+        for i, task in enumerate(tasks):
+            try:
+                value = fn(task)
+            except Exception as exc:  # noqa: BLE001 - same one-line contract as the workers
+                yield i, False, error_line(exc)
+                continue
+            finally:
+                _set_torch_threads(threads)
+            yield i, True, value
+
+
+def _run_loky(fn: Callable[[Any], Any], tasks: Sequence[Any], names: Sequence[str],
+              cfg: ParallelConfig) -> Iterator[tuple[int, bool, Any]]:
+    import tempfile
+
+    from joblib import Parallel, delayed
+    from joblib.externals.loky.process_executor import TerminatedWorkerError
+
+    with tempfile.TemporaryDirectory(prefix="hapticpose-jobs-") as markers, \
+            _DeathWatch(Path(markers)) as watch:
+        par = Parallel(n_jobs=cfg.jobs, backend="loky", return_as="generator_unordered",
+                       batch_size=1, inner_max_num_threads=cfg.threads)
+        gen = par(delayed(_worker_call)(fn, t, i, cfg.threads, markers)
+                  for i, t in enumerate(tasks))
+        try:
+            yield from gen
+        except TerminatedWorkerError as exc:
+            raise WorkerDiedError(_died_message(watch.first_dead(), names, exc)) from None
+
+
+class _DeathWatch:
+    """Polls the running-task markers (index → worker pid) and notes which worker died first.
+
+    When one local worker dies the executor stops the others too, so the first death is the
+    task to blame.
+    """
+
+    def __init__(self, markers: Path, period_s: float = 0.05):
+        import threading
+
+        self.markers, self.period_s = markers, period_s
+        self.order: list[list[int]] = []
+        self._seen: set[int] = set()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def __enter__(self) -> _DeathWatch:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def _running(self) -> list[tuple[int, int]]:
+        out = []
+        for f in self.markers.iterdir():
+            try:
+                out.append((int(f.name), int(f.read_text() or -1)))
+            except (OSError, ValueError):
+                continue
+        return out
+
+    def _poll(self) -> None:
+        dead = [i for i, pid in self._running() if i not in self._seen and not _alive(pid)]
+        if dead:
+            self.order.append(sorted(dead))
+            self._seen.update(dead)
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.period_s):
+            self._poll()
+
+    def first_dead(self) -> list[int]:
+        """Indices of the tasks whose worker died first (all still running if none seen)."""
+        self._poll()
+        if self.order:
+            return self.order[0]
+        return sorted(i for i, _ in self._running())
+
+
+def _died_message(indices: list[int], names: Sequence[str], exc: BaseException) -> str:
+    import re
+
+    codes = re.search(r"exit codes of the workers are (\{[^}]*\})", " ".join(str(exc).split()))
+    what = ", ".join(names[i] for i in indices) or "an unknown task"
+    return (f"a local worker process died while running {what}"
+            + (f" (exit code {codes.group(1)})" if codes else "") + "; rerun that episode "
+            "alone to see why (out of memory, a crash in native code, or killed)")
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except (OSError, ValueError):
+        return False
+    try:  # a zombie still answers kill(0)
+        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
+    except (OSError, IndexError):
+        return True
+
+
+def _run_dask(fn: Callable[[Any], Any], tasks: Sequence[Any], cfg: ParallelConfig,
+              paths: Sequence[str]) -> Iterator[tuple[int, bool, Any]]:
+    from joblib import Parallel, delayed, parallel_config
+
+    client = connect(cfg.scheduler)
+    try:
+        check_workers(client, paths)
+        with parallel_config(backend="dask"):
+            par = Parallel(return_as="generator_unordered", batch_size=1)
+            yield from par(delayed(_worker_call)(fn, t, i, cfg.threads, None)
+                           for i, t in enumerate(tasks))
+    finally:
+        client.close()
+
+
+def connect(address: str | None) -> Any:
+    """A ``distributed.Client`` on the scheduler at ``address`` (one-line error if unreachable)."""
+    try:
+        from distributed import Client
+    except ImportError as exc:
+        raise ParallelError(f"--scheduler needs the 'distributed' package ({exc}); install the "
+                            f"project's dependencies as in the README") from None
+    try:
+        return Client(address, timeout="20s", set_as_default=True)
+    except (OSError, TimeoutError, ValueError) as exc:
+        raise ParallelError(f"cannot reach the Dask scheduler at {address}: "
+                            f"{error_line(exc)}") from None
+
+
+def check_workers(client: Any, paths: Sequence[str], wait_s: float = 30.0) -> None:
+    """Every worker of ``client`` must see ``paths`` (the same files as this machine)."""
+    deadline = time.monotonic() + wait_s
+    while not client.scheduler_info().get("workers"):
+        if time.monotonic() > deadline:
+            raise ParallelError(f"the Dask scheduler at {client.scheduler.address} has no "
+                                f"workers (start them with: dask worker ADDRESS)")
+        time.sleep(0.2)
+    if not paths:
+        return
+    for worker, missing in sorted(client.run(missing_paths, list(paths)).items()):
+        if missing:
+            raise ParallelError(f"Dask worker {worker} cannot see {missing[0]} (workers must "
+                                f"see the same paths as this machine: a shared file system)")
+
+
+@contextmanager
+def _progress(enabled: bool, label: str, total: int) -> Iterator[Callable[[], None]]:
+    """One rich progress bar on stderr; yields the function that advances it by one."""
+    if not enabled:
+        yield lambda: None
+        return
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, \
+        TimeElapsedColumn, TimeRemainingColumn
+
+    with Progress(TextColumn(label), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  TimeRemainingColumn(), console=Console(stderr=True), transient=True) as bar:
+        task = bar.add_task(label, total=total)
+        yield lambda: bar.advance(task)
