@@ -5,7 +5,9 @@ early on *validation*, and is scored on the *test* role; each seed changes both 
 initialisation. Prints position RMSE per axis (the paper's convention, Euclidean / √2) and
 Euclidean, orientation RMSE, mean ± std over seeds, with the paper's figures beside ours.
 Results are appended to a JSON file as they come (``--out``), and finished entries are skipped on
-a re-run, so a long run can be interrupted and resumed.
+a re-run, so a long run can be interrupted and resumed. ``--jobs N`` trains N entries at once on
+local processes, ``--scheduler ADDRESS`` on a Dask cluster (`hapticpose.parallel`); each entry is
+the same as in the sequential run (its own seed, ``--threads`` torch threads).
 
     nice python benchmarks/table1.py --seeds 0,1,2 --out /work/models/table1.json
 """
@@ -80,6 +82,46 @@ def fit_and_score(episodes, number: int, backend: str, seed: int, test_sets=None
     return out
 
 
+def cached_object(name: str):  # noqa: ANN201
+    """`load_object` once per worker process."""
+    from hapticpose.parallel import process_cache
+
+    return process_cache(("table-object", name), lambda: load_object(name))
+
+
+def fit_entry(task: dict) -> dict:
+    """One sweep entry in a worker: ``task`` = object, number, backend, seed, members, epochs
+    and ``transfer`` (objects whose test role is also scored); data read from the shared paths."""
+    from hapticpose.data import SplitConfig, split_episodes
+
+    tests = {o: split_episodes(cached_object(o), SplitConfig(by="episode",
+                                                             seed=task["seed"]))["test"]
+             for o in task.get("transfer", ())}
+    return fit_and_score(cached_object(task["object"]), task["number"], task["backend"],
+                         task["seed"], tests or None, members=task["members"],
+                         epochs=task["epochs"])
+
+
+def run_entries(keys: list[str], tasks: list[dict], args: argparse.Namespace, results: dict,
+                out: Path, show) -> None:  # noqa: ANN001
+    """Fit the entries (in key order, through `hapticpose.parallel`), saving each as it ends."""
+    import cloudpickle
+
+    from hapticpose.data import DEFAULT_DATA_DIR
+    from hapticpose.parallel import ParallelConfig, imap
+
+    # workers import this file's functions by value (benchmarks/ is not an installed package)
+    if fit_entry.__module__ != "__main__":  # __main__ is pickled by value anyway
+        cloudpickle.register_pickle_by_value(sys.modules[fit_entry.__module__])
+    cfg = ParallelConfig(jobs=args.jobs, scheduler=args.scheduler, threads=args.threads,
+                         progress=False)
+    for i, r in imap(fit_entry, tasks, keys, cfg, label="training",
+                     paths=[str(DEFAULT_DATA_DIR / "rollout_plans")]):
+        results[keys[i]] = r | {"settings": {"members": args.members, "epochs": args.epochs}}
+        show(keys[i], results[keys[i]])
+        save_results(out, results)
+
+
 def load_results(path: Path) -> dict:
     """Results written so far (``{}`` when none)."""
     return json.loads(path.read_text()) if path.exists() else {}
@@ -129,6 +171,10 @@ def add_budget_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--epochs", type=int, default=0,
                     help="cap the epochs of every network (0: the backends' defaults)")
     ap.add_argument("--print-only", action="store_true")
+    ap.add_argument("--jobs", type=int, default=1, metavar="N",
+                    help="entries trained at once on local processes (each --threads threads)")
+    ap.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                    help="train the entries on a Dask cluster (workers see the shared data)")
 
 
 def main() -> None:
@@ -152,22 +198,23 @@ def main() -> None:
           f" Entries already in {out} are reused (their settings are whatever produced them).",
           flush=True)
     if not args.print_only:
-        episodes = load_object("cyl30")
+        keys, tasks = [], []
         for seed in [int(s) for s in args.seeds.split(",")]:
             for number in [int(s) for s in args.sets.split(",")]:
                 for m in models:
                     key = f"{number}/{m}/{seed}"
-                    if key in results:
-                        continue
-                    results[key] = fit_and_score(episodes, number, m, seed,
-                                                 members=args.members, epochs=args.epochs)
-                    results[key]["settings"] = {"members": args.members, "epochs": args.epochs}
-                    r = results[key]
-                    print(f"{key}: {r['position_rmse_mm']:.2f} mm "
-                          f"({r['position_rmse_per_axis_mm']:.2f} per axis), "
-                          f"{r['orientation_rmse_deg']:.2f}°, fit {r['fit_s']:.0f} s",
-                          flush=True)
-                    save_results(out, results)
+                    if key not in results:
+                        keys.append(key)
+                        tasks.append({"object": "cyl30", "number": number, "backend": m,
+                                      "seed": seed, "members": args.members,
+                                      "epochs": args.epochs})
+
+        def show(key: str, r: dict) -> None:
+            print(f"{key}: {r['position_rmse_mm']:.2f} mm "
+                  f"({r['position_rmse_per_axis_mm']:.2f} per axis), "
+                  f"{r['orientation_rmse_deg']:.2f}°, fit {r['fit_s']:.0f} s", flush=True)
+
+        run_entries(keys, tasks, args, results, out, show)
     print_table1(results, [m for m in ("gp", "mlp", "lstm") if m in models])
 
 

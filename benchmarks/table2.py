@@ -5,7 +5,8 @@ For each object, Γ trains on its *train* role (episode-wise split, seed S), sto
 *test* role of every other object (transfer: train on one object, test on each other one).
 Position per axis (Euclidean/√2, the paper's convention) / orientation, paper's figures beside
 ours. Note the sessions differ by object (motor offsets, DATA README), and the features are fed
-raw, so transfer also measures the session shift. Resumable like table1.py.
+raw, so transfer also measures the session shift. Resumable like table1.py; ``--jobs N`` /
+``--scheduler ADDRESS`` as there.
 
     nice python benchmarks/table2.py --seeds 0 --out /work/models/table2.json
 """
@@ -21,10 +22,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from table1 import (  # noqa: E402
     add_budget_args,
-    fit_and_score,
-    load_object,
     load_results,
-    save_results,
+    run_entries,
     summarise,
 )
 
@@ -99,8 +98,6 @@ def main() -> None:
     args = ap.parse_args()
     import torch
 
-    from hapticpose.data import SplitConfig, split_episodes
-
     torch.set_num_threads(args.threads)
     out = Path(args.out)
     results = load_results(out)
@@ -111,26 +108,24 @@ def main() -> None:
           f"cap={args.epochs or 'backend default'}, torch threads={args.threads}; seeds "
           f"{args.seeds}. Features fed raw (no per-session calibration).", flush=True)
     if not args.print_only:
-        data = {o: load_object(o) for o in objects}
+        keys, tasks = [], []
         for seed in [int(s) for s in args.seeds.split(",")]:
-            tests = {o: split_episodes(eps, SplitConfig(by="episode", seed=seed))["test"]
-                     for o, eps in data.items()}
             for m in models:        # backend outermost: a cut-short run has whole rows
                 for number in [int(s) for s in args.sets.split(",")]:
                     for obj in objects:
                         key = f"{obj}/{number}/{m}/{seed}"
-                        if key in results:
-                            continue
-                        others = {o: t for o, t in tests.items() if o != obj}
-                        results[key] = fit_and_score(data[obj], number, m, seed, others,
-                                                     members=args.members, epochs=args.epochs)
-                        results[key]["settings"] = {"members": args.members,
-                                                    "epochs": args.epochs}
-                        r = results[key]
-                        print(f"{key}: {r['position_rmse_per_axis_mm']:.2f} mm per axis, "
-                              f"{r['orientation_rmse_deg']:.2f}°, fit {r['fit_s']:.0f} s",
-                              flush=True)
-                        save_results(out, results)
+                        if key not in results:
+                            keys.append(key)
+                            tasks.append({"object": obj, "number": number, "backend": m,
+                                          "seed": seed, "members": args.members,
+                                          "epochs": args.epochs,
+                                          "transfer": [o for o in objects if o != obj]})
+
+        def show(key: str, r: dict) -> None:
+            print(f"{key}: {r['position_rmse_per_axis_mm']:.2f} mm per axis, "
+                  f"{r['orientation_rmse_deg']:.2f}°, fit {r['fit_s']:.0f} s", flush=True)
+
+        run_entries(keys, tasks, args, results, out, show)
     print_tables(results, [m for m in ("gp", "mlp", "lstm") if m in models], objects)
 
 

@@ -30,6 +30,8 @@ from hapticpose.errors import HapticposeError
 #: Environment variables that cap OpenMP/BLAS threads in a worker before those libraries load.
 THREAD_ENV = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS",
               "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS")
+#: How long to wait for the Dask scheduler to answer (s).
+CONNECT_TIMEOUT_S = 20.0
 
 
 class ParallelError(HapticposeError):
@@ -398,7 +400,7 @@ def connect(address: str | None) -> Any:
         raise ParallelError(f"--scheduler needs the 'distributed' package ({exc}); install the "
                             f"project's dependencies as in the README") from None
     try:
-        return Client(address, timeout="20s", set_as_default=True)
+        return Client(address, timeout=f"{CONNECT_TIMEOUT_S}s", set_as_default=True)
     except (OSError, TimeoutError, ValueError) as exc:
         raise ParallelError(f"cannot reach the Dask scheduler at {address}: "
                             f"{error_line(exc)}") from None
