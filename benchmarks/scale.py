@@ -134,8 +134,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--models", default="/work/models/cyl30_f7")
     ap.add_argument("--data", default=str(DEFAULT_DATA_DIR / "rollout_plans" / "cyl30"))
-    ap.add_argument("--evaluate-estimators", default="observation,ukf,pf")
-    ap.add_argument("--estimate-estimator", default="ukf")
+    ap.add_argument("--evaluate-estimators", default="pf")
+    ap.add_argument("--estimate-estimator", default="smoother")
     ap.add_argument("--smooth-data", default=str(DEFAULT_DATA_DIR / "rollout_plans"))
     ap.add_argument("--smooth-limit", type=int, default=0,
                     help="smooth only the first N unique episodes (0: all)")
@@ -168,6 +168,13 @@ def main() -> None:
               f"{args.estimate_estimator}; one torch/BLAS thread per worker", flush=True)
         if "evaluate" not in skip:
             compare("evaluate", ev, "--json", ".json", same_eval)
+            res = json.loads((work / "evaluate1.json").read_text())
+            for name, m in res["results"].items():
+                print(f"           {name}: {m['position_rmse_mm']:.2f} mm "
+                      f"({m['position_rmse_per_axis_mm']:.2f} per axis), "
+                      f"{m['orientation_rmse_deg']:.2f}°, NEES {m['nees']:.2f}, coverage95 "
+                      f"{m['coverage95']:.3f} on {res['episodes']} episodes, {res['rows']} rows",
+                      flush=True)
         if "estimate" not in skip:
             compare("estimate", es, "--out", ".npz", same_npz)
         if "cluster" not in skip:
