@@ -268,8 +268,14 @@ def _in_order(results: Iterator[tuple[int, bool, Any]], names: Sequence[str], sk
             elif skip_bad:
                 failures.append(Failure(nxt, names[nxt], value))
             else:
-                raise TaskError(f"{names[nxt]}: {value}")
+                raise TaskError(task_error_line(names[nxt], value))
             nxt += 1
+
+
+def task_error_line(name: str, error: str) -> str:
+    """``"<name>: <error>"``, or the error alone when it already starts with the task's file."""
+    file = name.split(" (", 1)[0]
+    return error if error.startswith(f"{file}:") else f"{name}: {error}"
 
 
 def _run_sequential(fn: Callable[[Any], Any], tasks: Sequence[Any], threads: int

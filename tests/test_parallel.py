@@ -284,3 +284,22 @@ def test_a_killed_cluster_worker_has_its_task_rerun(trained, cluster, tmp_path):
         client.close()
     assert killed, "no worker was busy to kill"
     _assert_same_arrays(_npz(tmp_path / "seq.npz"), _npz(tmp_path / "dask.npz"))
+
+
+def test_smooth_stops_on_a_failing_episode_or_skips_it(trained, tmp_path, capsys):
+    from dataclasses import replace
+
+    _, models = trained
+    eps = synthetic_episodes(n=3, rows=30, seed=9)
+    eps[1] = replace(eps[1], pose=None, content_hash="")  # --glance needs a pose
+    EpisodeStore(tmp_path / "eps").write(eps)
+    bad = EpisodeStore(tmp_path / "eps").files()[1]
+    cmd = ["smooth", str(tmp_path / "eps"), "--models", str(models), "--glance"]
+    assert main(cmd + ["--out", str(tmp_path / "a")]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(bad) in err[0] and "true pose" in err[0]
+    assert not (tmp_path / "a").exists()
+    assert main(cmd + ["--out", str(tmp_path / "b"), "--skip-bad"]) == 1
+    err = capsys.readouterr().err
+    assert f"skipped {bad}" in err and "smoothed 2 episodes" in err
+    assert len(list((tmp_path / "b").rglob("*.smoothed.npz"))) == 2

@@ -7,6 +7,7 @@ from pathlib import Path
 
 from hapticpose._cli.common import CliError, stderr_console, write_json
 from hapticpose._cli.parallel_args import add_parallel_arguments, parallel_config
+from hapticpose.parallel import task_error_line
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -63,11 +64,12 @@ def _smooth_many(a: argparse.Namespace) -> int:
                                             glance=a.glance, parallel=parallel_config(a)))
     err = stderr_console()
     for s in summary["skipped"]:
-        err.print(f"skipped {s['episode']}: {s['error']}", highlight=False, markup=False)
+        err.print(f"skipped {task_error_line(s['episode'], s['error'])}", highlight=False,
+                  markup=False, soft_wrap=True)
     err.print(f"smoothed {summary['episodes']} episodes, {summary['rows']} rows in "
               f"{summary['wall_s']:.1f} s → {summary['out']}"
               + (f" ({summary['bad_files']} bad files)" if summary["bad_files"] else ""),
               highlight=False)
     if a.json:
         write_json(summary, a.json)
-    return 1 if summary["bad_files"] else 0
+    return 1 if summary["bad_files"] or summary["skipped"] else 0

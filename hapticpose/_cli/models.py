@@ -6,6 +6,7 @@ import argparse
 
 from hapticpose._cli.common import stderr_console, stdout_console, write_json
 from hapticpose._cli.parallel_args import add_parallel_arguments, parallel_config
+from hapticpose.parallel import task_error_line
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -90,10 +91,11 @@ def _estimate(a: argparse.Namespace) -> int:
                                    parallel=parallel_config(a)))
     err = stderr_console()
     for s in info.get("skipped", []):
-        err.print(f"skipped {s['episode']}: {s['error']}", highlight=False, markup=False)
+        err.print(f"skipped {task_error_line(s['episode'], s['error'])}", highlight=False,
+                  markup=False, soft_wrap=True)
     err.print(f"{info['episodes']} episodes, {info['rows']} rows → {info['out']}",
               highlight=False)
-    return 1 if info["bad_files"] else 0
+    return 1 if info["bad_files"] or info.get("skipped") else 0
 
 
 def _evaluate(a: argparse.Namespace) -> int:
@@ -105,12 +107,12 @@ def _evaluate(a: argparse.Namespace) -> int:
                                   plot_every=a.plot_every, max_plots=a.plot_episodes,
                                   parallel=parallel_config(a)))
     for s in res.get("skipped", []):
-        stderr_console().print(f"skipped {s['episode']}: {s['error']}", highlight=False,
-                               markup=False)
+        stderr_console().print(f"skipped {task_error_line(s['episode'], s['error'])}",
+                               highlight=False, markup=False, soft_wrap=True)
     print_evaluation_table(res)
     if a.json:
         write_json(res, a.json)
-    return 0
+    return 1 if res.get("skipped") else 0
 
 
 def print_evaluation_table(res: dict) -> None:
