@@ -15,10 +15,11 @@ PACKAGE = Path(__file__).resolve().parents[1] / "hapticpose"
 #: provenance.py are leaves every floor may use).
 ALLOWED = {
     "data": {"data", "errors", "provenance"},
-    "factors": {"factors", "errors", "provenance"},
-    "estimation": {"estimation", "data", "factors", "errors", "provenance"},
-    "drivers": {"drivers", "data", "errors", "provenance"},
-    "control": {"control", "estimation", "drivers", "data", "factors", "errors", "provenance"},
+    "factors": {"factors", "errors", "provenance", "parallel"},
+    "estimation": {"estimation", "data", "factors", "errors", "provenance", "parallel"},
+    "drivers": {"drivers", "data", "errors", "provenance", "parallel"},
+    "control": {"control", "estimation", "drivers", "data", "factors", "errors", "provenance",
+                "parallel"},
 }
 #: Vendor SDKs and the only subpackage folders allowed to import each.
 SDK_HOMES = {
@@ -31,6 +32,9 @@ SDK_HOMES = {
     "rosbags": ("data/mcap_bag.py",),
     "rerun": ("viz/rerun_view.py",),
     "gymnasium": ("gym.py",),
+    "dask": ("parallel.py",),
+    "distributed": ("parallel.py",),
+    "joblib": ("parallel.py",),
 }
 #: Top-level modules that join the floors for users (they may import any floor); no floor, and
 #: no other top-level module but the CLI, may import them.
@@ -92,7 +96,7 @@ def test_nothing_unpickles(path):
     text = path.read_text()
     assert "allow_pickle=True" not in text, rel
     if rel != "data/published.py":
-        for pattern in ("pickle.load(", "pickle.loads(", "torch.load(", "joblib"):
+        for pattern in ("pickle.load(", "pickle.loads(", "torch.load(", "joblib.load("):
             assert pattern not in text, f"{rel} uses {pattern}"
 
 

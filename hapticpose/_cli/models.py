@@ -19,6 +19,8 @@ from hapticpose._cli.live import (
     open_view,
     trajectory_logger,
 )
+from hapticpose._cli.parallel_args import add_parallel_arguments, parallel_config
+from hapticpose.parallel import task_error_line
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -68,6 +70,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, metavar="FILE.npz")
     p.add_argument("--skip-bad", action="store_true", help=SKIP_BAD_HELP)
     add_rerun_args(p)
+    add_parallel_arguments(p)
     p.set_defaults(func=_estimate)
 
     p = _models_and_data(sub.add_parser("evaluate",
@@ -83,6 +86,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="plot the first N episodes per estimator (0: every episode; default 6)")
     p.add_argument("--skip-bad", action="store_true", help=SKIP_BAD_HELP)
     add_rerun_args(p)
+    add_parallel_arguments(p)
     p.set_defaults(func=_evaluate)
 
 
@@ -150,14 +154,18 @@ def _estimate(a: argparse.Namespace) -> int:
     info = estimate(EstimateConfig(models=a.models, data=a.data, estimator=a.estimator,
                                    glance=a.glance, seed=a.seed, out=a.out,
                                    skip_bad=a.skip_bad,
-                                   observe=tap.attach if tap else None))
+                                   observe=tap.attach if tap else None,
+                                   parallel=parallel_config(a)))
     _print_skipped_report(info.get("skipped", []))
+    for s in info.get("skipped_episodes", []):
+        stderr_console().print(f"skipped {task_error_line(s['episode'], s['error'])}",
+                               highlight=False, markup=False, soft_wrap=True)
     if view is not None:
         with view:
             log_estimate_file(view, a.out, tap, a.estimator)
     stderr_console().print(f"{info['episodes']} episodes, {info['rows']} rows → {info['out']}",
                            highlight=False)
-    return 0
+    return 1 if info["bad_files"] or info.get("skipped_episodes") else 0
 
 
 def _print_skipped_report(skipped: list[dict]) -> None:
@@ -181,14 +189,18 @@ def _evaluate(a: argparse.Namespace) -> int:
                                   plot_every=a.plot_every, max_plots=a.plot_episodes,
                                   skip_bad=a.skip_bad,
                                   observe=tap.attach if tap else None,
-                                  on_result=trajectory_logger(view, tap) if view else None))
+                                  on_result=trajectory_logger(view, tap) if view else None,
+                                  parallel=parallel_config(a)))
     _print_skipped_report(res.get("skipped", []))
+    for s in res.get("skipped_episodes", []):
+        stderr_console().print(f"skipped {task_error_line(s['episode'], s['error'])}",
+                               highlight=False, markup=False, soft_wrap=True)
     if view is not None:
         view.close()
     print_evaluation_table(res)
     if a.json == "-":  # a file was written by evaluate itself, before the plots
         write_json(res, a.json)
-    return 0
+    return 1 if res.get("skipped") else 0
 
 
 def print_evaluation_table(res: dict) -> None:
