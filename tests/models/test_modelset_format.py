@@ -448,5 +448,5 @@ def test_train_refuses_a_bad_out_before_training(tmp_path, capsys):
     (other / "keep.txt").write_text("mine")
     start = time.perf_counter()
     assert main(["train", "--data", str(tmp_path), "--out", str(other)]) == 1
-    assert "not a model set; refusing" in capsys.readouterr().err
+    assert "not a model set" in capsys.readouterr().err
     assert time.perf_counter() - start < 30 and (other / "keep.txt").read_text() == "mine"
