@@ -165,7 +165,7 @@ def _estimate(a: argparse.Namespace) -> int:
             log_estimate_file(view, a.out, tap, a.estimator)
     stderr_console().print(f"{info['episodes']} episodes, {info['rows']} rows → {info['out']}",
                            highlight=False)
-    return 1 if info["bad_files"] or info.get("skipped_episodes") else 0
+    return 1 if info.get("skipped_episodes") else 0
 
 
 def _print_skipped_report(skipped: list[dict]) -> None:
@@ -200,7 +200,7 @@ def _evaluate(a: argparse.Namespace) -> int:
     print_evaluation_table(res)
     if a.json == "-":  # a file was written by evaluate itself, before the plots
         write_json(res, a.json)
-    return 1 if res.get("skipped") else 0
+    return 1 if res.get("skipped_episodes") else 0
 
 
 def print_evaluation_table(res: dict) -> None:
