@@ -6,6 +6,7 @@ Generic over `hapticpose.estimation.registry`: an estimator is built with
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -185,14 +186,18 @@ def _task_episode(task: EpisodeTask) -> Episode:
     return ep
 
 
-def estimate_episode(task: EpisodeTask) -> Trajectory:
+def estimate_episode(task: EpisodeTask,
+                     observe: Callable[[str, Any], None] | None = None) -> Trajectory:
     """Run one `EpisodeTask` (in a worker or in this process); the estimator is built fresh.
 
-    ``ms_per_step`` is the episode's wall time per row.
+    ``ms_per_step`` is the episode's wall time per row; ``observe(name, estimator)`` is called
+    once it is built (in-process runs only: a live view's taps).
     """
     models = _cached_models(task.models)
     ep = _task_episode(task)
     est = build_estimator(task.estimator, models, episode_rng(task.seed, ep.content_hash))
+    if observe is not None:
+        observe(task.estimator, est)
     return run_estimator(est, [ep], task.glance, task.estimator)[0]
 
 
@@ -202,7 +207,8 @@ def _episode_name(ep: Episode) -> str:
 
 def estimate_all(models_dir: str, names: Sequence[str], episodes: Sequence[Episode],
                  glance: bool, seed: int, parallel: ParallelConfig,
-                 models: ModelSet | None = None
+                 models: ModelSet | None = None,
+                 observe: Callable[[str, Any], None] | None = None
                  ) -> tuple[dict[str, list[Trajectory | None]], list[Failure]]:
     """Every estimator of ``names`` on every episode, through `hapticpose.parallel`.
 
@@ -217,6 +223,8 @@ def estimate_all(models_dir: str, names: Sequence[str], episodes: Sequence[Episo
         seed: the run's seed.
         parallel: backend and options.
         models: the set already loaded here (reused by the sequential loop).
+        observe: called with (name, estimator) for each estimator built — only when the
+            episodes run in this process (``--jobs 1``): a live view's particle taps.
 
     Returns:
         ``({name: trajectories in episode order, None where skipped}, failures)``; a failure's
@@ -238,7 +246,9 @@ def estimate_all(models_dir: str, names: Sequence[str], episodes: Sequence[Episo
              for name in names for ep in episodes]
     labels = [f"{_episode_name(ep)} ({name})" for name in names for ep in episodes]
     label = f"estimating ({', '.join(names)})"
-    outcome = run_tasks(estimate_episode, tasks, labels, parallel, label=label,
+    task_fn = (functools.partial(estimate_episode, observe=observe)
+               if local and observe is not None else estimate_episode)
+    outcome = run_tasks(task_fn, tasks, labels, parallel, label=label,
                         paths=[models_dir] + sorted({t.source for t in tasks}))
     n = len(episodes)
     out = {name: outcome.values[k * n:(k + 1) * n] for k, name in enumerate(names)}
@@ -267,7 +277,7 @@ def estimate(cfg: EstimateConfig) -> dict[str, Any]:
     if not episodes:
         raise EvaluationError(f"no episodes below {', '.join(cfg.data)}")
     per_name, failures = estimate_all(cfg.models, [cfg.estimator], episodes, cfg.glance,
-                                      cfg.seed, cfg.parallel, models)
+                                      cfg.seed, cfg.parallel, models, observe=cfg.observe)
     failed = {f.index for f in failures}
     episodes = [ep for i, ep in enumerate(episodes) if i not in failed]
     if not episodes:
@@ -352,7 +362,7 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
 
     parallel = replace(cfg.parallel, progress=cfg.progress)
     per_name, failures = estimate_all(cfg.models, cfg.estimators, episodes, cfg.glance,
-                                      cfg.seed, parallel, models)
+                                      cfg.seed, parallel, models, observe=cfg.observe)
     # an episode one estimator failed on is dropped for all, so the scores stay comparable
     failed = {f.index for f in failures}
     if len(failed) == len(episodes):
