@@ -28,8 +28,8 @@ def collect(out: Path, args: argparse.Namespace, jobs: int) -> float:
 
 def same_episodes(a: Path, b: Path) -> bool:
     """Whether two stores hold the same episode files with equal arrays."""
-    fa, fb = sorted(a.glob("*.npz")), sorted(b.glob("*.npz"))
-    if [f.name for f in fa] != [f.name for f in fb] or not fa:
+    fa, fb = sorted(a.rglob("*.npz")), sorted(b.rglob("*.npz"))
+    if [f.relative_to(a) for f in fa] != [f.relative_to(b) for f in fb] or not fa:
         return False
     for x, y in zip(fa, fb, strict=True):
         with np.load(x, allow_pickle=False) as za, np.load(y, allow_pickle=False) as zb:
