@@ -1,4 +1,4 @@
-"""``hapticpose export EST.npz --format tum|mcap --out DIR`` (DESIGN §8)."""
+"""``hapticpose export EST.npz --format tum|mcap --out DIR`` (docs/interop.md)."""
 
 from __future__ import annotations
 

@@ -16,6 +16,7 @@ from hapticpose.data.errors import DatasetError
 from hapticpose.data.published import PICKLE_SUFFIXES, read_published_file
 from hapticpose.data.store import EPISODE_SUFFIX, EpisodeStore, read_episode_file
 
+#: Where the tests look for the published dataset, beside the checkout (docs/formats.md).
 DEFAULT_DATA_DIR = Path(__file__).resolve().parents[2].parent / "shared" / "data" / \
     "haptic_pose_estimation"
 
@@ -37,6 +38,19 @@ class LoadResult:
     errors: list[DatasetError] = field(default_factory=list)
     files_per_object: Counter = field(default_factory=Counter)
     duplicates_per_object: Counter = field(default_factory=Counter)
+    _seen: set[str] = field(default_factory=set, repr=False)
+
+    def add(self, ep: Episode, keep: bool = True) -> None:
+        """Count one read episode; keep it unless its content was seen before (or ``keep`` is
+        False, e.g. another object than asked for)."""
+        self.files_per_object[ep.object] += 1
+        if ep.content_hash in self._seen:
+            self.duplicates_skipped += 1
+            self.duplicates_per_object[ep.object] += 1
+            return
+        self._seen.add(ep.content_hash)
+        if keep:
+            self.episodes.append(ep)
 
     def by_object(self) -> dict[str, list[Episode]]:
         """Episodes grouped by object name."""
@@ -123,21 +137,13 @@ def load_episodes(paths: str | Path | Sequence[str | Path], *, skip_bad: bool = 
         paths = [paths]
     files = find_episode_files(paths)
     result = LoadResult(files=len(files))
-    seen: set[str] = set()
     for path in _progress(files, progress, "loading episodes"):
         try:
             ep = read_any_episode(path)
         except DatasetError as exc:
             result.errors.append(exc)
             continue
-        result.files_per_object[ep.object] += 1
-        if ep.content_hash in seen:
-            result.duplicates_skipped += 1
-            result.duplicates_per_object[ep.object] += 1
-            continue
-        seen.add(ep.content_hash)
-        if objects is None or ep.object in objects:
-            result.episodes.append(ep)
+        result.add(ep, keep=objects is None or ep.object in objects)
     if result.errors and not skip_bad:
         raise BadFilesError(result.errors)
     return result

@@ -431,7 +431,6 @@ def load_bag_episodes(paths: list[str | Path], topics: TopicMap | None = None, *
             raise DatasetError(f"no *{MCAP_SUFFIX} files here", path=str(Path(raw).absolute()))
         files.extend(found)
     result = LoadResult(files=len(files))
-    seen: set[str] = set()
     for f in dict.fromkeys(files):
         try:
             ep = read_episode_mcap(f, topics).episode
@@ -440,11 +439,5 @@ def load_bag_episodes(paths: list[str | Path], topics: TopicMap | None = None, *
                 raise
             result.errors.append(exc)
             continue
-        result.files_per_object[ep.object] += 1
-        if ep.content_hash in seen:
-            result.duplicates_skipped += 1
-            result.duplicates_per_object[ep.object] += 1
-            continue
-        seen.add(ep.content_hash)
-        result.episodes.append(ep)
+        result.add(ep)
     return result

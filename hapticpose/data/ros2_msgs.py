@@ -71,7 +71,7 @@ DEFINITIONS: dict[str, str] = {
     HAPTIC_SAMPLE: _concat(HAPTIC_SAMPLE_DEFINITION, _HEADER_DEPS),
 }
 
-#: Topic → ROS 2 type, as the exporter and the recorder write them (DESIGN §8).
+#: Topic → ROS 2 type, as the exporter and the recorder write them (docs/interop.md).
 TOPICS: dict[str, str] = {
     "/hapticpose/estimate": POSE_WITH_COVARIANCE_STAMPED,
     "/hapticpose/truth": POSE_STAMPED,
