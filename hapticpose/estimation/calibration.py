@@ -216,7 +216,8 @@ def kalman_rows(arrays: StackedArrays, params: np.ndarray, *, smooth: bool
         smooth: the RTS smoother's marginals instead of the filter's.
 
     Returns:
-        ``(mean (P, R, T), var (P, R, T), innovation² / S (P, R, T), NaN where no update)``.
+        ``(mean (P, R, T), var (P, R, T), innovation² / S (P, R, T) — NaN where no update,
+        innovation log-likelihood summed per row (P, R))``.
     """
     params = np.asarray(params, dtype=np.float64)
     P = params.shape[0]
@@ -298,8 +299,8 @@ def kalman_rows(arrays: StackedArrays, params: np.ndarray, *, smooth: bool
             sc = fc + _sandwich(G, sc - pc)
             mean[t], var[t] = sx[0], sc[0]
     shape = (P, R_, T)
-    kalman_rows.innovation_log_likelihood = innov_ll.reshape(P, R_)   # the last call's (P, R)
-    return (mean.T.reshape(shape), np.maximum(var.T, 1e-300).reshape(shape), nis.reshape(shape))
+    return (mean.T.reshape(shape), np.maximum(var.T, 1e-300).reshape(shape), nis.reshape(shape),
+            innov_ll.reshape(P, R_))
 
 
 def _times_sym_inverse(M: tuple, S: np.ndarray) -> list[list[np.ndarray]]:
@@ -363,7 +364,7 @@ def episode_steps(arrays: StackedArrays) -> np.ndarray:
 
 def episode_nees(arrays: StackedArrays, params: np.ndarray, smooth: bool) -> np.ndarray:
     """(3, E) mean normalised squared error per axis and episode (NaN: episode absent)."""
-    mean, var, _ = kalman_rows(arrays, params[None], smooth=smooth)
+    mean, var, _, _ = kalman_rows(arrays, params[None], smooth=smooth)
     err = mean[0] - arrays.truth
     theta = arrays.axis == 2
     err[theta] = wrap_angle(err[theta])
@@ -449,11 +450,10 @@ def search(arrays: StackedArrays, *, smooth: bool, start: np.ndarray, cfg: Calib
     steps = np.array([arrays.valid[arrays.axis == a].sum() for a in range(3)])
 
     def objective(u: np.ndarray) -> np.ndarray:                # (P, 3, 5) → (P, 3)
-        mean, var, _ = kalman_rows(arrays, _decode(u), smooth=smooth)
+        mean, var, _, innovation_ll = kalman_rows(arrays, _decode(u), smooth=smooth)
         f = row_log_likelihood(arrays, mean, var)
         if cfg.innovation_weight:
-            f = f + cfg.innovation_weight * axis_sums(arrays,
-                                                      kalman_rows.innovation_log_likelihood)
+            f = f + cfg.innovation_weight * axis_sums(arrays, innovation_ll)
         return np.where(np.isfinite(f), f, -np.inf)
 
     best_u = mu.copy()
@@ -574,7 +574,7 @@ def fit_calibration(models: Any, episodes: Sequence[Episode], *,
         if smooth:
             result["estimators"]["smoother"] = {"fusion": fusion.to_dict()}
         else:
-            _, _, nis = kalman_rows(arrays, params[None], smooth=False)
+            _, _, nis, _ = kalman_rows(arrays, params[None], smooth=False)
             nu = student_nu_mle(nis[0][arrays.valid])
             for name in CAUSAL_ESTIMATORS:
                 result["estimators"][name] = {"fusion": fusion.to_dict()}

@@ -148,6 +148,12 @@ class UncalibratedWarning(UserWarning):
     """A model set without a fitted calibration: the estimators use structural defaults."""
 
 
+def calibration_entry(models: EstimationModels, estimator: str) -> dict[str, Any] | None:
+    """The model set's calibration entry for ``estimator`` (None: the set has none)."""
+    calibration = getattr(models, "calibration", None) or {}
+    return calibration.get("estimators", {}).get(estimator)
+
+
 def fusion_config_for(models: EstimationModels, estimator: str) -> FusionConfig:
     """The fusion parameters a model set's calibration holds for ``estimator``.
 
@@ -161,8 +167,7 @@ def fusion_config_for(models: EstimationModels, estimator: str) -> FusionConfig:
     """
     import warnings
 
-    calibration = getattr(models, "calibration", None) or {}
-    entry = calibration.get("estimators", {}).get(estimator)
+    entry = calibration_entry(models, estimator)
     if entry is None:
         warnings.warn(f"this model set has no calibration for the {estimator!r} estimator: "
                       f"using uncalibrated defaults (run `hapticpose calibrate`)",

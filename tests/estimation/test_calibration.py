@@ -58,7 +58,7 @@ def test_surrogate_equals_independent_kalman_and_rts(constant_fraction):
     syn.constant_fraction = rc
     xf, Pf, xs, Ps = kalman_rts(syn)
     for smooth, (ref_mean, ref_cov) in ((False, (xf, Pf)), (True, (xs, Ps))):
-        mean, var, _ = kalman_rows(arrays, params, smooth=smooth)
+        mean, var, _, _ = kalman_rows(arrays, params, smooth=smooth)
         for axis in range(3):
             # the 1e8 diffuse prior of s_0 costs a few digits at the first step
             np.testing.assert_allclose(mean[0, axis], ref_mean[:, axis], rtol=1e-6, atol=1e-6)
@@ -80,7 +80,7 @@ def test_surrogate_equals_gtsam_smoother_and_fixed_lag():
                                          for n in ("smoother", "fixed-lag")}}
     for name, smooth in (("smoother", True), ("fixed-lag", False)):
         traj = make_estimator(name, models, robust_kernel="none").estimate(ep)
-        mean, var, _ = kalman_rows(arrays, p[None], smooth=smooth)
+        mean, var, _, _ = kalman_rows(arrays, p[None], smooth=smooth)
         for axis in range(3):
             got = np.unwrap(traj.mean[:, 2]) if axis == 2 else traj.mean[:, axis]
             np.testing.assert_allclose(mean[0, axis], got, rtol=1e-5, atol=1e-4)
@@ -89,7 +89,7 @@ def test_surrogate_equals_gtsam_smoother_and_fixed_lag():
 
 def _heldout_loglik(models, eps, params, smooth):
     arrays = stacked_arrays(models, eps, (False,), FusionConfig().glance_sigma)
-    mean, var, _ = kalman_rows(arrays, params[None], smooth=smooth)
+    mean, var, _, _ = kalman_rows(arrays, params[None], smooth=smooth)
     return float(row_log_likelihood(arrays, mean, var).sum() / arrays.valid.sum() * 3)
 
 

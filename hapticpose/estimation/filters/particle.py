@@ -21,6 +21,7 @@ from hapticpose.estimation.filters import pf_core
 from hapticpose.estimation.fusion import (
     EstimatorConfigError,
     FusionConfig,
+    calibration_entry,
     fusion_config_for,
     check_glance,
 )
@@ -300,9 +301,7 @@ class ParticleFilter(FusedFilter):
         """
         fusion = FusionConfig.from_options(fusion_config_for(models, "pf"), **options)
         if student_nu == "calibrated":
-            entry = ((getattr(models, "calibration", None) or {}).get("estimators", {})
-                     .get("pf", {}))
-            student_nu = entry.get("student_nu", 30.0) if entry else 30.0
+            student_nu = (calibration_entry(models, "pf") or {}).get("student_nu", 30.0)
         cfg = ParticleFilterConfig(fusion=fusion,
                                    n_particles=int(n_particles), student_nu=student_nu)
         return cls(models, cfg, np.random.default_rng(seed))
