@@ -11,6 +11,10 @@ task runs with ``threads`` torch/BLAS threads (one by default: two threads on a 
 far slower than one, and the same thread count keeps the float results identical). Objects a
 worker builds once (a model set) go through `process_cache`.
 
+Local workers are forked from a fork server that imports the task's modules once (torch, GTSAM,
+the model code: seconds per process). `prestart` starts it when a command begins, so those
+imports run beside the command's own loading of its inputs instead of after it.
+
 joblib, distributed and threadpoolctl are imported lazily: ``import hapticpose`` stays light.
 """
 
@@ -204,6 +208,49 @@ def _sequential_threads(threads: int) -> Iterator[None]:
 
 
 # ----------------------------------------------------------------------------- the engine
+def prestart(cfg: ParallelConfig, preload: Sequence[str] = ()) -> None:
+    """Start the local workers' fork server now, importing the modules ``preload`` in it.
+
+    A command calls this before loading its inputs; the workers are then forked ready (modules
+    imported, threads capped) when the tasks start. Nothing happens for the sequential and Dask
+    backends, or where the platform has no fork server.
+
+    Args:
+        cfg: the run's options (``jobs``, ``threads``).
+        preload: importable module names the tasks need (e.g. the task function's module).
+    """
+    if cfg.backend == "loky":
+        _start_fork_server(cfg.threads, preload)
+
+
+def _start_fork_server(threads: int, preload: Sequence[str]) -> bool:
+    """Make loky fork its workers from a fork server importing ``preload``; False if unavailable.
+
+    The server keeps the modules and the environment it started with: the first call decides.
+    """
+    import multiprocessing
+    from multiprocessing import forkserver
+
+    if "forkserver" not in multiprocessing.get_all_start_methods():
+        return False
+    from joblib.externals.loky.backend.context import set_start_method
+
+    modules = sorted({"joblib.externals.loky.process_executor", *preload})
+    multiprocessing.set_forkserver_preload(modules)
+    set_start_method("forkserver", force=True)
+    before = {var: os.environ.get(var) for var in THREAD_ENV}
+    os.environ.update({var: str(threads) for var in THREAD_ENV})  # read once, at the server's start
+    try:
+        forkserver.ensure_running()
+    finally:
+        for var, value in before.items():
+            if value is None:
+                os.environ.pop(var, None)
+            else:
+                os.environ[var] = value
+    return True
+
+
 def imap(fn: Callable[[Any], Any], tasks: Sequence[Any], names: Sequence[str],
          cfg: ParallelConfig, *, label: str = "tasks", paths: Sequence[str] = (),
          failures: list[Failure] | None = None) -> Iterator[tuple[int, Any]]:
@@ -299,6 +346,8 @@ def _run_loky(fn: Callable[[Any], Any], tasks: Sequence[Any], names: Sequence[st
     from joblib import Parallel, delayed
     from joblib.externals.loky.process_executor import TerminatedWorkerError
 
+    module = getattr(fn, "__module__", None)
+    _start_fork_server(cfg.threads, [module] if module and module != "__main__" else [])
     with tempfile.TemporaryDirectory(prefix="hapticpose-jobs-") as markers, \
             _DeathWatch(Path(markers)) as watch:
         par = Parallel(n_jobs=cfg.jobs, backend="loky", return_as="generator_unordered",

@@ -138,6 +138,38 @@ def test_a_dead_local_worker_is_one_line_naming_the_episode():
     assert "ep2.npz" not in msg and "ep4.npz" not in msg
 
 
+_PRESTART_SCRIPT = """
+import json, os, sys
+from hapticpose.parallel import ParallelConfig, prestart, run_tasks
+
+def probe(module):
+    return module in sys.modules, os.getppid()
+
+if __name__ == "__main__":
+    cfg = ParallelConfig(jobs=2, progress=False)
+    prestart(cfg, ["email.mime.text"])
+    out = run_tasks(probe, ["email.mime.text", "email.mime.text"], ["a", "b"], cfg)
+    print(json.dumps({"main": os.getpid(), "seen": out.values,
+                      "main_has_it": "email.mime.text" in sys.modules}))
+"""
+
+
+def test_prestarted_workers_are_forked_with_the_modules_already_imported(tmp_path):
+    import subprocess
+    import sys
+
+    script = tmp_path / "prestart_probe.py"
+    script.write_text(_PRESTART_SCRIPT)
+    env = dict(os.environ, PYTHONPATH=os.getcwd())
+    res = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                         timeout=300, env=env, cwd=os.getcwd())
+    assert res.returncode == 0, res.stderr[-2000:]
+    got = json.loads(res.stdout.strip().splitlines()[-1])
+    assert not got["main_has_it"]  # imported in the fork server only, not in this process
+    for imported, parent in got["seen"]:
+        assert imported and parent != got["main"]  # forked by the server, module ready
+
+
 def test_missing_paths_are_refused_before_any_task(tmp_path):
     with pytest.raises(ParallelError, match="no such file"):
         run_tasks(_pid, [1], ["a"], ParallelConfig(), paths=[str(tmp_path / "nope")])

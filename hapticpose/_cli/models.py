@@ -19,7 +19,12 @@ from hapticpose._cli.live import (
     open_view,
     trajectory_logger,
 )
-from hapticpose._cli.parallel_args import add_parallel_arguments, parallel_config
+from hapticpose._cli.parallel_args import (
+    add_parallel_arguments,
+    estimator_modules,
+    parallel_config,
+    start_workers,
+)
 from hapticpose.parallel import task_error_line
 
 
@@ -147,6 +152,7 @@ def _calibrate(a: argparse.Namespace) -> int:
 
 
 def _estimate(a: argparse.Namespace) -> int:
+    start_workers(a, ["hapticpose.estimation.evaluation", *estimator_modules([a.estimator])])
     from hapticpose.estimation.evaluation import EstimateConfig, estimate
 
     view = open_view(a, "estimate")
@@ -179,9 +185,10 @@ def _print_skipped_report(skipped: list[dict]) -> None:
 
 
 def _evaluate(a: argparse.Namespace) -> int:
+    names = [n.strip() for n in a.estimators.split(",") if n.strip()]
+    start_workers(a, ["hapticpose.estimation.evaluation", *estimator_modules(names)])
     from hapticpose.estimation.evaluation import EvaluateConfig, evaluate
 
-    names = [n.strip() for n in a.estimators.split(",") if n.strip()]
     view = open_view(a, "evaluate")
     tap = ParticleTap() if view is not None else None
     res = evaluate(EvaluateConfig(models=a.models, data=a.data, estimators=names,

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 
-from hapticpose.parallel import ParallelConfig
+from collections.abc import Sequence
+
+from hapticpose.parallel import ParallelConfig, prestart
 
 
 def add_parallel_arguments(p: argparse.ArgumentParser) -> None:
@@ -23,3 +25,18 @@ def parallel_config(a: argparse.Namespace, progress: bool = True) -> ParallelCon
     """The `ParallelConfig` of parsed options (``--skip-bad`` when the command has it)."""
     return ParallelConfig(jobs=a.jobs, scheduler=a.scheduler, threads=a.threads_per_job,
                           progress=progress, skip_bad=bool(getattr(a, "skip_bad", False)))
+
+
+def start_workers(a: argparse.Namespace, modules: Sequence[str]) -> None:
+    """With ``--jobs N``, start the local workers' fork server now, importing ``modules`` there.
+
+    Called before the command loads anything, so the workers' imports overlap its own.
+    """
+    prestart(parallel_config(a, progress=False), modules)
+
+
+def estimator_modules(names: Sequence[str]) -> list[str]:
+    """The modules implementing the registered estimators ``names`` (unknown names skipped)."""
+    from hapticpose.estimation.registry import ESTIMATORS
+
+    return [ESTIMATORS[n].partition(":")[0] for n in names if n in ESTIMATORS]

@@ -6,7 +6,7 @@ import argparse
 from dataclasses import dataclass
 
 from hapticpose._cli.common import SEED, CliError, stdout_console
-from hapticpose._cli.parallel_args import add_parallel_arguments, parallel_config
+from hapticpose._cli.parallel_args import add_parallel_arguments, parallel_config, start_workers
 from hapticpose.parallel import ParallelConfig
 
 
@@ -22,6 +22,12 @@ class SimCollectArgs:
     parallel: ParallelConfig | None = None
 
 
+def _collect(a: argparse.Namespace) -> int:
+    start_workers(a, ["hapticpose.drivers.sim.collect", "hapticpose.drivers.sim.sim_hand"])
+    return sim_collect(SimCollectArgs(a.object_name, a.episodes, a.out, a.seed, a.max_steps,
+                                      parallel_config(a)))
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the ``sim`` command group."""
     p = sub.add_parser("sim", help="MuJoCo simulation of the hand")
@@ -34,8 +40,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--max-steps", type=int, default=800, metavar="T",
                    help="end an episode 'ok' after T steps (default 800)")
     add_parallel_arguments(c)
-    c.set_defaults(func=lambda a: sim_collect(SimCollectArgs(
-        a.object_name, a.episodes, a.out, a.seed, a.max_steps, parallel_config(a))))
+    c.set_defaults(func=_collect)
     o = ssub.add_parser("objects", help="list the simulated objects")
     o.set_defaults(func=lambda a: sim_objects())
 
