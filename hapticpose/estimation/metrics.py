@@ -3,15 +3,15 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy.stats import chi2
+from scipy.special import chdtri  # scipy.special, not scipy.stats: seconds less to import
 
 from hapticpose.data.episode import wrap_angle
 
 #: 95% quantile of χ² with 3 degrees of freedom.
-CHI2_95_3DOF = float(chi2.ppf(0.95, 3))
+CHI2_95_3DOF = float(chdtri(3, 0.05))
 #: 95% quantiles of χ² with 2 (position) and 1 (orientation) degrees of freedom.
-CHI2_95_2DOF = float(chi2.ppf(0.95, 2))
-CHI2_95_1DOF = float(chi2.ppf(0.95, 1))
+CHI2_95_2DOF = float(chdtri(2, 0.05))
+CHI2_95_1DOF = float(chdtri(1, 0.05))
 
 
 def pose_error(estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
