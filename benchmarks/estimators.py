@@ -197,7 +197,7 @@ def accuracy(models_dir: str) -> dict[str, dict]:
 def main(argv: list[str] | None = None) -> None:
     """Run and print every benchmark."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--models", default="/work/models/cyl30_set7_lstm")
+    p.add_argument("--models", required=True, help="a trained model set directory")
     p.add_argument("--skip-accuracy", action="store_true")
     p.add_argument("--skip-models", action="store_true")
     a = p.parse_args(argv)

@@ -6,8 +6,8 @@ is identical to the 1-worker run (timings excepted). The cluster is started here
 ``dask scheduler`` + ``dask worker --nworkers N --nthreads 1`` on this machine and stopped at the
 end.
 
-    nice python benchmarks/scale.py                      # everything, shared cyl30 + all objects
-    python benchmarks/scale.py --skip-cluster --smooth-limit 100
+    nice python benchmarks/scale.py --models SET --rounds 3   # everything: shared cyl30, all objects
+    python benchmarks/scale.py --models SET --skip cluster --smooth-limit 100
 """
 
 from __future__ import annotations
@@ -132,14 +132,19 @@ class Cluster:
 def main() -> None:
     """Run the comparisons and print them."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--models", default="/work/models/cyl30_f7")
+    ap.add_argument("--models", required=True,
+                    help="a model set trained on the shared cyl30 (`hapticpose train`)")
     ap.add_argument("--data", default=str(DEFAULT_DATA_DIR / "rollout_plans" / "cyl30"))
-    ap.add_argument("--evaluate-estimators", default="pf")
+    ap.add_argument("--evaluate-estimators", default="pf,fixed-lag,smoother",
+                    help="as `evaluate --estimators` (default: its default)")
     ap.add_argument("--estimate-estimator", default="smoother")
     ap.add_argument("--smooth-data", default=str(DEFAULT_DATA_DIR / "rollout_plans"))
     ap.add_argument("--smooth-limit", type=int, default=0,
                     help="smooth only the first N unique episodes (0: all)")
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--rounds", type=int, default=1,
+                    help="1-worker and N-worker runs alternated this many times; medians "
+                         "printed (the machine's speed drifts over minutes)")
     ap.add_argument("--skip", default="", help="comma list of: evaluate,estimate,cluster,smooth")
     args = ap.parse_args()
     skip = set(filter(None, args.skip.split(",")))
@@ -153,13 +158,21 @@ def main() -> None:
         rows = []
 
         def compare(name: str, cmd: list[str], out_flag: str, suffix: str, same) -> dict:
-            t1 = run(cmd + [out_flag, str(work / f"{name}1{suffix}")], f"{name} --jobs 1")
-            tn = run(cmd + [out_flag, str(work / f"{name}{n}{suffix}"), "--jobs", str(n)],
-                     f"{name} --jobs {n}")
-            ok = same(work / f"{name}1{suffix}", work / f"{name}{n}{suffix}")
+            t1s, tns, ok = [], [], True
+            for r in range(args.rounds):
+                t1s.append(run(cmd + [out_flag, str(work / f"{name}1{suffix}")],
+                               f"{name} --jobs 1"))
+                tns.append(run(cmd + [out_flag, str(work / f"{name}{n}{suffix}"), "--jobs",
+                                      str(n)], f"{name} --jobs {n}"))
+                ok = ok and same(work / f"{name}1{suffix}", work / f"{name}{n}{suffix}")
+            t1, tn = float(np.median(t1s)), float(np.median(tns))
             row = {"what": name, "t1": t1, "tn": tn, "identical": ok}
+            rounds = (f" (median of {args.rounds} alternated rounds; per round "
+                      + ", ".join(f"{a / b:.2f}x" for a, b in zip(t1s, tns)) + ")"
+                      if args.rounds > 1 else "")
             print(f"{name:>9}: 1 worker {t1:7.1f} s, {n} workers {tn:7.1f} s, "
-                  f"speed-up {t1 / tn:4.2f}x, identical: {'yes' if ok else 'NO'}", flush=True)
+                  f"speed-up {t1 / tn:4.2f}x, identical: {'yes' if ok else 'NO'}{rounds}",
+                  flush=True)
             rows.append(row)
             return row
 
