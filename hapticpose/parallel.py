@@ -190,21 +190,29 @@ def _sequential_threads(threads: int) -> Iterator[None]:
 
     torch = sys.modules.get("torch")
     before = torch.get_num_threads() if torch is not None else None
-    env = {var: os.environ.get(var) for var in THREAD_ENV}
-    if torch is None:  # a task that imports torch starts its thread pool at this size
-        os.environ.update({var: str(threads) for var in THREAD_ENV})
-    with threadpool_limits(threads):
+    with threadpool_limits(threads), _thread_env(threads, torch is None):
         try:
             yield
         finally:
-            for var, value in env.items():
-                if value is None:
-                    os.environ.pop(var, None)
-                else:
-                    os.environ[var] = value
             torch = sys.modules.get("torch")
             if torch is not None and before is not None:
                 torch.set_num_threads(before)
+
+
+@contextmanager
+def _thread_env(threads: int, enabled: bool = True) -> Iterator[None]:
+    """`THREAD_ENV` set to ``threads`` inside (when ``enabled``), as it was after."""
+    before = {var: os.environ.get(var) for var in THREAD_ENV}
+    if enabled:  # read by a library loaded inside (torch, a fork server), not by loaded ones
+        os.environ.update({var: str(threads) for var in THREAD_ENV})
+    try:
+        yield
+    finally:
+        for var, value in before.items():
+            if value is None:
+                os.environ.pop(var, None)
+            else:
+                os.environ[var] = value
 
 
 # ----------------------------------------------------------------------------- the engine
@@ -238,16 +246,8 @@ def _start_fork_server(threads: int, preload: Sequence[str]) -> bool:
     modules = sorted({"joblib.externals.loky.process_executor", *preload})
     multiprocessing.set_forkserver_preload(modules)
     set_start_method("forkserver", force=True)
-    before = {var: os.environ.get(var) for var in THREAD_ENV}
-    os.environ.update({var: str(threads) for var in THREAD_ENV})  # read once, at the server's start
-    try:
+    with _thread_env(threads):  # the server reads them once, when it starts
         forkserver.ensure_running()
-    finally:
-        for var, value in before.items():
-            if value is None:
-                os.environ.pop(var, None)
-            else:
-                os.environ[var] = value
     return True
 
 

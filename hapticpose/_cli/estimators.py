@@ -6,12 +6,7 @@ import argparse
 from pathlib import Path
 
 from hapticpose._cli.common import CliError, stderr_console, write_json
-from hapticpose._cli.parallel_args import (
-    add_parallel_arguments,
-    estimator_modules,
-    parallel_config,
-    start_workers,
-)
+from hapticpose._cli.parallel_args import add_parallel_arguments, parallel_config, start_workers
 from hapticpose.parallel import task_error_line
 
 
@@ -65,7 +60,7 @@ def _smooth(a: argparse.Namespace) -> int:
 
 
 def _smooth_many(a: argparse.Namespace) -> int:
-    start_workers(a, ["hapticpose.estimation.smooth_many", *estimator_modules(["smoother"])])
+    start_workers(a, ["hapticpose.estimation.smooth_many"], estimators=["smoother"])
     from hapticpose.estimation.smooth_many import SmoothManyConfig, smooth_files
 
     if not a.out:

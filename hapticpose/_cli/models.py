@@ -19,12 +19,7 @@ from hapticpose._cli.live import (
     open_view,
     trajectory_logger,
 )
-from hapticpose._cli.parallel_args import (
-    add_parallel_arguments,
-    estimator_modules,
-    parallel_config,
-    start_workers,
-)
+from hapticpose._cli.parallel_args import add_parallel_arguments, parallel_config, start_workers
 from hapticpose.parallel import task_error_line
 
 
@@ -152,7 +147,7 @@ def _calibrate(a: argparse.Namespace) -> int:
 
 
 def _estimate(a: argparse.Namespace) -> int:
-    start_workers(a, ["hapticpose.estimation.evaluation", *estimator_modules([a.estimator])])
+    start_workers(a, ["hapticpose.estimation.evaluation"], estimators=[a.estimator])
     from hapticpose.estimation.evaluation import EstimateConfig, estimate
 
     view = open_view(a, "estimate")
@@ -162,16 +157,21 @@ def _estimate(a: argparse.Namespace) -> int:
                                    skip_bad=a.skip_bad,
                                    observe=tap.attach if tap else None,
                                    parallel=parallel_config(a)))
-    _print_skipped_report(info.get("skipped", []))
-    for s in info.get("skipped_episodes", []):
-        stderr_console().print(f"skipped {task_error_line(s['episode'], s['error'])}",
-                               highlight=False, markup=False, soft_wrap=True)
+    _print_skipped(info)
     if view is not None:
         with view:
             log_estimate_file(view, a.out, tap, a.estimator)
     stderr_console().print(f"{info['episodes']} episodes, {info['rows']} rows → {info['out']}",
                            highlight=False)
     return 1 if info.get("skipped_episodes") else 0
+
+
+def _print_skipped(report: dict) -> None:
+    """The bad files and the failed episodes a report lists, one line each on stderr."""
+    _print_skipped_report(report.get("skipped", []))
+    for s in report.get("skipped_episodes", []):
+        stderr_console().print(f"skipped {task_error_line(s['episode'], s['error'])}",
+                               highlight=False, markup=False, soft_wrap=True)
 
 
 def _print_skipped_report(skipped: list[dict]) -> None:
@@ -186,7 +186,7 @@ def _print_skipped_report(skipped: list[dict]) -> None:
 
 def _evaluate(a: argparse.Namespace) -> int:
     names = [n.strip() for n in a.estimators.split(",") if n.strip()]
-    start_workers(a, ["hapticpose.estimation.evaluation", *estimator_modules(names)])
+    start_workers(a, ["hapticpose.estimation.evaluation"], estimators=names)
     from hapticpose.estimation.evaluation import EvaluateConfig, evaluate
 
     view = open_view(a, "evaluate")
@@ -198,10 +198,7 @@ def _evaluate(a: argparse.Namespace) -> int:
                                   observe=tap.attach if tap else None,
                                   on_result=trajectory_logger(view, tap) if view else None,
                                   parallel=parallel_config(a)))
-    _print_skipped_report(res.get("skipped", []))
-    for s in res.get("skipped_episodes", []):
-        stderr_console().print(f"skipped {task_error_line(s['episode'], s['error'])}",
-                               highlight=False, markup=False, soft_wrap=True)
+    _print_skipped(res)
     if view is not None:
         view.close()
     print_evaluation_table(res)

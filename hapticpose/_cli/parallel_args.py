@@ -27,16 +27,14 @@ def parallel_config(a: argparse.Namespace, progress: bool = True) -> ParallelCon
                           progress=progress, skip_bad=bool(getattr(a, "skip_bad", False)))
 
 
-def start_workers(a: argparse.Namespace, modules: Sequence[str]) -> None:
-    """With ``--jobs N``, start the local workers' fork server now, importing ``modules`` there.
+def start_workers(a: argparse.Namespace, modules: Sequence[str],
+                  estimators: Sequence[str] = ()) -> None:
+    """With ``--jobs N``, start the local workers' fork server now, importing there ``modules``
+    and the modules of the registered ``estimators``.
 
     Called before the command loads anything, so the workers' imports overlap its own.
     """
-    prestart(parallel_config(a, progress=False), modules)
-
-
-def estimator_modules(names: Sequence[str]) -> list[str]:
-    """The modules implementing the registered estimators ``names`` (unknown names skipped)."""
     from hapticpose.estimation.registry import ESTIMATORS
 
-    return [ESTIMATORS[n].partition(":")[0] for n in names if n in ESTIMATORS]
+    backends = [ESTIMATORS[n].partition(":")[0] for n in estimators if n in ESTIMATORS]
+    prestart(parallel_config(a, progress=False), [*modules, *backends])

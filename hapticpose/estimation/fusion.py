@@ -313,6 +313,14 @@ def check_glance(glance: np.ndarray | None) -> np.ndarray | None:
     return glance
 
 
+def pose_estimate(mean: np.ndarray, cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One step's output: a copy of the (3,) mean with θ wrapped, the (3, 3) cov symmetrised."""
+    out = np.array(mean, dtype=np.float64)
+    out[2] = wrap_angle(out[2])
+    cov = np.asarray(cov, dtype=np.float64)
+    return out, 0.5 * (cov + cov.T)
+
+
 def wrap_trajectory_mean(mean: np.ndarray) -> np.ndarray:
     """(T, 3) with θ wrapped to [-π, π)."""
     mean = np.array(mean, dtype=np.float64)

@@ -31,7 +31,7 @@ from hapticpose.estimation.learned.arrays import ModelInputError, check_array
 from hapticpose.estimation.learned.components import (
     ModelFileError,
     component_feature_set,
-    read_component,
+    load_component,
     save_component,
 )
 from hapticpose.estimation.learned.fitting import FitConfig, fit_network, seed_torch, to_tensor
@@ -206,8 +206,7 @@ class OdometryMotionPrior(MotionPrior):
     @classmethod
     def load(cls, directory: Path) -> OdometryMotionPrior:
         """Read a component directory written by `save`."""
-        manifest, arrays = read_component(Path(directory), "motion")
-        return cls.from_component(manifest, arrays, Path(directory))
+        return load_component(cls, directory, "motion")
 
     @classmethod
     def from_component(cls, manifest: dict, arrays: dict[str, np.ndarray], directory: Path

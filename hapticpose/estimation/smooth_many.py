@@ -83,7 +83,7 @@ def smoothed_arrays(path: str, episode: Episode, mean: np.ndarray, cov: np.ndarr
 def smooth_episode(task: SmoothTask) -> dict[str, Any]:
     """Smooth one episode (in a worker or here): its npz bytes, rows and wall time."""
     from hapticpose.data.loader import read_any_episode
-    from hapticpose.estimation.smoothers.batch import BatchSmoother, SmootherError
+    from hapticpose.estimation.smoothers.batch import BatchSmoother, logged_glance
 
     models = _models(task.models)
     ep = task.episode if task.episode is not None else read_any_episode(Path(task.source))
@@ -91,12 +91,7 @@ def smooth_episode(task: SmoothTask) -> dict[str, Any]:
         raise SmoothRunError(f"{task.source}: this worker reads different content than the "
                              f"run's machine (changed since the run started, or not the same "
                              f"shared path)")
-    glance = None
-    if task.glance or models.feature_set.glance:
-        if ep.pose is None:
-            raise SmootherError(f"{task.source}: the glance needs the logged true pose of row "
-                                f"0, this episode has none")
-        glance = np.array(ep.pose[0])
+    glance = logged_glance(ep, models, task.glance, task.source)
     smoother = BatchSmoother.from_models(models, **dict(task.options))
     start = time.perf_counter()
     traj = smoother.estimate(ep, glance)

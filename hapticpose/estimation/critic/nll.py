@@ -22,7 +22,7 @@ from hapticpose.estimation.learned.arrays import ModelInputError, check_array
 from hapticpose.estimation.learned.components import (
     ModelFileError,
     component_feature_set,
-    read_component,
+    load_component,
     save_component,
 )
 from hapticpose.estimation.learned.fitting import FitConfig, fit_network, seed_torch, to_tensor
@@ -177,8 +177,7 @@ class NLLCritic(Critic):
     @classmethod
     def load(cls, directory: Path) -> NLLCritic:
         """Read a component directory written by `save`."""
-        manifest, arrays = read_component(Path(directory), "critic")
-        return cls.from_component(manifest, arrays, Path(directory))
+        return load_component(cls, directory, "critic")
 
     @classmethod
     def from_component(cls, manifest: dict, arrays: dict[str, np.ndarray], directory: Path

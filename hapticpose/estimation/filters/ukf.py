@@ -17,8 +17,9 @@ from filterpy.kalman import UnscentedKalmanFilter as _FilterpyUKF
 from hapticpose.data.episode import wrap_angle
 from hapticpose.estimation.fusion import (
     FusionConfig,
-    fusion_config_for,
     check_glance,
+    fusion_config_for,
+    pose_estimate,
 )
 from hapticpose.estimation.gating import pose_prior
 from hapticpose.estimation.online import EstimationModels, FusedFilter, OnlineCore
@@ -153,10 +154,7 @@ class UKFCore(OnlineCore):
         self._B = B
         if finite and not skip_update:
             self.ukf.update(z, R=W)
-        x = np.array(self.ukf.x[:3])
-        x[2] = wrap_angle(x[2])
-        P = np.array(self.ukf.P[:3, :3])
-        return x, 0.5 * (P + P.T)
+        return pose_estimate(self.ukf.x[:3], self.ukf.P[:3, :3])
 
 
 class UnscentedKalmanFilter(FusedFilter):

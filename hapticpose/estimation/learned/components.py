@@ -149,6 +149,12 @@ def read_component(directory: Path, role: str, backend: str | None = None
     return parse_component(data, wpath.read_bytes(), directory, role, backend)
 
 
+def load_component(cls: Any, directory: Path, role: str, backend: str | None = None) -> Any:
+    """``cls.from_component(...)`` of the component at ``directory`` (`read_component` checks)."""
+    manifest, arrays = read_component(Path(directory), role, backend)
+    return cls.from_component(manifest, arrays, Path(directory))
+
+
 def component_feature_set(manifest: dict, path: Path) -> FeatureSet:
     """The feature set a component manifest names, checked against the known sets."""
     entry = manifest.get("feature_set")

@@ -177,6 +177,21 @@ class SmoothFileConfig:
     options: dict = field(default_factory=dict)
 
 
+def logged_glance(episode: Episode, models: EstimationModels, glance: bool, source: Any
+                  ) -> np.ndarray | None:
+    """The logged true pose of row 0 when the glance is asked for or the models need it.
+
+    Raises:
+        SmootherError: the glance is needed and ``episode`` (read from ``source``) has no pose.
+    """
+    if not (glance or models.feature_set.glance):
+        return None
+    if episode.pose is None:
+        raise SmootherError(f"{source}: the glance needs the logged true pose of row 0, this "
+                            f"episode has none")
+    return np.array(episode.pose[0])
+
+
 def smooth_file(cfg: SmoothFileConfig) -> dict[str, Any]:
     """Smooth one logged episode and write it to an npz (atomically).
 
@@ -201,12 +216,7 @@ def smooth_file(cfg: SmoothFileConfig) -> dict[str, Any]:
                        models=[cfg.models])
     episode = read_any_episode(path)
     models = ModelSet.load(cfg.models)
-    glance = None
-    if cfg.glance or models.feature_set.glance:
-        if episode.pose is None:
-            raise SmootherError(f"{path}: the glance needs the logged true pose of row 0, "
-                                f"this episode has none")
-        glance = np.array(episode.pose[0])
+    glance = logged_glance(episode, models, cfg.glance, path)
     smoother = BatchSmoother.from_models(models, **cfg.options)
     start = time.perf_counter()
     traj = smoother.estimate(episode, glance)

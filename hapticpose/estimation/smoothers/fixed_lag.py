@@ -16,10 +16,10 @@ import numpy as np
 from hapticpose.estimation.fusion import (
     EstimatorConfigError,
     FusionConfig,
-    fusion_config_for,
     check_glance,
+    fusion_config_for,
+    pose_estimate,
     unwrap_near,
-    wrap_angle,
 )
 from hapticpose.estimation.gating import pose_prior
 from hapticpose.estimation.online import EstimationModels, FusedFilter, OnlineCore
@@ -167,9 +167,7 @@ class FixedLagCore(OnlineCore):
             self.bias = np.asarray(self.smoother.calculateEstimatePoint3(bias_key(t)))
         self.mean = mean
         self.t += 1
-        out = mean.copy()
-        out[2] = wrap_angle(out[2])
-        return out, 0.5 * (cov + cov.T)
+        return pose_estimate(mean, cov)
 
 
 class FixedLagSmoother(FusedFilter):

@@ -24,7 +24,7 @@ from hapticpose.estimation.base import TransitionModel
 from hapticpose.estimation.learned.arrays import check_array
 from hapticpose.estimation.learned.components import (
     ModelFileError,
-    read_component,
+    load_component,
     save_component,
 )
 from hapticpose.estimation.learned.standardize import Standardizer
@@ -230,8 +230,7 @@ class GPTransition(TransitionModel):
     @classmethod
     def load(cls, directory: Path) -> GPTransition:
         """Read a component directory written by `save`."""
-        manifest, arrays = read_component(Path(directory), "transition", backend=cls.backend)
-        return cls.from_component(manifest, arrays, Path(directory))
+        return load_component(cls, directory, "transition", cls.backend)
 
     @classmethod
     def from_component(cls, manifest: dict, arrays: dict[str, np.ndarray], directory: Path

@@ -20,7 +20,7 @@ from hapticpose.estimation.base import TransitionModel
 from hapticpose.estimation.learned.arrays import ModelInputError, check_array
 from hapticpose.estimation.learned.components import (
     ModelFileError,
-    read_component,
+    load_component,
     save_component,
 )
 from hapticpose.estimation.learned.fitting import FitConfig, fit_network, seed_torch, to_tensor
@@ -162,8 +162,7 @@ class MLPTransition(TransitionModel):
     @classmethod
     def load(cls, directory: Path) -> MLPTransition:
         """Read a component directory written by `save`."""
-        manifest, arrays = read_component(Path(directory), "transition", backend=cls.backend)
-        return cls.from_component(manifest, arrays, Path(directory))
+        return load_component(cls, directory, "transition", cls.backend)
 
     @classmethod
     def from_component(cls, manifest: dict, arrays: dict[str, np.ndarray], directory: Path
