@@ -128,12 +128,5 @@ def _load_for_convert(cfg: DataConvertConfig):  # noqa: ANN202
         from_bags = load_bag_episodes(bags, topics, strict=cfg.strict or not cfg.skip_bad)
         if result is None:
             return from_bags
-        seen = {ep.content_hash for ep in result.episodes}
-        result.files += from_bags.files
-        result.errors += from_bags.errors
-        for ep in from_bags.episodes:
-            if ep.content_hash in seen:
-                result.duplicates_skipped += 1
-            else:
-                result.episodes.append(ep)
+        result.merge(from_bags)
     return result

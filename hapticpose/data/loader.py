@@ -52,6 +52,17 @@ class LoadResult:
         if keep:
             self.episodes.append(ep)
 
+    def merge(self, other: LoadResult) -> None:
+        """Take in another load: its counts and errors, and its episodes not already here."""
+        self.files += other.files
+        self.errors += other.errors
+        self.duplicates_skipped += other.duplicates_skipped
+        self.files_per_object += other.files_per_object
+        self.duplicates_per_object += other.duplicates_per_object
+        for ep in other.episodes:
+            self.files_per_object[ep.object] -= 1  # counted by `other` already; add counts again
+            self.add(ep)
+
     def by_object(self) -> dict[str, list[Episode]]:
         """Episodes grouped by object name."""
         out: dict[str, list[Episode]] = {}

@@ -164,3 +164,21 @@ def test_real_splits_no_content_overlap(real_data_dir):
     assert sum(sizes.values()) == 170 and min(sizes.values()) >= 15
     hashes = [e.content_hash for v in parts.values() for e in v]
     assert len(set(hashes)) == len(hashes)
+
+
+def test_merging_loads_keeps_one_copy_of_each_episode_and_counts_the_rest():
+    from hapticpose.data.loader import LoadResult
+    from tests.models.synth import synthetic_episodes
+
+    a_eps, b_eps = synthetic_episodes(n=3, rows=12, seed=1), synthetic_episodes(n=2, rows=12, seed=2)
+    first, second = LoadResult(files=3), LoadResult(files=3)
+    for ep in a_eps:
+        first.add(ep)
+    for ep in [a_eps[0], *b_eps]:  # one episode both loads read
+        second.add(ep)
+    first.merge(second)
+    assert [ep.content_hash for ep in first.episodes] == \
+        [ep.content_hash for ep in [*a_eps, *b_eps]]
+    assert first.files == 6 and first.duplicates_skipped == 1
+    assert sum(first.files_per_object.values()) == 6
+    assert sum(first.duplicates_per_object.values()) == 1
