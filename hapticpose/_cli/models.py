@@ -64,6 +64,25 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", default=None, metavar="FILE")
     p.set_defaults(func=_calibrate)
 
+    p = sub.add_parser("adapt", help="fine-tune a model set on a few labelled episodes of a new "
+                                     "session or object, then calibrate; writes a copy")
+    p.add_argument("--models", required=True, metavar="DIR", help="base model set (not modified)")
+    p.add_argument("--data", nargs="+", required=True, metavar="PATH",
+                   help="labelled episodes of the new session or object (at least 2)")
+    p.add_argument("--out", required=True, metavar="DIR2", help="the adapted set")
+    p.add_argument("--episodes-max", type=COUNT0, default=0, metavar="N",
+                   help="use at most N of the episodes (0: all)")
+    p.add_argument("--report", nargs="+", default=(), metavar="PATH",
+                   help="labelled episodes to score before/after on (those given to adapt "
+                        "are left out)")
+    p.add_argument("--features", type=int, default=None, metavar="N",
+                   help="the feature set expected (an error if the base uses another)")
+    p.add_argument("--estimators", default="observation,smoother",
+                   help="estimators scored in the report (comma-separated)")
+    p.add_argument("--seed", type=SEED, default=0)
+    p.add_argument("--json", default=None, metavar="FILE")
+    p.set_defaults(func=_adapt)
+
     p = _models_and_data(sub.add_parser("estimate", help="estimate poses of episodes"))
     p.add_argument("--estimator", default="observation",
                    help="observation|ukf|pf|smoother|fixed-lag")
@@ -141,6 +160,36 @@ def _calibrate(a: argparse.Namespace) -> int:
                   f"{b['coverage95']:.3f}", f"{f['coverage95']:.3f}", f"{b['nees']:.2f}",
                   f"{f['nees']:.2f}")
     stdout_console().print(t)
+    if a.json:
+        write_json(res, a.json)
+    return 0
+
+
+def _adapt(a: argparse.Namespace) -> int:
+    from rich.table import Table
+
+    from hapticpose.estimation.adapt import AdaptCommandConfig, adapt
+
+    names = [n.strip() for n in a.estimators.split(",") if n.strip()]
+    res = adapt(AdaptCommandConfig(models=a.models, data=a.data, out=a.out,
+                                   episodes_max=a.episodes_max, report=a.report,
+                                   features=a.features, estimators=names, seed=a.seed))
+    s = res["adapt"]
+    stderr_console().print(
+        f"adapted on {res['episodes']} episodes ({s['fitted_episodes']} fine-tuned on, "
+        f"{s['held_out_episodes']} held out to stop and calibrate) in {s['wall_s']:.1f} s "
+        f"→ {res['out']}", highlight=False)
+    if res["report"] is not None:
+        r = res["report"]
+        t = Table(title=f"report on {r['episodes']} episodes, {r['rows']} rows adapt was not "
+                        f"given")
+        for col in ("estimator", "RMSE mm before", "after", "coverage95 before", "after"):
+            t.add_column(col, justify="left" if col == "estimator" else "right")
+        for name in names:
+            b, f = r["before"][name], r["after"][name]
+            t.add_row(name, f"{b['position_rmse_mm']:.2f}", f"{f['position_rmse_mm']:.2f}",
+                      f"{b['coverage95']:.3f}", f"{f['coverage95']:.3f}")
+        stdout_console().print(t)
     if a.json:
         write_json(res, a.json)
     return 0

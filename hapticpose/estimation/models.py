@@ -386,9 +386,10 @@ class ModelSet:
                 raise ModelFileError(f"{directory / name}: a non-finite output on a zero sample")
 
     def training_hashes(self) -> set[str]:
-        """Content hashes of every episode used to fit or calibrate (train/critic/validation)."""
+        """Content hashes of every episode used to fit or calibrate (train/critic/validation,
+        and the episodes an adapted set was fine-tuned and calibrated on)."""
         roles = self.manifest.get("data", {}).get("roles", {})
-        return {h for r in ("train", "critic", "validation") for h in roles.get(r, [])}
+        return {h for r in ("train", "critic", "validation", "adapt") for h in roles.get(r, [])}
 
 
 def _checked_extra(value: Any, path: Path) -> dict[str, Any]:

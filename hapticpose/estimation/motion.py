@@ -34,7 +34,13 @@ from hapticpose.estimation.learned.components import (
     read_component,
     save_component,
 )
-from hapticpose.estimation.learned.fitting import FitConfig, fit_network, seed_torch, to_tensor
+from hapticpose.estimation.learned.fitting import (
+    FitConfig,
+    fine_tune_network,
+    fit_network,
+    seed_torch,
+    to_tensor,
+)
 from hapticpose.estimation.learned.standardize import Standardizer
 from hapticpose.estimation.observation.base import WindowObservationModel
 from hapticpose.estimation.observation.windows import make_windows
@@ -55,6 +61,12 @@ def pose_deltas(pose: np.ndarray) -> np.ndarray:
     d = np.diff(pose, axis=0)
     d[:, 2] = wrap_angle(d[:, 2])
     return d
+
+
+def _odometry_loss(net: torch.nn.Module, batch: tuple) -> torch.Tensor:
+    """Gaussian NLL of the standardised pose step (rows, action, delta)."""
+    r, a, d = batch
+    return mean_var_loss(net(r, a), d)
 
 
 class MotionPrior(abc.ABC):
@@ -172,15 +184,27 @@ class OdometryMotionPrior(MotionPrior):
             vr, va, vd = self._samples(validation)
             val = (to_tensor(vr), to_tensor(va), to_tensor(vd / self.delta_scale))
 
-        def loss(net, batch):  # noqa: ANN001, ANN202
-            r, a, d = batch
-            return mean_var_loss(net(r, a), d)
-
-        hist = fit_network(self.net, loss, train, val, self.fit_config, seed,
+        hist = fit_network(self.net, _odometry_loss, train, val, self.fit_config, seed,
                            label="motion prior", progress=progress)
         self.info = {"epochs": hist["epochs"], "best_epoch": hist["best_epoch"],
                      "train_rows": int(rows.shape[0])}
         return self
+
+    def adapt(self, episodes: Sequence[Episode], validation: Sequence[Episode], *,
+              strengths: Sequence[float], fit: FitConfig, seed: int) -> dict:
+        """Fine-tune on the pose steps of ``episodes``, pulled toward the current weights.
+
+        The pull strength is chosen on ``validation``; re-run `calibrate` afterwards. Returns
+        the `fine_tune_network` record.
+        """
+        rows, act, delta = self._samples(episodes)
+        vr, va, vd = self._samples(validation)
+        seed_torch(seed)
+        return fine_tune_network(
+            self.net, _odometry_loss,
+            (to_tensor(rows), to_tensor(act), to_tensor(delta / self.delta_scale)),
+            (to_tensor(vr), to_tensor(va), to_tensor(vd / self.delta_scale)), fit, seed,
+            strengths)
 
     def _raw(self, rows: np.ndarray, action: np.ndarray, glance: np.ndarray | None
              ) -> tuple[np.ndarray, np.ndarray]:

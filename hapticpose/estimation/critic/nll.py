@@ -25,7 +25,13 @@ from hapticpose.estimation.learned.components import (
     read_component,
     save_component,
 )
-from hapticpose.estimation.learned.fitting import FitConfig, fit_network, seed_torch, to_tensor
+from hapticpose.estimation.learned.fitting import (
+    FitConfig,
+    fine_tune_network,
+    fit_network,
+    seed_torch,
+    to_tensor,
+)
 from hapticpose.estimation.learned.standardize import Standardizer
 from hapticpose.estimation.observation.base import WindowObservationModel
 from hapticpose.estimation.observation.net_eval import run_batched
@@ -109,16 +115,32 @@ class NLLCritic(Critic):
         train = tuple(t[torch.as_tensor(~is_val)] for t in tensors)
         val = tuple(t[torch.as_tensor(is_val)] for t in tensors) if is_val.any() else None
 
-        def loss(net, batch):  # noqa: ANN001, ANN202
-            x, e, g = batch if len(batch) == 3 else (*batch, None)
-            log_sigma = net(x, g)
-            return (log_sigma + 0.5 * (e * torch.exp(-log_sigma)) ** 2).sum(-1).mean()
-
-        hist = fit_network(self.net, loss, train, val, self.fit_config, seed,
+        hist = fit_network(self.net, _nll_loss, train, val, self.fit_config, seed,
                            label="critic", progress=progress)
         self.info = {"epochs": hist["epochs"], "best_epoch": hist["best_epoch"],
                      "train_rows": int(windows.shape[0])}
         return self
+
+    def _tensors(self, observation: WindowObservationModel, episodes: Sequence[Episode]
+                 ) -> tuple[torch.Tensor, ...]:
+        """(windows, standardised residuals[, encoded glance]) of Γ on ``episodes``."""
+        windows, err, glance = residuals(observation, episodes)
+        out = [to_tensor(windows), to_tensor(err / self.err_scale)]
+        if glance is not None:
+            out.append(to_tensor(encode_glance(glance)))
+        return tuple(out)
+
+    def adapt(self, observation: WindowObservationModel, episodes: Sequence[Episode],
+              validation: Sequence[Episode], *, strengths: Sequence[float], fit: FitConfig,
+              seed: int) -> dict:
+        """Fine-tune on Γ's residuals over ``episodes``, pulled toward the current weights.
+
+        The pull strength is chosen on Γ's residuals over ``validation`` (episodes Γ was not
+        fine-tuned on); re-run `calibrate` afterwards. Returns the `fine_tune_network` record.
+        """
+        seed_torch(seed)
+        return fine_tune_network(self.net, _nll_loss, self._tensors(observation, episodes),
+                                 self._tensors(observation, validation), fit, seed, strengths)
 
     def calibrate(self, observation: WindowObservationModel, episodes: Sequence[Episode]
                   ) -> np.ndarray:
@@ -205,6 +227,13 @@ class NLLCritic(Critic):
         critic.net.eval()
         critic.info = manifest["config"].get("info", {})
         return critic
+
+
+def _nll_loss(net: torch.nn.Module, batch: tuple) -> torch.Tensor:
+    """Gaussian NLL of standardised residuals under the network's per-axis log σ."""
+    x, e, g = batch if len(batch) == 3 else (*batch, None)
+    log_sigma = net(x, g)
+    return (log_sigma + 0.5 * (e * torch.exp(-log_sigma)) ** 2).sum(-1).mean()
 
 
 def diag_cov(sigma: np.ndarray) -> np.ndarray:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -97,6 +97,58 @@ def fit_network(net: nn.Module, loss_fn: Callable[[nn.Module, tuple], torch.Tens
     net.eval()
     hist.update(epochs=len(hist["train_loss"]), best_epoch=best_epoch)
     return hist
+
+
+def fine_tune_network(net: nn.Module, loss_fn: Callable[[nn.Module, tuple], torch.Tensor],
+                      train: tuple[torch.Tensor, ...], val: tuple[torch.Tensor, ...],
+                      cfg: FitConfig, seed: int, strengths: Sequence[float]) -> dict:
+    """Fine-tune ``net`` with an L2 pull toward its current weights; the pull chosen on ``val``.
+
+    For each strength λ the network restarts from its current (base) weights θ₀ and minimises
+    ``loss + λ · Σ (θ − θ₀)²`` with early stopping on the validation loss (without the
+    penalty); the candidate with the lowest validation loss is kept, and the base weights
+    themselves are a candidate (λ = ∞), so fine-tuning never ends worse on ``val`` than the base.
+
+    Args:
+        net: the network (modified in place to the chosen candidate).
+        loss_fn: ``loss_fn(net, batch) -> scalar`` as in `fit_network`.
+        train, val: tensors sharing their first dimension (``val`` is required).
+        cfg: optimisation settings of every candidate.
+        seed: seeds each candidate's shuffle order (the same for every λ).
+        strengths: the λ candidates (> 0).
+
+    Returns:
+        ``{"strength": λ or None (base kept), "val_loss_base", "val_loss",
+        "candidates": {str(λ): val loss}, "epochs": {str(λ): epochs}}``.
+    """
+    anchor = [p.detach().clone() for p in net.parameters()]
+    base_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
+    net.eval()
+    with torch.no_grad():
+        base_val = _batched_loss(net, loss_fn, val, 8192)
+    best_val, best_strength, best_state = base_val, None, base_state
+    candidates, epochs = {}, {}
+    for strength in strengths:
+        net.load_state_dict(base_state)
+
+        def anchored(n: nn.Module, batch: tuple, lam: float = float(strength)) -> torch.Tensor:
+            loss = loss_fn(n, batch)
+            if n.training:  # the validation loss is the task's alone
+                loss = loss + lam * sum(((p - a) ** 2).sum()
+                                        for p, a in zip(n.parameters(), anchor, strict=True))
+            return loss
+
+        hist = fit_network(net, anchored, train, val, cfg, seed, progress=False)
+        score = min(hist["val_loss"]) if hist["val_loss"] else float("inf")
+        candidates[f"{strength:g}"] = score
+        epochs[f"{strength:g}"] = hist["epochs"]
+        if score < best_val - 1e-9:
+            best_val, best_strength = score, float(strength)
+            best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
+    net.load_state_dict(best_state)
+    net.eval()
+    return {"strength": best_strength, "val_loss_base": base_val, "val_loss": best_val,
+            "candidates": candidates, "epochs": epochs}
 
 
 def _batched_loss(net: nn.Module, loss_fn: Callable, tensors: tuple, chunk: int) -> float:

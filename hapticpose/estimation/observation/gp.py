@@ -8,6 +8,7 @@ neighbour search runs in the length-scaled space, so "nearest" means nearest und
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -192,6 +193,24 @@ class LocalGPObservationModel(WindowObservationModel):
         self._set_training(xs / self.length_scale, ys)
         self.info = {"signal_var": self.signal_var, "noise_var": self.noise_var,
                      "length_scale": self.length_scale.tolist(), "rows": int(xs.shape[0])}
+
+    def adapt(self, episodes: Sequence[Episode]) -> dict:
+        """Add the rows of ``episodes`` to the neighbour set (hyper-parameters and scalers kept).
+
+        A local GP's prediction is the nearby training rows', so new labelled rows adapt it
+        where they are close to the query without a refit of the kernel.
+
+        Returns:
+            ``{"rows_added", "rows"}``.
+        """
+        windows = episode_windows(episodes, self.window)
+        glance = episode_glances(episodes) if self.feature_set.glance else None
+        x = self._x_scaler.transform(self._inputs(windows, glance)) / self.length_scale
+        y = self._y_scaler.transform(self.coder.encode(
+            self._targets(episode_poses(episodes), glance)))
+        self._set_training(np.concatenate([self._train_x, x]),
+                           np.concatenate([self._train_y, y]))
+        return {"rows_added": int(x.shape[0]), "rows": int(self._train_x.shape[0])}
 
     def _set_training(self, train_x: np.ndarray, train_y: np.ndarray) -> None:
         from scipy.spatial import cKDTree

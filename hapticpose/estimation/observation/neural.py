@@ -12,10 +12,15 @@ from torch import nn
 from hapticpose.data.episode import Episode, wrap_angle
 from hapticpose.data.features import FeatureSet
 from hapticpose.estimation.learned.arrays import ModelInputError, check_array
-from hapticpose.estimation.learned.fitting import FitConfig, fit_network, seed_torch, to_tensor
+from hapticpose.estimation.learned.fitting import (
+    FitConfig,
+    fine_tune_network,
+    fit_network,
+    seed_torch,
+    to_tensor,
+)
 from hapticpose.estimation.learned.standardize import Standardizer
 from hapticpose.estimation.observation.base import WindowObservationModel
-from hapticpose.estimation.learned.fitting import FitConfig, fit_network, seed_torch, to_tensor
 from hapticpose.estimation.observation.net_eval import run_batched
 from hapticpose.estimation.observation.nets import EnsembleNet, NetConfig, WindowNet
 from hapticpose.estimation.observation.windows import (
@@ -168,16 +173,7 @@ class NeuralObservationModel(WindowObservationModel):
         train = [to_tensor(windows), to_tensor(self.coder.encode(target))]
         if glance is not None:
             train.append(to_tensor(encode_glance(glance)))
-        val = None
-        if validation:
-            vw = episode_windows(validation, self.window)
-            if self.needs_start:
-                vw = self._relative(vw, episode_starts(validation))
-            vg = episode_glances(validation) if glance is not None else None
-            val = [to_tensor(vw),
-                   to_tensor(self.coder.encode(self._targets(episode_poses(validation), vg)))]
-            if vg is not None:
-                val.append(to_tensor(encode_glance(vg)))
+        val = self.training_tensors(validation) if validation else None
         nets, hists = [], []
         for i in range(self.members):
             member_seed = seed if i == 0 else seed * 1000 + i
@@ -193,6 +189,43 @@ class NeuralObservationModel(WindowObservationModel):
                      "best_epoch": [h["best_epoch"] for h in hists],
                      "best_val_loss": [min(h["val_loss"]) if h["val_loss"] else None
                                        for h in hists]}
+
+    def training_tensors(self, episodes: Sequence[Episode]) -> list[torch.Tensor]:
+        """Network inputs and targets of labelled episodes with this model's fitted scalers.
+
+        Returns:
+            ``[windows (N, w, 6), encoded target (N, 4)]`` (+ ``encoded glance (N, 4)`` for a
+            glance set), windows already taken relative to each episode's start when needed.
+        """
+        windows = episode_windows(episodes, self.window)
+        if self.needs_start:
+            windows = self._relative(windows, episode_starts(episodes))
+        glance = episode_glances(episodes) if self.feature_set.glance else None
+        out = [to_tensor(windows),
+               to_tensor(self.coder.encode(self._targets(episode_poses(episodes), glance)))]
+        if glance is not None:
+            out.append(to_tensor(encode_glance(glance)))
+        return out
+
+    def adapt(self, episodes: Sequence[Episode], validation: Sequence[Episode], *,
+              strengths: Sequence[float], fit: FitConfig, seed: int) -> dict:
+        """Fine-tune every member on ``episodes``, pulled toward its current weights.
+
+        The scalers, the pose coder and ``start_base`` stay the base's; the pull strength of
+        each member is chosen on ``validation`` (`fine_tune_network`).
+
+        Returns:
+            one `fine_tune_network` record per member.
+        """
+        train = tuple(self.training_tensors(episodes))
+        val = tuple(self.training_tensors(validation))
+        records = []
+        for i, member in enumerate(self._ensemble().members):
+            seed_torch(seed * 1000 + i)
+            records.append(fine_tune_network(member, self._loss(), train, val, fit,
+                                             seed * 1000 + i, strengths))
+        self._ensemble().eval()          # drops the fused copy of the old weights
+        return {"members": records}
 
     # --- prediction ---------------------------------------------------------------------------
     def _episode_inputs(self, features: np.ndarray) -> dict[str, np.ndarray]:

@@ -23,7 +23,13 @@ from hapticpose.estimation.learned.components import (
     read_component,
     save_component,
 )
-from hapticpose.estimation.learned.fitting import FitConfig, fit_network, seed_torch, to_tensor
+from hapticpose.estimation.learned.fitting import (
+    FitConfig,
+    fine_tune_network,
+    fit_network,
+    seed_torch,
+    to_tensor,
+)
 from hapticpose.estimation.learned.standardize import Standardizer
 from hapticpose.estimation.observation.windows import make_windows
 from hapticpose.estimation.transition.nets import DeltaNet, mean_var_loss
@@ -66,6 +72,12 @@ class TransitionConfig:
     lstm_hidden: int = 64
 
 
+def _transition_loss(net: torch.nn.Module, batch: tuple) -> torch.Tensor:
+    """Gaussian NLL of the standardised feature change (history, action, delta)."""
+    h, a, d = batch
+    return mean_var_loss(net(h, a), d)
+
+
 class MLPTransition(TransitionModel):
     """Ensemble of `DeltaNet` MLPs over the last k+1 rows (all six features) and the action."""
 
@@ -94,21 +106,35 @@ class MLPTransition(TransitionModel):
             vh, va, vd = transition_samples(validation, self.history)
             val = (to_tensor(vh), to_tensor(va), to_tensor(vd / self.delta_scale))
 
-        def loss(net, batch):  # noqa: ANN001, ANN202
-            h, a, d = batch
-            return mean_var_loss(net(h, a), d)
-
         self.members, epochs = [], []
         for m in range(self.config.members):
             seed_torch(seed * 1000 + m)
             net = self._new_net(stats)
-            h = fit_network(net, loss, train, val, self.fit_config, seed * 1000 + m,
+            h = fit_network(net, _transition_loss, train, val, self.fit_config, seed * 1000 + m,
                             label=f"transition {m + 1}/{self.config.members}",
                             progress=progress)
             epochs.append(h["epochs"])
             self.members.append(net)
         self.info = {"epochs": epochs, "train_rows": int(hist.shape[0])}
         return self
+
+    def adapt(self, episodes: Sequence[Episode], validation: Sequence[Episode], *,
+              strengths: Sequence[float], fit: FitConfig, seed: int) -> dict:
+        """Fine-tune every member on ``episodes``, pulled toward its current weights.
+
+        Input statistics and ``delta_scale`` stay the base's; each member's pull strength is
+        chosen on ``validation``. Returns one `fine_tune_network` record per member.
+        """
+        hist, act, delta = transition_samples(episodes, self.history)
+        vh, va, vd = transition_samples(validation, self.history)
+        train = (to_tensor(hist), to_tensor(act), to_tensor(delta / self.delta_scale))
+        val = (to_tensor(vh), to_tensor(va), to_tensor(vd / self.delta_scale))
+        records = []
+        for m, net in enumerate(self.members):
+            seed_torch(seed * 1000 + m)
+            records.append(fine_tune_network(net, _transition_loss, train, val, fit,
+                                             seed * 1000 + m, strengths))
+        return {"members": records}
 
     def _new_net(self, stats: dict[str, np.ndarray]) -> torch.nn.Module:
         """One untrained member: (B, k+1, 6), (B, 2) → (B, 12) [mean, log-variance]."""

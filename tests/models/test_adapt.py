@@ -1,0 +1,156 @@
+"""`adapt`: fine-tuning a model set on a few labelled episodes of a new session."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hapticpose.data import EpisodeStore
+from hapticpose.estimation.adapt import (
+    AdaptCommandConfig,
+    AdaptConfig,
+    AdaptError,
+    adapt,
+    adapt_set,
+    split_adaptation,
+)
+from hapticpose.estimation.learned.fitting import FitConfig
+from hapticpose.estimation.metrics import position_rmse_mm
+from hapticpose.estimation.models import ModelSet
+from hapticpose.estimation.training import TrainConfig, train
+from tests.models.synth import synthetic_episodes
+
+#: A tiny set on disk (feature set 7, LSTM Γ), read-only: the fast tests adapt it.
+TINY = Path(__file__).resolve().parent / "fixtures" / "v1" / "lstm7"
+
+#: Quick fine-tuning for the synthetic tests.
+FAST = AdaptConfig(strengths=(1.0, 0.01), calibrate=False)
+#: The quickest, for the tests of the command's plumbing.
+QUICKEST = AdaptConfig(strengths=(0.1,), fit=FitConfig(epochs=3, batch_size=128, lr=1e-3,
+                                                      weight_decay=0.0, patience=2))
+
+
+@pytest.fixture(scope="module")
+def base(tmp_path_factory):
+    root = tmp_path_factory.mktemp("adapt")
+    eps = synthetic_episodes(n=30, rows=70, seed=2)
+    models, _ = train(TrainConfig(out=str(root / "base"), features=7, observation="mlp",
+                                  seed=0, epochs=10, members=1, calibrate=False,
+                                  progress=False), episodes=eps)
+    return root, ModelSet.load(root / "base"), eps
+
+
+def tree_hash(d: Path) -> str:
+    h = hashlib.sha256()
+    for p in sorted(d.rglob("*")):
+        h.update(str(p.relative_to(d)).encode())
+        if p.is_file():
+            h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+def shifted(eps, gain: float, offset: np.ndarray) -> list:
+    """Another 'session': angles and loads read with a gain and an offset, pose unchanged."""
+    out = []
+    for ep in eps:
+        f = ep.features.copy()
+        f[:, :4] = gain * f[:, :4] + offset
+        out.append(dataclasses.replace(ep, features=f, name=ep.name + "-shift"))
+    return out
+
+
+def gamma_rmse(models: ModelSet, eps) -> float:
+    pred = np.concatenate([models.measure(e.features)[0] for e in eps])
+    return position_rmse_mm(pred, np.concatenate([e.pose for e in eps]))
+
+
+def test_adapt_command_leaves_base_untouched_and_writes_a_checked_set(tmp_path):
+    models = ModelSet.load(TINY)
+    new = synthetic_episodes(n=6, rows=40, seed=11)
+    EpisodeStore(tmp_path / "new").write(new[:3])
+    EpisodeStore(tmp_path / "report").write(new[3:])
+    before = tree_hash(TINY)
+    res = adapt(AdaptCommandConfig(models=str(TINY), data=[str(tmp_path / "new")],
+                                   out=str(tmp_path / "adapted"),
+                                   report=[str(tmp_path / "report"), str(tmp_path / "new")],
+                                   estimators=("observation",), progress=False,
+                                   tuning=QUICKEST))
+    assert tree_hash(TINY) == before
+    adapted = ModelSet.load(tmp_path / "adapted")          # every check of the format
+    assert adapted.manifest["base"]["sha256"] == models.sha256
+    assert adapted.calibration is not None and adapted.envelope is not None
+    assert set(adapted.manifest["data"]["roles"]["adapt"]) == {e.content_hash for e in new[:3]}
+    # the adaptation's own episodes are left out of the report
+    assert res["report"]["episodes"] == 3 and res["adapt"]["held_out_episodes"] == 1
+
+
+@pytest.mark.slow
+def test_adapting_on_the_base_training_data_changes_predictions_little(base):
+    _, models, eps = base
+    train_hashes = set(models.manifest["data"]["roles"]["train"])
+    own = [e for e in eps if e.content_hash in train_hashes][:4]
+    adapted, _ = adapt_set(models, own, FAST)
+    others = [e for e in eps if e.content_hash not in train_hashes]
+    z0 = np.concatenate([models.measure(e.features)[0] for e in others])
+    z1 = np.concatenate([adapted.measure(e.features)[0] for e in others])
+    # the pull toward the base holds: predictions move by less than a fifth of Γ's error, and
+    # its accuracy on episodes it never saw does not get worse by more than 5%
+    moved = np.sqrt(np.mean(np.sum((z1[:, :2] - z0[:, :2]) ** 2, axis=1)))
+    assert moved < 0.2 * gamma_rmse(models, others)
+    assert gamma_rmse(adapted, others) < 1.05 * gamma_rmse(models, others)
+
+
+@pytest.mark.slow
+def test_synthetic_session_shift_is_recovered_with_three_episodes(base):
+    _, models, eps = base
+    fresh = synthetic_episodes(n=13, rows=70, seed=7)
+    in_session = gamma_rmse(models, fresh[3:])
+    session = shifted(fresh, 1.15, np.array([0.02, -0.03, 8.0, -8.0]))
+    zero_shot = gamma_rmse(models, session[3:])
+    adapted, info = adapt_set(models, session[:3], FAST)
+    after = gamma_rmse(adapted, session[3:])
+    assert zero_shot > 1.5 * in_session       # the shift matters to the base
+    # 3 episodes recover at least half of what the shift cost, on 10 episodes not given
+    assert after < in_session + 0.5 * (zero_shot - in_session)
+    assert info["summary"]["fitted_episodes"] == 2
+
+
+def test_split_uses_all_but_a_quarter_and_at_least_one_held_out():
+    eps = synthetic_episodes(n=10, rows=12, seed=3)
+    fit, held = split_adaptation(eps[:3], AdaptConfig())
+    assert (len(fit), len(held)) == (2, 1)
+    fit, held = split_adaptation(eps, AdaptConfig())
+    assert (len(fit), len(held)) == (8, 2)
+    assert not {e.content_hash for e in fit} & {e.content_hash for e in held}
+    assert split_adaptation(eps, AdaptConfig(seed=1))[1] != held
+
+
+def _one_line(exc: pytest.ExceptionInfo) -> str:
+    msg = str(exc.value)
+    assert "\n" not in msg
+    return msg
+
+
+def test_bad_inputs_are_one_line_errors(tmp_path):
+    models = ModelSet.load(TINY)
+    new = synthetic_episodes(n=3, rows=30, seed=12)
+    with pytest.raises(AdaptError) as exc:
+        adapt_set(models, new[:1])
+    assert "at least 2" in _one_line(exc)
+    with pytest.raises(AdaptError) as exc:
+        adapt_set(models, [dataclasses.replace(new[0], pose=None), new[1]])
+    assert "no true pose" in _one_line(exc)
+    EpisodeStore(tmp_path / "new").write(new)
+    with pytest.raises(AdaptError) as exc:
+        adapt(AdaptCommandConfig(models=str(TINY), data=[str(tmp_path / "new")],
+                                 out=str(tmp_path / "out"), features=5, progress=False))
+    assert "feature set 7, not 5" in _one_line(exc)
+    with pytest.raises(AdaptError) as exc:
+        adapt(AdaptCommandConfig(models=str(TINY), data=[str(tmp_path / "new")],
+                                 out=str(TINY / "inside"), progress=False))
+    _one_line(exc)
+    assert not (tmp_path / "out").exists()
