@@ -110,11 +110,15 @@ def pick(episodes, k: int, seed: int) -> list:  # noqa: ANN001
 
 
 def run_shots(results: dict, key: str, base, pool, report, shots, seed: int,  # noqa: ANN001
-              work: Path, save) -> None:  # noqa: ANN001
-    """Cells ``key/k=K`` for K in ``shots``: adapt ``base`` on K episodes of ``pool``."""
-    from hapticpose.estimation.adapt import AdaptConfig, adapt_set
+              base_pool, save) -> None:  # noqa: ANN001
+    """Cells ``key/k=K`` for K in ``shots``: adapt ``base`` on K episodes of ``pool``.
+
+    ``base_pool``: episodes holding the base's validation role (pooled into the calibration).
+    """
+    from hapticpose.estimation.adapt import AdaptConfig, adapt_set, base_validation_episodes
 
     given = pick(pool, max(shots), seed)
+    base_val = base_validation_episodes(base, base_pool)
     for k in shots:
         cell = f"{key}/k={k}"
         if cell in results:
@@ -123,7 +127,7 @@ def run_shots(results: dict, key: str, base, pool, report, shots, seed: int,  # 
             res = scores(base, report, seed)
         else:
             t0 = time.perf_counter()
-            adapted, info = adapt_set(base, given[:k], AdaptConfig(seed=seed))
+            adapted, info = adapt_set(base, given[:k], AdaptConfig(seed=seed), base_val)
             wall = time.perf_counter() - t0
             res = scores(adapted, report, seed) | {"adapt_s": wall,
                                                    "adapt": info["summary"]}
@@ -228,7 +232,7 @@ def main(argv: list[str] | None = None) -> None:
                     continue
                 given = {e.content_hash for e in pick(held, max(shots), seed)}
                 report = [e for e in held if e.content_hash not in given]
-                run_shots(results, key, base, held, report, shots, seed, work, save)
+                run_shots(results, key, base, held, report, shots, seed, rest, save)
 
     if a.pairs != "none":
         for pair in a.pairs.split(","):
@@ -246,7 +250,7 @@ def main(argv: list[str] | None = None) -> None:
                 if a.bases_only:
                     continue
                 pool = [e for r in ("train", "critic", "validation") for e in roles[r]]
-                run_shots(results, key, base, pool, test, shots, seed, work, save)
+                run_shots(results, key, base, pool, test, shots, seed, obj(src), save)
     print_matrix(results, shots)
 
 

@@ -9,8 +9,10 @@ rest are *fitted*:
                — a local GP Γ adds their rows to its neighbour set instead
     held out   early stopping and the choice of the pull strength (the base weights are a
                candidate, so a component is kept unchanged when fine-tuning does not help on
-               them), the critic's per-axis scale, the motion prior's σ factors and the
-               estimators' calibration (`fit_calibration`)
+               them); with the base's own *validation* episodes (when they can be read), the
+               critic's per-axis scale, the motion prior's σ factors and the estimators'
+               calibration (`fit_calibration`) — one or two new episodes alone cannot show
+               how much episodes differ, which the calibration's cross-fit needs
 
 The envelope is the base's widened to cover the new episodes, so the new session is not gated
 as out of range. The adapted set names its parent in ``base`` and records the adaptation in
@@ -145,14 +147,35 @@ def widened_envelope(base: dict[str, Any] | None, episodes: Sequence[Episode]
     return out
 
 
-def adapt_set(base: ModelSet, episodes: Sequence[Episode], cfg: AdaptConfig | None = None
-              ) -> tuple[ModelSet, dict[str, Any]]:
+def base_validation_episodes(base: ModelSet, pool: Sequence[Episode] | None = None
+                             ) -> list[Episode]:
+    """The base's own *validation* episodes, from ``pool`` or the paths its manifest names.
+
+    Returns ``[]`` when the base records no validation role or its data cannot be read.
+    """
+    from hapticpose.data import load_episodes
+
+    wanted = set(base.manifest.get("data", {}).get("roles", {}).get("validation", []))
+    if not wanted:
+        return []
+    if pool is None:
+        paths = [p for p in base.manifest.get("data", {}).get("paths", []) if Path(p).exists()]
+        if not paths:
+            return []
+        pool = load_episodes(paths, skip_bad=True).episodes
+    return [e for e in pool if e.content_hash in wanted and e.pose is not None]
+
+
+def adapt_set(base: ModelSet, episodes: Sequence[Episode], cfg: AdaptConfig | None = None,
+              base_episodes: Sequence[Episode] = ()) -> tuple[ModelSet, dict[str, Any]]:
     """Fine-tune a copy of ``base`` on labelled ``episodes`` (``base`` is not modified).
 
     Args:
         base: the model set to start from.
         episodes: labelled episodes of the new session or object (at least 2).
         cfg: fine-tuning settings.
+        base_episodes: the base's validation episodes (`base_validation_episodes`), pooled
+            with the held-out new ones for every calibration step.
 
     Returns:
         ``(adapted, info)``; ``info`` is also stored as the adapted set's
@@ -166,11 +189,15 @@ def adapt_set(base: ModelSet, episodes: Sequence[Episode], cfg: AdaptConfig | No
     cfg = cfg or AdaptConfig()
     check_episodes(base, episodes)
     fitted, held = split_adaptation(episodes, cfg)
+    new = {e.content_hash for e in episodes}
+    pool = held + [e for e in base_episodes if e.content_hash not in new]
     t0 = time.perf_counter()
     models = copy.deepcopy(base)
     kw = {"strengths": cfg.strengths, "fit": cfg.fit, "seed": cfg.seed}
     info: dict[str, Any] = {"fitted": [e.content_hash for e in fitted],
                             "held_out": [e.content_hash for e in held],
+                            "calibrated_on": {"held_out": len(held),
+                                              "base_validation": len(pool) - len(held)},
                             "strengths": list(cfg.strengths), "fit": dataclasses.asdict(cfg.fit),
                             "seed": cfg.seed}
     timings: dict[str, float] = {}
@@ -187,7 +214,7 @@ def adapt_set(base: ModelSet, episodes: Sequence[Episode], cfg: AdaptConfig | No
 
         t = time.perf_counter()
         info["critic"] = models.critic.adapt(obs, fitted, held, **kw)
-        info["critic_calibration"] = models.critic.calibrate(obs, held).tolist()
+        info["critic_calibration"] = models.critic.calibrate(obs, pool).tolist()
         timings["critic_s"] = time.perf_counter() - t
 
         t = time.perf_counter()
@@ -203,7 +230,7 @@ def adapt_set(base: ModelSet, episodes: Sequence[Episode], cfg: AdaptConfig | No
             info["motion"] = prior.adapt(fitted, held, **kw)
         elif isinstance(prior, GammaDifferenceMotion):
             info["motion"] = {"follows": "the adapted Γ"}
-        prior.calibrate(held)
+        prior.calibrate(pool)
         info["motion_calibration"] = prior.calibration.tolist()
         timings["motion_s"] = time.perf_counter() - t
 
@@ -214,9 +241,9 @@ def adapt_set(base: ModelSet, episodes: Sequence[Episode], cfg: AdaptConfig | No
         t = time.perf_counter()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)
-            models.calibration = fit_calibration(models, held,
-                                                 cfg=CalibrationConfig(seed=cfg.seed),
-                                                 role="adapt: held out")
+            models.calibration = fit_calibration(
+                models, pool, cfg=CalibrationConfig(seed=cfg.seed),
+                role="adapt: held out + base validation")
         timings["calibration_s"] = time.perf_counter() - t
     timings["total_s"] = time.perf_counter() - t0
     info["timings"] = timings
@@ -321,7 +348,8 @@ def adapt(cfg: AdaptCommandConfig) -> dict[str, Any]:
         if not report_eps:
             raise AdaptError(f"no labelled report episode below {', '.join(cfg.report)} that "
                              f"adapt was not given")
-    adapted, info = adapt_set(base, episodes, dataclasses.replace(cfg.tuning, seed=cfg.seed))
+    adapted, info = adapt_set(base, episodes, dataclasses.replace(cfg.tuning, seed=cfg.seed),
+                              base_validation_episodes(base))
     adapted.manifest["base"]["path"] = str(src)
     adapted.manifest["data"]["adapt_paths"] = [str(Path(p).absolute()) for p in cfg.data]
     adapted.save(dst)
@@ -352,4 +380,4 @@ def _scores(models: ModelSet, episodes: Sequence[Episode], cfg: AdaptCommandConf
 
 
 __all__ = ["MIN_EPISODES", "AdaptCommandConfig", "AdaptConfig", "AdaptError", "adapt",
-           "adapt_set", "check_episodes", "split_adaptation", "widened_envelope"]
+           "adapt_set", "base_validation_episodes", "check_episodes", "split_adaptation", "widened_envelope"]
