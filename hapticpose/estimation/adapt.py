@@ -119,12 +119,17 @@ def widened_envelope(base: dict[str, Any] | None, episodes: Sequence[Episode]
     """The base envelope widened to cover the envelope fitted on ``episodes``.
 
     Ranges and step scales take the wider of the two per feature; the pose prior is the
-    row-weighted mixture of the two (mean and covariance of the pooled rows).
+    row-weighted mixture of the two (mean and covariance of the pooled rows). A base without an
+    envelope, or with one this version cannot read, gets the new episodes' own.
     """
-    from hapticpose.estimation.gating import fit_envelope
+    from hapticpose.estimation.gating import Envelope, EnvelopeError, fit_envelope
 
     new = fit_envelope(episodes)
     if base is None:
+        return new
+    try:
+        base = Envelope.from_dict(base).to_dict()
+    except EnvelopeError:          # an envelope of an older format: the new one replaces it
         return new
     out = copy.deepcopy(base)
     for key, pick in (("low", np.minimum), ("high", np.maximum), ("step", np.maximum),

@@ -155,3 +155,42 @@ def test_bad_inputs_are_one_line_errors(tmp_path):
                                  out=str(TINY / "inside"), progress=False))
     _one_line(exc)
     assert not (tmp_path / "out").exists()
+
+
+def test_a_local_gp_adds_the_fitted_rows_to_its_neighbours(tmp_path):
+    models = ModelSet.load(TINY.parent / "gp5")
+    new = synthetic_episodes(n=3, rows=30, seed=13)
+    adapted, info = adapt_set(models, new, QUICKEST)
+    fitted = set(info["fitted"])
+    assert info["observation"]["rows_added"] == sum(len(e) for e in new
+                                                    if e.content_hash in fitted)
+    assert info["observation"]["rows"] == models.observation._train_x.shape[0] + \
+        info["observation"]["rows_added"]
+    adapted.save(tmp_path / "gp")
+    ModelSet.load(tmp_path / "gp")
+
+
+def test_the_command_line_gives_one_line_errors(tmp_path, capsys):
+    from hapticpose.cli import main
+
+    EpisodeStore(tmp_path / "one").write(synthetic_episodes(n=1, rows=30, seed=14))
+    code = main(["adapt", "--models", str(TINY), "--data", str(tmp_path / "one"),
+                 "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err.strip()
+    assert code != 0 and "at least 2" in err and len(err.splitlines()) == 1
+
+
+def test_widened_envelope_covers_the_base_and_the_new_episodes():
+    from hapticpose.estimation.adapt import widened_envelope
+    from hapticpose.estimation.gating import Envelope, fit_envelope
+
+    old = synthetic_episodes(n=6, rows=40, seed=15)
+    new = shifted(synthetic_episodes(n=3, rows=40, seed=16), 1.0, np.array([0.3, 0.3, 50, 50]))
+    base, fresh = fit_envelope(old), fit_envelope(new)
+    env = Envelope.from_dict(widened_envelope(base, new))        # a valid envelope
+    assert np.all(env.low <= np.minimum(base["low"], fresh["low"]))
+    assert np.all(env.high >= np.maximum(base["high"], fresh["high"]))
+    rows = np.concatenate([e.features for e in old + new])
+    assert np.all((rows >= env.low) & (rows <= env.high))
+    pooled = np.concatenate([e.pose for e in old + new])
+    np.testing.assert_allclose(env.pose_mean[:2], pooled[:, :2].mean(axis=0), atol=1e-6)
