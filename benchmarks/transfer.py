@@ -23,6 +23,7 @@ cells and trained sets (under ``--work``) are reused on a re-run, so a run can b
 from __future__ import annotations
 
 import argparse
+import os
 import re
 import sys
 import time
@@ -110,15 +111,28 @@ def pick(episodes, k: int, seed: int) -> list:  # noqa: ANN001
 
 
 def run_shots(results: dict, key: str, base, pool, report, shots, seed: int,  # noqa: ANN001
-              base_pool, save) -> None:  # noqa: ANN001
+              base_pool, save, session=None) -> None:  # noqa: ANN001
     """Cells ``key/k=K`` for K in ``shots``: adapt ``base`` on K episodes of ``pool``.
 
     ``base_pool``: episodes holding the base's validation role (pooled into the calibration).
+    ``session``: every episode of the new session or object (their features only), for the
+    zero-shot cell with the unlabelled alignment (None: no such cell).
     """
     from hapticpose.estimation.adapt import AdaptConfig, adapt_set, base_validation_episodes
 
+    from hapticpose.estimation.alignment import align_episodes, first_row_mean, session_offset
+
     given = pick(pool, max(shots), seed)
     base_val = base_validation_episodes(base, base_pool)
+    cell = f"{key}/k=0-aligned"
+    if session is not None and cell not in results and base_val:
+        # zero-shot with the session's FlX baseline aligned from features only (every
+        # episode of the session, no pose)
+        offset = session_offset(first_row_mean(base_val), session)
+        results[cell] = scores(base, align_episodes(report, offset), seed) | {
+            "offset": offset.tolist()}
+        save()
+        print(f"{cell}: {fmt(results[cell])}", file=sys.stderr)
     for k in shots:
         cell = f"{key}/k={k}"
         if cell in results:
@@ -126,10 +140,12 @@ def run_shots(results: dict, key: str, base, pool, report, shots, seed: int,  # 
         if k == 0:
             res = scores(base, report, seed)
         else:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             adapted, info = adapt_set(base, given[:k], AdaptConfig(seed=seed), base_val)
-            wall = time.perf_counter() - t0
-            res = scores(adapted, report, seed) | {"adapt_s": wall,
+            # CPU time beside wall time: on a shared machine the wall time is an upper bound
+            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+            res = scores(adapted, report, seed) | {"adapt_s": wall, "adapt_cpu_s": cpu,
+                                                   "load_average": os.getloadavg()[0],
                                                    "adapt": info["summary"]}
         results[cell] = res
         save()
@@ -150,7 +166,7 @@ def print_matrix(results: dict, shots) -> None:  # noqa: ANN001
         row, col = "/".join(p for i, p in enumerate(parts) if i != 1 and p != parts[-1]), \
             parts[-1]
         rows.setdefault(row, {}).setdefault(col, []).append(res)
-    cols = ["in-session", "scratch"] + [f"k={k}" for k in shots]
+    cols = ["in-session", "scratch", "k=0-aligned"] + [f"k={k}" for k in shots]
     print("\nsmoother position RMSE mm / coverage95 (mean over seeds; n = seeds); "
           "observation-only RMSE in brackets")
     print(f"{'cell':<28}" + "".join(f"{c:>24}" for c in cols))
@@ -166,9 +182,13 @@ def print_matrix(results: dict, shots) -> None:  # noqa: ANN001
             ob = np.mean([v["observation"]["position_rmse_mm"] for v in vals])
             line += f"{f'{rm:.2f}/{cv:.2f} [{ob:.1f}] n={len(vals)}':>24}"
         print(line)
-    walls = [(k, v["adapt_s"]) for k, v in results.items() if "adapt_s" in v]
+    walls = [(k, v) for k, v in results.items() if "adapt_s" in v]
     if walls:
-        print("\nadapt wall time: " + ", ".join(f"{k} {s:.1f} s" for k, s in walls))
+        print("\nadapt time (wall / CPU of this process, 1 thread; load average):")
+        for k, v in walls:
+            cpu = f"{v['adapt_cpu_s']:.1f}" if "adapt_cpu_s" in v else "—"
+            load = f"{v['load_average']:.1f}" if "load_average" in v else "—"
+            print(f"  {k}: {v['adapt_s']:.1f} s / {cpu} s; load {load}")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -186,6 +206,8 @@ def main(argv: list[str] | None = None) -> None:
                    help="base:target object pairs (comma-separated) or 'none'")
     p.add_argument("--members", type=int, default=0, help="Γ members of every trained set")
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--no-alignment", action="store_true",
+                   help="skip the zero-shot cells with the unlabelled session alignment")
     p.add_argument("--bases-only", action="store_true",
                    help="train and score the bases and from-scratch sets only")
     a = p.parse_args(argv)
@@ -232,7 +254,8 @@ def main(argv: list[str] | None = None) -> None:
                     continue
                 given = {e.content_hash for e in pick(held, max(shots), seed)}
                 report = [e for e in held if e.content_hash not in given]
-                run_shots(results, key, base, held, report, shots, seed, rest, save)
+                run_shots(results, key, base, held, report, shots, seed, rest, save,
+                          held if not a.no_alignment else None)
 
     if a.pairs != "none":
         for pair in a.pairs.split(","):
@@ -250,7 +273,8 @@ def main(argv: list[str] | None = None) -> None:
                 if a.bases_only:
                     continue
                 pool = [e for r in ("train", "critic", "validation") for e in roles[r]]
-                run_shots(results, key, base, pool, test, shots, seed, obj(src), save)
+                run_shots(results, key, base, pool, test, shots, seed, obj(src), save,
+                          obj(dst) if not a.no_alignment else None)
     print_matrix(results, shots)
 
 
