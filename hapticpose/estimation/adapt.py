@@ -273,7 +273,8 @@ def _summary(info: dict[str, Any], n_fit: int, n_held: int) -> dict[str, Any]:
     return {"fitted_episodes": n_fit, "held_out_episodes": n_held,
             "strength": {k: kept(info[k]) for k in ("observation", "critic", "transition",
                                                      "motion")},
-            "wall_s": info["timings"]["total_s"]}
+            "wall_s": info["timings"]["total_s"],
+            "timings_s": {k: round(v, 2) for k, v in info["timings"].items()}}
 
 
 @dataclass(frozen=True)
