@@ -60,11 +60,16 @@ def load_results(path: Path) -> dict:
 
 
 def save_results(path: Path, results: dict) -> None:
-    """Write the results atomically (a killed run keeps the previous file)."""
+    """Merge the results into the file, atomically (a killed run keeps the previous file).
+
+    Cells another run wrote meanwhile are kept, so runs over different cells can share a file.
+    """
     from hapticpose.data.store import atomic_write_json
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(path, results)
+    merged = load_results(path) | results
+    results.update(merged)
+    atomic_write_json(path, merged)
 
 
 def scores(models, episodes, seed: int) -> dict:  # noqa: ANN001
@@ -111,34 +116,42 @@ def pick(episodes, k: int, seed: int) -> list:  # noqa: ANN001
 
 
 def run_shots(results: dict, key: str, base, pool, report, shots, seed: int,  # noqa: ANN001
-              base_pool, save, session=None) -> None:  # noqa: ANN001
+              base_pool, save, session=None, aligned_shots=()) -> None:  # noqa: ANN001
     """Cells ``key/k=K`` for K in ``shots``: adapt ``base`` on K episodes of ``pool``.
 
     ``base_pool``: episodes holding the base's validation role (pooled into the calibration).
     ``session``: every episode of the new session or object (their features only), for the
-    zero-shot cell with the unlabelled alignment (None: no such cell).
+    cells with the unlabelled alignment (None: no such cell); ``aligned_shots``: the k also
+    adapted on aligned episodes.
     """
     from hapticpose.estimation.adapt import AdaptConfig, adapt_set, base_validation_episodes
-
     from hapticpose.estimation.alignment import align_episodes, first_row_mean, session_offset
 
     given = pick(pool, max(shots), seed)
     base_val = base_validation_episodes(base, base_pool)
-    cell = f"{key}/k=0-aligned"
-    if session is not None and cell not in results and base_val:
-        # zero-shot with the session's FlX baseline aligned from features only (every
-        # episode of the session, no pose)
+    offset = None
+    if session is not None and base_val:
+        # the session's FlX baseline from features only (every episode of it, no pose)
         offset = session_offset(first_row_mean(base_val), session)
+    cell = f"{key}/k=0-aligned"
+    if offset is not None and cell not in results:
         results[cell] = scores(base, align_episodes(report, offset), seed) | {
             "offset": offset.tolist()}
         save()
         print(f"{cell}: {fmt(results[cell])}", file=sys.stderr)
-    for k in shots:
-        cell = f"{key}/k={k}"
+    runs = [(k, False) for k in shots] + ([(k, True) for k in aligned_shots if k > 0]
+                                          if offset is not None else [])
+    for k, aligned in runs:
+        cell = f"{key}/k={k}" + ("-aligned" if aligned else "")
         if cell in results:
             continue
         if k == 0:
             res = scores(base, report, seed)
+        elif aligned:  # the session's FlX baseline aligned first, then adapted
+            adapted, info = adapt_set(base, align_episodes(given[:k], offset),
+                                      AdaptConfig(seed=seed), base_val)
+            res = scores(adapted, align_episodes(report, offset), seed) | {
+                "adapt": info["summary"]}
         else:
             t0, c0 = time.perf_counter(), time.process_time()
             adapted, info = adapt_set(base, given[:k], AdaptConfig(seed=seed), base_val)
@@ -166,7 +179,9 @@ def print_matrix(results: dict, shots) -> None:  # noqa: ANN001
         row, col = "/".join(p for i, p in enumerate(parts) if i != 1 and p != parts[-1]), \
             parts[-1]
         rows.setdefault(row, {}).setdefault(col, []).append(res)
-    cols = ["in-session", "scratch", "k=0-aligned"] + [f"k={k}" for k in shots]
+    cols = ["in-session", "scratch", "k=0-aligned"] + [f"k={k}" for k in shots] + \
+        [c for c in sorted({k.rsplit("/", 1)[-1] for k in results})
+         if c.endswith("-aligned") and c != "k=0-aligned"]
     print("\nsmoother position RMSE mm / coverage95 (mean over seeds; n = seeds); "
           "observation-only RMSE in brackets")
     print(f"{'cell':<28}" + "".join(f"{c:>24}" for c in cols))
@@ -206,6 +221,9 @@ def main(argv: list[str] | None = None) -> None:
                    help="base:target object pairs (comma-separated) or 'none'")
     p.add_argument("--members", type=int, default=0, help="Γ members of every trained set")
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--aligned-shots", default="",
+                   help="k values also run on aligned episodes (align, then adapt; "
+                        "comma-separated)")
     p.add_argument("--no-alignment", action="store_true",
                    help="skip the zero-shot cells with the unlabelled session alignment")
     p.add_argument("--bases-only", action="store_true",
@@ -217,6 +235,7 @@ def main(argv: list[str] | None = None) -> None:
     from hapticpose.data import SplitConfig, split_episodes
 
     torch.set_num_threads(a.threads)
+    aligned_shots = [int(k) for k in a.aligned_shots.split(",") if k]
     work, out = Path(a.work), Path(a.out)
     results = load_results(out)
     seeds = [int(s) for s in a.seeds.split(",")]
@@ -255,7 +274,7 @@ def main(argv: list[str] | None = None) -> None:
                 given = {e.content_hash for e in pick(held, max(shots), seed)}
                 report = [e for e in held if e.content_hash not in given]
                 run_shots(results, key, base, held, report, shots, seed, rest, save,
-                          held if not a.no_alignment else None)
+                          held if not a.no_alignment else None, aligned_shots)
 
     if a.pairs != "none":
         for pair in a.pairs.split(","):
@@ -274,7 +293,7 @@ def main(argv: list[str] | None = None) -> None:
                     continue
                 pool = [e for r in ("train", "critic", "validation") for e in roles[r]]
                 run_shots(results, key, base, pool, test, shots, seed, obj(src), save,
-                          obj(dst) if not a.no_alignment else None)
+                          obj(dst) if not a.no_alignment else None, aligned_shots)
     print_matrix(results, shots)
 
 
