@@ -31,7 +31,8 @@ TINY = Path(__file__).resolve().parent / "fixtures" / "v1" / "lstm7"
 FAST = AdaptConfig(strengths=(1.0, 0.01), calibrate=False)
 #: The quickest, for the tests of the command's plumbing.
 QUICKEST = AdaptConfig(strengths=(0.1,), fit=FitConfig(epochs=3, batch_size=128, lr=1e-3,
-                                                      weight_decay=0.0, patience=2))
+                                                      weight_decay=0.0, patience=2),
+                       calibrate=False)
 
 
 @pytest.fixture(scope="module")
@@ -83,10 +84,20 @@ def test_adapt_command_leaves_base_untouched_and_writes_a_checked_set(tmp_path):
     assert tree_hash(tmp_path / "base") == before
     adapted = ModelSet.load(tmp_path / "adapted")          # every check of the format
     assert adapted.manifest["base"]["sha256"] == models.sha256
-    assert adapted.calibration is not None and adapted.envelope is not None
+    assert adapted.envelope is not None
+    assert adapted.calibration == models.calibration     # kept: calibrate=False here
     assert set(adapted.manifest["data"]["roles"]["adapt"]) == {e.content_hash for e in new[:3]}
     # the adaptation's own episodes are left out of the report
     assert res["report"]["episodes"] == 3 and res["adapt"]["held_out_episodes"] == 1
+
+
+@pytest.mark.slow
+def test_adapt_calibrates_on_the_held_out_episodes(base):
+    _, models, _ = base
+    adapted, info = adapt_set(models, synthetic_episodes(n=3, rows=50, seed=17),
+                              AdaptConfig(strengths=(1.0,)))
+    assert adapted.calibration["fitted_on"]["hashes"] == info["held_out"]
+    assert info["calibrated_on"] == {"held_out": 1, "base_validation": 0}
 
 
 @pytest.mark.slow
