@@ -6,6 +6,7 @@ import numpy as np
 import torch
 
 from hapticpose.control.fused_layers import FoldedWindowMLP, FusedDeltaEnsemble
+from hapticpose.control.prefix_gamma import PrefixSharedLSTMGamma
 from hapticpose.control.rollout import RolloutModel
 from hapticpose.estimation.contracts import ControlModels
 
@@ -21,12 +22,16 @@ class ModelSetRolloutModel(RolloutModel):
     Args:
         models: a loaded ModelSet (any `ControlModels`).
         bf16: run the networks in bfloat16 autocast.
-        fast_layers: evaluate an MLP transition ensemble as `FusedDeltaEnsemble` and an MLP
-            critic as `FoldedWindowMLP` when their structure allows (False: always the models'
-            own torch code, e.g. to benchmark a controller on the models as they ship).
+        fast_layers: evaluate an MLP transition ensemble as `FusedDeltaEnsemble`, an MLP
+            critic as `FoldedWindowMLP` and an LSTM Γ on a rollout's windows as
+            `PrefixSharedLSTMGamma` when their structure allows (False: always the models' own
+            torch code, e.g. to benchmark a controller on the models as they ship).
+        prefix_gamma: use `PrefixSharedLSTMGamma` (with ``fast_layers``); False re-runs Γ on
+            every unfolded window (the same function, slower; for benchmarks and tests).
     """
 
-    def __init__(self, models: ControlModels, bf16: bool = False, fast_layers: bool = True):
+    def __init__(self, models: ControlModels, bf16: bool = False, fast_layers: bool = True,
+                 prefix_gamma: bool = True):
         self.models = models
         self.window = int(models.window)
         self.history = int(models.history)
@@ -40,6 +45,8 @@ class ModelSetRolloutModel(RolloutModel):
         obs = models.observation
         # Neural Γ (net + pose coder) can be decoded in float32 after a bf16 network pass.
         self._net_observe = hasattr(obs, "net") and hasattr(obs, "coder")
+        self.prefix_gamma = PrefixSharedLSTMGamma.try_build(
+            obs, self.bf16) if fast_layers and prefix_gamma else None
         self.needs_start = bool(obs.needs_start)
         self._start: torch.Tensor | None = None
 
@@ -98,6 +105,15 @@ class ModelSetRolloutModel(RolloutModel):
         with self._autocast():
             g = glance if self.uses_glance else None
             return self.models.torch_observe(window, g, **self._start_rows(len(window))).float()
+
+    def observe_rollout(self, traj: torch.Tensor, length: int, horizon: int,
+                        glance: torch.Tensor | None = None) -> torch.Tensor:
+        """See `RolloutModel.observe_rollout` (`PrefixSharedLSTMGamma` for an LSTM Γ)."""
+        if self.prefix_gamma is None or length < self.window - 1:
+            return super().observe_rollout(traj, length, horizon, glance)
+        start = self._start_rows(1).get("start")
+        return self.prefix_gamma(traj, length, horizon, glance if self.uses_glance else None,
+                                 None if start is None else start[0])
 
     def observe_float32(self, window: torch.Tensor, glance: torch.Tensor | None = None
                         ) -> torch.Tensor:

@@ -75,6 +75,20 @@ class RolloutModel(abc.ABC):
         ignores it.
         """
 
+    def observe_rollout(self, traj: torch.Tensor, length: int, horizon: int,
+                        glance: torch.Tensor | None = None) -> torch.Tensor:
+        """(m, H, 3) Γ on the window ending at each predicted row of ``traj``.
+
+        ``traj``: (m, L + H, 6) the buffer's L rows (the same in every sample) then the H
+        predicted rows. The default unfolds the m × H windows and runs `observe` on them in
+        chunks; a model may override it with a faster path that computes the same function.
+        """
+        m, w = traj.shape[0], self.window
+        windows = traj.unfold(1, w, 1)[:, -horizon:].permute(0, 1, 3, 2).reshape(
+            m * horizon, w, 6)
+        g = None if glance is None else glance.reshape(1, 3).expand(m * horizon, 3)
+        return _chunked(self.observe, windows, g).reshape(m, horizon, 3)
+
     @property
     def buffer_length(self) -> int:
         """Rows of feature history a rollout starts from: max(w, k + 1)."""
@@ -143,7 +157,7 @@ def rollout(model: RolloutModel, buffer: torch.Tensor, actions: torch.Tensor,
         windows = traj.unfold(1, w, 1)[:, -horizon:].permute(0, 1, 3, 2).reshape(m * horizon, w, 6)
         g = None if glance is None else glance.reshape(1, 3).expand(m * horizon, 3)
         if linear_gamma is None:
-            pose = _chunked(model.observe, windows, g).reshape(m, horizon, 3)
+            pose = model.observe_rollout(traj, length, horizon, glance)
         else:
             pose = linear_gamma(windows.float()).reshape(m, horizon, 3)
         if with_critic:

@@ -1,0 +1,170 @@
+"""Exact LSTM Γ on a rollout's m × H predicted windows, sharing the rows all samples know.
+
+An LSTM Γ reads each w-row window from a zero state. In a rollout from an (L, 6) buffer, the
+window ending at predicted row τ < w − 1 starts with w − 1 − τ rows of the buffer, the same in
+all m samples: their LSTM state is computed once (batch 1) and the m samples continue from it
+over their own τ + 1 predicted rows. The windows with only predicted rows run as one batch.
+Every window still gets exactly the function the plain window re-run computes (the same
+kernel, the same zero initial state, the same head): `tests/control` checks that
+`prefix_shared_poses` equals Γ on the unfolded windows. With w = 5, H = 10 this is 40 instead
+of 50 LSTM cell steps per sample, and the members run one after another (as `EnsembleNet`
+does for large batches: E times less arithmetic than the block-diagonal fused form).
+
+Shapes: ``traj`` (m, L + H, 6) buffer rows then predicted rows (raw features); the result is
+(m, H, 3) ``[x_mm, y_mm, θ_rad]``, Γ on the window ending at each predicted row.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+from hapticpose.estimation.observation.nets import run_sequential
+from hapticpose.estimation.observation.neural import torch_encode_glance
+
+
+def _lstm_from(lstm: nn.LSTM, x: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor]
+               ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
+    """``lstm(x, state)`` for a single-layer batch-first LSTM: last output (B, h) and state."""
+    out, h, c = torch.lstm(x, state, lstm._flat_weights, lstm.bias, lstm.num_layers,
+                             0.0, False, False, True)
+    return out.select(1, -1), (h, c)
+
+
+def _zero_state(lstm: nn.LSTM, batch: int, like: torch.Tensor
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+    z = like.new_zeros((1, batch, lstm.hidden_size))
+    return z, z
+
+
+def member_hidden(lstm: nn.LSTM, x: torch.Tensor, length: int, horizon: int, window: int
+                  ) -> torch.Tensor:
+    """(m, H, h) last LSTM output of every predicted window, the known prefixes shared.
+
+    Args:
+        lstm: a single-layer, unidirectional, batch-first LSTM.
+        x: (m, L + H, d) standardised network inputs of the trajectory, the first L rows the
+            same in every sample (the buffer).
+        length: L.
+        horizon: H.
+        window: w (≤ L + 1).
+    """
+    m = x.shape[0]
+    out = x.new_empty((m, horizon, lstm.hidden_size))
+    shared = x[:1]
+    for tau in range(min(window - 1, horizon)):
+        known = window - 1 - tau          # buffer rows at the start of window τ
+        if known:
+            _, (h, c) = _lstm_from(lstm, shared[:, length - known:length],
+                                   _zero_state(lstm, 1, x))
+            state = (h.expand(1, m, -1).contiguous(), c.expand(1, m, -1).contiguous())
+        else:
+            state = _zero_state(lstm, m, x)
+        out[:, tau], _ = _lstm_from(lstm, x[:, length:length + tau + 1], state)
+    full = horizon - (window - 1)
+    if full > 0:
+        # windows made of predicted rows only: (m, full, w, d) → one batch from zero state
+        wins = x[:, length:].unfold(1, window, 1).permute(0, 1, 3, 2)
+        flat = wins.reshape(m * full, window, x.shape[-1])
+        last, _ = _lstm_from(lstm, flat, _zero_state(lstm, m * full, x))
+        out[:, window - 1:] = last.reshape(m, full, -1)
+    return out
+
+
+def prefix_shared_poses(model, traj: torch.Tensor, length: int, horizon: int,  # noqa: ANN001
+                        glance: torch.Tensor | None = None, start: torch.Tensor | None = None,
+                        bf16: bool = False) -> torch.Tensor:
+    """(m, H, 3) Γ of an LSTM `NeuralObservationModel` on a rollout's predicted windows.
+
+    The same numbers as ``model.torch_predict`` on the m × H unfolded windows (see the module
+    docstring), up to float rounding.
+
+    Args:
+        model: the observation model (``PrefixSharedLSTMGamma.supports(model)`` must hold).
+        traj: (m, L + H, 6) raw features, the first L rows the buffer (same in every sample).
+        length: L.
+        horizon: H.
+        glance: (3,) for glance feature sets.
+        start: (6,) the episode's first row, for a start-relative Γ.
+        bf16: the network pass under bfloat16 autocast (decoding in float32).
+    """
+    m = traj.shape[0]
+    window = int(model.window)
+    if traj.ndim != 3 or traj.shape[1] != length + horizon or traj.shape[2] != 6:
+        raise ValueError(f"traj must have shape (m, {length + horizon}, 6), got "
+                         f"{tuple(traj.shape)}")
+    if length < window - 1:
+        raise ValueError(f"the buffer must hold ≥ {window - 1} rows, got {length}")
+    ensemble = model._ensemble()
+    with torch.no_grad():
+        x = traj.float()
+        if model.needs_start:
+            if start is None:
+                model._relative(x[:, :1], None)          # raises the model's own error
+            x = model._relative(x, start.float().reshape(1, 6).expand(m, 6))
+        extra = None
+        if glance is not None:
+            extra = torch_encode_glance(glance.float().reshape(1, 3))
+        total = None
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            for net in ensemble.members:
+                z = (x.index_select(-1, net.columns) - net.in_mean) / net.in_scale
+                hid = member_hidden(net.lstm, z, length, horizon, window).reshape(m * horizon, -1)
+                if net.extra_dim:
+                    if extra is None:
+                        raise ValueError("this network needs its extra input (the glance)")
+                    e = ((extra - net.extra_mean) / net.extra_scale).to(hid.dtype)
+                    hid = torch.cat([hid, e.expand(m * horizon, -1)], dim=-1)
+                y = run_sequential(net.body, hid).float()
+                total = y if total is None else total + y
+        out = total / len(ensemble.members)
+        xy = out[:, :2] * torch.as_tensor(model.coder.xy_scale, dtype=out.dtype) + \
+            torch.as_tensor(model.coder.xy_mean, dtype=out.dtype)
+        th = torch.atan2(out[:, 3], out[:, 2])
+        pose = torch.cat([xy, th[:, None]], dim=-1)
+        if glance is not None:
+            pose = pose + glance.float().reshape(1, 3)
+            pose[:, 2] = torch.remainder(pose[:, 2] + np.pi, 2 * np.pi) - np.pi
+    return pose.reshape(m, horizon, 3)
+
+
+class PrefixSharedLSTMGamma:
+    """Γ's exact rollout path for an LSTM observation model (`prefix_shared_poses`).
+
+    Args:
+        model: an LSTM `NeuralObservationModel` (see `supports`).
+        bf16: run the network under bfloat16 autocast.
+    """
+
+    def __init__(self, model, bf16: bool = False):  # noqa: ANN001
+        if not self.supports(model):
+            raise ValueError("PrefixSharedLSTMGamma needs a single-layer unidirectional LSTM Γ")
+        self.model = model
+        self.bf16 = bool(bf16)
+
+    @staticmethod
+    def supports(model) -> bool:  # noqa: ANN001
+        """Whether ``model`` is a neural Γ whose members are single-layer batch-first LSTMs."""
+        ensemble = getattr(model, "_ensemble", None)
+        if not callable(ensemble) or not hasattr(model, "coder"):
+            return False
+        try:
+            members = list(ensemble().members)
+        except (AttributeError, TypeError):
+            return False
+        return bool(members) and all(
+            isinstance(getattr(n, "lstm", None), nn.LSTM) and n.lstm.num_layers == 1
+            and n.lstm.batch_first and not n.lstm.bidirectional and not n.lstm.proj_size
+            and not n.training for n in members)
+
+    @classmethod
+    def try_build(cls, model, bf16: bool = False) -> PrefixSharedLSTMGamma | None:  # noqa: ANN001
+        """The fast path for ``model``, or ``None`` when it does not apply."""
+        return cls(model, bf16) if cls.supports(model) else None
+
+    def __call__(self, traj: torch.Tensor, length: int, horizon: int,
+                 glance: torch.Tensor | None = None, start: torch.Tensor | None = None
+                 ) -> torch.Tensor:
+        """(m, H, 3) poses, see `prefix_shared_poses`."""
+        return prefix_shared_poses(self.model, traj, length, horizon, glance, start, self.bf16)
