@@ -11,8 +11,12 @@ squared distance of the TRUE position from the goal:
     Σ_τ = (P_τ⁻¹ + R_τ⁻¹)⁻¹,  R_τ = diag(critic σ_x², σ_y²) at x̂_τ
 
 (J: Γ's Jacobian w.r.t. the newest feature row at the current state). The nominal is updated with
-MPPI weights softmax(−(S − min S)/λ), λ relative to the cost spread. The reach stops when the
-estimator's 95% position region lies inside the goal tolerance — not when the mean does.
+MPPI weights softmax(−(S − min S)/λ), λ relative to the cost spread.
+
+The reach stops when the estimator's 95% position region lies inside the goal tolerance, or —
+when the belief cannot shrink that far — once the mean is near the goal and the expected squared
+error of the true position, e_t = ‖μ_t − p_g‖² + tr Σ_t,pos, has stopped improving
+(`tuning.expected_error_stalled`): pushing on then only adds the risk of a drop or an overload.
 """
 
 from __future__ import annotations
@@ -22,10 +26,11 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from hapticpose.control.costs import ExpectedPositionCost, region95_inside, region95_radius_mm
+from hapticpose.control.costs import ExpectedPositionCost
 from hapticpose.control.mpc import ModelPredictiveController, Proposal, SamplingConfig
 from hapticpose.control.linearize import observe_jacobian
 from hapticpose.control.rollout import RolloutModel, rollout
+from hapticpose.control.tuning import StopRule, expected_sq_error_mm2, rule_fires
 
 
 @dataclass(frozen=True)
@@ -42,10 +47,12 @@ class MPCCovConfig(SamplingConfig):
             was chosen on goals other than those of the reported figures.
         use_critic: fuse the critic's R_τ into Σ_τ.
         use_transition_var: add the transition model's variance (through Γ's Jacobian).
-        stop_mean_mm: the reach also ends once the mean is this close AND the 95% region radius
-            has not shrunk for ``patience`` steps (an estimator that can never be that sure would
-            otherwise keep pushing the object until the step budget runs out).
+        stop_mean_mm: the reach also ends once the mean is this close AND the expected squared
+            error e_t has not improved by ``min_improvement_mm2`` for ``patience`` steps (an
+            estimator that can never be sure enough would otherwise keep pushing the object
+            until the step budget or an overload ends the reach).
         patience: steps, see ``stop_mean_mm``.
+        min_improvement_mm2: see ``stop_mean_mm``.
     """
 
     noise_fraction: float = 0.3
@@ -55,8 +62,9 @@ class MPCCovConfig(SamplingConfig):
     region_margin_mm: float = 1.0
     use_critic: bool = True
     use_transition_var: bool = True
-    stop_mean_mm: float = 1.0
-    patience: int = 10
+    stop_mean_mm: float = 2.0
+    patience: int = 3
+    min_improvement_mm2: float = 0.5
 
     min_samples = 3
 
@@ -64,10 +72,20 @@ class MPCCovConfig(SamplingConfig):
         super().__post_init__()
         if not 0.0 <= self.explore_fraction <= 1.0:
             raise ValueError("MPCCovConfig: explore_fraction must be in [0, 1]")
+        if self.patience < 1 or self.min_improvement_mm2 < 0.0 or self.stop_mean_mm < 0.0:
+            raise ValueError("MPCCovConfig: patience must be ≥ 1, min_improvement_mm2 and "
+                             "stop_mean_mm ≥ 0")
+
+    @property
+    def stop_rule(self) -> StopRule:
+        """The stop constants as a `tuning.StopRule` (what `done` applies)."""
+        return StopRule(tolerance_mm=self.tolerance_mm, region_margin_mm=self.region_margin_mm,
+                        stop_mean_mm=self.stop_mean_mm, patience=self.patience,
+                        min_improvement_mm2=self.min_improvement_mm2)
 
 
 class CovarianceAwareMPC(ModelPredictiveController):
-    """MPC-cov: MPPI on the expected cost, stopping on the 95% region.
+    """MPC-cov: MPPI on the expected cost, stopping on the 95% region or a stalled expected error.
 
     ``cfg`` is an `MPCCovConfig`; the other arguments are those of `ModelPredictiveController`.
     """
@@ -78,13 +96,14 @@ class CovarianceAwareMPC(ModelPredictiveController):
         self.cfg = cfg
         self.cost = ExpectedPositionCost(use_critic=cfg.use_critic)
         self.nominal = torch.zeros((cfg.horizon, 2))
-        self._radius_history: list[float] = []
+        self._expected_history: list[float] = []
+        self._rule = cfg.stop_rule
 
     def reset(self, goal_mm: np.ndarray, glance: np.ndarray | None = None) -> None:
         """See `Controller.reset`."""
         super().reset(goal_mm, glance)
         self.nominal = torch.clamp(torch.zeros((self.cfg.horizon, 2)), self.low, self.high)
-        self._radius_history = []
+        self._expected_history = []
 
     def sample(self) -> torch.Tensor:
         """(m, H, 2) candidates: nominal, hold, uniform exploration, perturbed nominal; clipped."""
@@ -148,14 +167,6 @@ class CovarianceAwareMPC(ModelPredictiveController):
         return action.numpy().astype(np.float64)
 
     def done(self, mean: np.ndarray, cov: np.ndarray) -> bool:
-        """See `Controller.done`."""
-        if region95_inside(mean, cov, self.goal_mm,
-                           self.cfg.tolerance_mm - self.cfg.region_margin_mm):
-            return True
-        d = float(np.hypot(*(np.asarray(mean)[:2] - self.goal_mm)))
-        self._radius_history.append(region95_radius_mm(np.asarray(cov)[:2, :2]))
-        p = self.cfg.patience
-        if d < self.cfg.stop_mean_mm and len(self._radius_history) > p:
-            recent = self._radius_history[-p:]
-            return min(recent) >= self._radius_history[-p - 1] - 1e-3
-        return False
+        """See `Controller.done` (`tuning.rule_fires` with ``cfg.stop_rule``)."""
+        self._expected_history.append(expected_sq_error_mm2(mean, cov, self.goal_mm))
+        return rule_fires(self._rule, self._expected_history, mean, cov, self.goal_mm)

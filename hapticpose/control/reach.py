@@ -63,7 +63,12 @@ class ReachConfig:
         band_weight_mm2: weight of that penalty (`costs.support_penalty`).
         gamma: Γ on the MPC variants' predicted windows: ``exact`` (the network on all m × H) or
             ``linear`` (its expansion about the current window, `MPCConfig.gamma`).
-        region_margin_mm: MPC-cov stops when the 95% region fits in tolerance − this.
+        region_margin_mm: MPC-cov stops when the 95% region fits in tolerance − this, ...
+        stop_mean_mm: ... or when the mean is this close and its expected squared error has not
+            improved by ``min_improvement_mm2`` for ``patience`` steps (`MPCCovConfig`; the
+            defaults are its own, chosen by `benchmarks/tune_mpc_cov.py`).
+        patience: see ``stop_mean_mm``.
+        min_improvement_mm2: see ``stop_mean_mm``.
         estimator_process: run the estimator in a child process (`EstimatorProcess`), so that
             its update overlaps the controller's rollout (`Controller.prepare`).
         threads: torch threads for the rollouts. More helps only on otherwise idle cores: a busy
@@ -88,7 +93,10 @@ class ReachConfig:
     band_controllers: tuple[str, ...] = ("mpc-cov",)
     band_weight_mm2: float = 1000.0
     gamma: str = "exact"
-    region_margin_mm: float = 1.0
+    region_margin_mm: float = MPCCovConfig.region_margin_mm
+    stop_mean_mm: float = MPCCovConfig.stop_mean_mm
+    patience: int = MPCCovConfig.patience
+    min_improvement_mm2: float = MPCCovConfig.min_improvement_mm2
     estimator_process: bool = False
     threads: int = 1
 
@@ -106,12 +114,18 @@ def make_controller(name: str, model: RolloutModel, hand: Hand, *, seed: int = 0
                     samples: int = 1000, horizon: int = 10, goal_epsilon_mm: float = 2.0,
                     tolerance_mm: float = 4.0, initial_features: np.ndarray | None = None,
                     max_steps: int = 150, servo_signs: tuple[float, float] = (1.0, 1.0),
-                    gamma: str = "exact", region_margin_mm: float = 1.0) -> Controller:
+                    gamma: str = "exact",
+                    region_margin_mm: float = MPCCovConfig.region_margin_mm,
+                    stop_mean_mm: float = MPCCovConfig.stop_mean_mm,
+                    patience: int = MPCCovConfig.patience,
+                    min_improvement_mm2: float = MPCCovConfig.min_improvement_mm2
+                    ) -> Controller:
     """Build controller ``name`` (one of `CONTROLLERS`) for ``hand``.
 
     ``servo_signs``: the HS/VS matrix signs for the hand's frame (`haptic_servo.servo_signs`).
     ``gamma``: Γ on the MPC variants' predicted windows, ``exact`` or ``linear``
-    (`MPCConfig.gamma`). ``region_margin_mm``: MPC-cov's stop margin (`MPCCovConfig`).
+    (`MPCConfig.gamma`). ``region_margin_mm``, ``stop_mean_mm``, ``patience``,
+    ``min_improvement_mm2``: MPC-cov's stop constants (`MPCCovConfig`).
     """
     low, high = hand.action_low, hand.action_high
     servo = ServoConfig(goal_epsilon_mm=goal_epsilon_mm, sign_x=servo_signs[0],
@@ -134,6 +148,9 @@ def make_controller(name: str, model: RolloutModel, hand: Hand, *, seed: int = 0
         return CovarianceAwareMPC(model, MPCCovConfig(samples=samples, horizon=horizon,
                                                       tolerance_mm=tolerance_mm, gamma=gamma,
                                                       region_margin_mm=region_margin_mm,
+                                                      stop_mean_mm=stop_mean_mm,
+                                                      patience=patience,
+                                                      min_improvement_mm2=min_improvement_mm2,
                                                       seed=seed),
                                   low, high)
     if name == "ol":
@@ -223,7 +240,9 @@ def reach(cfg: ReachConfig, progress: bool = True) -> tuple[dict, list[ReachOutc
                                goal_epsilon_mm=cfg.goal_epsilon_mm,
                                tolerance_mm=cfg.tolerance_mm, initial_features=initial,
                                max_steps=cfg.max_steps, servo_signs=signs, gamma=cfg.gamma,
-                               region_margin_mm=cfg.region_margin_mm)
+                               region_margin_mm=cfg.region_margin_mm,
+                               stop_mean_mm=cfg.stop_mean_mm, patience=cfg.patience,
+                               min_improvement_mm2=cfg.min_improvement_mm2)
         if cfg.controller in cfg.band_controllers:
             target = ctrl.planner if isinstance(ctrl, OpenLoop) else ctrl
             if hasattr(target, "set_feature_band"):

@@ -169,6 +169,35 @@ def test_mpc_cov_prefers_confident_states_and_stops_on_region():
     assert ctrl.done(np.zeros(3), np.diag([1.0, 1.0, 1e-3]))   # radius 2.45 mm
 
 
+def test_mpc_cov_stops_near_the_best_reachable_expected_error():
+    """A belief that never fits the tolerance (95% radius 4.9 mm) and a goal 1.5 mm beyond a
+    wall: the best reachable expected squared error is 1.5² + tr Σ = 10.25 mm². MPC-cov must
+    stop near it, well within the budget, instead of pushing on until the budget runs out."""
+    goal = np.array([9.0, -6.0])
+    hand = ToyHand(x_max_mm=goal[0] - 1.5)
+    ctrl = make("mpc-cov")
+    belief = ToyFilter(cov_mm2=4.0)
+    out = run_reach(hand, ctrl, belief, goal, max_steps=150)
+    assert out.end == "done", out.end
+    assert len(out.actions) < 60, len(out.actions)
+    best = 1.5 ** 2 + 8.0
+    final = float(((out.mean[-1, :2] - goal) ** 2).sum() + np.trace(out.cov[-1, :2, :2]))
+    assert final < best + 1.0, final
+    assert out.success                       # true error ≤ 4 mm although never "sure" of it
+
+
+def test_expected_error_stall_rule():
+    from hapticpose.control.tuning import expected_error_stalled, expected_sq_error_mm2
+
+    assert expected_sq_error_mm2(np.array([3.0, 4.0, 0.0]), np.diag([1.0, 2.0, 9.0]),
+                                 np.zeros(2)) == pytest.approx(28.0)
+    falling = [20.0, 15.0, 11.0, 9.0, 8.0]
+    assert not expected_error_stalled(falling, 3, 0.5)
+    assert expected_error_stalled(falling + [8.2, 7.9, 8.1], 3, 0.5)     # < 0.5 mm² better
+    assert not expected_error_stalled(falling + [8.2, 7.0, 8.1], 3, 0.5)
+    assert not expected_error_stalled([1.0, 1.0, 1.0], 3, 0.5)           # too short to tell
+
+
 @pytest.mark.parametrize("margin, done", [(0.0, True), (1.0, False)])
 def test_mpc_cov_stop_margin(margin, done):
     """Mean 1.5 mm off, 95% radius 2.45 mm: inside 4 mm, not inside 4 − 1 mm."""
@@ -229,3 +258,23 @@ def test_drop_counts_as_failure():
     hand = ToyHand(drop_radius_mm=5.0)
     out = run_reach(hand, make("hs"), ToyFilter(), np.array([10.0, 0.0]), max_steps=50)
     assert out.end == "drop" and out.dropped and not out.success
+
+
+def test_mpc_cov_done_agrees_with_the_offline_stop_rule():
+    """`CovarianceAwareMPC.done`, called step by step, stops where `tuning.stop_step` says."""
+    from hapticpose.control.tuning import stop_step
+
+    rng = np.random.default_rng(4)
+    goal = np.array([2.0, -1.0])
+    t = np.arange(40)[:, None]
+    mean = np.zeros((40, 3))
+    mean[:, :2] = goal + (8.0 * np.exp(-t / 6.0) + 0.3) * rng.standard_normal((40, 2))
+    cov = np.tile(np.diag([3.0, 3.0, 1e-3]), (40, 1, 1)) * (1.0 + 0.2 * rng.random((40, 1, 1)))
+    for cfg in (MPCCovConfig(samples=10), MPCCovConfig(samples=10, stop_mean_mm=1.0,
+                                                       patience=5, region_margin_mm=0.0)):
+        ctrl = CovarianceAwareMPC(LinearToyModel(), cfg, LOW, HIGH)
+        ctrl.reset(goal)
+        stops = [ctrl.done(mean[i], cov[i]) for i in range(40)]
+        first = stops.index(True) if any(stops) else None
+        assert first == stop_step(cfg.stop_rule, mean, cov, goal)
+        assert first is not None

@@ -55,7 +55,8 @@ class ToyHand(Hand):
     """The toy system as a `Hand`: true position = features·GAIN, optional drop outside a disc."""
 
     def __init__(self, start_mm=(0.0, 0.0), noise_mm: float = 0.0, seed: int = 0,
-                 drop_radius_mm: float | None = None):
+                 drop_radius_mm: float | None = None, x_max_mm: float | None = None):
+        self.x_max_mm = x_max_mm          # a wall the object cannot pass (unreachable goals)
         self.start = np.asarray(start_mm, dtype=np.float64)
         self.noise_mm = noise_mm
         self.rng = np.random.default_rng(seed)
@@ -81,6 +82,8 @@ class ToyHand(Hand):
         from hapticpose.drivers.base import EpisodeEnded
         a = self.clip_action(action)
         self.x[:2] += a + self.rng.normal(0.0, self.noise_mm / GAIN_MM, 2)
+        if self.x_max_mm is not None:
+            self.x[0] = min(self.x[0], self.x_max_mm / GAIN_MM)
         self.t += 0.1
         r = float(np.hypot(*self.true_pose()[:2]))
         if self.drop_radius_mm is not None and r > self.drop_radius_mm:

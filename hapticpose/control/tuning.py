@@ -1,0 +1,138 @@
+"""Choosing MPC-cov's stop constants by code, on reaches of other seeds than the reported ones.
+
+MPC-cov's actions do not depend on its stop rule, so one run per goal without any stop (the reach
+goes on until the step budget, a drop or an overload) holds every candidate rule's outcome: the
+rule stops at the first step it fires (`stop_step`), and the reach's result is the true position
+there — or a failure if the object dropped first. `choose_stop_rule` scores a grid of rules on
+such runs and keeps the best (most successes, then fewest drops, then the lowest mean true error).
+`benchmarks/tune_mpc_cov.py` runs it on simulated goals and prints the table.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from hapticpose.control.base import Controller
+from hapticpose.control.costs import region95_inside
+from hapticpose.control.runner import ReachOutcome
+
+
+@dataclass(frozen=True)
+class StopRule:
+    """MPC-cov's stop constants (`MPCCovConfig` holds the same names).
+
+    Attributes:
+        tolerance_mm: goal radius (the success criterion).
+        region_margin_mm: stop when the 95% region fits in ``tolerance_mm − region_margin_mm``.
+        stop_mean_mm: or when the mean is this close and the expected error has stalled ...
+        patience: ... for this many steps ...
+        min_improvement_mm2: ... by less than this.
+    """
+
+    tolerance_mm: float = 4.0
+    region_margin_mm: float = 1.0
+    stop_mean_mm: float = 2.0
+    patience: int = 3
+    min_improvement_mm2: float = 0.5
+
+
+def expected_sq_error_mm2(mean: np.ndarray, cov: np.ndarray, goal_mm: np.ndarray) -> float:
+    """E‖p − p_g‖² (mm²) of the true position p under the belief N(mean, cov): d² + tr Σ_pos."""
+    d = np.asarray(mean, dtype=np.float64)[:2] - np.asarray(goal_mm, dtype=np.float64)
+    return float(d @ d + np.trace(np.asarray(cov, dtype=np.float64)[:2, :2]))
+
+
+def expected_error_stalled(history_mm2: Sequence[float], patience: int,
+                           min_improvement_mm2: float) -> bool:
+    """Whether the last ``patience`` expected errors all failed to beat the best before them.
+
+    ``history_mm2``: e_t of every step so far, oldest first. False while there are not more than
+    ``patience`` entries.
+    """
+    if len(history_mm2) <= patience:
+        return False
+    best_before = min(history_mm2[:-patience])
+    return min(history_mm2[-patience:]) > best_before - min_improvement_mm2
+
+
+def rule_fires(rule: StopRule, history_mm2: Sequence[float], mean: np.ndarray, cov: np.ndarray,
+               goal_mm: np.ndarray) -> bool:
+    """MPC-cov's stop test at one step (``history_mm2`` already holds this step's e_t)."""
+    if region95_inside(mean, cov, goal_mm, rule.tolerance_mm - rule.region_margin_mm):
+        return True
+    d = float(np.hypot(*(np.asarray(mean)[:2] - np.asarray(goal_mm)[:2])))
+    return d <= rule.stop_mean_mm and expected_error_stalled(
+        history_mm2, rule.patience, rule.min_improvement_mm2)
+
+
+def stop_step(rule: StopRule, mean: np.ndarray, cov: np.ndarray, goal_mm: np.ndarray
+              ) -> int | None:
+    """First step t at which ``rule`` stops a reach with beliefs (T, 3) / (T, 3, 3), or None."""
+    history: list[float] = []
+    for t in range(len(mean)):
+        history.append(expected_sq_error_mm2(mean[t], cov[t], goal_mm))
+        if rule_fires(rule, history, mean[t], cov[t], goal_mm):
+            return t
+    return None
+
+
+def outcome_under(rule: StopRule, run: ReachOutcome) -> tuple[bool, bool, float]:
+    """(success, dropped, true error mm) of a stop-free ``run`` had ``rule`` stopped it."""
+    t = stop_step(rule, run.mean, run.cov, run.goal_mm)
+    if t is None:
+        t = len(run.true_pose) - 1
+        dropped = run.dropped
+    else:
+        dropped = False
+    err = float(np.hypot(*(run.true_pose[t, :2] - run.goal_mm)))
+    return (not dropped) and err <= run.tolerance_mm, dropped, err
+
+
+def rule_grid(**values: Sequence) -> list[StopRule]:
+    """Every combination of the given `StopRule` fields (the others at their defaults)."""
+    keys = list(values)
+    return [StopRule(**dict(zip(keys, combo, strict=True)))
+            for combo in itertools.product(*(values[k] for k in keys))]
+
+
+def choose_stop_rule(runs: Sequence[ReachOutcome], grid: Sequence[StopRule]
+                     ) -> tuple[StopRule, list[dict]]:
+    """The best rule of ``grid`` on stop-free ``runs``, and one scored row per rule."""
+    if not runs or not grid:
+        raise ValueError("choose_stop_rule needs runs and a non-empty grid")
+    rows = []
+    for rule in grid:
+        res = [outcome_under(rule, r) for r in runs]
+        rows.append({**asdict(rule), "success_rate": float(np.mean([s for s, _, _ in res])),
+                     "drops": int(sum(d for _, d, _ in res)),
+                     "goal_error_mm": float(np.mean([e for _, _, e in res]))})
+    best = max(range(len(grid)), key=lambda i: (rows[i]["success_rate"], -rows[i]["drops"],
+                                                -rows[i]["goal_error_mm"]))
+    return grid[best], rows
+
+
+class NeverDone(Controller):
+    """A controller with its stop switched off (the stop-free runs `choose_stop_rule` scores)."""
+
+    def __init__(self, inner: Controller):
+        self.inner = inner
+
+    def reset(self, goal_mm: np.ndarray, glance: np.ndarray | None = None) -> None:
+        """See `Controller.reset`."""
+        self.inner.reset(goal_mm, glance)
+
+    def act(self, features: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
+        """See `Controller.act`."""
+        return self.inner.act(features, mean, cov)
+
+    def prepare(self, features: np.ndarray) -> None:
+        """See `Controller.prepare`."""
+        self.inner.prepare(features)
+
+    def done(self, mean: np.ndarray, cov: np.ndarray) -> bool:
+        """Never."""
+        return False
