@@ -160,6 +160,9 @@ def _pytorch_mppi(model, goal: torch.Tensor, samples: int, horizon: int, low, hi
     return decide
 
 
+#: ms per MPC-cov step the issues set per Γ mode (m = 1000, H = 10, 1 thread).
+TARGET_MS = {"linear": 12.0, "exact": 40.0, "exact-windows": 40.0}
+
 REF_FAST = "pytorch_mppi MPPI (MPC-Critic cost, our fast layers)"
 REF_STOCK = "pytorch_mppi MPPI (MPC-Critic cost, models' own torch)"
 
@@ -181,9 +184,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--fp32", action="store_true", help="float32 networks (default bf16 autocast)")
     p.add_argument("--no-estimator-process", action="store_true",
                    help="skip the rows with the estimator in a child process (overlapped)")
-    p.add_argument("--gamma", default="linear,exact",
+    p.add_argument("--gamma", default="linear,exact,exact-windows",
                    help="Γ modes to time, comma-separated (exact: the network on every "
-                        "predicted window; linear: its expansion about the current window)")
+                        "predicted window, an LSTM Γ's shared prefixes computed once; "
+                        "exact-windows: the same function re-run window by window; linear: its "
+                        "expansion about the current window)")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
 
@@ -198,6 +203,7 @@ def main(argv: list[str] | None = None) -> int:
     models = ModelSet.load(args.models)
     model = ModelSetRolloutModel(models, bf16=not args.fp32)
     stock = ModelSetRolloutModel(models, bf16=not args.fp32, fast_layers=False)
+    windows = ModelSetRolloutModel(models, bf16=not args.fp32, prefix_gamma=False)
     episodes = _episodes(args)
     episode = episodes[0]
     # glance feature sets (8/9) get the replayed episode's true first pose, as a reach does
@@ -220,11 +226,12 @@ def main(argv: list[str] | None = None) -> int:
     est_only = []
     def ours(mode: str) -> tuple:
         """(MPC-Critic, MPC-cov) for Γ mode ``mode``; MPC-cov with the load band, as in reach."""
-        cov = CovarianceAwareMPC(model, MPCCovConfig(samples=m, horizon=h, gamma=mode,
-                                                     seed=args.seed), low, high)
+        gamma, mdl = ("exact", windows) if mode == "exact-windows" else (mode, model)
+        cov = CovarianceAwareMPC(mdl, MPCCovConfig(samples=m, horizon=h, gamma=gamma,
+                                                   seed=args.seed), low, high)
         cov.set_feature_band(band[0], band[1], ReachConfig.band_weight_mm2)
-        return RandomShootingMPC(model, MPCConfig(samples=m, horizon=h, w1=0.8, w2=0.2,
-                                                  gamma=mode, seed=args.seed), low, high), cov
+        return RandomShootingMPC(mdl, MPCConfig(samples=m, horizon=h, w1=0.8, w2=0.2,
+                                                gamma=gamma, seed=args.seed), low, high), cov
 
     for mode in args.gamma.split(","):
         critic, cov = ours(mode)
@@ -241,7 +248,8 @@ def main(argv: list[str] | None = None) -> int:
             for label, rollout_model in ((REF_FAST, model), (REF_STOCK, stock)):
                 deciders[label] = _pytorch_mppi(
                     rollout_model, torch.as_tensor(goal, dtype=torch.float32), m, h, low, high,
-                    args.seed, gamma=mode, glance=glance_t)
+                    args.seed, gamma="linear" if mode == "linear" else "exact",
+                    glance=glance_t)
         except ImportError:
             print("pytorch_mppi not installed: pip install pytorch_mppi", file=sys.stderr)
         timed: dict[str, tuple[list, list]] = {name: ([], []) for name in deciders}
@@ -271,14 +279,16 @@ def main(argv: list[str] | None = None) -> int:
           f" {args.rounds} rounds × {args.steps} steps of '{episode.name}', load average "
           f"{os.getloadavg()[0]:.1f}")
     print(f"  estimator update alone: median {statistics.median(est_only):.2f} ms wall")
-    print(f"  {'Γ':6s} {'controller':55s} {'wall med':>9s} {'wall p90':>9s} {'CPU med':>8s}  "
-          "target ≤ 20 ms")
+    print(f"  {'Γ':13s} {'controller':55s} {'wall med':>9s} {'wall p90':>9s} {'CPU med':>8s}  "
+          "target (ms)")
     if process is not None:
         process.close()
     for mode, name, t, c in rows:
-        verdict = "OK" if statistics.median(t) <= 20 else (
-            "OK on CPU time" if statistics.median(c) <= 20 else "MISS")
-        print(f"  {mode:6s} {name:55s} {statistics.median(t):9.2f} {np.quantile(t, 0.9):9.2f} "
+        target = TARGET_MS.get(mode, 40.0)
+        verdict = "OK" if statistics.median(t) <= target else (
+            "OK on CPU time" if statistics.median(c) <= target else "MISS")
+        verdict = f"≤ {target:.0f}: {verdict}"
+        print(f"  {mode:13s} {name:55s} {statistics.median(t):9.2f} {np.quantile(t, 0.9):9.2f} "
               f"{statistics.median(c):8.2f}  {verdict}")
     for mode in args.gamma.split(","):
         refs = [r for r in rows if r[0] == mode and r[1].startswith("pytorch_mppi")]

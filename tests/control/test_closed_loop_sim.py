@@ -66,3 +66,17 @@ def test_bf16_rollout_agrees_with_float32(sim_models):
     pos_err = (r32.pose[..., :2] - r16.pose[..., :2]).abs()
     assert float(pos_err.median()) < 0.3 and float(pos_err.max()) < 2.0
     assert float((r32.sigma - r16.sigma).abs().max()) < 0.1 * float(r32.sigma.abs().max())
+
+
+@pytest.mark.slow
+def test_mpc_cov_at_its_defaults_reaches_goals_with_set_7(sim_models):
+    """Set 7 (no glance: the belief never fits the tolerance): every option at its default,
+    MPC-cov must stop by itself and succeed on most of a few goals."""
+    from hapticpose.control.reach import ReachConfig, reach
+
+    models, data = sim_models
+    summary, outcomes = reach(ReachConfig(models=models, object_name="cyl30", goals=4,
+                                          controller="mpc-cov", seed=3,
+                                          workspace_data=(data,)), progress=False)
+    assert summary["ends"].get("budget", 0) <= 1, summary["ends"]
+    assert summary["success_rate"] >= 0.5, [(o.end, o.goal_error_mm) for o in outcomes]

@@ -1,0 +1,105 @@
+"""Choose MPC-cov's stop constants by code on goals of other seeds than the reported ones.
+
+Runs ``--goals`` reaches per tuning seed with MPC-cov's stop switched off (`tuning.NeverDone`:
+each reach goes on until ``--max-steps``, a drop or an overload), then scores every stop rule
+of the grid on those runs (`tuning.choose_stop_rule`: the actions do not depend on the rule, so
+one run per goal holds every rule's outcome) and prints the table and the choice. The reported
+figures (``hapticpose reach --seed 5``, `benchmarks/table3.py`) use other seeds.
+
+    python benchmarks/tune_mpc_cov.py --models DIR --object cyl30 --seeds 101,102 --goals 20 \
+        [--gamma exact] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+def stop_free_runs(models: Path, object_name: str, seed: int, goals: int, gamma: str,
+                   max_steps: int, data: tuple[Path, ...] = ()) -> list:
+    """``goals`` stop-free MPC-cov reaches of ``seed`` (the `reach` set-up, defaults kept)."""
+    import torch
+
+    from hapticpose.control import reach as reach_mod
+    from hapticpose.control.modelset_rollout import ModelSetRolloutModel
+    from hapticpose.control.runner import GoalSampler, run_reaches
+    from hapticpose.control.tuning import NeverDone
+    from hapticpose.drivers.sim import SimHand
+    from hapticpose.estimation.models import ModelSet
+    from hapticpose.estimation.registry import make_estimator
+
+    torch.set_num_threads(1)
+    cfg = reach_mod.ReachConfig(models=models, object_name=object_name, goals=goals,
+                                controller="mpc-cov", seed=seed, gamma=gamma,
+                                max_steps=max_steps, workspace_data=data)
+    ms = ModelSet.load(models)
+    model = ModelSetRolloutModel(ms, bf16=cfg.bf16)
+    episodes, _ = reach_mod.workspace_episodes(cfg, ms.manifest)
+    sampler = GoalSampler.from_episodes(episodes)
+    signs = reach_mod.servo_signs(episodes)
+    band = reach_mod.feature_band(episodes)
+    estimator = make_estimator(cfg.estimator, ms, seed=seed)
+
+    def make_ctrl(hand):  # noqa: ANN001, ANN202
+        ctrl = reach_mod.make_controller("mpc-cov", model, hand, seed=seed, samples=cfg.samples,
+                                         horizon=cfg.horizon, tolerance_mm=cfg.tolerance_mm,
+                                         servo_signs=signs, gamma=gamma)
+        ctrl.set_feature_band(band[0], band[1], cfg.band_weight_mm2)
+        return NeverDone(ctrl)
+
+    return run_reaches(lambda i: SimHand(object_name, seed=seed * 1000 + i), make_ctrl,
+                       estimator, sampler, goals, seed=seed, max_steps=max_steps,
+                       use_glance=bool(ms.feature_set.glance), tolerance_mm=cfg.tolerance_mm)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Print the grid's scores and the chosen rule."""
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--models", required=True, type=Path)
+    p.add_argument("--object", default="cyl30")
+    p.add_argument("--seeds", default="101,102", help="tuning seeds (not the reported ones)")
+    p.add_argument("--goals", type=int, default=20, help="goals per tuning seed")
+    p.add_argument("--gamma", default="exact", choices=("exact", "linear"))
+    p.add_argument("--max-steps", type=int, default=100)
+    p.add_argument("--data", nargs="*", type=Path, default=())
+    p.add_argument("--json", type=Path, default=None)
+    args = p.parse_args(argv)
+
+    from hapticpose.control.tuning import choose_stop_rule, rule_grid
+
+    runs = []
+    for seed in (int(s) for s in args.seeds.split(",")):
+        runs += stop_free_runs(args.models, args.object, seed, args.goals, args.gamma,
+                               args.max_steps, tuple(args.data))
+    grid = rule_grid(region_margin_mm=(0.0, 1.0), stop_mean_mm=(1.0, 1.5, 2.0, 3.0),
+                     patience=(2, 3, 5, 8), min_improvement_mm2=(0.25, 0.5, 1.0))
+    best, rows = choose_stop_rule(runs, grid)
+    ends = {}
+    for r in runs:
+        ends[r.end] = ends.get(r.end, 0) + 1
+    print(f"MPC-cov stop rule on {len(runs)} stop-free reaches ({args.object}, seeds "
+          f"{args.seeds}, Γ {args.gamma}, ≤ {args.max_steps} steps; run ends {ends}), load "
+          f"average {os.getloadavg()[0]:.1f}")
+    print(f"  {'margin':>6s} {'mean≤':>6s} {'pat.':>4s} {'Δe':>5s} {'success':>8s} {'drops':>5s} "
+          f"{'error mm':>8s}")
+    for row in sorted(rows, key=lambda r: -r["success_rate"])[:15]:
+        print(f"  {row['region_margin_mm']:6.1f} {row['stop_mean_mm']:6.1f} {row['patience']:4d} "
+              f"{row['min_improvement_mm2']:5.2f} {100 * row['success_rate']:7.0f}% "
+              f"{row['drops']:5d} {row['goal_error_mm']:8.2f}")
+    never = np.mean([r.success for r in runs])
+    print(f"  without any stop (budget / drop ends every reach): {100 * never:.0f}%")
+    print(f"  chosen: {best}")
+    if args.json is not None:
+        args.json.write_text(json.dumps({"chosen": best.__dict__, "rows": rows,
+                                         "runs": len(runs), "ends": ends}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
