@@ -1,0 +1,45 @@
+"""Choosing MPC-cov's stop rule on stop-free runs: the offline scorer picks what would work."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from hapticpose.control.runner import ReachOutcome
+from hapticpose.control.tuning import StopRule, choose_stop_rule, outcome_under, rule_grid
+
+
+def _run(end: str, seed: int) -> ReachOutcome:
+    """The truth reaches the goal by step 10 and stays; after step 25 it drifts away 0.5 mm a
+    step (pushing on past the goal); the belief follows the truth with a fixed 3 mm² per axis."""
+    rng = np.random.default_rng(seed)
+    goal = np.array([5.0, 120.0])
+    t = np.arange(50)
+    start = goal + np.array([10.0, 0.0])
+    truth = np.zeros((50, 3))
+    truth[:, :2] = goal + (start - goal) * np.clip(1 - t / 10, 0, 1)[:, None]
+    truth[25:, 0] += 0.5 * (t[25:] - 24)
+    mean = truth + np.c_[0.3 * rng.standard_normal((50, 2)), np.zeros(50)]
+    cov = np.tile(np.diag([3.0, 3.0, 1e-3]), (50, 1, 1))
+    return ReachOutcome(goal_mm=goal, true_pose=truth, mean=mean, cov=cov,
+                        actions=np.zeros((49, 2)), end=end, ms_per_step=1.0)
+
+
+def test_a_stalling_rule_beats_pushing_on():
+    runs = [_run("budget", 0), _run("load", 1)]
+    eager = StopRule(stop_mean_mm=2.0, patience=3)
+    never = StopRule(stop_mean_mm=0.0)          # the mean is never exactly on the goal
+    assert outcome_under(eager, runs[1])[:2] == (True, False)
+    assert outcome_under(never, runs[1])[:2] == (False, True)     # dropped at the end
+    assert outcome_under(never, runs[0])[0] is False               # drifted 13 mm off
+    best, rows = choose_stop_rule(runs, [never, eager])
+    assert best == eager
+    assert [r["success_rate"] for r in rows] == [0.0, 1.0]
+
+
+def test_rule_grid_is_the_product():
+    grid = rule_grid(stop_mean_mm=(1.0, 2.0), patience=(2, 3, 4))
+    assert len(grid) == 6 and {g.patience for g in grid} == {2, 3, 4}
+    assert all(g.tolerance_mm == 4.0 for g in grid)
+    with pytest.raises(ValueError):
+        choose_stop_rule([], grid)
