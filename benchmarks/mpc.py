@@ -181,7 +181,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="rounds; each runs every controller for --steps steps, in turn")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--fp32", action="store_true", help="float32 networks (default bf16 autocast)")
+    p.add_argument("--fp32", action="store_true",
+                   help="float32 networks (default: bf16 autocast where the CPU has native bf16)")
+    p.add_argument("--bf16", action="store_true", help="bf16 autocast even without native bf16")
     p.add_argument("--no-estimator-process", action="store_true",
                    help="skip the rows with the estimator in a child process (overlapped)")
     p.add_argument("--gamma", default="linear,exact,exact-windows",
@@ -195,15 +197,16 @@ def main(argv: list[str] | None = None) -> int:
     from hapticpose.control.mpc import MPCConfig, RandomShootingMPC
     from hapticpose.control.mpc_cov import CovarianceAwareMPC, MPCCovConfig
     from hapticpose.control.reach import ReachConfig, feature_band
-    from hapticpose.control.modelset_rollout import ModelSetRolloutModel
+    from hapticpose.control.modelset_rollout import ModelSetRolloutModel, native_bf16
     from hapticpose.drivers.base import Hand
     from hapticpose.estimation.models import ModelSet
     from hapticpose.estimation.registry import make_estimator
 
     models = ModelSet.load(args.models)
-    model = ModelSetRolloutModel(models, bf16=not args.fp32)
-    stock = ModelSetRolloutModel(models, bf16=not args.fp32, fast_layers=False)
-    windows = ModelSetRolloutModel(models, bf16=not args.fp32, prefix_gamma=False)
+    bf16 = args.bf16 or (not args.fp32 and native_bf16())
+    model = ModelSetRolloutModel(models, bf16=bf16)
+    stock = ModelSetRolloutModel(models, bf16=bf16, fast_layers=False)
+    windows = ModelSetRolloutModel(models, bf16=bf16, prefix_gamma=False)
     episodes = _episodes(args)
     episode = episodes[0]
     # glance feature sets (8/9) get the replayed episode's true first pose, as a reach does
@@ -275,7 +278,7 @@ def main(argv: list[str] | None = None) -> int:
     import os
 
     print(f"one control step, m = {m}, H = {h}, estimator '{args.estimator}' update included, "
-          f"torch threads {args.threads}, {'float32' if args.fp32 else 'bf16 autocast'} networks,"
+          f"torch threads {args.threads}, {'bf16 autocast' if bf16 else 'float32'} networks,"
           f" {args.rounds} rounds × {args.steps} steps of '{episode.name}', load average "
           f"{os.getloadavg()[0]:.1f}")
     print(f"  estimator update alone: median {statistics.median(est_only):.2f} ms wall")

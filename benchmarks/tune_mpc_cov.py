@@ -27,7 +27,7 @@ def stop_free_runs(models: Path, object_name: str, seed: int, goals: int, gamma:
     import torch
 
     from hapticpose.control import reach as reach_mod
-    from hapticpose.control.modelset_rollout import ModelSetRolloutModel
+    from hapticpose.control.modelset_rollout import ModelSetRolloutModel, native_bf16
     from hapticpose.control.runner import GoalSampler, run_reaches
     from hapticpose.control.tuning import NeverDone
     from hapticpose.drivers.sim import SimHand
@@ -39,7 +39,7 @@ def stop_free_runs(models: Path, object_name: str, seed: int, goals: int, gamma:
                                 controller="mpc-cov", seed=seed, gamma=gamma,
                                 max_steps=max_steps, workspace_data=data)
     ms = ModelSet.load(models)
-    model = ModelSetRolloutModel(ms, bf16=cfg.bf16)
+    model = ModelSetRolloutModel(ms, bf16=native_bf16() if cfg.bf16 is None else cfg.bf16)
     episodes, _ = reach_mod.workspace_episodes(cfg, ms.manifest)
     sampler = GoalSampler.from_episodes(episodes)
     signs = reach_mod.servo_signs(episodes)

@@ -27,7 +27,8 @@ def register(sub) -> None:  # noqa: ANN001
     p.add_argument("--horizon", type=COUNT1, default=10, help="MPC horizon H")
     p.add_argument("--max-steps", type=COUNT1, default=150, help="step budget per reach")
     p.add_argument("--fp32", action="store_true",
-                   help="run rollout networks in float32 (default: bfloat16 autocast)")
+                   help="run rollout networks in float32 (default: bfloat16 autocast where the "
+                        "CPU has native bf16, else float32)")
     p.add_argument("--gamma", default="exact", choices=("exact", "linear"),
                    help="Γ on the MPC predictions: the network on every predicted window, or "
                         "its first-order expansion about the current one (faster)")
@@ -52,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = ReachConfig(models=args.models, object_name=args.object, goals=args.goals,
                       controller=args.controller, seed=args.seed, estimator=args.estimator,
                       samples=args.samples, horizon=args.horizon, max_steps=args.max_steps,
-                      workspace_data=tuple(args.data), bf16=not args.fp32,
+                      workspace_data=tuple(args.data), bf16=False if args.fp32 else None,
                       gamma=args.gamma, estimator_process=args.estimator_process,
                       threads=args.threads)
     view = open_view(args, "reach")

@@ -11,6 +11,21 @@ from hapticpose.control.rollout import RolloutModel
 from hapticpose.estimation.contracts import ControlModels
 
 
+def native_bf16() -> bool:
+    """Whether this CPU computes bfloat16 natively (AVX512-BF16 or AMX).
+
+    Without it, bf16 autocast converts every operand and the rollouts ran 2–3× slower than in
+    float32 (`benchmarks/mpc.py --fp32` shows it), so the MPCs use bf16 only where it is native.
+    """
+    cpu = getattr(torch, "cpu", None)
+    checks = (getattr(cpu, "_is_avx512_bf16_supported", None),
+              getattr(cpu, "_is_amx_tile_supported", None))
+    try:
+        return any(bool(f()) for f in checks if callable(f))
+    except RuntimeError:
+        return False
+
+
 class ModelSetRolloutModel(RolloutModel):
     """`RolloutModel` over a trained `hapticpose.estimation.models.ModelSet` (its torch functions).
 

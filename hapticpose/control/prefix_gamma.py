@@ -38,38 +38,49 @@ def _zero_state(lstm: nn.LSTM, batch: int, like: torch.Tensor
     return z, z
 
 
-def member_hidden(lstm: nn.LSTM, x: torch.Tensor, length: int, horizon: int, window: int
-                  ) -> torch.Tensor:
-    """(m, H, h) last LSTM output of every predicted window, the known prefixes shared.
+def prefix_states(lstm: nn.LSTM, known: torch.Tensor, horizon: int, window: int
+                  ) -> list[tuple[torch.Tensor, torch.Tensor] | None]:
+    """LSTM state after the shared buffer rows of each window τ < w − 1 (``None``: no rows).
+
+    ``known``: (L, d) standardised inputs of the buffer rows. Window τ begins with the last
+    w − 1 − τ of them, run from a zero state (batch 1).
+    """
+    length = known.shape[0]
+    states: list[tuple[torch.Tensor, torch.Tensor] | None] = []
+    for tau in range(min(window - 1, horizon)):
+        n = window - 1 - tau
+        _, state = _lstm_from(lstm, known[None, length - n:], _zero_state(lstm, 1, known))
+        states.append(state)
+    return states
+
+
+def member_hidden(lstm: nn.LSTM, pred: torch.Tensor, states: list, window: int) -> torch.Tensor:
+    """(m, H, h) last LSTM output of every predicted window, from the shared prefix states.
 
     Args:
         lstm: a single-layer, unidirectional, batch-first LSTM.
-        x: (m, L + H, d) standardised network inputs of the trajectory, the first L rows the
-            same in every sample (the buffer).
-        length: L.
-        horizon: H.
-        window: w (≤ L + 1).
+        pred: (m, H, d) standardised network inputs of the predicted rows.
+        states: `prefix_states` of the buffer (one per window τ < min(w − 1, H)).
+        window: w.
     """
-    m = x.shape[0]
-    out = x.new_empty((m, horizon, lstm.hidden_size))
-    shared = x[:1]
-    for tau in range(min(window - 1, horizon)):
-        known = window - 1 - tau          # buffer rows at the start of window τ
-        if known:
-            _, (h, c) = _lstm_from(lstm, shared[:, length - known:length],
-                                   _zero_state(lstm, 1, x))
-            state = (h.expand(1, m, -1).contiguous(), c.expand(1, m, -1).contiguous())
-        else:
-            state = _zero_state(lstm, m, x)
-        out[:, tau], _ = _lstm_from(lstm, x[:, length:length + tau + 1], state)
+    m, horizon = pred.shape[:2]
+    out = pred.new_empty((m, horizon, lstm.hidden_size))
+    for tau, state in enumerate(states):
+        h, c = state
+        start = (h.expand(1, m, -1).contiguous(), c.expand(1, m, -1).contiguous())
+        out[:, tau], _ = _lstm_from(lstm, pred[:, :tau + 1], start)
     full = horizon - (window - 1)
     if full > 0:
         # windows made of predicted rows only: (m, full, w, d) → one batch from zero state
-        wins = x[:, length:].unfold(1, window, 1).permute(0, 1, 3, 2)
-        flat = wins.reshape(m * full, window, x.shape[-1])
-        last, _ = _lstm_from(lstm, flat, _zero_state(lstm, m * full, x))
+        wins = pred.unfold(1, window, 1).permute(0, 1, 3, 2)
+        flat = wins.reshape(m * full, window, pred.shape[-1])
+        last, _ = _lstm_from(lstm, flat, _zero_state(lstm, m * full, pred))
         out[:, window - 1:] = last.reshape(m, full, -1)
     return out
+
+
+#: Predicted windows per network pass: chunks that fit the cache beat one large pass.
+CHUNK_WINDOWS = 2048
 
 
 def prefix_shared_poses(model, traj: torch.Tensor, length: int, horizon: int,  # noqa: ANN001
@@ -106,19 +117,25 @@ def prefix_shared_poses(model, traj: torch.Tensor, length: int, horizon: int,  #
         extra = None
         if glance is not None:
             extra = torch_encode_glance(glance.float().reshape(1, 3))
-        total = None
+        out = x.new_zeros((m, horizon, 4))
+        rows = max(1, CHUNK_WINDOWS // horizon)          # samples per chunk
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
             for net in ensemble.members:
                 z = (x.index_select(-1, net.columns) - net.in_mean) / net.in_scale
-                hid = member_hidden(net.lstm, z, length, horizon, window).reshape(m * horizon, -1)
+                states = prefix_states(net.lstm, z[0, :length], horizon, window)
+                e = None
                 if net.extra_dim:
                     if extra is None:
                         raise ValueError("this network needs its extra input (the glance)")
-                    e = ((extra - net.extra_mean) / net.extra_scale).to(hid.dtype)
-                    hid = torch.cat([hid, e.expand(m * horizon, -1)], dim=-1)
-                y = run_sequential(net.body, hid).float()
-                total = y if total is None else total + y
-        out = total / len(ensemble.members)
+                    e = (extra - net.extra_mean) / net.extra_scale
+                for i in range(0, m, rows):
+                    pred = z[i:i + rows, length:]
+                    n = pred.shape[0]
+                    hid = member_hidden(net.lstm, pred, states, window).reshape(n * horizon, -1)
+                    if e is not None:
+                        hid = torch.cat([hid, e.to(hid.dtype).expand(n * horizon, -1)], dim=-1)
+                    out[i:i + n] += run_sequential(net.body, hid).float().reshape(n, horizon, 4)
+        out = (out / len(ensemble.members)).reshape(m * horizon, 4)
         xy = out[:, :2] * torch.as_tensor(model.coder.xy_scale, dtype=out.dtype) + \
             torch.as_tensor(model.coder.xy_mean, dtype=out.dtype)
         th = torch.atan2(out[:, 3], out[:, 2])

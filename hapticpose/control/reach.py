@@ -17,7 +17,7 @@ import numpy as np
 
 from hapticpose.control.base import Controller
 from hapticpose.control.haptic_servo import HapticServo, ServoConfig, servo_signs
-from hapticpose.control.modelset_rollout import ModelSetRolloutModel
+from hapticpose.control.modelset_rollout import ModelSetRolloutModel, native_bf16
 from hapticpose.control.mpc import MPCConfig, RandomShootingMPC
 from hapticpose.control.mpc_cov import CovarianceAwareMPC, MPCCovConfig
 from hapticpose.control.names import CONTROLLERS
@@ -56,7 +56,8 @@ class ReachConfig:
             goal workspace; empty → the model set's training data; if that is unknown, fresh
             random-action episodes are collected in the simulator with a seed of its own.
         workspace_episodes: how many to collect in that last case.
-        bf16: run the networks of the MPC rollouts in bfloat16 autocast (state kept float32).
+        bf16: run the networks of the MPC rollouts in bfloat16 autocast (state kept float32);
+            ``None`` (the default): where the CPU has native bf16 (`native_bf16`), else float32.
         band_controllers: MPC variants whose cost also keeps the predicted actuator loads inside
             the band the workspace data held the object in (`feature_band`; drops and overloads
             happen outside it).
@@ -89,7 +90,7 @@ class ReachConfig:
     goal_epsilon_mm: float = 2.0
     workspace_data: tuple[Path, ...] = field(default_factory=tuple)
     workspace_episodes: int = 20
-    bf16: bool = True
+    bf16: bool | None = None
     band_controllers: tuple[str, ...] = ("mpc-cov",)
     band_weight_mm2: float = 1000.0
     gamma: str = "exact"
@@ -216,7 +217,8 @@ def reach(cfg: ReachConfig, progress: bool = True) -> tuple[dict, list[ReachOutc
 
     torch.set_num_threads(cfg.threads)
     models = ModelSet.load(cfg.models)
-    model = ModelSetRolloutModel(models, bf16=cfg.bf16)
+    bf16 = native_bf16() if cfg.bf16 is None else cfg.bf16
+    model = ModelSetRolloutModel(models, bf16=bf16)
     episodes, source = workspace_episodes(cfg, models.manifest)
     sampler = GoalSampler.from_episodes(episodes)
     initial = np.mean([ep.features[0] for ep in episodes], axis=0)
@@ -266,7 +268,8 @@ def reach(cfg: ReachConfig, progress: bool = True) -> tuple[dict, list[ReachOutc
     summary = summarize_outcomes(cfg.controller, outcomes)
     summary.update({"object": cfg.object_name, "estimator": cfg.estimator,
                     "samples": cfg.samples, "horizon": cfg.horizon, "seed": cfg.seed,
-                    "gamma": cfg.gamma, "estimator_process": cfg.estimator_process,
+                    "gamma": cfg.gamma, "bf16": bf16,
+                    "estimator_process": cfg.estimator_process,
                     "threads": cfg.threads,
                     "goal_workspace": {"source": source, **sampler.info},
                     "servo_signs": list(signs),
