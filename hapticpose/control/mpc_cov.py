@@ -62,9 +62,10 @@ class MPCCovConfig(SamplingConfig):
     region_margin_mm: float = 1.0
     use_critic: bool = True
     use_transition_var: bool = True
-    stop_mean_mm: float = 2.0
-    patience: int = 3
-    min_improvement_mm2: float = 0.5
+    # stop constants: `benchmarks/tune_mpc_cov.py`'s choice on seeds 101-102 (README)
+    stop_mean_mm: float = 1.0
+    patience: int = 5
+    min_improvement_mm2: float = 0.25
 
     min_samples = 3
 

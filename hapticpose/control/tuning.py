@@ -35,9 +35,9 @@ class StopRule:
 
     tolerance_mm: float = 4.0
     region_margin_mm: float = 1.0
-    stop_mean_mm: float = 2.0
-    patience: int = 3
-    min_improvement_mm2: float = 0.5
+    stop_mean_mm: float = 1.0
+    patience: int = 5
+    min_improvement_mm2: float = 0.25
 
 
 def expected_sq_error_mm2(mean: np.ndarray, cov: np.ndarray, goal_mm: np.ndarray) -> float:

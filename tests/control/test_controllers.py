@@ -175,7 +175,9 @@ def test_mpc_cov_stops_near_the_best_reachable_expected_error():
     stop near it, well within the budget, instead of pushing on until the budget runs out."""
     goal = np.array([9.0, -6.0])
     hand = ToyHand(x_max_mm=goal[0] - 1.5)
-    ctrl = make("mpc-cov")
+    ctrl = CovarianceAwareMPC(LinearToyModel(sigma_slope=0.2, transition_std=0.5),
+                              MPCCovConfig(samples=300, stop_mean_mm=2.0, patience=3,
+                                           min_improvement_mm2=0.5), LOW, HIGH)
     belief = ToyFilter(cov_mm2=4.0)
     out = run_reach(hand, ctrl, belief, goal, max_steps=150)
     assert out.end == "done", out.end
