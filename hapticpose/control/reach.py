@@ -17,7 +17,7 @@ import numpy as np
 
 from hapticpose.control.base import Controller
 from hapticpose.control.haptic_servo import HapticServo, ServoConfig, servo_signs
-from hapticpose.control.modelset_rollout import ModelSetRolloutModel
+from hapticpose.control.modelset_rollout import ModelSetRolloutModel, native_bf16
 from hapticpose.control.mpc import MPCConfig, RandomShootingMPC
 from hapticpose.control.mpc_cov import CovarianceAwareMPC, MPCCovConfig
 from hapticpose.control.names import CONTROLLERS
@@ -56,14 +56,20 @@ class ReachConfig:
             goal workspace; empty → the model set's training data; if that is unknown, fresh
             random-action episodes are collected in the simulator with a seed of its own.
         workspace_episodes: how many to collect in that last case.
-        bf16: run the networks of the MPC rollouts in bfloat16 autocast (state kept float32).
+        bf16: run the networks of the MPC rollouts in bfloat16 autocast (state kept float32);
+            ``None`` (the default): where the CPU has native bf16 (`native_bf16`), else float32.
         band_controllers: MPC variants whose cost also keeps the predicted actuator loads inside
             the band the workspace data held the object in (`feature_band`; drops and overloads
             happen outside it).
         band_weight_mm2: weight of that penalty (`costs.support_penalty`).
         gamma: Γ on the MPC variants' predicted windows: ``exact`` (the network on all m × H) or
             ``linear`` (its expansion about the current window, `MPCConfig.gamma`).
-        region_margin_mm: MPC-cov stops when the 95% region fits in tolerance − this.
+        region_margin_mm: MPC-cov stops when the 95% region fits in tolerance − this, ...
+        stop_mean_mm: ... or when the mean is this close and its expected squared error has not
+            improved by ``min_improvement_mm2`` for ``patience`` steps (`MPCCovConfig`; the
+            defaults are its own, chosen by `benchmarks/tune_mpc_cov.py`).
+        patience: see ``stop_mean_mm``.
+        min_improvement_mm2: see ``stop_mean_mm``.
         estimator_process: run the estimator in a child process (`EstimatorProcess`), so that
             its update overlaps the controller's rollout (`Controller.prepare`).
         threads: torch threads for the rollouts. More helps only on otherwise idle cores: a busy
@@ -84,11 +90,14 @@ class ReachConfig:
     goal_epsilon_mm: float = 2.0
     workspace_data: tuple[Path, ...] = field(default_factory=tuple)
     workspace_episodes: int = 20
-    bf16: bool = True
+    bf16: bool | None = None
     band_controllers: tuple[str, ...] = ("mpc-cov",)
     band_weight_mm2: float = 1000.0
     gamma: str = "exact"
-    region_margin_mm: float = 1.0
+    region_margin_mm: float = MPCCovConfig.region_margin_mm
+    stop_mean_mm: float = MPCCovConfig.stop_mean_mm
+    patience: int = MPCCovConfig.patience
+    min_improvement_mm2: float = MPCCovConfig.min_improvement_mm2
     estimator_process: bool = False
     threads: int = 1
 
@@ -106,12 +115,18 @@ def make_controller(name: str, model: RolloutModel, hand: Hand, *, seed: int = 0
                     samples: int = 1000, horizon: int = 10, goal_epsilon_mm: float = 2.0,
                     tolerance_mm: float = 4.0, initial_features: np.ndarray | None = None,
                     max_steps: int = 150, servo_signs: tuple[float, float] = (1.0, 1.0),
-                    gamma: str = "exact", region_margin_mm: float = 1.0) -> Controller:
+                    gamma: str = "exact",
+                    region_margin_mm: float = MPCCovConfig.region_margin_mm,
+                    stop_mean_mm: float = MPCCovConfig.stop_mean_mm,
+                    patience: int = MPCCovConfig.patience,
+                    min_improvement_mm2: float = MPCCovConfig.min_improvement_mm2
+                    ) -> Controller:
     """Build controller ``name`` (one of `CONTROLLERS`) for ``hand``.
 
     ``servo_signs``: the HS/VS matrix signs for the hand's frame (`haptic_servo.servo_signs`).
     ``gamma``: Γ on the MPC variants' predicted windows, ``exact`` or ``linear``
-    (`MPCConfig.gamma`). ``region_margin_mm``: MPC-cov's stop margin (`MPCCovConfig`).
+    (`MPCConfig.gamma`). ``region_margin_mm``, ``stop_mean_mm``, ``patience``,
+    ``min_improvement_mm2``: MPC-cov's stop constants (`MPCCovConfig`).
     """
     low, high = hand.action_low, hand.action_high
     servo = ServoConfig(goal_epsilon_mm=goal_epsilon_mm, sign_x=servo_signs[0],
@@ -134,6 +149,9 @@ def make_controller(name: str, model: RolloutModel, hand: Hand, *, seed: int = 0
         return CovarianceAwareMPC(model, MPCCovConfig(samples=samples, horizon=horizon,
                                                       tolerance_mm=tolerance_mm, gamma=gamma,
                                                       region_margin_mm=region_margin_mm,
+                                                      stop_mean_mm=stop_mean_mm,
+                                                      patience=patience,
+                                                      min_improvement_mm2=min_improvement_mm2,
                                                       seed=seed),
                                   low, high)
     if name == "ol":
@@ -199,7 +217,8 @@ def reach(cfg: ReachConfig, progress: bool = True) -> tuple[dict, list[ReachOutc
 
     torch.set_num_threads(cfg.threads)
     models = ModelSet.load(cfg.models)
-    model = ModelSetRolloutModel(models, bf16=cfg.bf16)
+    bf16 = native_bf16() if cfg.bf16 is None else cfg.bf16
+    model = ModelSetRolloutModel(models, bf16=bf16)
     episodes, source = workspace_episodes(cfg, models.manifest)
     sampler = GoalSampler.from_episodes(episodes)
     initial = np.mean([ep.features[0] for ep in episodes], axis=0)
@@ -223,7 +242,9 @@ def reach(cfg: ReachConfig, progress: bool = True) -> tuple[dict, list[ReachOutc
                                goal_epsilon_mm=cfg.goal_epsilon_mm,
                                tolerance_mm=cfg.tolerance_mm, initial_features=initial,
                                max_steps=cfg.max_steps, servo_signs=signs, gamma=cfg.gamma,
-                               region_margin_mm=cfg.region_margin_mm)
+                               region_margin_mm=cfg.region_margin_mm,
+                               stop_mean_mm=cfg.stop_mean_mm, patience=cfg.patience,
+                               min_improvement_mm2=cfg.min_improvement_mm2)
         if cfg.controller in cfg.band_controllers:
             target = ctrl.planner if isinstance(ctrl, OpenLoop) else ctrl
             if hasattr(target, "set_feature_band"):
@@ -247,7 +268,8 @@ def reach(cfg: ReachConfig, progress: bool = True) -> tuple[dict, list[ReachOutc
     summary = summarize_outcomes(cfg.controller, outcomes)
     summary.update({"object": cfg.object_name, "estimator": cfg.estimator,
                     "samples": cfg.samples, "horizon": cfg.horizon, "seed": cfg.seed,
-                    "gamma": cfg.gamma, "estimator_process": cfg.estimator_process,
+                    "gamma": cfg.gamma, "bf16": bf16,
+                    "estimator_process": cfg.estimator_process,
                     "threads": cfg.threads,
                     "goal_workspace": {"source": source, **sampler.info},
                     "servo_signs": list(signs),
