@@ -24,7 +24,7 @@ from hapticpose.estimation.observation.windows import (
 from hapticpose.estimation.training import TrainConfig, TrainingError, train
 from tests.models.synth import synthetic_episodes
 
-FAST = FitConfig(epochs=40, batch_size=64, lr=3e-3, patience=40)
+FAST = FitConfig(epochs=25, batch_size=128, lr=6e-3, patience=25)
 
 
 def drifting_episodes(n: int, rows: int = 40, seed: int = 0) -> list[Episode]:
