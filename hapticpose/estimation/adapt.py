@@ -372,17 +372,9 @@ def adapt(cfg: AdaptCommandConfig) -> dict[str, Any]:
 
 def _scores(models: ModelSet, episodes: Sequence[Episode], cfg: AdaptCommandConfig
             ) -> dict[str, Any]:
-    from hapticpose.estimation.evaluation import build_estimator, run_estimator, score
+    from hapticpose.estimation.evaluation import score_estimators
 
-    glance = bool(models.feature_set.glance)
-    out = {}
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)
-        for name in cfg.estimators:
-            est = build_estimator(name, models, cfg.seed)
-            out[name] = score(run_estimator(est, episodes, glance, name,
-                                            progress=cfg.progress), episodes)
-    return out
+    return score_estimators(models, cfg.estimators, episodes, cfg.seed, cfg.progress)
 
 
 __all__ = ["MIN_EPISODES", "AdaptCommandConfig", "AdaptConfig", "AdaptError", "adapt",

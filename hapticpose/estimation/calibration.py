@@ -626,7 +626,7 @@ def recalibrate(cfg: RecalibrateConfig) -> dict[str, Any]:
     from pathlib import Path
 
     from hapticpose.data.loader import load_episodes
-    from hapticpose.estimation.evaluation import build_estimator, run_estimator, score
+    from hapticpose.estimation.evaluation import score_estimators
     from hapticpose.estimation.models import ModelSet
 
     from hapticpose.data import check_output
@@ -641,19 +641,9 @@ def recalibrate(cfg: RecalibrateConfig) -> dict[str, Any]:
     if not episodes:
         raise CalibrationError(f"no labelled episodes (with a true pose) below "
                                f"{', '.join(cfg.data)}")
-    glance = bool(models.feature_set.glance)
 
     def scores(ms: Any) -> dict[str, Any]:
-        import warnings
-
-        out = {}
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)
-            for name in cfg.estimators:
-                est = build_estimator(name, ms, cfg.seed)
-                out[name] = score(run_estimator(est, episodes, glance, name,
-                                                progress=cfg.progress), episodes)
-        return out
+        return score_estimators(ms, cfg.estimators, episodes, cfg.seed, cfg.progress)
 
     before = scores(models)
     t0 = time.perf_counter()

@@ -339,6 +339,26 @@ def score(trajs: Sequence[Trajectory], episodes: Sequence[Episode]) -> dict[str,
     return out
 
 
+def score_estimators(models: ModelSet, names: Sequence[str], episodes: Sequence[Episode],
+                     seed: int, progress: bool = False) -> dict[str, dict[str, float]]:
+    """`score` of each estimator of ``names`` on ``episodes``, run in this process.
+
+    The glance is given when the feature set needs it; the uncalibrated-set warnings are
+    silenced (a before/after comparison scores such a set on purpose).
+    """
+    import warnings
+
+    glance = bool(models.feature_set.glance)
+    out = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        for name in names:
+            est = build_estimator(name, models, seed)
+            out[name] = score(run_estimator(est, episodes, glance, name, progress=progress),
+                              episodes)
+    return out
+
+
 def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
     """Evaluate each estimator on the held-out episodes below ``cfg.data``.
 
