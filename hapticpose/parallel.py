@@ -21,6 +21,7 @@ joblib, distributed and threadpoolctl are imported lazily: ``import hapticpose``
 from __future__ import annotations
 
 import os
+import select
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -411,8 +412,6 @@ class _DeathWatch:
 
     def _wait_pidfds(self, poller: Any) -> None:
         """One wait on the workers' pidfds; notes the workers whose exit woke it."""
-        import select
-
         running = self._running()
         gone: set[int] = set()
         for pid in {pid for _, pid in running} - set(self._fds):
@@ -434,8 +433,6 @@ class _DeathWatch:
                 os.close(self._fds.pop(pid))
 
     def _run(self) -> None:
-        import select
-
         if not hasattr(os, "pidfd_open"):
             while not self._stop.wait(self.period_s):
                 self._poll()
