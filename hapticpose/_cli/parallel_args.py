@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-
 from collections.abc import Sequence
 
 from hapticpose.parallel import ParallelConfig, prestart
@@ -34,7 +33,7 @@ def start_workers(a: argparse.Namespace, modules: Sequence[str],
 
     Called before the command loads anything, so the workers' imports overlap its own.
     """
-    from hapticpose.estimation.registry import ESTIMATORS
+    from hapticpose.estimation.registry import ESTIMATORS, estimator_module
 
-    backends = [ESTIMATORS[n].partition(":")[0] for n in estimators if n in ESTIMATORS]
+    backends = [estimator_module(n) for n in estimators if n in ESTIMATORS]
     prestart(parallel_config(a, progress=False), [*modules, *backends])

@@ -32,8 +32,13 @@ def estimator_class(name: str) -> type:
     """
     if name not in ESTIMATORS:
         raise KeyError(f"unknown estimator {name!r}; valid: {', '.join(ESTIMATORS)}")
-    module, _, cls = ESTIMATORS[name].partition(":")
-    return getattr(importlib.import_module(module), cls)
+    return getattr(importlib.import_module(estimator_module(name)),
+                   ESTIMATORS[name].partition(":")[2])
+
+
+def estimator_module(name: str) -> str:
+    """The module that implements the registered estimator ``name`` (not imported)."""
+    return ESTIMATORS[name].partition(":")[0]
 
 
 def make_estimator(name: str, models: EstimationModels, *, seed: int = 0, **options: Any
