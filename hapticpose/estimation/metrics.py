@@ -102,6 +102,33 @@ def mean_log_likelihood(estimate: np.ndarray, cov: np.ndarray, truth: np.ndarray
     return float(np.mean(-0.5 * (m2 + logdet + 3.0 * np.log(2.0 * np.pi))))
 
 
+def average_ranks(x: np.ndarray) -> np.ndarray:
+    """Ranks 1..n of the (n,) values ``x``, tied values sharing their mean rank (float64)."""
+    x = np.asarray(x)
+    order = np.argsort(x, kind="stable")
+    sorted_x = x[order]
+    # a run of equal values starts where the sorted value changes
+    starts = np.flatnonzero(np.r_[True, sorted_x[1:] != sorted_x[:-1]])
+    ends = np.r_[starts[1:], x.size]
+    mean_rank = (starts + ends + 1) / 2.0          # mean of the ranks starts+1 .. ends
+    ranks = np.empty(x.size, dtype=np.float64)
+    ranks[order] = np.repeat(mean_rank, ends - starts)
+    return ranks
+
+
+def spearman(a: np.ndarray, b: np.ndarray) -> float:
+    """Spearman's rank correlation of two (n,) arrays: Pearson's of their average ranks.
+
+    The same statistic as ``scipy.stats.spearmanr`` without importing ``scipy.stats`` (seconds
+    of every command's start-up). 0 when either array is constant.
+    """
+    ra, rb = average_ranks(a), average_ranks(b)
+    ra -= ra.mean()
+    rb -= rb.mean()
+    denom = np.sqrt(np.dot(ra, ra) * np.dot(rb, rb))
+    return float(np.dot(ra, rb) / denom) if denom > 0 else 0.0
+
+
 def sigma_error_ranking(estimate: np.ndarray, cov: np.ndarray, truth: np.ndarray
                         ) -> tuple[float, float]:
     """How well the position σ ranks the position error.
@@ -111,13 +138,11 @@ def sigma_error_ranking(estimate: np.ndarray, cov: np.ndarray, truth: np.ndarray
         Euclidean position error, and the position RMSE of the highest-σ fifth of rows over
         that of the lowest-σ fifth (1: σ says nothing).
     """
-    from scipy.stats import spearmanr
-
     err = np.linalg.norm(pose_error(estimate, truth)[:, :2], axis=1)
     sigma = np.sqrt(np.trace(np.asarray(cov, dtype=np.float64)[:, :2, :2], axis1=1, axis2=2))
     if err.size < 10 or np.ptp(sigma) == 0:
         return 0.0, 1.0
-    rho = float(spearmanr(sigma, err).statistic)
+    rho = spearman(sigma, err)
     order = np.argsort(sigma, kind="stable")
     k = max(err.size // 5, 1)
     low = np.sqrt(np.mean(err[order[:k]] ** 2))

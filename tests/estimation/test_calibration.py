@@ -200,3 +200,24 @@ def test_calibration_round_trip_and_calibrate_leaves_dir_untouched(tmp_path):
     assert main(["calibrate", "--models", str(models_dir), "--data", str(tmp_path / "eps"),
                  "--out", str(models_dir)]) != 0
     assert _tree_hash(models_dir) == before
+
+
+def test_spearman_matches_scipy_with_ties_and_the_ranking_metric_uses_it():
+    """The in-house Spearman (no scipy.stats import) equals scipy's, ties included."""
+    from scipy.stats import spearmanr
+
+    from hapticpose.estimation.metrics import average_ranks, sigma_error_ranking, spearman
+
+    rng = np.random.default_rng(3)
+    a = rng.integers(0, 12, 500).astype(float)          # many ties
+    b = a + rng.normal(0, 4, 500)
+    assert spearman(a, b) == pytest.approx(spearmanr(a, b).statistic, abs=1e-12)
+    assert spearman(b, -b) == pytest.approx(-1.0, abs=1e-12)
+    assert np.array_equal(average_ranks(np.array([3.0, 1.0, 3.0, 2.0])), [3.5, 1.0, 3.5, 2.0])
+    est = rng.normal(0, 1, (300, 3))
+    truth = np.zeros((300, 3))
+    cov = np.repeat(np.eye(3)[None], 300, 0) * rng.uniform(0.5, 2, (300, 1, 1))
+    rho, _ = sigma_error_ranking(est, cov, truth)
+    err = np.linalg.norm(est[:, :2], axis=1)
+    sigma = np.sqrt(np.trace(cov[:, :2, :2], axis1=1, axis2=2))
+    assert rho == pytest.approx(spearmanr(sigma, err).statistic, abs=1e-12)
