@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from hapticpose._cli.common import COUNT1, SEED, stdout_console, write_json
+from hapticpose._cli.common import COUNT1, SEED, CliError, stdout_console, write_json
 from hapticpose._cli.live import add_rerun_args, log_reaches, open_view
 
 
@@ -13,10 +13,21 @@ def register(sub) -> None:  # noqa: ANN001
     """Add the ``reach`` command."""
     from hapticpose.control.names import CONTROLLERS
 
-    p = sub.add_parser("reach", help="closed-loop goal reaching in the simulator")
+    p = sub.add_parser("reach", help="closed-loop goal reaching in the simulator, or on the "
+                                     "real hand with --config")
     p.add_argument("--models", required=True, type=Path, help="model-set directory")
-    p.add_argument("--object", required=True, help="simulated object (e.g. cyl30)")
-    p.add_argument("--goals", type=COUNT1, default=50, help="number of random goals")
+    p.add_argument("--object", default=None, help="simulated object (e.g. cyl30)")
+    p.add_argument("--goals", type=COUNT1, default=50, help="number of random goals (simulator)")
+    rig = p.add_argument_group("on the real hand (docs/hardware.md)")
+    rig.add_argument("--config", type=Path, default=None, metavar="HAND.toml",
+                     help="run one reach on the hand this TOML describes instead of the "
+                          "simulator")
+    rig.add_argument("--goal", type=float, nargs=2, default=None, metavar=("X", "Y"),
+                     help="with --config: the goal in the hand frame, mm")
+    rig.add_argument("--first-pose", type=float, nargs=3, default=None,
+                     metavar=("X", "Y", "THETA_DEG"),
+                     help="with --config: the object's pose at the grasp (mm, mm, deg), the "
+                          "glance; needed by feature sets 8/9")
     p.add_argument("--controller", required=True, choices=CONTROLLERS)
     p.add_argument("--seed", type=SEED, default=0)
     p.add_argument("--json", default=None, help="write the summary JSON here ('-' = stdout)")
@@ -44,12 +55,18 @@ def register(sub) -> None:  # noqa: ANN001
 
 
 def run(args: argparse.Namespace) -> int:
-    """Parse → `ReachConfig` → `reach`."""
+    """Parse → `ReachConfig` → `reach` (or `RigReachConfig` → `reach_on_rig` with --config)."""
     from hapticpose.control.reach import ReachConfig, reach
     from hapticpose.data import check_outputs
 
     check_outputs([("--json", args.json, "file"), ("--plots", args.plots, "dir")],
                   inputs=list(args.data), models=[args.models])
+    if args.config is not None:
+        return run_on_rig(args)
+    if args.object is None:
+        raise CliError("reach needs --object (the simulator) or --config HAND.toml (the hand)")
+    if args.goal is not None or args.first_pose is not None:
+        raise CliError("--goal and --first-pose are for the real hand: give --config HAND.toml")
     cfg = ReachConfig(models=args.models, object_name=args.object, goals=args.goals,
                       controller=args.controller, seed=args.seed, estimator=args.estimator,
                       samples=args.samples, horizon=args.horizon, max_steps=args.max_steps,
@@ -75,6 +92,35 @@ def run(args: argparse.Namespace) -> int:
                   f" mm, path {summary['path_length_mm']['mean']:.1f} ± "
                   f"{summary['path_length_mm']['std']:.1f} mm, "
                   f"{summary['ms_per_step']:.1f} ms/step, drops {summary['drops']}")
+    return 0
+
+
+def run_on_rig(args: argparse.Namespace) -> int:
+    """``reach --config``: one reach on the real hand; the summary on stdout or in --json."""
+    from hapticpose.control.rig_reach import RigReachConfig, reach_on_rig
+
+    if args.goal is None:
+        raise CliError("reach --config needs --goal X Y (mm, in the hand frame)")
+    if args.object is not None or args.plots is not None or args.rerun or args.rerun_save \
+            or args.estimator_process:
+        raise CliError("--object, --plots, --rerun and --estimator-process are for the "
+                       "simulator, not --config")
+    cfg = RigReachConfig(models=args.models, config=args.config, controller=args.controller,
+                         goal_mm=tuple(args.goal),
+                         first_pose=None if args.first_pose is None else tuple(args.first_pose),
+                         estimator=args.estimator, samples=args.samples, horizon=args.horizon,
+                         max_steps=args.max_steps, gamma=args.gamma,
+                         workspace_data=tuple(args.data), seed=args.seed,
+                         bf16=False if args.fp32 else None, threads=args.threads)
+    summary, _ = reach_on_rig(cfg)
+    if args.json is not None:
+        write_json(summary, args.json)
+    if args.json != "-":
+        stdout_console().print(
+            f"{summary['controller']} on the hand: ended {summary['end']} after "
+            f"{summary['steps']} steps; the estimate is {summary['estimated_goal_error_mm']:.1f} "
+            f"mm from the goal, 95% region radius {summary['region95_radius_mm']:.1f} mm, "
+            f"{summary['ms_per_step']:.1f} ms/step", highlight=False)
     return 0
 
 

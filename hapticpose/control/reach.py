@@ -189,16 +189,27 @@ def feature_band(episodes: Sequence[Episode], trim_end_steps: int = 10,
     return low, high
 
 
-def workspace_episodes(cfg: ReachConfig, manifest: dict) -> tuple[list[Episode], str]:
-    """Episodes whose visited poses define the goal workspace, and where they came from."""
+def logged_workspace(paths: Sequence[Path], manifest: dict, object_name: str | None = None
+                     ) -> list[Episode]:
+    """The episodes of ``paths``, else of the model set's training data; [] when neither exists.
+
+    With ``object_name``, that object's episodes when there are any.
+    """
     from hapticpose.data import load_episodes
 
-    paths = list(cfg.workspace_data) or _manifest_data_paths(manifest)
-    if paths:
-        eps = [ep for ep in load_episodes(paths).episodes if ep.object == cfg.object_name] \
-            or list(load_episodes(paths).episodes)
-        if eps:
-            return eps, "data: " + ", ".join(str(p) for p in paths)
+    paths = list(paths) or _manifest_data_paths(manifest)
+    if not paths:
+        return []
+    eps = list(load_episodes(paths).episodes)
+    return [ep for ep in eps if ep.object == object_name] or eps
+
+
+def workspace_episodes(cfg: ReachConfig, manifest: dict) -> tuple[list[Episode], str]:
+    """Episodes whose visited poses define the goal workspace, and where they came from."""
+    eps = logged_workspace(cfg.workspace_data, manifest, cfg.object_name)
+    if eps:
+        paths = list(cfg.workspace_data) or _manifest_data_paths(manifest)
+        return eps, "data: " + ", ".join(str(p) for p in paths)
     from hapticpose.drivers.sim.collect import CollectConfig, iter_episodes
 
     eps = list(iter_episodes(CollectConfig(object_name=cfg.object_name,

@@ -40,7 +40,8 @@ class ReachOutcome:
 
     Attributes:
         goal_mm: (2,) goal.
-        true_pose: (T, 3) true pose at every step, from the grasp on.
+        true_pose: (T, 3) true pose at every step, from the grasp on; (0, 3) on a hand
+            that does not know it (the real hand: nothing to score against).
         mean: (T, 3) estimator mean at every step.
         cov: (T, 3, 3) estimator covariance.
         actions: (T-1, 2) applied actions.
@@ -63,19 +64,36 @@ class ReachOutcome:
         return self.end in ("drop", "load")
 
     @property
+    def scored(self) -> bool:
+        """Whether the true pose is known (the simulator), so that the reach can be scored."""
+        return len(self.true_pose) > 0
+
+    def _truth(self) -> np.ndarray:
+        if not self.scored:
+            raise ReachError("this reach ran on a hand without a true pose: only the estimate's "
+                             "distance to the goal is known (estimated_goal_error_mm)")
+        return self.true_pose
+
+    @property
     def goal_error_mm(self) -> float:
         """True final distance to the goal (mm)."""
-        return float(np.hypot(*(self.true_pose[-1, :2] - self.goal_mm)))
+        return float(np.hypot(*(self._truth()[-1, :2] - self.goal_mm)))
 
     @property
     def start_error_mm(self) -> float:
         """True initial distance to the goal (mm)."""
-        return float(np.hypot(*(self.true_pose[0, :2] - self.goal_mm)))
+        return float(np.hypot(*(self._truth()[0, :2] - self.goal_mm)))
 
     @property
     def path_length_mm(self) -> float:
         """Length of the true position path (mm)."""
-        return float(np.hypot(*np.diff(self.true_pose[:, :2], axis=0).T).sum())
+        return float(np.hypot(*np.diff(self._truth()[:, :2], axis=0).T).sum())
+
+    @property
+    def estimated_goal_error_mm(self) -> float:
+        """Final distance of the estimate's mean to the goal (mm): what a hand without a true
+        pose knows of the outcome."""
+        return float(np.hypot(*(self.mean[-1, :2] - self.goal_mm)))
 
     @property
     def success(self) -> bool:
@@ -85,33 +103,41 @@ class ReachOutcome:
 
 def run_reach(hand: Hand, controller: Controller, estimator, goal_mm: np.ndarray, *,
               max_steps: int = 150, use_glance: bool = False, tolerance_mm: float = 4.0,
-              first_sample=None) -> ReachOutcome:
+              first_sample=None, glance: np.ndarray | None = None) -> ReachOutcome:
     """Run one reach on a hand that has already grasped (``first_sample``) or will grasp now.
 
     Args:
-        hand: the hand (must know its true pose, for scoring).
+        hand: the hand. One that knows its true pose (the simulator) is scored against it; one
+            that does not (the real hand) gets an outcome with an empty ``true_pose``.
         controller: any `Controller`.
         estimator: an online `hapticpose.estimation.base.Filter`; one with ``submit`` /
             ``collect`` (`EstimatorProcess`) updates while the controller `prepare`s.
         goal_mm: (2,) goal.
         max_steps: step budget.
         use_glance: give the estimator and controller the true pose at the grasp (feature sets
-            8/9: the paper's initial glance).
+            8/9: the paper's initial glance); needs a hand that knows it.
         tolerance_mm: success radius.
         first_sample: the grasp's `HapticSample` when the caller grasped already.
+        glance: (3,) pose at the grasp (mm, mm, rad) given by the caller (e.g. measured on the
+            rig); it takes the place of ``use_glance``.
     """
     goal = np.asarray(goal_mm, dtype=np.float64).reshape(2)
     sample = hand.grasp() if first_sample is None else first_sample
     start = hand.true_pose()
-    if start is None:
-        raise ReachError(f"{type(hand).__name__} has no true pose: cannot score a reach")
-    glance = np.asarray(start, dtype=np.float64) if use_glance else None
+    if glance is not None:
+        glance = np.asarray(glance, dtype=np.float64).reshape(3)
+    elif use_glance:
+        if start is None:
+            raise ReachError(f"{type(hand).__name__} has no true pose to glance at: give the "
+                             f"pose at the grasp")
+        glance = np.asarray(start, dtype=np.float64)
     estimator.reset(glance=glance)
     controller.reset(goal, glance)
     # an estimator that updates elsewhere (`EstimatorProcess`) overlaps the controller's work
     overlapped = callable(getattr(estimator, "submit", None)) and \
         callable(getattr(estimator, "collect", None))
-    truth, means, covs, actions = [np.asarray(start, float)], [], [], []
+    truth = [] if start is None else [np.asarray(start, float)]
+    means, covs, actions = [], [], []
     elapsed = 0.0
     n_timed = 0
     t0 = time.perf_counter()
@@ -133,7 +159,8 @@ def run_reach(hand: Hand, controller: Controller, estimator, goal_mm: np.ndarray
             end = exc.reason if exc.reason in ("drop", "load") else "drop"
             break
         actions.append(action)
-        truth.append(np.asarray(hand.true_pose(), float))
+        if start is not None:
+            truth.append(np.asarray(hand.true_pose(), float))
         t0 = time.perf_counter()
         if overlapped:
             # the controller's rollout runs while the estimator process updates
@@ -150,7 +177,8 @@ def run_reach(hand: Hand, controller: Controller, estimator, goal_mm: np.ndarray
         hand.release()
     except Exception:  # noqa: BLE001 - releasing a dropped object may legitimately fail
         pass
-    return ReachOutcome(goal_mm=goal, true_pose=np.array(truth), mean=np.array(means),
+    return ReachOutcome(goal_mm=goal, true_pose=np.array(truth).reshape(-1, 3),
+                        mean=np.array(means),
                         cov=np.array(covs), actions=np.array(actions).reshape(-1, 2), end=end,
                         ms_per_step=1000.0 * elapsed / max(n_timed, 1), tolerance_mm=tolerance_mm)
 
