@@ -182,6 +182,14 @@ def main() -> None:
         if "evaluate" not in skip:
             compare("evaluate", ev, "--json", ".json", same_eval)
             res = json.loads((work / "evaluate1.json").read_text())
+            par = json.loads((work / f"evaluate{n}.json").read_text())
+            # each row's wall time inside its task: how much a task slows when all cores work
+            slow = ", ".join(
+                f"{name} {m['ms_per_step']:.2f} → {par['results'][name]['ms_per_step']:.2f} ms "
+                f"({par['results'][name]['ms_per_step'] / m['ms_per_step']:.2f}×)"
+                for name, m in res["results"].items())
+            print(f"           time per row inside the tasks, 1 → {n} workers: {slow}",
+                  flush=True)
             for name, m in res["results"].items():
                 print(f"           {name}: {m['position_rmse_mm']:.2f} mm "
                       f"({m['position_rmse_per_axis_mm']:.2f} per axis), "
