@@ -179,42 +179,45 @@ def _p1(name: str, number: int, position_max: int) -> ModelTable:
                       LoadEncoding.MAGNITUDE_DIRECTION_10, (36, 6), LoadKind.LOAD, 0.1)
 
 
-#: Every supported model, by model number (facts from each model's e-Manual page; stall
-#: current at the recommended voltage; ``None`` where that page's figure was not available).
+# Facts from each model's e-Manual page; stall current at the recommended voltage, ``None``
+# where that page's figure was not available. Models sharing every figure (the gear variants
+# of one motor, mostly) are one row, so a figure is written once: ({name: model number}, ...).
+#: Present Current models: (variants, mA per count, stall mA, at V).
+_CURRENT_ROWS: tuple[tuple[dict[str, int], float, float | None, float | None], ...] = (
+    ({"XL330-M077": 1190, "XL330-M288": 1200}, 1.0, 1470, 5.0),
+    ({"XM430-W210": 1030, "XM430-W350": 1020}, 2.69, 2300, 12.0),
+    ({"XH430-W210": 1010, "XH430-W350": 1000}, 2.69, 1300, 12.0),
+    ({"XH430-V210": 1050, "XH430-V350": 1040}, 1.34, 700, 24.0),
+    ({"XD430-T210": 1011, "XD430-T350": 1001}, 2.69, None, None),
+    ({"XM540-W150": 1130, "XM540-W270": 1120}, 2.69, 4400, 12.0),
+    ({"XH540-W150": 1110, "XH540-W270": 1100}, 2.69, 4900, 12.0),
+    ({"XH540-V150": 1150, "XH540-V270": 1140}, 2.69, 2400, 24.0),
+    ({"XW430-T200": 1280, "XW430-T333": 1270}, 2.69, None, None),
+    ({"XW540-T140": 1180, "XW540-T260": 1170}, 2.69, 4900, 12.0),
+    ({"MX-64(2.0)": 311}, 3.36, 4100, 12.0),
+    ({"MX-106(2.0)": 321}, 3.36, 5200, 12.0),
+)
+#: Present Load models (0.1 % of max torque per count): (variants, stall mA, at V).
+_LOAD_ROWS: tuple[tuple[dict[str, int], float | None, float | None], ...] = (
+    ({"XL430-W250": 1060, "2XL430-W250": 1090}, 1300, 11.1),
+    ({"XC430-W150": 1070, "XC430-W240": 1080, "2XC430-W250": 1160, "MX-28(2.0)": 30},
+     1400, 12.0),
+)
+#: Protocol 1.0 (Present Load, 10-bit magnitude + direction bit, about 0.1 % per count):
+#: (variants, largest raw position).
+_P1_ROWS: tuple[tuple[dict[str, int], int], ...] = (
+    ({"MX-28": 29, "MX-64": 310, "MX-106": 320}, 4095),
+    ({"RX-28": 28, "RX-64": 64, "AX-12A": 12}, 1023),
+)
+
+#: Every supported model, by model number.
 MODELS: dict[int, ModelTable] = {t.model_number: t for t in (
-    # Present Current models: (name, model number, mA per count, stall mA, at V)
-    _p2_current("XL330-M077", 1190, 1.0, 1470, 5.0),
-    _p2_current("XL330-M288", 1200, 1.0, 1470, 5.0),
-    _p2_current("XM430-W210", 1030, 2.69, 2300, 12.0),
-    _p2_current("XM430-W350", 1020, 2.69, 2300, 12.0),
-    _p2_current("XH430-W210", 1010, 2.69, 1300, 12.0),
-    _p2_current("XH430-W350", 1000, 2.69, 1300, 12.0),
-    _p2_current("XH430-V210", 1050, 1.34, 700, 24.0),
-    _p2_current("XH430-V350", 1040, 1.34, 700, 24.0),
-    _p2_current("XD430-T210", 1011, 2.69, None, None),
-    _p2_current("XD430-T350", 1001, 2.69, None, None),
-    _p2_current("XM540-W150", 1130, 2.69, 4400, 12.0),
-    _p2_current("XM540-W270", 1120, 2.69, 4400, 12.0),
-    _p2_current("XH540-W150", 1110, 2.69, 4900, 12.0),
-    _p2_current("XH540-W270", 1100, 2.69, 4900, 12.0),
-    _p2_current("XH540-V150", 1150, 2.69, 2400, 24.0),
-    _p2_current("XH540-V270", 1140, 2.69, 2400, 24.0),
-    _p2_current("XW430-T200", 1280, 2.69, None, None),
-    _p2_current("XW430-T333", 1270, 2.69, None, None),
-    _p2_current("XW540-T140", 1180, 2.69, 4900, 12.0),
-    _p2_current("XW540-T260", 1170, 2.69, 4900, 12.0),
-    _p2_current("MX-64(2.0)", 311, 3.36, 4100, 12.0),
-    _p2_current("MX-106(2.0)", 321, 3.36, 5200, 12.0),
-    # Present Load models (0.1 % of max torque per count): (name, number, stall mA, at V)
-    _p2_load("XL430-W250", 1060, 1300, 11.1),
-    _p2_load("2XL430-W250", 1090, 1300, 11.1),
-    _p2_load("XC430-W150", 1070, 1400, 12.0),
-    _p2_load("XC430-W240", 1080, 1400, 12.0),
-    _p2_load("2XC430-W250", 1160, 1400, 12.0),
-    _p2_load("MX-28(2.0)", 30, 1400, 12.0),
-    # Protocol 1.0 (Present Load, 10-bit magnitude + direction bit, about 0.1 % per count)
-    _p1("MX-28", 29, 4095), _p1("MX-64", 310, 4095), _p1("MX-106", 320, 4095),
-    _p1("RX-28", 28, 1023), _p1("RX-64", 64, 1023), _p1("AX-12A", 12, 1023),
+    *(_p2_current(name, number, *facts) for variants, *facts in _CURRENT_ROWS
+      for name, number in variants.items()),
+    *(_p2_load(name, number, *facts) for variants, *facts in _LOAD_ROWS
+      for name, number in variants.items()),
+    *(_p1(name, number, *facts) for variants, *facts in _P1_ROWS
+      for name, number in variants.items()),
 )}
 
 #: Models by name.
