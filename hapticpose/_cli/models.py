@@ -54,22 +54,15 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("calibrate", help="re-fit the estimators' calibration on labelled "
                                          "episodes (no retraining); writes a copy")
-    p.add_argument("--models", required=True, metavar="DIR", help="model set (not modified)")
-    p.add_argument("--data", nargs="+", required=True, metavar="PATH",
-                   help="labelled episodes of the new session, object or simulator")
-    p.add_argument("--out", required=True, metavar="DIR2", help="the calibrated copy")
-    p.add_argument("--estimators", default="pf,fixed-lag,smoother",
-                   help="estimators scored before and after (comma-separated)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--json", default=None, metavar="FILE")
+    _set_copy_args(p, base="model set", episodes="the new session, object or simulator",
+                   out="the calibrated copy")
+    _report_args(p, estimators="pf,fixed-lag,smoother", scored="before and after")
     p.set_defaults(func=_calibrate)
 
     p = sub.add_parser("adapt", help="fine-tune a model set on a few labelled episodes of a new "
                                      "session or object, then calibrate; writes a copy")
-    p.add_argument("--models", required=True, metavar="DIR", help="base model set (not modified)")
-    p.add_argument("--data", nargs="+", required=True, metavar="PATH",
-                   help="labelled episodes of the new session or object (at least 2)")
-    p.add_argument("--out", required=True, metavar="DIR2", help="the adapted set")
+    _set_copy_args(p, base="base model set", episodes="the new session or object (at least 2)",
+                   out="the adapted set")
     p.add_argument("--episodes-max", type=COUNT0, default=0, metavar="N",
                    help="use at most N of the episodes (0: all)")
     p.add_argument("--report", nargs="+", default=(), metavar="PATH",
@@ -77,10 +70,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "are left out)")
     p.add_argument("--features", type=int, default=None, metavar="N",
                    help="the feature set expected (an error if the base uses another)")
-    p.add_argument("--estimators", default="observation,smoother",
-                   help="estimators scored in the report (comma-separated)")
-    p.add_argument("--seed", type=SEED, default=0)
-    p.add_argument("--json", default=None, metavar="FILE")
+    _report_args(p, estimators="observation,smoother", scored="in the report")
     p.set_defaults(func=_adapt)
 
     p = _models_and_data(sub.add_parser("estimate", help="estimate poses of episodes"))
@@ -107,6 +97,22 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_rerun_args(p)
     add_parallel_arguments(p)
     p.set_defaults(func=_evaluate)
+
+
+def _set_copy_args(p: argparse.ArgumentParser, *, base: str, episodes: str, out: str) -> None:
+    """The arguments of the commands that write a changed copy of a model set (calibrate, adapt)."""
+    p.add_argument("--models", required=True, metavar="DIR", help=f"{base} (not modified)")
+    p.add_argument("--data", nargs="+", required=True, metavar="PATH",
+                   help=f"labelled episodes of {episodes}")
+    p.add_argument("--out", required=True, metavar="DIR2", help=out)
+
+
+def _report_args(p: argparse.ArgumentParser, *, estimators: str, scored: str) -> None:
+    """The estimators a before/after report scores, its seed and its JSON file."""
+    p.add_argument("--estimators", default=estimators,
+                   help=f"estimators scored {scored} (comma-separated)")
+    p.add_argument("--seed", type=SEED, default=0)
+    p.add_argument("--json", default=None, metavar="FILE")
 
 
 def _models_and_data(p: argparse.ArgumentParser) -> argparse.ArgumentParser:

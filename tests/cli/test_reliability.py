@@ -198,6 +198,7 @@ def test_bad_files_are_errors_unless_skipped(world, tmp_path, capsys, command):
     (["train", "--data", "D", "--out", "O", "--epochs", "-5"], "--epochs"),
     (["train", "--data", "D", "--out", "O", "--seed", "-1"], "--seed"),
     (["estimate", "--models", "M", "--data", "D", "--out", "O", "--seed", "x"], "--seed"),
+    (["calibrate", "--models", "M", "--data", "D", "--out", "O", "--seed", "-1"], "--seed"),
     (["reach", "--models", "M", "--object", "cyl30", "--controller", "hs", "--goals", "0"],
      "--goals"),
     (["reach", "--models", "M", "--object", "cyl30", "--controller", "hs", "--samples", "-3"],
