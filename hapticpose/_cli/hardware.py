@@ -138,7 +138,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def hand_probe(cfg: ProbeConfig) -> int:
     """Run the probe and print its result."""
-    from hapticpose.drivers.dynamixel.bus import BusConfig, probe
+    from hapticpose.drivers.dynamixel.config import BusConfig
+    from hapticpose.drivers.dynamixel.probe import probe
 
     result = probe(BusConfig(port=cfg.port, protocol=cfg.protocol, baudrate=cfg.baudrate,
                              ids=cfg.ids, latency_timer_ms=cfg.latency_timer_ms,

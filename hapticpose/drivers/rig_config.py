@@ -24,7 +24,7 @@ class _Table(BaseModel):
 
 
 class BusToml(_Table):
-    """``[bus]``: the servo bus (see `hapticpose.drivers.dynamixel.bus.BusConfig`)."""
+    """``[bus]``: the servo bus (see `hapticpose.drivers.dynamixel.config.BusConfig`)."""
 
     port: str = Field(min_length=1)
     protocol: float = 2.0

@@ -6,7 +6,8 @@ import time
 
 import pytest
 
-from hapticpose.drivers.dynamixel.bus import BusConfig, DynamixelBus, probe
+from hapticpose.drivers.dynamixel.bus import BusConfig, DynamixelBus
+from hapticpose.drivers.dynamixel.probe import probe
 from hapticpose.drivers.dynamixel.errors import (
     BusConfigError,
     PortError,
@@ -175,6 +176,15 @@ def test_wrong_protocol_is_named(protocol, dxl):
     other = 1.0 if protocol == 2.0 else 2.0
     with pytest.raises(WrongProtocolError, match=f"answers Protocol {protocol}"):
         DynamixelBus(bus_config(dxl, protocol=other)).open()
+
+
+def test_wrong_protocol_probe_is_counted_by_the_one_retry_helper(protocol, dxl):
+    b = DynamixelBus(bus_config(dxl, protocol=1.0 if protocol == 2.0 else 2.0))
+    with pytest.raises(WrongProtocolError):
+        b.open()
+    n = b.config.retries + 1
+    # every PING in the configured protocol timed out; the other protocol's first PING answered
+    assert (b.stats.transactions, b.stats.timeouts, b.stats.retries) == (n + 1, n, n - 1)
 
 
 def test_hardware_error_bit_names_servo_and_fault(protocol, dxl, bus):

@@ -3,12 +3,13 @@
 Protocol 2.0 reads every servo's state with one SYNC_READ and writes goals with SYNC_WRITE;
 Protocol 1.0 has no sync read, so each servo is read on its own (and written on its own, so
 every write gets a status packet whose error bits are checked). Timeouts and retries come from
-`BusConfig` and are never the SDK's hidden defaults. The SDK is imported only in this module.
+`BusConfig` and are never the SDK's hidden defaults. The SDK is imported only when the bus
+opens (`BusConfig` in `config`, the port handler in `port`, the meaning of status packets in
+`wire`, ``hand probe`` in `probe`).
 """
 
 from __future__ import annotations
 
-import select
 import threading
 import time
 from collections.abc import Callable
@@ -17,102 +18,37 @@ from typing import Any
 
 import numpy as np
 
+from hapticpose.drivers.dynamixel.config import BusConfig
 from hapticpose.drivers.dynamixel.errors import (
     BusConfigError,
     PortError,
     ServoCommandError,
     ServoCommError,
-    ServoHardwareError,
     WrongProtocolError,
 )
+from hapticpose.drivers.dynamixel.port import ReplyOverrun, make_port_handler
 from hapticpose.drivers.dynamixel.tables import (
     MODELS,
     MODELS_BY_NAME,
-    P1_ERROR_BITS,
-    P1_HARDWARE_BITS,
-    P2_ALERT_BIT,
-    P2_ERROR_NUMBERS,
     P2_HARDWARE_ERROR_BITS,
-    SDK_BAUDRATES,
-    LoadUnit,
-    LoadUnitError,
     ModelTable,
     Register,
     decode_bits,
     decode_load,
     supported_models,
 )
+from hapticpose.drivers.dynamixel.wire import (
+    COMM_RX_CORRUPT,
+    COMM_RX_TIMEOUT,
+    COMM_SUCCESS,
+    check_error_byte,
+    check_stuffing,
+    from_le,
+    is_command_error,
+    le_bytes,
+)
 
-#: dynamixel_sdk result codes (copied as data so the module imports without the SDK).
-COMM_SUCCESS = 0
-COMM_RX_TIMEOUT = -3001
-COMM_RX_CORRUPT = -3002
-
-
-@dataclass
-class BusConfig:
-    """How to reach the servos.
-
-    Attributes:
-        port: serial device (``/dev/ttyUSB0``, or an emulator's pty).
-        protocol: 1.0 or 2.0 (anything else is refused: the SDK silently maps it to 2.0).
-        baudrate: one of `SDK_BAUDRATES`.
-        ids: servo IDs, finger 1 first.
-        models: model name per ID (``{1: "XM430-W350"}``); ``None`` detects by PING.
-        control_table: the table (a model name) to use for a servo whose reported model number
-            hapticpose does not know, e.g. a newer model sharing ``XM430-W350``'s control table
-            (``None``: an unknown model is an error that lists the supported ones).
-        latency_timer_ms: the USB adapter's latency timer (FTDI default 16 ms; set it to 1 ms on
-            real hardware, emulators answer at once).
-        timeout_ms: per-packet reply timeout; ``None`` uses the SDK formula
-            (bytes × byte time + 2 × latency + 2 ms).
-        retries: extra attempts after a timeout or corrupt reply (each one is counted).
-        retry_flush_ms: before a retry, wait this long and discard any late reply.
-    """
-
-    port: str
-    protocol: float = 2.0
-    baudrate: int = 1_000_000
-    ids: tuple[int, ...] = (1, 2)
-    models: dict[int, str] | None = None
-    control_table: str | None = None
-    latency_timer_ms: float = 16.0
-    timeout_ms: float | None = None
-    retries: int = 2
-    retry_flush_ms: float = 2.0
-
-    def validate(self) -> None:
-        """Raise `BusConfigError` on a bad field."""
-        if self.protocol not in (1.0, 2.0):
-            raise BusConfigError(f"protocol must be 1 or 2, got {self.protocol!r}")
-        if self.baudrate not in SDK_BAUDRATES:
-            raise BusConfigError(f"baud rate {self.baudrate} is not one dynamixel_sdk accepts "
-                                 f"({', '.join(map(str, SDK_BAUDRATES))})")
-        if not self.ids or len(set(self.ids)) != len(self.ids):
-            raise BusConfigError(f"servo IDs must be non-empty and distinct, got {self.ids}")
-        for i in self.ids:
-            if not 0 <= int(i) <= 252:
-                raise BusConfigError(f"servo ID {i} outside 0..252")
-        if self.retries < 0:
-            raise BusConfigError(f"retries must be >= 0, got {self.retries}")
-        if not self.latency_timer_ms > 0 or not self.retry_flush_ms >= 0:
-            raise BusConfigError(f"latency_timer_ms must be > 0 and retry_flush_ms >= 0, got "
-                                 f"{self.latency_timer_ms} and {self.retry_flush_ms}")
-        if self.timeout_ms is not None and not self.timeout_ms > 0:
-            raise BusConfigError(f"timeout_ms must be > 0, got {self.timeout_ms}")
-        for sid, name in (self.models or {}).items():
-            if name not in MODELS_BY_NAME:
-                raise BusConfigError(f"servo {sid}: unknown model {name!r} "
-                                     f"(known: {', '.join(sorted(MODELS_BY_NAME))})")
-        if self.control_table is not None:
-            t = MODELS_BY_NAME.get(self.control_table)
-            if t is None:
-                raise BusConfigError(f"control_table {self.control_table!r} is not a supported "
-                                     f"model (known: {', '.join(sorted(MODELS_BY_NAME))})")
-            if t.protocol != self.protocol:
-                raise BusConfigError(f"control_table {t.name} is a Protocol {t.protocol:g} "
-                                     f"table but the bus is configured for Protocol "
-                                     f"{self.protocol:g}")
+__all__ = ["BusConfig", "BusStats", "DynamixelBus", "ServoState"]
 
 
 @dataclass
@@ -143,19 +79,6 @@ class ServoState:
     position: np.ndarray
     load: np.ndarray
     load_register: np.ndarray
-
-
-def _le_bytes(value: int, size: int) -> list[int]:
-    return [(int(value) >> (8 * k)) & 0xFF for k in range(size)]
-
-
-def _from_le(data: Any, signed: bool = False) -> int:
-    value = 0
-    for k, b in enumerate(data):
-        value |= (int(b) & 0xFF) << (8 * k)
-    if signed and data and value & (1 << (8 * len(data) - 1)):
-        value -= 1 << (8 * len(data))
-    return value
 
 
 class DynamixelBus:
@@ -204,7 +127,7 @@ class DynamixelBus:
         self._sdk = dynamixel_sdk
         self._serial_errors = (serial.SerialException, OSError, termios.error)
         cfg = self.config
-        port = _make_port_handler(dynamixel_sdk, cfg)
+        port = make_port_handler(dynamixel_sdk, cfg)
         try:
             ok = port.openPort()
         except (serial.SerialException, OSError) as exc:
@@ -317,6 +240,15 @@ class DynamixelBus:
             attempt: one try; returns ``(sdk_result, value)``, ``value`` kept on success.
             exhausted: builds the error to raise from the last failure's kind
                 (``timeout`` / ``corrupt``) once every attempt failed.
+        """
+        ok, value = self._attempts(attempt)
+        if ok:
+            return value
+        raise exhausted(value)
+
+    def _attempts(self, attempt: Callable[[], tuple[int, Any]]) -> tuple[bool, Any]:
+        """The retry loop of every transaction: ``(True, value)``, or ``(False, kind)`` of the
+        last failure once all ``retries + 1`` attempts failed.
 
         Every attempt is counted in `stats`; before each retry a late reply is flushed.
         """
@@ -328,9 +260,9 @@ class DynamixelBus:
                 self.stats.transactions += 1
                 result, value = attempt()
                 if result == COMM_SUCCESS:
-                    return value
+                    return True, value
                 kind = self._count_failure(result)
-            raise exhausted(kind)
+            return False, kind
 
     def _count_failure(self, result: int) -> str:
         if result == COMM_RX_TIMEOUT:
@@ -346,45 +278,10 @@ class DynamixelBus:
             f"to {what} after {p.retries + 1} attempts (Protocol {p.protocol}, {p.baudrate} baud)",
             servo_id=sid, kind=kind)
 
-    def _is_command_error(self, error: int) -> bool:
-        if self.config.protocol == 1.0:
-            return bool(error & ~P1_HARDWARE_BITS & 0x7F)
-        return bool(error & 0x7F)
-
-    def _check_stuffing(self, sid: int, payload: list[int]) -> None:
-        # dynamixel_sdk 4.1.0's txPacket discards addStuffing's result when stuffing changes the
-        # length, so an instruction whose bytes contain FF FF FD would go out unstuffed and be
-        # misread by the servo. Refuse it rather than send a wrong packet.
-        if self.config.protocol == 2.0 and b"\xff\xff\xfd" in bytes(p & 0xFF for p in payload):
-            raise BusConfigError(f"servo {sid}: the bytes to write contain FF FF FD, which "
-                                 f"dynamixel_sdk 4.1.0 does not byte-stuff; refusing to send")
-
     def _check_error_byte(self, sid: int, error: int, *, raise_hardware: bool = True) -> None:
-        if not error:
-            return
-        if self.config.protocol == 1.0:
-            hw = error & P1_HARDWARE_BITS
-            if hw and raise_hardware:
-                faults = decode_bits(hw, P1_ERROR_BITS)
-                raise ServoHardwareError(f"servo {sid} on {self.config.port} reports "
-                                         f"{', '.join(faults)}", servo_id=sid, faults=faults)
-            cmd = error & ~P1_HARDWARE_BITS & 0x7F
-            if cmd:
-                faults = decode_bits(cmd, P1_ERROR_BITS)
-                raise ServoCommandError(
-                    f"servo {sid} rejected the instruction: {', '.join(faults)}",
-                    servo_id=sid, faults=faults)
-            return
-        number = error & 0x7F
-        if number:
-            name = P2_ERROR_NUMBERS.get(number, f"error {number}")
-            raise ServoCommandError(f"servo {sid} rejected the instruction: {name}",
-                                    servo_id=sid, faults=(name,))
-        if error & P2_ALERT_BIT and raise_hardware:
-            faults = self.hardware_faults(sid)
-            raise ServoHardwareError(f"servo {sid} on {self.config.port} reports "
-                                     f"{', '.join(faults) or 'a hardware alert'}",
-                                     servo_id=sid, faults=faults)
+        check_error_byte(self.config.protocol, self.config.port, sid, error,
+                         hardware_faults=lambda: self.hardware_faults(sid),
+                         raise_hardware=raise_hardware)
 
     def hardware_faults(self, sid: int) -> tuple[str, ...]:
         """Read and decode the X-series Hardware Error Status of ``sid``."""
@@ -407,7 +304,7 @@ class DynamixelBus:
             if out is None:
                 return COMM_RX_CORRUPT, None
             data, result, error = out
-            if result == COMM_SUCCESS and len(data) != size and not self._is_command_error(error):
+            if result == COMM_SUCCESS and len(data) != size and not is_command_error(self.config.protocol, error):
                 result = COMM_RX_CORRUPT
             return result, (data, error)
 
@@ -419,7 +316,7 @@ class DynamixelBus:
     def _write_bytes(self, sid: int, address: int, data: list[int], *,
                      raise_hardware: bool = True) -> None:
         """Individual WRITE with a status reply, with retries."""
-        self._check_stuffing(sid, [address & 0xFF, address >> 8, *data])
+        check_stuffing(self.config.protocol, sid, [address & 0xFF, address >> 8, *data])
 
         def attempt() -> tuple[int, Any]:
             out = self._sdk_call(self._ph.writeTxRx, self._port, sid, address, len(data), data)
@@ -444,7 +341,7 @@ class DynamixelBus:
             for sid in ids:
                 out = self._sdk_call(self._ph.readRx, self._port, sid, size)
                 data, res, error = ([], COMM_RX_CORRUPT, 0) if out is None else out
-                if res == COMM_SUCCESS and len(data) != size and not self._is_command_error(error):
+                if res == COMM_SUCCESS and len(data) != size and not is_command_error(self.config.protocol, error):
                     res = COMM_RX_CORRUPT
                 if res != COMM_SUCCESS:
                     failed.append(sid)
@@ -491,13 +388,12 @@ class DynamixelBus:
     def _answers_protocol(self, sid: int, protocol: float) -> bool:
         # As many tries as a transaction gets: one late reply must not hide the real cause.
         ph = self._sdk.PacketHandler(protocol)
-        for n in range(self.config.retries + 1):
-            if n:
-                self._before_retry()
+
+        def attempt() -> tuple[int, Any]:
             out = self._sdk_call(ph.ping, self._port, sid)
-            if out is not None and out[1] == COMM_SUCCESS:
-                return True
-        return False
+            return (COMM_RX_CORRUPT, None) if out is None else (out[1], None)
+
+        return self._attempts(attempt)[0]
 
     def read(self, reg: Register, ids: tuple[int, ...] | None = None) -> dict[int, int]:
         """Raw unsigned value of ``reg`` for each servo (SYNC_READ on 2.0, READ each on 1.0)."""
@@ -508,8 +404,8 @@ class DynamixelBus:
             replies = self._sync_read_bytes(ids, addr, size)
             for sid in ids:
                 self._check_error_byte(sid, replies[sid][1])
-            return {sid: _from_le(replies[sid][0]) for sid in ids}
-        return {sid: _from_le(self._read_bytes(sid, *spans[sid])) for sid in ids}
+            return {sid: from_le(replies[sid][0]) for sid in ids}
+        return {sid: from_le(self._read_bytes(sid, *spans[sid])) for sid in ids}
 
     def read_state(self) -> ServoState:
         """Present position and load of every servo in one bus cycle.
@@ -533,8 +429,8 @@ class DynamixelBus:
             start = t.state_block[0]
             pa, ps = t.address(Register.PRESENT_POSITION)
             la, ls = t.address(Register.PRESENT_LOAD)
-            pos.append(_from_le(data[sid][pa - start:pa - start + ps], signed=ps == 4))
-            stored = _from_le(data[sid][la - start:la - start + ls])
+            pos.append(from_le(data[sid][pa - start:pa - start + ps], signed=ps == 4))
+            stored = from_le(data[sid][la - start:la - start + ls])
             register.append(stored)
             load.append(decode_load(stored, t.load_encoding))
         return ServoState(time.monotonic(), ids, np.array(pos, dtype=np.int64),
@@ -571,8 +467,8 @@ class DynamixelBus:
             addr, size = next(iter(spans.values()))
             param: list[int] = []
             for sid, v in items.items():
-                param += [sid] + _le_bytes(v, size)
-            self._check_stuffing(next(iter(items)), [addr & 0xFF, addr >> 8, size & 0xFF,
+                param += [sid] + le_bytes(v, size)
+            check_stuffing(self.config.protocol, next(iter(items)), [addr & 0xFF, addr >> 8, size & 0xFF,
                                                      size >> 8, *param])
             with self._lock:
                 self.stats.transactions += 1
@@ -584,7 +480,7 @@ class DynamixelBus:
             return
         for sid, v in items.items():
             addr, size = spans[sid]
-            self._write_bytes(sid, addr, _le_bytes(v, size), raise_hardware=raise_hardware)
+            self._write_bytes(sid, addr, le_bytes(v, size), raise_hardware=raise_hardware)
 
     def reboot(self, sid: int) -> None:
         """REBOOT a Protocol 2.0 servo: clears its hardware error (it comes back torque off).
@@ -611,79 +507,3 @@ class DynamixelBus:
     def write_goal_positions(self, goals: dict[int, int], *, raise_hardware: bool = True) -> None:
         """Raw goal positions, ``{id: position}``."""
         self.write(Register.GOAL_POSITION, goals, raise_hardware=raise_hardware)
-
-
-#: Extra time past the reply timeout after which a port that keeps streaming is cut off, ms.
-REPLY_OVERRUN_MS = 20.0
-
-
-class ReplyOverrun(Exception):  # noqa: N818 - internal signal, never escapes the bus
-    """Raised inside the SDK's receive loop to end it; `DynamixelBus` counts it as corrupt."""
-
-
-def _make_port_handler(sdk: Any, cfg: BusConfig) -> Any:
-    """A `dynamixel_sdk.PortHandler` whose packet timeout comes from ``cfg``, not module globals."""
-
-    class ConfiguredPortHandler(sdk.PortHandler):
-        def setPacketTimeout(self, packet_length):  # noqa: N802, ANN001, ANN202 - SDK API name
-            self.packet_start_time = self.getCurrentTime()
-            if cfg.timeout_ms is not None:
-                self.packet_timeout = self.tx_time_per_byte * packet_length + cfg.timeout_ms
-            else:
-                self.packet_timeout = (self.tx_time_per_byte * packet_length
-                                       + 2.0 * cfg.latency_timer_ms + 2.0)
-
-        def readPort(self, length):  # noqa: N802, ANN001, ANN202 - SDK API name
-            # The SDK checks its timeout only while bytes are missing: a port that keeps
-            # streaming bytes that never form a valid packet would keep it looping forever.
-            if self.packet_timeout > 0 and \
-                    self.getTimeSinceStart() > self.packet_timeout + REPLY_OVERRUN_MS:
-                raise ReplyOverrun(f"{cfg.port}: bytes keep arriving without a valid reply")
-            # The SDK polls a non-blocking port in a tight loop until its timeout; waiting in
-            # select() for the first byte (≤ 1 ms at a time) gives the CPU back meanwhile.
-            data = self.ser.read(length)
-            if not data and self.packet_timeout > 0:
-                remaining_ms = self.packet_timeout - self.getTimeSinceStart()
-                if remaining_ms > 0:
-                    select.select([self.ser.fileno()], [], [], min(remaining_ms, 1.0) / 1e3)
-                    data = self.ser.read(length)
-            return data
-
-    port = ConfiguredPortHandler(cfg.port)
-    port.baudrate = cfg.baudrate
-    return port
-
-
-def _physical(table: ModelTable, counts: int, unit: LoadUnit) -> float | None:
-    try:
-        return round(table.load_to(counts, unit), 3)
-    except LoadUnitError:
-        return None
-
-
-def probe(config: BusConfig) -> dict[str, Any]:
-    """PING every servo and read each once (``hapticpose hand probe``).
-
-    Returns:
-        ``{"servos": [...], "ms_per_cycle"}``; each servo: ``id``, ``model_number``, ``model``
-        (the control table used), ``position`` (raw), ``load`` (signed counts), ``load_register``
-        (as stored), ``load_kind`` (``current`` / ``load``), ``load_percent`` (percent of stall
-        torque) and ``load_ma`` (mA), each ``None`` when the model's data cannot give it.
-        ``ms_per_cycle`` is the time of the one read cycle of all servos.
-    """
-    with DynamixelBus(config) as bus:
-        t0 = time.perf_counter()
-        state = bus.read_state()
-        ms = (time.perf_counter() - t0) * 1e3
-        numbers = dict(bus.reported_models)
-        servos = []
-        for k, sid in enumerate(state.ids):
-            t = bus.tables[sid]
-            counts = int(state.load[k])
-            servos.append({
-                "id": int(sid), "model_number": int(numbers.get(sid, t.model_number)),
-                "model": t.name, "position": int(state.position[k]), "load": counts,
-                "load_register": int(state.load_register[k]), "load_kind": t.load_kind.value,
-                "load_percent": _physical(t, counts, LoadUnit.PERCENT),
-                "load_ma": _physical(t, counts, LoadUnit.MILLIAMPERE)})
-    return {"servos": servos, "ms_per_cycle": round(ms, 3)}
