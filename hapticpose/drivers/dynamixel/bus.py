@@ -304,7 +304,8 @@ class DynamixelBus:
             if out is None:
                 return COMM_RX_CORRUPT, None
             data, result, error = out
-            if result == COMM_SUCCESS and len(data) != size and not is_command_error(self.config.protocol, error):
+            if result == COMM_SUCCESS and len(data) != size and \
+                    not is_command_error(self.config.protocol, error):
                 result = COMM_RX_CORRUPT
             return result, (data, error)
 
@@ -341,7 +342,8 @@ class DynamixelBus:
             for sid in ids:
                 out = self._sdk_call(self._ph.readRx, self._port, sid, size)
                 data, res, error = ([], COMM_RX_CORRUPT, 0) if out is None else out
-                if res == COMM_SUCCESS and len(data) != size and not is_command_error(self.config.protocol, error):
+                if res == COMM_SUCCESS and len(data) != size and \
+                        not is_command_error(self.config.protocol, error):
                     res = COMM_RX_CORRUPT
                 if res != COMM_SUCCESS:
                     failed.append(sid)
@@ -468,8 +470,8 @@ class DynamixelBus:
             param: list[int] = []
             for sid, v in items.items():
                 param += [sid] + le_bytes(v, size)
-            check_stuffing(self.config.protocol, next(iter(items)), [addr & 0xFF, addr >> 8, size & 0xFF,
-                                                     size >> 8, *param])
+            check_stuffing(self.config.protocol, next(iter(items)),
+                           [addr & 0xFF, addr >> 8, size & 0xFF, size >> 8, *param])
             with self._lock:
                 self.stats.transactions += 1
                 result = self._sdk_call(self._ph.syncWriteTxOnly, self._port, addr, size,
