@@ -106,10 +106,11 @@ def _time_overlapped(process, controller, episode, steps: int, warmup: int = 3, 
 
 
 def _pytorch_mppi(model, goal: torch.Tensor, samples: int, horizon: int, low, high, seed: int,
-                  gamma: str = "exact", glance: torch.Tensor | None = None):
+                  gamma_mode: str = "exact", glance: torch.Tensor | None = None):
     """pytorch_mppi's MPPI over the same RolloutModel; returns decide(features, mean, cov).
 
-    ``gamma="linear"`` gives it the same linearised Γ as our controllers (re-taken every step);
+    ``gamma_mode="linear"`` gives it the same linearised Γ as our controllers (re-taken every
+    step);
     ``glance`` (3,) is passed to Γ and the critic for glance feature sets.
     """
     from pytorch_mppi import MPPI
@@ -148,7 +149,7 @@ def _pytorch_mppi(model, goal: torch.Tensor, samples: int, horizon: int, low, hi
         buf.push(f)
         b = buf.tensor()
         with torch.inference_mode():
-            if gamma == "linear":
+            if gamma_mode == "linear":
                 lin[0] = linearize_observe(model, b, glance)
                 now = lin[0].pose[:2]
             else:
@@ -229,12 +230,13 @@ def main(argv: list[str] | None = None) -> int:
     est_only = []
     def ours(mode: str) -> tuple:
         """(MPC-Critic, MPC-cov) for Γ mode ``mode``; MPC-cov with the load band, as in reach."""
-        gamma, mdl = ("exact", windows) if mode == "exact-windows" else (mode, model)
-        cov = CovarianceAwareMPC(mdl, MPCCovConfig(samples=m, horizon=h, gamma=gamma,
+        gamma_mode, mdl = ("exact", windows) if mode == "exact-windows" else (mode, model)
+        cov = CovarianceAwareMPC(mdl, MPCCovConfig(samples=m, horizon=h, gamma_mode=gamma_mode,
                                                    seed=args.seed), low, high)
         cov.set_feature_band(band[0], band[1], ReachConfig.band_weight_mm2)
         return RandomShootingMPC(mdl, MPCConfig(samples=m, horizon=h, w1=0.8, w2=0.2,
-                                                gamma=gamma, seed=args.seed), low, high), cov
+                                                gamma_mode=gamma_mode, seed=args.seed),
+                                 low, high), cov
 
     for mode in args.gamma.split(","):
         critic, cov = ours(mode)
@@ -251,7 +253,7 @@ def main(argv: list[str] | None = None) -> int:
             for label, rollout_model in ((REF_FAST, model), (REF_STOCK, stock)):
                 deciders[label] = _pytorch_mppi(
                     rollout_model, torch.as_tensor(goal, dtype=torch.float32), m, h, low, high,
-                    args.seed, gamma="linear" if mode == "linear" else "exact",
+                    args.seed, gamma_mode="linear" if mode == "linear" else "exact",
                     glance=glance_t)
         except ImportError:
             print("pytorch_mppi not installed: pip install pytorch_mppi", file=sys.stderr)

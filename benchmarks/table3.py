@@ -90,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
             cfg = ReachConfig(models=Path(mdir), object_name=obj, goals=args.goals,
                               controller=ctrl, seed=args.seed, estimator=args.estimator,
                               samples=args.samples, horizon=args.horizon,
-                              max_steps=args.max_steps, gamma=args.gamma,
+                              max_steps=args.max_steps, gamma_mode=args.gamma,
                               workspace_data=(Path(data[obj]),) if obj in data else ())
             summary, _ = reach(cfg)
             results.setdefault(obj, {})[ctrl] = summary

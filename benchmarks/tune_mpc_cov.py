@@ -36,7 +36,7 @@ def stop_free_runs(models: Path, object_name: str, seed: int, goals: int, gamma:
 
     torch.set_num_threads(1)
     cfg = reach_mod.ReachConfig(models=models, object_name=object_name, goals=goals,
-                                controller="mpc-cov", seed=seed, gamma=gamma,
+                                controller="mpc-cov", seed=seed, gamma_mode=gamma,
                                 max_steps=max_steps, workspace_data=data)
     ms = ModelSet.load(models)
     model = ModelSetRolloutModel(ms, bf16=native_bf16() if cfg.bf16 is None else cfg.bf16)
@@ -49,7 +49,7 @@ def stop_free_runs(models: Path, object_name: str, seed: int, goals: int, gamma:
     def make_ctrl(hand):  # noqa: ANN001, ANN202
         ctrl = reach_mod.make_controller("mpc-cov", model, hand, seed=seed, samples=cfg.samples,
                                          horizon=cfg.horizon, tolerance_mm=cfg.tolerance_mm,
-                                         servo_signs=signs, gamma=gamma)
+                                         servo_signs=signs, gamma_mode=gamma)
         ctrl.set_feature_band(band[0], band[1], cfg.band_weight_mm2)
         return NeverDone(ctrl)
 

@@ -54,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
                       controller=args.controller, seed=args.seed, estimator=args.estimator,
                       samples=args.samples, horizon=args.horizon, max_steps=args.max_steps,
                       workspace_data=tuple(args.data), bf16=False if args.fp32 else None,
-                      gamma=args.gamma, estimator_process=args.estimator_process,
+                      gamma_mode=args.gamma, estimator_process=args.estimator_process,
                       threads=args.threads)
     view = open_view(args, "reach")
     summary, outcomes = reach(cfg)

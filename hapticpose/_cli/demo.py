@@ -171,7 +171,7 @@ def _reach(cfg: DemoConfig, models_dir: Path, out: Path) -> dict:
         # m × H windows (its speed and accuracy: benchmarks/mpc.py).
         summary, outcomes = reach(ReachConfig(models=models_dir, object_name=cfg.object,
                                               goals=cfg.goals, controller=name, seed=cfg.seed,
-                                              gamma="linear"))
+                                              gamma_mode="linear"))
         plot_reaches(outcomes, out / "plots" / "reach", f"{cfg.object}_{name}")
         results[name] = summary
     print_reach_table(list(results.values()))

@@ -47,7 +47,7 @@ class SamplingConfig:
     Attributes:
         samples: m, action sequences per step.
         horizon: H, steps per sequence.
-        gamma: ``exact`` runs Γ's network on all m × H predicted windows; ``linear`` uses its
+        gamma_mode: ``exact`` runs Γ's network on all m × H predicted windows; ``linear`` uses its
             first-order expansion about the current window (`linearize.linearize_observe`),
             re-taken every control step — far cheaper for an LSTM Γ. The critic is exact either
             way.
@@ -56,7 +56,7 @@ class SamplingConfig:
 
     samples: int = 1000
     horizon: int = 10
-    gamma: str = "exact"
+    gamma_mode: str = "exact"
     seed: int = 0
 
     #: the fewest samples the controller works with
@@ -66,7 +66,7 @@ class SamplingConfig:
         if self.samples < self.min_samples or self.horizon < 1:
             raise ValueError(f"{type(self).__name__}: samples must be ≥ {self.min_samples} and "
                              f"horizon ≥ 1")
-        check_gamma(self.gamma)
+        check_gamma_mode(self.gamma_mode)
 
 
 @dataclass(frozen=True)
@@ -89,10 +89,10 @@ class MPCConfig(SamplingConfig):
 GAMMA_MODES = ("exact", "linear")
 
 
-def check_gamma(mode: str) -> None:
-    """Raise on an unknown Γ mode (see `MPCConfig.gamma`)."""
+def check_gamma_mode(mode: str) -> None:
+    """Raise on an unknown Γ mode (see `SamplingConfig.gamma_mode`)."""
     if mode not in GAMMA_MODES:
-        raise ValueError(f"gamma must be one of {GAMMA_MODES}, got {mode!r}")
+        raise ValueError(f"gamma_mode must be one of {GAMMA_MODES}, got {mode!r}")
 
 
 #: The paper's two random-shooting variants.
@@ -237,7 +237,7 @@ class RandomShootingMPC(ModelPredictiveController):
     def propose(self, buffer: torch.Tensor) -> Proposal:
         """Uniform sequences, rolled out (Γ / critic on every predicted state)."""
         actions = self.uniform_actions(self.cfg.samples, self.cfg.horizon)
-        lin = self.linearize(buffer, self.cfg.gamma)
+        lin = self.linearize(buffer, self.cfg.gamma_mode)
         res = rollout(self.model, buffer, actions, self.glance, with_critic=self.cost.uses_critic,
                       linear_gamma=lin)
         return Proposal(buffer, actions, lin, res)

@@ -125,7 +125,7 @@ class CovarianceAwareMPC(ModelPredictiveController):
 
     def roll_out(self, buffer: torch.Tensor, actions: torch.Tensor) -> Proposal:
         """Given (m, H, 2) sequences rolled out from the (L, 6) ``buffer``."""
-        lin = self.linearize(buffer, self.cfg.gamma)
+        lin = self.linearize(buffer, self.cfg.gamma_mode)
         res = rollout(self.model, buffer, actions, self.glance, with_critic=self.cfg.use_critic,
                       with_var=self.cfg.use_transition_var, linear_gamma=lin)
         return Proposal(buffer, actions, lin, res)

@@ -62,8 +62,9 @@ class ReachConfig:
             the band the workspace data held the object in (`feature_band`; drops and overloads
             happen outside it).
         band_weight_mm2: weight of that penalty (`costs.support_penalty`).
-        gamma: Γ on the MPC variants' predicted windows: ``exact`` (the network on all m × H) or
-            ``linear`` (its expansion about the current window, `MPCConfig.gamma`).
+        gamma_mode: Γ on the MPC variants' predicted windows: ``exact`` (the network on all
+            m × H) or ``linear`` (its expansion about the current window,
+            `SamplingConfig.gamma_mode`).
         region_margin_mm: MPC-cov stops when the 95% region fits in tolerance − this, ...
         stop_mean_mm: ... or when the mean is this close and its expected squared error has not
             improved by ``min_improvement_mm2`` for ``patience`` steps (`MPCCovConfig`; the
@@ -93,7 +94,7 @@ class ReachConfig:
     bf16: bool | None = None
     band_controllers: tuple[str, ...] = ("mpc-cov",)
     band_weight_mm2: float = 1000.0
-    gamma: str = "exact"
+    gamma_mode: str = "exact"
     region_margin_mm: float = MPCCovConfig.region_margin_mm
     stop_mean_mm: float = MPCCovConfig.stop_mean_mm
     patience: int = MPCCovConfig.patience
@@ -115,7 +116,7 @@ def make_controller(name: str, model: RolloutModel, hand: Hand, *, seed: int = 0
                     samples: int = 1000, horizon: int = 10, goal_epsilon_mm: float = 2.0,
                     tolerance_mm: float = 4.0, initial_features: np.ndarray | None = None,
                     max_steps: int = 150, servo_signs: tuple[float, float] = (1.0, 1.0),
-                    gamma: str = "exact",
+                    gamma_mode: str = "exact",
                     region_margin_mm: float = MPCCovConfig.region_margin_mm,
                     stop_mean_mm: float = MPCCovConfig.stop_mean_mm,
                     patience: int = MPCCovConfig.patience,
@@ -124,17 +125,17 @@ def make_controller(name: str, model: RolloutModel, hand: Hand, *, seed: int = 0
     """Build controller ``name`` (one of `CONTROLLERS`) for ``hand``.
 
     ``servo_signs``: the HS/VS matrix signs for the hand's frame (`haptic_servo.servo_signs`).
-    ``gamma``: Γ on the MPC variants' predicted windows, ``exact`` or ``linear``
-    (`MPCConfig.gamma`). ``region_margin_mm``, ``stop_mean_mm``, ``patience``,
+    ``gamma_mode``: Γ on the MPC variants' predicted windows, ``exact`` or ``linear``
+    (`SamplingConfig.gamma_mode`). ``region_margin_mm``, ``stop_mean_mm``, ``patience``,
     ``min_improvement_mm2``: MPC-cov's stop constants (`MPCCovConfig`).
     """
     low, high = hand.action_low, hand.action_high
     servo = ServoConfig(goal_epsilon_mm=goal_epsilon_mm, sign_x=servo_signs[0],
                         sign_y=servo_signs[1])
     plain = MPCConfig(samples=samples, horizon=horizon, w1=1.0, w2=0.0,
-                      goal_epsilon_mm=goal_epsilon_mm, gamma=gamma, seed=seed)
+                      goal_epsilon_mm=goal_epsilon_mm, gamma_mode=gamma_mode, seed=seed)
     critic = MPCConfig(samples=samples, horizon=horizon, w1=0.8, w2=0.2,
-                       goal_epsilon_mm=goal_epsilon_mm, gamma=gamma, seed=seed)
+                       goal_epsilon_mm=goal_epsilon_mm, gamma_mode=gamma_mode, seed=seed)
     if name == "hs":
         return HapticServo(servo, low, high)
     if name == "vs":
@@ -147,7 +148,8 @@ def make_controller(name: str, model: RolloutModel, hand: Hand, *, seed: int = 0
         return VisualMPC(hand, model, plain, low, high)
     if name == "mpc-cov":
         return CovarianceAwareMPC(model, MPCCovConfig(samples=samples, horizon=horizon,
-                                                      tolerance_mm=tolerance_mm, gamma=gamma,
+                                                      tolerance_mm=tolerance_mm,
+                                                      gamma_mode=gamma_mode,
                                                       region_margin_mm=region_margin_mm,
                                                       stop_mean_mm=stop_mean_mm,
                                                       patience=patience,
@@ -241,7 +243,8 @@ def reach(cfg: ReachConfig, progress: bool = True) -> tuple[dict, list[ReachOutc
                                samples=cfg.samples, horizon=cfg.horizon,
                                goal_epsilon_mm=cfg.goal_epsilon_mm,
                                tolerance_mm=cfg.tolerance_mm, initial_features=initial,
-                               max_steps=cfg.max_steps, servo_signs=signs, gamma=cfg.gamma,
+                               max_steps=cfg.max_steps, servo_signs=signs,
+                               gamma_mode=cfg.gamma_mode,
                                region_margin_mm=cfg.region_margin_mm,
                                stop_mean_mm=cfg.stop_mean_mm, patience=cfg.patience,
                                min_improvement_mm2=cfg.min_improvement_mm2)
@@ -268,7 +271,7 @@ def reach(cfg: ReachConfig, progress: bool = True) -> tuple[dict, list[ReachOutc
     summary = summarize_outcomes(cfg.controller, outcomes)
     summary.update({"object": cfg.object_name, "estimator": cfg.estimator,
                     "samples": cfg.samples, "horizon": cfg.horizon, "seed": cfg.seed,
-                    "gamma": cfg.gamma, "bf16": bf16,
+                    "gamma": cfg.gamma_mode, "bf16": bf16,
                     "estimator_process": cfg.estimator_process,
                     "threads": cfg.threads,
                     "goal_workspace": {"source": source, **sampler.info},

@@ -26,17 +26,17 @@ GOAL = np.array([9.0, -6.0])
 
 
 def make(kind: str, seed: int = 0, samples: int = 300, model=None, hand=None,
-         gamma: str = "exact"):
+         gamma_mode: str = "exact"):
     model = model or LinearToyModel(sigma_slope=0.2, transition_std=0.5)
     if kind == "mpc":
-        return RandomShootingMPC(model, MPCConfig(samples=samples, seed=seed, gamma=gamma),
-                                 LOW, HIGH)
+        return RandomShootingMPC(model, MPCConfig(samples=samples, seed=seed,
+                                                  gamma_mode=gamma_mode), LOW, HIGH)
     if kind == "mpc-critic":
         return RandomShootingMPC(model, MPCConfig(samples=samples, w1=0.8, w2=0.2, seed=seed,
-                                                  gamma=gamma), LOW, HIGH)
+                                                  gamma_mode=gamma_mode), LOW, HIGH)
     if kind == "mpc-cov":
-        return CovarianceAwareMPC(model, MPCCovConfig(samples=samples, seed=seed, gamma=gamma),
-                                  LOW, HIGH)
+        return CovarianceAwareMPC(model, MPCCovConfig(samples=samples, seed=seed,
+                                                      gamma_mode=gamma_mode), LOW, HIGH)
     if kind == "ol":
         planner = RandomShootingMPC(model, MPCConfig(samples=samples, w1=0.8, w2=0.2, seed=seed),
                                     LOW, HIGH)
@@ -67,15 +67,15 @@ def test_model_based_controllers_reach_the_toy_goal(kind):
 def test_linear_gamma_variants_reach_the_toy_goal(kind):
     # The toy Γ is linear, so its expansion is exact: same behaviour as the network path.
     hand = ToyHand()
-    out = run_reach(hand, make(kind, gamma="linear"), ToyFilter(), GOAL, max_steps=60)
+    out = run_reach(hand, make(kind, gamma_mode="linear"), ToyFilter(), GOAL, max_steps=60)
     assert out.end == "done" and out.success and 4 <= len(out.actions) <= 20
 
 
-@pytest.mark.parametrize("gamma", ["exact", "linear"])
+@pytest.mark.parametrize("gamma_mode", ["exact", "linear"])
 @pytest.mark.parametrize("kind", ["mpc", "mpc-critic", "mpc-cov"])
-def test_best_predicted_cost_goes_down(kind, gamma):
+def test_best_predicted_cost_goes_down(kind, gamma_mode):
     hand = ToyHand()
-    ctrl = make(kind, gamma=gamma)
+    ctrl = make(kind, gamma_mode=gamma_mode)
     filt = ToyFilter()
     sample = hand.grasp()
     ctrl.reset(GOAL)
@@ -241,9 +241,9 @@ def test_rollout_matches_stepwise_loop():
 
 def test_unknown_gamma_mode_is_refused():
     with pytest.raises(ValueError):
-        MPCConfig(gamma="cubic")
+        MPCConfig(gamma_mode="cubic")
     with pytest.raises(ValueError):
-        MPCCovConfig(gamma="cubic")
+        MPCCovConfig(gamma_mode="cubic")
 
 
 def test_feature_buffer_pads_with_row_zero():
