@@ -122,7 +122,7 @@ def widened_envelope(base: dict[str, Any] | None, episodes: Sequence[Episode]
     row-weighted mixture of the two (mean and covariance of the pooled rows). A base without an
     envelope, or with one this version cannot read, gets the new episodes' own.
     """
-    from hapticpose.estimation.gating import Envelope, EnvelopeError, fit_envelope
+    from hapticpose.estimation.envelope import Envelope, EnvelopeError, fit_envelope
 
     new = fit_envelope(episodes)
     if base is None:

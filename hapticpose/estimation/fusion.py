@@ -279,10 +279,11 @@ def model_arrays(models: EstimationModels, episode: Episode, glance: np.ndarray 
         cfg: fusion config.
     """
     from hapticpose.estimation import gating
+    from hapticpose.estimation.envelope import envelope_of
 
     g = glance if getattr(models.feature_set, "glance", False) else None
     gate = gating.gate_episode(episode.features, episode.action, episode.time,
-                               gating.envelope_of(models), gating.gate_config_for(models))
+                               envelope_of(models), gating.gate_config_for(models))
     features = gating.sanitized(episode.features, gate.row_bad)
     z, R = models.measure(features, g)
     if len(episode) > 1:
@@ -291,7 +292,7 @@ def model_arrays(models: EstimationModels, episode: Episode, glance: np.ndarray 
     else:
         delta, Q = np.zeros((0, 3)), np.zeros((0, 3, 3))
     if gate.gated.any():
-        envelope = gating.envelope_of(models)
+        envelope = envelope_of(models)
         meas, motion = gating.affected(gate.row_bad, gate.action_bad, int(models.window),
                                        gating.motion_rows_of(models))
         z, R, delta, Q = (np.array(a, dtype=np.float64) for a in (z, R, delta, Q))
@@ -382,14 +383,15 @@ class OnlineModelInputs:
     def __init__(self, models: EstimationModels, cfg: FusionConfig):
         """Args: models: a ``ModelSet``; cfg: fusion config."""
         from hapticpose.estimation import gating
+        from hapticpose.estimation.envelope import envelope_of, gated_motion_cov
 
         self.models = models
         self.cfg = cfg
         self.window_len = int(models.window)
         self.motion_rows = gating.motion_rows_of(models)
-        self.gate = gating.OnlineGate(gating.envelope_of(models), gating.gate_config_for(models))
+        self.gate = gating.OnlineGate(envelope_of(models), gating.gate_config_for(models))
         #: scaled covariance of one nominal step whose motion prior is missing or gated
-        self.missing_motion_cov = cfg.scale_motion(gating.gated_motion_cov(
+        self.missing_motion_cov = cfg.scale_motion(gated_motion_cov(
             self.gate.envelope, cfg.unknown_motion_cov))
         self.reset(None)
 

@@ -11,6 +11,12 @@ from hapticpose.data.episode import Episode
 from hapticpose.estimation import gating
 from hapticpose.estimation.base import Filter
 from hapticpose.estimation.contracts import EstimationModels
+from hapticpose.estimation.envelope import (
+    envelope_of,
+    gated_motion_cov,
+    pose_prior,
+    warn_without_envelope,
+)
 from hapticpose.estimation.fusion import FusionConfig, sample_features
 from hapticpose.estimation.trajectory import Trajectory
 
@@ -20,17 +26,17 @@ class ObservationOnly(Filter):
 
     Rows whose window holds a gated sample (`hapticpose.estimation.gating`) have no measurement:
     the estimate holds the last one with its covariance growing by one step of the training pose
-    change per row (`gating.gated_motion_cov`; the uninformed pose prior before the first one).
+    change per row (`gated_motion_cov`; the uninformed pose prior before the first one).
     """
 
     causal = True
 
     def __init__(self, models: EstimationModels):
         self.models = models
-        self.gate = gating.OnlineGate(gating.envelope_of(models), gating.gate_config_for(models))
-        self.growth = gating.gated_motion_cov(self.gate.envelope, FusionConfig().unknown_motion_cov)
-        self.prior = gating.pose_prior(self.gate.envelope)
-        gating.warn_without_envelope(models)
+        self.gate = gating.OnlineGate(envelope_of(models), gating.gate_config_for(models))
+        self.growth = gated_motion_cov(self.gate.envelope, FusionConfig().unknown_motion_cov)
+        self.prior = pose_prior(self.gate.envelope)
+        warn_without_envelope(models)
         self.reset(None)
 
     @classmethod

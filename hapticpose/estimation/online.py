@@ -49,11 +49,11 @@ class FusedFilter(Filter):
         self._connect()
 
     def _connect(self) -> None:
-        from hapticpose.estimation import gating
+        from hapticpose.estimation.envelope import pose_prior, warn_without_envelope
 
         self.inputs = OnlineModelInputs(self.models, self.cfg.fusion)
-        self.core.pose_prior = gating.pose_prior(self.inputs.gate.envelope)
-        gating.warn_without_envelope(self.models)
+        self.core.pose_prior = pose_prior(self.inputs.gate.envelope)
+        warn_without_envelope(self.models)
 
     def reset(self, glance: np.ndarray | None = None) -> None:
         """Start a new episode (``glance``: the (3,) true first pose [mm, mm, rad], if known)."""

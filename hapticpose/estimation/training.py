@@ -29,7 +29,7 @@ from hapticpose.data import (
 from hapticpose.data.episode import Episode
 from hapticpose.errors import HapticposeError
 from hapticpose.estimation.critic.nll import NLLCritic, residuals
-from hapticpose.estimation.gating import fit_envelope
+from hapticpose.estimation.envelope import fit_envelope
 from hapticpose.estimation.metrics import CHI2_95_3DOF
 from hapticpose.estimation.models import ModelSet
 from hapticpose.estimation.motion import GammaDifferenceMotion, OdometryMotionPrior, motion_errors

@@ -11,13 +11,11 @@ from hypothesis import strategies as st
 from reference import make_synthetic
 
 from hapticpose.data.episode import Episode
+from hapticpose.estimation.envelope import Envelope, EnvelopeError, fit_envelope
 from hapticpose.estimation.gating import (
-    Envelope,
-    EnvelopeError,
     GateConfig,
     OnlineGate,
     affected,
-    fit_envelope,
     gate_episode,
     gate_rows,
     sanitized,

@@ -18,7 +18,7 @@ import pytest
 
 from hapticpose.data import load_episodes
 from hapticpose.data.episode import Episode
-from hapticpose.estimation.gating import fit_envelope
+from hapticpose.estimation.envelope import fit_envelope
 from hapticpose.estimation.registry import make_estimator
 from hapticpose.estimation.training import TrainConfig, train
 from tests.models.synth import synthetic_episodes

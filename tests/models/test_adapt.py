@@ -193,7 +193,7 @@ def test_the_command_line_gives_one_line_errors(tmp_path, capsys):
 
 def test_widened_envelope_covers_the_base_and_the_new_episodes():
     from hapticpose.estimation.adapt import widened_envelope
-    from hapticpose.estimation.gating import Envelope, fit_envelope
+    from hapticpose.estimation.envelope import Envelope, fit_envelope
 
     old = synthetic_episodes(n=6, rows=40, seed=15)
     new = shifted(synthetic_episodes(n=3, rows=40, seed=16), 1.0, np.array([0.3, 0.3, 50, 50]))

@@ -192,7 +192,8 @@ def test_glance_set_requires_glance(tmp_path):
 
 
 def test_train_fits_the_envelope_on_the_train_role_and_it_round_trips(trained):
-    from hapticpose.estimation.gating import Envelope, gate_rows
+    from hapticpose.estimation.envelope import Envelope
+    from hapticpose.estimation.gating import gate_rows
 
     models, report, out, eps = trained
     env = Envelope.from_dict(models.envelope)

@@ -25,7 +25,7 @@ from hapticpose.estimation.fusion import (
     fusion_config_for,
     check_glance,
 )
-from hapticpose.estimation.gating import pose_prior
+from hapticpose.estimation.envelope import pose_prior
 from hapticpose.estimation.online import EstimationModels, FusedFilter, OnlineCore
 
 

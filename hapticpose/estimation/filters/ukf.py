@@ -21,7 +21,7 @@ from hapticpose.estimation.fusion import (
     fusion_config_for,
     pose_estimate,
 )
-from hapticpose.estimation.gating import pose_prior
+from hapticpose.estimation.envelope import pose_prior
 from hapticpose.estimation.online import EstimationModels, FusedFilter, OnlineCore
 
 

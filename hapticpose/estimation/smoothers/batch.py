@@ -89,12 +89,12 @@ def smooth_arrays(arrays: EpisodeArrays, cfg: BatchSmootherConfig,
         glance: (3,) true pose of row 0, or ``None``.
         prior: ``(mean (3,), cov (3, 3))`` put on the first pose when the episode has neither a
             usable measurement nor a glance (every row gated), so the belief is the uninformed
-            one instead of an error (default: `hapticpose.estimation.gating.pose_prior`).
+            one instead of an error (default: `hapticpose.estimation.envelope.pose_prior`).
 
     Returns:
         ``(mean (T, 3) θ wrapped, cov (T, 3, 3))``.
     """
-    from hapticpose.estimation.gating import pose_prior
+    from hapticpose.estimation.envelope import pose_prior
 
     glance = check_glance(glance)
     T = len(arrays)
@@ -140,7 +140,7 @@ class BatchSmoother(Smoother):
 
         ``seed`` is unused: the smoother is deterministic.
         """
-        from hapticpose.estimation.gating import warn_without_envelope
+        from hapticpose.estimation.envelope import warn_without_envelope
 
         del seed
         fusion = FusionConfig.from_options(fusion_config_for(models, "smoother"), **options)
@@ -149,7 +149,7 @@ class BatchSmoother(Smoother):
 
     def estimate(self, episode: Episode, glance: np.ndarray | None = None) -> Trajectory:
         """Smooth ``episode`` (models evaluated once, in one batch)."""
-        from hapticpose.estimation.gating import envelope_of, pose_prior
+        from hapticpose.estimation.envelope import envelope_of, pose_prior
 
         start = time.perf_counter()
         arrays = model_arrays(self.models, episode, check_glance(glance), self.cfg.fusion)

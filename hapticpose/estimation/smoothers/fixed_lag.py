@@ -21,7 +21,7 @@ from hapticpose.estimation.fusion import (
     pose_estimate,
     unwrap_near,
 )
-from hapticpose.estimation.gating import pose_prior
+from hapticpose.estimation.envelope import pose_prior
 from hapticpose.estimation.online import EstimationModels, FusedFilter, OnlineCore
 from hapticpose.factors.error_process import ar1_link_covariances
 from hapticpose.factors.pose_factors import (
