@@ -164,11 +164,8 @@ def record(cfg: RecordCliConfig, view=None) -> int:  # noqa: ANN001
 
     from rich.progress import Progress
 
-    from hapticpose.drivers.hardware_hand import (
-        HardwareHand,
-        load_hand_config,
-        load_record_table,
-    )
+    from hapticpose.drivers.hand_config import load_hand_config, load_record_table
+    from hapticpose.drivers.hardware_hand import HardwareHand
     from hapticpose.drivers.recorder import RecordConfig, record_episodes
 
     hand_cfg = load_hand_config(cfg.config)

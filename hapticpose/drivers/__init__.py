@@ -13,11 +13,12 @@ from hapticpose.drivers.base import EpisodeEnded, Hand, HapticSample
 from hapticpose.drivers.replay import ReplayHand
 
 if TYPE_CHECKING:
-    from hapticpose.drivers.hardware_hand import HandConfig, HardwareHand
+    from hapticpose.drivers.hand_config import HandConfig
+    from hapticpose.drivers.hardware_hand import HardwareHand
     from hapticpose.drivers.sim.sim_hand import SimHand
 
 _LAZY = {"HardwareHand": "hapticpose.drivers.hardware_hand",
-         "HandConfig": "hapticpose.drivers.hardware_hand",
+         "HandConfig": "hapticpose.drivers.hand_config",
          "SimHand": "hapticpose.drivers.sim.sim_hand"}
 
 __all__ = ["EpisodeEnded", "Hand", "HandConfig", "HapticSample", "HardwareHand", "ReplayHand",

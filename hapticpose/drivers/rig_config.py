@@ -12,7 +12,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from hapticpose.drivers.hardware_hand import HandConfigError
+from hapticpose.drivers.hand_config import HandConfigError
 
 
 class RigConfigError(HandConfigError):
@@ -82,7 +82,7 @@ class FlxToml(_Table):
 
 
 class FingerToml(_Table):
-    """One ``[[fingers]]`` entry (see `hapticpose.drivers.hardware_hand.FingerConfig`)."""
+    """One ``[[fingers]]`` entry (see `hapticpose.drivers.hand_config.FingerConfig`)."""
 
     servo_id: int = Field(ge=0, le=252)
     direction: Literal[1, -1] = 1
@@ -102,7 +102,7 @@ class RecordToml(_Table):
 
 
 class RigToml(_Table):
-    """The whole rig TOML (see `hapticpose.drivers.hardware_hand.HandConfig` for the meaning)."""
+    """The whole rig TOML (see `hapticpose.drivers.hand_config.HandConfig` for the meaning)."""
 
     object: str = "unknown"
     control_period_s: float = Field(0.1, gt=0, le=60)

@@ -13,17 +13,15 @@ from hapticpose.drivers.base import EpisodeEnded
 from hapticpose.drivers.dynamixel.bus import BusConfig
 from hapticpose.drivers.dynamixel.tables import MODELS_BY_NAME
 from hapticpose.drivers.flx.reader import FlxConfig
-from hapticpose.drivers.hardware_hand import (
+from hapticpose.drivers.hand_config import (
     FingerConfig,
     HandConfig,
     HandConfigError,
     HandError,
-    HardwareHand,
     hand_config_from_dict,
     load_hand_config,
-    normalise_position,
-    raw_position,
 )
+from hapticpose.drivers.hardware_hand import HardwareHand, normalise_position, raw_position
 
 EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "hand.toml"
 

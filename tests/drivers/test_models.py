@@ -24,12 +24,8 @@ from hapticpose.drivers.dynamixel.tables import (
 from hapticpose.drivers.emulators import DynamixelEmulator, ServoSpec
 from hapticpose.drivers.emulators.dynamixel_packets import p2_packet, p2_status
 from hapticpose.drivers.flx.reader import FlxConfig
-from hapticpose.drivers.hardware_hand import (
-    FingerConfig,
-    HandConfig,
-    HandConfigError,
-    HardwareHand,
-)
+from hapticpose.drivers.hand_config import FingerConfig, HandConfig, HandConfigError
+from hapticpose.drivers.hardware_hand import HardwareHand
 
 #: The X series and MX(2.0) models the issue lists, each with its e-Manual model number.
 X_AND_MX2 = {
@@ -227,14 +223,14 @@ def test_overload_threshold_is_physical_per_model(model, unit, closing, overload
             hand.open()
             assert hand.load_scales() == pytest.approx([1 / counts_per_unit] * 2)
             hand.grasp()
-            assert (np.abs(hand.last.raw_load) >= closing * counts_per_unit - 1e-6).all()
-            assert hand.last.load == pytest.approx(np.abs(hand.last.raw_load) / counts_per_unit)
+            assert (np.abs(hand.last.load_counts) >= closing * counts_per_unit - 1e-6).all()
+            assert hand.last.load == pytest.approx(np.abs(hand.last.load_counts) / counts_per_unit)
             with pytest.raises(EpisodeEnded, match=f"overload stop.*{overload:g}") as exc:
                 for _ in range(300):
                     hand.apply(np.array([0.02, 0.02]))
             assert exc.value.reason == "load"
             # Stopped exactly past the threshold converted for this model: counts above it.
-            assert np.abs(hand.last.raw_load).max() > overload * counts_per_unit
+            assert np.abs(hand.last.load_counts).max() > overload * counts_per_unit
     finally:
         emu.stop()
 
@@ -256,7 +252,7 @@ def test_a_unit_the_model_cannot_give_is_a_config_error(flx, tmp_path):
                                          ("XW430-T333", "mA"), ("MX-28", "percent")])
 def test_emulated_hand_toml_gives_physical_thresholds(tmp_path, model, unit):
     from hapticpose._cli.hardware import EmulateConfig, _write_hand_toml
-    from hapticpose.drivers.hardware_hand import load_hand_config
+    from hapticpose.drivers.hand_config import load_hand_config
 
     t = MODELS_BY_NAME[model]
     toml = tmp_path / "hand.toml"
@@ -289,7 +285,7 @@ def test_docs_list_every_model_with_its_number():
 
 
 def test_rig_control_table_drives_an_unknown_model(flx, tmp_path):
-    from hapticpose.drivers.hardware_hand import hand_config_from_dict
+    from hapticpose.drivers.hand_config import hand_config_from_dict
 
     emu = _emulator("XL430-W250", model_number=4343)
     doc = {"load_unit": "percent", "closing_load": 5.0, "overload_limit": 60.0,

@@ -12,7 +12,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from hapticpose.cli import main
-from hapticpose.drivers.hardware_hand import (
+from hapticpose.drivers.hand_config import (
     HandConfig,
     HandConfigError,
     hand_config_from_dict,
