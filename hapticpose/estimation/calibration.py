@@ -16,8 +16,8 @@ episode-wise cross-fit then measures how much that fit understates the error of 
 episodes and inflates the noise variances by it (`crossfit_inflation`). With a diagonal critic
 and the motion covariance's diagonal the axes decouple, so each axis is searched on its own, and
 the exact Kalman/RTS recursions run for many candidate parameters and episodes at once (numpy,
-batched). This is the surrogate of the full estimator passes; `check_surrogate` runs the real
-estimators at the fitted and at perturbed calibrations to show that it picks the same optimum.
+batched: `hapticpose.estimation.calibration_surrogate`), the surrogate of the full estimator
+passes.
 
 The particle filter's Student-t likelihood tail ν is fitted by maximum likelihood on the filter's
 normalised innovations at the fitted parameters.
@@ -32,9 +32,19 @@ from typing import Any
 
 import numpy as np
 
-from hapticpose.data.episode import Episode, wrap_angle
-from hapticpose.errors import HapticposeError
-from hapticpose.estimation.fusion import FusionConfig, prepare_arrays
+from hapticpose.data.episode import Episode
+from hapticpose.estimation.calibration_surrogate import (
+    CalibrationError,
+    StackedArrays,
+    axis_nees,
+    axis_sums,
+    episode_nees,
+    episode_steps,
+    kalman_rows,
+    row_log_likelihood,
+    stacked_arrays,
+)
+from hapticpose.estimation.fusion import FusionConfig
 from hapticpose.factors.error_process import BiasProcess
 
 #: Calibration file layout version (inside the model set's ``calibration.json``).
@@ -53,11 +63,6 @@ _NAMES = tuple(_BOUNDS)
 #: start of the search per axis (x, y, θ): (m, q, ρ, ρ_c, τ_s)
 _START = np.array([[3.0, 6.0, 0.9, 0.05, 10.0], [3.0, 6.0, 0.9, 0.05, 10.0],
                    [3.0, 2.0, 0.9, 0.05, 6.0]])
-_DIFFUSE_VAR = 1e8          # prior variance of s_0 without a glance (mm², rad²): uninformative
-
-
-class CalibrationError(HapticposeError):
-    """Calibration cannot be fitted (no labelled episodes, wrong feature set, …)."""
 
 
 @dataclass(frozen=True)
@@ -92,289 +97,6 @@ class CalibrationConfig:
                                    "2 <= elite < population")
         if self.iterations < 1 or self.max_rows < 10:
             raise CalibrationError("CalibrationConfig: iterations >= 1 and max_rows >= 10")
-
-
-@dataclass(frozen=True)
-class StackedArrays:
-    """Every (axis, glance mode, episode) of a calibration problem as one row, padded to T.
-
-    Attributes:
-        z: (R, T) measurements (NaN: missing or padding).
-        r: (R, T) critic variances (unscaled).
-        delta: (R, T) motion prior into row t (row 0: 0).
-        q: (R, T) its variance (unscaled, gap-inflated; row 0: 0).
-        dt: (R, T) time since the previous row, s (row 0: 0).
-        truth: (R, T) true value (θ: wrapped).
-        valid: (R, T) bool, real rows (not padding).
-        axis: (R,) 0, 1, 2 for x, y, θ.
-        glance: (R,) bool, whether the true value of row 0 is fused as a prior.
-        glance_value: (R,) that value (θ on the measurements' unwrapped branch).
-        glance_var: (R,) its variance.
-        first: (R,) index of the first usable measurement.
-        episode: (R,) index of the row's episode.
-    """
-
-    z: np.ndarray
-    r: np.ndarray
-    delta: np.ndarray
-    q: np.ndarray
-    dt: np.ndarray
-    truth: np.ndarray
-    valid: np.ndarray
-    axis: np.ndarray
-    glance: np.ndarray
-    glance_value: np.ndarray
-    glance_var: np.ndarray
-    first: np.ndarray
-    episode: np.ndarray
-
-    def __len__(self) -> int:
-        return int(self.z.shape[0])
-
-    def subset(self, rows: np.ndarray) -> StackedArrays:
-        """The rows selected by a (R,) bool mask, trimmed to their longest length."""
-        T = int(self.valid[rows].sum(axis=1).max())
-        return StackedArrays(**{k: (v[rows][:, :T] if v.ndim == 2 else v[rows])
-                                for k, v in self.__dict__.items()})
-
-
-def stacked_arrays(models: Any, episodes: Sequence[Episode], glance_modes: Sequence[bool],
-                   glance_sigma: Sequence[float]) -> StackedArrays:
-    """The calibration rows of labelled episodes, the models evaluated once per episode.
-
-    Args:
-        models: the ``ModelSet``.
-        episodes: labelled episodes.
-        glance_modes: the glance modes to stack (False: none; True: the true first pose).
-        glance_sigma: (3,) glance standard deviation per axis [mm, mm, rad].
-
-    Raises:
-        CalibrationError: an episode has no true pose.
-    """
-    unit = FusionConfig()
-    per_ep = []
-    for ep in episodes:
-        if ep.pose is None:
-            raise CalibrationError(f"{ep.source or ep.name}: calibration needs the true pose")
-        g = ep.pose[0] if models.feature_set.glance else None
-        z, R = models.measure(ep.features, g)
-        if len(ep) > 1:
-            delta, Q = models.motion(ep.features, ep.action, g)
-        else:
-            delta, Q = np.zeros((0, 3)), np.zeros((0, 3, 3))
-        per_ep.append((prepare_arrays(z, R, delta, Q, ep.time, unit), ep.pose))
-    T = max(len(a) for a, _ in per_ep)
-    rows = [(axis, mode, e, a, pose) for axis in range(3) for mode in glance_modes
-            for e, (a, pose) in enumerate(per_ep)]
-    n = len(rows)
-    out = {k: np.zeros((n, T)) for k in ("r", "delta", "q", "dt", "truth")}
-    out["r"][:] = 1.0
-    z = np.full((n, T), np.nan)
-    valid = np.zeros((n, T), dtype=bool)
-    axis_ = np.zeros(n, dtype=np.int64)
-    glance = np.zeros(n, dtype=bool)
-    gval = np.zeros(n)
-    gvar = np.ones(n)
-    first = np.zeros(n, dtype=np.int64)
-    episode = np.array([row[2] for row in rows], dtype=np.int64)
-    for i, (axis, mode, _, a, pose) in enumerate(rows):
-        k = len(a)
-        z[i, :k] = a.z[:, axis]
-        out["r"][i, :k] = a.R[:, axis, axis]
-        out["delta"][i, 1:k] = a.delta[:, axis]
-        out["q"][i, 1:k] = a.Q[:, axis, axis]
-        out["dt"][i, 1:k] = a.gaps * a.dt_s
-        out["truth"][i, :k] = pose[:, axis]
-        valid[i, :k] = True
-        ok = np.isfinite(a.z).all(axis=1)
-        first[i] = int(np.argmax(ok)) if ok.any() else 0
-        axis_[i], glance[i] = axis, mode
-        gvar[i] = float(glance_sigma[axis]) ** 2
-        gval[i] = pose[0, axis]
-        if axis == 2 and ok.any():
-            gval[i] = a.z[first[i], 2] + wrap_angle(pose[0, 2] - a.z[first[i], 2])
-    return StackedArrays(z=z, valid=valid, axis=axis_, glance=glance, glance_value=gval,
-                         glance_var=gvar, first=first, episode=episode, **out)
-
-
-def _tile(a: np.ndarray, n: int) -> np.ndarray:
-    """(R, …) → (n·R, …): candidates outermost."""
-    return np.tile(a, (n,) + (1,) * (a.ndim - 1))
-
-
-def kalman_rows(arrays: StackedArrays, params: np.ndarray, *, smooth: bool
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Exact Kalman filter (or RTS smoother) of every row for many candidate parameters.
-
-    The state is (s, d, κ): pose, total bias, episode-constant bias. Its symmetric covariance is
-    kept as its six entries, each an (N,) array over candidates × rows, so a step is a handful
-    of elementwise operations (the RTS gain's 3 × 3 inverse in closed form).
-
-    Args:
-        arrays: R stacked rows padded to T steps.
-        params: (P, 3, 5) candidates: per axis ``(m, q, ρ, ρ_c, τ)``.
-        smooth: the RTS smoother's marginals instead of the filter's.
-
-    Returns:
-        ``(mean (P, R, T), var (P, R, T), innovation² / S (P, R, T) — NaN where no update,
-        innovation log-likelihood summed per row (P, R))``.
-    """
-    params = np.asarray(params, dtype=np.float64)
-    P = params.shape[0]
-    R_, T = arrays.z.shape
-    per_row = params[:, arrays.axis, :].reshape(P * R_, 5)      # (N, 5)
-    m, q, rho, rho_c, tau = (per_row[:, i] for i in range(5))
-    z, r, delta = _tile(arrays.z, P), _tile(arrays.r, P), _tile(arrays.delta, P)
-    qv, dt = _tile(arrays.q, P), _tile(arrays.dt, P)
-    N = P * R_
-    r_first = r[np.arange(N), _tile(arrays.first, P)]
-    white = ((1.0 - rho - rho_c) * m)[:, None] * r
-    bias_var = (rho * m)[:, None] * r
-    phi = np.exp(-dt / tau[:, None])
-    c0 = rho_c * m * r_first
-    glance = _tile(arrays.glance, P)
-    xs = np.where(glance, _tile(arrays.glance_value, P), 0.0)
-    xd = np.zeros(N)
-    xk = np.zeros(N)
-    a = np.where(glance, _tile(arrays.glance_var, P), _DIFFUSE_VAR)
-    b = np.zeros(N)
-    c = np.zeros(N)
-    d = c0 + bias_var[:, 0]
-    e = c0.copy()
-    f = c0.copy()
-    keep_f = np.empty((T, 9, N))       # filtered (xs, xd, xk, a, b, c, d, e, f)
-    keep_p = np.empty((T, 9, N))       # predicted
-    nis = np.full((N, T), np.nan)
-    first_row = _tile(arrays.first, P)
-    innov_ll = np.zeros(N)
-    for t in range(T):
-        if t > 0:
-            ph = phi[:, t]
-            ps = 1.0 - ph
-            xs = xs + delta[:, t]
-            xd = ph * xd + ps * xk
-            a = a + q * qv[:, t]
-            b = ph * b + ps * c
-            d = ph * ph * d + 2.0 * ph * ps * e + ps * ps * f + bias_var[:, t] * (1.0 - ph * ph)
-            e = ph * e + ps * f
-        keep_p[t] = (xs, xd, xk, a, b, c, d, e, f)
-        zt = z[:, t]
-        ok = np.isfinite(zt)
-        if ok.any():
-            hs, hd, hk = a + b, b + d, c + e
-            S = hs + hd + white[:, t]
-            innov = np.where(ok, zt - xs - xd, 0.0)
-            w = np.where(ok, 1.0 / S, 0.0)
-            g = innov * w
-            xs, xd, xk = xs + hs * g, xd + hd * g, xk + hk * g
-            a, b, c = a - hs * hs * w, b - hs * hd * w, c - hs * hk * w
-            d, e, f = d - hd * hd * w, e - hd * hk * w, f - hk * hk * w
-            nis[ok, t] = innov[ok] ** 2 / S[ok]
-            # the first update of a row without a glance has a diffuse S: no information
-            scored = ok & ((t > first_row) | glance)
-            innov_ll += np.where(scored, -0.5 * (innov * g + np.log(2.0 * np.pi * S)), 0.0)
-        keep_f[t] = (xs, xd, xk, a, b, c, d, e, f)
-    if not smooth:
-        mean, var = keep_f[:, 0], keep_f[:, 3]
-    else:
-        mean = np.empty((T, N))
-        var = np.empty((T, N))
-        sx = keep_f[-1, :3].copy()
-        sc = keep_f[-1, 3:].copy()
-        mean[-1], var[-1] = sx[0], sc[0]
-        for t in range(T - 2, -1, -1):
-            fx, fc = keep_f[t, :3], keep_f[t, 3:]
-            px, pc = keep_p[t + 1, :3], keep_p[t + 1, 3:]
-            ph = phi[:, t + 1]
-            ps = 1.0 - ph
-            fa, fb, fcc, fd, fe, ff = fc
-            # M = C_f Fᵀ: its columns are C_f times the rows of F
-            M = ((fa, ph * fb + ps * fcc, fcc),
-                 (fb, ph * fd + ps * fe, fe),
-                 (fcc, ph * fe + ps * ff, ff))
-            G = _times_sym_inverse(M, pc)
-            dx = sx - px
-            sx = fx + np.array([G[i][0] * dx[0] + G[i][1] * dx[1] + G[i][2] * dx[2]
-                                for i in range(3)])
-            sc = fc + _sandwich(G, sc - pc)
-            mean[t], var[t] = sx[0], sc[0]
-    shape = (P, R_, T)
-    return (mean.T.reshape(shape), np.maximum(var.T, 1e-300).reshape(shape), nis.reshape(shape),
-            innov_ll.reshape(P, R_))
-
-
-def _times_sym_inverse(M: tuple, S: np.ndarray) -> list[list[np.ndarray]]:
-    """M S⁻¹ for 3 × 3 M (rows of (N,) arrays) and symmetric S (six (N,) entries)."""
-    A, B, C, D, E, F = S
-    i00, i01, i02 = D * F - E * E, C * E - B * F, B * E - C * D
-    i11, i12, i22 = A * F - C * C, B * C - A * E, A * D - B * B
-    det = A * i00 + B * i01 + C * i02
-    inv = ((i00, i01, i02), (i01, i11, i12), (i02, i12, i22))
-    return [[(M[i][0] * inv[0][j] + M[i][1] * inv[1][j] + M[i][2] * inv[2][j]) / det
-             for j in range(3)] for i in range(3)]
-
-
-def _sandwich(G: list[list[np.ndarray]], S: np.ndarray) -> np.ndarray:
-    """G S Gᵀ as six entries, for symmetric S given as six (N,) entries."""
-    a, b, c, d, e, f = S
-    full = ((a, b, c), (b, d, e), (c, e, f))
-    GS = [[G[i][0] * full[0][j] + G[i][1] * full[1][j] + G[i][2] * full[2][j]
-           for j in range(3)] for i in range(3)]
-    out = [GS[i][0] * G[j][0] + GS[i][1] * G[j][1] + GS[i][2] * G[j][2]
-           for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))]
-    return np.array(out)
-
-
-def row_log_likelihood(arrays: StackedArrays, mean: np.ndarray, var: np.ndarray
-                       ) -> np.ndarray:
-    """(P, 3) Gaussian log-likelihood of the truth summed per axis over valid steps (θ wrapped).
-
-    Args:
-        arrays: the stacked rows.
-        mean: (P, R, T) estimates.
-        var: (P, R, T) their variances.
-    """
-    err = mean - arrays.truth[None]
-    theta = arrays.axis == 2
-    err[:, theta] = wrap_angle(err[:, theta])
-    ll = np.where(arrays.valid[None], -0.5 * (err ** 2 / var + np.log(2.0 * np.pi * var)), 0.0)
-    per_row = ll.sum(axis=2)                                   # (P, R)
-    return np.stack([per_row[:, arrays.axis == a].sum(axis=1) for a in range(3)], axis=1)
-
-
-def axis_sums(arrays: StackedArrays, per_row: np.ndarray) -> np.ndarray:
-    """(P, R) per-row values summed per axis → (P, 3)."""
-    return np.stack([per_row[:, arrays.axis == a].sum(axis=1) for a in range(3)], axis=1)
-
-
-def axis_nees(arrays: StackedArrays, params: np.ndarray, smooth: bool) -> np.ndarray:
-    """(3,) mean normalised squared error e²/var per axis over the valid steps."""
-    per_ep = episode_nees(arrays, params, smooth)
-    steps = episode_steps(arrays)
-    return np.where(steps > 0, per_ep * steps, 0.0).sum(axis=1) / np.maximum(steps.sum(axis=1), 1)
-
-
-def episode_steps(arrays: StackedArrays) -> np.ndarray:
-    """(3, E) valid steps per axis and episode (all glance modes together)."""
-    E = int(arrays.episode.max()) + 1
-    out = np.zeros((3, E))
-    np.add.at(out, (arrays.axis, arrays.episode), arrays.valid.sum(axis=1))
-    return out
-
-
-def episode_nees(arrays: StackedArrays, params: np.ndarray, smooth: bool) -> np.ndarray:
-    """(3, E) mean normalised squared error per axis and episode (NaN: episode absent)."""
-    mean, var, _, _ = kalman_rows(arrays, params[None], smooth=smooth)
-    err = mean[0] - arrays.truth
-    theta = arrays.axis == 2
-    err[theta] = wrap_angle(err[theta])
-    ratio = np.where(arrays.valid, err ** 2 / var[0], 0.0).sum(axis=1)
-    E = int(arrays.episode.max()) + 1
-    total = np.zeros((3, E))
-    np.add.at(total, (arrays.axis, arrays.episode), ratio)
-    steps = episode_steps(arrays)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(steps > 0, total / steps, np.nan)
 
 
 def crossfit_inflation(arrays: StackedArrays, params: np.ndarray, *, smooth: bool,
@@ -659,5 +381,5 @@ def recalibrate(cfg: RecalibrateConfig) -> dict[str, Any]:
             "before": before, "after": after}
 
 
-__all__ = ["RecalibrateConfig", "recalibrate", "CAUSAL_ESTIMATORS", "CalibrationConfig", "CalibrationError", "StackedArrays",
-           "fit_calibration", "kalman_rows", "search", "stacked_arrays", "student_nu_mle"]
+__all__ = ["CAUSAL_ESTIMATORS", "CalibrationConfig", "CalibrationError", "RecalibrateConfig",
+           "fit_calibration", "recalibrate", "search", "student_nu_mle"]

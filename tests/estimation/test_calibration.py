@@ -20,10 +20,12 @@ from hapticpose.estimation.calibration import (  # noqa: E402
     CalibrationConfig,
     CalibrationError,
     fit_calibration,
+    student_nu_mle,
+)
+from hapticpose.estimation.calibration_surrogate import (  # noqa: E402
     kalman_rows,
     row_log_likelihood,
     stacked_arrays,
-    student_nu_mle,
 )
 from hapticpose.estimation.fusion import FusionConfig, fusion_config_for  # noqa: E402
 from hapticpose.estimation.metrics import nees, position_rmse_mm  # noqa: E402
