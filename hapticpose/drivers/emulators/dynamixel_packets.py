@@ -5,7 +5,9 @@ Pure functions, so the emulator checks the SDK byte for byte instead of agreeing
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import NamedTuple
 
 P1_HEADER = b"\xff\xff"
 P2_HEADER = b"\xff\xff\xfd\x00"
@@ -139,53 +141,63 @@ class PacketParser:
 
     def _next(self) -> Instruction | None:
         buf = self.buffer
-        header = P2_HEADER if self.protocol == 2.0 else P1_HEADER
+        framing = _P2 if self.protocol == 2.0 else _P1
         while buf:
-            idx = buf.find(header)
+            idx = buf.find(framing.header)
             if idx < 0:
                 # Keep a possible partial header at the end.
-                keep = len(header) - 1
+                keep = len(framing.header) - 1
                 if len(buf) > keep:
                     self._drop(len(buf) - keep)
                 return None
             if idx:
                 self._drop(idx)
-            if self.protocol == 2.0:
-                if len(buf) < 7:
-                    return None
-                length = buf[5] | (buf[6] << 8)
-                if length < 3 or length > 1024:
-                    self._drop()
-                    continue
-                total = 7 + length
-                if len(buf) < total:
-                    return None
-                raw = bytes(buf[:total])
-                crc = raw[-2] | (raw[-1] << 8)
-                if crc16(raw[:-2]) != crc:
-                    self.bad_checksum += 1
-                    self._drop()
-                    continue
-                del buf[:total]
-                body = unstuff(raw[7:-2])
-                return Instruction(raw[4], body[0], body[1:], raw)
-            if len(buf) < 4:
-                return None
-            if buf[2] == 0xFF:  # FF FF FF: the first FF is noise
+            total = framing.total(buf)
+            if total is None or len(buf) < total:
+                return None                         # wait for the rest of the packet
+            if total == 0:                          # not a packet start: skip one byte
                 self._drop()
                 continue
-            length = buf[3]
-            if length < 2:
-                self._drop()
-                continue
-            total = 4 + length
-            if len(buf) < total:
-                return None
             raw = bytes(buf[:total])
-            if checksum1(raw[2:-1]) != raw[-1]:
+            if not framing.valid(raw):
                 self.bad_checksum += 1
                 self._drop()
                 continue
             del buf[:total]
-            return Instruction(raw[2], raw[4], raw[5:-1], raw)
+            return framing.decode(raw)
         return None
+
+
+def _p2_total(buf: bytearray) -> int | None:
+    if len(buf) < 7:
+        return None
+    length = buf[5] | (buf[6] << 8)
+    return 0 if length < 3 or length > 1024 else 7 + length
+
+
+def _p2_decode(raw: bytes) -> Instruction:
+    body = unstuff(raw[7:-2])
+    return Instruction(raw[4], body[0], body[1:], raw)
+
+
+def _p1_total(buf: bytearray) -> int | None:
+    if len(buf) < 4:
+        return None
+    # FF FF FF: the first FF is noise; a length below 2 cannot hold instruction and checksum
+    return 0 if buf[2] == 0xFF or buf[3] < 2 else 4 + buf[3]
+
+
+class _Framing(NamedTuple):
+    """How one protocol frames a packet: its header, its total length from the first bytes
+    (``None``: not known yet, 0: these bytes cannot start a packet), its check, its fields."""
+
+    header: bytes
+    total: Callable[[bytearray], int | None]
+    valid: Callable[[bytes], bool]
+    decode: Callable[[bytes], Instruction]
+
+
+_P2 = _Framing(P2_HEADER, _p2_total, lambda raw: crc16(raw[:-2]) == (raw[-2] | (raw[-1] << 8)),
+               _p2_decode)
+_P1 = _Framing(P1_HEADER, _p1_total, lambda raw: checksum1(raw[2:-1]) == raw[-1],
+               lambda raw: Instruction(raw[2], raw[4], raw[5:-1], raw))
