@@ -277,8 +277,7 @@ baudrate = 1000000
 ids = {ids}
 latency_timer_ms = 1.0
 # The emulator is a Python process sharing the CPU: on a busy machine it can be descheduled for
-# tens of ms (measured: 40% of 2-episode recordings failed at load 7 on 2 cores with the real
-# servo's timeout, none with the emulator at a higher priority), so be generous.
+# tens of ms, longer than a real servo's timeout, so be generous (docs/hardware.md, Emulators).
 retries = 4
 timeout_ms = 50.0
 
