@@ -17,7 +17,8 @@ from hapticpose.estimation.envelope import (
     pose_prior,
     warn_without_envelope,
 )
-from hapticpose.estimation.fusion import FusionConfig, sample_features
+from hapticpose.estimation.fusion import FusionConfig
+from hapticpose.estimation.online_inputs import sample_features
 from hapticpose.estimation.trajectory import Trajectory
 
 

@@ -16,7 +16,8 @@ import numpy as np
 from hapticpose.data.episode import Episode
 from hapticpose.estimation.base import Filter, OnlineCore
 from hapticpose.estimation.contracts import EstimationModels
-from hapticpose.estimation.fusion import OnlineModelInputs, model_arrays, run_causal
+from hapticpose.estimation.fusion import model_arrays, run_causal
+from hapticpose.estimation.online_inputs import OnlineModelInputs
 from hapticpose.estimation.trajectory import Trajectory
 
 __all__ = ["EstimationModels", "FusedFilter", "OnlineCore", "estimate_by_steps"]

@@ -151,7 +151,8 @@ def test_train_relative_angles_modelset(tmp_path):
 
 
 def test_online_paths_keep_the_start_row(tmp_path):
-    from hapticpose.estimation.fusion import FusionConfig, OnlineModelInputs
+    from hapticpose.estimation.fusion import FusionConfig
+    from hapticpose.estimation.online_inputs import OnlineModelInputs
     from hapticpose.estimation.observation_only import ObservationOnly
 
     eps = synthetic_episodes(n=24, rows=30, seed=6)
