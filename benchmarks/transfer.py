@@ -74,7 +74,8 @@ def save_results(path: Path, results: dict) -> None:
 
 def scores(models, episodes, seed: int) -> dict:  # noqa: ANN001
     """Observation-only and smoother metrics pooled over ``episodes`` (no glance)."""
-    from hapticpose.estimation.evaluation import build_estimator, run_estimator, score
+    from hapticpose.estimation.episode_runs import build_estimator, run_estimator
+    from hapticpose.estimation.evaluation import score
 
     out = {}
     with warnings.catch_warnings():

@@ -1,13 +1,12 @@
 """`estimate` and `evaluate`: run any registered estimator over episodes and score it.
 
-Generic over `hapticpose.estimation.registry`: an estimator is built with
-``make_estimator(name, models, seed=seed)`` and asked for ``estimate(episode, glance)``.
+The runs themselves (one fresh estimator per episode, in workers or here) are in
+`hapticpose.estimation.episode_runs`; this module checks the inputs and outputs, writes the
+estimate npz and scores the trajectories against the true poses.
 """
 
 from __future__ import annotations
 
-import functools
-import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,17 +16,17 @@ import numpy as np
 
 from hapticpose.data import check_output, check_outputs, load_episodes, skipped_files
 from hapticpose.data.episode import Episode
-from hapticpose.errors import HapticposeError
+from hapticpose.estimation.episode_runs import (
+    EvaluationError,
+    build_estimator,
+    estimate_all,
+    run_estimator,
+)
 from hapticpose.estimation.metrics import summarize_errors
 from hapticpose.estimation.models import ModelSet
-from hapticpose.estimation.registry import ESTIMATORS, make_estimator
 from hapticpose.estimation.trajectory import Trajectory
+from hapticpose.parallel import ParallelConfig
 from hapticpose.provenance import provenance
-from hapticpose.parallel import Failure, ParallelConfig, path_stamp, process_cache, run_tasks
-
-
-class EvaluationError(HapticposeError):
-    """Estimation or evaluation cannot run (no episodes, unknown or unbuilt estimator...)."""
 
 
 @dataclass
@@ -76,184 +75,6 @@ class EvaluateConfig:
     on_result: Callable[[str, Sequence[Episode], list[Trajectory]], None] | None = field(
         default=None, compare=False)
     parallel: ParallelConfig = field(default_factory=ParallelConfig)
-
-
-def build_estimator(name: str, models: ModelSet, seed: int | np.random.Generator) -> Any:
-    """Registry lookup with one-line errors for unknown or not-yet-built estimators.
-
-    ``seed`` may be a Generator (`episode_rng`): the randomised estimators pass it to
-    ``np.random.default_rng``, which returns a Generator unchanged.
-    """
-    if name not in ESTIMATORS:
-        raise EvaluationError(f"unknown estimator {name!r}; valid: {', '.join(ESTIMATORS)}")
-    try:
-        return make_estimator(name, models, seed=seed)
-    except ImportError as exc:
-        raise EvaluationError(f"estimator {name!r} is not available ({exc})") from None
-
-
-def run_estimator(estimator: Any, episodes: Sequence[Episode], glance: bool,
-                  label: str = "", progress: bool = False) -> list[Trajectory]:
-    """Estimate every episode; ``ms_per_step`` of each trajectory is its wall time per row."""
-    out = []
-    prog = None
-    if progress and len(episodes) > 1:
-        from rich.console import Console
-        from rich.progress import Progress
-
-        prog = Progress(console=Console(stderr=True), transient=True)
-        prog.start()
-        task = prog.add_task(f"estimating ({label})", total=len(episodes))
-    try:
-        for ep in episodes:
-            g = None
-            if glance:
-                if ep.pose is None:
-                    raise EvaluationError(f"{ep.source or ep.name}: --glance needs the true pose "
-                                          f"of row 0, this episode has none")
-                g = np.array(ep.pose[0])
-            t0 = time.perf_counter()
-            traj = estimator.estimate(ep, glance=g)
-            ms = (time.perf_counter() - t0) * 1e3 / max(len(ep), 1)
-            if len(traj) != len(ep):
-                raise EvaluationError(f"estimator returned {len(traj)} rows for {len(ep)} "
-                                      f"rows of {ep.name}")
-            out.append(Trajectory(traj.mean, traj.cov, ms, traj.gated))
-            if prog:
-                prog.advance(task)
-    finally:
-        if prog:
-            prog.stop()
-    return out
-
-
-def episode_rng(run_seed: int, content_hash: str) -> np.random.Generator:
-    """The generator of one episode: seeded by the run's seed and the episode's content.
-
-    ``SeedSequence([run_seed, int(content_hash, 16)])``: an episode draws the same numbers
-    whichever worker runs it and whatever ran before it.
-    """
-    try:
-        h = int(content_hash, 16)
-    except ValueError:
-        raise EvaluationError(f"episode content hash {content_hash!r} is not hexadecimal") \
-            from None
-    return np.random.default_rng(np.random.SeedSequence([int(run_seed), h]))
-
-
-@dataclass(frozen=True)
-class EpisodeTask:
-    """One estimator on one episode, as sent to a worker (paths and options only).
-
-    Attributes:
-        models: absolute model-set directory.
-        estimator: registry name.
-        source: absolute episode file.
-        content_hash: the episode's hash (the worker checks it read the same content).
-        glance: give the true pose of row 0.
-        seed: the run's seed (see `episode_rng`).
-        episode: the already-loaded episode, for the in-process sequential loop only.
-    """
-
-    models: str
-    estimator: str
-    source: str
-    content_hash: str
-    glance: bool
-    seed: int
-    episode: Episode | None = field(default=None, compare=False, repr=False)
-
-
-def _models_key(path: str) -> tuple:
-    manifest = Path(path) / "manifest.json"
-    return "models", path_stamp(manifest if manifest.exists() else path)
-
-
-def _cached_models(path: str) -> ModelSet:
-    return process_cache(_models_key(path), lambda: ModelSet.load(path))
-
-
-def _task_episode(task: EpisodeTask) -> Episode:
-    if task.episode is not None:
-        return task.episode
-    from hapticpose.data.loader import read_any_episode
-
-    ep = read_any_episode(Path(task.source))
-    if ep.content_hash != task.content_hash:
-        raise EvaluationError(f"{task.source}: this worker reads different content than the "
-                              f"run's machine (changed since the run started, or not the same "
-                              f"shared path)")
-    return ep
-
-
-def estimate_episode(task: EpisodeTask,
-                     observe: Callable[[str, Any], None] | None = None) -> Trajectory:
-    """Run one `EpisodeTask` (in a worker or in this process); the estimator is built fresh.
-
-    ``ms_per_step`` is the episode's wall time per row; ``observe(name, estimator)`` is called
-    once it is built (in-process runs only: a live view's taps).
-    """
-    models = _cached_models(task.models)
-    ep = _task_episode(task)
-    est = build_estimator(task.estimator, models, episode_rng(task.seed, ep.content_hash))
-    if observe is not None:
-        observe(task.estimator, est)
-    return run_estimator(est, [ep], task.glance, task.estimator)[0]
-
-
-def _episode_name(ep: Episode) -> str:
-    return str(ep.source or ep.name)
-
-
-def estimate_all(models_dir: str, names: Sequence[str], episodes: Sequence[Episode],
-                 glance: bool, seed: int, parallel: ParallelConfig,
-                 models: ModelSet | None = None,
-                 observe: Callable[[str, Any], None] | None = None
-                 ) -> tuple[dict[str, list[Trajectory | None]], list[Failure]]:
-    """Every estimator of ``names`` on every episode, through `hapticpose.parallel`.
-
-    Each episode gets its own generator (`episode_rng`) and a fresh estimator, so the result is
-    the same bit for bit for any ``--jobs`` or cluster (timings excepted).
-
-    Args:
-        models_dir: the model-set directory (workers load it once each).
-        names: registry names.
-        episodes: episodes read from files (``source`` set).
-        glance: give the true pose of row 0.
-        seed: the run's seed.
-        parallel: backend and options.
-        models: the set already loaded here (reused by the sequential loop).
-        observe: called with (name, estimator) for each estimator built — only when the
-            episodes run in this process (``--jobs 1``): a live view's particle taps.
-
-    Returns:
-        ``({name: trajectories in episode order, None where skipped}, failures)``; a failure's
-        ``index`` is the episode's index.
-    """
-    for ep in episodes:
-        if not ep.source:
-            raise EvaluationError(f"episode {ep.name} has no source file; the batch commands "
-                                  f"run on episode files")
-    models_dir = str(Path(models_dir).absolute())
-    local = parallel.backend == "sequential"
-    if local and models is not None:
-        process_cache(_models_key(models_dir), lambda: models)
-    for name in names:
-        if name not in ESTIMATORS:
-            raise EvaluationError(f"unknown estimator {name!r}; valid: {', '.join(ESTIMATORS)}")
-    tasks = [EpisodeTask(models_dir, name, str(Path(ep.source).absolute()), ep.content_hash,
-                         glance, seed, ep if local else None)
-             for name in names for ep in episodes]
-    labels = [f"{_episode_name(ep)} ({name})" for name in names for ep in episodes]
-    label = f"estimating ({', '.join(names)})"
-    task_fn = (functools.partial(estimate_episode, observe=observe)
-               if local and observe is not None else estimate_episode)
-    outcome = run_tasks(task_fn, tasks, labels, parallel, label=label,
-                        paths=[models_dir] + sorted({t.source for t in tasks}))
-    n = len(episodes)
-    out = {name: outcome.values[k * n:(k + 1) * n] for k, name in enumerate(names)}
-    failures = [Failure(f.index % n, f.name, f.error) for f in outcome.failures]
-    return out, failures
 
 
 def _check_glance(models: ModelSet, glance: bool) -> None:
@@ -397,7 +218,6 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
         if cfg.on_result is not None:
             cfg.on_result(name, episodes, trajs)
         results[name] = score(trajs, episodes)
-        results[name]["gated_rows"] = int(sum(int(t.gated.sum()) for t in trajs))
         all_trajs[name] = trajs
     out = {"features": models.feature_set.number, "episodes": len(episodes),
            "rows": int(sum(len(ep) for ep in episodes)), "excluded": excluded,

@@ -16,7 +16,7 @@ import pytest
 from hapticpose.cli import main
 from hapticpose.data import EpisodeStore
 from hapticpose.drivers.base import HapticSample
-from hapticpose.estimation.evaluation import run_estimator
+from hapticpose.estimation.episode_runs import run_estimator
 from hapticpose.estimation.models import ModelSet
 from hapticpose.estimation.registry import make_estimator
 from tests.models.synth import synthetic_episodes
