@@ -138,7 +138,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def hand_probe(cfg: ProbeConfig) -> int:
     """Run the probe and print its result."""
-    from hapticpose.drivers.dynamixel.bus import BusConfig, probe
+    from hapticpose.drivers.dynamixel.config import BusConfig
+    from hapticpose.drivers.dynamixel.probe import probe
 
     result = probe(BusConfig(port=cfg.port, protocol=cfg.protocol, baudrate=cfg.baudrate,
                              ids=cfg.ids, latency_timer_ms=cfg.latency_timer_ms,
@@ -163,11 +164,8 @@ def record(cfg: RecordCliConfig, view=None) -> int:  # noqa: ANN001
 
     from rich.progress import Progress
 
-    from hapticpose.drivers.hardware_hand import (
-        HardwareHand,
-        load_hand_config,
-        load_record_table,
-    )
+    from hapticpose.drivers.hand_config import load_hand_config, load_record_table
+    from hapticpose.drivers.hardware_hand import HardwareHand
     from hapticpose.drivers.recorder import RecordConfig, record_episodes
 
     hand_cfg = load_hand_config(cfg.config)
@@ -279,8 +277,7 @@ baudrate = 1000000
 ids = {ids}
 latency_timer_ms = 1.0
 # The emulator is a Python process sharing the CPU: on a busy machine it can be descheduled for
-# tens of ms (measured: 40% of 2-episode recordings failed at load 7 on 2 cores with the real
-# servo's timeout, none with the emulator at a higher priority), so be generous.
+# tens of ms, longer than a real servo's timeout, so be generous (docs/hardware.md, Emulators).
 retries = 4
 timeout_ms = 50.0
 

@@ -16,7 +16,8 @@ import numpy as np
 from hapticpose.data.episode import Episode
 from hapticpose.estimation.base import Filter, OnlineCore
 from hapticpose.estimation.contracts import EstimationModels
-from hapticpose.estimation.fusion import OnlineModelInputs, model_arrays, run_causal
+from hapticpose.estimation.fusion import model_arrays, run_causal
+from hapticpose.estimation.online_inputs import OnlineModelInputs
 from hapticpose.estimation.trajectory import Trajectory
 
 __all__ = ["EstimationModels", "FusedFilter", "OnlineCore", "estimate_by_steps"]
@@ -49,11 +50,11 @@ class FusedFilter(Filter):
         self._connect()
 
     def _connect(self) -> None:
-        from hapticpose.estimation import gating
+        from hapticpose.estimation.envelope import pose_prior, warn_without_envelope
 
         self.inputs = OnlineModelInputs(self.models, self.cfg.fusion)
-        self.core.pose_prior = gating.pose_prior(self.inputs.gate.envelope)
-        gating.warn_without_envelope(self.models)
+        self.core.pose_prior = pose_prior(self.inputs.gate.envelope)
+        warn_without_envelope(self.models)
 
     def reset(self, glance: np.ndarray | None = None) -> None:
         """Start a new episode (``glance``: the (3,) true first pose [mm, mm, rad], if known)."""
