@@ -109,7 +109,7 @@ def run_on_rig(args: argparse.Namespace) -> int:
                          goal_mm=tuple(args.goal),
                          first_pose=None if args.first_pose is None else tuple(args.first_pose),
                          estimator=args.estimator, samples=args.samples, horizon=args.horizon,
-                         max_steps=args.max_steps, gamma=args.gamma,
+                         max_steps=args.max_steps, gamma_mode=args.gamma,
                          workspace_data=tuple(args.data), seed=args.seed,
                          bf16=False if args.fp32 else None, threads=args.threads)
     summary, _ = reach_on_rig(cfg)

@@ -44,7 +44,7 @@ class RigReachConfig:
         max_steps: step budget (control periods of the TOML).
         tolerance_mm: the goal radius MPC-cov's 95 % region must fit in.
         goal_epsilon_mm: ε at which OL/HS/MPC/MPC-Critic stop (mean within ε).
-        gamma: Γ on the MPC predictions, ``exact`` or ``linear``.
+        gamma_mode: Γ on the MPC predictions, ``exact`` or ``linear``.
         workspace_data: episodes of this rig (HS signs, OL's initial grasp, MPC-cov's load
             band); empty → the model set's training data when its paths exist.
         seed: seeds the estimator and the controller.
@@ -63,7 +63,7 @@ class RigReachConfig:
     max_steps: int = 150
     tolerance_mm: float = 4.0
     goal_epsilon_mm: float = 2.0
-    gamma: str = "exact"
+    gamma_mode: str = "exact"
     workspace_data: tuple[Path, ...] = field(default_factory=tuple)
     seed: int = 0
     bf16: bool | None = None
@@ -100,7 +100,8 @@ class RigReachConfig:
 
 def open_rig_hand(config: Path) -> Hand:
     """The `HardwareHand` of a TOML (opened; offsets from its session or calibrated)."""
-    from hapticpose.drivers.hardware_hand import HardwareHand, load_hand_config
+    from hapticpose.drivers.hand_config import load_hand_config
+    from hapticpose.drivers.hardware_hand import HardwareHand
 
     return HardwareHand(load_hand_config(config)).open()
 
@@ -150,7 +151,7 @@ def reach_on_rig(cfg: RigReachConfig, hand: Hand | None = None) -> tuple[dict, R
                                horizon=cfg.horizon, goal_epsilon_mm=cfg.goal_epsilon_mm,
                                tolerance_mm=cfg.tolerance_mm, initial_features=initial,
                                max_steps=cfg.max_steps, servo_signs=servo_signs(episodes),
-                               gamma=cfg.gamma)
+                               gamma_mode=cfg.gamma_mode)
         if cfg.controller == "mpc-cov" and episodes:
             low, high = feature_band(episodes)
             ctrl.set_feature_band(low, high, ReachConfig.band_weight_mm2)
@@ -175,7 +176,7 @@ def rig_summary(cfg: RigReachConfig, outcome: ReachOutcome, bf16: bool, wall_s: 
         "final_mean": [float(v) for v in mean],
         "ms_per_step": outcome.ms_per_step,
         "estimator": cfg.estimator, "samples": cfg.samples, "horizon": cfg.horizon,
-        "gamma": cfg.gamma, "bf16": bf16, "seed": cfg.seed,
+        "gamma": cfg.gamma_mode, "bf16": bf16, "seed": cfg.seed,
         "workspace_episodes": workspace_episodes, "wall_s": wall_s,
         "trajectory": {"mean": outcome.mean.tolist(), "cov": outcome.cov.tolist(),
                        "actions": outcome.actions.tolist()},
