@@ -175,11 +175,13 @@ def test_silent_servo_during_reads(protocol, dxl, bus):
 def test_wrong_protocol_is_named(protocol, dxl):
     other = 1.0 if protocol == 2.0 else 2.0
     with pytest.raises(WrongProtocolError, match=f"answers Protocol {protocol}"):
-        DynamixelBus(bus_config(dxl, protocol=other)).open()
+        # a generous timeout: an emulator starved by a loaded machine must not pass for silence
+        DynamixelBus(bus_config(dxl, protocol=other, latency_timer_ms=40.0)).open()
 
 
 def test_wrong_protocol_probe_is_counted_by_the_one_retry_helper(protocol, dxl):
-    b = DynamixelBus(bus_config(dxl, protocol=1.0 if protocol == 2.0 else 2.0))
+    b = DynamixelBus(bus_config(dxl, protocol=1.0 if protocol == 2.0 else 2.0,
+                                latency_timer_ms=40.0))
     with pytest.raises(WrongProtocolError):
         b.open()
     n = b.config.retries + 1
