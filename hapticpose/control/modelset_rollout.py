@@ -5,25 +5,13 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from hapticpose.control.fused_layers import FoldedWindowMLP, FusedDeltaEnsemble
 from hapticpose.control.prefix_gamma import PrefixSharedLSTMGamma
 from hapticpose.control.rollout import RolloutModel
 from hapticpose.estimation.contracts import ControlModels
+from hapticpose.estimation.inference.cpu import native_bf16
+from hapticpose.estimation.inference.dense_forms import DenseDeltaEnsemble, FoldedWindowMLP
 
-
-def native_bf16() -> bool:
-    """Whether this CPU computes bfloat16 natively (AVX512-BF16 or AMX).
-
-    Without it, bf16 autocast converts every operand and the rollouts ran 2–3× slower than in
-    float32 (`benchmarks/mpc.py --fp32` shows it), so the MPCs use bf16 only where it is native.
-    """
-    cpu = getattr(torch, "cpu", None)
-    checks = (getattr(cpu, "_is_avx512_bf16_supported", None),
-              getattr(cpu, "_is_amx_tile_supported", None))
-    try:
-        return any(bool(f()) for f in checks if callable(f))
-    except RuntimeError:
-        return False
+__all__ = ["ModelSetRolloutModel", "native_bf16"]
 
 
 class ModelSetRolloutModel(RolloutModel):
@@ -37,7 +25,7 @@ class ModelSetRolloutModel(RolloutModel):
     Args:
         models: a loaded ModelSet (any `ControlModels`).
         bf16: run the networks in bfloat16 autocast.
-        fast_layers: evaluate an MLP transition ensemble as `FusedDeltaEnsemble`, an MLP
+        fast_layers: evaluate an MLP transition ensemble as `DenseDeltaEnsemble`, an MLP
             critic as `FoldedWindowMLP` and an LSTM Γ on a rollout's windows as
             `PrefixSharedLSTMGamma` when their structure allows (False: always the models' own
             torch code, e.g. to benchmark a controller on the models as they ship).
@@ -53,7 +41,7 @@ class ModelSetRolloutModel(RolloutModel):
         self.uses_glance = bool(models.feature_set.glance)
         self.bf16 = bool(bf16)
         dtype = torch.bfloat16 if self.bf16 else torch.float32
-        self.fused = FusedDeltaEnsemble.try_build(
+        self.fused = DenseDeltaEnsemble.try_build(
             models.transition, dtype) if fast_layers else None
         self.fused_critic = FoldedWindowMLP.try_build_critic(
             models.critic, dtype) if fast_layers else None

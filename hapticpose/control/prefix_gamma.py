@@ -7,8 +7,9 @@ over their own τ + 1 predicted rows. The windows with only predicted rows run a
 Every window still gets exactly the function the plain window re-run computes (the same
 kernel, the same zero initial state, the same head): `tests/control` checks that
 `prefix_shared_poses` equals Γ on the unfolded windows. With w = 5, H = 10 this is 40 instead
-of 50 LSTM cell steps per sample, and the members run one after another (as `EnsembleNet`
-does for large batches: E times less arithmetic than the block-diagonal fused form).
+of 50 LSTM cell steps per sample, and the members run one after another (as Γ's inference form
+does for large batches: E times less arithmetic than the block-diagonal fused form), each on its
+weights as `hapticpose.estimation.inference` derives them from the batched ensemble.
 
 Shapes: ``traj`` (m, L + H, 6) buffer rows then predicted rows (raw features); the result is
 (m, H, 3) ``[x_mm, y_mm, θ_rad]``, Γ on the window ending at each predicted row.
@@ -18,27 +19,26 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from torch import nn
 
-from hapticpose.estimation.observation.nets import run_sequential
+from hapticpose.estimation.inference.window import run_head
 from hapticpose.estimation.observation.neural import torch_encode_glance
 
 
-def _lstm_from(lstm: nn.LSTM, x: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor]
+def _lstm_from(lstm: list[torch.Tensor], x: torch.Tensor,
+               state: tuple[torch.Tensor, torch.Tensor]
                ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
-    """``lstm(x, state)`` for a single-layer batch-first LSTM: last output (B, h) and state."""
-    out, h, c = torch.lstm(x, state, lstm._flat_weights, lstm.bias, lstm.num_layers,
-                             0.0, False, False, True)
+    """One single-layer batch-first LSTM (flat weights ``lstm``) from ``state``: (B, h), state."""
+    out, h, c = torch.lstm(x, state, lstm, True, 1, 0.0, False, False, True)
     return out.select(1, -1), (h, c)
 
 
-def _zero_state(lstm: nn.LSTM, batch: int, like: torch.Tensor
+def _zero_state(lstm: list[torch.Tensor], batch: int, like: torch.Tensor
                 ) -> tuple[torch.Tensor, torch.Tensor]:
-    z = like.new_zeros((1, batch, lstm.hidden_size))
+    z = like.new_zeros((1, batch, lstm[1].shape[1]))
     return z, z
 
 
-def prefix_states(lstm: nn.LSTM, known: torch.Tensor, horizon: int, window: int
+def prefix_states(lstm: list[torch.Tensor], known: torch.Tensor, horizon: int, window: int
                   ) -> list[tuple[torch.Tensor, torch.Tensor] | None]:
     """LSTM state after the shared buffer rows of each window τ < w − 1 (``None``: no rows).
 
@@ -54,17 +54,17 @@ def prefix_states(lstm: nn.LSTM, known: torch.Tensor, horizon: int, window: int
     return states
 
 
-def member_hidden(lstm: nn.LSTM, pred: torch.Tensor, states: list, window: int) -> torch.Tensor:
+def member_hidden(lstm: list[torch.Tensor], pred: torch.Tensor, states: list, window: int) -> torch.Tensor:
     """(m, H, h) last LSTM output of every predicted window, from the shared prefix states.
 
     Args:
-        lstm: a single-layer, unidirectional, batch-first LSTM.
+        lstm: a single-layer LSTM's flat weights (one member's, `WindowInference`).
         pred: (m, H, d) standardised network inputs of the predicted rows.
         states: `prefix_states` of the buffer (one per window τ < min(w − 1, H)).
         window: w.
     """
     m, horizon = pred.shape[:2]
-    out = pred.new_empty((m, horizon, lstm.hidden_size))
+    out = pred.new_empty((m, horizon, lstm[1].shape[1]))
     for tau, state in enumerate(states):
         h, c = state
         start = (h.expand(1, m, -1).contiguous(), c.expand(1, m, -1).contiguous())
@@ -107,7 +107,7 @@ def prefix_shared_poses(model, traj: torch.Tensor, length: int, horizon: int,  #
                          f"{tuple(traj.shape)}")
     if length < window - 1:
         raise ValueError(f"the buffer must hold ≥ {window - 1} rows, got {length}")
-    ensemble = model._ensemble()
+    net = model._fast()
     with torch.no_grad():
         x = traj.float()
         if model.needs_start:
@@ -120,22 +120,22 @@ def prefix_shared_poses(model, traj: torch.Tensor, length: int, horizon: int,  #
         out = x.new_zeros((m, horizon, 4))
         rows = max(1, CHUNK_WINDOWS // horizon)          # samples per chunk
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            for net in ensemble.members:
-                z = (x.index_select(-1, net.columns) - net.in_mean) / net.in_scale
-                states = prefix_states(net.lstm, z[0, :length], horizon, window)
-                e = None
-                if net.extra_dim:
-                    if extra is None:
-                        raise ValueError("this network needs its extra input (the glance)")
-                    e = (extra - net.extra_mean) / net.extra_scale
+            z = (x.index_select(-1, net.columns) - net.in_mean) / net.in_scale
+            e = None
+            if net.extra_dim:
+                if extra is None:
+                    raise ValueError("this network needs its extra input (the glance)")
+                e = (extra - net.extra_mean) / net.extra_scale
+            for lstm, head in zip(net.member_lstm, net.member_head, strict=True):
+                states = prefix_states(lstm, z[0, :length], horizon, window)
                 for i in range(0, m, rows):
                     pred = z[i:i + rows, length:]
                     n = pred.shape[0]
-                    hid = member_hidden(net.lstm, pred, states, window).reshape(n * horizon, -1)
+                    hid = member_hidden(lstm, pred, states, window).reshape(n * horizon, -1)
                     if e is not None:
                         hid = torch.cat([hid, e.to(hid.dtype).expand(n * horizon, -1)], dim=-1)
-                    out[i:i + n] += run_sequential(net.body, hid).float().reshape(n, horizon, 4)
-        out = (out / len(ensemble.members)).reshape(m * horizon, 4)
+                    out[i:i + n] += run_head(head, hid).float().reshape(n, horizon, 4)
+        out = (out / net.members).reshape(m * horizon, 4)
         xy = out[:, :2] * torch.as_tensor(model.coder.xy_scale, dtype=out.dtype) + \
             torch.as_tensor(model.coder.xy_mean, dtype=out.dtype)
         th = torch.atan2(out[:, 3], out[:, 2])
@@ -162,18 +162,15 @@ class PrefixSharedLSTMGamma:
 
     @staticmethod
     def supports(model) -> bool:  # noqa: ANN001
-        """Whether ``model`` is a neural Γ whose members are single-layer batch-first LSTMs."""
+        """Whether ``model`` is a neural Γ whose network is a single-layer LSTM ensemble."""
         ensemble = getattr(model, "_ensemble", None)
         if not callable(ensemble) or not hasattr(model, "coder"):
             return False
         try:
-            members = list(ensemble().members)
+            net = ensemble()
+            return net.lstm is not None and net.lstm.layers == 1 and not net.training
         except (AttributeError, TypeError):
             return False
-        return bool(members) and all(
-            isinstance(getattr(n, "lstm", None), nn.LSTM) and n.lstm.num_layers == 1
-            and n.lstm.batch_first and not n.lstm.bidirectional and not n.lstm.proj_size
-            and not n.training for n in members)
 
     @classmethod
     def try_build(cls, model, bf16: bool = False) -> PrefixSharedLSTMGamma | None:  # noqa: ANN001

@@ -3,7 +3,7 @@
 The MPC controllers see the learned models only through `RolloutModel` (a small ABC), so they can
 be tested on toy systems with known optima and run on a `ModelSet` through `ModelSetRolloutModel`
 (`modelset_rollout`). Γ's linearisations are in `linearize`, the fused inference layers in
-`fused_layers`, the controllers' feature history in `feature_buffer`.
+`hapticpose.estimation.inference.dense_forms`, the controllers' feature history in `feature_buffer`.
 
 Shapes:
     buffer: (L, 6) the last L feature rows, oldest first, L = max(window, history + 1).
@@ -185,7 +185,7 @@ def _chunked(fn, windows: torch.Tensor, glance: torch.Tensor | None) -> torch.Te
 # names that moved to the sibling modules, still importable from here
 __getattr__, _ = lazy_exports(__name__, {
     "hapticpose.control.modelset_rollout": ("ModelSetRolloutModel",),
-    "hapticpose.control.fused_layers": ("FoldedWindowMLP", "FusedDeltaEnsemble"),
+    "hapticpose.estimation.inference.dense_forms": ("DenseDeltaEnsemble", "FoldedWindowMLP"),
     "hapticpose.control.linearize": ("GammaLinearization", "linearize_observe",
                                      "observe_jacobian"),
     "hapticpose.control.feature_buffer": ("FeatureBuffer",),

@@ -2,7 +2,7 @@
 
 Two forms, both measured by `motion_errors` (benchmarks/models.py prints them):
 
-* `OdometryMotionPrior` — "haptic odometry": a `DeltaNet` maps the feature rows t−k..t+1 and the
+* `OdometryMotionPrior` — "haptic odometry": a `DeltaEnsemble` of one maps the feature rows t−k..t+1 and the
   action a_t straight to Δs (world frame, θ difference wrapped) with a per-axis log-variance head.
 * `GammaDifferenceMotion` — the observation model differenced: Γ(window at t+1) − Γ(window at t),
   with a constant per-axis variance fitted on validation episodes.
@@ -45,7 +45,12 @@ from hapticpose.estimation.learned.standardize import Standardizer
 from hapticpose.estimation.observation.base import WindowObservationModel
 from hapticpose.estimation.observation.windows import make_windows
 from hapticpose.estimation.transition.mlp import DROP_TRIM_ROWS
-from hapticpose.estimation.transition.nets import DeltaNet, mean_var_loss
+from hapticpose.estimation.transition.nets import (
+    STATS,
+    DeltaEnsemble,
+    fit_stats,
+    mean_var_loss,
+)
 
 #: Variance floor per axis (mm², mm², rad²) so Q is never singular.
 VAR_FLOOR = np.array([1e-4, 1e-4, 1e-8])
@@ -140,7 +145,7 @@ class MotionPrior(abc.ABC):
 
 
 class OdometryMotionPrior(MotionPrior):
-    """Haptic odometry: `DeltaNet` over rows t−k..t+1 (the feature set's columns) + a_t → Δs."""
+    """Haptic odometry: a one-member `DeltaEnsemble` over rows t−k..t+1 (the feature set's columns) + a_t → Δs."""
 
     form = "odometry"
 
@@ -154,7 +159,7 @@ class OdometryMotionPrior(MotionPrior):
         self.fit_config = fit or FitConfig(epochs=30, batch_size=512, lr=2e-3,
                                            weight_decay=1e-5, patience=5)
         self.delta_scale = np.ones(3)
-        self.net: DeltaNet | None = None
+        self.net: DeltaEnsemble | None = None
 
     def _samples(self, episodes: Sequence[Episode]) -> tuple[np.ndarray, ...]:
         rows, acts, deltas = [], [], []
@@ -175,9 +180,9 @@ class OdometryMotionPrior(MotionPrior):
         """Train on the pose steps of ``episodes``; ``validation`` stops early."""
         rows, act, delta = self._samples(episodes)
         self.delta_scale = Standardizer.fit(delta, floor=1e-4).scale
-        stats = DeltaNet.fit_stats(rows, act, self.feature_set.columns)
-        seed_torch(seed)
-        self.net = DeltaNet(self.rows, self.feature_set.columns, stats, self.hidden, 6)
+        stats = fit_stats(rows, act, self.feature_set.columns)
+        self.net = DeltaEnsemble(1, self.rows, self.feature_set.columns, stats, self.hidden, 6,
+                                 generator=seed_torch(seed))
         train = (to_tensor(rows), to_tensor(act), to_tensor(delta / self.delta_scale))
         val = None
         if validation:
@@ -204,18 +209,19 @@ class OdometryMotionPrior(MotionPrior):
             self.net, _odometry_loss,
             (to_tensor(rows), to_tensor(act), to_tensor(delta / self.delta_scale)),
             (to_tensor(vr), to_tensor(va), to_tensor(vd / self.delta_scale)), fit, seed,
-            strengths)
+            strengths)[0]
 
     def _raw(self, rows: np.ndarray, action: np.ndarray, glance: np.ndarray | None
              ) -> tuple[np.ndarray, np.ndarray]:
-        with torch.no_grad():
-            if 0 < rows.shape[0] <= 16384 and hasattr(self.net, "numpy_forward"):  # one chunk
-                out = self.net.numpy_forward(rows, action)
-            else:
-                outs = [self.net(to_tensor(rows[i:i + 16384]),
-                                 to_tensor(action[i:i + 16384])).double().numpy()
-                        for i in range(0, rows.shape[0], 16384)]
-                out = np.concatenate(outs) if outs else np.zeros((0, 6))
+        from hapticpose.estimation.inference import to_inference
+
+        fast = to_inference(self.net)
+        if 0 < rows.shape[0] <= 16384:                                   # one chunk
+            out = fast.numpy(rows, action)[0]
+        else:
+            outs = [fast(to_tensor(rows[i:i + 16384]), to_tensor(action[i:i + 16384]))[0]
+                    .double().numpy() for i in range(0, rows.shape[0], 16384)]
+            out = np.concatenate(outs) if outs else np.zeros((0, 6))
         return out[:, :3] * self.delta_scale, np.exp(out[:, 3:]) * self.delta_scale ** 2
 
     def save(self, directory: Path) -> None:
@@ -245,9 +251,8 @@ class OdometryMotionPrior(MotionPrior):
             prior.calibration = np.asarray(arrays["calibration"], np.float64)
             state = {k[4:]: torch.as_tensor(v) for k, v in arrays.items()
                      if k.startswith("net.")}
-            stats = {k: state[k].numpy() for k in ("diff_mean", "diff_scale", "cur_mean",
-                                                   "cur_scale", "act_mean", "act_scale")}
-            prior.net = DeltaNet(prior.rows, fs.columns, stats, prior.hidden, 6)
+            stats = {k: state[f"input.{k}"].numpy() for k in STATS}
+            prior.net = DeltaEnsemble(1, prior.rows, fs.columns, stats, prior.hidden, 6)
             prior.net.load_state_dict(state)
         except (KeyError, TypeError, ValueError, RuntimeError) as exc:
             raise ModelFileError(f"{directory}: motion weights do not fit the manifest "
@@ -259,8 +264,10 @@ class OdometryMotionPrior(MotionPrior):
     def torch_delta(self, rows: torch.Tensor, action: torch.Tensor
                     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Torch form: (B, rows, 6), (B, 2) → (delta (B, 3), var (B, 3)), no grad."""
+        from hapticpose.estimation.inference import to_inference
+
         with torch.no_grad():
-            out = self.net(rows.float(), action.float())
+            out = to_inference(self.net)(rows.float(), action.float())[0]
             scale = torch.as_tensor(self.delta_scale, dtype=torch.float32)
             var = torch.exp(out[:, 3:]) * (scale * torch.as_tensor(
                 self.calibration, dtype=torch.float32)) ** 2

@@ -3,9 +3,8 @@
 Each format version ``v`` below the current one has a reader (its files into a `SetDocument`)
 and a converter to ``v + 1`` in `CONVERTERS`; `read_document` chains them, so `ModelSet.load`
 (read-only, in memory) and ``hapticpose models upgrade`` (to a new folder) convert the same way.
-A converter changes JSON only; weights bytes are copied as they are, so an upgraded set
-predicts exactly what the old one did. A later format (e.g. natively batched ensemble weights)
-adds its converter here, nowhere else.
+A converter changes the layout, never a value: an upgraded set predicts exactly what the old
+one did. A later format adds its converter here, nowhere else.
 
 Version 1 (written by ``hapticpose train`` before version 2): a manifest without hashes over
 its JSON files or schema; components without ``format``/``version``/``layout``, whose configs
@@ -36,6 +35,7 @@ from hapticpose.estimation.learned.setfiles import (
     manifest_hash,
     read_manifest,
     read_v2,
+    read_v3,
     write_document,
     write_set,
 )
@@ -131,10 +131,52 @@ def _v1_to_v2(doc: SetDocument, directory: Path) -> SetDocument:
                        source_version=doc.source_version)
 
 
+# --- version 2 --------------------------------------------------------------------------------
+
+def _component_v2_to_v3(data: Any, blob: bytes, where: Path) -> tuple[dict[str, Any], bytes]:
+    """A version-2 component with its ensemble weights stacked into the batched layout."""
+    import hashlib
+
+    from safetensors.numpy import load, save
+
+    from hapticpose.estimation.learned.restack import restack
+
+    try:
+        man = schema.validate(schema.ComponentManifestV2, data, str(where))
+        arrays = restack(man.role, man.backend, load(blob))
+    except ValueError as exc:
+        raise UpgradeError(f"{where}: {exc}") from None
+    except Exception as exc:  # safetensors raises its own error types
+        raise UpgradeError(f"{where}: unreadable weights ({exc})") from None
+    new_blob = save(arrays)
+    out = dict(data) | {"version": 3, "layout": "batched",
+                        "weights": {"file": WEIGHTS_FILE,
+                                    "sha256": hashlib.sha256(new_blob).hexdigest()}}
+    return out, new_blob
+
+
+def _v2_to_v3(doc: SetDocument, directory: Path) -> SetDocument:
+    """Version 2 → 3: ensemble weights natively batched (`restack`); the manifest re-hashed."""
+    from hapticpose.estimation.learned.setfiles import _version
+
+    new = dict(doc.manifest) | {"version": 3, "files": {}}
+    new["upgraded"] = list(doc.manifest.get("upgraded", [])) + [
+        {"from_version": 2, "to_version": 3,
+         "hapticpose_version": _version("hapticpose") or "unknown", "utc": _now()}]
+    new.pop("sha256", None)
+    new["sha256"] = manifest_hash(new)
+    components = {name: _component_v2_to_v3(data, blob,
+                                            Path(directory) / name / COMPONENT_MANIFEST)
+                  for name, (data, blob) in doc.components.items()}
+    return SetDocument(manifest=new, components=components, extras=dict(doc.extras),
+                       source_version=doc.source_version)
+
+
 #: version → reader of that version's files.
-READERS: dict[int, Callable[[Path, dict[str, Any]], SetDocument]] = {1: read_v1, 2: read_v2}
+READERS: dict[int, Callable[[Path, dict[str, Any]], SetDocument]] = {1: read_v1, 2: read_v2,
+                                                                     3: read_v3}
 #: version v → converter of a version-v document to version v + 1.
-CONVERTERS: dict[int, Callable[[SetDocument, Path], SetDocument]] = {1: _v1_to_v2}
+CONVERTERS: dict[int, Callable[[SetDocument, Path], SetDocument]] = {1: _v1_to_v2, 2: _v2_to_v3}
 
 
 def read_document(directory: Path) -> SetDocument:

@@ -34,8 +34,7 @@ from hapticpose.estimation.learned.fitting import (
 )
 from hapticpose.estimation.learned.standardize import Standardizer
 from hapticpose.estimation.observation.base import WindowObservationModel
-from hapticpose.estimation.observation.net_eval import run_batched
-from hapticpose.estimation.observation.nets import NetConfig, WindowNet
+from hapticpose.estimation.observation.nets import NetConfig, WindowEnsemble
 from hapticpose.estimation.observation.neural import encode_glance, torch_encode_glance
 from hapticpose.estimation.observation.windows import (
     episode_glances,
@@ -84,7 +83,7 @@ class NLLCritic(Critic):
                                            weight_decay=1e-4, patience=5)
         self.err_scale = np.ones(3)
         self.calibration = np.ones(3)
-        self.net: WindowNet | None = None
+        self.net: WindowEnsemble | None = None        # an ensemble of one
         self.info: dict = {}
 
     def fit(self, observation: WindowObservationModel, episodes: Sequence[Episode], *,
@@ -95,10 +94,9 @@ class NLLCritic(Critic):
         cols = list(self.feature_set.columns)
         scaler = Standardizer.fit(windows[:, -1, :][:, cols])
         extra = None if glance is None else Standardizer.fit(encode_glance(glance))
-        seed_torch(seed)
-        self.net = WindowNet(self.net_config, cols, self.window, scaler.mean, scaler.scale, 3,
-                             None if extra is None else extra.mean,
-                             None if extra is None else extra.scale)
+        self.net = WindowEnsemble(self.net_config, 1, cols, self.window, scaler.mean,
+                                  scaler.scale, 3, None if extra is None else extra.mean,
+                                  None if extra is None else extra.scale, seed_torch(seed))
         # Hold out 20% of the critic episodes (whole episodes: errors are autocorrelated) to stop.
         rng = np.random.default_rng(seed)
         order = rng.permutation(len(episodes))
@@ -140,7 +138,8 @@ class NLLCritic(Critic):
         """
         seed_torch(seed)
         return fine_tune_network(self.net, _nll_loss, self._tensors(observation, episodes),
-                                 self._tensors(observation, validation), fit, seed, strengths)
+                                 self._tensors(observation, validation), fit, seed,
+                                 strengths)[0]
 
     def calibrate(self, observation: WindowObservationModel, episodes: Sequence[Episode]
                   ) -> np.ndarray:
@@ -163,7 +162,9 @@ class NLLCritic(Critic):
     def _sigma(self, windows: np.ndarray, glance: np.ndarray | None) -> np.ndarray:
         """`sigma_windows` on checked (N, w, 6) windows and (N, 3) glance (``None``: no glance)."""
         extra = None if glance is None else encode_glance(glance)
-        log_sigma = run_batched(self.net, windows, extra)
+        from hapticpose.estimation.inference import to_inference
+
+        log_sigma = to_inference(self.net).run(windows, extra)
         return np.maximum(np.exp(log_sigma) * self.err_scale * self.calibration, SIGMA_FLOOR)
 
     def torch_sigma(self, windows: torch.Tensor, glance: torch.Tensor | None = None
@@ -171,7 +172,9 @@ class NLLCritic(Critic):
         """Torch form of `sigma_windows`: (B, w, 6) [+ (B, 3)] → (B, 3), no grad."""
         with torch.no_grad():
             extra = None if glance is None else torch_encode_glance(glance.float())
-            log_sigma = self.net(windows.float(), extra)
+            from hapticpose.estimation.inference import to_inference
+
+            log_sigma = to_inference(self.net)(windows.float(), extra)
             scale = torch.as_tensor(self.err_scale * self.calibration, dtype=torch.float32)
             sigma = torch.maximum(torch.exp(log_sigma) * scale,
                                   torch.as_tensor(SIGMA_FLOOR, dtype=torch.float32))
@@ -212,12 +215,12 @@ class NLLCritic(Critic):
                          FitConfig(**cfg["fit"]))
             critic.err_scale = np.asarray(arrays["err_scale"], np.float64)
             critic.calibration = np.asarray(arrays["calibration"], np.float64)
-            em = arrays.get("net.extra_mean")
+            em = arrays.get("net.extra.mean")
             has_extra = em is not None and em.size > 0
-            critic.net = WindowNet(critic.net_config, fs.columns, critic.window,
-                                   arrays["net.in_mean"], arrays["net.in_scale"], 3,
-                                   em if has_extra else None,
-                                   arrays["net.extra_scale"] if has_extra else None)
+            critic.net = WindowEnsemble(critic.net_config, 1, fs.columns, critic.window,
+                                        arrays["net.input.mean"], arrays["net.input.scale"], 3,
+                                        em if has_extra else None,
+                                        arrays["net.extra.scale"] if has_extra else None)
             critic.net.load_state_dict({k[4:]: torch.as_tensor(v) for k, v in arrays.items()
                                         if k.startswith("net.")})
         except (KeyError, TypeError, ValueError, RuntimeError) as exc:
@@ -231,8 +234,8 @@ class NLLCritic(Critic):
 def _nll_loss(net: torch.nn.Module, batch: tuple) -> torch.Tensor:
     """Gaussian NLL of standardised residuals under the network's per-axis log σ."""
     x, e, g = batch if len(batch) == 3 else (*batch, None)
-    log_sigma = net(x, g)
-    return (log_sigma + 0.5 * (e * torch.exp(-log_sigma)) ** 2).sum(-1).mean()
+    log_sigma = net(x, g)                                         # (E, B, 3)
+    return (log_sigma + 0.5 * (e * torch.exp(-log_sigma)) ** 2).sum(-1).mean(-1)
 
 
 def diag_cov(sigma: np.ndarray) -> np.ndarray:

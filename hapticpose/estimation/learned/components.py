@@ -42,7 +42,7 @@ def component_json(role: str, backend: str, fs: FeatureSet | None, window: int, 
     config = json.loads(json.dumps(config))       # validated as it will be read back
     data = {
         "format": schema.COMPONENT_FORMAT, "version": schema.FORMAT_VERSION,
-        "role": role, "backend": backend, "layout": "members", "window": int(window),
+        "role": role, "backend": backend, "layout": "batched", "window": int(window),
         "feature_set": None if fs is None else feature_set_entry(fs),
         "config": config,
         "weights": {"file": WEIGHTS_FILE, "sha256": hashlib.sha256(blob).hexdigest()},

@@ -1,4 +1,8 @@
-"""Fitting helpers shared by the torch models: optimiser settings, the training loop, seeding."""
+"""Fitting helpers shared by the torch models: optimiser settings, the training loop, seeding.
+
+The loops train natively batched ensembles (`hapticpose.estimation.learned.batched`): the loss
+functions return one loss per member.
+"""
 
 from __future__ import annotations
 
@@ -35,27 +39,37 @@ def fit_network(net: nn.Module, loss_fn: Callable[[nn.Module, tuple], torch.Tens
                 train: tuple[torch.Tensor, ...], val: tuple[torch.Tensor, ...] | None,
                 cfg: FitConfig, seed: int, label: str = "training",
                 progress: bool = True) -> dict:
-    """Minibatch Adam with early stopping on the validation loss; restores the best weights.
+    """Minibatch Adam with early stopping per member on the validation loss.
+
+    A natively batched ensemble trains as one module: ``loss_fn`` returns the (E,) member losses,
+    their sum is minimised (each member's gradient is its own loss's), and each member keeps the
+    weights of its own best validation epoch (its slice of every parameter, whose first axis is
+    the member axis); training stops when every member has gone ``patience`` epochs without
+    improving.
 
     Args:
         net: the network (trained in place).
-        loss_fn: ``loss_fn(net, batch_tensors) -> scalar``; batches are row slices of ``train``.
+        loss_fn: ``loss_fn(net, batch_tensors) -> (E,)`` member losses; batches are row slices
+            of ``train``.
         train: tensors sharing their first dimension.
         val: validation tensors (same layout) or ``None`` (then the training loss decides).
         cfg: optimisation settings.
-        seed: seeds the initial shuffle order (the caller seeds the weights).
+        seed: seeds the shuffle order (the caller seeds the weights).
         label: progress-bar label.
         progress: show a rich progress bar on stderr.
 
     Returns:
-        ``{"epochs": n, "best_epoch": i, "train_loss": [...], "val_loss": [...]}``.
+        ``{"epochs": n, "best_epoch": [i per member], "best_val_loss": [per member],
+        "train_loss": [per epoch], "val_loss": [per epoch, (E,) list]}``.
     """
     gen = torch.Generator().manual_seed(int(seed))
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(cfg.epochs, 1))
     n = train[0].shape[0]
-    best, best_state, best_epoch, stale = float("inf"), None, -1, 0
-    hist = {"train_loss": [], "val_loss": []}
+    params = [k for k, _ in net.named_parameters()]
+    best = best_epoch = stale = None
+    best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
+    hist: dict = {"train_loss": [], "val_loss": []}
     prog = _progress(progress)
     task = prog.add_task(label, total=cfg.epochs) if prog else None
     try:
@@ -64,100 +78,130 @@ def fit_network(net: nn.Module, loss_fn: Callable[[nn.Module, tuple], torch.Tens
             perm = torch.randperm(n, generator=gen)
             if cfg.max_train_rows and n > cfg.max_train_rows:
                 perm = perm[:cfg.max_train_rows]
-            total, count = 0.0, 0
+            total, count = None, 0
             for i in range(0, perm.shape[0], cfg.batch_size):
                 idx = perm[i:i + cfg.batch_size]
-                loss = loss_fn(net, tuple(t[idx] for t in train))
+                losses = loss_fn(net, tuple(t[idx] for t in train)).reshape(-1)
                 opt.zero_grad(set_to_none=True)
-                loss.backward()
+                losses.sum().backward()
                 opt.step()
-                total += loss.item() * idx.shape[0]
+                part = losses.detach() * idx.shape[0]
+                total = part if total is None else total + part
                 count += idx.shape[0]
             sched.step()
-            hist["train_loss"].append(total / max(count, 1))
+            train_loss = (total / max(count, 1)).double().numpy()
+            hist["train_loss"].append(float(train_loss.mean()))
             net.eval()
             with torch.no_grad():
                 score = (_batched_loss(net, loss_fn, val, 8192) if val is not None
-                         else hist["train_loss"][-1])
-            hist["val_loss"].append(score)
-            if score < best - 1e-6:
-                best, best_epoch, stale = score, epoch, 0
-                best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
-            else:
-                stale += 1
+                         else train_loss)
+            hist["val_loss"].append(score.tolist())
+            if best is None:
+                best = np.full(score.shape, np.inf)
+                best_epoch, stale = np.full(score.shape, -1), np.zeros(score.shape, int)
+            improved = score < best - 1e-6
+            best = np.where(improved, score, best)
+            best_epoch = np.where(improved, epoch, best_epoch)
+            stale = np.where(improved, 0, stale + 1)
+            if improved.any():
+                _keep_members(best_state, net.state_dict(), params, improved)
             if prog:
-                prog.update(task, advance=1, description=f"{label} val {score:.4f}")
-            if stale >= cfg.patience:
+                prog.update(task, advance=1, description=f"{label} val {score.mean():.4f}")
+            if (stale >= cfg.patience).all():
                 break
     finally:
         if prog:
             prog.stop()
-    if best_state is not None:
-        net.load_state_dict(best_state)
+    net.load_state_dict(best_state)
     net.eval()
-    hist.update(epochs=len(hist["train_loss"]), best_epoch=best_epoch)
+    hist.update(epochs=len(hist["train_loss"]),
+                best_epoch=[] if best_epoch is None else [int(b) for b in best_epoch],
+                best_val_loss=[] if best is None else [float(b) if np.isfinite(b) else None
+                                                       for b in best])
     return hist
+
+
+def _keep_members(target: dict[str, torch.Tensor], state: dict[str, torch.Tensor],
+                  params: list[str], members: np.ndarray) -> None:
+    """Copy the ``members`` (bool (E,)) slices of ``params`` (and every buffer) into ``target``."""
+    mask = torch.as_tensor(members)
+    for k, v in state.items():
+        if k in params and v.ndim and v.shape[0] == mask.shape[0]:
+            target[k][mask] = v.detach()[mask]
+        elif k not in params or mask.all():
+            target[k] = v.detach().clone()
 
 
 def fine_tune_network(net: nn.Module, loss_fn: Callable[[nn.Module, tuple], torch.Tensor],
                       train: tuple[torch.Tensor, ...], val: tuple[torch.Tensor, ...],
-                      cfg: FitConfig, seed: int, strengths: Sequence[float]) -> dict:
-    """Fine-tune ``net`` with an L2 pull toward its current weights; the pull chosen on ``val``.
+                      cfg: FitConfig, seed: int, strengths: Sequence[float]) -> list[dict]:
+    """Fine-tune ``net``'s members with an L2 pull toward their current weights, chosen on ``val``.
 
-    For each strength λ the network restarts from its current (base) weights θ₀ and minimises
-    ``loss + λ · Σ (θ − θ₀)²`` with early stopping on the validation loss (without the
-    penalty); the candidate with the lowest validation loss is kept, and the base weights
-    themselves are a candidate (λ = ∞), so fine-tuning never ends worse on ``val`` than the base.
+    For each strength λ the network restarts from its current (base) weights θ₀ and each member
+    minimises ``loss + λ · Σ (θ − θ₀)²`` over its own weights, with early stopping on the
+    validation loss (without the penalty); each member keeps the candidate with its lowest
+    validation loss, and the base weights are a candidate (λ = ∞), so fine-tuning never ends
+    worse on ``val`` than the base.
 
     Args:
-        net: the network (modified in place to the chosen candidate).
-        loss_fn: ``loss_fn(net, batch) -> scalar`` as in `fit_network`.
+        net: a batched network (modified in place to each member's chosen candidate).
+        loss_fn: ``loss_fn(net, batch) -> (E,)`` as in `fit_network`.
         train, val: tensors sharing their first dimension (``val`` is required).
         cfg: optimisation settings of every candidate.
         seed: seeds each candidate's shuffle order (the same for every λ).
         strengths: the λ candidates (> 0).
 
     Returns:
-        ``{"strength": λ or None (base kept), "val_loss_base", "val_loss",
-        "candidates": {str(λ): val loss}, "epochs": {str(λ): epochs}}``.
+        one record per member: ``{"strength": λ or None (base kept), "val_loss_base",
+        "val_loss", "candidates": {str(λ): val loss}, "epochs": {str(λ): epochs}}``.
     """
+    params = [k for k, _ in net.named_parameters()]
     anchor = [p.detach().clone() for p in net.parameters()]
     base_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
     net.eval()
     with torch.no_grad():
         base_val = _batched_loss(net, loss_fn, val, 8192)
-    best_val, best_strength, best_state = base_val, None, base_state
-    candidates, epochs = {}, {}
+    e = base_val.shape[0]
+    best_val, best_state = base_val.copy(), {k: v.clone() for k, v in base_state.items()}
+    records = [{"strength": None, "val_loss_base": float(b), "val_loss": float(b),
+                "candidates": {}, "epochs": {}} for b in base_val]
     for strength in strengths:
         net.load_state_dict(base_state)
 
         def anchored(n: nn.Module, batch: tuple, lam: float = float(strength)) -> torch.Tensor:
-            loss = loss_fn(n, batch)
+            loss = loss_fn(n, batch).reshape(-1)
             if n.training:  # the validation loss is the task's alone
-                loss = loss + lam * sum(((p - a) ** 2).sum()
+                loss = loss + lam * sum(((p - a) ** 2).reshape(e, -1).sum(1)
                                         for p, a in zip(n.parameters(), anchor, strict=True))
             return loss
 
         hist = fit_network(net, anchored, train, val, cfg, seed, progress=False)
-        score = min(hist["val_loss"]) if hist["val_loss"] else float("inf")
-        candidates[f"{strength:g}"] = score
-        epochs[f"{strength:g}"] = hist["epochs"]
-        if score < best_val - 1e-9:
-            best_val, best_strength = score, float(strength)
-            best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
+        scores = np.array([np.inf if b is None else b for b in hist["best_val_loss"]])
+        better = scores < best_val - 1e-9
+        for i, rec in enumerate(records):
+            rec["candidates"][f"{strength:g}"] = float(scores[i])
+            rec["epochs"][f"{strength:g}"] = hist["epochs"]
+            if better[i]:
+                rec["strength"], rec["val_loss"] = float(strength), float(scores[i])
+        best_val = np.where(better, scores, best_val)
+        if better.any():
+            _keep_members(best_state, net.state_dict(), params, better)
     net.load_state_dict(best_state)
     net.eval()
-    return {"strength": best_strength, "val_loss_base": base_val, "val_loss": best_val,
-            "candidates": candidates, "epochs": epochs}
+    return records
 
 
-def _batched_loss(net: nn.Module, loss_fn: Callable, tensors: tuple, chunk: int) -> float:
+def _batched_loss(net: nn.Module, loss_fn: Callable, tensors: tuple, chunk: int) -> np.ndarray:
+    """(E,) member losses over ``tensors`` in row chunks."""
     n = tensors[0].shape[0]
-    total = 0.0
+    total = None
     for i in range(0, n, chunk):
         part = tuple(t[i:i + chunk] for t in tensors)
-        total += float(loss_fn(net, part)) * part[0].shape[0]
-    return total / max(n, 1)
+        loss = loss_fn(net, part).reshape(-1).double() * part[0].shape[0]
+        total = loss if total is None else total + loss
+    if total is None:
+        return np.full(1, np.inf)
+    return (total / max(n, 1)).numpy()
 
 
 def _progress(enabled: bool):  # noqa: ANN202
@@ -171,9 +215,10 @@ def _progress(enabled: bool):  # noqa: ANN202
     return prog
 
 
-def seed_torch(seed: int) -> None:
-    """Seed torch's global generator (weight initialisation, dropout)."""
+def seed_torch(seed: int) -> torch.Generator:
+    """Seed torch's global generator (dropout) and return a generator for the initialisation."""
     torch.manual_seed(int(seed))
+    return torch.Generator().manual_seed(int(seed))
 
 
 def to_tensor(x: np.ndarray | None) -> torch.Tensor | None:

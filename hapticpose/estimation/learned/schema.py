@@ -1,4 +1,4 @@
-"""The on-disk format of components and model sets, version 2, defined once (pydantic).
+"""The on-disk format of components and model sets, version 3, defined once (pydantic).
 
 Every JSON file a model set holds is validated against these models at load: unknown keys,
 missing keys, wrong types and out-of-range values are refused with one line naming the file and
@@ -14,7 +14,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 #: The current format version of model sets and their components.
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 MODELSET_FORMAT = "hapticpose-modelset"
 COMPONENT_FORMAT = "hapticpose-component"
 
@@ -175,15 +175,17 @@ CONFIG_SCHEMAS: dict[tuple[str, str], type[_Strict]] = {
 class ComponentManifest(_Strict):
     """``component.json``: one learned component.
 
-    ``layout`` says how ensemble weights are stored: ``members`` (one state dict per member
-    under ``m{i}.`` / ``net.members.{i}.``); a natively batched layout is a later version's.
+    ``layout`` says how ensemble weights are stored: ``batched`` (version 3: one module under
+    ``net.``, every parameter with the member axis first, linear weights (E, in, out), biases
+    (E, 1, out), the standardisation as the input layer's ``net.input.*`` buffers); version 2's
+    ``members`` (one state dict per member) is read by `ComponentManifestV2` and converted.
     """
 
     format: Literal["hapticpose-component"]
-    version: Literal[2]
+    version: Literal[3]
     role: Literal["observation", "critic", "transition", "motion"]
     backend: str
-    layout: Literal["members"]
+    layout: Literal["batched"]
     window: PosInt
     feature_set: FeatureSetEntry | None
     config: dict[str, Any]
@@ -263,7 +265,7 @@ class BaseSet(_Strict):
 
 
 class ModelSetManifest(_Strict):
-    """``manifest.json`` of a model set, version 2.
+    """``manifest.json`` of a model set, version 3.
 
     ``files`` holds the sha256 of every other file of the set (any file added, removed or
     changed is refused at load); ``sha256`` is the hash of this manifest's canonical JSON without
@@ -271,7 +273,7 @@ class ModelSetManifest(_Strict):
     """
 
     format: Literal["hapticpose-modelset"]
-    version: Literal[2]
+    version: Literal[3]
     feature_set: FeatureSetEntry
     window: PosInt
     history: NonNegInt
@@ -293,6 +295,19 @@ class ModelSetManifest(_Strict):
             raise ValueError("components.motion is given for the odometry motion prior and only "
                              "for it")
         return self
+
+
+class ComponentManifestV2(ComponentManifest):
+    """A version-2 ``component.json`` (ensemble weights one state dict per member)."""
+
+    version: Literal[2]
+    layout: Literal["members"]
+
+
+class ModelSetManifestV2(ModelSetManifest):
+    """A version-2 ``manifest.json`` (its components are `ComponentManifestV2`)."""
+
+    version: Literal[2]
 
 
 def validate(schema: type[BaseModel], data: Any, where: str) -> Any:

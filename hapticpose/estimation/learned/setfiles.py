@@ -390,7 +390,18 @@ def read_manifest(directory: Path) -> dict[str, Any]:
 
 
 def read_v2(directory: Path, manifest: dict[str, Any]) -> SetDocument:
-    """Read a version-2 set: schema, the manifest's own hash, every file's hash, then the files.
+    """Read a version-2 set (`read_hashed` with the version-2 schema)."""
+    return read_hashed(directory, manifest, schema.ModelSetManifestV2, 2)
+
+
+def read_v3(directory: Path, manifest: dict[str, Any]) -> SetDocument:
+    """Read a version-3 (current) set (`read_hashed`)."""
+    return read_hashed(directory, manifest, schema.ModelSetManifest, 3)
+
+
+def read_hashed(directory: Path, manifest: dict[str, Any], manifest_schema: type,
+                version: int) -> SetDocument:
+    """Read a hashed set: schema, the manifest's own hash, every file's hash, then the files.
 
     Raises:
         ModelFileError: the first problem, naming the file (and the key for schema errors).
@@ -398,14 +409,14 @@ def read_v2(directory: Path, manifest: dict[str, Any]) -> SetDocument:
     d = Path(directory)
     mpath = d / MANIFEST_NAME
     try:
-        man = schema.validate(schema.ModelSetManifest, manifest, str(mpath))
+        man = schema.validate(manifest_schema, manifest, str(mpath))
     except ValueError as exc:
         raise ModelFileError(str(exc)) from None
     if manifest_hash(manifest) != man.sha256:
         raise ModelFileError(f"{mpath}: changed since the set was saved (its sha256 does not "
                              f"match its content)")
     verify_files(d, man.files)
-    doc = SetDocument(manifest=manifest, source_version=2)
+    doc = SetDocument(manifest=manifest, source_version=version)
     for ref in (man.components.observation, man.components.critic, man.components.transition,
                 man.components.motion):
         if ref is None:

@@ -21,8 +21,7 @@ from hapticpose.estimation.learned.fitting import (
 )
 from hapticpose.estimation.learned.standardize import Standardizer
 from hapticpose.estimation.observation.base import WindowObservationModel
-from hapticpose.estimation.observation.net_eval import run_batched
-from hapticpose.estimation.observation.nets import EnsembleNet, NetConfig, WindowNet
+from hapticpose.estimation.observation.nets import NetConfig, WindowEnsemble
 from hapticpose.estimation.observation.windows import (
     PoseCoder,
     episode_glances,
@@ -55,7 +54,7 @@ class _NeedsStart(nn.Module):
     The ensemble itself is ``self.ensemble`` (saved under the same names as an unguarded one).
     """
 
-    def __init__(self, ensemble: EnsembleNet):
+    def __init__(self, ensemble: WindowEnsemble):
         super().__init__()
         self.ensemble = ensemble
 
@@ -67,7 +66,7 @@ class _NeedsStart(nn.Module):
 
 
 class NeuralObservationModel(WindowObservationModel):
-    """Γ as a `WindowNet`; the output is [x̃, ỹ, cos θ, sin θ] (standardised position).
+    """Γ as a `WindowEnsemble` (members averaged); the output is [x̃, ỹ, cos θ, sin θ].
 
     With a glance set the network predicts the pose RELATIVE to the glance (s_t − s_0, θ wrapped)
     from the window and the glance, so it cannot simply memorise absolute poses of training
@@ -100,7 +99,7 @@ class NeuralObservationModel(WindowObservationModel):
         self.start_base: np.ndarray | None = None
         self.net_config = net or dataclasses.replace(self.default_net)
         self.fit_config = fit or dataclasses.replace(self.default_fit)
-        self.net: EnsembleNet | None = None
+        self.net: WindowEnsemble | _NeedsStart | None = None
         self.coder: PoseCoder | None = None
 
     @property
@@ -108,10 +107,16 @@ class NeuralObservationModel(WindowObservationModel):
         """Whether prediction needs the episode's first feature row (``start``)."""
         return bool(self.start_relative)
 
-    def _ensemble(self) -> EnsembleNet:
+    def _ensemble(self) -> WindowEnsemble:
         return self.net.ensemble if isinstance(self.net, _NeedsStart) else self.net
 
-    def _set_net(self, ensemble: EnsembleNet) -> None:
+    def _fast(self):  # noqa: ANN202
+        """The ensemble's derived inference form (`hapticpose.estimation.inference`)."""
+        from hapticpose.estimation.inference import to_inference
+
+        return to_inference(self._ensemble())
+
+    def _set_net(self, ensemble: WindowEnsemble) -> None:
         self.net = _NeedsStart(ensemble).eval() if self.needs_start else ensemble.eval()
 
     def _relative(self, windows, start):  # noqa: ANN001, ANN202 - numpy or torch
@@ -143,11 +148,11 @@ class NeuralObservationModel(WindowObservationModel):
             extra = Standardizer.fit(encode_glance(glance), floor=0.1)
         self._stats = (cols, scaler, extra)
 
-    def _member(self) -> WindowNet:
+    def _network(self, generator: torch.Generator) -> WindowEnsemble:
         cols, scaler, extra = self._stats
-        return WindowNet(self.net_config, cols, self.window, scaler.mean, scaler.scale, 4,
-                         None if extra is None else extra.mean,
-                         None if extra is None else extra.scale)
+        return WindowEnsemble(self.net_config, self.members, cols, self.window, scaler.mean,
+                              scaler.scale, 4, None if extra is None else extra.mean,
+                              None if extra is None else extra.scale, generator)
 
     def _loss(self):  # noqa: ANN202
         w = torch.tensor([1.0, 1.0, 0.5 / self.coder.theta_scale ** 2,
@@ -155,7 +160,7 @@ class NeuralObservationModel(WindowObservationModel):
 
         def loss(net, batch):  # noqa: ANN001, ANN202
             x, y, g = batch if len(batch) == 3 else (*batch, None)
-            return (((net(x, g) - y) ** 2) * w).sum(-1).mean()
+            return (((net(x, g) - y) ** 2) * w).sum(-1).mean(-1)      # (E,) member losses
 
         return loss
 
@@ -174,21 +179,13 @@ class NeuralObservationModel(WindowObservationModel):
         if glance is not None:
             train.append(to_tensor(encode_glance(glance)))
         val = self.training_tensors(validation) if validation else None
-        nets, hists = [], []
-        for i in range(self.members):
-            member_seed = seed if i == 0 else seed * 1000 + i
-            seed_torch(member_seed)
-            net = self._member()
-            hists.append(fit_network(net, self._loss(), tuple(train),
-                                     None if val is None else tuple(val), self.fit_config,
-                                     member_seed, progress=progress,
-                                     label=f"observation {self.backend} {i + 1}/{self.members}"))
-            nets.append(net)
-        self._set_net(EnsembleNet(nets))
-        self.info = {"members": self.members, "epochs": [h["epochs"] for h in hists],
-                     "best_epoch": [h["best_epoch"] for h in hists],
-                     "best_val_loss": [min(h["val_loss"]) if h["val_loss"] else None
-                                       for h in hists]}
+        net = self._network(seed_torch(seed))
+        hist = fit_network(net, self._loss(), tuple(train), None if val is None else tuple(val),
+                           self.fit_config, seed, progress=progress,
+                           label=f"observation {self.backend} ×{self.members}")
+        self._set_net(net)
+        self.info = {"members": self.members, "epochs": hist["epochs"],
+                     "best_epoch": hist["best_epoch"], "best_val_loss": hist["best_val_loss"]}
 
     def training_tensors(self, episodes: Sequence[Episode]) -> list[torch.Tensor]:
         """Network inputs and targets of labelled episodes with this model's fitted scalers.
@@ -209,7 +206,7 @@ class NeuralObservationModel(WindowObservationModel):
 
     def adapt(self, episodes: Sequence[Episode], validation: Sequence[Episode], *,
               strengths: Sequence[float], fit: FitConfig, seed: int) -> dict:
-        """Fine-tune every member on ``episodes``, pulled toward its current weights.
+        """Fine-tune the members on ``episodes``, each pulled toward its current weights.
 
         The scalers, the pose coder and ``start_base`` stay the base's; the pull strength of
         each member is chosen on ``validation`` (`fine_tune_network`).
@@ -219,12 +216,9 @@ class NeuralObservationModel(WindowObservationModel):
         """
         train = tuple(self.training_tensors(episodes))
         val = tuple(self.training_tensors(validation))
-        records = []
-        for i, member in enumerate(self._ensemble().members):
-            seed_torch(seed * 1000 + i)
-            records.append(fine_tune_network(member, self._loss(), train, val, fit,
-                                             seed * 1000 + i, strengths))
-        self._ensemble().eval()          # drops the fused copy of the old weights
+        seed_torch(seed)
+        records = fine_tune_network(self._ensemble(), self._loss(), train, val, fit, seed,
+                                    strengths)
         return {"members": records}
 
     # --- prediction ---------------------------------------------------------------------------
@@ -256,7 +250,7 @@ class NeuralObservationModel(WindowObservationModel):
     def _predict_shifted(self, windows: np.ndarray, glance: np.ndarray | None) -> np.ndarray:
         """Poses (N, 3) of checked windows already taken relative to the start (when needed)."""
         extra = None if glance is None else encode_glance(glance)
-        pose = self.coder.decode(run_batched(self._ensemble(), windows, extra))
+        pose = self.coder.decode(self._fast().run(windows, extra))
         if glance is not None:
             pose = pose + glance
             pose[:, 2] = wrap_angle(pose[:, 2])
@@ -272,7 +266,7 @@ class NeuralObservationModel(WindowObservationModel):
         with torch.no_grad():
             extra = None if glance is None else torch_encode_glance(glance.float())
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-                out = self._ensemble()(self._relative(windows.float(), start), extra)
+                out = self._fast()(self._relative(windows.float(), start), extra)
             out = out.float()
             xy = out[:, :2] * torch.as_tensor(self.coder.xy_scale, dtype=out.dtype) + \
                 torch.as_tensor(self.coder.xy_mean, dtype=out.dtype)
@@ -307,14 +301,12 @@ class NeuralObservationModel(WindowObservationModel):
         elif "start_base" in arrays:
             raise ValueError("a start_base array but no start_relative columns")
         model.coder = PoseCoder.from_arrays(arrays, "coder.")
-        p = "net.members.0."
-        extra_mean = arrays.get(p + "extra_mean")
+        extra_mean = arrays.get("net.extra.mean")
         has_extra = extra_mean is not None and extra_mean.size > 0
-        nets = [WindowNet(model.net_config, fs.columns, window, arrays[p + "in_mean"],
-                          arrays[p + "in_scale"], 4, extra_mean if has_extra else None,
-                          arrays[p + "extra_scale"] if has_extra else None)
-                for _ in range(members)]
-        ensemble = EnsembleNet(nets)
+        ensemble = WindowEnsemble(model.net_config, members, fs.columns, window,
+                                  arrays["net.input.mean"], arrays["net.input.scale"], 4,
+                                  extra_mean if has_extra else None,
+                                  arrays["net.extra.scale"] if has_extra else None)
         state = {k[4:]: torch.as_tensor(v) for k, v in arrays.items() if k.startswith("net.")}
         ensemble.load_state_dict(state)
         model._set_net(ensemble)

@@ -1,6 +1,6 @@
 """Transition model in feature space (delta form) as a Gaussian process with its own variance.
 
-x_{t+1} = x_t + f(x_{t-k..t}, a_t). Inputs are those of `DeltaNet` (standardised row
+x_{t+1} = x_t + f(x_{t-k..t}, a_t). Inputs are those of `DeltaEnsemble` (standardised row
 differences of the history, the standardised current row and action: 6k + 8 values); outputs are
 the six standardised feature changes. One RBF-ARD + white-noise kernel is shared by the six
 outputs (hyperparameters by maximising the marginal likelihood on a subsample,
@@ -29,7 +29,7 @@ from hapticpose.estimation.learned.components import (
 )
 from hapticpose.estimation.learned.standardize import Standardizer
 from hapticpose.estimation.transition.mlp import transition_samples
-from hapticpose.estimation.transition.nets import DeltaNet
+from hapticpose.estimation.transition.nets import fit_stats
 
 _STATS = ("diff_mean", "diff_scale", "cur_mean", "cur_scale", "act_mean", "act_scale")
 
@@ -104,7 +104,7 @@ def fit_rbf_kernel(x: np.ndarray, y: np.ndarray, max_iter: int = 60
 
 
 class GPTransition(TransitionModel):
-    """Subset-of-data GP over DeltaNet-style inputs, six outputs sharing one ARD kernel."""
+    """Subset-of-data GP over DeltaEnsemble-style inputs, six outputs sharing one ARD kernel."""
 
     backend = "gp"
 
@@ -136,7 +136,7 @@ class GPTransition(TransitionModel):
             ) -> GPTransition:
         """Fit the kernel, condition on a subsample, calibrate the variance on ``validation``."""
         hist, act, delta = transition_samples(episodes, self.history)
-        self.stats = DeltaNet.fit_stats(hist, act, range(6))
+        self.stats = fit_stats(hist, act, range(6))
         y_std = Standardizer.fit(delta)
         self.delta_scale, self.y_mean = y_std.scale, y_std.mean
         x = self._inputs_np(hist, act)

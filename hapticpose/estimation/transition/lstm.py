@@ -2,7 +2,7 @@
 
 Same training, uncertainty and persistence as `MLPTransition` (members predict a mean and a
 log-variance of the standardised change; ensemble variance = mean member variance + spread of the
-member means); only the member network differs: `LSTMDeltaNet`, an LSTM over the k row
+member means); only the network differs: `LSTMDeltaEnsemble`, an LSTM over the k row
 differences of the history followed by an MLP head that also sees the action.
 """
 
@@ -13,11 +13,11 @@ import torch
 
 from hapticpose.estimation.learned.fitting import FitConfig
 from hapticpose.estimation.transition.mlp import MLPTransition, TransitionConfig
-from hapticpose.estimation.transition.nets import LSTMDeltaNet
+from hapticpose.estimation.transition.nets import LSTMDeltaEnsemble
 
 
 class LSTMTransition(MLPTransition):
-    """Ensemble of `LSTMDeltaNet` members over x_{t-k..t} and a_t."""
+    """A batched ensemble of LSTMs (`LSTMDeltaEnsemble`) over x_{t-k..t} and a_t."""
 
     backend = "lstm"
 
@@ -27,10 +27,8 @@ class LSTMTransition(MLPTransition):
             raise ValueError(f"an LSTM transition needs history k ≥ 1, got {history}")
         super().__init__(history, config or TransitionConfig(hidden=(128,)), fit)
 
-    def _new_net(self, stats: dict[str, np.ndarray]) -> torch.nn.Module:
-        return LSTMDeltaNet(self.history + 1, range(6), stats, self.config.hidden, 12,
-                            self.config.dropout, self.config.lstm_hidden)
-
-    @staticmethod
-    def _stats_from_state(state: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
-        return LSTMDeltaNet.stats_from_state(state)
+    def _new_net(self, stats: dict[str, np.ndarray],
+                 generator: torch.Generator | None = None) -> torch.nn.Module:
+        return LSTMDeltaEnsemble(self.config.members, self.history + 1, range(6), stats,
+                                 self.config.hidden, 12, self.config.dropout,
+                                 self.config.lstm_hidden, generator)

@@ -1,4 +1,4 @@
-"""Transition model in feature space, delta form, as an ensemble of MLPs (`DeltaNet`).
+"""Transition model in feature space, delta form, as a batched ensemble of MLPs (`DeltaEnsemble`).
 
 x_{t+1} = x_t + f(x_{t-k..t}, a_t). Each member predicts a mean and a log-variance of the
 standardised change; the ensemble's variance is the mean member variance plus the spread of the
@@ -32,7 +32,7 @@ from hapticpose.estimation.learned.fitting import (
 )
 from hapticpose.estimation.learned.standardize import Standardizer
 from hapticpose.estimation.observation.windows import make_windows
-from hapticpose.estimation.transition.nets import DeltaNet, mean_var_loss
+from hapticpose.estimation.transition.nets import STATS, DeltaEnsemble, fit_stats, mean_var_loss
 
 #: Rows trimmed from the end of ``drop`` episodes: the object is falling there.
 DROP_TRIM_ROWS = 3
@@ -79,7 +79,7 @@ def _transition_loss(net: torch.nn.Module, batch: tuple) -> torch.Tensor:
 
 
 class MLPTransition(TransitionModel):
-    """Ensemble of `DeltaNet` MLPs over the last k+1 rows (all six features) and the action."""
+    """A `DeltaEnsemble` of MLPs over the last k+1 rows (all six features) and the action."""
 
     backend = "mlp"
 
@@ -90,37 +90,33 @@ class MLPTransition(TransitionModel):
         self.fit_config = fit or FitConfig(epochs=25, batch_size=512, lr=2e-3,
                                            weight_decay=1e-5, patience=4, max_train_rows=20000)
         self.delta_scale = np.ones(6)
-        self.members: list[DeltaNet] = []
+        self.net: torch.nn.Module | None = None
         self.info: dict = {}
 
     def fit(self, episodes: Sequence[Episode], *, seed: int = 0,
             validation: Sequence[Episode] | None = None, progress: bool = False
             ) -> MLPTransition:
-        """Train each member (different seeds) on ``episodes``; ``validation`` stops early."""
+        """Train the members (one module, each its own init) on ``episodes``; ``validation``
+        stops each member early."""
         hist, act, delta = transition_samples(episodes, self.history)
         self.delta_scale = Standardizer.fit(delta).scale
-        stats = DeltaNet.fit_stats(hist, act, range(6))
+        stats = fit_stats(hist, act, range(6))
         train = (to_tensor(hist), to_tensor(act), to_tensor(delta / self.delta_scale))
         val = None
         if validation:
             vh, va, vd = transition_samples(validation, self.history)
             val = (to_tensor(vh), to_tensor(va), to_tensor(vd / self.delta_scale))
 
-        self.members, epochs = [], []
-        for m in range(self.config.members):
-            seed_torch(seed * 1000 + m)
-            net = self._new_net(stats)
-            h = fit_network(net, _transition_loss, train, val, self.fit_config, seed * 1000 + m,
-                            label=f"transition {m + 1}/{self.config.members}",
-                            progress=progress)
-            epochs.append(h["epochs"])
-            self.members.append(net)
-        self.info = {"epochs": epochs, "train_rows": int(hist.shape[0])}
+        self.net = self._new_net(stats, seed_torch(seed))
+        h = fit_network(self.net, _transition_loss, train, val, self.fit_config, seed,
+                        label=f"transition ×{self.config.members}", progress=progress)
+        self.info = {"epochs": h["epochs"], "best_epoch": h["best_epoch"],
+                     "train_rows": int(hist.shape[0])}
         return self
 
     def adapt(self, episodes: Sequence[Episode], validation: Sequence[Episode], *,
               strengths: Sequence[float], fit: FitConfig, seed: int) -> dict:
-        """Fine-tune every member on ``episodes``, pulled toward its current weights.
+        """Fine-tune the members on ``episodes``, each pulled toward its current weights.
 
         Input statistics and ``delta_scale`` stay the base's; each member's pull strength is
         chosen on ``validation``. Returns one `fine_tune_network` record per member.
@@ -129,30 +125,24 @@ class MLPTransition(TransitionModel):
         vh, va, vd = transition_samples(validation, self.history)
         train = (to_tensor(hist), to_tensor(act), to_tensor(delta / self.delta_scale))
         val = (to_tensor(vh), to_tensor(va), to_tensor(vd / self.delta_scale))
-        records = []
-        for m, net in enumerate(self.members):
-            seed_torch(seed * 1000 + m)
-            records.append(fine_tune_network(net, _transition_loss, train, val, fit,
-                                             seed * 1000 + m, strengths))
-        return {"members": records}
+        seed_torch(seed)
+        return {"members": fine_tune_network(self.net, _transition_loss, train, val, fit, seed,
+                                             strengths)}
 
-    def _new_net(self, stats: dict[str, np.ndarray]) -> torch.nn.Module:
-        """One untrained member: (B, k+1, 6), (B, 2) → (B, 12) [mean, log-variance]."""
-        return DeltaNet(self.history + 1, range(6), stats, self.config.hidden, 12,
-                        self.config.dropout)
-
-    @staticmethod
-    def _stats_from_state(state: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
-        return {k: state[k].numpy() for k in ("diff_mean", "diff_scale", "cur_mean",
-                                              "cur_scale", "act_mean", "act_scale")}
+    def _new_net(self, stats: dict[str, np.ndarray],
+                 generator: torch.Generator | None = None) -> torch.nn.Module:
+        """The untrained ensemble: (B, k+1, 6), (B, 2) → (E, B, 12) [mean, log-variance]."""
+        return DeltaEnsemble(self.config.members, self.history + 1, range(6), stats,
+                             self.config.hidden, 12, self.config.dropout, generator)
 
     # --- prediction ---------------------------------------------------------------------------
     def torch_predict(self, history: torch.Tensor, action: torch.Tensor
                       ) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, k+1, 6), (B, 2) torch → (mean (B, 6), var (B, 6)) of x_{t+1} − x_t, no grad."""
+        from hapticpose.estimation.inference import to_inference
+
         with torch.no_grad():
-            h, a = history.float(), action.float()
-            outs = torch.stack([net(h, a) for net in self.members])     # (E, B, 12)
+            outs = to_inference(self.net)(history.float(), action.float())      # (E, B, 12)
             scale = torch.as_tensor(self.delta_scale, dtype=torch.float32)
             means = outs[..., :6] * scale
             var = (torch.exp(outs[..., 6:]) * scale ** 2).mean(0) + means.var(0, unbiased=False)
@@ -178,8 +168,7 @@ class MLPTransition(TransitionModel):
     def save(self, directory: Path) -> None:
         """Write the component directory."""
         arrays = {"delta_scale": self.delta_scale}
-        for m, net in enumerate(self.members):
-            arrays |= {f"m{m}.{k}": v.detach().cpu().numpy() for k, v in net.state_dict().items()}
+        arrays |= {f"net.{k}": v.detach().cpu().numpy() for k, v in self.net.state_dict().items()}
         config = {"history": self.history, "ensemble": dataclasses.asdict(self.config),
                   "fit": dataclasses.asdict(self.fit_config), "info": self.info}
         save_component(Path(directory), "transition", self.backend, None, self.history + 1,
@@ -200,13 +189,11 @@ class MLPTransition(TransitionModel):
             model = cls(int(cfg["history"]), TransitionConfig(**ens),
                         FitConfig(**cfg["fit"]))
             model.delta_scale = np.asarray(arrays["delta_scale"], np.float64)
-            for m in range(model.config.members):
-                state = {k.split(".", 1)[1]: torch.as_tensor(v) for k, v in arrays.items()
-                         if k.startswith(f"m{m}.")}
-                net = model._new_net(model._stats_from_state(state))
-                net.load_state_dict(state)
-                net.eval()
-                model.members.append(net)
+            state = {k[4:]: torch.as_tensor(v) for k, v in arrays.items()
+                     if k.startswith("net.")}
+            model.net = model._new_net({k: state[f"input.{k}"].numpy() for k in STATS})
+            model.net.load_state_dict(state)
+            model.net.eval()
         except (KeyError, TypeError, ValueError, RuntimeError) as exc:
             raise ModelFileError(f"{directory}: transition weights do not fit the manifest "
                                  f"({str(exc).splitlines()[0]})") from None

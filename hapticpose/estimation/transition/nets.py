@@ -1,10 +1,11 @@
-"""`DeltaNet`: a network on a short raw history that sees row differences explicitly.
+"""Delta networks: on a short raw history, seeing the row differences explicitly.
 
 Row-to-row changes of the features are tiny next to their spread (a step moves q by about 3e-4
 against a std of 0.08), so a network fed standardised raw rows must learn fine differences of
-large numbers. `DeltaNet` computes the differences itself and standardises them on their own
-scale, alongside the current row and the action. Used by the transition model (feature change)
-and the haptic-odometry motion prior (pose change).
+large numbers. These networks form the differences themselves and standardise them on their
+own scale, alongside the current row and the action (`DeltaInput`). The ensembles are natively
+batched (`DeltaEnsemble`, `LSTMDeltaEnsemble`: outputs (E, B, out)). Used by the transition
+model (feature change) and the haptic-odometry motion prior (pose change).
 """
 
 from __future__ import annotations
@@ -15,142 +16,145 @@ import numpy as np
 import torch
 from torch import nn
 
-from hapticpose.estimation.learned.layers import mlp
+from hapticpose.estimation.learned.batched import BatchedLSTM, BatchedMLP
 from hapticpose.estimation.learned.standardize import Standardizer
-from hapticpose.estimation.observation.net_eval import numpy_buffers
-from hapticpose.estimation.observation.nets import run_sequential
 
 
-class DeltaNet(nn.Module):
-    """Raw history (B, rows, 6) + action (B, 2) → (B, out_dim).
+#: The standardisation statistics of a delta network's input, by name.
+STATS = ("diff_mean", "diff_scale", "cur_mean", "cur_scale", "act_mean", "act_scale")
+
+
+def fit_stats(history: np.ndarray, action: np.ndarray, columns: Sequence[int]
+              ) -> dict[str, np.ndarray]:
+    """Standardisation statistics from training (N, rows, 6) histories and (N, 2) actions."""
+    h = history[:, :, list(columns)]
+    diff = Standardizer.fit((h[:, 1:] - h[:, :-1]).reshape(-1, h.shape[-1]))
+    cur = Standardizer.fit(h[:, -1])
+    act = Standardizer.fit(action)
+    return {"diff_mean": diff.mean, "diff_scale": diff.scale, "cur_mean": cur.mean,
+            "cur_scale": cur.scale, "act_mean": act.mean, "act_scale": act.scale}
+
+
+class DeltaInput(nn.Module):
+    """The input layer of a delta network: column selection, row differences, standardisation.
+
+    Affine in the raw history and action; written as differences first (not one matrix), so the
+    tiny row-to-row changes are not lost to cancellation in float32.
 
     Args:
-        rows: history rows (oldest first); ``rows - 1`` differences are formed.
         columns: feature columns used.
-        stats: ``{"diff_mean", "diff_scale", "cur_mean", "cur_scale", "act_mean", "act_scale"}``
-            arrays (per selected column / per action component).
-        hidden: MLP widths.
-        out_dim: output width.
-        dropout: dropout probability.
+        stats: the `fit_stats` dictionary.
     """
 
-    def __init__(self, rows: int, columns: Sequence[int], stats: dict[str, np.ndarray],
-                 hidden: Sequence[int], out_dim: int, dropout: float = 0.0):
+    def __init__(self, columns: Sequence[int], stats: dict[str, np.ndarray]):
         super().__init__()
-        self.rows = int(rows)
-        self.out_dim = int(out_dim)
-        self.hidden = tuple(int(h) for h in hidden)
-        self.dropout = float(dropout)
         self.register_buffer("columns", torch.as_tensor(list(columns), dtype=torch.long))
-        for key in ("diff_mean", "diff_scale", "cur_mean", "cur_scale", "act_mean", "act_scale"):
+        for key in STATS:
             self.register_buffer(key, torch.as_tensor(np.asarray(stats[key]),
                                                       dtype=torch.float32))
-        d = len(columns)
-        self.body = mlp(d * (self.rows - 1) + d + 2, self.hidden, out_dim, dropout)
 
-    @staticmethod
-    def fit_stats(history: np.ndarray, action: np.ndarray, columns: Sequence[int]
-                  ) -> dict[str, np.ndarray]:
-        """Standardisation statistics from training (N, rows, 6) histories and (N, 2) actions."""
-        h = history[:, :, list(columns)]
-        diff = Standardizer.fit((h[:, 1:] - h[:, :-1]).reshape(-1, h.shape[-1]))
-        cur = Standardizer.fit(h[:, -1])
-        act = Standardizer.fit(action)
-        return {"diff_mean": diff.mean, "diff_scale": diff.scale, "cur_mean": cur.mean,
-                "cur_scale": cur.scale, "act_mean": act.mean, "act_scale": act.scale}
+    def stats(self) -> dict[str, np.ndarray]:
+        """The statistics as numpy arrays."""
+        return {k: getattr(self, k).detach().numpy().copy() for k in STATS}
+
+    def parts(self, history: torch.Tensor, action: torch.Tensor
+              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(B, rows, 6), (B, 2) → standardised (diff (B, k, d), cur (B, rows, d), act (B, 2)),
+        and the selected raw rows (B, rows, d); ``cur`` uses the current-row statistics."""
+        h = history.index_select(-1, self.columns)
+        diff = ((h[:, 1:] - h[:, :-1]) - self.diff_mean) / self.diff_scale
+        cur = (h - self.cur_mean) / self.cur_scale
+        act = (action - self.act_mean) / self.act_scale
+        return diff, cur, act, h
 
     def forward(self, history: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """(B, rows, 6), (B, 2) → (B, out_dim)."""
+        """(B, rows, 6), (B, 2) → (B, k·d + d + 2): [Δh standardised, h_t, a]."""
         h = history.index_select(-1, self.columns)
         diff = ((h[:, 1:] - h[:, :-1]) - self.diff_mean) / self.diff_scale
         cur = (h[:, -1] - self.cur_mean) / self.cur_scale
         act = (action - self.act_mean) / self.act_scale
-        return run_sequential(self.body, torch.cat([diff.reshape(h.shape[0], -1), cur, act],
-                                                   dim=-1))
-
-    def numpy_forward(self, history: np.ndarray, action: np.ndarray) -> np.ndarray:
-        """`forward` of float64 (B, rows, 6), (B, 2) arrays in eval mode → (B, out_dim) float64.
-
-        No grad. The differences and standardisation run in numpy float32 — the same IEEE
-        float32 operations as `forward` on ``to_tensor`` inputs, so the same numbers — since at
-        batch 1 a dozen small torch dispatches were most of the motion prior's time per filter
-        step (~13 of its ~20 torch calls).
-        """
-        if self.training:
-            with torch.no_grad():
-                return self(torch.from_numpy(np.array(history, dtype=np.float32)),
-                            torch.from_numpy(np.array(action, dtype=np.float32))).double().numpy()
-        columns, diff_mean, diff_scale, cur_mean, cur_scale, act_mean, act_scale = \
-            numpy_buffers(self, ("columns", "diff_mean", "diff_scale", "cur_mean", "cur_scale",
-                                 "act_mean", "act_scale"))
-        h = np.asarray(history)[:, :, columns].astype(np.float32)
-        diff = ((h[:, 1:] - h[:, :-1]) - diff_mean) / diff_scale
-        cur = (h[:, -1] - cur_mean) / cur_scale
-        act = (np.asarray(action).astype(np.float32) - act_mean) / act_scale
-        x = np.concatenate([diff.reshape(h.shape[0], -1), cur, act], axis=-1)
-        with torch.no_grad():
-            return run_sequential(self.body, torch.from_numpy(x)).double().numpy()
+        return torch.cat([diff.reshape(h.shape[0], -1), cur, act], dim=-1)
 
 
-def mean_var_loss(out: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """MSE on the mean half of ``out`` plus Gaussian NLL of the log-variance half.
-
-    The mean is detached inside the NLL term, so the variance head cannot trade accuracy of the
-    mean for a larger variance (the mean is trained by the MSE alone).
-    """
-    k = target.shape[-1]
-    mean, log_var = out[:, :k], out[:, k:]
-    mse = ((mean - target) ** 2).sum(-1)
-    nll = 0.5 * (log_var + (target - mean.detach()) ** 2 * torch.exp(-log_var)).sum(-1)
-    return (mse + nll).mean()
-
-
-class LSTMDeltaNet(nn.Module):
-    """LSTM over the k row differences of a raw history, then an MLP head with the action.
-
-    Each of the ``rows - 1`` LSTM steps sees ``[standardised x_i − x_{i-1}, standardised x_i]``
-    (12 values, oldest first); the last hidden state is joined with the standardised action and
-    goes through the head. Its standardisation buffers carry an ``s_`` prefix, so nothing mistakes
-    it for a `DeltaNet` (whose fused evaluation in ``control/rollout.py`` relies on that layout).
+class DeltaEnsemble(nn.Module):
+    """E MLPs on a raw history (B, rows, 6) + action (B, 2) → (E, B, out_dim).
 
     Args:
-        rows: history rows k + 1 (≥ 2).
+        members: E.
+        rows: history rows (oldest first); ``rows - 1`` differences are formed.
         columns: feature columns used.
-        stats: the `DeltaNet.fit_stats` dictionary.
-        hidden: head widths.
+        stats: the `fit_stats` dictionary.
+        hidden: MLP widths.
         out_dim: output width.
-        dropout: dropout probability in the head.
+        dropout: dropout probability.
+        generator: seeds the members' initialisation.
+    """
+
+    def __init__(self, members: int, rows: int, columns: Sequence[int],
+                 stats: dict[str, np.ndarray], hidden: Sequence[int], out_dim: int,
+                 dropout: float = 0.0, generator: torch.Generator | None = None):
+        super().__init__()
+        self.members, self.rows, self.out_dim = int(members), int(rows), int(out_dim)
+        self.input = DeltaInput(columns, stats)
+        d = len(columns)
+        self.head = BatchedMLP(self.members, d * (self.rows - 1) + d + 2, hidden, out_dim,
+                               dropout, generator)
+
+    def forward(self, history: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """(B, rows, 6), (B, 2) → (E, B, out_dim)."""
+        return self.head(self.input(history, action))
+
+
+class LSTMDeltaEnsemble(nn.Module):
+    """E LSTMs over the k row differences of a raw history, then an MLP head with the action.
+
+    Each of the ``rows - 1`` LSTM steps sees ``[standardised x_i − x_{i-1}, standardised x_i]``
+    (2d values, oldest first); the last hidden state is joined with the standardised action and
+    goes through the head.
+
+    Args:
+        members: E.
+        rows: history rows k + 1 (≥ 2).
+        columns, stats, hidden, out_dim, dropout, generator: as `DeltaEnsemble`.
         lstm_hidden: LSTM state size.
     """
 
-    STATS = ("diff_mean", "diff_scale", "cur_mean", "cur_scale", "act_mean", "act_scale")
-
-    def __init__(self, rows: int, columns: Sequence[int], stats: dict[str, np.ndarray],
-                 hidden: Sequence[int], out_dim: int, dropout: float = 0.0,
-                 lstm_hidden: int = 64):
+    def __init__(self, members: int, rows: int, columns: Sequence[int],
+                 stats: dict[str, np.ndarray], hidden: Sequence[int], out_dim: int,
+                 dropout: float = 0.0, lstm_hidden: int = 64,
+                 generator: torch.Generator | None = None):
         super().__init__()
         if rows < 2:
             raise ValueError(f"an LSTM transition needs ≥ 2 history rows, got {rows}")
-        self.rows = int(rows)
-        self.out_dim = int(out_dim)
-        self.register_buffer("s_columns", torch.as_tensor(list(columns), dtype=torch.long))
-        for key in self.STATS:
-            self.register_buffer("s_" + key, torch.as_tensor(np.asarray(stats[key]),
-                                                             dtype=torch.float32))
+        self.members, self.rows, self.out_dim = int(members), int(rows), int(out_dim)
+        self.input = DeltaInput(columns, stats)
         d = len(columns)
-        self.lstm = nn.LSTM(2 * d, int(lstm_hidden), batch_first=True)
-        self.body = mlp(int(lstm_hidden) + 2, tuple(int(h) for h in hidden), out_dim, dropout)
+        self.lstm = BatchedLSTM(self.members, 2 * d, int(lstm_hidden), generator=generator)
+        self.head = BatchedMLP(self.members, int(lstm_hidden) + 2, hidden, out_dim, dropout,
+                               generator)
 
-    @classmethod
-    def stats_from_state(cls, state: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
-        """The ``stats`` dictionary stored in a state dict."""
-        return {k: state["s_" + k].numpy() for k in cls.STATS}
+    def steps(self, history: torch.Tensor, action: torch.Tensor
+              ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The LSTM's (B, k, 2d) input sequence and the standardised action (B, 2)."""
+        diff, cur, act, _ = self.input.parts(history, action)
+        return torch.cat([diff, cur[:, 1:]], dim=-1), act
 
     def forward(self, history: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """(B, rows, 6), (B, 2) → (B, out_dim)."""
-        h = history.index_select(-1, self.s_columns)
-        diff = ((h[:, 1:] - h[:, :-1]) - self.s_diff_mean) / self.s_diff_scale
-        cur = (h[:, 1:] - self.s_cur_mean) / self.s_cur_scale
-        out, _ = self.lstm(torch.cat([diff, cur], dim=-1))
-        act = (action - self.s_act_mean) / self.s_act_scale
-        return run_sequential(self.body, torch.cat([out[:, -1], act], dim=-1))
+        """(B, rows, 6), (B, 2) → (E, B, out_dim)."""
+        seq, act = self.steps(history, action)
+        h = self.lstm(seq)
+        return self.head(torch.cat([h, act.expand(self.members, *act.shape)], dim=-1))
+
+
+def mean_var_loss(out: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """MSE on the mean half of ``out`` plus Gaussian NLL of the log-variance half, per member.
+
+    ``out`` (E, B, 2k), ``target`` (B, k) → (E,) member losses. The mean is detached inside the
+    NLL term, so the variance head cannot trade accuracy of the mean for a larger variance (the
+    mean is trained by the MSE alone).
+    """
+    k = target.shape[-1]
+    mean, log_var = out[..., :k], out[..., k:]
+    mse = ((mean - target) ** 2).sum(-1)
+    nll = 0.5 * (log_var + (target - mean.detach()) ** 2 * torch.exp(-log_var)).sum(-1)
+    return (mse + nll).mean(-1)

@@ -1,5 +1,6 @@
-"""Inference forms of the rollout's MLPs: the critic with its input map folded in, and the MLP
-transition ensemble as one wide network (both on `DenseLayer`, in float32 or bfloat16).
+"""The rollout's dense forms, derived from the batched weights: the critic with its input map
+folded in, and the MLP transition ensemble as one wide network (both on `DenseLayer`, in float32
+or bfloat16).
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ import torch
 
 
 class FoldedWindowMLP:
-    """A window MLP (`WindowNet`, kind ``mlp``) with its input map folded in.
+    """A one-member window MLP (`WindowEnsemble`, kind ``mlp``) with its input map folded in.
 
     The column selection and standardisation ``(W[:, cols] − mean) / scale`` are linear: raw
     (B, w, 6) windows are flattened, centred by the training means in float32 (unused columns by
@@ -25,14 +26,14 @@ class FoldedWindowMLP:
     """
 
     def __init__(self, net: Any, dtype: torch.dtype = torch.float32):
-        lins = [m for m in net.body if isinstance(m, torch.nn.Linear)]
-        kinds = {type(m) for m in net.body}
-        if not lins or not kinds <= {torch.nn.Linear, torch.nn.ReLU, torch.nn.Dropout}:
-            raise TypeError("not a Linear/ReLU/Dropout MLP")
-        w, cols = int(net.window), net.columns.long()
-        mean = net.in_mean.float().repeat(w)
-        scale = net.in_scale.float().repeat(w)
-        first = lins[0].weight.detach().float().T                     # (w·d, H0)
+        if getattr(net, "lstm", 1) is not None or getattr(net, "members", 0) != 1:
+            raise TypeError("not a one-member window MLP")
+        lins = [(layer.weight[0].detach().float(), layer.bias[0, 0].detach().float())
+                for layer in net.head.layers]                                # (in, out), (out,)
+        w, cols = int(net.window), net.input.columns.long()
+        mean = net.input.mean.float().repeat(w)
+        scale = net.input.scale.float().repeat(w)
+        first = lins[0][0]                                            # (w·d, H0)
         rows = (torch.arange(w)[:, None] * 6 + cols[None]).reshape(-1)
         folded = torch.zeros((w * 6, first.shape[1]))
         # the first layer's input is [window (w·d), standardised extra (e) if any]
@@ -40,20 +41,19 @@ class FoldedWindowMLP:
         self.centre = torch.zeros(w * 6)
         self.centre[rows] = mean
         self.window = w
-        from hapticpose.control.dense import DenseLayer
+        from hapticpose.estimation.inference.dense import DenseLayer
 
         n = len(lins)
         self.extra_dim = int(getattr(net, "extra_dim", 0))
         if self.extra_dim:
             self.extra_weight = first[w * len(cols):]                                 # (e, H0)
-            self.extra_mean = net.extra_mean.float()
-            self.extra_scale = net.extra_scale.float()
-        self.bias0 = lins[0].bias.detach().float()
+            self.extra_mean = net.extra.mean.float()
+            self.extra_scale = net.extra.scale.float()
+        self.bias0 = lins[0][1]
         self._glance_bias: tuple[torch.Tensor, torch.Tensor] | None = None
         self.layers = [DenseLayer(folded, self.bias0, n > 1, dtype)]
         # later layers: ReLU fused into oneDNN's bf16 linear (cheaper than addmm + relu_)
-        self.layers += [DenseLayer(m.weight.detach().float().T, m.bias.detach().float(),
-                                   i < n - 2, dtype) for i, m in enumerate(lins[1:])]
+        self.layers += [DenseLayer(wt, b, i < n - 2, dtype) for i, (wt, b) in enumerate(lins[1:])]
         self.dtype = dtype
         self.sigma_scale: torch.Tensor | None = None
         self.sigma_floor: torch.Tensor | None = None
@@ -63,9 +63,7 @@ class FoldedWindowMLP:
                          ) -> FoldedWindowMLP | None:
         """For an `NLLCritic` whose net is such an MLP (else ``None``)."""
         net = getattr(critic, "net", None)
-        if net is None or getattr(net, "lstm", 1) is not None:
-            return None
-        if net.training:
+        if net is None or getattr(net, "lstm", 1) is not None or net.training:
             return None
         try:
             from hapticpose.estimation.critic.nll import SIGMA_FLOOR
@@ -75,7 +73,7 @@ class FoldedWindowMLP:
                 np.asarray(critic.err_scale) * np.asarray(critic.calibration), dtype=torch.float32)
             out.sigma_floor = torch.as_tensor(SIGMA_FLOOR, dtype=torch.float32)
             return out
-        except (AttributeError, TypeError, ValueError):
+        except (AttributeError, TypeError, ValueError, IndexError):
             return None
 
     def _first_bias(self, glance: torch.Tensor | None) -> torch.Tensor | None:
@@ -111,10 +109,10 @@ class FoldedWindowMLP:
                              self.sigma_floor)
 
 
-class FusedDeltaEnsemble:
+class DenseDeltaEnsemble:
     """The MLP transition ensemble evaluated as one wide network over its members.
 
-    `MLPTransition.torch_predict` loops over E member networks (about 20 small ops each); at
+    `MLPTransition.torch_predict` runs E member chains (about 20 small ops each); at
     B = 1000 the op overhead and the memory traffic, not the arithmetic, dominate a rollout. Here
     the members' first layers sit side by side (one (in, E·H) product on the shared input), the
     later layers are block-diagonal, so activations stay one (B, E·H) array in ``dtype`` from the
@@ -124,8 +122,8 @@ class FusedDeltaEnsemble:
     casts). For the mean alone, the member
     average is folded into the last layer. The combination is `MLPTransition.torch_predict`'s
     (mean of member means; mean member variance plus the members' spread); built only when the
-    members have that structure (Linear/ReLU/Dropout bodies, identical standardisation);
-    `tests/control` checks it against ``torch_predict``.
+    ensemble is a `DeltaEnsemble` with 6 means and 6 log-variances; `tests/control` checks it
+    against ``torch_predict``.
 
     The input map (history differences, column selection, standardisation) is one float32
     affine map (`_input_map`) before the cast to ``dtype``.
@@ -134,24 +132,19 @@ class FusedDeltaEnsemble:
     _STATS = ("diff_mean", "diff_scale", "cur_mean", "cur_scale", "act_mean", "act_scale")
 
     def __init__(self, transition: Any, dtype: torch.dtype = torch.float32):
-        from hapticpose.control.dense import DenseLayer, block_diagonal
+        from hapticpose.estimation.inference.dense import DenseLayer, block_diagonal
 
-        members = list(transition.members)
-        first = members[0]
-        self.columns = first.columns
-        self.stats = {k: getattr(first, k).float() for k in self._STATS}
+        net = transition.net
+        if type(net).__name__ != "DeltaEnsemble" or len(net.head.layers) < 2:
+            raise TypeError("an MLP delta ensemble with at least one hidden layer is needed")
+        self.columns = net.input.columns
+        self.stats = {k: getattr(net.input, k).float() for k in self._STATS}
         self.delta_scale = torch.as_tensor(np.asarray(transition.delta_scale), dtype=torch.float32)
         self.dtype = dtype
-        self.n_members = len(members)
-        lins = [[m for m in net.body if isinstance(m, torch.nn.Linear)] for net in members]
-        for net in members:
-            kinds = [type(m) for m in net.body if not isinstance(m, torch.nn.Dropout)]
-            want = [torch.nn.Linear, torch.nn.ReLU] * (len(kinds) // 2) + [torch.nn.Linear]
-            if kinds != want or len(kinds) < 3:
-                raise TypeError("the bodies must be Linear, ReLU, ..., Linear")
-        depth = len(lins[0])
-        if any(len(group) != depth for group in lins):
-            raise TypeError("members differ in depth")
+        self.n_members = int(net.members)
+        layers = list(net.head.layers)
+        lins = [[_Member(layer, i) for layer in layers] for i in range(self.n_members)]
+        depth = len(layers)
         w = lambda lin: lin.weight.detach().float().T      # noqa: E731  (in, out)
         b = lambda lin: lin.bias.detach().float()          # noqa: E731
         self.layers = [DenseLayer(torch.cat([w(g[0]) for g in lins], 1),
@@ -211,19 +204,12 @@ class FusedDeltaEnsemble:
 
     @classmethod
     def try_build(cls, transition: Any, dtype: torch.dtype = torch.float32
-                  ) -> FusedDeltaEnsemble | None:
+                  ) -> DenseDeltaEnsemble | None:
         """The fused ensemble, or ``None`` when ``transition`` is not an MLP ensemble like that."""
-        members = getattr(transition, "members", None)
-        if not members or not hasattr(transition, "delta_scale"):
+        net = getattr(transition, "net", None)
+        if net is None or not hasattr(transition, "delta_scale") or net.training:
             return None
         try:
-            first = members[0]
-            for m in members[1:]:
-                for k in cls._STATS + ("columns",):
-                    if not torch.equal(getattr(m, k), getattr(first, k)):
-                        return None
-            if any(m.training for m in members):
-                return None
             return cls(transition, dtype)
         except (AttributeError, TypeError, ValueError):
             return None
@@ -254,3 +240,12 @@ class FusedDeltaEnsemble:
             second = torch.addcmul(member_var, means, means) @ self._average_s2
             return mean, torch.addcmul(second, mean, mean, value=-1.0)
 
+
+
+class _Member:
+    """Member ``i`` of a `BatchedLinear` seen as a Linear: ``weight`` (out, in), ``bias``."""
+
+    def __init__(self, layer: Any, i: int):
+        self.weight = layer.weight[i].detach().T
+        self.bias = layer.bias[i, 0].detach()
+        self.out_features = int(layer.out_dim)
