@@ -51,16 +51,18 @@ def test_model_set_provides_what_the_protocols_ask_for(protocol):
 
 
 def test_moved_names_are_the_same_objects_at_their_old_paths():
-    from hapticpose.control import feature_buffer, fused_layers, linearize, modelset_rollout
+    from hapticpose.control import feature_buffer, linearize, modelset_rollout
     from hapticpose.control import rollout as old
-    from hapticpose.estimation.observation import fitting, net_eval
+    from hapticpose.estimation import inference
+    from hapticpose.estimation.inference import dense_forms
+    from hapticpose.estimation.observation import fitting
     from hapticpose.estimation.observation import nets as old_nets
 
     assert old.FeatureBuffer is feature_buffer.FeatureBuffer
-    assert old.FusedDeltaEnsemble is fused_layers.FusedDeltaEnsemble
+    assert old.DenseDeltaEnsemble is dense_forms.DenseDeltaEnsemble
     assert old.linearize_observe is linearize.linearize_observe
     assert old.ModelSetRolloutModel is modelset_rollout.ModelSetRolloutModel
     assert old_nets.FitConfig is fitting.FitConfig
-    assert old_nets.run_batched is net_eval.run_batched
+    assert old_nets.run_batched is inference.run_batched
     with pytest.raises(AttributeError):
         old.nope  # noqa: B018

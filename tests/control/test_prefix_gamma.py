@@ -15,7 +15,7 @@ def _lstm_gamma(features: int, seed: int = 0):
     """An untrained 2-member LSTM Γ with data-like standardisation, start-relative angles."""
     from hapticpose.data.features import feature_set
     from hapticpose.estimation.observation.lstm import LSTMObservationModel
-    from hapticpose.estimation.observation.nets import EnsembleNet, WindowNet
+    from hapticpose.estimation.observation.nets import WindowEnsemble
     from hapticpose.estimation.observation.windows import PoseCoder
 
     fs = feature_set(features)
@@ -26,9 +26,8 @@ def _lstm_gamma(features: int, seed: int = 0):
     mean, scale = np.asarray(OFFSET)[cols], np.asarray(SCALE)[cols]
     extra = (np.array([0.0, 120.0, 1.0, 0.0]), np.array([8.0, 8.0, 0.1, 0.1])) \
         if fs.glance else (None, None)
-    torch.manual_seed(seed)
-    obs._set_net(EnsembleNet([WindowNet(obs.net_config, cols, 5, mean, scale, 4, *extra)
-                              for _ in range(2)]))
+    obs._set_net(WindowEnsemble(obs.net_config, 2, cols, 5, mean, scale, 4, *extra,
+                                torch.Generator().manual_seed(seed)))
     return obs
 
 

@@ -1,4 +1,4 @@
-"""The rollout fast paths against the models' own torch code: fused ensemble, linearised Γ."""
+"""The rollout fast paths against the models' own torch code: dense ensemble, linearised Γ."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from hapticpose.control.rollout import FusedDeltaEnsemble, linearize_observe
+from hapticpose.control.rollout import DenseDeltaEnsemble, linearize_observe
 from hapticpose.estimation.transition.mlp import MLPTransition
 from tests.control.toy import LinearToyModel
 
@@ -24,44 +24,41 @@ def _ensemble(seed: int = 0) -> tuple[MLPTransition, torch.Tensor, torch.Tensor]
              "act_mean": np.array([0.002, 0.003]), "act_scale": np.array([0.01, 0.01])}
     tr = MLPTransition(history=2)
     tr.delta_scale = 0.05 * scale
-    torch.manual_seed(seed)
-    tr.members = [tr._new_net(stats).eval() for _ in range(3)]
-    for net in tr.members:
-        with torch.no_grad():
-            net.body[-1].weight.mul_(0.3)        # keep the log-variances moderate
+    tr.net = tr._new_net(stats, torch.Generator().manual_seed(seed)).eval()
+    with torch.no_grad():
+        tr.net.head.layers[-1].weight.mul_(0.3)  # keep the log-variances moderate
     return tr, torch.as_tensor(hist), torch.as_tensor(act)
 
 
-def test_fused_ensemble_matches_torch_predict():
+def test_dense_ensemble_matches_torch_predict():
     tr, hist, act = _ensemble()
     ref_mean, ref_var = tr.torch_predict(hist, act)
-    fused = FusedDeltaEnsemble.try_build(tr, torch.float32)
+    fused = DenseDeltaEnsemble.try_build(tr, torch.float32)
     assert fused is not None
     mean, var = fused(hist, act)
     torch.testing.assert_close(mean, ref_mean, rtol=1e-4, atol=1e-5 * float(ref_mean.abs().max()))
     torch.testing.assert_close(var, ref_var, rtol=1e-4, atol=1e-5 * float(ref_var.abs().max()))
     assert fused(hist, act, with_var=False)[1] is None
     # bf16 hidden layers: within a percent of the output scale.
-    m16, v16 = FusedDeltaEnsemble(tr, torch.bfloat16)(hist, act)
+    m16, v16 = DenseDeltaEnsemble(tr, torch.bfloat16)(hist, act)
     assert float((m16 - ref_mean).abs().max()) < 0.02 * float(ref_mean.abs().max())
     assert float(((v16 - ref_var) / ref_var).abs().median()) < 0.05
 
 
-def test_fused_ensemble_folds_a_column_subset():
+def test_dense_ensemble_folds_a_column_subset():
     """Members reading only some feature columns: the folded input map ignores the others."""
-    from hapticpose.estimation.transition.nets import DeltaNet
+    from hapticpose.estimation.transition.nets import DeltaEnsemble
 
     tr, hist, act = _ensemble(seed=2)
     cols = [0, 2, 3, 5]
-    torch.manual_seed(2)
-    stats = {k: np.asarray(getattr(tr.members[0], k))[:len(cols)] if k.startswith(("diff", "cur"))
-             else np.asarray(getattr(tr.members[0], k)) for k in FusedDeltaEnsemble._STATS}
-    tr.members = [DeltaNet(3, cols, stats, (32, 32), 12).eval() for _ in range(3)]
-    for net in tr.members:
-        with torch.no_grad():
-            net.body[-1].weight.mul_(0.3)        # keep the log-variances moderate
+    stats = {k: v[:len(cols)] if k.startswith(("diff", "cur")) else v
+             for k, v in tr.net.input.stats().items()}
+    tr.net = DeltaEnsemble(3, 3, cols, stats, (32, 32), 12,
+                           generator=torch.Generator().manual_seed(2)).eval()
+    with torch.no_grad():
+        tr.net.head.layers[-1].weight.mul_(0.3)  # keep the log-variances moderate
     ref_mean, ref_var = tr.torch_predict(hist, act)
-    fused = FusedDeltaEnsemble.try_build(tr, torch.float32)
+    fused = DenseDeltaEnsemble.try_build(tr, torch.float32)
     mean, var = fused(hist, act)
     torch.testing.assert_close(mean, ref_mean, rtol=1e-4, atol=1e-5 * float(ref_mean.abs().max()))
     torch.testing.assert_close(var, ref_var, rtol=1e-4, atol=1e-5 * float(ref_var.abs().max()))
@@ -70,11 +67,11 @@ def test_fused_ensemble_folds_a_column_subset():
     torch.testing.assert_close(fused(moved, act)[0], mean)
 
 
-def test_fused_ensemble_refuses_other_structures():
+def test_dense_ensemble_refuses_other_structures():
     tr, _, _ = _ensemble()
-    tr.members[1].train()
-    assert FusedDeltaEnsemble.try_build(tr) is None
-    assert FusedDeltaEnsemble.try_build(object()) is None
+    tr.net.train()
+    assert DenseDeltaEnsemble.try_build(tr) is None
+    assert DenseDeltaEnsemble.try_build(object()) is None
 
 
 class _QuadraticGamma(LinearToyModel):
@@ -106,14 +103,14 @@ def test_linearisation_has_the_known_jacobian():
 def test_folded_critic_matches_torch_sigma():
     from hapticpose.control.rollout import FoldedWindowMLP
     from hapticpose.estimation.critic.nll import NLLCritic
-    from hapticpose.estimation.observation.nets import NetConfig, WindowNet
+    from hapticpose.estimation.observation.nets import NetConfig, WindowEnsemble
 
     rng = np.random.default_rng(1)
     cols = [0, 1, 2, 3]                          # a feature set without the FlX columns
     scale = np.array([0.1, 0.1, 50.0, 50.0])
     offset = np.array([0.25, 0.25, -90.0, 90.0])
-    torch.manual_seed(1)
-    net = WindowNet(NetConfig(kind="mlp", hidden=(32, 32)), cols, 5, offset, scale, 3).eval()
+    net = WindowEnsemble(NetConfig(kind="mlp", hidden=(32, 32)), 1, cols, 5, offset, scale, 3,
+                         generator=torch.Generator().manual_seed(1)).eval()
     critic = NLLCritic.__new__(NLLCritic)
     critic.net = net
     critic.err_scale = np.array([3.0, 2.0, 0.05])
@@ -130,7 +127,8 @@ def test_folded_critic_matches_torch_sigma():
     torch.testing.assert_close(folded.sigma(moved), ref, rtol=1e-4, atol=1e-5)
     b16 = FoldedWindowMLP.try_build_critic(critic, torch.bfloat16).sigma(windows)
     assert float(((b16 - ref) / ref).abs().max()) < 0.05
-    net.lstm = torch.nn.LSTM(4, 8)               # an LSTM critic is not folded
+    critic.net = WindowEnsemble(NetConfig(kind="lstm", hidden=(8,), lstm_hidden=8), 1, cols, 5,
+                                offset, scale, 3).eval()  # an LSTM critic is not folded
     assert FoldedWindowMLP.try_build_critic(critic) is None
 
 
@@ -138,14 +136,14 @@ def test_folded_critic_takes_the_glance_as_a_bias():
     """A glance critic (feature sets 8/9): one glance row for all windows, as in a rollout."""
     from hapticpose.control.rollout import FoldedWindowMLP
     from hapticpose.estimation.critic.nll import NLLCritic
-    from hapticpose.estimation.observation.nets import NetConfig, WindowNet
+    from hapticpose.estimation.observation.nets import NetConfig, WindowEnsemble
 
     rng = np.random.default_rng(2)
     scale = np.array([0.1, 0.1, 50.0, 50.0, 30.0, 30.0])
     offset = np.array([0.25, 0.25, -90.0, 90.0, 70.0, 50.0])
-    torch.manual_seed(2)
-    net = WindowNet(NetConfig(kind="mlp", hidden=(32, 32)), range(6), 5, offset, scale, 3,
-                    np.array([0.0, 120.0, 0.5, 0.5]), np.array([20.0, 20.0, 0.5, 0.5])).eval()
+    net = WindowEnsemble(NetConfig(kind="mlp", hidden=(32, 32)), 1, range(6), 5, offset, scale,
+                         3, np.array([0.0, 120.0, 0.5, 0.5]), np.array([20.0, 20.0, 0.5, 0.5]),
+                         torch.Generator().manual_seed(2)).eval()
     critic = NLLCritic.__new__(NLLCritic)
     critic.net = net
     critic.err_scale = np.array([3.0, 2.0, 0.05])
@@ -162,7 +160,7 @@ def test_folded_critic_takes_the_glance_as_a_bias():
 
 
 def test_dense_layer_fused_path_matches_addmm():
-    from hapticpose.control.dense import DenseLayer
+    from hapticpose.estimation.inference.dense import DenseLayer
 
     gen = torch.Generator().manual_seed(3)
     w, b = torch.randn((40, 24), generator=gen), torch.randn(24, generator=gen)

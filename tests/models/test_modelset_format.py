@@ -80,10 +80,11 @@ def test_upgrade_is_exact_and_leaves_the_source_untouched(tmp_path, name):
     upgraded = ModelSet.load(tmp_path / "v2")
     _assert_same(want, _predict(upgraded))
     legacy = ModelSet.load(src)                  # version 1, read-only through the converters
-    assert legacy.source_version == 1 and upgraded.source_version == 2
+    assert legacy.source_version == 1 and upgraded.source_version == 3
     _assert_same(want, _predict(legacy))
     m = json.loads((tmp_path / "v2" / "manifest.json").read_text())
-    assert m["version"] == 2 and m["upgraded"][0]["from_version"] == 1
+    assert m["version"] == 3 and [(u["from_version"], u["to_version"]) for u in m["upgraded"]] \
+        == [(1, 2), (2, 3)]
     assert m["sha256"] == upgraded.sha256 and set(m["files"]) >= {
         "observation/component.json", "critic/weights.safetensors"}
     if name == "gp5":
@@ -130,7 +131,7 @@ def test_unknown_and_newer_versions(tmp_path, v2_sets):
     d = tmp_path / "s"
     shutil.copytree(v2_sets / "lstm7", d)
     m = json.loads((d / "manifest.json").read_text())
-    for version, msg in ((3, "upgrade hapticpose"), ("2", "version '2'"), (0, "version 0")):
+    for version, msg in ((4, "upgrade hapticpose"), ("3", "version '3'"), (0, "version 0")):
         m["version"] = version
         reseal(d, m)
         with pytest.raises(ModelFileError, match=msg):
@@ -216,13 +217,13 @@ def test_resealed_bad_values_are_refused(tmp_path, v2_sets, case, msg):
     obs = d / "observation"
     comp = json.loads((obs / "component.json").read_text())
     if case == "nan_weight":
-        _edit_weights(obs / "weights.safetensors", "net.members.1.body.0.weight", _nan_first)
+        _edit_weights(obs / "weights.safetensors", "net.head.layers.0.weight", _nan_first)
     elif case == "zero_scale":
-        _edit_weights(obs / "weights.safetensors", "net.members.0.in_scale", lambda a: a * 0)
+        _edit_weights(obs / "weights.safetensors", "net.input.scale", lambda a: a * 0)
     elif case == "zero_err_scale":
         _edit_weights(d / "critic" / "weights.safetensors", "err_scale", lambda a: a * 0)
     elif case == "wrong_columns":
-        _edit_weights(obs / "weights.safetensors", "net.members.0.columns", lambda a: a[::-1])
+        _edit_weights(obs / "weights.safetensors", "net.input.columns", lambda a: a[::-1])
     else:
         if case == "deleted_config_key":
             del comp["config"]["start_relative"]
