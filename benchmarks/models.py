@@ -21,6 +21,22 @@ import numpy as np
 import torch
 
 
+
+def _first_member(net):  # noqa: ANN001, ANN202
+    """A one-member `WindowEnsemble` holding member 0 of ``net`` (eval mode)."""
+    import torch
+
+    from hapticpose.estimation.observation.nets import WindowEnsemble
+
+    one = WindowEnsemble(net.config, 1, net.input.columns.tolist(), net.window,
+                         net.input.mean.numpy(), net.input.scale.numpy(), net.out_dim,
+                         net.extra.mean.numpy() if net.extra_dim else None,
+                         net.extra.scale.numpy() if net.extra_dim else None)
+    params = dict(net.named_parameters())
+    one.load_state_dict({k: params[k][:1] if k in params else v
+                         for k, v in net.state_dict().items()})
+    return one.eval()
+
 def _time_per_call(fn, n: int) -> float:  # noqa: ANN001
     fn()
     t0 = time.perf_counter()
@@ -125,7 +141,7 @@ def main() -> None:
           f"float32, median of 5): {report['lstm_batched_steps_per_s']:.0f} steps/s")
     obs = models.observation
     if hasattr(obs, "predict_windows") and hasattr(obs, "coder"):
-        from hapticpose.estimation.observation.nets import run_batched
+        from hapticpose.estimation.inference import run_batched, to_inference
 
         ens = obs._ensemble() if hasattr(obs, "_ensemble") else obs.net
         rel = obs._relative(big.numpy(), big_start) if needs_start else big.numpy()
@@ -143,10 +159,8 @@ def main() -> None:
               f"it moves Γ by {report['bf16_vs_float32_mm']['rms']:.3f} mm RMS, "
               f"{report['bf16_vs_float32_mm']['max']:.3f} mm max")
     net = ens if hasattr(obs, "coder") else getattr(obs, "net", None)
-    if net is not None and len(getattr(net, "members", ())) > 1:
-        from hapticpose.estimation.observation.nets import EnsembleNet
-
-        single = EnsembleNet([net.members[0]]).eval()
+    if net is not None and int(getattr(net, "members", 1)) > 1:
+        single = to_inference(_first_member(net))
         one_rel = torch.as_tensor(rel[:1], dtype=torch.float32)
         big_rel = torch.as_tensor(rel, dtype=torch.float32)
         torch.set_num_threads(1)
@@ -156,7 +170,7 @@ def main() -> None:
             torch.set_num_threads(2)
             dt = _median_time(lambda: single(big_rel), 5)
         report["lstm_1member_batched_steps_per_s"] = big.shape[0] / dt
-        print(f"  the same Γ with 1 of its {len(net.members)} members (network only, float32): "
+        print(f"  the same Γ with 1 of its {net.members} members (network only, float32): "
               f"{report['lstm_1member_batch1_ms']:.3f} ms/step at batch 1, "
               f"{report['lstm_1member_batched_steps_per_s']:.0f} steps/s batched")
 

@@ -24,7 +24,8 @@ class ModelSetRolloutModel(RolloutModel):
 
     Args:
         models: a loaded ModelSet (any `ControlModels`).
-        bf16: run the networks in bfloat16 autocast.
+        bf16: run the networks in bfloat16 autocast; ``None``: where the CPU has native bf16
+            matmuls (`native_bf16`), else float32.
         fast_layers: evaluate an MLP transition ensemble as `DenseDeltaEnsemble`, an MLP
             critic as `FoldedWindowMLP` and an LSTM Γ on a rollout's windows as
             `PrefixSharedLSTMGamma` when their structure allows (False: always the models' own
@@ -33,13 +34,13 @@ class ModelSetRolloutModel(RolloutModel):
             every unfolded window (the same function, slower; for benchmarks and tests).
     """
 
-    def __init__(self, models: ControlModels, bf16: bool = False, fast_layers: bool = True,
-                 prefix_gamma: bool = True):
+    def __init__(self, models: ControlModels, bf16: bool | None = False,
+                 fast_layers: bool = True, prefix_gamma: bool = True):
         self.models = models
         self.window = int(models.window)
         self.history = int(models.history)
         self.uses_glance = bool(models.feature_set.glance)
-        self.bf16 = bool(bf16)
+        self.bf16 = native_bf16() if bf16 is None else bool(bf16)
         dtype = torch.bfloat16 if self.bf16 else torch.float32
         self.fused = DenseDeltaEnsemble.try_build(
             models.transition, dtype) if fast_layers else None

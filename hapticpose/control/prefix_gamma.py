@@ -54,7 +54,8 @@ def prefix_states(lstm: list[torch.Tensor], known: torch.Tensor, horizon: int, w
     return states
 
 
-def member_hidden(lstm: list[torch.Tensor], pred: torch.Tensor, states: list, window: int) -> torch.Tensor:
+def member_hidden(lstm: list[torch.Tensor], pred: torch.Tensor, states: list, window: int
+                  ) -> torch.Tensor:
     """(m, H, h) last LSTM output of every predicted window, from the shared prefix states.
 
     Args:

@@ -1,6 +1,6 @@
 """`ModelSet`: the trained bundle (Γ, critic, transition, motion prior) that estimators consume.
 
-Saved as a directory, format version 2 (`ModelSet.save`; the full format is in
+Saved as a directory, format version 3 (`ModelSet.save`; the full format is in
 ``docs/model-set.md``)::
 
     DIR/manifest.json                 format, version, feature set, window, history, components,
@@ -222,7 +222,7 @@ class ModelSet:
         return self.manifest.get("sha256")
 
     def save(self, directory: str | Path) -> None:
-        """Write the model set to ``directory`` atomically (format version 2, `docs/model-set.md`).
+        """Write the model set to ``directory`` atomically (format version 3, `docs/model-set.md`).
 
         The set is written into a temporary sibling folder and swapped into place at the end:
         an existing set at ``directory`` stays whole and loadable until then, and is replaced

@@ -2,8 +2,9 @@
 
 Two forms, both measured by `motion_errors` (benchmarks/models.py prints them):
 
-* `OdometryMotionPrior` — "haptic odometry": a `DeltaEnsemble` of one maps the feature rows t−k..t+1 and the
-  action a_t straight to Δs (world frame, θ difference wrapped) with a per-axis log-variance head.
+* `OdometryMotionPrior` — "haptic odometry": a one-member `DeltaEnsemble` maps the feature rows
+  t−k..t+1 and the action a_t straight to Δs (world frame, θ difference wrapped) with a per-axis
+  log-variance head.
 * `GammaDifferenceMotion` — the observation model differenced: Γ(window at t+1) − Γ(window at t),
   with a constant per-axis variance fitted on validation episodes.
 
@@ -28,19 +29,14 @@ import torch
 from hapticpose.data.episode import Episode, wrap_angle
 from hapticpose.data.features import FeatureSet
 from hapticpose.estimation.learned.arrays import ModelInputError, check_array
+from hapticpose.estimation.learned import fitting
 from hapticpose.estimation.learned.components import (
-    ModelFileError,
+    SavedComponent,
     component_feature_set,
-    load_component,
-    save_component,
+    module_arrays,
+    module_state,
 )
-from hapticpose.estimation.learned.fitting import (
-    FitConfig,
-    fine_tune_network,
-    fit_network,
-    seed_torch,
-    to_tensor,
-)
+from hapticpose.estimation.learned.fitting import FitConfig, to_tensor
 from hapticpose.estimation.learned.standardize import Standardizer
 from hapticpose.estimation.observation.base import WindowObservationModel
 from hapticpose.estimation.observation.windows import make_windows
@@ -144,10 +140,13 @@ class MotionPrior(abc.ABC):
         return False
 
 
-class OdometryMotionPrior(MotionPrior):
-    """Haptic odometry: a one-member `DeltaEnsemble` over rows t−k..t+1 (the feature set's columns) + a_t → Δs."""
+class OdometryMotionPrior(SavedComponent, MotionPrior):
+    """Haptic odometry: a one-member `DeltaEnsemble` over rows t−k..t+1 (the feature set's
+    columns) + a_t → Δs."""
 
     form = "odometry"
+    role = "motion"
+    backend = "odometry"
 
     def __init__(self, feature_set: FeatureSet, history: int = 2,
                  hidden: tuple[int, ...] = (128, 128), fit: FitConfig | None = None):
@@ -182,14 +181,14 @@ class OdometryMotionPrior(MotionPrior):
         self.delta_scale = Standardizer.fit(delta, floor=1e-4).scale
         stats = fit_stats(rows, act, self.feature_set.columns)
         self.net = DeltaEnsemble(1, self.rows, self.feature_set.columns, stats, self.hidden, 6,
-                                 generator=seed_torch(seed))
+                                 generator=fitting.seed_torch(seed))
         train = (to_tensor(rows), to_tensor(act), to_tensor(delta / self.delta_scale))
         val = None
         if validation:
             vr, va, vd = self._samples(validation)
             val = (to_tensor(vr), to_tensor(va), to_tensor(vd / self.delta_scale))
 
-        hist = fit_network(self.net, _odometry_loss, train, val, self.fit_config, seed,
+        hist = fitting.fit_network(self.net, _odometry_loss, train, val, self.fit_config, seed,
                            label="motion prior", progress=progress)
         self.info = {"epochs": hist["epochs"], "best_epoch": hist["best_epoch"],
                      "train_rows": int(rows.shape[0])}
@@ -204,8 +203,8 @@ class OdometryMotionPrior(MotionPrior):
         """
         rows, act, delta = self._samples(episodes)
         vr, va, vd = self._samples(validation)
-        seed_torch(seed)
-        return fine_tune_network(
+        fitting.seed_torch(seed)
+        return fitting.fine_tune_network(
             self.net, _odometry_loss,
             (to_tensor(rows), to_tensor(act), to_tensor(delta / self.delta_scale)),
             (to_tensor(vr), to_tensor(va), to_tensor(vd / self.delta_scale)), fit, seed,
@@ -224,41 +223,26 @@ class OdometryMotionPrior(MotionPrior):
             out = np.concatenate(outs) if outs else np.zeros((0, 6))
         return out[:, :3] * self.delta_scale, np.exp(out[:, 3:]) * self.delta_scale ** 2
 
-    def save(self, directory: Path) -> None:
-        """Write the component directory."""
-        arrays = {f"net.{k}": v.detach().cpu().numpy() for k, v in self.net.state_dict().items()}
-        arrays |= {"delta_scale": self.delta_scale, "calibration": self.calibration}
+    def _component(self) -> tuple[FeatureSet, int, dict, dict[str, np.ndarray]]:
+        arrays = module_arrays(self.net) | {"delta_scale": self.delta_scale,
+                                            "calibration": self.calibration}
         config = {"form": self.form, "history": self.history, "hidden": list(self.hidden),
                   "fit": dataclasses.asdict(self.fit_config), "info": self.info}
-        save_component(Path(directory), "motion", self.form, self.feature_set, self.rows,
-                       config, arrays)
+        return self.feature_set, self.rows, config, arrays
 
     @classmethod
-    def load(cls, directory: Path) -> OdometryMotionPrior:
-        """Read a component directory written by `save`."""
-        return load_component(cls, directory, "motion")
-
-    @classmethod
-    def from_component(cls, manifest: dict, arrays: dict[str, np.ndarray], directory: Path
-                       ) -> OdometryMotionPrior:
-        """Build the prior from a component checked by `parse_component`."""
-        fs = component_feature_set(manifest, Path(directory))
-        try:
-            cfg = manifest["config"]
-            prior = cls(fs, int(cfg["history"]), tuple(cfg["hidden"]),
-                        FitConfig(**cfg["fit"]))
-            prior.delta_scale = np.asarray(arrays["delta_scale"], np.float64)
-            prior.calibration = np.asarray(arrays["calibration"], np.float64)
-            state = {k[4:]: torch.as_tensor(v) for k, v in arrays.items()
-                     if k.startswith("net.")}
-            stats = {k: state[f"input.{k}"].numpy() for k in STATS}
-            prior.net = DeltaEnsemble(1, prior.rows, fs.columns, stats, prior.hidden, 6)
-            prior.net.load_state_dict(state)
-        except (KeyError, TypeError, ValueError, RuntimeError) as exc:
-            raise ModelFileError(f"{directory}: motion weights do not fit the manifest "
-                                 f"({str(exc).splitlines()[0]})") from None
+    def _from_arrays(cls, manifest: dict, arrays: dict[str, np.ndarray], directory: Path
+                     ) -> OdometryMotionPrior:
+        fs = component_feature_set(manifest, directory)
+        cfg = manifest["config"]
+        prior = cls(fs, int(cfg["history"]), tuple(cfg["hidden"]), FitConfig(**cfg["fit"]))
+        prior.delta_scale = np.asarray(arrays["delta_scale"], np.float64)
+        prior.calibration = np.asarray(arrays["calibration"], np.float64)
+        state = module_state(arrays)
+        stats = {k: state[f"input.{k}"].numpy() for k in STATS}
+        prior.net = DeltaEnsemble(1, prior.rows, fs.columns, stats, prior.hidden, 6)
+        prior.net.load_state_dict(state)
         prior.net.eval()
-        prior.info = cfg.get("info", {})
         return prior
 
     def torch_delta(self, rows: torch.Tensor, action: torch.Tensor

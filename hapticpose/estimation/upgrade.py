@@ -10,6 +10,9 @@ Version 1 (written by ``hapticpose train`` before version 2): a manifest without
 its JSON files or schema; components without ``format``/``version``/``layout``, whose configs
 left some keys implicit: a raw-input Γ had no ``start_relative``, a local GP saved before its
 ``glance_input`` option fed the glance to the kernel, ``fit`` held an unused ``extra``.
+
+Version 2: ensemble weights one state dict per member; version 3 stores every ensemble natively
+batched (`hapticpose.estimation.learned.restack` stacks the members' arrays, values unchanged).
 """
 
 from __future__ import annotations

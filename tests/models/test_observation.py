@@ -165,40 +165,38 @@ def test_corrupted_component_is_a_clear_error(tmp_path, episodes):
 @pytest.mark.parametrize("backend", ["mlp", "lstm"])
 @pytest.mark.parametrize("number", [7, 9])
 def test_ensemble_fast_paths_agree_with_member_mean(episodes, backend, number):
-    """Batches ≤ fused_max_batch use the block-diagonal fused ensemble: same numbers; the
-    bf16 batched path gives them to bf16 rounding, in chunks."""
-    from hapticpose.estimation.observation import nets
+    """Batches ≤ FUSED_MAX_BATCH use the block-diagonal fused ensemble: the members' mean of
+    the trained module; the bf16 batched path gives them to bf16 rounding, in chunks."""
+    from hapticpose.estimation.inference import run_batched, to_inference
     from hapticpose.estimation.observation.neural import encode_glance
 
     fs = feature_set(number)
     model = BACKENDS[backend](fs, 5, fit=FitConfig(epochs=2, batch_size=128), members=3)
     model.fit(episodes[:6], seed=0)
     net = model.net
+    fast = to_inference(net)
     ep = episodes[21]
     win = torch.as_tensor(make_windows(ep.features, 5)[:8], dtype=torch.float32)
     extra = None
     if fs.glance:
         extra = torch.as_tensor(encode_glance(np.repeat(ep.pose[:1], 8, 0)), dtype=torch.float32)
     with torch.no_grad():
-        fused = net(win, extra)
-        loop = torch.stack([m(win, extra) for m in net.members]).mean(0)
-    assert net._fused and net._fused[0] is not None
-    np.testing.assert_allclose(fused.numpy(), loop.numpy(), rtol=1e-5, atol=1e-5)
-    # the big-batch path (member loop) and a single row agree with the fused rows
-    big = net(torch.cat([win] * 4), None if extra is None else torch.cat([extra] * 4))
-    np.testing.assert_allclose(big[:8].detach().numpy(), fused.numpy(), rtol=1e-5, atol=1e-5)
+        fused = fast(win, extra)
+        mean = net.mean(win, extra)
+    assert fast.fused_head is not fast.member_head[0]
+    np.testing.assert_allclose(fused.numpy(), mean.numpy(), rtol=1e-5, atol=1e-5)
+    # the big-batch path (member loop) agrees with the fused rows
+    big = fast(torch.cat([win] * 4), None if extra is None else torch.cat([extra] * 4))
+    np.testing.assert_allclose(big[:8].numpy(), fused.numpy(), rtol=1e-5, atol=1e-5)
     windows = make_windows(ep.features, 5)
     ex = encode_glance(np.repeat(ep.pose[:1], len(windows), 0)) if fs.glance else None
-    ref = nets.run_batched(net, windows, ex)
-    fast = nets.run_batched(net, windows, ex, chunk=64, precision="bfloat16")
-    err, scale = np.abs(fast - ref), np.abs(ref).max()
-    assert fast.shape == ref.shape and 0 < err.max() < 0.05 * scale
+    ref = run_batched(net, windows, ex)
+    b16 = run_batched(net, windows, ex, chunk=64, precision="bfloat16")
+    err, scale = np.abs(b16 - ref), np.abs(ref).max()
+    assert b16.shape == ref.shape and 0 < err.max() < 0.05 * scale
     assert np.sqrt((err ** 2).mean()) < 0.01 * scale
     with pytest.raises(ValueError, match="precision"):
-        nets.run_batched(net, windows, ex, precision="float16")
-    net.train()
-    assert not net._fused
-    net.eval()
+        run_batched(net, windows, ex, precision="float16")
 
 
 def test_gp_glance_is_offset_not_kernel_input(episodes):

@@ -19,19 +19,14 @@ from hapticpose.data.episode import Episode, wrap_angle
 from hapticpose.data.features import FeatureSet
 from hapticpose.estimation.base import Critic
 from hapticpose.estimation.learned.arrays import ModelInputError, check_array
+from hapticpose.estimation.learned import fitting
 from hapticpose.estimation.learned.components import (
-    ModelFileError,
+    SavedComponent,
     component_feature_set,
-    load_component,
-    save_component,
+    module_arrays,
+    module_state,
 )
-from hapticpose.estimation.learned.fitting import (
-    FitConfig,
-    fine_tune_network,
-    fit_network,
-    seed_torch,
-    to_tensor,
-)
+from hapticpose.estimation.learned.fitting import FitConfig, to_tensor
 from hapticpose.estimation.learned.standardize import Standardizer
 from hapticpose.estimation.observation.base import WindowObservationModel
 from hapticpose.estimation.observation.nets import NetConfig, WindowEnsemble
@@ -64,7 +59,7 @@ def calibration_scale(err: np.ndarray, sigma: np.ndarray) -> np.ndarray:
     return np.sqrt(np.mean((err / sigma) ** 2, axis=0))
 
 
-class NLLCritic(Critic):
+class NLLCritic(SavedComponent, Critic):
     """Window (+ glance) → per-axis σ of Γ's error; R_t = diag(σ²).
 
     Attributes:
@@ -72,6 +67,7 @@ class NLLCritic(Critic):
         calibration: (3,) per-axis factors applied to the network's σ (1 before calibration).
     """
 
+    role = "critic"
     backend = "nll"
 
     def __init__(self, feature_set: FeatureSet, window: int = 5, net: NetConfig | None = None,
@@ -96,7 +92,7 @@ class NLLCritic(Critic):
         extra = None if glance is None else Standardizer.fit(encode_glance(glance))
         self.net = WindowEnsemble(self.net_config, 1, cols, self.window, scaler.mean,
                                   scaler.scale, 3, None if extra is None else extra.mean,
-                                  None if extra is None else extra.scale, seed_torch(seed))
+                                  None if extra is None else extra.scale, fitting.seed_torch(seed))
         # Hold out 20% of the critic episodes (whole episodes: errors are autocorrelated) to stop.
         rng = np.random.default_rng(seed)
         order = rng.permutation(len(episodes))
@@ -113,7 +109,7 @@ class NLLCritic(Critic):
         train = tuple(t[torch.as_tensor(~is_val)] for t in tensors)
         val = tuple(t[torch.as_tensor(is_val)] for t in tensors) if is_val.any() else None
 
-        hist = fit_network(self.net, _nll_loss, train, val, self.fit_config, seed,
+        hist = fitting.fit_network(self.net, _nll_loss, train, val, self.fit_config, seed,
                            label="critic", progress=progress)
         self.info = {"epochs": hist["epochs"], "best_epoch": hist["best_epoch"],
                      "train_rows": int(windows.shape[0])}
@@ -136,10 +132,10 @@ class NLLCritic(Critic):
         The pull strength is chosen on Γ's residuals over ``validation`` (episodes Γ was not
         fine-tuned on); re-run `calibrate` afterwards. Returns the `fine_tune_network` record.
         """
-        seed_torch(seed)
-        return fine_tune_network(self.net, _nll_loss, self._tensors(observation, episodes),
-                                 self._tensors(observation, validation), fit, seed,
-                                 strengths)[0]
+        fitting.seed_torch(seed)
+        return fitting.fine_tune_network(
+            self.net, _nll_loss, self._tensors(observation, episodes),
+            self._tensors(observation, validation), fit, seed, strengths)[0]
 
     def calibrate(self, observation: WindowObservationModel, episodes: Sequence[Episode]
                   ) -> np.ndarray:
@@ -190,44 +186,30 @@ class NLLCritic(Critic):
         return diag_cov(sigma)
 
     # --- persistence --------------------------------------------------------------------------
-    def save(self, directory: Path) -> None:
-        """Write the component directory."""
-        arrays = {f"net.{k}": v.detach().cpu().numpy() for k, v in self.net.state_dict().items()}
-        arrays |= {"err_scale": self.err_scale, "calibration": self.calibration}
+    def _component(self) -> tuple[FeatureSet, int, dict, dict[str, np.ndarray]]:
+        arrays = module_arrays(self.net) | {"err_scale": self.err_scale,
+                                            "calibration": self.calibration}
         config = {"net": self.net_config.to_json(), "fit": dataclasses.asdict(self.fit_config),
                   "info": self.info}
-        save_component(Path(directory), "critic", self.backend, self.feature_set, self.window,
-                       config, arrays)
+        return self.feature_set, self.window, config, arrays
 
     @classmethod
-    def load(cls, directory: Path) -> NLLCritic:
-        """Read a component directory written by `save`."""
-        return load_component(cls, directory, "critic")
-
-    @classmethod
-    def from_component(cls, manifest: dict, arrays: dict[str, np.ndarray], directory: Path
-                       ) -> NLLCritic:
-        """Build the critic from a component checked by `parse_component`."""
-        fs = component_feature_set(manifest, Path(directory))
-        try:
-            cfg = manifest["config"]
-            critic = cls(fs, int(manifest["window"]), NetConfig.from_json(cfg["net"]),
-                         FitConfig(**cfg["fit"]))
-            critic.err_scale = np.asarray(arrays["err_scale"], np.float64)
-            critic.calibration = np.asarray(arrays["calibration"], np.float64)
-            em = arrays.get("net.extra.mean")
-            has_extra = em is not None and em.size > 0
-            critic.net = WindowEnsemble(critic.net_config, 1, fs.columns, critic.window,
-                                        arrays["net.input.mean"], arrays["net.input.scale"], 3,
-                                        em if has_extra else None,
-                                        arrays["net.extra.scale"] if has_extra else None)
-            critic.net.load_state_dict({k[4:]: torch.as_tensor(v) for k, v in arrays.items()
-                                        if k.startswith("net.")})
-        except (KeyError, TypeError, ValueError, RuntimeError) as exc:
-            raise ModelFileError(f"{directory}: critic weights do not fit the manifest "
-                                 f"({str(exc).splitlines()[0]})") from None
+    def _from_arrays(cls, manifest: dict, arrays: dict[str, np.ndarray], directory: Path
+                     ) -> NLLCritic:
+        fs = component_feature_set(manifest, directory)
+        cfg = manifest["config"]
+        critic = cls(fs, int(manifest["window"]), NetConfig.from_json(cfg["net"]),
+                     FitConfig(**cfg["fit"]))
+        critic.err_scale = np.asarray(arrays["err_scale"], np.float64)
+        critic.calibration = np.asarray(arrays["calibration"], np.float64)
+        em = arrays.get("net.extra.mean")
+        has_extra = em is not None and em.size > 0
+        critic.net = WindowEnsemble(critic.net_config, 1, fs.columns, critic.window,
+                                    arrays["net.input.mean"], arrays["net.input.scale"], 3,
+                                    em if has_extra else None,
+                                    arrays["net.extra.scale"] if has_extra else None)
+        critic.net.load_state_dict(module_state(arrays))
         critic.net.eval()
-        critic.info = manifest["config"].get("info", {})
         return critic
 
 

@@ -11,8 +11,8 @@
 
 The derived forms hold copies of the weights; `to_inference` re-derives when any parameter or
 buffer of the module changed in place (its tensors' version counters: optimiser steps,
-``load_state_dict``); after replacing a module's tensors (``.to()``, assignment) call `forget`. Which
-dtype pays is decided in `cpu` (bf16 only with native bf16 matmuls). Every form is checked
+``load_state_dict``); after replacing a module's tensors (``.to()``, assignment) call `forget`.
+Which dtype pays is decided in `cpu` (bf16 only with native bf16 matmuls). Every form is checked
 against the training module's forward in ``tests/estimation/test_inference.py``.
 """
 

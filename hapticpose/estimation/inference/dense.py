@@ -5,8 +5,9 @@ on AMX, the matmuls are cheap and what costs is the memory traffic around them (
 pass, dtype conversions, transposes for batched member matmuls). `DenseLayer` keeps activations
 in the working dtype from the first layer to the last and, for bf16, runs
 ``torch.ops.mkldnn._linear_pointwise`` (the op torch's own inductor emits for CPU linear + ReLU)
-on a weight reordered once into oneDNN's blocked layout. Where that op is missing (another torch
-build) it falls back to ``addmm`` + ``relu_`` with the same numbers.
+on a weight reordered once into oneDNN's blocked layout, where the CPU has native bf16 matmuls.
+Elsewhere, or where that op is missing (another torch build), it falls back to ``addmm`` +
+``relu_`` (the same numbers up to the output rounding).
 
 Shapes: ``x (B, in) → (B, out)``; weights are given as ``(in, out)``.
 """
@@ -36,11 +37,12 @@ class DenseLayer:
         relu: apply ReLU after the affine map.
         dtype: working dtype (``torch.bfloat16`` or ``torch.float32``); inputs must already be in
             it (``__call__`` does not convert, so the caller decides where conversions happen).
-        fused: use the oneDNN op when available (False: always ``addmm``, for tests).
+        fused: use the oneDNN op when available; ``None`` (default): only where the CPU has
+            native bf16 matmuls (`cpu.native_bf16`); False: always ``addmm``.
     """
 
     def __init__(self, weight: torch.Tensor, bias: torch.Tensor, relu: bool,
-                 dtype: torch.dtype = torch.bfloat16, fused: bool = True):
+                 dtype: torch.dtype = torch.bfloat16, fused: bool | None = None):
         if weight.ndim != 2 or bias.shape != (weight.shape[1],):
             raise ValueError(f"weight (in, out) and bias (out,) expected, got "
                              f"{tuple(weight.shape)} and {tuple(bias.shape)}")
@@ -50,6 +52,10 @@ class DenseLayer:
         self.weight = weight.detach().to(dtype).contiguous()             # (in, out)
         self.bias = bias.detach().to(dtype).contiguous()
         self._op = None
+        if fused is None:
+            from hapticpose.estimation.inference.cpu import native_bf16
+
+            fused = native_bf16()
         op = _fused_op() if fused and dtype == torch.bfloat16 else None
         if op is not None:
             linear, reorder = op

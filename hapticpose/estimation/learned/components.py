@@ -155,6 +155,69 @@ def load_component(cls: Any, directory: Path, role: str, backend: str | None = N
     return cls.from_component(manifest, arrays, Path(directory))
 
 
+class SavedComponent:
+    """``save`` / ``load`` / ``from_component`` of a learned model stored as one component.
+
+    A subclass sets `role` (and `what`, for the error message) and implements `_component`
+    (what to write) and `_from_arrays` (the model from checked arrays); any missing key, wrong
+    shape or bad value while building becomes one `ModelFileError` line naming the directory.
+    """
+
+    role: str = ""
+    backend: str = ""
+    #: What the arrays are, in the load error ("weights", "GP arrays").
+    what: str = "weights"
+    #: Whether `load` insists on the class's own backend.
+    load_checks_backend: bool = False
+    info: dict
+
+    def _component(self) -> tuple[FeatureSet | None, int, dict, dict[str, np.ndarray]]:
+        """``(feature set or None, window, config, arrays)`` to write."""
+        raise NotImplementedError
+
+    @classmethod
+    def _from_arrays(cls, manifest: dict, arrays: dict[str, np.ndarray], directory: Path
+                     ) -> Any:
+        """The model from a component checked by `parse_component` (may raise KeyError etc.)."""
+        raise NotImplementedError
+
+    def save(self, directory: Path) -> None:
+        """Write the component directory (JSON manifest + safetensors weights)."""
+        fs, window, config, arrays = self._component()
+        save_component(Path(directory), self.role, self.backend, fs, window, config, arrays)
+
+    @classmethod
+    def load(cls, directory: Path) -> Any:
+        """Read a component directory written by `save`."""
+        return load_component(cls, directory, cls.role,
+                              cls.backend if cls.load_checks_backend else None)
+
+    @classmethod
+    def from_component(cls, manifest: dict, arrays: dict[str, np.ndarray], directory: Path
+                       ) -> Any:
+        """Build the model from a component checked by `parse_component`."""
+        try:
+            model = cls._from_arrays(manifest, arrays, Path(directory))
+        except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+            raise ModelFileError(f"{directory}: {cls.role} {cls.what} do not fit the manifest "
+                                 f"({str(exc).splitlines()[0]})") from None
+        model.info = manifest["config"].get("info", {})
+        return model
+
+
+def module_arrays(module: Any, prefix: str = "net.") -> dict[str, np.ndarray]:
+    """A torch module's state dict as numpy arrays under ``prefix``."""
+    return {f"{prefix}{k}": v.detach().cpu().numpy() for k, v in module.state_dict().items()}
+
+
+def module_state(arrays: dict[str, np.ndarray], prefix: str = "net.") -> dict[str, Any]:
+    """The torch state dict stored under ``prefix`` (inverse of `module_arrays`)."""
+    import torch
+
+    return {k[len(prefix):]: torch.as_tensor(v) for k, v in arrays.items()
+            if k.startswith(prefix)}
+
+
 def component_feature_set(manifest: dict, path: Path) -> FeatureSet:
     """The feature set a component manifest names, checked against the known sets."""
     entry = manifest.get("feature_set")

@@ -22,11 +22,7 @@ import torch
 from hapticpose.data.episode import Episode
 from hapticpose.estimation.base import TransitionModel
 from hapticpose.estimation.learned.arrays import check_array
-from hapticpose.estimation.learned.components import (
-    ModelFileError,
-    load_component,
-    save_component,
-)
+from hapticpose.estimation.learned.components import SavedComponent
 from hapticpose.estimation.learned.standardize import Standardizer
 from hapticpose.estimation.transition.mlp import transition_samples
 from hapticpose.estimation.transition.nets import fit_stats
@@ -103,10 +99,13 @@ def fit_rbf_kernel(x: np.ndarray, y: np.ndarray, max_iter: int = 60
     return sv, np.atleast_1d(ls), noise
 
 
-class GPTransition(TransitionModel):
+class GPTransition(SavedComponent, TransitionModel):
     """Subset-of-data GP over DeltaEnsemble-style inputs, six outputs sharing one ARD kernel."""
 
+    role = "transition"
     backend = "gp"
+    what = "GP arrays"
+    load_checks_backend = True
 
     def __init__(self, history: int = 2, config: GPTransitionConfig | None = None):
         self.history = int(history)
@@ -215,8 +214,7 @@ class GPTransition(TransitionModel):
         return m.numpy(), v.numpy()
 
     # --- persistence --------------------------------------------------------------------------
-    def save(self, directory: Path) -> None:
-        """Write the component directory (JSON manifest + safetensors)."""
+    def _component(self) -> tuple[None, int, dict, dict[str, np.ndarray]]:
         arrays = {"support_x": self._support.numpy(), "alpha": self._alpha.numpy(),
                   "linv": self._linv.numpy(), "delta_scale": self.delta_scale,
                   "y_mean": self.y_mean, "length_scale": self.length_scale,
@@ -224,34 +222,22 @@ class GPTransition(TransitionModel):
         arrays |= {f"stats.{k}": np.asarray(self.stats[k]) for k in _STATS}
         config = {"history": self.history, "gp": asdict(self.config),
                   "signal_var": self.signal_var, "noise_var": self.noise_var, "info": self.info}
-        save_component(Path(directory), "transition", self.backend, None, self.history + 1,
-                       config, arrays)
+        return None, self.history + 1, config, arrays
 
     @classmethod
-    def load(cls, directory: Path) -> GPTransition:
-        """Read a component directory written by `save`."""
-        return load_component(cls, directory, "transition", cls.backend)
-
-    @classmethod
-    def from_component(cls, manifest: dict, arrays: dict[str, np.ndarray], directory: Path
-                       ) -> GPTransition:
-        """Build the model from a component checked by `parse_component`."""
-        try:
-            cfg = manifest["config"]
-            model = cls(int(cfg["history"]), GPTransitionConfig(**cfg["gp"]))
-            model.signal_var = float(cfg["signal_var"])
-            model.noise_var = float(cfg["noise_var"])
-            model.stats = {k: np.asarray(arrays[f"stats.{k}"], np.float64) for k in _STATS}
-            for k in ("delta_scale", "y_mean", "length_scale", "var_scale"):
-                setattr(model, k, np.asarray(arrays[k], np.float64))
-            xs, alpha, linv = arrays["support_x"], arrays["alpha"], arrays["linv"]
-            d = 6 * model.history + 8
-            if xs.ndim != 2 or xs.shape[1] != d or alpha.shape != (xs.shape[0], 6) or \
-                    linv.shape != (xs.shape[0], xs.shape[0]):
-                raise ValueError(f"array shapes {xs.shape}, {alpha.shape}, {linv.shape}")
-            model._set_support(xs, alpha, linv)
-        except (KeyError, TypeError, ValueError) as exc:
-            raise ModelFileError(f"{directory}: transition GP arrays do not fit the manifest "
-                                 f"({str(exc).splitlines()[0]})") from None
-        model.info = cfg.get("info", {})
+    def _from_arrays(cls, manifest: dict, arrays: dict[str, np.ndarray], directory: Path
+                     ) -> GPTransition:
+        cfg = manifest["config"]
+        model = cls(int(cfg["history"]), GPTransitionConfig(**cfg["gp"]))
+        model.signal_var = float(cfg["signal_var"])
+        model.noise_var = float(cfg["noise_var"])
+        model.stats = {k: np.asarray(arrays[f"stats.{k}"], np.float64) for k in _STATS}
+        for k in ("delta_scale", "y_mean", "length_scale", "var_scale"):
+            setattr(model, k, np.asarray(arrays[k], np.float64))
+        xs, alpha, linv = arrays["support_x"], arrays["alpha"], arrays["linv"]
+        d = 6 * model.history + 8
+        if xs.ndim != 2 or xs.shape[1] != d or alpha.shape != (xs.shape[0], 6) or \
+                linv.shape != (xs.shape[0], xs.shape[0]):
+            raise ValueError(f"array shapes {xs.shape}, {alpha.shape}, {linv.shape}")
+        model._set_support(xs, alpha, linv)
         return model

@@ -18,18 +18,9 @@ import torch
 from hapticpose.data.episode import Episode
 from hapticpose.estimation.base import TransitionModel
 from hapticpose.estimation.learned.arrays import ModelInputError, check_array
-from hapticpose.estimation.learned.components import (
-    ModelFileError,
-    load_component,
-    save_component,
-)
-from hapticpose.estimation.learned.fitting import (
-    FitConfig,
-    fine_tune_network,
-    fit_network,
-    seed_torch,
-    to_tensor,
-)
+from hapticpose.estimation.learned import fitting
+from hapticpose.estimation.learned.components import SavedComponent, module_arrays, module_state
+from hapticpose.estimation.learned.fitting import FitConfig, to_tensor
 from hapticpose.estimation.learned.standardize import Standardizer
 from hapticpose.estimation.observation.windows import make_windows
 from hapticpose.estimation.transition.nets import STATS, DeltaEnsemble, fit_stats, mean_var_loss
@@ -78,10 +69,12 @@ def _transition_loss(net: torch.nn.Module, batch: tuple) -> torch.Tensor:
     return mean_var_loss(net(h, a), d)
 
 
-class MLPTransition(TransitionModel):
+class MLPTransition(SavedComponent, TransitionModel):
     """A `DeltaEnsemble` of MLPs over the last k+1 rows (all six features) and the action."""
 
+    role = "transition"
     backend = "mlp"
+    load_checks_backend = True
 
     def __init__(self, history: int = 2, config: TransitionConfig | None = None,
                  fit: FitConfig | None = None):
@@ -107,8 +100,8 @@ class MLPTransition(TransitionModel):
             vh, va, vd = transition_samples(validation, self.history)
             val = (to_tensor(vh), to_tensor(va), to_tensor(vd / self.delta_scale))
 
-        self.net = self._new_net(stats, seed_torch(seed))
-        h = fit_network(self.net, _transition_loss, train, val, self.fit_config, seed,
+        self.net = self._new_net(stats, fitting.seed_torch(seed))
+        h = fitting.fit_network(self.net, _transition_loss, train, val, self.fit_config, seed,
                         label=f"transition ×{self.config.members}", progress=progress)
         self.info = {"epochs": h["epochs"], "best_epoch": h["best_epoch"],
                      "train_rows": int(hist.shape[0])}
@@ -125,9 +118,9 @@ class MLPTransition(TransitionModel):
         vh, va, vd = transition_samples(validation, self.history)
         train = (to_tensor(hist), to_tensor(act), to_tensor(delta / self.delta_scale))
         val = (to_tensor(vh), to_tensor(va), to_tensor(vd / self.delta_scale))
-        seed_torch(seed)
-        return {"members": fine_tune_network(self.net, _transition_loss, train, val, fit, seed,
-                                             strengths)}
+        fitting.seed_torch(seed)
+        return {"members": fitting.fine_tune_network(self.net, _transition_loss, train, val, fit,
+                                                     seed, strengths)}
 
     def _new_net(self, stats: dict[str, np.ndarray],
                  generator: torch.Generator | None = None) -> torch.nn.Module:
@@ -165,37 +158,21 @@ class MLPTransition(TransitionModel):
         return np.concatenate(means), np.concatenate(vars_)
 
     # --- persistence --------------------------------------------------------------------------
-    def save(self, directory: Path) -> None:
-        """Write the component directory."""
-        arrays = {"delta_scale": self.delta_scale}
-        arrays |= {f"net.{k}": v.detach().cpu().numpy() for k, v in self.net.state_dict().items()}
+    def _component(self) -> tuple[None, int, dict, dict[str, np.ndarray]]:
+        arrays = {"delta_scale": self.delta_scale} | module_arrays(self.net)
         config = {"history": self.history, "ensemble": dataclasses.asdict(self.config),
                   "fit": dataclasses.asdict(self.fit_config), "info": self.info}
-        save_component(Path(directory), "transition", self.backend, None, self.history + 1,
-                       config, arrays)
+        return None, self.history + 1, config, arrays
 
     @classmethod
-    def load(cls, directory: Path) -> MLPTransition:
-        """Read a component directory written by `save`."""
-        return load_component(cls, directory, "transition", cls.backend)
-
-    @classmethod
-    def from_component(cls, manifest: dict, arrays: dict[str, np.ndarray], directory: Path
-                       ) -> MLPTransition:
-        """Build the model from a component checked by `parse_component`."""
-        try:
-            cfg = manifest["config"]
-            ens = cfg["ensemble"] | {"hidden": tuple(cfg["ensemble"]["hidden"])}
-            model = cls(int(cfg["history"]), TransitionConfig(**ens),
-                        FitConfig(**cfg["fit"]))
-            model.delta_scale = np.asarray(arrays["delta_scale"], np.float64)
-            state = {k[4:]: torch.as_tensor(v) for k, v in arrays.items()
-                     if k.startswith("net.")}
-            model.net = model._new_net({k: state[f"input.{k}"].numpy() for k in STATS})
-            model.net.load_state_dict(state)
-            model.net.eval()
-        except (KeyError, TypeError, ValueError, RuntimeError) as exc:
-            raise ModelFileError(f"{directory}: transition weights do not fit the manifest "
-                                 f"({str(exc).splitlines()[0]})") from None
-        model.info = cfg.get("info", {})
+    def _from_arrays(cls, manifest: dict, arrays: dict[str, np.ndarray], directory: Path
+                     ) -> MLPTransition:
+        cfg = manifest["config"]
+        ens = cfg["ensemble"] | {"hidden": tuple(cfg["ensemble"]["hidden"])}
+        model = cls(int(cfg["history"]), TransitionConfig(**ens), FitConfig(**cfg["fit"]))
+        model.delta_scale = np.asarray(arrays["delta_scale"], np.float64)
+        state = module_state(arrays)
+        model.net = model._new_net({k: state[f"input.{k}"].numpy() for k in STATS})
+        model.net.load_state_dict(state)
+        model.net.eval()
         return model
