@@ -146,9 +146,12 @@ def _component_v2_to_v3(data: Any, blob: bytes, where: Path) -> tuple[dict[str, 
 
     try:
         man = schema.validate(schema.ComponentManifestV2, data, str(where))
+    except ValueError as exc:
+        raise UpgradeError(str(exc)) from None
+    try:
         arrays = restack(man.role, man.backend, load(blob))
     except ValueError as exc:
-        raise UpgradeError(f"{where}: {exc}") from None
+        raise UpgradeError(f"{where.parent / WEIGHTS_FILE}: {exc}") from None
     except Exception as exc:  # safetensors raises its own error types
         raise UpgradeError(f"{where}: unreadable weights ({exc})") from None
     new_blob = save(arrays)

@@ -11,6 +11,7 @@ import torch
 
 from hapticpose.data.features import feature_set
 from hapticpose.estimation.critic import calibration_scale
+from hapticpose.estimation.learned.schema import FORMAT_VERSION
 from hapticpose.estimation.models import ModelSet
 from hapticpose.estimation.motion import motion_errors
 from hapticpose.estimation.observation import ModelFileError
@@ -147,7 +148,7 @@ def test_corrupted_or_mismatched_dirs(trained, tmp_path):
     (d / "manifest.json").write_text(json.dumps(m))
     with pytest.raises(ModelFileError, match="version 99"):
         ModelSet.load(d)
-    m["version"] = 2
+    m["version"] = FORMAT_VERSION
     fs5 = feature_set(5)
     m["feature_set"] = {"number": 5, "name": fs5.name, "columns": list(fs5.columns),
                         "glance": False}
