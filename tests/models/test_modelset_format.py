@@ -1,7 +1,9 @@
-"""Model-set format version 2: upgrade from version 1, round trip, refusals, fuzz, crash in save.
+"""Model-set format version 3: upgrade from versions 1 and 2, round trip, refusals, fuzz, crash
+in save.
 
 The version-1 sets under ``fixtures/v1`` were written by the version-1 code
-(``fixtures/make_v1_sets.py``), with that code's predictions beside them.
+(``fixtures/make_v1_sets.py``), the version-2 sets under ``fixtures/v2`` by the version-2 code
+(``fixtures/make_v2_sets.py``), each with that code's predictions beside them.
 """
 
 from __future__ import annotations
@@ -92,6 +94,53 @@ def test_upgrade_is_exact_and_leaves_the_source_untouched(tmp_path, name):
         assert upgraded.envelope == {"low": [0.0] * 6, "high": [1.0] * 6}
     else:
         assert upgraded.calibration is None and upgraded.envelope is None
+
+
+@pytest.mark.parametrize("name", ("lstm7", "mlp9"))
+def test_version_2_members_upgrade_to_batched_weights_exactly(tmp_path, name):
+    """A version-2 set (one state dict per member, written by the version-2 code) predicts what
+    that code did through Γ, the critic, the transition and the motion prior, torch paths too,
+    both upgraded to version 3 and loaded read-only in memory."""
+    from safetensors.numpy import load_file
+
+    sys.path.insert(0, str(FIXTURES.parent))
+    try:
+        from make_v2_sets import predictions
+    finally:
+        sys.path.pop(0)
+    src = FIXTURES.parent / "v2" / name
+    before = _tree_hash(src)
+    assert main(["models", "upgrade", str(src), "--out", str(tmp_path / "v3")]) == 0
+    assert _tree_hash(src) == before
+    with np.load(FIXTURES.parent / "v2" / "predictions.npz") as old:
+        want = {k.split(".", 1)[1]: old[k] for k in old.files if k.startswith(name + ".")}
+    for models in (ModelSet.load(tmp_path / "v3"), ModelSet.load(src)):
+        got = predictions(models, EPISODE)
+        for k, v in want.items():
+            np.testing.assert_allclose(got[k], v, rtol=1e-6, atol=1e-9, err_msg=k)
+    comp = json.loads((tmp_path / "v3" / "transition" / "component.json").read_text())
+    assert comp["version"] == 3 and comp["layout"] == "batched"
+    arrays = load_file(tmp_path / "v3" / "observation" / "weights.safetensors")
+    assert arrays["net.head.layers.0.weight"].shape[0] == 2          # (E, in, out)
+    assert not any(".members." in k for k in arrays)
+
+
+def test_version_2_members_with_different_standardisation_are_refused(tmp_path):
+    from safetensors.numpy import load_file, save_file
+
+    d = tmp_path / "v2"
+    shutil.copytree(FIXTURES.parent / "v2" / "lstm7", d)
+    path = d / "transition" / "weights.safetensors"
+    arrays = load_file(path)
+    arrays["m1.diff_mean"] = arrays["m1.diff_mean"] + 1.0
+    save_file(arrays, path)
+    m = json.loads((d / "manifest.json").read_text())
+    comp = json.loads((d / "transition" / "component.json").read_text())
+    comp["weights"]["sha256"] = hashlib.sha256(path.read_bytes()).hexdigest()
+    (d / "transition" / "component.json").write_text(json.dumps(comp))
+    reseal(d, m)
+    with pytest.raises(ModelFileError, match="diff_mean.*differ"):
+        ModelSet.load(d)
 
 
 def test_upgrade_refuses_to_write_over_its_input(tmp_path, capsys):
