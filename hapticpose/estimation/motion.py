@@ -32,9 +32,9 @@ from hapticpose.estimation.learned.arrays import ModelInputError, check_array
 from hapticpose.estimation.learned import fitting
 from hapticpose.estimation.learned.components import (
     SavedComponent,
-    component_feature_set,
     module_arrays,
     module_state,
+    set_float_arrays,
 )
 from hapticpose.estimation.learned.fitting import FitConfig, to_tensor
 from hapticpose.estimation.learned.standardize import Standardizer
@@ -231,13 +231,11 @@ class OdometryMotionPrior(SavedComponent, MotionPrior):
         return self.feature_set, self.rows, config, arrays
 
     @classmethod
-    def _from_arrays(cls, manifest: dict, arrays: dict[str, np.ndarray], directory: Path
+    def _from_arrays(cls, fs: FeatureSet, manifest: dict, arrays: dict[str, np.ndarray]
                      ) -> OdometryMotionPrior:
-        fs = component_feature_set(manifest, directory)
         cfg = manifest["config"]
         prior = cls(fs, int(cfg["history"]), tuple(cfg["hidden"]), FitConfig(**cfg["fit"]))
-        prior.delta_scale = np.asarray(arrays["delta_scale"], np.float64)
-        prior.calibration = np.asarray(arrays["calibration"], np.float64)
+        set_float_arrays(prior, arrays, ("delta_scale", "calibration"))
         state = module_state(arrays)
         stats = {k: state[f"input.{k}"].numpy() for k in STATS}
         prior.net = DeltaEnsemble(1, prior.rows, fs.columns, stats, prior.hidden, 6)

@@ -22,9 +22,9 @@ from hapticpose.estimation.learned.arrays import ModelInputError, check_array
 from hapticpose.estimation.learned import fitting
 from hapticpose.estimation.learned.components import (
     SavedComponent,
-    component_feature_set,
     module_arrays,
     module_state,
+    set_float_arrays,
 )
 from hapticpose.estimation.learned.fitting import FitConfig, to_tensor
 from hapticpose.estimation.learned.standardize import Standardizer
@@ -194,14 +194,11 @@ class NLLCritic(SavedComponent, Critic):
         return self.feature_set, self.window, config, arrays
 
     @classmethod
-    def _from_arrays(cls, manifest: dict, arrays: dict[str, np.ndarray], directory: Path
+    def _from_arrays(cls, fs: FeatureSet, manifest: dict, arrays: dict[str, np.ndarray]
                      ) -> NLLCritic:
-        fs = component_feature_set(manifest, directory)
-        cfg = manifest["config"]
-        critic = cls(fs, int(manifest["window"]), NetConfig.from_json(cfg["net"]),
-                     FitConfig(**cfg["fit"]))
-        critic.err_scale = np.asarray(arrays["err_scale"], np.float64)
-        critic.calibration = np.asarray(arrays["calibration"], np.float64)
+        critic = cls(fs, int(manifest["window"]), NetConfig.from_json(manifest["config"]["net"]),
+                     FitConfig(**manifest["config"]["fit"]))
+        set_float_arrays(critic, arrays, ("err_scale", "calibration"))
         em = arrays.get("net.extra.mean")
         has_extra = em is not None and em.size > 0
         critic.net = WindowEnsemble(critic.net_config, 1, fs.columns, critic.window,

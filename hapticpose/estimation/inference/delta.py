@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from hapticpose.estimation.inference.window import lstm_last, run_head
+from hapticpose.estimation.inference.window import lstm_last, member_forms, run_head
 
 
 class DeltaInference:
@@ -32,12 +32,7 @@ class DeltaInference:
             self.np_columns = self.columns.numpy()
             self.np_stats = {k: v.numpy() for k, v in self.stats.items()}
             self.hidden = 0 if lstm is None else lstm.hidden
-            self.member_lstm = [None if lstm is None else
-                                [w.detach().contiguous() for w in lstm.member_weights(i)]
-                                for i in range(self.members)]
-            self.member_head = [[(layer.weight[i].detach().T.contiguous(),
-                                  layer.bias[i, 0].detach().clone())
-                                 for layer in net.head.layers] for i in range(self.members)]
+        self.member_lstm, self.member_head = member_forms(net)
 
     def _heads(self, x: torch.Tensor) -> torch.Tensor:
         if self.members == 1:

@@ -47,6 +47,21 @@ def run_head(layers: list[tuple[torch.Tensor, torch.Tensor]], h: torch.Tensor) -
     return h
 
 
+def member_forms(net) -> tuple[list, list]:  # noqa: ANN001
+    """Each member's LSTM flat weights (or ``None``) and head layers ``[(weight (out, in), b)]``.
+
+    Contiguous copies of the batched parameters' member slices: the same values, laid out as
+    `torch.lstm` and ``F.linear`` read them fastest.
+    """
+    lstm = getattr(net, "lstm", None)
+    with torch.no_grad():
+        lstms = [None if lstm is None else [w.contiguous() for w in lstm.member_weights(i)]
+                 for i in range(net.members)]
+        heads = [[(layer.weight[i].T.contiguous(), layer.bias[i, 0].clone())
+                  for layer in net.head.layers] for i in range(net.members)]
+    return lstms, heads
+
+
 def _fused_head(net, hidden_per: int) -> list[tuple[torch.Tensor, torch.Tensor]]:  # noqa: ANN001
     """The head of all members as block-diagonal layers, the member mean in the last one.
 
@@ -93,12 +108,7 @@ class WindowInference:
             lstm = net.lstm
             self.layers = 0 if lstm is None else lstm.layers
             self.hidden = 0 if lstm is None else lstm.hidden
-            self.member_lstm = [None if lstm is None else
-                                [w.detach().contiguous() for w in lstm.member_weights(i)]
-                                for i in range(self.members)]
-            self.member_head = [[(layer.weight[i].detach().T.contiguous(),
-                                  layer.bias[i, 0].detach().clone())
-                                 for layer in net.head.layers] for i in range(self.members)]
+            self.member_lstm, self.member_head = member_forms(net)
             if self.members == 1:
                 self.fused_lstm, self.fused_head = self.member_lstm[0], self.member_head[0]
             else:

@@ -176,9 +176,9 @@ class SavedComponent:
         raise NotImplementedError
 
     @classmethod
-    def _from_arrays(cls, manifest: dict, arrays: dict[str, np.ndarray], directory: Path
+    def _from_arrays(cls, fs: FeatureSet | None, manifest: dict, arrays: dict[str, np.ndarray]
                      ) -> Any:
-        """The model from a component checked by `parse_component` (may raise KeyError etc.)."""
+        """The model from a checked component and its feature set (may raise KeyError etc.)."""
         raise NotImplementedError
 
     def save(self, directory: Path) -> None:
@@ -196,13 +196,21 @@ class SavedComponent:
     def from_component(cls, manifest: dict, arrays: dict[str, np.ndarray], directory: Path
                        ) -> Any:
         """Build the model from a component checked by `parse_component`."""
+        fs = None if manifest.get("feature_set") is None else \
+            component_feature_set(manifest, Path(directory))
         try:
-            model = cls._from_arrays(manifest, arrays, Path(directory))
+            model = cls._from_arrays(fs, manifest, arrays)
         except (KeyError, TypeError, ValueError, RuntimeError) as exc:
             raise ModelFileError(f"{directory}: {cls.role} {cls.what} do not fit the manifest "
                                  f"({str(exc).splitlines()[0]})") from None
         model.info = manifest["config"].get("info", {})
         return model
+
+
+def set_float_arrays(model: Any, arrays: dict[str, np.ndarray], names: tuple[str, ...]) -> None:
+    """``model.<name> = arrays[name]`` as float64 for each of ``names``."""
+    for name in names:
+        setattr(model, name, np.asarray(arrays[name], np.float64))
 
 
 def module_arrays(module: Any, prefix: str = "net.") -> dict[str, np.ndarray]:

@@ -225,7 +225,7 @@ class GPTransition(SavedComponent, TransitionModel):
         return None, self.history + 1, config, arrays
 
     @classmethod
-    def _from_arrays(cls, manifest: dict, arrays: dict[str, np.ndarray], directory: Path
+    def _from_arrays(cls, fs: None, manifest: dict, arrays: dict[str, np.ndarray]
                      ) -> GPTransition:
         cfg = manifest["config"]
         model = cls(int(cfg["history"]), GPTransitionConfig(**cfg["gp"]))

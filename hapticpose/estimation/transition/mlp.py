@@ -165,7 +165,7 @@ class MLPTransition(SavedComponent, TransitionModel):
         return None, self.history + 1, config, arrays
 
     @classmethod
-    def _from_arrays(cls, manifest: dict, arrays: dict[str, np.ndarray], directory: Path
+    def _from_arrays(cls, fs: None, manifest: dict, arrays: dict[str, np.ndarray]
                      ) -> MLPTransition:
         cfg = manifest["config"]
         ens = cfg["ensemble"] | {"hidden": tuple(cfg["ensemble"]["hidden"])}
