@@ -8,7 +8,8 @@ every child times, on the same model set and episodes (torch on one thread):
 * fixed-lag step (``estimate_online``);
 * smoothing a 1,000-step episode;
 * batched Γ on a rollout's m × H = 1,000 × 10 windows (``torch_observe``, float32);
-* one MPC-cov step (m = 1,000, H = 10, exact Γ, PF update included).
+* one MPC-cov step (m = 1,000, H = 10, exact Γ, PF update included);
+* training: a 3-member LSTM Γ and the MLP transition ensemble, 3 epochs on 40 episodes.
 
 It prints the median of each figure per tree over the rounds and new / old. The machine's speed
 drifts by 30–50 % over minutes, so only interleaved rounds on an otherwise idle machine are
@@ -32,7 +33,7 @@ import time
 from pathlib import Path
 
 FIGURES = ("pf_step_ms", "fixed_lag_step_ms", "smooth_1000_s", "batched_gamma_ms",
-           "mpc_cov_step_ms")
+           "mpc_cov_step_ms", "fit_gamma_s", "fit_transition_s")
 
 
 def _timed(fn, repeat: int) -> tuple[float, float]:  # noqa: ANN001
@@ -107,6 +108,21 @@ def child(models_dir: str, data: list[str], steps: int) -> dict[str, list[float]
         walls.append(1e3 * (time.perf_counter() - t0))
         cpus.append(1e3 * (time.process_time() - c0))
     out["mpc_cov_step_ms"] = [float(np.median(walls[2:])), float(np.median(cpus[2:]))]
+    from hapticpose.data.features import feature_set
+    from hapticpose.estimation.observation.lstm import LSTMObservationModel
+    from hapticpose.estimation.observation.nets import FitConfig
+    from hapticpose.estimation.transition.mlp import MLPTransition
+
+    train, val = eps[:40], eps[40:50]
+    for key, make in (
+            ("fit_gamma_s", lambda: LSTMObservationModel(
+                feature_set(7), 5, fit=FitConfig(epochs=3, lr=3e-3, patience=100), members=3)),
+            ("fit_transition_s", lambda: MLPTransition(2, fit=FitConfig(
+                epochs=3, batch_size=512, patience=100, max_train_rows=20000)))):
+        model = make()
+        t0, c0 = time.perf_counter(), time.process_time()
+        model.fit(train, seed=0, validation=val)
+        out[key] = [time.perf_counter() - t0, time.process_time() - c0]
     return out
 
 
