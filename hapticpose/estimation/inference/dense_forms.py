@@ -142,18 +142,19 @@ class DenseDeltaEnsemble:
         self.delta_scale = torch.as_tensor(np.asarray(transition.delta_scale), dtype=torch.float32)
         self.dtype = dtype
         self.n_members = int(net.members)
-        layers = list(net.head.layers)
-        lins = [[_Member(layer, i) for layer in layers] for i in range(self.n_members)]
-        depth = len(layers)
-        w = lambda lin: lin.weight.detach().float().T      # noqa: E731  (in, out)
-        b = lambda lin: lin.bias.detach().float()          # noqa: E731
+        # member i's layer j as ((in, out) weight, (out,) bias): slices of the batched weights
+        lins = [[(layer.weight[i].detach().float(), layer.bias[i, 0].detach().float())
+                 for layer in net.head.layers] for i in range(self.n_members)]
+        depth = len(lins[0])
+        w = lambda lin: lin[0]                             # noqa: E731  (in, out)
+        b = lambda lin: lin[1]                             # noqa: E731
         self.layers = [DenseLayer(torch.cat([w(g[0]) for g in lins], 1),
                                   torch.cat([b(g[0]) for g in lins]), True, dtype)]
         for j in range(1, depth - 1):
             self.layers.append(DenseLayer(block_diagonal([w(g[j]) for g in lins]),
                                           torch.cat([b(g[j]) for g in lins]), True, dtype))
         last = [g[-1] for g in lins]
-        if int(last[0].out_features) != 12:
+        if int(last[0][0].shape[1]) != 12:
             raise TypeError("the members must output 6 means and 6 log-variances")
         e = self.n_members
         # One (B, E·6 + E·6) output layer: the member means, then the log-variances.
@@ -239,13 +240,3 @@ class DenseDeltaEnsemble:
             mean = means @ self._average_s
             second = torch.addcmul(member_var, means, means) @ self._average_s2
             return mean, torch.addcmul(second, mean, mean, value=-1.0)
-
-
-
-class _Member:
-    """Member ``i`` of a `BatchedLinear` seen as a Linear: ``weight`` (out, in), ``bias``."""
-
-    def __init__(self, layer: Any, i: int):
-        self.weight = layer.weight[i].detach().T
-        self.bias = layer.bias[i, 0].detach()
-        self.out_features = int(layer.out_dim)
