@@ -161,11 +161,12 @@ def main(argv: list[str] | None = None) -> int:
         return vals[n // 2] if n % 2 else 0.5 * (vals[n // 2 - 1] + vals[n // 2])
 
     print(f"medians of {args.rounds} interleaved rounds (wall; process CPU in brackets)")
-    print(f"{'figure':22s} {'old':>18s} {'new':>18s} {'new/old':>8s}")
+    print(f"{'figure':22s} {'old':>18s} {'new':>18s} {'new/old':>8s} {'(CPU)':>7s}")
     for key in FIGURES:
         o, n = median("old", key, 0), median("new", key, 0)
         oc, nc = median("old", key, 1), median("new", key, 1)
-        print(f"{key:22s} {o:9.3f} ({oc:6.3f}) {n:9.3f} ({nc:6.3f}) {n / o:8.3f}")
+        print(f"{key:22s} {o:9.3f} ({oc:6.3f}) {n:9.3f} ({nc:6.3f}) {n / o:8.3f} "
+              f"({nc / oc:5.3f})")
     return 0
 
 
