@@ -30,6 +30,7 @@ from hapticpose.data.episode import Episode, wrap_angle
 from hapticpose.data.features import FeatureSet
 from hapticpose.estimation.learned.arrays import ModelInputError, check_array
 from hapticpose.estimation.learned import fitting
+from hapticpose.estimation.learned.batched import init_members
 from hapticpose.estimation.learned.components import (
     SavedComponent,
     module_arrays,
@@ -180,8 +181,8 @@ class OdometryMotionPrior(SavedComponent, MotionPrior):
         rows, act, delta = self._samples(episodes)
         self.delta_scale = Standardizer.fit(delta, floor=1e-4).scale
         stats = fit_stats(rows, act, self.feature_set.columns)
-        self.net = DeltaEnsemble(1, self.rows, self.feature_set.columns, stats, self.hidden, 6,
-                                 generator=fitting.seed_torch(seed))
+        self.net = DeltaEnsemble(1, self.rows, self.feature_set.columns, stats, self.hidden, 6)
+        init_members(self.net, [seed])
         train = (to_tensor(rows), to_tensor(act), to_tensor(delta / self.delta_scale))
         val = None
         if validation:

@@ -20,6 +20,7 @@ from hapticpose.data.features import FeatureSet
 from hapticpose.estimation.base import Critic
 from hapticpose.estimation.learned.arrays import ModelInputError, check_array
 from hapticpose.estimation.learned import fitting
+from hapticpose.estimation.learned.batched import init_members
 from hapticpose.estimation.learned.components import (
     SavedComponent,
     module_arrays,
@@ -92,7 +93,8 @@ class NLLCritic(SavedComponent, Critic):
         extra = None if glance is None else Standardizer.fit(encode_glance(glance))
         self.net = WindowEnsemble(self.net_config, 1, cols, self.window, scaler.mean,
                                   scaler.scale, 3, None if extra is None else extra.mean,
-                                  None if extra is None else extra.scale, fitting.seed_torch(seed))
+                                  None if extra is None else extra.scale)
+        init_members(self.net, [seed])
         # Hold out 20% of the critic episodes (whole episodes: errors are autocorrelated) to stop.
         rng = np.random.default_rng(seed)
         order = rng.permutation(len(episodes))

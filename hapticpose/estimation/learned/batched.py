@@ -10,7 +10,9 @@ members, (B, in), or per member, (E, B, in); outputs are always (E, B, out).
 * `BatchedLinear` / `BatchedMLP` — Linear → ReLU (→ Dropout) … → Linear per member;
 * `BatchedLSTM` — E LSTMs over one shared (B, T, d) input, run as a single LSTM of E·H state
   whose recurrent (and deeper input) weights are block-diagonal, assembled from the (E, 4H, ·)
-  parameters on every call, so gradients reach only each member's own blocks.
+  parameters on every call, so gradients reach only each member's own blocks;
+* `init_members` — each member's initialisation from its own seed, exactly torch's default
+  initialisation of the `nn.Linear` / `nn.LSTM` it replaces.
 
 The inference forms (`hapticpose.estimation.inference`) are derived from these modules.
 """
@@ -18,6 +20,8 @@ The inference forms (`hapticpose.estimation.inference`) are derived from these m
 from __future__ import annotations
 
 from collections.abc import Sequence
+
+import math
 
 import numpy as np
 import torch
@@ -77,6 +81,15 @@ class BatchedLinear(nn.Module):
         self.weight = nn.Parameter(_uniform((self.members, self.in_dim, self.out_dim), bound,
                                             generator))
         self.bias = nn.Parameter(_uniform((self.members, 1, self.out_dim), bound, generator))
+
+    def init_member(self, member: int, generator: torch.Generator) -> None:
+        """Member ``member``'s weights as `nn.Linear` draws them (kaiming-uniform, then bias)."""
+        weight = torch.empty(self.out_dim, self.in_dim)
+        nn.init.kaiming_uniform_(weight, a=math.sqrt(5), generator=generator)
+        bound = 1 / math.sqrt(self.in_dim) if self.in_dim > 0 else 0
+        with torch.no_grad():
+            self.weight[member].copy_(weight.T)
+            self.bias[member].uniform_(-bound, bound, generator=generator)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """(B, in) shared or (E, B, in) per member → (E, B, out)."""
@@ -160,6 +173,13 @@ class BatchedLSTM(nn.Module):
                                 (f"bias_ih_l{layer}", (e, h4)), (f"bias_hh_l{layer}", (e, h4))):
                 setattr(self, name, nn.Parameter(_uniform(shape, bound, generator)))
 
+    def init_member(self, member: int, generator: torch.Generator) -> None:
+        """Member ``member``'s weights as `nn.LSTM` draws them (U(±1/√H), parameter order)."""
+        bound = 1.0 / math.sqrt(self.hidden)
+        with torch.no_grad():
+            for w in self.member_weights(member):
+                w.uniform_(-bound, bound, generator=generator)
+
     def member_weights(self, member: int) -> list[torch.Tensor]:
         """Member ``member``'s flat weight list, as `torch.lstm` takes it (views)."""
         out = []
@@ -188,3 +208,27 @@ class BatchedLSTM(nn.Module):
                          self.training, False, True)[0]
         return out[:, -1].reshape(b, self.members, self.hidden).transpose(0, 1)
 
+
+def init_members(module: nn.Module, seeds: Sequence[int]) -> None:
+    """Initialise member e of every batched layer of ``module`` from its own seed ``seeds[e]``.
+
+    Member e gets exactly the weights torch's default initialisation gives the `nn.Linear` /
+    `nn.LSTM` layers it replaces, drawn in the module's layer order after
+    ``torch.manual_seed(seeds[e])``. torch's global generator is left after the last member's
+    draws (as after building the layers under that seed), so the dropout masks of training never
+    reuse the random numbers of the initialisation.
+
+    Raises:
+        ValueError: not one seed per member.
+    """
+    layers = [m for m in module.modules() if isinstance(m, BatchedLinear | BatchedLSTM)]
+    members = {m.members for m in layers}
+    if members != {len(seeds)}:
+        raise ValueError(f"{len(seeds)} seeds for an ensemble of {sorted(members)} members")
+    gen = None
+    for e, seed in enumerate(seeds):
+        gen = torch.Generator().manual_seed(int(seed))
+        for layer in layers:
+            layer.init_member(e, gen)
+    if gen is not None:
+        torch.set_rng_state(gen.get_state())

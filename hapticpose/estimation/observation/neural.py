@@ -12,6 +12,7 @@ from torch import nn
 from hapticpose.data.episode import Episode, wrap_angle
 from hapticpose.data.features import FeatureSet
 from hapticpose.estimation.learned.arrays import ModelInputError, check_array
+from hapticpose.estimation.learned.batched import init_members
 from hapticpose.estimation.learned.fitting import (
     FitConfig,
     fine_tune_network,
@@ -148,11 +149,15 @@ class NeuralObservationModel(WindowObservationModel):
             extra = Standardizer.fit(encode_glance(glance), floor=0.1)
         self._stats = (cols, scaler, extra)
 
-    def _network(self, generator: torch.Generator) -> WindowEnsemble:
+    def _network(self, seed: int) -> WindowEnsemble:
+        """The untrained ensemble, member i initialised from seed ``seed`` (i = 0) or
+        ``seed·1000 + i`` (each member as the per-member code seeded it)."""
         cols, scaler, extra = self._stats
-        return WindowEnsemble(self.net_config, self.members, cols, self.window, scaler.mean,
-                              scaler.scale, 4, None if extra is None else extra.mean,
-                              None if extra is None else extra.scale, generator)
+        net = WindowEnsemble(self.net_config, self.members, cols, self.window, scaler.mean,
+                             scaler.scale, 4, None if extra is None else extra.mean,
+                             None if extra is None else extra.scale)
+        init_members(net, [seed] + [seed * 1000 + i for i in range(1, self.members)])
+        return net
 
     def _loss(self):  # noqa: ANN202
         w = torch.tensor([1.0, 1.0, 0.5 / self.coder.theta_scale ** 2,
@@ -179,7 +184,7 @@ class NeuralObservationModel(WindowObservationModel):
         if glance is not None:
             train.append(to_tensor(encode_glance(glance)))
         val = self.training_tensors(validation) if validation else None
-        net = self._network(seed_torch(seed))
+        net = self._network(seed)
         hist = fit_network(net, self._loss(), tuple(train), None if val is None else tuple(val),
                            self.fit_config, seed, progress=progress,
                            label=f"observation {self.backend} ×{self.members}")

@@ -19,6 +19,7 @@ from hapticpose.data.episode import Episode
 from hapticpose.estimation.base import TransitionModel
 from hapticpose.estimation.learned.arrays import ModelInputError, check_array
 from hapticpose.estimation.learned import fitting
+from hapticpose.estimation.learned.batched import init_members
 from hapticpose.estimation.learned.components import SavedComponent, module_arrays, module_state
 from hapticpose.estimation.learned.fitting import FitConfig, to_tensor
 from hapticpose.estimation.learned.standardize import Standardizer
@@ -100,9 +101,11 @@ class MLPTransition(SavedComponent, TransitionModel):
             vh, va, vd = transition_samples(validation, self.history)
             val = (to_tensor(vh), to_tensor(va), to_tensor(vd / self.delta_scale))
 
-        self.net = self._new_net(stats, fitting.seed_torch(seed))
-        h = fitting.fit_network(self.net, _transition_loss, train, val, self.fit_config, seed,
-                        label=f"transition ×{self.config.members}", progress=progress)
+        self.net = self._new_net(stats)
+        init_members(self.net, [seed * 1000 + m for m in range(self.config.members)])
+        h = fitting.fit_network(self.net, _transition_loss, train, val, self.fit_config,
+                                seed * 1000, label=f"transition ×{self.config.members}",
+                                progress=progress)
         self.info = {"epochs": h["epochs"], "best_epoch": h["best_epoch"],
                      "train_rows": int(hist.shape[0])}
         return self
