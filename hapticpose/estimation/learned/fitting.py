@@ -215,10 +215,9 @@ def _progress(enabled: bool):  # noqa: ANN202
     return prog
 
 
-def seed_torch(seed: int) -> torch.Generator:
-    """Seed torch's global generator (dropout) and return a generator for the initialisation."""
+def seed_torch(seed: int) -> None:
+    """Seed torch's global generator (dropout; `batched.init_members` seeds the weights)."""
     torch.manual_seed(int(seed))
-    return torch.Generator().manual_seed(int(seed))
 
 
 def to_tensor(x: np.ndarray | None) -> torch.Tensor | None:
