@@ -95,7 +95,7 @@ def child(models_dir: str, data: list[str], steps: int) -> dict[str, list[float]
     from hapticpose.drivers.base import Hand
 
     mpc = CovarianceAwareMPC(ModelSetRolloutModel(models), MPCCovConfig(
-        samples=1000, horizon=10, gamma="exact", seed=0), Hand.action_low, Hand.action_high)
+        samples=1000, horizon=10, gamma_mode="exact", seed=0), Hand.action_low, Hand.action_high)
     est = make_estimator("pf", models, seed=0)
     est.reset(glance=None)
     mean, cov = est.step(ep.features[0], None)
