@@ -164,6 +164,18 @@ def make_controller(name: str, model: RolloutModel, hand: Hand, *, seed: int = 0
     raise ReachError(f"unknown controller {name!r}; valid: {', '.join(CONTROLLERS)}")
 
 
+def with_load_band(ctrl: Controller, band: tuple[np.ndarray, np.ndarray],
+                   weight_mm2: float) -> Controller:
+    """``ctrl`` with the load-band penalty (`feature_band`) on its planner, if it plans.
+
+    OL's planner is its inner MPC; controllers without a cost (HS, VS) are returned as they are.
+    """
+    target = ctrl.planner if isinstance(ctrl, OpenLoop) else ctrl
+    if hasattr(target, "set_feature_band"):
+        target.set_feature_band(band[0], band[1], weight_mm2)
+    return ctrl
+
+
 def _manifest_data_paths(manifest: dict) -> list[Path]:
     """Data paths the model set was trained on (``manifest["data"]["paths"]``), if they exist."""
     paths = (manifest.get("data") or {}).get("paths") or []
@@ -260,9 +272,7 @@ def reach(cfg: ReachConfig, progress: bool = True) -> tuple[dict, list[ReachOutc
                                stop_mean_mm=cfg.stop_mean_mm, patience=cfg.patience,
                                min_improvement_mm2=cfg.min_improvement_mm2)
         if cfg.controller in cfg.band_controllers:
-            target = ctrl.planner if isinstance(ctrl, OpenLoop) else ctrl
-            if hasattr(target, "set_feature_band"):
-                target.set_feature_band(band[0], band[1], cfg.band_weight_mm2)
+            with_load_band(ctrl, band, cfg.band_weight_mm2)
         return ctrl
 
     t0 = time.perf_counter()

@@ -19,7 +19,16 @@ from pathlib import Path
 import numpy as np
 
 from hapticpose.control.costs import region95_inside, region95_radius_mm
+from hapticpose.control.haptic_servo import servo_signs
+from hapticpose.control.modelset_rollout import ModelSetRolloutModel, native_bf16
 from hapticpose.control.names import CONTROLLERS
+from hapticpose.control.reach import (
+    ReachConfig,
+    feature_band,
+    logged_workspace,
+    make_controller,
+    with_load_band,
+)
 from hapticpose.control.runner import ReachError, ReachOutcome, run_reach
 from hapticpose.drivers.base import Hand
 from hapticpose.provenance import provenance
@@ -57,13 +66,14 @@ class RigReachConfig:
     controller: str
     goal_mm: tuple[float, float]
     first_pose: tuple[float, float, float] | None = None
-    estimator: str = "pf"
-    samples: int = 1000
-    horizon: int = 10
-    max_steps: int = 150
-    tolerance_mm: float = 4.0
-    goal_epsilon_mm: float = 2.0
-    gamma_mode: str = "exact"
+    # the loop's settings default as the simulator's `ReachConfig` does
+    estimator: str = ReachConfig.estimator
+    samples: int = ReachConfig.samples
+    horizon: int = ReachConfig.horizon
+    max_steps: int = ReachConfig.max_steps
+    tolerance_mm: float = ReachConfig.tolerance_mm
+    goal_epsilon_mm: float = ReachConfig.goal_epsilon_mm
+    gamma_mode: str = ReachConfig.gamma_mode
     workspace_data: tuple[Path, ...] = field(default_factory=tuple)
     seed: int = 0
     bf16: bool | None = None
@@ -119,14 +129,6 @@ def reach_on_rig(cfg: RigReachConfig, hand: Hand | None = None) -> tuple[dict, R
     """
     import torch
 
-    from hapticpose.control.modelset_rollout import ModelSetRolloutModel, native_bf16
-    from hapticpose.control.reach import (
-        ReachConfig,
-        feature_band,
-        logged_workspace,
-        make_controller,
-    )
-    from hapticpose.control.haptic_servo import servo_signs
     from hapticpose.estimation.models import ModelSet
     from hapticpose.estimation.registry import make_estimator
 
@@ -152,9 +154,8 @@ def reach_on_rig(cfg: RigReachConfig, hand: Hand | None = None) -> tuple[dict, R
                                tolerance_mm=cfg.tolerance_mm, initial_features=initial,
                                max_steps=cfg.max_steps, servo_signs=servo_signs(episodes),
                                gamma_mode=cfg.gamma_mode)
-        if cfg.controller == "mpc-cov" and episodes:
-            low, high = feature_band(episodes)
-            ctrl.set_feature_band(low, high, ReachConfig.band_weight_mm2)
+        if cfg.controller in ReachConfig.band_controllers and episodes:
+            with_load_band(ctrl, feature_band(episodes), ReachConfig.band_weight_mm2)
         outcome = run_reach(hand, ctrl, estimator, goal, max_steps=cfg.max_steps,
                             tolerance_mm=cfg.tolerance_mm, glance=cfg.glance)
     return rig_summary(cfg, outcome, bf16, time.perf_counter() - t0, len(episodes)), outcome
