@@ -56,6 +56,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                                          "episodes (no retraining); writes a copy")
     _set_copy_args(p, base="model set", episodes="the new session, object or simulator",
                    out="the calibrated copy")
+    p.add_argument("--role", default=None, metavar="ROLE",
+                   help="use only the episodes of this role of the set's own split (e.g. "
+                        "validation: refresh the calibration of a trained set exactly as train "
+                        "fits it, without touching its test episodes)")
     _report_args(p, estimators="pf,fixed-lag,smoother", scored="before and after")
     p.set_defaults(func=_calibrate)
 
@@ -154,7 +158,7 @@ def _calibrate(a: argparse.Namespace) -> int:
 
     names = [n.strip() for n in a.estimators.split(",") if n.strip()]
     res = recalibrate(RecalibrateConfig(models=a.models, data=a.data, out=a.out,
-                                        estimators=names, seed=a.seed))
+                                        estimators=names, seed=a.seed, role=a.role))
     t = Table(title=f"calibration on {res['episodes']} episodes, {res['rows']} rows "
                     f"({res['calibration_s']:.1f} s) → {res['out']}")
     for col in ("estimator", "RMSE mm before", "after", "coverage95 before", "after",

@@ -21,18 +21,24 @@ passes.
 
 The particle filter's Student-t likelihood tail ν is fitted by maximum likelihood on the filter's
 normalised innovations at the fitted parameters.
+
+Last, each kind's residual scale (`hapticpose.estimation.residual_scale`) is fitted at those
+parameters by the same criterion (`hapticpose.estimation.calibration_scale`): the covariance of
+the estimate grows where the measurements sit far from it, as the linear-Gaussian model alone
+cannot say.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
 
 from hapticpose.data.episode import Episode
+from hapticpose.estimation.calibration_scale import fit_residual_scale
 from hapticpose.estimation.calibration_surrogate import (
     CalibrationError,
     StackedArrays,
@@ -79,6 +85,9 @@ class CalibrationConfig:
             criterion (0: the estimate's log-likelihood of the truth alone). It steadies fits on
             very few episodes of a well-specified model; on the published data, whose odometry
             error is correlated over steps, it pulls toward the generative fit and costs accuracy.
+        residual_scale: also fit each kind's residual scale
+            (`hapticpose.estimation.calibration_scale`); False leaves the covariance as the
+            linear-Gaussian model gives it.
         seed: seed of the search (same seed, same calibration).
         max_rows: cap on the rows used (whole episodes, in content-hash order).
     """
@@ -88,6 +97,7 @@ class CalibrationConfig:
     iterations: int = 10
     refit_iterations: int = 4
     innovation_weight: float = 0.0
+    residual_scale: bool = True
     seed: int = 0
     max_rows: int = 12000
 
@@ -224,7 +234,6 @@ def student_nu_mle(nis: np.ndarray) -> float | None:
 
 def _fusion_from_params(params: np.ndarray, base: FusionConfig) -> FusionConfig:
     """(3, 5) per-axis parameters → a FusionConfig."""
-    from dataclasses import replace
 
     m, q, rho, rho_c, tau = (tuple(float(v) for v in params[:, i]) for i in range(5))
     bias = BiasProcess(fraction=rho, constant_fraction=rho_c, tau_s=tau,
@@ -293,6 +302,11 @@ def fit_calibration(models: Any, episodes: Sequence[Episode], *,
                                       "loglik_per_step_axes": [float(v) for v in ll],
                                       "crossfit_inflation": [float(v) for v in inflation],
                                       "nees_per_axis": axis_nees(arrays, params, smooth).tolist()}
+        if cfg.residual_scale:
+            scale, report = fit_residual_scale(arrays, params, smooth=smooth,
+                                               crossfit=cfg.refit_iterations > 0)
+            fusion = replace(fusion, residual_scale=scale)
+            result["validation"][kind]["residual_scale"] = report
         if smooth:
             result["estimators"]["smoother"] = {"fusion": fusion.to_dict()}
         else:
@@ -321,6 +335,9 @@ class RecalibrateConfig:
         estimators: estimators scored before and after.
         seed: seed of the search and of the particle filter.
         progress: progress on stderr.
+        role: keep only the episodes of this role of the set's own split (its manifest's
+            ``data.roles``), e.g. ``validation`` to re-fit as ``train`` did; None: every
+            labelled episode given.
     """
 
     models: str
@@ -329,6 +346,7 @@ class RecalibrateConfig:
     estimators: Sequence[str] = ("pf", "fixed-lag", "smoother")
     seed: int = 0
     progress: bool = True
+    role: str | None = None
 
 
 def recalibrate(cfg: RecalibrateConfig) -> dict[str, Any]:
@@ -360,9 +378,17 @@ def recalibrate(cfg: RecalibrateConfig) -> dict[str, Any]:
     check_output(cfg.out, inputs=cfg.data, models=[cfg.models], kind="modelset")
     models = ModelSet.load(src)
     episodes = [ep for ep in load_episodes(list(cfg.data)).episodes if ep.pose is not None]
+    where = ", ".join(map(str, cfg.data))
+    if cfg.role is not None:
+        roles = (models.manifest.get("data") or {}).get("roles") or {}
+        if cfg.role not in roles:
+            raise CalibrationError(f"{cfg.models}: the model set records no {cfg.role!r} role "
+                                   f"(it has: {', '.join(sorted(roles)) or 'none'})")
+        wanted = set(roles[cfg.role])
+        episodes = [ep for ep in episodes if ep.content_hash in wanted]
+        where = f"{cfg.role} role of {cfg.models} in {where}"
     if not episodes:
-        raise CalibrationError(f"no labelled episodes (with a true pose) below "
-                               f"{', '.join(cfg.data)}")
+        raise CalibrationError(f"no labelled episodes (with a true pose) below {where}")
 
     def scores(ms: Any) -> dict[str, Any]:
         return score_estimators(ms, cfg.estimators, episodes, cfg.seed, cfg.progress)
@@ -371,7 +397,7 @@ def recalibrate(cfg: RecalibrateConfig) -> dict[str, Any]:
     t0 = time.perf_counter()
     models.calibration = fit_calibration(models, episodes,
                                          cfg=CalibrationConfig(seed=cfg.seed),
-                                         role="calibrate: " + ", ".join(map(str, cfg.data)),
+                                         role=(cfg.role or "calibrate") + ": " + where,
                                          progress=cfg.progress)
     wall = time.perf_counter() - t0
     after = scores(models)

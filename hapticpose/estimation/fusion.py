@@ -19,6 +19,7 @@ from hapticpose.data.episode import Episode, wrap_angle
 from hapticpose.errors import HapticposeError
 from hapticpose.estimation.contracts import EstimationModels
 from hapticpose.factors.error_process import BiasProcess, gap_factors, nominal_dt, scale_axes
+from hapticpose.estimation.residual_scale import ResidualScale
 from hapticpose.factors.pose_factors import RobustConfig
 
 class EstimatorConfigError(HapticposeError, ValueError):
@@ -44,6 +45,8 @@ class FusionConfig:
     The defaults are structural (no data behind them); a trained model set carries the values
     fitted on its own validation role (`hapticpose.estimation.calibration`), which
     `fusion_config_for` reads.
+        residual_scale: the covariance's scale from the measurements' residuals against the
+            estimate (`hapticpose.estimation.residual_scale`), or None (no scale).
         glance_sigma: (3,) standard deviation of the glance prior [mm, mm, rad].
         unknown_motion_sigma: (3,) per nominal step when the motion prior is missing (NaN) [mm,
             mm, rad].
@@ -54,6 +57,7 @@ class FusionConfig:
     robust: RobustConfig = field(default_factory=RobustConfig)
     motion_scale: float | tuple[float, float, float] = 1.0
     measurement_scale: float | tuple[float, float, float] = 1.0
+    residual_scale: ResidualScale | None = None
     glance_sigma: tuple[float, float, float] = (0.5, 0.5, 0.01)
     unknown_motion_sigma: tuple[float, float, float] = (5.0, 5.0, 0.1)
     default_dt_s: float = 0.11
@@ -65,6 +69,13 @@ class FusionConfig:
                     or np.min(value) <= 0:
                 raise EstimatorConfigError(f"{name} must be > 0, one number or one per axis, "
                                            f"got {value!r}")
+        if self.residual_scale is not None and not isinstance(self.residual_scale,
+                                                              ResidualScale):
+            try:
+                object.__setattr__(self, "residual_scale",
+                                   ResidualScale.from_dict(self.residual_scale))
+            except (TypeError, ValueError) as exc:
+                raise EstimatorConfigError(str(exc)) from None
         if min(self.glance_sigma) <= 0 or min(self.unknown_motion_sigma) <= 0:
             raise EstimatorConfigError("glance_sigma and unknown_motion_sigma must be > 0")
 
@@ -79,17 +90,22 @@ class FusionConfig:
         def plain(v: Any) -> Any:
             return [float(x) for x in v] if np.ndim(v) else float(v)
 
-        return {"bias_fraction": plain(self.bias.fraction),
-                "bias_constant_fraction": plain(self.bias.constant_fraction),
-                "bias_tau_s": plain(self.bias.tau_s),
-                "motion_scale": plain(self.motion_scale),
-                "measurement_scale": plain(self.measurement_scale)}
+        out: dict[str, Any] = {"bias_fraction": plain(self.bias.fraction),
+                               "bias_constant_fraction": plain(self.bias.constant_fraction),
+                               "bias_tau_s": plain(self.bias.tau_s),
+                               "motion_scale": plain(self.motion_scale),
+                               "measurement_scale": plain(self.measurement_scale)}
+        if self.residual_scale is not None:
+            out["residual_scale"] = self.residual_scale.to_dict()
+        return out
 
     @classmethod
     def from_dict(cls, values: dict[str, Any], base: FusionConfig | None = None
                   ) -> FusionConfig:
         """Inverse of `to_dict` (lists become per-axis tuples); unknown keys are an error."""
         def tup(v: Any) -> Any:
+            if isinstance(v, dict):  # residual_scale: parsed in __post_init__
+                return v
             return tuple(float(x) for x in v) if isinstance(v, (list, tuple)) else float(v)
 
         return cls.from_options(base, **{k: tup(v) for k, v in values.items()})
@@ -328,6 +344,12 @@ def wrap_trajectory_mean(mean: np.ndarray) -> np.ndarray:
     mean = np.array(mean, dtype=np.float64)
     mean[:, 2] = wrap_angle(mean[:, 2])
     return mean
+
+
+def row_dt_s(arrays: EpisodeArrays, cfg: FusionConfig) -> np.ndarray:
+    """(T,) seconds from each row to the previous one (row 0: 0), in the cores' clock: gaps of
+    the nominal ``cfg.default_dt_s``, as the online step sees them."""
+    return np.r_[0.0, arrays.gaps] * cfg.default_dt_s
 
 
 def run_causal(core: Any, arrays: EpisodeArrays) -> tuple[np.ndarray, np.ndarray]:

@@ -16,8 +16,9 @@ import numpy as np
 from hapticpose.data.episode import Episode
 from hapticpose.estimation.base import Filter, OnlineCore
 from hapticpose.estimation.contracts import EstimationModels
-from hapticpose.estimation.fusion import model_arrays, run_causal
+from hapticpose.estimation.fusion import model_arrays, row_dt_s, run_causal
 from hapticpose.estimation.online_inputs import OnlineModelInputs
+from hapticpose.estimation.residual_scale import ResidualScaleState, scaled_covariances
 from hapticpose.estimation.trajectory import Trajectory
 
 __all__ = ["EstimationModels", "FusedFilter", "OnlineCore", "estimate_by_steps"]
@@ -54,12 +55,16 @@ class FusedFilter(Filter):
 
         self.inputs = OnlineModelInputs(self.models, self.cfg.fusion)
         self.core.pose_prior = pose_prior(self.inputs.gate.envelope)
+        scale = self.cfg.fusion.residual_scale
+        self.scale_state = None if scale is None else ResidualScaleState(scale)
         warn_without_envelope(self.models)
 
     def reset(self, glance: np.ndarray | None = None) -> None:
         """Start a new episode (``glance``: the (3,) true first pose [mm, mm, rad], if known)."""
         self.core.reset(glance)
         self.inputs.reset(glance)
+        if self.scale_state is not None:
+            self.scale_state.reset()
 
     def step(self, features: Any, action: np.ndarray | None,
              time_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -72,7 +77,10 @@ class FusedFilter(Filter):
         """
         s = self.inputs.push(features, action, time_s)
         self.last_gated = s.gated
-        return self.core.step(s.z, s.R, s.delta, s.Q, s.gap)
+        mean, cov = self.core.step(s.z, s.R, s.delta, s.Q, s.gap)
+        if self.scale_state is not None:
+            cov = self.scale_state.step(s.z, s.R, mean, cov, s.gap * self.cfg.fusion.default_dt_s)
+        return mean, cov
 
     def estimate(self, episode: Episode, glance: np.ndarray | None = None) -> Trajectory:
         """Run causally over ``episode``.
@@ -84,6 +92,8 @@ class FusedFilter(Filter):
         self.reset(glance)
         arrays = model_arrays(self.models, episode, self.inputs.glance, self.cfg.fusion)
         mean, cov = run_causal(self.core, arrays)
+        cov = scaled_covariances(self.cfg.fusion.residual_scale, arrays.z, arrays.R, mean, cov,
+                                 row_dt_s(arrays, self.cfg.fusion), two_sided=False)
         ms = 1e3 * (time.perf_counter() - start) / len(episode)
         return Trajectory(mean=mean, cov=cov, ms_per_step=ms, gated=arrays.gated)
 

@@ -199,6 +199,16 @@ def test_calibration_round_trip_and_calibrate_leaves_dir_untouched(tmp_path):
     assert _tree_hash(models_dir) == before
     recal = ModelSet.load(out)
     assert recal.calibration["fitted_on"]["role"].startswith("calibrate")
+    assert "residual_scale" in recal.calibration["estimators"]["smoother"]["fusion"]
+    # --role: only the set's own validation episodes, as train fitted them
+    assert main(["calibrate", "--models", str(models_dir), "--data", str(tmp_path / "eps"),
+                 "--estimators", "smoother", "--role", "validation",
+                 "--out", str(tmp_path / "recal_val")]) == 0
+    fitted = ModelSet.load(tmp_path / "recal_val").calibration["fitted_on"]
+    assert fitted["role"].startswith("validation")
+    assert set(fitted["hashes"]) <= set(ms.manifest["data"]["roles"]["validation"])
+    assert main(["calibrate", "--models", str(models_dir), "--data", str(tmp_path / "eps"),
+                 "--role", "nope", "--out", str(tmp_path / "recal_nope")]) != 0
     assert main(["calibrate", "--models", str(models_dir), "--data", str(tmp_path / "eps"),
                  "--out", str(models_dir)]) != 0
     assert _tree_hash(models_dir) == before

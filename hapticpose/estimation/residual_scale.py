@@ -1,0 +1,203 @@
+"""The residual scale: how far the measurements sit from the fused estimate, read back into its
+covariance.
+
+A linear-Gaussian fusion's covariance does not depend on the data: it is the same whether Γ and
+the motion prior agree or pull apart. The error left after fusion is mostly the observation
+model's slowly varying bias, and the one place that bias shows is the measurements' residual
+against the estimate. The residual scale treats the whole noise model as known up to a slowly
+varying factor λ per axis and estimates it from the recent residuals (a discounted
+method-of-moments estimate, as in innovation-based adaptive Kalman filtering):
+
+    ε²_{t,a} = wrap(z_{t,a} − x̂_{t,a})² / R_{t,aa}                 (normalised residual)
+    S_{t,a} = Σ_s w_{ts,a} ε²_{s,a},  W_{t,a} = Σ_s w_{ts,a},  w_{ts,a} = e^{−|t_t − t_s| / τ_a}
+    λ_{t,a} = exp(c_a + b_a · log((1 + S_{t,a}) / (1 + W_{t,a})))
+
+over the rows s with a measurement: s ≤ t for the causal estimators, every row for the
+smoother. The estimate's covariance becomes D P D, D = diag(√λ); the mean is unchanged (scaling
+every noise covariance by one factor leaves a Kalman mean as it is). ``(τ, c, b)`` per axis are
+fitted with the rest of the calibration, on the validation role (`fit_residual_scale` in
+`hapticpose.estimation.calibration`). A missing or gated measurement adds nothing: the sums
+decay and λ drifts back to its prior value e^{c}.
+
+Shapes: one episode's rows are ``(T, 3)``; the calibration's stacked rows pass ``(T, n)``
+columns to the same `discounted_sums`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from hapticpose.data.episode import wrap_angle
+
+__all__ = ["ResidualScale", "ResidualScaleState", "discounted_sums", "normalised_residuals",
+           "scale_covariances", "scaled_covariances"]
+
+
+def _triple(name: str, value: Any) -> tuple[float, float, float]:
+    arr = np.broadcast_to(np.asarray(value, dtype=np.float64), (3,)) \
+        if np.ndim(value) in (0, 1) and np.size(value) in (1, 3) else None
+    if arr is None or not np.isfinite(arr).all():
+        raise ValueError(f"residual_scale.{name} must be one finite number or one per axis, "
+                         f"got {value!r}")
+    return tuple(float(v) for v in arr)  # type: ignore[return-value]
+
+
+@dataclass(frozen=True)
+class ResidualScale:
+    """Parameters of the residual scale, per axis (x, y, θ).
+
+    Attributes:
+        tau_s: (3,) time constant of the residuals' discounting, seconds (> 0).
+        intercept: (3,) c, log of λ when there is no residual evidence.
+        slope: (3,) b, how strongly λ follows the discounted residual (0: a constant scale).
+    """
+
+    tau_s: tuple[float, float, float]
+    intercept: tuple[float, float, float]
+    slope: tuple[float, float, float]
+
+    def __post_init__(self) -> None:
+        for name in ("tau_s", "intercept", "slope"):
+            object.__setattr__(self, name, _triple(name, getattr(self, name)))
+        if min(self.tau_s) <= 0:
+            raise ValueError(f"residual_scale.tau_s must be > 0, got {self.tau_s}")
+
+    def to_dict(self) -> dict[str, list[float]]:
+        """JSON-able form (a calibration entry's ``fusion.residual_scale``)."""
+        return {"tau_s": list(self.tau_s), "intercept": list(self.intercept),
+                "slope": list(self.slope)}
+
+    @classmethod
+    def from_dict(cls, values: Any) -> ResidualScale:
+        """Inverse of `to_dict`; a missing or unknown key is an error."""
+        if not isinstance(values, dict) or set(values) != {"tau_s", "intercept", "slope"}:
+            raise ValueError("residual_scale must be an object with exactly the keys tau_s, "
+                             f"intercept, slope; got {values!r}")
+        return cls(**values)
+
+    def factors(self, sums: np.ndarray, weights: np.ndarray) -> np.ndarray:
+        """λ (T, 3) from the discounted residual sums and weights (T, 3)."""
+        feature = np.log1p(sums) - np.log1p(weights)
+        return np.exp(np.asarray(self.intercept) + np.asarray(self.slope) * feature)
+
+
+def normalised_residuals(z: np.ndarray, R: np.ndarray, mean: np.ndarray) -> np.ndarray:
+    """ε² (T, 3): squared residual of the measurements against the estimate over R's diagonal.
+
+    Args:
+        z: (T, 3) measurements [mm, mm, rad]; a row with a non-finite entry is missing.
+        R: (T, 3, 3) their covariances.
+        mean: (T, 3) the estimate.
+
+    Returns:
+        (T, 3), NaN on the rows without a measurement.
+    """
+    z = np.asarray(z, dtype=np.float64)
+    diff = z - np.asarray(mean, dtype=np.float64)
+    diff[:, 2] = wrap_angle(diff[:, 2])
+    out = diff ** 2 / np.diagonal(np.asarray(R, dtype=np.float64), axis1=1, axis2=2)
+    out[~np.isfinite(z).all(axis=1)] = np.nan
+    return out
+
+
+def discounted_sums(values: np.ndarray, decay: np.ndarray, *, two_sided: bool
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Discounted sums of ``values`` and of their count, along axis 0.
+
+    Args:
+        values: (T, n); NaN entries are absent.
+        decay: (T, n) e^{−Δt/τ} from row t − 1 to row t (row 0 unused).
+        two_sided: also sum the later rows (each row counted once).
+
+    Returns:
+        ``(S, W)``, each (T, n).
+    """
+    present = np.isfinite(values)
+    v = np.where(present, values, 0.0)
+    c = present.astype(np.float64)
+    T = v.shape[0]
+    S, W = np.empty_like(v), np.empty_like(v)
+    s, w = np.zeros(v.shape[1:]), np.zeros(v.shape[1:])
+    for t in range(T):
+        if t:
+            s, w = s * decay[t], w * decay[t]
+        s, w = s + v[t], w + c[t]
+        S[t], W[t] = s, w
+    if two_sided and T > 1:
+        s, w = np.zeros(v.shape[1:]), np.zeros(v.shape[1:])
+        for t in range(T - 2, -1, -1):
+            s, w = (s + v[t + 1]) * decay[t + 1], (w + c[t + 1]) * decay[t + 1]
+            S[t] += s
+            W[t] += w
+    return S, W
+
+
+def scale_covariances(cov: np.ndarray, factors: np.ndarray) -> np.ndarray:
+    """D P D per row, D = diag(√λ): (T, 3, 3) covariances, (T, 3) factors."""
+    d = np.sqrt(np.asarray(factors, dtype=np.float64))
+    return np.asarray(cov, dtype=np.float64) * d[:, :, None] * d[:, None, :]
+
+
+def scaled_covariances(scale: ResidualScale | None, z: np.ndarray, R: np.ndarray,
+                       mean: np.ndarray, cov: np.ndarray, dt_s: np.ndarray, *,
+                       two_sided: bool) -> np.ndarray:
+    """An episode's covariances under the residual scale (``cov`` itself when ``scale`` is None).
+
+    Args:
+        scale: the fitted parameters, or None.
+        z: (T, 3) measurements.
+        R: (T, 3, 3) their (scaled) covariances.
+        mean: (T, 3) the estimate.
+        cov: (T, 3, 3) its covariance.
+        dt_s: (T,) time since the previous row, seconds (row 0 unused).
+        two_sided: the smoother's form (later residuals count too).
+    """
+    if scale is None:
+        return cov
+    decay = np.exp(-np.asarray(dt_s, dtype=np.float64)[:, None] / np.asarray(scale.tau_s))
+    S, W = discounted_sums(normalised_residuals(z, R, mean), decay, two_sided=two_sided)
+    return scale_covariances(cov, scale.factors(S, W))
+
+
+class ResidualScaleState:
+    """The causal residual scale one step at a time (an online filter's `step`).
+
+    Gives the same factors as `scaled_covariances` with ``two_sided=False`` on the same rows.
+    """
+
+    def __init__(self, scale: ResidualScale):
+        """Args: scale: the fitted parameters."""
+        self.scale = scale
+        self._tau = np.asarray(scale.tau_s)
+        self.reset()
+
+    def reset(self) -> None:
+        """Start an episode."""
+        self._sum = np.zeros(3)
+        self._weight = np.zeros(3)
+
+    def step(self, z: np.ndarray, R: np.ndarray, mean: np.ndarray, cov: np.ndarray,
+             dt_s: float) -> np.ndarray:
+        """Fold in one row; returns its (3, 3) scaled covariance.
+
+        Args:
+            z: (3,) measurement (non-finite: none this row).
+            R: (3, 3) its covariance.
+            mean: (3,) the estimate at this row.
+            cov: (3, 3) its covariance.
+            dt_s: seconds since the previous row (ignored at the first).
+        """
+        decay = np.exp(-float(dt_s) / self._tau)
+        self._sum *= decay
+        self._weight *= decay
+        eps = normalised_residuals(np.asarray(z, dtype=np.float64)[None],
+                                   np.asarray(R, dtype=np.float64)[None],
+                                   np.asarray(mean, dtype=np.float64)[None])[0]
+        if np.isfinite(eps).all():
+            self._sum += eps
+            self._weight += 1.0
+        lam = self.scale.factors(self._sum[None], self._weight[None])
+        return scale_covariances(np.asarray(cov, dtype=np.float64)[None], lam)[0]

@@ -1,0 +1,148 @@
+"""The residual scale: its recursion and its batch form agree, it leaves the mean alone, its fit
+recovers a known scale law, and where the critic misses a change in the noise it makes the
+covariance rank the error (a case whose answer is known)."""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+
+from conftest import FakeModels, episode_from_synthetic  # noqa: E402
+from reference import make_synthetic  # noqa: E402
+
+from hapticpose.estimation.calibration import CalibrationConfig, fit_calibration  # noqa: E402
+from hapticpose.estimation.calibration_scale import fit_log_scale  # noqa: E402
+from hapticpose.estimation.fusion import EstimatorConfigError, FusionConfig  # noqa: E402
+from hapticpose.estimation.metrics import (  # noqa: E402
+    mean_log_likelihood,
+    sigma_error_ranking,
+)
+from hapticpose.estimation.registry import make_estimator  # noqa: E402
+from hapticpose.estimation.residual_scale import (  # noqa: E402
+    ResidualScale,
+    ResidualScaleState,
+    discounted_sums,
+    scaled_covariances,
+)
+
+SCALE = ResidualScale(tau_s=(2.0, 4.0, 1.0), intercept=(0.2, -0.1, 0.3), slope=(0.5, 0.3, 0.8))
+
+
+def _rows(T: int, seed: int):
+    rng = np.random.default_rng(seed)
+    z = rng.normal(0.0, 2.0, (T, 3))
+    z[rng.random(T) < 0.15] = np.nan                      # missing / gated rows
+    mean = rng.normal(0.0, 1.0, (T, 3))
+    mean[:, 2] = (mean[:, 2] + np.pi) % (2 * np.pi) - np.pi
+    A = rng.normal(size=(T, 3, 3))
+    cov = A @ A.transpose(0, 2, 1) + 0.1 * np.eye(3)
+    R = np.repeat(np.diag([4.0, 4.0, 0.01])[None], T, axis=0)
+    dt = rng.uniform(0.05, 0.3, T)
+    return z, R, mean, cov, dt
+
+
+def test_step_recursion_equals_the_batch_form():
+    z, R, mean, cov, dt = _rows(200, 1)
+    batch = scaled_covariances(SCALE, z, R, mean, cov, dt, two_sided=False)
+    state = ResidualScaleState(SCALE)
+    online = np.stack([state.step(z[t], R[t], mean[t], cov[t], dt[t]) for t in range(len(z))])
+    np.testing.assert_allclose(online, batch, rtol=1e-12)
+    state.reset()
+    np.testing.assert_allclose(state.step(z[0], R[0], mean[0], cov[0], dt[0]), batch[0])
+
+
+def test_discounted_sums_equal_the_direct_double_sum():
+    rng = np.random.default_rng(2)
+    T = 60
+    values = rng.random((T, 2))
+    values[rng.random((T, 2)) < 0.2] = np.nan
+    dt = rng.uniform(0.1, 0.5, T)
+    tau = np.array([0.7, 3.0])
+    clock = np.cumsum(np.r_[0.0, dt[1:]])
+    present = np.isfinite(values)
+    for two_sided in (False, True):
+        S, W = discounted_sums(values, np.exp(-dt[:, None] / tau), two_sided=two_sided)
+        for t in range(T):
+            s = np.arange(T) if two_sided else np.arange(t + 1)
+            w = np.exp(-np.abs(clock[t] - clock[s])[:, None] / tau) * present[s]
+            np.testing.assert_allclose(S[t], np.nansum(w * np.nan_to_num(values[s]), axis=0),
+                                       rtol=1e-10)
+            np.testing.assert_allclose(W[t], w.sum(axis=0), rtol=1e-10)
+
+
+def test_scaled_covariances_stay_symmetric_positive_definite_and_none_is_identity():
+    z, R, mean, cov, dt = _rows(100, 3)
+    for two_sided in (False, True):
+        out = scaled_covariances(SCALE, z, R, mean, cov, dt, two_sided=two_sided)
+        assert np.isfinite(out).all()
+        np.testing.assert_allclose(out, out.transpose(0, 2, 1))
+        assert (np.linalg.eigvalsh(out) > 0).all()
+    assert scaled_covariances(None, z, R, mean, cov, dt, two_sided=False) is cov
+    # no evidence at all (every row missing): λ = e^c on every row
+    flat = scaled_covariances(SCALE, np.full_like(z, np.nan), R, mean, cov, dt,
+                              two_sided=True)
+    d = np.exp(0.5 * np.asarray(SCALE.intercept))
+    np.testing.assert_allclose(flat, cov * d[:, None] * d[None, :])
+
+
+def test_fit_recovers_a_known_scale_law():
+    rng = np.random.default_rng(4)
+    f = rng.normal(-0.5, 0.8, 40000)
+    ratio = np.exp(0.4 + 0.7 * f) * rng.standard_normal(f.size) ** 2   # e² / var
+    (c, b), _ = fit_log_scale(f, ratio)
+    assert abs(c - 0.4) < 0.05 and abs(b - 0.7) < 0.05
+
+
+def test_config_round_trip_and_bad_entries_are_one_line_errors():
+    cfg = FusionConfig(residual_scale=SCALE)
+    back = FusionConfig.from_dict(cfg.to_dict())
+    assert back == cfg and back.residual_scale == SCALE
+    assert "residual_scale" not in FusionConfig().to_dict()
+    for bad in ({"tau_s": [1, 1, 1], "intercept": [0, 0, 0]},
+                {"tau_s": [0, 1, 1], "intercept": [0, 0, 0], "slope": [0, 0, 0]},
+                {"tau_s": [1, 1, 1], "intercept": [0, float("nan"), 0], "slope": [0, 0, 0]}):
+        d = cfg.to_dict()
+        d["residual_scale"] = bad
+        with pytest.raises(EstimatorConfigError, match="residual_scale"):
+            FusionConfig.from_dict(d)
+
+
+def _session_episodes(n: int, seed: int):
+    """Episodes of which every other one has a three times larger observation error (a worse
+    sensor session), which the critic's constant R does not report: only the residuals show it."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        syn = make_synthetic(160, rng, fraction=0.8, tau_s=2.0)
+        gain = 3.0 if i % 2 else 1.0
+        out.append(episode_from_synthetic(replace(syn, z=syn.s + (syn.z - syn.s) * gain)))
+    return out, syn
+
+
+def test_scale_makes_the_covariance_rank_an_error_the_critic_misses():
+    train, syn = _session_episodes(14, 5)
+    test, _ = _session_episodes(12, 6)
+    models = FakeModels(syn.R[0], syn.Q[0])
+    truth = np.concatenate([ep.pose for ep in test])
+    scores = {}
+    for with_scale in (False, True):
+        models.calibration = fit_calibration(
+            models, train, cfg=CalibrationConfig(seed=1, iterations=6, refit_iterations=2,
+                                                 residual_scale=with_scale))
+        for name in ("smoother", "fixed-lag"):
+            trajs = [make_estimator(name, models).estimate(ep) for ep in test]
+            mean = np.concatenate([t.mean for t in trajs])
+            cov = np.concatenate([t.cov for t in trajs])
+            scores[name, with_scale] = (mean, mean_log_likelihood(mean, cov, truth),
+                                        *sigma_error_ranking(mean, cov, truth))
+    for name in ("smoother", "fixed-lag"):
+        plain, scaled = scores[name, False], scores[name, True]
+        np.testing.assert_allclose(scaled[0], plain[0])          # the mean is untouched
+        assert scaled[1] > plain[1] + 0.1, (name, plain[1:], scaled[1:])
+        assert scaled[2] > plain[2] + 0.05, (name, plain[1:], scaled[1:])
