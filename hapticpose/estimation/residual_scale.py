@@ -25,6 +25,7 @@ columns to the same `discounted_sums`.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -165,19 +166,19 @@ def scaled_covariances(scale: ResidualScale | None, z: np.ndarray, R: np.ndarray
 class ResidualScaleState:
     """The causal residual scale one step at a time (an online filter's `step`).
 
-    Gives the same factors as `scaled_covariances` with ``two_sided=False`` on the same rows.
+    Gives the same factors as `scaled_covariances` with ``two_sided=False`` on the same rows; the
+    arithmetic is on the three axes as floats, as it runs once per control step.
     """
 
     def __init__(self, scale: ResidualScale):
         """Args: scale: the fitted parameters."""
         self.scale = scale
-        self._tau = np.asarray(scale.tau_s)
         self.reset()
 
     def reset(self) -> None:
         """Start an episode."""
-        self._sum = np.zeros(3)
-        self._weight = np.zeros(3)
+        self._sum = [0.0, 0.0, 0.0]
+        self._weight = [0.0, 0.0, 0.0]
 
     def step(self, z: np.ndarray, R: np.ndarray, mean: np.ndarray, cov: np.ndarray,
              dt_s: float) -> np.ndarray:
@@ -190,14 +191,21 @@ class ResidualScaleState:
             cov: (3, 3) its covariance.
             dt_s: seconds since the previous row (ignored at the first).
         """
-        decay = np.exp(-float(dt_s) / self._tau)
-        self._sum *= decay
-        self._weight *= decay
-        eps = normalised_residuals(np.asarray(z, dtype=np.float64)[None],
-                                   np.asarray(R, dtype=np.float64)[None],
-                                   np.asarray(mean, dtype=np.float64)[None])[0]
-        if np.isfinite(eps).all():
-            self._sum += eps
-            self._weight += 1.0
-        lam = self.scale.factors(self._sum[None], self._weight[None])
-        return scale_covariances(np.asarray(cov, dtype=np.float64)[None], lam)[0]
+        zs = [float(v) for v in z]
+        present = all(math.isfinite(v) for v in zs)
+        sc = self.scale
+        root = [0.0, 0.0, 0.0]
+        for a in range(3):
+            decay = math.exp(-float(dt_s) / sc.tau_s[a])
+            s, w = self._sum[a] * decay, self._weight[a] * decay
+            if present:
+                diff = zs[a] - float(mean[a])
+                if a == 2:
+                    diff = (diff + math.pi) % (2.0 * math.pi) - math.pi
+                s += diff * diff / float(R[a, a])
+                w += 1.0
+            self._sum[a], self._weight[a] = s, w
+            root[a] = math.exp(0.5 * (sc.intercept[a]
+                                      + sc.slope[a] * (math.log1p(s) - math.log1p(w))))
+        d = np.array(root)
+        return np.asarray(cov, dtype=np.float64) * np.outer(d, d)

@@ -12,11 +12,16 @@ from hapticpose.estimation.registry import make_estimator
 OPTIONS = dict(bias_fraction=0.9, bias_tau_s=10.0, motion_scale=1.0, measurement_scale=1.0)
 
 
+SCALED = dict(OPTIONS, residual_scale={"tau_s": [2.0, 4.0, 1.0], "intercept": [0.2, 0.1, 0.3],
+                                       "slope": [0.5, 0.4, 0.8]})
+
+
+@pytest.mark.parametrize("options", [OPTIONS, SCALED], ids=["plain", "residual-scale"])
 @pytest.mark.parametrize("name", ["pf", "fixed-lag", "ukf"])
-def test_batch_causal_estimate_equals_online_steps(name, synthetic, fake_models):
+def test_batch_causal_estimate_equals_online_steps(name, options, synthetic, fake_models):
     ep = episode_from_synthetic(synthetic)
-    a = make_estimator(name, fake_models, seed=3, **OPTIONS)
-    b = make_estimator(name, fake_models, seed=3, **OPTIONS)
+    a = make_estimator(name, fake_models, seed=3, **options)
+    b = make_estimator(name, fake_models, seed=3, **options)
     assert isinstance(a, Filter) and a.causal
     batch = a.estimate(ep)
     online = b.estimate_online(ep)
