@@ -273,11 +273,13 @@ def print_evaluation_table(res: dict) -> None:
     t = Table(title=f"feature set {res['features']}, {res['episodes']} episodes, {res['rows']} "
                     f"rows ({res.get('excluded', 0)} training episodes excluded)"
                     + (", with glance" if res.get("glance") else ""))
-    for col in ("estimator", "pos RMSE mm", "per-axis mm", "θ RMSE °", "NEES", "cov95",
+    for col in ("estimator", "pos RMSE mm", "per-axis mm", "within ep mm", "θ RMSE °", "NEES",
+                "cov95",
                 "cov95 pos", "cov95 θ", "loglik", "σ rank ρ", "σ top/bottom", "ms/step"):
         t.add_column(col, justify="left" if col == "estimator" else "right")
     for name, m in res["results"].items():
         t.add_row(name, f"{m['position_rmse_mm']:.2f}", f"{m['position_rmse_per_axis_mm']:.2f}",
+                  f"{m.get('within_episode_rmse_mm', float('nan')):.2f}",
                   f"{m['orientation_rmse_deg']:.2f}", f"{m['nees']:.2f}",
                   f"{m['coverage95']:.3f}", f"{m['coverage95_position']:.3f}",
                   f"{m['coverage95_orientation']:.3f}", f"{m['loglik']:.2f}",

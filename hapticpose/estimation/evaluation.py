@@ -157,7 +157,29 @@ def score(trajs: Sequence[Trajectory], episodes: Sequence[Episode]) -> dict[str,
     ms = sum(t.ms_per_step * len(t) for t in trajs) / rows
     out = summarize_errors(mean, cov, truth, ms)
     out["gated_rows"] = int(sum(int(t.gated.sum()) for t in trajs))
+    out["within_episode_rmse_mm"] = within_episode_rmse_mm(
+        [t.mean for t in trajs], [ep.pose for ep in episodes])
     return out
+
+
+def within_episode_rmse_mm(means: Sequence[np.ndarray], truths: Sequence[np.ndarray]) -> float:
+    """Position RMSE left after removing each episode's own mean error (mm).
+
+    What an estimator could reach if it knew each episode's constant offset: the gap to the
+    pooled RMSE is the part of the error that stays the same through an episode, which fusing
+    more rows of the same episode cannot remove without the glance.
+
+    Args:
+        means: per episode, (T, 3) estimates.
+        truths: per episode, (T, 3) true poses.
+    """
+    sq, rows = 0.0, 0
+    for mean, truth in zip(means, truths, strict=True):
+        err = np.asarray(mean, dtype=np.float64)[:, :2] - np.asarray(truth)[:, :2]
+        if len(err):
+            sq += float(np.sum((err - err.mean(axis=0)) ** 2))
+            rows += len(err)
+    return float(np.sqrt(sq / rows)) if rows else 0.0
 
 
 def score_estimators(models: ModelSet, names: Sequence[str], episodes: Sequence[Episode],

@@ -146,3 +146,17 @@ def test_scale_makes_the_covariance_rank_an_error_the_critic_misses():
         np.testing.assert_allclose(scaled[0], plain[0])          # the mean is untouched
         assert scaled[1] > plain[1] + 0.1, (name, plain[1:], scaled[1:])
         assert scaled[2] > plain[2] + 0.05, (name, plain[1:], scaled[1:])
+
+
+def test_within_episode_rmse_removes_each_episodes_constant_offset():
+    from hapticpose.estimation.evaluation import within_episode_rmse_mm
+
+    rng = np.random.default_rng(7)
+    truths = [rng.normal(size=(50, 3)) for _ in range(3)]
+    wiggle = [rng.normal(0.0, 1.0, (50, 3)) for _ in range(3)]
+    means = [t + w + np.array([10.0 * k, -5.0, 0.0]) for k, (t, w) in
+             enumerate(zip(truths, wiggle, strict=True))]
+    expected = np.sqrt(np.mean(np.concatenate(
+        [np.sum((w - w.mean(axis=0))[:, :2] ** 2, axis=1) for w in wiggle])))
+    assert within_episode_rmse_mm(means, truths) == pytest.approx(expected, rel=1e-12)
+    assert within_episode_rmse_mm(truths, truths) == 0.0
