@@ -148,7 +148,9 @@ def test_evaluate_json_and_plots(trained, tmp_path):
         assert set(m) == {"position_rmse_mm", "position_rmse_per_axis_mm",
                           "orientation_rmse_deg", "nees", "coverage95", "coverage95_position",
                           "coverage95_orientation", "loglik", "sigma_spearman",
-                          "sigma_ratio_top_bottom_fifth", "ms_per_step", "gated_rows"}
+                          "sigma_ratio_top_bottom_fifth", "ms_per_step", "gated_rows",
+                          "within_episode_rmse_mm"}
+        assert 0.0 <= m["within_episode_rmse_mm"] <= m["position_rmse_mm"] + 1e-9
         assert isinstance(m["gated_rows"], int) and 0 <= m["gated_rows"] <= 0.01 * res["rows"]
         assert np.isclose(m["position_rmse_per_axis_mm"], m["position_rmse_mm"] / np.sqrt(2))
         assert 0.0 <= m["coverage95"] <= 1.0
