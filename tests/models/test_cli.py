@@ -35,7 +35,8 @@ def test_train_evaluate_estimate(store, tmp_path, capsys):
     assert set(res["results"]["observation"]) == {
         "position_rmse_mm", "position_rmse_per_axis_mm", "orientation_rmse_deg", "nees",
         "coverage95", "coverage95_position", "coverage95_orientation", "loglik",
-        "sigma_spearman", "sigma_ratio_top_bottom_fifth", "ms_per_step", "gated_rows"}
+        "sigma_spearman", "sigma_ratio_top_bottom_fifth", "ms_per_step", "gated_rows",
+        "within_episode_rmse_mm"}
     assert list((tmp_path / "plots" / "observation").glob("*.png"))
     out = tmp_path / "est.npz"
     assert main(["estimate", "--models", str(models), "--data", str(store), "--estimator",
