@@ -303,10 +303,20 @@ def fit_calibration(models: Any, episodes: Sequence[Episode], *,
                                       "crossfit_inflation": [float(v) for v in inflation],
                                       "nees_per_axis": axis_nees(arrays, params, smooth).tolist()}
         if cfg.residual_scale:
-            scale, report = fit_residual_scale(arrays, params, smooth=smooth,
-                                               crossfit=cfg.refit_iterations > 0)
-            fusion = replace(fusion, residual_scale=scale)
-            result["validation"][kind]["residual_scale"] = report
+            # one law per glance mode: with the glance the episode's offset is known
+            scales = {}
+            for mode in glance_modes:
+                scales[mode], report = fit_residual_scale(
+                    arrays.subset(arrays.glance == mode), params, smooth=smooth,
+                    crossfit=cfg.refit_iterations > 0)
+                key = "residual_scale_glance" if mode and len(glance_modes) > 1 \
+                    else "residual_scale"
+                result["validation"][kind][key] = report
+            if len(glance_modes) > 1:
+                fusion = replace(fusion, residual_scale=scales[False],
+                                 residual_scale_glance=scales[True])
+            else:
+                fusion = replace(fusion, residual_scale=scales[glance_modes[0]])
         if smooth:
             result["estimators"]["smoother"] = {"fusion": fusion.to_dict()}
         else:

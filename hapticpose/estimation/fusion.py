@@ -47,6 +47,8 @@ class FusionConfig:
     `fusion_config_for` reads.
         residual_scale: the covariance's scale from the measurements' residuals against the
             estimate (`hapticpose.estimation.residual_scale`), or None (no scale).
+        residual_scale_glance: the same for episodes started with the glance, where the error
+            left is of another kind (the episode's offset is known); None: `residual_scale`.
         glance_sigma: (3,) standard deviation of the glance prior [mm, mm, rad].
         unknown_motion_sigma: (3,) per nominal step when the motion prior is missing (NaN) [mm,
             mm, rad].
@@ -58,6 +60,7 @@ class FusionConfig:
     motion_scale: float | tuple[float, float, float] = 1.0
     measurement_scale: float | tuple[float, float, float] = 1.0
     residual_scale: ResidualScale | None = None
+    residual_scale_glance: ResidualScale | None = None
     glance_sigma: tuple[float, float, float] = (0.5, 0.5, 0.01)
     unknown_motion_sigma: tuple[float, float, float] = (5.0, 5.0, 0.1)
     default_dt_s: float = 0.11
@@ -69,13 +72,13 @@ class FusionConfig:
                     or np.min(value) <= 0:
                 raise EstimatorConfigError(f"{name} must be > 0, one number or one per axis, "
                                            f"got {value!r}")
-        if self.residual_scale is not None and not isinstance(self.residual_scale,
-                                                              ResidualScale):
-            try:
-                object.__setattr__(self, "residual_scale",
-                                   ResidualScale.from_dict(self.residual_scale))
-            except (TypeError, ValueError) as exc:
-                raise EstimatorConfigError(str(exc)) from None
+        for name in ("residual_scale", "residual_scale_glance"):
+            value = getattr(self, name)
+            if value is not None and not isinstance(value, ResidualScale):
+                try:
+                    object.__setattr__(self, name, ResidualScale.from_dict(value))
+                except (TypeError, ValueError) as exc:
+                    raise EstimatorConfigError(f"{name}: {exc}") from None
         if min(self.glance_sigma) <= 0 or min(self.unknown_motion_sigma) <= 0:
             raise EstimatorConfigError("glance_sigma and unknown_motion_sigma must be > 0")
 
@@ -95,16 +98,23 @@ class FusionConfig:
                                "bias_tau_s": plain(self.bias.tau_s),
                                "motion_scale": plain(self.motion_scale),
                                "measurement_scale": plain(self.measurement_scale)}
-        if self.residual_scale is not None:
-            out["residual_scale"] = self.residual_scale.to_dict()
+        for name in ("residual_scale", "residual_scale_glance"):
+            if getattr(self, name) is not None:
+                out[name] = getattr(self, name).to_dict()
         return out
+
+    def scale_for(self, glance: bool) -> ResidualScale | None:
+        """The residual scale of an episode started with (``True``) or without the glance."""
+        if glance and self.residual_scale_glance is not None:
+            return self.residual_scale_glance
+        return self.residual_scale
 
     @classmethod
     def from_dict(cls, values: dict[str, Any], base: FusionConfig | None = None
                   ) -> FusionConfig:
         """Inverse of `to_dict` (lists become per-axis tuples); unknown keys are an error."""
         def tup(v: Any) -> Any:
-            if isinstance(v, dict):  # residual_scale: parsed in __post_init__
+            if isinstance(v, dict):  # a residual scale: parsed in __post_init__
                 return v
             return tuple(float(x) for x in v) if isinstance(v, (list, tuple)) else float(v)
 

@@ -55,16 +55,15 @@ class FusedFilter(Filter):
 
         self.inputs = OnlineModelInputs(self.models, self.cfg.fusion)
         self.core.pose_prior = pose_prior(self.inputs.gate.envelope)
-        scale = self.cfg.fusion.residual_scale
-        self.scale_state = None if scale is None else ResidualScaleState(scale)
+        self.scale_state: ResidualScaleState | None = None
         warn_without_envelope(self.models)
 
     def reset(self, glance: np.ndarray | None = None) -> None:
         """Start a new episode (``glance``: the (3,) true first pose [mm, mm, rad], if known)."""
         self.core.reset(glance)
         self.inputs.reset(glance)
-        if self.scale_state is not None:
-            self.scale_state.reset()
+        scale = self.cfg.fusion.scale_for(glance is not None)
+        self.scale_state = None if scale is None else ResidualScaleState(scale)
 
     def step(self, features: Any, action: np.ndarray | None,
              time_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -92,7 +91,8 @@ class FusedFilter(Filter):
         self.reset(glance)
         arrays = model_arrays(self.models, episode, self.inputs.glance, self.cfg.fusion)
         mean, cov = run_causal(self.core, arrays)
-        cov = scaled_covariances(self.cfg.fusion.residual_scale, arrays.z, arrays.R, mean, cov,
+        cov = scaled_covariances(self.cfg.fusion.scale_for(glance is not None), arrays.z,
+                                 arrays.R, mean, cov,
                                  row_dt_s(arrays, self.cfg.fusion), two_sided=False)
         ms = 1e3 * (time.perf_counter() - start) / len(episode)
         return Trajectory(mean=mean, cov=cov, ms_per_step=ms, gated=arrays.gated)

@@ -100,9 +100,12 @@ def test_fit_recovers_a_known_scale_law():
 
 
 def test_config_round_trip_and_bad_entries_are_one_line_errors():
-    cfg = FusionConfig(residual_scale=SCALE)
+    other = replace(SCALE, slope=(0.0, 0.0, 0.0))
+    cfg = FusionConfig(residual_scale=SCALE, residual_scale_glance=other)
     back = FusionConfig.from_dict(cfg.to_dict())
     assert back == cfg and back.residual_scale == SCALE
+    assert back.scale_for(False) == SCALE and back.scale_for(True) == other
+    assert FusionConfig(residual_scale=SCALE).scale_for(True) == SCALE
     assert "residual_scale" not in FusionConfig().to_dict()
     for bad in ({"tau_s": [1, 1, 1], "intercept": [0, 0, 0]},
                 {"tau_s": [0, 1, 1], "intercept": [0, 0, 0], "slope": [0, 0, 0]},
@@ -160,3 +163,21 @@ def test_within_episode_rmse_removes_each_episodes_constant_offset():
         [np.sum((w - w.mean(axis=0))[:, :2] ** 2, axis=1) for w in wiggle])))
     assert within_episode_rmse_mm(means, truths) == pytest.approx(expected, rel=1e-12)
     assert within_episode_rmse_mm(truths, truths) == 0.0
+
+
+@pytest.mark.parametrize("name", ["smoother", "fixed-lag", "pf"])
+def test_each_glance_mode_uses_its_own_law(name, synthetic, fake_models):
+    ep = episode_from_synthetic(synthetic)
+    flat = {"tau_s": [1.0, 1.0, 1.0], "slope": [0.0, 0.0, 0.0]}
+    opts = dict(bias_fraction=0.9, bias_tau_s=10.0)
+    plain = make_estimator(name, fake_models, seed=1, **opts)
+    scaled = make_estimator(name, fake_models, seed=1, **opts,
+                            residual_scale=dict(flat, intercept=[0.0, 0.0, 0.0]),
+                            residual_scale_glance=dict(flat, intercept=[np.log(4.0)] * 3))
+    np.testing.assert_allclose(scaled.estimate(ep).cov, plain.estimate(ep).cov, rtol=1e-9)
+    g = synthetic.s[0]
+    np.testing.assert_allclose(scaled.estimate(ep, glance=g).cov,
+                               4.0 * plain.estimate(ep, glance=g).cov, rtol=1e-9)
+    if name != "smoother":
+        np.testing.assert_allclose(scaled.estimate_online(ep, glance=g).cov,
+                                   4.0 * plain.estimate_online(ep, glance=g).cov, rtol=1e-6)

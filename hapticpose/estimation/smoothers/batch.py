@@ -156,7 +156,8 @@ class BatchSmoother(Smoother):
         start = time.perf_counter()
         arrays = model_arrays(self.models, episode, check_glance(glance), self.cfg.fusion)
         mean, cov = smooth_arrays(arrays, self.cfg, glance, pose_prior(envelope_of(self.models)))
-        cov = scaled_covariances(self.cfg.fusion.residual_scale, arrays.z, arrays.R, mean, cov,
+        cov = scaled_covariances(self.cfg.fusion.scale_for(glance is not None), arrays.z,
+                                 arrays.R, mean, cov,
                                  row_dt_s(arrays, self.cfg.fusion), two_sided=True)
         ms = 1e3 * (time.perf_counter() - start) / len(episode)
         return Trajectory(mean=mean, cov=cov, ms_per_step=ms, gated=arrays.gated)
