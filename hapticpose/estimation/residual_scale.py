@@ -38,12 +38,15 @@ __all__ = ["ResidualScale", "ResidualScaleState", "discounted_sums", "normalised
 
 
 def _triple(name: str, value: Any) -> tuple[float, float, float]:
-    arr = np.broadcast_to(np.asarray(value, dtype=np.float64), (3,)) \
-        if np.ndim(value) in (0, 1) and np.size(value) in (1, 3) else None
-    if arr is None or not np.isfinite(arr).all():
+    """One finite number or three (one per axis) → a (3,) tuple; anything else is an error."""
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        arr = np.array([np.nan])
+    if arr.shape not in ((), (1,), (3,)) or not np.isfinite(arr).all():
         raise ValueError(f"residual_scale.{name} must be one finite number or one per axis, "
                          f"got {value!r}")
-    return tuple(float(v) for v in arr)  # type: ignore[return-value]
+    return tuple(float(v) for v in np.broadcast_to(arr, (3,)))  # type: ignore[return-value]
 
 
 @dataclass(frozen=True)
