@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 
 from hapticpose.data.episode import Episode
-from hapticpose.estimation.calibration_scale import fit_residual_scale
+from hapticpose.estimation.calibration_scale import fit_residual_scale, inflation_bound
 from hapticpose.estimation.calibration_surrogate import (
     CalibrationError,
     StackedArrays,
@@ -135,13 +135,7 @@ def crossfit_inflation(arrays: StackedArrays, params: np.ndarray, *, smooth: boo
         cols = np.unique(arrays.episode[test_rows])
         ratios.append(held[:, cols] / in_sample[:, None])
         weights.append(steps[:, cols])
-    r = np.concatenate(ratios, axis=1)
-    w = np.concatenate(weights, axis=1)
-    w = w / w.sum(axis=1, keepdims=True)
-    mean = (w * r).sum(axis=1)
-    n_eff = 1.0 / (w ** 2).sum(axis=1)
-    se = np.sqrt((w * (r - mean[:, None]) ** 2).sum(axis=1) / np.maximum(n_eff - 1.0, 1.0))
-    return np.maximum(1.0, mean + se)
+    return inflation_bound(np.concatenate(ratios, axis=1), np.concatenate(weights, axis=1))
 
 
 def _decode(u: np.ndarray) -> np.ndarray:

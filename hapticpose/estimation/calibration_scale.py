@@ -159,12 +159,22 @@ def _crossfit_factor(episode: np.ndarray, valid: np.ndarray, feature: np.ndarray
             if n:
                 ratios.append(nees[rows].sum() / n / in_sample)
                 weights.append(n)
-    r, wt = np.asarray(ratios), np.asarray(weights, dtype=np.float64)
-    wt = wt / wt.sum()
-    mean = float(np.sum(wt * r))
-    n_eff = 1.0 / float(np.sum(wt ** 2))
-    se = np.sqrt(float(np.sum(wt * (r - mean) ** 2)) / max(n_eff - 1.0, 1.0))
-    return max(1.0, mean + se)
+    return float(inflation_bound(np.asarray(ratios)[None], np.asarray(weights)[None])[0])
 
 
-__all__ = ["TAU_GRID_S", "fit_log_scale", "fit_residual_scale"]
+def inflation_bound(ratios: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """(A,) upper one-standard-error bound of the weighted mean of held-out ratios, ≥ 1.
+
+    Args:
+        ratios: (A, n) held-out / in-sample normalised squared error, per episode.
+        weights: (A, n) rows per episode.
+    """
+    w = np.asarray(weights, dtype=np.float64)
+    w = w / w.sum(axis=1, keepdims=True)
+    mean = (w * ratios).sum(axis=1)
+    n_eff = 1.0 / (w ** 2).sum(axis=1)
+    se = np.sqrt((w * (ratios - mean[:, None]) ** 2).sum(axis=1) / np.maximum(n_eff - 1.0, 1.0))
+    return np.maximum(1.0, mean + se)
+
+
+__all__ = ["TAU_GRID_S", "fit_log_scale", "fit_residual_scale", "inflation_bound"]
