@@ -4,9 +4,12 @@ At the fitted fusion parameters, the surrogate's estimate of every stacked row g
 normalised residuals ε² of the measurements and the error of the estimate. Per axis and per
 candidate time constant τ, ``(c, b)`` of log λ = c + b · log((1 + S)/(1 + W)) maximise the
 log-likelihood of the true pose under N(estimate, λ · var) — a convex problem (a Gamma
-regression of e²/var on the feature), solved by Newton's method. The τ of the highest
-log-likelihood is kept. An episode-wise cross-fit then raises c by how much the fit understates
-the error of episodes it has not seen, as `crossfit_inflation` does for the noise variances.
+regression of e²/var on the feature), with b kept in [0, 1]: 0 is a constant scale, 1 the
+discounted moment estimate of the noise scale itself. The τ of the highest log-likelihood is
+kept. The law is used only if, fitted on half the episodes, it predicts the other half better
+than a constant scale does; otherwise b = 0. An episode-wise cross-fit then raises c by how much
+the fit understates the error of episodes it has not seen, as `crossfit_inflation` does for the
+noise variances.
 """
 
 from __future__ import annotations
@@ -21,8 +24,9 @@ from hapticpose.estimation.residual_scale import ResidualScale, discounted_sums
 
 #: candidate time constants of the residuals' discounting, seconds
 TAU_GRID_S = (1.0, 2.0, 4.0, 8.0, 16.0, 32.0)
-#: ridge on the slope b (keeps the Newton steps finite when the feature barely varies)
-_RIDGE = 1e-3
+#: range of the slope b: 0 is a constant scale, 1 the discounted moment estimate of the noise
+#: scale itself; outside it λ would fall as the residuals grow, or over-react to them
+SLOPE_BOUNDS = (0.0, 1.0)
 
 
 def _features(arrays: StackedArrays, mean: np.ndarray, m: np.ndarray, tau_s: float,
@@ -37,43 +41,70 @@ def _features(arrays: StackedArrays, mean: np.ndarray, m: np.ndarray, tau_s: flo
     return (np.log1p(S) - np.log1p(W)).T
 
 
-def fit_log_scale(feature: np.ndarray, ratio: np.ndarray, iterations: int = 40
-                  ) -> tuple[np.ndarray, float]:
-    """``(c, b)`` maximising Σ −½ (c + b f + ratio e^{−c − b f}) and that maximum per row.
+def fit_log_scale(feature: np.ndarray, ratio: np.ndarray,
+                  slope_bounds: tuple[float, float] = SLOPE_BOUNDS) -> tuple[np.ndarray, float]:
+    """``(c, b)`` maximising Σ −½ (c + b f + ratio e^{−c − b f}) with b in ``slope_bounds``.
+
+    For a given b the best c is log mean(ratio e^{−b f}); the profile in b is convex (the
+    objective is jointly convex), so a golden-section search over the bounds finds the optimum.
 
     Args:
         feature: (n,) f per row.
         ratio: (n,) e² / var per row.
-        iterations: Newton steps.
+        slope_bounds: the range of b (0: a constant scale; 1: λ follows the discounted mean of
+            ε² itself, the moment estimate).
+
+    Returns:
+        ``((c, b), log-likelihood per row without its constant)``.
     """
-    X = np.stack([np.ones_like(feature), feature], axis=1)
-    w = np.array([np.log(max(float(np.mean(ratio)), 1e-12)), 0.0])
-    ridge = np.diag([0.0, _RIDGE]) * len(feature)
+    f = np.asarray(feature, dtype=np.float64)
+    r = np.asarray(ratio, dtype=np.float64)
+    f_mean = float(np.mean(f))
+    shift = float(np.max(-f)) if f.size else 0.0     # keeps the exponentials in range
 
-    def nll(w: np.ndarray) -> float:
-        eta = X @ w
-        return float(0.5 * np.sum(eta + ratio * np.exp(-eta)) + 0.5 * w @ ridge @ w)
+    def intercept(b: float) -> float:
+        return float(np.log(max(np.mean(r * np.exp(-b * f - b * shift)), 1e-300))) + b * shift
 
-    current = nll(w)
-    for _ in range(iterations):
-        s = ratio * np.exp(-(X @ w))
-        grad = 0.5 * X.T @ (1.0 - s) + ridge @ w
-        hess = 0.5 * (X * s[:, None]).T @ X + ridge
-        step = np.linalg.solve(hess + 1e-9 * np.eye(2), grad)
-        t = 1.0
-        while t > 1e-4:  # backtracking: the objective is convex, so a shorter step improves it
-            trial = w - t * step
-            value = nll(trial)
-            if value <= current:
-                break
-            t *= 0.5
+    def nll(b: float) -> float:
+        return intercept(b) + b * f_mean
+
+    lo, hi = (float(v) for v in slope_bounds)
+    golden = (np.sqrt(5.0) - 1.0) / 2.0
+    x1, x2 = hi - golden * (hi - lo), lo + golden * (hi - lo)
+    v1, v2 = nll(x1), nll(x2)
+    for _ in range(60):
+        if v1 <= v2:
+            hi, x2, v2 = x2, x1, v1
+            x1 = hi - golden * (hi - lo)
+            v1 = nll(x1)
         else:
-            break
-        if current - value < 1e-10 * max(1.0, abs(current)):
-            w, current = trial, value
-            break
-        w, current = trial, value
-    return w, -current / len(feature)
+            lo, x1, v1 = x1, x2, v2
+            x2 = lo + golden * (hi - lo)
+            v2 = nll(x2)
+    candidates = [slope_bounds[0], slope_bounds[1], 0.5 * (lo + hi)]
+    b = min(candidates, key=nll)
+    return np.array([intercept(b), b]), -0.5 * (nll(b) + 1.0)
+
+
+def _held_out_gain(episode: np.ndarray, valid: np.ndarray, feature: np.ndarray,
+                   ratio: np.ndarray) -> float:
+    """Held-out log-likelihood per row of the fitted law minus that of a constant scale.
+
+    The episodes are split by parity; each half's fits score the other half.
+    """
+    gain, rows = 0.0, 0
+    for parity in (0, 1):
+        fit = (episode % 2 == parity)[:, None] & valid
+        test = (episode % 2 != parity)[:, None] & valid
+        if not fit.any() or not test.any():
+            return -np.inf
+        w, _ = fit_log_scale(feature[fit], ratio[fit])
+        c0, _ = fit_log_scale(feature[fit], ratio[fit], slope_bounds=(0.0, 0.0))
+        for (c, b), sign in ((w, 1.0), (c0, -1.0)):
+            eta = c + b * feature[test]
+            gain += sign * float(np.sum(-0.5 * (eta + ratio[test] * np.exp(-eta))))
+        rows += int(test.sum())
+    return gain / max(rows, 1)
 
 
 def fit_residual_scale(arrays: StackedArrays, params: np.ndarray, *, smooth: bool,
@@ -98,7 +129,7 @@ def fit_residual_scale(arrays: StackedArrays, params: np.ndarray, *, smooth: boo
     ratio = err ** 2 / var
     m = params[arrays.axis, 0]
     feats = {tau: _features(arrays, mean, m, tau, smooth) for tau in TAU_GRID_S}
-    taus, coefs, before, after, inflation = [], [], [], [], []
+    taus, coefs, before, after, inflation, gains = [], [], [], [], [], []
     for axis in range(3):
         rows = arrays.axis == axis
         ok = arrays.valid[rows]
@@ -111,6 +142,13 @@ def fit_residual_scale(arrays: StackedArrays, params: np.ndarray, *, smooth: boo
                 best = (tau, w, ll)
         tau, w, _ = best
         f_ax = feats[tau][rows]
+        # the residual law only where it predicts episodes it was not fitted on better than a
+        # constant scale does (few or unlike episodes: a constant)
+        gain = _held_out_gain(arrays.episode[rows], ok, f_ax, ratio[rows]) \
+            if np.unique(arrays.episode[rows]).size >= 4 else -np.inf
+        if not gain > 0.0:
+            w, _ = fit_log_scale(f_ax[ok], r_ax, slope_bounds=(0.0, 0.0))
+        gains.append(float(gain) if np.isfinite(gain) else 0.0)  # 0: too few episodes to tell
         if crossfit:
             k = _crossfit_factor(arrays.episode[rows], ok, f_ax, ratio[rows])
             w = w + np.array([np.log(k), 0.0])
@@ -126,7 +164,8 @@ def fit_residual_scale(arrays: StackedArrays, params: np.ndarray, *, smooth: boo
     scale = ResidualScale(tau_s=tuple(taus), intercept=tuple(float(c[0]) for c in coefs),
                           slope=tuple(float(c[1]) for c in coefs))
     report = {"tau_s": taus, "loglik_per_step_unscaled": before,
-              "loglik_per_step_scaled": after, "crossfit_inflation": inflation}
+              "loglik_per_step_scaled": after, "crossfit_inflation": inflation,
+              "held_out_gain_per_step": gains}
     return scale, report
 
 
@@ -177,4 +216,4 @@ def inflation_bound(ratios: np.ndarray, weights: np.ndarray) -> np.ndarray:
     return np.maximum(1.0, mean + se)
 
 
-__all__ = ["TAU_GRID_S", "fit_log_scale", "fit_residual_scale", "inflation_bound"]
+__all__ = ["SLOPE_BOUNDS", "TAU_GRID_S", "fit_log_scale", "fit_residual_scale", "inflation_bound"]
