@@ -97,6 +97,22 @@ def test_fit_recovers_a_known_scale_law():
     ratio = np.exp(0.4 + 0.7 * f) * rng.standard_normal(f.size) ** 2   # e² / var
     (c, b), _ = fit_log_scale(f, ratio)
     assert abs(c - 0.4) < 0.05 and abs(b - 0.7) < 0.05
+    # a law that would shrink the covariance as the residuals grow is held at a constant scale
+    falling = np.exp(0.4 - 0.8 * f) * rng.standard_normal(f.size) ** 2
+    (c, b), _ = fit_log_scale(f, falling)
+    assert b == 0.0 and c == pytest.approx(np.log(np.mean(falling)))
+
+
+def test_a_residual_law_without_held_out_gain_falls_back_to_a_constant():
+    from hapticpose.estimation.calibration_scale import _held_out_gain
+
+    rng = np.random.default_rng(8)
+    episode = np.repeat(np.arange(12), 1)
+    valid = np.ones((12, 300), dtype=bool)
+    f = rng.normal(-0.5, 0.8, (12, 300))
+    noise = rng.standard_normal((12, 300)) ** 2
+    assert _held_out_gain(episode, valid, f, np.exp(0.2 + 0.8 * f) * noise) > 0.05
+    assert _held_out_gain(episode, valid, f, np.exp(0.2) * noise) < 0.0
 
 
 def test_config_round_trip_and_bad_entries_are_one_line_errors():
