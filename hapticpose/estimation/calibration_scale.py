@@ -86,25 +86,51 @@ def fit_log_scale(feature: np.ndarray, ratio: np.ndarray,
     return np.array([intercept(b), b]), -0.5 * (nll(b) + 1.0)
 
 
-def _held_out_gain(episode: np.ndarray, valid: np.ndarray, feature: np.ndarray,
-                   ratio: np.ndarray) -> float:
-    """Held-out log-likelihood per row of the fitted law minus that of a constant scale.
+def _cross_fit(episode: np.ndarray, valid: np.ndarray, feature: np.ndarray,
+               ratio: np.ndarray) -> tuple[float, dict[bool, float]] | None:
+    """Episode-wise cross-fit of one axis: the law against a constant scale, and the inflation.
 
-    The episodes are split by parity; each half's fits score the other half.
+    The episodes are split by parity; on each half both the law (b in `SLOPE_BOUNDS`) and a
+    constant scale (b = 0) are fitted once and score the other half.
+
+    Args:
+        episode: (R,) episode of each stacked row of this axis.
+        valid: (R, T) real steps.
+        feature: (R, T) the residual feature at the chosen τ.
+        ratio: (R, T) e² / var.
+
+    Returns:
+        ``(gain, inflation)``: the held-out log-likelihood per row of the law minus that of the
+        constant, and per choice (True: the law, False: the constant) the inflation of λ for
+        episodes the fit has not seen — each held-out episode's mean normalised squared error
+        over the fitting half's, bounded by `inflation_bound`. None with fewer than four
+        episodes.
     """
-    gain, rows = 0.0, 0
+    if np.unique(episode).size < 4:
+        return None
+    loglik = {True: 0.0, False: 0.0}
+    ratios: dict[bool, list[float]] = {True: [], False: []}
+    weights: list[int] = []
     for parity in (0, 1):
-        fit = (episode % 2 == parity)[:, None] & valid
-        test = (episode % 2 != parity)[:, None] & valid
-        if not fit.any() or not test.any():
-            return -np.inf
-        w, _ = fit_log_scale(feature[fit], ratio[fit])
-        c0, _ = fit_log_scale(feature[fit], ratio[fit], slope_bounds=(0.0, 0.0))
-        for (c, b), sign in ((w, 1.0), (c0, -1.0)):
-            eta = c + b * feature[test]
-            gain += sign * float(np.sum(-0.5 * (eta + ratio[test] * np.exp(-eta))))
-        rows += int(test.sum())
-    return gain / max(rows, 1)
+        fit_rows = episode % 2 == parity
+        fit = fit_rows[:, None] & valid
+        test = ~fit_rows[:, None] & valid
+        for law, bounds in ((True, SLOPE_BOUNDS), (False, (0.0, 0.0))):
+            (c, b), _ = fit_log_scale(feature[fit], ratio[fit], slope_bounds=bounds)
+            eta = c + b * feature
+            loglik[law] += float(np.sum(-0.5 * (eta + ratio * np.exp(-eta))[test]))
+            nees = np.where(valid, ratio * np.exp(-eta), 0.0)
+            in_sample = nees[fit].sum() / fit.sum()
+            for e in np.unique(episode[~fit_rows]):
+                n = valid[episode == e].sum()
+                if n:
+                    ratios[law].append(nees[episode == e].sum() / n / in_sample)
+        weights += [int(valid[episode == e].sum()) for e in np.unique(episode[~fit_rows])
+                    if valid[episode == e].sum()]
+    gain = (loglik[True] - loglik[False]) / max(int(valid.sum()), 1)
+    inflation = {law: float(inflation_bound(np.asarray(r)[None], np.asarray(weights)[None])[0])
+                 for law, r in ratios.items()}
+    return gain, inflation
 
 
 def fit_residual_scale(arrays: StackedArrays, params: np.ndarray, *, smooth: bool,
@@ -144,16 +170,13 @@ def fit_residual_scale(arrays: StackedArrays, params: np.ndarray, *, smooth: boo
         f_ax = feats[tau][rows]
         # the residual law only where it predicts episodes it was not fitted on better than a
         # constant scale does (few or unlike episodes: a constant)
-        gain = _held_out_gain(arrays.episode[rows], ok, f_ax, ratio[rows]) \
-            if np.unique(arrays.episode[rows]).size >= 4 else -np.inf
-        if not gain > 0.0:
+        cross = _cross_fit(arrays.episode[rows], ok, f_ax, ratio[rows])
+        keep = cross is not None and cross[0] > 0.0
+        if not keep:
             w, _ = fit_log_scale(f_ax[ok], r_ax, slope_bounds=(0.0, 0.0))
-        gains.append(float(gain) if np.isfinite(gain) else 0.0)  # 0: too few episodes to tell
-        if crossfit:
-            k = _crossfit_factor(arrays.episode[rows], ok, f_ax, ratio[rows])
-            w = w + np.array([np.log(k), 0.0])
-        else:
-            k = 1.0
+        gains.append(0.0 if cross is None else cross[0])  # 0: too few episodes to tell
+        k = cross[1][keep] if crossfit and cross is not None else 1.0
+        w = w + np.array([np.log(k), 0.0])
         eta = w[0] + w[1] * f_ax[ok]
         before.append(float(np.mean(-0.5 * (r_ax + logvar + np.log(2 * np.pi)))))
         after.append(float(np.mean(-0.5 * (r_ax * np.exp(-eta) + eta + logvar
@@ -167,38 +190,6 @@ def fit_residual_scale(arrays: StackedArrays, params: np.ndarray, *, smooth: boo
               "loglik_per_step_scaled": after, "crossfit_inflation": inflation,
               "held_out_gain_per_step": gains}
     return scale, report
-
-
-def _crossfit_factor(episode: np.ndarray, valid: np.ndarray, feature: np.ndarray,
-                     ratio: np.ndarray) -> float:
-    """Inflation of λ for episodes the fit has not seen (one axis).
-
-    The episodes are split by parity; each half's fit scores the other half. Each held-out
-    episode gives the ratio of its mean normalised squared error to the fitting half's; the
-    inflation is the upper one-standard-error bound of their row-weighted mean, never below 1.
-
-    Args:
-        episode: (R,) episode of each stacked row of this axis.
-        valid: (R, T) real steps.
-        feature: (R, T) the residual feature at the chosen τ.
-        ratio: (R, T) e² / var.
-    """
-    eps_ids = np.unique(episode)
-    if eps_ids.size < 4:
-        return 1.0
-    ratios, weights = [], []
-    for parity in (0, 1):
-        fit_rows = episode % 2 == parity
-        w, _ = fit_log_scale(feature[fit_rows][valid[fit_rows]], ratio[fit_rows][valid[fit_rows]])
-        nees = np.where(valid, ratio * np.exp(-(w[0] + w[1] * feature)), 0.0)
-        in_sample = nees[fit_rows].sum() / valid[fit_rows].sum()
-        for e in np.unique(episode[~fit_rows]):
-            rows = episode == e
-            n = valid[rows].sum()
-            if n:
-                ratios.append(nees[rows].sum() / n / in_sample)
-                weights.append(n)
-    return float(inflation_bound(np.asarray(ratios)[None], np.asarray(weights)[None])[0])
 
 
 def inflation_bound(ratios: np.ndarray, weights: np.ndarray) -> np.ndarray:

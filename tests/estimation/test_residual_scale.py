@@ -104,15 +104,15 @@ def test_fit_recovers_a_known_scale_law():
 
 
 def test_a_residual_law_without_held_out_gain_falls_back_to_a_constant():
-    from hapticpose.estimation.calibration_scale import _held_out_gain
+    from hapticpose.estimation.calibration_scale import _cross_fit
 
     rng = np.random.default_rng(8)
     episode = np.repeat(np.arange(12), 1)
     valid = np.ones((12, 300), dtype=bool)
     f = rng.normal(-0.5, 0.8, (12, 300))
     noise = rng.standard_normal((12, 300)) ** 2
-    assert _held_out_gain(episode, valid, f, np.exp(0.2 + 0.8 * f) * noise) > 0.05
-    assert _held_out_gain(episode, valid, f, np.exp(0.2) * noise) < 0.0
+    assert _cross_fit(episode, valid, f, np.exp(0.2 + 0.8 * f) * noise)[0] > 0.05
+    assert _cross_fit(episode, valid, f, np.exp(0.2) * noise)[0] < 0.0
 
 
 def test_config_round_trip_and_bad_entries_are_one_line_errors():
