@@ -18,8 +18,8 @@ import numpy as np
 from hapticpose.data.episode import Episode, wrap_angle
 from hapticpose.errors import HapticposeError
 from hapticpose.estimation.contracts import EstimationModels
+from hapticpose.estimation.residual_scale import ResidualScale, scaled_covariances
 from hapticpose.factors.error_process import BiasProcess, gap_factors, nominal_dt, scale_axes
-from hapticpose.estimation.residual_scale import ResidualScale
 from hapticpose.factors.pose_factors import RobustConfig
 
 class EstimatorConfigError(HapticposeError, ValueError):
@@ -356,10 +356,16 @@ def wrap_trajectory_mean(mean: np.ndarray) -> np.ndarray:
     return mean
 
 
-def row_dt_s(arrays: EpisodeArrays, cfg: FusionConfig) -> np.ndarray:
-    """(T,) seconds from each row to the previous one (row 0: 0), in the cores' clock: gaps of
-    the nominal ``cfg.default_dt_s``, as the online step sees them."""
-    return np.r_[0.0, arrays.gaps] * cfg.default_dt_s
+def residual_scaled(arrays: EpisodeArrays, mean: np.ndarray, cov: np.ndarray, cfg: FusionConfig,
+                    *, glance: bool, two_sided: bool) -> np.ndarray:
+    """An episode's (T, 3, 3) covariances under the residual scale of its glance mode.
+
+    The rows are timed in the cores' clock (gaps of the nominal ``cfg.default_dt_s``), as the
+    online step sees them; ``cov`` itself when the config has no scale.
+    """
+    dt_s = np.r_[0.0, arrays.gaps] * cfg.default_dt_s
+    return scaled_covariances(cfg.scale_for(glance), arrays.z, arrays.R, mean, cov, dt_s,
+                              two_sided=two_sided)
 
 
 def run_causal(core: Any, arrays: EpisodeArrays) -> tuple[np.ndarray, np.ndarray]:

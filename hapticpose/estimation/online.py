@@ -16,9 +16,9 @@ import numpy as np
 from hapticpose.data.episode import Episode
 from hapticpose.estimation.base import Filter, OnlineCore
 from hapticpose.estimation.contracts import EstimationModels
-from hapticpose.estimation.fusion import model_arrays, row_dt_s, run_causal
+from hapticpose.estimation.fusion import model_arrays, residual_scaled, run_causal
 from hapticpose.estimation.online_inputs import OnlineModelInputs
-from hapticpose.estimation.residual_scale import ResidualScaleState, scaled_covariances
+from hapticpose.estimation.residual_scale import ResidualScaleState
 from hapticpose.estimation.trajectory import Trajectory
 
 __all__ = ["EstimationModels", "FusedFilter", "OnlineCore", "estimate_by_steps"]
@@ -91,9 +91,8 @@ class FusedFilter(Filter):
         self.reset(glance)
         arrays = model_arrays(self.models, episode, self.inputs.glance, self.cfg.fusion)
         mean, cov = run_causal(self.core, arrays)
-        cov = scaled_covariances(self.cfg.fusion.scale_for(glance is not None), arrays.z,
-                                 arrays.R, mean, cov,
-                                 row_dt_s(arrays, self.cfg.fusion), two_sided=False)
+        cov = residual_scaled(arrays, mean, cov, self.cfg.fusion, glance=glance is not None,
+                              two_sided=False)
         ms = 1e3 * (time.perf_counter() - start) / len(episode)
         return Trajectory(mean=mean, cov=cov, ms_per_step=ms, gated=arrays.gated)
 

@@ -19,10 +19,9 @@ from hapticpose.estimation.fusion import (
     fusion_config_for,
     check_glance,
     model_arrays,
-    row_dt_s,
+    residual_scaled,
     wrap_trajectory_mean,
 )
-from hapticpose.estimation.residual_scale import scaled_covariances
 from hapticpose.estimation.smoothers.graph import glance_on_branch, initial_poses, step_inputs
 from hapticpose.estimation.trajectory import Trajectory
 from hapticpose.factors.pose_factors import (
@@ -156,9 +155,8 @@ class BatchSmoother(Smoother):
         start = time.perf_counter()
         arrays = model_arrays(self.models, episode, check_glance(glance), self.cfg.fusion)
         mean, cov = smooth_arrays(arrays, self.cfg, glance, pose_prior(envelope_of(self.models)))
-        cov = scaled_covariances(self.cfg.fusion.scale_for(glance is not None), arrays.z,
-                                 arrays.R, mean, cov,
-                                 row_dt_s(arrays, self.cfg.fusion), two_sided=True)
+        cov = residual_scaled(arrays, mean, cov, self.cfg.fusion, glance=glance is not None,
+                              two_sided=True)
         ms = 1e3 * (time.perf_counter() - start) / len(episode)
         return Trajectory(mean=mean, cov=cov, ms_per_step=ms, gated=arrays.gated)
 
