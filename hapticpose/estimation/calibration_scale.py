@@ -20,7 +20,11 @@ import numpy as np
 
 from hapticpose.data.episode import wrap_angle
 from hapticpose.estimation.calibration_surrogate import StackedArrays, kalman_rows
-from hapticpose.estimation.residual_scale import ResidualScale, discounted_sums
+from hapticpose.estimation.residual_scale import (
+    ResidualScale,
+    discounted_sums,
+    residual_feature,
+)
 
 #: candidate time constants of the residuals' discounting, seconds
 TAU_GRID_S = (1.0, 2.0, 4.0, 8.0, 16.0, 32.0)
@@ -38,7 +42,7 @@ def _features(arrays: StackedArrays, mean: np.ndarray, m: np.ndarray, tau_s: flo
     eps = np.where(arrays.valid, diff ** 2 / (m[:, None] * arrays.r), np.nan)
     decay = np.exp(-arrays.dt / tau_s)
     S, W = discounted_sums(eps.T, decay.T, two_sided=smooth)
-    return (np.log1p(S) - np.log1p(W)).T
+    return residual_feature(S, W).T
 
 
 def fit_log_scale(feature: np.ndarray, ratio: np.ndarray,

@@ -34,7 +34,7 @@ import numpy as np
 from hapticpose.data.episode import wrap_angle
 
 __all__ = ["ResidualScale", "ResidualScaleState", "discounted_sums", "normalised_residuals",
-           "scale_covariances", "scaled_covariances"]
+           "residual_feature", "scale_covariances", "scaled_covariances"]
 
 
 def _triple(name: str, value: Any) -> tuple[float, float, float]:
@@ -84,8 +84,13 @@ class ResidualScale:
 
     def factors(self, sums: np.ndarray, weights: np.ndarray) -> np.ndarray:
         """λ (T, 3) from the discounted residual sums and weights (T, 3)."""
-        feature = np.log1p(sums) - np.log1p(weights)
-        return np.exp(np.asarray(self.intercept) + np.asarray(self.slope) * feature)
+        return np.exp(np.asarray(self.intercept)
+                      + np.asarray(self.slope) * residual_feature(sums, weights))
+
+
+def residual_feature(sums: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """log((1 + S) / (1 + W)): the discounted mean of ε² as a log, shrunk toward 1 by one row."""
+    return np.log1p(sums) - np.log1p(weights)
 
 
 def normalised_residuals(z: np.ndarray, R: np.ndarray, mean: np.ndarray) -> np.ndarray:
