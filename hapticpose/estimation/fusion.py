@@ -296,8 +296,10 @@ def model_arrays(models: EstimationModels, episode: Episode, glance: np.ndarray 
     """Evaluate the learned models on a whole episode in one batch and prepare the arrays.
 
     Rows the gate flags (`hapticpose.estimation.gating`) are kept out of the models: the
-    measurement of every window and the motion prior of every step that contains one are
-    missing, and ``gated`` of the result says which rows were flagged.
+    measurement of every window that contains one is missing, and the motion prior bridges them
+    (`gating.MotionBridges`): the step into a gated row is missing, the step into the next usable
+    row sums the run's steps over rows interpolated between the usable rows on either side.
+    ``gated`` of the result says which rows were flagged.
 
     Args:
         models: a `hapticpose.estimation.models.ModelSet`.
@@ -309,26 +311,41 @@ def model_arrays(models: EstimationModels, episode: Episode, glance: np.ndarray 
     from hapticpose.estimation.envelope import envelope_of
 
     g = glance if getattr(models.feature_set, "glance", False) else None
-    gate = gating.gate_episode(episode.features, episode.action, episode.time,
-                               envelope_of(models), gating.gate_config_for(models))
+    envelope = envelope_of(models)
+    gate = gating.gate_episode(episode.features, episode.action, episode.time, envelope,
+                               gating.gate_config_for(models))
     features = gating.sanitized(episode.features, gate.row_bad)
     z, R = models.measure(features, g)
-    if len(episode) > 1:
-        action = gating.sanitized_action(episode.action, gate.action_bad)
-        delta, Q = models.motion(features, action, g)
-    else:
-        delta, Q = np.zeros((0, 3)), np.zeros((0, 3, 3))
-    if gate.gated.any():
-        envelope = envelope_of(models)
-        meas, motion = gating.affected(gate.row_bad, gate.action_bad, int(models.window),
-                                       gating.motion_rows_of(models))
-        z, R, delta, Q = (np.array(a, dtype=np.float64) for a in (z, R, delta, Q))
-        z[meas], R[meas] = np.nan, np.nan
-        if envelope is None:  # prepare_arrays: the unknown motion of a missing step
-            delta[motion] = np.nan
-        else:  # the training distribution of one step of pose change
-            delta[motion], Q[motion] = 0.0, envelope.pose_step_cov
+    if not gate.gated.any():
+        delta, Q = (models.motion(features, episode.action, g) if len(episode) > 1
+                    else (np.zeros((0, 3)), np.zeros((0, 3, 3))))
+        return replace(prepare_arrays(z, R, delta, Q, episode.time, cfg), gated=gate.gated)
+    meas = gating.affected(gate.row_bad, int(models.window))
+    z, R = np.array(z, dtype=np.float64), np.array(R, dtype=np.float64)
+    z[meas], R[meas] = np.nan, np.nan
+    delta, Q = _bridged_motion(models, episode.features, episode.action, gate, g, envelope)
     return replace(prepare_arrays(z, R, delta, Q, episode.time, cfg), gated=gate.gated)
+
+
+def _bridged_motion(models: EstimationModels, features: np.ndarray, action: np.ndarray,
+                    gate: Any, glance: np.ndarray | None, envelope: Any
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """(delta (T−1, 3), Q (T−1, 3, 3)) of an episode with gated rows (`gating.MotionBridges`).
+
+    A missing step is zero-mean with the training distribution of one step of pose change
+    (``envelope.pose_step_cov``), or NaN for `prepare_arrays`' unknown motion without an envelope.
+    """
+    from hapticpose.estimation import gating
+
+    bridges = gating.motion_bridges(gate.row_bad, gate.action_bad)
+    delta, Q = models.motion(gating.bridged_features(features, gate.row_bad),
+                             gating.sanitized_action(action, gate.action_bad), glance)
+    delta, Q = bridges.summed(delta, Q)
+    if envelope is None:
+        delta[bridges.missing] = np.nan
+    else:
+        delta[bridges.missing], Q[bridges.missing] = 0.0, envelope.pose_step_cov
+    return delta, Q
 
 
 def check_glance(glance: np.ndarray | None) -> np.ndarray | None:

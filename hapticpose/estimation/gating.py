@@ -4,8 +4,10 @@ A row is *gated* when its sample cannot be trusted: a non-finite feature, a feat
 the training envelope, a one-row glitch or a short burst (a jump from the recent history larger
 than the training data's step changes), a NaN, repeated or non-increasing time (online), or an
 absurd or non-finite action. A gated value is never clipped and used: the estimators drop the
-measurement of every observation window that contains the row and the motion prior of every step
-whose rows contain it (the covariance then grows as over a gap). See ``docs/robustness.md``.
+measurement of every observation window that contains the row, and take the row out of the
+motion prior's sequence, as a sample that never arrived: the step into a gated row has no motion
+prior (the covariance grows as over a gap), and the step into the next usable row is the motion
+prior between the usable rows on either side of the run (`motion_bridges`). See ``docs/robustness.md``.
 
 The training envelope (`hapticpose.estimation.envelope`) is what the range and jump tests
 compare with. Without an envelope only non-finite values and time faults are gated.
@@ -241,26 +243,82 @@ def gate_rows(features: np.ndarray, action: np.ndarray, time_s: np.ndarray | Non
     return gate_episode(features, action, time_s, envelope, cfg).gated
 
 
-def affected(row_bad: np.ndarray, action_bad: np.ndarray, window: int, motion_rows: int
-             ) -> tuple[np.ndarray, np.ndarray]:
-    """Which measurements and motion steps a set of gated rows spoils.
+def affected(row_bad: np.ndarray, window: int) -> np.ndarray:
+    """(T,) bool: the measurements a set of gated rows spoils (row t's window holds rows
+    t−window+1..t, so every window that contains a gated row)."""
+    return _recent_any(np.asarray(row_bad, dtype=bool), window)
+
+
+@dataclass(frozen=True)
+class MotionBridges:
+    """The motion steps of an episode whose gated rows are bridged.
+
+    A gated row is a sample that never arrived. The step into it has no motion prior (the
+    covariance grows as over a gap). When the next usable row arrives, the rows of the run are
+    known only by the usable rows on either side: the motion prior reads them linearly
+    interpolated (`interpolated_rows`), one step at a time, so every network input stays in
+    the training distribution, and the step into the usable row carries the sum of the run's
+    steps (their deltas and their covariances).
+
+    Attributes:
+        usable: (n,) indices of the usable rows, increasing.
+        span_ok: (n − 1,) the bridge from ``usable[i]`` to ``usable[i + 1]`` has usable actions
+            (no action of the rows it spans is gated).
+        missing: (T − 1,) steps with no motion prior: ``missing[t − 1]`` is the step into row t
+            (a gated row, a row before the first usable one, or a bridge over a gated action).
+    """
+
+    usable: np.ndarray
+    span_ok: np.ndarray
+    missing: np.ndarray
+
+    def summed(self, delta: np.ndarray, var: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per-step motion (T − 1, ...) of the interpolated rows → each bridge's sum in the slot
+        of the step into its usable row (other slots unchanged; `missing` says which to drop).
+        """
+        delta, var = np.array(delta, dtype=np.float64), np.array(var, dtype=np.float64)
+        long = np.flatnonzero(np.diff(self.usable) > 1)
+        for a, b in zip(self.usable[long], self.usable[long + 1], strict=True):
+            delta[b - 1] = np.sum(delta[a:b], axis=0)
+            var[b - 1] = np.sum(var[a:b], axis=0)
+        return delta, var
+
+
+def motion_bridges(row_bad: np.ndarray, action_bad: np.ndarray) -> MotionBridges:
+    """The bridged motion steps of an episode (see `MotionBridges`).
 
     Args:
         row_bad: (T,) unusable feature rows.
-        action_bad: (T,) unusable action into each row.
-        window: rows per observation window w (row t's window holds rows t−w+1..t).
-        motion_rows: rows per motion-prior step (the step into row t reads rows
-            t−motion_rows+1..t).
-
-    Returns:
-        ``(measurement_missing (T,), motion_missing (T−1,))``; ``motion_missing[t − 1]`` is the
-        step from row t−1 to row t.
+        action_bad: (T,) unusable action into each row (``action_bad[t]`` flags ``action[t − 1]``).
     """
     row_bad = np.asarray(row_bad, dtype=bool)
+    action_bad = np.asarray(action_bad, dtype=bool)
     T = row_bad.shape[0]
-    meas = _recent_any(row_bad, window)
-    motion = (_recent_any(row_bad, motion_rows) | np.asarray(action_bad, dtype=bool))[1:]
-    return meas, motion[: max(T - 1, 0)]
+    usable = np.flatnonzero(~row_bad)
+    c = np.concatenate([[0], np.cumsum(action_bad, dtype=np.int64)])
+    # the actions into rows usable[i] + 1 .. usable[i + 1]
+    span_ok = (c[usable[1:] + 1] - c[usable[:-1] + 1]) == 0
+    missing = np.ones(max(T - 1, 0), dtype=bool)
+    missing[usable[1:][span_ok] - 1] = False
+    return MotionBridges(usable, span_ok, missing)
+
+
+def interpolated_rows(last: np.ndarray, now: np.ndarray, n: int) -> np.ndarray:
+    """(n, 6) the rows of a gated run of ``n`` between usable rows ``last`` and ``now`` (6,),
+    linear in the row index (the online path builds them the same way)."""
+    k = np.arange(1, n + 1, dtype=np.float64)[:, None] / (n + 1)
+    return last[None, :] + k * (now - last)[None, :]
+
+
+def bridged_features(features: np.ndarray, row_bad: np.ndarray) -> np.ndarray:
+    """(T, 6) `sanitized` features whose gated runs between two usable rows are interpolated
+    (`interpolated_rows`): what the motion prior reads."""
+    f = sanitized(features, row_bad)
+    usable = np.flatnonzero(~np.asarray(row_bad, dtype=bool))
+    long = np.flatnonzero(np.diff(usable) > 1)
+    for a, b in zip(usable[long], usable[long + 1], strict=True):
+        f[a + 1:b] = interpolated_rows(f[a], f[b], b - a - 1)
+    return f
 
 
 def _recent_any(bad: np.ndarray, n: int) -> np.ndarray:
@@ -324,7 +382,3 @@ def gate_config_for(models: Any) -> GateConfig:
     cols = tuple(getattr(fs, "columns", range(6)))
     return GateConfig(columns=cols)
 
-
-def motion_rows_of(models: Any) -> int:
-    """Rows one motion-prior step reads (2 when the models do not say)."""
-    return int(getattr(getattr(models, "motion_prior", None), "rows", 2))

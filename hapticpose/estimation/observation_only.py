@@ -55,8 +55,7 @@ class ObservationOnly(Filter):
                                    self.gate.envelope, self.gate.cfg)
         z, r = self.models.measure(gating.sanitized(episode.features, gate.row_bad), glance)
         if gate.row_bad.any():
-            missing, _ = gating.affected(gate.row_bad, gate.action_bad, int(self.models.window),
-                                         2)
+            missing = gating.affected(gate.row_bad, int(self.models.window))
             z, r = np.array(z, dtype=np.float64), np.array(r, dtype=np.float64)
             last: tuple[np.ndarray, np.ndarray] | None = None
             held = 0

@@ -62,10 +62,12 @@ class OnlineModelInputs:
 
     The window holds the last ``w`` usable rows, oldest first, padded at the episode start by
     repeating row 0 (the ModelSet contract). Every sample passes the gate
-    (`hapticpose.estimation.gating.OnlineGate`, the same rule as the batch path): a gated row is
-    not pushed into the window, and the measurement of the next ``w`` rows (whose windows would
-    contain it) and the motion prior of the steps whose rows contain it are replaced by missing
-    ones; a gated action spoils only its own motion step.
+    (`hapticpose.estimation.gating.OnlineGate`, the same rule as the batch path). A gated row is
+    a sample that never arrived: it is not pushed into the window, the measurement of the next
+    ``w`` rows (whose windows would contain it) is missing, the step into it has no motion prior,
+    and the step into the next usable row is the motion prior from the last usable row, over the
+    actions of the rows between and × the steps it spans (`gating.motion_bridges`). A gated
+    action spoils the step that spans it.
     """
 
     def __init__(self, models: EstimationModels, cfg: FusionConfig):
@@ -76,7 +78,6 @@ class OnlineModelInputs:
         self.models = models
         self.cfg = cfg
         self.window_len = int(models.window)
-        self.motion_rows = gating.motion_rows_of(models)
         self.gate = gating.OnlineGate(envelope_of(models), gating.gate_config_for(models))
         #: scaled covariance of one nominal step whose motion prior is missing or gated
         self.missing_motion_cov = cfg.scale_motion(gated_motion_cov(
@@ -93,6 +94,9 @@ class OnlineModelInputs:
         self.steps = 0
         #: usable rows since the last gated one (None: none gated this episode)
         self.clean_rows: int | None = None
+        #: the gated run since the last usable row: the actions into its rows, any bad action
+        self.bridge_actions: list[np.ndarray] = []
+        self.bridge_bad = False
         self.gate.reset()
 
     def _missing(self, first: bool, gap: float, gated: bool) -> OnlineStep:
@@ -122,6 +126,10 @@ class OnlineModelInputs:
         self.steps += 1
         if verdict.row_bad:
             self.clean_rows = 0
+            if self.window is not None:
+                self.bridge_bad = self.bridge_bad or verdict.action_bad or action is None
+                self.bridge_actions.append(np.zeros(2) if self.bridge_bad
+                                           else np.asarray(action, dtype=np.float64))
             return self._missing(first, gap, True)
         if self.clean_rows is not None:
             self.clean_rows += 1
@@ -134,22 +142,44 @@ class OnlineModelInputs:
                 delta = np.zeros(3)
                 Q = self.missing_motion_cov * gap
         else:
-            if verdict.action_bad or (self.clean_rows is not None
-                                      and self.clean_rows < self.motion_rows):
+            act = (np.zeros(2) if action is None or verdict.action_bad
+                   else np.asarray(action, dtype=np.float64))
+            delta, Q = self._bridged_step(features, act, g)
+            if self.bridge_bad or verdict.action_bad:
                 delta = np.zeros(3)
                 Q = self.missing_motion_cov * gap
             else:
-                act = np.zeros(2) if action is None else np.asarray(action, dtype=np.float64)
-                delta, Q = self.models.motion_step(self.window, features, act, g)
-                delta = np.array(delta, dtype=np.float64)
-                delta[2] = wrap_angle(delta[2])
-                Q = self.cfg.scale_motion(np.asarray(Q, dtype=np.float64))
+                Q = self.cfg.scale_motion(Q)
                 if gap != 1.0:  # × 1.0 would change no number: skipped at the nominal gap
                     Q = Q * gap
-            self.window = np.concatenate((self.window[1:], features[None, :]))
+        self.bridge_actions, self.bridge_bad = [], False
         if self.clean_rows is not None and self.clean_rows < self.window_len:
             return OnlineStep(np.full(3, np.nan), np.eye(3), delta, Q, gap, verdict.gated)
         z, R = self.models.measure_window(self.window, g, self.start)
         return OnlineStep(np.asarray(z, dtype=np.float64),
                           self.cfg.scale_measurement(np.asarray(R, dtype=np.float64)),
                           delta, Q, gap, verdict.gated)
+
+    def _bridged_step(self, features: np.ndarray, action: np.ndarray, glance: np.ndarray | None
+                      ) -> tuple[np.ndarray, np.ndarray]:
+        """The motion prior (delta (3,), unscaled Q (3, 3)) into a usable row, through the rows
+        of the gated run before it interpolated (`gating.MotionBridges`); pushes them all into
+        the window."""
+        if not self.bridge_actions:  # the usual step: the previous row was usable
+            delta, Q = self.models.motion_step(self.window, features, action, glance)
+            self.window = np.concatenate((self.window[1:], features[None, :]))
+            delta = np.array(delta, dtype=np.float64)
+            delta[2] = wrap_angle(delta[2])
+            return delta, np.asarray(Q, dtype=np.float64)
+        from hapticpose.estimation import gating
+
+        rows = gating.interpolated_rows(self.window[-1], features, len(self.bridge_actions))
+        deltas, covs = [], []
+        for row, act in zip((*rows, features), (*self.bridge_actions, action), strict=True):
+            d, q = self.models.motion_step(self.window, row, act, glance)
+            deltas.append(np.asarray(d, dtype=np.float64))
+            covs.append(np.asarray(q, dtype=np.float64))
+            self.window = np.concatenate((self.window[1:], row[None, :]))
+        delta, Q = np.sum(deltas, axis=0), np.sum(covs, axis=0)
+        delta[2] = wrap_angle(delta[2])
+        return delta, Q

@@ -16,8 +16,10 @@ from hapticpose.estimation.gating import (
     GateConfig,
     OnlineGate,
     affected,
+    bridged_features,
     gate_episode,
     gate_rows,
+    motion_bridges,
     sanitized,
 )
 from hapticpose.estimation.registry import make_estimator
@@ -146,15 +148,26 @@ def test_batch_gate_equals_online_gate_on_random_streams(training, seed, n, max_
     np.testing.assert_array_equal(batch.action_bad, [v.action_bad for v in online])
 
 
-def test_affected_windows_and_motion_steps():
+def test_affected_windows_and_motion_bridges():
     bad = np.zeros(12, dtype=bool)
-    bad[4] = True
+    bad[[4, 7, 8]] = True
     act = np.zeros(12, dtype=bool)
-    act[9] = True
-    meas, motion = affected(bad, act, window=5, motion_rows=3)
-    assert np.flatnonzero(meas).tolist() == [4, 5, 6, 7, 8]
-    # motion[t - 1] is the step into row t: rows 4..6 read row 4; row 9 has a bad action
-    assert np.flatnonzero(motion).tolist() == [3, 4, 5, 8]
+    act[10] = True
+    assert np.flatnonzero(affected(bad, window=5)).tolist() == list(range(4, 12))
+    b = motion_bridges(bad, act)
+    assert b.usable.tolist() == [0, 1, 2, 3, 5, 6, 9, 10, 11]
+    # the bridge into row 10 spans its bad action; the steps into gated rows 4, 7, 8 have none
+    assert b.span_ok.tolist() == [True, True, True, True, True, True, False, True]
+    assert np.flatnonzero(b.missing).tolist() == [3, 6, 7, 9]
+    d = np.arange(33.0).reshape(11, 3)
+    summed, _ = b.summed(d, d)
+    np.testing.assert_array_equal(summed[4], d[3] + d[4])  # into row 5, from row 3
+    np.testing.assert_array_equal(summed[8], d[6] + d[7] + d[8])  # into row 9, from row 6
+    np.testing.assert_array_equal(summed[[0, 1, 2, 5, 9, 10]], d[[0, 1, 2, 5, 9, 10]])
+    f = np.arange(12.0)[:, None] * np.ones((1, 6))
+    f[7:9] = 1e6
+    fb = bridged_features(f, bad)
+    np.testing.assert_allclose(fb[:, 0], np.arange(12.0))  # a straight line is interpolated
     f = np.arange(12.0)[:, None] * np.ones((1, 6))
     f[4] = np.nan
     s = sanitized(f, bad)
@@ -250,7 +263,7 @@ def test_batch_and_online_agree_on_a_glitched_episode(name, env_models, clean):
     f, a = np.array(clean.features), np.array(clean.action)
     for g in ((12, 1, 0, "huge", 0.0), (30, 3, -1, "nan", 0.0), (50, 1, 4, "inrange", 0.9)):
         _apply(f, g, env)
-    a[60] = 1e6
+    a[60] = a[31] = 1e6  # a bad action alone, and one inside the three-row burst
     ep = Episode(name="glitched", object="synthetic", time=clean.time, features=f, action=a,
                  pose=clean.pose)
     batch = make_estimator(name, env_models, seed=3, **_options(name)).estimate(ep)

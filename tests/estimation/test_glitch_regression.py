@@ -17,29 +17,13 @@ import numpy as np
 import pytest
 
 from hapticpose.data import load_episodes
-from hapticpose.data.episode import Episode
 from hapticpose.estimation.envelope import fit_envelope
+from hapticpose.estimation.glitches import GLITCHES, inject
 from hapticpose.estimation.registry import make_estimator
 from hapticpose.estimation.training import TrainConfig, train
 from tests.models.synth import synthetic_episodes
 
 ESTIMATORS = ["observation", "pf", "fixed-lag", "smoother", "ukf"]
-GLITCHES = ["q1=10", "loads=30000x3", "F1=65535"]
-
-
-def glitched(ep: Episode, kind: str, at: int) -> tuple[Episode, int]:
-    """``ep`` with the glitch at row ``at``; also the row after the glitch's last."""
-    f = np.array(ep.features)
-    end = at + 1
-    if kind == "q1=10":
-        f[at, 0] = 10.0
-    elif kind == "loads=30000x3":
-        f[at:at + 3, 2:4] = 30000.0
-        end = at + 3
-    elif kind == "F1=65535":
-        f[at, 4] = 65535.0
-    return Episode(name=f"{ep.name}+{kind}", object=ep.object, time=ep.time, features=f,
-                   action=ep.action, pose=ep.pose), end
 
 
 def _errors(episode, truth, estimators):
@@ -71,7 +55,7 @@ def check_glitch_recovery(models, episodes, estimators=ESTIMATORS, recover_steps
                 spread = np.abs(other - np.convolve(e_clean, k, "valid"))
             for kind in GLITCHES:
                 at = len(ep) // 3
-                g, end = glitched(ep, kind, at)
+                g, end = inject(ep, kind, at)
                 errs = []
                 for est in ests:
                     traj = est.estimate(g)
