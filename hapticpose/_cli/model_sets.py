@@ -17,16 +17,23 @@ def register(sub: argparse._SubParsersAction) -> None:
     u.add_argument("--out", required=True, metavar="DIR2", help="the converted set's folder")
     u.add_argument("--calibrate-data", nargs="+", default=None, metavar="PATH",
                    help="also fit the estimators' calibration on these labelled episodes")
+    u.add_argument("--envelope-data", nargs="+", default=None, metavar="PATH",
+                   help="also fit the training envelope (for gating bad samples) on the set's "
+                        "own training episodes, found below these paths by content hash")
     u.set_defaults(func=_upgrade)
 
 
 def _upgrade(a: argparse.Namespace) -> int:
     from hapticpose.estimation.upgrade import upgrade
 
-    info = upgrade(a.dir, a.out, a.calibrate_data)
-    what = ("already the current version: verified copy" if info["from_version"] ==
-            info["to_version"] else f"version {info['from_version']} → {info['to_version']}")
+    info = upgrade(a.dir, a.out, a.calibrate_data, a.envelope_data)
+    changed = info["calibrated"] or info["envelope_rows"]
+    what = (f"version {info['from_version']} → {info['to_version']}"
+            if info["from_version"] != info["to_version"]
+            else "already the current version" + ("" if changed else ": verified copy"))
     stderr_console().print(f"{a.dir} → {info['out']} ({what}"
                            + (", calibrated" if info["calibrated"] else "")
+                           + (f", envelope of {info['envelope_rows']} training rows"
+                              if info["envelope_rows"] else "")
                            + f"); sha256 {info['sha256'][:16]}", highlight=False, soft_wrap=True)
     return 0

@@ -26,7 +26,8 @@ DEFAULT_POSE_PRIOR = (np.zeros(3), np.diag([1e4, 1e4, np.pi ** 2]))
 UNKNOWN_MOTION_SIGMA = (5.0, 5.0, 0.1)
 NO_ENVELOPE_WARNING = ("the model set has no training envelope (envelope.json): only non-finite "
                        "samples and time faults are gated, not out-of-range values or glitches "
-                       "(retrain, or add one with `hapticpose models upgrade`)")
+                       "(retrain, or add one with `hapticpose models upgrade DIR --out DIR2 "
+                       "--envelope-data PATH`)")
 
 
 class EnvelopeError(HapticposeError, ValueError):

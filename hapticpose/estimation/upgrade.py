@@ -213,7 +213,8 @@ def _same_or_inside(a: Path, b: Path) -> bool:
 
 
 def upgrade(source: str | Path, out: str | Path,
-            calibrate_data: Sequence[str] | None = None) -> dict[str, Any]:
+            calibrate_data: Sequence[str] | None = None,
+            envelope_data: Sequence[str] | None = None) -> dict[str, Any]:
     """Convert the model set at ``source`` to the current format at ``out``; ``source`` untouched.
 
     The converted set is loaded and checked before it is written, and read back after.
@@ -223,9 +224,13 @@ def upgrade(source: str | Path, out: str | Path,
         out: the new set's folder (absent, empty, or a model set to replace; not ``source``).
         calibrate_data: episodes to fit the estimators' calibration on
             (`hapticpose.estimation.calibration.fit_calibration`), when that module exists.
+        envelope_data: where the set's own training episodes are: the training envelope
+            (`hapticpose.estimation.envelope.fit_envelope`) is fitted on those of them the
+            manifest's train role names (by content hash), for a set trained without one. It is
+            fitted before the calibration, which gates with it.
 
     Returns:
-        ``{"from_version", "to_version", "out", "sha256", "calibrated"}``.
+        ``{"from_version", "to_version", "out", "sha256", "calibrated", "envelope_rows"}``.
 
     Raises:
         UpgradeError: ``out`` is ``source`` or inside/around it, or calibration is unavailable.
@@ -246,15 +251,20 @@ def upgrade(source: str | Path, out: str | Path,
                                "hapticpose.estimation.calibration.fit_calibration)") from None
     doc = read_document(src)
     models = ModelSet.from_document(doc, src)      # every check before anything is written
-    if fit is not None:
-        from hapticpose.data import load_episodes
+    envelope_rows = None
+    if envelope_data:
+        models.envelope = _train_role_envelope(models, envelope_data, src)
+        envelope_rows = int(models.envelope["info"]["rows"])
+    if fit is not None or envelope_data:
+        if fit is not None:
+            from hapticpose.data import load_episodes
 
-        episodes = [ep for ep in load_episodes(list(calibrate_data)).episodes
-                    if ep.pose is not None]
-        if not episodes:
-            raise UpgradeError(f"--calibrate-data: no episodes with a true pose below "
-                               f"{', '.join(calibrate_data)}")
-        models.calibration = fit(models, episodes)
+            episodes = [ep for ep in load_episodes(list(calibrate_data)).episodes
+                        if ep.pose is not None]
+            if not episodes:
+                raise UpgradeError(f"--calibrate-data: no episodes with a true pose below "
+                                   f"{', '.join(calibrate_data)}")
+            models.calibration = fit(models, episodes)
         models.manifest = dict(models.manifest) | {"upgraded": doc.manifest["upgraded"]}
         models.save(dst)
         manifest = models.manifest
@@ -262,4 +272,22 @@ def upgrade(source: str | Path, out: str | Path,
         manifest = write_set(dst, lambda tmp: write_document(tmp, doc))
     ModelSet.load(dst)
     return {"from_version": doc.source_version, "to_version": schema.FORMAT_VERSION,
-            "out": str(dst), "sha256": manifest["sha256"], "calibrated": fit is not None}
+            "out": str(dst), "sha256": manifest["sha256"], "calibrated": fit is not None,
+            "envelope_rows": envelope_rows}
+
+
+def _train_role_envelope(models: Any, paths: Sequence[str], source: Path) -> dict[str, Any]:
+    """The envelope of the set's train-role episodes found below ``paths``."""
+    from hapticpose.data import load_episodes
+    from hapticpose.estimation.envelope import fit_envelope
+
+    wanted = set(((models.manifest.get("data") or {}).get("roles") or {}).get("train") or ())
+    if not wanted:
+        raise UpgradeError(f"{source / MANIFEST_NAME}: records no train role (episode hashes), "
+                           f"so --envelope-data cannot tell its training episodes")
+    episodes = [ep for ep in load_episodes(list(paths), progress=False).episodes
+                if ep.content_hash in wanted]
+    if not episodes:
+        raise UpgradeError(f"--envelope-data: none of the set's {len(wanted)} training episodes "
+                           f"is below {', '.join(map(str, paths))}")
+    return fit_envelope(episodes)

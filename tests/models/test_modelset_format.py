@@ -165,6 +165,36 @@ def test_upgrade_calibrate_data_is_a_clear_hook(tmp_path, capsys):
     assert not (tmp_path / "o").exists()
 
 
+def test_upgrade_envelope_data_fits_the_train_role_envelope(tmp_path, capsys):
+    from hapticpose.data.store import write_episode_file
+    from hapticpose.estimation.envelope import fit_envelope
+
+    src = FIXTURES / "lstm7"
+    train_hashes = set(json.loads((src / "manifest.json").read_text())["data"]["roles"]["train"])
+    episodes = synthetic_episodes(n=12, rows=30, seed=11)
+    data = tmp_path / "data"
+    for i, ep in enumerate(episodes):
+        write_episode_file(data / f"ep{i:02d}.npz", ep)
+    before = _tree_hash(src)
+    out = tmp_path / "o"
+    assert main(["models", "upgrade", str(src), "--out", str(out), "--envelope-data",
+                 str(data)]) == 0
+    assert "envelope of" in capsys.readouterr().err
+    assert _tree_hash(src) == before
+    upgraded = ModelSet.load(out)
+    expected = fit_envelope([ep for ep in episodes if ep.content_hash in train_hashes])
+    assert expected["info"]["episodes"] == 8       # the 4 episodes outside the role are left out
+    assert json.loads(json.dumps(upgraded.envelope)) == json.loads(json.dumps(expected))
+    _assert_same(_predict(upgraded), _predict(ModelSet.load(src)))
+    other = tmp_path / "other"
+    write_episode_file(other / "x.npz", synthetic_episodes(n=1, rows=30, seed=99)[0])
+    assert main(["models", "upgrade", str(src), "--out", str(tmp_path / "o2"),
+                 "--envelope-data", str(other)]) == 1
+    err = capsys.readouterr().err
+    assert "none of the set's 8 training episodes" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "o2").exists()
+
+
 def test_v1_with_a_deleted_start_relative_is_refused(tmp_path):
     d = tmp_path / "v1"
     shutil.copytree(FIXTURES / "lstm7", d)
