@@ -237,6 +237,33 @@ def test_mean_of_a_cloud_straddling_pi_is_circular():
     assert np.sqrt(cov[2, 2]) == pytest.approx(0.03, rel=0.1)
 
 
+def test_a_cloud_that_barely_knows_theta_says_so():
+    from hapticpose.data.episode import wrap_angle
+
+    rng = np.random.default_rng(9)
+    n = 20000
+    xy = rng.normal(size=(n, 2))
+    lw = np.zeros(n)
+    lw[0] = 1e-6  # the heaviest particle anchors θ's mean: put it at the mode
+    for sigma in (1.2, 1.7):  # wrapped Gaussians: their σ is the answer
+        theta = wrap_angle(0.7 + rng.normal(0.0, sigma, n))
+        theta[0] = 0.7
+        mean, cov = pf_core.weighted_mean_cov(np.column_stack([xy, theta]), lw)
+        if sigma > 1.5:  # the variance of wrapped deviations understates a wide cloud
+            assert np.mean(wrap_angle(theta - 0.7) ** 2) < 0.85 * sigma ** 2
+        assert np.sqrt(cov[2, 2]) == pytest.approx(sigma, rel=0.05)
+        assert abs(wrap_angle(mean[2] - 0.7)) < 0.15
+        assert np.linalg.eigvalsh(cov).min() > 0
+    # no knowledge of θ: the uniform circle's variance, whose 95 % interval holds every angle
+    mean, cov = pf_core.weighted_mean_cov(np.column_stack([xy, rng.uniform(-np.pi, np.pi, n)]),
+                                          np.zeros(n))
+    assert cov[2, 2] == pytest.approx(np.pi ** 2 / 3, rel=0.02)
+    assert 1.96 * np.sqrt(cov[2, 2]) > np.pi and np.linalg.eigvalsh(cov).min() > 0
+    theta = wrap_angle(0.7 + rng.normal(0.0, 0.2, n))  # narrow: the plain wrapped moments
+    mean, cov = pf_core.weighted_mean_cov(np.column_stack([xy, theta]), np.zeros(n))
+    assert cov[2, 2] == pytest.approx(np.mean(wrap_angle(theta - mean[2]) ** 2), rel=1e-12)
+
+
 def test_rows_times_is_the_row_product_bit_for_bit_and_column_major():
     rng = np.random.default_rng(5)
     x = rng.normal(size=(2000, 3))

@@ -346,6 +346,10 @@ def weighted_mean_cov(particles: np.ndarray, log_weights: np.ndarray
                       ) -> tuple[np.ndarray, np.ndarray]:
     """Weighted mean (circular for θ) and covariance (θ deviations wrapped about the mean).
 
+    When the θ deviations' variance exceeds `WIDE_THETA_VAR` (the cloud barely knows θ, e.g. a
+    symmetric object without the glance), θ's mean is the exact circular mean and its variance
+    the wrapped-normal one, −2 ln of the mean resultant (`_circular_theta_var`).
+
     Returns:
         ``(mean (3,), cov (3, 3))``.
     """
@@ -358,11 +362,39 @@ def mean_cov(particles: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np
     mean = np.empty(3)
     mean[:2] = w @ particles[:, :2]
     # θ: weighted mean of the deviations from a reference particle, wrapped — the circular mean
-    # for any cloud narrower than π (a pose cloud always is), without 2 × N sin/cos.
+    # for a narrow cloud, without 2 × N sin/cos; a wide one (an ambiguous θ) takes the exact one.
     ref = float(particles[int(np.argmax(w)), 2])
     dth = wrap_fast(particles[:, 2] - ref)
     mean[2] = float(wrap_angle(ref + w @ dth))
     dev = particles - mean
     _wrap_in_place(dev[:, 2])
     cov = (dev * w[:, None]).T @ dev
+    if cov[2, 2] > WIDE_THETA_VAR:  # a cloud that barely knows θ: the wrapped-normal variance
+        cov = _circular_theta_var(cov, float(w @ np.cos(dev[:, 2])))
     return mean, 0.5 * (cov + cov.T)
+
+
+#: θ variance (rad²) above which a cloud's wrapped deviations understate its spread (σ 0.5 rad).
+WIDE_THETA_VAR = 0.25
+#: Floor of the mean resultant about the mean.
+_MIN_RESULTANT = 1e-9
+#: θ variance of a uniform belief on the circle (rad²): the Gaussian whose density best fits
+#: uniformly spread wrapped errors, and wide enough that its 95 % interval holds the whole circle.
+UNIFORM_THETA_VAR = math.pi ** 2 / 3
+
+
+def _circular_theta_var(cov: np.ndarray, resultant: float) -> np.ndarray:
+    """``cov`` with θ's variance raised toward the wrapped-normal one, −2 ln C
+    (C = Σ w cos(θ − mean)), at most `UNIFORM_THETA_VAR`.
+
+    Deviations wrapped to (−π, π] understate a wide cloud's spread (a wrapped Gaussian of σ 1.7 rad
+    shows 0.81 σ²); −2 ln C is the variance of the wrapped Gaussian with that mean resultant. It
+    is capped at the uniform circle's π²/3, which already covers every angle at 95 %, because a
+    wider Gaussian only lowers the likelihood it gives each angle. The θ row and column are
+    rescaled, so the correlations (and positive definiteness) are kept.
+    """
+    var = min(-2.0 * math.log(min(max(resultant, _MIN_RESULTANT), 1.0)), UNIFORM_THETA_VAR)
+    if var <= cov[2, 2]:
+        return cov
+    d = np.array([1.0, 1.0, math.sqrt(var / cov[2, 2])])
+    return cov * d[:, None] * d[None, :]
