@@ -316,21 +316,23 @@ def model_arrays(models: EstimationModels, episode: Episode, glance: np.ndarray 
                                gating.gate_config_for(models))
     features = gating.sanitized(episode.features, gate.row_bad)
     z, R = models.measure(features, g)
-    if not gate.gated.any():
-        delta, Q = (models.motion(features, episode.action, g) if len(episode) > 1
-                    else (np.zeros((0, 3)), np.zeros((0, 3, 3))))
-        return replace(prepare_arrays(z, R, delta, Q, episode.time, cfg), gated=gate.gated)
-    meas = gating.affected(gate.row_bad, int(models.window))
-    z, R = np.array(z, dtype=np.float64), np.array(R, dtype=np.float64)
-    z[meas], R[meas] = np.nan, np.nan
-    delta, Q = _bridged_motion(models, episode.features, episode.action, gate, g, envelope)
+    if gate.gated.any():
+        z, R = np.array(z, dtype=np.float64), np.array(R, dtype=np.float64)
+        meas = gating.affected(gate.row_bad, int(models.window))
+        z[meas], R[meas] = np.nan, np.nan
+        delta, Q = _bridged_motion(models, features, episode.action, gate, g, envelope)
+    elif len(episode) > 1:
+        delta, Q = models.motion(features, episode.action, g)
+    else:
+        delta, Q = np.zeros((0, 3)), np.zeros((0, 3, 3))
     return replace(prepare_arrays(z, R, delta, Q, episode.time, cfg), gated=gate.gated)
 
 
 def _bridged_motion(models: EstimationModels, features: np.ndarray, action: np.ndarray,
                     gate: Any, glance: np.ndarray | None, envelope: Any
                     ) -> tuple[np.ndarray, np.ndarray]:
-    """(delta (T−1, 3), Q (T−1, 3, 3)) of an episode with gated rows (`gating.MotionBridges`).
+    """(delta (T−1, 3), Q (T−1, 3, 3)) of an episode with gated rows (`gating.MotionBridges`);
+    ``features`` already `gating.sanitized`.
 
     A missing step is zero-mean with the training distribution of one step of pose change
     (``envelope.pose_step_cov``), or NaN for `prepare_arrays`' unknown motion without an envelope.
@@ -338,7 +340,7 @@ def _bridged_motion(models: EstimationModels, features: np.ndarray, action: np.n
     from hapticpose.estimation import gating
 
     bridges = gating.motion_bridges(gate.row_bad, gate.action_bad)
-    delta, Q = models.motion(gating.bridged_features(features, gate.row_bad),
+    delta, Q = models.motion(bridges.features(features),
                              gating.sanitized_action(action, gate.action_bad), glance)
     delta, Q = bridges.summed(delta, Q)
     if envelope is None:

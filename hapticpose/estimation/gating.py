@@ -4,10 +4,11 @@ A row is *gated* when its sample cannot be trusted: a non-finite feature, a feat
 the training envelope, a one-row glitch or a short burst (a jump from the recent history larger
 than the training data's step changes), a NaN, repeated or non-increasing time (online), or an
 absurd or non-finite action. A gated value is never clipped and used: the estimators drop the
-measurement of every observation window that contains the row, and take the row out of the
-motion prior's sequence, as a sample that never arrived: the step into a gated row has no motion
-prior (the covariance grows as over a gap), and the step into the next usable row is the motion
-prior between the usable rows on either side of the run (`motion_bridges`). See ``docs/robustness.md``.
+measurement of every observation window that contains the row, and treat the row as a sample
+that never arrived in the motion prior: the step into a gated row has no motion prior (the
+covariance grows as over a gap), and the step into the next usable row sums the motion prior over
+the run's rows interpolated between the usable rows on either side (`MotionBridges`). See
+``docs/robustness.md``.
 
 The training envelope (`hapticpose.estimation.envelope`) is what the range and jump tests
 compare with. Without an envelope only non-finite values and time faults are gated.
@@ -272,13 +273,26 @@ class MotionBridges:
     span_ok: np.ndarray
     missing: np.ndarray
 
+    @property
+    def runs(self) -> list[tuple[int, int]]:
+        """``(a, b)`` per gated run: the usable rows on either side of it."""
+        long = np.flatnonzero(np.diff(self.usable) > 1)
+        return list(zip(self.usable[long].tolist(), self.usable[long + 1].tolist(), strict=True))
+
+    def features(self, features: np.ndarray) -> np.ndarray:
+        """(T, 6) what the motion prior reads: `sanitized` ``features`` with each gated run
+        between two usable rows interpolated (`interpolated_rows`)."""
+        f = np.array(features, dtype=np.float64)
+        for a, b in self.runs:
+            f[a + 1:b] = interpolated_rows(f[a], f[b], b - a - 1)
+        return f
+
     def summed(self, delta: np.ndarray, var: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per-step motion (T − 1, ...) of the interpolated rows → each bridge's sum in the slot
         of the step into its usable row (other slots unchanged; `missing` says which to drop).
         """
         delta, var = np.array(delta, dtype=np.float64), np.array(var, dtype=np.float64)
-        long = np.flatnonzero(np.diff(self.usable) > 1)
-        for a, b in zip(self.usable[long], self.usable[long + 1], strict=True):
+        for a, b in self.runs:
             delta[b - 1] = np.sum(delta[a:b], axis=0)
             var[b - 1] = np.sum(var[a:b], axis=0)
         return delta, var
@@ -305,20 +319,9 @@ def motion_bridges(row_bad: np.ndarray, action_bad: np.ndarray) -> MotionBridges
 
 def interpolated_rows(last: np.ndarray, now: np.ndarray, n: int) -> np.ndarray:
     """(n, 6) the rows of a gated run of ``n`` between usable rows ``last`` and ``now`` (6,),
-    linear in the row index (the online path builds them the same way)."""
+    linear in the row index (batch and online paths alike)."""
     k = np.arange(1, n + 1, dtype=np.float64)[:, None] / (n + 1)
     return last[None, :] + k * (now - last)[None, :]
-
-
-def bridged_features(features: np.ndarray, row_bad: np.ndarray) -> np.ndarray:
-    """(T, 6) `sanitized` features whose gated runs between two usable rows are interpolated
-    (`interpolated_rows`): what the motion prior reads."""
-    f = sanitized(features, row_bad)
-    usable = np.flatnonzero(~np.asarray(row_bad, dtype=bool))
-    long = np.flatnonzero(np.diff(usable) > 1)
-    for a, b in zip(usable[long], usable[long + 1], strict=True):
-        f[a + 1:b] = interpolated_rows(f[a], f[b], b - a - 1)
-    return f
 
 
 def _recent_any(bad: np.ndarray, n: int) -> np.ndarray:

@@ -65,9 +65,9 @@ class OnlineModelInputs:
     (`hapticpose.estimation.gating.OnlineGate`, the same rule as the batch path). A gated row is
     a sample that never arrived: it is not pushed into the window, the measurement of the next
     ``w`` rows (whose windows would contain it) is missing, the step into it has no motion prior,
-    and the step into the next usable row is the motion prior from the last usable row, over the
-    actions of the rows between and × the steps it spans (`gating.motion_bridges`). A gated
-    action spoils the step that spans it.
+    and the step into the next usable row sums the motion prior over the run's rows interpolated
+    from the last usable row to it, which then enter the window (`gating.MotionBridges`, as the
+    batch path). A gated action spoils the step that spans it.
     """
 
     def __init__(self, models: EstimationModels, cfg: FusionConfig):
@@ -142,13 +142,13 @@ class OnlineModelInputs:
                 delta = np.zeros(3)
                 Q = self.missing_motion_cov * gap
         else:
-            act = (np.zeros(2) if action is None or verdict.action_bad
-                   else np.asarray(action, dtype=np.float64))
-            delta, Q = self._bridged_step(features, act, g)
             if self.bridge_bad or verdict.action_bad:
+                self._push_run(features)
                 delta = np.zeros(3)
                 Q = self.missing_motion_cov * gap
             else:
+                act = np.zeros(2) if action is None else np.asarray(action, dtype=np.float64)
+                delta, Q = self._bridged_step(features, act, g)
                 Q = self.cfg.scale_motion(Q)
                 if gap != 1.0:  # × 1.0 would change no number: skipped at the nominal gap
                     Q = Q * gap
@@ -160,26 +160,39 @@ class OnlineModelInputs:
                           self.cfg.scale_measurement(np.asarray(R, dtype=np.float64)),
                           delta, Q, gap, verdict.gated)
 
-    def _bridged_step(self, features: np.ndarray, action: np.ndarray, glance: np.ndarray | None
-                      ) -> tuple[np.ndarray, np.ndarray]:
-        """The motion prior (delta (3,), unscaled Q (3, 3)) into a usable row, through the rows
-        of the gated run before it interpolated (`gating.MotionBridges`); pushes them all into
-        the window."""
-        if not self.bridge_actions:  # the usual step: the previous row was usable
-            delta, Q = self.models.motion_step(self.window, features, action, glance)
-            self.window = np.concatenate((self.window[1:], features[None, :]))
-            delta = np.array(delta, dtype=np.float64)
-            delta[2] = wrap_angle(delta[2])
-            return delta, np.asarray(Q, dtype=np.float64)
+    def _run_rows(self, features: np.ndarray) -> np.ndarray:
+        """(n + 1, 6) the gated run's rows interpolated from the window's last row, then
+        ``features``: what enters the window now (`gating.MotionBridges`)."""
         from hapticpose.estimation import gating
 
         rows = gating.interpolated_rows(self.window[-1], features, len(self.bridge_actions))
+        return np.concatenate((rows, features[None, :]))
+
+    def _push(self, row: np.ndarray) -> None:
+        self.window = np.concatenate((self.window[1:], row[None, :]))
+
+    def _push_run(self, features: np.ndarray) -> None:
+        """The run's rows and ``features`` into the window, with no motion prior."""
+        for row in self._run_rows(features):
+            self._push(row)
+
+    def _bridged_step(self, features: np.ndarray, action: np.ndarray, glance: np.ndarray | None
+                      ) -> tuple[np.ndarray, np.ndarray]:
+        """The motion prior (delta (3,), unscaled Q (3, 3)) into a usable row, summed over the
+        gated run's interpolated rows before it; pushes them all into the window."""
+        if not self.bridge_actions:  # the usual step: the previous row was usable
+            delta, Q = self.models.motion_step(self.window, features, action, glance)
+            self._push(features)
+            delta = np.array(delta, dtype=np.float64)
+            delta[2] = wrap_angle(delta[2])
+            return delta, np.asarray(Q, dtype=np.float64)
         deltas, covs = [], []
-        for row, act in zip((*rows, features), (*self.bridge_actions, action), strict=True):
+        for row, act in zip(self._run_rows(features), (*self.bridge_actions, action),
+                            strict=True):
             d, q = self.models.motion_step(self.window, row, act, glance)
             deltas.append(np.asarray(d, dtype=np.float64))
             covs.append(np.asarray(q, dtype=np.float64))
-            self.window = np.concatenate((self.window[1:], row[None, :]))
+            self._push(row)
         delta, Q = np.sum(deltas, axis=0), np.sum(covs, axis=0)
         delta[2] = wrap_angle(delta[2])
         return delta, Q

@@ -16,7 +16,6 @@ from hapticpose.estimation.gating import (
     GateConfig,
     OnlineGate,
     affected,
-    bridged_features,
     gate_episode,
     gate_rows,
     motion_bridges,
@@ -166,7 +165,7 @@ def test_affected_windows_and_motion_bridges():
     np.testing.assert_array_equal(summed[[0, 1, 2, 5, 9, 10]], d[[0, 1, 2, 5, 9, 10]])
     f = np.arange(12.0)[:, None] * np.ones((1, 6))
     f[7:9] = 1e6
-    fb = bridged_features(f, bad)
+    fb = b.features(sanitized(f, bad))
     np.testing.assert_allclose(fb[:, 0], np.arange(12.0))  # a straight line is interpolated
     f = np.arange(12.0)[:, None] * np.ones((1, 6))
     f[4] = np.nan
