@@ -342,6 +342,13 @@ def roughen(particles: np.ndarray, scale: float, rng: np.random.Generator) -> np
     return particles + rng.standard_normal(particles.shape) * (scale * spread * n ** (-1.0 / 3.0))
 
 
+#: θ variance (rad²) above which a cloud's wrapped deviations understate its spread (σ 0.5 rad).
+WIDE_THETA_VAR = 0.25
+#: θ variance of a uniform belief on the circle (rad²): the Gaussian whose density best fits
+#: uniformly spread wrapped errors, and wide enough that its 95 % interval holds the whole circle.
+UNIFORM_THETA_VAR = math.pi ** 2 / 3
+
+
 def weighted_mean_cov(particles: np.ndarray, log_weights: np.ndarray
                       ) -> tuple[np.ndarray, np.ndarray]:
     """Weighted mean (circular for θ) and covariance (θ deviations wrapped about the mean).
@@ -374,15 +381,6 @@ def mean_cov(particles: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np
     return mean, 0.5 * (cov + cov.T)
 
 
-#: θ variance (rad²) above which a cloud's wrapped deviations understate its spread (σ 0.5 rad).
-WIDE_THETA_VAR = 0.25
-#: Floor of the mean resultant about the mean.
-_MIN_RESULTANT = 1e-9
-#: θ variance of a uniform belief on the circle (rad²): the Gaussian whose density best fits
-#: uniformly spread wrapped errors, and wide enough that its 95 % interval holds the whole circle.
-UNIFORM_THETA_VAR = math.pi ** 2 / 3
-
-
 def _circular_theta_var(cov: np.ndarray, resultant: float) -> np.ndarray:
     """``cov`` with θ's variance raised toward the wrapped-normal one, −2 ln C
     (C = Σ w cos(θ − mean)), at most `UNIFORM_THETA_VAR`.
@@ -393,7 +391,8 @@ def _circular_theta_var(cov: np.ndarray, resultant: float) -> np.ndarray:
     wider Gaussian only lowers the likelihood it gives each angle. The θ row and column are
     rescaled, so the correlations (and positive definiteness) are kept.
     """
-    var = min(-2.0 * math.log(min(max(resultant, _MIN_RESULTANT), 1.0)), UNIFORM_THETA_VAR)
+    var = (UNIFORM_THETA_VAR if resultant <= math.exp(-UNIFORM_THETA_VAR / 2)
+           else -2.0 * math.log(min(resultant, 1.0)))
     if var <= cov[2, 2]:
         return cov
     d = np.array([1.0, 1.0, math.sqrt(var / cov[2, 2])])
