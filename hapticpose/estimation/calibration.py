@@ -51,6 +51,11 @@ from hapticpose.estimation.calibration_surrogate import (
     stacked_arrays,
 )
 from hapticpose.estimation.fusion import FusionConfig
+from hapticpose.estimation.theta_hypotheses import (
+    ThetaHypotheses,
+    hypotheses_of_stacked,
+    hypothesis_corrected,
+)
 from hapticpose.factors.error_process import BiasProcess
 
 #: Calibration file layout version (inside the model set's ``calibration.json``).
@@ -235,6 +240,39 @@ def _fusion_from_params(params: np.ndarray, base: FusionConfig) -> FusionConfig:
     return replace(base, bias=bias, motion_scale=q, measurement_scale=m)
 
 
+def _fit_kind(arrays: StackedArrays, smooth: bool, glance_modes: Sequence[bool],
+              base: FusionConfig, cfg: CalibrationConfig, rng: np.random.Generator
+              ) -> tuple[FusionConfig, np.ndarray, dict[str, Any]]:
+    """Search, cross-fit inflation and residual scale of one estimator kind.
+
+    Returns:
+        ``(fusion, params (3, 5), validation report)``.
+    """
+    params, ll = search(arrays, smooth=smooth, start=_START, cfg=cfg, rng=rng)
+    inflation = crossfit_inflation(arrays, params, smooth=smooth, cfg=cfg, rng=rng)
+    params[:, :2] *= inflation[:, None]
+    fusion = _fusion_from_params(params, base)
+    report = {"loglik_per_step": float(ll.sum()),
+              "loglik_per_step_axes": [float(v) for v in ll],
+              "crossfit_inflation": [float(v) for v in inflation],
+              "nees_per_axis": axis_nees(arrays, params, smooth).tolist()}
+    if cfg.residual_scale:
+        # one law per glance mode: with the glance the episode's offset is known
+        scales = {}
+        for mode in glance_modes:
+            scales[mode], scale_report = fit_residual_scale(
+                arrays.subset(arrays.glance == mode), params, smooth=smooth,
+                crossfit=cfg.refit_iterations > 0)
+            key = "residual_scale_glance" if mode and len(glance_modes) > 1 else "residual_scale"
+            report[key] = scale_report
+        if len(glance_modes) > 1:
+            fusion = replace(fusion, residual_scale=scales[False],
+                             residual_scale_glance=scales[True])
+        else:
+            fusion = replace(fusion, residual_scale=scales[glance_modes[0]])
+    return fusion, params, report
+
+
 def fit_calibration(models: Any, episodes: Sequence[Episode], *,
                     cfg: CalibrationConfig | None = None, role: str = "validation",
                     progress: bool = False) -> dict[str, Any]:
@@ -285,34 +323,19 @@ def fit_calibration(models: Any, episodes: Sequence[Episode], *,
                    "innovation_weight": cfg.innovation_weight, "seed": cfg.seed},
         "estimators": {}, "validation": {},
     }
-    for (kind, smooth), child in zip((("causal", False), ("smoother", True)),
-                                     seq.spawn(2), strict=True):
-        rng = np.random.default_rng(child)
-        params, ll = search(arrays, smooth=smooth, start=_START, cfg=cfg, rng=rng)
-        inflation = crossfit_inflation(arrays, params, smooth=smooth, cfg=cfg, rng=rng)
-        params[:, :2] *= inflation[:, None]
-        fusion = _fusion_from_params(params, base)
-        result["validation"][kind] = {"loglik_per_step": float(ll.sum()),
-                                      "loglik_per_step_axes": [float(v) for v in ll],
-                                      "crossfit_inflation": [float(v) for v in inflation],
-                                      "nees_per_axis": axis_nees(arrays, params, smooth).tolist()}
-        if cfg.residual_scale:
-            # one law per glance mode: with the glance the episode's offset is known
-            scales = {}
-            for mode in glance_modes:
-                scales[mode], report = fit_residual_scale(
-                    arrays.subset(arrays.glance == mode), params, smooth=smooth,
-                    crossfit=cfg.refit_iterations > 0)
-                key = "residual_scale_glance" if mode and len(glance_modes) > 1 \
-                    else "residual_scale"
-                result["validation"][kind][key] = report
-            if len(glance_modes) > 1:
-                fusion = replace(fusion, residual_scale=scales[False],
-                                 residual_scale_glance=scales[True])
-            else:
-                fusion = replace(fusion, residual_scale=scales[glance_modes[0]])
-        if smooth:
+    result["theta_hypotheses"] = hypotheses_of_stacked(arrays, glance_modes[0], seed=cfg.seed)
+    hypotheses = ThetaHypotheses.from_dict(result["theta_hypotheses"]["fit"])
+    # pf-modes: the causal fit again, each episode's θ read under its own hypothesis
+    kinds = (("causal", False, arrays), ("smoother", True, arrays),
+             ("hypotheses", False, hypothesis_corrected(arrays, hypotheses)))
+    for (kind, smooth, rows_of_kind), child in zip(kinds, seq.spawn(3), strict=True):
+        fusion, params, report = _fit_kind(rows_of_kind, smooth, glance_modes, base, cfg,
+                                           np.random.default_rng(child))
+        result["validation"][kind] = report
+        if kind == "smoother":
             result["estimators"]["smoother"] = {"fusion": fusion.to_dict()}
+        elif kind == "hypotheses":
+            result["estimators"]["pf-modes"] = {"fusion": fusion.to_dict()}
         else:
             _, _, nis, _ = kalman_rows(arrays, params[None], smooth=False)
             nu = student_nu_mle(nis[0][arrays.valid])
@@ -322,10 +345,11 @@ def fit_calibration(models: Any, episodes: Sequence[Episode], *,
         if progress:
             import sys
 
-            print(f"calibrated {kind}: log-likelihood {ll.sum():.3f} per step "
+            print(f"calibrated {kind}: log-likelihood {report['loglik_per_step']:.3f} per step "
                   f"({time.perf_counter() - t0:.1f} s)", file=sys.stderr)
     result["wall_s"] = time.perf_counter() - t0
     return result
+
 
 
 @dataclass(frozen=True)

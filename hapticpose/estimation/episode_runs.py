@@ -11,7 +11,7 @@ from __future__ import annotations
 import functools
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -69,7 +69,7 @@ def run_estimator(estimator: Any, episodes: Sequence[Episode], glance: bool,
             if len(traj) != len(ep):
                 raise EvaluationError(f"estimator returned {len(traj)} rows for {len(ep)} "
                                       f"rows of {ep.name}")
-            out.append(Trajectory(traj.mean, traj.cov, ms, traj.gated))
+            out.append(replace(traj, ms_per_step=ms))
             if prog:
                 prog.advance(task)
     finally:

@@ -117,6 +117,9 @@ def estimate(cfg: EstimateConfig) -> dict[str, Any]:
         "cov": np.concatenate([t.cov for t in trajs]).astype(np.float64),
         "gated": np.concatenate([t.gated for t in trajs]).astype(bool),
     }
+    if all(t.modes is not None for t in trajs):  # a multimodal estimator: its modes too
+        for key in ("modes", "mode_weights", "mode_covs"):
+            arrays[key] = np.concatenate([getattr(t, key) for t in trajs]).astype(np.float64)
     if any(ep.pose is not None for ep in episodes):
         arrays["truth"] = np.concatenate(
             [ep.pose if ep.pose is not None else np.full((len(ep), 3), np.nan)
@@ -157,6 +160,13 @@ def score(trajs: Sequence[Trajectory], episodes: Sequence[Episode]) -> dict[str,
     ms = sum(t.ms_per_step * len(t) for t in trajs) / rows
     out = summarize_errors(mean, cov, truth, ms)
     out["gated_rows"] = int(sum(int(t.gated.sum()) for t in trajs))
+    if trajs and all(t.modes is not None for t in trajs):
+        from hapticpose.estimation.metrics import mixture_log_likelihood
+
+        out["loglik_modes"] = mixture_log_likelihood(
+            np.concatenate([t.modes for t in trajs]),
+            np.concatenate([t.mode_weights for t in trajs]),
+            np.concatenate([t.mode_covs for t in trajs]), truth)
     out["within_episode_rmse_mm"] = within_episode_rmse_mm(
         [t.mean for t in trajs], [ep.pose for ep in episodes])
     return out

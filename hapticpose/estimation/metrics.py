@@ -102,6 +102,32 @@ def mean_log_likelihood(estimate: np.ndarray, cov: np.ndarray, truth: np.ndarray
     return float(np.mean(-0.5 * (m2 + logdet + 3.0 * np.log(2.0 * np.pi))))
 
 
+def mixture_log_likelihood(modes: np.ndarray, mode_weights: np.ndarray, mode_covs: np.ndarray,
+                           truth: np.ndarray) -> float:
+    """Mean log-density of the true pose under a Gaussian mixture belief (θ errors wrapped).
+
+    Args:
+        modes: (N, K, 3) the modes' means.
+        mode_weights: (N, K) their probabilities.
+        mode_covs: (N, K, 3, 3) their covariances.
+        truth: (N, 3) true poses.
+
+    Units as `mean_log_likelihood`, so the two compare on the same rows.
+    """
+    modes = np.asarray(modes, dtype=np.float64)
+    N, K, _ = modes.shape
+    err = modes - np.asarray(truth, dtype=np.float64)[:, None, :]
+    err[..., 2] = wrap_angle(err[..., 2])
+    covs = np.asarray(mode_covs, dtype=np.float64).reshape(N * K, 3, 3)
+    e = err.reshape(N * K, 3)
+    _, logdet = np.linalg.slogdet(covs)
+    m2 = np.einsum("ni,ni->n", e, np.linalg.solve(covs, e[:, :, None])[:, :, 0])
+    log_comp = (-0.5 * (m2 + logdet + 3.0 * np.log(2.0 * np.pi))).reshape(N, K)
+    with np.errstate(divide="ignore"):
+        log_w = np.log(np.asarray(mode_weights, dtype=np.float64))
+    return float(np.mean(np.logaddexp.reduce(log_comp + log_w, axis=1)))
+
+
 def average_ranks(x: np.ndarray) -> np.ndarray:
     """Ranks 1..n of the (n,) values ``x``, tied values sharing their mean rank (float64)."""
     x = np.asarray(x)

@@ -18,6 +18,7 @@ ESTIMATORS: dict[str, str] = {
     "observation": "hapticpose.estimation.observation_only:ObservationOnly",
     "ukf": "hapticpose.estimation.filters.ukf:UnscentedKalmanFilter",
     "pf": "hapticpose.estimation.filters.particle:ParticleFilter",
+    "pf-modes": "hapticpose.estimation.filters.particle_modes:HypothesisParticleFilter",
     "fixed-lag": "hapticpose.estimation.smoothers.fixed_lag:FixedLagSmoother",
     "smoother": "hapticpose.estimation.smoothers.batch:BatchSmoother",
 }
