@@ -275,7 +275,8 @@ def print_evaluation_table(res: dict) -> None:
                     + (", with glance" if res.get("glance") else ""))
     for col in ("estimator", "pos RMSE mm", "per-axis mm", "within ep mm", "θ RMSE °", "NEES",
                 "cov95",
-                "cov95 pos", "cov95 θ", "loglik", "σ rank ρ", "σ top/bottom", "ms/step"):
+                "cov95 pos", "cov95 θ", "loglik", "loglik modes", "σ rank ρ", "σ top/bottom",
+                "ms/step"):
         t.add_column(col, justify="left" if col == "estimator" else "right")
     for name, m in res["results"].items():
         t.add_row(name, f"{m['position_rmse_mm']:.2f}", f"{m['position_rmse_per_axis_mm']:.2f}",
@@ -283,6 +284,7 @@ def print_evaluation_table(res: dict) -> None:
                   f"{m['orientation_rmse_deg']:.2f}", f"{m['nees']:.2f}",
                   f"{m['coverage95']:.3f}", f"{m['coverage95_position']:.3f}",
                   f"{m['coverage95_orientation']:.3f}", f"{m['loglik']:.2f}",
+                  f"{m['loglik_modes']:.2f}" if "loglik_modes" in m else "—",
                   f"{m['sigma_spearman']:.2f}", f"{m['sigma_ratio_top_bottom_fifth']:.2f}",
                   f"{m['ms_per_step']:.3f}")
     stdout_console().print(t)

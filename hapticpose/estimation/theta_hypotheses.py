@@ -224,13 +224,15 @@ def fit_theta_hypotheses(residuals: Sequence[np.ndarray], sigmas: Sequence[np.nd
         ``(hypotheses, report)``; report: ``{"order", "heldout_loglik_per_row": {K: value},
         "episodes", "rows"}``.
 
+    With a single episode there is nothing to hold out: K = 1, fitted on it.
+
     Raises:
-        ValueError: fewer than 2 episodes, mismatched shapes, or non-finite / non-positive σ.
+        ValueError: no episodes, mismatched shapes, or non-finite / non-positive σ.
     """
     residuals = [np.asarray(e, dtype=np.float64) for e in residuals]
     sigmas = [np.asarray(s, dtype=np.float64) for s in sigmas]
-    if len(residuals) < 2 or len(residuals) != len(sigmas):
-        raise ValueError(f"θ hypotheses need >= 2 episodes of residuals and σ, got "
+    if not residuals or len(residuals) != len(sigmas):
+        raise ValueError(f"θ hypotheses need episodes of residuals and σ, got "
                          f"{len(residuals)} and {len(sigmas)}")
     for i, (e, s) in enumerate(zip(residuals, sigmas, strict=True)):
         if e.ndim != 1 or e.shape != s.shape:
@@ -239,9 +241,13 @@ def fit_theta_hypotheses(residuals: Sequence[np.ndarray], sigmas: Sequence[np.nd
         if not (np.isfinite(e).all() and np.isfinite(s).all() and (s > 0).all()):
             raise ValueError(f"episode {i}: residuals and σ must be finite, σ > 0")
     n = len(residuals)
+    rows = sum(len(e) for e in residuals)
+    if n < 2:  # no episode to hold out: one hypothesis, which needs no order test
+        return fit_order(residuals, sigmas, 1), {
+            "order": 1, "heldout_loglik_per_row": {}, "episodes": n, "rows": rows,
+            "note": "one episode: the order test needs two"}
     folds = max(2, min(folds, n))
     fold_of = np.random.default_rng(seed).permutation(n) % folds
-    rows = sum(len(e) for e in residuals)
     heldout: dict[int, float] = {}
     for order in range(1, max_order + 1):
         total = 0.0

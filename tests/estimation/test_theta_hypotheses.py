@@ -91,8 +91,10 @@ def test_round_trip_and_bad_values_are_one_line_errors():
         ThetaHypotheses.from_dict({"prior": [1.0]})
     with pytest.raises(ValueError, match="summing to 1"):
         ThetaHypotheses(prior=(0.5, 0.2), theta_scale=1.0)
-    with pytest.raises(ValueError, match=">= 2 episodes"):
-        fit_theta_hypotheses([np.zeros(3)], [np.ones(3)])
+    with pytest.raises(ValueError, match="need episodes"):
+        fit_theta_hypotheses([], [])
+    one, report = fit_theta_hypotheses([np.full(3, 0.1)], [np.ones(3)])
+    assert one.order == 1 and report["order"] == 1
     with pytest.raises(ValueError, match="episode 1"):
         fit_theta_hypotheses([np.zeros(3), np.zeros(3)], [np.ones(3), np.zeros(3)])
 

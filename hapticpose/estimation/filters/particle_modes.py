@@ -244,6 +244,8 @@ class HypothesisFilterCore(ParticleFilterCore):
             self.bank_P = np.repeat(np.diag([theta_var, const, ar])[None], hyp.order, axis=0)
             self._ar_var = ar
         elif delta_theta is not None and q_theta is not None:
+            if var is not None:  # the AR(1) error's variance follows the critic, as in the pf
+                self._ar_var = cfg.theta_ar_share * var
             phi = math.exp(-gap * cfg.fusion.default_dt_s / cfg.theta_tau_s)
             self.bank_x, self.bank_P = bank_predict(self.bank_x, self.bank_P, delta_theta,
                                                     q_theta, phi, self._ar_var)
