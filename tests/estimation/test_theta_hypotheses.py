@@ -269,3 +269,17 @@ def test_hypothesis_corrected_reads_every_episode_under_its_own_hypothesis():
     assert np.abs(gap).max() < 1.0          # the glance moved to the corrected branch
     same = hypothesis_corrected(arrays, ThetaHypotheses(prior=(1.0,), theta_scale=1.0))
     np.testing.assert_array_equal(same.z, arrays.z)
+
+
+def test_a_glance_start_without_a_measurement_still_gets_the_error_prior():
+    cfg = HypothesisFilterConfig(n_particles=100, student_nu=None,
+                                 hypotheses=ThetaHypotheses(prior=(1.0,), theta_scale=1.0),
+                                 theta_constant_share=0.5, theta_ar_share=0.3)
+    core = HypothesisFilterCore(cfg, np.random.default_rng(0))
+    core.reset(glance=np.array([0.0, 0.0, 0.2]))
+    nan = np.full(3, np.nan)
+    core.step(nan, np.full((3, 3), np.nan), None, None)
+    core.step(np.array([0.0, 0.0, 0.2]), np.diag([1.0, 1.0, 0.04]), np.zeros(3),
+              np.diag([0.01, 0.01, 1e-4]))
+    # the constant error's prior 0.5 × 0.04, halved by the one update (zero if it were never set)
+    assert core.bank_P[0, 1, 1] == pytest.approx(0.0106, rel=0.05)

@@ -200,6 +200,7 @@ class HypothesisFilterCore(ParticleFilterCore):
         self.bank_log_weights = np.log(np.maximum(np.asarray(hyp.prior), 1e-300))
         self.bank_log_weights = pf_core.normalize_log_weights(self.bank_log_weights)
         self._bank_started = False
+        self._error_prior_pending = False
         #: the last step's (modes (K, 3), mode_weights (K,), mode_covs (K, 3, 3)), or None
         self.last_modes: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         #: θ offset of the last step's dominant hypothesis [rad]
@@ -243,6 +244,8 @@ class HypothesisFilterCore(ParticleFilterCore):
             self.bank_x[:, 0] = theta0
             self.bank_P = np.repeat(np.diag([theta_var, const, ar])[None], hyp.order, axis=0)
             self._ar_var = ar
+            # started from the glance alone: the error's prior waits for the first measurement
+            self._error_prior_pending = var is None
         elif delta_theta is not None and q_theta is not None:
             if var is not None:  # the AR(1) error's variance follows the critic, as in the pf
                 self._ar_var = cfg.theta_ar_share * var
@@ -250,6 +253,10 @@ class HypothesisFilterCore(ParticleFilterCore):
             self.bank_x, self.bank_P = bank_predict(self.bank_x, self.bank_P, delta_theta,
                                                     q_theta, phi, self._ar_var)
         if z_theta is not None and var is not None:
+            if self._error_prior_pending:
+                self.bank_P[:, 1, 1] += cfg.theta_constant_share * var
+                self.bank_P[:, 2, 2] += cfg.theta_ar_share * var
+                self._error_prior_pending = False
             white = (1.0 - cfg.theta_constant_share - cfg.theta_ar_share) * var
             self.bank_x, self.bank_P, self.bank_log_weights = bank_update(
                 self.bank_x, self.bank_P, self.bank_log_weights, z_theta, white, self.offsets,
