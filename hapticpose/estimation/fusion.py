@@ -10,6 +10,7 @@ gaps and missing values handled. Online estimators get theirs one step at a time
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
@@ -387,12 +388,15 @@ def residual_scaled(arrays: EpisodeArrays, mean: np.ndarray, cov: np.ndarray, cf
                               two_sided=two_sided)
 
 
-def run_causal(core: Any, arrays: EpisodeArrays) -> tuple[np.ndarray, np.ndarray]:
+def run_causal(core: Any, arrays: EpisodeArrays,
+               after_step: Callable[[int], None] | None = None
+               ) -> tuple[np.ndarray, np.ndarray]:
     """Run an online core (``step(z, R, delta, Q, gap)``) over an episode's batch arrays.
 
     The batch model outputs are causal (row t uses rows ≤ t), so this gives the same estimates as
     feeding the samples one by one through the filter's ``step`` — only without a learned-model
-    call per step.
+    call per step. ``after_step(t)``, when given, runs after row t's step (to read more of the
+    core's state than its mean and covariance).
 
     Returns:
         ``(mean (T, 3) θ wrapped, cov (T, 3, 3))``.
@@ -406,4 +410,6 @@ def run_causal(core: Any, arrays: EpisodeArrays) -> tuple[np.ndarray, np.ndarray
         else:
             mean[t], cov[t] = core.step(arrays.z[t], arrays.R[t], arrays.delta[t - 1],
                                         arrays.Q[t - 1], float(arrays.gaps[t - 1]))
+        if after_step is not None:
+            after_step(t)
     return wrap_trajectory_mean(mean), cov

@@ -95,11 +95,15 @@ def mean_log_likelihood(estimate: np.ndarray, cov: np.ndarray, truth: np.ndarray
 
     Units: log of a density in mm⁻² rad⁻¹ (comparable between estimators on the same rows).
     """
-    err = pose_error(estimate, truth)
+    return float(np.mean(_gaussian_log_density(pose_error(estimate, truth), cov)))
+
+
+def _gaussian_log_density(err: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """(n,) log N(err; 0, cov) of (n, 3) errors under (n, 3, 3) covariances."""
     cov = np.asarray(cov, dtype=np.float64)
     _, logdet = np.linalg.slogdet(cov)
     m2 = np.einsum("ni,ni->n", err, np.linalg.solve(cov, err[:, :, None])[:, :, 0])
-    return float(np.mean(-0.5 * (m2 + logdet + 3.0 * np.log(2.0 * np.pi))))
+    return -0.5 * (m2 + logdet + 3.0 * np.log(2.0 * np.pi))
 
 
 def mixture_log_likelihood(modes: np.ndarray, mode_weights: np.ndarray, mode_covs: np.ndarray,
@@ -118,11 +122,9 @@ def mixture_log_likelihood(modes: np.ndarray, mode_weights: np.ndarray, mode_cov
     N, K, _ = modes.shape
     err = modes - np.asarray(truth, dtype=np.float64)[:, None, :]
     err[..., 2] = wrap_angle(err[..., 2])
-    covs = np.asarray(mode_covs, dtype=np.float64).reshape(N * K, 3, 3)
-    e = err.reshape(N * K, 3)
-    _, logdet = np.linalg.slogdet(covs)
-    m2 = np.einsum("ni,ni->n", e, np.linalg.solve(covs, e[:, :, None])[:, :, 0])
-    log_comp = (-0.5 * (m2 + logdet + 3.0 * np.log(2.0 * np.pi))).reshape(N, K)
+    log_comp = _gaussian_log_density(
+        err.reshape(N * K, 3),
+        np.asarray(mode_covs, dtype=np.float64).reshape(N * K, 3, 3)).reshape(N, K)
     with np.errstate(divide="ignore"):
         log_w = np.log(np.asarray(mode_weights, dtype=np.float64))
     return float(np.mean(np.logaddexp.reduce(log_comp + log_w, axis=1)))

@@ -78,8 +78,13 @@ class FusedFilter(Filter):
         self.last_gated = s.gated
         mean, cov = self.core.step(s.z, s.R, s.delta, s.Q, s.gap)
         if self.scale_state is not None:
-            cov = self.scale_state.step(s.z, s.R, mean, cov, s.gap * self.cfg.fusion.default_dt_s)
+            cov = self.scale_state.step(self._residual_measurement(s.z), s.R, mean, cov,
+                                        s.gap * self.cfg.fusion.default_dt_s)
         return mean, cov
+
+    def _residual_measurement(self, z: np.ndarray) -> np.ndarray:
+        """The (3,) measurement the residual scale reads against the estimate just made."""
+        return z
 
     def estimate(self, episode: Episode, glance: np.ndarray | None = None) -> Trajectory:
         """Run causally over ``episode``.

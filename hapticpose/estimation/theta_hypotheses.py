@@ -75,7 +75,7 @@ class ThetaHypotheses:
     @property
     def offsets_rad(self) -> np.ndarray:
         """(K,) offsets o_k = 2π k / K, wrapped to [−π, π)."""
-        return wrap_angle(2.0 * np.pi * np.arange(self.order) / self.order)
+        return hypothesis_offsets(self.order)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-able form (as a model set's calibration stores it)."""
@@ -100,6 +100,11 @@ class ThetaHypotheses:
             raise ValueError(f"theta_hypotheses: {exc}") from None
 
 
+def hypothesis_offsets(order: int) -> np.ndarray:
+    """(K,) θ offsets o_k = 2π k / K of K hypotheses, wrapped to [−π, π) [rad]."""
+    return wrap_angle(2.0 * np.pi * np.arange(order) / order)
+
+
 def row_log_likelihoods(residual_rad: np.ndarray, sigma_rad: np.ndarray, order: int,
                         theta_scale: float, outlier: float) -> np.ndarray:
     """(T, K) log p(e_t | hypothesis k) of one episode's θ residuals e = wrap(z_θ − θ_true).
@@ -111,20 +116,40 @@ def row_log_likelihoods(residual_rad: np.ndarray, sigma_rad: np.ndarray, order: 
         theta_scale: c.
         outlier: u.
     """
+    return _row_terms(residual_rad, sigma_rad, order, theta_scale, outlier)[2]
+
+
+def _row_terms(residual_rad: np.ndarray, sigma_rad: np.ndarray, order: int, theta_scale: float,
+               outlier: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(T, K) each: the residuals turned back by each offset (wrapped), the log-density of the
+    inlier part ((1 − u) N), and the whole row log-likelihood (`row_log_likelihoods`)."""
     e = np.asarray(residual_rad, dtype=np.float64)[:, None]
-    offsets = wrap_angle(2.0 * np.pi * np.arange(order) / order)[None, :]
+    offsets = hypothesis_offsets(order)[None, :]
     s = theta_scale * np.asarray(sigma_rad, dtype=np.float64)[:, None]
     r = wrap_angle(e - offsets)
     log_gauss = -0.5 * (r / s) ** 2 - np.log(s) - 0.5 * _LOG_2PI
     if outlier <= 0:
-        return log_gauss
-    return np.logaddexp(math.log1p(-outlier) + log_gauss, math.log(outlier) - _LOG_2PI)
+        return r, log_gauss, log_gauss
+    log_inlier = math.log1p(-outlier) + log_gauss
+    return r, log_inlier, np.logaddexp(log_inlier, math.log(outlier) - _LOG_2PI)
+
+
+def _log_prior(hyp: ThetaHypotheses) -> np.ndarray:
+    """(K,) log π (an empty hypothesis at a large negative number, not −inf)."""
+    return np.log(np.maximum(np.asarray(hyp.prior), 1e-300))
+
+
+def most_likely_hypothesis(residual_rad: np.ndarray, sigma_rad: np.ndarray,
+                           hyp: ThetaHypotheses) -> int:
+    """The hypothesis k that makes one episode's (T,) θ residuals most likely (prior included)."""
+    rows = row_log_likelihoods(residual_rad, sigma_rad, hyp.order, hyp.theta_scale, hyp.outlier)
+    return int(np.argmax(rows.sum(axis=0) + _log_prior(hyp)))
 
 
 def episode_log_likelihood(residuals: Sequence[np.ndarray], sigmas: Sequence[np.ndarray],
                            hyp: ThetaHypotheses) -> np.ndarray:
     """(E,) log p(e_1..T) of each episode, its hypothesis unknown: log Σ_k π_k Π_t p(e_t | k)."""
-    log_prior = np.log(np.maximum(np.asarray(hyp.prior), 1e-300))
+    log_prior = _log_prior(hyp)
     out = np.empty(len(residuals))
     for i, (e, s) in enumerate(zip(residuals, sigmas, strict=True)):
         per_k = row_log_likelihoods(e, s, hyp.order, hyp.theta_scale, hyp.outlier).sum(axis=0)
@@ -150,22 +175,18 @@ def fit_order(residuals: Sequence[np.ndarray], sigmas: Sequence[np.ndarray], ord
     if e_all.size == 0:
         raise ValueError("no θ residuals to fit hypotheses on")
     # start: every hypothesis equally likely, c from the residuals folded onto the nearest offset
-    offsets = wrap_angle(2.0 * np.pi * np.arange(order) / order)
+    offsets = hypothesis_offsets(order)
     folded = np.min(np.abs(wrap_angle(e_all[:, None] - offsets[None, :])), axis=1)
     hyp = ThetaHypotheses(prior=(1.0 / order,) * order,
                           theta_scale=max(float(np.sqrt(np.mean((folded / s_all) ** 2))), 1e-6),
                           outlier=0.05)
     starts = np.concatenate([[0], np.cumsum(lengths)])
     for _ in range(iterations):
-        rows = row_log_likelihoods(e_all, s_all, order, hyp.theta_scale, hyp.outlier)
+        r, log_in, rows = _row_terms(e_all, s_all, order, hyp.theta_scale, hyp.outlier)
         # E-step: each episode's hypothesis, then each row's inlier share under it
-        log_prior = np.log(np.maximum(np.asarray(hyp.prior), 1e-300))
-        per_episode = np.add.reduceat(rows, starts[:-1], axis=0) + log_prior
+        per_episode = np.add.reduceat(rows, starts[:-1], axis=0) + _log_prior(hyp)
         gamma = np.exp(per_episode - np.logaddexp.reduce(per_episode, axis=1, keepdims=True))
         g_rows = np.repeat(gamma, lengths, axis=0)                       # (N, K)
-        r = wrap_angle(e_all[:, None] - offsets[None, :])
-        s = hyp.theta_scale * s_all[:, None]
-        log_in = math.log1p(-hyp.outlier) - 0.5 * (r / s) ** 2 - np.log(s) - 0.5 * _LOG_2PI
         inlier = np.exp(log_in - rows)                                    # (N, K) in [0, 1]
         # M-step
         prior = np.clip(gamma.mean(axis=0), 0.0, 1.0)
@@ -186,11 +207,9 @@ def _constant_share(residuals: Sequence[np.ndarray], sigmas: Sequence[np.ndarray
     sampling variance) over that plus the mean within-episode variance, in [0, 0.95].
     """
     offsets = hyp.offsets_rad
-    log_prior = np.log(np.maximum(np.asarray(hyp.prior), 1e-300))
     means, within, counts = [], [], []
     for e, s in zip(residuals, sigmas, strict=True):
-        rows = row_log_likelihoods(e, s, hyp.order, hyp.theta_scale, hyp.outlier)
-        k = int(np.argmax(rows.sum(axis=0) + log_prior))
+        k = most_likely_hypothesis(e, s, hyp)
         r = wrap_angle(e - offsets[k]) / (hyp.theta_scale * s)
         inlier = r[np.abs(r) <= 3.0]
         if inlier.size >= 2:
@@ -294,22 +313,17 @@ def hypothesis_corrected(arrays: Any, hyp: ThetaHypotheses) -> Any:
     glance value moved to the new measurements' branch, so that a fit of the single-θ model on
     the result is the fit of the θ model within a hypothesis. With K = 1 the copy is equal.
     """
-    from dataclasses import replace as _replace
-
     z = arrays.z.copy()
     glance_value = arrays.glance_value.copy()
-    log_prior = np.log(np.maximum(np.asarray(hyp.prior), 1e-300))
     offsets = hyp.offsets_rad
     for i in np.flatnonzero(arrays.axis == 2):
         ok = arrays.valid[i] & np.isfinite(arrays.z[i]) & (arrays.r[i] > 0)
         if not ok.any() or hyp.order == 1:
             continue
-        e = wrap_angle(arrays.z[i, ok] - arrays.truth[i, ok])
-        rows = row_log_likelihoods(e, np.sqrt(arrays.r[i, ok]), hyp.order, hyp.theta_scale,
-                                   hyp.outlier)
-        k = int(np.argmax(rows.sum(axis=0) + log_prior))
+        k = most_likely_hypothesis(wrap_angle(arrays.z[i, ok] - arrays.truth[i, ok]),
+                                   np.sqrt(arrays.r[i, ok]), hyp)
         z[i] = arrays.z[i] - offsets[k]
         first = int(arrays.first[i])
         if np.isfinite(z[i, first]):
             glance_value[i] = z[i, first] + wrap_angle(arrays.glance_value[i] - z[i, first])
-    return _replace(arrays, z=z, glance_value=glance_value)
+    return replace(arrays, z=z, glance_value=glance_value)

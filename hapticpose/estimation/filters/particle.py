@@ -274,6 +274,8 @@ class ParticleFilter(FusedFilter):
     """Causal particle filter with the learned models: ``ParticleFilter(models, cfg, rng)``."""
 
     causal = True
+    config_class = ParticleFilterConfig
+    core_class = ParticleFilterCore
 
     def __init__(self, models: EstimationModels, cfg: ParticleFilterConfig | None = None,
                  rng: np.random.Generator | None = None):
@@ -281,13 +283,13 @@ class ParticleFilter(FusedFilter):
 
         Args:
             models: a trained ``ModelSet``.
-            cfg: settings.
+            cfg: settings (default: ``config_class()``).
             rng: random generator (default: ``np.random.default_rng(0)``).
         """
         self.models = models
-        self.cfg = cfg or ParticleFilterConfig()
+        self.cfg = cfg or self.config_class()
         self.rng = rng if rng is not None else np.random.default_rng(0)
-        self.core = ParticleFilterCore(self.cfg, self.rng)
+        self.core = self.core_class(self.cfg, self.rng)
         self._connect()
 
     @classmethod

@@ -32,6 +32,7 @@ Shapes: bank means ``x`` (K, 3) [θ rad, b_c rad, b_a rad] (θ unwrapped), covar
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -49,6 +50,7 @@ from hapticpose.estimation.fusion import (
     FusionConfig,
     model_arrays,
     residual_scaled,
+    run_causal,
 )
 from hapticpose.estimation.online import EstimationModels
 from hapticpose.estimation.theta_hypotheses import ThetaHypotheses
@@ -272,15 +274,10 @@ class HypothesisParticleFilter(ParticleFilter):
     """
 
     causal = True
-
-    def __init__(self, models: EstimationModels, cfg: HypothesisFilterConfig,
-                 rng: np.random.Generator | None = None):
-        """Args: models: a trained ``ModelSet``; cfg: settings; rng: the generator."""
-        self.models = models
-        self.cfg = cfg
-        self.rng = rng if rng is not None else np.random.default_rng(0)
-        self.core = HypothesisFilterCore(self.cfg, self.rng)
-        self._connect()
+    config_class = HypothesisFilterConfig
+    core_class = HypothesisFilterCore
+    cfg: HypothesisFilterConfig
+    core: HypothesisFilterCore
 
     @classmethod
     def from_models(cls, models: EstimationModels, *, seed: int = 0, n_particles: int = 2000,
@@ -324,48 +321,38 @@ class HypothesisParticleFilter(ParticleFilter):
             theta_tau_s=theta(bias.tau_s))
         return cls(models, cfg, np.random.default_rng(seed))
 
-    def step(self, features: Any, action: np.ndarray | None,
-             time_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Fuse one sample (as `FusedFilter.step`); ``self.core.last_modes`` holds its modes."""
-        s = self.inputs.push(features, action, time_s)
-        self.last_gated = s.gated
-        mean, cov = self.core.step(s.z, s.R, s.delta, s.Q, s.gap)
-        if self.scale_state is not None:
-            z = np.array(s.z, dtype=np.float64)
-            z[2] -= self.core.dominant_offset
-            cov = self.scale_state.step(z, s.R, mean, cov, s.gap * self.cfg.fusion.default_dt_s)
-        return mean, cov
+    def _residual_measurement(self, z: np.ndarray) -> np.ndarray:
+        """θ read under the dominant hypothesis (the residual scale's θ is within-hypothesis)."""
+        z = np.array(z, dtype=np.float64)
+        z[2] -= self.core.dominant_offset
+        return z
 
     def estimate(self, episode: Episode, glance: np.ndarray | None = None) -> Trajectory:
         """Run causally over ``episode``; the trajectory carries every step's modes."""
-        import time as _time
-
-        start = _time.perf_counter()
+        start = time.perf_counter()
         self.reset(glance)
         arrays = model_arrays(self.models, episode, self.inputs.glance, self.cfg.fusion)
         T, K = len(arrays), self.cfg.hypotheses.order
-        mean, cov = np.empty((T, 3)), np.empty((T, 3, 3))
         modes, mode_w, mode_covs = np.empty((T, K, 3)), np.empty((T, K)), np.empty((T, K, 3, 3))
         offset = np.zeros(T)
-        for t in range(T):
-            if t == 0:
-                mean[t], cov[t] = self.core.step(arrays.z[0], arrays.R[0], None, None, 1.0)
-            else:
-                mean[t], cov[t] = self.core.step(arrays.z[t], arrays.R[t], arrays.delta[t - 1],
-                                                 arrays.Q[t - 1], float(arrays.gaps[t - 1]))
+
+        def record(t: int) -> None:
             if self.core.last_modes is None:  # nothing known yet: the prior as every mode
-                modes[t], mode_w[t], mode_covs[t] = mean[t], 1.0 / K, cov[t]
+                modes[t], mode_w[t], mode_covs[t] = self.core.pose_prior[0], 1.0 / K, \
+                    self.core.pose_prior[1]
             else:
                 modes[t], mode_w[t], mode_covs[t] = self.core.last_modes
             offset[t] = self.core.dominant_offset
-        mean[:, 2] = pf_core.wrap_fast(mean[:, 2])
+
+        mean, cov = run_causal(self.core, arrays, after_step=record)
+        modes[..., 2] = pf_core.wrap_fast(modes[..., 2])
         against_dominant = replace(arrays, z=arrays.z - np.c_[np.zeros((T, 2)), offset])
         scaled = residual_scaled(against_dominant, mean, cov, self.cfg.fusion,
                                  glance=glance is not None, two_sided=False)
         # the residual scale's factors, carried into every mode
         factor = np.sqrt(np.einsum("tii->ti", scaled) / np.einsum("tii->ti", cov))
         mode_covs = mode_covs * (factor[:, None, :, None] * factor[:, None, None, :])
-        ms = 1e3 * (_time.perf_counter() - start) / len(episode)
+        ms = 1e3 * (time.perf_counter() - start) / len(episode)
         return Trajectory(mean=mean, cov=scaled, ms_per_step=ms, gated=arrays.gated,
                           modes=modes, mode_weights=mode_w, mode_covs=mode_covs)
 
