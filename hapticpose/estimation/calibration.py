@@ -325,10 +325,12 @@ def fit_calibration(models: Any, episodes: Sequence[Episode], *,
     }
     result["theta_hypotheses"] = hypotheses_of_stacked(arrays, glance_modes[0], seed=cfg.seed)
     hypotheses = ThetaHypotheses.from_dict(result["theta_hypotheses"]["fit"])
-    # pf-modes: the causal fit again, each episode's θ read under its own hypothesis
-    kinds = (("causal", False, arrays), ("smoother", True, arrays),
-             ("hypotheses", False, hypothesis_corrected(arrays, hypotheses)))
-    for (kind, smooth, rows_of_kind), child in zip(kinds, seq.spawn(3), strict=True):
+    # pf-modes: the causal fit again, each episode's θ read under its own hypothesis; with one
+    # hypothesis those rows are the causal fit's own, so its fit is reused, not searched again
+    kinds = [("causal", False, arrays), ("smoother", True, arrays)]
+    if hypotheses.order > 1:
+        kinds.append(("hypotheses", False, hypothesis_corrected(arrays, hypotheses)))
+    for (kind, smooth, rows_of_kind), child in zip(kinds, seq.spawn(3), strict=False):
         fusion, params, report = _fit_kind(rows_of_kind, smooth, glance_modes, base, cfg,
                                            np.random.default_rng(child))
         result["validation"][kind] = report
@@ -347,6 +349,9 @@ def fit_calibration(models: Any, episodes: Sequence[Episode], *,
 
             print(f"calibrated {kind}: log-likelihood {report['loglik_per_step']:.3f} per step "
                   f"({time.perf_counter() - t0:.1f} s)", file=sys.stderr)
+    if hypotheses.order == 1:
+        result["estimators"]["pf-modes"] = {"fusion": dict(result["estimators"]["pf"]["fusion"])}
+        result["validation"]["hypotheses"] = {"same_as": "causal"}
     result["wall_s"] = time.perf_counter() - t0
     return result
 

@@ -161,6 +161,23 @@ def test_same_seed_same_calibration():
     assert a["estimators"] == b["estimators"]
 
 
+def test_one_theta_hypothesis_reuses_the_causal_fit(monkeypatch):
+    """With K = 1 the hypothesis-corrected rows are the causal fit's own: no third search."""
+    import hapticpose.estimation.calibration as calibration
+
+    syns, eps = _episodes(4, 60, 6, fraction=0.5)
+    models = FakeModels(syns[0].R[0], syns[0].Q[0])
+    fits = []
+    real_fit_kind = calibration._fit_kind
+    monkeypatch.setattr(calibration, "_fit_kind",
+                        lambda *a, **k: fits.append(a[1]) or real_fit_kind(*a, **k))
+    cal = fit_calibration(models, eps, cfg=FAST)
+    assert cal["theta_hypotheses"]["fit"]["prior"] == [1.0]
+    assert fits == [False, True]                     # causal, smoother; nothing more
+    assert cal["estimators"]["pf-modes"]["fusion"] == cal["estimators"]["pf"]["fusion"]
+    assert cal["validation"]["hypotheses"] == {"same_as": "causal"}
+
+
 def _tree_hash(root: Path) -> str:
     h = hashlib.sha256()
     for p in sorted(root.rglob("*")):
