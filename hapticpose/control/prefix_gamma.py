@@ -20,6 +20,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from hapticpose.estimation.inference.cpu import lstm as cpu_lstm
 from hapticpose.estimation.inference.window import run_head
 from hapticpose.estimation.observation.neural import torch_encode_glance
 
@@ -28,7 +29,7 @@ def _lstm_from(lstm: list[torch.Tensor], x: torch.Tensor,
                state: tuple[torch.Tensor, torch.Tensor]
                ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
     """One single-layer batch-first LSTM (flat weights ``lstm``) from ``state``: (B, h), state."""
-    out, h, c = torch.lstm(x, state, lstm, True, 1, 0.0, False, False, True)
+    out, h, c = cpu_lstm(x, state, lstm, 1)
     return out.select(1, -1), (h, c)
 
 

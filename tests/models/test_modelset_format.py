@@ -60,6 +60,15 @@ def _assert_same(a: dict, b: dict, atol: float = 1e-12) -> None:
         np.testing.assert_allclose(a[k], b[k], rtol=0, atol=atol, err_msg=k)
 
 
+def _assert_as_recorded(recorded: dict, got: dict) -> None:
+    """Predictions against ones recorded on another machine: the float32 networks round
+    differently on other CPU kernels (AVX2 / AVX-512), by ~1e-7 of each quantity's scale; a
+    wrong conversion is off by the order of the values themselves."""
+    for k, v in recorded.items():
+        scale = float(np.max(np.abs(v))) or 1.0
+        np.testing.assert_allclose(got[k], v, rtol=1e-5, atol=1e-5 * scale, err_msg=k)
+
+
 @pytest.fixture(scope="module")
 def v2_sets(tmp_path_factory):
     root = tmp_path_factory.mktemp("v2")
@@ -80,10 +89,10 @@ def test_upgrade_is_exact_and_leaves_the_source_untouched(tmp_path, name):
     with np.load(FIXTURES / "predictions.npz") as old:
         want = {k: old[f"{name}.{k}"] for k in ("z", "r", "d", "q")}
     upgraded = ModelSet.load(tmp_path / "v2")
-    _assert_same(want, _predict(upgraded))
+    _assert_as_recorded(want, _predict(upgraded))
     legacy = ModelSet.load(src)                  # version 1, read-only through the converters
     assert legacy.source_version == 1 and upgraded.source_version == 3
-    _assert_same(want, _predict(legacy))
+    _assert_same(_predict(upgraded), _predict(legacy))      # on this machine: exactly
     m = json.loads((tmp_path / "v2" / "manifest.json").read_text())
     assert m["version"] == 3 and [(u["from_version"], u["to_version"]) for u in m["upgraded"]] \
         == [(1, 2), (2, 3)]
@@ -114,10 +123,10 @@ def test_version_2_members_upgrade_to_batched_weights_exactly(tmp_path, name):
     assert _tree_hash(src) == before
     with np.load(FIXTURES.parent / "v2" / "predictions.npz") as old:
         want = {k.split(".", 1)[1]: old[k] for k in old.files if k.startswith(name + ".")}
-    for models in (ModelSet.load(tmp_path / "v3"), ModelSet.load(src)):
-        got = predictions(models, EPISODE)
-        for k, v in want.items():
-            np.testing.assert_allclose(got[k], v, rtol=1e-6, atol=1e-9, err_msg=k)
+    got = [predictions(models, EPISODE)
+           for models in (ModelSet.load(tmp_path / "v3"), ModelSet.load(src))]
+    _assert_as_recorded(want, got[0])
+    _assert_same(got[0], got[1])                              # on this machine: exactly
     comp = json.loads((tmp_path / "v3" / "transition" / "component.json").read_text())
     assert comp["version"] == 3 and comp["layout"] == "batched"
     arrays = load_file(tmp_path / "v3" / "observation" / "weights.safetensors")

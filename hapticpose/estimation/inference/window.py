@@ -17,6 +17,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from hapticpose.estimation.inference.cpu import lstm as cpu_lstm
+
 #: Largest batch evaluated by the fused (block-diagonal) form.
 FUSED_MAX_BATCH = 16
 #: Rows per bf16 chunk in `WindowInference.run` (chunks that fit the cache run faster).
@@ -34,7 +36,7 @@ def lstm_last(x: torch.Tensor, weights: list[torch.Tensor], layers: int, hidden:
     h0 = _ZERO_STATES.get(key)
     if h0 is None:
         h0 = _ZERO_STATES.setdefault(key, x.new_zeros(shape))
-    return torch.lstm(x, (h0, h0), weights, True, layers, 0.0, False, False, True)[0].select(1, -1)
+    return cpu_lstm(x, (h0, h0), weights, layers)[0].select(1, -1)
 
 
 def run_head(layers: list[tuple[torch.Tensor, torch.Tensor]], h: torch.Tensor) -> torch.Tensor:

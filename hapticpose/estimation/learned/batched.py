@@ -28,6 +28,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from hapticpose.estimation.inference.cpu import lstm as cpu_lstm
+
 
 def _uniform(shape: tuple[int, ...], bound: float, generator: torch.Generator | None
              ) -> torch.Tensor:
@@ -204,8 +206,8 @@ class BatchedLSTM(nn.Module):
         """(B, T, d) → (E, B, H): every member's last output, from a zero state."""
         b, eh = x.shape[0], self.members * self.hidden
         h0 = x.new_zeros((self.layers, b, eh))
-        out = torch.lstm(x, (h0, h0), self.fused_weights(), True, self.layers, self.dropout,
-                         self.training, False, True)[0]
+        out = cpu_lstm(x, (h0, h0), self.fused_weights(), self.layers, self.dropout,
+                       self.training)[0]
         return out[:, -1].reshape(b, self.members, self.hidden).transpose(0, 1)
 
 
