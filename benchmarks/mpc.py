@@ -162,7 +162,7 @@ def _pytorch_mppi(model, goal: torch.Tensor, samples: int, horizon: int, low, hi
 
 
 #: ms per MPC-cov step the issues set per Γ mode (m = 1000, H = 10, 1 thread).
-TARGET_MS = {"linear": 12.0, "exact": 40.0, "exact-windows": 40.0}
+TARGET_MS = {"linear": 12.0, "exact": 40.0, "exact-windows": 40.0, "stream": 25.0}
 
 REF_FAST = "pytorch_mppi MPPI (MPC-Critic cost, our fast layers)"
 REF_STOCK = "pytorch_mppi MPPI (MPC-Critic cost, models' own torch)"
@@ -187,11 +187,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--bf16", action="store_true", help="bf16 autocast even without native bf16")
     p.add_argument("--no-estimator-process", action="store_true",
                    help="skip the rows with the estimator in a child process (overlapped)")
-    p.add_argument("--gamma", default="linear,exact,exact-windows",
+    p.add_argument("--gamma", default=None,
                    help="Γ modes to time, comma-separated (exact: the network on every "
                         "predicted window, an LSTM Γ's shared prefixes computed once; "
                         "exact-windows: the same function re-run window by window; linear: its "
-                        "expansion about the current window)")
+                        "expansion about the current window; stream: the set's stateful Γ "
+                        "carried along the episode). Default: linear,exact,exact-windows, and "
+                        "stream where the set has a stream Γ")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
 
@@ -204,6 +206,9 @@ def main(argv: list[str] | None = None) -> int:
     from hapticpose.estimation.registry import make_estimator
 
     models = ModelSet.load(args.models)
+    if args.gamma is None:
+        args.gamma = "linear,exact,exact-windows" + (
+            ",stream" if models.stream_observation is not None else "")
     bf16 = args.bf16 or (not args.fp32 and native_bf16())
     model = ModelSetRolloutModel(models, bf16=bf16)
     stock = ModelSetRolloutModel(models, bf16=bf16, fast_layers=False)
@@ -246,7 +251,10 @@ def main(argv: list[str] | None = None) -> int:
             critic, cov = ours(mode)
             deciders |= {"MPC-Critic (ours, estimator process)": critic,
                          "MPC-cov (ours, estimator process)": cov}
+        # a generic sampler cannot carry a recurrent state along its rollouts: no reference
         try:
+            if mode == "stream":
+                raise LookupError
             # pytorch_mppi twice: on our rollout layers (the same kernels as our controllers, so
             # only the sampler and loop differ) and on the models' own torch code (the models as
             # a pytorch_mppi user would call them).
@@ -257,6 +265,8 @@ def main(argv: list[str] | None = None) -> int:
                     glance=glance_t)
         except ImportError:
             print("pytorch_mppi not installed: pip install pytorch_mppi", file=sys.stderr)
+        except LookupError:
+            pass
         timed: dict[str, tuple[list, list]] = {name: ([], []) for name in deciders}
         # Rounds interleave the controllers: this box's speed drifts by ±30-50 % over tens of
         # seconds, and a ratio is only meaningful between runs that saw the same conditions.

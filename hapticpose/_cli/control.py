@@ -40,9 +40,10 @@ def register(sub) -> None:  # noqa: ANN001
     p.add_argument("--fp32", action="store_true",
                    help="run rollout networks in float32 (default: bfloat16 autocast where the "
                         "CPU has native bf16, else float32)")
-    p.add_argument("--gamma", default="exact", choices=("exact", "linear"),
-                   help="Γ on the MPC predictions: the network on every predicted window, or "
-                        "its first-order expansion about the current one (faster)")
+    p.add_argument("--gamma", default="exact", choices=("exact", "linear", "stream"),
+                   help="Γ on the MPC predictions: the network on every predicted window, "
+                        "its first-order expansion about the current one (faster), or the "
+                        "set's stateful Γ carried along the reach (train --stream-gamma)")
     p.add_argument("--data", nargs="*", type=Path, default=(),
                    help="episodes defining the goal workspace (default: the training data)")
     p.add_argument("--estimator-process", action="store_true",

@@ -48,6 +48,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-calibrate", dest="calibrate", action="store_false",
                    help="skip fitting the estimators' calibration on the validation role "
                         "(the estimators then warn and use uncalibrated defaults)")
+    p.add_argument("--stream-gamma", action="store_true",
+                   help="also fit the stateful Γ (an LSTM over whole episodes) that "
+                        "`reach --gamma stream` uses")
     p.add_argument("--out", required=True, metavar="DIR")
     p.add_argument("--skip-bad", action="store_true", help=SKIP_BAD_HELP)
     p.set_defaults(func=_train)
@@ -134,7 +137,8 @@ def _train(a: argparse.Namespace) -> int:
     cfg = TrainConfig(data=a.data, out=a.out, object=a.object, features=a.features,
                       observation=a.observation, transition=a.transition, seed=a.seed,
                       epochs=a.epochs, members=a.members,
-                      relative_angles=a.relative_angles, calibrate=a.calibrate)
+                      relative_angles=a.relative_angles, calibrate=a.calibrate,
+                      stream_gamma=a.stream_gamma)
     cfg.skip_bad = a.skip_bad
     _, report = train(cfg)
     val = report["validation_observation"]
@@ -148,6 +152,11 @@ def _train(a: argparse.Namespace) -> int:
     if "calibration_s" in report["timings"]:
         err.print(f"estimators calibrated on the validation role in "
                   f"{report['timings']['calibration_s']:.1f} s", highlight=False)
+    stream = report.get("validation_stream_observation")
+    if stream:
+        err.print(f"stream Γ (validation): {stream['position_rmse_mm']:.2f} mm, "
+                  f"{stream['orientation_rmse_deg']:.2f}° in "
+                  f"{report['timings']['stream_observation_s']:.1f} s", highlight=False)
     return 0
 
 

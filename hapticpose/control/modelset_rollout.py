@@ -53,6 +53,8 @@ class ModelSetRolloutModel(RolloutModel):
             obs, self.bf16) if fast_layers and prefix_gamma else None
         self.needs_start = bool(obs.needs_start)
         self._start: torch.Tensor | None = None
+        self.stream = getattr(models, "stream_observation", None)
+        self._stream_state = None
 
     def begin_episode(self, first_row: np.ndarray) -> None:
         """See `RolloutModel.begin_episode` (kept when Γ is start-relative)."""
@@ -60,6 +62,33 @@ class ModelSetRolloutModel(RolloutModel):
         if row.shape != (6,):
             raise ValueError(f"first_row must have shape (6,), got {row.shape}")
         self._start = torch.as_tensor(row)
+        self._stream_state = None
+
+    def advance_stream(self, row: np.ndarray, glance: np.ndarray | None = None) -> None:
+        """See `RolloutModel.advance_stream` (the first row after `begin_episode` starts it)."""
+        if self.stream is None:
+            super().advance_stream(row, glance)
+        row = np.asarray(row, dtype=np.float64)
+        if self._stream_state is None:
+            self._stream_state = self.stream.begin(row, glance if self.uses_glance else None)
+        self.stream.advance(self._stream_state, row[None])
+
+    def _stream_started(self):  # noqa: ANN202
+        if self._stream_state is None or self._stream_state.pose is None:
+            from hapticpose.estimation.observation.windows import ModelInputError
+
+            raise ModelInputError("the stream Γ has read no row of this reach yet "
+                                  "(advance_stream first)")
+        return self._stream_state
+
+    def stream_pose(self) -> np.ndarray:
+        """See `RolloutModel.stream_pose`."""
+        return self._stream_started().pose.copy()
+
+    def observe_stream(self, predicted: torch.Tensor, glance: torch.Tensor | None = None
+                       ) -> torch.Tensor:
+        """See `RolloutModel.observe_stream` (float32; ``glance`` is the state's own)."""
+        return self.stream.rollout(self._stream_started(), predicted)
 
     def _start_rows(self, n: int) -> dict[str, torch.Tensor]:
         """``{"start": (n, 6)}`` for a start-relative Γ, else ``{}``."""

@@ -49,8 +49,10 @@ class SamplingConfig:
         horizon: H, steps per sequence.
         gamma_mode: ``exact`` runs Γ's network on all m × H predicted windows; ``linear`` uses its
             first-order expansion about the current window (`linearize.linearize_observe`),
-            re-taken every control step — far cheaper for an LSTM Γ. The critic is exact either
-            way.
+            re-taken every control step — far cheaper for an LSTM Γ; ``stream`` uses the model
+            set's stateful Γ (`observation.stream`), carried along the reach row by row and
+            continued over the H predicted rows (one LSTM cell step each). The critic is exact
+            every way.
         seed: seed of the action sampler.
     """
 
@@ -86,7 +88,7 @@ class MPCConfig(SamplingConfig):
     correct_bias: bool = True
 
 
-GAMMA_MODES = ("exact", "linear")
+GAMMA_MODES = ("exact", "linear", "stream")
 
 
 def check_gamma_mode(mode: str) -> None:
@@ -162,7 +164,15 @@ class ModelPredictiveController(Controller):
         """
         if self.buffer.empty:
             self.model.begin_episode(features)
+        if self.gamma_mode == "stream":
+            self.model.advance_stream(
+                features, None if self.glance is None else self.glance.numpy().astype(np.float64))
         self.buffer.push(features)
+
+    @property
+    def gamma_mode(self) -> str:
+        """The controller's `SamplingConfig.gamma_mode`."""
+        return self.cfg.gamma_mode
 
     @abc.abstractmethod
     def propose(self, buffer: torch.Tensor) -> Proposal:
@@ -201,6 +211,9 @@ class ModelPredictiveController(Controller):
         if linear_gamma is not None:
             return torch.as_tensor(np.asarray(mean[:2], dtype=np.float32)) - \
                 linear_gamma.pose[:2]
+        if self.gamma_mode == "stream":
+            now = torch.as_tensor(np.asarray(self.model.stream_pose()[:2], dtype=np.float32))
+            return torch.as_tensor(np.asarray(mean[:2], dtype=np.float32)) - now
         with torch.inference_mode():
             g = None if self.glance is None else self.glance.reshape(1, 3)
             now = self.model.observe(buffer[-self.model.window:].unsqueeze(0), g)[0, :2]
@@ -239,7 +252,7 @@ class RandomShootingMPC(ModelPredictiveController):
         actions = self.uniform_actions(self.cfg.samples, self.cfg.horizon)
         lin = self.linearize(buffer, self.cfg.gamma_mode)
         res = rollout(self.model, buffer, actions, self.glance, with_critic=self.cost.uses_critic,
-                      linear_gamma=lin)
+                      linear_gamma=lin, stream_gamma=self.cfg.gamma_mode == "stream")
         return Proposal(buffer, actions, lin, res)
 
     def plan(self, proposal: Proposal, mean: np.ndarray) -> torch.Tensor:

@@ -127,7 +127,8 @@ class CovarianceAwareMPC(ModelPredictiveController):
         """Given (m, H, 2) sequences rolled out from the (L, 6) ``buffer``."""
         lin = self.linearize(buffer, self.cfg.gamma_mode)
         res = rollout(self.model, buffer, actions, self.glance, with_critic=self.cfg.use_critic,
-                      with_var=self.cfg.use_transition_var, linear_gamma=lin)
+                      with_var=self.cfg.use_transition_var, linear_gamma=lin,
+                      stream_gamma=self.cfg.gamma_mode == "stream")
         return Proposal(buffer, actions, lin, res)
 
     def score(self, proposal: Proposal, mean: np.ndarray, cov: np.ndarray) -> torch.Tensor:

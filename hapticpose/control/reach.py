@@ -11,6 +11,7 @@ import contextlib
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 from pathlib import Path
 
 import numpy as np
@@ -63,8 +64,8 @@ class ReachConfig:
             happen outside it).
         band_weight_mm2: weight of that penalty (`costs.support_penalty`).
         gamma_mode: Γ on the MPC variants' predicted windows: ``exact`` (the network on all
-            m × H) or ``linear`` (its expansion about the current window,
-            `SamplingConfig.gamma_mode`).
+            m × H), ``linear`` (its expansion about the current window) or ``stream`` (the set's
+            stateful Γ, `SamplingConfig.gamma_mode`).
         region_margin_mm: MPC-cov stops when the 95% region fits in tolerance − this, ...
         stop_mean_mm: ... or when the mean is this close and its expected squared error has not
             improved by ``min_improvement_mm2`` for ``patience`` steps (`MPCCovConfig`; the
@@ -112,6 +113,13 @@ class ReachConfig:
             raise ReachError("--threads must be ≥ 1")
 
 
+def check_stream_gamma(gamma_mode: str, models: Any, path: str) -> None:
+    """One-line error when ``--gamma stream`` is asked of a set without a stream Γ."""
+    if gamma_mode == "stream" and getattr(models, "stream_observation", None) is None:
+        raise ReachError(f"{path}: the model set has no stream Γ (train it with "
+                         f"--stream-gamma), so --gamma stream is not available")
+
+
 def make_controller(name: str, model: RolloutModel, hand: Hand, *, seed: int = 0,
                     samples: int = 1000, horizon: int = 10, goal_epsilon_mm: float = 2.0,
                     tolerance_mm: float = 4.0, initial_features: np.ndarray | None = None,
@@ -125,8 +133,8 @@ def make_controller(name: str, model: RolloutModel, hand: Hand, *, seed: int = 0
     """Build controller ``name`` (one of `CONTROLLERS`) for ``hand``.
 
     ``servo_signs``: the HS/VS matrix signs for the hand's frame (`haptic_servo.servo_signs`).
-    ``gamma_mode``: Γ on the MPC variants' predicted windows, ``exact`` or ``linear``
-    (`SamplingConfig.gamma_mode`). ``region_margin_mm``, ``stop_mean_mm``, ``patience``,
+    ``gamma_mode``: Γ on the MPC variants' predicted windows, ``exact``, ``linear`` or
+    ``stream`` (`SamplingConfig.gamma_mode`). ``region_margin_mm``, ``stop_mean_mm``, ``patience``,
     ``min_improvement_mm2``: MPC-cov's stop constants (`MPCCovConfig`).
     """
     low, high = hand.action_low, hand.action_high
@@ -242,6 +250,7 @@ def reach(cfg: ReachConfig, progress: bool = True) -> tuple[dict, list[ReachOutc
 
     torch.set_num_threads(cfg.threads)
     models = ModelSet.load(cfg.models)
+    check_stream_gamma(cfg.gamma_mode, models, cfg.models)
     bf16 = native_bf16() if cfg.bf16 is None else cfg.bf16
     model = ModelSetRolloutModel(models, bf16=bf16)
     episodes, source = workspace_episodes(cfg, models.manifest)

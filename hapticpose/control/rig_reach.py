@@ -24,6 +24,7 @@ from hapticpose.control.modelset_rollout import ModelSetRolloutModel, native_bf1
 from hapticpose.control.names import CONTROLLERS
 from hapticpose.control.reach import (
     ReachConfig,
+    check_stream_gamma,
     feature_band,
     logged_workspace,
     make_controller,
@@ -53,7 +54,7 @@ class RigReachConfig:
         max_steps: step budget (control periods of the TOML).
         tolerance_mm: the goal radius MPC-cov's 95 % region must fit in.
         goal_epsilon_mm: ε at which OL/HS/MPC/MPC-Critic stop (mean within ε).
-        gamma_mode: Γ on the MPC predictions, ``exact`` or ``linear``.
+        gamma_mode: Γ on the MPC predictions, ``exact``, ``linear`` or ``stream``.
         workspace_data: episodes of this rig (HS signs, OL's initial grasp, MPC-cov's load
             band); empty → the model set's training data when its paths exist.
         seed: seeds the estimator and the controller.
@@ -133,6 +134,7 @@ def reach_on_rig(cfg: RigReachConfig, hand: Hand | None = None) -> tuple[dict, R
     from hapticpose.estimation.registry import make_estimator
 
     models = ModelSet.load(cfg.models)
+    check_stream_gamma(cfg.gamma_mode, models, cfg.models)
     if models.feature_set.glance and cfg.first_pose is None:
         raise ReachError(f"the models use feature set {models.feature_set.number} (with the "
                          f"glance): give the pose at the grasp with --first-pose X Y THETA_DEG")

@@ -75,6 +75,26 @@ class RolloutModel(abc.ABC):
         ignores it.
         """
 
+    def advance_stream(self, row: np.ndarray, glance: np.ndarray | None = None) -> None:
+        """Read the reach's newest (6,) feature row into the stateful Γ (``gamma_mode`` stream).
+
+        Raises:
+            ModelInputError: the models have no stateful Γ (the default).
+        """
+        from hapticpose.estimation.observation.windows import ModelInputError
+
+        raise ModelInputError("these models have no stream Γ (train the set with "
+                              "--stream-gamma), so --gamma stream is not available")
+
+    def stream_pose(self) -> np.ndarray:
+        """(3,) the stateful Γ's pose at the newest row read by `advance_stream`."""
+        raise NotImplementedError
+
+    def observe_stream(self, predicted: torch.Tensor, glance: torch.Tensor | None = None
+                       ) -> torch.Tensor:
+        """(m, H, 6) predicted rows → (m, H, 3) the stateful Γ continued from the newest row."""
+        raise NotImplementedError
+
     def observe_rollout(self, traj: torch.Tensor, length: int, horizon: int,
                         glance: torch.Tensor | None = None) -> torch.Tensor:
         """(m, H, 3) Γ on the window ending at each predicted row of ``traj``.
@@ -108,8 +128,8 @@ class RolloutResult:
 
 def rollout(model: RolloutModel, buffer: torch.Tensor, actions: torch.Tensor,
             glance: torch.Tensor | None = None, *, with_critic: bool = True,
-            with_var: bool = False, linear_gamma: GammaLinearization | None = None
-            ) -> RolloutResult:
+            with_var: bool = False, linear_gamma: GammaLinearization | None = None,
+            stream_gamma: bool = False) -> RolloutResult:
     """Propagate m action sequences H steps with the transition model; Γ and critic on every state.
 
     The transition model is called H times on batches of m (it is autoregressive); Γ and the critic
@@ -125,6 +145,8 @@ def rollout(model: RolloutModel, buffer: torch.Tensor, actions: torch.Tensor,
         with_critic: skip the critic (sigma is zeros) when the cost does not use it.
         with_var: accumulate the transition variance (else feature_var is zeros).
         linear_gamma: linearised Γ to use instead of the network (``None``: the network).
+        stream_gamma: Γ on the predicted rows is the model's stateful Γ continued from the
+            reach's newest row (`RolloutModel.observe_stream`) instead of the window network.
 
     Returns:
         The `RolloutResult`.
@@ -156,7 +178,9 @@ def rollout(model: RolloutModel, buffer: torch.Tensor, actions: torch.Tensor,
         # (m, L+H-w+1, 6, w) sliding windows; the last H end at the predicted rows.
         windows = traj.unfold(1, w, 1)[:, -horizon:].permute(0, 1, 3, 2).reshape(m * horizon, w, 6)
         g = None if glance is None else glance.reshape(1, 3).expand(m * horizon, 3)
-        if linear_gamma is None:
+        if stream_gamma:
+            pose = model.observe_stream(traj[:, length:], glance)
+        elif linear_gamma is None:
             pose = model.observe_rollout(traj, length, horizon, glance)
         else:
             pose = linear_gamma(windows.float()).reshape(m, horizon, 3)

@@ -198,6 +198,8 @@ def adapt_set(base: ModelSet, episodes: Sequence[Episode], cfg: AdaptConfig | No
     pool = held + [e for e in base_episodes if e.content_hash not in new]
     t0 = time.perf_counter()
     models = copy.deepcopy(base)
+    # the stream Γ is not fine-tuned: an adapted set must not serve the base session's one
+    models.stream_observation = None
     kw = {"strengths": cfg.strengths, "fit": cfg.fit, "seed": cfg.seed}
     info: dict[str, Any] = {"fitted": [e.content_hash for e in fitted],
                             "held_out": [e.content_hash for e in held],

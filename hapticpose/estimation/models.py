@@ -12,6 +12,7 @@ Saved as a directory, format version 3 (`ModelSet.save`; the full format is in
     DIR/critic/component.json         + weights.safetensors   (C → R_t)
     DIR/transition/component.json     + weights.safetensors   (feature-space f)
     DIR/motion/component.json         + weights.safetensors   (pose motion prior, odometry form)
+    DIR/stream_observation/component.json + weights.safetensors (stateful Γ, optional)
 
 Nothing is pickled; every file's sha256 is checked on load; older formats are read through
 `hapticpose.estimation.upgrade` only.
@@ -43,6 +44,7 @@ from hapticpose.estimation.learned.setfiles import (
     MANIFEST_NAME,
 )
 from hapticpose.estimation.observation.base import WindowObservationModel
+from hapticpose.estimation.observation.stream import STREAM_DIR
 
 MODELSET_VERSION = FORMAT_VERSION
 
@@ -63,6 +65,8 @@ class ModelSet:
             (JSON-able dict, saved as ``calibration.json``), or None for an uncalibrated set.
         envelope: the training range of every feature (JSON-able dict, saved as
             ``envelope.json``), used to gate samples far outside it, or None.
+        stream_observation: the stateful Γ (`StreamObservationModel`) the controllers use with
+            ``--gamma stream``, or None (`hapticpose train --stream-gamma` fits it).
         source_version: the format version the set had on disk (1: read through the
             version-1 converter, read-only).
         sha256: the hash naming the set as saved (``manifest["sha256"]``; a derived set puts
@@ -91,6 +95,7 @@ class ModelSet:
         self.manifest = dict(manifest or {})
         self.calibration = calibration
         self.envelope = envelope
+        self.stream_observation: Any = None
         #: The format version the set had on disk (1: loaded read-only through the converters).
         self.source_version = MODELSET_VERSION
 
@@ -238,6 +243,8 @@ class ModelSet:
             self.observation.save(tmp / "observation")
             self.critic.save(tmp / "critic")
             self.transition.save(tmp / "transition")
+            if self.stream_observation is not None:
+                self.stream_observation.save(tmp / STREAM_DIR)
             motion_entry: dict[str, Any] = {
                 "form": self.motion_prior.form,
                 "calibration": [float(c) for c in self.motion_prior.calibration],
@@ -259,7 +266,9 @@ class ModelSet:
                     "observation": {"dir": "observation", "backend": self.observation.backend},
                     "critic": {"dir": "critic", "backend": self.critic.backend},
                     "transition": {"dir": "transition", "backend": self.transition.backend},
-                    "motion": {"dir": "motion", "backend": "odometry"} if odometry else None},
+                    "motion": {"dir": "motion", "backend": "odometry"} if odometry else None,
+                    "stream_observation": None if self.stream_observation is None else {
+                        "dir": STREAM_DIR, "backend": self.stream_observation.backend}},
                 "motion_prior": motion_entry,
                 "calibration": CALIBRATION_NAME if self.calibration is not None else None,
                 "envelope": ENVELOPE_NAME if self.envelope is not None else None,
@@ -365,6 +374,15 @@ class ModelSet:
         except ValueError as exc:
             raise ModelFileError(f"{mpath}: components do not fit together ({exc})") from None
         models.source_version = doc.source_version
+        if c.stream_observation is not None:
+            from hapticpose.estimation.observation.stream import StreamObservationModel
+
+            sm, sarrays, sdir = part(c.stream_observation, "observation")
+            stream = StreamObservationModel.from_component(sm, sarrays, sdir)
+            if stream.feature_set.number != fs.number:
+                raise ModelFileError(f"{sdir}: trained on feature set "
+                                     f"{stream.feature_set.number}, manifest says {fs.number}")
+            models.stream_observation = stream
         models._probe(d)
         return models
 

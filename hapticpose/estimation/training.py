@@ -26,7 +26,7 @@ from hapticpose.data import (
     skipped_files,
     split_episodes,
 )
-from hapticpose.data.episode import Episode
+from hapticpose.data.episode import Episode, wrap_angle
 from hapticpose.errors import HapticposeError
 from hapticpose.estimation.critic.nll import NLLCritic, residuals
 from hapticpose.estimation.envelope import fit_envelope
@@ -70,6 +70,8 @@ class TrainConfig:
             Γ-difference motion form is not measured with it (odometry is kept).
         calibrate: fit the estimators' fusion parameters on the validation role and store them
             with the set (`hapticpose.estimation.calibration`).
+        stream_gamma: also fit the stateful Γ (`observation.stream`) on the train role,
+            early-stopped on the validation role, for the controllers' ``--gamma stream``.
         progress: progress bars on stderr.
         skip_bad: go on without bad input files (listed in the report's ``skipped``); by
             default a bad file is an error.
@@ -91,6 +93,7 @@ class TrainConfig:
     threads: int = 0
     relative_angles: bool | None = None
     calibrate: bool = True
+    stream_gamma: bool = False
     progress: bool = True
     skip_bad: bool = False
 
@@ -232,6 +235,20 @@ def train(cfg: TrainConfig, episodes: Sequence[Episode] | None = None
 
     models = ModelSet(fs, cfg.window, cfg.history, obs, critic, transition, candidates[best],
                       envelope=fit_envelope(roles["train"]))
+    stream_report = None
+    if cfg.stream_gamma:
+        from hapticpose.estimation.observation.stream import StreamObservationModel
+
+        t = time.perf_counter()
+        stream = StreamObservationModel(fs, start_relative=ANGLE_COLUMNS if obs.needs_start
+                                        else ())
+        _cap_epochs(stream, cfg.epochs)
+        stream.fit(roles["train"], seed=cfg.seed, validation=roles["validation"],
+                   progress=cfg.progress)
+        models.stream_observation = stream
+        timings["stream_observation_s"] = time.perf_counter() - t
+        timings["total_s"] = time.perf_counter() - t_start
+        stream_report = stream_metrics(stream, roles["validation"])
     if cfg.calibrate:
         from hapticpose.estimation.calibration import CalibrationConfig, fit_calibration
 
@@ -255,6 +272,7 @@ def train(cfg: TrainConfig, episodes: Sequence[Episode] | None = None
         "motion": {"kept": best, "validation": motion_report},
         "observation_info": obs.info, "critic_info": critic.info,
         "transition_info": transition.info,
+        "validation_stream_observation": stream_report,
         "skipped": skipped_files(bad),
     }
     models.manifest = {
@@ -266,6 +284,17 @@ def train(cfg: TrainConfig, episodes: Sequence[Episode] | None = None
     if cfg.out:
         models.save(cfg.out)
     return models, report
+
+
+def stream_metrics(stream: Any, episodes: Sequence[Episode]) -> dict[str, float]:
+    """Position RMSE (mm) and orientation RMSE (deg) of the stream Γ over whole episodes."""
+    pos, ang = [], []
+    for ep in episodes:
+        pose = stream.predict(ep.features, ep.pose[0] if stream.feature_set.glance else None)
+        pos.append(np.sum((pose[:, :2] - ep.pose[:, :2]) ** 2, axis=1))
+        ang.append(wrap_angle(pose[:, 2] - ep.pose[:, 2]) ** 2)
+    return {"position_rmse_mm": float(np.sqrt(np.mean(np.concatenate(pos)))),
+            "orientation_rmse_deg": float(np.degrees(np.sqrt(np.mean(np.concatenate(ang)))))}
 
 
 def _cap_epochs(model: Any, epochs: int) -> None:

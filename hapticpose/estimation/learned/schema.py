@@ -95,6 +95,17 @@ class LocalGPParams(_Strict):
     glance_input: bool
 
 
+class StreamObservationConfig(_Strict):
+    """The stream Γ (an LSTM over whole episodes, `observation.stream`)."""
+
+    hidden: PosInt
+    head: PosInt
+    dropout: Probability
+    fit: FitSchema
+    start_relative: list[Column]
+    info: dict[str, Any]
+
+
 class GPObservationConfig(_Strict):
     """Γ as a local GP."""
 
@@ -164,6 +175,7 @@ CONFIG_SCHEMAS: dict[tuple[str, str], type[_Strict]] = {
     ("observation", "mlp"): NeuralObservationConfig,
     ("observation", "lstm"): NeuralObservationConfig,
     ("observation", "gp"): GPObservationConfig,
+    ("observation", "stream-lstm"): StreamObservationConfig,
     ("critic", "nll"): CriticConfig,
     ("transition", "mlp"): NetTransitionConfig,
     ("transition", "lstm"): NetTransitionConfig,
@@ -207,17 +219,19 @@ class ComponentManifest(_Strict):
 class ComponentRef(_Strict):
     """Where a component lives in the set and which backend wrote it."""
 
-    dir: Literal["observation", "critic", "transition", "motion"]
+    dir: Literal["observation", "critic", "transition", "motion", "stream_observation"]
     backend: str
 
 
 class Components(_Strict):
-    """The set's components; ``motion`` only for the odometry motion prior (it has weights)."""
+    """The set's components; ``motion`` only for the odometry motion prior (it has weights);
+    ``stream_observation`` only where `hapticpose train --stream-gamma` fitted the stream Γ."""
 
     observation: ComponentRef
     critic: ComponentRef
     transition: ComponentRef
     motion: ComponentRef | None
+    stream_observation: ComponentRef | None = None
 
 
 class MotionPriorEntry(_Strict):

@@ -418,7 +418,7 @@ def read_hashed(directory: Path, manifest: dict[str, Any], manifest_schema: type
     verify_files(d, man.files)
     doc = SetDocument(manifest=manifest, source_version=version)
     for ref in (man.components.observation, man.components.critic, man.components.transition,
-                man.components.motion):
+                man.components.motion, man.components.stream_observation):
         if ref is None:
             continue
         cdir = d / ref.dir
