@@ -62,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--horizon", type=int, default=10)
     p.add_argument("--max-steps", type=int, default=150)
     p.add_argument("--estimator", default="pf")
-    p.add_argument("--gamma", default="linear", choices=("exact", "linear"),
+    p.add_argument("--gamma", default="linear", choices=("exact", "linear", "stream"),
                    help="Γ on the MPC predictions (exact costs ~100 ms more per step with an "
                         "LSTM Γ)")
     p.add_argument("--seed", type=int, default=0)

@@ -39,6 +39,7 @@ def stop_free_runs(models: Path, object_name: str, seed: int, goals: int, gamma:
                                 controller="mpc-cov", seed=seed, gamma_mode=gamma,
                                 max_steps=max_steps, workspace_data=data)
     ms = ModelSet.load(models)
+    reach_mod.check_stream_gamma(gamma, ms, str(models))
     model = ModelSetRolloutModel(ms, bf16=native_bf16() if cfg.bf16 is None else cfg.bf16)
     episodes, _ = reach_mod.workspace_episodes(cfg, ms.manifest)
     sampler = GoalSampler.from_episodes(episodes)
@@ -65,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--object", default="cyl30")
     p.add_argument("--seeds", default="101,102", help="tuning seeds (not the reported ones)")
     p.add_argument("--goals", type=int, default=20, help="goals per tuning seed")
-    p.add_argument("--gamma", default="exact", choices=("exact", "linear"))
+    p.add_argument("--gamma", default="exact", choices=("exact", "linear", "stream"))
     p.add_argument("--max-steps", type=int, default=100)
     p.add_argument("--data", nargs="*", type=Path, default=())
     p.add_argument("--json", type=Path, default=None)

@@ -40,10 +40,11 @@ def register(sub) -> None:  # noqa: ANN001
     p.add_argument("--fp32", action="store_true",
                    help="run rollout networks in float32 (default: bfloat16 autocast where the "
                         "CPU has native bf16, else float32)")
-    p.add_argument("--gamma", default="exact", choices=("exact", "linear", "stream"),
+    p.add_argument("--gamma", default="auto", choices=("auto", "exact", "linear", "stream"),
                    help="Γ on the MPC predictions: the network on every predicted window, "
                         "its first-order expansion about the current one (faster), or the "
-                        "set's stateful Γ carried along the reach (train --stream-gamma)")
+                        "set's stateful Γ carried along the reach (train --stream-gamma); "
+                        "auto (default): stream where the set has one, else exact")
     p.add_argument("--data", nargs="*", type=Path, default=(),
                    help="episodes defining the goal workspace (default: the training data)")
     p.add_argument("--estimator-process", action="store_true",

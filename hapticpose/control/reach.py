@@ -19,7 +19,7 @@ import numpy as np
 from hapticpose.control.base import Controller
 from hapticpose.control.haptic_servo import HapticServo, ServoConfig, servo_signs
 from hapticpose.control.modelset_rollout import ModelSetRolloutModel, native_bf16
-from hapticpose.control.mpc import MPCConfig, RandomShootingMPC
+from hapticpose.control.mpc import GAMMA_MODES, MPCConfig, RandomShootingMPC
 from hapticpose.control.mpc_cov import CovarianceAwareMPC, MPCCovConfig
 from hapticpose.control.names import CONTROLLERS
 from hapticpose.control.open_loop import OpenLoop
@@ -64,8 +64,9 @@ class ReachConfig:
             happen outside it).
         band_weight_mm2: weight of that penalty (`costs.support_penalty`).
         gamma_mode: Γ on the MPC variants' predicted windows: ``exact`` (the network on all
-            m × H), ``linear`` (its expansion about the current window) or ``stream`` (the set's
-            stateful Γ, `SamplingConfig.gamma_mode`).
+            m × H), ``linear`` (its expansion about the current window), ``stream`` (the set's
+            stateful Γ, `SamplingConfig.gamma_mode`) or ``auto`` (`resolve_gamma_mode`: stream
+            where the set has one, else exact).
         region_margin_mm: MPC-cov stops when the 95% region fits in tolerance − this, ...
         stop_mean_mm: ... or when the mean is this close and its expected squared error has not
             improved by ``min_improvement_mm2`` for ``patience`` steps (`MPCCovConfig`; the
@@ -95,7 +96,7 @@ class ReachConfig:
     bf16: bool | None = None
     band_controllers: tuple[str, ...] = ("mpc-cov",)
     band_weight_mm2: float = 1000.0
-    gamma_mode: str = "exact"
+    gamma_mode: str = "auto"
     region_margin_mm: float = MPCCovConfig.region_margin_mm
     stop_mean_mm: float = MPCCovConfig.stop_mean_mm
     patience: int = MPCCovConfig.patience
@@ -113,11 +114,28 @@ class ReachConfig:
             raise ReachError("--threads must be ≥ 1")
 
 
+#: ``--gamma`` choices of `reach`: ``auto`` and the controllers' own modes.
+REACH_GAMMA_MODES = ("auto", *GAMMA_MODES)
+
+
 def check_stream_gamma(gamma_mode: str, models: Any, path: str) -> None:
     """One-line error when ``--gamma stream`` is asked of a set without a stream Γ."""
     if gamma_mode == "stream" and getattr(models, "stream_observation", None) is None:
         raise ReachError(f"{path}: the model set has no stream Γ (train it with "
                          f"--stream-gamma), so --gamma stream is not available")
+
+
+def resolve_gamma_mode(gamma_mode: str, models: Any, path: str) -> str:
+    """The controllers' Γ mode for ``--gamma``: ``auto`` is ``stream`` where the set has a
+    stream Γ (it measured best on goals of other seeds than the reported ones: README), else
+    ``exact``; any other mode is checked against the set and kept."""
+    if gamma_mode not in REACH_GAMMA_MODES:
+        raise ReachError(f"--gamma must be one of {', '.join(REACH_GAMMA_MODES)}, got "
+                         f"{gamma_mode!r}")
+    if gamma_mode == "auto":
+        return "stream" if getattr(models, "stream_observation", None) is not None else "exact"
+    check_stream_gamma(gamma_mode, models, path)
+    return gamma_mode
 
 
 def make_controller(name: str, model: RolloutModel, hand: Hand, *, seed: int = 0,
@@ -250,7 +268,7 @@ def reach(cfg: ReachConfig, progress: bool = True) -> tuple[dict, list[ReachOutc
 
     torch.set_num_threads(cfg.threads)
     models = ModelSet.load(cfg.models)
-    check_stream_gamma(cfg.gamma_mode, models, cfg.models)
+    gamma_mode = resolve_gamma_mode(cfg.gamma_mode, models, cfg.models)
     bf16 = native_bf16() if cfg.bf16 is None else cfg.bf16
     model = ModelSetRolloutModel(models, bf16=bf16)
     episodes, source = workspace_episodes(cfg, models.manifest)
@@ -276,7 +294,7 @@ def reach(cfg: ReachConfig, progress: bool = True) -> tuple[dict, list[ReachOutc
                                goal_epsilon_mm=cfg.goal_epsilon_mm,
                                tolerance_mm=cfg.tolerance_mm, initial_features=initial,
                                max_steps=cfg.max_steps, servo_signs=signs,
-                               gamma_mode=cfg.gamma_mode,
+                               gamma_mode=gamma_mode,
                                region_margin_mm=cfg.region_margin_mm,
                                stop_mean_mm=cfg.stop_mean_mm, patience=cfg.patience,
                                min_improvement_mm2=cfg.min_improvement_mm2)
@@ -301,7 +319,7 @@ def reach(cfg: ReachConfig, progress: bool = True) -> tuple[dict, list[ReachOutc
     summary = summarize_outcomes(cfg.controller, outcomes)
     summary.update({"object": cfg.object_name, "estimator": cfg.estimator,
                     "samples": cfg.samples, "horizon": cfg.horizon, "seed": cfg.seed,
-                    "gamma": cfg.gamma_mode, "bf16": bf16,
+                    "gamma": gamma_mode, "bf16": bf16,
                     "estimator_process": cfg.estimator_process,
                     "threads": cfg.threads,
                     "goal_workspace": {"source": source, **sampler.info},

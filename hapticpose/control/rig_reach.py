@@ -24,10 +24,10 @@ from hapticpose.control.modelset_rollout import ModelSetRolloutModel, native_bf1
 from hapticpose.control.names import CONTROLLERS
 from hapticpose.control.reach import (
     ReachConfig,
-    check_stream_gamma,
     feature_band,
     logged_workspace,
     make_controller,
+    resolve_gamma_mode,
     with_load_band,
 )
 from hapticpose.control.runner import ReachError, ReachOutcome, run_reach
@@ -54,7 +54,8 @@ class RigReachConfig:
         max_steps: step budget (control periods of the TOML).
         tolerance_mm: the goal radius MPC-cov's 95 % region must fit in.
         goal_epsilon_mm: ε at which OL/HS/MPC/MPC-Critic stop (mean within ε).
-        gamma_mode: Γ on the MPC predictions, ``exact``, ``linear`` or ``stream``.
+        gamma_mode: Γ on the MPC predictions, ``auto``, ``exact``, ``linear`` or ``stream``
+            (`reach.resolve_gamma_mode`).
         workspace_data: episodes of this rig (HS signs, OL's initial grasp, MPC-cov's load
             band); empty → the model set's training data when its paths exist.
         seed: seeds the estimator and the controller.
@@ -134,7 +135,7 @@ def reach_on_rig(cfg: RigReachConfig, hand: Hand | None = None) -> tuple[dict, R
     from hapticpose.estimation.registry import make_estimator
 
     models = ModelSet.load(cfg.models)
-    check_stream_gamma(cfg.gamma_mode, models, cfg.models)
+    gamma_mode = resolve_gamma_mode(cfg.gamma_mode, models, cfg.models)
     if models.feature_set.glance and cfg.first_pose is None:
         raise ReachError(f"the models use feature set {models.feature_set.number} (with the "
                          f"glance): give the pose at the grasp with --first-pose X Y THETA_DEG")
@@ -155,7 +156,7 @@ def reach_on_rig(cfg: RigReachConfig, hand: Hand | None = None) -> tuple[dict, R
                                horizon=cfg.horizon, goal_epsilon_mm=cfg.goal_epsilon_mm,
                                tolerance_mm=cfg.tolerance_mm, initial_features=initial,
                                max_steps=cfg.max_steps, servo_signs=servo_signs(episodes),
-                               gamma_mode=cfg.gamma_mode)
+                               gamma_mode=gamma_mode)
         if cfg.controller in ReachConfig.band_controllers and episodes:
             with_load_band(ctrl, feature_band(episodes), ReachConfig.band_weight_mm2)
         outcome = run_reach(hand, ctrl, estimator, goal, max_steps=cfg.max_steps,
@@ -179,7 +180,7 @@ def rig_summary(cfg: RigReachConfig, outcome: ReachOutcome, bf16: bool, wall_s: 
         "final_mean": [float(v) for v in mean],
         "ms_per_step": outcome.ms_per_step,
         "estimator": cfg.estimator, "samples": cfg.samples, "horizon": cfg.horizon,
-        "gamma": cfg.gamma_mode, "bf16": bf16, "seed": cfg.seed,
+        "gamma": gamma_mode, "bf16": bf16, "seed": cfg.seed,
         "workspace_episodes": workspace_episodes, "wall_s": wall_s,
         "trajectory": {"mean": outcome.mean.tolist(), "cov": outcome.cov.tolist(),
                        "actions": outcome.actions.tolist()},

@@ -10,7 +10,7 @@ import torch
 from hapticpose.control.modelset_rollout import ModelSetRolloutModel
 from hapticpose.control.mpc import MPCConfig, RandomShootingMPC
 from hapticpose.control.mpc_cov import CovarianceAwareMPC, MPCCovConfig
-from hapticpose.control.reach import check_stream_gamma
+from hapticpose.control.reach import check_stream_gamma, resolve_gamma_mode
 from hapticpose.control.rollout import rollout
 from hapticpose.control.runner import ReachError
 from hapticpose.drivers.base import Hand
@@ -77,5 +77,20 @@ def test_a_set_without_a_stream_gamma_is_a_clear_error(stream_set):
         ctrl.reset(np.array([0.0, 130.0]))
         with pytest.raises(ModelInputError, match="--stream-gamma"):
             ctrl.act(eps[0].features[0], np.array([0.0, 130.0, 0.0]), np.eye(3))
+    finally:
+        models.stream_observation = stream
+
+
+def test_auto_gamma_is_the_stream_where_the_set_has_one(stream_set):
+    models, _ = stream_set
+    assert resolve_gamma_mode("auto", models, "DIR") == "stream"
+    assert resolve_gamma_mode("linear", models, "DIR") == "linear"
+    stream, models.stream_observation = models.stream_observation, None
+    try:
+        assert resolve_gamma_mode("auto", models, "DIR") == "exact"
+        with pytest.raises(ReachError, match="no stream Γ"):
+            resolve_gamma_mode("stream", models, "DIR")
+        with pytest.raises(ReachError, match="--gamma must be one of"):
+            resolve_gamma_mode("fast", models, "DIR")
     finally:
         models.stream_observation = stream
