@@ -19,6 +19,7 @@ from hapticpose.data.episode import END_REASONS
 from hapticpose.data.errors import DatasetError
 from hapticpose.data.limits import MAX_ROWS
 from hapticpose.data.store import EPISODE_SUFFIX, STORE_FORMAT, STORE_VERSION
+from hapticpose.errors import printable
 
 
 def check_relative_file(value: str) -> str:
@@ -98,7 +99,8 @@ class EpisodeMetadata(_Model):
 def _where(loc: tuple[Any, ...]) -> str:
     out = ""
     for part in loc:
-        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+        name = printable(part)
+        out += f"[{name}]" if isinstance(part, int) else (f".{name}" if out else name)
     return out or "(top level)"
 
 

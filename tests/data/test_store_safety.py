@@ -10,7 +10,7 @@ import zipfile
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from hapticpose.cli import main
@@ -140,6 +140,7 @@ def _check_manifest_text(tmp_path_factory, text: bytes) -> None:
 @settings(max_examples=250, deadline=None, suppress_health_check=[HealthCheck.too_slow,
                                                                      HealthCheck.function_scoped_fixture])
 @given(st.lists(st.tuples(st.sampled_from(_KEYS), _json), max_size=4), st.booleans())
+@example(edits=[("settings", {"\n": None})], in_entry=True)     # a key that breaks the line
 def test_fuzz_mutated_manifest(tmp_path_factory, edits, in_entry):
     m = _valid_manifest()
     for key, value in edits:

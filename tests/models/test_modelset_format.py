@@ -539,3 +539,12 @@ def test_train_refuses_a_bad_out_before_training(tmp_path, capsys):
     assert main(["train", "--data", str(tmp_path), "--out", str(other)]) == 1
     assert "not a model set" in capsys.readouterr().err
     assert time.perf_counter() - start < 30 and (other / "keep.txt").read_text() == "mine"
+
+
+def test_schema_errors_stay_on_one_line_whatever_the_key():
+    from hapticpose.estimation.learned import schema
+
+    with pytest.raises(ValueError) as info:
+        schema.validate(schema.BaseSet, {"sha256": "0" * 64, "path": None, "a\nb": 1},
+                        "manifest.json")
+    assert "\n" not in str(info.value) and "a\\nb" in str(info.value)

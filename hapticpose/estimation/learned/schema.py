@@ -13,6 +13,8 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from hapticpose.errors import printable
+
 #: The current format version of model sets and their components.
 FORMAT_VERSION = 3
 MODELSET_FORMAT = "hapticpose-modelset"
@@ -340,7 +342,7 @@ def validate(schema: type[BaseModel], data: Any, where: str) -> Any:
     except ValidationError as exc:
         errors = exc.errors()
         first = errors[0]
-        key = ".".join(str(p) for p in first["loc"]) or "(top level)"
+        key = ".".join(printable(p) for p in first["loc"]) or "(top level)"
         more = f" (+{len(errors) - 1} more)" if len(errors) > 1 else ""
         raise ValueError(f"{where}: key '{key}': {first['msg']}{more}") from None
 
