@@ -139,7 +139,7 @@ def _train(cfg: DemoConfig, data: list[str], models_dir: Path, features: int = 7
 
     _, report = train(TrainConfig(data=list(data), out=str(models_dir), object=cfg.object,
                                   features=features, observation="lstm", seed=cfg.seed,
-                                  epochs=cfg.epochs))
+                                  epochs=cfg.epochs, stream_gamma=False))
     val = report["validation_observation"]
     stdout_console().print(
         f"trained in {report['timings']['total_s']:.1f} s → {models_dir}; validation "

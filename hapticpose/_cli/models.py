@@ -48,9 +48,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-calibrate", dest="calibrate", action="store_false",
                    help="skip fitting the estimators' calibration on the validation role "
                         "(the estimators then warn and use uncalibrated defaults)")
-    p.add_argument("--stream-gamma", action="store_true",
-                   help="also fit the stateful Γ (an LSTM over whole episodes) that "
-                        "`reach --gamma stream` uses")
+    p.add_argument("--stream-gamma", action=argparse.BooleanOptionalAction, default=True,
+                   help="also fit the stateful Γ (an LSTM over whole episodes) that reach "
+                        "uses by default (--gamma auto); --no-stream-gamma skips it")
     p.add_argument("--out", required=True, metavar="DIR")
     p.add_argument("--skip-bad", action="store_true", help=SKIP_BAD_HELP)
     p.set_defaults(func=_train)

@@ -66,7 +66,8 @@ class ModelSet:
         envelope: the training range of every feature (JSON-able dict, saved as
             ``envelope.json``), used to gate samples far outside it, or None.
         stream_observation: the stateful Γ (`StreamObservationModel`) the controllers use with
-            ``--gamma stream``, or None (`hapticpose train --stream-gamma` fits it).
+            ``--gamma stream`` / ``auto``, or None (`hapticpose train` fits it unless
+            ``--no-stream-gamma``).
         source_version: the format version the set had on disk (1: read through the
             version-1 converter, read-only).
         sha256: the hash naming the set as saved (``manifest["sha256"]``; a derived set puts

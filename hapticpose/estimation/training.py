@@ -71,7 +71,8 @@ class TrainConfig:
         calibrate: fit the estimators' fusion parameters on the validation role and store them
             with the set (`hapticpose.estimation.calibration`).
         stream_gamma: also fit the stateful Γ (`observation.stream`) on the train role,
-            early-stopped on the validation role, for the controllers' ``--gamma stream``.
+            early-stopped on the validation role: the controllers' Γ by default (``reach
+            --gamma auto``); the estimators do not use it.
         progress: progress bars on stderr.
         skip_bad: go on without bad input files (listed in the report's ``skipped``); by
             default a bad file is an error.
@@ -93,7 +94,7 @@ class TrainConfig:
     threads: int = 0
     relative_angles: bool | None = None
     calibrate: bool = True
-    stream_gamma: bool = False
+    stream_gamma: bool = True
     progress: bool = True
     skip_bad: bool = False
 

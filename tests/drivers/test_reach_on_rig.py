@@ -44,6 +44,7 @@ def _hand_toml(dxl, flx, tmp_path):
 @pytest.mark.parametrize("controller, extra", [
     ("hs", []),
     ("mpc-cov", ["--samples", "32", "--horizon", "3", "--gamma", "linear"]),
+    ("mpc-cov", ["--samples", "32", "--horizon", "3"]),      # auto: the set's stream Γ
 ])
 def test_reach_runs_the_closed_loop_on_the_emulated_hand(small_models, dxl, flx, tmp_path,
                                                          capsys, controller, extra):
@@ -55,6 +56,7 @@ def test_reach_runs_the_closed_loop_on_the_emulated_hand(small_models, dxl, flx,
     assert rc == 0, capsys.readouterr().err
     s = json.loads(out.read_text())
     assert s["hand"] == "rig" and s["controller"] == controller and s["goal_mm"] == [3.0, -2.0]
+    assert s["gamma"] == ("linear" if "linear" in extra else "stream")
     assert s["end"] in ("done", "budget", "drop", "load")
     assert 1 <= s["steps"] <= 6            # the grasp held for at least one step
     mean, cov = np.array(s["trajectory"]["mean"]), np.array(s["trajectory"]["cov"])

@@ -5,9 +5,10 @@ state, so the pose at row t is a function of rows t − w + 1 … t only, and an
 re-run every window of every predicted row. The stream Γ carries its state along the episode:
 the pose at row t is a function of rows 0 … t, and continuing from the state at the current row
 costs one LSTM cell step per predicted row. It is a different function (it was trained as one),
-not a faster form of the window Γ; `hapticpose train --stream-gamma` fits it on the same roles
-and stores it in the model set beside Γ (``stream_observation/``). The controllers use it with
-``--gamma stream``; the estimators keep the window Γ.
+not a faster form of the window Γ; `hapticpose train` fits it on the same roles (unless
+``--no-stream-gamma``) and stores it in the model set beside Γ (``stream_observation/``). The
+controllers use it with ``--gamma stream`` (and ``auto``, the default); the estimators keep the
+window Γ.
 
 Inputs per row: the feature set's columns, standardised, with the actuator angles taken relative
 to the episode's first row as the window Γ does (``start_relative``); a glance set appends the
