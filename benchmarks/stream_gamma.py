@@ -81,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     m, h = args.samples, args.horizon
     rollout_model = ModelSetRolloutModel(models, bf16=False)
     length = rollout_model.buffer_length
-    g = torch.as_tensor(ep.pose[0], dtype=torch.float32) if glance else None
+    g = torch.tensor(np.array(ep.pose[0]), dtype=torch.float32) if glance else None
     rollout_model.begin_episode(ep.features[0])
     t0 = 30
     for row in ep.features[:t0 + 1]:
