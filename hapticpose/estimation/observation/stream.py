@@ -58,7 +58,12 @@ STREAM_DIR = "stream_observation"
 
 
 class StreamNet(nn.Module):
-    """Standardised rows [+ glance] → LSTM (state carried) → ReLU head → [x̃, ỹ, cos θ, sin θ].
+    """Standardised rows → LSTM (state carried); the head reads the LSTM's output beside the
+    row itself [and the glance] → [x̃, ỹ, cos θ, sin θ].
+
+    The row beside the state lets the head map the current features directly, as the window
+    Γ does, and leaves the state to carry what the history adds; the glance, constant over an
+    episode, enters the head only (as in the window Γ).
 
     Args:
         columns: feature columns read from each (6,) row.
@@ -84,26 +89,25 @@ class StreamNet(nn.Module):
             empty if extra_mean is None else np.asarray(extra_mean), dtype=torch.float32))
         self.register_buffer("extra_scale", torch.as_tensor(
             empty if extra_scale is None else np.asarray(extra_scale), dtype=torch.float32))
-        self.lstm = nn.LSTM(len(self.columns) + n_extra, int(hidden), batch_first=True)
-        self.head = nn.Sequential(nn.Linear(int(hidden), int(head)), nn.ReLU(),
+        n_in = len(self.columns)
+        self.lstm = nn.LSTM(n_in, int(hidden), batch_first=True)
+        self.head = nn.Sequential(nn.Linear(int(hidden) + n_in + n_extra, int(head)), nn.ReLU(),
                                   nn.Dropout(float(dropout)), nn.Linear(int(head), 4))
-
-    def inputs(self, rows: torch.Tensor, extra: torch.Tensor | None) -> torch.Tensor:
-        """(B, T, 6) rows (already start-relative) [+ (B, 4) encoded glance] → (B, T, d)."""
-        x = (rows[..., self.columns] - self.input_mean) / self.input_scale
-        if self.has_extra:
-            if extra is None:
-                raise ModelInputError("this stream Γ needs the initial glance")
-            e = (extra - self.extra_mean) / self.extra_scale
-            x = torch.cat([x, e[:, None, :].expand(-1, x.shape[1], -1)], dim=-1)
-        return x
 
     def forward(self, rows: torch.Tensor, extra: torch.Tensor | None = None,
                 state: tuple[torch.Tensor, torch.Tensor] | None = None
                 ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
-        """(B, T, 6) rows from ``state`` (None: zero) → ((B, T, 4) outputs, state after row T)."""
-        out, new_state = self.lstm(self.inputs(rows, extra), state)
-        return self.head(out), new_state
+        """(B, T, 6) rows (already start-relative) [+ (B, 4) encoded glance] from ``state``
+        (None: zero) → ((B, T, 4) outputs, the state after row T)."""
+        x = (rows[..., self.columns] - self.input_mean) / self.input_scale
+        out, new_state = self.lstm(x, state)
+        parts = [out, x]
+        if self.has_extra:
+            if extra is None:
+                raise ModelInputError("this stream Γ needs the initial glance")
+            e = (extra - self.extra_mean) / self.extra_scale
+            parts.append(e[:, None, :].expand(-1, x.shape[1], -1))
+        return self.head(torch.cat(parts, dim=-1)), new_state
 
 
 @dataclass
