@@ -64,6 +64,13 @@ class ModelSetRolloutModel(RolloutModel):
         self._start = torch.as_tensor(row)
         self._stream_state = None
 
+    def row_gate(self):  # noqa: ANN201 - an OnlineGate
+        """See `RolloutModel.row_gate` (the model set's envelope and columns)."""
+        from hapticpose.estimation.envelope import envelope_of
+        from hapticpose.estimation.gating import OnlineGate, gate_config_for
+
+        return OnlineGate(envelope_of(self.models), gate_config_for(self.models))
+
     def advance_stream(self, row: np.ndarray, glance: np.ndarray | None = None) -> None:
         """See `RolloutModel.advance_stream` (the first row after `begin_episode` starts it)."""
         if self.stream is None:

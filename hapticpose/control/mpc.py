@@ -131,6 +131,10 @@ class ModelPredictiveController(Controller):
         self.last_plan: np.ndarray | None = None
         self.last_cost: float = float("nan")
         self._prepared: tuple[np.ndarray, Proposal] | None = None
+        self._gate = model.row_gate()
+        self._last_good: np.ndarray | None = None
+        #: Rows of the running reach the gate replaced by the last accepted one.
+        self.gated_rows = 0
 
     def reset(self, goal_mm: np.ndarray, glance: np.ndarray | None = None) -> None:
         """See `Controller.reset`."""
@@ -144,6 +148,9 @@ class ModelPredictiveController(Controller):
         self.buffer.reset()
         self.last_plan = None
         self._prepared = None
+        self._gate.reset()
+        self._last_good = None
+        self.gated_rows = 0
 
     def set_feature_band(self, low: np.ndarray, high: np.ndarray, weight_mm2: float) -> None:
         """Add `support_penalty` to the cost (keep predicted loads where the data held it)."""
@@ -160,8 +167,20 @@ class ModelPredictiveController(Controller):
         """Append the newest (6,) feature row.
 
         The first row of a reach also starts the episode in the models (a start-relative Γ
-        takes its inputs relative to it).
+        takes its inputs relative to it). A row the estimators' gate rejects (non-finite, far
+        outside the training envelope, a glitch) is not fed to the models: the last accepted
+        row stands in for it (`gating.sanitized`'s rule), so one bad sample cannot reach the
+        rollouts or the stream Γ's state; ``gated_rows`` counts them.
         """
+        features = np.asarray(features, dtype=np.float64)
+        if features.shape != (6,):
+            raise ValueError(f"features must have shape (6,), got {features.shape}")
+        if self._gate.step(features, None, None).row_bad:
+            self.gated_rows += 1
+            features = self._last_good if self._last_good is not None else \
+                np.where(np.isfinite(features), features, 0.0)
+        else:
+            self._last_good = features.copy()
         if self.buffer.empty:
             self.model.begin_episode(features)
         if self.gamma_mode == "stream":

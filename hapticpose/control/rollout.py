@@ -75,6 +75,14 @@ class RolloutModel(abc.ABC):
         ignores it.
         """
 
+    def row_gate(self):  # noqa: ANN201 - an OnlineGate
+        """A fresh `hapticpose.estimation.gating.OnlineGate` for the controllers' feature rows:
+        the same rule as the estimators' (the models' training envelope where they have one,
+        else non-finite values only)."""
+        from hapticpose.estimation.gating import OnlineGate
+
+        return OnlineGate(None)
+
     def advance_stream(self, row: np.ndarray, glance: np.ndarray | None = None) -> None:
         """Read the reach's newest (6,) feature row into the stateful Γ (``gamma_mode`` stream).
 

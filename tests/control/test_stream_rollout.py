@@ -94,3 +94,32 @@ def test_auto_gamma_is_the_stream_where_the_set_has_one(stream_set):
             resolve_gamma_mode("fast", models, "DIR")
     finally:
         models.stream_observation = stream
+
+
+@pytest.mark.parametrize("glitch", ["nan", "q1", "loads"])
+def test_a_glitch_row_never_reaches_the_models(stream_set, glitch):
+    """The estimators' gate decides; a gated row is replaced by the last accepted one, so the
+    stream Γ's state and the rollout buffer are those of the clean rows."""
+    models, eps = stream_set
+    f = eps[-2].features[:12].copy()
+    bad = f.copy()
+    if glitch == "nan":
+        bad[6, 2] = np.nan
+    elif glitch == "q1":
+        bad[6, 0] = 10.0                         # a garbage servo read
+    else:
+        bad[6, 2:4] = 30000.0
+    runs = {}
+    for name, rows in (("clean", np.concatenate([f[:6], f[5:6], f[7:]])), ("bad", bad)):
+        model = ModelSetRolloutModel(models, bf16=False)
+        ctrl = CovarianceAwareMPC(model, MPCCovConfig(samples=8, horizon=3,
+                                                      gamma_mode="stream"),
+                                  Hand.action_low, Hand.action_high)
+        ctrl.reset(np.array([0.0, 130.0]))
+        for row in rows:
+            a = ctrl.act(row, np.array([0.0, 130.0, 0.0]), np.eye(3))
+            assert np.isfinite(a).all()
+        runs[name] = (model.stream_pose(), ctrl.buffer.array(), ctrl.gated_rows)
+    np.testing.assert_allclose(runs["bad"][0], runs["clean"][0], atol=1e-5)
+    np.testing.assert_array_equal(runs["bad"][1], runs["clean"][1])
+    assert runs["bad"][2] == 1 and runs["clean"][2] == 0
