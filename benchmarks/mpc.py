@@ -316,6 +316,15 @@ def main(argv: list[str] | None = None) -> int:
                       f"{ref_t / statistics.median(t):.2f}× wall, "
                       f"{ref_c / statistics.median(c):.2f}× CPU; per round "
                       f"{min(ratios):.2f}–{max(ratios):.2f}× (target ≥ 1.5×)")
+    # pytorch_mppi cannot carry a recurrent state along its rollouts: the stream Γ's controllers
+    # are set against its exact-Γ runs, the nearest thing it can run (a different Γ: say so)
+    exact_refs = [r for r in rows if r[0] == "exact" and r[1].startswith("pytorch_mppi")]
+    for ref in exact_refs:
+        for _, name, t, c in (r for r in rows if r[0] == "stream"):
+            print(f"  Γ stream: {name} over exact-Γ {ref[1].replace('pytorch_mppi MPPI ', '')}"
+                  f" (a generic sampler cannot carry the stream Γ's state): "
+                  f"{statistics.median(ref[2]) / statistics.median(t):.2f}× wall, "
+                  f"{statistics.median(ref[3]) / statistics.median(c):.2f}× CPU")
     print("  per-round medians (wall ms): " + "; ".join(
         f"{name} [{mode}] " + ", ".join(f"{v:.1f}" for v in vals)
         for (mode, name), vals in per_round.items()))
