@@ -20,14 +20,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     u.add_argument("--envelope-data", nargs="+", default=None, metavar="PATH",
                    help="also fit the training envelope (for gating bad samples) on the set's "
                         "own training episodes, found below these paths by content hash")
+    u.add_argument("--stream-data", nargs="+", default=None, metavar="PATH",
+                   help="also fit the stream Γ (reach's default Γ) on the set's own train and "
+                        "validation episodes, found below these paths by content hash")
     u.set_defaults(func=_upgrade)
 
 
 def _upgrade(a: argparse.Namespace) -> int:
     from hapticpose.estimation.upgrade import upgrade
 
-    info = upgrade(a.dir, a.out, a.calibrate_data, a.envelope_data)
-    changed = info["calibrated"] or info["envelope_rows"]
+    info = upgrade(a.dir, a.out, a.calibrate_data, a.envelope_data, a.stream_data)
+    stream = info["stream_observation"]
+    changed = info["calibrated"] or info["envelope_rows"] or stream
     what = (f"version {info['from_version']} → {info['to_version']}"
             if info["from_version"] != info["to_version"]
             else "already the current version" + ("" if changed else ": verified copy"))
@@ -35,5 +39,7 @@ def _upgrade(a: argparse.Namespace) -> int:
                            + (", calibrated" if info["calibrated"] else "")
                            + (f", envelope of {info['envelope_rows']} training rows"
                               if info["envelope_rows"] else "")
+                           + (f", stream Γ {stream['position_rmse_mm']:.2f} mm on validation"
+                              if stream else "")
                            + f"); sha256 {info['sha256'][:16]}", highlight=False, soft_wrap=True)
     return 0

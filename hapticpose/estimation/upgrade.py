@@ -214,7 +214,8 @@ def _same_or_inside(a: Path, b: Path) -> bool:
 
 def upgrade(source: str | Path, out: str | Path,
             calibrate_data: Sequence[str] | None = None,
-            envelope_data: Sequence[str] | None = None) -> dict[str, Any]:
+            envelope_data: Sequence[str] | None = None,
+            stream_data: Sequence[str] | None = None, seed: int = 0) -> dict[str, Any]:
     """Convert the model set at ``source`` to the current format at ``out``; ``source`` untouched.
 
     The converted set is loaded and checked before it is written, and read back after.
@@ -228,9 +229,14 @@ def upgrade(source: str | Path, out: str | Path,
             (`hapticpose.estimation.envelope.fit_envelope`) is fitted on those of them the
             manifest's train role names (by content hash), for a set trained without one. It is
             fitted before the calibration, which gates with it.
+        stream_data: where the set's own training episodes are: the stream Γ
+            (`hapticpose.estimation.observation.stream`) is fitted on its train role and
+            early-stopped on its validation role, found there by content hash, as ``train``
+            fits it (``seed`` seeds it), for a set trained without one.
 
     Returns:
-        ``{"from_version", "to_version", "out", "sha256", "calibrated", "envelope_rows"}``.
+        ``{"from_version", "to_version", "out", "sha256", "calibrated", "envelope_rows",
+        "stream_observation"}`` (the last: the stream Γ's validation metrics, or None).
 
     Raises:
         UpgradeError: ``out`` is ``source`` or inside/around it, or calibration is unavailable.
@@ -255,7 +261,10 @@ def upgrade(source: str | Path, out: str | Path,
     if envelope_data:
         models.envelope = _train_role_envelope(models, envelope_data, src)
         envelope_rows = int(models.envelope["info"]["rows"])
-    if fit is not None or envelope_data:
+    stream_report = None
+    if stream_data:
+        stream_report = _fit_stream(models, stream_data, src, seed)
+    if fit is not None or envelope_data or stream_data:
         if fit is not None:
             from hapticpose.data import load_episodes
 
@@ -273,7 +282,40 @@ def upgrade(source: str | Path, out: str | Path,
     ModelSet.load(dst)
     return {"from_version": doc.source_version, "to_version": schema.FORMAT_VERSION,
             "out": str(dst), "sha256": manifest["sha256"], "calibrated": fit is not None,
-            "envelope_rows": envelope_rows}
+            "envelope_rows": envelope_rows, "stream_observation": stream_report}
+
+
+def _role_episodes(models: Any, paths: Sequence[str], source: Path, role: str,
+                   option: str) -> list:
+    """The episodes of the set's ``role`` found below ``paths`` by content hash."""
+    from hapticpose.data import load_episodes
+
+    wanted = set(((models.manifest.get("data") or {}).get("roles") or {}).get(role) or ())
+    if not wanted:
+        raise UpgradeError(f"{source / MANIFEST_NAME}: records no {role} role (episode "
+                           f"hashes), so {option} cannot tell its {role} episodes")
+    episodes = [ep for ep in load_episodes(list(paths), progress=False).episodes
+                if ep.content_hash in wanted and ep.pose is not None]
+    if not episodes:
+        raise UpgradeError(f"{option}: none of the set's {len(wanted)} {role} episodes is "
+                           f"below {', '.join(map(str, paths))}")
+    return episodes
+
+
+def _fit_stream(models: Any, paths: Sequence[str], source: Path, seed: int) -> dict[str, Any]:
+    """Fit the stream Γ on the set's train role (validation role: early stopping) in place."""
+    from hapticpose.estimation.observation.neural import ANGLE_COLUMNS
+    from hapticpose.estimation.observation.stream import StreamObservationModel
+    from hapticpose.estimation.training import stream_metrics
+
+    train = _role_episodes(models, paths, source, "train", "--stream-data")
+    validation = _role_episodes(models, paths, source, "validation", "--stream-data")
+    needs_start = bool(getattr(models.observation, "needs_start", False))
+    stream = StreamObservationModel(models.feature_set,
+                                    start_relative=ANGLE_COLUMNS if needs_start else ())
+    stream.fit(train, seed=seed, validation=validation)
+    models.stream_observation = stream
+    return stream_metrics(stream, validation)
 
 
 def _train_role_envelope(models: Any, paths: Sequence[str], source: Path) -> dict[str, Any]:

@@ -130,3 +130,31 @@ def test_train_stores_it_in_the_set_and_load_checks_it(tmp_path):
     reseal(out)
     with pytest.raises(ModelFileError):
         ModelSet.load(out)
+
+
+def test_models_upgrade_fits_a_stream_gamma_for_a_set_without_one(tmp_path, capsys):
+    from hapticpose.cli import main
+    from hapticpose.data import EpisodeStore
+
+    eps = synthetic_episodes(n=30, rows=40, seed=4)
+    EpisodeStore(tmp_path / "data").write(eps)
+    src, dst = tmp_path / "old", tmp_path / "new"
+    train(TrainConfig(out=str(src), features=7, observation="mlp", seed=0, epochs=3,
+                      stream_gamma=False, calibrate=False, progress=False), episodes=eps)
+    assert ModelSet.load(src).stream_observation is None
+    before = sorted((p.name, p.stat().st_mtime_ns) for p in src.rglob("*"))
+    assert main(["models", "upgrade", str(src), "--out", str(dst), "--stream-data",
+                 str(tmp_path / "data")]) == 0
+    assert sorted((p.name, p.stat().st_mtime_ns) for p in src.rglob("*")) == before
+    new = ModelSet.load(dst)
+    assert new.stream_observation is not None
+    f = eps[0].features
+    np.testing.assert_array_equal(new.measure(f)[0], ModelSet.load(src).measure(f)[0])
+    # the set's own episodes must be there: anything else is a one-line error
+    EpisodeStore(tmp_path / "other").write(synthetic_episodes(n=3, rows=40, seed=99))
+    capsys.readouterr()
+    assert main(["models", "upgrade", str(src), "--out", str(tmp_path / "x"), "--stream-data",
+                 str(tmp_path / "other")]) == 1
+    err = capsys.readouterr().err.strip()
+    assert "none of the set's" in err and "train episodes" in err and "\n" not in err
+    assert not (tmp_path / "x").exists()
