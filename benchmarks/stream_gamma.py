@@ -31,11 +31,11 @@ import torch  # noqa: E402
 
 
 def _errors(pred: list[np.ndarray], episodes: list) -> tuple[float, float]:
-    pos = np.concatenate([np.sum((p[:, :2] - ep.pose[:, :2]) ** 2, axis=1)
-                          for p, ep in zip(pred, episodes, strict=True)])
-    ang = np.concatenate([(p[:, 2] - ep.pose[:, 2] + np.pi) % (2 * np.pi) - np.pi
-                          for p, ep in zip(pred, episodes, strict=True)])
-    return float(np.sqrt(pos.mean())), float(np.degrees(np.sqrt(np.mean(ang ** 2))))
+    """(position RMSE mm, orientation RMSE deg) of per-episode (T, 3) poses, rows pooled."""
+    from hapticpose.estimation.metrics import orientation_rmse_deg, position_rmse_mm
+
+    est, truth = np.concatenate(pred), np.concatenate([ep.pose for ep in episodes])
+    return position_rmse_mm(est, truth), orientation_rmse_deg(est, truth)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -26,7 +26,7 @@ from hapticpose.data import (
     skipped_files,
     split_episodes,
 )
-from hapticpose.data.episode import Episode, wrap_angle
+from hapticpose.data.episode import Episode
 from hapticpose.errors import HapticposeError
 from hapticpose.estimation.critic.nll import NLLCritic, residuals
 from hapticpose.estimation.envelope import fit_envelope
@@ -238,18 +238,12 @@ def train(cfg: TrainConfig, episodes: Sequence[Episode] | None = None
                       envelope=fit_envelope(roles["train"]))
     stream_report = None
     if cfg.stream_gamma:
-        from hapticpose.estimation.observation.stream import StreamObservationModel
-
         t = time.perf_counter()
-        stream = StreamObservationModel(fs, start_relative=ANGLE_COLUMNS if obs.needs_start
-                                        else ())
-        _cap_epochs(stream, cfg.epochs)
-        stream.fit(roles["train"], seed=cfg.seed, validation=roles["validation"],
-                   progress=cfg.progress)
-        models.stream_observation = stream
+        stream_report = fit_stream_gamma(models, roles["train"], roles["validation"],
+                                         seed=cfg.seed, epochs=cfg.epochs,
+                                         progress=cfg.progress)
         timings["stream_observation_s"] = time.perf_counter() - t
         timings["total_s"] = time.perf_counter() - t_start
-        stream_report = stream_metrics(stream, roles["validation"])
     if cfg.calibrate:
         from hapticpose.estimation.calibration import CalibrationConfig, fit_calibration
 
@@ -289,13 +283,35 @@ def train(cfg: TrainConfig, episodes: Sequence[Episode] | None = None
 
 def stream_metrics(stream: Any, episodes: Sequence[Episode]) -> dict[str, float]:
     """Position RMSE (mm) and orientation RMSE (deg) of the stream Γ over whole episodes."""
-    pos, ang = [], []
-    for ep in episodes:
-        pose = stream.predict(ep.features, ep.pose[0] if stream.feature_set.glance else None)
-        pos.append(np.sum((pose[:, :2] - ep.pose[:, :2]) ** 2, axis=1))
-        ang.append(wrap_angle(pose[:, 2] - ep.pose[:, 2]) ** 2)
-    return {"position_rmse_mm": float(np.sqrt(np.mean(np.concatenate(pos)))),
-            "orientation_rmse_deg": float(np.degrees(np.sqrt(np.mean(np.concatenate(ang)))))}
+    from hapticpose.estimation.metrics import orientation_rmse_deg, position_rmse_mm
+
+    pred = np.concatenate([stream.predict(ep.features,
+                                          ep.pose[0] if stream.feature_set.glance else None)
+                           for ep in episodes])
+    truth = np.concatenate([ep.pose for ep in episodes])
+    return {"position_rmse_mm": position_rmse_mm(pred, truth),
+            "orientation_rmse_deg": orientation_rmse_deg(pred, truth)}
+
+
+def fit_stream_gamma(models: ModelSet, train_episodes: Sequence[Episode],
+                     validation: Sequence[Episode], *, seed: int = 0, epochs: int = 0,
+                     progress: bool = False) -> dict[str, float]:
+    """Fit the set's stream Γ as ``train`` does and store it in ``models``.
+
+    Its inputs take the actuator angles relative to the episode's start where the window Γ's
+    do; ``validation`` early-stops it; ``epochs`` caps its epochs (0: its default).
+
+    Returns:
+        `stream_metrics` on ``validation``.
+    """
+    from hapticpose.estimation.observation.stream import StreamObservationModel
+
+    stream = StreamObservationModel(models.feature_set, start_relative=ANGLE_COLUMNS
+                                    if models.observation.needs_start else ())
+    _cap_epochs(stream, epochs)
+    stream.fit(train_episodes, seed=seed, validation=validation, progress=progress)
+    models.stream_observation = stream
+    return stream_metrics(stream, validation)
 
 
 def _cap_epochs(model: Any, epochs: int) -> None:

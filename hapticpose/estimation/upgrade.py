@@ -285,51 +285,38 @@ def upgrade(source: str | Path, out: str | Path,
             "envelope_rows": envelope_rows, "stream_observation": stream_report}
 
 
-def _role_episodes(models: Any, paths: Sequence[str], source: Path, role: str,
-                   option: str) -> list:
-    """The episodes of the set's ``role`` found below ``paths`` by content hash."""
+def _fit_stream(models: Any, paths: Sequence[str], source: Path, seed: int) -> dict[str, Any]:
+    """Fit the stream Γ on the set's train role (validation role: early stopping) in place."""
+    from hapticpose.estimation.training import fit_stream_gamma
+
+    train = _role_episodes(models, paths, source, "train", "--stream-data", labelled=True)
+    validation = _role_episodes(models, paths, source, "validation", "--stream-data",
+                                labelled=True)
+    return fit_stream_gamma(models, train, validation, seed=seed)
+
+
+def _role_episodes(models: Any, paths: Sequence[str], source: Path, role: str, option: str,
+                   *, labelled: bool = False, noun: str | None = None) -> list:
+    """The episodes of the set's ``role`` found below ``paths`` by content hash (with a true
+    pose, when ``labelled``); one-line errors name ``option`` and the episodes as ``noun``."""
     from hapticpose.data import load_episodes
 
+    noun = noun or role
     wanted = set(((models.manifest.get("data") or {}).get("roles") or {}).get(role) or ())
     if not wanted:
         raise UpgradeError(f"{source / MANIFEST_NAME}: records no {role} role (episode "
-                           f"hashes), so {option} cannot tell its {role} episodes")
+                           f"hashes), so {option} cannot tell its {noun} episodes")
     episodes = [ep for ep in load_episodes(list(paths), progress=False).episodes
-                if ep.content_hash in wanted and ep.pose is not None]
+                if ep.content_hash in wanted and (ep.pose is not None or not labelled)]
     if not episodes:
-        raise UpgradeError(f"{option}: none of the set's {len(wanted)} {role} episodes is "
+        raise UpgradeError(f"{option}: none of the set's {len(wanted)} {noun} episodes is "
                            f"below {', '.join(map(str, paths))}")
     return episodes
 
 
-def _fit_stream(models: Any, paths: Sequence[str], source: Path, seed: int) -> dict[str, Any]:
-    """Fit the stream Γ on the set's train role (validation role: early stopping) in place."""
-    from hapticpose.estimation.observation.neural import ANGLE_COLUMNS
-    from hapticpose.estimation.observation.stream import StreamObservationModel
-    from hapticpose.estimation.training import stream_metrics
-
-    train = _role_episodes(models, paths, source, "train", "--stream-data")
-    validation = _role_episodes(models, paths, source, "validation", "--stream-data")
-    needs_start = bool(getattr(models.observation, "needs_start", False))
-    stream = StreamObservationModel(models.feature_set,
-                                    start_relative=ANGLE_COLUMNS if needs_start else ())
-    stream.fit(train, seed=seed, validation=validation)
-    models.stream_observation = stream
-    return stream_metrics(stream, validation)
-
-
 def _train_role_envelope(models: Any, paths: Sequence[str], source: Path) -> dict[str, Any]:
     """The envelope of the set's train-role episodes found below ``paths``."""
-    from hapticpose.data import load_episodes
     from hapticpose.estimation.envelope import fit_envelope
 
-    wanted = set(((models.manifest.get("data") or {}).get("roles") or {}).get("train") or ())
-    if not wanted:
-        raise UpgradeError(f"{source / MANIFEST_NAME}: records no train role (episode hashes), "
-                           f"so --envelope-data cannot tell its training episodes")
-    episodes = [ep for ep in load_episodes(list(paths), progress=False).episodes
-                if ep.content_hash in wanted]
-    if not episodes:
-        raise UpgradeError(f"--envelope-data: none of the set's {len(wanted)} training episodes "
-                           f"is below {', '.join(map(str, paths))}")
-    return fit_envelope(episodes)
+    return fit_envelope(_role_episodes(models, paths, source, "train", "--envelope-data",
+                                       noun="training"))
