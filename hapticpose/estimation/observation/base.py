@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from hapticpose.data.episode import Episode, wrap_angle
+from hapticpose.data.episode import Episode
 from hapticpose.data.features import FeatureSet, feature_set
 from hapticpose.errors import HapticposeError
 from hapticpose.estimation.base import ObservationModel
@@ -23,7 +23,12 @@ from hapticpose.estimation.learned.components import (  # noqa: F401
     read_component,
     save_component,
 )
-from hapticpose.estimation.observation.windows import ModelInputError, check_array, make_windows
+from hapticpose.estimation.observation.windows import (
+    ModelInputError,
+    check_array,
+    make_windows,
+    pose_targets,
+)
 
 
 class WindowObservationModel(ObservationModel):
@@ -66,11 +71,7 @@ class WindowObservationModel(ObservationModel):
     @staticmethod
     def _targets(pose: np.ndarray, glance: np.ndarray | None) -> np.ndarray:
         """What Γ learns: the (N, 3) pose, or with a glance the pose relative to it (θ wrapped)."""
-        if glance is None:
-            return pose
-        rel = pose - glance
-        rel[:, 2] = wrap_angle(rel[:, 2])
-        return rel
+        return pose_targets(pose, glance)
 
     # --- prediction ---------------------------------------------------------------------------
     @abc.abstractmethod

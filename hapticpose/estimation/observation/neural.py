@@ -272,14 +272,7 @@ class NeuralObservationModel(WindowObservationModel):
             extra = None if glance is None else torch_encode_glance(glance.float())
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
                 out = self._fast()(self._relative(windows.float(), start), extra)
-            out = out.float()
-            xy = out[:, :2] * torch.as_tensor(self.coder.xy_scale, dtype=out.dtype) + \
-                torch.as_tensor(self.coder.xy_mean, dtype=out.dtype)
-            th = torch.atan2(out[:, 3], out[:, 2])
-            pose = torch.cat([xy, th[:, None]], dim=-1)
-            if glance is not None:
-                pose = pose + glance.to(pose.dtype)
-                pose[:, 2] = torch.remainder(pose[:, 2] + np.pi, 2 * np.pi) - np.pi
+            pose = self.coder.decode_torch(out, glance)
         return pose.to(windows.dtype)
 
     # --- persistence --------------------------------------------------------------------------

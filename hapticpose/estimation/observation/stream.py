@@ -33,7 +33,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from hapticpose.data.episode import Episode, wrap_angle
+from hapticpose.data.episode import Episode
 from hapticpose.data.features import FeatureSet
 from hapticpose.estimation.base import ObservationModel
 from hapticpose.estimation.learned.arrays import ModelInputError, check_array
@@ -51,7 +51,7 @@ from hapticpose.estimation.observation.neural import (
     encode_glance,
     torch_encode_glance,
 )
-from hapticpose.estimation.observation.windows import PoseCoder
+from hapticpose.estimation.observation.windows import PoseCoder, pose_targets, relative_to_start
 
 #: The component's folder in a model set.
 STREAM_DIR = "stream_observation"
@@ -164,28 +164,22 @@ class StreamObservationModel(ObservationModel):
         return True
 
     # --- inputs -------------------------------------------------------------------------------
-    def _shifted(self, features: np.ndarray, start: np.ndarray) -> np.ndarray:
-        """(T, 6) rows with the start-relative columns as ``x − x_start + base``."""
-        out = np.array(features, dtype=np.float64, copy=True)
-        cols = list(self.start_relative)
-        if cols:
-            out[:, cols] = out[:, cols] - start[cols] + self.start_base
-        return out
+    def _shifted(self, features: np.ndarray) -> np.ndarray:
+        """(T, 6) rows of one episode, the start-relative columns as ``x − x_0 + base``."""
+        return relative_to_start(features[None], features[:1], self.start_relative,
+                                 self.start_base)[0]
 
-    def _glance_input(self, glance: np.ndarray | None) -> np.ndarray | None:
+    def _checked_glance(self, glance: np.ndarray | None) -> np.ndarray | None:
+        """The (3,) glance of a glance set (checked; required), else None."""
         if not self.feature_set.glance:
             return None
         if glance is None:
             raise ModelInputError(f"feature set {self.feature_set.number} needs the glance")
-        return encode_glance(check_array("glance", glance, (3,))[None])[0]
+        return check_array("glance", glance, (3,))
 
     def _targets(self, ep: Episode) -> np.ndarray:
         """(T, 3) what the network learns: the pose, or with a glance the pose relative to it."""
-        if not self.feature_set.glance:
-            return ep.pose
-        rel = ep.pose - ep.pose[0]
-        rel[:, 2] = wrap_angle(rel[:, 2])
-        return rel
+        return pose_targets(ep.pose, ep.pose[0] if self.feature_set.glance else None)
 
     # --- training -----------------------------------------------------------------------------
     def fit(self, episodes: Sequence[Episode], *, seed: int = 0,
@@ -205,7 +199,7 @@ class StreamObservationModel(ObservationModel):
         cols = list(self.start_relative)
         self.start_base = np.mean([ep.features[0, cols] for ep in episodes], axis=0) \
             if cols else np.zeros(0)
-        rows = np.concatenate([self._shifted(ep.features, ep.features[0]) for ep in episodes])
+        rows = np.concatenate([self._shifted(ep.features) for ep in episodes])
         scaler = Standardizer.fit(rows[:, list(self.feature_set.columns)])
         target = np.concatenate([self._targets(ep) for ep in episodes])
         self.coder = PoseCoder.fit(target)
@@ -232,7 +226,7 @@ class StreamObservationModel(ObservationModel):
         extra = np.zeros((len(episodes), 4))
         for i, ep in enumerate(episodes):
             t = len(ep)
-            rows[i, :t] = self._shifted(ep.features, ep.features[0])
+            rows[i, :t] = self._shifted(ep.features)
             rows[i, t:] = rows[i, t - 1]
             target[i, :t] = self.coder.encode(self._targets(ep))
             mask[i, :t] = 1.0
@@ -245,18 +239,6 @@ class StreamObservationModel(ObservationModel):
                 "extra": torch.as_tensor(extra, dtype=f32) if self.feature_set.glance else None}
 
     # --- prediction ---------------------------------------------------------------------------
-    def _decode(self, out: torch.Tensor, glance: torch.Tensor | None) -> torch.Tensor:
-        """(..., 4) network outputs → (..., 3) poses (float32 torch)."""
-        out = out.float()
-        xy = out[..., :2] * torch.as_tensor(self.coder.xy_scale, dtype=torch.float32) + \
-            torch.as_tensor(self.coder.xy_mean, dtype=torch.float32)
-        th = torch.atan2(out[..., 3], out[..., 2])
-        pose = torch.cat([xy, th[..., None]], dim=-1)
-        if glance is not None:
-            pose = pose + glance.float()
-            pose[..., 2] = torch.remainder(pose[..., 2] + math.pi, 2 * math.pi) - math.pi
-        return pose
-
     def predict(self, features: np.ndarray, glance: np.ndarray | None = None) -> np.ndarray:
         """Poses of one episode read from its first row: (T, 6) [+ (3,) glance] → (T, 3)."""
         features = check_array("features", features, (None, 6))
@@ -266,19 +248,17 @@ class StreamObservationModel(ObservationModel):
     def begin(self, first_row: np.ndarray, glance: np.ndarray | None = None) -> StreamState:
         """A fresh state for an episode starting at ``first_row`` (6,) (nothing read yet)."""
         first = check_array("first_row", first_row, (6,))
-        g = self._glance_input(glance)
+        g = self._checked_glance(glance)
         return StreamState(hc=None, start=torch.tensor(np.array(first), dtype=torch.float32),
-                           glance=None if g is None else torch.tensor(
-                               np.array(glance, np.float64), dtype=torch.float32))
+                           glance=None if g is None else torch.tensor(np.array(g),
+                                                                      dtype=torch.float32))
 
     def _net_inputs(self, state: StreamState, rows: torch.Tensor
                     ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """(B, n, 6) raw rows → start-relative rows, and the encoded glance (B, 4) or None."""
-        cols = list(self.start_relative)
-        if cols:
-            rows = rows.clone()
-            rows[..., cols] = rows[..., cols] - state.start[cols] + torch.as_tensor(
-                self.start_base, dtype=rows.dtype)
+        if self.start_relative:
+            rows = relative_to_start(rows, state.start.expand(rows.shape[0], 6),
+                                     self.start_relative, self.start_base)
         extra = None
         if state.glance is not None:
             extra = torch_encode_glance(state.glance[None]).expand(rows.shape[0], 4)
@@ -293,9 +273,10 @@ class StreamObservationModel(ObservationModel):
         if self.net is None:
             raise ModelInputError("the stream Γ is not trained")
         with torch.no_grad():
-            x, extra = self._net_inputs(state, torch.tensor(np.array(rows), dtype=torch.float32)[None])
+            x, extra = self._net_inputs(state,
+                                        torch.tensor(np.array(rows), dtype=torch.float32)[None])
             out, state.hc = self.net(x, extra, state.hc)
-            pose = self._decode(out[0], state.glance).numpy().astype(np.float64)
+            pose = self.coder.decode_torch(out[0], state.glance).numpy().astype(np.float64)
         if len(pose):
             state.pose = pose[-1].copy()
         state.rows += len(pose)
@@ -315,7 +296,7 @@ class StreamObservationModel(ObservationModel):
             x, extra = self._net_inputs(state, rows.float())
             hc = tuple(s.expand(-1, m, -1).contiguous() for s in state.hc)
             out, _ = self.net(x, extra, hc)
-            return self._decode(out, state.glance)
+            return self.coder.decode_torch(out, state.glance)
 
     # --- persistence --------------------------------------------------------------------------
     def _config(self) -> dict[str, Any]:

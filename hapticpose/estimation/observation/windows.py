@@ -96,6 +96,16 @@ def relative_to_start(windows: np.ndarray, start: np.ndarray, columns: Sequence[
     return out
 
 
+def pose_targets(pose: np.ndarray, glance: np.ndarray | None) -> np.ndarray:
+    """What Γ learns: the (N, 3) pose, or with a glance ((N, 3) or (3,)) the pose relative to
+    it (θ wrapped)."""
+    if glance is None:
+        return pose
+    rel = pose - glance
+    rel[:, 2] = wrap_angle(rel[:, 2])
+    return rel
+
+
 def _columns_index(columns: Sequence[int]) -> list[int] | slice:
     """Columns as a slice if contiguous (indexing then gives a view, not a gather), else a list."""
     cols = [int(c) for c in columns]
@@ -150,6 +160,21 @@ class PoseCoder:
         pose = np.empty((out.shape[0], 3))
         pose[:, :2] = out[:, :2] * self.xy_scale + self.xy_mean
         pose[:, 2] = np.arctan2(out[:, 3], out[:, 2])
+        return pose
+
+    def decode_torch(self, out, glance=None):  # noqa: ANN001, ANN201 - torch tensors
+        """Torch form of `decode`: (..., 4) outputs [+ the glance, (..., 3) or (3,), that the
+        outputs are relative to] → (..., 3) float32 poses, θ wrapped to [−π, π)."""
+        import torch
+
+        out = out.float()
+        xy = out[..., :2] * torch.as_tensor(self.xy_scale, dtype=out.dtype) + \
+            torch.as_tensor(self.xy_mean, dtype=out.dtype)
+        th = torch.atan2(out[..., 3], out[..., 2])
+        pose = torch.cat([xy, th[..., None]], dim=-1)
+        if glance is not None:
+            pose = pose + glance.to(pose.dtype)
+            pose[..., 2] = torch.remainder(pose[..., 2] + np.pi, 2 * np.pi) - np.pi
         return pose
 
     def to_arrays(self) -> dict[str, np.ndarray]:
