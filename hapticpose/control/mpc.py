@@ -271,7 +271,7 @@ class RandomShootingMPC(ModelPredictiveController):
         actions = self.uniform_actions(self.cfg.samples, self.cfg.horizon)
         lin = self.linearize(buffer, self.cfg.gamma_mode)
         res = rollout(self.model, buffer, actions, self.glance, with_critic=self.cost.uses_critic,
-                      linear_gamma=lin, stream_gamma=self.cfg.gamma_mode == "stream")
+                      linear_gamma=lin, stream_gamma=self.gamma_mode == "stream")
         return Proposal(buffer, actions, lin, res)
 
     def plan(self, proposal: Proposal, mean: np.ndarray) -> torch.Tensor:

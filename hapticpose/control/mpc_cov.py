@@ -128,7 +128,7 @@ class CovarianceAwareMPC(ModelPredictiveController):
         lin = self.linearize(buffer, self.cfg.gamma_mode)
         res = rollout(self.model, buffer, actions, self.glance, with_critic=self.cfg.use_critic,
                       with_var=self.cfg.use_transition_var, linear_gamma=lin,
-                      stream_gamma=self.cfg.gamma_mode == "stream")
+                      stream_gamma=self.gamma_mode == "stream")
         return Proposal(buffer, actions, lin, res)
 
     def score(self, proposal: Proposal, mean: np.ndarray, cov: np.ndarray) -> torch.Tensor:

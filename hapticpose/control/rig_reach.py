@@ -166,10 +166,10 @@ def reach_on_rig(cfg: RigReachConfig, hand: Hand | None = None) -> tuple[dict, R
 
 
 def rig_summary(cfg: RigReachConfig, outcome: ReachOutcome, bf16: bool, wall_s: float,
-                workspace_episodes: int, gamma_mode: str | None = None) -> dict:
+                workspace_episodes: int, gamma_mode: str) -> dict:
     """The `reach --config` JSON: the belief's outcome and its trajectory (docs/formats.md).
 
-    ``gamma_mode``: the Γ mode the controller ran (``cfg.gamma_mode`` resolved); None: as set.
+    ``gamma_mode``: the Γ mode the controller ran (``cfg.gamma_mode`` resolved).
     """
     mean, cov = outcome.mean[-1], outcome.cov[-1]
     return {
@@ -184,7 +184,7 @@ def rig_summary(cfg: RigReachConfig, outcome: ReachOutcome, bf16: bool, wall_s: 
         "final_mean": [float(v) for v in mean],
         "ms_per_step": outcome.ms_per_step,
         "estimator": cfg.estimator, "samples": cfg.samples, "horizon": cfg.horizon,
-        "gamma": gamma_mode or cfg.gamma_mode, "bf16": bf16, "seed": cfg.seed,
+        "gamma": gamma_mode, "bf16": bf16, "seed": cfg.seed,
         "workspace_episodes": workspace_episodes, "wall_s": wall_s,
         "trajectory": {"mean": outcome.mean.tolist(), "cov": outcome.cov.tolist(),
                        "actions": outcome.actions.tolist()},

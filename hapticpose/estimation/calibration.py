@@ -356,7 +356,6 @@ def fit_calibration(models: Any, episodes: Sequence[Episode], *,
     return result
 
 
-
 @dataclass(frozen=True)
 class RecalibrateConfig:
     """Options of ``hapticpose calibrate``.

@@ -44,7 +44,7 @@ from hapticpose.estimation.learned.setfiles import (
     MANIFEST_NAME,
 )
 from hapticpose.estimation.observation.base import WindowObservationModel
-from hapticpose.estimation.observation.stream import STREAM_DIR
+from hapticpose.estimation.observation.stream import STREAM_DIR, StreamObservationModel
 
 MODELSET_VERSION = FORMAT_VERSION
 
@@ -96,7 +96,7 @@ class ModelSet:
         self.manifest = dict(manifest or {})
         self.calibration = calibration
         self.envelope = envelope
-        self.stream_observation: Any = None
+        self.stream_observation: StreamObservationModel | None = None
         #: The format version the set had on disk (1: loaded read-only through the converters).
         self.source_version = MODELSET_VERSION
 
@@ -376,8 +376,6 @@ class ModelSet:
             raise ModelFileError(f"{mpath}: components do not fit together ({exc})") from None
         models.source_version = doc.source_version
         if c.stream_observation is not None:
-            from hapticpose.estimation.observation.stream import StreamObservationModel
-
             sm, sarrays, sdir = part(c.stream_observation, "observation")
             stream = StreamObservationModel.from_component(sm, sarrays, sdir)
             if stream.feature_set.number != fs.number:
