@@ -127,6 +127,10 @@ def _models_and_data(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p.add_argument("--models", required=True, metavar="DIR")
     p.add_argument("--data", nargs="+", required=True, metavar="PATH")
     p.add_argument("--glance", action="store_true", help="give the true pose of row 0")
+    p.add_argument("--align-session", action="store_true", dest="align_session",
+                   help="the episodes are one new recording session of the set's object: "
+                        "shift their FlX readings onto the set's training baseline first "
+                        "(features only; not for another object)")
     p.add_argument("--seed", type=SEED, default=0)
     return p
 
@@ -222,16 +226,25 @@ def _estimate(a: argparse.Namespace) -> int:
     tap = ParticleTap() if view is not None else None
     info = estimate(EstimateConfig(models=a.models, data=a.data, estimator=a.estimator,
                                    glance=a.glance, seed=a.seed, out=a.out,
-                                   skip_bad=a.skip_bad,
+                                   skip_bad=a.skip_bad, align_session=a.align_session,
                                    observe=tap.attach if tap else None,
                                    parallel=parallel_config(a)))
     _print_skipped(info)
+    _print_offset(info)
     if view is not None:
         with view:
             log_estimate_file(view, a.out, tap, a.estimator)
     stderr_console().print(f"{info['episodes']} episodes, {info['rows']} rows → {info['out']}",
                            highlight=False)
     return 1 if info.get("skipped_episodes") else 0
+
+
+def _print_offset(report: dict) -> None:
+    """The session alignment's shift, when one was applied (stderr)."""
+    if "session_offset" in report:
+        f1, f2 = report["session_offset"][4:6]
+        stderr_console().print(f"session alignment: F1 {f1:+.2f}, F2 {f2:+.2f} added to every "
+                               f"row", highlight=False)
 
 
 def _print_skipped(report: dict) -> None:
@@ -262,11 +275,12 @@ def _evaluate(a: argparse.Namespace) -> int:
     res = evaluate(EvaluateConfig(models=a.models, data=a.data, estimators=names,
                                   glance=a.glance, seed=a.seed, json=a.json, plots=a.plots,
                                   plot_every=a.plot_every, max_plots=a.plot_episodes,
-                                  skip_bad=a.skip_bad,
+                                  skip_bad=a.skip_bad, align_session=a.align_session,
                                   observe=tap.attach if tap else None,
                                   on_result=trajectory_logger(view, tap) if view else None,
                                   parallel=parallel_config(a)))
     _print_skipped(res)
+    _print_offset(res)
     if view is not None:
         view.close()
     print_evaluation_table(res)

@@ -5,6 +5,12 @@ recording session (the pads' preload at grasp time). A session's offset is the d
 between the mean first row of the base's episodes and the mean first row of the new session's
 episodes — features only, no pose. The actuator angles need no such step when Γ takes them
 relative to the episode's start (``start_relative``).
+
+A model set's reference is its training episodes' mean first row, which `train` stores in the
+envelope (``start_mean``); `session_offset_of` is the offset that aligns a session's episodes
+to it, which ``hapticpose estimate / evaluate --align-session`` apply. It is for new sessions
+of the object a set was trained on: across objects the pads' preload is part of the new
+object's signal, and aligning it away hurts.
 """
 
 from __future__ import annotations
@@ -62,5 +68,34 @@ def align_episodes(episodes: Sequence[Episode], offset: np.ndarray) -> list[Epis
     return [dataclasses.replace(ep, features=ep.features + offset) for ep in episodes]
 
 
+def models_reference(models: object, where: str = "the model set") -> np.ndarray:
+    """(6,) the set's alignment reference: its envelope's ``start_mean``.
+
+    Raises:
+        AlignmentError: the set has no envelope, or one written before the reference was
+            recorded (``models upgrade --envelope-data`` adds it).
+    """
+    from hapticpose.estimation.envelope import envelope_of
+
+    env = envelope_of(models)
+    if env is None or env.start_mean is None:
+        raise AlignmentError(f"{where}: no session-alignment reference (its envelope lacks "
+                             f"start_mean); add one with `hapticpose models upgrade DIR --out "
+                             f"DIR2 --envelope-data PATH`")
+    return env.start_mean
+
+
+def session_offset_of(models: object, episodes: Sequence[Episode],
+                      where: str = "the model set") -> np.ndarray:
+    """(6,) offset that aligns ``episodes``, taken as one session, to ``models``' reference.
+
+    Features only, no pose needed; `align_episodes` applies it.
+
+    Raises:
+        AlignmentError: no reference in the set, or no episode with a finite first row.
+    """
+    return session_offset(models_reference(models, where), episodes)
+
+
 __all__ = ["ALIGN_COLUMNS", "AlignmentError", "align_episodes", "first_row_mean",
-           "session_offset"]
+           "models_reference", "session_offset", "session_offset_of"]

@@ -50,6 +50,9 @@ class Envelope:
         pose_step_cov: (3, 3) covariance of one nominal step of true pose change (×4: twice
             the training σ, for the tails), the motion prior of a step whose own is gated.
         info: how it was fitted (rows, quantiles, margins).
+        start_mean: (6,) mean first feature row of the training episodes, the reference of the
+            unlabelled session alignment (`hapticpose.estimation.alignment`); None in envelopes
+            written before it was recorded.
     """
 
     low: np.ndarray
@@ -62,6 +65,7 @@ class Envelope:
     pose_cov: np.ndarray
     pose_step_cov: np.ndarray
     info: dict = field(default_factory=dict)
+    start_mean: np.ndarray | None = None
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Envelope:
@@ -100,8 +104,16 @@ class Envelope:
                 np.linalg.cholesky(arrays[key])
             except np.linalg.LinAlgError:
                 raise EnvelopeError(f"envelope: {key} is not positive definite") from None
+        start_mean = None
+        if d.get("start_mean") is not None:   # optional: older envelopes lack it
+            try:
+                start_mean = np.asarray(d["start_mean"], dtype=np.float64)
+            except (TypeError, ValueError):
+                raise EnvelopeError("envelope: 'start_mean' is not numeric") from None
+            if start_mean.shape != (6,) or not np.isfinite(start_mean).all():
+                raise EnvelopeError("envelope: 'start_mean' must be a finite array of shape (6,)")
         dt = float(arrays.pop("dt_s"))
-        return cls(dt_s=dt, info=dict(d.get("info", {})), **arrays)
+        return cls(dt_s=dt, info=dict(d.get("info", {})), start_mean=start_mean, **arrays)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-able form (``ModelSet.envelope``)."""
@@ -111,7 +123,9 @@ class Envelope:
                 "step": self.step.tolist(), "action_low": self.action_low.tolist(),
                 "action_high": self.action_high.tolist(), "dt_s": float(self.dt_s),
                 "pose_mean": self.pose_mean.tolist(), "pose_cov": self.pose_cov.tolist(),
-                "pose_step_cov": self.pose_step_cov.tolist(), "info": dict(self.info)}
+                "pose_step_cov": self.pose_step_cov.tolist(),
+                "start_mean": None if self.start_mean is None else self.start_mean.tolist(),
+                "info": dict(self.info)}
 
 
 def fit_envelope(episodes: Sequence[Any], *, quantile: float = 0.001, range_margin: float = 3.0,
@@ -123,7 +137,7 @@ def fit_envelope(episodes: Sequence[Any], *, quantile: float = 0.001, range_marg
     robust scales (IQR / 1.349) on each side; the step scale is ``step_margin`` × the
     ``step_quantile`` of the absolute one-row change (floored at 1e-3 of the range). Actions:
     their range widened by ``action_margin`` × its width on each side. Non-finite rows are
-    ignored.
+    ignored. ``start_mean`` is the mean of the episodes' finite first rows.
 
     Args:
         episodes: `hapticpose.data.Episode` objects (features (T, 6), action (T, 2), time (T,),
@@ -135,10 +149,12 @@ def fit_envelope(episodes: Sequence[Any], *, quantile: float = 0.001, range_marg
     Raises:
         EnvelopeError: no finite rows to fit on.
     """
-    feats, steps, acts, dts, poses, pose_steps = [], [], [], [], [], []
+    feats, steps, acts, dts, poses, pose_steps, starts = [], [], [], [], [], [], []
     for ep in episodes:
         f = np.asarray(ep.features, dtype=np.float64)
         ok = np.isfinite(f).all(axis=1)
+        if len(f) and ok[0]:
+            starts.append(f[0])
         feats.append(f[ok])
         d = np.abs(np.diff(f, axis=0))
         steps.append(d[ok[1:] & ok[:-1]])
@@ -187,6 +203,7 @@ def fit_envelope(episodes: Sequence[Any], *, quantile: float = 0.001, range_marg
                    dt_s=float(np.median(dt)) if len(dt) else 0.11,
                    pose_mean=np.asarray(pose_mean, float), pose_cov=np.asarray(pose_cov, float),
                    pose_step_cov=pose_step_cov,
+                   start_mean=np.mean(starts, axis=0) if starts else None,
                    info={"episodes": len(feats), "rows": int(F.shape[0]), "quantile": quantile,
                          "range_margin": range_margin, "step_quantile": step_quantile,
                          "step_margin": step_margin, "action_margin": action_margin})

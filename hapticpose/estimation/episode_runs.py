@@ -19,6 +19,7 @@ import numpy as np
 
 from hapticpose.data.episode import Episode
 from hapticpose.errors import HapticposeError
+from hapticpose.estimation.learned.arrays import check_array
 from hapticpose.estimation.models import ModelSet
 from hapticpose.estimation.registry import ESTIMATORS, make_estimator
 from hapticpose.estimation.trajectory import Trajectory
@@ -103,6 +104,8 @@ class EpisodeTask:
         content_hash: the episode's hash (the worker checks it read the same content).
         glance: give the true pose of row 0.
         seed: the run's seed (see `episode_rng`).
+        feature_offset: (6,) added to every feature row once read (the session alignment,
+            `hapticpose.estimation.alignment`), or None.
         episode: the already-loaded episode, for the in-process sequential loop only.
     """
 
@@ -112,6 +115,7 @@ class EpisodeTask:
     content_hash: str
     glance: bool
     seed: int
+    feature_offset: tuple[float, ...] | None = None
     episode: Episode | None = field(default=None, compare=False, repr=False)
 
 
@@ -125,15 +129,19 @@ def _cached_models(path: str) -> ModelSet:
 
 
 def _task_episode(task: EpisodeTask) -> Episode:
-    if task.episode is not None:
-        return task.episode
-    from hapticpose.data.loader import read_any_episode
+    ep = task.episode
+    if ep is None:
+        from hapticpose.data.loader import read_any_episode
 
-    ep = read_any_episode(Path(task.source))
-    if ep.content_hash != task.content_hash:
-        raise EvaluationError(f"{task.source}: this worker reads different content than the "
-                              f"run's machine (changed since the run started, or not the same "
-                              f"shared path)")
+        ep = read_any_episode(Path(task.source))
+        if ep.content_hash != task.content_hash:
+            raise EvaluationError(f"{task.source}: this worker reads different content than "
+                                  f"the run's machine (changed since the run started, or not "
+                                  f"the same shared path)")
+    if task.feature_offset is not None:
+        from hapticpose.estimation.alignment import align_episodes
+
+        ep = align_episodes([ep], np.asarray(task.feature_offset))[0]
     return ep
 
 
@@ -159,7 +167,8 @@ def _episode_name(ep: Episode) -> str:
 def estimate_all(models_dir: str, names: Sequence[str], episodes: Sequence[Episode],
                  glance: bool, seed: int, parallel: ParallelConfig,
                  models: ModelSet | None = None,
-                 observe: Callable[[str, Any], None] | None = None
+                 observe: Callable[[str, Any], None] | None = None,
+                 feature_offset: np.ndarray | None = None
                  ) -> tuple[dict[str, list[Trajectory | None]], list[Failure]]:
     """Every estimator of ``names`` on every episode, through `hapticpose.parallel`.
 
@@ -176,6 +185,8 @@ def estimate_all(models_dir: str, names: Sequence[str], episodes: Sequence[Episo
         models: the set already loaded here (reused by the sequential loop).
         observe: called with (name, estimator) for each estimator built — only when the
             episodes run in this process (``--jobs 1``): a live view's particle taps.
+        feature_offset: (6,) added to every episode's feature rows before estimation (the
+            session alignment), or None.
 
     Returns:
         ``({name: trajectories in episode order, None where skipped}, failures)``; a failure's
@@ -192,8 +203,10 @@ def estimate_all(models_dir: str, names: Sequence[str], episodes: Sequence[Episo
     for name in names:
         if name not in ESTIMATORS:
             raise EvaluationError(f"unknown estimator {name!r}; valid: {', '.join(ESTIMATORS)}")
+    offset = None if feature_offset is None else tuple(
+        float(v) for v in check_array("feature_offset", feature_offset, (6,)))
     tasks = [EpisodeTask(models_dir, name, str(Path(ep.source).absolute()), ep.content_hash,
-                         glance, seed, ep if local else None)
+                         glance, seed, offset, ep if local else None)
              for name in names for ep in episodes]
     labels = [f"{_episode_name(ep)} ({name})" for name in names for ep in episodes]
     label = f"estimating ({', '.join(names)})"

@@ -22,6 +22,7 @@ from hapticpose.estimation.episode_runs import (
     estimate_all,
     run_estimator,
 )
+from hapticpose.estimation.alignment import session_offset_of
 from hapticpose.estimation.metrics import summarize_errors
 from hapticpose.estimation.models import ModelSet
 from hapticpose.estimation.trajectory import Trajectory
@@ -40,6 +41,9 @@ class EstimateConfig:
     seed: int = 0
     out: str = ""
     skip_bad: bool = False
+    #: shift the FlX readings of the episodes (taken as one new session of the set's object)
+    #: onto the set's training baseline first (`hapticpose.estimation.alignment`)
+    align_session: bool = False
     #: called with (name, estimator) once it is built (a live view attaches its taps here)
     observe: Callable[[str, Any], None] | None = field(default=None, compare=False)
     parallel: ParallelConfig = field(default_factory=ParallelConfig)
@@ -54,6 +58,9 @@ class EvaluateConfig:
         plot_every: draw a 95% ellipse every this many steps in the path plots (≥ 1).
         max_plots: at most this many episodes are plotted per estimator (0: every episode).
         skip_bad: go on without bad input files (listed in the result's ``skipped``).
+        align_session: align the evaluated episodes, taken as one new session of the set's
+            object, to the set's training baseline first (`hapticpose.estimation.alignment`);
+            the result's ``session_offset`` is the (6,) shift added to every feature row.
         parallel: where the episodes run (`ParallelConfig`; its ``progress`` is overridden by
             ``progress``).
     """
@@ -69,6 +76,7 @@ class EvaluateConfig:
     max_plots: int = 6
     progress: bool = True
     skip_bad: bool = False
+    align_session: bool = False
     #: called with (name, estimator) once it is built (a live view attaches its taps here)
     observe: Callable[[str, Any], None] | None = field(default=None, compare=False)
     #: called with (name, episodes, trajectories) after each estimator (a live view logs them)
@@ -97,8 +105,10 @@ def estimate(cfg: EstimateConfig) -> dict[str, Any]:
     episodes = result.episodes
     if not episodes:
         raise EvaluationError(f"no episodes below {', '.join(cfg.data)}")
+    offset = session_offset_of(models, episodes, cfg.models) if cfg.align_session else None
     per_name, failures = estimate_all(cfg.models, [cfg.estimator], episodes, cfg.glance,
-                                      cfg.seed, cfg.parallel, models, observe=cfg.observe)
+                                      cfg.seed, cfg.parallel, models, observe=cfg.observe,
+                                      feature_offset=offset)
     failed = {f.index for f in failures}
     episodes = [ep for i, ep in enumerate(episodes) if i not in failed]
     if not episodes:
@@ -129,7 +139,8 @@ def estimate(cfg: EstimateConfig) -> dict[str, Any]:
     atomic_write_bytes(out_path, buf.getvalue())
     return {"episodes": len(episodes), "rows": int(offsets[-1]), "out": cfg.out,
             "bad_files": len(result.errors), "skipped": skipped_files(result.errors),
-            "skipped_episodes": [{"episode": f.name, "error": f.error} for f in failures]}
+            "skipped_episodes": [{"episode": f.name, "error": f.error} for f in failures],
+            **({} if offset is None else {"session_offset": offset.tolist()})}
 
 
 def evaluation_episodes(models: ModelSet, paths: Sequence[str], *, skip_bad: bool = False,
@@ -231,11 +242,13 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
     if not episodes:
         raise EvaluationError(f"no held-out episodes with a true pose below "
                               f"{', '.join(cfg.data)} ({excluded} excluded as training data)")
+    offset = session_offset_of(models, episodes, cfg.models) if cfg.align_session else None
     from dataclasses import replace
 
     parallel = replace(cfg.parallel, progress=cfg.progress)
     per_name, failures = estimate_all(cfg.models, cfg.estimators, episodes, cfg.glance,
-                                      cfg.seed, parallel, models, observe=cfg.observe)
+                                      cfg.seed, parallel, models, observe=cfg.observe,
+                                      feature_offset=offset)
     # an episode one estimator failed on is dropped for all, so the scores stay comparable
     failed = {f.index for f in failures}
     if len(failed) == len(episodes):
@@ -254,6 +267,8 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
     out = {"features": models.feature_set.number, "episodes": len(episodes),
            "rows": int(sum(len(ep) for ep in episodes)), "excluded": excluded,
            "glance": cfg.glance, "results": results, "provenance": provenance()}
+    if offset is not None:
+        out["session_offset"] = offset.tolist()
     if bad:
         out["skipped"] = skipped_files(bad)
     if failures:
