@@ -126,14 +126,24 @@ def run_shots(results: dict, key: str, base, pool, report, shots, seed: int,  # 
     adapted on aligned episodes.
     """
     from hapticpose.estimation.adapt import AdaptConfig, adapt_set, base_validation_episodes
-    from hapticpose.estimation.alignment import align_episodes, first_row_mean, session_offset
+    from hapticpose.estimation.alignment import (
+        AlignmentError,
+        align_episodes,
+        first_row_mean,
+        session_offset,
+        session_offset_of,
+    )
 
     given = pick(pool, max(shots), seed)
     base_val = base_validation_episodes(base, base_pool)
     offset = None
-    if session is not None and base_val:
-        # the session's FlX baseline from features only (every episode of it, no pose)
-        offset = session_offset(first_row_mean(base_val), session)
+    if session is not None:
+        # the session's FlX baseline from features only (every episode of it, no pose), against
+        # the set's stored reference as --align-session does (an older base: its validation role)
+        try:
+            offset = session_offset_of(base, session)
+        except AlignmentError:
+            offset = session_offset(first_row_mean(base_val), session) if base_val else None
     cell = f"{key}/k=0-aligned"
     if offset is not None and cell not in results:
         results[cell] = scores(base, align_episodes(report, offset), seed) | {
