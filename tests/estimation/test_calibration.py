@@ -3,6 +3,7 @@ the fitted smoother beats the filter where the answer is known, and it lives in 
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import sys
 import warnings
@@ -65,6 +66,36 @@ def test_surrogate_equals_independent_kalman_and_rts(constant_fraction):
             # the 1e8 diffuse prior of s_0 costs a few digits at the first step
             np.testing.assert_allclose(mean[0, axis], ref_mean[:, axis], rtol=1e-6, atol=1e-6)
             np.testing.assert_allclose(var[0, axis], ref_cov[:, axis, axis], rtol=1e-5)
+
+
+@pytest.mark.parametrize("smooth", [False, True])
+def test_surrogate_rows_do_not_depend_on_the_rows_stacked_beside_them(smooth):
+    """Rows of different lengths stacked together (padded to the longest) give each row what
+    it gives alone, over its own length: a padded step changes nothing."""
+    rng = np.random.default_rng(5)
+    syns = [make_synthetic(T, rng, fraction=0.5, tau_s=3.0, constant_fraction=0.2)
+            for T in (23, 71, 9, 48)]
+    eps = [episode_from_synthetic(s) for s in syns]
+    gap = np.array(eps[1].features)
+    gap[30:33, :3] = np.nan                          # measurements missing inside a long row
+    eps[1] = dataclasses.replace(eps[1], features=gap)
+    models = FakeModels(syns[0].R[0], syns[0].Q[0])
+    modes, sigma = (False, True), FusionConfig().glance_sigma
+    params = np.stack([np.array([[m, 1.3, 0.5, 0.2, 3.0]] * 3) for m in (0.7, 1.0, 1.6)])
+    together = kalman_rows(stacked_arrays(models, eps, modes, sigma), params, smooth=smooth)
+    n_eps = len(eps)
+    for e, ep in enumerate(eps):
+        alone = kalman_rows(stacked_arrays(models, [ep], modes, sigma), params, smooth=smooth)
+        rows = [(axis * len(modes) + k) * n_eps + e for axis in range(3)
+                for k in range(len(modes))]
+        T = len(ep)
+        for got, ref in zip(together[:3], alone[:3], strict=True):
+            np.testing.assert_allclose(got[:, rows, :T], ref, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(together[3][:, rows], alone[3], rtol=1e-12)
+        # past its end a row holds its last value (what a step over the padding gives)
+        np.testing.assert_array_equal(together[0][:, rows, T:],
+                                      np.repeat(together[0][:, rows, T - 1:T],
+                                                together[0].shape[2] - T, axis=2))
 
 
 def test_surrogate_equals_gtsam_smoother_and_fixed_lag():
