@@ -8,6 +8,7 @@ figures (``hapticpose reach --seed 5``, `benchmarks/table3.py`) use other seeds.
 
     python benchmarks/tune_mpc_cov.py --models DIR --object cyl30 --seeds 101,102 --goals 20 \
         [--gamma exact] [--json out.json]
+    python benchmarks/tune_mpc_cov.py --combine set7.json set9.json    # one rule for both sets
 """
 
 from __future__ import annotations
@@ -59,10 +60,34 @@ def stop_free_runs(models: Path, object_name: str, seed: int, goals: int, gamma:
                        use_glance=bool(ms.feature_set.glance), tolerance_mm=cfg.tolerance_mm)
 
 
+def print_rows(rows: list[dict], top: int = 15) -> None:
+    """The ``top`` best-scoring rules, one line each."""
+    print(f"  {'margin':>6s} {'mean≤':>6s} {'pat.':>4s} {'Δe':>5s} {'success':>8s} {'drops':>5s} "
+          f"{'error mm':>8s}")
+    for row in sorted(rows, key=lambda r: (-r["success_rate"], r["drops"],
+                                           r["goal_error_mm"]))[:top]:
+        print(f"  {row['region_margin_mm']:6.1f} {row['stop_mean_mm']:6.1f} {row['patience']:4d} "
+              f"{row['min_improvement_mm2']:5.2f} {100 * row['success_rate']:7.1f}% "
+              f"{row['drops']:5d} {row['goal_error_mm']:8.2f}")
+
+
+def combine(paths: list[Path]) -> int:
+    """Pool the tables of earlier ``--json`` runs and print the one choice for all of them."""
+    from hapticpose.control.tuning import pool_scored_rows
+
+    docs = [json.loads(p.read_text()) for p in paths]
+    best, rows = pool_scored_rows([(d["rows"], d["runs"]) for d in docs])
+    print(f"MPC-cov stop rule pooled over {sum(d['runs'] for d in docs)} stop-free reaches of "
+          f"{len(docs)} tables ({', '.join(str(p) for p in paths)})")
+    print_rows(rows)
+    print(f"  chosen: {best}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Print the grid's scores and the chosen rule."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--models", required=True, type=Path)
+    p.add_argument("--models", type=Path, default=None)
     p.add_argument("--object", default="cyl30")
     p.add_argument("--seeds", default="101,102", help="tuning seeds (not the reported ones)")
     p.add_argument("--goals", type=int, default=20, help="goals per tuning seed")
@@ -70,7 +95,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-steps", type=int, default=100)
     p.add_argument("--data", nargs="*", type=Path, default=())
     p.add_argument("--json", type=Path, default=None)
+    p.add_argument("--combine", nargs="+", type=Path, default=None, metavar="JSON",
+                   help="no runs: choose one rule for all the tables these --json files hold "
+                        "(other model sets or seeds, the same grid), reaches pooled")
     args = p.parse_args(argv)
+    if args.combine:
+        return combine(args.combine)
+    if args.models is None:
+        p.error("--models is required (or --combine)")
 
     from hapticpose.control.tuning import choose_stop_rule, rule_grid
 
@@ -89,10 +121,7 @@ def main(argv: list[str] | None = None) -> int:
           f"average {os.getloadavg()[0]:.1f}")
     print(f"  {'margin':>6s} {'mean≤':>6s} {'pat.':>4s} {'Δe':>5s} {'success':>8s} {'drops':>5s} "
           f"{'error mm':>8s}")
-    for row in sorted(rows, key=lambda r: -r["success_rate"])[:15]:
-        print(f"  {row['region_margin_mm']:6.1f} {row['stop_mean_mm']:6.1f} {row['patience']:4d} "
-              f"{row['min_improvement_mm2']:5.2f} {100 * row['success_rate']:7.0f}% "
-              f"{row['drops']:5d} {row['goal_error_mm']:8.2f}")
+    print_rows(rows)
     never = np.mean([r.success for r in runs])
     print(f"  without any stop (budget / drop ends every reach): {100 * never:.0f}%")
     print(f"  chosen: {best}")

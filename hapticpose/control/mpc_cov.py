@@ -62,10 +62,11 @@ class MPCCovConfig(SamplingConfig):
     region_margin_mm: float = 1.0
     use_critic: bool = True
     use_transition_var: bool = True
-    # stop constants: `benchmarks/tune_mpc_cov.py`'s choice on seeds 101-102 (README)
+    # stop constants: `benchmarks/tune_mpc_cov.py --combine`'s one choice for sets 7 and 9 on
+    # seeds 101-104, stream Γ (README)
     stop_mean_mm: float = 1.0
-    patience: int = 5
-    min_improvement_mm2: float = 0.25
+    patience: int = 2
+    min_improvement_mm2: float = 0.5
 
     min_samples = 3
 

@@ -4,7 +4,9 @@ MPC-cov's actions do not depend on its stop rule, so one run per goal without an
 goes on until the step budget, a drop or an overload) holds every candidate rule's outcome: the
 rule stops at the first step it fires (`stop_step`), and the reach's result is the true position
 there — or a failure if the object dropped first. `choose_stop_rule` scores a grid of rules on
-such runs and keeps the best (most successes, then fewest drops, then the lowest mean true error).
+such runs and keeps the best (most successes, then fewest drops, then the lowest mean true error);
+`pool_scored_rows` makes one choice from the tables of several model sets (one default serves
+them all).
 `benchmarks/tune_mpc_cov.py` runs it on simulated goals and prints the table.
 """
 
@@ -36,8 +38,8 @@ class StopRule:
     tolerance_mm: float = 4.0
     region_margin_mm: float = 1.0
     stop_mean_mm: float = 1.0
-    patience: int = 5
-    min_improvement_mm2: float = 0.25
+    patience: int = 2
+    min_improvement_mm2: float = 0.5
 
 
 def expected_sq_error_mm2(mean: np.ndarray, cov: np.ndarray, goal_mm: np.ndarray) -> float:
@@ -110,9 +112,46 @@ def choose_stop_rule(runs: Sequence[ReachOutcome], grid: Sequence[StopRule]
         rows.append({**asdict(rule), "success_rate": float(np.mean([s for s, _, _ in res])),
                      "drops": int(sum(d for _, d, _ in res)),
                      "goal_error_mm": float(np.mean([e for _, _, e in res]))})
-    best = max(range(len(grid)), key=lambda i: (rows[i]["success_rate"], -rows[i]["drops"],
+    return grid[_best_row(rows)], rows
+
+
+def _best_row(rows: Sequence[dict]) -> int:
+    """Index of the best scored row: most successes, then fewest drops, then lowest error."""
+    return max(range(len(rows)), key=lambda i: (rows[i]["success_rate"], -rows[i]["drops"],
                                                 -rows[i]["goal_error_mm"]))
-    return grid[best], rows
+
+
+def pool_scored_rows(tables: Sequence[tuple[Sequence[dict], int]]
+                     ) -> tuple[StopRule, list[dict]]:
+    """One choice over several `choose_stop_rule` tables (other model sets, other seeds).
+
+    Args:
+        tables: ``(rows, runs)`` per table, ``rows`` as `choose_stop_rule` returns them over
+            the same grid and ``runs`` the number of reaches they were scored on.
+
+    Returns:
+        The best rule on the pooled reaches (success rate and error weighted by reaches, drops
+        summed, the same order as `choose_stop_rule`) and the pooled rows.
+
+    Raises:
+        ValueError: no tables, or tables over different grids.
+    """
+    if not tables:
+        raise ValueError("pool_scored_rows needs at least one table")
+    fields = list(asdict(StopRule()))
+    keyed = [{tuple(r[f] for f in fields): r for r in rows} for rows, _ in tables]
+    if any(k.keys() != keyed[0].keys() for k in keyed):
+        raise ValueError("pool_scored_rows: the tables score different grids")
+    total = sum(n for _, n in tables)
+    rows = []
+    for key in keyed[0]:
+        parts = [(k[key], n) for k, (_, n) in zip(keyed, tables, strict=True)]
+        rows.append({**dict(zip(fields, key, strict=True)),
+                     "success_rate": sum(r["success_rate"] * n for r, n in parts) / total,
+                     "drops": int(sum(r["drops"] for r, _ in parts)),
+                     "goal_error_mm": sum(r["goal_error_mm"] * n for r, n in parts) / total})
+    best = rows[_best_row(rows)]
+    return StopRule(**{f: best[f] for f in fields}), rows
 
 
 class NeverDone(Controller):

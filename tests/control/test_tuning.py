@@ -43,3 +43,23 @@ def test_rule_grid_is_the_product():
     assert all(g.tolerance_mm == 4.0 for g in grid)
     with pytest.raises(ValueError):
         choose_stop_rule([], grid)
+
+
+def test_pooled_tables_choose_as_one_table_of_all_the_runs():
+    """Scoring two groups of runs apart and pooling the tables picks what scoring them together
+    picks, with the same pooled figures."""
+    from hapticpose.control.tuning import pool_scored_rows
+
+    runs_a = [_run("budget", 0), _run("load", 1), _run("budget", 2)]
+    runs_b = [_run("load", 3)]
+    grid = rule_grid(stop_mean_mm=(0.0, 2.0), patience=(2, 30))
+    together, rows = choose_stop_rule(runs_a + runs_b, grid)
+    pooled, prow = pool_scored_rows([(choose_stop_rule(runs_a, grid)[1], 3),
+                                     (choose_stop_rule(runs_b, grid)[1], 1)])
+    assert pooled == together
+    for r, p in zip(rows, prow, strict=True):
+        assert p["success_rate"] == pytest.approx(r["success_rate"])
+        assert p["drops"] == r["drops"]
+        assert p["goal_error_mm"] == pytest.approx(r["goal_error_mm"])
+    with pytest.raises(ValueError):
+        pool_scored_rows([(rows, 4), (rows[:2], 1)])
