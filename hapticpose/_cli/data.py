@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 
 from hapticpose._cli.common import (
     SKIP_BAD_HELP,
+    CliError,
     print_skipped,
     stderr_console,
     stdout_console,
@@ -93,7 +94,7 @@ def print_summary_table(summary: dict) -> None:
 
 def data_convert(cfg: DataConvertConfig) -> int:
     """Convert all episodes below ``cfg.paths`` into an episode store at ``cfg.out``."""
-    from hapticpose.data import EpisodeStore, check_output, load_episodes
+    from hapticpose.data import EpisodeStore, check_output
 
     out = check_output(cfg.out, kind="store", inputs=cfg.paths)
     result = _load_for_convert(cfg)

@@ -100,6 +100,11 @@ def test_bad_bags_and_maps_are_one_line_errors(tmp_path, capsys):
                "--strict"])
     err = capsys.readouterr().err.strip()
     assert rc == 1 and "junk.mcap" in err and "\n" not in err
+    EpisodeStore(tmp_path / "store").write([synthetic_episode(5, seed=2)])
+    rc = main(["data", "convert", str(tmp_path / "store"), "--topics", str(tmp_path / "map.json"),
+               "--out", str(tmp_path / "o2")])     # a topic map, but no bag to apply it to
+    err = capsys.readouterr().err.strip()
+    assert rc != 0 and "--topics applies to MCAP" in err and "\n" not in err
 
 
 def _db3_bag(path, episode):  # noqa: ANN001
