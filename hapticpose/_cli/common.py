@@ -95,6 +95,14 @@ def stdout_console():  # noqa: ANN201
     return Console(width=width)
 
 
+def print_session_offset(report: dict) -> None:
+    """The session alignment's shift on stderr, when a report says one was applied."""
+    if "session_offset" in report:
+        f1, f2 = report["session_offset"][4:6]
+        stderr_console().print(f"session alignment: F1 {f1:+.2f}, F2 {f2:+.2f} added to every "
+                               f"row", highlight=False)
+
+
 def write_json(obj: Any, path: str | None) -> None:
     """Write ``obj`` as JSON to ``path`` (``-`` or ``None`` → stdout), atomically to a file."""
     if path in (None, "-"):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from hapticpose._cli.common import CliError, stderr_console, write_json
+from hapticpose._cli.common import CliError, print_session_offset, stderr_console, write_json
 from hapticpose._cli.parallel_args import add_parallel_arguments, parallel_config, start_workers
 from hapticpose.parallel import task_error_line
 
@@ -24,6 +24,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--glance", action="store_true",
                    help="use the logged true pose of row 0 as the initial glance")
     p.add_argument("--json", default=None, metavar="FILE", help="also write the summary as JSON")
+    p.add_argument("--align-session", action="store_true", dest="align_session",
+                   help="several logs or a folder: they are one new recording session of the "
+                        "set's object; shift their FlX readings onto the set's training "
+                        "baseline first (features only; not for another object)")
     p.add_argument("--skip-bad", action="store_true", dest="skip_bad",
                    help="several logs: list and skip an episode that fails instead of "
                         "stopping the run")
@@ -38,6 +42,9 @@ def _is_many(a: argparse.Namespace) -> bool:
 def _smooth(a: argparse.Namespace) -> int:
     if _is_many(a):
         return _smooth_many(a)
+    if a.align_session:
+        raise CliError("--align-session takes the offset from a whole session: give all of its "
+                       "logs (several LOG arguments or a folder), not one")
     from hapticpose.data import check_outputs
     from hapticpose.estimation.smoothers.batch import SmoothFileConfig, smooth_file
 
@@ -66,8 +73,10 @@ def _smooth_many(a: argparse.Namespace) -> int:
     if not a.out:
         raise CliError("--out DIR is required when smoothing several logs or a folder")
     summary = smooth_files(SmoothManyConfig(logs=tuple(a.log), models=a.models, out=a.out,
-                                            glance=a.glance, parallel=parallel_config(a)))
+                                            glance=a.glance, align_session=a.align_session,
+                                            parallel=parallel_config(a)))
     err = stderr_console()
+    print_session_offset(summary)
     for s in summary["skipped"]:
         err.print(f"skipped {task_error_line(s['episode'], s['error'])}", highlight=False,
                   markup=False, soft_wrap=True)

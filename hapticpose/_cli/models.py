@@ -8,6 +8,7 @@ from hapticpose._cli.common import (
     COUNT0,
     SEED,
     SKIP_BAD_HELP,
+    print_session_offset,
     stderr_console,
     stdout_console,
     write_json,
@@ -230,21 +231,13 @@ def _estimate(a: argparse.Namespace) -> int:
                                    observe=tap.attach if tap else None,
                                    parallel=parallel_config(a)))
     _print_skipped(info)
-    _print_offset(info)
+    print_session_offset(info)
     if view is not None:
         with view:
             log_estimate_file(view, a.out, tap, a.estimator)
     stderr_console().print(f"{info['episodes']} episodes, {info['rows']} rows → {info['out']}",
                            highlight=False)
     return 1 if info.get("skipped_episodes") else 0
-
-
-def _print_offset(report: dict) -> None:
-    """The session alignment's shift, when one was applied (stderr)."""
-    if "session_offset" in report:
-        f1, f2 = report["session_offset"][4:6]
-        stderr_console().print(f"session alignment: F1 {f1:+.2f}, F2 {f2:+.2f} added to every "
-                               f"row", highlight=False)
 
 
 def _print_skipped(report: dict) -> None:
@@ -280,7 +273,7 @@ def _evaluate(a: argparse.Namespace) -> int:
                                   on_result=trajectory_logger(view, tap) if view else None,
                                   parallel=parallel_config(a)))
     _print_skipped(res)
-    _print_offset(res)
+    print_session_offset(res)
     if view is not None:
         view.close()
     print_evaluation_table(res)

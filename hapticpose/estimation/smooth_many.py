@@ -38,6 +38,9 @@ class SmoothManyConfig:
         out: output directory (created); ``<rel>/<stem>.smoothed.npz`` per episode.
         glance: use each log's true pose of row 0 as the initial glance.
         options: fusion options (`FusionConfig.from_options`).
+        align_session: the logs are one new recording session of the set's object: shift their
+            FlX readings onto the set's training baseline first (`hapticpose.estimation.
+            alignment`); every output then holds the (6,) ``session_offset`` it added.
         parallel: where the episodes run.
     """
 
@@ -46,6 +49,7 @@ class SmoothManyConfig:
     out: str
     glance: bool = False
     options: dict = field(default_factory=dict)
+    align_session: bool = False
     parallel: ParallelConfig = field(default_factory=ParallelConfig)
 
 
@@ -58,6 +62,8 @@ class SmoothTask:
     models: str
     glance: bool
     options: tuple[tuple[str, Any], ...] = ()
+    #: (6,) added to every feature row once read (the session alignment), or None
+    feature_offset: tuple[float, ...] | None = None
     episode: Episode | None = field(default=None, compare=False, repr=False)
 
 
@@ -91,13 +97,20 @@ def smooth_episode(task: SmoothTask) -> dict[str, Any]:
         raise SmoothRunError(f"{task.source}: this worker reads different content than the "
                              f"run's machine (changed since the run started, or not the same "
                              f"shared path)")
+    if task.feature_offset is not None:
+        from hapticpose.estimation.alignment import align_episodes
+
+        ep = align_episodes([ep], np.asarray(task.feature_offset))[0]
     glance = logged_glance(ep, models, task.glance, task.source)
     smoother = BatchSmoother.from_models(models, **dict(task.options))
     start = time.perf_counter()
     traj = smoother.estimate(ep, glance)
     wall_s = time.perf_counter() - start
     buf = io.BytesIO()
-    np.savez(buf, **smoothed_arrays(task.source, ep, traj.mean, traj.cov, traj.gated))
+    arrays = smoothed_arrays(task.source, ep, traj.mean, traj.cov, traj.gated)
+    if task.feature_offset is not None:
+        arrays["session_offset"] = np.asarray(task.feature_offset, dtype=np.float64)
+    np.savez(buf, **arrays)
     return {"npz": buf.getvalue(), "rows": len(ep), "wall_s": wall_s}
 
 
@@ -156,9 +169,15 @@ def smooth_files(cfg: SmoothManyConfig) -> dict[str, Any]:
     for d in dests:
         if str(d) in inputs:
             raise SmoothRunError(f"{d}: the output would overwrite an input")
+    offset = None
+    if cfg.align_session:
+        from hapticpose.estimation.alignment import session_offset_of
+
+        offset = tuple(float(v) for v in session_offset_of(_models(models_dir), episodes,
+                                                           cfg.models))
     local = cfg.parallel.backend == "sequential"
     opts = tuple(sorted(cfg.options.items()))
-    tasks = [SmoothTask(src, ep.content_hash, models_dir, cfg.glance, opts,
+    tasks = [SmoothTask(src, ep.content_hash, models_dir, cfg.glance, opts, offset,
                         ep if local else None) for src, ep in zip(sources, episodes)]
     start = time.perf_counter()
     outcome = run_tasks(smooth_episode, tasks, sources, cfg.parallel, label="smoothing",
@@ -174,4 +193,5 @@ def smooth_files(cfg: SmoothManyConfig) -> dict[str, Any]:
         written.append(str(dest))
     return {"episodes": len(written), "rows": rows, "out": str(out), "wall_s": wall_s,
             "bad_files": len(result.errors), "files": written,
-            "skipped": [{"episode": f.name, "error": f.error} for f in outcome.failures]}
+            "skipped": [{"episode": f.name, "error": f.error} for f in outcome.failures],
+            **({} if offset is None else {"session_offset": list(offset)})}

@@ -103,3 +103,33 @@ def test_the_envelope_reads_start_mean_optionally_and_checks_it():
     for bad in ([1.0] * 5, [float("nan")] * 6, "x"):
         with pytest.raises(EnvelopeError, match="start_mean"):
             Envelope.from_dict({**env, "start_mean": bad})
+
+
+def test_smooth_align_session_undoes_a_pad_shift_and_records_it(trained, tmp_path):
+    root, models, _ = trained
+
+    def run(data: str, align: bool) -> dict:
+        out = tmp_path / f"{data}-{align}"
+        args = ["smooth", str(root / data), "--models", str(models), "--out", str(out)]
+        assert main(args + (["--align-session"] if align else [])) == 0
+        files = sorted(out.rglob("*.smoothed.npz"))
+        assert len(files) == 16
+        with np.load(files[0], allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+
+    plain, shifted = run("eps", True), run("shifted", True)
+    np.testing.assert_allclose(shifted["session_offset"] - plain["session_offset"],
+                               -SESSION_SHIFT, atol=1e-9)
+    np.testing.assert_allclose(shifted["mean"], plain["mean"], rtol=1e-6, atol=1e-6)
+    unaligned = run("shifted", False)
+    assert "session_offset" not in unaligned
+    assert not np.allclose(unaligned["mean"], shifted["mean"], atol=1e-3)
+
+
+def test_smooth_align_session_needs_the_session_not_one_log(trained, tmp_path, capsys):
+    root, models, _ = trained
+    one = sorted((root / "eps").rglob("*.npz"))[0]
+    rc = main(["smooth", str(one), "--models", str(models), "--align-session",
+               "--out", str(tmp_path / "one.npz")])
+    err = capsys.readouterr().err.strip()
+    assert rc != 0 and "whole session" in err and "\n" not in err
