@@ -128,21 +128,36 @@ def _cached_models(path: str) -> ModelSet:
     return process_cache(_models_key(path), lambda: ModelSet.load(path))
 
 
-def _task_episode(task: EpisodeTask) -> Episode:
-    ep = task.episode
+def worker_episode(source: str, content_hash: str, episode: Episode | None,
+                   feature_offset: Sequence[float] | None,
+                   error: type[HapticposeError] = HapticposeError) -> Episode:
+    """The episode a task names: ``episode`` in-process, else read from ``source`` and checked.
+
+    Args:
+        source: the episode file.
+        content_hash: what the run's machine read there.
+        episode: the already-loaded episode (in-process runs), or None.
+        feature_offset: (6,) added to every feature row (the session alignment), or None.
+        error: the error class of a file whose content changed.
+    """
+    ep = episode
     if ep is None:
         from hapticpose.data.loader import read_any_episode
 
-        ep = read_any_episode(Path(task.source))
-        if ep.content_hash != task.content_hash:
-            raise EvaluationError(f"{task.source}: this worker reads different content than "
-                                  f"the run's machine (changed since the run started, or not "
-                                  f"the same shared path)")
-    if task.feature_offset is not None:
+        ep = read_any_episode(Path(source))
+        if ep.content_hash != content_hash:
+            raise error(f"{source}: this worker reads different content than the run's machine "
+                        f"(changed since the run started, or not the same shared path)")
+    if feature_offset is not None:
         from hapticpose.estimation.alignment import align_episodes
 
-        ep = align_episodes([ep], np.asarray(task.feature_offset))[0]
+        ep = align_episodes([ep], np.asarray(feature_offset))[0]
     return ep
+
+
+def _task_episode(task: EpisodeTask) -> Episode:
+    return worker_episode(task.source, task.content_hash, task.episode, task.feature_offset,
+                          EvaluationError)
 
 
 def estimate_episode(task: EpisodeTask,

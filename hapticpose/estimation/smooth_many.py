@@ -88,19 +88,12 @@ def smoothed_arrays(path: str, episode: Episode, mean: np.ndarray, cov: np.ndarr
 
 def smooth_episode(task: SmoothTask) -> dict[str, Any]:
     """Smooth one episode (in a worker or here): its npz bytes, rows and wall time."""
-    from hapticpose.data.loader import read_any_episode
+    from hapticpose.estimation.episode_runs import worker_episode
     from hapticpose.estimation.smoothers.batch import BatchSmoother, logged_glance
 
     models = _models(task.models)
-    ep = task.episode if task.episode is not None else read_any_episode(Path(task.source))
-    if ep.content_hash != task.content_hash:
-        raise SmoothRunError(f"{task.source}: this worker reads different content than the "
-                             f"run's machine (changed since the run started, or not the same "
-                             f"shared path)")
-    if task.feature_offset is not None:
-        from hapticpose.estimation.alignment import align_episodes
-
-        ep = align_episodes([ep], np.asarray(task.feature_offset))[0]
+    ep = worker_episode(task.source, task.content_hash, task.episode, task.feature_offset,
+                        SmoothRunError)
     glance = logged_glance(ep, models, task.glance, task.source)
     smoother = BatchSmoother.from_models(models, **dict(task.options))
     start = time.perf_counter()

@@ -133,3 +133,15 @@ def test_smooth_align_session_needs_the_session_not_one_log(trained, tmp_path, c
                "--out", str(tmp_path / "one.npz")])
     err = capsys.readouterr().err.strip()
     assert rc != 0 and "whole session" in err and "\n" not in err
+
+
+def test_a_worker_refuses_a_file_whose_content_changed(trained):
+    from hapticpose.estimation.episode_runs import worker_episode
+    from hapticpose.estimation.smooth_many import SmoothRunError
+
+    root, _, _ = trained
+    ep = load_episodes([str(root / "eps")]).episodes[0]
+    with pytest.raises(SmoothRunError, match="different content") as err:
+        worker_episode(ep.source, "0" * 64, None, None, SmoothRunError)
+    assert "\n" not in str(err.value) and ep.source in str(err.value)
+    assert worker_episode(ep.source, ep.content_hash, None, None).content_hash == ep.content_hash
