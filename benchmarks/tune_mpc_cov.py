@@ -7,7 +7,7 @@ one run per goal holds every rule's outcome) and prints the table and the choice
 figures (``hapticpose reach --seed 5``, `benchmarks/table3.py`) use other seeds.
 
     python benchmarks/tune_mpc_cov.py --models DIR --object cyl30 --seeds 101,102 --goals 20 \
-        [--gamma exact] [--json out.json]
+        [--gamma auto|exact|linear|stream] [--json out.json]
     python benchmarks/tune_mpc_cov.py --combine set7.json set9.json    # one rule for both sets
 """
 
@@ -40,7 +40,7 @@ def stop_free_runs(models: Path, object_name: str, seed: int, goals: int, gamma:
                                 controller="mpc-cov", seed=seed, gamma_mode=gamma,
                                 max_steps=max_steps, workspace_data=data)
     ms = ModelSet.load(models)
-    reach_mod.check_stream_gamma(gamma, ms, str(models))
+    gamma = reach_mod.resolve_gamma_mode(gamma, ms, str(models))   # auto: what reach runs
     model = ModelSetRolloutModel(ms, bf16=native_bf16() if cfg.bf16 is None else cfg.bf16)
     episodes, _ = reach_mod.workspace_episodes(cfg, ms.manifest)
     sampler = GoalSampler.from_episodes(episodes)
@@ -91,7 +91,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--object", default="cyl30")
     p.add_argument("--seeds", default="101,102", help="tuning seeds (not the reported ones)")
     p.add_argument("--goals", type=int, default=20, help="goals per tuning seed")
-    p.add_argument("--gamma", default="exact", choices=("exact", "linear", "stream"))
+    p.add_argument("--gamma", default="auto", choices=("auto", "exact", "linear", "stream"),
+                   help="Γ of the runs (auto: what reach runs by default with this set)")
     p.add_argument("--max-steps", type=int, default=100)
     p.add_argument("--data", nargs="*", type=Path, default=())
     p.add_argument("--json", type=Path, default=None)
@@ -104,7 +105,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.models is None:
         p.error("--models is required (or --combine)")
 
+    from hapticpose.control.reach import resolve_gamma_mode
     from hapticpose.control.tuning import choose_stop_rule, rule_grid
+    from hapticpose.estimation.models import ModelSet
+
+    args.gamma = resolve_gamma_mode(args.gamma, ModelSet.load(args.models), str(args.models))
 
     runs = []
     for seed in (int(s) for s in args.seeds.split(",")):
@@ -119,8 +124,6 @@ def main(argv: list[str] | None = None) -> int:
     print(f"MPC-cov stop rule on {len(runs)} stop-free reaches ({args.object}, seeds "
           f"{args.seeds}, Γ {args.gamma}, ≤ {args.max_steps} steps; run ends {ends}), load "
           f"average {os.getloadavg()[0]:.1f}")
-    print(f"  {'margin':>6s} {'mean≤':>6s} {'pat.':>4s} {'Δe':>5s} {'success':>8s} {'drops':>5s} "
-          f"{'error mm':>8s}")
     print_rows(rows)
     never = np.mean([r.success for r in runs])
     print(f"  without any stop (budget / drop ends every reach): {100 * never:.0f}%")
