@@ -276,6 +276,7 @@ def summarize_outcomes(controller: str, outcomes: Sequence[ReachOutcome]) -> dic
 
     Goal error and path length are over ALL reaches (a dropped reach's goal error is its last
     true position before the drop); drops also count as failures in ``success_rate``.
+    ``reaches`` holds one record per reach, in goal order (which goals failed, and how).
     """
     if not outcomes:
         raise ReachError("no reaches to summarise")
@@ -295,6 +296,12 @@ def summarize_outcomes(controller: str, outcomes: Sequence[ReachOutcome]) -> dic
         "ends": ends,
         "start_error_mm": {"mean": float(np.mean([o.start_error_mm for o in outcomes]))},
         "steps": {"mean": float(np.mean([len(o.true_pose) - 1 for o in outcomes]))},
+        "reaches": [{"goal_mm": [float(v) for v in o.goal_mm], "end": o.end,
+                     "steps": len(o.true_pose) - 1, "success": bool(o.success),
+                     "goal_error_mm": o.goal_error_mm,
+                     "estimated_goal_error_mm": o.estimated_goal_error_mm,
+                     "start_error_mm": o.start_error_mm, "path_length_mm": o.path_length_mm}
+                    for o in outcomes],
     }
 
 

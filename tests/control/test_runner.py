@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -90,6 +92,12 @@ def test_summary_has_the_design_keys():
         assert key in js
     assert js["goals"] == 2 and set(js["goal_error_mm"]) == {"mean", "std"}
     assert js["success_rate"] == 1.0
+    # one record per reach, in goal order, agreeing with the pooled figures
+    assert [r["goal_mm"] for r in js["reaches"]] == [[5.0, 0.0], [8.0, 0.0]]
+    assert np.mean([r["goal_error_mm"] for r in js["reaches"]]) == \
+        pytest.approx(js["goal_error_mm"]["mean"])
+    assert all(r["success"] and r["end"] in js["ends"] for r in js["reaches"])
+    json.dumps(js)                                    # plain JSON types
     for o in outs:   # a path is at least the straight line it covered, and no wild detour
         straight = np.hypot(*(o.true_pose[-1, :2] - o.true_pose[0, :2]))
         assert straight - 1e-9 <= o.path_length_mm <= 2.0 * o.start_error_mm
