@@ -16,13 +16,13 @@ import numpy as np
 
 from hapticpose.data import check_output, check_outputs, load_episodes, skipped_files
 from hapticpose.data.episode import Episode
+from hapticpose.estimation.alignment import session_offset_of
 from hapticpose.estimation.episode_runs import (
     EvaluationError,
     build_estimator,
     estimate_all,
     run_estimator,
 )
-from hapticpose.estimation.alignment import session_offset_of
 from hapticpose.estimation.metrics import summarize_errors
 from hapticpose.estimation.models import ModelSet
 from hapticpose.estimation.trajectory import Trajectory
@@ -130,6 +130,8 @@ def estimate(cfg: EstimateConfig) -> dict[str, Any]:
     if all(t.modes is not None for t in trajs):  # a multimodal estimator: its modes too
         for key in ("modes", "mode_weights", "mode_covs"):
             arrays[key] = np.concatenate([getattr(t, key) for t in trajs]).astype(np.float64)
+    if offset is not None:
+        arrays["session_offset"] = offset.astype(np.float64)
     if any(ep.pose is not None for ep in episodes):
         arrays["truth"] = np.concatenate(
             [ep.pose if ep.pose is not None else np.full((len(ep), 3), np.nan)

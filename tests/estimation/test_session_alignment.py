@@ -145,3 +145,17 @@ def test_a_worker_refuses_a_file_whose_content_changed(trained):
         worker_episode(ep.source, "0" * 64, None, None, SmoothRunError)
     assert "\n" not in str(err.value) and ep.source in str(err.value)
     assert worker_episode(ep.source, ep.content_hash, None, None).content_hash == ep.content_hash
+
+
+def test_estimate_align_session_writes_the_offset_into_the_npz(trained, tmp_path):
+    root, models, _ = trained
+    out = tmp_path / "est.npz"
+    assert main(["estimate", "--models", str(models), "--data", str(root / "shifted"),
+                 "--estimator", "observation", "--align-session", "--out", str(out)]) == 0
+    with np.load(out, allow_pickle=False) as z:
+        offset = z["session_offset"]
+    ms = ModelSet.load(models)
+    shifted = load_episodes([str(root / "shifted")]).episodes
+    expected = np.zeros(6)
+    expected[4:] = models_reference(ms)[4:] - first_row_mean(shifted)[4:]   # F1, F2 only
+    np.testing.assert_allclose(offset, expected, atol=1e-9)
