@@ -24,7 +24,7 @@ from hapticpose.parallel import (
     WorkerDiedError,
     run_tasks,
 )
-from tests.models.synth import synthetic_episodes
+from tests.models.synth import synthetic_episodes, train_synthetic_set
 
 
 # ----------------------------------------------------------------------------- task functions
@@ -55,16 +55,9 @@ def _torch_threads(_: int) -> int:
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     """(store dir, models dir) of 10 synthetic episodes and an MLP model set."""
-    import torch
-
-    torch.set_num_threads(1)
-    root = tmp_path_factory.mktemp("parallel")
-    EpisodeStore(root / "eps").write(synthetic_episodes(n=10, rows=60, seed=5))
-    models = root / "models"
-    assert main(["train", "--data", str(root / "eps"), "--features", "7", "--observation",
-                 "mlp", "--members", "1", "--epochs", "2", "--seed", "1",
-                 "--out", str(models)]) == 0
-    return root / "eps", models
+    return train_synthetic_set(tmp_path_factory.mktemp("parallel"),
+                               synthetic_episodes(n=10, rows=60, seed=5), seed=1,
+                               extra=("--members", "1"))
 
 
 @pytest.fixture(scope="module")

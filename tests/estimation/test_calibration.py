@@ -219,20 +219,14 @@ def _tree_hash(root: Path) -> str:
 
 
 def test_calibration_round_trip_and_calibrate_leaves_dir_untouched(tmp_path):
-    import torch
-
     from hapticpose.cli import main
-    from hapticpose.data.store import EpisodeStore
     from hapticpose.estimation.models import ModelSet
 
     sys.path.insert(0, str(Path(__file__).parents[1] / "models"))
-    from synth import synthetic_episodes
+    from synth import synthetic_episodes, train_synthetic_set
 
-    torch.set_num_threads(1)
-    EpisodeStore(tmp_path / "eps").write(synthetic_episodes(n=16, rows=40, seed=11))
-    models_dir = tmp_path / "models"
-    assert main(["train", "--data", str(tmp_path / "eps"), "--features", "7", "--observation",
-                 "mlp", "--epochs", "2", "--seed", "2", "--out", str(models_dir)]) == 0
+    _, models_dir = train_synthetic_set(tmp_path, synthetic_episodes(n=16, rows=40, seed=11),
+                                        seed=2)
     ms = ModelSet.load(models_dir)
     assert ms.calibration is not None and set(ms.calibration["estimators"]) >= {
         "pf", "fixed-lag", "ukf", "smoother"}

@@ -14,12 +14,11 @@ import numpy as np
 import pytest
 
 from hapticpose.cli import main
-from hapticpose.data import EpisodeStore
 from hapticpose.drivers.base import HapticSample
 from hapticpose.estimation.episode_runs import run_estimator
 from hapticpose.estimation.models import ModelSet
 from hapticpose.estimation.registry import make_estimator
-from tests.models.synth import synthetic_episodes
+from tests.models.synth import synthetic_episodes, train_synthetic_set
 
 CAUSAL = ["observation", "pf", "fixed-lag", "ukf"]
 
@@ -27,16 +26,9 @@ CAUSAL = ["observation", "pf", "fixed-lag", "ukf"]
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     """(store dir, models dir, episodes) of a 16-episode synthetic store and an MLP model set."""
-    import torch
-
-    torch.set_num_threads(1)
-    root = tmp_path_factory.mktemp("contracts")
     eps = synthetic_episodes(n=16, rows=40, seed=11)
-    EpisodeStore(root / "eps").write(eps)
-    models = root / "models"
-    assert main(["train", "--data", str(root / "eps"), "--features", "7", "--observation",
-                 "mlp", "--epochs", "2", "--seed", "2", "--out", str(models)]) == 0
-    return root / "eps", models, eps
+    store, models = train_synthetic_set(tmp_path_factory.mktemp("contracts"), eps, seed=2)
+    return store, models, eps
 
 
 @pytest.fixture(scope="module")

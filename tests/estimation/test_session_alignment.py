@@ -19,7 +19,7 @@ from hapticpose.estimation.alignment import (
 from hapticpose.estimation.envelope import Envelope, EnvelopeError, fit_envelope
 from hapticpose.estimation.episode_runs import EpisodeTask, _task_episode
 from hapticpose.estimation.models import ModelSet
-from tests.models.synth import synthetic_episodes
+from tests.models.synth import synthetic_episodes, train_synthetic_set
 
 #: A new session's pads: the FlX readings shifted (published units), the rest unchanged.
 SESSION_SHIFT = np.array([0.0, 0.0, 0.0, 0.0, 30.0, -20.0])
@@ -28,17 +28,10 @@ SESSION_SHIFT = np.array([0.0, 0.0, 0.0, 0.0, 30.0, -20.0])
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     """(root, models dir, episodes): a 16-episode synthetic store, an MLP set, a shifted store."""
-    import torch
-
-    torch.set_num_threads(1)
     root = tmp_path_factory.mktemp("align")
     eps = synthetic_episodes(n=16, rows=30, seed=5)
-    EpisodeStore(root / "eps").write(eps)
     EpisodeStore(root / "shifted").write(align_episodes(eps, SESSION_SHIFT))
-    models = root / "models"
-    assert main(["train", "--data", str(root / "eps"), "--features", "7", "--observation",
-                 "mlp", "--epochs", "2", "--seed", "1", "--no-stream-gamma",
-                 "--out", str(models)]) == 0
+    _, models = train_synthetic_set(root, eps, seed=1, extra=("--no-stream-gamma",))
     return root, models, eps
 
 

@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 
 from hapticpose.cli import main
-from hapticpose.data import EpisodeStore
 
 pytest.importorskip("rerun", reason="the optional 'viz' extra is not installed")
 
@@ -37,17 +36,11 @@ def rrd_values(path, entity: str, column: str) -> list:  # noqa: ANN001
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
-    import torch
+    from tests.models.synth import synthetic_episodes, train_synthetic_set
 
-    from tests.models.synth import synthetic_episodes
-
-    torch.set_num_threads(1)
-    root = tmp_path_factory.mktemp("rerun")
     eps = synthetic_episodes(n=10, rows=30, seed=5)
-    EpisodeStore(root / "eps").write(eps)
-    assert main(["train", "--data", str(root / "eps"), "--features", "7", "--observation",
-                 "mlp", "--epochs", "2", "--seed", "2", "--out", str(root / "models")]) == 0
-    return root / "eps", root / "models", eps
+    store, models = train_synthetic_set(tmp_path_factory.mktemp("rerun"), eps, seed=2)
+    return store, models, eps
 
 
 def test_estimate_rerun_save_has_paths_ellipses_particles_features(trained, tmp_path):

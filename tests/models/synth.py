@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from pathlib import Path
+
 import numpy as np
 
 from hapticpose.data.episode import Episode
@@ -32,3 +35,21 @@ def synthetic_episodes(n: int = 24, rows: int = 80, seed: int = 0, object_name: 
                            pose=true_pose(feats), end_reason="drop" if i % 2 else "load",
                            plan=f"plan{i % 4}"))
     return eps
+
+
+def train_synthetic_set(root: Path, episodes: Sequence[Episode], *, seed: int,
+                        extra: Sequence[str] = ()) -> tuple[Path, Path]:
+    """``(store, models)``: ``episodes`` written as a store at ``root/eps`` and a quick MLP set
+    (feature set 7, 2 epochs, one torch thread) trained on it by ``hapticpose train`` at
+    ``root/models``; ``extra`` are more ``train`` arguments."""
+    import torch
+
+    from hapticpose.cli import main
+    from hapticpose.data import EpisodeStore
+
+    torch.set_num_threads(1)
+    store, models = root / "eps", root / "models"
+    EpisodeStore(store).write(list(episodes))
+    assert main(["train", "--data", str(store), "--features", "7", "--observation", "mlp",
+                 "--epochs", "2", "--seed", str(seed), *extra, "--out", str(models)]) == 0
+    return store, models
