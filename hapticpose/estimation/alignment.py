@@ -32,12 +32,14 @@ class AlignmentError(HapticposeError):
 
 
 def first_row_mean(episodes: Sequence[Episode]) -> np.ndarray:
-    """(6,) mean of the episodes' first feature rows (non-finite first rows skipped).
+    """(6,) mean of the episodes' first feature rows (empty episodes and non-finite first rows
+    skipped).
 
     Raises:
         AlignmentError: no episode with a finite first row.
     """
-    rows = [ep.features[0] for ep in episodes if np.isfinite(ep.features[0]).all()]
+    rows = [ep.features[0] for ep in episodes
+            if len(ep.features) and np.isfinite(ep.features[0]).all()]
     if not rows:
         raise AlignmentError("session alignment needs at least one episode with a finite "
                              "first feature row")

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from hapticpose.errors import HapticposeError
+from hapticpose.estimation.alignment import AlignmentError, first_row_mean
 
 ENVELOPE_FORMAT = "hapticpose-envelope"
 ENVELOPE_VERSION = 1
@@ -137,7 +138,7 @@ def fit_envelope(episodes: Sequence[Any], *, quantile: float = 0.001, range_marg
     robust scales (IQR / 1.349) on each side; the step scale is ``step_margin`` × the
     ``step_quantile`` of the absolute one-row change (floored at 1e-3 of the range). Actions:
     their range widened by ``action_margin`` × its width on each side. Non-finite rows are
-    ignored. ``start_mean`` is the mean of the episodes' finite first rows.
+    ignored. ``start_mean`` is the mean of the episodes' finite first rows (`first_row_mean`).
 
     Args:
         episodes: `hapticpose.data.Episode` objects (features (T, 6), action (T, 2), time (T,),
@@ -149,12 +150,10 @@ def fit_envelope(episodes: Sequence[Any], *, quantile: float = 0.001, range_marg
     Raises:
         EnvelopeError: no finite rows to fit on.
     """
-    feats, steps, acts, dts, poses, pose_steps, starts = [], [], [], [], [], [], []
+    feats, steps, acts, dts, poses, pose_steps = [], [], [], [], [], []
     for ep in episodes:
         f = np.asarray(ep.features, dtype=np.float64)
         ok = np.isfinite(f).all(axis=1)
-        if len(f) and ok[0]:
-            starts.append(f[0])
         feats.append(f[ok])
         d = np.abs(np.diff(f, axis=0))
         steps.append(d[ok[1:] & ok[:-1]])
@@ -197,13 +196,17 @@ def fit_envelope(episodes: Sequence[Any], *, quantile: float = 0.001, range_marg
         pose_step_cov = 4.0 * (dP.T @ dP) / len(dP) + np.diag([1e-4, 1e-4, 1e-8])
     else:
         pose_step_cov = np.diag(np.square(UNKNOWN_MOTION_SIGMA))
+    try:
+        start_mean = first_row_mean(episodes)
+    except AlignmentError:             # no finite first row: the set gets no reference
+        start_mean = None
     env = Envelope(low=lo_q - range_margin * scale, high=hi_q + range_margin * scale, step=step,
                    action_low=a_lo - action_margin * a_span,
                    action_high=a_hi + action_margin * a_span,
                    dt_s=float(np.median(dt)) if len(dt) else 0.11,
                    pose_mean=np.asarray(pose_mean, float), pose_cov=np.asarray(pose_cov, float),
                    pose_step_cov=pose_step_cov,
-                   start_mean=np.mean(starts, axis=0) if starts else None,
+                   start_mean=start_mean,
                    info={"episodes": len(feats), "rows": int(F.shape[0]), "quantile": quantile,
                          "range_margin": range_margin, "step_quantile": step_quantile,
                          "step_margin": step_margin, "action_margin": action_margin})
