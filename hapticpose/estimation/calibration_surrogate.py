@@ -12,7 +12,7 @@ smoother at the same parameters.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -61,6 +61,9 @@ class StackedArrays:
     glance_var: np.ndarray
     first: np.ndarray
     episode: np.ndarray
+    # `kalman_rows`' parameter-free entry layouts, per number of candidates (a search
+    # evaluates the same rows many times); `subset` and `dataclasses.replace` start afresh
+    _layouts: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __len__(self) -> int:
         return int(self.z.shape[0])
@@ -69,7 +72,7 @@ class StackedArrays:
         """The rows selected by a (R,) bool mask, trimmed to their longest length."""
         T = int(self.valid[rows].sum(axis=1).max())
         return StackedArrays(**{k: (v[rows][:, :T] if v.ndim == 2 else v[rows])
-                                for k, v in self.__dict__.items()})
+                                for k, v in self.__dict__.items() if k != "_layouts"})
 
 
 def stacked_arrays(models: Any, episodes: Sequence[Episode], glance_modes: Sequence[bool],
@@ -131,18 +134,122 @@ def stacked_arrays(models: Any, episodes: Sequence[Episode], glance_modes: Seque
                          glance_var=gvar, first=first, episode=episode, **out)
 
 
-def _tile(a: np.ndarray, n: int) -> np.ndarray:
-    """(R, …) → (n·R, …): candidates outermost."""
-    return np.tile(a, (n,) + (1,) * (a.ndim - 1))
+@dataclass(frozen=True)
+class _Entries:
+    """Every (row, candidate) pair of a `kalman_rows` call as one entry, rows longest first.
+
+    Entries are row-major (a row's P candidates side by side) over the rows sorted by how many
+    steps they use, so the entries still running at step t are a prefix ``[:active[t]]``: past
+    its last measurement or motion a row's recursion is the identity, and it is not computed.
+
+    Attributes:
+        order: (R,) the rows in entry order.
+        active: (T,) entries running at step t.
+        per-step fields: (T, N) contiguous, N = R·P.
+        per-entry fields: (N,).
+    """
+
+    order: np.ndarray
+    active: np.ndarray
+    z: np.ndarray
+    ok: np.ndarray
+    scored: np.ndarray
+    delta: np.ndarray
+    motion_var: np.ndarray
+    phi: np.ndarray
+    white: np.ndarray
+    bias_var: np.ndarray
+    x0: np.ndarray
+    var0: np.ndarray
+    c0: np.ndarray
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """The parameter-free part of `_Entries` for P candidates (see there)."""
+
+    order: np.ndarray
+    active: np.ndarray
+    z: np.ndarray
+    ok: np.ndarray
+    scored: np.ndarray
+    r: np.ndarray
+    delta: np.ndarray
+    q: np.ndarray
+    dt: np.ndarray
+    axis: np.ndarray
+    first: np.ndarray
+    x0: np.ndarray
+    var0: np.ndarray
+
+
+def _layout(arrays: StackedArrays, P: int) -> _Layout:
+    """`arrays` laid out as the entries of P candidates (computed once per arrays and P)."""
+    if P in arrays._layouts:
+        return arrays._layouts[P]
+    R_, T = arrays.z.shape
+    used = (np.isfinite(arrays.z) | (arrays.delta != 0) | (arrays.q != 0) | (arrays.dt != 0))
+    length = np.where(used.any(axis=1), T - np.argmax(used[:, ::-1], axis=1), 1)
+    order = np.argsort(-length, kind="stable")
+
+    def steps(a: np.ndarray) -> np.ndarray:                   # (R, T) → (T, N)
+        return np.ascontiguousarray(np.repeat(a[order].T, P, axis=1))
+
+    def per_entry(v: np.ndarray) -> np.ndarray:                # (R,) → (N,)
+        return np.repeat(v[order], P)
+
+    z = steps(arrays.z)
+    ok = np.isfinite(z)
+    first = per_entry(arrays.first)
+    glance = per_entry(arrays.glance)
+    layout = _Layout(
+        order=order, active=P * (length[order][None, :] > np.arange(T)[:, None]).sum(axis=1),
+        z=np.where(ok, z, 0.0), ok=ok,
+        # the first update of a row without a glance has a diffuse S: no information
+        scored=ok & ((np.arange(T)[:, None] > first[None]) | glance[None]),
+        r=steps(arrays.r), delta=steps(arrays.delta), q=steps(arrays.q), dt=steps(arrays.dt),
+        axis=arrays.axis[order], first=first,
+        x0=np.where(glance, per_entry(arrays.glance_value), 0.0),
+        var0=np.where(glance, per_entry(arrays.glance_var), _DIFFUSE_VAR))
+    arrays._layouts[P] = layout
+    return layout
+
+
+def _entries(arrays: StackedArrays, params: np.ndarray) -> _Entries:
+    """The per-step inputs of every (row, candidate) entry of ``params`` (P, 3, 5)."""
+    P = params.shape[0]
+    lay = _layout(arrays, P)
+    N = lay.z.shape[1]
+    per = params[:, lay.axis, :].transpose(1, 0, 2).reshape(N, 5)
+    m, q, rho, rho_c, tau = (per[:, i] for i in range(5))
+    r = lay.r
+    bias_var = (rho * m)[None] * r
+    return _Entries(
+        order=lay.order, active=lay.active, z=lay.z, ok=lay.ok, scored=lay.scored,
+        delta=lay.delta, motion_var=q[None] * lay.q, phi=np.exp(-lay.dt / tau[None]),
+        white=((1.0 - rho - rho_c) * m)[None] * r, bias_var=bias_var, x0=lay.x0,
+        var0=lay.var0, c0=rho_c * m * r[lay.first, np.arange(N)])
+
+
+def _predict(st: tuple, en: _Entries, t: int, n: int) -> tuple:
+    """The prediction into step t of the first n entries' filtered state at t − 1."""
+    xs, xd, xk, a, b, c, d, e, f = (v[:n] for v in st)
+    ph = en.phi[t, :n]
+    ps = 1.0 - ph
+    return (xs + en.delta[t, :n], ph * xd + ps * xk, xk, a + en.motion_var[t, :n],
+            ph * b + ps * c, c,
+            ph * ph * d + 2.0 * ph * ps * e + ps * ps * f + en.bias_var[t, :n] * (1.0 - ph * ph),
+            ph * e + ps * f, f)
 
 
 def kalman_rows(arrays: StackedArrays, params: np.ndarray, *, smooth: bool
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Exact Kalman filter (or RTS smoother) of every row for many candidate parameters.
 
     The state is (s, d, κ): pose, total bias, episode-constant bias. Its symmetric covariance is
-    kept as its six entries, each an (N,) array over candidates × rows, so a step is a handful
-    of elementwise operations (the RTS gain's 3 × 3 inverse in closed form).
+    kept as its six entries, each an (N,) array over rows × candidates, so a step is a handful
+    of elementwise operations (the RTS gain's 3 × 3 inverse in closed form). Steps past a row's
+    last measurement or motion leave its estimate as it is and are skipped.
 
     Args:
         arrays: R stacked rows padded to T steps.
@@ -156,70 +263,71 @@ def kalman_rows(arrays: StackedArrays, params: np.ndarray, *, smooth: bool
     params = np.asarray(params, dtype=np.float64)
     P = params.shape[0]
     R_, T = arrays.z.shape
-    per_row = params[:, arrays.axis, :].reshape(P * R_, 5)      # (N, 5)
-    m, q, rho, rho_c, tau = (per_row[:, i] for i in range(5))
-    z, r, delta = _tile(arrays.z, P), _tile(arrays.r, P), _tile(arrays.delta, P)
-    qv, dt = _tile(arrays.q, P), _tile(arrays.dt, P)
     N = P * R_
-    r_first = r[np.arange(N), _tile(arrays.first, P)]
-    white = ((1.0 - rho - rho_c) * m)[:, None] * r
-    bias_var = (rho * m)[:, None] * r
-    phi = np.exp(-dt / tau[:, None])
-    c0 = rho_c * m * r_first
-    glance = _tile(arrays.glance, P)
-    xs = np.where(glance, _tile(arrays.glance_value, P), 0.0)
-    xd = np.zeros(N)
-    xk = np.zeros(N)
-    a = np.where(glance, _tile(arrays.glance_var, P), _DIFFUSE_VAR)
-    b = np.zeros(N)
-    c = np.zeros(N)
-    d = c0 + bias_var[:, 0]
-    e = c0.copy()
-    f = c0.copy()
-    keep_f = np.empty((T, 9, N))       # filtered (xs, xd, xk, a, b, c, d, e, f)
-    keep_p = np.empty((T, 9, N))       # predicted
-    nis = np.full((N, T), np.nan)
-    first_row = _tile(arrays.first, P)
+    en = _entries(arrays, params)
+    st = [en.x0.copy(), np.zeros(N), np.zeros(N), en.var0.copy(), np.zeros(N), np.zeros(N),
+          en.c0 + en.bias_var[0], en.c0.copy(), en.c0.copy()]
+    mean = np.empty((T, N))
+    var = np.empty((T, N))
+    nis = np.full((T, N), np.nan)
     innov_ll = np.zeros(N)
+    kept = np.empty((T, 9, N)) if smooth else None    # the filtered states, for the RTS pass
     for t in range(T):
+        n = int(en.active[t])
         if t > 0:
-            ph = phi[:, t]
-            ps = 1.0 - ph
-            xs = xs + delta[:, t]
-            xd = ph * xd + ps * xk
-            a = a + q * qv[:, t]
-            b = ph * b + ps * c
-            d = ph * ph * d + 2.0 * ph * ps * e + ps * ps * f + bias_var[:, t] * (1.0 - ph * ph)
-            e = ph * e + ps * f
-        keep_p[t] = (xs, xd, xk, a, b, c, d, e, f)
-        zt = z[:, t]
-        ok = np.isfinite(zt)
+            for v, new in zip(st, _predict(st, en, t, n), strict=True):
+                v[:n] = new
+        ok = en.ok[t, :n]
         if ok.any():
+            xs, xd, xk, a, b, c, d, e, f = (v[:n] for v in st)
             hs, hd, hk = a + b, b + d, c + e
-            S = hs + hd + white[:, t]
-            innov = np.where(ok, zt - xs - xd, 0.0)
-            w = np.where(ok, 1.0 / S, 0.0)
+            S = hs + hd + en.white[t, :n]
+            okf = ok.astype(np.float64)
+            innov = (en.z[t, :n] - xs - xd) * okf
+            w = okf / S
             g = innov * w
-            xs, xd, xk = xs + hs * g, xd + hd * g, xk + hk * g
-            a, b, c = a - hs * hs * w, b - hs * hd * w, c - hs * hk * w
-            d, e, f = d - hd * hd * w, e - hd * hk * w, f - hk * hk * w
-            nis[ok, t] = innov[ok] ** 2 / S[ok]
-            # the first update of a row without a glance has a diffuse S: no information
-            scored = ok & ((t > first_row) | glance)
-            innov_ll += np.where(scored, -0.5 * (innov * g + np.log(2.0 * np.pi * S)), 0.0)
-        keep_f[t] = (xs, xd, xk, a, b, c, d, e, f)
-    if not smooth:
-        mean, var = keep_f[:, 0], keep_f[:, 3]
-    else:
-        mean = np.empty((T, N))
-        var = np.empty((T, N))
-        sx = keep_f[-1, :3].copy()
-        sc = keep_f[-1, 3:].copy()
-        mean[-1], var[-1] = sx[0], sc[0]
-        for t in range(T - 2, -1, -1):
-            fx, fc = keep_f[t, :3], keep_f[t, 3:]
-            px, pc = keep_p[t + 1, :3], keep_p[t + 1, 3:]
-            ph = phi[:, t + 1]
+            updated = (xs + hs * g, xd + hd * g, xk + hk * g,
+                       a - hs * hs * w, b - hs * hd * w, c - hs * hk * w,
+                       d - hd * hd * w, e - hd * hk * w, f - hk * hk * w)
+            for v, new in zip(st, updated, strict=True):
+                v[:n] = new
+            nis[t, :n][ok] = innov[ok] ** 2 / S[ok]
+            innov_ll[:n] += np.where(en.scored[t, :n],
+                                     -0.5 * (innov * g + np.log(2.0 * np.pi * S)), 0.0)
+        mean[t], var[t] = st[0], st[3]
+        if kept is not None:
+            for k, v in enumerate(st):
+                kept[t, k, :n] = v[:n]
+    if kept is not None:
+        _rts(kept, en, mean, var)
+
+    def rows_last(a: np.ndarray) -> np.ndarray:               # (T, N) → (P, R, T)
+        out = np.empty((P, R_, T))
+        out[:, en.order, :] = a.reshape(T, R_, P).transpose(2, 1, 0)
+        return out
+
+    row_ll = np.empty((P, R_))
+    row_ll[:, en.order] = innov_ll.reshape(R_, P).T
+    return rows_last(mean), np.maximum(rows_last(var), 1e-300), rows_last(nis), row_ll
+
+
+def _rts(kept: np.ndarray, en: _Entries, mean: np.ndarray, var: np.ndarray) -> None:
+    """RTS pass over the filtered states ``kept`` (T, 9, N); writes the running entries'
+    smoothed marginals into ``mean`` and ``var`` (T, N) in place (the others keep their last
+    filtered value, which is their smoothed one)."""
+    T = kept.shape[0]
+    sx = kept[T - 1, :3].copy()
+    sc = kept[T - 1, 3:].copy()
+    for t in range(T - 2, -1, -1):
+        n, n_ends = int(en.active[t + 1]), int(en.active[t])
+        # entries whose last step is t start from their filtered state there
+        sx[:, n:n_ends] = kept[t, :3, n:n_ends]
+        sc[:, n:n_ends] = kept[t, 3:, n:n_ends]
+        if n:
+            fx, fc = kept[t, :3, :n], kept[t, 3:, :n]
+            pred = _predict(kept[t], en, t + 1, n)
+            px, pc = pred[:3], pred[3:]
+            ph = en.phi[t + 1, :n]
             ps = 1.0 - ph
             fa, fb, fcc, fd, fe, ff = fc
             # M = C_f Fᵀ: its columns are C_f times the rows of F
@@ -227,14 +335,11 @@ def kalman_rows(arrays: StackedArrays, params: np.ndarray, *, smooth: bool
                  (fb, ph * fd + ps * fe, fe),
                  (fcc, ph * fe + ps * ff, ff))
             G = _times_sym_inverse(M, pc)
-            dx = sx - px
-            sx = fx + np.array([G[i][0] * dx[0] + G[i][1] * dx[1] + G[i][2] * dx[2]
-                                for i in range(3)])
-            sc = fc + _sandwich(G, sc - pc)
-            mean[t], var[t] = sx[0], sc[0]
-    shape = (P, R_, T)
-    return (mean.T.reshape(shape), np.maximum(var.T, 1e-300).reshape(shape), nis.reshape(shape),
-            innov_ll.reshape(P, R_))
+            dx0, dx1, dx2 = (sx[i, :n] - px[i] for i in range(3))
+            for i in range(3):
+                sx[i, :n] = fx[i] + (G[i][0] * dx0 + G[i][1] * dx1 + G[i][2] * dx2)
+            sc[:, :n] = fc + _sandwich(G, [sc[k, :n] - pc[k] for k in range(6)])
+        mean[t, :n_ends], var[t, :n_ends] = sx[0, :n_ends], sc[0, :n_ends]
 
 
 def _times_sym_inverse(M: tuple, S: np.ndarray) -> list[list[np.ndarray]]:
@@ -256,7 +361,7 @@ def _sandwich(G: list[list[np.ndarray]], S: np.ndarray) -> np.ndarray:
            for j in range(3)] for i in range(3)]
     out = [GS[i][0] * G[j][0] + GS[i][1] * G[j][1] + GS[i][2] * G[j][2]
            for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))]
-    return np.array(out)
+    return np.stack(out)
 
 
 def row_log_likelihood(arrays: StackedArrays, mean: np.ndarray, var: np.ndarray

@@ -98,6 +98,29 @@ def test_surrogate_rows_do_not_depend_on_the_rows_stacked_beside_them(smooth):
                                                 together[0].shape[2] - T, axis=2))
 
 
+@pytest.mark.parametrize("smooth", [False, True])
+def test_surrogate_layout_is_not_reused_for_other_rows(smooth):
+    """The entry layout `kalman_rows` keeps per arrays is rebuilt for a changed copy
+    (`dataclasses.replace`) and for a subset: each gives what fresh arrays give."""
+    rng = np.random.default_rng(8)
+    syns = [make_synthetic(T, rng, fraction=0.5, tau_s=3.0, constant_fraction=0.2)
+            for T in (31, 17)]
+    eps = [episode_from_synthetic(s) for s in syns]
+    models = FakeModels(syns[0].R[0], syns[0].Q[0])
+    params = np.stack([np.array([[m, 1.3, 0.5, 0.2, 3.0]] * 3) for m in (0.8, 1.4)])
+    used = stacked_arrays(models, eps, (False,), FusionConfig().glance_sigma)
+    kalman_rows(used, params, smooth=smooth)
+    fresh = stacked_arrays(models, eps, (False,), FusionConfig().glance_sigma)
+    shifted = dataclasses.replace(used, z=used.z + 2.0)
+    expect = kalman_rows(dataclasses.replace(fresh, z=fresh.z + 2.0), params, smooth=smooth)
+    for got, ref in zip(kalman_rows(shifted, params, smooth=smooth), expect, strict=True):
+        np.testing.assert_array_equal(got, ref)
+    rows = used.episode == 1
+    for got, ref in zip(kalman_rows(used.subset(rows), params, smooth=smooth),
+                        kalman_rows(fresh.subset(rows), params, smooth=smooth), strict=True):
+        np.testing.assert_array_equal(got, ref)
+
+
 def test_surrogate_equals_gtsam_smoother_and_fixed_lag():
     syns, eps = _episodes(1, 80, 1, fraction=0.7, tau_s=3.0, constant_fraction=0.15)
     syn, ep = syns[0], eps[0]
