@@ -6,7 +6,7 @@ as ``hapticpose reach``) on models trained on simulated data of that object (``s
 keeps what finished; ``--resume`` skips cells already in the JSON.
 
     /work/venv/bin/python benchmarks/table3.py --models cyl30=DIR ellipse=DIR crescent=DIR \
-        [--goals 50] [--controllers ol,hs,...] [--samples 1000] [--gamma linear] \
+        [--goals 50] [--controllers ol,hs,...] [--samples 1000] [--gamma auto] \
         [--json results.json] [--resume]
 """
 
@@ -62,9 +62,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--horizon", type=int, default=10)
     p.add_argument("--max-steps", type=int, default=150)
     p.add_argument("--estimator", default="pf")
-    p.add_argument("--gamma", default="linear", choices=("exact", "linear", "stream"),
-                   help="Γ on the MPC predictions (exact costs ~100 ms more per step with an "
-                        "LSTM Γ)")
+    p.add_argument("--gamma", default="auto", choices=("auto", "exact", "linear", "stream"),
+                   help="Γ on the MPC predictions (default auto, as `hapticpose reach`: the "
+                        "set's stream Γ where it has one, else exact)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--data", nargs="*", default=(), help="OBJECT=PATH goal-workspace data")
     p.add_argument("--json", type=Path, default=Path("table3_results.json"))
