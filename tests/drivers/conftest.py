@@ -39,7 +39,9 @@ def dxl(protocol):
 
 
 def bus_config(emu: DynamixelEmulator, **kw) -> BusConfig:
-    base = dict(port=emu.path, protocol=emu.protocol, ids=(1, 2), latency_timer_ms=10.0,
+    # the emulator thread shares the GIL with the SDK's polling read: on a loaded machine a
+    # 10 ms timer let one PING go unanswered three times (tests of timeouts set their own)
+    base = dict(port=emu.path, protocol=emu.protocol, ids=(1, 2), latency_timer_ms=25.0,
                 retries=2)
     base.update(kw)
     return BusConfig(**base)
