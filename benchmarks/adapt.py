@@ -27,7 +27,7 @@ def one_round(args: argparse.Namespace, work: Path, k: int) -> dict:
     cmd = [sys.executable, "-m", "hapticpose", "adapt", "--models", args.models, "--data",
            *args.data, "--episodes-max", str(args.episodes), "--out", str(out),
            "--seed", str(args.seed), "--json", str(summary)]
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
     run = subprocess.run(cmd, env=env, capture_output=True, text=True)
