@@ -135,8 +135,9 @@ def stacked_arrays(models: Any, episodes: Sequence[Episode], glance_modes: Seque
 
 
 @dataclass(frozen=True)
-class _Entries:
-    """Every (row, candidate) pair of a `kalman_rows` call as one entry, rows longest first.
+class _Layout:
+    """Every (row, candidate) pair of a `kalman_rows` call as one entry, rows longest first:
+    the parameter-free inputs for P candidates.
 
     Entries are row-major (a row's P candidates side by side) over the rows sorted by how many
     steps they use, so the entries still running at step t are a prefix ``[:active[t]]``: past
@@ -145,28 +146,11 @@ class _Entries:
     Attributes:
         order: (R,) the rows in entry order.
         active: (T,) entries running at step t.
-        per-step fields: (T, N) contiguous, N = R·P.
-        per-entry fields: (N,).
+        axis: (R,) each entry-ordered row's axis.
+        z, ok, scored, r, delta, q, dt: (T, N) per step, contiguous, N = R·P (``z`` is 0 where
+            not ``ok``).
+        first, x0, var0: (N,) per entry.
     """
-
-    order: np.ndarray
-    active: np.ndarray
-    z: np.ndarray
-    ok: np.ndarray
-    scored: np.ndarray
-    delta: np.ndarray
-    motion_var: np.ndarray
-    phi: np.ndarray
-    white: np.ndarray
-    bias_var: np.ndarray
-    x0: np.ndarray
-    var0: np.ndarray
-    c0: np.ndarray
-
-
-@dataclass(frozen=True)
-class _Layout:
-    """The parameter-free part of `_Entries` for P candidates (see there)."""
 
     order: np.ndarray
     active: np.ndarray
@@ -181,6 +165,18 @@ class _Layout:
     first: np.ndarray
     x0: np.ndarray
     var0: np.ndarray
+
+
+@dataclass(frozen=True)
+class _Entries:
+    """A `_Layout` and the candidates' parameters applied to it ((T, N) per step; c0 (N,))."""
+
+    lay: _Layout
+    motion_var: np.ndarray
+    phi: np.ndarray
+    white: np.ndarray
+    bias_var: np.ndarray
+    c0: np.ndarray
 
 
 def _layout(arrays: StackedArrays, P: int) -> _Layout:
@@ -222,13 +218,10 @@ def _entries(arrays: StackedArrays, params: np.ndarray) -> _Entries:
     N = lay.z.shape[1]
     per = params[:, lay.axis, :].transpose(1, 0, 2).reshape(N, 5)
     m, q, rho, rho_c, tau = (per[:, i] for i in range(5))
-    r = lay.r
-    bias_var = (rho * m)[None] * r
     return _Entries(
-        order=lay.order, active=lay.active, z=lay.z, ok=lay.ok, scored=lay.scored,
-        delta=lay.delta, motion_var=q[None] * lay.q, phi=np.exp(-lay.dt / tau[None]),
-        white=((1.0 - rho - rho_c) * m)[None] * r, bias_var=bias_var, x0=lay.x0,
-        var0=lay.var0, c0=rho_c * m * r[lay.first, np.arange(N)])
+        lay=lay, motion_var=q[None] * lay.q, phi=np.exp(-lay.dt / tau[None]),
+        white=((1.0 - rho - rho_c) * m)[None] * lay.r, bias_var=(rho * m)[None] * lay.r,
+        c0=rho_c * m * lay.r[lay.first, np.arange(N)])
 
 
 def _predict(st: tuple, en: _Entries, t: int, n: int) -> tuple:
@@ -236,7 +229,7 @@ def _predict(st: tuple, en: _Entries, t: int, n: int) -> tuple:
     xs, xd, xk, a, b, c, d, e, f = (v[:n] for v in st)
     ph = en.phi[t, :n]
     ps = 1.0 - ph
-    return (xs + en.delta[t, :n], ph * xd + ps * xk, xk, a + en.motion_var[t, :n],
+    return (xs + en.lay.delta[t, :n], ph * xd + ps * xk, xk, a + en.motion_var[t, :n],
             ph * b + ps * c, c,
             ph * ph * d + 2.0 * ph * ps * e + ps * ps * f + en.bias_var[t, :n] * (1.0 - ph * ph),
             ph * e + ps * f, f)
@@ -265,7 +258,8 @@ def kalman_rows(arrays: StackedArrays, params: np.ndarray, *, smooth: bool
     R_, T = arrays.z.shape
     N = P * R_
     en = _entries(arrays, params)
-    st = [en.x0.copy(), np.zeros(N), np.zeros(N), en.var0.copy(), np.zeros(N), np.zeros(N),
+    lay = en.lay
+    st = [lay.x0.copy(), np.zeros(N), np.zeros(N), lay.var0.copy(), np.zeros(N), np.zeros(N),
           en.c0 + en.bias_var[0], en.c0.copy(), en.c0.copy()]
     mean = np.empty((T, N))
     var = np.empty((T, N))
@@ -273,17 +267,17 @@ def kalman_rows(arrays: StackedArrays, params: np.ndarray, *, smooth: bool
     innov_ll = np.zeros(N)
     kept = np.empty((T, 9, N)) if smooth else None    # the filtered states, for the RTS pass
     for t in range(T):
-        n = int(en.active[t])
+        n = int(lay.active[t])
         if t > 0:
             for v, new in zip(st, _predict(st, en, t, n), strict=True):
                 v[:n] = new
-        ok = en.ok[t, :n]
+        ok = lay.ok[t, :n]
         if ok.any():
             xs, xd, xk, a, b, c, d, e, f = (v[:n] for v in st)
             hs, hd, hk = a + b, b + d, c + e
             S = hs + hd + en.white[t, :n]
             okf = ok.astype(np.float64)
-            innov = (en.z[t, :n] - xs - xd) * okf
+            innov = (lay.z[t, :n] - xs - xd) * okf
             w = okf / S
             g = innov * w
             updated = (xs + hs * g, xd + hd * g, xk + hk * g,
@@ -292,7 +286,7 @@ def kalman_rows(arrays: StackedArrays, params: np.ndarray, *, smooth: bool
             for v, new in zip(st, updated, strict=True):
                 v[:n] = new
             nis[t, :n][ok] = innov[ok] ** 2 / S[ok]
-            innov_ll[:n] += np.where(en.scored[t, :n],
+            innov_ll[:n] += np.where(lay.scored[t, :n],
                                      -0.5 * (innov * g + np.log(2.0 * np.pi * S)), 0.0)
         mean[t], var[t] = st[0], st[3]
         if kept is not None:
@@ -303,11 +297,11 @@ def kalman_rows(arrays: StackedArrays, params: np.ndarray, *, smooth: bool
 
     def rows_last(a: np.ndarray) -> np.ndarray:               # (T, N) → (P, R, T)
         out = np.empty((P, R_, T))
-        out[:, en.order, :] = a.reshape(T, R_, P).transpose(2, 1, 0)
+        out[:, lay.order, :] = a.reshape(T, R_, P).transpose(2, 1, 0)
         return out
 
     row_ll = np.empty((P, R_))
-    row_ll[:, en.order] = innov_ll.reshape(R_, P).T
+    row_ll[:, lay.order] = innov_ll.reshape(R_, P).T
     return rows_last(mean), np.maximum(rows_last(var), 1e-300), rows_last(nis), row_ll
 
 
@@ -319,7 +313,7 @@ def _rts(kept: np.ndarray, en: _Entries, mean: np.ndarray, var: np.ndarray) -> N
     sx = kept[T - 1, :3].copy()
     sc = kept[T - 1, 3:].copy()
     for t in range(T - 2, -1, -1):
-        n, n_ends = int(en.active[t + 1]), int(en.active[t])
+        n, n_ends = int(en.lay.active[t + 1]), int(en.lay.active[t])
         # entries whose last step is t start from their filtered state there
         sx[:, n:n_ends] = kept[t, :3, n:n_ends]
         sc[:, n:n_ends] = kept[t, 3:, n:n_ends]
