@@ -120,9 +120,11 @@ def _fast_members(data: bytes) -> dict[str, np.ndarray] | None:
     out: dict[str, np.ndarray] = {}
     pos = 0
     while data[pos:pos + 4] == b"PK\x03\x04":
+        if len(data) - pos < _LOCAL_HEADER.size:
+            return None
         (_, _, _, flags, method, _, _, _, csize, usize, nlen, xlen) = _LOCAL_HEADER.unpack_from(
             data, pos)
-        if method != 0 or flags & 0x08 or csize != usize:
+        if method != 0 or flags & 0x09 or csize != usize:  # 0x01: encrypted, 0x08: sizes after
             return None
         name = data[pos + 30:pos + 30 + nlen].decode("ascii", "replace")
         start = pos + 30 + nlen + xlen
@@ -134,7 +136,10 @@ def _fast_members(data: bytes) -> dict[str, np.ndarray] | None:
         if m is None:
             return None
         shape = tuple(int(d) for d in m.groups()[1:] if d)
-        arr = np.frombuffer(member, dtype=np.dtype(m.group(1).decode()), offset=10 + hlen)
+        try:  # a damaged header (a zero or odd item size): the zip path names the damage
+            arr = np.frombuffer(member, dtype=np.dtype(m.group(1).decode()), offset=10 + hlen)
+        except (TypeError, ValueError):
+            return None
         if arr.size != math.prod(shape):
             return None
         out[name.removesuffix(".npy")] = arr.reshape(shape)
@@ -197,7 +202,7 @@ def _zip_members(data: bytes, path: str) -> dict[str, np.ndarray]:
                     zf.read(info), info.filename, path)
             return out
     except (zipfile.BadZipFile, zipfile.LargeZipFile, NotImplementedError, EOFError,
-            ValueError, OSError) as exc:
+            ValueError, OSError, RuntimeError) as exc:  # RuntimeError: an encrypted member
         if isinstance(exc, DatasetError):
             raise
         raise DatasetError(f"corrupt episode file ({type(exc).__name__}: {exc})",

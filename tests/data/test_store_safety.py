@@ -295,3 +295,33 @@ def test_stored_member_with_an_overflowing_shape_is_refused(tmp_path):
     path.write_bytes(buf.getvalue())
     with pytest.raises(DatasetError, match="do not match"):
         read_episode_file(path)
+
+
+def _damaged_stored_npz(kind: str) -> bytes:
+    good = episode_to_npz_bytes(synthetic_episodes(n=1, rows=5)[0])
+    if kind == "short_local_header":  # the zip magic, then fewer bytes than a local header
+        return b"PK\x03\x04garbage"
+    if kind == "odd_item_size":  # a header whose item size does not divide the data
+        return good.replace(b"'descr': '<f8'", b"'descr': '<f3'", 1)
+    assert kind == "encrypted"  # a deflated archive, flag bit 0 (encrypted) in every header
+    with zipfile.ZipFile(io.BytesIO(good)) as zf:
+        data = bytearray(_npz({n.removesuffix(".npy"): np.load(io.BytesIO(zf.read(n)))
+                               for n in zf.namelist()}))
+    for sig, off in ((b"PK\x03\x04", 6), (b"PK\x01\x02", 8)):
+        pos = data.find(sig)
+        while pos >= 0:
+            data[pos + off] |= 0x01
+            pos = data.find(sig, pos + 4)
+    return bytes(data)
+
+
+@pytest.mark.parametrize("kind", ["short_local_header", "odd_item_size", "encrypted"])
+def test_damaged_stored_npz_is_a_dataset_error(tmp_path, kind, capsys):
+    path = tmp_path / "damaged.npz"
+    path.write_bytes(_damaged_stored_npz(kind))
+    with pytest.raises(DatasetError) as info:
+        read_episode_file(path)
+    assert str(path) in str(info.value)
+    assert main(["data", "info", "--strict", str(path)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("hapticpose: error: ") and str(path) in err[0]
