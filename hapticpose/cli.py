@@ -14,7 +14,7 @@ import sys
 from collections.abc import Iterator, Sequence
 
 from hapticpose import __version__
-from hapticpose.errors import HapticposeError
+from hapticpose.errors import HapticposeError, printable
 
 #: Command-group modules under ``hapticpose._cli``, in help order.
 COMMAND_MODULES = ("data", "models", "model_sets", "estimators", "sim", "control", "hardware",
@@ -95,13 +95,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         args = parser.parse_args(argv)
     except UsageError as exc:
-        print(f"hapticpose: error: {exc}", file=sys.stderr)
+        print(f"hapticpose: error: {printable(exc)}", file=sys.stderr)
         return 2
     try:
         with _terminate_unwinds():
             status = args.func(args)
-    except HapticposeError as exc:
-        print(f"hapticpose: error: {exc}", file=sys.stderr)
+    except HapticposeError as exc:  # one line, even when a path or a parser's message has "\n"
+        print(f"hapticpose: error: {printable(exc)}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print("hapticpose: interrupted", file=sys.stderr)

@@ -289,3 +289,17 @@ def test_range_types():
         with pytest.raises(argparse.ArgumentTypeError):
             parse(bad)
     assert float_range(0.0, open_lo=True)("0.5") == 0.5
+
+
+def test_errors_stay_one_line_when_a_path_or_a_parser_message_has_a_newline(tmp_path, capsys):
+    bad = tmp_path / "a\nb.pickle"
+    bad.write_bytes(b"\x80\x02}q\x00(X\x01\x00\x00\x00a")  # a truncated protocol-2 pickle
+    for path in (bad, tmp_path / "missing\nfile.pickle"):
+        assert main(["data", "info", "--strict", str(path)]) == 1
+        line = _one_line_error(capsys)
+        assert str(path).replace("\n", "\\n") in line
+    # A corrupt pickle whose parser quotes the file's own bytes, newline included.
+    quoting = tmp_path / "quoting.pickle"
+    quoting.write_bytes(b"\x80\x02FKK\xe9\n.")
+    assert main(["data", "info", "--strict", str(quoting)]) == 1
+    assert str(quoting) in _one_line_error(capsys)
