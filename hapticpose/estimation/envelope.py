@@ -113,8 +113,11 @@ class Envelope:
                 raise EnvelopeError("envelope: 'start_mean' is not numeric") from None
             if start_mean.shape != (6,) or not np.isfinite(start_mean).all():
                 raise EnvelopeError("envelope: 'start_mean' must be a finite array of shape (6,)")
+        info = d.get("info", {})
+        if not isinstance(info, dict):
+            raise EnvelopeError(f"envelope: 'info' must be an object, got {type(info).__name__}")
         dt = float(arrays.pop("dt_s"))
-        return cls(dt_s=dt, info=dict(d.get("info", {})), start_mean=start_mean, **arrays)
+        return cls(dt_s=dt, info=dict(info), start_mean=start_mean, **arrays)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-able form (``ModelSet.envelope``)."""

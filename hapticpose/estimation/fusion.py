@@ -179,7 +179,15 @@ class UncalibratedWarning(UserWarning):
 def calibration_entry(models: EstimationModels, estimator: str) -> dict[str, Any] | None:
     """The model set's calibration entry for ``estimator`` (None: the set has none)."""
     calibration = getattr(models, "calibration", None) or {}
-    return calibration.get("estimators", {}).get(estimator)
+    entries = calibration.get("estimators", {})
+    if not isinstance(entries, dict):
+        raise EstimatorConfigError(f"calibration: 'estimators' must be an object, got "
+                                   f"{type(entries).__name__}")
+    entry = entries.get(estimator)
+    if entry is not None and not isinstance(entry, dict):
+        raise EstimatorConfigError(f"calibration of {estimator!r}: must be an object, got "
+                                   f"{type(entry).__name__}")
+    return entry
 
 
 def fusion_config_for(models: EstimationModels, estimator: str) -> FusionConfig:

@@ -74,6 +74,8 @@ def test_envelope_round_trip_and_clear_errors(training):
         Envelope.from_dict({**env, "high": env["low"]})
     with pytest.raises(EnvelopeError, match="format"):
         Envelope.from_dict({"low": 1})
+    with pytest.raises(EnvelopeError, match="'info' must be an object"):
+        Envelope.from_dict({**env, "info": 5})
 
 
 def test_clean_training_data_is_not_gated(training):

@@ -61,3 +61,13 @@ def test_online_step_survives_a_nan_sample_and_a_time_gap(synthetic, fake_models
 def test_unknown_option_is_a_clear_error(fake_models):
     with pytest.raises(EstimatorConfigError, match="unknown estimator option"):
         make_estimator("smoother", fake_models, nonsense=1)
+
+
+@pytest.mark.parametrize("name", ["fixed-lag", "pf", "pf-modes"])
+@pytest.mark.parametrize("calibration", [{"estimators": []},
+                                         {"estimators": {"fixed-lag": 3, "pf": 3, "pf-modes": 3},
+                                          "theta_hypotheses": {}}])
+def test_a_calibration_of_the_wrong_shape_is_a_clear_error(fake_models, name, calibration):
+    fake_models.calibration = calibration
+    with pytest.raises(EstimatorConfigError, match="must be an object"):
+        make_estimator(name, fake_models)

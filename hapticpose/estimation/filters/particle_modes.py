@@ -48,6 +48,7 @@ from hapticpose.estimation.filters.particle import (
 from hapticpose.estimation.fusion import (
     EstimatorConfigError,
     FusionConfig,
+    calibration_entry,
     model_arrays,
     residual_scaled,
     run_causal,
@@ -290,7 +291,7 @@ class HypothesisParticleFilter(ParticleFilter):
         """
         calibration = getattr(models, "calibration", None) or {}
         raw = calibration.get("theta_hypotheses")
-        entry = calibration.get("estimators", {}).get("pf-modes")
+        entry = calibration_entry(models, "pf-modes")
         if raw is None or entry is None:
             raise EstimatorConfigError("this model set's calibration has no θ hypotheses: run "
                                        "`hapticpose calibrate` on it first")
