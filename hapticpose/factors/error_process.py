@@ -139,7 +139,9 @@ def ar1_link_covariances(B: np.ndarray, phi: np.ndarray) -> np.ndarray:
 
     Args:
         B: (T, 3, 3) bias marginal covariance per step.
-        phi: (T-1, 3) per-axis AR(1) coefficients Φ = diag(φ) of each interval, in (0, 1).
+        phi: (T-1, 3) per-axis AR(1) coefficients Φ = diag(φ) of each interval, in [0, 1)
+            (0: an interval so much longer than τ that φ = exp(−Δt/τ) underflows; the bias
+            forgets, and the link is the marginal B).
 
     Returns:
         (T-1, 3, 3) ``B_{t+1} − Φ B_{t+1} Φ`` (so a stationary B stays the marginal).
@@ -148,8 +150,8 @@ def ar1_link_covariances(B: np.ndarray, phi: np.ndarray) -> np.ndarray:
     phi = np.asarray(phi, dtype=np.float64)
     if phi.shape != (B.shape[0] - 1, 3):
         raise ValueError(f"phi must have shape ({B.shape[0] - 1}, 3), got {phi.shape}")
-    if ((phi <= 0) | (phi >= 1)).any():
-        raise ValueError("phi must be in (0, 1)")
+    if ((phi < 0) | (phi >= 1)).any():
+        raise ValueError("phi must be in [0, 1)")
     return B[1:] * (1.0 - phi[:, :, None] * phi[:, None, :])
 
 

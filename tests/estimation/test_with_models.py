@@ -71,3 +71,16 @@ def test_a_calibration_of_the_wrong_shape_is_a_clear_error(fake_models, name, ca
     fake_models.calibration = calibration
     with pytest.raises(EstimatorConfigError, match="must be an object"):
         make_estimator(name, fake_models)
+
+
+def test_smoother_on_an_episode_timed_in_microseconds(synthetic, fake_models):
+    """A clock 10⁶ × too fast passes the loader (finite, increasing); each interval is then far
+    longer than the bias τ, so φ = exp(−Δt/τ) underflows to 0: the bias forgets, no crash."""
+    from dataclasses import replace
+
+    ep = episode_from_synthetic(synthetic)
+    ep_us = replace(ep, time=ep.time * 1e6)
+    sm = make_estimator("smoother", fake_models, **OPTIONS)
+    traj = sm.estimate(ep_us)
+    assert np.isfinite(traj.mean).all() and np.isfinite(traj.cov).all()
+    assert (np.linalg.eigvalsh(traj.cov) > 0).all()
