@@ -37,6 +37,8 @@ THREAD_ENV = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS",
               "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS")
 #: How long to wait for the Dask scheduler to answer (s).
 CONNECT_TIMEOUT_S = 20.0
+#: The most local worker processes (``--jobs``) and threads per task (``--threads-per-job``).
+MAX_JOBS = 1024
 
 
 class ParallelError(HapticposeError):
@@ -72,12 +74,14 @@ class ParallelConfig:
     skip_bad: bool = False
 
     def __post_init__(self) -> None:
-        if isinstance(self.jobs, bool) or not isinstance(self.jobs, int) or self.jobs < 1:
-            raise ParallelError(f"--jobs must be an integer >= 1, got {self.jobs!r}")
+        if isinstance(self.jobs, bool) or not isinstance(self.jobs, int) \
+                or not 1 <= self.jobs <= MAX_JOBS:
+            raise ParallelError(f"--jobs must be an integer between 1 and {MAX_JOBS}, got "
+                                f"{self.jobs!r}")
         if isinstance(self.threads, bool) or not isinstance(self.threads, int) \
-                or self.threads < 1:
-            raise ParallelError(f"threads per worker must be an integer >= 1, got "
-                                f"{self.threads!r}")
+                or not 1 <= self.threads <= MAX_JOBS:
+            raise ParallelError(f"threads per worker must be an integer between 1 and "
+                                f"{MAX_JOBS}, got {self.threads!r}")
         if self.scheduler is not None and not str(self.scheduler).strip():
             raise ParallelError("--scheduler needs an address such as tcp://host:8786")
         if self.scheduler and self.jobs != 1:

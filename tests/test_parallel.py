@@ -106,6 +106,8 @@ def test_local_jobs_keep_the_order_and_run_elsewhere_on_one_thread():
 def test_bad_options_are_one_line_errors():
     with pytest.raises(ParallelError, match="--jobs"):
         ParallelConfig(jobs=0)
+    with pytest.raises(ParallelError, match="between 1 and 1024"):  # not multiprocessing's
+        ParallelConfig(jobs=99999999999)                            # OverflowError
     with pytest.raises(ParallelError, match="not both"):
         ParallelConfig(jobs=2, scheduler="tcp://127.0.0.1:1")
 

@@ -5,18 +5,20 @@ from __future__ import annotations
 import argparse
 from collections.abc import Sequence
 
-from hapticpose.parallel import ParallelConfig, prestart
+from hapticpose._cli.common import int_range
+from hapticpose.parallel import MAX_JOBS, ParallelConfig, prestart
 
 
 def add_parallel_arguments(p: argparse.ArgumentParser) -> None:
     """Add the options choosing where the command's episodes run (`hapticpose.parallel`)."""
     g = p.add_argument_group("parallel runs (same output for any choice; docs/parallel.md)")
-    g.add_argument("--jobs", type=int, default=1, metavar="N",
+    g.add_argument("--jobs", type=int_range(1, MAX_JOBS), default=1, metavar="N",
                    help="local worker processes (default 1: in this process)")
     g.add_argument("--scheduler", default=None, metavar="ADDRESS",
                    help="run on a Dask cluster: the scheduler's address, e.g. "
                         "tcp://10.0.0.5:8786 (workers must see the same paths)")
-    g.add_argument("--threads-per-job", type=int, default=1, metavar="T", dest="threads_per_job",
+    g.add_argument("--threads-per-job", type=int_range(1, MAX_JOBS), default=1, metavar="T",
+                   dest="threads_per_job",
                    help="torch/BLAS threads per worker and for --jobs 1 (default 1)")
 
 

@@ -206,6 +206,10 @@ def test_bad_files_are_errors_unless_skipped(world, tmp_path, capsys, command):
     (["demo", "--epochs", "-1"], "--epochs"),
     (["sim", "collect", "--object", "cyl30", "--episodes", "1", "--out", "O", "--seed", "-2"],
      "--seed"),
+    (["estimate", "--models", "M", "--data", "D", "--out", "O", "--jobs", "99999999999"],
+     "--jobs"),
+    (["evaluate", "--models", "M", "--data", "D", "--jobs", "0"], "--jobs"),
+    (["smooth", "L", "--models", "M", "--threads-per-job", "-1"], "--threads-per-job"),
 ])
 def test_out_of_range_arguments_are_one_line_errors(tmp_path, monkeypatch, capsys, args, flag):
     monkeypatch.chdir(tmp_path)
