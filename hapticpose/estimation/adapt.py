@@ -65,6 +65,9 @@ class AdaptConfig:
         holdout_fraction: share of the episodes held out (at least one, at most k − 1).
         seed: orders the episodes and seeds every run (same seed, same set).
         calibrate: re-fit the estimators' calibration on the held-out episodes.
+        min_selection_episodes: with fewer held-out episodes than this, the pull strength and
+            the epoch count are chosen by leave-one-episode-out over all k episodes
+            (`selection_folds`) instead of early stopping on the held-out ones.
     """
 
     strengths: tuple[float, ...] = (1.0, 0.1, 0.01)
@@ -72,11 +75,16 @@ class AdaptConfig:
     holdout_fraction: float = 0.25
     seed: int = 0
     calibrate: bool = True
+    min_selection_episodes: int = 2
 
     def __post_init__(self) -> None:
         if not self.strengths or any(not np.isfinite(s) or s <= 0 for s in self.strengths):
             raise AdaptError(f"AdaptConfig: strengths must be finite and > 0, got "
                              f"{self.strengths}")
+        if isinstance(self.min_selection_episodes, bool) or \
+                not isinstance(self.min_selection_episodes, int) or self.min_selection_episodes < 0:
+            raise AdaptError(f"AdaptConfig: min_selection_episodes must be an int >= 0, got "
+                             f"{self.min_selection_episodes!r}")
         if not 0.0 < self.holdout_fraction < 1.0:
             raise AdaptError(f"AdaptConfig: holdout_fraction must be in (0, 1), got "
                              f"{self.holdout_fraction}")
@@ -96,6 +104,18 @@ def split_adaptation(episodes: Sequence[Episode], cfg: AdaptConfig
     order = [order[i] for i in np.random.default_rng(cfg.seed).permutation(len(order))]
     n_hold = min(max(1, round(len(order) * cfg.holdout_fraction)), len(order) - 1)
     return order[n_hold:], order[:n_hold]
+
+
+def selection_folds(fitted: Sequence[Episode], held: Sequence[Episode], cfg: AdaptConfig
+                    ) -> list[tuple[list[Episode], list[Episode]]]:
+    """Leave-one-episode-out folds over ``fitted + held`` when too few are held out, else ``[]``.
+
+    The held-out episode's own fold comes first; it is the split early stopping would use.
+    """
+    if len(held) >= cfg.min_selection_episodes:
+        return []
+    every = list(held) + list(fitted)
+    return [([e for j, e in enumerate(every) if j != i], [every[i]]) for i in range(len(every))]
 
 
 def check_episodes(models: ModelSet, episodes: Sequence[Episode]) -> None:
@@ -200,9 +220,12 @@ def adapt_set(base: ModelSet, episodes: Sequence[Episode], cfg: AdaptConfig | No
     models = copy.deepcopy(base)
     # the stream Γ is not fine-tuned: an adapted set must not serve the base session's one
     models.stream_observation = None
-    kw = {"strengths": cfg.strengths, "fit": cfg.fit, "seed": cfg.seed}
+    folds = selection_folds(fitted, held, cfg)
+    kw = {"strengths": cfg.strengths, "fit": cfg.fit, "seed": cfg.seed, "folds": folds}
     info: dict[str, Any] = {"fitted": [e.content_hash for e in fitted],
                             "held_out": [e.content_hash for e in held],
+                            "selection": (f"leave-one-episode-out over {len(folds)} folds"
+                                          if folds else "early stopping on the held-out"),
                             "calibrated_on": {"held_out": len(held),
                                               "base_validation": len(pool) - len(held)},
                             "strengths": list(cfg.strengths), "fit": dataclasses.asdict(cfg.fit),
@@ -273,6 +296,7 @@ def _summary(info: dict[str, Any], n_fit: int, n_held: int) -> dict[str, Any]:
         return record.get("strength", "n/a")
 
     return {"fitted_episodes": n_fit, "held_out_episodes": n_held,
+            "selection": info["selection"],
             "strength": {k: kept(info[k]) for k in ("observation", "critic", "transition",
                                                      "motion")},
             "wall_s": info["timings"]["total_s"],

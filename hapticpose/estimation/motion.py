@@ -196,20 +196,28 @@ class OdometryMotionPrior(SavedComponent, MotionPrior):
         return self
 
     def adapt(self, episodes: Sequence[Episode], validation: Sequence[Episode], *,
-              strengths: Sequence[float], fit: FitConfig, seed: int) -> dict:
+              strengths: Sequence[float], fit: FitConfig, seed: int,
+              folds: Sequence[tuple[Sequence[Episode], Sequence[Episode]]] = ()) -> dict:
         """Fine-tune on the pose steps of ``episodes``, pulled toward the current weights.
 
         The pull strength is chosen on ``validation``; re-run `calibrate` afterwards. Returns
         the `fine_tune_network` record.
+        ``folds`` (``(fitted, validation)`` episode pairs): choose the pull strength and the
+        epoch count by cross-validation over them instead (`fine_tune_network_folds`).
         """
-        rows, act, delta = self._samples(episodes)
-        vr, va, vd = self._samples(validation)
         fitting.seed_torch(seed)
-        return fitting.fine_tune_network(
-            self.net, _odometry_loss,
-            (to_tensor(rows), to_tensor(act), to_tensor(delta / self.delta_scale)),
-            (to_tensor(vr), to_tensor(va), to_tensor(vd / self.delta_scale)), fit, seed,
-            strengths)[0]
+        if folds:
+            return fitting.fine_tune_network_folds(
+                self.net, _odometry_loss, self._tensors(episodes),
+                [(self._tensors(f), self._tensors(v)) for f, v in folds], fit, seed,
+                strengths)[0]
+        return fitting.fine_tune_network(self.net, _odometry_loss, self._tensors(episodes),
+                                         self._tensors(validation), fit, seed, strengths)[0]
+
+    def _tensors(self, episodes: Sequence[Episode]) -> tuple[torch.Tensor, ...]:
+        """(rows, action, scaled pose step) training tensors of ``episodes``."""
+        rows, act, delta = self._samples(episodes)
+        return to_tensor(rows), to_tensor(act), to_tensor(delta / self.delta_scale)
 
     def _raw(self, rows: np.ndarray, action: np.ndarray, glance: np.ndarray | None
              ) -> tuple[np.ndarray, np.ndarray]:

@@ -16,6 +16,7 @@ from hapticpose.estimation.adapt import (
     AdaptError,
     adapt,
     adapt_set,
+    selection_folds,
     split_adaptation,
 )
 from hapticpose.estimation.learned.fitting import FitConfig
@@ -89,6 +90,7 @@ def test_adapt_command_leaves_base_untouched_and_writes_a_checked_set(tmp_path):
     assert set(adapted.manifest["data"]["roles"]["adapt"]) == {e.content_hash for e in new[:3]}
     # the adaptation's own episodes are left out of the report
     assert res["report"]["episodes"] == 3 and res["adapt"]["held_out_episodes"] == 1
+    assert res["adapt"]["selection"] == "leave-one-episode-out over 3 folds"
 
 
 @pytest.mark.slow
@@ -139,6 +141,23 @@ def test_split_uses_all_but_a_quarter_and_at_least_one_held_out():
     assert (len(fit), len(held)) == (8, 2)
     assert not {e.content_hash for e in fit} & {e.content_hash for e in held}
     assert split_adaptation(eps, AdaptConfig(seed=1))[1] != held
+
+
+def test_one_held_out_episode_selects_by_leave_one_episode_out():
+    """3 episodes (1 held out): 3 folds, each leaving one episode out, the held-out one's
+    first; 10 episodes (2 held out): early stopping on them, no folds."""
+    eps = synthetic_episodes(n=10, rows=12, seed=3)
+    fit, held = split_adaptation(eps[:3], AdaptConfig())
+    folds = selection_folds(fit, held, AdaptConfig())
+    assert [v for _, v in folds][0] == held and len(folds) == 3
+    for train_eps, val in folds:
+        assert len(val) == 1 and val[0] not in train_eps and len(train_eps) == 2
+    assert {v[0].content_hash for _, v in folds} == {e.content_hash for e in eps[:3]}
+    fit, held = split_adaptation(eps, AdaptConfig())
+    assert selection_folds(fit, held, AdaptConfig()) == []
+    assert len(selection_folds(fit, held, AdaptConfig(min_selection_episodes=3))) == 10
+    with pytest.raises(AdaptError, match="min_selection_episodes"):
+        AdaptConfig(min_selection_episodes=-1)
 
 
 def _one_line(exc: pytest.ExceptionInfo) -> str:

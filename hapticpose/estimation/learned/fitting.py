@@ -7,6 +7,7 @@ functions return one loss per member.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -38,7 +39,7 @@ class FitConfig:
 def fit_network(net: nn.Module, loss_fn: Callable[[nn.Module, tuple], torch.Tensor],
                 train: tuple[torch.Tensor, ...], val: tuple[torch.Tensor, ...] | None,
                 cfg: FitConfig, seed: int, label: str = "training",
-                progress: bool = True) -> dict:
+                progress: bool = True, keep_epochs: np.ndarray | None = None) -> dict:
     """Minibatch Adam with early stopping per member on the validation loss.
 
     A natively batched ensemble trains as one module: ``loss_fn`` returns the (E,) member losses,
@@ -57,12 +58,18 @@ def fit_network(net: nn.Module, loss_fn: Callable[[nn.Module, tuple], torch.Tens
         seed: seeds the shuffle order (the caller seeds the weights).
         label: progress-bar label.
         progress: show a rich progress bar on stderr.
+        keep_epochs: instead of early stopping, (E,) the epoch (0-based) after which each
+            member keeps its weights (−1: its weights at the start); training runs to the
+            largest and ``val`` may be ``None``.
 
     Returns:
         ``{"epochs": n, "best_epoch": [i per member], "best_val_loss": [per member],
         "train_loss": [per epoch], "val_loss": [per epoch, (E,) list]}``.
     """
     gen = torch.Generator().manual_seed(int(seed))
+    if keep_epochs is not None and int(np.max(keep_epochs)) < 0:
+        return {"epochs": 0, "best_epoch": [int(k) for k in keep_epochs],
+                "best_val_loss": [], "train_loss": [], "val_loss": []}
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(cfg.epochs, 1))
     n = train[0].shape[0]
@@ -99,6 +106,13 @@ def fit_network(net: nn.Module, loss_fn: Callable[[nn.Module, tuple], torch.Tens
             if best is None:
                 best = np.full(score.shape, np.inf)
                 best_epoch, stale = np.full(score.shape, -1), np.zeros(score.shape, int)
+            if keep_epochs is not None:
+                improved = np.asarray(keep_epochs) == epoch
+                _keep_members(best_state, net.state_dict(), params, improved)
+                best_epoch = np.where(improved, epoch, best_epoch)
+                if epoch >= int(np.max(keep_epochs)):
+                    break
+                continue
             improved = score < best - 1e-6
             best = np.where(improved, score, best)
             best_epoch = np.where(improved, epoch, best_epoch)
@@ -161,20 +175,12 @@ def fine_tune_network(net: nn.Module, loss_fn: Callable[[nn.Module, tuple], torc
     net.eval()
     with torch.no_grad():
         base_val = _batched_loss(net, loss_fn, val, 8192)
-    e = base_val.shape[0]
     best_val, best_state = base_val.copy(), {k: v.clone() for k, v in base_state.items()}
     records = [{"strength": None, "val_loss_base": float(b), "val_loss": float(b),
                 "candidates": {}, "epochs": {}} for b in base_val]
     for strength in strengths:
         net.load_state_dict(base_state)
-
-        def anchored(n: nn.Module, batch: tuple, lam: float = float(strength)) -> torch.Tensor:
-            loss = loss_fn(n, batch).reshape(-1)
-            if n.training:  # the validation loss is the task's alone
-                loss = loss + lam * sum(((p - a) ** 2).reshape(e, -1).sum(1)
-                                        for p, a in zip(n.parameters(), anchor, strict=True))
-            return loss
-
+        anchored = _anchored(loss_fn, anchor, float(strength))
         hist = fit_network(net, anchored, train, val, cfg, seed, progress=False)
         scores = np.array([np.inf if b is None else b for b in hist["best_val_loss"]])
         better = scores < best_val - 1e-9
@@ -187,6 +193,103 @@ def fine_tune_network(net: nn.Module, loss_fn: Callable[[nn.Module, tuple], torc
         if better.any():
             _keep_members(best_state, net.state_dict(), params, better)
     net.load_state_dict(best_state)
+    net.eval()
+    return records
+
+
+def _anchored(loss_fn: Callable[[nn.Module, tuple], torch.Tensor], anchor: list[torch.Tensor],
+              strength: float) -> Callable[[nn.Module, tuple], torch.Tensor]:
+    """``loss_fn`` plus, in training mode only, ``strength · Σ (θ − anchor)²`` per member."""
+    def anchored(n: nn.Module, batch: tuple) -> torch.Tensor:
+        loss = loss_fn(n, batch).reshape(-1)
+        if n.training:  # the validation loss is the task's alone
+            e = loss.shape[0]
+            loss = loss + strength * sum(((p - a) ** 2).reshape(e, -1).sum(1)
+                                         for p, a in zip(n.parameters(), anchor, strict=True))
+        return loss
+    return anchored
+
+
+def fine_tune_network_folds(net: nn.Module,
+                            loss_fn: Callable[[nn.Module, tuple], torch.Tensor],
+                            train: tuple[torch.Tensor, ...],
+                            folds: Sequence[tuple[tuple[torch.Tensor, ...],
+                                                  tuple[torch.Tensor, ...]]],
+                            cfg: FitConfig, seed: int, strengths: Sequence[float]
+                            ) -> list[dict]:
+    """`fine_tune_network` with the pull strength and the epoch count chosen by cross-validation.
+
+    One held-out episode is too few to choose between fine-tuned candidates and the base: the
+    candidate and the epoch that fit that one episode best win, whether or not they generalise.
+    Here every candidate λ restarts from the base weights in each fold, trains the full
+    ``cfg.epochs`` on the fold's training tensors and is scored on its validation tensors after
+    every epoch; each member keeps the (λ, epoch) with the lowest validation loss averaged over
+    the folds, provided it beats the base by more than one standard error of the fold-wise
+    differences (the one-standard-error rule), or else the base weights. The chosen
+    candidate is then trained on ``train`` for that many epochs (the same learning-rate
+    schedule).
+
+    Args:
+        net: a batched network (modified in place to each member's chosen candidate).
+        loss_fn: ``loss_fn(net, batch) -> (E,)`` as in `fit_network`.
+        train: tensors of the final fit.
+        folds: ``(fold_train, fold_val)`` tensor tuples (at least one).
+        cfg: optimisation settings (``patience`` is not used: every fold runs every epoch).
+        seed: seeds each run's shuffle order.
+        strengths: the λ candidates (> 0).
+
+    Returns:
+        one record per member, as `fine_tune_network`'s, where ``val_loss_base``,
+        ``val_loss`` and ``candidates`` are fold averages, ``epochs`` the chosen epoch count
+        per λ, and ``folds`` the number of folds.
+    """
+    if not folds:
+        raise ValueError("fine_tune_network_folds: at least one fold is needed")
+    params = [k for k, _ in net.named_parameters()]
+    anchor = [p.detach().clone() for p in net.parameters()]
+    base_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
+    net.eval()
+    with torch.no_grad():
+        base_folds = np.array([_batched_loss(net, loss_fn, v, 8192) for _, v in folds])
+    base_val = base_folds.mean(axis=0)
+    full = dataclasses.replace(cfg, patience=cfg.epochs + 1)
+    best_val = base_val.copy()
+    best_strength: list[float | None] = [None] * base_val.shape[0]
+    best_epoch = np.full(base_val.shape, -1)
+    records = [{"strength": None, "val_loss_base": float(b), "val_loss": float(b),
+                "candidates": {}, "epochs": {}, "folds": len(folds)} for b in base_val]
+    for strength in strengths:
+        anchored = _anchored(loss_fn, anchor, float(strength))
+        curves = []
+        for fold_train, fold_val in folds:
+            net.load_state_dict(base_state)
+            hist = fit_network(net, anchored, fold_train, fold_val, full, seed, progress=False)
+            curves.append(np.asarray(hist["val_loss"], dtype=float))      # (epochs, E)
+        curve = np.mean(curves, axis=0)
+        epoch = np.argmin(curve, axis=0)
+        members = np.arange(curve.shape[1])
+        score = curve[epoch, members]
+        # the one-standard-error rule: the base (the most regularised candidate) is kept
+        # unless a candidate beats it by more than the fold-to-fold error of the difference
+        gain = np.array([c[epoch, members] for c in curves]) - base_folds       # (F, E)
+        se = gain.std(axis=0, ddof=1) / np.sqrt(len(folds)) if len(folds) > 1 else 0.0
+        better = (score < best_val - 1e-9) & (gain.mean(axis=0) + se < 0)
+        for i, rec in enumerate(records):
+            rec["candidates"][f"{strength:g}"] = float(score[i])
+            rec["epochs"][f"{strength:g}"] = int(epoch[i]) + 1
+            if better[i]:
+                rec["strength"], rec["val_loss"] = float(strength), float(score[i])
+                best_strength[i] = float(strength)
+        best_epoch = np.where(better, epoch, best_epoch)
+        best_val = np.where(better, score, best_val)
+    final = {k: v.clone() for k, v in base_state.items()}
+    for strength in sorted({s for s in best_strength if s is not None}):
+        members = np.array([s == strength for s in best_strength])
+        net.load_state_dict(base_state)
+        fit_network(net, _anchored(loss_fn, anchor, strength), train, None, full, seed,
+                    progress=False, keep_epochs=np.where(members, best_epoch, -1))
+        _keep_members(final, net.state_dict(), params, members)
+    net.load_state_dict(final)
     net.eval()
     return records
 

@@ -16,6 +16,7 @@ from hapticpose.estimation.learned.batched import init_members
 from hapticpose.estimation.learned.fitting import (
     FitConfig,
     fine_tune_network,
+    fine_tune_network_folds,
     fit_network,
     seed_torch,
     to_tensor,
@@ -210,20 +211,29 @@ class NeuralObservationModel(WindowObservationModel):
         return out
 
     def adapt(self, episodes: Sequence[Episode], validation: Sequence[Episode], *,
-              strengths: Sequence[float], fit: FitConfig, seed: int) -> dict:
+              strengths: Sequence[float], fit: FitConfig, seed: int,
+              folds: Sequence[tuple[Sequence[Episode], Sequence[Episode]]] = ()) -> dict:
         """Fine-tune the members on ``episodes``, each pulled toward its current weights.
 
         The scalers, the pose coder and ``start_base`` stay the base's; the pull strength of
         each member is chosen on ``validation`` (`fine_tune_network`).
+        ``folds`` (``(fitted, validation)`` episode pairs): choose the pull strength and the
+        epoch count by cross-validation over them instead (`fine_tune_network_folds`).
 
         Returns:
             one `fine_tune_network` record per member.
         """
         train = tuple(self.training_tensors(episodes))
-        val = tuple(self.training_tensors(validation))
         seed_torch(seed)
-        records = fine_tune_network(self._ensemble(), self._loss(), train, val, fit, seed,
-                                    strengths)
+        if folds:
+            records = fine_tune_network_folds(
+                self._ensemble(), self._loss(), train,
+                [(tuple(self.training_tensors(f)), tuple(self.training_tensors(v)))
+                 for f, v in folds], fit, seed, strengths)
+        else:
+            records = fine_tune_network(self._ensemble(), self._loss(), train,
+                                        tuple(self.training_tensors(validation)), fit, seed,
+                                        strengths)
         return {"members": records}
 
     # --- prediction ---------------------------------------------------------------------------

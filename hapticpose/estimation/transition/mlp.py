@@ -10,7 +10,6 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -111,19 +110,29 @@ class MLPTransition(SavedComponent, TransitionModel):
         return self
 
     def adapt(self, episodes: Sequence[Episode], validation: Sequence[Episode], *,
-              strengths: Sequence[float], fit: FitConfig, seed: int) -> dict:
+              strengths: Sequence[float], fit: FitConfig, seed: int,
+              folds: Sequence[tuple[Sequence[Episode], Sequence[Episode]]] = ()) -> dict:
         """Fine-tune the members on ``episodes``, each pulled toward its current weights.
 
         Input statistics and ``delta_scale`` stay the base's; each member's pull strength is
         chosen on ``validation``. Returns one `fine_tune_network` record per member.
+        ``folds`` (``(fitted, validation)`` episode pairs): choose the pull strength and the
+        epoch count by cross-validation over them instead (`fine_tune_network_folds`).
         """
-        hist, act, delta = transition_samples(episodes, self.history)
-        vh, va, vd = transition_samples(validation, self.history)
-        train = (to_tensor(hist), to_tensor(act), to_tensor(delta / self.delta_scale))
-        val = (to_tensor(vh), to_tensor(va), to_tensor(vd / self.delta_scale))
         fitting.seed_torch(seed)
-        return {"members": fitting.fine_tune_network(self.net, _transition_loss, train, val, fit,
-                                                     seed, strengths)}
+        if folds:
+            return {"members": fitting.fine_tune_network_folds(
+                self.net, _transition_loss, self._tensors(episodes),
+                [(self._tensors(f), self._tensors(v)) for f, v in folds], fit, seed,
+                strengths)}
+        return {"members": fitting.fine_tune_network(
+            self.net, _transition_loss, self._tensors(episodes), self._tensors(validation),
+            fit, seed, strengths)}
+
+    def _tensors(self, episodes: Sequence[Episode]) -> tuple[torch.Tensor, ...]:
+        """(history, action, scaled delta) training tensors of ``episodes``."""
+        hist, act, delta = transition_samples(episodes, self.history)
+        return to_tensor(hist), to_tensor(act), to_tensor(delta / self.delta_scale)
 
     def _new_net(self, stats: dict[str, np.ndarray],
                  generator: torch.Generator | None = None) -> torch.nn.Module:
