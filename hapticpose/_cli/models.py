@@ -115,6 +115,23 @@ def _set_copy_args(p: argparse.ArgumentParser, *, base: str, episodes: str, out:
     p.add_argument("--out", required=True, metavar="DIR2", help=out)
 
 
+def _check_copy_outputs(a: argparse.Namespace, *, inputs: list[str]) -> None:
+    """Check ``--out`` and ``--json`` of calibrate / adapt together, before any work.
+
+    The report is written by the command line after the library call, so the library's own
+    check of ``--out`` cannot see it: a ``--json`` inside the input set, over an input or
+    inside the new set (whose save replaces the whole folder) is refused here.
+
+    Raises:
+        OutputPathError: either output is bad, they name the same place, or ``--json`` lies
+            inside ``--out``.
+    """
+    from hapticpose.data import check_outputs
+
+    check_outputs([("--out", a.out, "modelset"), ("--json", a.json, "file")], inputs=inputs,
+                  models=[a.models])
+
+
 def _report_args(p: argparse.ArgumentParser, *, estimators: str, scored: str) -> None:
     """The estimators a before/after report scores, its seed and its JSON file."""
     p.add_argument("--estimators", default=estimators,
@@ -171,6 +188,7 @@ def _calibrate(a: argparse.Namespace) -> int:
     from hapticpose.estimation.calibration import RecalibrateConfig, recalibrate
 
     names = [n.strip() for n in a.estimators.split(",") if n.strip()]
+    _check_copy_outputs(a, inputs=a.data)
     res = recalibrate(RecalibrateConfig(models=a.models, data=a.data, out=a.out,
                                         estimators=names, seed=a.seed, role=a.role))
     t = Table(title=f"calibration on {res['episodes']} episodes, {res['rows']} rows "
@@ -195,6 +213,7 @@ def _adapt(a: argparse.Namespace) -> int:
     from hapticpose.estimation.adapt import AdaptCommandConfig, adapt
 
     names = [n.strip() for n in a.estimators.split(",") if n.strip()]
+    _check_copy_outputs(a, inputs=list(a.data) + list(a.report))
     res = adapt(AdaptCommandConfig(models=a.models, data=a.data, out=a.out,
                                    episodes_max=a.episodes_max, report=a.report,
                                    features=a.features, estimators=names, seed=a.seed))

@@ -113,15 +113,17 @@ def _check_parent(p: Path, flag: str, exists: bool) -> None:
 def check_outputs(outputs: Sequence[tuple[str, str | Path | None, Kind]], *,
                   inputs: Iterable[str | Path] = (), models: Iterable[str | Path] = ()
                   ) -> list[Path | None]:
-    """`check_output` for each ``(flag, path, kind)`` given (``None`` and ``-`` skipped), and
-    that no two name the same place.
+    """`check_output` for each ``(flag, path, kind)`` given (``None`` and ``-`` skipped), that
+    no two name the same place, and that none lies inside a ``store`` or ``modelset`` output
+    (that folder is written, or replaced, as a whole: a report inside a model set would be
+    deleted by the save or would make the set unloadable).
 
     Returns:
         The absolute paths, ``None`` where none was given.
     """
     inputs, models = list(inputs), list(models)
     out: list[Path | None] = []
-    seen: dict[Path, str] = {}
+    seen: dict[Path, tuple[str, Kind]] = {}
     for flag, path, kind in outputs:
         if path is None or str(path) == "-":
             out.append(None)
@@ -129,8 +131,16 @@ def check_outputs(outputs: Sequence[tuple[str, str | Path | None, Kind]], *,
         p = check_output(path, flag=flag, kind=kind, inputs=inputs, models=models)
         real = _real(p)
         if real in seen:
-            raise OutputPathError(f"{flag} and {seen[real]} both name {p}")
-        seen[real] = flag
+            raise OutputPathError(f"{flag} and {seen[real][0]} both name {p}")
+        for other, (other_flag, other_kind) in seen.items():
+            for inner, inner_flag, outer, outer_flag, outer_kind in (
+                    (real, flag, other, other_flag, other_kind),
+                    (other, other_flag, real, flag, kind)):
+                if outer_kind in ("store", "modelset") and _inside(inner, outer):
+                    what = "episode store" if outer_kind == "store" else "model set"
+                    raise OutputPathError(f"{inner_flag} {inner} lies inside the {what} "
+                                          f"{outer_flag} {outer} writes; name a path outside it")
+        seen[real] = (flag, kind)
         out.append(p)
     return out
 

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from hapticpose.cli import main
-from hapticpose.data import EpisodeStore, OutputPathError, check_output
+from hapticpose.data import EpisodeStore, OutputPathError, check_output, check_outputs
 from tests.data.fakes import published_payload, write_published
 from tests.models.synth import synthetic_episodes
 
@@ -167,6 +167,41 @@ def test_same_output_twice_is_refused(world, tmp_path, capsys):
     assert main(["smooth", str(_first_episode(world / "held")), "--models",
                  str(world / "models"), "--out", same, "--json", same]) == 1
     assert "both name" in _one_line_error(capsys)
+
+
+@pytest.mark.parametrize("command", ["calibrate", "adapt"])
+def test_copy_commands_check_their_json_report_before_any_work(world, tmp_path, capsys,
+                                                               command):
+    """The report calibrate / adapt write after the set: not inside the new set (it would
+    replace the set's manifest), not inside the set they read, checked before any work."""
+    models = world / "models"
+    before = _snapshot(models)
+    new = tmp_path / "copy"
+    base = [command, "--models", str(models), "--data", str(world / "held"), "--out", str(new)]
+    t0 = time.perf_counter()
+    assert main(base + ["--json", str(new / "manifest.json")]) == 1
+    assert "lies inside the model set --out" in _one_line_error(capsys)
+    assert main(base + ["--json", str(models / "report.json")]) == 1
+    assert "would write into the model set" in _one_line_error(capsys)
+    (tmp_path / "afile").write_text("x")
+    assert main(base + ["--json", str(tmp_path / "afile" / "r.json")]) == 1
+    assert "is not a directory" in _one_line_error(capsys)
+    assert time.perf_counter() - t0 < 5.0  # nothing was loaded or fitted
+    assert not new.exists()
+    assert _snapshot(models) == before
+
+
+def test_check_outputs_refuses_a_file_inside_a_store_or_model_set_output(tmp_path):
+    for kind in ("store", "modelset"):
+        with pytest.raises(OutputPathError, match="lies inside"):
+            check_outputs([("--out", tmp_path / "d", kind),
+                           ("--json", tmp_path / "d" / "r.json", "file")])
+        with pytest.raises(OutputPathError, match="lies inside"):
+            check_outputs([("--json", tmp_path / "d" / "sub" / "r.json", "file"),
+                           ("--out", tmp_path / "d", kind)])
+    # a report beside the plots it describes stays allowed
+    check_outputs([("--plots", tmp_path / "p", "dir"), ("--json", tmp_path / "p" / "r.json",
+                                                        "file")])
 
 
 # ------------------------------------------------------------------ bad files and --skip-bad
