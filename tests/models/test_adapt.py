@@ -187,6 +187,19 @@ def test_bad_inputs_are_one_line_errors(tmp_path):
     assert not (tmp_path / "out").exists()
 
 
+def test_an_unknown_report_estimator_is_refused_before_anything_is_written(tmp_path):
+    new = synthetic_episodes(n=4, rows=30, seed=15)
+    EpisodeStore(tmp_path / "new").write(new[:2])
+    EpisodeStore(tmp_path / "report").write(new[2:])
+    with pytest.raises(AdaptError) as exc:
+        adapt(AdaptCommandConfig(models=str(TINY), data=[str(tmp_path / "new")],
+                                 out=str(tmp_path / "out"), report=[str(tmp_path / "report")],
+                                 estimators=("observation", "smoothr"), progress=False,
+                                 tuning=QUICKEST))
+    assert "unknown estimator 'smoothr'" in _one_line(exc)
+    assert not (tmp_path / "out").exists()
+
+
 def test_a_local_gp_adds_the_fitted_rows_to_its_neighbours(tmp_path):
     models = ModelSet.load(TINY.parent / "gp5")
     new = synthetic_episodes(n=3, rows=30, seed=13)
