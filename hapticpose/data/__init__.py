@@ -4,7 +4,12 @@ This package imports nothing else of the project.
 """
 
 from hapticpose.data.episode import END_REASONS, FEATURE_NAMES, POSE_NAMES, Episode, wrap_angle
-from hapticpose.data.errors import DatasetError, OutputPathError, UnsafePickleError
+from hapticpose.data.errors import (
+    DatasetError,
+    OutputPathError,
+    OutputWriteError,
+    UnsafePickleError,
+)
 from hapticpose.data.features import FEATURE_SETS, FeatureSet, feature_set
 from hapticpose.data.loader import (
     DEFAULT_DATA_DIR,
@@ -22,7 +27,7 @@ from hapticpose.data.store import EpisodeStore, read_episode_file, write_episode
 
 __all__ = [
     "DEFAULT_DATA_DIR", "END_REASONS", "FEATURE_NAMES", "FEATURE_SETS", "POSE_NAMES", "ROLES",
-    "BadFilesError", "OutputPathError", "check_output", "check_outputs",
+    "BadFilesError", "OutputPathError", "OutputWriteError", "check_output", "check_outputs",
     "DatasetError", "Episode", "EpisodeStore", "FeatureSet", "LoadResult", "SplitConfig",
     "UnsafePickleError", "feature_set", "find_episode_files", "load_episodes",
     "read_episode_file", "read_published_file", "restricted_loads", "split_episodes",

@@ -31,3 +31,20 @@ class UnsafePickleError(DatasetError):
 
 class OutputPathError(HapticposeError, ValueError):
     """An output path a command cannot or must not write (checked before the work starts)."""
+
+
+class OutputWriteError(HapticposeError, OSError):
+    """An output could not be written (disk full, read-only file system, I/O error).
+
+    Raised by the atomic writers with the path and the system's reason; the temporary file is
+    removed first, so the output is left as it was (absent, or the previous complete file).
+
+    Attributes:
+        path: the output that could not be written.
+        reason: the system's reason (``No space left on device``).
+    """
+
+    def __init__(self, path: object, reason: object):
+        self.path = str(path)
+        self.reason = str(reason)
+        super().__init__(f"{path}: cannot write ({reason})")

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from hapticpose.data.episode import Episode
-from hapticpose.data.errors import DatasetError
+from hapticpose.data.errors import DatasetError, OutputWriteError
 from hapticpose.data.limits import (
     MAX_ARRAY_BYTES,
     MAX_DECOMPRESSED_BYTES,
@@ -39,17 +39,27 @@ _ARRAY_KEYS = ("time", "features", "action", "pose", "setpoint")
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically (temp file in the same folder, fsync, rename)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    """Write ``data`` to ``path`` atomically (temp file in the same folder, fsync, rename).
+
+    Raises:
+        OutputWriteError: the folder, the temporary file or the rename failed (disk full, a
+            read-only file system...); the temporary file is removed, ``path`` is unchanged.
+    """
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    except OSError as exc:
+        raise OutputWriteError(path, exc.strerror or exc) from None
     try:
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         Path(tmp).unlink(missing_ok=True)
+        if isinstance(exc, OSError):
+            raise OutputWriteError(path, exc.strerror or exc) from None
         raise
 
 

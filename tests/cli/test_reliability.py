@@ -204,6 +204,47 @@ def test_check_outputs_refuses_a_file_inside_a_store_or_model_set_output(tmp_pat
                                                         "file")])
 
 
+@pytest.fixture
+def disk_full(monkeypatch):
+    """Every fsync fails as on a full disk (the data is only known to be written then)."""
+    import errno
+
+    def fsync(fd):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(os, "fsync", fsync)
+
+
+def test_a_full_disk_is_one_line_and_leaves_the_old_file(tmp_path, disk_full):
+    from hapticpose.data import OutputWriteError
+    from hapticpose.data.store import atomic_write_bytes
+
+    (tmp_path / "f.json").write_text("old")
+    with pytest.raises(OutputWriteError, match=r"f\.json: cannot write \(No space left"):
+        atomic_write_bytes(tmp_path / "f.json", b"new")
+    assert (tmp_path / "f.json").read_text() == "old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["f.json"]
+
+
+@pytest.mark.parametrize("command", ["estimate", "evaluate", "train"])
+def test_a_full_disk_during_a_command_is_one_line_and_leaves_nothing(world, tmp_path, capsys,
+                                                                     disk_full, command):
+    out = tmp_path / "out"
+    args = _commands(world, out)[command]
+    if command == "evaluate":
+        args = args[:args.index("--plots")]   # the --json report only
+    code = main(args)
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    line = err[-1]                         # train prints its progress first
+    assert code == 1 and line.startswith("hapticpose: error:"), err
+    assert "No space left on device" in line and "Traceback" not in "\n".join(err), err
+    target = {"estimate": out / "est.npz", "evaluate": out / "ev.json", "train": out / "m2"}
+    assert str(target[command]) in line
+    assert not target[command].exists()
+    assert not out.exists() or not [p for p in out.rglob("*") if p.is_file()]
+    assert not [p for p in tmp_path.rglob("*") if ".tmp" in p.name]
+
+
 # ------------------------------------------------------------------ bad files and --skip-bad
 @pytest.mark.parametrize("command", ["train", "estimate", "evaluate", "data info",
                                      "data convert"])

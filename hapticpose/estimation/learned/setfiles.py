@@ -323,14 +323,21 @@ def write_set(target: Path, fill: Callable[[Path], dict[str, Any]]) -> dict[str,
 
     Raises:
         ModelFileError: a target that may not be replaced, or a manifest the schema refuses.
+        OutputWriteError: a write failed (disk full, read-only file system...); the temporary
+            folder is removed and ``target`` is left as it was.
     """
+    from hapticpose.data.errors import OutputWriteError
     from hapticpose.data.store import atomic_write_bytes
 
     target = Path(target).absolute()
     check_target(target)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    _remove_stale_siblings(target)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.tmp-{os.getpid()}-", dir=target.parent))
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        _remove_stale_siblings(target)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.tmp-{os.getpid()}-",
+                                    dir=target.parent))
+    except OSError as exc:
+        raise OutputWriteError(target, exc.strerror or exc) from None
     try:
         manifest = dict(fill(tmp))
         manifest["files"] = hash_files(tmp)
@@ -345,8 +352,11 @@ def write_set(target: Path, fill: Callable[[Path], dict[str, Any]]) -> dict[str,
         _fsync_tree(tmp)
         _swap_into_place(tmp, target)
         _fsync_dir(target.parent)
-    except BaseException:
+    except BaseException as exc:
         shutil.rmtree(tmp, ignore_errors=True)
+        if isinstance(exc, OSError):  # name the set, not a file of its temporary folder
+            reason = exc.reason if isinstance(exc, OutputWriteError) else exc.strerror or exc
+            raise OutputWriteError(target, reason) from None
         raise
     return manifest
 
