@@ -240,14 +240,20 @@ def upgrade(source: str | Path, out: str | Path,
 
     Raises:
         UpgradeError: ``out`` is ``source`` or inside/around it, or calibration is unavailable.
+        OutputPathError: ``out`` is empty, not writable, a file, a non-empty folder that is not
+            a model set, or holds one of the data paths.
         ModelFileError: ``source`` is not a readable model set.
     """
+    from hapticpose.data import check_output
     from hapticpose.estimation.models import ModelSet
 
     src, dst = Path(source), Path(out)
-    if _same_or_inside(src, dst):
+    if str(out).strip() and _same_or_inside(src, dst):
         raise UpgradeError(f"{dst}: the upgraded set must go to a new folder, not {src} or "
                            f"inside it (the source is never modified)")
+    # Before anything is read or fitted (the envelope, the stream Γ, the calibration).
+    check_output(out, kind="modelset", models=[src],
+                 inputs=[*(calibrate_data or ()), *(envelope_data or ()), *(stream_data or ())])
     fit = None
     if calibrate_data:
         try:

@@ -162,6 +162,23 @@ def test_upgrade_refuses_to_write_over_its_input(tmp_path, capsys):
     assert _tree_hash(src) == before
 
 
+def test_upgrade_checks_its_out_before_reading_or_fitting(tmp_path, capsys, monkeypatch):
+    from hapticpose.estimation import upgrade as upgrade_module
+
+    def read_document(*args, **kwargs):
+        raise AssertionError("the source was read before --out was checked")
+
+    monkeypatch.setattr(upgrade_module, "read_document", read_document)
+    (tmp_path / "afile").write_text("x")
+    for out, message in (("", "--out is empty"), ("  ", "--out is empty"),
+                         (str(tmp_path / "afile" / "o"), "is not a directory"),
+                         (str(tmp_path / "afile"), "is a file")):
+        assert main(["models", "upgrade", str(FIXTURES / "lstm7"), "--out", out,
+                     "--envelope-data", str(tmp_path)]) == 1
+        err = capsys.readouterr().err.strip()
+        assert message in err and len(err.splitlines()) == 1, err
+
+
 def test_upgrade_calibrate_data_is_a_clear_hook(tmp_path, capsys):
     import importlib.util
 
