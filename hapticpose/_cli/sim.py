@@ -5,9 +5,17 @@ from __future__ import annotations
 import argparse
 from dataclasses import dataclass
 
-from hapticpose._cli.common import SEED, CliError, stdout_console
+from hapticpose._cli.common import SEED, CliError, int_range, stdout_console
 from hapticpose._cli.parallel_args import add_parallel_arguments, parallel_config, start_workers
+from hapticpose.data.limits import MAX_ROWS
 from hapticpose.parallel import ParallelConfig
+
+
+#: Most episodes one ``sim collect`` writes: their store's manifest (about 0.5 kB an episode)
+#: stays well below the 64 MiB a store manifest may have, so the store can be read back.
+MAX_COLLECT_EPISODES = 100_000
+#: Most steps an episode may run: its rows (steps + 1) stay within the loader's rows limit.
+MAX_COLLECT_STEPS = MAX_ROWS - 1
 
 
 @dataclass
@@ -34,11 +42,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     ssub = p.add_subparsers(dest="sim_command", required=True, metavar="{collect,objects}")
     c = ssub.add_parser("collect", help="record random-action episodes into an episode store")
     c.add_argument("--object", required=True, dest="object_name", metavar="NAME")
-    c.add_argument("--episodes", required=True, type=int, metavar="N")
+    c.add_argument("--episodes", required=True, type=int_range(1, MAX_COLLECT_EPISODES),
+                   metavar="N")
     c.add_argument("--out", required=True, metavar="DIR")
     c.add_argument("--seed", type=SEED, default=0, metavar="S")
-    c.add_argument("--max-steps", type=int, default=800, metavar="T",
-                   help="end an episode 'ok' after T steps (default 800)")
+    c.add_argument("--max-steps", type=int_range(1, MAX_COLLECT_STEPS), default=800,
+                   metavar="T", help="end an episode 'ok' after T steps (default 800)")
     add_parallel_arguments(c)
     c.set_defaults(func=_collect)
     o = ssub.add_parser("objects", help="list the simulated objects")

@@ -39,10 +39,20 @@ def test_sim_collect_rejects_unknown_object_in_one_line(tmp_path, capsys) -> Non
     assert not (tmp_path / "x").exists()
 
 
-def test_sim_collect_rejects_zero_episodes(tmp_path, capsys) -> None:  # noqa: ANN001
-    assert main(["sim", "collect", "--object", "cyl30", "--episodes", "0", "--out",
-                 str(tmp_path / "x")]) == 1
-    assert "--episodes must be at least 1" in capsys.readouterr().err
+@pytest.mark.parametrize("flag, value", [("--episodes", "0"), ("--episodes", "-1"),
+                                         ("--episodes", "100001"), ("--max-steps", "0"),
+                                         ("--max-steps", "1000000")])
+def test_sim_collect_out_of_range_counts_are_command_line_errors(tmp_path, capsys, flag,
+                                                                 value) -> None:  # noqa: ANN001
+    """Exit status 2 like every other out-of-range number (docs/reliability.md); too many
+    episodes would make a store whose manifest the loader refuses, too many steps an episode
+    over its rows limit."""
+    args = {"--episodes": "1", "--max-steps": "10", flag: value}
+    assert main(["sim", "collect", "--object", "cyl30", "--out", str(tmp_path / "x"),
+                 *[x for kv in args.items() for x in kv]]) == 2
+    err = capsys.readouterr().err.strip()
+    assert f"argument {flag}" in err and len(err.splitlines()) == 1, err
+    assert not (tmp_path / "x").exists()
 
 
 def test_sim_objects_lists_the_table(capsys) -> None:  # noqa: ANN001
