@@ -6,6 +6,7 @@ import argparse
 
 from hapticpose._cli.common import (
     COUNT0,
+    COUNT1,
     SEED,
     SKIP_BAD_HELP,
     print_session_offset,
@@ -97,9 +98,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", default=None, metavar="FILE")
     p.add_argument("--plots", default=None, metavar="DIR",
                    help="write per-episode figures: path with 95%% ellipses, error and ±2σ")
-    p.add_argument("--plot-every", type=int, default=25, metavar="N",
+    p.add_argument("--plot-every", type=COUNT1, default=25, metavar="N",
                    help="a 95%% ellipse every N steps in the path plots (default 25)")
-    p.add_argument("--plot-episodes", type=int, default=6, metavar="N",
+    p.add_argument("--plot-episodes", type=COUNT0, default=6, metavar="N",
                    help="plot the first N episodes per estimator (0: every episode; default 6)")
     p.add_argument("--skip-bad", action="store_true", help=SKIP_BAD_HELP)
     add_rerun_args(p)

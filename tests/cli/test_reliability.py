@@ -285,6 +285,8 @@ def test_bad_files_are_errors_unless_skipped(world, tmp_path, capsys, command):
     (["estimate", "--models", "M", "--data", "D", "--out", "O", "--jobs", "99999999999"],
      "--jobs"),
     (["evaluate", "--models", "M", "--data", "D", "--jobs", "0"], "--jobs"),
+    (["evaluate", "--models", "M", "--data", "D", "--plot-every", "0"], "--plot-every"),
+    (["evaluate", "--models", "M", "--data", "D", "--plot-episodes", "-1"], "--plot-episodes"),
     (["smooth", "L", "--models", "M", "--threads-per-job", "-1"], "--threads-per-job"),
 ])
 def test_out_of_range_arguments_are_one_line_errors(tmp_path, monkeypatch, capsys, args, flag):
