@@ -7,7 +7,7 @@ import sys
 import time
 from dataclasses import dataclass
 
-from hapticpose._cli.common import CliError, stderr_console, write_json
+from hapticpose._cli.common import SEED, CliError, stderr_console, write_json
 from hapticpose._cli.live import SampleLogger, add_rerun_args, open_view
 
 
@@ -111,7 +111,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--out", required=True, metavar="DIR")
     r.add_argument("--episodes", type=_number(int, 1, strict=False), default=None)
     r.add_argument("--steps", type=_number(int, 1, strict=False), default=None)
-    r.add_argument("--seed", type=int, default=None)
+    r.add_argument("--seed", type=SEED, default=None)
     r.add_argument("--rosbag", default=None, metavar="DIR",
                    help="also write each episode as a typed ROS 2 MCAP file into DIR")
     add_rerun_args(r)
@@ -128,7 +128,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--link-dir", default=None, help="directory for the stable port symlinks")
     e.add_argument("--write-config", default=None, metavar="HAND.toml",
                    help="(hand) write a hand config pointing at the emulators")
-    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--seed", type=SEED, default=0)
     e.add_argument("--duration", type=_number(float, 0, strict=False), default=None,
                    help="stop after this many seconds")
     e.set_defaults(func=lambda a: emulate(EmulateConfig(

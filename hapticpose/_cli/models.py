@@ -9,6 +9,7 @@ from hapticpose._cli.common import (
     COUNT1,
     SEED,
     SKIP_BAD_HELP,
+    int_range,
     print_session_offset,
     stderr_console,
     stdout_console,
@@ -25,18 +26,22 @@ from hapticpose._cli.parallel_args import add_parallel_arguments, parallel_confi
 from hapticpose.parallel import task_error_line
 
 
+#: The feature sets of the paper's Table I (`hapticpose.data.features.FEATURE_SETS`).
+FEATURE_SET = int_range(1, 9)
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the model commands."""
     p = sub.add_parser("train", help="train observation, critic and transition models")
     p.add_argument("--data", nargs="+", required=True, metavar="PATH")
     p.add_argument("--object", default=None, metavar="NAME")
-    p.add_argument("--features", type=int, default=7, metavar="N", help="feature set 1-9")
+    p.add_argument("--features", type=FEATURE_SET, default=7, metavar="N", help="feature set 1-9")
     p.add_argument("--observation", choices=("gp", "mlp", "lstm"), default="lstm")
     p.add_argument("--transition", choices=("gp", "mlp", "lstm"), default="mlp")
     p.add_argument("--seed", type=SEED, default=0)
     p.add_argument("--epochs", type=COUNT0, default=0,
                    help="cap the epochs of every network (0: defaults)")
-    p.add_argument("--members", type=int, default=0, metavar="M",
+    p.add_argument("--members", type=COUNT0, default=0, metavar="M",
                    help="networks averaged in an MLP/LSTM Γ (0: the backend's default, 3); "
                         "1 is faster to train and to run batched, slightly less accurate")
     angles = p.add_mutually_exclusive_group()
@@ -77,7 +82,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--report", nargs="+", default=(), metavar="PATH",
                    help="labelled episodes to score before/after on (those given to adapt "
                         "are left out)")
-    p.add_argument("--features", type=int, default=None, metavar="N",
+    p.add_argument("--features", type=FEATURE_SET, default=None, metavar="N",
                    help="the feature set expected (an error if the base uses another)")
     _report_args(p, estimators="observation,smoother", scored="in the report")
     p.set_defaults(func=_adapt)

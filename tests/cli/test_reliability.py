@@ -286,6 +286,11 @@ def test_bad_files_are_errors_unless_skipped(world, tmp_path, capsys, command):
      "--jobs"),
     (["evaluate", "--models", "M", "--data", "D", "--jobs", "0"], "--jobs"),
     (["evaluate", "--models", "M", "--data", "D", "--plot-every", "0"], "--plot-every"),
+    (["train", "--data", "D", "--out", "O", "--features", "10"], "--features"),
+    (["train", "--data", "D", "--out", "O", "--members", "-1"], "--members"),
+    (["adapt", "--models", "M", "--data", "D", "--out", "O", "--features", "0"], "--features"),
+    (["record", "--config", "H.toml", "--out", "O", "--seed", "-1"], "--seed"),
+    (["emulate", "dynamixel", "--seed", "-1", "--duration", "0"], "--seed"),
     (["evaluate", "--models", "M", "--data", "D", "--plot-episodes", "-1"], "--plot-episodes"),
     (["smooth", "L", "--models", "M", "--threads-per-job", "-1"], "--threads-per-job"),
 ])

@@ -50,12 +50,13 @@ def test_train_evaluate_estimate(store, tmp_path, capsys):
 def test_clear_errors(store, tmp_path, capsys):
     assert main(["evaluate", "--models", str(tmp_path / "none"), "--data", str(store)]) == 1
     assert "not a directory" in capsys.readouterr().err
+    # out-of-range numbers are command-line errors, exit 2 (docs/reliability.md)
     assert main(["train", "--data", str(store), "--features", "12", "--out",
-                 str(tmp_path / "x")]) == 1
-    assert "unknown feature set" in capsys.readouterr().err
+                 str(tmp_path / "x")]) == 2
+    assert "argument --features: must be between 1 and 9, got 12" in capsys.readouterr().err
     assert main(["train", "--data", str(store), "--members", "-1", "--out",
-                 str(tmp_path / "y")]) == 1
-    assert "members must be" in capsys.readouterr().err
+                 str(tmp_path / "y")]) == 2
+    assert "argument --members: must be at least 0" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("transition", ["lstm", "gp"])
