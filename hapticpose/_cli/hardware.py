@@ -81,6 +81,21 @@ def _number(kind: type, low: float, *, strict: bool) -> object:
     return parse
 
 
+def _baud(text: str) -> int:
+    """An argparse type: one of the baud rates dynamixel_sdk accepts (`SDK_BAUDRATES`)."""
+    from hapticpose.drivers.dynamixel.tables import SDK_BAUDRATES
+
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value not in SDK_BAUDRATES:
+        raise argparse.ArgumentTypeError(
+            f"must be a baud rate dynamixel_sdk accepts "
+            f"({', '.join(map(str, SDK_BAUDRATES))}), got {value}")
+    return value
+
+
 def _protocol(text: str) -> float:
     if text not in ("1", "2", "1.0", "2.0"):
         raise argparse.ArgumentTypeError(f"--protocol must be 1 or 2, got {text!r}")
@@ -95,7 +110,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--port", required=True)
     p.add_argument("--protocol", type=_protocol, default=2.0, help="Dynamixel protocol, 1 or 2")
     p.add_argument("--ids", type=_ids, default=(1, 2), help="servo IDs, e.g. 1,2")
-    p.add_argument("--baud", type=_number(int, 0, strict=True), default=1_000_000)
+    p.add_argument("--baud", type=_baud, default=1_000_000)
     p.add_argument("--latency-ms", type=_number(float, 0, strict=True), default=16.0,
                    help="USB adapter latency timer (sets the reply timeout)")
     p.add_argument("--retries", type=_number(int, 0, strict=False), default=2)

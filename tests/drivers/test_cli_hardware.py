@@ -51,6 +51,15 @@ def test_probe_errors(dxl, capsys, args, msg):
     assert len(err) == 1 and re.search(msg, err[0]), err
 
 
+@pytest.mark.parametrize("baud", ["99999999999999999", "1234", "0", "fast"])
+def test_probe_bad_baud_is_a_command_line_error(capsys, baud):
+    """Exit 2 like every out-of-range value (docs/reliability.md), before any port is opened."""
+    rc = main(["hand", "probe", "--port", "/nonexistent/ttyUSB7", "--ids", "1", "--baud", baud])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2
+    assert len(err) == 1 and "argument --baud" in err[0] and "ttyUSB7" not in err[0], err
+
+
 def test_record_cli_on_emulated_hand(dxl, flx, tmp_path, capsys):
     from hapticpose._cli.hardware import EmulateConfig, _write_hand_toml
 
