@@ -114,9 +114,9 @@ def check_outputs(outputs: Sequence[tuple[str, str | Path | None, Kind]], *,
                   inputs: Iterable[str | Path] = (), models: Iterable[str | Path] = ()
                   ) -> list[Path | None]:
     """`check_output` for each ``(flag, path, kind)`` given (``None`` and ``-`` skipped), that
-    no two name the same place, and that none lies inside a ``store`` or ``modelset`` output
-    (that folder is written, or replaced, as a whole: a report inside a model set would be
-    deleted by the save or would make the set unloadable).
+    no two name the same place, and that none lies inside a ``modelset`` output (that folder
+    is replaced as a whole and may hold nothing else: a report inside it would be deleted by
+    the save or would make the set unloadable).
 
     Returns:
         The absolute paths, ``None`` where none was given.
@@ -136,9 +136,8 @@ def check_outputs(outputs: Sequence[tuple[str, str | Path | None, Kind]], *,
             for inner, inner_flag, outer, outer_flag, outer_kind in (
                     (real, flag, other, other_flag, other_kind),
                     (other, other_flag, real, flag, kind)):
-                if outer_kind in ("store", "modelset") and _inside(inner, outer):
-                    what = "episode store" if outer_kind == "store" else "model set"
-                    raise OutputPathError(f"{inner_flag} {inner} lies inside the {what} "
+                if outer_kind == "modelset" and _inside(inner, outer):
+                    raise OutputPathError(f"{inner_flag} {inner} lies inside the model set "
                                           f"{outer_flag} {outer} writes; name a path outside it")
         seen[real] = (flag, kind)
         out.append(p)

@@ -191,17 +191,18 @@ def test_copy_commands_check_their_json_report_before_any_work(world, tmp_path, 
     assert _snapshot(models) == before
 
 
-def test_check_outputs_refuses_a_file_inside_a_store_or_model_set_output(tmp_path):
-    for kind in ("store", "modelset"):
-        with pytest.raises(OutputPathError, match="lies inside"):
-            check_outputs([("--out", tmp_path / "d", kind),
-                           ("--json", tmp_path / "d" / "r.json", "file")])
-        with pytest.raises(OutputPathError, match="lies inside"):
-            check_outputs([("--json", tmp_path / "d" / "sub" / "r.json", "file"),
-                           ("--out", tmp_path / "d", kind)])
-    # a report beside the plots it describes stays allowed
+def test_check_outputs_refuses_a_file_inside_a_model_set_output(tmp_path):
+    with pytest.raises(OutputPathError, match="lies inside the model set"):
+        check_outputs([("--out", tmp_path / "d", "modelset"),
+                       ("--json", tmp_path / "d" / "r.json", "file")])
+    with pytest.raises(OutputPathError, match="lies inside the model set"):
+        check_outputs([("--json", tmp_path / "d" / "sub" / "r.json", "file"),
+                       ("--out", tmp_path / "d", "modelset")])
+    # a report beside the plots it describes, bags beside a store's episodes stay allowed
     check_outputs([("--plots", tmp_path / "p", "dir"), ("--json", tmp_path / "p" / "r.json",
                                                         "file")])
+    check_outputs([("--out", tmp_path / "s", "store"), ("--rosbag", tmp_path / "s" / "bags",
+                                                        "dir")])
 
 
 @pytest.fixture
