@@ -179,18 +179,25 @@ def record(cfg: RecordCliConfig, view=None) -> int:  # noqa: ANN001
 
     from rich.progress import Progress
 
+    from hapticpose.data import check_outputs
     from hapticpose.drivers.hand_config import load_hand_config, load_record_table
     from hapticpose.drivers.hardware_hand import HardwareHand
-    from hapticpose.drivers.recorder import RecordConfig, record_episodes
+    from hapticpose.drivers.recorder import JOURNAL_DIR, RecordConfig, record_episodes
 
     hand_cfg = load_hand_config(cfg.config)
-    if hand_cfg.session_dir is None:
-        # Each recording run is a session with its own offset calibration, kept beside the data.
-        hand_cfg.session_dir = str(Path(cfg.out) / "sessions" / time.strftime("%Y-%m-%d_%H-%M-%S"))
     rec = RecordConfig(out=cfg.out, **load_record_table(cfg.config))
     for key in ("episodes", "steps", "seed", "rosbag"):
         if getattr(cfg, key) is not None:
             setattr(rec, key, getattr(cfg, key))
+    # The outputs, before the hand is opened (the TOML is only read so far). A folder holding
+    # a journal is a recording that crashed before its first episode was stored: recording
+    # into it again recovers it, so it passes as a plain folder.
+    journal = bool(str(cfg.out).strip()) and (Path(cfg.out) / JOURNAL_DIR).is_dir()
+    check_outputs([("--out", cfg.out, "dir" if journal else "store"),
+                   ("--rosbag" if cfg.rosbag else "[record] rosbag", rec.rosbag, "dir")])
+    if hand_cfg.session_dir is None:
+        # Each recording run is a session with its own offset calibration, kept beside the data.
+        hand_cfg.session_dir = str(Path(cfg.out) / "sessions" / time.strftime("%Y-%m-%d_%H-%M-%S"))
     if rec.episodes < 1 or rec.steps < 1:
         raise CliError("--episodes and --steps must be >= 1")
     err = stderr_console()

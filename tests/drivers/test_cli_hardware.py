@@ -94,6 +94,53 @@ def test_record_bad_config(tmp_path, capsys):
     assert len(err) == 1 and str(bad) in err[0] and "key" in err[0], err
 
 
+@pytest.mark.parametrize("make, message", [
+    (lambda t: "", "--out is empty"),
+    (lambda t: str(t / "afile"), "is a file, expected a directory"),
+    (lambda t: str(t / "afile" / "store"), "is not a directory"),
+    (lambda t: str(t / "full"), "not an episode store"),
+])
+def test_record_checks_out_before_opening_the_hand(tmp_path, capsys, monkeypatch, make,
+                                                   message):
+    """A bad --out is refused before any port is opened or session file written: the TOML
+    names ports that do not exist, so opening the hand would fail with another message."""
+    from hapticpose._cli.hardware import EmulateConfig, _write_hand_toml
+
+    toml = tmp_path / "hand.toml"
+    _write_hand_toml(EmulateConfig("hand", write_config=str(toml)),
+                     str(tmp_path / "no-dxl"), str(tmp_path / "no-flx"))
+    (tmp_path / "afile").write_text("x")
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "mine.txt").write_text("x")
+    monkeypatch.chdir(tmp_path)
+    before = sorted(p.name for p in tmp_path.rglob("*"))
+    assert main(["record", "--config", str(toml), "--out", make(tmp_path)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0] and "no-dxl" not in err[0], err
+    assert sorted(p.name for p in tmp_path.rglob("*")) == before   # no sessions/, journal/
+    # --rosbag too
+    assert main(["record", "--config", str(toml), "--out", str(tmp_path / "new"),
+                 "--rosbag", str(tmp_path / "afile")]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--rosbag" in err[0] and "is a file" in err[0], err
+    assert not (tmp_path / "new").exists()
+
+
+def test_record_into_a_crashed_recording_without_a_store_yet_is_allowed(tmp_path, capsys):
+    """A folder with only a journal (a crash before the first episode was stored) is not
+    refused as a non-store folder: recording into it again is how it is recovered."""
+    from hapticpose._cli.hardware import EmulateConfig, _write_hand_toml
+
+    toml = tmp_path / "hand.toml"
+    _write_hand_toml(EmulateConfig("hand", write_config=str(toml)),
+                     str(tmp_path / "no-dxl"), str(tmp_path / "no-flx"))
+    (tmp_path / "rec" / "journal").mkdir(parents=True)
+    (tmp_path / "rec" / "journal" / "x.jsonl").write_text("")
+    assert main(["record", "--config", str(toml), "--out", str(tmp_path / "rec")]) == 1
+    err = capsys.readouterr().err
+    assert "not an episode store" not in err and "no-dxl" in err, err
+
+
 def test_emulate_prints_paths_and_stops(tmp_path):
     proc = subprocess.run(
         [sys.executable, "-m", "hapticpose", "emulate", "hand", "--link-dir", str(tmp_path),
