@@ -263,8 +263,15 @@ def episode_from_payload(payload: Any, path: str, content_hash: str, *,
     reason = payload.get("reason", "unknown")
     reason = reason if isinstance(reason, str) and reason in ("drop", "load", "ok") else "unknown"
     c = OBSERVATION_COLUMNS
-    pose = np.column_stack([obs[:, c["x_m"]] * 1000.0, obs[:, c["y_m"]] * 1000.0,
-                            wrap_angle(obs[:, c["theta_rad"]])])
+    with np.errstate(over="ignore"):   # a position too large for millimetres: refused below
+        position_mm = obs[:, [c["x_m"], c["y_m"]]] * 1000.0
+    huge = ~np.isfinite(position_mm)
+    if huge.any():
+        row, col = (int(v) for v in np.argwhere(huge)[0])
+        key = ("x_m", "y_m")[col]
+        raise DatasetError(f"observation {key} = {obs[row, c[key]]:g} m is out of range (not "
+                           f"a finite number of millimetres)", path=path, row=row)
+    pose = np.column_stack([position_mm, wrap_angle(obs[:, c["theta_rad"]])])
     settings = {k: float(obs[0, c[k]]) for k in ("motor_offset_1", "motor_offset_2",
                                                   "closing_load")}
     return Episode(

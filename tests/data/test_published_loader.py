@@ -147,6 +147,22 @@ def test_bad_payloads_name_file_and_row(tmp_path, payload, message, row):
         assert f"row {row}" in str(info.value)
 
 
+@pytest.mark.parametrize("column, value, key", [(0, 1e308, "x_m"), (1, -3e306, "y_m")])
+def test_a_position_too_large_for_millimetres_is_one_clear_error(tmp_path, column, value, key):
+    """Not a numpy overflow warning and a 'non-finite' value the file does not hold."""
+    import warnings
+
+    payload = published_payload(rows=8)
+    payload["observation"][3, column] = value
+    path = write_published(tmp_path, "cyl30", 1, "huge", payload)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(DatasetError) as info:
+            read_published_file(path)
+    assert str(info.value) == (f"{path}, row 3: observation {key} = {value:g} m is out of range "
+                               f"(not a finite number of millimetres)")
+
+
 def test_missing_and_empty_paths(tmp_path):
     with pytest.raises(DatasetError, match="does not exist"):
         load_episodes(tmp_path / "nope")
