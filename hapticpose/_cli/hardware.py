@@ -235,6 +235,13 @@ def emulate(cfg: EmulateConfig) -> int:
         default_servos,
     )
 
+    from hapticpose.data import check_outputs
+
+    if cfg.write_config is not None and cfg.device != "hand":
+        raise CliError("--write-config needs the 'hand' emulator")
+    # Before any pty is opened: a bad path would otherwise fail with the emulators running.
+    check_outputs([("--write-config", cfg.write_config, "file"),
+                   ("--link-dir", cfg.link_dir, "dir")])
     devices = []
     try:
         if cfg.device in ("dynamixel", "hand"):
@@ -250,9 +257,7 @@ def emulate(cfg: EmulateConfig) -> int:
                               link_dir=cfg.link_dir).start()
             devices.append(flx)
             print(f"flx ({cfg.rate_hz:g} Hz): {flx.path} (-> {flx.device_path})", flush=True)
-        if cfg.write_config:
-            if cfg.device != "hand":
-                raise CliError("--write-config needs the 'hand' emulator")
+        if cfg.write_config is not None:
             _write_hand_toml(cfg, devices[0].path, devices[1].path)
             print(f"hand config: {cfg.write_config}", flush=True)
         print("running; Ctrl-C to stop", file=sys.stderr, flush=True)
@@ -270,6 +275,7 @@ def emulate(cfg: EmulateConfig) -> int:
 def _write_hand_toml(cfg: EmulateConfig, dxl_path: str, flx_path: str) -> None:
     from pathlib import Path
 
+    from hapticpose.data.store import atomic_write_bytes
     from hapticpose.drivers.dynamixel.tables import MODELS_BY_NAME, LoadUnitError
     from hapticpose.drivers.emulators import default_servos
 
@@ -319,4 +325,4 @@ load_sign = 1
 episodes = 1
 steps = 20
 """
-    Path(cfg.write_config).write_text(text)
+    atomic_write_bytes(Path(cfg.write_config), text.encode())

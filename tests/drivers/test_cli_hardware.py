@@ -175,6 +175,23 @@ def test_emulate_bad_model(tmp_path):
     assert "speaks Protocol 2.0, not 1.0" in proc.stderr
 
 
+@pytest.mark.parametrize("argv, message", [
+    (["--write-config", "{t}/afile/h.toml"], "afile is not a directory"),
+    (["--write-config", "{t}/adir"], "is a directory, expected a file name"),
+    (["--write-config", ""], "--write-config is empty"),
+    (["--link-dir", "{t}/afile"], "is a file, expected a directory"),
+])
+def test_emulate_bad_output_paths_are_one_line_errors(tmp_path, capsys, argv, message):
+    """Checked before any pty is opened: no traceback, no silently ignored option."""
+    (tmp_path / "afile").write_text("x")
+    (tmp_path / "adir").mkdir()
+    argv = [a.replace("{t}", str(tmp_path)) for a in argv]
+    assert main(["emulate", "hand", *argv, "--duration", "0"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("hapticpose: error:") and message in err[0], err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["adir", "afile"]
+
+
 def test_emulate_runs_until_ctrl_c(tmp_path):
     import signal
     import time
