@@ -194,7 +194,8 @@ def record(cfg: RecordCliConfig, view=None) -> int:  # noqa: ANN001
     # into it again recovers it, so it passes as a plain folder.
     journal = bool(str(cfg.out).strip()) and (Path(cfg.out) / JOURNAL_DIR).is_dir()
     check_outputs([("--out", cfg.out, "dir" if journal else "store"),
-                   ("--rosbag" if cfg.rosbag else "[record] rosbag", rec.rosbag, "dir")])
+                   ("--rosbag" if cfg.rosbag else "[record] rosbag", rec.rosbag, "dir"),
+                   (f"{cfg.config}: session_dir", hand_cfg.session_dir, "dir")])
     if hand_cfg.session_dir is None:
         # Each recording run is a session with its own offset calibration, kept beside the data.
         hand_cfg.session_dir = str(Path(cfg.out) / "sessions" / time.strftime("%Y-%m-%d_%H-%M-%S"))

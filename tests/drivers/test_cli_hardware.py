@@ -124,6 +124,12 @@ def test_record_checks_out_before_opening_the_hand(tmp_path, capsys, monkeypatch
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--rosbag" in err[0] and "is a file" in err[0], err
     assert not (tmp_path / "new").exists()
+    # and the TOML's session_dir
+    toml.write_text(f'session_dir = "{tmp_path / "afile"}"\n' + toml.read_text())
+    assert main(["record", "--config", str(toml), "--out", str(tmp_path / "new")]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "session_dir" in err[0] and "is a file" in err[0], err
+    assert not (tmp_path / "new").exists()
 
 
 def test_record_into_a_crashed_recording_without_a_store_yet_is_allowed(tmp_path, capsys):
