@@ -349,7 +349,10 @@ class EpisodeStore:
         is removed once the new manifest is in place); episodes of one call are all kept, each
         in its own file (`episode_filename`). The manifest is rewritten every
         ``manifest_every`` episodes and at the end, so a crash loses at most the entries of the
-        last few files (their ``.npz`` files stay readable).
+        last few files (their ``.npz`` files stay readable). A new store gets its (empty)
+        manifest before the first episode file: a write that fails part-way (a full disk)
+        leaves a store that the same command can write into again, reusing the files already
+        there, never a folder of episode files that is not a store.
         """
         manifest = self.manifest()
         old = {e["name"]: e for e in manifest["episodes"]}
@@ -361,6 +364,8 @@ class EpisodeStore:
             manifest["episodes"] = [*old.values(), *new.values()]
             atomic_write_json(self.manifest_path, manifest)
 
+        if not self.manifest_path.exists():
+            save()
         for i, ep in enumerate(episodes, 1):
             fname = episode_filename(ep)
             path = write_episode_file(self.episode_dir / fname, ep)

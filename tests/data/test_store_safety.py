@@ -6,6 +6,7 @@ from __future__ import annotations
 import copy
 import io
 import json
+import os
 import zipfile
 
 import numpy as np
@@ -325,3 +326,34 @@ def test_damaged_stored_npz_is_a_dataset_error(tmp_path, kind, capsys):
     assert main(["data", "info", "--strict", str(path)]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("hapticpose: error: ") and str(path) in err[0]
+
+
+def test_a_write_that_fails_part_way_leaves_a_store_to_write_into_again(tmp_path, monkeypatch):
+    """A full disk after the first episode file: the folder is still a store (not a folder of
+    files the next `data convert --out` would refuse), and writing again completes it."""
+    import errno
+
+    from hapticpose.data import OutputWriteError, check_output
+    from hapticpose.data import store as store_module
+    from tests.models.synth import synthetic_episodes
+
+    eps = synthetic_episodes(n=3, rows=10, seed=5)
+    real = store_module.write_episode_file
+    calls = []
+
+    def full_disk_after_one(path, ep):
+        calls.append(path)
+        if len(calls) > 1:
+            raise OutputWriteError(path, os.strerror(errno.ENOSPC))
+        return real(path, ep)
+
+    monkeypatch.setattr(store_module, "write_episode_file", full_disk_after_one)
+    store = EpisodeStore(tmp_path / "s")
+    with pytest.raises(OutputWriteError):
+        store.write(eps)
+    assert EpisodeStore.is_store(tmp_path / "s")
+    check_output(tmp_path / "s", kind="store")        # the rerun's output check passes
+    monkeypatch.setattr(store_module, "write_episode_file", real)
+    store.write(eps)
+    assert [e.name for e in store.load()] == [e.name for e in eps]
+    assert len(list((tmp_path / "s" / "episodes").iterdir())) == 3   # the first file reused
