@@ -14,6 +14,10 @@ rest are *fitted*:
                calibration (`fit_calibration`) — one or two new episodes alone cannot show
                how much episodes differ, which the calibration's cross-fit needs
 
+With a single held-out episode the pull strength and the epoch count are chosen instead by
+leave-one-episode-out over all k episodes (`selection_folds`, `fine_tune_network_folds`): one
+episode is too few to choose between fine-tuned candidates and the base.
+
 The envelope is the base's widened to cover the new episodes, so the new session is not gated
 as out of range. The adapted set names its parent in ``base`` and records the adaptation in
 ``training.adaptation``; the base set is never modified.
