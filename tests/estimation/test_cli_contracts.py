@@ -152,6 +152,8 @@ def test_evaluate_json_and_plots(trained, tmp_path):
 
 def test_bad_plot_options_are_one_line_errors(trained, tmp_path, capsys):
     store, models, _ = trained
+    # an out-of-range number is a wrong command line: exit 2, before anything is loaded
     assert main(["evaluate", "--models", str(models), "--data", str(store), "--plots",
-                 str(tmp_path / "p"), "--plot-every", "0"]) == 1
-    assert "--plot-every" in capsys.readouterr().err
+                 str(tmp_path / "p"), "--plot-every", "0"]) == 2
+    err = capsys.readouterr().err
+    assert "--plot-every" in err and len(err.strip().splitlines()) == 1
