@@ -52,6 +52,34 @@ def float_range(lo: float, hi: float | None = None, *, open_lo: bool = False):  
     return parse
 
 
+def finite_float(text: str) -> float:
+    """An argparse ``type`` for any finite float (a coordinate, an angle)."""
+    import math
+
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {text}")
+    return value
+
+
+finite_float.__name__ = "number"
+
+
+def name_list(text: str) -> list[str]:
+    """An argparse ``type`` for a comma-separated list of at least one name (``pf,smoother``)."""
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    if not names:
+        raise argparse.ArgumentTypeError(f"expected one or more comma-separated names, got "
+                                         f"{text!r}")
+    return names
+
+
+name_list.__name__ = "names"
+
+
 #: Seeds: what numpy's SeedSequence and torch's manual_seed both take.
 SEED = int_range(0, 2**32 - 1)
 #: Counts that may be zero (0 usually meaning "the default").

@@ -5,7 +5,14 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from hapticpose._cli.common import COUNT1, SEED, CliError, stdout_console, write_json
+from hapticpose._cli.common import (
+    COUNT1,
+    SEED,
+    CliError,
+    finite_float,
+    stdout_console,
+    write_json,
+)
 from hapticpose._cli.live import add_rerun_args, log_reaches, open_view
 
 
@@ -22,9 +29,9 @@ def register(sub) -> None:  # noqa: ANN001
     rig.add_argument("--config", type=Path, default=None, metavar="HAND.toml",
                      help="run one reach on the hand this TOML describes instead of the "
                           "simulator")
-    rig.add_argument("--goal", type=float, nargs=2, default=None, metavar=("X", "Y"),
+    rig.add_argument("--goal", type=finite_float, nargs=2, default=None, metavar=("X", "Y"),
                      help="with --config: the goal in the hand frame, mm")
-    rig.add_argument("--first-pose", type=float, nargs=3, default=None,
+    rig.add_argument("--first-pose", type=finite_float, nargs=3, default=None,
                      metavar=("X", "Y", "THETA_DEG"),
                      help="with --config: the object's pose at the grasp (mm, mm, deg), the "
                           "glance; needed by feature sets 8/9")

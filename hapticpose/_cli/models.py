@@ -10,6 +10,7 @@ from hapticpose._cli.common import (
     SEED,
     SKIP_BAD_HELP,
     int_range,
+    name_list,
     print_session_offset,
     stderr_console,
     stdout_console,
@@ -98,7 +99,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = _models_and_data(sub.add_parser("evaluate",
                                         help="evaluate estimators against the true pose"))
-    p.add_argument("--estimators", default="observation",
+    p.add_argument("--estimators", type=name_list, default="observation",
                    help="comma-separated list (observation,ukf,pf,smoother,fixed-lag)")
     p.add_argument("--json", default=None, metavar="FILE")
     p.add_argument("--plots", default=None, metavar="DIR",
@@ -140,7 +141,7 @@ def _check_copy_outputs(a: argparse.Namespace, *, inputs: list[str]) -> None:
 
 def _report_args(p: argparse.ArgumentParser, *, estimators: str, scored: str) -> None:
     """The estimators a before/after report scores, its seed and its JSON file."""
-    p.add_argument("--estimators", default=estimators,
+    p.add_argument("--estimators", type=name_list, default=estimators,
                    help=f"estimators scored {scored} (comma-separated)")
     p.add_argument("--seed", type=SEED, default=0)
     p.add_argument("--json", default=None, metavar="FILE")
@@ -193,7 +194,7 @@ def _calibrate(a: argparse.Namespace) -> int:
 
     from hapticpose.estimation.calibration import RecalibrateConfig, recalibrate
 
-    names = [n.strip() for n in a.estimators.split(",") if n.strip()]
+    names = a.estimators
     _check_copy_outputs(a, inputs=a.data)
     res = recalibrate(RecalibrateConfig(models=a.models, data=a.data, out=a.out,
                                         estimators=names, seed=a.seed, role=a.role))
@@ -218,7 +219,7 @@ def _adapt(a: argparse.Namespace) -> int:
 
     from hapticpose.estimation.adapt import AdaptCommandConfig, adapt
 
-    names = [n.strip() for n in a.estimators.split(",") if n.strip()]
+    names = a.estimators
     _check_copy_outputs(a, inputs=list(a.data) + list(a.report))
     res = adapt(AdaptCommandConfig(models=a.models, data=a.data, out=a.out,
                                    episodes_max=a.episodes_max, report=a.report,
@@ -284,7 +285,7 @@ def _print_skipped_report(skipped: list[dict]) -> None:
 
 
 def _evaluate(a: argparse.Namespace) -> int:
-    names = [n.strip() for n in a.estimators.split(",") if n.strip()]
+    names = a.estimators
     start_workers(a, ["hapticpose.estimation.evaluation"], estimators=names)
     from hapticpose.estimation.evaluation import EvaluateConfig, evaluate
 

@@ -293,6 +293,14 @@ def test_bad_files_are_errors_unless_skipped(world, tmp_path, capsys, command):
     (["record", "--config", "H.toml", "--out", "O", "--seed", "-1"], "--seed"),
     (["emulate", "dynamixel", "--seed", "-1", "--duration", "0"], "--seed"),
     (["evaluate", "--models", "M", "--data", "D", "--plot-episodes", "-1"], "--plot-episodes"),
+    (["evaluate", "--models", "M", "--data", "D", "--estimators", ","], "--estimators"),
+    (["calibrate", "--models", "M", "--data", "D", "--out", "O", "--estimators", " "],
+     "--estimators"),
+    (["adapt", "--models", "M", "--data", "D", "--out", "O", "--estimators", ",,"],
+     "--estimators"),
+    (["reach", "--models", "M", "--config", "H.toml", "--goal", "nan", "3"], "--goal"),
+    (["reach", "--models", "M", "--config", "H.toml", "--goal", "1", "2", "--first-pose", "0",
+      "inf", "0"], "--first-pose"),
     (["smooth", "L", "--models", "M", "--threads-per-job", "-1"], "--threads-per-job"),
 ])
 def test_out_of_range_arguments_are_one_line_errors(tmp_path, monkeypatch, capsys, args, flag):
