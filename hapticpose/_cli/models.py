@@ -193,6 +193,7 @@ def _calibrate(a: argparse.Namespace) -> int:
     from rich.table import Table
 
     from hapticpose.estimation.calibration import RecalibrateConfig, recalibrate
+    from hapticpose.estimation.calibration_scale import CROSSFIT_MIN_EPISODES
 
     names = a.estimators
     _check_copy_outputs(a, inputs=a.data)
@@ -209,6 +210,10 @@ def _calibrate(a: argparse.Namespace) -> int:
                   f"{b['coverage95']:.3f}", f"{f['coverage95']:.3f}", f"{b['nees']:.2f}",
                   f"{f['nees']:.2f}")
     stdout_console().print(t)
+    if not res["crossfit"]:
+        stderr_console().print(f"note: {res['episodes']} episodes are too few for the "
+                               f"episode-wise cross-fit (it needs {CROSSFIT_MIN_EPISODES}): "
+                               f"the covariance is likely overconfident on other episodes")
     if a.json:
         write_json(res, a.json)
     return 0

@@ -38,7 +38,11 @@ from typing import Any
 import numpy as np
 
 from hapticpose.data.episode import Episode
-from hapticpose.estimation.calibration_scale import fit_residual_scale, inflation_bound
+from hapticpose.estimation.calibration_scale import (
+    CROSSFIT_MIN_EPISODES,
+    fit_residual_scale,
+    inflation_bound,
+)
 from hapticpose.estimation.calibration_surrogate import (
     CalibrationError,
     StackedArrays,
@@ -58,6 +62,9 @@ from hapticpose.estimation.theta_hypotheses import (
 )
 from hapticpose.factors.error_process import BiasProcess
 
+#: Fewest labelled episodes `recalibrate` fits on; below `CROSSFIT_MIN_EPISODES` the
+#: variances are not inflated by the cross-fit, and the command says so.
+MIN_RECALIBRATION_EPISODES = 2
 #: Calibration file layout version (inside the model set's ``calibration.json``).
 CALIBRATION_VERSION = 1
 #: Estimators whose output at t uses rows ≤ t: they share the filter's calibration.
@@ -126,7 +133,7 @@ def crossfit_inflation(arrays: StackedArrays, params: np.ndarray, *, smooth: boo
     noise variance (which scales the posterior covariance by the same factor). Never below 1.
     """
     n_ep = int(arrays.episode.max()) + 1
-    if cfg.refit_iterations <= 0 or n_ep < 4:
+    if cfg.refit_iterations <= 0 or n_ep < CROSSFIT_MIN_EPISODES:
         return np.ones(3)
     halves = [arrays.episode % 2 == 0, arrays.episode % 2 == 1]
     ratios, weights = [], []
@@ -388,12 +395,14 @@ def recalibrate(cfg: RecalibrateConfig) -> dict[str, Any]:
     the calibration is fitted on).
 
     Returns:
-        ``{"models", "out", "episodes", "rows", "calibration_s", "before": {name: metrics},
-        "after": {name: metrics}}``.
+        ``{"models", "out", "episodes", "rows", "calibration_s", "crossfit", "before": {name:
+        metrics}, "after": {name: metrics}}``; ``crossfit`` is False when fewer than
+        `CROSSFIT_MIN_EPISODES` episodes left the variances uninflated.
 
     Raises:
-        CalibrationError: ``out`` would overwrite the input set, no labelled episodes, or the
-            models need the glance and an episode has no pose.
+        CalibrationError: ``out`` would overwrite the input set, fewer than
+            `MIN_RECALIBRATION_EPISODES` labelled episodes, or the models need the glance and an
+            episode has no pose.
     """
     from pathlib import Path
 
@@ -419,8 +428,10 @@ def recalibrate(cfg: RecalibrateConfig) -> dict[str, Any]:
         wanted = set(roles[cfg.role])
         episodes = [ep for ep in episodes if ep.content_hash in wanted]
         where = f"{cfg.role} role of {cfg.models} in {where}"
-    if not episodes:
-        raise CalibrationError(f"no labelled episodes (with a true pose) below {where}")
+    if len(episodes) < MIN_RECALIBRATION_EPISODES:
+        raise CalibrationError(f"calibrate needs at least {MIN_RECALIBRATION_EPISODES} labelled "
+                               f"episodes (with a true pose), found {len(episodes)} below {where}:"
+                               f" one episode cannot show how much episodes differ")
 
     def scores(ms: Any) -> dict[str, Any]:
         return score_estimators(ms, cfg.estimators, episodes, cfg.seed, cfg.progress)
@@ -436,7 +447,7 @@ def recalibrate(cfg: RecalibrateConfig) -> dict[str, Any]:
     models.save(dst)
     return {"models": str(src), "out": str(dst), "episodes": len(episodes),
             "rows": int(sum(len(e) for e in episodes)), "calibration_s": wall,
-            "before": before, "after": after}
+            "crossfit": len(episodes) >= CROSSFIT_MIN_EPISODES, "before": before, "after": after}
 
 
 __all__ = ["CAUSAL_ESTIMATORS", "CalibrationConfig", "CalibrationError", "RecalibrateConfig",

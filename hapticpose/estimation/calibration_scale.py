@@ -26,6 +26,9 @@ from hapticpose.estimation.residual_scale import (
     residual_feature,
 )
 
+#: fewest episodes an episode-wise cross-fit runs on (two halves of at least two); with
+#: fewer, nothing measures how much the fit understates the error of unseen episodes
+CROSSFIT_MIN_EPISODES = 4
 #: candidate time constants of the residuals' discounting, seconds
 TAU_GRID_S = (1.0, 2.0, 4.0, 8.0, 16.0, 32.0)
 #: range of the slope b: 0 is a constant scale, 1 the discounted moment estimate of the noise
@@ -110,7 +113,7 @@ def _cross_fit(episode: np.ndarray, valid: np.ndarray, feature: np.ndarray,
         over the fitting half's, bounded by `inflation_bound`. None with fewer than four
         episodes.
     """
-    if np.unique(episode).size < 4:
+    if np.unique(episode).size < CROSSFIT_MIN_EPISODES:
         return None
     loglik = {True: 0.0, False: 0.0}
     ratios: dict[bool, list[float]] = {True: [], False: []}

@@ -279,6 +279,28 @@ def test_calibration_round_trip_and_calibrate_leaves_dir_untouched(tmp_path):
     assert _tree_hash(models_dir) == before
 
 
+def test_calibrate_refuses_one_episode_and_notes_too_few_for_the_cross_fit(tmp_path, capsys):
+    """One labelled episode is a one-line error and writes nothing; two or three calibrate
+    but say that the cross-fit guarding against overconfidence did not run."""
+    from hapticpose.cli import main
+
+    sys.path.insert(0, str(Path(__file__).parents[1] / "models"))
+    from synth import synthetic_episodes, train_synthetic_set
+
+    _, models_dir = train_synthetic_set(tmp_path, synthetic_episodes(n=16, rows=40, seed=11),
+                                        seed=2)
+    files = sorted(p for p in (tmp_path / "eps").rglob("*.npz"))
+    capsys.readouterr()
+    assert main(["calibrate", "--models", str(models_dir), "--data", str(files[0]),
+                 "--estimators", "pf", "--out", str(tmp_path / "one")]) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "at least 2 labelled episodes" in err and "found 1 below" in err
+    assert not (tmp_path / "one").exists()
+    assert main(["calibrate", "--models", str(models_dir), "--data", *map(str, files[:2]),
+                 "--estimators", "pf", "--out", str(tmp_path / "two")]) == 0
+    assert "too few for the episode-wise cross-fit" in capsys.readouterr().err
+
+
 def test_spearman_matches_scipy_with_ties_and_the_ranking_metric_uses_it():
     """The in-house Spearman (no scipy.stats import) equals scipy's, ties included."""
     from scipy.stats import spearmanr
