@@ -254,7 +254,6 @@ def fine_tune_network_folds(net: nn.Module,
     base_val = base_folds.mean(axis=0)
     full = dataclasses.replace(cfg, patience=cfg.epochs + 1)
     best_val = base_val.copy()
-    best_strength: list[float | None] = [None] * base_val.shape[0]
     best_epoch = np.full(base_val.shape, -1)
     records = [{"strength": None, "val_loss_base": float(b), "val_loss": float(b),
                 "candidates": {}, "epochs": {}, "folds": len(folds)} for b in base_val]
@@ -279,12 +278,12 @@ def fine_tune_network_folds(net: nn.Module,
             rec["epochs"][f"{strength:g}"] = int(epoch[i]) + 1
             if better[i]:
                 rec["strength"], rec["val_loss"] = float(strength), float(score[i])
-                best_strength[i] = float(strength)
         best_epoch = np.where(better, epoch, best_epoch)
         best_val = np.where(better, score, best_val)
     final = {k: v.clone() for k, v in base_state.items()}
-    for strength in sorted({s for s in best_strength if s is not None}):
-        members = np.array([s == strength for s in best_strength])
+    chosen = [rec["strength"] for rec in records]
+    for strength in sorted({s for s in chosen if s is not None}):
+        members = np.array([s == strength for s in chosen])
         net.load_state_dict(base_state)
         fit_network(net, _anchored(loss_fn, anchor, strength), train, None, full, seed,
                     progress=False, keep_epochs=np.where(members, best_epoch, -1))
