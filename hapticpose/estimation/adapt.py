@@ -339,16 +339,13 @@ class AdaptCommandConfig:
     tuning: AdaptConfig = field(default_factory=AdaptConfig)
 
     def __post_init__(self) -> None:
-        from hapticpose.estimation.registry import ESTIMATORS
+        from hapticpose.estimation.registry import check_estimator_names
 
         if self.episodes_max < 0:
             raise AdaptError(f"--episodes-max must be ≥ 0 (0: all), got {self.episodes_max}")
         # The report is scored after the adapted set is saved: a bad name found only then
         # would fail the command with its output already written.
-        for name in self.estimators:
-            if name not in ESTIMATORS:
-                raise AdaptError(f"--estimators: unknown estimator {name!r}; valid: "
-                                 f"{', '.join(ESTIMATORS)}")
+        check_estimator_names(self.estimators, AdaptError, "--estimators: ")
 
 
 def adapt(cfg: AdaptCommandConfig) -> dict[str, Any]:

@@ -21,7 +21,7 @@ from hapticpose.data.episode import Episode
 from hapticpose.errors import HapticposeError
 from hapticpose.estimation.learned.arrays import check_array
 from hapticpose.estimation.models import ModelSet
-from hapticpose.estimation.registry import ESTIMATORS, make_estimator
+from hapticpose.estimation.registry import check_estimator_names, make_estimator
 from hapticpose.estimation.trajectory import Trajectory
 from hapticpose.parallel import Failure, ParallelConfig, path_stamp, process_cache, run_tasks
 
@@ -36,8 +36,7 @@ def build_estimator(name: str, models: ModelSet, seed: int | np.random.Generator
     ``seed`` may be a Generator (`episode_rng`): the randomised estimators pass it to
     ``np.random.default_rng``, which returns a Generator unchanged.
     """
-    if name not in ESTIMATORS:
-        raise EvaluationError(f"unknown estimator {name!r}; valid: {', '.join(ESTIMATORS)}")
+    check_estimator_names([name], EvaluationError)
     try:
         return make_estimator(name, models, seed=seed)
     except ImportError as exc:
@@ -215,9 +214,7 @@ def estimate_all(models_dir: str, names: Sequence[str], episodes: Sequence[Episo
     local = parallel.backend == "sequential"
     if local and models is not None:
         process_cache(_models_key(models_dir), lambda: models)
-    for name in names:
-        if name not in ESTIMATORS:
-            raise EvaluationError(f"unknown estimator {name!r}; valid: {', '.join(ESTIMATORS)}")
+    check_estimator_names(names, EvaluationError)
     offset = None if feature_offset is None else tuple(
         float(v) for v in check_array("feature_offset", feature_offset, (6,)))
     tasks = [EpisodeTask(models_dir, name, str(Path(ep.source).absolute()), ep.content_hash,

@@ -8,6 +8,7 @@ added or rewritten, and importing it costs nothing. Each class implements `Estim
 from __future__ import annotations
 
 import importlib
+from collections.abc import Iterable
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
@@ -24,6 +25,20 @@ ESTIMATORS: dict[str, str] = {
 }
 
 
+def check_estimator_names(names: Iterable[str], error: type[Exception] = KeyError,
+                          prefix: str = "") -> None:
+    """Raise ``error`` naming the first of ``names`` that is not registered, and the valid ones.
+
+    Args:
+        names: estimator names to check.
+        error: the exception type to raise (the caller's one-line error class).
+        prefix: put before the message (e.g. the option that named it, ``"--estimators: "``).
+    """
+    for name in names:
+        if name not in ESTIMATORS:
+            raise error(f"{prefix}unknown estimator {name!r}; valid: {', '.join(ESTIMATORS)}")
+
+
 def estimator_class(name: str) -> type:
     """The class registered under ``name``.
 
@@ -31,8 +46,7 @@ def estimator_class(name: str) -> type:
         KeyError: unknown name (the message lists the valid ones).
         ImportError: the backend is not built / not importable.
     """
-    if name not in ESTIMATORS:
-        raise KeyError(f"unknown estimator {name!r}; valid: {', '.join(ESTIMATORS)}")
+    check_estimator_names([name])
     return getattr(importlib.import_module(estimator_module(name)),
                    ESTIMATORS[name].partition(":")[2])
 
