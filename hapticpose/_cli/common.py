@@ -32,8 +32,10 @@ def int_range(lo: int, hi: int | None = None):  # noqa: ANN201 - an argparse typ
     return parse
 
 
-def float_range(lo: float, hi: float | None = None, *, open_lo: bool = False):  # noqa: ANN201
-    """An argparse ``type`` for a finite float ≥ ``lo`` (> ``lo`` with ``open_lo``), ≤ ``hi``."""
+def float_range(lo: float | None = None, hi: float | None = None, *,  # noqa: ANN201
+                open_lo: bool = False):
+    """An argparse ``type`` for a finite float ≥ ``lo`` (> ``lo`` with ``open_lo``), ≤ ``hi``
+    (``None``: no bound on that side)."""
     import math
 
     def parse(text: str) -> float:
@@ -41,31 +43,16 @@ def float_range(lo: float, hi: float | None = None, *, open_lo: bool = False):  
             value = float(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-        bad_lo = value <= lo if open_lo else value < lo
+        bad_lo = lo is not None and (value <= lo if open_lo else value < lo)
         if not math.isfinite(value) or bad_lo or (hi is not None and value > hi):
-            want = (f"{'>' if open_lo else '≥'} {lo:g}" +
-                    (f" and ≤ {hi:g}" if hi is not None else ""))
-            raise argparse.ArgumentTypeError(f"must be a finite number {want}, got {text}")
+            bounds = ([f"{'>' if open_lo else '≥'} {lo:g}"] if lo is not None else []) + \
+                ([f"≤ {hi:g}"] if hi is not None else [])
+            want = " " + " and ".join(bounds) if bounds else ""
+            raise argparse.ArgumentTypeError(f"must be a finite number{want}, got {text}")
         return value
 
     parse.__name__ = "number"
     return parse
-
-
-def finite_float(text: str) -> float:
-    """An argparse ``type`` for any finite float (a coordinate, an angle)."""
-    import math
-
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"must be a finite number, got {text}")
-    return value
-
-
-finite_float.__name__ = "number"
 
 
 def name_list(text: str) -> list[str]:
@@ -80,6 +67,8 @@ def name_list(text: str) -> list[str]:
 name_list.__name__ = "names"
 
 
+#: Any finite number (a coordinate, an angle).
+FINITE = float_range()
 #: Seeds: what numpy's SeedSequence and torch's manual_seed both take.
 SEED = int_range(0, 2**32 - 1)
 #: Counts that may be zero (0 usually meaning "the default").

@@ -7,9 +7,9 @@ from pathlib import Path
 
 from hapticpose._cli.common import (
     COUNT1,
+    FINITE,
     SEED,
     CliError,
-    finite_float,
     stdout_console,
     write_json,
 )
@@ -29,9 +29,9 @@ def register(sub) -> None:  # noqa: ANN001
     rig.add_argument("--config", type=Path, default=None, metavar="HAND.toml",
                      help="run one reach on the hand this TOML describes instead of the "
                           "simulator")
-    rig.add_argument("--goal", type=finite_float, nargs=2, default=None, metavar=("X", "Y"),
+    rig.add_argument("--goal", type=FINITE, nargs=2, default=None, metavar=("X", "Y"),
                      help="with --config: the goal in the hand frame, mm")
-    rig.add_argument("--first-pose", type=finite_float, nargs=3, default=None,
+    rig.add_argument("--first-pose", type=FINITE, nargs=3, default=None,
                      metavar=("X", "Y", "THETA_DEG"),
                      help="with --config: the object's pose at the grasp (mm, mm, deg), the "
                           "glance; needed by feature sets 8/9")
