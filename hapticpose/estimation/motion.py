@@ -203,16 +203,11 @@ class OdometryMotionPrior(SavedComponent, MotionPrior):
         The pull strength is chosen on ``validation``; re-run `calibrate` afterwards. Returns
         the `fine_tune_network` record.
         ``folds`` (``(fitted, validation)`` episode pairs): choose the pull strength and the
-        epoch count by cross-validation over them instead (`fine_tune_network_folds`).
+        epoch count by cross-validation over them instead (`fine_tune_network_folds`, through `fine_tune_episodes`).
         """
         fitting.seed_torch(seed)
-        if folds:
-            return fitting.fine_tune_network_folds(
-                self.net, _odometry_loss, self._tensors(episodes),
-                [(self._tensors(f), self._tensors(v)) for f, v in folds], fit, seed,
-                strengths)[0]
-        return fitting.fine_tune_network(self.net, _odometry_loss, self._tensors(episodes),
-                                         self._tensors(validation), fit, seed, strengths)[0]
+        return fitting.fine_tune_episodes(self.net, _odometry_loss, self._tensors, episodes,
+                                          validation, folds, fit, seed, strengths)[0]
 
     def _tensors(self, episodes: Sequence[Episode]) -> tuple[torch.Tensor, ...]:
         """(rows, action, scaled pose step) training tensors of ``episodes``."""

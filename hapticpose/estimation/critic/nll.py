@@ -135,18 +135,12 @@ class NLLCritic(SavedComponent, Critic):
         The pull strength is chosen on Γ's residuals over ``validation`` (episodes Γ was not
         fine-tuned on); re-run `calibrate` afterwards. Returns the `fine_tune_network` record.
         ``folds`` (``(fitted, validation)`` episode pairs): choose the pull strength and the
-        epoch count by cross-validation over them instead (`fine_tune_network_folds`).
+        epoch count by cross-validation over them instead (`fine_tune_network_folds`, through `fine_tune_episodes`).
         """
         fitting.seed_torch(seed)
-        train = self._tensors(observation, episodes)
-        if folds:
-            return fitting.fine_tune_network_folds(
-                self.net, _nll_loss, train,
-                [(self._tensors(observation, f), self._tensors(observation, v))
-                 for f, v in folds], fit, seed, strengths)[0]
-        return fitting.fine_tune_network(
-            self.net, _nll_loss, train, self._tensors(observation, validation), fit, seed,
-            strengths)[0]
+        return fitting.fine_tune_episodes(
+            self.net, _nll_loss, lambda eps: self._tensors(observation, eps), episodes,
+            validation, folds, fit, seed, strengths)[0]
 
     def calibrate(self, observation: WindowObservationModel, episodes: Sequence[Episode]
                   ) -> np.ndarray:

@@ -197,6 +197,25 @@ def fine_tune_network(net: nn.Module, loss_fn: Callable[[nn.Module, tuple], torc
     return records
 
 
+def fine_tune_episodes(net: nn.Module, loss_fn: Callable[[nn.Module, tuple], torch.Tensor],
+                       tensors: Callable[[Sequence], tuple[torch.Tensor, ...]],
+                       episodes: Sequence, validation: Sequence, folds: Sequence[tuple],
+                       cfg: FitConfig, seed: int, strengths: Sequence[float]) -> list[dict]:
+    """A component's fine-tuning on episodes: `fine_tune_network` on ``tensors(episodes)``,
+    chosen on ``tensors(validation)``, or, given ``folds`` (``(fitted, validation)`` episode
+    pairs), `fine_tune_network_folds` over their tensors.
+
+    Returns:
+        one record per member, as the function that ran returns them.
+    """
+    train = tensors(episodes)
+    if folds:
+        return fine_tune_network_folds(net, loss_fn, train,
+                                       [(tensors(f), tensors(v)) for f, v in folds], cfg, seed,
+                                       strengths)
+    return fine_tune_network(net, loss_fn, train, tensors(validation), cfg, seed, strengths)
+
+
 def _anchored(loss_fn: Callable[[nn.Module, tuple], torch.Tensor], anchor: list[torch.Tensor],
               strength: float) -> Callable[[nn.Module, tuple], torch.Tensor]:
     """``loss_fn`` plus, in training mode only, ``strength · Σ (θ − anchor)²`` per member."""

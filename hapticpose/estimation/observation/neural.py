@@ -15,8 +15,7 @@ from hapticpose.estimation.learned.arrays import ModelInputError, check_array
 from hapticpose.estimation.learned.batched import init_members
 from hapticpose.estimation.learned.fitting import (
     FitConfig,
-    fine_tune_network,
-    fine_tune_network_folds,
+    fine_tune_episodes,
     fit_network,
     seed_torch,
     to_tensor,
@@ -218,22 +217,15 @@ class NeuralObservationModel(WindowObservationModel):
         The scalers, the pose coder and ``start_base`` stay the base's; the pull strength of
         each member is chosen on ``validation`` (`fine_tune_network`).
         ``folds`` (``(fitted, validation)`` episode pairs): choose the pull strength and the
-        epoch count by cross-validation over them instead (`fine_tune_network_folds`).
+        epoch count by cross-validation over them instead (`fine_tune_network_folds`, through `fine_tune_episodes`).
 
         Returns:
             one `fine_tune_network` record per member.
         """
-        train = tuple(self.training_tensors(episodes))
         seed_torch(seed)
-        if folds:
-            records = fine_tune_network_folds(
-                self._ensemble(), self._loss(), train,
-                [(tuple(self.training_tensors(f)), tuple(self.training_tensors(v)))
-                 for f, v in folds], fit, seed, strengths)
-        else:
-            records = fine_tune_network(self._ensemble(), self._loss(), train,
-                                        tuple(self.training_tensors(validation)), fit, seed,
-                                        strengths)
+        records = fine_tune_episodes(self._ensemble(), self._loss(),
+                                     lambda eps: tuple(self.training_tensors(eps)), episodes,
+                                     validation, folds, fit, seed, strengths)
         return {"members": records}
 
     # --- prediction ---------------------------------------------------------------------------

@@ -117,17 +117,12 @@ class MLPTransition(SavedComponent, TransitionModel):
         Input statistics and ``delta_scale`` stay the base's; each member's pull strength is
         chosen on ``validation``. Returns one `fine_tune_network` record per member.
         ``folds`` (``(fitted, validation)`` episode pairs): choose the pull strength and the
-        epoch count by cross-validation over them instead (`fine_tune_network_folds`).
+        epoch count by cross-validation over them instead (`fine_tune_network_folds`, through `fine_tune_episodes`).
         """
         fitting.seed_torch(seed)
-        if folds:
-            return {"members": fitting.fine_tune_network_folds(
-                self.net, _transition_loss, self._tensors(episodes),
-                [(self._tensors(f), self._tensors(v)) for f, v in folds], fit, seed,
-                strengths)}
-        return {"members": fitting.fine_tune_network(
-            self.net, _transition_loss, self._tensors(episodes), self._tensors(validation),
-            fit, seed, strengths)}
+        return {"members": fitting.fine_tune_episodes(
+            self.net, _transition_loss, self._tensors, episodes, validation, folds, fit, seed,
+            strengths)}
 
     def _tensors(self, episodes: Sequence[Episode]) -> tuple[torch.Tensor, ...]:
         """(history, action, scaled delta) training tensors of ``episodes``."""
