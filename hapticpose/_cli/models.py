@@ -24,11 +24,12 @@ from hapticpose._cli.live import (
     trajectory_logger,
 )
 from hapticpose._cli.parallel_args import add_parallel_arguments, parallel_config, start_workers
+from hapticpose.data.features import FEATURE_SETS
 from hapticpose.parallel import task_error_line
 
 
-#: The feature sets of the paper's Table I (`hapticpose.data.features.FEATURE_SETS`).
-FEATURE_SET = int_range(1, 9)
+#: A feature set number of the paper's Table I (the keys of `FEATURE_SETS`).
+FEATURE_SET = int_range(min(FEATURE_SETS), max(FEATURE_SETS))
 
 
 def register(sub: argparse._SubParsersAction) -> None:
