@@ -42,4 +42,9 @@ def _upgrade(a: argparse.Namespace) -> int:
                            + (f", stream Γ {stream['position_rmse_mm']:.2f} mm on validation"
                               if stream else "")
                            + f"); sha256 {info['sha256'][:16]}", highlight=False, soft_wrap=True)
+    for name, why in info["dropped"].items():
+        keep = (" (--envelope-data PATH fitted a new one)" if info["envelope_rows"]
+                else "; fit one with --envelope-data PATH")
+        stderr_console().print(f"hapticpose: note: {a.dir}/{name} left out: {why}{keep}",
+                               highlight=False, soft_wrap=True)
     return 0

@@ -30,6 +30,7 @@ from hapticpose.data.features import FeatureSet, feature_set
 from hapticpose.data.store import atomic_write_json
 from hapticpose.estimation.base import TransitionModel
 from hapticpose.estimation.critic.nll import NLLCritic, diag_cov
+from hapticpose.estimation.envelope import Envelope, EnvelopeError
 from hapticpose.estimation.motion import (
     GammaDifferenceMotion,
     MotionPrior,
@@ -418,6 +419,13 @@ def _checked_extra(value: Any, path: Path) -> dict[str, Any]:
     bad = non_finite_path(value, allow_inf=path.name == ENVELOPE_NAME)
     if bad is not None:
         raise ModelFileError(f"{path}: key {bad!r} is not a finite number")
+    if path.name == ENVELOPE_NAME:
+        # Parsed here, not first at an episode's run, so that a malformed file is blamed on
+        # itself rather than on the episode being estimated.
+        try:
+            Envelope.from_dict(value)
+        except EnvelopeError as exc:
+            raise ModelFileError(f"{path}: {str(exc).removeprefix('envelope: ')}") from None
     return value
 
 

@@ -100,6 +100,7 @@ def _v1_to_v2(doc: SetDocument, directory: Path) -> SetDocument:
     from hapticpose.estimation.learned.setfiles import _version
 
     m = doc.manifest
+    extras, dropped = _v1_extras(doc.extras)
     motion = m.get("motion_prior") if isinstance(m.get("motion_prior"), dict) else {}
     form = motion.get("form", "odometry")
     new = {
@@ -113,8 +114,8 @@ def _v1_to_v2(doc: SetDocument, directory: Path) -> SetDocument:
             "motion": {"dir": "motion", "backend": "odometry"} if form == "odometry" else None},
         "motion_prior": {"form": form, "calibration": motion.get("calibration"),
                          "base_var": motion.get("base_var")},
-        "calibration": CALIBRATION_NAME if "calibration" in doc.extras else None,
-        "envelope": ENVELOPE_NAME if "envelope" in doc.extras else None,
+        "calibration": CALIBRATION_NAME if "calibration" in extras else None,
+        "envelope": ENVELOPE_NAME if "envelope" in extras else None,
         "files": {},
         "provenance": {
             "hapticpose_version": str(m.get("hapticpose_version", "unknown")),
@@ -123,15 +124,34 @@ def _v1_to_v2(doc: SetDocument, directory: Path) -> SetDocument:
             "gtsam_version": None, "cpu": None, "platform": None, "created_utc": None},
         "upgraded": [{"from_version": 1, "to_version": 2,
                       "hapticpose_version": _version("hapticpose") or "unknown",
-                      "utc": _now()}],
+                      "utc": _now()} | ({"dropped": dropped} if dropped else {})],
         "base": None,
         "data": m.get("data", {}), "training": m.get("training", {}),
     }
     new["sha256"] = manifest_hash(new)
     components = {name: (_component_v1_to_v2(data, Path(directory) / name / COMPONENT_MANIFEST),
                          blob) for name, (data, blob) in doc.components.items()}
-    return SetDocument(manifest=new, components=components, extras=dict(doc.extras),
+    return SetDocument(manifest=new, components=components, extras=extras,
                        source_version=doc.source_version)
+
+
+def _v1_extras(extras: dict[str, Any]) -> tuple[dict[str, Any], dict[str, str]]:
+    """A version-1 set's extras without an envelope the current gate cannot read.
+
+    Version 1 stored ``envelope.json`` as free JSON; a form other than `Envelope`'s is dropped
+    (the set then gates only non-finite samples and time faults, with the usual warning) rather
+    than carried into a set that every later load would refuse. Returns (extras, {file: why}).
+    """
+    from hapticpose.estimation.envelope import Envelope, EnvelopeError
+
+    out, dropped = dict(extras), {}
+    if "envelope" in out:
+        try:
+            Envelope.from_dict(out["envelope"])
+        except EnvelopeError as exc:
+            del out["envelope"]
+            dropped[ENVELOPE_NAME] = str(exc)
+    return out, dropped
 
 
 # --- version 2 --------------------------------------------------------------------------------
@@ -236,7 +256,8 @@ def upgrade(source: str | Path, out: str | Path,
 
     Returns:
         ``{"from_version", "to_version", "out", "sha256", "calibrated", "envelope_rows",
-        "stream_observation"}`` (the last: the stream Γ's validation metrics, or None).
+        "stream_observation", "dropped"}`` (the stream Γ's validation metrics or None; the
+        older set's files left out, ``{name: why}``).
 
     Raises:
         UpgradeError: ``out`` is ``source`` or inside/around it, or calibration is unavailable.
@@ -286,9 +307,12 @@ def upgrade(source: str | Path, out: str | Path,
     else:
         manifest = write_set(dst, lambda tmp: write_document(tmp, doc))
     ModelSet.load(dst)
+    dropped = {name: why for step in doc.manifest.get("upgraded", [])
+               for name, why in (step.get("dropped") or {}).items()}
     return {"from_version": doc.source_version, "to_version": schema.FORMAT_VERSION,
             "out": str(dst), "sha256": manifest["sha256"], "calibrated": fit is not None,
-            "envelope_rows": envelope_rows, "stream_observation": stream_report}
+            "envelope_rows": envelope_rows, "stream_observation": stream_report,
+            "dropped": dropped}
 
 
 def _fit_stream(models: Any, paths: Sequence[str], source: Path, seed: int) -> dict[str, Any]:

@@ -80,7 +80,7 @@ def v2_sets(tmp_path_factory):
 # --- upgrade ----------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("name", NAMES)
-def test_upgrade_is_exact_and_leaves_the_source_untouched(tmp_path, name):
+def test_upgrade_is_exact_and_leaves_the_source_untouched(tmp_path, name, capsys):
     src = tmp_path / "v1"
     shutil.copytree(FIXTURES / name, src)
     before = _tree_hash(src)
@@ -100,7 +100,11 @@ def test_upgrade_is_exact_and_leaves_the_source_untouched(tmp_path, name):
         "observation/component.json", "critic/weights.safetensors"}
     if name == "gp5":
         assert upgraded.calibration == {"pf": {"likelihood_tail": 0.01}}
-        assert upgraded.envelope == {"low": [0.0] * 6, "high": [1.0] * 6}
+        # its free-form version-1 envelope is not one the gate reads: left out, and said so
+        assert upgraded.envelope is None and legacy.envelope is None
+        assert m["upgraded"][0]["dropped"] == {
+            "envelope.json": "envelope: not a hapticpose envelope (format key)"}
+        assert "envelope.json left out" in capsys.readouterr().err
     else:
         assert upgraded.calibration is None and upgraded.envelope is None
 
@@ -351,7 +355,7 @@ def test_resealed_bad_values_are_refused(tmp_path, v2_sets, case, msg):
     ("extra_file", "does not list"),
     ("extra_in_component", "does not list"),
     ("changed_json", "calibration.json: changed since"),
-    ("removed_json", "envelope.json: missing"),
+    ("removed_json", "calibration.json: missing"),
     ("changed_manifest", "manifest.json: changed since"),
     ("symlink", "symbolic link"),
 ])
@@ -368,7 +372,7 @@ def test_files_added_removed_or_changed_are_refused(tmp_path, v2_sets, case, msg
         cal["pf"]["likelihood_tail"] = 0.5
         (d / "calibration.json").write_text(json.dumps(cal))
     elif case == "removed_json":
-        (d / "envelope.json").unlink()
+        (d / "calibration.json").unlink()
     elif case == "changed_manifest":
         m = json.loads((d / "manifest.json").read_text())
         m["training"] = {"note": "edited"}
@@ -377,6 +381,34 @@ def test_files_added_removed_or_changed_are_refused(tmp_path, v2_sets, case, msg
         (d / "link").symlink_to("/etc/hostname")
     with pytest.raises(ModelFileError, match=msg):
         ModelSet.load(d)
+
+
+@pytest.mark.parametrize("edit, msg", [
+    (lambda e: e.pop("step"), "envelope.json: missing key 'step'"),
+    (lambda e: e.update(low=e["high"]), "envelope.json: a range has low >= high"),
+    (lambda e: e.update(pose_cov=[[1, 0, 0], [0, -1, 0], [0, 0, 1]]),
+     "envelope.json: pose_cov is not positive definite"),
+])
+def test_a_malformed_envelope_is_refused_at_load_naming_its_file(tmp_path, edit, msg):
+    """Sealed but malformed: the load names envelope.json, instead of the first episode run
+    through the gate failing with the envelope's message."""
+    from hapticpose.estimation.envelope import fit_envelope
+
+    models = ModelSet.load(FIXTURES / "lstm7")
+    models.envelope = fit_envelope(synthetic_episodes(n=3, rows=40, seed=2))
+    models.save(tmp_path / "s")
+    ModelSet.load(tmp_path / "s")
+    envelope = json.loads((tmp_path / "s" / "envelope.json").read_text())
+    edit(envelope)
+    (tmp_path / "s" / "envelope.json").write_text(json.dumps(envelope))
+    reseal(tmp_path / "s")
+    with pytest.raises(ModelFileError) as exc:
+        ModelSet.load(tmp_path / "s")
+    assert str(exc.value) == f"{tmp_path / 's' / 'envelope.json'}: {msg.split(': ', 1)[1]}"
+    models.envelope = envelope
+    with pytest.raises(ModelFileError, match="envelope.json: "):
+        models.save(tmp_path / "t")
+    assert not (tmp_path / "t").exists()
 
 
 def test_calibration_must_be_finite(tmp_path, v2_sets):

@@ -271,6 +271,8 @@ class UpgradeStep(_Strict):
     to_version: PosInt
     hapticpose_version: str
     utc: str
+    #: files of the older set left out, with why (absent when none was)
+    dropped: dict[str, str] | None = None
 
 
 class BaseSet(_Strict):
