@@ -9,7 +9,8 @@ the belief (`benchmarks/mpc.py` measures the saving).
 The child builds the estimator from the model directory (`ModelSet.load` + `make_estimator`, the
 same seed), so it gives the same numbers as the estimator in-process; messages are small tuples of
 arrays over a `multiprocessing` pipe. A child that fails or dies raises
-`EstimatorProcessError` in the parent with the child's traceback or exit code; nothing hangs.
+`EstimatorProcessError` in the parent with the child's exception or exit code (its whole
+traceback in ``child_traceback``); nothing hangs.
 """
 
 from __future__ import annotations
@@ -29,7 +30,21 @@ from hapticpose.estimation.trajectory import Trajectory
 
 
 class EstimatorProcessError(HapticposeError):
-    """The estimator's child process failed to start, raised, or died."""
+    """The estimator's child process failed to start, raised, or died.
+
+    The message is one line (the child's exception, for a failure in the child);
+    ``child_traceback`` holds the child's whole traceback, or None.
+    """
+
+    def __init__(self, message: str, child_traceback: str | None = None):
+        super().__init__(message)
+        self.child_traceback = child_traceback
+
+
+def _last_exception_line(formatted: str) -> str:
+    """``"ValueError: ..."`` from a `traceback.format_exc` text (its last non-empty line)."""
+    lines = [line.strip() for line in formatted.strip().splitlines() if line.strip()]
+    return lines[-1] if lines else "unknown error"
 
 
 def _serve(conn: Any, models_dir: str, name: str, seed: int, options: dict,
@@ -123,7 +138,9 @@ class EstimatorProcess(Filter):
             self._closed = True
             raise EstimatorProcessError(f"estimator process died during {what} "
                                         f"(exit code {code})")
-        raise EstimatorProcessError(f"estimator process failed during {what}:\n{payload}")
+        raise EstimatorProcessError(f"estimator process failed during {what}: "
+                                    f"{_last_exception_line(str(payload))}",
+                                    child_traceback=str(payload))
 
     def _send(self, message: tuple) -> None:
         if self._closed:

@@ -98,9 +98,13 @@ def test_process_errors_are_raised_not_hung(model_dir, tmp_path):
         EstimatorProcess(tmp_path / "no-models", "pf")
     remote = EstimatorProcess(directory, "pf", timeout_s=20)
     # a call that fails in the child (a glance that is not a (3,) pose) is reported with the
-    # child's traceback, and the process keeps serving
-    with pytest.raises(EstimatorProcessError, match="glance"):
+    # child's exception, and the process keeps serving
+    with pytest.raises(EstimatorProcessError, match="glance") as failed:
         remote.reset(np.zeros(2))
+    # one line for the user (the child's exception); the whole traceback kept beside it
+    assert "\n" not in str(failed.value) and str(failed.value).startswith(
+        "estimator process failed during reset: ")
+    assert "Traceback (most recent call last)" in failed.value.child_traceback
     remote.reset(None)
     mean, cov = remote.step(np.full(6, np.nan), None)   # gated: the uninformed prior, no error
     assert np.isfinite(mean).all() and np.linalg.eigvalsh(cov).min() > 0
