@@ -101,6 +101,12 @@ def run(args: argparse.Namespace) -> int:
                   f" mm, path {summary['path_length_mm']['mean']:.1f} ± "
                   f"{summary['path_length_mm']['std']:.1f} mm, "
                   f"{summary['ms_per_step']:.1f} ms/step, drops {summary['drops']}")
+        budget, at_band = summary["ends"].get("budget", 0), summary.get("budget_at_load_band", 0)
+        if at_band:
+            con.print(f"{at_band} of the {budget} reaches that ran out of steps spent most of "
+                      f"them with a load at the load band's edge (pushing along it, where the "
+                      f"object moves slowly; load_band_share in --json)", highlight=False,
+                      soft_wrap=True)
     return 0
 
 

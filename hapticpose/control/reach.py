@@ -316,7 +316,9 @@ def reach(cfg: ReachConfig, progress: bool = True) -> tuple[dict, list[ReachOutc
         outcomes = run_reaches(make_hand, make_ctrl, estimator, sampler, cfg.goals,
                                seed=cfg.seed, max_steps=cfg.max_steps, use_glance=use_glance,
                                tolerance_mm=cfg.tolerance_mm, progress=advance)
-    summary = summarize_outcomes(cfg.controller, outcomes)
+    loads = (band[0][2:4], band[1][2:4])
+    summary = summarize_outcomes(cfg.controller, outcomes,
+                                 load_band=loads if np.isfinite(loads).all() else None)
     summary.update({"object": cfg.object_name, "estimator": cfg.estimator,
                     "samples": cfg.samples, "horizon": cfg.horizon, "seed": cfg.seed,
                     "gamma": gamma_mode, "bf16": bf16,

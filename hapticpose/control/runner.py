@@ -34,6 +34,11 @@ class ReachError(HapticposeError):
     """A closed-loop run cannot be set up (no workspace data, no true pose, ...)."""
 
 
+#: A load within this fraction of the load band's width from one of its edges (or beyond it)
+#: counts as "at the band" in `load_band_share`.
+LOAD_BAND_EDGE_FRACTION = 0.1
+
+
 @dataclass
 class ReachOutcome:
     """One reach.
@@ -47,6 +52,8 @@ class ReachOutcome:
         actions: (T-1, 2) applied actions.
         end: ``done`` (controller stopped), ``budget``, ``drop`` or ``load``.
         ms_per_step: mean wall time of estimator update + controller decision.
+        tolerance_mm: success radius.
+        features: (T, 6) the feature rows the hand reported, from the grasp on.
     """
 
     goal_mm: np.ndarray
@@ -57,6 +64,7 @@ class ReachOutcome:
     end: str
     ms_per_step: float
     tolerance_mm: float = 4.0
+    features: np.ndarray = field(default_factory=lambda: np.zeros((0, 6)))
 
     @property
     def dropped(self) -> bool:
@@ -137,6 +145,7 @@ def run_reach(hand: Hand, controller: Controller, estimator, goal_mm: np.ndarray
     overlapped = callable(getattr(estimator, "submit", None)) and \
         callable(getattr(estimator, "collect", None))
     truth = [] if start is None else [np.asarray(start, float)]
+    rows = [np.asarray(sample.features, float)]
     means, covs, actions = [], [], []
     elapsed = 0.0
     n_timed = 0
@@ -159,6 +168,7 @@ def run_reach(hand: Hand, controller: Controller, estimator, goal_mm: np.ndarray
             end = exc.reason if exc.reason in ("drop", "load") else "drop"
             break
         actions.append(action)
+        rows.append(np.asarray(sample.features, float))
         if start is not None:
             truth.append(np.asarray(hand.true_pose(), float))
         t0 = time.perf_counter()
@@ -180,7 +190,8 @@ def run_reach(hand: Hand, controller: Controller, estimator, goal_mm: np.ndarray
     return ReachOutcome(goal_mm=goal, true_pose=np.array(truth).reshape(-1, 3),
                         mean=np.array(means),
                         cov=np.array(covs), actions=np.array(actions).reshape(-1, 2), end=end,
-                        ms_per_step=1000.0 * elapsed / max(n_timed, 1), tolerance_mm=tolerance_mm)
+                        ms_per_step=1000.0 * elapsed / max(n_timed, 1), tolerance_mm=tolerance_mm,
+                        features=np.array(rows).reshape(-1, 6))
 
 
 @dataclass
@@ -271,12 +282,41 @@ class GoalSampler:
         return best
 
 
-def summarize_outcomes(controller: str, outcomes: Sequence[ReachOutcome]) -> dict:
+def load_band_share(features: np.ndarray, low: np.ndarray, high: np.ndarray) -> float:
+    """Share of the rows at which an actuator load was at the load band (or beyond it).
+
+    Args:
+        features: (T, 6) feature rows (loads in columns 2 and 3).
+        low, high: (2,) the band of the two loads (`reach.feature_band`'s load columns).
+
+    Returns:
+        The share of rows with a load within `LOAD_BAND_EDGE_FRACTION` of the band's width from
+        either edge, or outside the band; 0 for no rows.
+    """
+    features = np.asarray(features, dtype=np.float64)
+    low, high = np.asarray(low, dtype=np.float64), np.asarray(high, dtype=np.float64)
+    if features.ndim != 2 or features.shape[1] != 6 or low.shape != (2,) or high.shape != (2,):
+        raise ValueError(f"load_band_share: features (T, 6) and bands (2,) expected, got "
+                         f"{features.shape}, {low.shape}, {high.shape}")
+    if not len(features):
+        return 0.0
+    margin = LOAD_BAND_EDGE_FRACTION * (high - low)
+    loads = features[:, 2:4]
+    at = (loads <= low + margin) | (loads >= high - margin)
+    return float(at.any(axis=1).mean())
+
+
+def summarize_outcomes(controller: str, outcomes: Sequence[ReachOutcome],
+                       load_band: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
     """The `reach` JSON of a set of reaches (docs/formats.md), plus drops and end reasons.
 
     Goal error and path length are over ALL reaches (a dropped reach's goal error is its last
     true position before the drop); drops also count as failures in ``success_rate``.
     ``reaches`` holds one record per reach, in goal order (which goals failed, and how).
+    ``load_band``: ((2,) low, (2,) high) of the two loads the workspace data held the object
+    in; each reach record then says how much of it was spent at the band (`load_band_share`),
+    and ``budget_at_load_band`` counts the reaches that ran out of steps with most of their
+    steps there (pushing along the band, where the object moves only slowly).
     """
     if not outcomes:
         raise ReachError("no reaches to summarise")
@@ -285,6 +325,19 @@ def summarize_outcomes(controller: str, outcomes: Sequence[ReachOutcome]) -> dic
     ends: dict[str, int] = {}
     for o in outcomes:
         ends[o.end] = ends.get(o.end, 0) + 1
+    records = [{"goal_mm": [float(v) for v in o.goal_mm], "end": o.end,
+                "steps": len(o.true_pose) - 1, "success": bool(o.success),
+                "goal_error_mm": o.goal_error_mm,
+                "estimated_goal_error_mm": o.estimated_goal_error_mm,
+                "start_error_mm": o.start_error_mm, "path_length_mm": o.path_length_mm}
+               for o in outcomes]
+    extra: dict = {}
+    if load_band is not None:
+        shares = [load_band_share(o.features, *load_band) for o in outcomes]
+        for record, share in zip(records, shares, strict=True):
+            record["load_band_share"] = share
+        extra["budget_at_load_band"] = int(sum(o.end == "budget" and share > 0.5
+                                               for o, share in zip(outcomes, shares, strict=True)))
     return {
         "controller": controller,
         "goals": len(outcomes),
@@ -296,12 +349,8 @@ def summarize_outcomes(controller: str, outcomes: Sequence[ReachOutcome]) -> dic
         "ends": ends,
         "start_error_mm": {"mean": float(np.mean([o.start_error_mm for o in outcomes]))},
         "steps": {"mean": float(np.mean([len(o.true_pose) - 1 for o in outcomes]))},
-        "reaches": [{"goal_mm": [float(v) for v in o.goal_mm], "end": o.end,
-                     "steps": len(o.true_pose) - 1, "success": bool(o.success),
-                     "goal_error_mm": o.goal_error_mm,
-                     "estimated_goal_error_mm": o.estimated_goal_error_mm,
-                     "start_error_mm": o.start_error_mm, "path_length_mm": o.path_length_mm}
-                    for o in outcomes],
+        **extra,
+        "reaches": records,
     }
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -101,3 +102,34 @@ def test_summary_has_the_design_keys():
     for o in outs:   # a path is at least the straight line it covered, and no wild detour
         straight = np.hypot(*(o.true_pose[-1, :2] - o.true_pose[0, :2]))
         assert straight - 1e-9 <= o.path_length_mm <= 2.0 * o.start_error_mm
+
+
+def test_reach_records_its_feature_rows_and_the_time_at_the_load_band():
+    from hapticpose.control.haptic_servo import HapticServo, ServoConfig
+    from hapticpose.control.runner import ReachOutcome, load_band_share, run_reach
+    from hapticpose.drivers.base import Hand
+
+    out = run_reach(ToyHand(), HapticServo(ServoConfig(), Hand.action_low, Hand.action_high),
+                    ToyFilter(), np.array([5.0, 0.0]), max_steps=100)
+    assert out.features.shape == (len(out.true_pose), 6)       # the grasp's row, then each step
+    low, high = np.array([-100.0, -50.0]), np.array([100.0, 150.0])   # edges: ±20 / 20 wide
+    rows = np.zeros((10, 6))
+    rows[:, 3] = 50.0
+    rows[1, 2] = -85.0      # within a tenth of the width of the low edge of L1
+    rows[2, 3] = 135.0      # ... of the high edge of L2
+    rows[3, 2] = 300.0      # beyond the band
+    rows[4, 2] = -79.0      # inside, just clear of the edge
+    assert load_band_share(rows, low, high) == pytest.approx(0.3)
+    assert load_band_share(np.zeros((0, 6)), low, high) == 0.0
+    with pytest.raises(ValueError, match=r"\(T, 6\)"):
+        load_band_share(rows[:, :4], low, high)
+    # a budget end spent mostly at the band is counted as such; a reach at its middle is not
+    stuck = ReachOutcome(goal_mm=np.zeros(2), true_pose=np.zeros((4, 3)), mean=np.zeros((4, 3)),
+                         cov=np.tile(np.eye(3), (4, 1, 1)), actions=np.zeros((3, 2)),
+                         end="budget", ms_per_step=1.0,
+                         features=np.tile([0, 0, 95.0, 50.0, 0, 0], (4, 1)))
+    free = dataclasses.replace(stuck, features=np.tile([0, 0, 0.0, 50.0, 0, 0], (4, 1)))
+    js = summarize_outcomes("mpc-cov", [stuck, free], load_band=(low, high))
+    assert [r["load_band_share"] for r in js["reaches"]] == [1.0, 0.0]
+    assert js["budget_at_load_band"] == 1
+    assert "budget_at_load_band" not in summarize_outcomes("mpc-cov", [stuck])
