@@ -316,7 +316,9 @@ def _nan_first(a):  # noqa: ANN001, ANN202
     ("wrong_columns", "selects columns"),
     ("deleted_config_key", "key 'start_relative': Field required"),
     ("wrong_type", "key 'members': Input should be a valid integer"),
-    ("hidden_width", "do not fit"),
+    # torch's reason (on the line after its header) is kept: which array, which shapes
+    ("hidden_width", r"do not fit the manifest \(Error\(s\) in loading state_dict for "
+                     r"WindowEnsemble: size mismatch for head\.layers\.0\.weight"),
     ("window", "window 4, manifest says 5"),
 ])
 def test_resealed_bad_values_are_refused(tmp_path, v2_sets, case, msg):

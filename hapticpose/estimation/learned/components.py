@@ -30,6 +30,16 @@ class ModelFileError(HapticposeError):
     """A saved model directory is missing, corrupted, or does not match what is asked for."""
 
 
+def weights_misfit(exc: BaseException) -> str:
+    """One line saying why weights did not load: torch's ``load_state_dict`` puts the reason
+    (a size mismatch, missing or unexpected keys) on the lines after its header, so the first
+    of those is kept beside it."""
+    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+    if not lines:
+        return type(exc).__name__
+    return lines[0] if len(lines) == 1 else f"{lines[0].rstrip(':')}: {lines[1]}"
+
+
 def feature_set_entry(fs: FeatureSet) -> dict[str, Any]:
     """The JSON form of a feature set."""
     return {"number": fs.number, "name": fs.name, "columns": list(fs.columns),
@@ -202,7 +212,7 @@ class SavedComponent:
             model = cls._from_arrays(fs, manifest, arrays)
         except (KeyError, TypeError, ValueError, RuntimeError) as exc:
             raise ModelFileError(f"{directory}: {cls.role} {cls.what} do not fit the manifest "
-                                 f"({str(exc).splitlines()[0]})") from None
+                                 f"({weights_misfit(exc)})") from None
         model.info = manifest["config"].get("info", {})
         return model
 

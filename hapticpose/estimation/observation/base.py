@@ -22,6 +22,7 @@ from hapticpose.estimation.learned.components import (  # noqa: F401
     parse_component,
     read_component,
     save_component,
+    weights_misfit,
 )
 from hapticpose.estimation.observation.windows import (
     ModelInputError,
@@ -176,4 +177,4 @@ def observation_from_component(manifest: dict, arrays: dict[str, np.ndarray], di
                                              arrays)
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
         raise ModelFileError(f"{directory}: weights do not fit the manifest "
-                             f"({str(exc).splitlines()[0]})") from None
+                             f"({weights_misfit(exc)})") from None

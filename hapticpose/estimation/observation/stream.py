@@ -43,6 +43,7 @@ from hapticpose.estimation.learned.components import (
     module_arrays,
     module_state,
     save_component,
+    weights_misfit,
 )
 from hapticpose.estimation.learned.fitting import FitConfig
 from hapticpose.estimation.learned.standardize import Standardizer
@@ -338,7 +339,7 @@ class StreamObservationModel(ObservationModel):
             net.load_state_dict(module_state(arrays))
         except (KeyError, TypeError, ValueError, RuntimeError) as exc:
             raise ModelFileError(f"{directory}: stream Γ weights do not fit the manifest "
-                                 f"({str(exc).splitlines()[0]})") from None
+                                 f"({weights_misfit(exc)})") from None
         model.net = net.eval()
         model.info = cfg.get("info", {})
         return model
