@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from hapticpose._cli.common import (
@@ -83,7 +84,15 @@ def run(args: argparse.Namespace) -> int:
                       gamma_mode=args.gamma, estimator_process=args.estimator_process,
                       threads=args.threads)
     view = open_view(args, "reach")
-    summary, outcomes = reach(cfg)
+
+    def keep_finished(partial: dict) -> None:
+        # a run stopped by Ctrl-C, a signal or a failure keeps the reaches it finished
+        write_json(partial, args.json)
+        print(f"hapticpose: the run stopped after {partial['goals']} of "
+              f"{partial['goals_asked']} reaches; their report: {args.json}", file=sys.stderr)
+
+    summary, outcomes = reach(cfg, on_interrupt=keep_finished if args.json not in (None, "-")
+                              else None)
     if args.json is not None:  # the small report before the plots: an interrupted run keeps it
         write_json(summary, args.json)
     if view is not None:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -258,8 +258,15 @@ def workspace_episodes(cfg: ReachConfig, manifest: dict) -> tuple[list[Episode],
     return eps, f"{cfg.workspace_episodes} fresh random-action sim episodes"
 
 
-def reach(cfg: ReachConfig, progress: bool = True) -> tuple[dict, list[ReachOutcome]]:
-    """Run ``cfg.goals`` reaches; returns the JSON summary and the outcomes."""
+def reach(cfg: ReachConfig, progress: bool = True,
+          on_interrupt: Callable[[dict], None] | None = None
+          ) -> tuple[dict, list[ReachOutcome]]:
+    """Run ``cfg.goals`` reaches; returns the JSON summary and the outcomes.
+
+    ``on_interrupt``: called with the summary of the reaches finished so far (``interrupted``:
+    true, ``goals`` the number finished, ``goals_asked`` ``cfg.goals``) when the run stops
+    early (Ctrl-C, SIGTERM, an error) after at least one reach; the exception then goes on.
+    """
     import torch
 
     from hapticpose.drivers.sim import SimHand
@@ -303,33 +310,44 @@ def reach(cfg: ReachConfig, progress: bool = True) -> tuple[dict, list[ReachOutc
         return ctrl
 
     t0 = time.perf_counter()
-    with contextlib.ExitStack() as stack:
-        if cfg.estimator_process:
-            stack.callback(estimator.close)
-        advance = None
-        if progress:
-            from rich.progress import Progress
-
-            bar = stack.enter_context(Progress(transient=True, console=_stderr()))
-            task = bar.add_task(f"reach {cfg.controller} {cfg.object_name}", total=cfg.goals)
-            advance = lambda _i: bar.advance(task)  # noqa: E731
-        outcomes = run_reaches(make_hand, make_ctrl, estimator, sampler, cfg.goals,
-                               seed=cfg.seed, max_steps=cfg.max_steps, use_glance=use_glance,
-                               tolerance_mm=cfg.tolerance_mm, progress=advance)
     loads = (band[0][2:4], band[1][2:4])
-    summary = summarize_outcomes(cfg.controller, outcomes,
-                                 load_band=loads if np.isfinite(loads).all() else None)
-    summary.update({"object": cfg.object_name, "estimator": cfg.estimator,
-                    "samples": cfg.samples, "horizon": cfg.horizon, "seed": cfg.seed,
-                    "gamma": gamma_mode, "bf16": bf16,
-                    "estimator_process": cfg.estimator_process,
-                    "threads": cfg.threads,
-                    "goal_workspace": {"source": source, **sampler.info},
-                    "servo_signs": list(signs),
-                    "load_band": ([band[0][2:4].tolist(), band[1][2:4].tolist()]
-                                  if cfg.controller in cfg.band_controllers else None),
-                    "wall_s": time.perf_counter() - t0, "provenance": provenance()})
-    return summary, outcomes
+
+    def summarize(finished: list[ReachOutcome]) -> dict:
+        summary = summarize_outcomes(cfg.controller, finished,
+                                     load_band=loads if np.isfinite(loads).all() else None)
+        summary.update({"object": cfg.object_name, "estimator": cfg.estimator,
+                        "samples": cfg.samples, "horizon": cfg.horizon, "seed": cfg.seed,
+                        "gamma": gamma_mode, "bf16": bf16,
+                        "estimator_process": cfg.estimator_process,
+                        "threads": cfg.threads,
+                        "goal_workspace": {"source": source, **sampler.info},
+                        "servo_signs": list(signs),
+                        "load_band": ([band[0][2:4].tolist(), band[1][2:4].tolist()]
+                                      if cfg.controller in cfg.band_controllers else None),
+                        "wall_s": time.perf_counter() - t0, "provenance": provenance()})
+        return summary
+
+    outcomes: list[ReachOutcome] = []
+    try:
+        with contextlib.ExitStack() as stack:
+            if cfg.estimator_process:
+                stack.callback(estimator.close)
+            advance = None
+            if progress:
+                from rich.progress import Progress
+
+                bar = stack.enter_context(Progress(transient=True, console=_stderr()))
+                task = bar.add_task(f"reach {cfg.controller} {cfg.object_name}",
+                                    total=cfg.goals)
+                advance = lambda _i: bar.advance(task)  # noqa: E731
+            run_reaches(make_hand, make_ctrl, estimator, sampler, cfg.goals,
+                        seed=cfg.seed, max_steps=cfg.max_steps, use_glance=use_glance,
+                        tolerance_mm=cfg.tolerance_mm, progress=advance, outcomes=outcomes)
+    except BaseException:   # Ctrl-C, SIGTERM (the CLI's `Terminated`), or a failure
+        if on_interrupt is not None and outcomes:
+            on_interrupt(summarize(outcomes) | {"interrupted": True, "goals_asked": cfg.goals})
+        raise
+    return summarize(outcomes), outcomes
 
 
 def _stderr():  # noqa: ANN202

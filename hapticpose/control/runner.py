@@ -357,10 +357,15 @@ def summarize_outcomes(controller: str, outcomes: Sequence[ReachOutcome],
 def run_reaches(make_hand: Callable[[int], Hand], make_controller: Callable[[Hand], Controller],
                 estimator, sampler: GoalSampler, goals: int, *, seed: int = 0,
                 max_steps: int = 150, use_glance: bool = False, tolerance_mm: float = 4.0,
-                progress: Callable[[int], None] | None = None) -> list[ReachOutcome]:
-    """``goals`` reaches, each on a fresh hand from ``make_hand(i)`` (seeded per reach)."""
+                progress: Callable[[int], None] | None = None,
+                outcomes: list[ReachOutcome] | None = None) -> list[ReachOutcome]:
+    """``goals`` reaches, each on a fresh hand from ``make_hand(i)`` (seeded per reach).
+
+    ``outcomes``: a list the finished reaches are appended to as they end (so a caller keeps
+    them when a later reach is interrupted); returned.
+    """
     rng = np.random.default_rng(seed)
-    outcomes = []
+    outcomes = [] if outcomes is None else outcomes
     for i in range(goals):
         hand = make_hand(i)
         try:

@@ -80,3 +80,32 @@ def test_mpc_cov_at_its_defaults_reaches_goals_with_set_7(sim_models):
                                           workspace_data=(data,)), progress=False)
     assert summary["ends"].get("budget", 0) <= 1, summary["ends"]
     assert summary["success_rate"] >= 0.5, [(o.end, o.goal_error_mm) for o in outcomes]
+
+
+@pytest.mark.slow
+def test_an_interrupted_reach_run_keeps_the_reaches_it_finished(sim_models, tmp_path,
+                                                                monkeypatch, capsys):
+    """Ctrl-C in the third reach: --json holds the two finished ones, exit status 130."""
+    import json
+
+    from hapticpose.cli import main
+    from hapticpose.control import runner
+
+    models, data = sim_models
+    real, calls = runner.run_reach, []
+
+    def third_interrupted(*a, **k):  # noqa: ANN002, ANN003, ANN202
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(*a, **k)
+
+    monkeypatch.setattr(runner, "run_reach", third_interrupted)
+    out = tmp_path / "reach.json"
+    assert main(["reach", "--models", str(models), "--object", "cyl30", "--goals", "5",
+                 "--controller", "hs", "--data", str(data), "--max-steps", "20",
+                 "--json", str(out)]) == 130
+    report = json.loads(out.read_text())
+    assert report["interrupted"] is True and report["goals"] == 2 and report["goals_asked"] == 5
+    assert len(report["reaches"]) == 2
+    assert "the run stopped after 2 of 5 reaches" in capsys.readouterr().err
