@@ -37,7 +37,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="train observation, critic and transition models")
     p.add_argument("--data", nargs="+", required=True, metavar="PATH")
     p.add_argument("--object", default=None, metavar="NAME")
-    p.add_argument("--features", type=FEATURE_SET, default=7, metavar="N", help="feature set 1-9")
+    p.add_argument("--features", type=FEATURE_SET, default=7, metavar="N",
+                   help=f"feature set {min(FEATURE_SETS)}-{max(FEATURE_SETS)}")
     p.add_argument("--observation", choices=("gp", "mlp", "lstm"), default="lstm")
     p.add_argument("--transition", choices=("gp", "mlp", "lstm"), default="mlp")
     p.add_argument("--seed", type=SEED, default=0)

@@ -203,7 +203,8 @@ class OdometryMotionPrior(SavedComponent, MotionPrior):
         The pull strength is chosen on ``validation``; re-run `calibrate` afterwards. Returns
         the `fine_tune_network` record.
         ``folds`` (``(fitted, validation)`` episode pairs): choose the pull strength and the
-        epoch count by cross-validation over them instead (`fine_tune_network_folds`, through `fine_tune_episodes`).
+        epoch count by cross-validation over them instead (`fine_tune_network_folds`, through
+        `fine_tune_episodes`).
         """
         fitting.seed_torch(seed)
         return fitting.fine_tune_episodes(self.net, _odometry_loss, self._tensors, episodes,

@@ -135,7 +135,8 @@ class NLLCritic(SavedComponent, Critic):
         The pull strength is chosen on Γ's residuals over ``validation`` (episodes Γ was not
         fine-tuned on); re-run `calibrate` afterwards. Returns the `fine_tune_network` record.
         ``folds`` (``(fitted, validation)`` episode pairs): choose the pull strength and the
-        epoch count by cross-validation over them instead (`fine_tune_network_folds`, through `fine_tune_episodes`).
+        epoch count by cross-validation over them instead (`fine_tune_network_folds`, through
+        `fine_tune_episodes`).
         """
         fitting.seed_torch(seed)
         return fitting.fine_tune_episodes(

@@ -217,7 +217,8 @@ class NeuralObservationModel(WindowObservationModel):
         The scalers, the pose coder and ``start_base`` stay the base's; the pull strength of
         each member is chosen on ``validation`` (`fine_tune_network`).
         ``folds`` (``(fitted, validation)`` episode pairs): choose the pull strength and the
-        epoch count by cross-validation over them instead (`fine_tune_network_folds`, through `fine_tune_episodes`).
+        epoch count by cross-validation over them instead (`fine_tune_network_folds`, through
+        `fine_tune_episodes`).
 
         Returns:
             one `fine_tune_network` record per member.

@@ -117,7 +117,8 @@ class MLPTransition(SavedComponent, TransitionModel):
         Input statistics and ``delta_scale`` stay the base's; each member's pull strength is
         chosen on ``validation``. Returns one `fine_tune_network` record per member.
         ``folds`` (``(fitted, validation)`` episode pairs): choose the pull strength and the
-        epoch count by cross-validation over them instead (`fine_tune_network_folds`, through `fine_tune_episodes`).
+        epoch count by cross-validation over them instead (`fine_tune_network_folds`, through
+        `fine_tune_episodes`).
         """
         fitting.seed_torch(seed)
         return {"members": fitting.fine_tune_episodes(
