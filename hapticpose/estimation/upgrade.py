@@ -257,7 +257,7 @@ def upgrade(source: str | Path, out: str | Path,
     Returns:
         ``{"from_version", "to_version", "out", "sha256", "calibrated", "envelope_rows",
         "stream_observation", "dropped"}`` (the stream Γ's validation metrics or None; the
-        older set's files left out, ``{name: why}``).
+        older set's files this conversion left out, ``{name: why}``).
 
     Raises:
         UpgradeError: ``out`` is ``source`` or inside/around it, or calibration is unavailable.
@@ -307,7 +307,9 @@ def upgrade(source: str | Path, out: str | Path,
     else:
         manifest = write_set(dst, lambda tmp: write_document(tmp, doc))
     ModelSet.load(dst)
+    # only this run's conversions: a set upgraded earlier keeps its history in the manifest
     dropped = {name: why for step in doc.manifest.get("upgraded", [])
+               if step.get("from_version", 0) >= doc.source_version
                for name, why in (step.get("dropped") or {}).items()}
     return {"from_version": doc.source_version, "to_version": schema.FORMAT_VERSION,
             "out": str(dst), "sha256": manifest["sha256"], "calibrated": fit is not None,

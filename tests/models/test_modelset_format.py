@@ -105,6 +105,12 @@ def test_upgrade_is_exact_and_leaves_the_source_untouched(tmp_path, name, capsys
         assert m["upgraded"][0]["dropped"] == {
             "envelope.json": "envelope: not a hapticpose envelope (format key)"}
         assert "envelope.json left out" in capsys.readouterr().err
+        # a verified copy of the upgraded set keeps that history but does not repeat the note
+        assert main(["models", "upgrade", str(tmp_path / "v2"), "--out",
+                     str(tmp_path / "v3")]) == 0
+        assert "left out" not in capsys.readouterr().err
+        again = json.loads((tmp_path / "v3" / "manifest.json").read_text())
+        assert again["upgraded"][0]["dropped"] == m["upgraded"][0]["dropped"]
     else:
         assert upgraded.calibration is None and upgraded.envelope is None
 
