@@ -294,7 +294,8 @@ def test_calibrate_refuses_one_episode_and_notes_too_few_for_the_cross_fit(tmp_p
     assert main(["calibrate", "--models", str(models_dir), "--data", str(files[0]),
                  "--estimators", "pf", "--out", str(tmp_path / "one")]) == 1
     err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "at least 2 labelled episodes" in err and "found 1 below" in err
+    assert len(err.splitlines()) == 1
+    assert "at least 2 labelled episodes" in err and "found 1 below" in err
     assert not (tmp_path / "one").exists()
     assert main(["calibrate", "--models", str(models_dir), "--data", *map(str, files[:2]),
                  "--estimators", "pf", "--out", str(tmp_path / "two")]) == 0
