@@ -7,7 +7,14 @@ import sys
 import time
 from dataclasses import dataclass
 
-from hapticpose._cli.common import SEED, CliError, stderr_console, write_json
+from hapticpose._cli.common import (
+    SEED,
+    CliError,
+    float_range,
+    int_range,
+    stderr_console,
+    write_json,
+)
 from hapticpose._cli.live import SampleLogger, add_rerun_args, open_view
 
 
@@ -63,24 +70,6 @@ def _ids(text: str) -> tuple[int, ...]:
     return ids
 
 
-def _number(kind: type, low: float, *, strict: bool) -> object:
-    """An argparse type: ``kind`` (int or float), finite, ``> low`` (strict) or ``>= low``."""
-    import math
-
-    def parse(text: str) -> int | float:
-        try:
-            v = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-        if not math.isfinite(v) or (v <= low if strict else v < low):
-            raise argparse.ArgumentTypeError(f"must be {'>' if strict else '>='} {low:g}, "
-                                             f"got {text!r}")
-        return v
-
-    parse.__name__ = kind.__name__  # argparse names the type in its messages
-    return parse
-
-
 def _baud(text: str) -> int:
     """An argparse type: one of the baud rates dynamixel_sdk accepts (`SDK_BAUDRATES`)."""
     from hapticpose.drivers.dynamixel.tables import SDK_BAUDRATES
@@ -111,9 +100,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--protocol", type=_protocol, default=2.0, help="Dynamixel protocol, 1 or 2")
     p.add_argument("--ids", type=_ids, default=(1, 2), help="servo IDs, e.g. 1,2")
     p.add_argument("--baud", type=_baud, default=1_000_000)
-    p.add_argument("--latency-ms", type=_number(float, 0, strict=True), default=16.0,
+    p.add_argument("--latency-ms", type=float_range(0, open_lo=True), default=16.0,
                    help="USB adapter latency timer (sets the reply timeout)")
-    p.add_argument("--retries", type=_number(int, 0, strict=False), default=2)
+    p.add_argument("--retries", type=int_range(0), default=2)
     p.add_argument("--json", action="store_true", help="print JSON")
     p.add_argument("--control-table", default=None, metavar="MODEL",
                    help="control table for servos of an unknown model number (a compatible "
@@ -124,8 +113,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     r = sub.add_parser("record", help="record episodes from a real (or emulated) hand")
     r.add_argument("--config", required=True, metavar="HAND.toml")
     r.add_argument("--out", required=True, metavar="DIR")
-    r.add_argument("--episodes", type=_number(int, 1, strict=False), default=None)
-    r.add_argument("--steps", type=_number(int, 1, strict=False), default=None)
+    r.add_argument("--episodes", type=int_range(1), default=None)
+    r.add_argument("--steps", type=int_range(1), default=None)
     r.add_argument("--seed", type=SEED, default=None)
     r.add_argument("--rosbag", default=None, metavar="DIR",
                    help="also write each episode as a typed ROS 2 MCAP file into DIR")
@@ -138,13 +127,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--protocol", type=_protocol, default=2.0)
     e.add_argument("--ids", type=_ids, default=(1, 2))
     e.add_argument("--model", default=None, help="servo model (default XM430-W350 / MX-28)")
-    e.add_argument("--rate-hz", type=_number(float, 0, strict=True), default=100.0,
+    e.add_argument("--rate-hz", type=float_range(0, open_lo=True), default=100.0,
                    help="FlX sample rate")
     e.add_argument("--link-dir", default=None, help="directory for the stable port symlinks")
     e.add_argument("--write-config", default=None, metavar="HAND.toml",
                    help="(hand) write a hand config pointing at the emulators")
     e.add_argument("--seed", type=SEED, default=0)
-    e.add_argument("--duration", type=_number(float, 0, strict=False), default=None,
+    e.add_argument("--duration", type=float_range(0), default=None,
                    help="stop after this many seconds")
     e.set_defaults(func=lambda a: emulate(EmulateConfig(
         a.device, a.protocol, a.ids, a.model, a.rate_hz, a.link_dir, a.write_config, a.seed,
