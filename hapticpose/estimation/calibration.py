@@ -55,6 +55,7 @@ from hapticpose.estimation.calibration_surrogate import (
     stacked_arrays,
 )
 from hapticpose.estimation.fusion import FusionConfig
+from hapticpose.estimation.start_spread import StartSpread
 from hapticpose.estimation.theta_hypotheses import (
     ThetaHypotheses,
     hypotheses_of_stacked,
@@ -67,6 +68,9 @@ from hapticpose.factors.error_process import BiasProcess
 MIN_RECALIBRATION_EPISODES = 2
 #: Calibration file layout version (inside the model set's ``calibration.json``).
 CALIBRATION_VERSION = 1
+#: A model set's roles whose labelled episodes make the population of grasps a calibration is
+#: carried to (`hapticpose.estimation.start_spread`); the test role's labels are never read.
+POPULATION_ROLES = ("train", "critic", "validation")
 #: Estimators whose output at t uses rows ≤ t: they share the filter's calibration.
 CAUSAL_ESTIMATORS = ("pf", "fixed-lag", "ukf")
 #: Search box per parameter, in the search's coordinates (log for scales and τ).
@@ -248,7 +252,8 @@ def _fusion_from_params(params: np.ndarray, base: FusionConfig) -> FusionConfig:
 
 
 def _fit_kind(arrays: StackedArrays, smooth: bool, glance_modes: Sequence[bool],
-              base: FusionConfig, cfg: CalibrationConfig, rng: np.random.Generator
+              base: FusionConfig, cfg: CalibrationConfig, rng: np.random.Generator,
+              population: StartSpread | None = None
               ) -> tuple[FusionConfig, np.ndarray, dict[str, Any]]:
     """Search, cross-fit inflation and residual scale of one estimator kind.
 
@@ -269,7 +274,7 @@ def _fit_kind(arrays: StackedArrays, smooth: bool, glance_modes: Sequence[bool],
         for mode in glance_modes:
             scales[mode], scale_report = fit_residual_scale(
                 arrays.subset(arrays.glance == mode), params, smooth=smooth,
-                crossfit=cfg.refit_iterations > 0)
+                crossfit=cfg.refit_iterations > 0, population=population)
             key = "residual_scale_glance" if mode and len(glance_modes) > 1 else "residual_scale"
             report[key] = scale_report
         if len(glance_modes) > 1:
@@ -282,7 +287,8 @@ def _fit_kind(arrays: StackedArrays, smooth: bool, glance_modes: Sequence[bool],
 
 def fit_calibration(models: Any, episodes: Sequence[Episode], *,
                     cfg: CalibrationConfig | None = None, role: str = "validation",
-                    progress: bool = False) -> dict[str, Any]:
+                    progress: bool = False, population: Sequence[Episode] | None = None
+                    ) -> dict[str, Any]:
     """Fit every estimator's fusion parameters on labelled episodes.
 
     Args:
@@ -291,6 +297,11 @@ def fit_calibration(models: Any, episodes: Sequence[Episode], *,
         cfg: search settings.
         role: name of the episodes' role, recorded in the result.
         progress: print one line per fitted estimator kind to stderr.
+        population: every labelled episode the set was made from (its train, critic and
+            validation roles; never the test role), whose start poses carry the residual
+            scale's intercept to the population's spread of starts
+            (`hapticpose.estimation.start_spread`); None: the calibration episodes are taken as
+            the population.
 
     Returns:
         The calibration dict to store as ``models.calibration``:
@@ -315,6 +326,9 @@ def fit_calibration(models: Any, episodes: Sequence[Episode], *,
     base = FusionConfig()
     glance_modes = (True,) if models.feature_set.glance else (False, True)
     arrays = stacked_arrays(models, kept, glance_modes, base.glance_sigma)
+    starts = None
+    if population is not None and any(ep.pose is not None for ep in population):
+        starts = StartSpread.of(sorted(population, key=lambda e: e.content_hash))
     seq = np.random.SeedSequence(cfg.seed)
     result: dict[str, Any] = {
         "version": CALIBRATION_VERSION,
@@ -325,6 +339,8 @@ def fit_calibration(models: Any, episodes: Sequence[Episode], *,
         "fitted_on": {"role": role, "episodes": len(kept), "rows": rows,
                       "glance_modes": list(glance_modes),
                       "hashes": [ep.content_hash for ep in kept]},
+        "start_population": None if starts is None else {"episodes": int(starts.rows.size),
+                                                         "center": starts.center.tolist()},
         "search": {"population": cfg.population, "elite": cfg.elite,
                    "iterations": cfg.iterations, "refit_iterations": cfg.refit_iterations,
                    "innovation_weight": cfg.innovation_weight, "seed": cfg.seed},
@@ -339,7 +355,7 @@ def fit_calibration(models: Any, episodes: Sequence[Episode], *,
         kinds.append(("hypotheses", False, hypothesis_corrected(arrays, hypotheses)))
     for (kind, smooth, rows_of_kind), child in zip(kinds, seq.spawn(3), strict=False):
         fusion, params, report = _fit_kind(rows_of_kind, smooth, glance_modes, base, cfg,
-                                           np.random.default_rng(child))
+                                           np.random.default_rng(child), starts)
         result["validation"][kind] = report
         if kind == "smoother":
             result["estimators"]["smoother"] = {"fusion": fusion.to_dict()}
@@ -419,6 +435,7 @@ def recalibrate(cfg: RecalibrateConfig) -> dict[str, Any]:
     check_output(cfg.out, inputs=cfg.data, models=[cfg.models], kind="modelset")
     models = ModelSet.load(src)
     episodes = [ep for ep in load_episodes(list(cfg.data)).episodes if ep.pose is not None]
+    population = None
     where = ", ".join(map(str, cfg.data))
     if cfg.role is not None:
         roles = (models.manifest.get("data") or {}).get("roles") or {}
@@ -426,6 +443,8 @@ def recalibrate(cfg: RecalibrateConfig) -> dict[str, Any]:
             raise CalibrationError(f"{cfg.models}: the model set records no {cfg.role!r} role "
                                    f"(it has: {', '.join(sorted(roles)) or 'none'})")
         wanted = set(roles[cfg.role])
+        made_from = set().union(*(roles.get(r, ()) for r in POPULATION_ROLES))
+        population = [ep for ep in episodes if ep.content_hash in made_from]
         episodes = [ep for ep in episodes if ep.content_hash in wanted]
         where = f"{cfg.role} role of {cfg.models} in {where}"
     if len(episodes) < MIN_RECALIBRATION_EPISODES:
@@ -441,7 +460,7 @@ def recalibrate(cfg: RecalibrateConfig) -> dict[str, Any]:
     models.calibration = fit_calibration(models, episodes,
                                          cfg=CalibrationConfig(seed=cfg.seed),
                                          role=(cfg.role or "calibrate") + ": " + where,
-                                         progress=cfg.progress)
+                                         progress=cfg.progress, population=population)
     wall = time.perf_counter() - t0
     after = scores(models)
     models.save(dst)
@@ -450,5 +469,5 @@ def recalibrate(cfg: RecalibrateConfig) -> dict[str, Any]:
             "crossfit": len(episodes) >= CROSSFIT_MIN_EPISODES, "before": before, "after": after}
 
 
-__all__ = ["CAUSAL_ESTIMATORS", "CalibrationConfig", "CalibrationError", "RecalibrateConfig",
-           "fit_calibration", "recalibrate", "search", "student_nu_mle"]
+__all__ = ["CAUSAL_ESTIMATORS", "POPULATION_ROLES", "CalibrationConfig", "CalibrationError",
+           "RecalibrateConfig", "fit_calibration", "recalibrate", "search", "student_nu_mle"]

@@ -9,7 +9,9 @@ discounted moment estimate of the noise scale itself. The τ of the highest log-
 kept. The law is used only if, fitted on half the episodes, it predicts the other half better
 than a constant scale does; otherwise b = 0. An episode-wise cross-fit then raises c by how much
 the fit understates the error of episodes it has not seen, as `crossfit_inflation` does for the
-noise variances.
+noise variances, and, given the start poses of every labelled episode the set was made from, by
+how much more (or less) widely those start than the calibration episodes
+(`hapticpose.estimation.start_spread`).
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from hapticpose.estimation.residual_scale import (
     discounted_sums,
     residual_feature,
 )
+from hapticpose.estimation.start_spread import StartSpread, spread_factor
 
 #: fewest episodes an episode-wise cross-fit runs on (two halves of at least two); with
 #: fewer, nothing measures how much the fit understates the error of unseen episodes
@@ -141,7 +144,8 @@ def _cross_fit(episode: np.ndarray, valid: np.ndarray, feature: np.ndarray,
 
 
 def fit_residual_scale(arrays: StackedArrays, params: np.ndarray, *, smooth: bool,
-                       crossfit: bool = True) -> tuple[ResidualScale, dict[str, Any]]:
+                       crossfit: bool = True, population: StartSpread | None = None
+                       ) -> tuple[ResidualScale, dict[str, Any]]:
     """The residual scale of one estimator kind at its fitted fusion parameters.
 
     Args:
@@ -149,10 +153,13 @@ def fit_residual_scale(arrays: StackedArrays, params: np.ndarray, *, smooth: boo
         params: (3, 5) per-axis ``(m, q, ρ, ρ_c, τ)`` (already inflated).
         smooth: the smoother's two-sided form instead of the causal one.
         crossfit: raise the intercept by the episode-wise cross-fit's inflation.
+        population: the start poses of every labelled episode the set was made from; the
+            intercept then also carries the calibration episodes' errors to the population's
+            spread of starts (`hapticpose.estimation.start_spread`). None: no such factor.
 
     Returns:
         ``(scale, report)``; report holds per axis the chosen τ, the log-likelihood per step
-        without and with the scale, and the cross-fit inflation.
+        without and with the scale, the cross-fit inflation and the start-spread factor.
     """
     mean, var, _, _ = kalman_rows(arrays, params[None], smooth=smooth)
     mean, var = mean[0], var[0]
@@ -162,7 +169,7 @@ def fit_residual_scale(arrays: StackedArrays, params: np.ndarray, *, smooth: boo
     ratio = err ** 2 / var
     m = params[arrays.axis, 0]
     feats = {tau: _features(arrays, mean, m, tau, smooth) for tau in TAU_GRID_S}
-    taus, coefs, before, after, inflation, gains = [], [], [], [], [], []
+    taus, coefs, before, after, inflation, gains, spread = [], [], [], [], [], [], []
     for axis in range(3):
         rows = arrays.axis == axis
         ok = arrays.valid[rows]
@@ -184,6 +191,13 @@ def fit_residual_scale(arrays: StackedArrays, params: np.ndarray, *, smooth: boo
         gains.append(0.0 if cross is None else cross[0])  # 0: too few episodes to tell
         k = cross[1][keep] if crossfit and cross is not None else 1.0
         w = w + np.array([np.log(k), 0.0])
+        if population is not None:
+            with np.errstate(invalid="ignore", divide="ignore"):   # padding steps
+                normalised = err[rows] / np.sqrt(var[rows] * np.exp(w[0] + w[1] * f_ax))
+            factor, spread_report = spread_factor(normalised, ok, arrays.truth[rows, 0], axis,
+                                                  population)
+            w = w + np.array([np.log(factor), 0.0])
+            spread.append(spread_report)
         eta = w[0] + w[1] * f_ax[ok]
         before.append(float(np.mean(-0.5 * (r_ax + logvar + np.log(2 * np.pi)))))
         after.append(float(np.mean(-0.5 * (r_ax * np.exp(-eta) + eta + logvar
@@ -196,6 +210,8 @@ def fit_residual_scale(arrays: StackedArrays, params: np.ndarray, *, smooth: boo
     report = {"tau_s": taus, "loglik_per_step_unscaled": before,
               "loglik_per_step_scaled": after, "crossfit_inflation": inflation,
               "held_out_gain_per_step": gains}
+    if population is not None:
+        report["start_spread"] = spread
     return scale, report
 
 

@@ -245,12 +245,17 @@ def train(cfg: TrainConfig, episodes: Sequence[Episode] | None = None
         timings["stream_observation_s"] = time.perf_counter() - t
         timings["total_s"] = time.perf_counter() - t_start
     if cfg.calibrate:
-        from hapticpose.estimation.calibration import CalibrationConfig, fit_calibration
+        from hapticpose.estimation.calibration import (
+            POPULATION_ROLES,
+            CalibrationConfig,
+            fit_calibration,
+        )
 
         t = time.perf_counter()
-        models.calibration = fit_calibration(models, roles["validation"],
-                                             cfg=CalibrationConfig(seed=cfg.seed),
-                                             progress=cfg.progress)
+        models.calibration = fit_calibration(
+            models, roles["validation"], cfg=CalibrationConfig(seed=cfg.seed),
+            progress=cfg.progress,
+            population=[ep for r in POPULATION_ROLES for ep in roles[r]])
         timings["calibration_s"] = time.perf_counter() - t
         timings["total_s"] = time.perf_counter() - t_start
     val_metrics = observation_metrics(models, roles["validation"])

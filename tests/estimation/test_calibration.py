@@ -253,6 +253,10 @@ def test_calibration_round_trip_and_calibrate_leaves_dir_untouched(tmp_path):
     ms = ModelSet.load(models_dir)
     assert ms.calibration is not None and set(ms.calibration["estimators"]) >= {
         "pf", "fixed-lag", "ukf", "smoother"}
+    # train carries the fit to the starts of every role it learned from, never the test role
+    roles = ms.manifest["data"]["roles"]
+    made_from = sum(len(roles[r]) for r in ("train", "critic", "validation"))
+    assert ms.calibration["start_population"]["episodes"] == made_from
     assert (models_dir / "calibration.json").is_file()
     for name in ("smoother", "pf"):
         assert fusion_config_for(ms, name) == FusionConfig.from_dict(
@@ -264,12 +268,15 @@ def test_calibration_round_trip_and_calibrate_leaves_dir_untouched(tmp_path):
     assert _tree_hash(models_dir) == before
     recal = ModelSet.load(out)
     assert recal.calibration["fitted_on"]["role"].startswith("calibrate")
+    assert recal.calibration["start_population"] is None   # the episodes given are the population
     assert "residual_scale" in recal.calibration["estimators"]["smoother"]["fusion"]
     # --role: only the set's own validation episodes, as train fitted them
     assert main(["calibrate", "--models", str(models_dir), "--data", str(tmp_path / "eps"),
                  "--estimators", "smoother", "--role", "validation",
                  "--out", str(tmp_path / "recal_val")]) == 0
-    fitted = ModelSet.load(tmp_path / "recal_val").calibration["fitted_on"]
+    recal_val = ModelSet.load(tmp_path / "recal_val").calibration
+    fitted = recal_val["fitted_on"]
+    assert recal_val["start_population"] == ms.calibration["start_population"]
     assert fitted["role"].startswith("validation")
     assert set(fitted["hashes"]) <= set(ms.manifest["data"]["roles"]["validation"])
     assert main(["calibrate", "--models", str(models_dir), "--data", str(tmp_path / "eps"),
