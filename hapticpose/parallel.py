@@ -107,10 +107,14 @@ class Failure:
 
 @dataclass
 class Outcome:
-    """All results in task order (``None`` where a task failed) and the failures."""
+    """All results in task order (``None`` where a task failed) and the failures.
+
+    ``done``: how many tasks, in task order, have finished (all of them unless a run stopped).
+    """
 
     values: list[Any] = field(default_factory=list)
     failures: list[Failure] = field(default_factory=list)
+    done: int = 0
 
 
 # ----------------------------------------------------------------------------- per process
@@ -294,13 +298,26 @@ def imap(fn: Callable[[Any], Any], tasks: Sequence[Any], names: Sequence[str],
 
 
 def run_tasks(fn: Callable[[Any], Any], tasks: Sequence[Any], names: Sequence[str],
-              cfg: ParallelConfig, *, label: str = "tasks", paths: Sequence[str] = ()
-              ) -> Outcome:
-    """`imap` collected: every result in task order (``None`` at skipped failures)."""
+              cfg: ParallelConfig, *, label: str = "tasks", paths: Sequence[str] = (),
+              on_interrupt: Callable[[Outcome], None] | None = None) -> Outcome:
+    """`imap` collected: every result in task order (``None`` at skipped failures).
+
+    ``on_interrupt``: called with the outcome so far (``done`` < the task count) when the run
+    stops early — Ctrl-C, a signal turned into an exception, or a task's failure — before that
+    exception goes on.
+    """
     out = Outcome(values=[None] * len(tasks))
-    for i, value in imap(fn, tasks, names, cfg, label=label, paths=paths,
-                         failures=out.failures):
-        out.values[i] = value
+    try:
+        for i, value in imap(fn, tasks, names, cfg, label=label, paths=paths,
+                             failures=out.failures):
+            out.values[i] = value
+            out.done = i + 1
+    except BaseException:
+        if on_interrupt is not None:
+            out.done = max([out.done] + [f.index + 1 for f in out.failures])
+            on_interrupt(out)
+        raise
+    out.done = len(tasks)
     return out
 
 

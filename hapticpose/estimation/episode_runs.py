@@ -23,7 +23,14 @@ from hapticpose.estimation.learned.arrays import check_array
 from hapticpose.estimation.models import ModelSet
 from hapticpose.estimation.registry import check_estimator_names, make_estimator
 from hapticpose.estimation.trajectory import Trajectory
-from hapticpose.parallel import Failure, ParallelConfig, path_stamp, process_cache, run_tasks
+from hapticpose.parallel import (
+    Failure,
+    Outcome,
+    ParallelConfig,
+    path_stamp,
+    process_cache,
+    run_tasks,
+)
 
 
 class EvaluationError(HapticposeError):
@@ -182,12 +189,16 @@ def estimate_all(models_dir: str, names: Sequence[str], episodes: Sequence[Episo
                  glance: bool, seed: int, parallel: ParallelConfig,
                  models: ModelSet | None = None,
                  observe: Callable[[str, Any], None] | None = None,
-                 feature_offset: np.ndarray | None = None
+                 feature_offset: np.ndarray | None = None,
+                 on_interrupt: Callable[[dict[str, list[Trajectory | None]], list[Failure],
+                                         int], None] | None = None
                  ) -> tuple[dict[str, list[Trajectory | None]], list[Failure]]:
     """Every estimator of ``names`` on every episode, through `hapticpose.parallel`.
 
     Each episode gets its own generator (`episode_rng`) and a fresh estimator, so the result is
-    the same bit for bit for any ``--jobs`` or cluster (timings excepted).
+    the same bit for bit for any ``--jobs`` or cluster (timings excepted). The tasks run episode
+    by episode (every estimator of one episode, then the next), so a run stopped early has
+    whole episodes to report.
 
     Args:
         models_dir: the model-set directory (workers load it once each).
@@ -201,6 +212,9 @@ def estimate_all(models_dir: str, names: Sequence[str], episodes: Sequence[Episo
             episodes run in this process (``--jobs 1``): a live view's particle taps.
         feature_offset: (6,) added to every episode's feature rows before estimation (the
             session alignment), or None.
+        on_interrupt: called, when the run stops early (Ctrl-C, a signal, a failure), with the
+            results and failures in the form returned and the number of leading episodes every
+            estimator finished; the exception then goes on.
 
     Returns:
         ``({name: trajectories in episode order, None where skipped}, failures)``; a failure's
@@ -219,14 +233,20 @@ def estimate_all(models_dir: str, names: Sequence[str], episodes: Sequence[Episo
         float(v) for v in check_array("feature_offset", feature_offset, (6,)))
     tasks = [EpisodeTask(models_dir, name, str(Path(ep.source).absolute()), ep.content_hash,
                          glance, seed, offset, ep if local else None)
-             for name in names for ep in episodes]
-    labels = [f"{_episode_name(ep)} ({name})" for name in names for ep in episodes]
+             for ep in episodes for name in names]
+    labels = [f"{_episode_name(ep)} ({name})" for ep in episodes for name in names]
     label = f"estimating ({', '.join(names)})"
     task_fn = (functools.partial(estimate_episode, observe=observe)
                if local and observe is not None else estimate_episode)
+    k = len(names)
+
+    def by_name(outcome: Outcome) -> tuple[dict[str, list[Trajectory | None]], list[Failure]]:
+        out = {name: outcome.values[j::k] for j, name in enumerate(names)}
+        return out, [Failure(f.index // k, f.name, f.error) for f in outcome.failures]
+
+    stopped = None if on_interrupt is None else \
+        (lambda outcome: on_interrupt(*by_name(outcome), outcome.done // k))
     outcome = run_tasks(task_fn, tasks, labels, parallel, label=label,
-                        paths=[models_dir] + sorted({t.source for t in tasks}))
-    n = len(episodes)
-    out = {name: outcome.values[k * n:(k + 1) * n] for k, name in enumerate(names)}
-    failures = [Failure(f.index % n, f.name, f.error) for f in outcome.failures]
-    return out, failures
+                        paths=[models_dir] + sorted({t.source for t in tasks}),
+                        on_interrupt=stopped)
+    return by_name(outcome)

@@ -7,6 +7,7 @@ estimate npz and scores the trajectories against the true poses.
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,7 +27,7 @@ from hapticpose.estimation.episode_runs import (
 from hapticpose.estimation.metrics import summarize_errors
 from hapticpose.estimation.models import ModelSet
 from hapticpose.estimation.trajectory import Trajectory
-from hapticpose.parallel import ParallelConfig
+from hapticpose.parallel import Failure, ParallelConfig
 from hapticpose.provenance import provenance
 
 
@@ -248,33 +249,52 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
     from dataclasses import replace
 
     parallel = replace(cfg.parallel, progress=cfg.progress)
+
+    def report(per_name: dict[str, list[Trajectory | None]], failures: list[Failure],
+               finished: int) -> tuple[dict[str, Any], list[Episode], dict[str, list]]:
+        # an episode one estimator failed on is dropped for all, so the scores stay comparable
+        failed = {f.index for f in failures}
+        keep = [i for i in range(finished) if i not in failed]
+        if not keep:
+            raise EvaluationError(f"every episode failed; first: {failures[0].name}: "
+                                  f"{failures[0].error}")
+        kept = [episodes[i] for i in keep]
+        results: dict[str, Any] = {}
+        all_trajs: dict[str, list[Trajectory]] = {}
+        for name in cfg.estimators:
+            all_trajs[name] = [per_name[name][i] for i in keep]
+            results[name] = score(all_trajs[name], kept)
+        out = {"features": models.feature_set.number, "episodes": len(kept),
+               "rows": int(sum(len(ep) for ep in kept)), "excluded": excluded,
+               "glance": cfg.glance, "results": results, "provenance": provenance()}
+        if offset is not None:
+            out["session_offset"] = offset.tolist()
+        if bad:
+            out["skipped"] = skipped_files(bad)
+        if failures:
+            out["skipped_episodes"] = [{"episode": f.name, "error": f.error} for f in failures]
+        return out, kept, all_trajs
+
+    def keep_finished(per_name: dict[str, list[Trajectory | None]], failures: list[Failure],
+                      finished: int) -> None:
+        # a run stopped by Ctrl-C, a signal or a failure keeps the episodes it finished
+        if json_path is None or finished - len({f.index for f in failures}) <= 0:
+            return
+        partial = report(per_name, failures, finished)[0] | {"interrupted": True,
+                                                             "episodes_asked": len(episodes)}
+        from hapticpose.data.store import atomic_write_json
+
+        atomic_write_json(json_path, partial, sort_keys=False)
+        print(f"hapticpose: the run stopped after {partial['episodes']} of {len(episodes)} "
+              f"episodes; their report: {json_path}", file=sys.stderr)
+
     per_name, failures = estimate_all(cfg.models, cfg.estimators, episodes, cfg.glance,
                                       cfg.seed, parallel, models, observe=cfg.observe,
-                                      feature_offset=offset)
-    # an episode one estimator failed on is dropped for all, so the scores stay comparable
-    failed = {f.index for f in failures}
-    if len(failed) == len(episodes):
-        raise EvaluationError(f"every episode failed; first: {failures[0].name}: "
-                              f"{failures[0].error}")
-    keep = [i for i in range(len(episodes)) if i not in failed]
-    episodes = [episodes[i] for i in keep]
-    results: dict[str, Any] = {}
-    all_trajs: dict[str, list[Trajectory]] = {}
-    for name in cfg.estimators:
-        trajs = [per_name[name][i] for i in keep]
-        if cfg.on_result is not None:
+                                      feature_offset=offset, on_interrupt=keep_finished)
+    out, episodes, all_trajs = report(per_name, failures, len(episodes))
+    if cfg.on_result is not None:
+        for name, trajs in all_trajs.items():
             cfg.on_result(name, episodes, trajs)
-        results[name] = score(trajs, episodes)
-        all_trajs[name] = trajs
-    out = {"features": models.feature_set.number, "episodes": len(episodes),
-           "rows": int(sum(len(ep) for ep in episodes)), "excluded": excluded,
-           "glance": cfg.glance, "results": results, "provenance": provenance()}
-    if offset is not None:
-        out["session_offset"] = offset.tolist()
-    if bad:
-        out["skipped"] = skipped_files(bad)
-    if failures:
-        out["skipped_episodes"] = [{"episode": f.name, "error": f.error} for f in failures]
     if json_path is not None:  # the small report first: an interrupted plot run keeps it
         from hapticpose.data.store import atomic_write_json
 

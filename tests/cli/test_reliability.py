@@ -344,6 +344,31 @@ def test_sigterm_during_evaluate_plots_keeps_the_json_and_no_partial_png(world, 
     assert files and all(p.suffix == ".png" and p.stat().st_size > 0 for p in files), files
 
 
+@pytest.mark.parametrize("stop, status", [(KeyboardInterrupt, 130), (ValueError, 1)])
+def test_evaluate_stopped_midway_reports_the_episodes_it_finished(world, tmp_path, monkeypatch,
+                                                                  capsys, stop, status):
+    import hapticpose.estimation.episode_runs as runs
+
+    real, calls = runs.estimate_episode, []
+
+    def stop_at_the_third_episode(task, **kw):
+        calls.append(task.estimator)
+        if len(calls) == 5:          # two estimators per episode: the third episode's first
+            raise stop("stopped")
+        return real(task, **kw)
+
+    monkeypatch.setattr(runs, "estimate_episode", stop_at_the_third_episode)
+    js = tmp_path / "ev.json"
+    assert main(["evaluate", "--models", str(world / "models"), "--data", str(world / "held"),
+                 "--estimators", "observation,pf", "--json", str(js)]) == status
+    assert calls[:4] == ["observation", "pf", "observation", "pf"]   # episode by episode
+    res = json.loads(js.read_text())
+    assert res["interrupted"] is True and res["episodes_asked"] == 24
+    assert res["episodes"] == 2 and set(res["results"]) == {"observation", "pf"}
+    assert res["rows"] == 2 * 30
+    assert "stopped after 2 of 24 episodes" in capsys.readouterr().err
+
+
 def test_sigterm_stops_emulate_and_removes_its_temporary_folder(tmp_path):
     tmp = tmp_path / "tmp"
     tmp.mkdir()
