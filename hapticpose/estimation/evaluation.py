@@ -7,6 +7,7 @@ estimate npz and scores the trajectories against the true poses.
 
 from __future__ import annotations
 
+import io
 import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -92,33 +93,10 @@ def _check_glance(models: ModelSet, glance: bool) -> None:
                               f"({models.feature_set.name}): pass --glance")
 
 
-def estimate(cfg: EstimateConfig) -> dict[str, Any]:
-    """Estimate every episode below ``cfg.data`` and write the estimate npz (docs/formats.md).
-
-    The output is checked before anything is loaded (`hapticpose.data.check_output`).
-    """
-    from hapticpose.data.store import atomic_write_bytes
-
-    out_path = check_output(cfg.out, inputs=cfg.data, models=[cfg.models])
-    models = ModelSet.load(cfg.models)
-    _check_glance(models, cfg.glance)
-    result = load_episodes(cfg.data, skip_bad=cfg.skip_bad)
-    episodes = result.episodes
-    if not episodes:
-        raise EvaluationError(f"no episodes below {', '.join(cfg.data)}")
-    offset = session_offset_of(models, episodes, cfg.models) if cfg.align_session else None
-    per_name, failures = estimate_all(cfg.models, [cfg.estimator], episodes, cfg.glance,
-                                      cfg.seed, cfg.parallel, models, observe=cfg.observe,
-                                      feature_offset=offset)
-    failed = {f.index for f in failures}
-    episodes = [ep for i, ep in enumerate(episodes) if i not in failed]
-    if not episodes:
-        raise EvaluationError(f"every episode failed; first: {failures[0].name}: "
-                              f"{failures[0].error}")
-    trajs = [t for t in per_name[cfg.estimator] if t is not None]
+def _estimate_arrays(episodes: Sequence[Episode], trajs: Sequence[Trajectory],
+                     offset: np.ndarray | None) -> dict[str, np.ndarray]:
+    """The estimate npz's arrays (docs/formats.md) of episodes and their trajectories."""
     offsets = np.concatenate([[0], np.cumsum([len(t) for t in trajs])]).astype(np.int64)
-    import io
-
     arrays: dict[str, np.ndarray] = {
         "source": np.array([str(Path(ep.source).absolute()) if ep.source else ep.name
                             for ep in episodes]),
@@ -137,10 +115,57 @@ def estimate(cfg: EstimateConfig) -> dict[str, Any]:
         arrays["truth"] = np.concatenate(
             [ep.pose if ep.pose is not None else np.full((len(ep), 3), np.nan)
              for ep in episodes]).astype(np.float64)
-    buf = io.BytesIO()
-    np.savez(buf, **arrays)
-    atomic_write_bytes(out_path, buf.getvalue())
-    return {"episodes": len(episodes), "rows": int(offsets[-1]), "out": cfg.out,
+    return arrays
+
+
+def estimate(cfg: EstimateConfig) -> dict[str, Any]:
+    """Estimate every episode below ``cfg.data`` and write the estimate npz (docs/formats.md).
+
+    The output is checked before anything is loaded (`hapticpose.data.check_output`).
+    """
+    from hapticpose.data.store import atomic_write_bytes
+
+    out_path = check_output(cfg.out, inputs=cfg.data, models=[cfg.models])
+    models = ModelSet.load(cfg.models)
+    _check_glance(models, cfg.glance)
+    result = load_episodes(cfg.data, skip_bad=cfg.skip_bad)
+    episodes = result.episodes
+    if not episodes:
+        raise EvaluationError(f"no episodes below {', '.join(cfg.data)}")
+    offset = session_offset_of(models, episodes, cfg.models) if cfg.align_session else None
+    asked = len(episodes)
+
+    def write(per_name: dict[str, list[Trajectory | None]], failures: list[Failure],
+              finished: int, interrupted: bool = False) -> tuple[list[Episode], int]:
+        failed = {f.index for f in failures}
+        keep = [i for i in range(finished) if i not in failed]
+        if not keep:
+            raise EvaluationError(f"every episode failed; first: {failures[0].name}: "
+                                  f"{failures[0].error}")
+        done = [episodes[i] for i in keep]
+        arrays = _estimate_arrays(done, [per_name[cfg.estimator][i] for i in keep], offset)
+        if interrupted:
+            arrays["interrupted"] = np.array(True)
+            arrays["episodes_asked"] = np.array(asked, dtype=np.int64)
+        buf = io.BytesIO()
+        np.savez(buf, **arrays)
+        atomic_write_bytes(out_path, buf.getvalue())
+        return done, int(arrays["offsets"][-1])
+
+    def keep_finished(per_name: dict[str, list[Trajectory | None]], failures: list[Failure],
+                      finished: int) -> None:
+        # a run stopped by Ctrl-C, a signal or a failure keeps the episodes it finished
+        if finished - len({f.index for f in failures if f.index < finished}) <= 0:
+            return
+        done, _ = write(per_name, failures, finished, interrupted=True)
+        print(f"hapticpose: the run stopped after {len(done)} of {asked} episodes; their "
+              f"estimates: {out_path}", file=sys.stderr)
+
+    per_name, failures = estimate_all(cfg.models, [cfg.estimator], episodes, cfg.glance,
+                                      cfg.seed, cfg.parallel, models, observe=cfg.observe,
+                                      feature_offset=offset, on_interrupt=keep_finished)
+    episodes, rows = write(per_name, failures, asked)
+    return {"episodes": len(episodes), "rows": rows, "out": cfg.out,
             "bad_files": len(result.errors), "skipped": skipped_files(result.errors),
             "skipped_episodes": [{"episode": f.name, "error": f.error} for f in failures],
             **({} if offset is None else {"session_offset": offset.tolist()})}

@@ -369,6 +369,36 @@ def test_evaluate_stopped_midway_reports_the_episodes_it_finished(world, tmp_pat
     assert "stopped after 2 of 24 episodes" in capsys.readouterr().err
 
 
+def test_estimate_stopped_midway_writes_the_episodes_it_finished(world, tmp_path, monkeypatch,
+                                                                 capsys):
+    import numpy as np
+
+    import hapticpose.estimation.episode_runs as runs
+
+    real, calls = runs.estimate_episode, []
+
+    def stop_at_the_third_episode(task, **kw):
+        calls.append(task.estimator)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(task, **kw)
+
+    monkeypatch.setattr(runs, "estimate_episode", stop_at_the_third_episode)
+    out = tmp_path / "est.npz"
+    assert main(["estimate", "--models", str(world / "models"), "--data", str(world / "held"),
+                 "--estimator", "pf", "--out", str(out)]) == 130
+    with np.load(out, allow_pickle=False) as z:
+        assert bool(z["interrupted"]) and int(z["episodes_asked"]) == 24
+        assert z["source"].shape == (2,) and z["offsets"].tolist() == [0, 30, 60]
+        assert z["mean"].shape == (60, 3) and np.isfinite(z["cov"]).all()
+    assert "stopped after 2 of 24 episodes" in capsys.readouterr().err
+    monkeypatch.setattr(runs, "estimate_episode", real)   # a full run has no such keys
+    assert main(["estimate", "--models", str(world / "models"), "--data", str(world / "held"),
+                 "--estimator", "observation", "--out", str(out)]) == 0
+    with np.load(out, allow_pickle=False) as z:
+        assert "interrupted" not in z.files and z["source"].shape == (24,)
+
+
 def test_sigterm_stops_emulate_and_removes_its_temporary_folder(tmp_path):
     tmp = tmp_path / "tmp"
     tmp.mkdir()
