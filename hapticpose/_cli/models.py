@@ -183,12 +183,22 @@ def _train(a: argparse.Namespace) -> int:
     if "calibration_s" in report["timings"]:
         err.print(f"estimators calibrated on the validation role in "
                   f"{report['timings']['calibration_s']:.1f} s", highlight=False)
+        if report.get("start_spread"):
+            err.print(start_spread_line(report["start_spread"]), highlight=False)
     stream = report.get("validation_stream_observation")
     if stream:
         err.print(f"stream Γ (validation): {stream['position_rmse_mm']:.2f} mm, "
                   f"{stream['orientation_rmse_deg']:.2f}° in "
                   f"{report['timings']['stream_observation_s']:.1f} s", highlight=False)
     return 0
+
+
+def start_spread_line(summary: dict) -> str:
+    """One line: the start-spread factors (`calibration.start_spread_summary`)."""
+    kinds = "; ".join(f"{kind} " + " / ".join(f"{v:.2f}" for v in f)
+                      for kind, f in summary["factors"].items())
+    return (f"covariance carried to the starts of {summary['population']} labelled episodes "
+            f"(x / y / θ factors: {kinds})")
 
 
 def _calibrate(a: argparse.Namespace) -> int:
@@ -212,6 +222,8 @@ def _calibrate(a: argparse.Namespace) -> int:
                   f"{b['coverage95']:.3f}", f"{f['coverage95']:.3f}", f"{b['nees']:.2f}",
                   f"{f['nees']:.2f}")
     stdout_console().print(t)
+    if res["start_spread"]:
+        stderr_console().print(start_spread_line(res["start_spread"]), highlight=False)
     if not res["crossfit"]:
         stderr_console().print(f"note: {res['episodes']} episodes are too few for the "
                                f"episode-wise cross-fit (it needs {CROSSFIT_MIN_EPISODES}): "

@@ -379,6 +379,26 @@ def fit_calibration(models: Any, episodes: Sequence[Episode], *,
     return result
 
 
+def start_spread_summary(calibration: dict[str, Any]) -> dict[str, Any] | None:
+    """The start-spread factors of a calibration (`hapticpose.estimation.start_spread`).
+
+    Returns:
+        ``{"population": episodes, "factors": {kind: [x, y, θ]}}`` for the episodes started
+        without the glance (with it where the feature set always has it), or None when the
+        calibration was fitted without a population.
+    """
+    population = calibration.get("start_population")
+    if not population:
+        return None
+    factors = {}
+    for kind in ("causal", "smoother"):
+        report = (calibration.get("validation") or {}).get(kind) or {}
+        axes = (report.get("residual_scale") or {}).get("start_spread")
+        if axes:
+            factors[kind] = [float(a.get("factor", 1.0)) for a in axes]
+    return {"population": int(population["episodes"]), "factors": factors}
+
+
 @dataclass(frozen=True)
 class RecalibrateConfig:
     """Options of ``hapticpose calibrate``.
@@ -411,9 +431,10 @@ def recalibrate(cfg: RecalibrateConfig) -> dict[str, Any]:
     the calibration is fitted on).
 
     Returns:
-        ``{"models", "out", "episodes", "rows", "calibration_s", "crossfit", "before": {name:
-        metrics}, "after": {name: metrics}}``; ``crossfit`` is False when fewer than
-        `CROSSFIT_MIN_EPISODES` episodes left the variances uninflated.
+        ``{"models", "out", "episodes", "rows", "calibration_s", "crossfit", "start_spread",
+        "before": {name: metrics}, "after": {name: metrics}}``; ``crossfit`` is False when fewer
+        than `CROSSFIT_MIN_EPISODES` episodes left the variances uninflated; ``start_spread`` is
+        `start_spread_summary` (None without ``role``).
 
     Raises:
         CalibrationError: ``out`` would overwrite the input set, fewer than
@@ -466,8 +487,11 @@ def recalibrate(cfg: RecalibrateConfig) -> dict[str, Any]:
     models.save(dst)
     return {"models": str(src), "out": str(dst), "episodes": len(episodes),
             "rows": int(sum(len(e) for e in episodes)), "calibration_s": wall,
-            "crossfit": len(episodes) >= CROSSFIT_MIN_EPISODES, "before": before, "after": after}
+            "crossfit": len(episodes) >= CROSSFIT_MIN_EPISODES,
+            "start_spread": start_spread_summary(models.calibration),
+            "before": before, "after": after}
 
 
 __all__ = ["CAUSAL_ESTIMATORS", "POPULATION_ROLES", "CalibrationConfig", "CalibrationError",
-           "RecalibrateConfig", "fit_calibration", "recalibrate", "search", "student_nu_mle"]
+           "RecalibrateConfig", "fit_calibration", "recalibrate", "search", "start_spread_summary",
+           "student_nu_mle"]

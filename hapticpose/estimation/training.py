@@ -244,11 +244,13 @@ def train(cfg: TrainConfig, episodes: Sequence[Episode] | None = None
                                          progress=cfg.progress)
         timings["stream_observation_s"] = time.perf_counter() - t
         timings["total_s"] = time.perf_counter() - t_start
+    spread_summary = None
     if cfg.calibrate:
         from hapticpose.estimation.calibration import (
             POPULATION_ROLES,
             CalibrationConfig,
             fit_calibration,
+            start_spread_summary,
         )
 
         t = time.perf_counter()
@@ -258,6 +260,7 @@ def train(cfg: TrainConfig, episodes: Sequence[Episode] | None = None
             population=[ep for r in POPULATION_ROLES for ep in roles[r]])
         timings["calibration_s"] = time.perf_counter() - t
         timings["total_s"] = time.perf_counter() - t_start
+        spread_summary = start_spread_summary(models.calibration)
     val_metrics = observation_metrics(models, roles["validation"])
     report = {
         "config": {k: (list(v) if isinstance(v, tuple) else v)
@@ -273,6 +276,7 @@ def train(cfg: TrainConfig, episodes: Sequence[Episode] | None = None
         "observation_info": obs.info, "critic_info": critic.info,
         "transition_info": transition.info,
         "validation_stream_observation": stream_report,
+        "start_spread": spread_summary,
         "skipped": skipped_files(bad),
     }
     models.manifest = {

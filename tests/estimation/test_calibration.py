@@ -272,8 +272,14 @@ def test_calibration_round_trip_and_calibrate_leaves_dir_untouched(tmp_path):
     assert "residual_scale" in recal.calibration["estimators"]["smoother"]["fusion"]
     # --role: only the set's own validation episodes, as train fitted them
     assert main(["calibrate", "--models", str(models_dir), "--data", str(tmp_path / "eps"),
-                 "--estimators", "smoother", "--role", "validation",
-                 "--out", str(tmp_path / "recal_val")]) == 0
+                 "--estimators", "smoother", "--role", "validation", "--json",
+                 str(tmp_path / "recal_val.json"), "--out", str(tmp_path / "recal_val")]) == 0
+    import json
+
+    spread = json.loads((tmp_path / "recal_val.json").read_text())["start_spread"]
+    assert spread["population"] == made_from
+    assert set(spread["factors"]) == {"causal", "smoother"}
+    assert all(len(f) == 3 and min(f) > 0 for f in spread["factors"].values())
     recal_val = ModelSet.load(tmp_path / "recal_val").calibration
     fitted = recal_val["fitted_on"]
     assert recal_val["start_population"] == ms.calibration["start_population"]
