@@ -93,6 +93,21 @@ def _check_glance(models: ModelSet, glance: bool) -> None:
                               f"({models.feature_set.name}): pass --glance")
 
 
+def _finished(failures: Sequence[Failure], finished: int, *, required: bool = False
+              ) -> list[int]:
+    """Indices of the first ``finished`` episodes that no estimator failed on.
+
+    Raises:
+        EvaluationError: ``required`` and there is none.
+    """
+    failed = {f.index for f in failures}
+    keep = [i for i in range(finished) if i not in failed]
+    if required and not keep:
+        raise EvaluationError(f"every episode failed; first: {failures[0].name}: "
+                              f"{failures[0].error}")
+    return keep
+
+
 def _estimate_arrays(episodes: Sequence[Episode], trajs: Sequence[Trajectory],
                      offset: np.ndarray | None) -> dict[str, np.ndarray]:
     """The estimate npz's arrays (docs/formats.md) of episodes and their trajectories."""
@@ -137,11 +152,7 @@ def estimate(cfg: EstimateConfig) -> dict[str, Any]:
 
     def write(per_name: dict[str, list[Trajectory | None]], failures: list[Failure],
               finished: int, interrupted: bool = False) -> tuple[list[Episode], int]:
-        failed = {f.index for f in failures}
-        keep = [i for i in range(finished) if i not in failed]
-        if not keep:
-            raise EvaluationError(f"every episode failed; first: {failures[0].name}: "
-                                  f"{failures[0].error}")
+        keep = _finished(failures, finished, required=True)
         done = [episodes[i] for i in keep]
         arrays = _estimate_arrays(done, [per_name[cfg.estimator][i] for i in keep], offset)
         if interrupted:
@@ -155,7 +166,7 @@ def estimate(cfg: EstimateConfig) -> dict[str, Any]:
     def keep_finished(per_name: dict[str, list[Trajectory | None]], failures: list[Failure],
                       finished: int) -> None:
         # a run stopped by Ctrl-C, a signal or a failure keeps the episodes it finished
-        if finished - len({f.index for f in failures if f.index < finished}) <= 0:
+        if not _finished(failures, finished):
             return
         done, _ = write(per_name, failures, finished, interrupted=True)
         print(f"hapticpose: the run stopped after {len(done)} of {asked} episodes; their "
@@ -278,11 +289,7 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
     def report(per_name: dict[str, list[Trajectory | None]], failures: list[Failure],
                finished: int) -> tuple[dict[str, Any], list[Episode], dict[str, list]]:
         # an episode one estimator failed on is dropped for all, so the scores stay comparable
-        failed = {f.index for f in failures}
-        keep = [i for i in range(finished) if i not in failed]
-        if not keep:
-            raise EvaluationError(f"every episode failed; first: {failures[0].name}: "
-                                  f"{failures[0].error}")
+        keep = _finished(failures, finished, required=True)
         kept = [episodes[i] for i in keep]
         results: dict[str, Any] = {}
         all_trajs: dict[str, list[Trajectory]] = {}
@@ -303,7 +310,7 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
     def keep_finished(per_name: dict[str, list[Trajectory | None]], failures: list[Failure],
                       finished: int) -> None:
         # a run stopped by Ctrl-C, a signal or a failure keeps the episodes it finished
-        if json_path is None or finished - len({f.index for f in failures}) <= 0:
+        if json_path is None or not _finished(failures, finished):
             return
         partial = report(per_name, failures, finished)[0] | {"interrupted": True,
                                                              "episodes_asked": len(episodes)}
