@@ -224,12 +224,12 @@ def main(argv: list[str] | None = None) -> None:
               f"{int(m['episode_rows'])} rows; wall / CPU")
         print(f"  model evaluation alone (measure_window + motion_step): "
               f"{f('models_online_ms_per_step')} ms/step")
-        print(f"  PF 2,000 particles: online step {f('pf_online_ms_per_step')} ms (target <= 2),"
+        print(f"  PF 2,000 particles: online step {f('pf_online_ms_per_step')} ms (target <= 1.5),"
               f" batch-causal {f('pf_batch_ms_per_step')} ms/step")
-        print(f"  fixed-lag: online step {f('fixed_lag_online_ms_per_step')} ms (target <= 3), "
+        print(f"  fixed-lag: online step {f('fixed_lag_online_ms_per_step')} ms (target <= 1.5), "
               f"batch-causal {f('fixed_lag_batch_ms_per_step')} ms/step")
         print(f"  UKF: online step {f('ukf_online_ms_per_step')} ms")
-        print(f"  smoothing a 1,000-step episode: {f('smooth_1000_steps_s')} s (target <= 1)")
+        print(f"  smoothing a 1,000-step episode: {f('smooth_1000_steps_s')} s (target <= 0.3)")
     if not a.skip_accuracy:
         for label, res in accuracy(a.models).items():
             print(f"accuracy, cyl30 test split, {label}: {res['episodes']} episodes, "
