@@ -322,7 +322,7 @@ def reach(cfg: ReachConfig, progress: bool = True,
                         "threads": cfg.threads,
                         "goal_workspace": {"source": source, **sampler.info},
                         "servo_signs": list(signs),
-                        "load_band": ([band[0][2:4].tolist(), band[1][2:4].tolist()]
+                        "load_band": ([loads[0].tolist(), loads[1].tolist()]
                                       if cfg.controller in cfg.band_controllers else None),
                         "wall_s": time.perf_counter() - t0, "provenance": provenance()})
         return summary
