@@ -22,14 +22,15 @@ No Python `CustomFactor` is needed: nothing here must be relinearised through a 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import gtsam
 import numpy as np
 
-from hapticpose.factors.noise import gaussian, robust
+from hapticpose.factors.noise import gaussian, robust, symmetric_pd
 
 _ZERO3 = np.zeros(3)
+_UNIT3 = gtsam.noiseModel.Unit.Create(3)
 
 
 def constant_key() -> int:
@@ -61,7 +62,8 @@ class RobustConfig:
 
 
 def measurement_factor(t: int, z: np.ndarray, cov: np.ndarray, *, with_bias: bool,
-                       robust_cfg: RobustConfig) -> gtsam.NonlinearFactor:
+                       robust_cfg: RobustConfig, conditioned: bool = False
+                       ) -> gtsam.NonlinearFactor:
     """The learned measurement of step ``t``.
 
     Args:
@@ -70,18 +72,22 @@ def measurement_factor(t: int, z: np.ndarray, cov: np.ndarray, *, with_bias: boo
         cov: (3, 3) its white-noise covariance.
         with_bias: whether ``c_t`` exists.
         robust_cfg: the robust kernel.
+        conditioned: ``cov`` already came out of `symmetric_pd`.
     """
-    noise = robust(gaussian(cov), robust_cfg.kernel, robust_cfg.threshold)
+    noise = robust(gaussian(cov, conditioned=conditioned), robust_cfg.kernel,
+                   robust_cfg.threshold)
     z = np.asarray(z, dtype=np.float64)
     if with_bias:
         return gtsam.BetweenFactorPoint3(bias_key(t), pose_key(t), z, noise)
     return gtsam.PriorFactorPoint3(pose_key(t), z, noise)
 
 
-def motion_factor(t: int, delta: np.ndarray, cov: np.ndarray) -> gtsam.NonlinearFactor:
+def motion_factor(t: int, delta: np.ndarray, cov: np.ndarray, *, conditioned: bool = False
+                  ) -> gtsam.NonlinearFactor:
     """The learned motion prior from step ``t`` to ``t + 1``: (3,) delta, (3, 3) covariance."""
     return gtsam.BetweenFactorPoint3(pose_key(t), pose_key(t + 1),
-                                     np.asarray(delta, dtype=np.float64), gaussian(cov))
+                                     np.asarray(delta, dtype=np.float64),
+                                     gaussian(cov, conditioned=conditioned))
 
 
 def glance_prior(glance: np.ndarray, cov: np.ndarray, t: int = 0) -> gtsam.NonlinearFactor:
@@ -90,23 +96,24 @@ def glance_prior(glance: np.ndarray, cov: np.ndarray, t: int = 0) -> gtsam.Nonli
                                    gaussian(cov))
 
 
-def bias_prior(t: int, cov: np.ndarray, with_constant: bool = False) -> gtsam.NonlinearFactor:
+def bias_prior(t: int, cov: np.ndarray, with_constant: bool = False, *,
+               conditioned: bool = False) -> gtsam.NonlinearFactor:
     """Start of the bias chain: ``c_t ~ N(0, cov)``.
 
     With the constant component κ it is ``c_t − κ ~ N(0, cov)`` (c is then the total negated
     bias).
     """
     if not with_constant:
-        return gtsam.PriorFactorPoint3(bias_key(t), _ZERO3, gaussian(cov))
-    W = whitening(cov)
-    lin = gtsam.JacobianFactor(bias_key(t), W, constant_key(), -W, np.zeros(3),
-                               gtsam.noiseModel.Unit.Create(3))
+        return gtsam.PriorFactorPoint3(bias_key(t), _ZERO3,
+                                       gaussian(cov, conditioned=conditioned))
+    W = whitening(cov, conditioned=conditioned)
+    lin = gtsam.JacobianFactor(bias_key(t), W, constant_key(), -W, _ZERO3, _UNIT3)
     return gtsam.LinearContainerFactor(lin, _zero_values(bias_key(t), constant_key()))
 
 
-def constant_prior(cov: np.ndarray) -> gtsam.NonlinearFactor:
+def constant_prior(cov: np.ndarray, *, conditioned: bool = False) -> gtsam.NonlinearFactor:
     """Zero-mean prior of the episode-constant bias κ: (3, 3) covariance."""
-    return gtsam.PriorFactorPoint3(constant_key(), _ZERO3, gaussian(cov))
+    return gtsam.PriorFactorPoint3(constant_key(), _ZERO3, gaussian(cov, conditioned=conditioned))
 
 
 def _zero_values(*keys: int) -> gtsam.Values:
@@ -116,14 +123,17 @@ def _zero_values(*keys: int) -> gtsam.Values:
     return point
 
 
-def whitening(cov: np.ndarray) -> np.ndarray:
-    """(3, 3) matrix W with W cov Wᵀ = I (inverse of the lower Cholesky factor)."""
-    noise = gaussian(cov)
-    return np.asarray(noise.R(), dtype=np.float64)
+def whitening(cov: np.ndarray, *, conditioned: bool = False) -> np.ndarray:
+    """(3, 3) matrix W with W cov Wᵀ = I (GTSAM's square-root information of ``cov``).
+
+    A linear factor with a full covariance is written whitened, on a unit noise model: the
+    wrapped `JacobianFactor` takes diagonal noise models only.
+    """
+    return np.asarray(gaussian(cov, conditioned=conditioned).R(), dtype=np.float64)
 
 
-def bias_link(t: int, phi: np.ndarray, cov: np.ndarray, with_constant: bool = False
-              ) -> gtsam.NonlinearFactor:
+def bias_link(t: int, phi: np.ndarray, cov: np.ndarray, with_constant: bool = False, *,
+              conditioned: bool = False) -> gtsam.NonlinearFactor:
     """AR(1) link ``c_{t+1} − Φ c_t ~ N(0, cov)`` between steps ``t`` and ``t + 1``.
 
     With the constant component: ``c_{t+1} − Φ c_t − (I − Φ) κ ~ N(0, cov)``.
@@ -133,17 +143,17 @@ def bias_link(t: int, phi: np.ndarray, cov: np.ndarray, with_constant: bool = Fa
         phi: (3,) per-axis coefficients Φ = diag(φ) of the interval, in (0, 1].
         cov: (3, 3) innovation covariance.
         with_constant: whether κ exists.
+        conditioned: ``cov`` already came out of `symmetric_pd`.
     """
-    W = whitening(cov)
+    W = whitening(cov, conditioned=conditioned)
     phi = np.asarray(phi, dtype=np.float64)
-    unit = gtsam.noiseModel.Unit.Create(3)
     if with_constant:
         lin = gtsam.JacobianFactor(bias_key(t), -W * phi[None, :], bias_key(t + 1), W,
-                                   constant_key(), -W * (1.0 - phi)[None, :], np.zeros(3), unit)
+                                   constant_key(), -W * (1.0 - phi)[None, :], _ZERO3, _UNIT3)
         keys = (bias_key(t), bias_key(t + 1), constant_key())
     else:
         lin = gtsam.JacobianFactor(bias_key(t), -W * phi[None, :], bias_key(t + 1), W,
-                                   np.zeros(3), unit)
+                                   _ZERO3, _UNIT3)
         keys = (bias_key(t), bias_key(t + 1))
     return gtsam.LinearContainerFactor(lin, _zero_values(*keys))
 
@@ -163,6 +173,8 @@ class StepInputs:
         constant_prior_cov: (3, 3) prior of the episode-constant bias κ, given at step 0 when
             it is modelled (``None`` otherwise).
         with_constant: whether κ exists (every bias factor then involves it).
+        conditioned: every covariance already came out of `symmetric_pd` (the batch smoother
+            conditions a whole episode's in one call); otherwise `step_factors` does it.
     """
 
     z: np.ndarray
@@ -174,6 +186,7 @@ class StepInputs:
     bias_link_cov: np.ndarray | None = None
     constant_prior_cov: np.ndarray | None = None
     with_constant: bool = False
+    conditioned: bool = False
 
     @property
     def with_bias(self) -> bool:
@@ -181,21 +194,37 @@ class StepInputs:
         return self.bias_prior_cov is not None or self.bias_link_cov is not None
 
 
+#: The `StepInputs` fields that hold a covariance.
+COVARIANCE_FIELDS: tuple[str, ...] = ("white_cov", "bias_prior_cov", "motion_cov",
+                                      "bias_link_cov", "constant_prior_cov")
+
+
+def conditioned(inputs: StepInputs) -> StepInputs:
+    """The step's covariances passed through `symmetric_pd` together (one batched call)."""
+    if inputs.conditioned:
+        return inputs
+    names = [n for n in COVARIANCE_FIELDS if getattr(inputs, n) is not None]
+    stacked = symmetric_pd(np.stack([np.asarray(getattr(inputs, n), dtype=np.float64)
+                                     for n in names]))
+    return replace(inputs, conditioned=True, **dict(zip(names, stacked, strict=True)))
+
+
 def step_factors(t: int, inputs: StepInputs, robust_cfg: RobustConfig
                  ) -> gtsam.NonlinearFactorGraph:
     """The factors that step ``t`` adds to the graph (used by the batch and fixed-lag smoothers)."""
+    inputs = conditioned(inputs)
     graph = gtsam.NonlinearFactorGraph()
     with_bias = inputs.with_bias
     if t > 0:
-        graph.add(motion_factor(t - 1, inputs.delta, inputs.motion_cov))
+        graph.add(motion_factor(t - 1, inputs.delta, inputs.motion_cov, conditioned=True))
         if with_bias:
             graph.add(bias_link(t - 1, inputs.bias_phi, inputs.bias_link_cov,
-                                inputs.with_constant))
+                                inputs.with_constant, conditioned=True))
     elif with_bias:
-        graph.add(bias_prior(t, inputs.bias_prior_cov, inputs.with_constant))
+        graph.add(bias_prior(t, inputs.bias_prior_cov, inputs.with_constant, conditioned=True))
         if inputs.with_constant:
-            graph.add(constant_prior(inputs.constant_prior_cov))
+            graph.add(constant_prior(inputs.constant_prior_cov, conditioned=True))
     if np.isfinite(inputs.z).all():
         graph.add(measurement_factor(t, inputs.z, inputs.white_cov, with_bias=with_bias,
-                                     robust_cfg=robust_cfg))
+                                     robust_cfg=robust_cfg, conditioned=True))
     return graph

@@ -5,11 +5,12 @@ import numpy as np
 import pytest
 
 from hapticpose.factors.error_process import BiasProcess, ar1_link_covariances, gap_factors
-from hapticpose.factors.noise import gaussian, robust
+from hapticpose.factors.noise import gaussian, robust, symmetric_pd
 from hapticpose.factors.pose_factors import (
     RobustConfig,
     StepInputs,
     bias_key,
+    conditioned,
     bias_link,
     measurement_factor,
     pose_key,
@@ -106,3 +107,33 @@ def test_step_factors_skip_a_nan_measurement():
                         bias_prior_cov=np.eye(3))
     g = step_factors(0, inputs, RobustConfig())
     assert g.size() == 1  # only the bias prior
+
+
+def test_symmetric_pd_on_a_stack_equals_one_matrix_at_a_time():
+    rng = np.random.default_rng(1)
+    a = rng.normal(size=(5, 3, 3))
+    covs = a @ a.transpose(0, 2, 1)
+    covs[2] = np.diag([1.0, 1.0, 0.0])            # singular: lifted
+    covs[4, 0, 1] += 1e-9                          # slightly asymmetric: symmetrised
+    stacked = symmetric_pd(covs)
+    for i in range(5):
+        np.testing.assert_array_equal(stacked[i], symmetric_pd(covs[i]))
+    assert np.linalg.eigvalsh(stacked[2]).min() > 0
+    np.testing.assert_array_equal(stacked[4], stacked[4].T)
+    with pytest.raises(ValueError, match="non-finite"):
+        symmetric_pd(np.where(np.eye(3) > 0, np.nan, 0.0)[None])
+
+
+def test_conditioned_step_inputs_give_the_same_factors():
+    rng = np.random.default_rng(2)
+    a = rng.normal(size=(3, 3, 3))
+    W, Q, L = a @ a.transpose(0, 2, 1) + 0.1 * np.eye(3)
+    raw = StepInputs(z=np.array([1.0, 2.0, 0.1]), white_cov=W, delta=np.array([0.5, 0, 0]),
+                     motion_cov=Q, bias_phi=np.array([0.9, 0.8, 0.7]), bias_link_cov=L)
+    prepared = conditioned(raw)
+    assert prepared.conditioned and conditioned(prepared) is prepared
+    vals = _values(s2=rng.normal(size=3), s3=rng.normal(size=3), c2=rng.normal(size=3),
+                   c3=rng.normal(size=3))
+    g_raw, g_prepared = (step_factors(3, x, RobustConfig("none", 1)) for x in (raw, prepared))
+    assert g_raw.size() == g_prepared.size() == 3
+    assert g_prepared.error(vals) == pytest.approx(g_raw.error(vals), rel=1e-12)

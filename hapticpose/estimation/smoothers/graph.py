@@ -6,6 +6,7 @@ import numpy as np
 
 from hapticpose.estimation.fusion import EpisodeArrays, FusionConfig, unwrap_near
 from hapticpose.factors.error_process import ar1_link_covariances
+from hapticpose.factors.noise import symmetric_pd
 from hapticpose.factors.pose_factors import StepInputs
 
 
@@ -21,17 +22,23 @@ def step_inputs(arrays: EpisodeArrays, cfg: FusionConfig) -> list[StepInputs]:
         first = int(np.argmax(ok)) if ok.any() else 0
     else:
         Bc, B, W, phi, link, first = None, None, arrays.R, None, None, 0
+    # Condition every covariance of the episode in one batched call, not per factor.
+    W, Q = symmetric_pd(W), symmetric_pd(arrays.Q)
+    B0 = symmetric_pd(B[0]) if B is not None else None
+    if link is not None:
+        link = symmetric_pd(link)
+    Bc0 = symmetric_pd(Bc[first]) if const else None
     out = []
     for t in range(T):
         out.append(StepInputs(
             z=arrays.z[t], white_cov=W[t],
-            bias_prior_cov=B[0] if B is not None and t == 0 else None,
+            bias_prior_cov=B0 if t == 0 else None,
             delta=arrays.delta[t - 1] if t > 0 else None,
-            motion_cov=arrays.Q[t - 1] if t > 0 else None,
+            motion_cov=Q[t - 1] if t > 0 else None,
             bias_phi=phi[t - 1] if phi is not None and t > 0 else np.ones(3),
             bias_link_cov=link[t - 1] if link is not None and t > 0 else None,
-            constant_prior_cov=Bc[first] if const and t == 0 else None,
-            with_constant=const))
+            constant_prior_cov=Bc0 if t == 0 else None,
+            with_constant=const, conditioned=True))
     return out
 
 
