@@ -22,6 +22,7 @@ Pure numpy; no GTSAM.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -69,15 +70,28 @@ class BiasProcess:
         if self.max_gap_factor < 1:
             raise ValueError(f"BiasProcess.max_gap_factor must be >= 1, got {self.max_gap_factor}")
 
-    @property
+    # Derived once per (frozen) instance: the online estimators read them at every step.
+    @cached_property
     def enabled(self) -> bool:
         """Whether a bias state is used at all."""
         return bool(np.all(np.asarray(self.fraction) > 0.0))
 
-    @property
+    @cached_property
     def has_constant(self) -> bool:
         """Whether the episode-constant bias component is modelled."""
         return bool(np.any(np.asarray(self.constant_fraction) > 0.0))
+
+    @cached_property
+    def _split_masks(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(3, 3) multipliers D D of the constant, AR(1) and white parts (see `split`)."""
+        rho = np.broadcast_to(np.asarray(self.fraction, dtype=np.float64), (3,))
+        rho_c = np.broadcast_to(np.asarray(self.constant_fraction, dtype=np.float64), (3,))
+        return tuple(np.sqrt(share)[:, None] * np.sqrt(share)[None, :]
+                     for share in (rho_c, rho, 1.0 - rho - rho_c))  # type: ignore[return-value]
+
+    @cached_property
+    def _tau(self) -> np.ndarray:
+        return np.broadcast_to(np.asarray(self.tau_s, dtype=np.float64), (3,))
 
     def split(self, R: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Split critic covariances R (..., 3, 3) into (constant, AR(1), white) parts.
@@ -89,14 +103,12 @@ class BiasProcess:
         if np.ndim(self.fraction) == 0 and np.ndim(self.constant_fraction) == 0:
             white = 1.0 - self.fraction - self.constant_fraction
             return self.constant_fraction * R, self.fraction * R, white * R
-        rho = np.broadcast_to(np.asarray(self.fraction, dtype=np.float64), (3,))
-        rho_c = np.broadcast_to(np.asarray(self.constant_fraction, dtype=np.float64), (3,))
-        return (scale_axes(R, rho_c), scale_axes(R, rho), scale_axes(R, 1.0 - rho - rho_c))
+        constant, ar1, white = self._split_masks
+        return R * constant, R * ar1, R * white
 
     def phi(self, dt_s: float | np.ndarray) -> np.ndarray:
         """Per-axis AR(1) coefficients φ = exp(−Δt/τ): shape ``dt_s.shape + (3,)``."""
-        tau = np.broadcast_to(np.asarray(self.tau_s, dtype=np.float64), (3,))
-        return np.exp(-np.asarray(dt_s, dtype=np.float64)[..., None] / tau)
+        return np.exp(-np.asarray(dt_s, dtype=np.float64)[..., None] / self._tau)
 
 
 def scale_axes(cov: np.ndarray, scale: np.ndarray | float) -> np.ndarray:
