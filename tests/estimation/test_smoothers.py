@@ -44,7 +44,7 @@ def test_constant_bias_component_matches_rts_and_kalman(glance):
     mean, cov = smooth_arrays(_arrays(syn, cfg), BatchSmootherConfig(fusion=cfg), g)
     assert np.abs((mean - xs) / np.sqrt(np.diagonal(Ps, 0, 1, 2))).max() < 1e-3
     np.testing.assert_allclose(cov, Ps, rtol=1e-4, atol=1e-9)
-    core = FixedLagCore(FixedLagConfig(fusion=cfg, lag_s=1.0))
+    core = FixedLagCore(FixedLagConfig(fusion=cfg))
     core.reset(g)
     fmean, fcov = run_causal(core, _arrays(syn, cfg))
     assert np.abs((fmean - xf) / np.sqrt(np.diagonal(Pf, 0, 1, 2))).max() < 1e-3
@@ -60,12 +60,14 @@ def test_batch_smoother_with_glance_matches_rts():
     np.testing.assert_allclose(cov, Ps, rtol=1e-4, atol=1e-9)
 
 
-def test_fixed_lag_matches_kalman_filter_over_a_long_run():
-    # 2,000 steps with a 1 s lag: many marginalisations (gtsam #1795/#2567 territory).
+@pytest.mark.parametrize("lag_s", [FixedLagConfig().lag_s, 1.0])
+def test_fixed_lag_matches_kalman_filter_over_a_long_run(lag_s):
+    # 2,000 steps: many marginalisations (gtsam #1795/#2567 territory). The newest pose of a
+    # linear-Gaussian graph does not depend on the lag, so the short default lag is exact too.
     syn = make_synthetic(2000, np.random.default_rng(3), fraction=0.9)
     xf, Pf, _, _ = kalman_rts(syn)
     cfg = _cfg(0.9)
-    core = FixedLagCore(FixedLagConfig(fusion=cfg, lag_s=1.0))
+    core = FixedLagCore(FixedLagConfig(fusion=cfg, lag_s=lag_s))
     mean, cov = run_causal(core, _arrays(syn, cfg))
     sd = np.sqrt(np.diagonal(Pf, 0, 1, 2))
     assert np.abs((mean - xf) / sd).max() < 1e-3

@@ -40,13 +40,17 @@ class FixedLagConfig:
 
     Attributes:
         fusion: shared fusion config.
-        lag_s: smoother lag, seconds (variables older than this are marginalised).
+        lag_s: smoother lag, seconds (variables older than this are marginalised). Apart from
+            the robust kernel the graph is linear-Gaussian, so the newest pose — all this
+            smoother returns — is the same at any lag (marginalisation is exact); the lag only
+            decides how many recent rows the kernel may re-weigh, and each second of it costs
+            iSAM2 time. The default keeps about three nominal rows.
         relinearize_threshold: iSAM2 relinearisation threshold (the robust kernel is the only
             nonlinearity).
     """
 
     fusion: FusionConfig = field(default_factory=FusionConfig)
-    lag_s: float = 1.0
+    lag_s: float = 0.3
     relinearize_threshold: float = 0.01
 
     def __post_init__(self) -> None:
@@ -178,7 +182,7 @@ class FixedLagSmoother(FusedFilter):
     core_class = FixedLagCore
 
     @classmethod
-    def from_models(cls, models: EstimationModels, *, seed: int = 0, lag_s: float = 1.0,
+    def from_models(cls, models: EstimationModels, *, seed: int = 0, lag_s: float = 0.3,
                     **options: Any) -> FixedLagSmoother:
         """Build with a lag (s) and fusion options; ``seed`` is unused (deterministic)."""
         del seed
