@@ -164,7 +164,17 @@ def ar1_link_covariances(B: np.ndarray, phi: np.ndarray) -> np.ndarray:
         raise ValueError(f"phi must have shape ({B.shape[0] - 1}, 3), got {phi.shape}")
     if ((phi < 0) | (phi >= 1)).any():
         raise ValueError("phi must be in [0, 1)")
-    return B[1:] * (1.0 - phi[:, :, None] * phi[:, None, :])
+    return ar1_innovation(B[1:], phi)
+
+
+def ar1_innovation(B_next: np.ndarray, phi: np.ndarray) -> np.ndarray:
+    """``B_next − Φ B_next Φ``: the innovation covariance of one link, unchecked.
+
+    Args:
+        B_next: (..., 3, 3) bias marginal covariance at the newer step.
+        phi: (..., 3) per-axis coefficients of the interval, in [0, 1) (`BiasProcess.phi`).
+    """
+    return B_next * (1.0 - phi[..., :, None] * phi[..., None, :])
 
 
 def nominal_dt(time_s: np.ndarray, default_s: float = 0.11) -> float:

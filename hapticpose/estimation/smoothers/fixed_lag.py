@@ -23,7 +23,7 @@ from hapticpose.estimation.fusion import (
 )
 from hapticpose.estimation.envelope import pose_prior
 from hapticpose.estimation.online import EstimationModels, FusedFilter, OnlineCore
-from hapticpose.factors.error_process import ar1_link_covariances
+from hapticpose.factors.error_process import ar1_innovation
 from hapticpose.factors.pose_factors import (
     StepInputs,
     bias_key,
@@ -125,7 +125,7 @@ class FixedLagCore(OnlineCore):
                 prior = B
             else:
                 phi = fusion.bias.phi(gap * fusion.default_dt_s)
-                link = ar1_link_covariances(np.stack([self.prev_B, B]), phi[None])[0]
+                link = ar1_innovation(B, phi)
             self.prev_B = B
         else:
             W = R
