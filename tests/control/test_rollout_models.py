@@ -30,22 +30,27 @@ def _ensemble(seed: int = 0) -> tuple[MLPTransition, torch.Tensor, torch.Tensor]
     return tr, torch.as_tensor(hist), torch.as_tensor(act)
 
 
-def test_dense_ensemble_matches_torch_predict():
+@pytest.mark.parametrize("layout", DenseDeltaEnsemble.LAYOUTS)
+def test_dense_ensemble_matches_torch_predict(layout):
     tr, hist, act = _ensemble()
     ref_mean, ref_var = tr.torch_predict(hist, act)
-    fused = DenseDeltaEnsemble.try_build(tr, torch.float32)
-    assert fused is not None
+    fused = DenseDeltaEnsemble.try_build(tr, torch.float32, layout)
+    assert fused is not None and fused.layout == layout
     mean, var = fused(hist, act)
     torch.testing.assert_close(mean, ref_mean, rtol=1e-4, atol=1e-5 * float(ref_mean.abs().max()))
     torch.testing.assert_close(var, ref_var, rtol=1e-4, atol=1e-5 * float(ref_var.abs().max()))
-    assert fused(hist, act, with_var=False)[1] is None
+    mean_only, none = fused(hist, act, with_var=False)
+    assert none is None
+    torch.testing.assert_close(mean_only, ref_mean, rtol=1e-4,
+                               atol=1e-5 * float(ref_mean.abs().max()))
     # bf16 hidden layers: within a percent of the output scale.
-    m16, v16 = DenseDeltaEnsemble(tr, torch.bfloat16)(hist, act)
+    m16, v16 = DenseDeltaEnsemble(tr, torch.bfloat16, layout)(hist, act)
     assert float((m16 - ref_mean).abs().max()) < 0.02 * float(ref_mean.abs().max())
     assert float(((v16 - ref_var) / ref_var).abs().median()) < 0.05
 
 
-def test_dense_ensemble_folds_a_column_subset():
+@pytest.mark.parametrize("layout", DenseDeltaEnsemble.LAYOUTS)
+def test_dense_ensemble_folds_a_column_subset(layout):
     """Members reading only some feature columns: the folded input map ignores the others."""
     from hapticpose.estimation.transition.nets import DeltaEnsemble
 
@@ -58,7 +63,7 @@ def test_dense_ensemble_folds_a_column_subset():
     with torch.no_grad():
         tr.net.head.layers[-1].weight.mul_(0.3)  # keep the log-variances moderate
     ref_mean, ref_var = tr.torch_predict(hist, act)
-    fused = DenseDeltaEnsemble.try_build(tr, torch.float32)
+    fused = DenseDeltaEnsemble.try_build(tr, torch.float32, layout)
     mean, var = fused(hist, act)
     torch.testing.assert_close(mean, ref_mean, rtol=1e-4, atol=1e-5 * float(ref_mean.abs().max()))
     torch.testing.assert_close(var, ref_var, rtol=1e-4, atol=1e-5 * float(ref_var.abs().max()))
@@ -72,6 +77,15 @@ def test_dense_ensemble_refuses_other_structures():
     tr.net.train()
     assert DenseDeltaEnsemble.try_build(tr) is None
     assert DenseDeltaEnsemble.try_build(object()) is None
+    with pytest.raises(ValueError, match="layout"):
+        DenseDeltaEnsemble.try_build(tr, torch.float32, "diagonal")
+
+
+def test_dense_ensemble_layout_follows_the_fused_bf16_op():
+    tr, _, _ = _ensemble()
+    fused = DenseDeltaEnsemble(tr, torch.float32)
+    assert fused.layout == "members"   # float32: the block-diagonal form does E× the work
+    assert fused.layers[0].fused is False
 
 
 class _QuadraticGamma(LinearToyModel):

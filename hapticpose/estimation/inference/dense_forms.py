@@ -119,8 +119,10 @@ class DenseDeltaEnsemble:
     first layer to the last, and every Linear + ReLU is one `DenseLayer` call (oneDNN's fused op on
     prepacked bf16 weights). Block-diagonal layers do E times the arithmetic of the members'
     own, which AMX absorbs (cheaper than per-member batched matmuls with their transposes and
-    casts). For the mean alone, the member
-    average is folded into the last layer. The combination is `MLPTransition.torch_predict`'s
+    casts). Where the matmuls are the cost — float32, or bf16 without native bf16 matmuls — the
+    members run as batched matmuls instead (``layout="members"``: one ``baddbmm`` per layer over
+    (E, B, H) activations, 1/E of the block-diagonal multiply-adds). For the mean alone, the
+    member average is folded into the last layer. The combination is `MLPTransition.torch_predict`'s
     (mean of member means; mean member variance plus the members' spread); built only when the
     ensemble is a `DeltaEnsemble` with 6 means and 6 log-variances; `tests/control` checks it
     against ``torch_predict``.
@@ -131,7 +133,14 @@ class DenseDeltaEnsemble:
 
     _STATS = ("diff_mean", "diff_scale", "cur_mean", "cur_scale", "act_mean", "act_scale")
 
-    def __init__(self, transition: Any, dtype: torch.dtype = torch.float32):
+    #: Member layouts: block-diagonal wide layers, or batched per-member matmuls.
+    LAYOUTS = ("block", "members")
+
+    def __init__(self, transition: Any, dtype: torch.dtype = torch.float32,
+                 layout: str | None = None):
+        """Args: transition: an `MLPTransition`; dtype: working dtype; layout: one of `LAYOUTS`
+        (``None``: ``block`` where the dense layers run oneDNN's fused bf16 op, else
+        ``members``)."""
         from hapticpose.estimation.inference.dense import DenseLayer, block_diagonal
 
         net = transition.net
@@ -171,6 +180,16 @@ class DenseDeltaEnsemble:
         self._average_s = (average * self.delta_scale).contiguous()
         self._average_s2 = (average * self.delta_scale ** 2).contiguous()
         self._input_maps: dict[int, tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = {}
+        if layout is None:
+            layout = "block" if self.layers[0].fused else "members"
+        if layout not in self.LAYOUTS:
+            raise ValueError(f"layout must be one of {self.LAYOUTS}, got {layout!r}")
+        self.layout = layout
+        # members layout: layer j as ((E, in, out) weights, (E, 1, out) biases) in ``dtype``
+        self._member_layers = [
+            (torch.stack([w(g[j]) for g in lins]).to(dtype).contiguous(),
+             torch.stack([b(g[j]) for g in lins])[:, None, :].to(dtype).contiguous())
+            for j in range(depth)]
 
     def _input_map(self, k: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``(offset, A_h, A_a)``: the standardised input is ``offset + h·A_h + a·A_a``.
@@ -204,14 +223,16 @@ class DenseDeltaEnsemble:
         return self._input_maps[k]
 
     @classmethod
-    def try_build(cls, transition: Any, dtype: torch.dtype = torch.float32
-                  ) -> DenseDeltaEnsemble | None:
+    def try_build(cls, transition: Any, dtype: torch.dtype = torch.float32,
+                  layout: str | None = None) -> DenseDeltaEnsemble | None:
         """The fused ensemble, or ``None`` when ``transition`` is not an MLP ensemble like that."""
+        if layout is not None and layout not in cls.LAYOUTS:
+            raise ValueError(f"layout must be one of {cls.LAYOUTS}, got {layout!r}")
         net = getattr(transition, "net", None)
         if net is None or not hasattr(transition, "delta_scale") or net.training:
             return None
         try:
-            return cls(transition, dtype)
+            return cls(transition, dtype, layout)
         except (AttributeError, TypeError, ValueError):
             return None
 
@@ -228,6 +249,8 @@ class DenseDeltaEnsemble:
             offset, a_h, a_a = self._input_map(history.shape[1] - 1)
             x = torch.addmm(offset, history.float().reshape(b, -1), a_h)
             x = torch.addmm(x, action.float(), a_a).to(self.dtype)
+            if self.layout == "members":
+                return self._members(x, with_var)
             for layer in self.layers:
                 x = layer(x)
             if not with_var:
@@ -240,3 +263,21 @@ class DenseDeltaEnsemble:
             mean = means @ self._average_s
             second = torch.addcmul(member_var, means, means) @ self._average_s2
             return mean, torch.addcmul(second, mean, mean, value=-1.0)
+
+    def _members(self, x: torch.Tensor, with_var: bool
+                 ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The members as batched matmuls on the standardised (B, n_in) input (``dtype``)."""
+        last = len(self._member_layers) - 1
+        h = x.expand(self.n_members, *x.shape)                   # (E, B, n_in), no copy
+        for j, (weight, bias) in enumerate(self._member_layers):
+            h = torch.baddbmm(bias, h, weight)
+            if j < last:
+                h = h.relu_()
+        out = h.float()                                          # (E, B, 12)
+        means = out[..., :6]
+        mean = means.mean(0) * self.delta_scale
+        if not with_var:
+            return mean, None
+        second = torch.addcmul(torch.exp(out[..., 6:]), means, means).mean(0) \
+            * self.delta_scale ** 2
+        return mean, torch.addcmul(second, mean, mean, value=-1.0)
