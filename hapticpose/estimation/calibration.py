@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from hapticpose.data.episode import Episode
+from hapticpose.data.episode import Episode, wrap_angle
 from hapticpose.estimation.calibration_scale import (
     CROSSFIT_MIN_EPISODES,
     fit_residual_scale,
@@ -106,6 +106,8 @@ class CalibrationConfig:
             linear-Gaussian model gives it.
         seed: seed of the search (same seed, same calibration).
         max_rows: cap on the rows used (whole episodes, in content-hash order).
+        lookahead: also choose the smoother's look-ahead (`choose_lookahead`); False keeps
+            the whole episode.
     """
 
     population: int = 32
@@ -116,6 +118,7 @@ class CalibrationConfig:
     residual_scale: bool = True
     seed: int = 0
     max_rows: int = 12000
+    lookahead: bool = True
 
     def __post_init__(self) -> None:
         if self.population < 4 or not 2 <= self.elite < self.population:
@@ -251,6 +254,74 @@ def _fusion_from_params(params: np.ndarray, base: FusionConfig) -> FusionConfig:
     return replace(base, bias=bias, motion_scale=q, measurement_scale=m)
 
 
+#: Look-ahead horizons (steps) the smoother's calibration compares with the whole episode.
+LOOKAHEAD_STEPS = (5, 10, 20, 40, 80, 160)
+#: Fewest calibration episodes whose spread of gains can judge a look-ahead.
+LOOKAHEAD_MIN_EPISODES = 4
+
+
+def episode_log_likelihood(arrays: StackedArrays, mean: np.ndarray, var: np.ndarray
+                           ) -> np.ndarray:
+    """(E,) log-likelihood of the truth per episode, all axes and glance modes (θ wrapped).
+
+    Args:
+        arrays: the stacked rows.
+        mean: (R, T) estimates.
+        var: (R, T) their variances.
+    """
+    err = mean - arrays.truth
+    theta = arrays.axis == 2
+    err[theta] = wrap_angle(err[theta])
+    ll = np.where(arrays.valid, -0.5 * (err ** 2 / var + np.log(2.0 * np.pi * var)), 0.0)
+    out = np.zeros(int(arrays.episode.max()) + 1)
+    np.add.at(out, arrays.episode, ll.sum(axis=1))
+    return out
+
+
+def choose_lookahead(arrays: StackedArrays, params: np.ndarray,
+                     candidates: Sequence[int] = LOOKAHEAD_STEPS
+                     ) -> tuple[int | None, dict[str, Any]]:
+    """The smoother's look-ahead (steps), or None for the whole episode.
+
+    Each candidate's log-likelihood of the truth is compared with the whole episode's, episode
+    by episode; the best candidate is kept only if its gain exceeds one standard error of the
+    episodes' gains (the whole episode is the model as fitted: a horizon must earn its place).
+
+    Args:
+        arrays: the calibration rows.
+        params: (3, 5) the smoother's fitted parameters.
+        candidates: horizons to try, in steps (those not shorter than the longest row are
+            the whole episode and skipped).
+
+    Returns:
+        ``(steps or None, report)``; the report has each candidate's gain per step and its
+        standard error.
+    """
+    steps_total = max(int(arrays.valid.sum()), 1)
+    n_ep = int(arrays.episode.max()) + 1
+    rule = ("largest gain over the whole episode beyond one standard error of the episodes' "
+            "gains")
+    if n_ep < LOOKAHEAD_MIN_EPISODES:
+        return None, {"steps": None, "candidates": {}, "rule": rule,
+                      "skipped": f"{n_ep} episodes (fewer than {LOOKAHEAD_MIN_EPISODES})"}
+    mean, var, _, _ = kalman_rows(arrays, params[None], smooth=True)
+    whole = episode_log_likelihood(arrays, mean[0], var[0])
+    longest = int(arrays.valid.sum(axis=1).max())
+    tried: dict[str, Any] = {}
+    best, best_gain = None, 0.0
+    for L in candidates:
+        if L >= longest:
+            continue
+        mean, var, _, _ = kalman_rows(arrays, params[None], smooth=True, lookahead=int(L))
+        gain = episode_log_likelihood(arrays, mean[0], var[0]) - whole          # (E,)
+        se = float(np.std(gain, ddof=1) * np.sqrt(n_ep))
+        total = float(gain.sum())
+        tried[str(L)] = {"gain_per_step": total / steps_total, "se_per_step": se / steps_total}
+        if total - se > best_gain:
+            best, best_gain = int(L), total - se
+    return best, {"steps": best, "candidates": tried, "rule": rule}
+
+
 def _fit_kind(arrays: StackedArrays, smooth: bool, glance_modes: Sequence[bool],
               base: FusionConfig, cfg: CalibrationConfig, rng: np.random.Generator,
               population: StartSpread | None = None
@@ -268,13 +339,21 @@ def _fit_kind(arrays: StackedArrays, smooth: bool, glance_modes: Sequence[bool],
               "loglik_per_step_axes": [float(v) for v in ll],
               "crossfit_inflation": [float(v) for v in inflation],
               "nees_per_axis": axis_nees(arrays, params, smooth).tolist()}
+    lookahead = None
+    if smooth and cfg.lookahead:
+        lookahead, report["lookahead"] = choose_lookahead(arrays, params)
+        if lookahead is not None:
+            step_s = float(np.median(arrays.dt[arrays.dt > 0])) if (arrays.dt > 0).any() \
+                else base.default_dt_s
+            fusion = replace(fusion, lookahead_s=lookahead * step_s)
+            report["lookahead"]["seconds"] = fusion.lookahead_s
     if cfg.residual_scale:
         # one law per glance mode: with the glance the episode's offset is known
         scales = {}
         for mode in glance_modes:
             scales[mode], scale_report = fit_residual_scale(
                 arrays.subset(arrays.glance == mode), params, smooth=smooth,
-                crossfit=cfg.refit_iterations > 0, population=population)
+                crossfit=cfg.refit_iterations > 0, population=population, lookahead=lookahead)
             key = "residual_scale_glance" if mode and len(glance_modes) > 1 else "residual_scale"
             report[key] = scale_report
         if len(glance_modes) > 1:

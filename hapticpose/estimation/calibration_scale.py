@@ -144,8 +144,8 @@ def _cross_fit(episode: np.ndarray, valid: np.ndarray, feature: np.ndarray,
 
 
 def fit_residual_scale(arrays: StackedArrays, params: np.ndarray, *, smooth: bool,
-                       crossfit: bool = True, population: StartSpread | None = None
-                       ) -> tuple[ResidualScale, dict[str, Any]]:
+                       crossfit: bool = True, population: StartSpread | None = None,
+                       lookahead: int | None = None) -> tuple[ResidualScale, dict[str, Any]]:
     """The residual scale of one estimator kind at its fitted fusion parameters.
 
     Args:
@@ -156,12 +156,13 @@ def fit_residual_scale(arrays: StackedArrays, params: np.ndarray, *, smooth: boo
         population: the start poses of every labelled episode the set was made from; the
             intercept then also carries the calibration episodes' errors to the population's
             spread of starts (`hapticpose.estimation.start_spread`). None: no such factor.
+        lookahead: the smoother's look-ahead in steps (`kalman_rows`), None: the whole row.
 
     Returns:
         ``(scale, report)``; report holds per axis the chosen τ, the log-likelihood per step
         without and with the scale, the cross-fit inflation and the start-spread factor.
     """
-    mean, var, _, _ = kalman_rows(arrays, params[None], smooth=smooth)
+    mean, var, _, _ = kalman_rows(arrays, params[None], smooth=smooth, lookahead=lookahead)
     mean, var = mean[0], var[0]
     err = mean - arrays.truth
     theta = arrays.axis == 2

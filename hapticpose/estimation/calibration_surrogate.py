@@ -224,9 +224,12 @@ def _entries(arrays: StackedArrays, params: np.ndarray) -> _Entries:
         c0=rho_c * m * lay.r[lay.first, np.arange(N)])
 
 
-def _predict(st: tuple, en: _Entries, t: int, n: int) -> tuple:
-    """The prediction into step t of the first n entries' filtered state at t − 1."""
-    xs, xd, xk, a, b, c, d, e, f = (v[:n] for v in st)
+def _predict(st: tuple, en: _Entries, t: int | slice, n: int) -> tuple:
+    """The prediction into step t of the first n entries' filtered state at t − 1.
+
+    ``t`` may be a slice of steps, the state entries then (steps, N) arrays (`_lookahead`).
+    """
+    xs, xd, xk, a, b, c, d, e, f = (v[..., :n] for v in st)
     ph = en.phi[t, :n]
     ps = 1.0 - ph
     return (xs + en.lay.delta[t, :n], ph * xd + ps * xk, xk, a + en.motion_var[t, :n],
@@ -235,7 +238,8 @@ def _predict(st: tuple, en: _Entries, t: int, n: int) -> tuple:
             ph * e + ps * f, f)
 
 
-def kalman_rows(arrays: StackedArrays, params: np.ndarray, *, smooth: bool
+def kalman_rows(arrays: StackedArrays, params: np.ndarray, *, smooth: bool,
+                lookahead: int | None = None
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Exact Kalman filter (or RTS smoother) of every row for many candidate parameters.
 
@@ -248,6 +252,9 @@ def kalman_rows(arrays: StackedArrays, params: np.ndarray, *, smooth: bool
         arrays: R stacked rows padded to T steps.
         params: (P, 3, 5) candidates: per axis ``(m, q, ρ, ρ_c, τ)``.
         smooth: the RTS smoother's marginals instead of the filter's.
+        lookahead: with ``smooth``, each step's marginal given the measurements and motion up
+            to that many steps after it (the fixed-lag smoother read at that delay; ``None``:
+            every step of the row, the RTS smoother's).
 
     Returns:
         ``(mean (P, R, T), var (P, R, T), innovation² / S (P, R, T) — NaN where no update,
@@ -265,7 +272,10 @@ def kalman_rows(arrays: StackedArrays, params: np.ndarray, *, smooth: bool
     var = np.empty((T, N))
     nis = np.full((T, N), np.nan)
     innov_ll = np.zeros(N)
-    kept = np.empty((T, 9, N)) if smooth else None    # the filtered states, for the RTS pass
+    if lookahead is not None and (not smooth or lookahead < 0):
+        raise ValueError("lookahead needs smooth=True and must be >= 0 steps")
+    # the filtered states, for the RTS pass (zeros past a row's end: never read there)
+    kept = np.zeros((T, 9, N)) if smooth else None
     for t in range(T):
         n = int(lay.active[t])
         if t > 0:
@@ -293,7 +303,10 @@ def kalman_rows(arrays: StackedArrays, params: np.ndarray, *, smooth: bool
             for k, v in enumerate(st):
                 kept[t, k, :n] = v[:n]
     if kept is not None:
+        filtered = (mean.copy(), var.copy()) if lookahead is not None else None
         _rts(kept, en, mean, var)
+        if filtered is not None:
+            _lookahead(kept, en, mean, var, filtered, lookahead)
 
     def rows_last(a: np.ndarray) -> np.ndarray:               # (T, N) → (P, R, T)
         out = np.empty((P, R_, T))
@@ -334,6 +347,57 @@ def _rts(kept: np.ndarray, en: _Entries, mean: np.ndarray, var: np.ndarray) -> N
                 sx[i, :n] = fx[i] + (G[i][0] * dx0 + G[i][1] * dx1 + G[i][2] * dx2)
             sc[:, :n] = fc + _sandwich(G, [sc[k, :n] - pc[k] for k in range(6)])
         mean[t, :n_ends], var[t, :n_ends] = sx[0, :n_ends], sc[0, :n_ends]
+
+
+def _rts_step(fx: np.ndarray, fc: np.ndarray, pred: tuple, ph: np.ndarray,
+              sx: np.ndarray, sc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One backward RTS step: the filtered state (fx (3, …), fc (6, …)) at t, its prediction
+    ``pred`` into t + 1 and the smoothed state (sx, sc) at t + 1 → the smoothed state at t."""
+    px, pc = pred[:3], pred[3:]
+    ps = 1.0 - ph
+    fa, fb, fcc, fd, fe, ff = fc
+    # M = C_f Fᵀ: its columns are C_f times the rows of F
+    M = ((fa, ph * fb + ps * fcc, fcc),
+         (fb, ph * fd + ps * fe, fe),
+         (fcc, ph * fe + ps * ff, ff))
+    G = _times_sym_inverse(M, pc)
+    dx0, dx1, dx2 = (sx[i] - px[i] for i in range(3))
+    new_x = np.stack([fx[i] + (G[i][0] * dx0 + G[i][1] * dx1 + G[i][2] * dx2)
+                      for i in range(3)])
+    return new_x, fc + _sandwich(G, [sc[k] - pc[k] for k in range(6)])
+
+
+def _lookahead(kept: np.ndarray, en: _Entries, mean: np.ndarray, var: np.ndarray,
+               filtered: tuple[np.ndarray, np.ndarray], L: int) -> None:
+    """Overwrite ``mean``, ``var`` (T, N), the RTS marginals, with each step's marginal given
+    the rows up to L steps after it.
+
+    Every step t whose row runs on past t + L gets an L-step backward RTS pass that starts from
+    the filtered state at t + L; the passes of all steps run side by side (each iteration
+    moves every pass one step back: slices, no per-step loop). Steps within L of their row's
+    end see the whole row: their RTS marginal stands.
+    """
+    T, _, N = kept.shape
+    if L == 0:
+        mean[:], var[:] = filtered
+        return
+    Tt = T - L
+    if Tt <= 0:
+        return
+    last = (en.lay.active[:, None] > np.arange(N)[None, :]).sum(axis=0) - 1   # (N,)
+    band = (np.arange(Tt)[:, None] + L) < last[None, :]                       # (Tt, N)
+    if not band.any():
+        return
+    sx = kept[L:T, :3].transpose(1, 0, 2).copy()                             # (3, Tt, N)
+    sc = kept[L:T, 3:].transpose(1, 0, 2).copy()                             # (6, Tt, N)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        for k in range(1, L + 1):
+            now, nxt = slice(L - k, T - k), slice(L - k + 1, T - k + 1)
+            f = kept[now].transpose(1, 0, 2)                                 # (9, Tt, N)
+            pred = _predict(tuple(f), en, nxt, N)
+            sx, sc = _rts_step(f[:3], f[3:], pred, en.phi[nxt, :N], sx, sc)
+    mean[:Tt] = np.where(band, sx[0], mean[:Tt])
+    var[:Tt] = np.where(band, sc[0], var[:Tt])
 
 
 def _times_sym_inverse(M: tuple, S: np.ndarray) -> list[list[np.ndarray]]:

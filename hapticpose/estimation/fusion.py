@@ -54,6 +54,10 @@ class FusionConfig:
         unknown_motion_sigma: (3,) per nominal step when the motion prior is missing (NaN) [mm,
             mm, rad].
         default_dt_s: nominal step when an episode has a single row.
+        lookahead_s: the batch smoother's look-ahead, seconds: each row is estimated from the
+            rows up to this long after it (`hapticpose.estimation.smoothers.lookahead`); None:
+            from every row of the episode. The calibration sets it where the model is wrong at
+            long range, so that a bounded look-ahead beats the whole episode on its episodes.
     """
 
     bias: BiasProcess = field(default_factory=BiasProcess)
@@ -65,6 +69,7 @@ class FusionConfig:
     glance_sigma: tuple[float, float, float] = (0.5, 0.5, 0.01)
     unknown_motion_sigma: tuple[float, float, float] = (5.0, 5.0, 0.1)
     default_dt_s: float = 0.11
+    lookahead_s: float | None = None
 
     def __post_init__(self) -> None:
         for name in ("motion_scale", "measurement_scale"):
@@ -82,6 +87,10 @@ class FusionConfig:
                     raise EstimatorConfigError(f"{name}: {exc}") from None
         if min(self.glance_sigma) <= 0 or min(self.unknown_motion_sigma) <= 0:
             raise EstimatorConfigError("glance_sigma and unknown_motion_sigma must be > 0")
+        if self.lookahead_s is not None and not (np.isfinite(self.lookahead_s)
+                                                 and self.lookahead_s >= 0):
+            raise EstimatorConfigError(f"lookahead_s must be >= 0 s or None, got "
+                                       f"{self.lookahead_s!r}")
 
     def scale_measurement(self, R: np.ndarray) -> np.ndarray:
         """R (..., 3, 3) scaled by `measurement_scale` (D R D)."""
@@ -102,6 +111,8 @@ class FusionConfig:
         for name in ("residual_scale", "residual_scale_glance"):
             if getattr(self, name) is not None:
                 out[name] = getattr(self, name).to_dict()
+        if self.lookahead_s is not None:
+            out["lookahead_s"] = float(self.lookahead_s)
         return out
 
     def scale_for(self, glance: bool) -> ResidualScale | None:

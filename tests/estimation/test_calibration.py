@@ -20,6 +20,7 @@ from reference import kalman_rts, make_synthetic  # noqa: E402
 from hapticpose.estimation.calibration import (  # noqa: E402
     CalibrationConfig,
     CalibrationError,
+    choose_lookahead,
     fit_calibration,
     student_nu_mle,
 )
@@ -334,3 +335,54 @@ def test_spearman_matches_scipy_with_ties_and_the_ranking_metric_uses_it():
     err = np.linalg.norm(est[:, :2], axis=1)
     sigma = np.sqrt(np.trace(cov[:, :2, :2], axis1=1, axis2=2))
     assert rho == pytest.approx(spearmanr(sigma, err).statistic, abs=1e-12)
+
+
+def _truncated(arrays, steps):
+    """The stacked rows cut after ``steps`` steps (every later measurement and motion unseen)."""
+    return dataclasses.replace(arrays, **{k: v[:, :steps] for k, v in arrays.__dict__.items()
+                                          if k != "_layouts" and getattr(v, "ndim", 0) == 2})
+
+
+def test_lookahead_marginal_equals_the_smoother_of_the_rows_up_to_t_plus_L():
+    """Step t with a look-ahead of L: the RTS smoother of the row cut after t + L, read at t.
+    Rows of different lengths stacked together; L = 0 is the filter, L ≥ T the smoother."""
+    syns, eps = _episodes(3, 40, 11, fraction=0.6, tau_s=3.0, constant_fraction=0.2)
+    eps[1] = eps[1].slice(0, 29)
+    arrays = stacked_arrays(FakeModels(syns[0].R[0], syns[0].Q[0]), eps, (False, True),
+                            FusionConfig().glance_sigma)
+    params = np.array([[[1.3, 0.8, 0.5, 0.2, 3.0], [0.9, 1.2, 0.6, 0.1, 5.0],
+                        [1.0, 1.0, 0.4, 0.3, 2.0]]])
+    L = 6
+    mean, var, _, _ = kalman_rows(arrays, params, smooth=True, lookahead=L)
+    T = arrays.z.shape[1]
+    for t in range(T):
+        ref_mean, ref_var, _, _ = kalman_rows(_truncated(arrays, min(T, t + L + 1)), params,
+                                              smooth=True)
+        ok = arrays.valid[:, t]
+        np.testing.assert_allclose(mean[0, ok, t], ref_mean[0, ok, t], rtol=1e-7, atol=1e-7)
+        np.testing.assert_allclose(var[0, ok, t], ref_var[0, ok, t], rtol=1e-7)
+    for L, smooth in ((0, False), (T, True)):
+        got = kalman_rows(arrays, params, smooth=True, lookahead=L)[:2]
+        ref = kalman_rows(arrays, params, smooth=smooth)[:2]
+        for g, r in zip(got, ref, strict=True):
+            np.testing.assert_allclose(g[:, arrays.valid], r[:, arrays.valid], rtol=1e-9)
+    with pytest.raises(ValueError, match="lookahead"):
+        kalman_rows(arrays, params, smooth=False, lookahead=3)
+
+
+def test_lookahead_is_kept_only_where_the_far_future_misleads():
+    """On a well-specified model the whole episode is the exact posterior and stays chosen; when
+    every episode's measurements drift off late (a bias the model does not have), the rows far
+    ahead mislead the early ones and a bounded look-ahead is chosen."""
+    syns, eps = _episodes(12, 300, 21, fraction=0.6, tau_s=3.0, constant_fraction=0.2)
+    models = FakeModels(syns[0].R[0], syns[0].Q[0])
+    sigma = FusionConfig().glance_sigma
+    params = np.array([[1.0, 1.0, 0.6, 0.2, 3.0]] * 3)
+    steps, report = choose_lookahead(stacked_arrays(models, eps, (False,), sigma), params)
+    assert steps is None and report["candidates"]
+    drift = np.clip(np.arange(300) - 150, 0, None)[:, None] * np.array([0.08, -0.08, 0.002])
+    drifted = [dataclasses.replace(ep, features=ep.features + np.hstack([drift, np.zeros((300, 3))]))
+               for ep in eps]
+    steps, report = choose_lookahead(stacked_arrays(models, drifted, (False,), sigma), params)
+    assert steps is not None and steps < 150
+    assert choose_lookahead(stacked_arrays(models, eps[:3], (False,), sigma), params)[0] is None

@@ -149,3 +149,37 @@ def test_no_measurement_and_no_glance_gives_the_uninformed_prior():
     np.testing.assert_allclose(mean[0], prior[0])
     np.testing.assert_allclose(mean[-1, :2], prior[0][:2] + syn.delta[:, :2].sum(0))
     assert np.all(np.diff(cov[:, 0, 0]) > 0) and cov[0, 0, 0] == 400.0
+
+
+@pytest.mark.parametrize("glance", [False, True])
+def test_lookahead_smoother_spans_the_filter_and_the_whole_episode_smoother(glance):
+    """Look-ahead 0 is the Kalman filter, one longer than the episode the RTS smoother."""
+    from dataclasses import replace
+
+    syn = make_synthetic(200, np.random.default_rng(8), fraction=0.45, constant_fraction=0.45)
+    cfg = _cfg(0.45, constant=0.45)
+    g = syn.s[0] if glance else None
+    xf, Pf, xs, Ps = kalman_rts(syn, glance=g, glance_cov=cfg.glance_cov)
+    arrays = _arrays(syn, cfg)
+    for lookahead_s, (ref_mean, ref_cov) in ((0.0, (xf, Pf)), (1e4, (xs, Ps))):
+        mean, cov = smooth_arrays(arrays, BatchSmootherConfig(
+            fusion=replace(cfg, lookahead_s=lookahead_s)), g)
+        sd = np.sqrt(np.diagonal(ref_cov, 0, 1, 2))
+        assert np.abs((mean - ref_mean) / sd).max() < 1e-3
+        np.testing.assert_allclose(np.diagonal(cov, 0, 1, 2), np.diagonal(ref_cov, 0, 1, 2),
+                                   rtol=1e-4)
+    # a look-ahead in between: tighter than the filter, looser than the whole episode
+    _, cov = smooth_arrays(arrays, BatchSmootherConfig(fusion=replace(cfg, lookahead_s=1.0)), g)
+    var = np.diagonal(cov, 0, 1, 2)[:150]
+    assert (var <= np.diagonal(Pf, 0, 1, 2)[:150] * (1 + 1e-9)).all()
+    assert (var >= np.diagonal(Ps, 0, 1, 2)[:150] * (1 - 1e-9)).all()
+    assert (var > np.diagonal(Ps, 0, 1, 2)[:150] * 1.001).any()
+
+
+def test_lookahead_must_be_a_duration():
+    from hapticpose.estimation.fusion import EstimatorConfigError
+
+    with pytest.raises(EstimatorConfigError, match="lookahead_s"):
+        FusionConfig(lookahead_s=-1.0)
+    assert FusionConfig.from_dict(FusionConfig(lookahead_s=4.4).to_dict()).lookahead_s == 4.4
+    assert "lookahead_s" not in FusionConfig().to_dict()

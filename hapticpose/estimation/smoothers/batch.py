@@ -93,7 +93,8 @@ def smooth_arrays(arrays: EpisodeArrays, cfg: BatchSmootherConfig,
             one instead of an error (default: `hapticpose.estimation.envelope.pose_prior`).
 
     Returns:
-        ``(mean (T, 3) θ wrapped, cov (T, 3, 3))``.
+        ``(mean (T, 3) θ wrapped, cov (T, 3, 3))``. With ``cfg.fusion.lookahead_s`` set, each
+        row's from the rows up to that long after it (`smoothers.lookahead`), else from all.
     """
     from hapticpose.estimation.envelope import pose_prior
 
@@ -107,6 +108,13 @@ def smooth_arrays(arrays: EpisodeArrays, cfg: BatchSmootherConfig,
         cov = np.asarray(prior_cov, dtype=np.float64) + np.concatenate(
             [np.zeros((1, 3, 3)), np.cumsum(arrays.Q, axis=0)])
         return wrap_trajectory_mean(mean), 0.5 * (cov + cov.transpose(0, 2, 1))
+    if cfg.fusion.lookahead_s is not None:
+        from hapticpose.estimation.smoothers.lookahead import lookahead_smooth
+
+        bounded = lookahead_smooth(arrays, cfg.fusion, None if glance is None
+                                   else glance_on_branch(glance, arrays))
+        if bounded is not None:
+            return bounded
     graph, values = build_graph(arrays, cfg.fusion, glance)
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(cfg.max_iterations)
