@@ -262,7 +262,12 @@ LOOKAHEAD_MIN_EPISODES = 4
 
 def episode_log_likelihood(arrays: StackedArrays, mean: np.ndarray, var: np.ndarray
                            ) -> np.ndarray:
-    """(E,) log-likelihood of the truth per episode, all axes and glance modes (θ wrapped).
+    """(E,) log-likelihood of the truth per episode, all axes and glance modes (θ wrapped),
+    each axis's variances under their best common scale (the mean of e²/var over its rows).
+
+    The scale is what the residual scale fits afterwards; profiling it out compares estimates
+    by their error and by how well their variances rank it, not by a level fitted for another
+    horizon.
 
     Args:
         arrays: the stacked rows.
@@ -272,6 +277,14 @@ def episode_log_likelihood(arrays: StackedArrays, mean: np.ndarray, var: np.ndar
     err = mean - arrays.truth
     theta = arrays.axis == 2
     err[theta] = wrap_angle(err[theta])
+    ratio = np.where(arrays.valid, err ** 2 / var, 0.0)
+    scale = np.ones(len(arrays))
+    for axis in range(3):
+        rows = arrays.axis == axis
+        n = int(arrays.valid[rows].sum())
+        if n:
+            scale[rows] = max(float(ratio[rows].sum()) / n, 1e-12)
+    var = var * scale[:, None]
     ll = np.where(arrays.valid, -0.5 * (err ** 2 / var + np.log(2.0 * np.pi * var)), 0.0)
     out = np.zeros(int(arrays.episode.max()) + 1)
     np.add.at(out, arrays.episode, ll.sum(axis=1))
@@ -283,9 +296,10 @@ def choose_lookahead(arrays: StackedArrays, params: np.ndarray,
                      ) -> tuple[int | None, dict[str, Any]]:
     """The smoother's look-ahead (steps), or None for the whole episode.
 
-    Each candidate's log-likelihood of the truth is compared with the whole episode's, episode
-    by episode; the best candidate is kept only if its gain exceeds one standard error of the
-    episodes' gains (the whole episode is the model as fitted: a horizon must earn its place).
+    Each candidate's log-likelihood of the truth (`episode_log_likelihood`, per-axis scale
+    profiled out) is compared with the whole episode's, episode by episode; the best candidate
+    is kept only if its gain exceeds one standard error of the episodes' gains (the whole
+    episode is the model as fitted: a horizon must earn its place).
 
     Args:
         arrays: the calibration rows.
@@ -299,8 +313,8 @@ def choose_lookahead(arrays: StackedArrays, params: np.ndarray,
     """
     steps_total = max(int(arrays.valid.sum()), 1)
     n_ep = int(arrays.episode.max()) + 1
-    rule = ("largest gain over the whole episode beyond one standard error of the episodes' "
-            "gains")
+    rule = ("largest gain in log-likelihood (per-axis scale profiled out) over the whole "
+            "episode beyond one standard error of the episodes' gains")
     if n_ep < LOOKAHEAD_MIN_EPISODES:
         return None, {"steps": None, "candidates": {}, "rule": rule,
                       "skipped": f"{n_ep} episodes (fewer than {LOOKAHEAD_MIN_EPISODES})"}
