@@ -297,9 +297,10 @@ def choose_lookahead(arrays: StackedArrays, params: np.ndarray,
     """The smoother's look-ahead (steps), or None for the whole episode.
 
     Each candidate's log-likelihood of the truth (`episode_log_likelihood`, per-axis scale
-    profiled out) is compared with the whole episode's, episode by episode; the best candidate
-    is kept only if its gain exceeds one standard error of the episodes' gains (the whole
-    episode is the model as fitted: a horizon must earn its place).
+    profiled out) is compared with the whole episode's, episode by episode. The candidate
+    whose summed gain minus one standard error of it (from the episodes' spread of gains) is
+    largest is kept, if that bound is above 0; else the whole episode (the model as fitted: a
+    horizon must earn its place).
 
     Args:
         arrays: the calibration rows.
@@ -314,7 +315,7 @@ def choose_lookahead(arrays: StackedArrays, params: np.ndarray,
     steps_total = max(int(arrays.valid.sum()), 1)
     n_ep = int(arrays.episode.max()) + 1
     rule = ("largest gain in log-likelihood (per-axis scale profiled out) over the whole "
-            "episode beyond one standard error of the episodes' gains")
+            "episode minus one standard error of it, if above 0")
     if n_ep < LOOKAHEAD_MIN_EPISODES:
         return None, {"steps": None, "candidates": {}, "rule": rule,
                       "skipped": f"{n_ep} episodes (fewer than {LOOKAHEAD_MIN_EPISODES})"}
