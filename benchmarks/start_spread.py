@@ -19,47 +19,19 @@ import os
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
-import argparse  # noqa: E402
 import json  # noqa: E402
 import time  # noqa: E402
-import warnings  # noqa: E402
 
-from hapticpose.data.loader import load_episodes  # noqa: E402
-from hapticpose.estimation.calibration import (  # noqa: E402
-    POPULATION_ROLES,
-    CalibrationConfig,
-    fit_calibration,
-)
+from _heldout import COLUMNS, ESTIMATORS, arguments, load_split, score_row  # noqa: E402
+
+from hapticpose.estimation.calibration import CalibrationConfig, fit_calibration  # noqa: E402
 from hapticpose.estimation.episode_runs import build_estimator, run_estimator  # noqa: E402
 from hapticpose.estimation.evaluation import score  # noqa: E402
-from hapticpose.estimation.models import ModelSet  # noqa: E402
-
-ESTIMATORS = ("pf", "fixed-lag", "smoother")
-COLUMNS = (("position_rmse_mm", "RMSE mm"), ("coverage95", "cov95"),
-           ("coverage95_position", "pos"), ("coverage95_orientation", "θ"), ("nees", "NEES"),
-           ("loglik", "loglik"), ("sigma_spearman", "σ ρ"),
-           ("sigma_ratio_top_bottom_fifth", "σ top/bottom"))
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--models", required=True)
-    ap.add_argument("--data", nargs="+", required=True)
-    ap.add_argument("--glance", action="store_true", help="score with the true first pose")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--json", help="also write the figures to this file")
-    args = ap.parse_args()
-
-    warnings.simplefilter("ignore", UserWarning)
-    models = ModelSet.load(args.models)
-    roles = (models.manifest.get("data") or {}).get("roles") or {}
-    missing = [r for r in (*POPULATION_ROLES, "test") if not roles.get(r)]
-    if missing:
-        raise SystemExit(f"{args.models}: the manifest records no {', '.join(missing)} role")
-    episodes = [ep for ep in load_episodes(args.data).episodes if ep.pose is not None]
-    by_role = {r: [ep for ep in episodes if ep.content_hash in set(h)] for r, h in roles.items()}
-    population = [ep for r in POPULATION_ROLES for ep in by_role[r]]
-    glance = args.glance or bool(models.feature_set.glance)
+    args = arguments(__doc__.splitlines()[0])
+    models, by_role, population, glance = load_split(args)
     print(f"{args.models}: calibration on {len(by_role['validation'])} validation episodes, "
           f"population {len(population)}, scored on {len(by_role['test'])} test episodes"
           f"{' with the glance' if glance else ''}")
@@ -84,8 +56,7 @@ def main() -> None:
             est = build_estimator(name, models, args.seed)
             metrics = score(run_estimator(est, by_role["test"], glance, name), by_role["test"])
             out[tag]["scores"][name] = metrics
-            print(f"{name:<10}" + "".join(f"{metrics[k]:>13.3f}" for k, _ in COLUMNS),
-                  flush=True)
+            print(score_row(name, metrics), flush=True)
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(out, fh, indent=1)

@@ -331,21 +331,9 @@ def _rts(kept: np.ndarray, en: _Entries, mean: np.ndarray, var: np.ndarray) -> N
         sx[:, n:n_ends] = kept[t, :3, n:n_ends]
         sc[:, n:n_ends] = kept[t, 3:, n:n_ends]
         if n:
-            fx, fc = kept[t, :3, :n], kept[t, 3:, :n]
-            pred = _predict(kept[t], en, t + 1, n)
-            px, pc = pred[:3], pred[3:]
-            ph = en.phi[t + 1, :n]
-            ps = 1.0 - ph
-            fa, fb, fcc, fd, fe, ff = fc
-            # M = C_f Fᵀ: its columns are C_f times the rows of F
-            M = ((fa, ph * fb + ps * fcc, fcc),
-                 (fb, ph * fd + ps * fe, fe),
-                 (fcc, ph * fe + ps * ff, ff))
-            G = _times_sym_inverse(M, pc)
-            dx0, dx1, dx2 = (sx[i, :n] - px[i] for i in range(3))
-            for i in range(3):
-                sx[i, :n] = fx[i] + (G[i][0] * dx0 + G[i][1] * dx1 + G[i][2] * dx2)
-            sc[:, :n] = fc + _sandwich(G, [sc[k, :n] - pc[k] for k in range(6)])
+            sx[:, :n], sc[:, :n] = _rts_step(kept[t, :3, :n], kept[t, 3:, :n],
+                                             _predict(kept[t], en, t + 1, n),
+                                             en.phi[t + 1, :n], sx[:, :n], sc[:, :n])
         mean[t, :n_ends], var[t, :n_ends] = sx[0, :n_ends], sc[0, :n_ends]
 
 
