@@ -183,3 +183,46 @@ def test_lookahead_must_be_a_duration():
         FusionConfig(lookahead_s=-1.0)
     assert FusionConfig.from_dict(FusionConfig(lookahead_s=4.4).to_dict()).lookahead_s == 4.4
     assert "lookahead_s" not in FusionConfig().to_dict()
+
+
+@pytest.mark.parametrize("T", [1, 2, 7, 300])
+def test_lookahead_smoother_on_missing_rows_gaps_and_short_episodes(T):
+    """NaN rows, a run of missing rows, a 3 s gap and episodes shorter than the look-ahead:
+    finite, positive variances, the missing rows bridged (the look-ahead path)."""
+    from dataclasses import replace
+
+    syn = make_synthetic(300, np.random.default_rng(9), fraction=0.5, constant_fraction=0.3)
+    cfg = replace(_cfg(0.5, constant=0.3), lookahead_s=2.0)
+    z, time = syn.z.copy(), syn.time.copy()
+    z[0] = np.nan                      # no measurement at the start
+    z[50:60] = np.nan                  # a run of gated rows
+    time[200:] += 3.0                  # a time gap
+    arrays = prepare_arrays(z[:T], syn.R[:T], syn.delta[:T - 1], syn.Q[:T - 1], time[:T], cfg)
+    if not np.isfinite(arrays.z).all(axis=1).any():
+        arrays = prepare_arrays(syn.z[:T], syn.R[:T], syn.delta[:T - 1], syn.Q[:T - 1],
+                                time[:T], cfg)
+    mean, cov = smooth_arrays(arrays, BatchSmootherConfig(fusion=cfg))
+    assert mean.shape == (T, 3) and cov.shape == (T, 3, 3)
+    assert np.isfinite(mean).all() and np.isfinite(cov).all()
+    assert (np.linalg.eigvalsh(cov) > 0).all()
+    assert (mean[:, 2] >= -np.pi).all() and (mean[:, 2] < np.pi).all()
+    if T == 300:  # the missing run is bridged close to the truth
+        sd = np.sqrt(cov[50:60, 0, 0])
+        assert (np.abs(mean[50:60, 0] - syn.s[50:60, 0]) < 5 * sd).all()
+
+
+def test_lookahead_smoother_wraps_theta_near_pi():
+    from dataclasses import replace
+
+    syn = make_synthetic(150, np.random.default_rng(4), fraction=0.9, theta0=np.pi - 0.02)
+    cfg = replace(_cfg(0.9), lookahead_s=1e4)          # the whole episode: the RTS smoother
+    wrapped = syn.z.copy()
+    wrapped[:, 2] = (wrapped[:, 2] + np.pi) % (2 * np.pi) - np.pi
+    _, _, xs, _ = kalman_rts(syn)
+    arrays = prepare_arrays(wrapped, syn.R, syn.delta, syn.Q, syn.time, cfg)
+    for glance in (None, syn.s[0]):
+        mean, _ = smooth_arrays(arrays, BatchSmootherConfig(fusion=cfg), glance)
+        assert (mean[:, 2] >= -np.pi).all() and (mean[:, 2] < np.pi).all()
+        if glance is None:
+            err = (mean[:, 2] - xs[:, 2] + np.pi) % (2 * np.pi) - np.pi
+            assert np.abs(err).max() < 1e-3
