@@ -231,6 +231,23 @@ def test_every_estimator_batch_survives_random_glitches(name, env_models, clean,
     assert traj.gated[~np.isfinite(f).all(axis=1)].all()
 
 
+@settings(max_examples=8, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(glitches=st.lists(glitch, min_size=1, max_size=5))
+def test_the_lookahead_smoother_survives_random_glitches(env_models, clean, glitches):
+    """The smoother with a look-ahead (the calibration's exact per-axis path), same glitches."""
+    env = Envelope.from_dict(env_models.envelope)
+    f = np.array(clean.features)
+    for g in glitches:
+        _apply(f, g, env)
+    ep = Episode(name="glitched", object="synthetic", time=clean.time, features=f,
+                 action=clean.action, pose=clean.pose)
+    traj = make_estimator("smoother", env_models, seed=0, lookahead_s=1.0,
+                          **_options("smoother")).estimate(ep)
+    _check(traj.mean, traj.cov, clean.pose, "smoother, look-ahead")
+    assert traj.gated[~np.isfinite(f).all(axis=1)].all()
+
+
 @pytest.mark.parametrize("name", ONLINE)
 @settings(max_examples=6, deadline=None,
           suppress_health_check=[HealthCheck.function_scoped_fixture])
