@@ -185,6 +185,8 @@ def _train(a: argparse.Namespace) -> int:
                   f"{report['timings']['calibration_s']:.1f} s", highlight=False)
         if report.get("start_spread"):
             err.print(start_spread_line(report["start_spread"]), highlight=False)
+        if report.get("smoother_lookahead"):
+            err.print(lookahead_line(report["smoother_lookahead"]), highlight=False)
     stream = report.get("validation_stream_observation")
     if stream:
         err.print(f"stream Γ (validation): {stream['position_rmse_mm']:.2f} mm, "
@@ -199,6 +201,16 @@ def start_spread_line(summary: dict) -> str:
                       for kind, f in summary["factors"].items())
     return (f"covariance carried to the starts of {summary['population']} labelled episodes "
             f"(x / y / θ factors: {kinds})")
+
+
+def lookahead_line(summary: dict) -> str:
+    """One line: the smoother's look-ahead (`calibration.lookahead_summary`)."""
+    if summary.get("skipped"):
+        return f"smoother look-ahead: the whole episode ({summary['skipped']}: not judged)"
+    if summary.get("steps") is None:
+        return "smoother look-ahead: the whole episode (no shorter horizon beat it)"
+    return (f"smoother look-ahead: {summary['steps']} steps ({summary['seconds']:.1f} s): each "
+            f"row from the rows up to that long after it")
 
 
 def _calibrate(a: argparse.Namespace) -> int:
@@ -224,6 +236,8 @@ def _calibrate(a: argparse.Namespace) -> int:
     stdout_console().print(t)
     if res["start_spread"]:
         stderr_console().print(start_spread_line(res["start_spread"]), highlight=False)
+    if res["smoother_lookahead"]:
+        stderr_console().print(lookahead_line(res["smoother_lookahead"]), highlight=False)
     if not res["crossfit"]:
         stderr_console().print(f"note: {res['episodes']} episodes are too few for the "
                                f"episode-wise cross-fit (it needs {CROSSFIT_MIN_EPISODES}): "

@@ -493,6 +493,21 @@ def start_spread_summary(calibration: dict[str, Any]) -> dict[str, Any] | None:
     return {"population": int(population["episodes"]), "factors": factors}
 
 
+def lookahead_summary(calibration: dict[str, Any]) -> dict[str, Any] | None:
+    """The smoother's look-ahead of a calibration (`choose_lookahead`).
+
+    Returns:
+        ``{"steps": L or None, "seconds": s or None, "skipped": reason or None}`` (None steps:
+        the whole episode), or None when the calibration made no choice (fitted without it,
+        or by an older version).
+    """
+    report = ((calibration.get("validation") or {}).get("smoother") or {}).get("lookahead")
+    if report is None:
+        return None
+    return {"steps": report.get("steps"), "seconds": report.get("seconds"),
+            "skipped": report.get("skipped")}
+
+
 @dataclass(frozen=True)
 class RecalibrateConfig:
     """Options of ``hapticpose calibrate``.
@@ -583,9 +598,11 @@ def recalibrate(cfg: RecalibrateConfig) -> dict[str, Any]:
             "rows": int(sum(len(e) for e in episodes)), "calibration_s": wall,
             "crossfit": len(episodes) >= CROSSFIT_MIN_EPISODES,
             "start_spread": start_spread_summary(models.calibration),
+            "smoother_lookahead": lookahead_summary(models.calibration),
             "before": before, "after": after}
 
 
 __all__ = ["CAUSAL_ESTIMATORS", "POPULATION_ROLES", "CalibrationConfig", "CalibrationError",
-           "RecalibrateConfig", "fit_calibration", "recalibrate", "search", "start_spread_summary",
+           "RecalibrateConfig", "choose_lookahead", "fit_calibration", "lookahead_summary",
+           "recalibrate", "search", "start_spread_summary",
            "student_nu_mle"]

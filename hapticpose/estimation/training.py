@@ -244,12 +244,13 @@ def train(cfg: TrainConfig, episodes: Sequence[Episode] | None = None
                                          progress=cfg.progress)
         timings["stream_observation_s"] = time.perf_counter() - t
         timings["total_s"] = time.perf_counter() - t_start
-    spread_summary = None
+    spread_summary = lookahead = None
     if cfg.calibrate:
         from hapticpose.estimation.calibration import (
             POPULATION_ROLES,
             CalibrationConfig,
             fit_calibration,
+            lookahead_summary,
             start_spread_summary,
         )
 
@@ -261,6 +262,7 @@ def train(cfg: TrainConfig, episodes: Sequence[Episode] | None = None
         timings["calibration_s"] = time.perf_counter() - t
         timings["total_s"] = time.perf_counter() - t_start
         spread_summary = start_spread_summary(models.calibration)
+        lookahead = lookahead_summary(models.calibration)
     val_metrics = observation_metrics(models, roles["validation"])
     report = {
         "config": {k: (list(v) if isinstance(v, tuple) else v)
@@ -277,6 +279,7 @@ def train(cfg: TrainConfig, episodes: Sequence[Episode] | None = None
         "transition_info": transition.info,
         "validation_stream_observation": stream_report,
         "start_spread": spread_summary,
+        "smoother_lookahead": lookahead,
         "skipped": skipped_files(bad),
     }
     models.manifest = {

@@ -313,7 +313,9 @@ def test_calibrate_refuses_one_episode_and_notes_too_few_for_the_cross_fit(tmp_p
     assert not (tmp_path / "one").exists()
     assert main(["calibrate", "--models", str(models_dir), "--data", *map(str, files[:2]),
                  "--estimators", "pf", "--out", str(tmp_path / "two")]) == 0
-    assert "too few for the episode-wise cross-fit" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "too few for the episode-wise cross-fit" in err
+    assert "smoother look-ahead: the whole episode (2 episodes (fewer than 4): not judged)" in err
 
 
 def test_spearman_matches_scipy_with_ties_and_the_ranking_metric_uses_it():
