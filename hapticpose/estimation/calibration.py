@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from hapticpose.data.episode import Episode, wrap_angle
+from hapticpose.data.episode import Episode
 from hapticpose.estimation.calibration_scale import (
     CROSSFIT_MIN_EPISODES,
     fit_residual_scale,
@@ -48,6 +48,7 @@ from hapticpose.estimation.calibration_surrogate import (
     StackedArrays,
     axis_nees,
     axis_sums,
+    episode_log_likelihood,
     episode_nees,
     episode_steps,
     kalman_rows,
@@ -258,37 +259,6 @@ def _fusion_from_params(params: np.ndarray, base: FusionConfig) -> FusionConfig:
 LOOKAHEAD_STEPS = (5, 10, 20, 40, 80, 160)
 #: Fewest calibration episodes whose spread of gains can judge a look-ahead.
 LOOKAHEAD_MIN_EPISODES = 4
-
-
-def episode_log_likelihood(arrays: StackedArrays, mean: np.ndarray, var: np.ndarray
-                           ) -> np.ndarray:
-    """(E,) log-likelihood of the truth per episode, all axes and glance modes (θ wrapped),
-    each axis's variances under their best common scale (the mean of e²/var over its rows).
-
-    The scale is what the residual scale fits afterwards; profiling it out compares estimates
-    by their error and by how well their variances rank it, not by a level fitted for another
-    horizon.
-
-    Args:
-        arrays: the stacked rows.
-        mean: (R, T) estimates.
-        var: (R, T) their variances.
-    """
-    err = mean - arrays.truth
-    theta = arrays.axis == 2
-    err[theta] = wrap_angle(err[theta])
-    ratio = np.where(arrays.valid, err ** 2 / var, 0.0)
-    scale = np.ones(len(arrays))
-    for axis in range(3):
-        rows = arrays.axis == axis
-        n = int(arrays.valid[rows].sum())
-        if n:
-            scale[rows] = max(float(ratio[rows].sum()) / n, 1e-12)
-    var = var * scale[:, None]
-    ll = np.where(arrays.valid, -0.5 * (err ** 2 / var + np.log(2.0 * np.pi * var)), 0.0)
-    out = np.zeros(int(arrays.episode.max()) + 1)
-    np.add.at(out, arrays.episode, ll.sum(axis=1))
-    return out
 
 
 def choose_lookahead(arrays: StackedArrays, params: np.ndarray,

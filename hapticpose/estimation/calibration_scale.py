@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from hapticpose.data.episode import wrap_angle
-from hapticpose.estimation.calibration_surrogate import StackedArrays, kalman_rows
+from hapticpose.estimation.calibration_surrogate import StackedArrays, kalman_rows, truth_error
 from hapticpose.estimation.residual_scale import (
     ResidualScale,
     discounted_sums,
@@ -164,9 +164,7 @@ def fit_residual_scale(arrays: StackedArrays, params: np.ndarray, *, smooth: boo
     """
     mean, var, _, _ = kalman_rows(arrays, params[None], smooth=smooth, lookahead=lookahead)
     mean, var = mean[0], var[0]
-    err = mean - arrays.truth
-    theta = arrays.axis == 2
-    err[theta] = wrap_angle(err[theta])
+    err = truth_error(arrays, mean)
     ratio = err ** 2 / var
     m = params[arrays.axis, 0]
     feats = {tau: _features(arrays, mean, m, tau, smooth) for tau in TAU_GRID_S}

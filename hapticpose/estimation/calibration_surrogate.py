@@ -410,6 +410,20 @@ def _sandwich(G: list[list[np.ndarray]], S: np.ndarray) -> np.ndarray:
     return np.stack(out)
 
 
+def truth_error(arrays: StackedArrays, mean: np.ndarray) -> np.ndarray:
+    """Estimates (…, R, T) minus the truth, the θ rows' error wrapped."""
+    err = mean - arrays.truth
+    theta = arrays.axis == 2
+    err[..., theta, :] = wrap_angle(err[..., theta, :])
+    return err
+
+
+def _truth_log_likelihood(arrays: StackedArrays, err: np.ndarray, var: np.ndarray
+                          ) -> np.ndarray:
+    """Gaussian log-likelihood (…, R, T) of errors under variances, 0 on padding steps."""
+    return np.where(arrays.valid, -0.5 * (err ** 2 / var + np.log(2.0 * np.pi * var)), 0.0)
+
+
 def row_log_likelihood(arrays: StackedArrays, mean: np.ndarray, var: np.ndarray
                        ) -> np.ndarray:
     """(P, 3) Gaussian log-likelihood of the truth summed per axis over valid steps (θ wrapped).
@@ -419,12 +433,36 @@ def row_log_likelihood(arrays: StackedArrays, mean: np.ndarray, var: np.ndarray
         mean: (P, R, T) estimates.
         var: (P, R, T) their variances.
     """
-    err = mean - arrays.truth[None]
-    theta = arrays.axis == 2
-    err[:, theta] = wrap_angle(err[:, theta])
-    ll = np.where(arrays.valid[None], -0.5 * (err ** 2 / var + np.log(2.0 * np.pi * var)), 0.0)
-    per_row = ll.sum(axis=2)                                   # (P, R)
-    return np.stack([per_row[:, arrays.axis == a].sum(axis=1) for a in range(3)], axis=1)
+    ll = _truth_log_likelihood(arrays, truth_error(arrays, mean), var)
+    return axis_sums(arrays, ll.sum(axis=2))
+
+
+def episode_log_likelihood(arrays: StackedArrays, mean: np.ndarray, var: np.ndarray
+                           ) -> np.ndarray:
+    """(E,) log-likelihood of the truth per episode, all axes and glance modes (θ wrapped),
+    each axis's variances under their best common scale (the mean of e²/var over its rows).
+
+    The scale is what the residual scale fits afterwards; profiling it out compares estimates
+    by their error and by how well their variances rank it, not by a level fitted for another
+    horizon (`hapticpose.estimation.calibration.choose_lookahead`).
+
+    Args:
+        arrays: the stacked rows.
+        mean: (R, T) estimates.
+        var: (R, T) their variances.
+    """
+    err = truth_error(arrays, mean)
+    ratio = np.where(arrays.valid, err ** 2 / var, 0.0)
+    scale = np.ones(len(arrays))
+    for axis in range(3):
+        rows = arrays.axis == axis
+        n = int(arrays.valid[rows].sum())
+        if n:
+            scale[rows] = max(float(ratio[rows].sum()) / n, 1e-12)
+    ll = _truth_log_likelihood(arrays, err, var * scale[:, None])
+    out = np.zeros(int(arrays.episode.max()) + 1)
+    np.add.at(out, arrays.episode, ll.sum(axis=1))
+    return out
 
 
 def axis_sums(arrays: StackedArrays, per_row: np.ndarray) -> np.ndarray:
@@ -450,9 +488,7 @@ def episode_steps(arrays: StackedArrays) -> np.ndarray:
 def episode_nees(arrays: StackedArrays, params: np.ndarray, smooth: bool) -> np.ndarray:
     """(3, E) mean normalised squared error per axis and episode (NaN: episode absent)."""
     mean, var, _, _ = kalman_rows(arrays, params[None], smooth=smooth)
-    err = mean[0] - arrays.truth
-    theta = arrays.axis == 2
-    err[theta] = wrap_angle(err[theta])
+    err = truth_error(arrays, mean[0])
     ratio = np.where(arrays.valid, err ** 2 / var[0], 0.0).sum(axis=1)
     E = int(arrays.episode.max()) + 1
     total = np.zeros((3, E))
@@ -462,5 +498,6 @@ def episode_nees(arrays: StackedArrays, params: np.ndarray, smooth: bool) -> np.
         return np.where(steps > 0, total / steps, np.nan)
 
 
-__all__ = ["CalibrationError", "StackedArrays", "axis_nees", "axis_sums", "episode_nees",
-           "episode_steps", "kalman_rows", "row_log_likelihood", "stacked_arrays"]
+__all__ = ["CalibrationError", "StackedArrays", "axis_nees", "axis_sums",
+           "episode_log_likelihood", "episode_nees", "episode_steps", "kalman_rows",
+           "row_log_likelihood", "stacked_arrays", "truth_error"]
