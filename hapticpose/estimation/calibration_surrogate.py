@@ -19,7 +19,7 @@ import numpy as np
 
 from hapticpose.data.episode import Episode, wrap_angle
 from hapticpose.errors import HapticposeError
-from hapticpose.estimation.fusion import FusionConfig, prepare_arrays
+from hapticpose.estimation.fusion import EpisodeArrays, FusionConfig, prepare_arrays
 
 _DIFFUSE_VAR = 1e8          # prior variance of s_0 without a glance (mm², rad²): uninformative
 
@@ -75,6 +75,25 @@ class StackedArrays:
                                 for k, v in self.__dict__.items() if k != "_layouts"})
 
 
+def axis_rows(arrays: EpisodeArrays) -> tuple[dict[str, np.ndarray], int]:
+    """One episode's prepared arrays as its three per-axis rows (x, y, θ).
+
+    Returns:
+        ``({"z", "r", "delta", "q", "dt"}: (3, T) each, first)``: measurements, critic
+        variances, the motion prior into each row and its variance, the time since the previous
+        row (``delta``, ``q``, ``dt`` are 0 at row 0); ``first`` is the first row with a usable
+        measurement (0 when none).
+    """
+    T = len(arrays)
+    rows = {"z": arrays.z.T.copy(), "r": np.stack([arrays.R[:, a, a] for a in range(3)]),
+            "delta": np.zeros((3, T)), "q": np.zeros((3, T)), "dt": np.zeros((3, T))}
+    rows["delta"][:, 1:] = arrays.delta.T
+    rows["q"][:, 1:] = np.stack([arrays.Q[:, a, a] for a in range(3)])
+    rows["dt"][:, 1:] = arrays.gaps * arrays.dt_s
+    ok = np.isfinite(arrays.z).all(axis=1)
+    return rows, int(np.argmax(ok)) if ok.any() else 0
+
+
 def stacked_arrays(models: Any, episodes: Sequence[Episode], glance_modes: Sequence[bool],
                    glance_sigma: Sequence[float]) -> StackedArrays:
     """The calibration rows of labelled episodes, the models evaluated once per episode.
@@ -101,6 +120,7 @@ def stacked_arrays(models: Any, episodes: Sequence[Episode], glance_modes: Seque
             delta, Q = np.zeros((0, 3)), np.zeros((0, 3, 3))
         per_ep.append((prepare_arrays(z, R, delta, Q, ep.time, unit), ep.pose))
     T = max(len(a) for a, _ in per_ep)
+    per_axis = [axis_rows(a) for a, _ in per_ep]
     rows = [(axis, mode, e, a, pose) for axis in range(3) for mode in glance_modes
             for e, (a, pose) in enumerate(per_ep)]
     n = len(rows)
@@ -114,21 +134,18 @@ def stacked_arrays(models: Any, episodes: Sequence[Episode], glance_modes: Seque
     gvar = np.ones(n)
     first = np.zeros(n, dtype=np.int64)
     episode = np.array([row[2] for row in rows], dtype=np.int64)
-    for i, (axis, mode, _, a, pose) in enumerate(rows):
+    for i, (axis, mode, e, a, pose) in enumerate(rows):
         k = len(a)
-        z[i, :k] = a.z[:, axis]
-        out["r"][i, :k] = a.R[:, axis, axis]
-        out["delta"][i, 1:k] = a.delta[:, axis]
-        out["q"][i, 1:k] = a.Q[:, axis, axis]
-        out["dt"][i, 1:k] = a.gaps * a.dt_s
+        of_axis, first[i] = per_axis[e]
+        z[i, :k] = of_axis["z"][axis]
+        for key in ("r", "delta", "q", "dt"):
+            out[key][i, :k] = of_axis[key][axis]
         out["truth"][i, :k] = pose[:, axis]
         valid[i, :k] = True
-        ok = np.isfinite(a.z).all(axis=1)
-        first[i] = int(np.argmax(ok)) if ok.any() else 0
         axis_[i], glance[i] = axis, mode
         gvar[i] = float(glance_sigma[axis]) ** 2
         gval[i] = pose[0, axis]
-        if axis == 2 and ok.any():
+        if axis == 2 and np.isfinite(a.z).all(axis=1).any():
             gval[i] = a.z[first[i], 2] + wrap_angle(pose[0, 2] - a.z[first[i], 2])
     return StackedArrays(z=z, valid=valid, axis=axis_, glance=glance, glance_value=gval,
                          glance_var=gvar, first=first, episode=episode, **out)
@@ -498,6 +515,6 @@ def episode_nees(arrays: StackedArrays, params: np.ndarray, smooth: bool) -> np.
         return np.where(steps > 0, total / steps, np.nan)
 
 
-__all__ = ["CalibrationError", "StackedArrays", "axis_nees", "axis_sums",
+__all__ = ["CalibrationError", "StackedArrays", "axis_nees", "axis_rows", "axis_sums",
            "episode_log_likelihood", "episode_nees", "episode_steps", "kalman_rows",
            "row_log_likelihood", "stacked_arrays", "truth_error"]

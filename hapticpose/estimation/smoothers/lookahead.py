@@ -21,7 +21,7 @@ import warnings
 import numpy as np
 
 from hapticpose.data.episode import wrap_angle
-from hapticpose.estimation.calibration_surrogate import StackedArrays, kalman_rows
+from hapticpose.estimation.calibration_surrogate import StackedArrays, axis_rows, kalman_rows
 from hapticpose.estimation.fusion import EpisodeArrays, FusionConfig
 
 _TINY_SHARE = 1e-6
@@ -53,17 +53,10 @@ def episode_rows(arrays: EpisodeArrays, fusion: FusionConfig, glance: np.ndarray
         glance: (3,) prior on row 0, θ on the branch of the measurements, or None.
     """
     T = len(arrays)
-    z = arrays.z.T.copy()                                          # (3, T)
-    r = np.stack([arrays.R[:, a, a] for a in range(3)])
-    delta, q, dt = np.zeros((3, T)), np.zeros((3, T)), np.zeros((3, T))
-    delta[:, 1:] = arrays.delta.T
-    q[:, 1:] = np.stack([arrays.Q[:, a, a] for a in range(3)])
-    dt[:, 1:] = arrays.gaps * arrays.dt_s
-    ok = np.isfinite(arrays.z).all(axis=1)
-    first = int(np.argmax(ok)) if ok.any() else 0
+    rows, first = axis_rows(arrays)
     has_glance = glance is not None
     return StackedArrays(
-        z=z, r=r, delta=delta, q=q, dt=dt, truth=np.zeros((3, T)),
+        **rows, truth=np.zeros((3, T)),
         valid=np.ones((3, T), dtype=bool), axis=np.arange(3),
         glance=np.full(3, has_glance), glance_value=(np.asarray(glance, dtype=np.float64)
                                                      if has_glance else np.zeros(3)),
