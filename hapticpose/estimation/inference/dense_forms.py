@@ -157,14 +157,26 @@ class DenseDeltaEnsemble:
         depth = len(lins[0])
         w = lambda lin: lin[0]                             # noqa: E731  (in, out)
         b = lambda lin: lin[1]                             # noqa: E731
-        self.layers = [DenseLayer(torch.cat([w(g[0]) for g in lins], 1),
-                                  torch.cat([b(g[0]) for g in lins]), True, dtype)]
-        for j in range(1, depth - 1):
-            self.layers.append(DenseLayer(block_diagonal([w(g[j]) for g in lins]),
-                                          torch.cat([b(g[j]) for g in lins]), True, dtype))
         last = [g[-1] for g in lins]
         if int(last[0][0].shape[1]) != 12:
             raise TypeError("the members must output 6 means and 6 log-variances")
+        if layout is not None and layout not in self.LAYOUTS:
+            raise ValueError(f"layout must be one of {self.LAYOUTS}, got {layout!r}")
+        self._input_maps: dict[int, tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = {}
+        # the members' first layers side by side; whether it runs fused picks the layout
+        self.layers = [DenseLayer(torch.cat([w(g[0]) for g in lins], 1),
+                                  torch.cat([b(g[0]) for g in lins]), True, dtype)]
+        self.layout = layout or ("block" if self.layers[0].fused else "members")
+        if self.layout == "members":
+            # layer j as ((E, in, out) weights, (E, 1, out) biases) in ``dtype``
+            self._member_layers = [
+                (torch.stack([w(g[j]) for g in lins]).to(dtype).contiguous(),
+                 torch.stack([b(g[j]) for g in lins])[:, None, :].to(dtype).contiguous())
+                for j in range(depth)]
+            return
+        for j in range(1, depth - 1):
+            self.layers.append(DenseLayer(block_diagonal([w(g[j]) for g in lins]),
+                                          torch.cat([b(g[j]) for g in lins]), True, dtype))
         e = self.n_members
         # One (B, E·6 + E·6) output layer: the member means, then the log-variances.
         self.out_both = DenseLayer(
@@ -179,17 +191,6 @@ class DenseDeltaEnsemble:
         average = torch.cat([torch.eye(6) / e] * e, 0)
         self._average_s = (average * self.delta_scale).contiguous()
         self._average_s2 = (average * self.delta_scale ** 2).contiguous()
-        self._input_maps: dict[int, tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = {}
-        if layout is None:
-            layout = "block" if self.layers[0].fused else "members"
-        if layout not in self.LAYOUTS:
-            raise ValueError(f"layout must be one of {self.LAYOUTS}, got {layout!r}")
-        self.layout = layout
-        # members layout: layer j as ((E, in, out) weights, (E, 1, out) biases) in ``dtype``
-        self._member_layers = [
-            (torch.stack([w(g[j]) for g in lins]).to(dtype).contiguous(),
-             torch.stack([b(g[j]) for g in lins])[:, None, :].to(dtype).contiguous())
-            for j in range(depth)]
 
     def _input_map(self, k: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``(offset, A_h, A_a)``: the standardised input is ``offset + h·A_h + a·A_a``.
