@@ -20,7 +20,13 @@ from hapticpose.data.episode import Episode, wrap_angle
 from hapticpose.errors import HapticposeError
 from hapticpose.estimation.contracts import EstimationModels
 from hapticpose.estimation.residual_scale import ResidualScale, scaled_covariances
-from hapticpose.factors.error_process import BiasProcess, gap_factors, nominal_dt, scale_axes
+from hapticpose.factors.error_process import (
+    BiasProcess,
+    axis_scale_outer,
+    gap_factors,
+    nominal_dt,
+    scale_axes,
+)
 from hapticpose.factors.pose_factors import RobustConfig
 
 class EstimatorConfigError(HapticposeError, ValueError):
@@ -139,8 +145,7 @@ class FusionConfig:
     @functools.cached_property
     def _motion_scale_outer(self) -> np.ndarray:
         """(3, 3) d dᵀ, d = √motion_scale: computed once, as the online filters scale every step."""
-        d = np.sqrt(np.broadcast_to(np.asarray(self.motion_scale, dtype=np.float64), (3,)))
-        outer = d[:, None] * d[None, :]
+        outer = axis_scale_outer(self.motion_scale)
         outer.flags.writeable = False
         return outer
 

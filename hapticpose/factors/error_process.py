@@ -86,8 +86,8 @@ class BiasProcess:
         """(3, 3) multipliers D D of the constant, AR(1) and white parts (see `split`)."""
         rho = np.broadcast_to(np.asarray(self.fraction, dtype=np.float64), (3,))
         rho_c = np.broadcast_to(np.asarray(self.constant_fraction, dtype=np.float64), (3,))
-        return tuple(np.sqrt(share)[:, None] * np.sqrt(share)[None, :]
-                     for share in (rho_c, rho, 1.0 - rho - rho_c))  # type: ignore[return-value]
+        return (axis_scale_outer(rho_c), axis_scale_outer(rho),
+                axis_scale_outer(1.0 - rho - rho_c))
 
     @cached_property
     def _tau(self) -> np.ndarray:
@@ -111,10 +111,15 @@ class BiasProcess:
         return np.exp(-np.asarray(dt_s, dtype=np.float64)[..., None] / self._tau)
 
 
+def axis_scale_outer(scale: np.ndarray | float) -> np.ndarray:
+    """(3, 3) d dᵀ with d = √scale: D cov D is ``cov * axis_scale_outer(scale)`` elementwise."""
+    d = np.sqrt(np.broadcast_to(np.asarray(scale, dtype=np.float64), (3,)))
+    return d[:, None] * d[None, :]
+
+
 def scale_axes(cov: np.ndarray, scale: np.ndarray | float) -> np.ndarray:
     """D cov D with D = diag(√scale): covariances (..., 3, 3) scaled per axis (x, y, θ)."""
-    d = np.sqrt(np.broadcast_to(np.asarray(scale, dtype=np.float64), (3,)))
-    return np.asarray(cov, dtype=np.float64) * (d[:, None] * d[None, :])
+    return np.asarray(cov, dtype=np.float64) * axis_scale_outer(scale)
 
 
 def split_covariance(R: np.ndarray, fraction: float) -> tuple[np.ndarray, np.ndarray]:
