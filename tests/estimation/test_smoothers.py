@@ -1,5 +1,7 @@
 """Batch and fixed-lag smoothers against the exact RTS smoother / Kalman filter, and edge cases."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from reference import kalman_rts, make_synthetic
@@ -154,8 +156,6 @@ def test_no_measurement_and_no_glance_gives_the_uninformed_prior():
 @pytest.mark.parametrize("glance", [False, True])
 def test_lookahead_smoother_spans_the_filter_and_the_whole_episode_smoother(glance):
     """Look-ahead 0 is the Kalman filter, one longer than the episode the RTS smoother."""
-    from dataclasses import replace
-
     syn = make_synthetic(200, np.random.default_rng(8), fraction=0.45, constant_fraction=0.45)
     cfg = _cfg(0.45, constant=0.45)
     g = syn.s[0] if glance else None
@@ -189,8 +189,6 @@ def test_lookahead_must_be_a_duration():
 def test_lookahead_smoother_on_missing_rows_gaps_and_short_episodes(T):
     """NaN rows, a run of missing rows, a 3 s gap and episodes shorter than the look-ahead:
     finite, positive variances, the missing rows bridged (the look-ahead path)."""
-    from dataclasses import replace
-
     syn = make_synthetic(300, np.random.default_rng(9), fraction=0.5, constant_fraction=0.3)
     cfg = replace(_cfg(0.5, constant=0.3), lookahead_s=2.0)
     z, time = syn.z.copy(), syn.time.copy()
@@ -212,8 +210,6 @@ def test_lookahead_smoother_on_missing_rows_gaps_and_short_episodes(T):
 
 
 def test_lookahead_smoother_wraps_theta_near_pi():
-    from dataclasses import replace
-
     syn = make_synthetic(150, np.random.default_rng(4), fraction=0.9, theta0=np.pi - 0.02)
     cfg = replace(_cfg(0.9), lookahead_s=1e4)          # the whole episode: the RTS smoother
     wrapped = syn.z.copy()
