@@ -267,10 +267,12 @@ def choose_lookahead(arrays: StackedArrays, params: np.ndarray,
     """The smoother's look-ahead (steps), or None for the whole episode.
 
     Each candidate's log-likelihood of the truth (`episode_log_likelihood`, per-axis scale
-    profiled out) is compared with the whole episode's, episode by episode. The candidate
-    whose summed gain minus one standard error of it (from the episodes' spread of gains) is
-    largest is kept, if that bound is above 0; else the whole episode (the model as fitted: a
-    horizon must earn its place).
+    profiled out) is compared with the whole episode's, episode by episode. The best of them,
+    the whole episode included, has the largest summed gain. The one-standard-error rule then
+    keeps the shortest horizon whose sum is within one standard error (from the episodes'
+    spread of paired differences) of the best's: a longer look-ahead trusts the model over a
+    longer stretch, where it is wrong (`benchmarks/smoother_horizon.py`), so it must be more
+    than noise better to be kept.
 
     Args:
         arrays: the calibration rows.
@@ -279,32 +281,59 @@ def choose_lookahead(arrays: StackedArrays, params: np.ndarray,
             the whole episode and skipped).
 
     Returns:
-        ``(steps or None, report)``; the report has each candidate's gain per step and its
-        standard error.
+        ``(steps or None, report)``; the report has each candidate's gain per step over the
+        whole episode with its standard error, and how far it is behind the best with that
+        difference's standard error.
     """
     steps_total = max(int(arrays.valid.sum()), 1)
     n_ep = int(arrays.episode.max()) + 1
-    rule = ("largest gain in log-likelihood (per-axis scale profiled out) over the whole "
-            "episode minus one standard error of it, if above 0")
+    rule = ("the shortest horizon whose log-likelihood (per-axis scale profiled out) is within "
+            "one standard error of the best candidate's, the whole episode included")
     if n_ep < LOOKAHEAD_MIN_EPISODES:
         return None, {"steps": None, "candidates": {}, "rule": rule,
                       "skipped": f"{n_ep} episodes (fewer than {LOOKAHEAD_MIN_EPISODES})"}
     mean, var, _, _ = kalman_rows(arrays, params[None], smooth=True)
     whole = episode_log_likelihood(arrays, mean[0], var[0])
     longest = int(arrays.valid.sum(axis=1).max())
-    tried: dict[str, Any] = {}
-    best, best_gain = None, 0.0
-    for L in candidates:
+    gains: dict[int | None, np.ndarray] = {}
+    for L in sorted(int(c) for c in candidates):
         if L >= longest:
             continue
-        mean, var, _, _ = kalman_rows(arrays, params[None], smooth=True, lookahead=int(L))
-        gain = episode_log_likelihood(arrays, mean[0], var[0]) - whole          # (E,)
-        se = float(np.std(gain, ddof=1) * np.sqrt(n_ep))
-        total = float(gain.sum())
-        tried[str(L)] = {"gain_per_step": total / steps_total, "se_per_step": se / steps_total}
-        if total - se > best_gain:
-            best, best_gain = int(L), total - se
-    return best, {"steps": best, "candidates": tried, "rule": rule}
+        mean, var, _, _ = kalman_rows(arrays, params[None], smooth=True, lookahead=L)
+        gains[L] = episode_log_likelihood(arrays, mean[0], var[0]) - whole     # (E,)
+    gains[None] = np.zeros_like(whole)
+    steps, best_key = shortest_within_one_se(gains)
+    best = gains[best_key]
+    tried = {str(L): {"gain_per_step": float(gain.sum()) / steps_total,
+                      "se_per_step": _se_of_sum(gain) / steps_total,
+                      "behind_best_per_step": float((best - gain).sum()) / steps_total,
+                      "se_behind_best_per_step": _se_of_sum(best - gain) / steps_total}
+             for L, gain in gains.items() if L is not None}
+    return steps, {"steps": steps, "best": best_key, "candidates": tried, "rule": rule}
+
+
+def _se_of_sum(per_episode: np.ndarray) -> float:
+    """Standard error of the sum of independent per-episode values (from their spread)."""
+    return float(np.std(per_episode, ddof=1) * np.sqrt(per_episode.size))
+
+
+def shortest_within_one_se(gains: dict[Any, np.ndarray]) -> tuple[Any, Any]:
+    """The one-standard-error rule over candidates ordered from the most conservative.
+
+    Args:
+        gains: candidate → (E,) per-episode score (higher is better), in order of preference
+            (the first is the most conservative); at least 2 episodes each.
+
+    Returns:
+        ``(chosen, best)``: ``best`` has the largest summed score; ``chosen`` is the first
+        candidate whose sum is within one standard error of the paired per-episode
+        differences of the best's.
+    """
+    best = max(gains, key=lambda k: float(gains[k].sum()))
+    # the best is within of itself (0 behind, standard error 0), so the search always ends
+    chosen = next(k for k, g in gains.items()
+                  if float((gains[best] - g).sum()) <= _se_of_sum(gains[best] - g))
+    return chosen, best
 
 
 def _fit_kind(arrays: StackedArrays, smooth: bool, glance_modes: Sequence[bool],
@@ -574,5 +603,5 @@ def recalibrate(cfg: RecalibrateConfig) -> dict[str, Any]:
 
 __all__ = ["CAUSAL_ESTIMATORS", "POPULATION_ROLES", "CalibrationConfig", "CalibrationError",
            "RecalibrateConfig", "choose_lookahead", "fit_calibration", "lookahead_summary",
-           "recalibrate", "search", "start_spread_summary",
+           "recalibrate", "search", "shortest_within_one_se", "start_spread_summary",
            "student_nu_mle"]

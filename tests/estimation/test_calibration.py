@@ -22,6 +22,7 @@ from hapticpose.estimation.calibration import (  # noqa: E402
     CalibrationError,
     choose_lookahead,
     fit_calibration,
+    shortest_within_one_se,
     student_nu_mle,
 )
 from hapticpose.estimation.calibration_surrogate import (  # noqa: E402
@@ -388,3 +389,21 @@ def test_lookahead_is_kept_only_where_the_far_future_misleads():
     steps, report = choose_lookahead(stacked_arrays(models, drifted, (False,), sigma), params)
     assert steps is not None and steps < 150
     assert choose_lookahead(stacked_arrays(models, eps[:3], (False,), sigma), params)[0] is None
+
+
+def test_one_standard_error_rule_keeps_the_most_conservative_candidate_within_noise():
+    """The best sum wins unless an earlier (more conservative) candidate is within one standard
+    error of the paired differences; noisy differences admit it, consistent ones do not."""
+    rng = np.random.default_rng(4)
+    base = rng.normal(0.0, 1.0, 10)
+    consistent = {"short": base, "long": base + 0.5 + rng.normal(0.0, 0.01, 10)}
+    assert shortest_within_one_se(consistent) == ("long", "long")
+    noisy = {"short": base, "long": base + 0.5 + 3.0 * np.array([1.0, -1.0] * 5)}
+    behind = noisy["long"] - noisy["short"]
+    assert behind.sum() > 0          # "long" is still the best, only not by more than noise
+    assert behind.sum() <= np.std(behind, ddof=1) * np.sqrt(10)
+    assert shortest_within_one_se(noisy) == ("short", "long")
+    # a later candidate that is the best by a clear margin is kept over earlier ones
+    three = {"a": base - 2.0, "b": base + 0.2, "c": base + 0.2 + rng.normal(0.0, 0.01, 10)}
+    assert shortest_within_one_se(three)[0] == "b"
+    assert shortest_within_one_se({"only": base}) == ("only", "only")
