@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import warnings
+from collections.abc import Callable
 from typing import Any
 
 from hapticpose.data.loader import load_episodes
@@ -22,9 +23,13 @@ COLUMNS = (("position_rmse_mm", "RMSE mm"), ("coverage95", "cov95"),
            ("sigma_ratio_top_bottom_fifth", "σ top/bottom"))
 
 
-def arguments(description: str) -> argparse.Namespace:
-    """``--models``, ``--data``, ``--glance``, ``--seed``, ``--json``."""
+def arguments(description: str,
+              extra: Callable[[argparse.ArgumentParser], None] | None = None
+              ) -> argparse.Namespace:
+    """``--models``, ``--data``, ``--glance``, ``--seed``, ``--json``, and what ``extra`` adds."""
     ap = argparse.ArgumentParser(description=description)
+    if extra is not None:
+        extra(ap)
     ap.add_argument("--models", required=True)
     ap.add_argument("--data", nargs="+", required=True)
     ap.add_argument("--glance", action="store_true", help="score with the true first pose")
