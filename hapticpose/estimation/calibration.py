@@ -330,7 +330,7 @@ def shortest_within_one_se(gains: dict[Any, np.ndarray]) -> tuple[Any, Any]:
         differences of the best's.
     """
     best = max(gains, key=lambda k: float(gains[k].sum()))
-    # the best is within of itself (0 behind, standard error 0), so the search always ends
+    # the best is within one standard error of itself (0 behind it, 0 error): the search ends
     chosen = next(k for k, g in gains.items()
                   if float((gains[best] - g).sum()) <= _se_of_sum(gains[best] - g))
     return chosen, best
