@@ -300,7 +300,9 @@ def choose_lookahead(arrays: StackedArrays, params: np.ndarray,
         if L >= longest:
             continue
         mean, var, _, _ = kalman_rows(arrays, params[None], smooth=True, lookahead=L)
-        gains[L] = episode_log_likelihood(arrays, mean[0], var[0]) - whole     # (E,)
+        gain = episode_log_likelihood(arrays, mean[0], var[0]) - whole          # (E,)
+        if np.isfinite(gain).all():     # a horizon that cannot be scored is not kept
+            gains[L] = gain
     gains[None] = np.zeros_like(whole)
     steps, best_key = shortest_within_one_se(gains)
     best = gains[best_key]

@@ -407,3 +407,34 @@ def test_one_standard_error_rule_keeps_the_most_conservative_candidate_within_no
     three = {"a": base - 2.0, "b": base + 0.2, "c": base + 0.2 + rng.normal(0.0, 0.01, 10)}
     assert shortest_within_one_se(three)[0] == "b"
     assert shortest_within_one_se({"only": base}) == ("only", "only")
+
+
+def test_a_horizon_whose_score_is_not_finite_is_not_kept(monkeypatch):
+    """A candidate the log-likelihood cannot score (NaN for an episode) drops out of the choice
+    instead of breaking it; the rest are judged as before."""
+    import hapticpose.estimation.calibration as calibration
+
+    syns, eps = _episodes(12, 300, 21, fraction=0.6, tau_s=3.0, constant_fraction=0.2)
+    models = FakeModels(syns[0].R[0], syns[0].Q[0])
+    drift = np.clip(np.arange(300) - 150, 0, None)[:, None] * np.array([0.08, -0.08, 0.002])
+    drifted = [dataclasses.replace(ep, features=ep.features + np.hstack([drift, np.zeros((300, 3))]))
+               for ep in eps]
+    arrays = stacked_arrays(models, drifted, (False,), FusionConfig().glance_sigma)
+    params = np.array([[1.0, 1.0, 0.6, 0.2, 3.0]] * 3)
+    steps, report = choose_lookahead(arrays, params)
+    assert steps is not None
+    real = calibration.episode_log_likelihood
+    calls = []
+
+    def broken_for_the_chosen(arrays, mean, var):
+        out = real(arrays, mean, var)
+        calls.append(None)
+        # call 1 scores the whole episode; calls 2.. the candidates in ascending order
+        if len(calls) - 2 == sorted(calibration.LOOKAHEAD_STEPS).index(steps):
+            out = out.copy()
+            out[0] = np.nan
+        return out
+
+    monkeypatch.setattr(calibration, "episode_log_likelihood", broken_for_the_chosen)
+    again, report = choose_lookahead(arrays, params)
+    assert again != steps and str(steps) not in report["candidates"]
