@@ -26,6 +26,15 @@ def _arrays(syn, cfg):
     return prepare_arrays(syn.z, syn.R, syn.delta, syn.Q, syn.time, cfg)
 
 
+def _constant_bias_case(T, seed, glance):
+    """A synthetic episode with AR(1) and constant bias shares of 0.45, its fusion config, the
+    glance (the true first pose, or None) and the exact Kalman / RTS references."""
+    syn = make_synthetic(T, np.random.default_rng(seed), fraction=0.45, constant_fraction=0.45)
+    cfg = _cfg(0.45, constant=0.45)
+    g = syn.s[0] if glance else None
+    return syn, cfg, g, kalman_rts(syn, glance=g, glance_cov=cfg.glance_cov)
+
+
 @pytest.mark.parametrize("fraction", [0.0, 0.9])
 def test_batch_smoother_matches_rts(fraction):
     syn = make_synthetic(300, np.random.default_rng(1), fraction=fraction)
@@ -39,10 +48,7 @@ def test_batch_smoother_matches_rts(fraction):
 
 @pytest.mark.parametrize("glance", [False, True])
 def test_constant_bias_component_matches_rts_and_kalman(glance):
-    syn = make_synthetic(300, np.random.default_rng(7), fraction=0.45, constant_fraction=0.45)
-    cfg = _cfg(0.45, constant=0.45)
-    g = syn.s[0] if glance else None
-    xf, Pf, xs, Ps = kalman_rts(syn, glance=g, glance_cov=cfg.glance_cov)
+    syn, cfg, g, (xf, Pf, xs, Ps) = _constant_bias_case(300, 7, glance)
     mean, cov = smooth_arrays(_arrays(syn, cfg), BatchSmootherConfig(fusion=cfg), g)
     assert np.abs((mean - xs) / np.sqrt(np.diagonal(Ps, 0, 1, 2))).max() < 1e-3
     np.testing.assert_allclose(cov, Ps, rtol=1e-4, atol=1e-9)
@@ -156,10 +162,7 @@ def test_no_measurement_and_no_glance_gives_the_uninformed_prior():
 @pytest.mark.parametrize("glance", [False, True])
 def test_lookahead_smoother_spans_the_filter_and_the_whole_episode_smoother(glance):
     """Look-ahead 0 is the Kalman filter, one longer than the episode the RTS smoother."""
-    syn = make_synthetic(200, np.random.default_rng(8), fraction=0.45, constant_fraction=0.45)
-    cfg = _cfg(0.45, constant=0.45)
-    g = syn.s[0] if glance else None
-    xf, Pf, xs, Ps = kalman_rts(syn, glance=g, glance_cov=cfg.glance_cov)
+    syn, cfg, g, (xf, Pf, xs, Ps) = _constant_bias_case(200, 8, glance)
     arrays = _arrays(syn, cfg)
     for lookahead_s, (ref_mean, ref_cov) in ((0.0, (xf, Pf)), (1e4, (xs, Ps))):
         mean, cov = smooth_arrays(arrays, BatchSmootherConfig(
