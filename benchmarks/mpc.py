@@ -16,6 +16,11 @@ estimator in this process (update, then decision) and with it in a child process
     /work/venv/bin/python benchmarks/mpc.py --models DIR [--data PATH] [--steps 40] \
         [--gamma linear,exact]
 
+``--floor`` also counts each controller's torch FLOPs of one step (`FlopCounterMode`, with
+the oneDNN LSTM's gate products added) and prints the time they take at this core's float32
+matmul peak, measured in the same run: no implementation of the same function runs faster on
+this CPU, so a target below it cannot be met here.
+
 pytorch_mppi is a benchmark-only extra (``pip install pytorch_mppi``).
 """
 
@@ -161,6 +166,55 @@ def _pytorch_mppi(model, goal: torch.Tensor, samples: int, horizon: int, low, hi
     return decide
 
 
+def _lstm_layer_flops(input_shape, w_ih, w_hh, *args, out_shape=None, **kwargs) -> int:
+    """FLOPs of one oneDNN LSTM layer's gate products, 2·T·B·4H·(I + H) (pointwise not counted).
+
+    `FlopCounterMode` has no formula for ``aten.mkldnn_rnn_layer`` (what a CPU ``nn.LSTM`` runs);
+    its input is (T, B, I) or (B, T, I), its weights (4H, I) and (4H, H).
+    """
+    return 2 * input_shape[0] * input_shape[1] * w_ih[0] * (w_ih[1] + w_hh[1])
+
+
+def _step_flops(estimator, decide, episode, warmup: int = 3, glance=None) -> int:
+    """Torch FLOPs of one ``estimator.step + decide`` after ``warmup`` steps (numpy not counted)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    estimator.reset(glance=glance)
+    prev = None
+    for t in range(warmup + 1):
+        f = episode.features[t]
+        counter = FlopCounterMode(display=False, custom_mapping={
+            torch.ops.aten.mkldnn_rnn_layer: _lstm_layer_flops})
+        if t == warmup:
+            with counter:
+                mean, cov = estimator.step(f, prev)
+                decide(f, mean, cov)
+            return int(counter.get_total_flops())
+        mean, cov = estimator.step(f, prev)
+        decide(f, mean, cov)
+        prev = episode.action[t]
+    raise AssertionError("unreachable")
+
+
+def _matmul_peak_gflops(repeats: int = 5) -> float:
+    """This core's float32 matmul rate at the current torch thread count, GFLOP/s.
+
+    The best of large square products: no layer of a rollout runs faster than this, so FLOPs
+    over it bound a step's time from below.
+    """
+    best = 0.0
+    gen = torch.Generator().manual_seed(0)
+    for n in (1024, 2048):
+        a = torch.randn((n, n), generator=gen)
+        b = torch.randn((n, n), generator=gen)
+        a @ b
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            a @ b
+            best = max(best, 2 * n ** 3 / (time.perf_counter() - t0) / 1e9)
+    return best
+
+
 #: ms per MPC-cov step the issues set per Γ mode (m = 1000, H = 10, 1 thread).
 TARGET_MS = {"linear": 12.0, "exact": 40.0, "exact-windows": 40.0, "stream": 25.0}
 
@@ -187,6 +241,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--bf16", action="store_true", help="bf16 autocast even without native bf16")
     p.add_argument("--no-estimator-process", action="store_true",
                    help="skip the rows with the estimator in a child process (overlapped)")
+    p.add_argument("--floor", action="store_true",
+                   help="also count each controller's torch FLOPs per step and print the time "
+                        "they take at this core's float32 matmul peak (a lower bound)")
     p.add_argument("--gamma", default=None,
                    help="Γ modes to time, comma-separated (exact: the network on every "
                         "predicted window, an LSTM Γ's shared prefixes computed once; "
@@ -233,6 +290,7 @@ def main(argv: list[str] | None = None) -> int:
     rows: list[tuple[str, str, list, list]] = []     # (Γ mode, name, wall ms, CPU ms)
     per_round: dict[tuple[str, str], list[float]] = {}  # median wall ms of each round
     est_only = []
+    flops: dict[tuple[str, str], int] = {}            # torch FLOPs of one step
     def ours(mode: str) -> tuple:
         """(MPC-Critic, MPC-cov) for Γ mode ``mode``; MPC-cov with the load band, as in reach."""
         gamma_mode, mdl = ("exact", windows) if mode == "exact-windows" else (mode, model)
@@ -267,6 +325,14 @@ def main(argv: list[str] | None = None) -> int:
             print("pytorch_mppi not installed: pip install pytorch_mppi", file=sys.stderr)
         except LookupError:
             pass
+        if args.floor:
+            for name, d in deciders.items():
+                if "estimator process" in name:
+                    continue                  # the same arithmetic as the in-process row
+                if hasattr(d, "reset"):
+                    d.reset(goal, glance)
+                flops[(mode, name)] = _step_flops(estimator, getattr(d, "act", d), episode,
+                                                  glance=glance)
         timed: dict[str, tuple[list, list]] = {name: ([], []) for name in deciders}
         # Rounds interleave the controllers: this box's speed drifts by ±30-50 % over tens of
         # seconds, and a ratio is only meaningful between runs that saw the same conditions.
@@ -325,6 +391,21 @@ def main(argv: list[str] | None = None) -> int:
                   f" (a generic sampler cannot carry the stream Γ's state): "
                   f"{statistics.median(ref[2]) / statistics.median(t):.2f}× wall, "
                   f"{statistics.median(ref[3]) / statistics.median(c):.2f}× CPU")
+    if flops:
+        peak = _matmul_peak_gflops()
+        print(f"  arithmetic floor: torch FLOPs of one step (estimator update included; numpy "
+              f"and pointwise gate ops not counted) at this core's float32 matmul peak, "
+              f"{peak:.1f} GFLOP/s")
+        for (mode, name), n in flops.items():
+            floor = n / peak / 1e6
+            measured = statistics.median(next(r[2] for r in rows if r[:2] == (mode, name)))
+            line = (f"  {mode:13s} {name:55s} {n / 1e9:6.3f} GFLOP ≥ {floor:6.2f} ms "
+                    f"(measured {measured:.2f}, {100 * floor / measured:.0f} % of peak)")
+            if name.startswith("MPC-cov"):
+                target = TARGET_MS.get(mode, 40.0)
+                line += (f"; target {target:.0f} ms " +
+                         ("below the floor" if target < floor else "above the floor"))
+            print(line)
     print("  per-round medians (wall ms): " + "; ".join(
         f"{name} [{mode}] " + ", ".join(f"{v:.1f}" for v in vals)
         for (mode, name), vals in per_round.items()))
