@@ -59,3 +59,22 @@ def load_split(args: argparse.Namespace) -> tuple[Any, dict[str, list], list, bo
 def score_row(label: str, metrics: dict, width: int = 10) -> str:
     """One printed row of `COLUMNS`."""
     return f"{label:<{width}}" + "".join(f"{metrics[k]:>13.3f}" for k, _ in COLUMNS)
+
+
+def score_estimators(models: Any, episodes: list, glance: bool, seed: int,
+                     names: tuple[str, ...] = ESTIMATORS, label: str = "{name}",
+                     width: int = 10) -> dict[str, dict]:
+    """Run each estimator of ``names`` on ``episodes``, print its score row, return the metrics.
+
+    ``label`` is formatted with ``name`` for the printed row.
+    """
+    from hapticpose.estimation.episode_runs import build_estimator, run_estimator
+    from hapticpose.estimation.evaluation import score
+
+    out = {}
+    for name in names:
+        metrics = score(run_estimator(build_estimator(name, models, seed), episodes, glance,
+                                      name), episodes)
+        out[name] = metrics
+        print(score_row(label.format(name=name), metrics, width), flush=True)
+    return out

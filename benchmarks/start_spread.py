@@ -22,11 +22,9 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 import json  # noqa: E402
 import time  # noqa: E402
 
-from _heldout import COLUMNS, ESTIMATORS, arguments, load_split, score_row  # noqa: E402
+from _heldout import COLUMNS, arguments, load_split, score_estimators  # noqa: E402
 
 from hapticpose.estimation.calibration import CalibrationConfig, fit_calibration  # noqa: E402
-from hapticpose.estimation.episode_runs import build_estimator, run_estimator  # noqa: E402
-from hapticpose.estimation.evaluation import score  # noqa: E402
 
 
 def main() -> None:
@@ -52,11 +50,7 @@ def main() -> None:
               + "; ".join(f"{k} " + ", ".join(f"{v:.3f}" for v in f) for k, f in factors.items()
                           if f))
         print(f"{'estimator':<10}" + "".join(f"{h:>13}" for _, h in COLUMNS))
-        for name in ESTIMATORS:
-            est = build_estimator(name, models, args.seed)
-            metrics = score(run_estimator(est, by_role["test"], glance, name), by_role["test"])
-            out[tag]["scores"][name] = metrics
-            print(score_row(name, metrics), flush=True)
+        out[tag]["scores"] = score_estimators(models, by_role["test"], glance, args.seed)
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(out, fh, indent=1)
