@@ -39,6 +39,7 @@ import numpy as np
 
 from hapticpose.data.episode import Episode
 from hapticpose.estimation.calibration_scale import (
+    CROSSFIT_FOLDS,
     CROSSFIT_MIN_EPISODES,
     fit_residual_scale,
     inflation_bound,
@@ -109,6 +110,8 @@ class CalibrationConfig:
         max_rows: cap on the rows used (whole episodes, in content-hash order).
         lookahead: also choose the smoother's look-ahead (`choose_lookahead`); False keeps
             the whole episode.
+        crossfit_folds: episode folds of the residual scale's cross-fit
+            (`hapticpose.estimation.calibration_scale.episode_folds`; 2: two halves).
     """
 
     population: int = 32
@@ -120,6 +123,7 @@ class CalibrationConfig:
     seed: int = 0
     max_rows: int = 12000
     lookahead: bool = True
+    crossfit_folds: int = CROSSFIT_FOLDS
 
     def __post_init__(self) -> None:
         if self.population < 4 or not 2 <= self.elite < self.population:
@@ -127,6 +131,10 @@ class CalibrationConfig:
                                    "2 <= elite < population")
         if self.iterations < 1 or self.max_rows < 10:
             raise CalibrationError("CalibrationConfig: iterations >= 1 and max_rows >= 10")
+        if isinstance(self.crossfit_folds, bool) or not isinstance(self.crossfit_folds, int) \
+                or self.crossfit_folds < 2:
+            raise CalibrationError("CalibrationConfig: crossfit_folds must be an integer >= 2, "
+                                   f"got {self.crossfit_folds!r}")
 
 
 def crossfit_inflation(arrays: StackedArrays, params: np.ndarray, *, smooth: bool,
@@ -369,7 +377,8 @@ def _fit_kind(arrays: StackedArrays, smooth: bool, glance_modes: Sequence[bool],
         for mode in glance_modes:
             scales[mode], scale_report = fit_residual_scale(
                 arrays.subset(arrays.glance == mode), params, smooth=smooth,
-                crossfit=cfg.refit_iterations > 0, population=population, lookahead=lookahead)
+                crossfit=cfg.refit_iterations > 0, population=population, lookahead=lookahead,
+                folds=cfg.crossfit_folds)
             key = "residual_scale_glance" if mode and len(glance_modes) > 1 else "residual_scale"
             report[key] = scale_report
         if len(glance_modes) > 1:

@@ -6,10 +6,11 @@ candidate time constant τ, ``(c, b)`` of log λ = c + b · log((1 + S)/(1 + W))
 log-likelihood of the true pose under N(estimate, λ · var) — a convex problem (a Gamma
 regression of e²/var on the feature), with b kept in [0, 1]: 0 is a constant scale, 1 the
 discounted moment estimate of the noise scale itself. The τ of the highest log-likelihood is
-kept. The law is used only if, fitted on half the episodes, it predicts the other half better
-than a constant scale does; otherwise b = 0. An episode-wise cross-fit then raises c by how much
-the fit understates the error of episodes it has not seen, as `crossfit_inflation` does for the
-noise variances, and, given the start poses of every labelled episode the set was made from, by
+kept. The law is used only if, fitted with each fold of the episodes left out in turn, it
+predicts the left-out episodes better than a constant scale does; otherwise b = 0. The same
+episode-wise cross-fit then raises c by how much the fit understates the error of episodes it has
+not seen, as `crossfit_inflation` does for the noise variances, and, given the start poses of
+every labelled episode the set was made from, by
 how much more (or less) widely those start than the calibration episodes
 (`hapticpose.estimation.start_spread`).
 """
@@ -32,6 +33,10 @@ from hapticpose.estimation.start_spread import StartSpread, spread_factor
 #: fewest episodes an episode-wise cross-fit runs on (two halves of at least two); with
 #: fewer, nothing measures how much the fit understates the error of unseen episodes
 CROSSFIT_MIN_EPISODES = 4
+#: folds of the residual scale's episode-wise cross-fit: each fit leaves out about a fifth of the
+#: episodes, so what it measures is the optimism of a fit close to the full one (two halves
+#: measure a fit on half the episodes, whose optimism differs from the full fit's)
+CROSSFIT_FOLDS = 5
 #: candidate time constants of the residuals' discounting, seconds
 TAU_GRID_S = (1.0, 2.0, 4.0, 8.0, 16.0, 32.0)
 #: range of the slope b: 0 is a constant scale, 1 the discounted moment estimate of the noise
@@ -96,33 +101,52 @@ def fit_log_scale(feature: np.ndarray, ratio: np.ndarray,
     return np.array([intercept(b), b]), -0.5 * (nll(b) + 1.0)
 
 
+def episode_folds(episode: np.ndarray, folds: int = CROSSFIT_FOLDS) -> np.ndarray:
+    """(R,) fold of each row: the episodes, in order of their index, dealt round-robin.
+
+    ``min(folds, n // 2)`` folds for n episodes, so every fold holds at least two episodes and
+    every row of an episode is in its episode's fold.
+
+    Args:
+        episode: (R,) episode index of each row.
+        folds: the folds wanted.
+    """
+    ids, inverse = np.unique(np.asarray(episode), return_inverse=True)
+    k = max(min(int(folds), ids.size // 2), 1)
+    return (np.arange(ids.size) % k)[inverse]
+
+
 def _cross_fit(episode: np.ndarray, valid: np.ndarray, feature: np.ndarray,
-               ratio: np.ndarray) -> tuple[float, dict[bool, float]] | None:
+               ratio: np.ndarray, folds: int = CROSSFIT_FOLDS
+               ) -> tuple[float, dict[bool, float]] | None:
     """Episode-wise cross-fit of one axis: the law against a constant scale, and the inflation.
 
-    The episodes are split by parity; on each half both the law (b in `SLOPE_BOUNDS`) and a
-    constant scale (b = 0) are fitted once and score the other half.
+    The episodes are dealt into ``folds`` folds (`episode_folds`); on the other folds
+    both the law (b in `SLOPE_BOUNDS`) and a constant scale (b = 0) are fitted once and score
+    the fold's episodes.
 
     Args:
         episode: (R,) episode of each stacked row of this axis.
         valid: (R, T) real steps.
         feature: (R, T) the residual feature at the chosen τ.
         ratio: (R, T) e² / var.
+        folds: the folds wanted.
 
     Returns:
         ``(gain, inflation)``: the held-out log-likelihood per row of the law minus that of the
         constant, and per choice (True: the law, False: the constant) the inflation of λ for
         episodes the fit has not seen — each held-out episode's mean normalised squared error
-        over the fitting half's, bounded by `inflation_bound`. None with fewer than four
+        over the fitting folds', bounded by `inflation_bound`. None with fewer than four
         episodes.
     """
     if np.unique(episode).size < CROSSFIT_MIN_EPISODES:
         return None
+    fold = episode_folds(episode, folds)
     loglik = {True: 0.0, False: 0.0}
     ratios: dict[bool, list[float]] = {True: [], False: []}
     weights: list[int] = []
-    for parity in (0, 1):
-        fit_rows = episode % 2 == parity
+    for held in np.unique(fold):
+        fit_rows = fold != held
         fit = fit_rows[:, None] & valid
         test = ~fit_rows[:, None] & valid
         for law, bounds in ((True, SLOPE_BOUNDS), (False, (0.0, 0.0))):
@@ -145,7 +169,8 @@ def _cross_fit(episode: np.ndarray, valid: np.ndarray, feature: np.ndarray,
 
 def fit_residual_scale(arrays: StackedArrays, params: np.ndarray, *, smooth: bool,
                        crossfit: bool = True, population: StartSpread | None = None,
-                       lookahead: int | None = None) -> tuple[ResidualScale, dict[str, Any]]:
+                       lookahead: int | None = None, folds: int = CROSSFIT_FOLDS
+                       ) -> tuple[ResidualScale, dict[str, Any]]:
     """The residual scale of one estimator kind at its fitted fusion parameters.
 
     Args:
@@ -157,6 +182,7 @@ def fit_residual_scale(arrays: StackedArrays, params: np.ndarray, *, smooth: boo
             intercept then also carries the calibration episodes' errors to the population's
             spread of starts (`hapticpose.estimation.start_spread`). None: no such factor.
         lookahead: the smoother's look-ahead in steps (`kalman_rows`), None: the whole row.
+        folds: episode folds of the cross-fit (`episode_folds`).
 
     Returns:
         ``(scale, report)``; report holds per axis the chosen τ, the log-likelihood per step
@@ -183,7 +209,7 @@ def fit_residual_scale(arrays: StackedArrays, params: np.ndarray, *, smooth: boo
         f_ax = feats[tau][rows]
         # the residual law only where it predicts episodes it was not fitted on better than a
         # constant scale does (few or unlike episodes: a constant)
-        cross = _cross_fit(arrays.episode[rows], ok, f_ax, ratio[rows])
+        cross = _cross_fit(arrays.episode[rows], ok, f_ax, ratio[rows], folds)
         keep = cross is not None and cross[0] > 0.0
         if not keep:
             w, _ = fit_log_scale(f_ax[ok], r_ax, slope_bounds=(0.0, 0.0))
@@ -208,7 +234,7 @@ def fit_residual_scale(arrays: StackedArrays, params: np.ndarray, *, smooth: boo
                           slope=tuple(float(c[1]) for c in coefs))
     report = {"tau_s": taus, "loglik_per_step_unscaled": before,
               "loglik_per_step_scaled": after, "crossfit_inflation": inflation,
-              "held_out_gain_per_step": gains}
+              "held_out_gain_per_step": gains, "crossfit_folds": int(folds)}
     if population is not None:
         report["start_spread"] = spread
     return scale, report
@@ -229,4 +255,5 @@ def inflation_bound(ratios: np.ndarray, weights: np.ndarray) -> np.ndarray:
     return np.maximum(1.0, mean + se)
 
 
-__all__ = ["SLOPE_BOUNDS", "TAU_GRID_S", "fit_log_scale", "fit_residual_scale", "inflation_bound"]
+__all__ = ["CROSSFIT_FOLDS", "SLOPE_BOUNDS", "TAU_GRID_S", "episode_folds", "fit_log_scale",
+           "fit_residual_scale", "inflation_bound"]

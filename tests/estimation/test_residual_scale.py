@@ -197,3 +197,45 @@ def test_each_glance_mode_uses_its_own_law(name, synthetic, fake_models):
     if name != "smoother":
         np.testing.assert_allclose(scaled.estimate_online(ep, glance=g).cov,
                                    4.0 * plain.estimate_online(ep, glance=g).cov, rtol=1e-6)
+
+
+def test_episode_folds_keep_episodes_whole_with_two_or_more_per_fold():
+    from hapticpose.estimation.calibration_scale import episode_folds
+
+    episode = np.repeat([3, 0, 7, 1, 4, 9, 2, 8, 5, 6, 11, 10], 3)      # 12 episodes, 3 rows each
+    fold = episode_folds(episode, 5)
+    for e in np.unique(episode):
+        assert np.unique(fold[episode == e]).size == 1                 # an episode is never split
+    counts = [np.unique(episode[fold == f]).size for f in np.unique(fold)]
+    assert len(counts) == 5 and min(counts) >= 2 and sum(counts) == 12
+    np.testing.assert_array_equal(fold, episode_folds(episode, 5))     # deterministic
+    # too few episodes for five folds of two: as many folds as pairs
+    assert np.unique(episode_folds(np.arange(7), 5)).size == 3
+    # two folds are the halves by parity of the episode index
+    np.testing.assert_array_equal(episode_folds(np.arange(10), 2), np.arange(10) % 2)
+
+
+def test_the_cross_fit_uses_the_folds_it_is_given():
+    from hapticpose.estimation.calibration_scale import _cross_fit
+
+    rng = np.random.default_rng(3)
+    episode = np.arange(12)
+    valid = np.ones((12, 200), dtype=bool)
+    f = rng.normal(-0.5, 0.8, (12, 200))
+    # one episode with ten times the error of the others: how much a fit without it
+    # understates it depends on how many episodes that fit had
+    scale = np.where(episode[:, None] == 5, 10.0, 1.0)
+    ratio = scale * rng.standard_normal((12, 200)) ** 2
+    halves, fifths = _cross_fit(episode, valid, f, ratio, 2), _cross_fit(episode, valid, f, ratio, 5)
+    assert halves[1][False] != pytest.approx(fifths[1][False])
+    assert halves[1][False] > 1.0 and fifths[1][False] > 1.0
+
+
+def test_calibration_config_rejects_bad_fold_counts():
+    from hapticpose.estimation.calibration import CalibrationConfig
+    from hapticpose.estimation.calibration_surrogate import CalibrationError
+
+    assert CalibrationConfig().crossfit_folds == 5
+    for bad in (1, 0, True, 2.0, "5"):
+        with pytest.raises(CalibrationError, match="crossfit_folds"):
+            CalibrationConfig(crossfit_folds=bad)
