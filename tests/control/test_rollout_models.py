@@ -173,6 +173,28 @@ def test_folded_critic_takes_the_glance_as_a_bias():
         folded.sigma(windows)
 
 
+@pytest.mark.parametrize("relu", [True, False])
+def test_dense_layer_narrow_outputs_take_the_transposed_product(relu: bool):
+    """A layer of at most NARROW_OUT outputs computes (wᵀ xᵀ)ᵀ: the same numbers, a view."""
+    from hapticpose.estimation.inference.dense import NARROW_OUT, DenseLayer
+
+    gen = torch.Generator().manual_seed(5)
+    x = torch.randn((500, 64), generator=gen)
+    for out_dim in (3, NARROW_OUT, NARROW_OUT + 1):
+        w, b = torch.randn((64, out_dim), generator=gen), torch.randn(out_dim, generator=gen)
+        ref = x @ w + b
+        ref = torch.relu(ref) if relu else ref
+        layer = DenseLayer(w, b, relu, torch.float32, fused=False)
+        out = layer(x)
+        torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-5)
+        assert out.shape == (500, out_dim)
+        assert out.is_contiguous() == (out_dim > NARROW_OUT)
+        other = torch.randn(out_dim, generator=gen)           # a bias passed per call
+        expected = x @ w + other
+        torch.testing.assert_close(layer(x, other), torch.relu(expected) if relu else expected,
+                                   rtol=1e-5, atol=1e-5)
+
+
 def test_dense_layer_fused_path_matches_addmm():
     from hapticpose.estimation.inference.dense import DenseLayer
 

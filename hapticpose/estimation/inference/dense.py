@@ -9,12 +9,20 @@ on a weight reordered once into oneDNN's blocked layout, where the CPU has nativ
 Elsewhere, or where that op is missing (another torch build), it falls back to ``addmm`` +
 ``relu_`` (the same numbers up to the output rounding).
 
-Shapes: ``x (B, in) → (B, out)``; weights are given as ``(in, out)``.
+Shapes: ``x (B, in) → (B, out)``; weights are given as ``(in, out)``. An output of at most
+`NARROW_OUT` columns is returned as a transposed view (not contiguous).
 """
 
 from __future__ import annotations
 
 import torch
+
+
+#: Widest output a float32 product is computed transposed for: BLAS kernels tile the output
+#: columns in register-wide blocks, so a product with a few output columns leaves most lanes
+#: idle, while its transpose, ``(wᵀ xᵀ)ᵀ``, tiles the batch (a critic's 3 outputs over 10,000
+#: rows: 4× faster on an AVX2 core).
+NARROW_OUT = 16
 
 
 def _fused_op():  # noqa: ANN202
@@ -52,6 +60,9 @@ class DenseLayer:
         self.weight = weight.detach().to(dtype).contiguous()             # (in, out)
         self.bias = bias.detach().to(dtype).contiguous()
         self._op = None
+        # (out, in) weight and (out, 1) bias of the transposed product, for narrow outputs
+        self._narrow = (self.weight.T.contiguous(), self.bias[:, None].contiguous()) \
+            if self.out_dim <= NARROW_OUT else None
         if fused is None:
             from hapticpose.estimation.inference.cpu import native_bf16
 
@@ -85,7 +96,13 @@ class DenseLayer:
                              f"{tuple(bias.shape)} {bias.dtype}")
         if self._op is not None:
             return self._op(x, self._packed, bias, "relu" if self.relu else "none", [], "")
-        y = torch.addmm(bias, x, self.weight)
+        if self._narrow is not None:
+            weight_t, bias_col = self._narrow
+            if bias is not self.bias:
+                bias_col = bias[:, None]
+            y = torch.addmm(bias_col, weight_t, x.T).T       # (B, out), a transposed view
+        else:
+            y = torch.addmm(bias, x, self.weight)
         return y.relu_() if self.relu else y
 
 

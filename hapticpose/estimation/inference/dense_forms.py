@@ -173,6 +173,10 @@ class DenseDeltaEnsemble:
                 (torch.stack([w(g[j]) for g in lins]).to(dtype).contiguous(),
                  torch.stack([b(g[j]) for g in lins])[:, None, :].to(dtype).contiguous())
                 for j in range(depth)]
+            # the 12-wide output layer as the transposed product (`dense.NARROW_OUT`)
+            weight, bias = self._member_layers[-1]
+            self._last_t = (weight.transpose(1, 2).contiguous(),
+                            bias.transpose(1, 2).contiguous())    # (E, 12, H), (E, 12, 1)
             return
         for j in range(1, depth - 1):
             self.layers.append(DenseLayer(block_diagonal([w(g[j]) for g in lins]),
@@ -268,13 +272,12 @@ class DenseDeltaEnsemble:
     def _members(self, x: torch.Tensor, with_var: bool
                  ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """The members as batched matmuls on the standardised (B, n_in) input (``dtype``)."""
-        last = len(self._member_layers) - 1
         h = x.expand(self.n_members, *x.shape)                   # (E, B, n_in), no copy
-        for j, (weight, bias) in enumerate(self._member_layers):
-            h = torch.baddbmm(bias, h, weight)
-            if j < last:
-                h = h.relu_()
-        out = h.float()                                          # (E, B, 12)
+        for weight, bias in self._member_layers[:-1]:
+            h = torch.baddbmm(bias, h, weight).relu_()
+        weight_t, bias_t = self._last_t
+        out = torch.baddbmm(bias_t, weight_t, h.transpose(1, 2)).transpose(1, 2).float()
+        # (E, B, 12), a transposed view
         means = out[..., :6]
         mean = means.mean(0) * self.delta_scale
         if not with_var:
