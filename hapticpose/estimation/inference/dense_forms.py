@@ -276,12 +276,13 @@ class DenseDeltaEnsemble:
         for weight, bias in self._member_layers[:-1]:
             h = torch.baddbmm(bias, h, weight).relu_()
         weight_t, bias_t = self._last_t
-        out = torch.baddbmm(bias_t, weight_t, h.transpose(1, 2)).transpose(1, 2).float()
-        # (E, B, 12), a transposed view
-        means = out[..., :6]
-        mean = means.mean(0) * self.delta_scale
+        # the member combination in the product's (E, 12, B) layout: means and variances of
+        # a member are rows, so the reductions over E run along contiguous memory
+        out = torch.baddbmm(bias_t, weight_t, h.transpose(1, 2)).float()
+        means = out[:, :6]                                       # (E, 6, B)
+        mean = means.mean(0).T * self.delta_scale                # (B, 6), a transposed view
         if not with_var:
             return mean, None
-        second = torch.addcmul(torch.exp(out[..., 6:]), means, means).mean(0) \
+        second = torch.addcmul(torch.exp(out[:, 6:]), means, means).mean(0).T \
             * self.delta_scale ** 2
         return mean, torch.addcmul(second, mean, mean, value=-1.0)
