@@ -168,15 +168,16 @@ class DenseDeltaEnsemble:
                                   torch.cat([b(g[0]) for g in lins]), True, dtype)]
         self.layout = layout or ("block" if self.layers[0].fused else "members")
         if self.layout == "members":
-            # layer j as ((E, in, out) weights, (E, 1, out) biases) in ``dtype``
+            # hidden layer j as ((E, in, out) weights, (E, 1, out) biases) in ``dtype``
             self._member_layers = [
                 (torch.stack([w(g[j]) for g in lins]).to(dtype).contiguous(),
                  torch.stack([b(g[j]) for g in lins])[:, None, :].to(dtype).contiguous())
-                for j in range(depth)]
-            # the 12-wide output layer as the transposed product (`dense.NARROW_OUT`)
-            weight, bias = self._member_layers[-1]
-            self._last_t = (weight.transpose(1, 2).contiguous(),
-                            bias.transpose(1, 2).contiguous())    # (E, 12, H), (E, 12, 1)
+                for j in range(depth - 1)]
+            # the 12-wide output layer as the transposed product (`dense.NARROW_OUT`):
+            # (E, 12, H) weights, (E, 12, 1) biases
+            self._last_t = (torch.stack([w(lin).T for lin in last]).to(dtype).contiguous(),
+                            torch.stack([b(lin) for lin in last])[:, :, None].to(dtype)
+                            .contiguous())
             return
         for j in range(1, depth - 1):
             self.layers.append(DenseLayer(block_diagonal([w(g[j]) for g in lins]),
@@ -273,7 +274,7 @@ class DenseDeltaEnsemble:
                  ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """The members as batched matmuls on the standardised (B, n_in) input (``dtype``)."""
         h = x.expand(self.n_members, *x.shape)                   # (E, B, n_in), no copy
-        for weight, bias in self._member_layers[:-1]:
+        for weight, bias in self._member_layers:
             h = torch.baddbmm(bias, h, weight).relu_()
         weight_t, bias_t = self._last_t
         # the member combination in the product's (E, 12, B) layout: means and variances of
