@@ -41,6 +41,7 @@ from hapticpose.data.episode import Episode
 from hapticpose.estimation.calibration_scale import (
     CROSSFIT_FOLDS,
     CROSSFIT_MIN_EPISODES,
+    episode_folds,
     fit_residual_scale,
     inflation_bound,
 )
@@ -151,7 +152,8 @@ def crossfit_inflation(arrays: StackedArrays, params: np.ndarray, *, smooth: boo
     n_ep = int(arrays.episode.max()) + 1
     if cfg.refit_iterations <= 0 or n_ep < CROSSFIT_MIN_EPISODES:
         return np.ones(3)
-    halves = [arrays.episode % 2 == 0, arrays.episode % 2 == 1]
+    half = episode_folds(arrays.episode, 2)
+    halves = [half == 0, half == 1]
     ratios, weights = [], []
     for fit_rows, test_rows in (halves, halves[::-1]):
         part = arrays.subset(fit_rows)
