@@ -179,21 +179,19 @@ def _step_flops(estimator, decide, episode, warmup: int = 3, glance=None) -> int
     """Torch FLOPs of one ``estimator.step + decide`` after ``warmup`` steps (numpy not counted)."""
     from torch.utils.flop_counter import FlopCounterMode
 
-    estimator.reset(glance=glance)
-    prev = None
-    for t in range(warmup + 1):
+    def step(t: int) -> None:
         f = episode.features[t]
-        counter = FlopCounterMode(display=False, custom_mapping={
-            torch.ops.aten.mkldnn_rnn_layer: _lstm_layer_flops})
-        if t == warmup:
-            with counter:
-                mean, cov = estimator.step(f, prev)
-                decide(f, mean, cov)
-            return int(counter.get_total_flops())
-        mean, cov = estimator.step(f, prev)
+        mean, cov = estimator.step(f, None if t == 0 else episode.action[t - 1])
         decide(f, mean, cov)
-        prev = episode.action[t]
-    raise AssertionError("unreachable")
+
+    estimator.reset(glance=glance)
+    for t in range(warmup):
+        step(t)
+    counter = FlopCounterMode(display=False, custom_mapping={
+        torch.ops.aten.mkldnn_rnn_layer: _lstm_layer_flops})
+    with counter:
+        step(warmup)
+    return int(counter.get_total_flops())
 
 
 def _matmul_peak_gflops(repeats: int = 5) -> float:
