@@ -41,6 +41,7 @@ from hapticpose.data.episode import Episode
 from hapticpose.estimation.calibration_scale import (
     CROSSFIT_FOLDS,
     CROSSFIT_MIN_EPISODES,
+    CROSSFIT_POOLINGS,
     episode_folds,
     fit_residual_scale,
     inflation_bound,
@@ -113,6 +114,8 @@ class CalibrationConfig:
             the whole episode.
         crossfit_folds: episode folds of the residual scale's cross-fit
             (`hapticpose.estimation.calibration_scale.episode_folds`; 2: two halves).
+        crossfit_pooling: how that cross-fit pools its held-out episodes into one inflation
+            (`hapticpose.estimation.calibration_scale.CROSSFIT_POOLINGS`).
     """
 
     population: int = 32
@@ -125,6 +128,7 @@ class CalibrationConfig:
     max_rows: int = 12000
     lookahead: bool = True
     crossfit_folds: int = CROSSFIT_FOLDS
+    crossfit_pooling: str = "episodes"
 
     def __post_init__(self) -> None:
         if self.population < 4 or not 2 <= self.elite < self.population:
@@ -136,6 +140,10 @@ class CalibrationConfig:
                 or self.crossfit_folds < 2:
             raise CalibrationError("CalibrationConfig: crossfit_folds must be an integer >= 2, "
                                    f"got {self.crossfit_folds!r}")
+        if self.crossfit_pooling not in CROSSFIT_POOLINGS:
+            raise CalibrationError(f"CalibrationConfig: crossfit_pooling must be one of "
+                                   f"{', '.join(CROSSFIT_POOLINGS)}, got "
+                                   f"{self.crossfit_pooling!r}")
 
 
 def crossfit_inflation(arrays: StackedArrays, params: np.ndarray, *, smooth: bool,
@@ -380,7 +388,7 @@ def _fit_kind(arrays: StackedArrays, smooth: bool, glance_modes: Sequence[bool],
             scales[mode], scale_report = fit_residual_scale(
                 arrays.subset(arrays.glance == mode), params, smooth=smooth,
                 crossfit=cfg.refit_iterations > 0, population=population, lookahead=lookahead,
-                folds=cfg.crossfit_folds)
+                folds=cfg.crossfit_folds, pooling=cfg.crossfit_pooling)
             key = "residual_scale_glance" if mode and len(glance_modes) > 1 else "residual_scale"
             report[key] = scale_report
         if len(glance_modes) > 1:

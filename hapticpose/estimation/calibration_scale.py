@@ -37,6 +37,8 @@ CROSSFIT_MIN_EPISODES = 4
 #: episodes, so what it measures is the optimism of a fit close to the full one (two halves
 #: measure a fit on half the episodes, whose optimism differs from the full fit's)
 CROSSFIT_FOLDS = 5
+#: how the cross-fit's held-out episodes are pooled into one inflation (`_cross_fit`)
+CROSSFIT_POOLINGS = ("episodes", "pooled")
 #: candidate time constants of the residuals' discounting, seconds
 TAU_GRID_S = (1.0, 2.0, 4.0, 8.0, 16.0, 32.0)
 #: range of the slope b: 0 is a constant scale, 1 the discounted moment estimate of the noise
@@ -117,7 +119,7 @@ def episode_folds(episode: np.ndarray, folds: int = CROSSFIT_FOLDS) -> np.ndarra
 
 
 def _cross_fit(episode: np.ndarray, valid: np.ndarray, feature: np.ndarray,
-               ratio: np.ndarray, folds: int = CROSSFIT_FOLDS
+               ratio: np.ndarray, folds: int = CROSSFIT_FOLDS, pooling: str = "episodes"
                ) -> tuple[float, dict[bool, float]] | None:
     """Episode-wise cross-fit of one axis: the law against a constant scale, and the inflation.
 
@@ -131,19 +133,26 @@ def _cross_fit(episode: np.ndarray, valid: np.ndarray, feature: np.ndarray,
         feature: (R, T) the residual feature at the chosen τ.
         ratio: (R, T) e² / var.
         folds: the folds wanted.
+        pooling: how the held-out episodes make one inflation, per choice (True: the law,
+            False: the constant): ``"episodes"``, the row-weighted mean of each episode's mean
+            normalised squared error over the fitting folds' (`inflation_bound`); ``"pooled"``,
+            the held-out episodes' summed squared error over the variance the fold fits
+            predicted for them (`pooled_inflation_bound`). The two agree when the folds' fits
+            agree; when one episode's errors dominate (a fit without it is far narrower), the
+            mean of ratios is driven by that fold's small denominator, the pooled ratio is not.
 
     Returns:
         ``(gain, inflation)``: the held-out log-likelihood per row of the law minus that of the
-        constant, and per choice (True: the law, False: the constant) the inflation of λ for
-        episodes the fit has not seen — each held-out episode's mean normalised squared error
-        over the fitting folds', bounded by `inflation_bound`. None with fewer than four
-        episodes.
+        constant, and per choice the inflation of λ for episodes the fit has not seen. None
+        with fewer than four episodes.
     """
     if np.unique(episode).size < CROSSFIT_MIN_EPISODES:
         return None
     fold = episode_folds(episode, folds)
     loglik = {True: 0.0, False: 0.0}
     ratios: dict[bool, list[float]] = {True: [], False: []}
+    observed: dict[bool, list[float]] = {True: [], False: []}
+    expected: dict[bool, list[float]] = {True: [], False: []}
     weights: list[int] = []
     for held in np.unique(fold):
         fit_rows = fold != held
@@ -155,22 +164,31 @@ def _cross_fit(episode: np.ndarray, valid: np.ndarray, feature: np.ndarray,
             loglik[law] += float(np.sum(-0.5 * (eta + ratio * np.exp(-eta))[test]))
             nees = np.where(valid, ratio * np.exp(-eta), 0.0)
             in_sample = nees[fit].sum() / fit.sum()
+            predicted = np.where(valid, np.exp(eta) * in_sample, 0.0)
             for e in np.unique(episode[~fit_rows]):
                 n = valid[episode == e].sum()
                 if n:
                     ratios[law].append(nees[episode == e].sum() / n / in_sample)
+                    observed[law].append(float(np.where(valid, ratio, 0.0)[episode == e].sum()))
+                    expected[law].append(float(predicted[episode == e].sum()))
         weights += [int(valid[episode == e].sum()) for e in np.unique(episode[~fit_rows])
                     if valid[episode == e].sum()]
     gain = (loglik[True] - loglik[False]) / max(int(valid.sum()), 1)
-    inflation = {law: float(inflation_bound(np.asarray(r)[None], np.asarray(weights)[None])[0])
-                 for law, r in ratios.items()}
+    if pooling == "pooled":
+        inflation = {law: float(pooled_inflation_bound(np.asarray(observed[law]),
+                                                       np.asarray(expected[law])))
+                     for law in ratios}
+    else:
+        inflation = {law: float(inflation_bound(np.asarray(r)[None],
+                                                np.asarray(weights)[None])[0])
+                     for law, r in ratios.items()}
     return gain, inflation
 
 
 def fit_residual_scale(arrays: StackedArrays, params: np.ndarray, *, smooth: bool,
                        crossfit: bool = True, population: StartSpread | None = None,
-                       lookahead: int | None = None, folds: int = CROSSFIT_FOLDS
-                       ) -> tuple[ResidualScale, dict[str, Any]]:
+                       lookahead: int | None = None, folds: int = CROSSFIT_FOLDS,
+                       pooling: str = "episodes") -> tuple[ResidualScale, dict[str, Any]]:
     """The residual scale of one estimator kind at its fitted fusion parameters.
 
     Args:
@@ -183,6 +201,7 @@ def fit_residual_scale(arrays: StackedArrays, params: np.ndarray, *, smooth: boo
             spread of starts (`hapticpose.estimation.start_spread`). None: no such factor.
         lookahead: the smoother's look-ahead in steps (`kalman_rows`), None: the whole row.
         folds: episode folds of the cross-fit (`episode_folds`).
+        pooling: how the cross-fit pools its held-out episodes (`CROSSFIT_POOLINGS`).
 
     Returns:
         ``(scale, report)``; report holds per axis the chosen τ, the log-likelihood per step
@@ -209,7 +228,7 @@ def fit_residual_scale(arrays: StackedArrays, params: np.ndarray, *, smooth: boo
         f_ax = feats[tau][rows]
         # the residual law only where it predicts episodes it was not fitted on better than a
         # constant scale does (few or unlike episodes: a constant)
-        cross = _cross_fit(arrays.episode[rows], ok, f_ax, ratio[rows], folds)
+        cross = _cross_fit(arrays.episode[rows], ok, f_ax, ratio[rows], folds, pooling)
         keep = cross is not None and cross[0] > 0.0
         if not keep:
             w, _ = fit_log_scale(f_ax[ok], r_ax, slope_bounds=(0.0, 0.0))
@@ -234,7 +253,8 @@ def fit_residual_scale(arrays: StackedArrays, params: np.ndarray, *, smooth: boo
                           slope=tuple(float(c[1]) for c in coefs))
     report = {"tau_s": taus, "loglik_per_step_unscaled": before,
               "loglik_per_step_scaled": after, "crossfit_inflation": inflation,
-              "held_out_gain_per_step": gains, "crossfit_folds": int(folds)}
+              "held_out_gain_per_step": gains, "crossfit_folds": int(folds),
+              "crossfit_pooling": pooling}
     if population is not None:
         report["start_spread"] = spread
     return scale, report
@@ -255,5 +275,27 @@ def inflation_bound(ratios: np.ndarray, weights: np.ndarray) -> np.ndarray:
     return np.maximum(1.0, mean + se)
 
 
-__all__ = ["CROSSFIT_FOLDS", "SLOPE_BOUNDS", "TAU_GRID_S", "episode_folds", "fit_log_scale",
+def pooled_inflation_bound(observed: np.ndarray, expected: np.ndarray) -> float:
+    """Upper one-standard-error bound of Σ observed / Σ expected over episodes, ≥ 1.
+
+    The standard error is the ratio estimator's, linearised with the episodes as the units:
+    se² = Σ (o − R e)² / (Σ e)² · n / (n − 1).
+
+    Args:
+        observed: (n,) each held-out episode's summed e² / var.
+        expected: (n,) what the fit without it predicted for the same rows.
+    """
+    o = np.asarray(observed, dtype=np.float64)
+    e = np.asarray(expected, dtype=np.float64)
+    if o.shape != e.shape or o.ndim != 1 or o.size < 2 or not np.all(e > 0):
+        raise ValueError(f"pooled_inflation_bound: (n,) observed and positive expected with "
+                         f"n >= 2, got {o.shape} and {e.shape}")
+    total = e.sum()
+    ratio = o.sum() / total
+    se = np.sqrt(np.sum((o - ratio * e) ** 2) / total ** 2 * o.size / (o.size - 1))
+    return max(1.0, float(ratio + se))
+
+
+__all__ = ["CROSSFIT_FOLDS", "CROSSFIT_POOLINGS", "SLOPE_BOUNDS", "TAU_GRID_S", "episode_folds",
+           "fit_log_scale", "pooled_inflation_bound",
            "fit_residual_scale", "inflation_bound"]

@@ -239,3 +239,47 @@ def test_calibration_config_rejects_bad_fold_counts():
     for bad in (1, 0, True, 2.0, "5"):
         with pytest.raises(CalibrationError, match="crossfit_folds"):
             CalibrationConfig(crossfit_folds=bad)
+
+
+def test_pooled_inflation_is_the_ratio_of_sums_with_the_ratio_estimators_error():
+    from hapticpose.estimation.calibration_scale import pooled_inflation_bound
+
+    expected = np.array([100.0, 200.0, 300.0, 400.0])
+    # observed in proportion to expected: the ratio, with no spread to add
+    assert pooled_inflation_bound(1.5 * expected, expected) == pytest.approx(1.5)
+    observed = np.array([150.0, 260.0, 390.0, 560.0])
+    ratio = observed.sum() / expected.sum()
+    se = np.sqrt(np.sum((observed - ratio * expected) ** 2) / expected.sum() ** 2 * 4 / 3)
+    assert pooled_inflation_bound(observed, expected) == pytest.approx(ratio + se)
+    assert pooled_inflation_bound(0.5 * expected, expected) == 1.0       # never below 1
+    with pytest.raises(ValueError, match="pooled_inflation_bound"):
+        pooled_inflation_bound(observed[:1], expected[:1])
+
+
+def test_pooling_agrees_on_like_episodes_and_not_when_one_dominates():
+    from hapticpose.estimation.calibration_scale import _cross_fit
+
+    rng = np.random.default_rng(4)
+    episode = np.arange(20)
+    valid = np.ones((20, 200), dtype=bool)
+    f = rng.normal(-0.5, 0.8, (20, 200))
+    noise = rng.standard_normal((20, 200)) ** 2
+    alike = [_cross_fit(episode, valid, f, 2.0 * noise, 5, p)[1][False]
+             for p in ("episodes", "pooled")]
+    assert alike[0] == pytest.approx(alike[1], rel=0.05)
+    # one episode with 200 times the others' error: a fit without it is far narrower, and the
+    # mean of per-episode ratios is driven by that one fold; the pooled ratio is not
+    heavy = np.where(episode[:, None] == 7, 200.0, 1.0) * noise
+    by_episode, pooled = (_cross_fit(episode, valid, f, heavy, 5, p)[1][False]
+                          for p in ("episodes", "pooled"))
+    assert by_episode > 3.0 * pooled
+    assert pooled >= 1.0
+
+
+def test_calibration_config_rejects_an_unknown_pooling():
+    from hapticpose.estimation.calibration import CalibrationConfig
+    from hapticpose.estimation.calibration_surrogate import CalibrationError
+
+    for bad in ("mean", 1, None):
+        with pytest.raises(CalibrationError, match="crossfit_pooling"):
+            CalibrationConfig(crossfit_pooling=bad)
