@@ -73,6 +73,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="use only the episodes of this role of the set's own split (e.g. "
                         "validation: refresh the calibration of a trained set exactly as train "
                         "fits it, without touching its test episodes)")
+    # the library validates the name: importing its list here would load numpy and scipy
+    p.add_argument("--crossfit-pooling", default="episodes", metavar="episodes|pooled",
+                   help="how the cross-fit pools held-out episodes into the covariance's level: "
+                        "episodes (default: the mean of per-episode ratios) or pooled (their "
+                        "ratio of sums; for data with a few heavy-tailed episodes, such as "
+                        "simulated drops; docs/calibration.md)")
     _report_args(p, estimators="pf,fixed-lag,smoother", scored="before and after")
     p.set_defaults(func=_calibrate)
 
@@ -222,7 +228,8 @@ def _calibrate(a: argparse.Namespace) -> int:
     names = a.estimators
     _check_copy_outputs(a, inputs=a.data)
     res = recalibrate(RecalibrateConfig(models=a.models, data=a.data, out=a.out,
-                                        estimators=names, seed=a.seed, role=a.role))
+                                        estimators=names, seed=a.seed, role=a.role,
+                                        crossfit_pooling=a.crossfit_pooling))
     t = Table(title=f"calibration on {res['episodes']} episodes, {res['rows']} rows "
                     f"({res['calibration_s']:.1f} s) → {res['out']}")
     for col in ("estimator", "RMSE mm before", "after", "coverage95 before", "after",

@@ -542,6 +542,7 @@ class RecalibrateConfig:
         role: keep only the episodes of this role of the set's own split (its manifest's
             ``data.roles``), e.g. ``validation`` to re-fit as ``train`` did; None: every
             labelled episode given.
+        crossfit_pooling: `CalibrationConfig.crossfit_pooling`.
     """
 
     models: str
@@ -551,6 +552,7 @@ class RecalibrateConfig:
     seed: int = 0
     progress: bool = True
     role: str | None = None
+    crossfit_pooling: str = "episodes"
 
 
 def recalibrate(cfg: RecalibrateConfig) -> dict[str, Any]:
@@ -578,6 +580,7 @@ def recalibrate(cfg: RecalibrateConfig) -> dict[str, Any]:
 
     from hapticpose.data import check_output
 
+    search_cfg = CalibrationConfig(seed=cfg.seed, crossfit_pooling=cfg.crossfit_pooling)
     src, dst = Path(cfg.models).resolve(), Path(cfg.out).resolve()
     if dst == src or src in dst.parents:
         raise CalibrationError(f"{cfg.out}: --out must be a new directory, not the input model "
@@ -607,8 +610,7 @@ def recalibrate(cfg: RecalibrateConfig) -> dict[str, Any]:
 
     before = scores(models)
     t0 = time.perf_counter()
-    models.calibration = fit_calibration(models, episodes,
-                                         cfg=CalibrationConfig(seed=cfg.seed),
+    models.calibration = fit_calibration(models, episodes, cfg=search_cfg,
                                          role=(cfg.role or "calibrate") + ": " + where,
                                          progress=cfg.progress, population=population)
     wall = time.perf_counter() - t0

@@ -289,6 +289,18 @@ def test_calibration_round_trip_and_calibrate_leaves_dir_untouched(tmp_path):
     assert set(fitted["hashes"]) <= set(ms.manifest["data"]["roles"]["validation"])
     assert main(["calibrate", "--models", str(models_dir), "--data", str(tmp_path / "eps"),
                  "--role", "nope", "--out", str(tmp_path / "recal_nope")]) != 0
+    # the cross-fit's pooling reaches the fit and its report; an unknown one writes nothing
+    assert main(["calibrate", "--models", str(models_dir), "--data", str(tmp_path / "eps"),
+                 "--estimators", "smoother", "--crossfit-pooling", "pooled",
+                 "--out", str(tmp_path / "recal_pooled")]) == 0
+    pooled = ModelSet.load(tmp_path / "recal_pooled").calibration["validation"]
+    assert {pooled[k]["residual_scale"]["crossfit_pooling"] for k in ("causal", "smoother")} \
+        == {"pooled"}
+    assert recal.calibration["validation"]["causal"]["residual_scale"]["crossfit_pooling"] \
+        == "episodes"
+    assert main(["calibrate", "--models", str(models_dir), "--data", str(tmp_path / "eps"),
+                 "--crossfit-pooling", "mean", "--out", str(tmp_path / "recal_mean")]) != 0
+    assert not (tmp_path / "recal_mean").exists()
     assert main(["calibrate", "--models", str(models_dir), "--data", str(tmp_path / "eps"),
                  "--out", str(models_dir)]) != 0
     assert _tree_hash(models_dir) == before
