@@ -149,6 +149,7 @@ def _cross_fit(episode: np.ndarray, valid: np.ndarray, feature: np.ndarray,
     if np.unique(episode).size < CROSSFIT_MIN_EPISODES:
         return None
     fold = episode_folds(episode, folds)
+    observed_rows = np.where(valid, ratio, 0.0)
     loglik = {True: 0.0, False: 0.0}
     ratios: dict[bool, list[float]] = {True: [], False: []}
     observed: dict[bool, list[float]] = {True: [], False: []}
@@ -169,7 +170,7 @@ def _cross_fit(episode: np.ndarray, valid: np.ndarray, feature: np.ndarray,
                 n = valid[episode == e].sum()
                 if n:
                     ratios[law].append(nees[episode == e].sum() / n / in_sample)
-                    observed[law].append(float(np.where(valid, ratio, 0.0)[episode == e].sum()))
+                    observed[law].append(float(observed_rows[episode == e].sum()))
                     expected[law].append(float(predicted[episode == e].sum()))
         weights += [int(valid[episode == e].sum()) for e in np.unique(episode[~fit_rows])
                     if valid[episode == e].sum()]
@@ -207,6 +208,9 @@ def fit_residual_scale(arrays: StackedArrays, params: np.ndarray, *, smooth: boo
         ``(scale, report)``; report holds per axis the chosen τ, the log-likelihood per step
         without and with the scale, the cross-fit inflation and the start-spread factor.
     """
+    if pooling not in CROSSFIT_POOLINGS:
+        raise ValueError(f"fit_residual_scale: pooling must be one of "
+                         f"{', '.join(CROSSFIT_POOLINGS)}, got {pooling!r}")
     mean, var, _, _ = kalman_rows(arrays, params[None], smooth=smooth, lookahead=lookahead)
     mean, var = mean[0], var[0]
     err = truth_error(arrays, mean)
