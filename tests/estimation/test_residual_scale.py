@@ -283,3 +283,7 @@ def test_calibration_config_rejects_an_unknown_pooling():
     for bad in ("mean", 1, None):
         with pytest.raises(CalibrationError, match="crossfit_pooling"):
             CalibrationConfig(crossfit_pooling=bad)
+    from hapticpose.estimation.calibration_scale import fit_residual_scale
+
+    with pytest.raises(ValueError, match="pooling"):       # checked before the rows are read
+        fit_residual_scale(None, None, smooth=False, pooling="mean")
