@@ -31,6 +31,12 @@ from hapticpose.parallel import task_error_line
 #: A feature set number of the paper's Table I (the keys of `FEATURE_SETS`).
 FEATURE_SET = int_range(min(FEATURE_SETS), max(FEATURE_SETS))
 
+# the library validates the name: importing its list here would load numpy and scipy
+CROSSFIT_POOLING_HELP = ("how the calibration's cross-fit pools held-out episodes into the "
+                         "covariance's level: episodes (default: the mean of per-episode ratios) "
+                         "or pooled (their ratio of sums; for data with a few heavy-tailed "
+                         "episodes, such as simulated drops; docs/calibration.md)")
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the model commands."""
@@ -58,6 +64,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-calibrate", dest="calibrate", action="store_false",
                    help="skip fitting the estimators' calibration on the validation role "
                         "(the estimators then warn and use uncalibrated defaults)")
+    p.add_argument("--crossfit-pooling", default="episodes", metavar="episodes|pooled",
+                   help=CROSSFIT_POOLING_HELP)
     p.add_argument("--stream-gamma", action=argparse.BooleanOptionalAction, default=True,
                    help="also fit the stateful Γ (an LSTM over whole episodes) that reach "
                         "uses by default (--gamma auto); --no-stream-gamma skips it")
@@ -73,12 +81,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="use only the episodes of this role of the set's own split (e.g. "
                         "validation: refresh the calibration of a trained set exactly as train "
                         "fits it, without touching its test episodes)")
-    # the library validates the name: importing its list here would load numpy and scipy
     p.add_argument("--crossfit-pooling", default="episodes", metavar="episodes|pooled",
-                   help="how the cross-fit pools held-out episodes into the covariance's level: "
-                        "episodes (default: the mean of per-episode ratios) or pooled (their "
-                        "ratio of sums; for data with a few heavy-tailed episodes, such as "
-                        "simulated drops; docs/calibration.md)")
+                   help=CROSSFIT_POOLING_HELP)
     _report_args(p, estimators="pf,fixed-lag,smoother", scored="before and after")
     p.set_defaults(func=_calibrate)
 
@@ -175,7 +179,7 @@ def _train(a: argparse.Namespace) -> int:
                       observation=a.observation, transition=a.transition, seed=a.seed,
                       epochs=a.epochs, members=a.members,
                       relative_angles=a.relative_angles, calibrate=a.calibrate,
-                      stream_gamma=a.stream_gamma)
+                      crossfit_pooling=a.crossfit_pooling, stream_gamma=a.stream_gamma)
     cfg.skip_bad = a.skip_bad
     _, report = train(cfg)
     val = report["validation_observation"]

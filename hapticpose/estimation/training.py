@@ -70,6 +70,8 @@ class TrainConfig:
             Γ-difference motion form is not measured with it (odometry is kept).
         calibrate: fit the estimators' fusion parameters on the validation role and store them
             with the set (`hapticpose.estimation.calibration`).
+        crossfit_pooling: how that calibration's cross-fit pools its held-out episodes
+            (`CalibrationConfig.crossfit_pooling`).
         stream_gamma: also fit the stateful Γ (`observation.stream`) on the train role,
             early-stopped on the validation role: the controllers' Γ by default (``reach
             --gamma auto``); the estimators do not use it.
@@ -94,6 +96,7 @@ class TrainConfig:
     threads: int = 0
     relative_angles: bool | None = None
     calibrate: bool = True
+    crossfit_pooling: str = "episodes"
     stream_gamma: bool = True
     progress: bool = True
     skip_bad: bool = False
@@ -154,6 +157,10 @@ def train(cfg: TrainConfig, episodes: Sequence[Episode] | None = None
         raise TrainingError(f"members must be ≥ 0 (0: the backend's default), got {cfg.members}")
     if cfg.epochs < 0:
         raise TrainingError(f"epochs must be ≥ 0 (0: each backend's default), got {cfg.epochs}")
+    if cfg.calibrate:   # a bad calibration option is found now, not after training
+        from hapticpose.estimation.calibration import CalibrationConfig
+
+        calibration_cfg = CalibrationConfig(seed=cfg.seed, crossfit_pooling=cfg.crossfit_pooling)
     if cfg.out:  # before any work: a bad --out is found now, not after training
         check_output(cfg.out, kind="modelset", inputs=cfg.data)
     try:
@@ -256,7 +263,7 @@ def train(cfg: TrainConfig, episodes: Sequence[Episode] | None = None
 
         t = time.perf_counter()
         models.calibration = fit_calibration(
-            models, roles["validation"], cfg=CalibrationConfig(seed=cfg.seed),
+            models, roles["validation"], cfg=calibration_cfg,
             progress=cfg.progress,
             population=[ep for r in POPULATION_ROLES for ep in roles[r]])
         timings["calibration_s"] = time.perf_counter() - t

@@ -306,6 +306,19 @@ def test_calibration_round_trip_and_calibrate_leaves_dir_untouched(tmp_path):
     assert _tree_hash(models_dir) == before
 
 
+def test_train_fits_the_pooled_cross_fit_when_asked(tmp_path):
+    from hapticpose.estimation.models import ModelSet
+
+    sys.path.insert(0, str(Path(__file__).parents[1] / "models"))
+    from synth import synthetic_episodes, train_synthetic_set
+
+    _, models_dir = train_synthetic_set(tmp_path, synthetic_episodes(n=16, rows=40, seed=11),
+                                        seed=2, extra=("--crossfit-pooling", "pooled"))
+    report = ModelSet.load(models_dir).calibration["validation"]
+    assert {report[k]["residual_scale"]["crossfit_pooling"] for k in ("causal", "smoother")} \
+        == {"pooled"}
+
+
 def test_calibrate_refuses_one_episode_and_notes_too_few_for_the_cross_fit(tmp_path, capsys):
     """One labelled episode is a one-line error and writes nothing; two or three calibrate
     but say that the cross-fit guarding against overconfidence did not run."""

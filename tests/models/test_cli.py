@@ -57,6 +57,12 @@ def test_clear_errors(store, tmp_path, capsys):
     assert main(["train", "--data", str(store), "--members", "-1", "--out",
                  str(tmp_path / "y")]) == 2
     assert "argument --members: must be at least 0" in capsys.readouterr().err
+    # a bad calibration option stops train before any training, with nothing written
+    assert main(["train", "--data", str(store), "--crossfit-pooling", "mean", "--out",
+                 str(tmp_path / "z")]) == 1
+    assert "crossfit_pooling must be one of episodes, pooled, got 'mean'" in \
+        capsys.readouterr().err
+    assert not (tmp_path / "z").exists()
 
 
 @pytest.mark.parametrize("transition", ["lstm", "gp"])
