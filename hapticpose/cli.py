@@ -12,6 +12,7 @@ import importlib
 import signal
 import sys
 from collections.abc import Iterator, Sequence
+from typing import Any
 
 from hapticpose import __version__
 from hapticpose.errors import HapticposeError, printable
@@ -56,12 +57,21 @@ class Terminated(BaseException):
         self.signum = signum
 
 
+#: how long after a swallowed SIGTERM/SIGHUP it is sent again, seconds (`_terminate_unwinds`)
+RESEND_DELAY_S = 0.01
+
+
 @contextlib.contextmanager
 def _terminate_unwinds() -> Iterator[None]:
     """Turn SIGTERM and SIGHUP into `Terminated` (main thread only) for a command's duration.
 
     Python's default SIGTERM ends the process without running ``finally`` blocks, which would
     leave atomic writes' temporary files and the emulators' temporary folders behind.
+
+    A signal that lands inside a finaliser or a weakref callback (matplotlib runs them while it
+    draws) raises there, where Python only reports the exception and carries on. Such a
+    swallowed `Terminated` is sent again from another thread, so it lands once the callback has
+    returned.
     """
     import os
     import threading
@@ -78,13 +88,24 @@ def _terminate_unwinds() -> Iterator[None]:
             return
         raise Terminated(signum)
 
+    previous_hook = sys.unraisablehook
+
+    def resend_swallowed(unraisable: Any) -> None:
+        if isinstance(unraisable.exc_value, Terminated) and os.getpid() == pid:
+            # later and from another thread: sent now, it would land in this hook and be lost
+            threading.Timer(RESEND_DELAY_S, os.kill, (pid, unraisable.exc_value.signum)).start()
+            return
+        previous_hook(unraisable)
+
     signums = [signal.SIGTERM] + ([signal.SIGHUP] if hasattr(signal, "SIGHUP") else [])
     # A signal the caller ignores (nohup) stays ignored.
     previous = {s: signal.signal(s, raise_terminated) for s in signums
                 if signal.getsignal(s) is not signal.SIG_IGN}
+    sys.unraisablehook = resend_swallowed
     try:
         yield
     finally:
+        sys.unraisablehook = previous_hook
         for s, handler in previous.items():
             signal.signal(s, handler)
 

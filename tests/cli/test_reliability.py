@@ -454,3 +454,31 @@ def test_errors_stay_one_line_when_a_path_or_a_parser_message_has_a_newline(tmp_
     quoting.write_bytes(b"\x80\x02FKK\xe9\n.")
     assert main(["data", "info", "--strict", str(quoting)]) == 1
     assert str(quoting) in _one_line_error(capsys)
+
+
+def test_a_sigterm_swallowed_by_a_finaliser_still_ends_the_command():
+    """SIGTERM landing inside a finaliser raises there, where Python only reports it; it must
+    be delivered again and end the command (matplotlib's weakref callbacks hit this)."""
+    from hapticpose.cli import Terminated, _terminate_unwinds
+
+    class SignalledWhileFinalised:
+        def __del__(self) -> None:
+            os.kill(os.getpid(), signal.SIGTERM)
+            sum(range(1000))        # bytecodes for the handler to run on, inside the finaliser
+
+    reported: list = []
+    outer = reported.append
+    previous = sys.unraisablehook
+    sys.unraisablehook = outer
+    try:
+        with pytest.raises(Terminated):
+            with _terminate_unwinds():
+                obj = SignalledWhileFinalised()
+                del obj
+                deadline = time.monotonic() + 10
+                while time.monotonic() < deadline:
+                    time.sleep(0.001)
+        assert sys.unraisablehook is outer                  # the command's hook is undone
+    finally:
+        sys.unraisablehook = previous
+    assert not reported                                      # nothing left to the outer hook
