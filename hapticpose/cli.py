@@ -71,7 +71,7 @@ def _terminate_unwinds() -> Iterator[None]:
     A signal that lands inside a finaliser or a weakref callback (matplotlib runs them while it
     draws) raises there, where Python only reports the exception and carries on. Such a
     swallowed `Terminated` is sent again from another thread, so it lands once the callback has
-    returned.
+    returned; a command that ends before it does is ended with `Terminated` all the same.
     """
     import os
     import threading
@@ -89,11 +89,15 @@ def _terminate_unwinds() -> Iterator[None]:
         raise Terminated(signum)
 
     previous_hook = sys.unraisablehook
+    resends: list[tuple[threading.Timer, int]] = []
 
     def resend_swallowed(unraisable: Any) -> None:
         if isinstance(unraisable.exc_value, Terminated) and os.getpid() == pid:
             # later and from another thread: sent now, it would land in this hook and be lost
-            threading.Timer(RESEND_DELAY_S, os.kill, (pid, unraisable.exc_value.signum)).start()
+            signum = unraisable.exc_value.signum
+            timer = threading.Timer(RESEND_DELAY_S, os.kill, (pid, signum))
+            resends.append((timer, signum))
+            timer.start()
             return
         previous_hook(unraisable)
 
@@ -104,7 +108,11 @@ def _terminate_unwinds() -> Iterator[None]:
     sys.unraisablehook = resend_swallowed
     try:
         yield
+        if resends:     # the command ended before a swallowed signal came back: it still counts
+            raise Terminated(resends[0][1])
     finally:
+        for timer, _ in resends:    # none may fire once the previous handlers are back
+            timer.cancel()
         sys.unraisablehook = previous_hook
         for s, handler in previous.items():
             signal.signal(s, handler)

@@ -482,3 +482,25 @@ def test_a_sigterm_swallowed_by_a_finaliser_still_ends_the_command():
     finally:
         sys.unraisablehook = previous
     assert not reported                                      # nothing left to the outer hook
+
+
+def test_a_command_ending_before_the_swallowed_sigterm_returns_still_ends_terminated():
+    """The re-sent signal is cancelled when the command ends first; the end is `Terminated`,
+    and no signal reaches the process after the handlers are restored."""
+    from hapticpose.cli import Terminated, _terminate_unwinds
+
+    class SignalledWhileFinalised:
+        def __del__(self) -> None:
+            os.kill(os.getpid(), signal.SIGTERM)
+            sum(range(1000))
+
+    previous = sys.unraisablehook
+    sys.unraisablehook = lambda unraisable: None
+    try:
+        with pytest.raises(Terminated):
+            with _terminate_unwinds():
+                obj = SignalledWhileFinalised()
+                del obj                 # swallowed; the command ends at once
+    finally:
+        sys.unraisablehook = previous
+    time.sleep(0.1)                     # a stray SIGTERM now would end this test process
