@@ -41,6 +41,7 @@ from hapticpose.data.episode import Episode
 from hapticpose.estimation.calibration_scale import (
     CROSSFIT_FOLDS,
     CROSSFIT_MIN_EPISODES,
+    CROSSFIT_POOLING,
     CROSSFIT_POOLINGS,
     episode_folds,
     fit_residual_scale,
@@ -128,7 +129,7 @@ class CalibrationConfig:
     max_rows: int = 12000
     lookahead: bool = True
     crossfit_folds: int = CROSSFIT_FOLDS
-    crossfit_pooling: str = "episodes"
+    crossfit_pooling: str = CROSSFIT_POOLING
 
     def __post_init__(self) -> None:
         if self.population < 4 or not 2 <= self.elite < self.population:
@@ -552,7 +553,7 @@ class RecalibrateConfig:
     seed: int = 0
     progress: bool = True
     role: str | None = None
-    crossfit_pooling: str = "episodes"
+    crossfit_pooling: str = CROSSFIT_POOLING
 
 
 def recalibrate(cfg: RecalibrateConfig) -> dict[str, Any]:

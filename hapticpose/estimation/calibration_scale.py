@@ -39,6 +39,8 @@ CROSSFIT_MIN_EPISODES = 4
 CROSSFIT_FOLDS = 5
 #: how the cross-fit's held-out episodes are pooled into one inflation (`_cross_fit`)
 CROSSFIT_POOLINGS = ("episodes", "pooled")
+#: the default of those: the published objects' test roles ask for the width it gives
+CROSSFIT_POOLING = CROSSFIT_POOLINGS[0]
 #: candidate time constants of the residuals' discounting, seconds
 TAU_GRID_S = (1.0, 2.0, 4.0, 8.0, 16.0, 32.0)
 #: range of the slope b: 0 is a constant scale, 1 the discounted moment estimate of the noise
@@ -119,7 +121,7 @@ def episode_folds(episode: np.ndarray, folds: int = CROSSFIT_FOLDS) -> np.ndarra
 
 
 def _cross_fit(episode: np.ndarray, valid: np.ndarray, feature: np.ndarray,
-               ratio: np.ndarray, folds: int = CROSSFIT_FOLDS, pooling: str = "episodes"
+               ratio: np.ndarray, folds: int = CROSSFIT_FOLDS, pooling: str = CROSSFIT_POOLING
                ) -> tuple[float, dict[bool, float]] | None:
     """Episode-wise cross-fit of one axis: the law against a constant scale, and the inflation.
 
@@ -167,13 +169,14 @@ def _cross_fit(episode: np.ndarray, valid: np.ndarray, feature: np.ndarray,
             in_sample = nees[fit].sum() / fit.sum()
             predicted = np.where(valid, np.exp(eta) * in_sample, 0.0)
             for e in np.unique(episode[~fit_rows]):
-                n = valid[episode == e].sum()
+                rows = episode == e
+                n = valid[rows].sum()
                 if n:
-                    ratios[law].append(nees[episode == e].sum() / n / in_sample)
-                    observed[law].append(float(observed_rows[episode == e].sum()))
-                    expected[law].append(float(predicted[episode == e].sum()))
-        weights += [int(valid[episode == e].sum()) for e in np.unique(episode[~fit_rows])
-                    if valid[episode == e].sum()]
+                    ratios[law].append(nees[rows].sum() / n / in_sample)
+                    observed[law].append(float(observed_rows[rows].sum()))
+                    expected[law].append(float(predicted[rows].sum()))
+                    if law:         # one weight per held-out episode, shared by both choices
+                        weights.append(int(n))
     gain = (loglik[True] - loglik[False]) / max(int(valid.sum()), 1)
     if pooling == "pooled":
         inflation = {law: float(pooled_inflation_bound(np.asarray(observed[law]),
@@ -189,7 +192,8 @@ def _cross_fit(episode: np.ndarray, valid: np.ndarray, feature: np.ndarray,
 def fit_residual_scale(arrays: StackedArrays, params: np.ndarray, *, smooth: bool,
                        crossfit: bool = True, population: StartSpread | None = None,
                        lookahead: int | None = None, folds: int = CROSSFIT_FOLDS,
-                       pooling: str = "episodes") -> tuple[ResidualScale, dict[str, Any]]:
+                       pooling: str = CROSSFIT_POOLING
+                       ) -> tuple[ResidualScale, dict[str, Any]]:
     """The residual scale of one estimator kind at its fitted fusion parameters.
 
     Args:
@@ -300,6 +304,6 @@ def pooled_inflation_bound(observed: np.ndarray, expected: np.ndarray) -> float:
     return max(1.0, float(ratio + se))
 
 
-__all__ = ["CROSSFIT_FOLDS", "CROSSFIT_POOLINGS", "SLOPE_BOUNDS", "TAU_GRID_S", "episode_folds",
-           "fit_log_scale", "pooled_inflation_bound",
-           "fit_residual_scale", "inflation_bound"]
+__all__ = ["CROSSFIT_FOLDS", "CROSSFIT_POOLING", "CROSSFIT_POOLINGS", "SLOPE_BOUNDS", "TAU_GRID_S",
+           "episode_folds", "fit_log_scale", "fit_residual_scale", "inflation_bound",
+           "pooled_inflation_bound"]

@@ -28,6 +28,7 @@ from hapticpose.data import (
 )
 from hapticpose.data.episode import Episode
 from hapticpose.errors import HapticposeError
+from hapticpose.estimation.calibration_scale import CROSSFIT_POOLING
 from hapticpose.estimation.critic.nll import NLLCritic, residuals
 from hapticpose.estimation.envelope import fit_envelope
 from hapticpose.estimation.metrics import CHI2_95_3DOF
@@ -96,7 +97,7 @@ class TrainConfig:
     threads: int = 0
     relative_angles: bool | None = None
     calibrate: bool = True
-    crossfit_pooling: str = "episodes"
+    crossfit_pooling: str = CROSSFIT_POOLING
     stream_gamma: bool = True
     progress: bool = True
     skip_bad: bool = False
@@ -255,7 +256,6 @@ def train(cfg: TrainConfig, episodes: Sequence[Episode] | None = None
     if cfg.calibrate:
         from hapticpose.estimation.calibration import (
             POPULATION_ROLES,
-            CalibrationConfig,
             fit_calibration,
             lookahead_summary,
             start_spread_summary,
