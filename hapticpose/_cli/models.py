@@ -374,3 +374,22 @@ def print_evaluation_table(res: dict) -> None:
                   f"{m['sigma_spearman']:.2f}", f"{m['sigma_ratio_top_bottom_fifth']:.2f}",
                   f"{m['ms_per_step']:.3f}")
     stdout_console().print(t)
+    print_largest_shares(res)
+
+
+def print_largest_shares(res: dict) -> None:
+    """Per estimator, the episode that carries the largest share of its normalised error."""
+    per_episode = res.get("per_episode") or {}
+    if res.get("episodes", 0) < 2 or not per_episode:
+        return
+    out = stdout_console()
+    out.print("the episode with the largest share of each estimator's NEES (summed over rows):",
+              highlight=False)
+    width = max(len(name) for name in per_episode)
+    for name, episodes in per_episode.items():
+        top = max(episodes, key=lambda e: e["nees_share"])
+        out.print(f"  {name:<{width}}  {100 * top['nees_share']:4.1f} % of it in "
+                  f"{100 * top['rows_share']:.1f} % of the rows: {top['episode']} (position "
+                  f"{top['position_rmse_mm']:.2f} mm, θ {top['orientation_rmse_deg']:.1f}°, "
+                  f"NEES {top['nees']:.1f}, cov95 {top['coverage95']:.2f})",
+                  highlight=False, soft_wrap=True)

@@ -181,7 +181,8 @@ def estimate_episode(task: EpisodeTask,
     return run_estimator(est, [ep], task.glance, task.estimator)[0]
 
 
-def _episode_name(ep: Episode) -> str:
+def episode_name(ep: Episode) -> str:
+    """How reports name an episode: its file, or its name when it has none."""
     return str(ep.source or ep.name)
 
 
@@ -234,7 +235,7 @@ def estimate_all(models_dir: str, names: Sequence[str], episodes: Sequence[Episo
     tasks = [EpisodeTask(models_dir, name, str(Path(ep.source).absolute()), ep.content_hash,
                          glance, seed, offset, ep if local else None)
              for ep in episodes for name in names]
-    labels = [f"{_episode_name(ep)} ({name})" for ep in episodes for name in names]
+    labels = [f"{episode_name(ep)} ({name})" for ep in episodes for name in names]
     label = f"estimating ({', '.join(names)})"
     task_fn = (functools.partial(estimate_episode, observe=observe)
                if local and observe is not None else estimate_episode)

@@ -22,10 +22,17 @@ from hapticpose.estimation.alignment import session_offset_of
 from hapticpose.estimation.episode_runs import (
     EvaluationError,
     build_estimator,
+    episode_name,
     estimate_all,
     run_estimator,
 )
-from hapticpose.estimation.metrics import summarize_errors
+from hapticpose.estimation.metrics import (
+    CHI2_95_3DOF,
+    nees,
+    orientation_rmse_deg,
+    position_rmse_mm,
+    summarize_errors,
+)
 from hapticpose.estimation.models import ModelSet
 from hapticpose.estimation.trajectory import Trajectory
 from hapticpose.parallel import Failure, ParallelConfig
@@ -222,6 +229,35 @@ def score(trajs: Sequence[Trajectory], episodes: Sequence[Episode]) -> dict[str,
     return out
 
 
+def episode_scores(trajs: Sequence[Trajectory], episodes: Sequence[Episode]
+                   ) -> list[dict[str, Any]]:
+    """Per episode, in ``episodes``' order: its figures and its share of the pooled error.
+
+    A pooled NEES or coverage can be carried by one episode the estimator got confidently
+    wrong; ``nees_share`` (the episode's summed NEES over every episode's) and ``rows_share``
+    say where, and ``position_share`` the same for the squared position error.
+
+    Returns:
+        ``[{"episode", "rows", "rows_share", "position_rmse_mm", "orientation_rmse_deg",
+        "nees", "coverage95", "nees_share", "position_share", "gated_rows"}]``.
+    """
+    per = []
+    for traj, ep in zip(trajs, episodes, strict=True):
+        n = nees(traj.mean, traj.cov, ep.pose)
+        per.append((ep, traj, n, float(np.sum(np.sum((traj.mean[:, :2] - ep.pose[:, :2]) ** 2,
+                                                       axis=1)))))
+    rows = max(sum(len(ep) for ep, *_ in per), 1)
+    total_nees = max(sum(float(n.sum()) for _, _, n, _ in per), np.finfo(float).tiny)
+    total_sq = max(sum(sq for *_, sq in per), np.finfo(float).tiny)
+    return [{"episode": episode_name(ep), "rows": len(ep), "rows_share": len(ep) / rows,
+             "position_rmse_mm": position_rmse_mm(traj.mean, ep.pose),
+             "orientation_rmse_deg": orientation_rmse_deg(traj.mean, ep.pose),
+             "nees": float(np.mean(n)), "coverage95": float(np.mean(n <= CHI2_95_3DOF)),
+             "nees_share": float(n.sum()) / total_nees, "position_share": sq / total_sq,
+             "gated_rows": int(traj.gated.sum())}
+            for ep, traj, n, sq in per]
+
+
 def within_episode_rmse_mm(means: Sequence[np.ndarray], truths: Sequence[np.ndarray]) -> float:
     """Position RMSE left after removing each episode's own mean error (mm).
 
@@ -266,7 +302,8 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
     """Evaluate each estimator on the held-out episodes below ``cfg.data``.
 
     Returns:
-        ``{"features", "episodes", "rows", "excluded", "results": {name: metrics}}``.
+        ``{"features", "episodes", "rows", "excluded", "results": {name: metrics},
+        "per_episode": {name: [episode_scores record]}}`` (docs/formats.md).
     """
     if cfg.plot_every < 1 or cfg.max_plots < 0:
         raise EvaluationError(f"--plot-every must be >= 1 and --plot-episodes >= 0, got "
@@ -298,7 +335,10 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
             results[name] = score(all_trajs[name], kept)
         out = {"features": models.feature_set.number, "episodes": len(kept),
                "rows": int(sum(len(ep) for ep in kept)), "excluded": excluded,
-               "glance": cfg.glance, "results": results, "provenance": provenance()}
+               "glance": cfg.glance, "results": results,
+               "per_episode": {name: episode_scores(all_trajs[name], kept)
+                               for name in cfg.estimators},
+               "provenance": provenance()}
         if offset is not None:
             out["session_offset"] = offset.tolist()
         if bad:

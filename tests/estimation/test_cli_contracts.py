@@ -126,7 +126,7 @@ def test_online_step_takes_a_haptic_sample(model_set, trained, name):
         a.step(np.zeros(5), None)
 
 
-def test_evaluate_json_and_plots(trained, tmp_path):
+def test_evaluate_json_and_plots(trained, tmp_path, capsys):
     store, models, _ = trained
     js = tmp_path / "ev.json"
     plots = tmp_path / "plots"
@@ -134,6 +134,20 @@ def test_evaluate_json_and_plots(trained, tmp_path):
                  "observation,pf,fixed-lag,smoother", "--glance", "--json", str(js),
                  "--plots", str(plots), "--plot-every", "10", "--plot-episodes", "0"]) == 0
     res = json.loads(js.read_text())
+    # per episode: every estimator, every scored episode, shares that sum to 1; the command
+    # names the episode with the largest share of each estimator's NEES
+    out = capsys.readouterr().out
+    assert list(res["per_episode"]) == list(res["results"])
+    for name, episodes in res["per_episode"].items():
+        assert len(episodes) == res["episodes"]
+        assert sum(e["rows"] for e in episodes) == res["rows"]
+        for key in ("nees_share", "position_share", "rows_share"):
+            assert np.isclose(sum(e[key] for e in episodes), 1.0)
+        pooled = sum(e["nees"] * e["rows"] for e in episodes) / res["rows"]
+        assert np.isclose(pooled, res["results"][name]["nees"])
+        top = max(episodes, key=lambda e: e["nees_share"])
+        assert any(line.split()[:1] == [name] and top["episode"] in line
+                   for line in out.splitlines()), (name, out)
     assert set(res) >= {"features", "episodes", "rows", "results"}
     assert list(res["results"]) == ["observation", "pf", "fixed-lag", "smoother"]
     for m in res["results"].values():
