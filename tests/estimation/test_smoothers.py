@@ -225,4 +225,3 @@ def test_lookahead_smoother_wraps_theta_near_pi():
         if glance is None:
             err = (mean[:, 2] - xs[:, 2] + np.pi) % (2 * np.pi) - np.pi
             assert np.abs(err).max() < 1e-3
-
