@@ -50,6 +50,7 @@ from hapticpose.estimation.calibration_scale import (
 from hapticpose.estimation.calibration_surrogate import (
     CalibrationError,
     StackedArrays,
+    axis_episode_log_likelihood,
     axis_nees,
     axis_sums,
     episode_log_likelihood,
@@ -117,6 +118,9 @@ class CalibrationConfig:
             (`hapticpose.estimation.calibration_scale.episode_folds`; 2: two halves).
         crossfit_pooling: how that cross-fit pools its held-out episodes into one inflation
             (`hapticpose.estimation.calibration_scale.CROSSFIT_POOLINGS`).
+        theta_floor: also try the measurements' θ variance floored at Γ's own θ spread
+            (`hapticpose.estimation.models.ModelSet.measure_with`), kept where it fits the
+            episodes better (`choose_theta_floor`); False: the critic's alone.
     """
 
     population: int = 32
@@ -130,6 +134,7 @@ class CalibrationConfig:
     lookahead: bool = True
     crossfit_folds: int = CROSSFIT_FOLDS
     crossfit_pooling: str = CROSSFIT_POOLING
+    theta_floor: bool = True
 
     def __post_init__(self) -> None:
         if self.population < 4 or not 2 <= self.elite < self.population:
@@ -357,6 +362,35 @@ def shortest_within_one_se(gains: dict[Any, np.ndarray]) -> tuple[Any, Any]:
     return chosen, best
 
 
+def choose_theta_floor(plain: StackedArrays, floored: StackedArrays, cfg: CalibrationConfig,
+                       rng: np.random.Generator) -> tuple[bool, dict[str, Any]]:
+    """Whether the θ variance floored at Γ's own spread fits the calibration episodes better.
+
+    Each variant's causal parameters are searched on its own rows; the θ rows' log-likelihood
+    of the truth under the causal filter at them is compared episode by episode, and the
+    one-standard-error rule (`shortest_within_one_se`) keeps the critic's variance alone unless
+    the floor is better by more than one standard error of the paired differences. The floor
+    is no fitted parameter, so the two are compared on the episodes both were searched on.
+
+    Returns:
+        ``(floor, report)``; the report has the gain per θ step and its standard error.
+    """
+    scores = {}
+    for name, arrays in (("critic", plain), ("floor", floored)):
+        params, _ = search(arrays, smooth=False, start=_START, cfg=cfg, rng=rng)
+        mean, var, _, _ = kalman_rows(arrays, params[None], smooth=False)
+        scores[name] = axis_episode_log_likelihood(arrays, mean[0], var[0], 2)
+    chosen, best = shortest_within_one_se(scores)
+    steps = max(int(plain.valid[plain.axis == 2].sum()), 1)
+    gain = scores["floor"] - scores["critic"]
+    return chosen == "floor", {
+        "theta_floor": chosen == "floor", "best": best,
+        "rule": "the critic's θ variance unless the floor at Γ's own θ spread is better by more "
+                "than one standard error (θ log-likelihood of the truth, causal filter)",
+        "gain_per_theta_step": float(gain.sum()) / steps,
+        "se_per_theta_step": _se_of_sum(gain) / steps if gain.size > 1 else None}
+
+
 def _fit_kind(arrays: StackedArrays, smooth: bool, glance_modes: Sequence[bool],
               base: FusionConfig, cfg: CalibrationConfig, rng: np.random.Generator,
               population: StartSpread | None = None
@@ -440,7 +474,18 @@ def fit_calibration(models: Any, episodes: Sequence[Episode], *,
     t0 = time.perf_counter()
     base = FusionConfig()
     glance_modes = (True,) if models.feature_set.glance else (False, True)
-    arrays = stacked_arrays(models, kept, glance_modes, base.glance_sigma)
+    theta_floor, floor_report = False, None
+    if getattr(getattr(models, "observation", None), "has_theta_spread", False):
+        arrays = stacked_arrays(models, kept, glance_modes, base.glance_sigma, theta_floor=False)
+        if cfg.theta_floor and len(kept) >= 2:
+            floored = stacked_arrays(models, kept, glance_modes, base.glance_sigma,
+                                     theta_floor=True)
+            theta_floor, floor_report = choose_theta_floor(
+                arrays, floored, cfg, np.random.default_rng(np.random.SeedSequence(cfg.seed)))
+            if theta_floor:
+                arrays = floored
+    else:
+        arrays = stacked_arrays(models, kept, glance_modes, base.glance_sigma)
     starts = None
     if population is not None and any(ep.pose is not None for ep in population):
         starts = StartSpread.of(sorted(population, key=lambda e: e.content_hash))
@@ -460,7 +505,10 @@ def fit_calibration(models: Any, episodes: Sequence[Episode], *,
                    "iterations": cfg.iterations, "refit_iterations": cfg.refit_iterations,
                    "innovation_weight": cfg.innovation_weight, "seed": cfg.seed},
         "estimators": {}, "validation": {},
+        "measurement": {"theta_floor": theta_floor},
     }
+    if floor_report is not None:
+        result["validation"]["theta_floor"] = floor_report
     result["theta_hypotheses"] = hypotheses_of_stacked(arrays, glance_modes[0], seed=cfg.seed)
     hypotheses = ThetaHypotheses.from_dict(result["theta_hypotheses"]["fit"])
     # pf-modes: the causal fit again, each episode's θ read under its own hypothesis; with one
@@ -626,6 +674,7 @@ def recalibrate(cfg: RecalibrateConfig) -> dict[str, Any]:
 
 
 __all__ = ["CAUSAL_ESTIMATORS", "POPULATION_ROLES", "CalibrationConfig", "CalibrationError",
-           "RecalibrateConfig", "choose_lookahead", "fit_calibration", "lookahead_summary",
+           "RecalibrateConfig", "choose_lookahead", "choose_theta_floor", "fit_calibration",
+           "lookahead_summary",
            "recalibrate", "search", "shortest_within_one_se", "start_spread_summary",
            "student_nu_mle"]

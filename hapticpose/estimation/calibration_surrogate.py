@@ -95,7 +95,8 @@ def axis_rows(arrays: EpisodeArrays) -> tuple[dict[str, np.ndarray], int]:
 
 
 def stacked_arrays(models: Any, episodes: Sequence[Episode], glance_modes: Sequence[bool],
-                   glance_sigma: Sequence[float]) -> StackedArrays:
+                   glance_sigma: Sequence[float], theta_floor: bool | None = None
+                   ) -> StackedArrays:
     """The calibration rows of labelled episodes, the models evaluated once per episode.
 
     Args:
@@ -103,6 +104,8 @@ def stacked_arrays(models: Any, episodes: Sequence[Episode], glance_modes: Seque
         episodes: labelled episodes.
         glance_modes: the glance modes to stack (False: none; True: the true first pose).
         glance_sigma: (3,) glance standard deviation per axis [mm, mm, rad].
+        theta_floor: floor θ's variance at Γ's own spread or not (`ModelSet.measure_with`);
+            None: as the set says (`ModelSet.measure`).
 
     Raises:
         CalibrationError: an episode has no true pose.
@@ -113,7 +116,8 @@ def stacked_arrays(models: Any, episodes: Sequence[Episode], glance_modes: Seque
         if ep.pose is None:
             raise CalibrationError(f"{ep.source or ep.name}: calibration needs the true pose")
         g = ep.pose[0] if models.feature_set.glance else None
-        z, R = models.measure(ep.features, g)
+        z, R = models.measure(ep.features, g) if theta_floor is None else \
+            models.measure_with(ep.features, g, theta_floor=theta_floor)
         if len(ep) > 1:
             delta, Q = models.motion(ep.features, ep.action, g)
         else:
@@ -482,6 +486,17 @@ def episode_log_likelihood(arrays: StackedArrays, mean: np.ndarray, var: np.ndar
     return out
 
 
+def axis_episode_log_likelihood(arrays: StackedArrays, mean: np.ndarray, var: np.ndarray,
+                                axis: int) -> np.ndarray:
+    """(E,) log-likelihood of the truth per episode on one axis's rows (θ wrapped), every
+    glance mode; ``mean`` and ``var`` (R, T)."""
+    ll = _truth_log_likelihood(arrays, truth_error(arrays, mean), var).sum(axis=1)
+    rows = arrays.axis == axis
+    out = np.zeros(int(arrays.episode.max()) + 1)
+    np.add.at(out, arrays.episode[rows], ll[rows])
+    return out
+
+
 def axis_sums(arrays: StackedArrays, per_row: np.ndarray) -> np.ndarray:
     """(P, R) per-row values summed per axis → (P, 3)."""
     return np.stack([per_row[:, arrays.axis == a].sum(axis=1) for a in range(3)], axis=1)
@@ -515,6 +530,7 @@ def episode_nees(arrays: StackedArrays, params: np.ndarray, smooth: bool) -> np.
         return np.where(steps > 0, total / steps, np.nan)
 
 
-__all__ = ["CalibrationError", "StackedArrays", "axis_nees", "axis_rows", "axis_sums",
+__all__ = ["CalibrationError", "StackedArrays", "axis_episode_log_likelihood", "axis_nees",
+           "axis_rows", "axis_sums",
            "episode_log_likelihood", "episode_nees", "episode_steps", "kalman_rows",
            "row_log_likelihood", "stacked_arrays", "truth_error"]

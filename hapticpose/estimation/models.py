@@ -122,9 +122,23 @@ class ModelSet:
         return {"start": start if n == 1 else np.repeat(start, n, axis=0)}
 
     # --- batch, one episode -------------------------------------------------------------------
+    @property
+    def theta_floor(self) -> bool:
+        """Whether the measurements' θ variance is at least Γ's own θ spread
+        (`WindowObservationModel.predict_with_theta_spread`): the calibration decides
+        (``calibration["measurement"]["theta_floor"]``); False without one."""
+        return bool(((self.calibration or {}).get("measurement") or {}).get("theta_floor"))
+
+    def _floor_theta(self, theta_floor: bool) -> bool:
+        if theta_floor and not self.observation.has_theta_spread:
+            raise ModelInputError(f"the {self.observation.backend} observation model gives no "
+                                  f"θ spread to floor the θ variance with")
+        return bool(theta_floor)
+
     def measure(self, features: np.ndarray, glance: np.ndarray | None = None
                 ) -> tuple[np.ndarray, np.ndarray]:
-        """Causal measurements of one episode.
+        """Causal measurements of one episode, θ's variance floored where the set's
+        calibration says so (`theta_floor`).
 
         Args:
             features: (T, 6) raw features.
@@ -133,14 +147,29 @@ class ModelSet:
         Returns:
             ``(z (T, 3) [x_mm, y_mm, θ_rad], R (T, 3, 3) [mm², mm², rad²])``; row t uses rows ≤ t.
         """
+        return self.measure_with(features, glance, theta_floor=self.theta_floor)
+
+    def measure_with(self, features: np.ndarray, glance: np.ndarray | None = None, *,
+                     theta_floor: bool) -> tuple[np.ndarray, np.ndarray]:
+        """`measure` with the θ floor chosen here: R's θ variance raised to Γ's own θ spread
+        (`WindowObservationModel.predict_with_theta_spread`) where that is larger, or not.
+
+        Raises:
+            ModelInputError: ``theta_floor`` for a Γ without that spread (the local GP).
+        """
         from hapticpose.estimation.observation.windows import make_windows
 
         features = check_array("features", features, (None, 6))
         windows = make_windows(features, self.window)
         g = self._glance(glance, features.shape[0])
-        z = self.observation.predict_windows(windows, g, **self._start(features[0],
-                                                                       features.shape[0]))
-        return z, diag_cov(self.critic.sigma_windows(windows, g))
+        start = self._start(features[0], features.shape[0])
+        R = diag_cov(self.critic.sigma_windows(windows, g))
+        if not self._floor_theta(theta_floor):
+            return self.observation.predict_windows(windows, g, **start), R
+        windows, g = self.observation.check_inputs(windows, g)
+        z, theta_var = self.observation.predict_with_theta_spread(windows, g, **start)
+        R[:, 2, 2] = np.maximum(R[:, 2, 2], theta_var)
+        return z, R
 
     def motion(self, features: np.ndarray, action: np.ndarray,
                glance: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -168,7 +197,8 @@ class ModelSet:
     # --- online, one step ---------------------------------------------------------------------
     def measure_window(self, window: np.ndarray, glance: np.ndarray | None = None,
                        start: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """(w, 6) last rows (oldest first, start padded with row 0) → (z (3,), R (3, 3)).
+        """(w, 6) last rows (oldest first, start padded with row 0) → (z (3,), R (3, 3)), θ's
+        variance floored as in `measure`.
 
         ``start``: the episode's first (6,) feature row, required when Γ takes inputs relative
         to it (``observation.needs_start``).
@@ -176,8 +206,13 @@ class ModelSet:
         windows = check_array("window", window, (self.window, 6))[None]
         g = self._glance(glance, 1)
         # checked once here, not again by Γ and the critic (this runs every filter step)
-        z = self.observation.predict_checked(windows, g, **self._start(start, 1))[0]
-        return z, diag_cov(self.critic._sigma(windows, g))[0]
+        R = diag_cov(self.critic._sigma(windows, g))[0]
+        if not self._floor_theta(self.theta_floor):
+            return self.observation.predict_checked(windows, g, **self._start(start, 1))[0], R
+        z, theta_var = self.observation.predict_with_theta_spread(windows, g,
+                                                                  **self._start(start, 1))
+        R[2, 2] = max(R[2, 2], float(theta_var[0]))
+        return z[0], R
 
     def motion_step(self, window_prev: np.ndarray, features_now: np.ndarray,
                     action: np.ndarray, glance: np.ndarray | None = None

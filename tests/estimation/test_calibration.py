@@ -463,3 +463,49 @@ def test_a_horizon_whose_score_is_not_finite_is_not_kept(monkeypatch):
     monkeypatch.setattr(calibration, "episode_log_likelihood", broken_for_the_chosen)
     again, report = choose_lookahead(arrays, params)
     assert again != steps and str(steps) not in report["candidates"]
+
+
+class SpreadFakeModels(FakeModels):
+    """FakeModels whose Γ also says how sure it is of θ: ``spread[id(features)]`` (T,) is the θ
+    variance its output implies, floored in as `ModelSet.measure_with` does."""
+
+    observation = type("Obs", (), {"has_theta_spread": True, "backend": "fake"})()
+
+    def __init__(self, R, Q):
+        super().__init__(R, Q)
+        self.spread: dict[int, np.ndarray] = {}
+
+    def measure_with(self, features, glance=None, *, theta_floor):
+        z, R = super().measure(features, glance)
+        if theta_floor:
+            R[:, 2, 2] = np.maximum(R[:, 2, 2], self.spread[id(features)])
+        return z, R
+
+
+def _theta_glitched(seed, informative):
+    """Episodes with a tenth of their rows' θ measurements off by σ 1.5 rad; the spread says
+    which rows where ``informative``, other rows (as many) where not."""
+    syns, eps = _episodes(16, 200, seed, fraction=0.5, tau_s=2.0)
+    models = SpreadFakeModels(syns[0].R[0], syns[0].Q[0])
+    rng = np.random.default_rng(seed + 1)
+    out = []
+    for ep in eps:
+        bad = rng.random(len(ep)) < 0.1
+        features = ep.features.copy()
+        features[bad, 2] += rng.normal(0.0, 1.5, bad.sum())
+        flagged = bad if informative else rng.permutation(bad)
+        models.spread[id(features)] = np.where(flagged, 1.5 ** 2, 0.0)
+        out.append(dataclasses.replace(ep, features=features))
+    return models, out
+
+
+def test_theta_floor_is_kept_where_gammas_spread_tells_the_bad_rows_and_not_elsewhere():
+    for informative in (True, False):
+        models, eps = _theta_glitched(41, informative)
+        cal = fit_calibration(models, eps, cfg=dataclasses.replace(FAST, lookahead=False,
+                                                                    residual_scale=False))
+        report = cal["validation"]["theta_floor"]
+        assert cal["measurement"]["theta_floor"] is informative, report
+        assert (report["gain_per_theta_step"] > 0.1) is informative, report
+    off = fit_calibration(models, eps, cfg=dataclasses.replace(FAST, theta_floor=False))
+    assert off["measurement"]["theta_floor"] is False and "theta_floor" not in off["validation"]

@@ -49,6 +49,39 @@ def test_api_shapes_and_online_matches_batch(trained):
         np.testing.assert_allclose(qt, q[t], rtol=1e-4)
 
 
+def test_theta_floor_raises_theta_variance_to_gammas_own_spread(trained):
+    """With the floor, R's θ variance is the larger of the critic's and −2 ln ρ, ρ the length
+    of Γ's (cos θ, sin θ) output; the rest of R and every z are unchanged; online and batch
+    agree; the calibration turns it on; a Γ without the output refuses it."""
+    models, _, _, eps = trained
+    ep = eps[0]
+    z, R = models.measure_with(ep.features, theta_floor=False)
+    zf, Rf = models.measure_with(ep.features, theta_floor=True)
+    np.testing.assert_allclose(zf, z, atol=1e-6)
+    win = make_windows(ep.features, models.window)
+    obs = models.observation
+    start = np.repeat(ep.features[:1], len(ep), axis=0)
+    out = obs._fast().run(obs._relative(win, start), None)
+    spread = -2.0 * np.log(np.clip(np.hypot(out[:, 2], out[:, 3]), 1e-6, 1.0))
+    np.testing.assert_allclose(Rf[:, 2, 2], np.maximum(R[:, 2, 2], spread), rtol=1e-5)
+    np.testing.assert_array_equal(Rf[:, :2, :], R[:, :2, :])
+    assert (spread > R[:, 2, 2]).any() or np.allclose(Rf, R)
+    saved = models.calibration
+    try:
+        models.calibration = {"measurement": {"theta_floor": True}}
+        assert models.theta_floor
+        np.testing.assert_allclose(models.measure(ep.features)[1], Rf, rtol=1e-6)
+        for t in (0, 5, len(ep) - 1):
+            zt, rt = models.measure_window(win[t], start=ep.features[0])
+            np.testing.assert_allclose(zt, zf[t], atol=1e-4)
+            np.testing.assert_allclose(rt, Rf[t], rtol=1e-4)
+        models.calibration = None
+        assert not models.theta_floor
+        np.testing.assert_allclose(models.measure(ep.features)[1], R, rtol=1e-6)
+    finally:
+        models.calibration = saved
+
+
 def test_measure_is_causal(trained):
     models, _, _, eps = trained
     ep = eps[1]

@@ -112,6 +112,21 @@ class WindowObservationModel(ObservationModel):
         """
         return self.predict_windows(windows, glance, start)
 
+    #: Whether `predict_with_theta_spread` gives θ's own spread (a Γ that regresses θ on the
+    #: unit circle); the others cannot say how sure they are of θ.
+    has_theta_spread = False
+
+    def predict_with_theta_spread(self, windows: np.ndarray, glance: np.ndarray | None = None,
+                                  start: np.ndarray | None = None
+                                  ) -> tuple[np.ndarray, np.ndarray]:
+        """`predict_checked`'s (N, 3) poses and (N,) θ variances [rad²] Γ's output implies.
+
+        Raises:
+            NotImplementedError: this backend has no such variance (`has_theta_spread`).
+        """
+        raise NotImplementedError(f"the {type(self).__name__} observation model does not "
+                                  f"give θ's spread")
+
     def predict(self, features: np.ndarray, glance: np.ndarray | None = None) -> np.ndarray:
         """Causal poses of one episode: (T, 6) features [+ (3,) glance] → (T, 3)."""
         features = check_array("features", features, (None, 6))

@@ -66,6 +66,11 @@ class _NeedsStart(nn.Module):
                               "not its network directly")
 
 
+#: Smallest resultant length read from Γ's (cos θ, sin θ): its variance −2 ln ρ is then 27.6
+#: rad², beyond every angle's 95 % interval already (a finite bound, not a zero's infinity).
+THETA_RESULTANT_FLOOR = 1e-6
+
+
 class NeuralObservationModel(WindowObservationModel):
     """Γ as a `WindowEnsemble` (members averaged); the output is [x̃, ỹ, cos θ, sin θ].
 
@@ -257,12 +262,38 @@ class NeuralObservationModel(WindowObservationModel):
 
     def _predict_shifted(self, windows: np.ndarray, glance: np.ndarray | None) -> np.ndarray:
         """Poses (N, 3) of checked windows already taken relative to the start (when needed)."""
-        extra = None if glance is None else encode_glance(glance)
-        pose = self.coder.decode(self._fast().run(windows, extra))
+        return self._decoded(self._fast().run(windows, self._extra(glance)), glance)
+
+    def _extra(self, glance: np.ndarray | None) -> np.ndarray | None:
+        return None if glance is None else encode_glance(glance)
+
+    def _decoded(self, out: np.ndarray, glance: np.ndarray | None) -> np.ndarray:
+        pose = self.coder.decode(out)
         if glance is not None:
             pose = pose + glance
             pose[:, 2] = wrap_angle(pose[:, 2])
         return pose
+
+    has_theta_spread = True
+
+    def predict_with_theta_spread(self, windows: np.ndarray, glance: np.ndarray | None = None,
+                                  start: np.ndarray | None = None
+                                  ) -> tuple[np.ndarray, np.ndarray]:
+        """`predict_checked`'s poses and the θ variance of Γ's own output, −2 ln ρ [rad²].
+
+        Γ regresses (cos θ, sin θ) (averaged over its members), so its output estimates the
+        mean of e^{iθ} given the window: its length ρ is the mean resultant length of θ there,
+        and −2 ln ρ the variance of the wrapped normal with that length. Where Γ cannot tell θ
+        (its members disagree, or the training windows like this one had θ all around) ρ falls
+        toward 0 and the variance grows, whatever the critic says. ρ ≥ 1 gives 0.
+        """
+        if self.needs_start and start is not None:
+            shifted = relative_to_start(windows, start, self.start_relative, self.start_base)
+        else:
+            shifted = self._relative(windows, start)
+        out = self._fast().run(shifted, self._extra(glance))
+        resultant = np.clip(np.hypot(out[:, 2], out[:, 3]), THETA_RESULTANT_FLOOR, 1.0)
+        return self._decoded(out, glance), -2.0 * np.log(resultant)
 
     def torch_predict(self, windows: torch.Tensor, glance: torch.Tensor | None = None,
                       start: torch.Tensor | None = None, bf16: bool = False) -> torch.Tensor:
