@@ -197,6 +197,8 @@ def _train(a: argparse.Namespace) -> int:
             err.print(start_spread_line(report["start_spread"]), highlight=False)
         if report.get("smoother_lookahead"):
             err.print(lookahead_line(report["smoother_lookahead"]), highlight=False)
+        if report.get("theta_floor"):
+            err.print(theta_floor_line(report["theta_floor"]), highlight=False)
     stream = report.get("validation_stream_observation")
     if stream:
         err.print(f"stream Γ (validation): {stream['position_rmse_mm']:.2f} mm, "
@@ -221,6 +223,17 @@ def lookahead_line(summary: dict) -> str:
         return "smoother look-ahead: the whole episode (no shorter horizon beat it)"
     return (f"smoother look-ahead: {summary['steps']} steps ({summary['seconds']:.1f} s): each "
             f"row from the rows up to that long after it")
+
+
+def theta_floor_line(summary: dict) -> str:
+    """One line: whether θ's variance is floored at Γ's own θ spread
+    (`calibration.theta_floor_summary`)."""
+    gain, se = summary.get("gain_per_theta_step"), summary.get("se_per_theta_step")
+    judged = "" if gain is None else (
+        f" (log-likelihood {gain:+.3f}" + ("" if se is None else f" ± {se:.3f}")
+        + " per θ step with it)")
+    return ("θ variance floored at Γ's own θ spread: "
+            + ("kept" if summary["kept"] else "not kept") + judged)
 
 
 def _calibrate(a: argparse.Namespace) -> int:
@@ -249,6 +262,8 @@ def _calibrate(a: argparse.Namespace) -> int:
         stderr_console().print(start_spread_line(res["start_spread"]), highlight=False)
     if res["smoother_lookahead"]:
         stderr_console().print(lookahead_line(res["smoother_lookahead"]), highlight=False)
+    if res.get("theta_floor"):
+        stderr_console().print(theta_floor_line(res["theta_floor"]), highlight=False)
     if not res["crossfit"]:
         stderr_console().print(f"note: {res['episodes']} episodes are too few for the "
                                f"episode-wise cross-fit (it needs {CROSSFIT_MIN_EPISODES}): "

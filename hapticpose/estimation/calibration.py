@@ -577,6 +577,21 @@ def lookahead_summary(calibration: dict[str, Any]) -> dict[str, Any] | None:
             "skipped": report.get("skipped")}
 
 
+def theta_floor_summary(calibration: dict[str, Any]) -> dict[str, Any] | None:
+    """Whether a calibration floored θ's variance at Γ's own spread (`choose_theta_floor`).
+
+    Returns:
+        ``{"kept", "gain_per_theta_step", "se_per_theta_step"}``, or None when the calibration
+        made no choice (not offered, a Γ without the spread, or an older version).
+    """
+    report = (calibration.get("validation") or {}).get("theta_floor")
+    if report is None:
+        return None
+    return {"kept": bool(report.get("theta_floor")),
+            "gain_per_theta_step": report.get("gain_per_theta_step"),
+            "se_per_theta_step": report.get("se_per_theta_step")}
+
+
 @dataclass(frozen=True)
 class RecalibrateConfig:
     """Options of ``hapticpose calibrate``.
@@ -670,6 +685,7 @@ def recalibrate(cfg: RecalibrateConfig) -> dict[str, Any]:
             "crossfit": len(episodes) >= CROSSFIT_MIN_EPISODES,
             "start_spread": start_spread_summary(models.calibration),
             "smoother_lookahead": lookahead_summary(models.calibration),
+            "theta_floor": theta_floor_summary(models.calibration),
             "before": before, "after": after}
 
 
@@ -677,4 +693,4 @@ __all__ = ["CAUSAL_ESTIMATORS", "POPULATION_ROLES", "CalibrationConfig", "Calibr
            "RecalibrateConfig", "choose_lookahead", "choose_theta_floor", "fit_calibration",
            "lookahead_summary",
            "recalibrate", "search", "shortest_within_one_se", "start_spread_summary",
-           "student_nu_mle"]
+           "student_nu_mle", "theta_floor_summary"]

@@ -252,13 +252,14 @@ def train(cfg: TrainConfig, episodes: Sequence[Episode] | None = None
                                          progress=cfg.progress)
         timings["stream_observation_s"] = time.perf_counter() - t
         timings["total_s"] = time.perf_counter() - t_start
-    spread_summary = lookahead = None
+    spread_summary = lookahead = theta_floor = None
     if cfg.calibrate:
         from hapticpose.estimation.calibration import (
             POPULATION_ROLES,
             fit_calibration,
             lookahead_summary,
             start_spread_summary,
+            theta_floor_summary,
         )
 
         t = time.perf_counter()
@@ -270,6 +271,7 @@ def train(cfg: TrainConfig, episodes: Sequence[Episode] | None = None
         timings["total_s"] = time.perf_counter() - t_start
         spread_summary = start_spread_summary(models.calibration)
         lookahead = lookahead_summary(models.calibration)
+        theta_floor = theta_floor_summary(models.calibration)
     val_metrics = observation_metrics(models, roles["validation"])
     report = {
         "config": {k: (list(v) if isinstance(v, tuple) else v)
@@ -287,6 +289,7 @@ def train(cfg: TrainConfig, episodes: Sequence[Episode] | None = None
         "validation_stream_observation": stream_report,
         "start_spread": spread_summary,
         "smoother_lookahead": lookahead,
+        "theta_floor": theta_floor,
         "skipped": skipped_files(bad),
     }
     models.manifest = {

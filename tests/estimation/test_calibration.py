@@ -243,7 +243,7 @@ def _tree_hash(root: Path) -> str:
     return h.hexdigest()
 
 
-def test_calibration_round_trip_and_calibrate_leaves_dir_untouched(tmp_path):
+def test_calibration_round_trip_and_calibrate_leaves_dir_untouched(tmp_path, capsys):
     from hapticpose.cli import main
     from hapticpose.estimation.models import ModelSet
 
@@ -278,7 +278,14 @@ def test_calibration_round_trip_and_calibrate_leaves_dir_untouched(tmp_path):
                  str(tmp_path / "recal_val.json"), "--out", str(tmp_path / "recal_val")]) == 0
     import json
 
-    spread = json.loads((tmp_path / "recal_val.json").read_text())["start_spread"]
+    report = json.loads((tmp_path / "recal_val.json").read_text())
+    spread = report["start_spread"]
+    # an MLP Γ has θ's own spread: the floor was offered and judged, and the file says
+    floor = report["theta_floor"]
+    assert set(floor) == {"kept", "gain_per_theta_step", "se_per_theta_step"}
+    assert ModelSet.load(tmp_path / "recal_val").theta_floor is floor["kept"]
+    assert "θ variance floored at Γ's own θ spread: " + ("kept" if floor["kept"] else
+                                                          "not kept") in capsys.readouterr().err
     assert spread["population"] == made_from
     assert set(spread["factors"]) == {"causal", "smoother"}
     assert all(len(f) == 3 and min(f) > 0 for f in spread["factors"].values())
