@@ -85,6 +85,7 @@ class NeuralObservationModel(WindowObservationModel):
     """
 
     backend = "neural"
+    has_theta_spread = True
     default_net = NetConfig()
     default_fit = FitConfig()
     default_members = 1
@@ -273,8 +274,6 @@ class NeuralObservationModel(WindowObservationModel):
             pose = pose + glance
             pose[:, 2] = wrap_angle(pose[:, 2])
         return pose
-
-    has_theta_spread = True
 
     def predict_with_theta_spread(self, windows: np.ndarray, glance: np.ndarray | None = None,
                                   start: np.ndarray | None = None
