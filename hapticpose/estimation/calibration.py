@@ -475,17 +475,15 @@ def fit_calibration(models: Any, episodes: Sequence[Episode], *,
     base = FusionConfig()
     glance_modes = (True,) if models.feature_set.glance else (False, True)
     theta_floor, floor_report = False, None
-    if getattr(getattr(models, "observation", None), "has_theta_spread", False):
-        arrays = stacked_arrays(models, kept, glance_modes, base.glance_sigma, theta_floor=False)
-        if cfg.theta_floor and len(kept) >= 2:
-            floored = stacked_arrays(models, kept, glance_modes, base.glance_sigma,
-                                     theta_floor=True)
-            theta_floor, floor_report = choose_theta_floor(
-                arrays, floored, cfg, np.random.default_rng(np.random.SeedSequence(cfg.seed)))
-            if theta_floor:
-                arrays = floored
-    else:
-        arrays = stacked_arrays(models, kept, glance_modes, base.glance_sigma)
+    spread = getattr(getattr(models, "observation", None), "has_theta_spread", False)
+    arrays = stacked_arrays(models, kept, glance_modes, base.glance_sigma,
+                            theta_floor=False if spread else None)
+    if spread and cfg.theta_floor and len(kept) >= 2:
+        floored = stacked_arrays(models, kept, glance_modes, base.glance_sigma, theta_floor=True)
+        theta_floor, floor_report = choose_theta_floor(
+            arrays, floored, cfg, np.random.default_rng(np.random.SeedSequence(cfg.seed)))
+        if theta_floor:
+            arrays = floored
     starts = None
     if population is not None and any(ep.pose is not None for ep in population):
         starts = StartSpread.of(sorted(population, key=lambda e: e.content_hash))

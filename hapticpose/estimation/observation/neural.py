@@ -255,11 +255,13 @@ class NeuralObservationModel(WindowObservationModel):
     def predict_checked(self, windows: np.ndarray, glance: np.ndarray | None = None,
                         start: np.ndarray | None = None) -> np.ndarray:
         """`predict_windows` without `check_inputs` (the caller checked, ``start`` too): (N, 3)."""
+        return self._predict_shifted(self._shifted_checked(windows, start), glance)
+
+    def _shifted_checked(self, windows: np.ndarray, start: np.ndarray | None) -> np.ndarray:
+        """Checked windows taken relative to a checked ``start`` (when the model needs it)."""
         if self.needs_start and start is not None:  # checked: shift without checking again
-            shifted = relative_to_start(windows, start, self.start_relative, self.start_base)
-        else:
-            shifted = self._relative(windows, start)
-        return self._predict_shifted(shifted, glance)
+            return relative_to_start(windows, start, self.start_relative, self.start_base)
+        return self._relative(windows, start)
 
     def _predict_shifted(self, windows: np.ndarray, glance: np.ndarray | None) -> np.ndarray:
         """Poses (N, 3) of checked windows already taken relative to the start (when needed)."""
@@ -286,11 +288,7 @@ class NeuralObservationModel(WindowObservationModel):
         (its members disagree, or the training windows like this one had θ all around) ρ falls
         toward 0 and the variance grows, whatever the critic says. ρ ≥ 1 gives 0.
         """
-        if self.needs_start and start is not None:
-            shifted = relative_to_start(windows, start, self.start_relative, self.start_base)
-        else:
-            shifted = self._relative(windows, start)
-        out = self._fast().run(shifted, self._extra(glance))
+        out = self._fast().run(self._shifted_checked(windows, start), self._extra(glance))
         resultant = np.clip(np.hypot(out[:, 2], out[:, 3]), THETA_RESULTANT_FLOOR, 1.0)
         return self._decoded(out, glance), -2.0 * np.log(resultant)
 
