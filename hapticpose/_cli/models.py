@@ -390,6 +390,25 @@ def print_evaluation_table(res: dict) -> None:
                   f"{m['ms_per_step']:.3f}")
     stdout_console().print(t)
     print_largest_shares(res)
+    print_paired_differences(res)
+
+
+def print_paired_differences(res: dict) -> None:
+    """Each estimator's position RMSE against the most accurate one's, paired over episodes."""
+    paired = res.get("paired")
+    if not paired or not paired["estimators"]:
+        return
+    out = stdout_console()
+    n = paired["episodes"]
+    out.print(f"position RMSE against the most accurate ({paired['reference']}), paired over the "
+              f"{n} episodes (bootstrap sd and 90 % interval over {paired['resamples']} draws "
+              "of them):", highlight=False, soft_wrap=True)
+    width = max(len(name) for name in paired["estimators"])
+    for name, d in paired["estimators"].items():
+        lo, hi = d["interval90_mm"]
+        out.print(f"  {name:<{width}}  {d['position_rmse_difference_mm']:+.3f} mm (sd "
+                  f"{d['bootstrap_sd_mm']:.3f}, [{lo:+.3f}, {hi:+.3f}]); better on "
+                  f"{d['episodes_better']} of {n} episodes", highlight=False, soft_wrap=True)
 
 
 def print_largest_shares(res: dict) -> None:

@@ -258,6 +258,64 @@ def episode_scores(trajs: Sequence[Trajectory], episodes: Sequence[Episode]
             for ep, traj, n, sq in per]
 
 
+#: bootstrap resamples of the scored episodes behind `paired_differences`
+PAIRED_RESAMPLES = 2000
+
+
+def paired_differences(per_episode: dict[str, list[dict[str, Any]]], seed: int,
+                       resamples: int = PAIRED_RESAMPLES) -> dict[str, Any] | None:
+    """Each estimator's pooled position RMSE against the most accurate one's, with its spread.
+
+    Two estimators scored on the same few dozen episodes differ by an amount that the choice of
+    episodes alone moves: a pooled RMSE is dominated by its worst episodes. The paired
+    bootstrap draws the episodes with replacement (the same draw for every estimator) and
+    recomputes the difference, so its standard deviation is how much that difference would
+    move on another set of as many episodes like these.
+
+    Args:
+        per_episode: `episode_scores` records per estimator, the same episodes in the same
+            order for every estimator.
+        seed: seed of the resampling (same seed, same figures).
+        resamples: bootstrap draws.
+
+    Returns:
+        None with fewer than two estimators or episodes; else ``{"reference", "episodes",
+        "resamples", "seed", "estimators": {name: {"position_rmse_difference_mm",
+        "bootstrap_sd_mm", "interval90_mm", "episodes_better"}}}`` for every estimator but the
+        reference (the lowest pooled position RMSE); a positive difference is less accurate.
+    """
+    names = list(per_episode)
+    if len(names) < 2:
+        return None
+    rows = np.array([e["rows"] for e in per_episode[names[0]]], dtype=np.float64)
+    n = rows.size
+    if n < 2:
+        return None
+    sq, per_rmse = {}, {}
+    for name in names:
+        records = per_episode[name]
+        if [e["episode"] for e in records] != [e["episode"] for e in per_episode[names[0]]]:
+            raise ValueError(f"paired_differences: {name!r} was scored on other episodes")
+        per_rmse[name] = np.array([e["position_rmse_mm"] for e in records], dtype=np.float64)
+        sq[name] = per_rmse[name] ** 2 * rows
+    pooled = {name: float(np.sqrt(sq[name].sum() / rows.sum())) for name in names}
+    reference = min(names, key=lambda k: pooled[k])
+    draws = np.random.default_rng(seed).integers(0, n, size=(int(resamples), n))
+    drawn_rows = rows[draws].sum(axis=1)
+    ref_boot = np.sqrt(sq[reference][draws].sum(axis=1) / drawn_rows)
+    out: dict[str, Any] = {}
+    for name in names:
+        if name == reference:
+            continue
+        boot = np.sqrt(sq[name][draws].sum(axis=1) / drawn_rows) - ref_boot
+        out[name] = {"position_rmse_difference_mm": pooled[name] - pooled[reference],
+                     "bootstrap_sd_mm": float(np.std(boot, ddof=1)),
+                     "interval90_mm": [float(v) for v in np.percentile(boot, [5.0, 95.0])],
+                     "episodes_better": int(np.sum(per_rmse[name] < per_rmse[reference]))}
+    return {"reference": reference, "episodes": int(n), "resamples": int(resamples),
+            "seed": int(seed), "estimators": out}
+
+
 def within_episode_rmse_mm(means: Sequence[np.ndarray], truths: Sequence[np.ndarray]) -> float:
     """Position RMSE left after removing each episode's own mean error (mm).
 
@@ -303,7 +361,8 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
 
     Returns:
         ``{"features", "episodes", "rows", "excluded", "results": {name: metrics},
-        "per_episode": {name: [episode_scores record]}}`` (docs/formats.md).
+        "per_episode": {name: [episode_scores record]}, "paired": paired_differences or
+        None}`` (docs/formats.md).
     """
     if cfg.plot_every < 1 or cfg.max_plots < 0:
         raise EvaluationError(f"--plot-every must be >= 1 and --plot-episodes >= 0, got "
@@ -337,8 +396,9 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
                "rows": int(sum(len(ep) for ep in kept)), "excluded": excluded,
                "glance": cfg.glance, "results": results,
                "per_episode": {name: episode_scores(all_trajs[name], kept)
-                               for name in cfg.estimators},
-               "provenance": provenance()}
+                               for name in cfg.estimators}}
+        out["paired"] = paired_differences(out["per_episode"], cfg.seed)
+        out["provenance"] = provenance()
         if offset is not None:
             out["session_offset"] = offset.tolist()
         if bad:

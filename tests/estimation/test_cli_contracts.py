@@ -148,6 +148,18 @@ def test_evaluate_json_and_plots(trained, tmp_path, capsys):
         top = max(episodes, key=lambda e: e["nees_share"])
         assert any(line.split()[:1] == [name] and top["episode"] in line
                    for line in out.splitlines()), (name, out)
+    # paired over the episodes: every estimator but the most accurate, and a printed line each
+    paired = res["paired"]
+    best = min(res["results"], key=lambda k: res["results"][k]["position_rmse_mm"])
+    assert paired["reference"] == best and paired["episodes"] == res["episodes"]
+    assert set(paired["estimators"]) == set(res["results"]) - {best}
+    for name, d in paired["estimators"].items():
+        assert np.isclose(d["position_rmse_difference_mm"],
+                          res["results"][name]["position_rmse_mm"]
+                          - res["results"][best]["position_rmse_mm"])
+        assert d["bootstrap_sd_mm"] >= 0.0 and d["interval90_mm"][0] <= d["interval90_mm"][1]
+        assert any(line.split()[:1] == [name] and "better on" in line
+                   for line in out.splitlines()), (name, out)
     assert set(res) >= {"features", "episodes", "rows", "results"}
     assert list(res["results"]) == ["observation", "pf", "fixed-lag", "smoother"]
     for m in res["results"].values():
