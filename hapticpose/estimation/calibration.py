@@ -121,6 +121,9 @@ class CalibrationConfig:
         theta_floor: also try the measurements' θ variance floored at Γ's own θ spread
             (`hapticpose.estimation.models.ModelSet.measure_with`), kept where it fits the
             episodes better (`choose_theta_floor`); False: the critic's alone.
+        member_spread: also offer the residual scale Γ's members' disagreement
+            (`hapticpose.estimation.residual_scale`), kept per axis where the episode-wise
+            cross-fit shows it helps; False: the residuals alone.
     """
 
     population: int = 32
@@ -135,6 +138,7 @@ class CalibrationConfig:
     crossfit_folds: int = CROSSFIT_FOLDS
     crossfit_pooling: str = CROSSFIT_POOLING
     theta_floor: bool = True
+    member_spread: bool = True
 
     def __post_init__(self) -> None:
         if self.population < 4 or not 2 <= self.elite < self.population:
@@ -423,7 +427,8 @@ def _fit_kind(arrays: StackedArrays, smooth: bool, glance_modes: Sequence[bool],
             scales[mode], scale_report = fit_residual_scale(
                 arrays.subset(arrays.glance == mode), params, smooth=smooth,
                 crossfit=cfg.refit_iterations > 0, population=population, lookahead=lookahead,
-                folds=cfg.crossfit_folds, pooling=cfg.crossfit_pooling)
+                folds=cfg.crossfit_folds, pooling=cfg.crossfit_pooling,
+                member_spread=cfg.member_spread)
             key = "residual_scale_glance" if mode and len(glance_modes) > 1 else "residual_scale"
             report[key] = scale_report
         if len(glance_modes) > 1:

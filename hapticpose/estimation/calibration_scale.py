@@ -13,6 +13,10 @@ not seen, as `crossfit_inflation` does for the noise variances, and, given the s
 every labelled episode the set was made from, by
 how much more (or less) widely those start than the calibration episodes
 (`hapticpose.estimation.start_spread`).
+
+Where Γ is an ensemble, each axis's law is then offered a second regressor, the discounted
+log mean of its members' disagreement on the position (`_fit_spread`): the same Gamma
+regression with the residual slope held, kept where the same cross-fit shows it helps.
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ from hapticpose.estimation.residual_scale import (
     ResidualScale,
     discounted_sums,
     residual_feature,
+    spread_feature,
 )
 from hapticpose.estimation.start_spread import StartSpread, spread_factor
 
@@ -46,6 +51,10 @@ TAU_GRID_S = (1.0, 2.0, 4.0, 8.0, 16.0, 32.0)
 #: range of the slope b: 0 is a constant scale, 1 the discounted moment estimate of the noise
 #: scale itself; outside it λ would fall as the residuals grow, or over-react to them
 SLOPE_BOUNDS = (0.0, 1.0)
+#: range of the members' spread's slope b^s: 0 leaves it out, 2 is a fused error whose standard
+#: deviation is proportional to the spread; a negative one would narrow the covariance where
+#: Γ's members part
+SPREAD_SLOPE_BOUNDS = (0.0, 2.0)
 
 
 def _features(arrays: StackedArrays, mean: np.ndarray, m: np.ndarray, tau_s: float,
@@ -58,6 +67,13 @@ def _features(arrays: StackedArrays, mean: np.ndarray, m: np.ndarray, tau_s: flo
     decay = np.exp(-arrays.dt / tau_s)
     S, W = discounted_sums(eps.T, decay.T, two_sided=smooth)
     return residual_feature(S, W).T
+
+
+def _spread_features(arrays: StackedArrays, tau_s: float, smooth: bool, ref_mm: float
+                     ) -> np.ndarray:
+    """(R, T) log((s_ref + S)/(1 + W)) of the members' spread of every stacked row at one τ."""
+    S, W = discounted_sums(arrays.spread.T, np.exp(-arrays.dt / tau_s).T, two_sided=smooth)
+    return spread_feature(S, W, ref_mm).T
 
 
 def fit_log_scale(feature: np.ndarray, ratio: np.ndarray,
@@ -121,7 +137,8 @@ def episode_folds(episode: np.ndarray, folds: int = CROSSFIT_FOLDS) -> np.ndarra
 
 
 def _cross_fit(episode: np.ndarray, valid: np.ndarray, feature: np.ndarray,
-               ratio: np.ndarray, folds: int = CROSSFIT_FOLDS, pooling: str = CROSSFIT_POOLING
+               ratio: np.ndarray, folds: int = CROSSFIT_FOLDS, pooling: str = CROSSFIT_POOLING,
+               bounds: tuple[float, float] = SLOPE_BOUNDS
                ) -> tuple[float, dict[bool, float]] | None:
     """Episode-wise cross-fit of one axis: the law against a constant scale, and the inflation.
 
@@ -135,6 +152,7 @@ def _cross_fit(episode: np.ndarray, valid: np.ndarray, feature: np.ndarray,
         feature: (R, T) the residual feature at the chosen τ.
         ratio: (R, T) e² / var.
         folds: the folds wanted.
+        bounds: the range of the law's slope (the constant's is 0).
         pooling: how the held-out episodes make one inflation, per choice (True: the law,
             False: the constant): ``"episodes"``, the row-weighted mean of each episode's mean
             normalised squared error over the fitting folds' (`inflation_bound`); ``"pooled"``,
@@ -161,8 +179,8 @@ def _cross_fit(episode: np.ndarray, valid: np.ndarray, feature: np.ndarray,
         fit_rows = fold != held
         fit = fit_rows[:, None] & valid
         test = ~fit_rows[:, None] & valid
-        for law, bounds in ((True, SLOPE_BOUNDS), (False, (0.0, 0.0))):
-            (c, b), _ = fit_log_scale(feature[fit], ratio[fit], slope_bounds=bounds)
+        for law, slope_bounds in ((True, bounds), (False, (0.0, 0.0))):
+            (c, b), _ = fit_log_scale(feature[fit], ratio[fit], slope_bounds=slope_bounds)
             eta = c + b * feature
             loglik[law] += float(np.sum(-0.5 * (eta + ratio * np.exp(-eta))[test]))
             nees = np.where(valid, ratio * np.exp(-eta), 0.0)
@@ -192,7 +210,7 @@ def _cross_fit(episode: np.ndarray, valid: np.ndarray, feature: np.ndarray,
 def fit_residual_scale(arrays: StackedArrays, params: np.ndarray, *, smooth: bool,
                        crossfit: bool = True, population: StartSpread | None = None,
                        lookahead: int | None = None, folds: int = CROSSFIT_FOLDS,
-                       pooling: str = CROSSFIT_POOLING
+                       pooling: str = CROSSFIT_POOLING, member_spread: bool = True
                        ) -> tuple[ResidualScale, dict[str, Any]]:
     """The residual scale of one estimator kind at its fitted fusion parameters.
 
@@ -207,6 +225,8 @@ def fit_residual_scale(arrays: StackedArrays, params: np.ndarray, *, smooth: boo
         lookahead: the smoother's look-ahead in steps (`kalman_rows`), None: the whole row.
         folds: episode folds of the cross-fit (`episode_folds`).
         pooling: how the cross-fit pools its held-out episodes (`CROSSFIT_POOLINGS`).
+        member_spread: offer the law Γ's members' spread (``arrays.spread``), per axis, kept
+            where the cross-fit shows it helps (`_fit_spread`).
 
     Returns:
         ``(scale, report)``; report holds per axis the chosen τ, the log-likelihood per step
@@ -221,6 +241,13 @@ def fit_residual_scale(arrays: StackedArrays, params: np.ndarray, *, smooth: boo
     ratio = err ** 2 / var
     m = params[arrays.axis, 0]
     feats = {tau: _features(arrays, mean, m, tau, smooth) for tau in TAU_GRID_S}
+    has_spread = member_spread and arrays.spread is not None \
+        and bool(np.isfinite(arrays.spread).any())
+    ref_mm = float(np.nanmedian(arrays.spread)) if has_spread else 1.0
+    ref_mm = ref_mm if np.isfinite(ref_mm) and ref_mm > 0 else 1.0
+    spread_feats = {tau: _spread_features(arrays, tau, smooth, ref_mm) for tau in TAU_GRID_S} \
+        if has_spread else None
+    spread_slopes, spread_taus, spread_reports = [0.0] * 3, [1.0] * 3, []
     taus, coefs, before, after, inflation, gains, spread = [], [], [], [], [], [], []
     for axis in range(3):
         rows = arrays.axis == axis
@@ -242,15 +269,26 @@ def fit_residual_scale(arrays: StackedArrays, params: np.ndarray, *, smooth: boo
             w, _ = fit_log_scale(f_ax[ok], r_ax, slope_bounds=(0.0, 0.0))
         gains.append(0.0 if cross is None else cross[0])  # 0: too few episodes to tell
         k = cross[1][keep] if crossfit and cross is not None else 1.0
+        extra = np.zeros_like(f_ax)
+        if spread_feats is not None:
+            fitted = _fit_spread(arrays.episode[rows], ok, ratio[rows] * np.exp(-w[1] * f_ax),
+                                 {tau: f[rows] for tau, f in spread_feats.items()}, folds,
+                                 pooling)
+            spread_reports.append(fitted[-1])
+            if fitted[0] is not None:
+                spread_taus[axis], (c_spread, spread_slopes[axis]), k_spread = fitted[:3]
+                w = np.array([c_spread, w[1]])
+                k = k_spread if crossfit else 1.0
+                extra = spread_slopes[axis] * spread_feats[spread_taus[axis]][rows]
         w = w + np.array([np.log(k), 0.0])
         if population is not None:
             with np.errstate(invalid="ignore", divide="ignore"):   # padding steps
-                normalised = err[rows] / np.sqrt(var[rows] * np.exp(w[0] + w[1] * f_ax))
+                normalised = err[rows] / np.sqrt(var[rows] * np.exp(w[0] + w[1] * f_ax + extra))
             factor, spread_report = spread_factor(normalised, ok, arrays.truth[rows, 0], axis,
                                                   population)
             w = w + np.array([np.log(factor), 0.0])
             spread.append(spread_report)
-        eta = w[0] + w[1] * f_ax[ok]
+        eta = w[0] + w[1] * f_ax[ok] + extra[ok]
         before.append(float(np.mean(-0.5 * (r_ax + logvar + np.log(2 * np.pi)))))
         after.append(float(np.mean(-0.5 * (r_ax * np.exp(-eta) + eta + logvar
                                            + np.log(2 * np.pi)))))
@@ -258,14 +296,50 @@ def fit_residual_scale(arrays: StackedArrays, params: np.ndarray, *, smooth: boo
         coefs.append(w)
         inflation.append(k)
     scale = ResidualScale(tau_s=tuple(taus), intercept=tuple(float(c[0]) for c in coefs),
-                          slope=tuple(float(c[1]) for c in coefs))
+                          slope=tuple(float(c[1]) for c in coefs),
+                          spread_slope=tuple(float(v) for v in spread_slopes),
+                          spread_tau_s=tuple(float(v) for v in spread_taus),
+                          spread_ref_mm=ref_mm)
     report = {"tau_s": taus, "loglik_per_step_unscaled": before,
               "loglik_per_step_scaled": after, "crossfit_inflation": inflation,
               "held_out_gain_per_step": gains, "crossfit_folds": int(folds),
-              "crossfit_pooling": pooling}
+              "crossfit_pooling": pooling,
+              "member_spread": None if spread_feats is None else
+              {"ref_mm": ref_mm, "axes": spread_reports}}
     if population is not None:
         report["start_spread"] = spread
     return scale, report
+
+
+def _fit_spread(episode: np.ndarray, ok: np.ndarray, ratio: np.ndarray,
+                features: dict[float, np.ndarray], folds: int, pooling: str
+                ) -> tuple[Any, ...]:
+    """The members' spread term of one axis, on top of its residual law.
+
+    ``ratio`` is e²/var already divided by the residual law's factor (its slope fixed), so the
+    term is a second Gamma regression like the first: per τ, ``(c, b^s)`` maximise the
+    log-likelihood with b^s in `SPREAD_SLOPE_BOUNDS`, the best τ is kept, and the term is kept
+    only if, fitted with each fold of the episodes left out in turn, it predicts the left-out
+    episodes better than the residual law alone.
+
+    Returns:
+        ``(τ, (c, b^s), inflation, report)`` when kept, else ``(None, None, None, report)``;
+        the report has the τ, slope and held-out gain per step.
+    """
+    best = None
+    for tau, f in features.items():
+        coef, ll = fit_log_scale(f[ok], ratio[ok], slope_bounds=SPREAD_SLOPE_BOUNDS)
+        if best is None or ll > best[2]:
+            best = (tau, coef, ll)
+    tau, coef, _ = best
+    cross = _cross_fit(episode, ok, features[tau], ratio, folds, pooling,
+                       bounds=SPREAD_SLOPE_BOUNDS) if coef[1] > 0.0 else None
+    gain = 0.0 if cross is None else cross[0]
+    report = {"tau_s": float(tau), "slope": float(coef[1]), "held_out_gain_per_step": gain,
+              "kept": bool(cross is not None and gain > 0.0)}
+    if not report["kept"]:
+        return None, None, None, report
+    return tau, (float(coef[0]), float(coef[1])), cross[1][True], report
 
 
 def inflation_bound(ratios: np.ndarray, weights: np.ndarray) -> np.ndarray:

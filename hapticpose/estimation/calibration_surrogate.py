@@ -46,6 +46,8 @@ class StackedArrays:
         glance_var: (R,) its variance.
         first: (R,) index of the first usable measurement.
         episode: (R,) index of the row's episode.
+        spread: (R, T) Γ's members' position spread [mm] (NaN: missing or padding), or None
+            when Γ is not an ensemble (`ModelSet.member_spread`).
     """
 
     z: np.ndarray
@@ -61,6 +63,7 @@ class StackedArrays:
     glance_var: np.ndarray
     first: np.ndarray
     episode: np.ndarray
+    spread: np.ndarray | None = None
     # `kalman_rows`' parameter-free entry layouts, per number of candidates (a search
     # evaluates the same rows many times); `subset` and `dataclasses.replace` start afresh
     _layouts: dict = field(default_factory=dict, init=False, repr=False, compare=False)
@@ -71,7 +74,8 @@ class StackedArrays:
     def subset(self, rows: np.ndarray) -> StackedArrays:
         """The rows selected by a (R,) bool mask, trimmed to their longest length."""
         T = int(self.valid[rows].sum(axis=1).max())
-        return StackedArrays(**{k: (v[rows][:, :T] if v.ndim == 2 else v[rows])
+        return StackedArrays(**{k: (None if v is None else v[rows][:, :T] if v.ndim == 2
+                                    else v[rows])
                                 for k, v in self.__dict__.items() if k != "_layouts"})
 
 
@@ -111,7 +115,7 @@ def stacked_arrays(models: Any, episodes: Sequence[Episode], glance_modes: Seque
         CalibrationError: an episode has no true pose.
     """
     unit = FusionConfig()
-    per_ep = []
+    per_ep, spreads = [], []
     for ep in episodes:
         if ep.pose is None:
             raise CalibrationError(f"{ep.source or ep.name}: calibration needs the true pose")
@@ -123,6 +127,8 @@ def stacked_arrays(models: Any, episodes: Sequence[Episode], glance_modes: Seque
         else:
             delta, Q = np.zeros((0, 3)), np.zeros((0, 3, 3))
         per_ep.append((prepare_arrays(z, R, delta, Q, ep.time, unit), ep.pose))
+        if getattr(models, "has_member_spread", False):
+            spreads.append(models.member_spread(ep.features, g))
     T = max(len(a) for a, _ in per_ep)
     per_axis = [axis_rows(a) for a, _ in per_ep]
     rows = [(axis, mode, e, a, pose) for axis in range(3) for mode in glance_modes
@@ -138,10 +144,13 @@ def stacked_arrays(models: Any, episodes: Sequence[Episode], glance_modes: Seque
     gvar = np.ones(n)
     first = np.zeros(n, dtype=np.int64)
     episode = np.array([row[2] for row in rows], dtype=np.int64)
+    spread = np.full((n, T), np.nan) if spreads else None
     for i, (axis, mode, e, a, pose) in enumerate(rows):
         k = len(a)
         of_axis, first[i] = per_axis[e]
         z[i, :k] = of_axis["z"][axis]
+        if spread is not None:
+            spread[i, :k] = np.where(np.isfinite(of_axis["z"][axis]), spreads[e], np.nan)
         for key in ("r", "delta", "q", "dt"):
             out[key][i, :k] = of_axis[key][axis]
         out["truth"][i, :k] = pose[:, axis]
@@ -152,7 +161,7 @@ def stacked_arrays(models: Any, episodes: Sequence[Episode], glance_modes: Seque
         if axis == 2 and np.isfinite(a.z).all(axis=1).any():
             gval[i] = a.z[first[i], 2] + wrap_angle(pose[0, 2] - a.z[first[i], 2])
     return StackedArrays(z=z, valid=valid, axis=axis_, glance=glance, glance_value=gval,
-                         glance_var=gvar, first=first, episode=episode, **out)
+                         glance_var=gvar, first=first, episode=episode, spread=spread, **out)
 
 
 @dataclass(frozen=True)

@@ -264,6 +264,8 @@ class EpisodeArrays:
         gaps: (T-1,) how many nominal steps each interval spans (≥ 1).
         dt_s: nominal step, seconds.
         gated: (T,) bool rows the gate flagged (`hapticpose.estimation.gating`), or None.
+        spread: (T,) Γ's members' position spread [mm] (`ModelSet.member_spread`), NaN on the
+            rows without a measurement; None unless the residual scale reads it.
     """
 
     z: np.ndarray
@@ -273,6 +275,7 @@ class EpisodeArrays:
     gaps: np.ndarray
     dt_s: float
     gated: np.ndarray | None = None
+    spread: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.z.shape[0])
@@ -341,16 +344,22 @@ def model_arrays(models: EstimationModels, episode: Episode, glance: np.ndarray 
                                gating.gate_config_for(models))
     features = gating.sanitized(episode.features, gate.row_bad)
     z, R = models.measure(features, g)
+    scale = cfg.scale_for(glance is not None)
+    spread = models.member_spread(features, g) if scale is not None and scale.uses_spread \
+        else None
     if gate.gated.any():
         z, R = np.array(z, dtype=np.float64), np.array(R, dtype=np.float64)
         meas = gating.affected(gate.row_bad, int(models.window))
         z[meas], R[meas] = np.nan, np.nan
+        if spread is not None:
+            spread = np.where(meas, np.nan, spread)
         delta, Q = _bridged_motion(models, features, episode.action, gate, g, envelope)
     elif len(episode) > 1:
         delta, Q = models.motion(features, episode.action, g)
     else:
         delta, Q = np.zeros((0, 3)), np.zeros((0, 3, 3))
-    return replace(prepare_arrays(z, R, delta, Q, episode.time, cfg), gated=gate.gated)
+    return replace(prepare_arrays(z, R, delta, Q, episode.time, cfg), gated=gate.gated,
+                   spread=spread)
 
 
 def _bridged_motion(models: EstimationModels, features: np.ndarray, action: np.ndarray,
@@ -409,7 +418,7 @@ def residual_scaled(arrays: EpisodeArrays, mean: np.ndarray, cov: np.ndarray, cf
     """
     dt_s = np.r_[0.0, arrays.gaps] * cfg.default_dt_s
     return scaled_covariances(cfg.scale_for(glance), arrays.z, arrays.R, mean, cov, dt_s,
-                              two_sided=two_sided)
+                              two_sided=two_sided, spread=arrays.spread)
 
 
 def run_causal(core: Any, arrays: EpisodeArrays,

@@ -171,6 +171,48 @@ class ModelSet:
         R[:, 2, 2] = np.maximum(R[:, 2, 2], theta_var)
         return z, R
 
+    @property
+    def has_member_spread(self) -> bool:
+        """Whether Γ is an ensemble that can say how far its members disagree."""
+        return bool(getattr(self.observation, "has_member_spread", False))
+
+    def member_spread(self, features: np.ndarray, glance: np.ndarray | None = None
+                      ) -> np.ndarray:
+        """(T,) σ_x + σ_y of Γ's members' positions per row of one episode [mm]; row t uses
+        rows ≤ t, as `measure`.
+
+        Raises:
+            ModelInputError: Γ is not an ensemble (`has_member_spread`).
+        """
+        from hapticpose.estimation.observation.windows import make_windows
+
+        features = check_array("features", features, (None, 6))
+        self._check_member_spread()
+        windows, g = self.observation.check_inputs(
+            make_windows(features, self.window), self._glance(glance, features.shape[0]))
+        return self.observation.member_position_spread(
+            windows, g, **self._start(features[0], features.shape[0]))
+
+    def measure_window_with_spread(self, window: np.ndarray, glance: np.ndarray | None = None,
+                                   start: np.ndarray | None = None
+                                   ) -> tuple[np.ndarray, np.ndarray, float]:
+        """`measure_window` and the window's `member_spread` [mm] from one pass of Γ's members
+        (a filter step whose residual scale reads the spread): ``(z (3,), R (3, 3), spread)``."""
+        self._check_member_spread()
+        windows = check_array("window", window, (self.window, 6))[None]
+        g = self._glance(glance, 1)
+        R = diag_cov(self.critic._sigma(windows, g))[0]
+        z, theta_var, spread = self.observation.predict_with_member_spread(
+            windows, g, **self._start(start, 1))
+        if self._floor_theta(self.theta_floor):
+            R[2, 2] = max(R[2, 2], float(theta_var[0]))
+        return z[0], R, float(spread[0])
+
+    def _check_member_spread(self) -> None:
+        if not self.has_member_spread:
+            raise ModelInputError(f"the {self.observation.backend} observation model of this set "
+                                  f"has one member: it cannot say how far members disagree")
+
     def motion(self, features: np.ndarray, action: np.ndarray,
                glance: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Pose motion prior of one episode.

@@ -64,6 +64,7 @@ class FusedFilter(Filter):
         self.inputs.reset(glance)
         scale = self.cfg.fusion.scale_for(glance is not None)
         self.scale_state = None if scale is None else ResidualScaleState(scale)
+        self.inputs.spread_wanted = scale is not None and scale.uses_spread
 
     def step(self, features: Any, action: np.ndarray | None,
              time_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -79,7 +80,7 @@ class FusedFilter(Filter):
         mean, cov = self.core.step(s.z, s.R, s.delta, s.Q, s.gap)
         if self.scale_state is not None:
             cov = self.scale_state.step(self._residual_measurement(s.z), s.R, mean, cov,
-                                        s.gap * self.cfg.fusion.default_dt_s)
+                                        s.gap * self.cfg.fusion.default_dt_s, s.spread)
         return mean, cov
 
     def _residual_measurement(self, z: np.ndarray) -> np.ndarray:

@@ -28,6 +28,8 @@ class OnlineStep:
         Q: (3, 3) its covariance (scaled, gap-inflated), ``None`` at the first step.
         gap: nominal steps since the previous sample (1 when no time is given).
         gated: the gate flagged this sample (`hapticpose.estimation.gating`).
+        spread: Γ's members' position spread [mm] with the measurement, when
+            `OnlineModelInputs.spread_wanted` (None otherwise, and without a measurement).
     """
 
     z: np.ndarray
@@ -36,6 +38,7 @@ class OnlineStep:
     Q: np.ndarray | None
     gap: float
     gated: bool = False
+    spread: float | None = None
 
 
 def sample_features(sample: Any, time_s: float | None = None
@@ -77,6 +80,8 @@ class OnlineModelInputs:
 
         self.models = models
         self.cfg = cfg
+        #: also give each measurement's members' spread (a residual scale that reads it)
+        self.spread_wanted = False
         self.window_len = int(models.window)
         self.gate = gating.OnlineGate(envelope_of(models), gating.gate_config_for(models))
         #: scaled covariance of one nominal step whose motion prior is missing or gated
@@ -155,10 +160,14 @@ class OnlineModelInputs:
         self.bridge_actions, self.bridge_bad = [], False
         if self.clean_rows is not None and self.clean_rows < self.window_len:
             return OnlineStep(np.full(3, np.nan), np.eye(3), delta, Q, gap, verdict.gated)
-        z, R = self.models.measure_window(self.window, g, self.start)
+        spread = None
+        if self.spread_wanted:
+            z, R, spread = self.models.measure_window_with_spread(self.window, g, self.start)
+        else:
+            z, R = self.models.measure_window(self.window, g, self.start)
         return OnlineStep(np.asarray(z, dtype=np.float64),
                           self.cfg.scale_measurement(np.asarray(R, dtype=np.float64)),
-                          delta, Q, gap, verdict.gated)
+                          delta, Q, gap, verdict.gated, spread)
 
     def _run_rows(self, features: np.ndarray) -> np.ndarray:
         """(n + 1, 6) the gated run's rows interpolated from the window's last row, then

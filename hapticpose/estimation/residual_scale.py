@@ -19,8 +19,19 @@ fitted with the rest of the calibration, on the validation role (`fit_residual_s
 `hapticpose.estimation.calibration`). A missing or gated measurement adds nothing: the sums
 decay and λ drifts back to its prior value e^{c}.
 
+Where Γ is an ensemble the law may also read how far its members disagree on the position,
+s_t = σ_x + σ_y over the members (mm; `ModelSet.member_spread`), discounted the same way with
+its own time constant:
+
+    log λ_{t,a} = c_a + b_a · log((1 + S_{t,a}) / (1 + W_{t,a}))
+                      + b^s_a · log((s_ref + S^s_{t,a}) / (1 + W^s_{t,a}))
+
+The residuals see the error the fusion leaves where Γ and the motion prior disagree; the members'
+disagreement sees windows unlike those Γ was fitted on, which is where a whole episode's offset
+is large. ``b^s = 0`` (every set without the term) is the law above.
+
 Shapes: one episode's rows are ``(T, 3)``; the calibration's stacked rows pass ``(T, n)``
-columns to the same `discounted_sums`.
+columns to the same `discounted_sums`; the members' spread of an episode is ``(T,)``.
 """
 
 from __future__ import annotations
@@ -34,7 +45,7 @@ import numpy as np
 from hapticpose.data.episode import wrap_angle
 
 __all__ = ["ResidualScale", "ResidualScaleState", "discounted_sums", "normalised_residuals",
-           "residual_feature", "scale_covariances", "scaled_covariances"]
+           "residual_feature", "scale_covariances", "scaled_covariances", "spread_feature"]
 
 
 def _triple(name: str, value: Any) -> tuple[float, float, float]:
@@ -57,35 +68,79 @@ class ResidualScale:
         tau_s: (3,) time constant of the residuals' discounting, seconds (> 0).
         intercept: (3,) c, log of λ when there is no residual evidence.
         slope: (3,) b, how strongly λ follows the discounted residual (0: a constant scale).
+        spread_slope: (3,) b^s ≥ 0, how strongly λ follows the discounted members' spread (0
+            on every axis: the term is not used).
+        spread_tau_s: (3,) time constant of the spread's discounting, seconds (> 0).
+        spread_ref_mm: s_ref > 0, the spread the feature starts from before any row (mm).
     """
 
     tau_s: tuple[float, float, float]
     intercept: tuple[float, float, float]
     slope: tuple[float, float, float]
+    spread_slope: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    spread_tau_s: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    spread_ref_mm: float = 1.0
 
     def __post_init__(self) -> None:
-        for name in ("tau_s", "intercept", "slope"):
+        for name in ("tau_s", "intercept", "slope", "spread_slope", "spread_tau_s"):
             object.__setattr__(self, name, _triple(name, getattr(self, name)))
-        if min(self.tau_s) <= 0:
-            raise ValueError(f"residual_scale.tau_s must be > 0, got {self.tau_s}")
+        if min(self.tau_s) <= 0 or min(self.spread_tau_s) <= 0:
+            raise ValueError(f"residual_scale.tau_s and spread_tau_s must be > 0, got "
+                             f"{self.tau_s} and {self.spread_tau_s}")
+        if min(self.spread_slope) < 0:
+            raise ValueError(f"residual_scale.spread_slope must be >= 0, got "
+                             f"{self.spread_slope}")
+        ref = self.spread_ref_mm
+        if isinstance(ref, bool) or not isinstance(ref, (int, float)) or not math.isfinite(ref) \
+                or ref <= 0:
+            raise ValueError(f"residual_scale.spread_ref_mm must be a number > 0, got {ref!r}")
+        object.__setattr__(self, "spread_ref_mm", float(ref))
 
-    def to_dict(self) -> dict[str, list[float]]:
-        """JSON-able form (a calibration entry's ``fusion.residual_scale``)."""
-        return {"tau_s": list(self.tau_s), "intercept": list(self.intercept),
-                "slope": list(self.slope)}
+    @property
+    def uses_spread(self) -> bool:
+        """Whether the law reads the members' spread (needs it with the measurements)."""
+        return max(self.spread_slope) > 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-able form (a calibration entry's ``fusion.residual_scale``); the spread's keys
+        only when the law uses it."""
+        out: dict[str, Any] = {"tau_s": list(self.tau_s), "intercept": list(self.intercept),
+                               "slope": list(self.slope)}
+        if self.uses_spread:
+            out.update(spread_slope=list(self.spread_slope), spread_tau_s=list(self.spread_tau_s),
+                       spread_ref_mm=self.spread_ref_mm)
+        return out
 
     @classmethod
     def from_dict(cls, values: Any) -> ResidualScale:
         """Inverse of `to_dict`; a missing or unknown key is an error."""
-        if not isinstance(values, dict) or set(values) != {"tau_s", "intercept", "slope"}:
+        keys = {"tau_s", "intercept", "slope"}
+        if not isinstance(values, dict) or set(values) not in (keys, keys | _SPREAD_KEYS):
             raise ValueError("residual_scale must be an object with exactly the keys tau_s, "
-                             f"intercept, slope; got {values!r}")
+                             "intercept, slope (and, with the members' spread, spread_slope, "
+                             f"spread_tau_s, spread_ref_mm); got {values!r}")
         return cls(**values)
 
-    def factors(self, sums: np.ndarray, weights: np.ndarray) -> np.ndarray:
-        """λ (T, 3) from the discounted residual sums and weights (T, 3)."""
-        return np.exp(np.asarray(self.intercept)
-                      + np.asarray(self.slope) * residual_feature(sums, weights))
+    def factors(self, sums: np.ndarray, weights: np.ndarray,
+                spread_feature: np.ndarray | None = None) -> np.ndarray:
+        """λ (T, 3) from the discounted residual sums and weights (T, 3) [and the spread's
+        feature (T, 3), `spread_feature`, when the law uses it]."""
+        eta = np.asarray(self.intercept) + np.asarray(self.slope) * residual_feature(sums,
+                                                                                     weights)
+        if self.uses_spread:
+            if spread_feature is None:
+                raise ValueError("this residual scale reads the members' spread: pass it")
+            eta = eta + np.asarray(self.spread_slope) * spread_feature
+        return np.exp(eta)
+
+
+_SPREAD_KEYS = {"spread_slope", "spread_tau_s", "spread_ref_mm"}
+
+
+def spread_feature(sums: np.ndarray, weights: np.ndarray, ref_mm: float) -> np.ndarray:
+    """log((s_ref + S) / (1 + W)): the discounted mean members' spread as a log, shrunk toward
+    s_ref by one row."""
+    return np.log(ref_mm + sums) - np.log1p(weights)
 
 
 def residual_feature(sums: np.ndarray, weights: np.ndarray) -> np.ndarray:
@@ -152,7 +207,7 @@ def scale_covariances(cov: np.ndarray, factors: np.ndarray) -> np.ndarray:
 
 def scaled_covariances(scale: ResidualScale | None, z: np.ndarray, R: np.ndarray,
                        mean: np.ndarray, cov: np.ndarray, dt_s: np.ndarray, *,
-                       two_sided: bool) -> np.ndarray:
+                       two_sided: bool, spread: np.ndarray | None = None) -> np.ndarray:
     """An episode's covariances under the residual scale (``cov`` itself when ``scale`` is None).
 
     Args:
@@ -163,12 +218,28 @@ def scaled_covariances(scale: ResidualScale | None, z: np.ndarray, R: np.ndarray
         cov: (T, 3, 3) its covariance.
         dt_s: (T,) time since the previous row, seconds (row 0 unused).
         two_sided: the smoother's form (later residuals count too).
+        spread: (T,) the members' spread [mm] (`ModelSet.member_spread`), required when the law
+            uses it; read on the rows with a measurement.
+
+    Raises:
+        ValueError: the law reads the spread and none was given.
     """
     if scale is None:
         return cov
-    decay = np.exp(-np.asarray(dt_s, dtype=np.float64)[:, None] / np.asarray(scale.tau_s))
-    S, W = discounted_sums(normalised_residuals(z, R, mean), decay, two_sided=two_sided)
-    return scale_covariances(cov, scale.factors(S, W))
+    dt = np.asarray(dt_s, dtype=np.float64)[:, None]
+    S, W = discounted_sums(normalised_residuals(z, R, mean), np.exp(-dt / np.asarray(scale.tau_s)),
+                           two_sided=two_sided)
+    feature = None
+    if scale.uses_spread:
+        if spread is None:
+            raise ValueError("this residual scale reads the members' spread: pass it")
+        measured = np.isfinite(np.asarray(z, dtype=np.float64)).all(axis=1)
+        rows = np.where(measured, np.asarray(spread, dtype=np.float64), np.nan)
+        Ss, Ws = discounted_sums(np.repeat(rows[:, None], 3, axis=1),
+                                 np.exp(-dt / np.asarray(scale.spread_tau_s)),
+                                 two_sided=two_sided)
+        feature = spread_feature(Ss, Ws, scale.spread_ref_mm)
+    return scale_covariances(cov, scale.factors(S, W, feature))
 
 
 class ResidualScaleState:
@@ -187,9 +258,11 @@ class ResidualScaleState:
         """Start an episode."""
         self._sum = [0.0, 0.0, 0.0]
         self._weight = [0.0, 0.0, 0.0]
+        self._spread_sum = [0.0, 0.0, 0.0]
+        self._spread_weight = [0.0, 0.0, 0.0]
 
     def step(self, z: np.ndarray, R: np.ndarray, mean: np.ndarray, cov: np.ndarray,
-             dt_s: float) -> np.ndarray:
+             dt_s: float, spread: float | None = None) -> np.ndarray:
         """Fold in one row; returns its (3, 3) scaled covariance.
 
         Args:
@@ -198,12 +271,25 @@ class ResidualScaleState:
             mean: (3,) the estimate at this row.
             cov: (3, 3) its covariance.
             dt_s: seconds since the previous row (ignored at the first).
+            spread: the members' spread of this row [mm], required when the law uses it (read
+                only when the row has a measurement).
         """
         zs = [float(v) for v in z]
         present = all(math.isfinite(v) for v in zs)
         sc = self.scale
+        if sc.uses_spread and present and spread is None:
+            raise ValueError("this residual scale reads the members' spread: pass it")
         root = [0.0, 0.0, 0.0]
         for a in range(3):
+            extra = 0.0
+            if sc.uses_spread:
+                decay = math.exp(-float(dt_s) / sc.spread_tau_s[a])
+                ss, ws = self._spread_sum[a] * decay, self._spread_weight[a] * decay
+                if present:
+                    ss += float(spread)
+                    ws += 1.0
+                self._spread_sum[a], self._spread_weight[a] = ss, ws
+                extra = sc.spread_slope[a] * (math.log(sc.spread_ref_mm + ss) - math.log1p(ws))
             decay = math.exp(-float(dt_s) / sc.tau_s[a])
             s, w = self._sum[a] * decay, self._weight[a] * decay
             if present:
@@ -213,7 +299,7 @@ class ResidualScaleState:
                 s += diff * diff / float(R[a, a])
                 w += 1.0
             self._sum[a], self._weight[a] = s, w
-            root[a] = math.exp(0.5 * (sc.intercept[a]
+            root[a] = math.exp(0.5 * (sc.intercept[a] + extra
                                       + sc.slope[a] * (math.log1p(s) - math.log1p(w))))
         d = np.array(root)
         return np.asarray(cov, dtype=np.float64) * np.outer(d, d)

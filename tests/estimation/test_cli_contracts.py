@@ -183,3 +183,39 @@ def test_bad_plot_options_are_one_line_errors(trained, tmp_path, capsys):
                  str(tmp_path / "p"), "--plot-every", "0"]) == 2
     err = capsys.readouterr().err
     assert "--plot-every" in err and len(err.strip().splitlines()) == 1
+
+
+SPREAD_LAW = {"tau_s": [2.0, 4.0, 1.0], "intercept": [0.2, 0.1, 0.3], "slope": [0.5, 0.4, 0.8],
+              "spread_slope": [1.2, 0.8, 0.5], "spread_tau_s": [4.0, 2.0, 8.0],
+              "spread_ref_mm": 1.5}
+
+
+@pytest.mark.parametrize("name", ["pf", "fixed-lag", "ukf"])
+def test_a_law_with_the_members_spread_is_the_same_online_and_in_batch(model_set, trained,
+                                                                         name):
+    """A residual scale that reads Γ's members' spread: the batch path (one model call per
+    episode) and the control loop's steps (one per sample) give the same covariances, and the
+    spread changes them."""
+    ep = trained[2][3]
+    assert model_set.has_member_spread
+    spread = model_set.member_spread(ep.features)
+    start = ep.features[0]
+    w = model_set.window
+    z_batch, R_batch = model_set.measure(ep.features)
+    for t in (0, 3, 20):
+        rows = ep.features[max(t - w + 1, 0):t + 1]
+        window = np.concatenate([np.repeat(rows[:1], w - len(rows), axis=0), rows])
+        z, R, s = model_set.measure_window_with_spread(window, None, start)
+        assert s == pytest.approx(spread[t], rel=1e-5)
+        np.testing.assert_allclose(z, z_batch[t], rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(R, R_batch[t], rtol=1e-5)
+    a = make_estimator(name, model_set, seed=3, residual_scale=SPREAD_LAW)
+    b = make_estimator(name, model_set, seed=3, residual_scale=SPREAD_LAW)
+    batch, online = a.estimate(ep), b.estimate_online(ep)
+    # Γ's float32 members at batch 1 and over the episode differ in their last digits
+    np.testing.assert_allclose(batch.mean, online.mean, atol=1e-6)
+    np.testing.assert_allclose(batch.cov, online.cov, rtol=1e-5, atol=1e-6)
+    plain = {k: v for k, v in SPREAD_LAW.items() if not k.startswith("spread")}
+    other = make_estimator(name, model_set, seed=3, residual_scale=plain).estimate(ep)
+    assert not np.allclose(other.cov, batch.cov)
+    np.testing.assert_allclose(other.mean, batch.mean, atol=1e-9)

@@ -287,3 +287,74 @@ def test_calibration_config_rejects_an_unknown_pooling():
 
     with pytest.raises(ValueError, match="pooling"):       # checked before the rows are read
         fit_residual_scale(None, None, smooth=False, pooling="mean")
+
+
+SPREAD_SCALE = replace(SCALE, spread_slope=(0.0, 1.5, 0.7), spread_tau_s=(3.0, 8.0, 2.0),
+                       spread_ref_mm=1.3)
+
+
+def test_spread_term_step_recursion_equals_the_batch_form():
+    """With the members' spread the online recursion still gives the batch factors; the spread
+    of a row without a measurement is not read; a law that reads it refuses to run without."""
+    z, R, mean, cov, dt = _rows(200, 2)
+    spread = np.random.default_rng(3).uniform(0.5, 4.0, len(z))
+    batch = scaled_covariances(SPREAD_SCALE, z, R, mean, cov, dt, two_sided=False,
+                               spread=spread)
+    state = ResidualScaleState(SPREAD_SCALE)
+    online = np.stack([state.step(z[t], R[t], mean[t], cov[t], dt[t],
+                                  spread[t] if np.isfinite(z[t]).all() else None)
+                       for t in range(len(z))])
+    np.testing.assert_allclose(online, batch, rtol=1e-12)
+    assert not np.allclose(batch, scaled_covariances(SCALE, z, R, mean, cov, dt,
+                                                     two_sided=False))
+    missing = ~np.isfinite(z).all(axis=1)
+    other = spread.copy()
+    other[missing] = 99.0
+    np.testing.assert_array_equal(batch, scaled_covariances(
+        SPREAD_SCALE, z, R, mean, cov, dt, two_sided=False, spread=other))
+    with pytest.raises(ValueError, match="spread"):
+        scaled_covariances(SPREAD_SCALE, z, R, mean, cov, dt, two_sided=False)
+    with pytest.raises(ValueError, match="spread"):
+        ResidualScaleState(SPREAD_SCALE).step(np.zeros(3), R[0], mean[0], cov[0], 0.1)
+
+
+def test_spread_term_round_trip_and_older_entries():
+    d = SPREAD_SCALE.to_dict()
+    assert set(d) == {"tau_s", "intercept", "slope", "spread_slope", "spread_tau_s",
+                      "spread_ref_mm"}
+    assert ResidualScale.from_dict(d) == SPREAD_SCALE and SPREAD_SCALE.uses_spread
+    # a law without the term writes (and reads) the keys it always had
+    assert set(SCALE.to_dict()) == {"tau_s", "intercept", "slope"}
+    assert not ResidualScale.from_dict(SCALE.to_dict()).uses_spread
+    for bad in ({**d, "spread_slope": [0.0, -1.0, 0.0]}, {**d, "spread_ref_mm": 0.0},
+                {**d, "spread_tau_s": [1.0, 0.0, 1.0]},
+                {k: v for k, v in d.items() if k != "spread_ref_mm"}):
+        with pytest.raises(ValueError, match="residual_scale"):
+            ResidualScale.from_dict(bad)
+
+
+def test_spread_term_is_kept_where_the_error_follows_the_members_spread():
+    """Episodes whose error grows with a spread the critic does not see: the fit keeps the term
+    with a slope near 2 (error σ ∝ spread) and a held-out gain; where the error does not follow
+    the spread it is left out."""
+    from hapticpose.estimation.calibration_scale import _fit_spread
+    from hapticpose.estimation.residual_scale import spread_feature
+
+    rng = np.random.default_rng(11)
+    E, T = 16, 300
+    episode = np.arange(E)
+    valid = np.ones((E, T), dtype=bool)
+    spread = np.repeat(rng.uniform(0.5, 3.0, E)[:, None], T, axis=1) \
+        * rng.uniform(0.9, 1.1, (E, T))
+    dt = np.full((E, T), 0.1)
+    features = {}
+    for tau in (1.0, 8.0):
+        S, W = discounted_sums(spread.T, np.exp(-dt / tau).T, two_sided=False)
+        features[tau] = spread_feature(S, W, 1.0).T
+    noise = rng.standard_normal((E, T)) ** 2
+    tau, (c, b), inflation, report = _fit_spread(episode, valid, spread ** 2 * noise, features,
+                                                 5, "episodes")
+    assert report["kept"] and report["held_out_gain_per_step"] > 0.05
+    assert 1.6 < b <= 2.0 and inflation >= 1.0
+    unrelated = np.exp(0.3) * noise
+    assert _fit_spread(episode, valid, unrelated, features, 5, "episodes")[0] is None

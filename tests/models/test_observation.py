@@ -210,3 +210,30 @@ def test_gp_glance_is_offset_not_kernel_input(episodes):
     np.testing.assert_allclose(model.predict(ep.features, shifted)[:, :2],
                                model.predict(ep.features, ep.pose[0])[:, :2] + [5.0, -3.0])
 
+
+
+@pytest.mark.parametrize("backend", ["mlp", "lstm"])
+def test_member_spread_is_the_members_position_spread(episodes, backend):
+    """`member_position_spread` is σ_x + σ_y of the trained module's members' decoded poses;
+    a one-member Γ says it has no members to disagree."""
+    fs = feature_set(7)
+    model = BACKENDS[backend](fs, 5, fit=FitConfig(epochs=2, batch_size=128), members=3)
+    model.fit(episodes[:6], seed=0)
+    ep = episodes[21]
+    windows = make_windows(ep.features, 5)
+    start = np.repeat(ep.features[:1], len(windows), axis=0)
+    spread = model.member_position_spread(windows, None, start)
+    ens = model._ensemble()
+    with torch.no_grad():
+        out = ens(torch.as_tensor(model._shifted_checked(windows, start),
+                                  dtype=torch.float32)).numpy().astype(np.float64)
+    poses = np.stack([model.coder.decode(o) for o in out])
+    expected = poses[:, :, :2].std(axis=0).sum(axis=1)
+    assert model.has_member_spread and spread.shape == (len(windows),)
+    np.testing.assert_allclose(spread, expected, rtol=1e-4, atol=1e-4)
+    assert (spread > 0).all()
+    single = BACKENDS[backend](fs, 5, fit=FitConfig(epochs=1, batch_size=128), members=1)
+    single.fit(episodes[:3], seed=0)
+    assert not single.has_member_spread
+    with pytest.raises(NotImplementedError, match="members"):
+        single.member_position_spread(windows, None, start)

@@ -64,8 +64,10 @@ def member_forms(net) -> tuple[list, list]:  # noqa: ANN001
     return lstms, heads
 
 
-def _fused_head(net, hidden_per: int) -> list[tuple[torch.Tensor, torch.Tensor]]:  # noqa: ANN001
-    """The head of all members as block-diagonal layers, the member mean in the last one.
+def _fused_head(net, hidden_per: int, average: bool = True  # noqa: ANN001
+                ) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """The head of all members as block-diagonal layers, the member mean in the last one
+    (``average``; else the last layer gives every member's output side by side, (E·out,)).
 
     The first layer reads ``[E member encodings of hidden_per, shared input]``; a window MLP
     has no member encodings (``hidden_per`` 0): all of its first layer's input is shared.
@@ -81,6 +83,8 @@ def _fused_head(net, hidden_per: int) -> list[tuple[torch.Tensor, torch.Tensor]]
             w[i * out:(i + 1) * out, i * in_per:(i + 1) * in_per] = weights[i][:, :in_per]
             w[i * out:(i + 1) * out, e * in_per:] = weights[i][:, in_per:]
         out_layers.append([w, layer.bias.detach().reshape(-1).clone()])
+    if not average:
+        return [(w.contiguous(), b.contiguous()) for w, b in out_layers]
     w, b = out_layers[-1]
     out = w.shape[0] // e
     avg = torch.cat([torch.eye(out) / e] * e, dim=1)
@@ -117,6 +121,7 @@ class WindowInference:
                 self.fused_lstm = None if lstm is None else \
                     [w.detach().contiguous() for w in lstm.fused_weights()]
                 self.fused_head = _fused_head(net, self.hidden)
+                self.fused_member_head = _fused_head(net, self.hidden, average=False)
 
     # --- torch ------------------------------------------------------------------------------
     def _encode(self, x: torch.Tensor, weights: list[torch.Tensor] | None, hidden: int
@@ -170,6 +175,32 @@ class WindowInference:
         with torch.no_grad():
             # numpy's float32 → float64 cast: exact, one torch dispatch fewer than .double()
             return self.standardized(torch.from_numpy(x), e).numpy().astype(np.float64)
+
+    def member_outputs(self, window: np.ndarray, extra: np.ndarray | None = None) -> np.ndarray:
+        """(B, w, 6) float arrays [+ (B, e)] → (E, B, out) float64: every member's output.
+
+        Up to `FUSED_MAX_BATCH` rows the members run as one block-diagonal network, beyond
+        that one after another, as the mean's paths do, without the mean.
+        """
+        mean, scale = self.np_in
+        x = torch.from_numpy((np.asarray(window)[..., self.np_columns].astype(np.float32) - mean)
+                             / scale)
+        e = None
+        if self.extra_dim:
+            if extra is None:
+                raise ValueError("this network needs its extra input (e.g. the glance)")
+            e = torch.from_numpy((np.asarray(extra).astype(np.float32) - self.np_extra[0])
+                                 / self.np_extra[1])
+        with torch.no_grad():
+            if self.members > 1 and x.shape[0] <= FUSED_MAX_BATCH:
+                # one block-diagonal pass (a filter step's batch 1), its outputs side by side
+                out = self._one(x, e, self.fused_lstm, self.fused_member_head,
+                                self.hidden * self.members)
+                return out.reshape(x.shape[0], self.members, self.out_dim).transpose(0, 1) \
+                    .numpy().astype(np.float64)
+            return torch.stack([self._one(x, e, w, h, self.hidden) for w, h in
+                                zip(self.member_lstm, self.member_head, strict=True)]
+                               ).numpy().astype(np.float64)
 
     def run(self, window: np.ndarray, extra: np.ndarray | None = None, chunk: int = 16384,
             precision: str = "float32") -> np.ndarray:

@@ -127,6 +127,19 @@ class WindowObservationModel(ObservationModel):
         raise NotImplementedError(f"the {type(self).__name__} observation model does not "
                                   f"give θ's spread")
 
+    #: Whether `member_position_spread` can say how far Γ's members disagree (an ensemble).
+    has_member_spread = False
+
+    def member_position_spread(self, windows: np.ndarray, glance: np.ndarray | None = None,
+                               start: np.ndarray | None = None) -> np.ndarray:
+        """(N,) how far Γ's members disagree on the position of checked windows [mm].
+
+        Raises:
+            NotImplementedError: this backend is not an ensemble (`has_member_spread`).
+        """
+        raise NotImplementedError(f"the {type(self).__name__} observation model has no "
+                                  f"members to disagree")
+
     def predict(self, features: np.ndarray, glance: np.ndarray | None = None) -> np.ndarray:
         """Causal poses of one episode: (T, 6) features [+ (3,) glance] → (T, 3)."""
         features = check_array("features", features, (None, 6))

@@ -292,6 +292,40 @@ class NeuralObservationModel(WindowObservationModel):
         resultant = np.clip(np.hypot(out[:, 2], out[:, 3]), THETA_RESULTANT_FLOOR, 1.0)
         return self._decoded(out, glance), -2.0 * np.log(resultant)
 
+    @property
+    def has_member_spread(self) -> bool:
+        """An ensemble of two or more members can say how far they disagree."""
+        return self.members > 1
+
+    def member_position_spread(self, windows: np.ndarray, glance: np.ndarray | None = None,
+                               start: np.ndarray | None = None) -> np.ndarray:
+        """(N,) σ_x + σ_y of the members' positions for checked windows [mm].
+
+        The members were trained from different initial weights on the same episodes: where
+        they part, the window is unlike those they were fitted on (an epistemic spread, which
+        the critic, fitted to Γ's error on the critic role, does not see). The glance shifts
+        every member's pose alike, so it enters only as the networks' input.
+        """
+        if not self.has_member_spread:
+            return super().member_position_spread(windows, glance, start)
+        return self.predict_with_member_spread(windows, glance, start)[2]
+
+    def predict_with_member_spread(self, windows: np.ndarray, glance: np.ndarray | None = None,
+                                   start: np.ndarray | None = None
+                                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The poses and θ variances of `predict_with_theta_spread` and the spread of
+        `member_position_spread`, from one pass of the members: (N, 3), (N,), (N,).
+
+        The poses are the members' mean output decoded, as `predict_checked` gives them (to
+        float32 rounding: the mean is taken after the members' last layer, not folded into it).
+        """
+        out = self._fast().member_outputs(self._shifted_checked(windows, start),
+                                          self._extra(glance))
+        mean = out.mean(axis=0)
+        resultant = np.clip(np.hypot(mean[:, 2], mean[:, 3]), THETA_RESULTANT_FLOOR, 1.0)
+        spread = (out[:, :, :2].std(axis=0) * self.coder.xy_scale).sum(axis=1)
+        return self._decoded(mean, glance), -2.0 * np.log(resultant), spread
+
     def torch_predict(self, windows: torch.Tensor, glance: torch.Tensor | None = None,
                       start: torch.Tensor | None = None, bf16: bool = False) -> torch.Tensor:
         """(B, w, 6) [+ (B, 3)] [+ (B, 6) start] torch → (B, 3) torch, no grad; as numpy.
