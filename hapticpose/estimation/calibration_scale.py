@@ -16,7 +16,8 @@ how much more (or less) widely those start than the calibration episodes
 
 Where Γ is an ensemble, each axis's law is then offered a second regressor, the discounted
 log mean of its members' disagreement on the position (`_fit_spread`): the same Gamma
-regression with the residual slope held, kept where the same cross-fit shows it helps.
+regression with the residual slope held, kept where the same cross-fit shows it helps (offered
+where every fold holds two episodes or more).
 """
 
 from __future__ import annotations
@@ -226,7 +227,9 @@ def fit_residual_scale(arrays: StackedArrays, params: np.ndarray, *, smooth: boo
         folds: episode folds of the cross-fit (`episode_folds`).
         pooling: how the cross-fit pools its held-out episodes (`CROSSFIT_POOLINGS`).
         member_spread: offer the law Γ's members' spread (``arrays.spread``), per axis, kept
-            where the cross-fit shows it helps (`_fit_spread`).
+            where the cross-fit shows it helps (`_fit_spread`); offered only where every fold
+            of the cross-fit holds two episodes or more (with fewer, a second regressor's
+            held-out gain is the noise of a few episodes).
 
     Returns:
         ``(scale, report)``; report holds per axis the chosen τ, the log-likelihood per step
@@ -242,7 +245,8 @@ def fit_residual_scale(arrays: StackedArrays, params: np.ndarray, *, smooth: boo
     m = params[arrays.axis, 0]
     feats = {tau: _features(arrays, mean, m, tau, smooth) for tau in TAU_GRID_S}
     has_spread = member_spread and arrays.spread is not None \
-        and bool(np.isfinite(arrays.spread).any())
+        and bool(np.isfinite(arrays.spread).any()) \
+        and np.unique(arrays.episode).size >= 2 * int(folds)   # every fold two episodes or more
     ref_mm = float(np.nanmedian(arrays.spread)) if has_spread else 1.0
     ref_mm = ref_mm if np.isfinite(ref_mm) and ref_mm > 0 else 1.0
     spread_feats = {tau: _spread_features(arrays, tau, smooth, ref_mm) for tau in TAU_GRID_S} \

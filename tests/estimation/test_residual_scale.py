@@ -358,3 +358,23 @@ def test_spread_term_is_kept_where_the_error_follows_the_members_spread():
     assert 1.6 < b <= 2.0 and inflation >= 1.0
     unrelated = np.exp(0.3) * noise
     assert _fit_spread(episode, valid, unrelated, features, 5, "episodes")[0] is None
+
+
+def test_spread_term_is_offered_only_where_every_fold_holds_two_episodes():
+    """With fewer episodes than two per cross-fit fold a second regressor's held-out gain is
+    the noise of a few episodes: the term is not offered (the law is the residuals' alone)."""
+    from hapticpose.estimation.calibration_scale import fit_residual_scale
+    from hapticpose.estimation.calibration_surrogate import stacked_arrays
+
+    rng = np.random.default_rng(12)
+    episodes = [episode_from_synthetic(make_synthetic(120, rng, fraction=0.8, tau_s=2.0))
+                for _ in range(10)]
+    syn = make_synthetic(120, rng, fraction=0.8, tau_s=2.0)
+    models = FakeModels(syn.R[0], syn.Q[0])
+    params = np.tile([1.0, 1.0, 0.5, 0.1, 5.0], (3, 1))
+    for n, offered in ((6, False), (10, True)):
+        arrays = stacked_arrays(models, episodes[:n], (False,), (1.0, 1.0, 0.01))
+        arrays = replace(arrays, spread=np.where(arrays.valid,
+                                                 rng.uniform(0.5, 3.0, arrays.z.shape), np.nan))
+        _, report = fit_residual_scale(arrays, params, smooth=False)
+        assert (report["member_spread"] is not None) == offered, n
