@@ -164,17 +164,23 @@ class WindowInference:
             from hapticpose.estimation.learned.fitting import to_tensor
 
             return self(to_tensor(window), to_tensor(extra)).double().numpy()
-        mean, scale = self.np_in
-        x = (window[..., self.np_columns].astype(np.float32) - mean) / scale
-        e = None
-        if self.extra_dim:
-            if extra is None:
-                raise ValueError("this network needs its extra input (e.g. the glance)")
-            e = torch.from_numpy((np.asarray(extra).astype(np.float32) - self.np_extra[0])
-                                 / self.np_extra[1])
+        x, e = self._np_standardized(window, extra)
         with torch.no_grad():
             # numpy's float32 → float64 cast: exact, one torch dispatch fewer than .double()
-            return self.standardized(torch.from_numpy(x), e).numpy().astype(np.float64)
+            return self.standardized(x, e).numpy().astype(np.float64)
+
+    def _np_standardized(self, window: np.ndarray, extra: np.ndarray | None
+                         ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Raw (B, w, 6) windows [+ (B, e)] standardised in numpy float32, as tensors."""
+        mean, scale = self.np_in
+        x = torch.from_numpy((np.asarray(window)[..., self.np_columns].astype(np.float32) - mean)
+                             / scale)
+        if not self.extra_dim:
+            return x, None
+        if extra is None:
+            raise ValueError("this network needs its extra input (e.g. the glance)")
+        return x, torch.from_numpy((np.asarray(extra).astype(np.float32) - self.np_extra[0])
+                                   / self.np_extra[1])
 
     def member_outputs(self, window: np.ndarray, extra: np.ndarray | None = None) -> np.ndarray:
         """(B, w, 6) float arrays [+ (B, e)] → (E, B, out) float64: every member's output.
@@ -182,15 +188,7 @@ class WindowInference:
         Up to `FUSED_MAX_BATCH` rows the members run as one block-diagonal network, beyond
         that one after another, as the mean's paths do, without the mean.
         """
-        mean, scale = self.np_in
-        x = torch.from_numpy((np.asarray(window)[..., self.np_columns].astype(np.float32) - mean)
-                             / scale)
-        e = None
-        if self.extra_dim:
-            if extra is None:
-                raise ValueError("this network needs its extra input (e.g. the glance)")
-            e = torch.from_numpy((np.asarray(extra).astype(np.float32) - self.np_extra[0])
-                                 / self.np_extra[1])
+        x, e = self._np_standardized(window, extra)
         with torch.no_grad():
             if self.members > 1 and x.shape[0] <= FUSED_MAX_BATCH:
                 # one block-diagonal pass (a filter step's batch 1), its outputs side by side
