@@ -244,14 +244,14 @@ def fit_residual_scale(arrays: StackedArrays, params: np.ndarray, *, smooth: boo
     ratio = err ** 2 / var
     m = params[arrays.axis, 0]
     feats = {tau: _features(arrays, mean, m, tau, smooth) for tau in TAU_GRID_S}
-    has_spread = member_spread and arrays.spread is not None \
+    offer_member = member_spread and arrays.spread is not None \
         and bool(np.isfinite(arrays.spread).any()) \
         and np.unique(arrays.episode).size >= 2 * int(folds)   # every fold two episodes or more
-    ref_mm = float(np.nanmedian(arrays.spread)) if has_spread else 1.0
+    ref_mm = float(np.nanmedian(arrays.spread)) if offer_member else 1.0
     ref_mm = ref_mm if np.isfinite(ref_mm) and ref_mm > 0 else 1.0
-    spread_feats = {tau: _spread_features(arrays, tau, smooth, ref_mm) for tau in TAU_GRID_S} \
-        if has_spread else None
-    spread_slopes, spread_taus, spread_reports = [0.0] * 3, [1.0] * 3, []
+    member_feats = {tau: _spread_features(arrays, tau, smooth, ref_mm) for tau in TAU_GRID_S} \
+        if offer_member else None
+    member_slopes, member_taus, member_reports = [0.0] * 3, [1.0] * 3, []
     taus, coefs, before, after, inflation, gains, spread = [], [], [], [], [], [], []
     for axis in range(3):
         rows = arrays.axis == axis
@@ -273,26 +273,27 @@ def fit_residual_scale(arrays: StackedArrays, params: np.ndarray, *, smooth: boo
             w, _ = fit_log_scale(f_ax[ok], r_ax, slope_bounds=(0.0, 0.0))
         gains.append(0.0 if cross is None else cross[0])  # 0: too few episodes to tell
         k = cross[1][keep] if crossfit and cross is not None else 1.0
-        extra = np.zeros_like(f_ax)
-        if spread_feats is not None:
+        member_eta = np.zeros_like(f_ax)
+        if member_feats is not None:
             fitted = _fit_spread(arrays.episode[rows], ok, ratio[rows] * np.exp(-w[1] * f_ax),
-                                 {tau: f[rows] for tau, f in spread_feats.items()}, folds,
+                                 {tau: f[rows] for tau, f in member_feats.items()}, folds,
                                  pooling)
-            spread_reports.append(fitted[-1])
+            member_reports.append(fitted[-1])
             if fitted[0] is not None:
-                spread_taus[axis], (c_spread, spread_slopes[axis]), k_spread = fitted[:3]
-                w = np.array([c_spread, w[1]])
-                k = k_spread if crossfit else 1.0
-                extra = spread_slopes[axis] * spread_feats[spread_taus[axis]][rows]
+                member_taus[axis], (c_member, member_slopes[axis]), k_member = fitted[:3]
+                w = np.array([c_member, w[1]])
+                k = k_member if crossfit else 1.0
+                member_eta = member_slopes[axis] * member_feats[member_taus[axis]][rows]
         w = w + np.array([np.log(k), 0.0])
         if population is not None:
             with np.errstate(invalid="ignore", divide="ignore"):   # padding steps
-                normalised = err[rows] / np.sqrt(var[rows] * np.exp(w[0] + w[1] * f_ax + extra))
+                normalised = err[rows] / np.sqrt(var[rows]
+                                                 * np.exp(w[0] + w[1] * f_ax + member_eta))
             factor, spread_report = spread_factor(normalised, ok, arrays.truth[rows, 0], axis,
                                                   population)
             w = w + np.array([np.log(factor), 0.0])
             spread.append(spread_report)
-        eta = w[0] + w[1] * f_ax[ok] + extra[ok]
+        eta = w[0] + w[1] * f_ax[ok] + member_eta[ok]
         before.append(float(np.mean(-0.5 * (r_ax + logvar + np.log(2 * np.pi)))))
         after.append(float(np.mean(-0.5 * (r_ax * np.exp(-eta) + eta + logvar
                                            + np.log(2 * np.pi)))))
@@ -301,15 +302,15 @@ def fit_residual_scale(arrays: StackedArrays, params: np.ndarray, *, smooth: boo
         inflation.append(k)
     scale = ResidualScale(tau_s=tuple(taus), intercept=tuple(float(c[0]) for c in coefs),
                           slope=tuple(float(c[1]) for c in coefs),
-                          spread_slope=tuple(float(v) for v in spread_slopes),
-                          spread_tau_s=tuple(float(v) for v in spread_taus),
+                          spread_slope=tuple(float(v) for v in member_slopes),
+                          spread_tau_s=tuple(float(v) for v in member_taus),
                           spread_ref_mm=ref_mm)
     report = {"tau_s": taus, "loglik_per_step_unscaled": before,
               "loglik_per_step_scaled": after, "crossfit_inflation": inflation,
               "held_out_gain_per_step": gains, "crossfit_folds": int(folds),
               "crossfit_pooling": pooling,
-              "member_spread": None if spread_feats is None else
-              {"ref_mm": ref_mm, "axes": spread_reports}}
+              "member_spread": None if member_feats is None else
+              {"ref_mm": ref_mm, "axes": member_reports}}
     if population is not None:
         report["start_spread"] = spread
     return scale, report
