@@ -482,13 +482,16 @@ def fit_calibration(models: Any, episodes: Sequence[Episode], *,
     theta_floor, floor_report = False, None
     spread = getattr(getattr(models, "observation", None), "has_theta_spread", False)
     arrays = stacked_arrays(models, kept, glance_modes, base.glance_sigma,
-                            theta_floor=False if spread else None)
+                            theta_floor=False if spread else None,
+                            member_spread=cfg.member_spread)
     if spread and cfg.theta_floor and len(kept) >= 2:
-        floored = stacked_arrays(models, kept, glance_modes, base.glance_sigma, theta_floor=True)
+        # the members' spread does not depend on the floor: evaluated once, above
+        floored = stacked_arrays(models, kept, glance_modes, base.glance_sigma, theta_floor=True,
+                                 member_spread=False)
         theta_floor, floor_report = choose_theta_floor(
             arrays, floored, cfg, np.random.default_rng(np.random.SeedSequence(cfg.seed)))
         if theta_floor:
-            arrays = floored
+            arrays = replace(floored, spread=arrays.spread)
     starts = None
     if population is not None and any(ep.pose is not None for ep in population):
         starts = StartSpread.of(sorted(population, key=lambda e: e.content_hash))

@@ -122,6 +122,24 @@ def fit_log_scale(feature: np.ndarray, ratio: np.ndarray,
     return np.array([intercept(b), b]), -0.5 * (nll(b) + 1.0)
 
 
+def best_time_constant(features: dict[float, np.ndarray], ratio: np.ndarray,
+                       slope_bounds: tuple[float, float] = SLOPE_BOUNDS
+                       ) -> tuple[float, np.ndarray]:
+    """The τ whose feature `fit_log_scale` fits best, and its ``(c, b)``.
+
+    Args:
+        features: τ → (n,) the feature per row at that τ (the first of equal fits wins).
+        ratio: (n,) e² / var per row.
+        slope_bounds: the range of b.
+    """
+    best = None
+    for tau, f in features.items():
+        coef, ll = fit_log_scale(f, ratio, slope_bounds=slope_bounds)
+        if best is None or ll > best[2]:
+            best = (tau, coef, ll)
+    return best[0], best[1]
+
+
 def episode_folds(episode: np.ndarray, folds: int = CROSSFIT_FOLDS) -> np.ndarray:
     """(R,) fold of each row: the episodes, in order of their index, dealt round-robin.
 
@@ -258,12 +276,7 @@ def fit_residual_scale(arrays: StackedArrays, params: np.ndarray, *, smooth: boo
         ok = arrays.valid[rows]
         r_ax = ratio[rows][ok]
         logvar = np.log(var[rows][ok])
-        best = None
-        for tau, f in feats.items():
-            w, ll = fit_log_scale(f[rows][ok], r_ax)
-            if best is None or ll > best[2]:
-                best = (tau, w, ll)
-        tau, w, _ = best
+        tau, w = best_time_constant({t: f[rows][ok] for t, f in feats.items()}, r_ax)
         f_ax = feats[tau][rows]
         # the residual law only where it predicts episodes it was not fitted on better than a
         # constant scale does (few or unlike episodes: a constant)
@@ -331,12 +344,8 @@ def _fit_spread(episode: np.ndarray, ok: np.ndarray, ratio: np.ndarray,
         ``(τ, (c, b^s), inflation, report)`` when kept, else ``(None, None, None, report)``;
         the report has the τ, slope and held-out gain per step.
     """
-    best = None
-    for tau, f in features.items():
-        coef, ll = fit_log_scale(f[ok], ratio[ok], slope_bounds=SPREAD_SLOPE_BOUNDS)
-        if best is None or ll > best[2]:
-            best = (tau, coef, ll)
-    tau, coef, _ = best
+    tau, coef = best_time_constant({t: f[ok] for t, f in features.items()}, ratio[ok],
+                                   SPREAD_SLOPE_BOUNDS)
     cross = _cross_fit(episode, ok, features[tau], ratio, folds, pooling,
                        bounds=SPREAD_SLOPE_BOUNDS) if coef[1] > 0.0 else None
     gain = 0.0 if cross is None else cross[0]
@@ -383,6 +392,6 @@ def pooled_inflation_bound(observed: np.ndarray, expected: np.ndarray) -> float:
     return max(1.0, float(ratio + se))
 
 
-__all__ = ["CROSSFIT_FOLDS", "CROSSFIT_POOLING", "CROSSFIT_POOLINGS", "SLOPE_BOUNDS", "TAU_GRID_S",
-           "episode_folds", "fit_log_scale", "fit_residual_scale", "inflation_bound",
-           "pooled_inflation_bound"]
+__all__ = ["CROSSFIT_FOLDS", "CROSSFIT_POOLING", "CROSSFIT_POOLINGS", "SLOPE_BOUNDS",
+           "TAU_GRID_S", "best_time_constant", "episode_folds", "fit_log_scale",
+           "fit_residual_scale", "inflation_bound", "pooled_inflation_bound"]

@@ -99,8 +99,8 @@ def axis_rows(arrays: EpisodeArrays) -> tuple[dict[str, np.ndarray], int]:
 
 
 def stacked_arrays(models: Any, episodes: Sequence[Episode], glance_modes: Sequence[bool],
-                   glance_sigma: Sequence[float], theta_floor: bool | None = None
-                   ) -> StackedArrays:
+                   glance_sigma: Sequence[float], theta_floor: bool | None = None,
+                   member_spread: bool = True) -> StackedArrays:
     """The calibration rows of labelled episodes, the models evaluated once per episode.
 
     Args:
@@ -110,6 +110,8 @@ def stacked_arrays(models: Any, episodes: Sequence[Episode], glance_modes: Seque
         glance_sigma: (3,) glance standard deviation per axis [mm, mm, rad].
         theta_floor: floor θ's variance at Γ's own spread or not (`ModelSet.measure_with`);
             None: as the set says (`ModelSet.measure`).
+        member_spread: also evaluate Γ's members' spread (`spread`) where Γ is an ensemble;
+            False leaves it None (another pass of Γ over every episode).
 
     Raises:
         CalibrationError: an episode has no true pose.
@@ -127,7 +129,7 @@ def stacked_arrays(models: Any, episodes: Sequence[Episode], glance_modes: Seque
         else:
             delta, Q = np.zeros((0, 3)), np.zeros((0, 3, 3))
         per_ep.append((prepare_arrays(z, R, delta, Q, ep.time, unit), ep.pose))
-        if getattr(models, "has_member_spread", False):
+        if member_spread and getattr(models, "has_member_spread", False):
             spreads.append(models.member_spread(ep.features, g))
     T = max(len(a) for a, _ in per_ep)
     per_axis = [axis_rows(a) for a, _ in per_ep]
