@@ -120,12 +120,13 @@ def run_shots(results: dict, key: str, base, pool, report, shots, seed: int,  # 
               base_pool, save, session=None, aligned_shots=()) -> None:  # noqa: ANN001
     """Cells ``key/k=K`` for K in ``shots``: adapt ``base`` on K episodes of ``pool``.
 
-    ``base_pool``: episodes holding the base's validation role (pooled into the calibration).
+    ``base_pool``: episodes holding the base's validation and test roles (pooled into the
+    calibration, `base_calibration_episodes`).
     ``session``: every episode of the new session or object (their features only), for the
     cells with the unlabelled alignment (None: no such cell); ``aligned_shots``: the k also
     adapted on aligned episodes.
     """
-    from hapticpose.estimation.adapt import AdaptConfig, adapt_set, base_validation_episodes
+    from hapticpose.estimation.adapt import AdaptConfig, adapt_set, base_calibration_episodes
     from hapticpose.estimation.alignment import (
         AlignmentError,
         align_episodes,
@@ -135,7 +136,7 @@ def run_shots(results: dict, key: str, base, pool, report, shots, seed: int,  # 
     )
 
     given = pick(pool, max(shots), seed)
-    base_val = base_validation_episodes(base, base_pool)
+    base_val = base_calibration_episodes(base, base_pool)
     offset = None
     if session is not None:
         # the session's FlX baseline from features only (every episode of it, no pose), against

@@ -9,10 +9,11 @@ rest are *fitted*:
                — a local GP Γ adds their rows to its neighbour set instead
     held out   early stopping and the choice of the pull strength (the base weights are a
                candidate, so a component is kept unchanged when fine-tuning does not help on
-               them); with the base's own *validation* episodes (when they can be read), the
-               critic's per-axis scale, the motion prior's σ factors and the estimators'
-               calibration (`fit_calibration`) — one or two new episodes alone cannot show
-               how much episodes differ, which the calibration's cross-fit needs
+               them); with the base's own *validation* and *test* episodes (when they can be
+               read; no network of the base was fitted on them), the critic's per-axis
+               scale, the motion prior's σ factors and the estimators' calibration
+               (`fit_calibration`) — one or two new episodes alone cannot show how much
+               episodes differ, which the calibration's cross-fit needs
 
 With a single held-out episode the pull strength and the epoch count are chosen instead by
 leave-one-episode-out over all k episodes (`selection_folds`, `fine_tune_network_folds`): one
@@ -176,15 +177,22 @@ def widened_envelope(base: dict[str, Any] | None, episodes: Sequence[Episode]
     return out
 
 
-def base_validation_episodes(base: ModelSet, pool: Sequence[Episode] | None = None
-                             ) -> list[Episode]:
-    """The base's own *validation* episodes, from ``pool`` or the paths its manifest names.
+#: The base's data roles that none of its networks was fitted on: the episodes an adapted
+#: set's calibration pools with the new held-out ones.
+BASE_CALIBRATION_ROLES = ("validation", "test")
 
-    Returns ``[]`` when the base records no validation role or its data cannot be read.
+
+def base_calibration_episodes(base: ModelSet, pool: Sequence[Episode] | None = None
+                              ) -> list[Episode]:
+    """The base's own episodes of `BASE_CALIBRATION_ROLES`, from ``pool`` or the paths its
+    manifest names.
+
+    Returns ``[]`` when the base records none of those roles or its data cannot be read.
     """
     from hapticpose.data import load_episodes
 
-    wanted = set(base.manifest.get("data", {}).get("roles", {}).get("validation", []))
+    recorded = base.manifest.get("data", {}).get("roles", {})
+    wanted = {h for r in BASE_CALIBRATION_ROLES for h in recorded.get(r, [])}
     if not wanted:
         return []
     if pool is None:
@@ -203,8 +211,10 @@ def adapt_set(base: ModelSet, episodes: Sequence[Episode], cfg: AdaptConfig | No
         base: the model set to start from.
         episodes: labelled episodes of the new session or object (at least 2).
         cfg: fine-tuning settings.
-        base_episodes: the base's validation episodes (`base_validation_episodes`), pooled
-            with the held-out new ones for every calibration step.
+        base_episodes: the base's episodes that none of its networks was fitted on
+            (`base_calibration_episodes`), pooled with the held-out
+            new ones for every calibration step; the adapted set lists them as its data
+            role ``adapt_calibration``, so that `evaluate` leaves them out.
 
     Returns:
         ``(adapted, info)``; ``info`` is also stored as the adapted set's
@@ -231,7 +241,7 @@ def adapt_set(base: ModelSet, episodes: Sequence[Episode], cfg: AdaptConfig | No
                             "selection": (f"leave-one-episode-out over {len(folds)} folds"
                                           if folds else "early stopping on the held-out"),
                             "calibrated_on": {"held_out": len(held),
-                                              "base_validation": len(pool) - len(held)},
+                                              "base": len(pool) - len(held)},
                             "strengths": list(cfg.strengths), "fit": dataclasses.asdict(cfg.fit),
                             "seed": cfg.seed}
     timings: dict[str, float] = {}
@@ -286,6 +296,7 @@ def adapt_set(base: ModelSet, episodes: Sequence[Episode], cfg: AdaptConfig | No
     roles = man.setdefault("data", {}).setdefault("roles", {})
     # the adaptation's episodes count as training data: evaluate excludes them
     roles["adapt"] = [e.content_hash for e in episodes]
+    roles["adapt_calibration"] = [e.content_hash for e in pool[len(held):]]
     man["base"] = {"sha256": base.manifest.get("sha256"), "path": None}
     man.setdefault("training", {})["adaptation"] = info
     models.manifest = man
@@ -390,7 +401,7 @@ def adapt(cfg: AdaptCommandConfig) -> dict[str, Any]:
             raise AdaptError(f"no labelled report episode below {', '.join(cfg.report)} that "
                              f"adapt was not given")
     adapted, info = adapt_set(base, episodes, dataclasses.replace(cfg.tuning, seed=cfg.seed),
-                              base_validation_episodes(base))
+                              base_calibration_episodes(base))
     adapted.manifest["base"]["path"] = str(src)
     adapted.manifest["data"]["adapt_paths"] = [str(Path(p).absolute()) for p in cfg.data]
     adapted.save(dst)
@@ -412,5 +423,6 @@ def _scores(models: ModelSet, episodes: Sequence[Episode], cfg: AdaptCommandConf
     return score_estimators(models, cfg.estimators, episodes, cfg.seed, cfg.progress)
 
 
-__all__ = ["MIN_EPISODES", "AdaptCommandConfig", "AdaptConfig", "AdaptError", "adapt",
-           "adapt_set", "base_validation_episodes", "check_episodes", "split_adaptation", "widened_envelope"]
+__all__ = ["BASE_CALIBRATION_ROLES", "MIN_EPISODES", "AdaptCommandConfig", "AdaptConfig",
+           "AdaptError", "adapt", "adapt_set", "base_calibration_episodes", "check_episodes",
+           "split_adaptation", "widened_envelope"]

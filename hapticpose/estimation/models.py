@@ -484,7 +484,8 @@ class ModelSet:
         """Content hashes of every episode used to fit or calibrate (train/critic/validation,
         and the episodes an adapted set was fine-tuned and calibrated on)."""
         roles = self.manifest.get("data", {}).get("roles", {})
-        return {h for r in ("train", "critic", "validation", "adapt") for h in roles.get(r, [])}
+        return {h for r in ("train", "critic", "validation", "adapt", "adapt_calibration")
+                for h in roles.get(r, [])}
 
 
 def _checked_extra(value: Any, path: Path) -> dict[str, Any]:

@@ -16,6 +16,7 @@ from hapticpose.estimation.adapt import (
     AdaptError,
     adapt,
     adapt_set,
+    base_calibration_episodes,
     selection_folds,
     split_adaptation,
 )
@@ -99,7 +100,20 @@ def test_adapt_calibrates_on_the_held_out_episodes(base):
     adapted, info = adapt_set(models, synthetic_episodes(n=3, rows=50, seed=17),
                               AdaptConfig(strengths=(1.0,)))
     assert adapted.calibration["fitted_on"]["hashes"] == info["held_out"]
-    assert info["calibrated_on"] == {"held_out": 1, "base_validation": 0}
+    assert info["calibrated_on"] == {"held_out": 1, "base": 0}
+
+
+@pytest.mark.slow
+def test_the_base_episodes_it_calibrates_on_are_left_out_of_evaluation(base):
+    _, models, eps = base
+    roles = models.manifest["data"]["roles"]
+    pool = base_calibration_episodes(models, eps)
+    assert {e.content_hash for e in pool} == set(roles["validation"]) | set(roles["test"])
+    assert roles["test"] and not set(roles["test"]) & models.training_hashes()
+    new = synthetic_episodes(n=3, rows=50, seed=17)
+    adapted, info = adapt_set(models, new, QUICKEST, pool)
+    assert info["calibrated_on"] == {"held_out": 1, "base": len(pool)}
+    assert set(roles["test"]) | {e.content_hash for e in new} <= adapted.training_hashes()
 
 
 @pytest.mark.slow
