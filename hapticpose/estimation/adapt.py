@@ -180,12 +180,18 @@ def widened_envelope(base: dict[str, Any] | None, episodes: Sequence[Episode]
 #: The base's data roles that none of its networks was fitted on: the episodes an adapted
 #: set's calibration pools with the new held-out ones.
 BASE_CALIBRATION_ROLES = ("validation", "test")
+#: Test episodes join the base's validation role in the calibration until the base's part holds
+#: this many (by content hash; the validation role is never cut): enough for the cross-fit to
+#: see how episodes differ, while the calibration's cost, which grows with the rows, stays
+#: within `adapt`'s time budget.
+BASE_CALIBRATION_EPISODES = 16
 
 
-def base_calibration_episodes(base: ModelSet, pool: Sequence[Episode] | None = None
-                              ) -> list[Episode]:
+def base_calibration_episodes(base: ModelSet, pool: Sequence[Episode] | None = None,
+                              limit: int = BASE_CALIBRATION_EPISODES) -> list[Episode]:
     """The base's own episodes of `BASE_CALIBRATION_ROLES`, from ``pool`` or the paths its
-    manifest names.
+    manifest names: every validation episode, then test episodes (by content hash) while there
+    are fewer than ``limit``.
 
     Returns ``[]`` when the base records none of those roles or its data cannot be read.
     """
@@ -200,7 +206,12 @@ def base_calibration_episodes(base: ModelSet, pool: Sequence[Episode] | None = N
         if not paths:
             return []
         pool = load_episodes(paths, skip_bad=True).episodes
-    return [e for e in pool if e.content_hash in wanted and e.pose is not None]
+    found = [e for e in pool if e.content_hash in wanted and e.pose is not None]
+    validation = set(recorded.get("validation", []))
+    test = sorted(e.content_hash for e in found if e.content_hash not in validation)
+    keep = validation | set(test[:max(0, limit - sum(e.content_hash in validation
+                                                     for e in found))])
+    return [e for e in found if e.content_hash in keep]
 
 
 def adapt_set(base: ModelSet, episodes: Sequence[Episode], cfg: AdaptConfig | None = None,
@@ -423,6 +434,7 @@ def _scores(models: ModelSet, episodes: Sequence[Episode], cfg: AdaptCommandConf
     return score_estimators(models, cfg.estimators, episodes, cfg.seed, cfg.progress)
 
 
-__all__ = ["BASE_CALIBRATION_ROLES", "MIN_EPISODES", "AdaptCommandConfig", "AdaptConfig",
-           "AdaptError", "adapt", "adapt_set", "base_calibration_episodes", "check_episodes",
-           "split_adaptation", "widened_envelope"]
+__all__ = ["BASE_CALIBRATION_EPISODES", "BASE_CALIBRATION_ROLES", "MIN_EPISODES",
+           "AdaptCommandConfig", "AdaptConfig", "AdaptError", "adapt", "adapt_set",
+           "base_calibration_episodes", "check_episodes", "split_adaptation",
+           "widened_envelope"]
