@@ -286,7 +286,8 @@ def _adapt(a: argparse.Namespace) -> int:
     s = res["adapt"]
     stderr_console().print(
         f"adapted on {res['episodes']} episodes ({s['fitted_episodes']} fine-tuned on, "
-        f"{s['held_out_episodes']} held out to stop and calibrate) in {s['wall_s']:.1f} s "
+        f"{s['held_out_episodes']} held out to stop and calibrate, beside "
+        f"{s['base_calibration_episodes']} of the base's episodes) in {s['wall_s']:.1f} s "
         f"→ {res['out']}", highlight=False)
     if res["report"] is not None:
         r = res["report"]

@@ -322,6 +322,7 @@ def _summary(info: dict[str, Any], n_fit: int, n_held: int) -> dict[str, Any]:
         return record.get("strength", "n/a")
 
     return {"fitted_episodes": n_fit, "held_out_episodes": n_held,
+            "base_calibration_episodes": info["calibrated_on"]["base"],
             "selection": info["selection"],
             "strength": {k: kept(info[k]) for k in ("observation", "critic", "transition",
                                                      "motion")},
