@@ -97,6 +97,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "are left out)")
     p.add_argument("--features", type=FEATURE_SET, default=None, metavar="N",
                    help="the feature set expected (an error if the base uses another)")
+    p.add_argument("--base-data", nargs="+", default=(), metavar="PATH", dest="base_data",
+                   help="where the base's validation and test episodes are (by content hash), "
+                        "when the data paths in its manifest cannot be read; they calibrate "
+                        "beside the held-out episodes")
     _report_args(p, estimators="observation,smoother", scored="in the report")
     p.set_defaults(func=_adapt)
 
@@ -279,11 +283,18 @@ def _adapt(a: argparse.Namespace) -> int:
     from hapticpose.estimation.adapt import AdaptCommandConfig, adapt
 
     names = a.estimators
-    _check_copy_outputs(a, inputs=list(a.data) + list(a.report))
+    _check_copy_outputs(a, inputs=list(a.data) + list(a.report) + list(a.base_data))
     res = adapt(AdaptCommandConfig(models=a.models, data=a.data, out=a.out,
                                    episodes_max=a.episodes_max, report=a.report,
-                                   features=a.features, estimators=names, seed=a.seed))
+                                   features=a.features, estimators=names, seed=a.seed,
+                                   base_data=a.base_data))
     s = res["adapt"]
+    if not s["base_calibration_episodes"]:
+        stderr_console().print(
+            f"warning: none of {a.models}'s validation or test episodes could be read; the "
+            f"calibration used the {s['held_out_episodes']} held-out episode(s) alone, which "
+            f"cannot show how much episodes differ (coverage may be far below 0.95): pass "
+            f"--base-data PATH", highlight=False)
     stderr_console().print(
         f"adapted on {res['episodes']} episodes ({s['fitted_episodes']} fine-tuned on, "
         f"{s['held_out_episodes']} held out to stop and calibrate, beside "

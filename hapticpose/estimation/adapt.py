@@ -346,6 +346,9 @@ class AdaptCommandConfig:
         estimators: estimators scored in the report.
         seed: orders the episodes, seeds the fine-tuning and the estimators (overrides
             ``tuning.seed``).
+        base_data: files or directories holding the base's validation and test episodes
+            (found by content hash), when the paths its manifest names cannot be read (the
+            set was trained on another machine); empty: those paths.
         progress: progress on stderr.
         tuning: the fine-tuning settings.
     """
@@ -360,6 +363,7 @@ class AdaptCommandConfig:
     seed: int = 0
     progress: bool = True
     tuning: AdaptConfig = field(default_factory=AdaptConfig)
+    base_data: Sequence[str] = ()
 
     def __post_init__(self) -> None:
         from hapticpose.estimation.registry import check_estimator_names
@@ -379,8 +383,9 @@ def adapt(cfg: AdaptCommandConfig) -> dict[str, Any]:
         "rows", "before": {name: metrics}, "after": {...}} or None}``.
 
     Raises:
-        AdaptError: bad ``out``, another feature set, too few / unlabelled episodes, or no
-            report episode left after removing the adaptation's.
+        AdaptError: bad ``out``, another feature set, too few / unlabelled episodes, no
+            report episode left after removing the adaptation's, or ``base_data`` without
+            any of the base's episodes.
     """
     from hapticpose.data import check_output, load_episodes
     from hapticpose.estimation.learned.setfiles import check_target
@@ -389,8 +394,8 @@ def adapt(cfg: AdaptCommandConfig) -> dict[str, Any]:
     if dst == src or src in dst.parents or dst in src.parents:
         raise AdaptError(f"{cfg.out}: --out must be a new directory, not the input model set "
                          f"{cfg.models}, a folder inside it or one holding it")
-    check_output(cfg.out, inputs=list(cfg.data) + list(cfg.report), models=[cfg.models],
-                 kind="modelset")
+    check_output(cfg.out, inputs=list(cfg.data) + list(cfg.report) + list(cfg.base_data),
+                 models=[cfg.models], kind="modelset")
     check_target(dst)
     base = ModelSet.load(src)
     if cfg.features is not None and cfg.features != base.feature_set.number:
@@ -412,8 +417,14 @@ def adapt(cfg: AdaptCommandConfig) -> dict[str, Any]:
         if not report_eps:
             raise AdaptError(f"no labelled report episode below {', '.join(cfg.report)} that "
                              f"adapt was not given")
+    base_eps = base_calibration_episodes(
+        base, load_episodes(list(cfg.base_data), skip_bad=True).episodes if cfg.base_data
+        else None)
+    if cfg.base_data and not base_eps:
+        raise AdaptError(f"{', '.join(cfg.base_data)}: none of {cfg.models}'s validation or "
+                         f"test episodes is there (they are matched by content hash)")
     adapted, info = adapt_set(base, episodes, dataclasses.replace(cfg.tuning, seed=cfg.seed),
-                              base_calibration_episodes(base))
+                              base_eps)
     adapted.manifest["base"]["path"] = str(src)
     adapted.manifest["data"]["adapt_paths"] = [str(Path(p).absolute()) for p in cfg.data]
     adapted.save(dst)

@@ -120,6 +120,25 @@ def test_the_base_episodes_it_calibrates_on_are_left_out_of_evaluation(base):
 
 
 @pytest.mark.slow
+def test_base_data_says_where_the_base_episodes_are(base, tmp_path):
+    root, models, eps = base
+    EpisodeStore(tmp_path / "base-data").write(eps)
+    new = synthetic_episodes(n=3, rows=50, seed=19)
+    EpisodeStore(tmp_path / "new").write(new)
+    common = dict(models=str(root / "base"), data=[str(tmp_path / "new")], progress=False,
+                  tuning=QUICKEST)
+    res = adapt(AdaptCommandConfig(out=str(tmp_path / "a"), **common,
+                                   base_data=[str(tmp_path / "base-data")]))
+    roles = models.manifest["data"]["roles"]
+    assert res["adapt"]["base_calibration_episodes"] == len(
+        set(roles["validation"]) | set(roles["test"]))
+    with pytest.raises(AdaptError, match="none of .*validation or test episodes is there"):
+        adapt(AdaptCommandConfig(out=str(tmp_path / "b"), **common,
+                                 base_data=[str(tmp_path / "new")]))
+    assert not (tmp_path / "b").exists()
+
+
+@pytest.mark.slow
 def test_adapting_on_the_base_training_data_changes_predictions_little(base):
     _, models, eps = base
     train_hashes = set(models.manifest["data"]["roles"]["train"])
