@@ -209,8 +209,8 @@ def base_calibration_episodes(base: ModelSet, pool: Sequence[Episode] | None = N
     found = [e for e in pool if e.content_hash in wanted and e.pose is not None]
     validation = set(recorded.get("validation", []))
     test = sorted(e.content_hash for e in found if e.content_hash not in validation)
-    keep = validation | set(test[:max(0, limit - sum(e.content_hash in validation
-                                                     for e in found))])
+    room = max(0, limit - (len(found) - len(test)))
+    keep = validation | set(test[:room])
     return [e for e in found if e.content_hash in keep]
 
 

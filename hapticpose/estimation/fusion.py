@@ -264,8 +264,9 @@ class EpisodeArrays:
         gaps: (T-1,) how many nominal steps each interval spans (≥ 1).
         dt_s: nominal step, seconds.
         gated: (T,) bool rows the gate flagged (`hapticpose.estimation.gating`), or None.
-        spread: (T,) Γ's members' position spread [mm] (`ModelSet.member_spread`), NaN on the
-            rows without a measurement; None unless the residual scale reads it.
+        spread: (T,) Γ's members' position spread [mm] (`ModelSet.member_spread`), read only
+            on the rows with a measurement (`scaled_covariances`); None unless the residual
+            scale reads it.
     """
 
     z: np.ndarray
@@ -351,8 +352,6 @@ def model_arrays(models: EstimationModels, episode: Episode, glance: np.ndarray 
         z, R = np.array(z, dtype=np.float64), np.array(R, dtype=np.float64)
         meas = gating.affected(gate.row_bad, int(models.window))
         z[meas], R[meas] = np.nan, np.nan
-        if spread is not None:
-            spread = np.where(meas, np.nan, spread)
         delta, Q = _bridged_motion(models, features, episode.action, gate, g, envelope)
     elif len(episode) > 1:
         delta, Q = models.motion(features, episode.action, g)
