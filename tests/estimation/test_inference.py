@@ -7,7 +7,8 @@ import torch
 from hapticpose.estimation.inference import forget, native_bf16, resolve_dtype, to_inference
 from hapticpose.estimation.inference.cpu import FORCE_FALLBACK_ENV
 from hapticpose.estimation.inference.window import FUSED_MAX_BATCH
-from hapticpose.estimation.learned.batched import BatchedLinear, BatchedLSTM
+from hapticpose.estimation.inference.small import SmallHead, SmallLSTM
+from hapticpose.estimation.learned.batched import BatchedLinear, BatchedLSTM, BatchedMLP
 from hapticpose.estimation.observation.nets import NetConfig, WindowEnsemble
 from hapticpose.estimation.transition.nets import DeltaEnsemble, LSTMDeltaEnsemble, fit_stats
 
@@ -92,15 +93,38 @@ def test_window_forms_equal_the_training_forward(kind, members, extra):
             fast.numpy(w)
 
 
-def test_batch_one_numpy_path_is_the_torch_path_bit_for_bit():
+def test_batch_one_numpy_path_agrees_with_the_torch_path_and_its_members():
     net = _window("lstm", 3, extra=4)
     fast = to_inference(net)
     w, e = _inputs(1, 4)
     with torch.no_grad():
         ref = fast(torch.as_tensor(w, dtype=torch.float32), torch.as_tensor(e, dtype=torch.float32))
-    np.testing.assert_array_equal(fast.numpy(w, e), ref.double().numpy())
-    single = np.concatenate([fast.run(*_inputs(30, 4, seed=2))[i:i + 1] for i in range(3)])
-    assert single.shape == (3, 4)
+    _close(fast.numpy(w, e), ref)
+    members = fast.member_outputs(w, e)
+    assert members.shape == (3, 1, 4)
+    _close(members.mean(axis=0), fast.numpy(w, e))
+    with torch.no_grad():
+        each = net(torch.as_tensor(w, dtype=torch.float32), torch.as_tensor(e, dtype=torch.float32))
+    _close(members, each)
+    batch = fast.run(*_inputs(30, 4, seed=2))
+    rows = _inputs(30, 4, seed=2)
+    single = np.concatenate([fast.run(rows[0][i:i + 1], rows[1][i:i + 1]) for i in range(3)])
+    _close(single, batch[:3])
+
+
+@pytest.mark.parametrize("layers", [1, 2])
+def test_numpy_small_forms_are_the_batched_layers(layers):
+    """`SmallLSTM` / `SmallHead` against `BatchedLSTM` / `BatchedMLP`, at batch 1 and 5."""
+    gen = torch.Generator().manual_seed(3)
+    lstm = BatchedLSTM(3, 4, 6, layers=layers, generator=gen)
+    head = BatchedMLP(3, 6, (8,), 2, generator=gen)
+    for b in (1, 5):
+        seq = torch.randn(b, 7, 4, generator=gen)
+        with torch.no_grad():
+            h = lstm(seq)
+            _close(SmallLSTM(lstm)(seq.numpy()), h)
+            _close(SmallHead(head.layers)(h.numpy()), head(h))
+            _close(SmallHead(head.layers)(h[0].numpy()), head(h[0]))     # shared input
 
 
 def test_the_form_is_rederived_when_the_weights_change():

@@ -6,8 +6,8 @@
   members, not their arithmetic, is the cost;
 * larger batches: the members one after another (E times less arithmetic than the fused form),
   each as a plain ``torch.lstm`` / ``F.linear`` chain on contiguous per-member weights;
-* `numpy`: the standardisation in numpy float32 (the same IEEE operations as torch's, fewer
-  dispatches; a filter step runs Γ and the critic at batch 1);
+* `numpy` up to `FUSED_MAX_BATCH` rows: the members in numpy float32 (`small`: a filter step
+  runs Γ and the critic at batch 1, where torch's per-op dispatch is the cost);
 * `run`: chunks over large (N, w, 6) arrays, float32 or bfloat16 autocast.
 """
 
@@ -18,8 +18,9 @@ import torch
 import torch.nn.functional as F
 
 from hapticpose.estimation.inference.cpu import lstm as cpu_lstm
+from hapticpose.estimation.inference.small import SmallHead, SmallLSTM
 
-#: Largest batch evaluated by the fused (block-diagonal) form.
+#: Largest batch evaluated by the fused (block-diagonal) form and the numpy `small` forms.
 FUSED_MAX_BATCH = 16
 #: Rows per bf16 chunk in `WindowInference.run` (chunks that fit the cache run faster).
 BF16_CHUNK = 2048
@@ -64,10 +65,8 @@ def member_forms(net) -> tuple[list, list]:  # noqa: ANN001
     return lstms, heads
 
 
-def _fused_head(net, hidden_per: int, average: bool = True  # noqa: ANN001
-                ) -> list[tuple[torch.Tensor, torch.Tensor]]:
-    """The head of all members as block-diagonal layers, the member mean in the last one
-    (``average``; else the last layer gives every member's output side by side, (E·out,)).
+def _fused_head(net, hidden_per: int) -> list[tuple[torch.Tensor, torch.Tensor]]:  # noqa: ANN001
+    """The head of all members as block-diagonal layers, the member mean in the last one.
 
     The first layer reads ``[E member encodings of hidden_per, shared input]``; a window MLP
     has no member encodings (``hidden_per`` 0): all of its first layer's input is shared.
@@ -83,8 +82,6 @@ def _fused_head(net, hidden_per: int, average: bool = True  # noqa: ANN001
             w[i * out:(i + 1) * out, i * in_per:(i + 1) * in_per] = weights[i][:, :in_per]
             w[i * out:(i + 1) * out, e * in_per:] = weights[i][:, in_per:]
         out_layers.append([w, layer.bias.detach().reshape(-1).clone()])
-    if not average:
-        return [(w.contiguous(), b.contiguous()) for w, b in out_layers]
     w, b = out_layers[-1]
     out = w.shape[0] // e
     avg = torch.cat([torch.eye(out) / e] * e, dim=1)
@@ -121,7 +118,8 @@ class WindowInference:
                 self.fused_lstm = None if lstm is None else \
                     [w.detach().contiguous() for w in lstm.fused_weights()]
                 self.fused_head = _fused_head(net, self.hidden)
-                self.fused_member_head = _fused_head(net, self.hidden, average=False)
+            self.small_lstm = None if lstm is None else SmallLSTM(lstm)
+            self.small_head = SmallHead(net.head.layers)
 
     # --- torch ------------------------------------------------------------------------------
     def _encode(self, x: torch.Tensor, weights: list[torch.Tensor] | None, hidden: int
@@ -159,8 +157,14 @@ class WindowInference:
 
     # --- numpy ------------------------------------------------------------------------------
     def numpy(self, window: np.ndarray, extra: np.ndarray | None = None) -> np.ndarray:
-        """(B, w, 6) float arrays [+ (B, e)] → (B, out) float64, standardised in numpy float32."""
-        if self.members > 1 and window.shape[0] > FUSED_MAX_BATCH:
+        """(B, w, 6) float arrays [+ (B, e)] → (B, out) float64, the members' mean.
+
+        Up to `FUSED_MAX_BATCH` rows in numpy float32 (`small`), beyond that through torch.
+        """
+        if window.shape[0] <= FUSED_MAX_BATCH:
+            return self._small_members(*self._np_inputs(window, extra)).mean(axis=0) \
+                .astype(np.float64)
+        if self.members > 1:
             from hapticpose.estimation.learned.fitting import to_tensor
 
             return self(to_tensor(window), to_tensor(extra)).double().numpy()
@@ -169,33 +173,45 @@ class WindowInference:
             # numpy's float32 → float64 cast: exact, one torch dispatch fewer than .double()
             return self.standardized(x, e).numpy().astype(np.float64)
 
-    def _np_standardized(self, window: np.ndarray, extra: np.ndarray | None
-                         ) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """Raw (B, w, 6) windows [+ (B, e)] standardised in numpy float32, as tensors."""
+    def _np_inputs(self, window: np.ndarray, extra: np.ndarray | None
+                   ) -> tuple[np.ndarray, np.ndarray | None]:
+        """Raw (B, w, 6) windows [+ (B, e)] standardised in numpy float32 (torch's operations)."""
         mean, scale = self.np_in
-        x = torch.from_numpy((np.asarray(window)[..., self.np_columns].astype(np.float32) - mean)
-                             / scale)
+        x = (np.asarray(window)[..., self.np_columns].astype(np.float32) - mean) / scale
         if not self.extra_dim:
             return x, None
         if extra is None:
             raise ValueError("this network needs its extra input (e.g. the glance)")
-        return x, torch.from_numpy((np.asarray(extra).astype(np.float32) - self.np_extra[0])
-                                   / self.np_extra[1])
+        return x, (np.asarray(extra).astype(np.float32) - self.np_extra[0]) / self.np_extra[1]
+
+    def _np_standardized(self, window: np.ndarray, extra: np.ndarray | None
+                         ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """`_np_inputs` as tensors."""
+        x, e = self._np_inputs(window, extra)
+        return torch.from_numpy(x), None if e is None else torch.from_numpy(e)
+
+    def _small_members(self, x: np.ndarray, e: np.ndarray | None) -> np.ndarray:
+        """Standardised (B, w, d) [+ (B, e)] float32 → (E, B, out) float32, in numpy."""
+        if self.small_lstm is None:
+            h = x.reshape(x.shape[0], -1)
+            if e is not None:
+                h = np.concatenate([h, e], axis=-1)
+        else:
+            h = self.small_lstm(x)
+            if e is not None:
+                h = np.concatenate([h, np.broadcast_to(e, (self.members, *e.shape))], axis=-1)
+        return self.small_head(h)
 
     def member_outputs(self, window: np.ndarray, extra: np.ndarray | None = None) -> np.ndarray:
         """(B, w, 6) float arrays [+ (B, e)] → (E, B, out) float64: every member's output.
 
-        Up to `FUSED_MAX_BATCH` rows the members run as one block-diagonal network, beyond
-        that one after another, as the mean's paths do, without the mean.
+        Up to `FUSED_MAX_BATCH` rows in numpy float32 (`small`), as the mean's path, beyond
+        that the members one after another through torch.
         """
+        if window.shape[0] <= FUSED_MAX_BATCH:
+            return self._small_members(*self._np_inputs(window, extra)).astype(np.float64)
         x, e = self._np_standardized(window, extra)
         with torch.no_grad():
-            if self.members > 1 and x.shape[0] <= FUSED_MAX_BATCH:
-                # one block-diagonal pass (a filter step's batch 1), its outputs side by side
-                out = self._one(x, e, self.fused_lstm, self.fused_member_head,
-                                self.hidden * self.members)
-                return out.reshape(x.shape[0], self.members, self.out_dim).transpose(0, 1) \
-                    .numpy().astype(np.float64)
             return torch.stack([self._one(x, e, w, h, self.hidden) for w, h in
                                 zip(self.member_lstm, self.member_head, strict=True)]
                                ).numpy().astype(np.float64)
