@@ -275,7 +275,11 @@ def measured_bias(bias: np.ndarray) -> np.ndarray:
     """(N, 3) H β_i of (N, 3k) bias states (the array itself when k = 1: do not modify it)."""
     if bias.shape[1] == 3:
         return bias
-    return bias.reshape(bias.shape[0], -1, 3).sum(axis=1)
+    # column blocks, not a reshape: a reshape of the column-major state would copy it first
+    out = bias[:, 0:3] + bias[:, 3:6]
+    for k in range(6, bias.shape[1], 3):
+        out += bias[:, k:k + 3]
+    return out
 
 
 def measured_bias_cov(bias_cov: np.ndarray) -> np.ndarray:
