@@ -3,9 +3,10 @@
 `to_inference` derives from a natively batched training module (`WindowEnsemble`,
 `DeltaEnsemble`, `LSTMDeltaEnsemble`) the forms the estimators and controllers run:
 
-* `window.WindowInference` — Γ / critic: batch-1 numpy-fronted path, the fused block-diagonal
-  members for small batches, the member loop and chunked float32 / bfloat16 for large ones;
-* `delta.DeltaInference` — transition / motion prior: member outputs, numpy-fronted at batch 1;
+* `window.WindowInference` — Γ / critic: the members in numpy float32 up to `FUSED_MAX_BATCH`
+  rows (`small`: a filter's batch 1), the fused block-diagonal members for small torch
+  batches, the member loop and chunked float32 / bfloat16 for large ones;
+* `delta.DeltaInference` — transition / motion prior: member outputs, in numpy at small batches;
 * `dense_forms` — the rollout's dense forms on `dense.DenseLayer` (oneDNN's fused bf16 linear
   on prepacked weights): `FoldedWindowMLP` (critic), `DenseDeltaEnsemble` (transition).
 
