@@ -32,7 +32,7 @@ import numpy as np  # noqa: E402
 
 from hapticpose.data.loader import load_episodes  # noqa: E402
 from hapticpose.estimation.models import ModelSet  # noqa: E402
-from hapticpose.estimation.motion import running_sums, trimmed  # noqa: E402
+from hapticpose.estimation.motion import span_errors  # noqa: E402
 
 HORIZONS = (1, 5, 10, 20, 40, 80, 160)
 AXES = ("x", "y", "θ")
@@ -40,17 +40,12 @@ AXES = ("x", "y", "θ")
 
 def persistence(prior, episodes) -> dict[int, np.ndarray]:  # noqa: ANN001
     """``{h: (n, 3) e² / v}`` over every start row of ``episodes`` with h steps after it."""
-    out: dict[int, list[np.ndarray]] = {h: [] for h in HORIZONS}
-    for ep in episodes:
-        n = trimmed(ep)
-        summed, true, variance = running_sums(prior, ep, n)
-        for h in HORIZONS:
-            if n <= h:
-                continue
-            err = (summed[h:] - summed[:-h]) - (true[h:] - true[:-h])
-            err[:, 2] = (err[:, 2] + np.pi) % (2 * np.pi) - np.pi
-            out[h].append(err ** 2 / (variance[h:] - variance[:-h]))
-    return {h: np.concatenate(v) for h, v in out.items() if v}
+    out = {}
+    for h, (err, _, variance) in span_errors(prior, episodes, HORIZONS).items():
+        err = err.copy()
+        err[:, 2] = (err[:, 2] + np.pi) % (2 * np.pi) - np.pi
+        out[h] = err ** 2 / variance
+    return out
 
 
 def main() -> None:

@@ -313,6 +313,27 @@ def running_sums(prior: MotionPrior, ep: Episode, n: int
                  for a in (delta, pose_deltas(ep.pose[:n]), var))
 
 
+def span_errors(prior: MotionPrior, episodes: Sequence[Episode], horizons: Sequence[int]
+                ) -> dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """The prior's h-step sums against the truth over every start row (drop rows trimmed).
+
+    Returns:
+        ``{h: (error (n, 3), true displacement (n, 3), summed variance (n, 3))}`` for every
+        horizon h some episode is longer than; error = Σ delta − (s_{t0+h} − s_{t0}).
+    """
+    acc: dict[int, list] = {h: [] for h in horizons}
+    for ep in episodes:
+        n = trimmed(ep)
+        cd, ct, cv = running_sums(prior, ep, n)
+        for h in horizons:
+            if n <= h:
+                continue
+            tru = ct[h:] - ct[:-h]
+            acc[h].append(((cd[h:] - cd[:-h]) - tru, tru, cv[h:] - cv[:-h]))
+    return {h: tuple(np.concatenate([p[i] for p in parts]) for i in range(3))
+            for h, parts in acc.items() if parts}
+
+
 def motion_errors(prior: MotionPrior, episodes: Sequence[Episode],
                   horizons: Sequence[int] = (1, 10, 50, 100)) -> dict[str, dict[str, float]]:
     """Integrated motion error from a known start, against the zero-motion baseline.
@@ -324,23 +345,8 @@ def motion_errors(prior: MotionPrior, episodes: Sequence[Episode],
         ``{str(h): {"position_rmse_mm", "zero_position_rmse_mm", "orientation_rmse_deg",
         "zero_orientation_rmse_deg", "nees", "samples"}}``.
     """
-    acc: dict[int, list] = {h: [] for h in horizons}
-    for ep in episodes:
-        n = trimmed(ep)
-        cd, ct, cv = running_sums(prior, ep, n)
-        for h in horizons:
-            if n <= h:
-                continue
-            pred = cd[h:] - cd[:-h]
-            tru = ct[h:] - ct[:-h]
-            acc[h].append((pred - tru, tru, cv[h:] - cv[:-h]))
     out = {}
-    for h, parts in acc.items():
-        if not parts:
-            continue
-        e = np.concatenate([p[0] for p in parts])
-        t = np.concatenate([p[1] for p in parts])
-        v = np.concatenate([p[2] for p in parts])
+    for h, (e, t, v) in span_errors(prior, episodes, horizons).items():
         out[str(h)] = {
             "position_rmse_mm": float(np.sqrt(np.mean(np.sum(e[:, :2] ** 2, 1)))),
             "zero_position_rmse_mm": float(np.sqrt(np.mean(np.sum(t[:, :2] ** 2, 1)))),
