@@ -50,6 +50,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=SEED, default=0)
     p.add_argument("--epochs", type=COUNT0, default=0,
                    help="cap the epochs of every network (0: defaults)")
+    p.add_argument("--split-fractions", type=_fractions, default=None, metavar="T,C,V,X",
+                   help="shares of the train, critic, validation and test roles, summing to 1 "
+                        "(default 0.55,0.10,0.15,0.20)")
     p.add_argument("--members", type=COUNT0, default=0, metavar="M",
                    help="networks averaged in an MLP/LSTM Γ (0: the backend's default, 3); "
                         "1 is faster to train and to run batched, slightly less accurate")
@@ -176,12 +179,25 @@ def _models_and_data(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     return p
 
 
+def _fractions(text: str) -> tuple[float, ...]:
+    """``T,C,V,X`` → four floats (argparse reports the one-line error)."""
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected 4 comma-separated numbers, got {text!r}"
+                                         ) from None
+    if len(values) != 4:
+        raise argparse.ArgumentTypeError(f"expected 4 comma-separated numbers (train, critic, "
+                                         f"validation, test), got {len(values)}")
+    return values
+
+
 def _train(a: argparse.Namespace) -> int:
     from hapticpose.estimation.training import TrainConfig, train
 
     cfg = TrainConfig(data=a.data, out=a.out, object=a.object, features=a.features,
                       observation=a.observation, transition=a.transition, seed=a.seed,
-                      epochs=a.epochs, members=a.members,
+                      epochs=a.epochs, members=a.members, split_fractions=a.split_fractions,
                       relative_angles=a.relative_angles, calibrate=a.calibrate,
                       crossfit_pooling=a.crossfit_pooling, stream_gamma=a.stream_gamma)
     cfg.skip_bad = a.skip_bad

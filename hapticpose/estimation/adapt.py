@@ -190,8 +190,8 @@ BASE_CALIBRATION_EPISODES = 16
 def base_calibration_episodes(base: ModelSet, pool: Sequence[Episode] | None = None,
                               limit: int = BASE_CALIBRATION_EPISODES) -> list[Episode]:
     """The base's own episodes of `BASE_CALIBRATION_ROLES`, from ``pool`` or the paths its
-    manifest names: every validation episode, then test episodes (by content hash) while there
-    are fewer than ``limit``.
+    manifest names, at most ``limit``: validation episodes first, then test episodes, each in
+    the order of their content hashes.
 
     Returns ``[]`` when the base records none of those roles or its data cannot be read.
     """
@@ -208,9 +208,9 @@ def base_calibration_episodes(base: ModelSet, pool: Sequence[Episode] | None = N
         pool = load_episodes(paths, skip_bad=True).episodes
     found = [e for e in pool if e.content_hash in wanted and e.pose is not None]
     validation = set(recorded.get("validation", []))
-    test = sorted(e.content_hash for e in found if e.content_hash not in validation)
-    room = max(0, limit - (len(found) - len(test)))
-    keep = validation | set(test[:room])
+    first = sorted(e.content_hash for e in found if e.content_hash in validation)
+    then = sorted(e.content_hash for e in found if e.content_hash not in validation)
+    keep = set((first + then)[:limit])
     return [e for e in found if e.content_hash in keep]
 
 

@@ -1,9 +1,11 @@
 """`train(cfg)`: fit Γ, the critic, the transition model and the motion prior; save a ModelSet.
 
-Split (episode-wise, `hapticpose.data.split_episodes` with the run's seed):
+Split (episode-wise, `hapticpose.data.split_episodes` with the run's seed; default shares
+55 / 10 / 15 / 20 %, `hapticpose.data.splits.DEFAULT_FRACTIONS`):
     train       Γ, transition model, motion prior
     critic      the critic (episodes Γ never saw, so its residuals are honest)
-    validation  early stopping of Γ / transition / motion, calibration of the critic and of Q
+    validation  early stopping of Γ / transition / motion, calibration of the critic, the motion
+                prior and every estimator's fusion parameters
     test        untouched (what `evaluate` reports on)
 """
 
@@ -19,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from hapticpose.data import (
+    ROLES,
     SplitConfig,
     check_output,
     feature_set,
@@ -58,6 +61,8 @@ class TrainConfig:
         window: observation window w.
         history: transition history k.
         split_by: ``episode`` or ``plan``.
+        split_fractions: shares of the train, critic, validation and test roles (summing to
+            1); ``None``: `hapticpose.data.splits.DEFAULT_FRACTIONS`.
         epochs: cap the maximum epochs of every network (0: each backend's default).
         motion_forms: which motion-prior forms to measure; the better (10-step position RMSE on
             validation) is kept.
@@ -91,6 +96,7 @@ class TrainConfig:
     window: int = 5
     history: int = 2
     split_by: str = "episode"
+    split_fractions: tuple[float, float, float, float] | None = None
     epochs: int = 0
     motion_forms: tuple[str, ...] = ("odometry", "gamma-difference")
     members: int = 0
@@ -101,6 +107,23 @@ class TrainConfig:
     stream_gamma: bool = True
     progress: bool = True
     skip_bad: bool = False
+
+
+def split_config(cfg: TrainConfig) -> SplitConfig:
+    """The `SplitConfig` of a training run (one-line `TrainingError` on bad fractions)."""
+    if cfg.split_fractions is None:
+        return SplitConfig(by=cfg.split_by, seed=cfg.seed)
+    shares = tuple(cfg.split_fractions)
+    if len(shares) != len(ROLES) or not all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v)
+            for v in shares):
+        raise TrainingError(f"split_fractions must be {len(ROLES)} numbers ({', '.join(ROLES)}), "
+                            f"got {cfg.split_fractions!r}")
+    try:
+        return SplitConfig(by=cfg.split_by, seed=cfg.seed,
+                           fractions=dict(zip(ROLES, (float(v) for v in shares), strict=True)))
+    except ValueError as exc:
+        raise TrainingError(f"split_fractions: {exc}") from None
 
 
 def load_training_episodes(paths: Sequence[str], object_name: str | None, *,
@@ -183,7 +206,7 @@ def train(cfg: TrainConfig, episodes: Sequence[Episode] | None = None
     # a non-finite feature row loads (the estimators gate it) but would poison a network's loss
     nonfinite = sum(1 for ep in eps if not np.isfinite(ep.features).all())
     eps = [ep for ep in eps if np.isfinite(ep.features).all()]
-    roles = split_episodes(eps, SplitConfig(by=cfg.split_by, seed=cfg.seed))
+    roles = split_episodes(eps, split_config(cfg))
     for role in ("train", "critic", "validation"):
         if not roles[role]:
             raise TrainingError(f"too few episodes ({len(eps)}) for a {role} role")
@@ -277,6 +300,7 @@ def train(cfg: TrainConfig, episodes: Sequence[Episode] | None = None
         "config": {k: (list(v) if isinstance(v, tuple) else v)
                    for k, v in dataclasses.asdict(cfg).items()},
         "split": {"by": cfg.split_by, "seed": cfg.seed,
+                  "fractions": split_config(cfg).fractions,
                   "episodes": {r: len(v) for r, v in roles.items()},
                   "rows": {r: int(sum(len(e) for e in v)) for r, v in roles.items()},
                   "excluded_nonfinite_features": nonfinite},

@@ -182,3 +182,29 @@ def test_merging_loads_keeps_one_copy_of_each_episode_and_counts_the_rest():
     assert first.files == 6 and first.duplicates_skipped == 1
     assert sum(first.files_per_object.values()) == 6
     assert sum(first.duplicates_per_object.values()) == 1
+
+
+def test_the_default_shares_keep_the_test_role_of_the_earlier_split():
+    """The test role is the last share of the seeded order: moving 5 % from the critic role to
+    the validation role (the default since 2026-12-18) leaves the train and test roles as
+    they were, so sets of either split are scored on the same episodes."""
+    from hapticpose.data.splits import DEFAULT_FRACTIONS
+
+    eps = [_episode(i) for i in range(60)]
+    now = split_episodes(eps, SplitConfig(seed=3))
+    before = split_episodes(eps, SplitConfig(seed=3, fractions={
+        "train": 0.55, "critic": 0.15, "validation": 0.10, "test": 0.20}))
+    assert DEFAULT_FRACTIONS == {"train": 0.55, "critic": 0.10, "validation": 0.15, "test": 0.20}
+    for role in ("train", "test"):
+        assert [e.content_hash for e in now[role]] == [e.content_hash for e in before[role]]
+    assert (len(now["critic"]), len(now["validation"])) == (6, 9)
+
+
+def test_train_split_fractions_are_checked_in_one_line():
+    from hapticpose.estimation.training import TrainConfig, TrainingError, split_config
+
+    cfg = split_config(TrainConfig(split_fractions=(0.4, 0.2, 0.2, 0.2)))
+    assert cfg.fractions == {"train": 0.4, "critic": 0.2, "validation": 0.2, "test": 0.2}
+    for bad in ((0.5, 0.5), (0.5, 0.5, 0.5, -0.5), (0.5, 0.2, 0.2, 0.2), (0.4, "x", 0.4, 0.2)):
+        with pytest.raises(TrainingError, match="split_fractions"):
+            split_config(TrainConfig(split_fractions=bad))

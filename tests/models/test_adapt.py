@@ -112,6 +112,8 @@ def test_the_base_episodes_it_calibrates_on_are_left_out_of_evaluation(base):
     capped = base_calibration_episodes(models, eps, limit=len(roles["validation"]) + 1)
     assert set(roles["validation"]) < {e.content_hash for e in capped}
     assert len(capped) == len(roles["validation"]) + 1
+    few = base_calibration_episodes(models, eps, limit=2)     # a large validation role is cut too
+    assert {e.content_hash for e in few} == set(sorted(roles["validation"])[:2])
     assert roles["test"] and not set(roles["test"]) & models.training_hashes()
     new = synthetic_episodes(n=3, rows=50, seed=17)
     adapted, info = adapt_set(models, new, QUICKEST, pool)
