@@ -30,6 +30,7 @@ import warnings  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from hapticpose.data.episode import wrap_angle  # noqa: E402
 from hapticpose.data.loader import load_episodes  # noqa: E402
 from hapticpose.estimation.models import ModelSet  # noqa: E402
 from hapticpose.estimation.motion import span_errors  # noqa: E402
@@ -43,7 +44,7 @@ def persistence(prior, episodes) -> dict[int, np.ndarray]:  # noqa: ANN001
     out = {}
     for h, (err, _, variance) in span_errors(prior, episodes, HORIZONS).items():
         err = err.copy()
-        err[:, 2] = (err[:, 2] + np.pi) % (2 * np.pi) - np.pi
+        err[:, 2] = wrap_angle(err[:, 2])
         out[h] = err ** 2 / variance
     return out
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -36,6 +37,10 @@ class SplitConfig:
         unknown = set(self.fractions) - set(ROLES)
         if unknown:
             raise ValueError(f"unknown split roles {sorted(unknown)}; valid: {ROLES}")
+        odd = {k: v for k, v in self.fractions.items()
+               if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)}
+        if odd:
+            raise ValueError(f"split fractions must be finite numbers, got {odd}")
         total = sum(self.fractions.values())
         if abs(total - 1.0) > 1e-9 or any(v < 0 for v in self.fractions.values()):
             raise ValueError(f"split fractions must be non-negative and sum to 1, got {total}")

@@ -114,14 +114,12 @@ def split_config(cfg: TrainConfig) -> SplitConfig:
     if cfg.split_fractions is None:
         return SplitConfig(by=cfg.split_by, seed=cfg.seed)
     shares = tuple(cfg.split_fractions)
-    if len(shares) != len(ROLES) or not all(
-            isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v)
-            for v in shares):
+    if len(shares) != len(ROLES):
         raise TrainingError(f"split_fractions must be {len(ROLES)} numbers ({', '.join(ROLES)}), "
                             f"got {cfg.split_fractions!r}")
     try:
         return SplitConfig(by=cfg.split_by, seed=cfg.seed,
-                           fractions=dict(zip(ROLES, (float(v) for v in shares), strict=True)))
+                           fractions=dict(zip(ROLES, shares, strict=True)))
     except ValueError as exc:
         raise TrainingError(f"split_fractions: {exc}") from None
 
@@ -206,7 +204,8 @@ def train(cfg: TrainConfig, episodes: Sequence[Episode] | None = None
     # a non-finite feature row loads (the estimators gate it) but would poison a network's loss
     nonfinite = sum(1 for ep in eps if not np.isfinite(ep.features).all())
     eps = [ep for ep in eps if np.isfinite(ep.features).all()]
-    roles = split_episodes(eps, split_config(cfg))
+    split = split_config(cfg)
+    roles = split_episodes(eps, split)
     for role in ("train", "critic", "validation"):
         if not roles[role]:
             raise TrainingError(f"too few episodes ({len(eps)}) for a {role} role")
@@ -300,7 +299,7 @@ def train(cfg: TrainConfig, episodes: Sequence[Episode] | None = None
         "config": {k: (list(v) if isinstance(v, tuple) else v)
                    for k, v in dataclasses.asdict(cfg).items()},
         "split": {"by": cfg.split_by, "seed": cfg.seed,
-                  "fractions": split_config(cfg).fractions,
+                  "fractions": split.fractions,
                   "episodes": {r: len(v) for r, v in roles.items()},
                   "rows": {r: int(sum(len(e) for e in v)) for r, v in roles.items()},
                   "excluded_nonfinite_features": nonfinite},

@@ -154,6 +154,8 @@ def test_splits_are_deterministic_and_disjoint():
             assert not plans[r] & plans[s]
     with pytest.raises(ValueError):
         SplitConfig(fractions={"train": 0.5, "test": 0.2})
+    with pytest.raises(ValueError, match="finite numbers"):
+        SplitConfig(fractions={"train": float("nan"), "test": 1.0})
 
 
 @pytest.mark.realdata
