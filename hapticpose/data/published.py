@@ -152,8 +152,10 @@ PICKLE_SUFFIXES = (".pickle", ".pkl")
 
 #: What a corrupt or hostile pickle can raise while it is parsed (the C unpickler and numpy's
 #: array reconstruction); anything else is a bug and keeps its traceback.
+# SystemError / RuntimeError: numpy's array reconstruction given a corrupt state can fail inside
+# its C code ("error return without exception set", a dtype without its clear loop)
 _PARSE_ERRORS = (pickle.UnpicklingError, EOFError, ValueError, TypeError, IndexError, KeyError,
-                 AttributeError, OverflowError)
+                 AttributeError, OverflowError, SystemError, RuntimeError)
 
 
 class _RestrictedUnpickler(pickle.Unpickler):

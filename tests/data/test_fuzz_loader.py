@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pickle
 
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from hapticpose.data import DatasetError, Episode
@@ -33,6 +33,7 @@ def test_random_bytes(data):
 @given(st.lists(st.tuples(st.integers(0, len(_VALID) - 1), st.integers(0, 255)),
                 min_size=1, max_size=8),
        st.integers(0, len(_VALID)))
+@example(mutations=[(203, 1)], cut=979)   # numpy's C reconstruction failed with a SystemError
 def test_mutated_valid_pickle(mutations, cut):
     data = bytearray(_VALID)
     for pos, value in mutations:
