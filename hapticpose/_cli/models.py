@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 
 from hapticpose._cli.common import (
     COUNT0,
@@ -219,6 +220,8 @@ def _train(a: argparse.Namespace) -> int:
             err.print(lookahead_line(report["smoother_lookahead"]), highlight=False)
         if report.get("theta_floor"):
             err.print(theta_floor_line(report["theta_floor"]), highlight=False)
+        if report.get("start_prior"):
+            err.print(start_prior_line(report["start_prior"]), highlight=False)
     stream = report.get("validation_stream_observation")
     if stream:
         err.print(f"stream Γ (validation): {stream['position_rmse_mm']:.2f} mm, "
@@ -243,6 +246,19 @@ def lookahead_line(summary: dict) -> str:
         return "smoother look-ahead: the whole episode (no shorter horizon beat it)"
     return (f"smoother look-ahead: {summary['steps']} steps ({summary['seconds']:.1f} s): each "
             f"row from the rows up to that long after it")
+
+
+def start_prior_line(summary: dict) -> str:
+    """One line: the start prior (`calibration.start_prior_summary`)."""
+    if summary.get("skipped"):
+        return f"start prior: none ({summary['skipped']})"
+    how = ("the labelled starts' spread alone" if summary["ridge"] is None
+           else f"ridge {summary['ridge']:g} on the mean of the first {summary['rows']} rows")
+    x, y, th = summary["sigma"]
+    axes = [n for n, kept in zip(("x", "y", "θ"), summary.get("axes", [True] * 3), strict=True)
+            if kept]
+    return (f"start prior on {' / '.join(axes)}: {how}, fitted on {summary['episodes']} labelled "
+            f"episodes; held-out σ {x:.2f} / {y:.2f} mm, {math.degrees(th):.2f}°")
 
 
 def theta_floor_line(summary: dict) -> str:
@@ -284,6 +300,8 @@ def _calibrate(a: argparse.Namespace) -> int:
         stderr_console().print(lookahead_line(res["smoother_lookahead"]), highlight=False)
     if res.get("theta_floor"):
         stderr_console().print(theta_floor_line(res["theta_floor"]), highlight=False)
+    if res.get("start_prior"):
+        stderr_console().print(start_prior_line(res["start_prior"]), highlight=False)
     if not res["crossfit"]:
         stderr_console().print(f"note: {res['episodes']} episodes are too few for the "
                                f"episode-wise cross-fit (it needs {CROSSFIT_MIN_EPISODES}): "

@@ -122,8 +122,13 @@ class OnlineCore(abc.ABC):
     """An online estimator's state machine on arrays (no learned models): `FusedFilter` feeds it."""
 
     @abc.abstractmethod
-    def reset(self, glance: np.ndarray | None = None) -> None:
-        """Start an episode (glance (3,) as the first pose's prior when given)."""
+    def reset(self, glance: np.ndarray | None = None,
+              glance_cov: np.ndarray | None = None) -> None:
+        """Start an episode (glance (3,) as the first pose's prior when given).
+
+        ``glance_cov`` (3, 3) is that prior's covariance (None: the fusion's glance covariance);
+        the start prior (`hapticpose.estimation.start_prior`) is fused this way with its own.
+        """
 
     @abc.abstractmethod
     def step(self, z: np.ndarray, R: np.ndarray, delta: np.ndarray | None,

@@ -59,8 +59,14 @@ from hapticpose.estimation.calibration_surrogate import (
     kalman_rows,
     row_log_likelihood,
     stacked_arrays,
+    with_start_priors,
 )
 from hapticpose.estimation.fusion import FusionConfig
+from hapticpose.estimation.start_prior import (
+    StartPriorError,
+    cross_fitted_priors,
+    fit_start_prior,
+)
 from hapticpose.estimation.start_spread import StartSpread
 from hapticpose.estimation.theta_hypotheses import (
     ThetaHypotheses,
@@ -124,6 +130,9 @@ class CalibrationConfig:
         member_spread: also offer the residual scale Γ's members' disagreement
             (`hapticpose.estimation.residual_scale`), kept per axis where the episode-wise
             cross-fit shows it helps; False: the residuals alone.
+        start_prior: fit the start prior (`hapticpose.estimation.start_prior`) on the
+            population's labelled episodes and start the rows without the glance from it;
+            False: from a diffuse first pose, as sets without one do.
     """
 
     population: int = 32
@@ -139,6 +148,7 @@ class CalibrationConfig:
     crossfit_pooling: str = CROSSFIT_POOLING
     theta_floor: bool = True
     member_spread: bool = True
+    start_prior: bool = True
 
     def __post_init__(self) -> None:
         if self.population < 4 or not 2 <= self.elite < self.population:
@@ -395,6 +405,40 @@ def choose_theta_floor(plain: StackedArrays, floored: StackedArrays, cfg: Calibr
         "se_per_theta_step": _se_of_sum(gain) / steps if gain.size > 1 else None}
 
 
+def choose_start_prior_axes(plain: StackedArrays, primed: StackedArrays, cfg: CalibrationConfig,
+                            rng: np.random.Generator) -> tuple[list[bool], list[dict[str, Any]]]:
+    """Per axis, whether the fused estimate is better with the start prior than without it.
+
+    The causal parameters are searched on each variant's rows (diffuse first poses; the start
+    prior on every row without the glance); per axis, the log-likelihood of the truth under the
+    causal filter at them is compared episode by episode over every row of both glance modes,
+    and the one-standard-error rule (`shortest_within_one_se`) keeps the diffuse start unless
+    the prior is better by more than one standard error of the paired differences. The start
+    pose's own cross-validation (`fit_start_prior`) cannot see this: a prior can be right about
+    the start and still pull a filter off (a θ spread no Gaussian describes).
+
+    Returns:
+        ``(axes (3,), report)``; the report has, per axis, the gain per step and its error.
+    """
+    scores = {}
+    for name, arrays in (("diffuse", plain), ("prior", primed)):
+        params, _ = search(arrays, smooth=False, start=_START, cfg=cfg, rng=rng)
+        mean, var, _, _ = kalman_rows(arrays, params[None], smooth=False)
+        scores[name] = [axis_episode_log_likelihood(arrays, mean[0], var[0], a)
+                        for a in range(3)]
+    steps = episode_steps(plain).sum(axis=1)
+    axes, report = [], []
+    for a in range(3):
+        pair = {"diffuse": scores["diffuse"][a], "prior": scores["prior"][a]}
+        chosen, _ = shortest_within_one_se(pair)
+        gain = pair["prior"] - pair["diffuse"]
+        axes.append(chosen == "prior")
+        report.append({"kept": chosen == "prior",
+                       "gain_per_step": float(gain.sum()) / max(int(steps[a]), 1),
+                       "se_per_step": _se_of_sum(gain) / max(int(steps[a]), 1)})
+    return axes, report
+
+
 def _fit_kind(arrays: StackedArrays, smooth: bool, glance_modes: Sequence[bool],
               base: FusionConfig, cfg: CalibrationConfig, rng: np.random.Generator,
               population: StartSpread | None = None
@@ -481,6 +525,15 @@ def fit_calibration(models: Any, episodes: Sequence[Episode], *,
     glance_modes = (True,) if models.feature_set.glance else (False, True)
     theta_floor, floor_report = False, None
     spread = getattr(getattr(models, "observation", None), "has_theta_spread", False)
+    start_prior, start_report, priors = None, None, None
+    if cfg.start_prior and False in glance_modes:
+        source = [ep for ep in (population if population is not None else eps)
+                  if ep.pose is not None]
+        try:
+            start_prior, start_report = fit_start_prior(source, floor_sigma=base.glance_sigma)
+            priors = cross_fitted_priors(start_prior, source, kept)
+        except StartPriorError as exc:  # too few labelled episodes: a diffuse first pose
+            start_report = {"skipped": str(exc)}
     arrays = stacked_arrays(models, kept, glance_modes, base.glance_sigma,
                             theta_floor=False if spread else None,
                             member_spread=cfg.member_spread)
@@ -492,6 +545,16 @@ def fit_calibration(models: Any, episodes: Sequence[Episode], *,
             arrays, floored, cfg, np.random.default_rng(np.random.SeedSequence(cfg.seed)))
         if theta_floor:
             arrays = replace(floored, spread=arrays.spread)
+    if priors is not None:
+        hashes = [ep.content_hash for ep in kept]
+        axes, start_report["axes"] = choose_start_prior_axes(
+            arrays, with_start_priors(arrays, hashes, priors), cfg,
+            np.random.default_rng(np.random.SeedSequence([cfg.seed, 1])))
+        if any(axes):
+            arrays = with_start_priors(arrays, hashes, priors, axes)
+            start_prior = replace(start_prior, axes=tuple(axes))
+        else:
+            start_prior = None
     starts = None
     if population is not None and any(ep.pose is not None for ep in population):
         starts = StartSpread.of(sorted(population, key=lambda e: e.content_hash))
@@ -512,7 +575,10 @@ def fit_calibration(models: Any, episodes: Sequence[Episode], *,
                    "innovation_weight": cfg.innovation_weight, "seed": cfg.seed},
         "estimators": {}, "validation": {},
         "measurement": {"theta_floor": theta_floor},
+        "start_prior": None if start_prior is None else start_prior.to_dict(),
     }
+    if start_report is not None:
+        result["validation"]["start_prior"] = start_report
     if floor_report is not None:
         result["validation"]["theta_floor"] = floor_report
     result["theta_hypotheses"] = hypotheses_of_stacked(arrays, glance_modes[0], seed=cfg.seed)
@@ -566,6 +632,27 @@ def start_spread_summary(calibration: dict[str, Any]) -> dict[str, Any] | None:
         if axes:
             factors[kind] = [float(a.get("factor", 1.0)) for a in axes]
     return {"population": int(population["episodes"]), "factors": factors}
+
+
+def start_prior_summary(calibration: dict[str, Any]) -> dict[str, Any] | None:
+    """The start prior of a calibration (`hapticpose.estimation.start_prior`).
+
+    Returns:
+        ``{"rows", "ridge", "sigma", "episodes"}`` (``sigma`` (3,) [mm, mm, rad]; ridge None:
+        the intercept alone), ``{"skipped": reason}``, or None when the calibration made no
+        start prior (a set with the glance, switched off, or an older version).
+    """
+    report = (calibration.get("validation") or {}).get("start_prior")
+    if report is None:
+        return None
+    if report.get("skipped"):
+        return {"skipped": report["skipped"]}
+    prior = calibration.get("start_prior")
+    if prior is None:
+        return {"skipped": "no axis was better with it"}
+    return {"rows": report["chosen"]["rows"], "ridge": report["chosen"]["ridge"],
+            "episodes": report["episodes"], "axes": list(prior.get("axes", [True] * 3)),
+            "sigma": [float(np.sqrt(v)) for v in prior.get("variance", [])]}
 
 
 def lookahead_summary(calibration: dict[str, Any]) -> dict[str, Any] | None:
@@ -692,11 +779,14 @@ def recalibrate(cfg: RecalibrateConfig) -> dict[str, Any]:
             "start_spread": start_spread_summary(models.calibration),
             "smoother_lookahead": lookahead_summary(models.calibration),
             "theta_floor": theta_floor_summary(models.calibration),
+            "start_prior": start_prior_summary(models.calibration),
             "before": before, "after": after}
 
 
 __all__ = ["CAUSAL_ESTIMATORS", "POPULATION_ROLES", "CalibrationConfig", "CalibrationError",
            "RecalibrateConfig", "choose_lookahead", "choose_theta_floor", "fit_calibration",
            "lookahead_summary",
-           "recalibrate", "search", "shortest_within_one_se", "start_spread_summary",
+           "choose_start_prior_axes", "recalibrate", "search", "shortest_within_one_se",
+           "start_prior_summary",
+           "start_spread_summary",
            "student_nu_mle", "theta_floor_summary"]

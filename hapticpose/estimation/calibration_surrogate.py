@@ -11,8 +11,8 @@ smoother at the same parameters.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import dataclass, field
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -48,6 +48,9 @@ class StackedArrays:
         episode: (R,) index of the row's episode.
         spread: (R, T) Γ's members' position spread [mm] (NaN: missing or padding), or None
             when Γ is not an ensemble (`ModelSet.member_spread`).
+        prior: (R,) bool, whether a row without the glance starts from the set's start prior
+            (`hapticpose.estimation.start_prior`; then ``glance_value`` / ``glance_var`` hold
+            that prior), or None when no row does.
     """
 
     z: np.ndarray
@@ -64,6 +67,7 @@ class StackedArrays:
     first: np.ndarray
     episode: np.ndarray
     spread: np.ndarray | None = None
+    prior: np.ndarray | None = None
     # `kalman_rows`' parameter-free entry layouts, per number of candidates (a search
     # evaluates the same rows many times); `subset` and `dataclasses.replace` start afresh
     _layouts: dict = field(default_factory=dict, init=False, repr=False, compare=False)
@@ -166,6 +170,34 @@ def stacked_arrays(models: Any, episodes: Sequence[Episode], glance_modes: Seque
                          glance_var=gvar, first=first, episode=episode, spread=spread, **out)
 
 
+def with_start_priors(arrays: StackedArrays, hashes: Sequence[str],
+                      priors: Mapping[str, tuple[np.ndarray, np.ndarray]],
+                      axes: Sequence[bool] = (True, True, True)) -> StackedArrays:
+    """A copy whose rows without the glance start from their episode's start prior.
+
+    Args:
+        arrays: the stacked rows (`stacked_arrays`).
+        hashes: (E,) content hash of each episode index of ``arrays``.
+        priors: content hash → (mean (3,), variance (3,)) (`start_prior.cross_fitted_priors`);
+            an episode without one keeps a diffuse first pose.
+        axes: (3,) the axes the prior is put on (the others stay diffuse).
+    """
+    prior = np.zeros(len(arrays), dtype=bool)
+    value, var = arrays.glance_value.copy(), arrays.glance_var.copy()
+    for i in np.flatnonzero(~arrays.glance):
+        axis = int(arrays.axis[i])
+        start = priors.get(hashes[int(arrays.episode[i])]) if axes[axis] else None
+        if start is None:
+            continue
+        prior[i] = True
+        value[i], var[i] = float(start[0][axis]), float(start[1][axis])
+        first_z = arrays.z[i, int(arrays.first[i])]
+        if axis == 2 and np.isfinite(first_z):   # θ on the measurements' branch
+            value[i] = first_z + wrap_angle(value[i] - first_z)
+    return replace(arrays, glance_value=value, glance_var=var,
+                   prior=prior if prior.any() else None)
+
+
 @dataclass(frozen=True)
 class _Layout:
     """Every (row, candidate) pair of a `kalman_rows` call as one entry, rows longest first:
@@ -229,7 +261,8 @@ def _layout(arrays: StackedArrays, P: int) -> _Layout:
     z = steps(arrays.z)
     ok = np.isfinite(z)
     first = per_entry(arrays.first)
-    glance = per_entry(arrays.glance)
+    # a row starts from a known first pose with the glance or with the start prior
+    glance = per_entry(arrays.glance if arrays.prior is None else arrays.glance | arrays.prior)
     layout = _Layout(
         order=order, active=P * (length[order][None, :] > np.arange(T)[:, None]).sum(axis=1),
         z=np.where(ok, z, 0.0), ok=ok,

@@ -63,7 +63,9 @@ class FusionConfig:
         lookahead_s: the batch smoother's look-ahead, seconds: each row is estimated from the
             rows up to this long after it (`hapticpose.estimation.smoothers.lookahead`); None:
             from every row of the episode. The calibration sets it where the model is wrong at
-            long range, so that a bounded look-ahead beats the whole episode on its episodes.
+            long range, so that a bounded look-ahead beats the whole episode on its episodes.        use_start_prior: start an episode without the glance from the model set's start prior
+            (`hapticpose.estimation.start_prior`) where it has one; False: from the first
+            measurement alone.
     """
 
     bias: BiasProcess = field(default_factory=BiasProcess)
@@ -76,6 +78,7 @@ class FusionConfig:
     unknown_motion_sigma: tuple[float, float, float] = (5.0, 5.0, 0.1)
     default_dt_s: float = 0.11
     lookahead_s: float | None = None
+    use_start_prior: bool = True
 
     def __post_init__(self) -> None:
         for name in ("motion_scale", "measurement_scale"):
@@ -280,6 +283,16 @@ class EpisodeArrays:
 
     def __len__(self) -> int:
         return int(self.z.shape[0])
+
+
+def head_rows(arrays: EpisodeArrays, n: int) -> EpisodeArrays:
+    """The first ``n`` (≥ 1) rows of an episode's arrays."""
+    if not 1 <= n <= len(arrays):
+        raise ValueError(f"head_rows: need 1 <= n <= {len(arrays)}, got {n}")
+    return replace(arrays, z=arrays.z[:n], R=arrays.R[:n], delta=arrays.delta[:n - 1],
+                   Q=arrays.Q[:n - 1], gaps=arrays.gaps[:n - 1],
+                   gated=None if arrays.gated is None else arrays.gated[:n],
+                   spread=None if arrays.spread is None else arrays.spread[:n])
 
 
 def prepare_arrays(z: np.ndarray, R: np.ndarray, delta: np.ndarray, Q: np.ndarray,

@@ -46,6 +46,7 @@ from hapticpose.estimation.learned.setfiles import (
 )
 from hapticpose.estimation.observation.base import WindowObservationModel
 from hapticpose.estimation.observation.stream import STREAM_DIR, StreamObservationModel
+from hapticpose.estimation.start_prior import StartPrior, StartPriorError, start_prior_of
 
 MODELSET_VERSION = FORMAT_VERSION
 
@@ -122,6 +123,12 @@ class ModelSet:
         return {"start": start if n == 1 else np.repeat(start, n, axis=0)}
 
     # --- batch, one episode -------------------------------------------------------------------
+    @property
+    def start_prior(self) -> StartPrior | None:
+        """The start prior the calibration fitted (`hapticpose.estimation.start_prior`), or None
+        (an older calibration, a set with the glance, too few labelled episodes)."""
+        return start_prior_of(self)
+
     @property
     def theta_floor(self) -> bool:
         """Whether the measurements' θ variance is at least Γ's own θ spread
@@ -497,6 +504,11 @@ def _checked_extra(value: Any, path: Path) -> dict[str, Any]:
     bad = non_finite_path(value, allow_inf=path.name == ENVELOPE_NAME)
     if bad is not None:
         raise ModelFileError(f"{path}: key {bad!r} is not a finite number")
+    if path.name == CALIBRATION_NAME and value.get("start_prior") is not None:
+        try:
+            StartPrior.from_dict(value["start_prior"])
+        except StartPriorError as exc:
+            raise ModelFileError(f"{path}: {exc}") from None
     if path.name == ENVELOPE_NAME:
         # Parsed here, not first at an episode's run, so that a malformed file is blamed on
         # itself rather than on the episode being estimated.

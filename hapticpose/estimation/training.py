@@ -274,12 +274,13 @@ def train(cfg: TrainConfig, episodes: Sequence[Episode] | None = None
                                          progress=cfg.progress)
         timings["stream_observation_s"] = time.perf_counter() - t
         timings["total_s"] = time.perf_counter() - t_start
-    spread_summary = lookahead = theta_floor = None
+    spread_summary = lookahead = theta_floor = start_prior = None
     if cfg.calibrate:
         from hapticpose.estimation.calibration import (
             POPULATION_ROLES,
             fit_calibration,
             lookahead_summary,
+            start_prior_summary,
             start_spread_summary,
             theta_floor_summary,
         )
@@ -294,6 +295,7 @@ def train(cfg: TrainConfig, episodes: Sequence[Episode] | None = None
         spread_summary = start_spread_summary(models.calibration)
         lookahead = lookahead_summary(models.calibration)
         theta_floor = theta_floor_summary(models.calibration)
+        start_prior = start_prior_summary(models.calibration)
     val_metrics = observation_metrics(models, roles["validation"])
     report = {
         "config": {k: (list(v) if isinstance(v, tuple) else v)
@@ -313,6 +315,7 @@ def train(cfg: TrainConfig, episodes: Sequence[Episode] | None = None
         "start_spread": spread_summary,
         "smoother_lookahead": lookahead,
         "theta_floor": theta_floor,
+        "start_prior": start_prior,
         "skipped": skipped_files(bad),
     }
     models.manifest = {

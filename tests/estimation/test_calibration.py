@@ -156,7 +156,8 @@ def test_fit_generalises_like_the_truth_and_smoother_beats_filter():
     train, test = eps[:20], eps[20:]
     # the critic reports a fifth of the true variance, the motion prior an eighth
     models = ScaledFakeModels(syns[0].R[0], syns[0].Q[0], m_true=5.0, q_true=8.0)
-    cal = fit_calibration(models, train, cfg=CalibrationConfig(seed=3))
+    # the truth has a diffuse first pose: so has the fit compared with it
+    cal = fit_calibration(models, train, cfg=CalibrationConfig(seed=3, start_prior=False))
     truth = np.array([[5.0, 8.0, 0.6, 0.2, 3.0]] * 3)
     default = np.array([[1.0, 1.0, 0.9, 0.0001, 10.0]] * 3)
     for kind, smooth in (("smoother", True), ("fixed-lag", False)):
@@ -509,8 +510,9 @@ def _theta_glitched(seed, informative):
 def test_theta_floor_is_kept_where_gammas_spread_tells_the_bad_rows_and_not_elsewhere():
     for informative in (True, False):
         models, eps = _theta_glitched(41, informative)
-        cal = fit_calibration(models, eps, cfg=dataclasses.replace(FAST, lookahead=False,
-                                                                    residual_scale=False))
+        # a diffuse first pose: the θ rows alone must tell the floor (a start prior pins θ)
+        cal = fit_calibration(models, eps, cfg=dataclasses.replace(
+            FAST, lookahead=False, residual_scale=False, start_prior=False))
         report = cal["validation"]["theta_floor"]
         assert cal["measurement"]["theta_floor"] is informative, report
         assert (report["gain_per_theta_step"] > 0.1) is informative, report

@@ -152,8 +152,9 @@ def test_scale_makes_the_covariance_rank_an_error_the_critic_misses():
     scores = {}
     for with_scale in (False, True):
         models.calibration = fit_calibration(
+            # a diffuse first pose: the offset each session keeps is what the law must see
             models, train, cfg=CalibrationConfig(seed=1, iterations=6, refit_iterations=2,
-                                                 residual_scale=with_scale))
+                                                 residual_scale=with_scale, start_prior=False))
         for name in ("smoother", "fixed-lag"):
             trajs = [make_estimator(name, models).estimate(ep) for ep in test]
             mean = np.concatenate([t.mean for t in trajs])

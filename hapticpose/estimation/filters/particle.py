@@ -75,6 +75,22 @@ class ParticleFilterConfig:
                                        f"{self.proposal!r}")
 
 
+def gaussian_posterior(prior_mean: np.ndarray, prior_cov: np.ndarray, z: np.ndarray,
+                       R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(mean (3,), cov (3, 3)) of the pose given a Gaussian prior and one measurement z ~ N(s, R).
+
+    θ's innovation is wrapped, so the mean's θ is on the prior's branch. The information form
+    keeps an axis of a diffuse prior (variance ~1e8) exact: its posterior is the measurement's.
+    """
+    info = np.linalg.inv(np.asarray(prior_cov, dtype=np.float64))
+    R_inv = np.linalg.inv(np.asarray(R, dtype=np.float64))
+    cov = np.linalg.inv(info + R_inv)
+    cov = 0.5 * (cov + cov.T)
+    innovation = np.asarray(z, dtype=np.float64) - prior_mean
+    innovation[2] = wrap_angle(innovation[2])
+    return prior_mean + cov @ R_inv @ innovation, cov
+
+
 class ParticleFilterCore(OnlineCore):
     """The particle filter on arrays: one `step` per (z, R, delta, Q); no learned models."""
 
@@ -88,9 +104,16 @@ class ParticleFilterCore(OnlineCore):
         self.pose_prior = pose_prior(None)
         self.reset(None)
 
-    def reset(self, glance: np.ndarray | None = None) -> None:
-        """Start an episode (glance (3,) as the first pose's prior when given)."""
+    def reset(self, glance: np.ndarray | None = None,
+              glance_cov: np.ndarray | None = None) -> None:
+        """Start an episode (glance (3,) as the first pose's prior when given, with covariance
+        ``glance_cov`` (3, 3); None: the fusion's glance covariance)."""
         self.glance = check_glance(glance)
+        self.glance_cov = self.cfg.fusion.glance_cov if glance_cov is None else \
+            np.asarray(glance_cov, dtype=np.float64)
+        # a prior of its own covariance (the start prior) may be far wider than the first
+        # measurement: the particles are then drawn from the Gaussian posterior of the two
+        self.posterior_start = self.glance is not None and glance_cov is not None
         self.particles: np.ndarray | None = None
         # (N, ·) state arrays are column-major: pf_core's fast layout (its module docstring)
         self.bias = np.zeros((self.cfg.n_particles, self.bias_dim), order="F")
@@ -159,7 +182,8 @@ class ParticleFilterCore(OnlineCore):
             self._initialise(z if finite else None, R if finite else None, B)
             if self.particles is None:  # nothing to start from yet: the uninformed belief
                 return self.pose_prior[0].copy(), self.pose_prior[1].copy()
-            if self.glance is None and finite:  # proposal was the posterior: no reweighting
+            if (self.glance is None or self.posterior_start) and finite:
+                # proposal was the posterior: no reweighting
                 res = pf_core.innovations(z, self.particles, self._measured()[0])
                 self.bias, self.bias_cov = pf_core.bias_update(self.bias, self.bias_cov, res, W)
                 self.prev_B = B
@@ -190,9 +214,11 @@ class ParticleFilterCore(OnlineCore):
 
     def _initialise(self, z: np.ndarray | None, R: np.ndarray | None, B: np.ndarray) -> None:
         n = self.cfg.n_particles
-        if self.glance is not None:
-            self.particles = pf_core.sample_gaussian(self.glance, self.cfg.fusion.glance_cov, n,
-                                                     self.rng)
+        if self.posterior_start and z is not None:
+            mean, cov = gaussian_posterior(self.glance, self.glance_cov, z, R)
+            self.particles = pf_core.sample_gaussian(mean, cov, n, self.rng)
+        elif self.glance is not None:
+            self.particles = pf_core.sample_gaussian(self.glance, self.glance_cov, n, self.rng)
         elif z is not None:
             self.particles = pf_core.sample_gaussian(z, R, n, self.rng)
         else:

@@ -46,6 +46,7 @@ from hapticpose.estimation.filters.particle import (
     ParticleFilterCore,
 )
 from hapticpose.estimation.fusion import (
+    EpisodeArrays,
     EstimatorConfigError,
     FusionConfig,
     calibration_entry,
@@ -53,7 +54,7 @@ from hapticpose.estimation.fusion import (
     residual_scaled,
     run_causal,
 )
-from hapticpose.estimation.online import EstimationModels
+from hapticpose.estimation.online import EstimationModels, with_start_prior
 from hapticpose.estimation.theta_hypotheses import ThetaHypotheses
 from hapticpose.estimation.trajectory import Trajectory
 
@@ -192,9 +193,11 @@ class HypothesisFilterCore(ParticleFilterCore):
 
     cfg: HypothesisFilterConfig
 
-    def reset(self, glance: np.ndarray | None = None) -> None:
-        """Start an episode (``glance`` (3,): the first pose's prior when given)."""
-        super().reset(glance)
+    def reset(self, glance: np.ndarray | None = None,
+              glance_cov: np.ndarray | None = None) -> None:
+        """Start an episode (``glance`` (3,): the first pose's prior when given, with covariance
+        ``glance_cov``)."""
+        super().reset(glance, glance_cov)
         hyp = self.cfg.hypotheses
         self.offsets = hyp.offsets_rad
         K = hyp.order
@@ -239,7 +242,7 @@ class HypothesisFilterCore(ParticleFilterCore):
             const = cfg.theta_constant_share * (var if var is not None else 0.0)
             ar = cfg.theta_ar_share * (var if var is not None else 0.0)
             theta0 = float(self.glance[2]) if self.glance is not None else 0.0
-            theta_var = (float(cfg.fusion.glance_cov[2, 2]) if self.glance is not None
+            theta_var = (float(self.glance_cov[2, 2]) if self.glance is not None
                          else DIFFUSE_THETA_VAR)
             if self.glance is None:  # the diffuse prior sits on each hypothesis' own reading
                 theta0 = z_theta - self.offsets
@@ -333,26 +336,32 @@ class HypothesisParticleFilter(ParticleFilter):
         start = time.perf_counter()
         self.reset(glance)
         arrays = model_arrays(self.models, episode, self.inputs.glance, self.cfg.fusion)
-        T, K = len(arrays), self.cfg.hypotheses.order
-        modes, mode_w, mode_covs = np.empty((T, K, 3)), np.empty((T, K)), np.empty((T, K, 3, 3))
-        offset = np.zeros(T)
+        K = self.cfg.hypotheses.order
 
-        def record(t: int) -> None:
-            if self.core.last_modes is None:  # nothing known yet: the prior as every mode
-                modes[t], mode_w[t], mode_covs[t] = self.core.pose_prior[0], 1.0 / K, \
-                    self.core.pose_prior[1]
-            else:
-                modes[t], mode_w[t], mode_covs[t] = self.core.last_modes
-            offset[t] = self.core.dominant_offset
+        def run(rows: EpisodeArrays) -> tuple[np.ndarray, ...]:
+            T = len(rows)
+            modes, mode_w = np.empty((T, K, 3)), np.empty((T, K))
+            mode_covs, offset = np.empty((T, K, 3, 3)), np.zeros(T)
 
-        mean, cov = run_causal(self.core, arrays, after_step=record)
-        modes[..., 2] = pf_core.wrap_fast(modes[..., 2])
-        against_dominant = replace(arrays, z=arrays.z - np.c_[np.zeros((T, 2)), offset])
-        scaled = residual_scaled(against_dominant, mean, cov, self.cfg.fusion,
-                                 glance=glance is not None, two_sided=False)
-        # the residual scale's factors, carried into every mode
-        factor = np.sqrt(np.einsum("tii->ti", scaled) / np.einsum("tii->ti", cov))
-        mode_covs = mode_covs * (factor[:, None, :, None] * factor[:, None, None, :])
+            def record(t: int) -> None:
+                if self.core.last_modes is None:  # nothing known yet: the prior as every mode
+                    modes[t], mode_w[t], mode_covs[t] = self.core.pose_prior[0], 1.0 / K, \
+                        self.core.pose_prior[1]
+                else:
+                    modes[t], mode_w[t], mode_covs[t] = self.core.last_modes
+                offset[t] = self.core.dominant_offset
+
+            mean, cov = run_causal(self.core, rows, after_step=record)
+            modes[..., 2] = pf_core.wrap_fast(modes[..., 2])
+            against_dominant = replace(rows, z=rows.z - np.c_[np.zeros((T, 2)), offset])
+            scaled = residual_scaled(against_dominant, mean, cov, self.cfg.fusion,
+                                     glance=glance is not None, two_sided=False)
+            # the residual scale's factors, carried into every mode
+            factor = np.sqrt(np.einsum("tii->ti", scaled) / np.einsum("tii->ti", cov))
+            mode_covs = mode_covs * (factor[:, None, :, None] * factor[:, None, None, :])
+            return mean, scaled, modes, mode_w, mode_covs
+
+        mean, scaled, modes, mode_w, mode_covs = with_start_prior(self, episode, arrays, run)
         ms = 1e3 * (time.perf_counter() - start) / len(episode)
         return Trajectory(mean=mean, cov=scaled, ms_per_step=ms, gated=arrays.gated,
                           modes=modes, mode_weights=mode_w, mode_covs=mode_covs)

@@ -69,9 +69,14 @@ class UKFCore(OnlineCore):
         self.pose_prior = pose_prior(None)
         self.reset(None)
 
-    def reset(self, glance: np.ndarray | None = None) -> None:
-        """Start an episode."""
+    def reset(self, glance: np.ndarray | None = None,
+              glance_cov: np.ndarray | None = None) -> None:
+        """Start an episode (glance (3,) as the first pose's prior when given, with covariance
+        ``glance_cov`` (3, 3); None: the fusion's glance covariance)."""
         self.glance = check_glance(glance)
+        self.glance_cov = self.cfg.fusion.glance_cov if glance_cov is None else \
+            np.asarray(glance_cov, dtype=np.float64)
+        self.posterior_start = self.glance is not None and glance_cov is not None
         pts = MerweScaledSigmaPoints(self.dim, self.cfg.alpha, self.cfg.beta, self.cfg.kappa,
                                      subtract=_residual_theta_at(2))
         self.ukf = _FilterpyUKF(dim_x=self.dim, dim_z=3, dt=1.0, hx=self._hx, fx=self._fx,
@@ -126,8 +131,20 @@ class UKFCore(OnlineCore):
             x = np.zeros(self.dim)
             P = np.zeros((self.dim, self.dim))
             P[3:, 3:] = B
-            if self.glance is not None:
-                x[:3], P[:3, :3] = self.glance, fusion.glance_cov
+            if self.posterior_start and finite:
+                # a prior of its own covariance (the start prior, some axes maybe diffuse):
+                # the exact linear update by the first measurement, as for a flat prior below
+                # (information form: an axis of a diffuse prior stays exact)
+                x[:3], P[:3, :3] = self.glance, self.glance_cov
+                H = np.tile(np.eye(3), (1, self.dim // 3))
+                W_inv = np.linalg.inv(W)
+                P = np.linalg.inv(np.linalg.inv(P) + H.T @ W_inv @ H)
+                P = 0.5 * (P + P.T)
+                innovation = z - H @ x
+                innovation[2] = wrap_angle(innovation[2])
+                x = x + P @ H.T @ W_inv @ innovation
+            elif self.glance is not None:
+                x[:3], P[:3, :3] = self.glance, self.glance_cov
             else:  # exact posterior of a flat pose prior after the first measurement
                 x[:3] = z
                 P[:3, :3] = R
@@ -135,7 +152,7 @@ class UKFCore(OnlineCore):
                     P[:3, k:k + 3] = P[k:k + 3, :3] = -B[k - 3:k, k - 3:k]
             self.ukf.x, self.ukf.P = x, P
             self.started = True
-            skip_update = self.glance is None
+            skip_update = self.glance is None or (self.posterior_start and finite)
             if not skip_update:  # filterpy's update needs the sigma points a predict makes
                 self._delta, self._phi = np.zeros(3), np.ones(self.bias_dim)
                 self.ukf.Q = np.zeros((self.dim, self.dim))

@@ -54,7 +54,8 @@ class BatchSmootherConfig:
     relative_error_tol: float = 1e-6
 
 
-def build_graph(arrays: EpisodeArrays, cfg: FusionConfig, glance: np.ndarray | None
+def build_graph(arrays: EpisodeArrays, cfg: FusionConfig, glance: np.ndarray | None,
+                glance_cov: np.ndarray | None = None
                 ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
     """The episode's factor graph and its linearisation point.
 
@@ -62,12 +63,14 @@ def build_graph(arrays: EpisodeArrays, cfg: FusionConfig, glance: np.ndarray | N
         arrays: the episode's prepared arrays (T rows).
         cfg: fusion config.
         glance: (3,) prior on the first pose, or ``None``.
+        glance_cov: (3, 3) its covariance (None: the fusion's glance covariance).
     """
     graph = gtsam.NonlinearFactorGraph()
     for t, inputs in enumerate(step_inputs(arrays, cfg)):
         graph.push_back(step_factors(t, inputs, cfg.robust))
     if glance is not None:
-        graph.add(glance_prior(glance_on_branch(glance, arrays), cfg.glance_cov))
+        graph.add(glance_prior(glance_on_branch(glance, arrays),
+                               cfg.glance_cov if glance_cov is None else glance_cov))
     values = gtsam.Values()
     for t, s in enumerate(initial_poses(arrays, glance)):
         values.insert(pose_key(t), gtsam.Point3(*s))
@@ -80,7 +83,8 @@ def build_graph(arrays: EpisodeArrays, cfg: FusionConfig, glance: np.ndarray | N
 
 def smooth_arrays(arrays: EpisodeArrays, cfg: BatchSmootherConfig,
                   glance: np.ndarray | None = None,
-                  prior: tuple[np.ndarray, np.ndarray] | None = None
+                  prior: tuple[np.ndarray, np.ndarray] | None = None,
+                  glance_cov: np.ndarray | None = None
                   ) -> tuple[np.ndarray, np.ndarray]:
     """Smooth one episode given its model arrays.
 
@@ -91,6 +95,8 @@ def smooth_arrays(arrays: EpisodeArrays, cfg: BatchSmootherConfig,
         prior: ``(mean (3,), cov (3, 3))`` put on the first pose when the episode has neither a
             usable measurement nor a glance (every row gated), so the belief is the uninformed
             one instead of an error (default: `hapticpose.estimation.envelope.pose_prior`).
+        glance_cov: (3, 3) covariance of the prior ``glance`` puts on the first pose (None:
+            the fusion's glance covariance; the start prior passes its own).
 
     Returns:
         ``(mean (T, 3) θ wrapped, cov (T, 3, 3))``. With ``cfg.fusion.lookahead_s`` set, each
@@ -112,10 +118,10 @@ def smooth_arrays(arrays: EpisodeArrays, cfg: BatchSmootherConfig,
         from hapticpose.estimation.smoothers.lookahead import lookahead_smooth
 
         bounded = lookahead_smooth(arrays, cfg.fusion, None if glance is None
-                                   else glance_on_branch(glance, arrays))
+                                   else glance_on_branch(glance, arrays), glance_cov)
         if bounded is not None:
             return bounded
-    graph, values = build_graph(arrays, cfg.fusion, glance)
+    graph, values = build_graph(arrays, cfg.fusion, glance, glance_cov)
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(cfg.max_iterations)
     params.setRelativeErrorTol(cfg.relative_error_tol)
@@ -159,10 +165,18 @@ class BatchSmoother(Smoother):
     def estimate(self, episode: Episode, glance: np.ndarray | None = None) -> Trajectory:
         """Smooth ``episode`` (models evaluated once, in one batch)."""
         from hapticpose.estimation.envelope import envelope_of, pose_prior
+        from hapticpose.estimation.start_prior import start_prior_of
 
         start = time.perf_counter()
         arrays = model_arrays(self.models, episode, check_glance(glance), self.cfg.fusion)
-        mean, cov = smooth_arrays(arrays, self.cfg, glance, pose_prior(envelope_of(self.models)))
+        first, first_cov = glance, None
+        start_prior = start_prior_of(self.models)
+        if glance is None and start_prior is not None and self.cfg.fusion.use_start_prior:
+            predicted = start_prior.predict(episode.features, arrays.gated)
+            if predicted is not None:   # a gated first row: no prior
+                first, first_cov = predicted
+        mean, cov = smooth_arrays(arrays, self.cfg, first, pose_prior(envelope_of(self.models)),
+                                  first_cov)
         cov = residual_scaled(arrays, mean, cov, self.cfg.fusion, glance=glance is not None,
                               two_sided=True)
         ms = 1e3 * (time.perf_counter() - start) / len(episode)

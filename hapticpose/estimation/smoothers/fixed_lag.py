@@ -69,9 +69,13 @@ class FixedLagCore(OnlineCore):
         self.pose_prior = pose_prior(None)
         self.reset(None)
 
-    def reset(self, glance: np.ndarray | None = None) -> None:
-        """Start an episode, with the glance (3,) as a prior on the first pose when given."""
+    def reset(self, glance: np.ndarray | None = None,
+              glance_cov: np.ndarray | None = None) -> None:
+        """Start an episode, with the glance (3,) as a prior on the first pose when given (of
+        covariance ``glance_cov`` (3, 3); None: the fusion's glance covariance)."""
         self.glance = check_glance(glance)
+        self.glance_cov = self.cfg.fusion.glance_cov if glance_cov is None else \
+            np.asarray(glance_cov, dtype=np.float64)
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(self.cfg.relinearize_threshold)
         params.relinearizeSkip = 1
@@ -139,7 +143,7 @@ class FixedLagCore(OnlineCore):
             g = self.glance.copy()
             if finite:
                 g[2] = unwrap_near(g[2], z[2])
-            graph.add(glance_prior(g, fusion.glance_cov))
+            graph.add(glance_prior(g, self.glance_cov))
         values = gtsam.Values()
         stamps = gtsam.FixedLagSmootherKeyTimestampMap()
         if t == 0:

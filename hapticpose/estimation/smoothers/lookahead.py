@@ -43,14 +43,16 @@ def is_axis_separable(arrays: EpisodeArrays) -> bool:
     return diagonal(arrays.R) and diagonal(arrays.Q)
 
 
-def episode_rows(arrays: EpisodeArrays, fusion: FusionConfig, glance: np.ndarray | None
-                 ) -> StackedArrays:
+def episode_rows(arrays: EpisodeArrays, fusion: FusionConfig, glance: np.ndarray | None,
+                 glance_cov: np.ndarray | None = None) -> StackedArrays:
     """One episode's prepared (scaled) arrays as the three per-axis rows of `kalman_rows`.
 
     Args:
         arrays: the episode's prepared arrays (T rows, θ of ``z`` unwrapped).
         fusion: the fusion config (its glance σ).
         glance: (3,) prior on row 0, θ on the branch of the measurements, or None.
+        glance_cov: (3, 3) its covariance (None: the fusion's glance σ²; only the diagonal is
+            read).
     """
     T = len(arrays)
     rows, first = axis_rows(arrays)
@@ -60,11 +62,13 @@ def episode_rows(arrays: EpisodeArrays, fusion: FusionConfig, glance: np.ndarray
         valid=np.ones((3, T), dtype=bool), axis=np.arange(3),
         glance=np.full(3, has_glance), glance_value=(np.asarray(glance, dtype=np.float64)
                                                      if has_glance else np.zeros(3)),
-        glance_var=np.square(np.asarray(fusion.glance_sigma, dtype=np.float64)),
+        glance_var=(np.square(np.asarray(fusion.glance_sigma, dtype=np.float64))
+                    if glance_cov is None else np.diag(np.asarray(glance_cov, np.float64))),
         first=np.full(3, first), episode=np.zeros(3, dtype=np.int64))
 
 
-def lookahead_smooth(arrays: EpisodeArrays, fusion: FusionConfig, glance: np.ndarray | None
+def lookahead_smooth(arrays: EpisodeArrays, fusion: FusionConfig, glance: np.ndarray | None,
+                     glance_cov: np.ndarray | None = None
                      ) -> tuple[np.ndarray, np.ndarray] | None:
     """Smooth with the look-ahead of ``fusion`` (`FusionConfig.lookahead_s`).
 
@@ -72,6 +76,7 @@ def lookahead_smooth(arrays: EpisodeArrays, fusion: FusionConfig, glance: np.nda
         arrays: the episode's prepared arrays.
         fusion: the smoother's fusion config (``lookahead_s`` set).
         glance: (3,) prior on row 0 with θ on the measurements' branch, or None.
+        glance_cov: (3, 3) its covariance (None: the fusion's glance σ²).
 
     Returns:
         ``(mean (T, 3) θ wrapped, cov (T, 3, 3) diagonal)``, or None when a covariance is not
@@ -90,7 +95,7 @@ def lookahead_smooth(arrays: EpisodeArrays, fusion: FusionConfig, glance: np.nda
     # a share of 0 would leave a state of zero variance (a singular RTS gain): a tiny one
     params = np.stack([np.ones(3), np.ones(3), np.maximum(rho, _TINY_SHARE),
                        np.maximum(rho_c, _TINY_SHARE), tau], axis=1)
-    rows = episode_rows(arrays, fusion, glance)
+    rows = episode_rows(arrays, fusion, glance, glance_cov)
     mean, var, _, _ = kalman_rows(rows, params[None], smooth=True,
                                   lookahead=lookahead_steps(arrays, fusion.lookahead_s))
     out = mean[0].T.copy()                                         # (T, 3)
