@@ -30,7 +30,6 @@ import json  # noqa: E402
 import time  # noqa: E402
 
 import numpy as np  # noqa: E402
-
 from _heldout import COLUMNS, ESTIMATORS, arguments, load_split, score_row  # noqa: E402
 
 from hapticpose.estimation.calibration import (  # noqa: E402

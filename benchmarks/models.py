@@ -21,7 +21,6 @@ import numpy as np
 import torch
 
 
-
 def _first_member(net):  # noqa: ANN001, ANN202
     """A one-member `WindowEnsemble` holding member 0 of ``net`` (eval mode)."""
     import torch

@@ -252,10 +252,10 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
 
+    from hapticpose.control.modelset_rollout import ModelSetRolloutModel, native_bf16
     from hapticpose.control.mpc import MPCConfig, RandomShootingMPC
     from hapticpose.control.mpc_cov import CovarianceAwareMPC, MPCCovConfig
     from hapticpose.control.reach import ReachConfig, feature_band
-    from hapticpose.control.modelset_rollout import ModelSetRolloutModel, native_bf16
     from hapticpose.drivers.base import Hand
     from hapticpose.estimation.models import ModelSet
     from hapticpose.estimation.registry import make_estimator

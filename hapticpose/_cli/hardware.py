@@ -218,14 +218,13 @@ def emulate(cfg: EmulateConfig) -> int:
     """Run emulators until Ctrl-C (or ``--duration``), printing their port paths."""
     import numpy as np
 
+    from hapticpose.data import check_outputs
     from hapticpose.drivers.emulators import (
         DynamixelEmulator,
         FlxEmulator,
         ServoSpec,
         default_servos,
     )
-
-    from hapticpose.data import check_outputs
 
     if cfg.write_config is not None and cfg.device != "hand":
         raise CliError("--write-config needs the 'hand' emulator")

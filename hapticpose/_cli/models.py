@@ -27,7 +27,6 @@ from hapticpose._cli.parallel_args import add_parallel_arguments, parallel_confi
 from hapticpose.data.features import FEATURE_SETS
 from hapticpose.parallel import task_error_line
 
-
 #: A feature set number of the paper's Table I (the keys of `FEATURE_SETS`).
 FEATURE_SET = int_range(min(FEATURE_SETS), max(FEATURE_SETS))
 

@@ -10,7 +10,6 @@ from hapticpose._cli.parallel_args import add_parallel_arguments, parallel_confi
 from hapticpose.data.limits import MAX_ROWS
 from hapticpose.parallel import ParallelConfig
 
-
 #: Most episodes one ``sim collect`` writes: their store's manifest (about 0.5 kB an episode)
 #: stays well below the 64 MiB a store manifest may have, so the store can be read back.
 MAX_COLLECT_EPISODES = 100_000

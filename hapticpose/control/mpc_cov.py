@@ -27,8 +27,8 @@ import numpy as np
 import torch
 
 from hapticpose.control.costs import ExpectedPositionCost
-from hapticpose.control.mpc import ModelPredictiveController, Proposal, SamplingConfig
 from hapticpose.control.linearize import observe_jacobian
+from hapticpose.control.mpc import ModelPredictiveController, Proposal, SamplingConfig
 from hapticpose.control.rollout import RolloutModel, rollout
 from hapticpose.control.tuning import StopRule, expected_sq_error_mm2, rule_fires
 

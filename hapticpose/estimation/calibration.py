@@ -644,11 +644,10 @@ def recalibrate(cfg: RecalibrateConfig) -> dict[str, Any]:
     """
     from pathlib import Path
 
+    from hapticpose.data import check_output
     from hapticpose.data.loader import load_episodes
     from hapticpose.estimation.evaluation import score_estimators
     from hapticpose.estimation.models import ModelSet
-
-    from hapticpose.data import check_output
 
     search_cfg = CalibrationConfig(seed=cfg.seed, crossfit_pooling=cfg.crossfit_pooling)
     src, dst = Path(cfg.models).resolve(), Path(cfg.out).resolve()

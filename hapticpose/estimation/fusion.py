@@ -29,6 +29,7 @@ from hapticpose.factors.error_process import (
 )
 from hapticpose.factors.pose_factors import RobustConfig
 
+
 class EstimatorConfigError(HapticposeError, ValueError):
     """An estimator option is unknown or out of range."""
 

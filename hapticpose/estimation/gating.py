@@ -29,6 +29,7 @@ import numpy as np
 
 from hapticpose.estimation.envelope import Envelope
 
+
 @dataclass(frozen=True)
 class GateConfig:
     """Gating settings.

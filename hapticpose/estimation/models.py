@@ -31,11 +31,6 @@ from hapticpose.data.store import atomic_write_json
 from hapticpose.estimation.base import TransitionModel
 from hapticpose.estimation.critic.nll import NLLCritic, diag_cov
 from hapticpose.estimation.envelope import Envelope, EnvelopeError
-from hapticpose.estimation.motion import (
-    GammaDifferenceMotion,
-    MotionPrior,
-    OdometryMotionPrior,
-)
 from hapticpose.estimation.learned.arrays import ModelInputError, check_array
 from hapticpose.estimation.learned.components import ModelFileError, feature_set_entry
 from hapticpose.estimation.learned.schema import FORMAT_VERSION, MODELSET_FORMAT
@@ -43,6 +38,11 @@ from hapticpose.estimation.learned.setfiles import (
     CALIBRATION_NAME,
     ENVELOPE_NAME,
     MANIFEST_NAME,
+)
+from hapticpose.estimation.motion import (
+    GammaDifferenceMotion,
+    MotionPrior,
+    OdometryMotionPrior,
 )
 from hapticpose.estimation.observation.base import WindowObservationModel
 from hapticpose.estimation.observation.stream import STREAM_DIR, StreamObservationModel

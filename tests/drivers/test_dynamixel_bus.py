@@ -7,7 +7,6 @@ import time
 import pytest
 
 from hapticpose.drivers.dynamixel.bus import BusConfig, DynamixelBus
-from hapticpose.drivers.dynamixel.probe import probe
 from hapticpose.drivers.dynamixel.errors import (
     BusConfigError,
     PortError,
@@ -16,6 +15,7 @@ from hapticpose.drivers.dynamixel.errors import (
     ServoHardwareError,
     WrongProtocolError,
 )
+from hapticpose.drivers.dynamixel.probe import probe
 from hapticpose.drivers.dynamixel.tables import (
     MODELS_BY_NAME,
     LoadEncoding,

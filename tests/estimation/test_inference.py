@@ -6,8 +6,8 @@ import torch
 
 from hapticpose.estimation.inference import forget, native_bf16, resolve_dtype, to_inference
 from hapticpose.estimation.inference.cpu import FORCE_FALLBACK_ENV
-from hapticpose.estimation.inference.window import FUSED_MAX_BATCH
 from hapticpose.estimation.inference.small import SmallHead, SmallLSTM
+from hapticpose.estimation.inference.window import FUSED_MAX_BATCH
 from hapticpose.estimation.learned.batched import BatchedLinear, BatchedLSTM, BatchedMLP
 from hapticpose.estimation.observation.nets import NetConfig, WindowEnsemble
 from hapticpose.estimation.transition.nets import DeltaEnsemble, LSTMDeltaEnsemble, fit_stats

@@ -110,7 +110,7 @@ def test_bad_bags_and_maps_are_one_line_errors(tmp_path, capsys):
 def _db3_bag(path, episode):  # noqa: ANN001
     """A ROS 2 bag directory in sqlite3 storage, serialised by rosbags' own CDR encoder."""
     from rosbags.rosbag2 import Writer
-    from rosbags.typesys import Stores, get_typestore, get_types_from_msg
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
     ts = get_typestore(Stores.ROS2_HUMBLE)
     ts.register(get_types_from_msg(msgs.HAPTIC_SAMPLE_DEFINITION, msgs.HAPTIC_SAMPLE))

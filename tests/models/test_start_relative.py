@@ -152,8 +152,8 @@ def test_train_relative_angles_modelset(tmp_path):
 
 def test_online_paths_keep_the_start_row(tmp_path):
     from hapticpose.estimation.fusion import FusionConfig
-    from hapticpose.estimation.online_inputs import OnlineModelInputs
     from hapticpose.estimation.observation_only import ObservationOnly
+    from hapticpose.estimation.online_inputs import OnlineModelInputs
 
     eps = synthetic_episodes(n=24, rows=30, seed=6)
     models, _ = train(TrainConfig(features=7, observation="lstm", epochs=2, members=1,

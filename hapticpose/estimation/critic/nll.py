@@ -18,8 +18,8 @@ import torch
 from hapticpose.data.episode import Episode, wrap_angle
 from hapticpose.data.features import FeatureSet
 from hapticpose.estimation.base import Critic
-from hapticpose.estimation.learned.arrays import ModelInputError, check_array
 from hapticpose.estimation.learned import fitting
+from hapticpose.estimation.learned.arrays import ModelInputError, check_array
 from hapticpose.estimation.learned.batched import init_members
 from hapticpose.estimation.learned.components import (
     SavedComponent,

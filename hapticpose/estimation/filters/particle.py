@@ -17,15 +17,15 @@ from typing import Any
 import numpy as np
 
 from hapticpose.data.episode import wrap_angle
+from hapticpose.estimation.envelope import pose_prior
 from hapticpose.estimation.filters import pf_core
 from hapticpose.estimation.fusion import (
     EstimatorConfigError,
     FusionConfig,
     calibration_entry,
-    fusion_config_for,
     check_glance,
+    fusion_config_for,
 )
-from hapticpose.estimation.envelope import pose_prior
 from hapticpose.estimation.online import EstimationModels, FusedFilter, OnlineCore
 
 

@@ -15,13 +15,13 @@ from filterpy.kalman import MerweScaledSigmaPoints
 from filterpy.kalman import UnscentedKalmanFilter as _FilterpyUKF
 
 from hapticpose.data.episode import wrap_angle
+from hapticpose.estimation.envelope import pose_prior
 from hapticpose.estimation.fusion import (
     FusionConfig,
     check_glance,
     fusion_config_for,
     pose_estimate,
 )
-from hapticpose.estimation.envelope import pose_prior
 from hapticpose.estimation.online import EstimationModels, FusedFilter, OnlineCore
 
 

@@ -13,8 +13,12 @@ import numpy as np
 import torch
 
 from hapticpose.estimation.inference.small import SmallHead, SmallLSTM
-from hapticpose.estimation.inference.window import FUSED_MAX_BATCH, lstm_last, member_forms, \
-    run_head
+from hapticpose.estimation.inference.window import (
+    FUSED_MAX_BATCH,
+    lstm_last,
+    member_forms,
+    run_head,
+)
 
 
 class DeltaInference:

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import torch
 
-
 #: Widest output a float32 product is computed transposed for: BLAS kernels tile the output
 #: columns in register-wide blocks, so a product with a few output columns leaves most lanes
 #: idle, while its transpose, ``(wᵀ xᵀ)ᵀ``, tiles the batch (a critic's 3 outputs over 10,000

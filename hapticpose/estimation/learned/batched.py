@@ -19,9 +19,8 @@ The inference forms (`hapticpose.estimation.inference`) are derived from these m
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-
 import math
+from collections.abc import Sequence
 
 import numpy as np
 import torch

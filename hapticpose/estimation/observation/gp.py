@@ -15,9 +15,9 @@ import numpy as np
 
 from hapticpose.data.episode import Episode, wrap_angle
 from hapticpose.data.features import FeatureSet
+from hapticpose.estimation.learned.standardize import Standardizer
 from hapticpose.estimation.observation.base import WindowObservationModel
 from hapticpose.estimation.observation.neural import encode_glance
-from hapticpose.estimation.learned.standardize import Standardizer
 from hapticpose.estimation.observation.windows import (
     PoseCoder,
     episode_glances,

@@ -15,8 +15,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from hapticpose.estimation.learned.batched import AffineInput, BatchedLSTM, BatchedMLP
 from hapticpose.estimation.lazy import lazy_exports
+from hapticpose.estimation.learned.batched import AffineInput, BatchedLSTM, BatchedMLP
 
 
 @dataclass

@@ -16,8 +16,8 @@ from hapticpose.estimation.contracts import EstimationModels
 from hapticpose.estimation.fusion import (
     EpisodeArrays,
     FusionConfig,
-    fusion_config_for,
     check_glance,
+    fusion_config_for,
     model_arrays,
     residual_scaled,
     wrap_trajectory_mean,

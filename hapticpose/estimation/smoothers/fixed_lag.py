@@ -13,6 +13,7 @@ from typing import Any
 import gtsam
 import numpy as np
 
+from hapticpose.estimation.envelope import pose_prior
 from hapticpose.estimation.fusion import (
     EstimatorConfigError,
     FusionConfig,
@@ -21,7 +22,6 @@ from hapticpose.estimation.fusion import (
     pose_estimate,
     unwrap_near,
 )
-from hapticpose.estimation.envelope import pose_prior
 from hapticpose.estimation.online import EstimationModels, FusedFilter, OnlineCore
 from hapticpose.factors.error_process import ar1_innovation
 from hapticpose.factors.pose_factors import (

@@ -16,8 +16,8 @@ import torch
 
 from hapticpose.data.episode import Episode
 from hapticpose.estimation.base import TransitionModel
-from hapticpose.estimation.learned.arrays import ModelInputError, check_array
 from hapticpose.estimation.learned import fitting
+from hapticpose.estimation.learned.arrays import ModelInputError, check_array
 from hapticpose.estimation.learned.batched import init_members
 from hapticpose.estimation.learned.components import SavedComponent, module_arrays, module_state
 from hapticpose.estimation.learned.fitting import FitConfig, to_tensor

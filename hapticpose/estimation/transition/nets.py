@@ -19,7 +19,6 @@ from torch import nn
 from hapticpose.estimation.learned.batched import BatchedLSTM, BatchedMLP
 from hapticpose.estimation.learned.standardize import Standardizer
 
-
 #: The standardisation statistics of a delta network's input, by name.
 STATS = ("diff_mean", "diff_scale", "cur_mean", "cur_scale", "act_mean", "act_scale")
 
