@@ -23,8 +23,6 @@ import torch
 
 def _first_member(net):  # noqa: ANN001, ANN202
     """A one-member `WindowEnsemble` holding member 0 of ``net`` (eval mode)."""
-    import torch
-
     from hapticpose.estimation.observation.nets import WindowEnsemble
 
     one = WindowEnsemble(net.config, 1, net.input.columns.tolist(), net.window,

@@ -38,7 +38,28 @@ _EXPORTS = {
     "provenance": "hapticpose.provenance",
 }
 
-__all__ = ["__version__", *_EXPORTS]
+#: `_EXPORTS`'s names written out (not ``["__version__", *_EXPORTS]``) so a linter sees the
+#: ``TYPE_CHECKING`` imports below as re-exports; tests/test_public_api.py keeps the two equal.
+__all__ = [
+    "__version__",
+    "Episode",
+    "EpisodeStore",
+    "load_episodes",
+    "read_episode_file",
+    "HapticposeError",
+    "ModelSet",
+    "ESTIMATORS",
+    "make_estimator",
+    "Trajectory",
+    "FusionConfig",
+    "TrainConfig",
+    "train",
+    "EvaluateConfig",
+    "evaluate",
+    "score",
+    "summarize_errors",
+    "provenance",
+]
 
 if TYPE_CHECKING:
     from hapticpose.data import Episode, EpisodeStore, load_episodes, read_episode_file

@@ -30,6 +30,7 @@ def test_import_hapticpose_and_data_is_light():
 def test_every_exported_name_resolves_and_unknown_ones_fail():
     import hapticpose
 
+    assert hapticpose.__all__ == ["__version__", *hapticpose._EXPORTS]
     for name in hapticpose.__all__:
         assert getattr(hapticpose, name) is not None, name
     assert "ModelSet" in dir(hapticpose)

@@ -13,7 +13,6 @@ from hapticpose.cli import main
 from hapticpose.drivers.base import EpisodeEnded
 from hapticpose.drivers.dynamixel.bus import BusConfig, DynamixelBus
 from hapticpose.drivers.dynamixel.errors import BusConfigError, ServoCommError
-from hapticpose.drivers.dynamixel.probe import probe
 from hapticpose.drivers.dynamixel.tables import (
     MODELS,
     MODELS_BY_NAME,

@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 from conftest import FakeModels, episode_from_synthetic
 from reference import make_synthetic
-from scipy.stats import multivariate_normal
 
 from hapticpose.data.episode import wrap_angle
 from hapticpose.estimation.filters.particle_modes import (

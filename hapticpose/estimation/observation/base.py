@@ -10,8 +10,7 @@ from typing import Any
 import numpy as np
 
 from hapticpose.data.episode import Episode
-from hapticpose.data.features import FeatureSet, feature_set
-from hapticpose.errors import HapticposeError
+from hapticpose.data.features import FeatureSet
 from hapticpose.estimation.base import ObservationModel
 
 # Re-exported: the component I/O lived here before the move to `learned`.
