@@ -1,9 +1,9 @@
-"""Export every estimate of an estimate npz to TUM and to MCAP, and print the time of each.
+r"""Export every estimate of an estimate npz to TUM and to MCAP, and print the time of each.
 
 Make the estimate first, e.g. for the shared cyl30 (about 70k rows):
 
-    hapticpose estimate --models MODELS \\
-        --data ../shared/data/haptic_pose_estimation/rollout_plans/cyl30 \\
+    hapticpose estimate --models MODELS \
+        --data ../shared/data/haptic_pose_estimation/rollout_plans/cyl30 \
         --estimator observation --out /tmp/cyl30_obs.npz
     python benchmarks/export.py /tmp/cyl30_obs.npz
 

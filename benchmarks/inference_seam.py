@@ -1,4 +1,4 @@
-"""Old code against new, interleaved: the speeds the inference seam must keep (within 5 %).
+r"""Old code against new, interleaved: the speeds the inference seam must keep (within 5 %).
 
 Each round runs one child process per tree — the old tree (``--old-tree``, e.g. a ``git
 worktree`` of the commit before the change) and this one — alternating which goes first, and
@@ -18,7 +18,7 @@ comparable; the process CPU time is printed beside the wall time.
 Usage::
 
     git worktree add /tmp/old cb51f67
-    python benchmarks/inference_seam.py --old-tree /tmp/old --models /work/models/cyl30_f7_cal \\
+    python benchmarks/inference_seam.py --old-tree /tmp/old --models /work/models/cyl30_f7_cal \
         --data ../shared/data/haptic_pose_estimation/cyl30 --rounds 5
 """
 

@@ -90,8 +90,11 @@ def cached_object(name: str):  # noqa: ANN201
 
 
 def fit_entry(task: dict) -> dict:
-    """One sweep entry in a worker: ``task`` = object, number, backend, seed, members, epochs
-    and ``transfer`` (objects whose test role is also scored); data read from the shared paths."""
+    """One sweep entry in a worker; data read from the shared paths.
+
+    ``task`` = object, number, backend, seed, members, epochs and ``transfer`` (objects whose test
+    role is also scored).
+    """
     from hapticpose.data import SplitConfig, split_episodes
 
     tests = {o: split_episodes(cached_object(o), SplitConfig(by="episode",

@@ -1,5 +1,7 @@
-"""The θ variance floored at Γ's own θ spread, A/B: a set's calibration fitted on its
-validation role without the floor and with it offered, scored on its test role.
+"""The θ variance floored at Γ's own θ spread, A/B.
+
+A set's calibration fitted on its validation role without the floor and with it offered, scored
+on its test role.
 
 Γ regresses (cos θ, sin θ); the length ρ of its output is the mean resultant length of θ given
 the window, and −2 ln ρ the variance of the wrapped normal with that length

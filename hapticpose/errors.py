@@ -10,8 +10,10 @@ class HapticposeError(Exception):
 
 
 def printable(text: object) -> str:
-    """``str(text)`` with every non-printable character escaped (``"\\n"`` → ``\\n``), so that a
-    name taken from a user's file (a key, a column) cannot break a one-line message."""
+    r"""``str(text)`` with every non-printable character escaped (``"\n"`` → ``\n``).
+
+    Then a name taken from a user's file (a key, a column) cannot break a one-line message.
+    """
     s = str(text)
     if s.isprintable():
         return s

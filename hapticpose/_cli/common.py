@@ -34,8 +34,10 @@ def int_range(lo: int, hi: int | None = None):  # noqa: ANN201 - an argparse typ
 
 def float_range(lo: float | None = None, hi: float | None = None, *,  # noqa: ANN201
                 open_lo: bool = False):
-    """An argparse ``type`` for a finite float ≥ ``lo`` (> ``lo`` with ``open_lo``), ≤ ``hi``
-    (``None``: no bound on that side)."""
+    """An argparse ``type`` for a finite float ≥ ``lo`` (> ``lo`` with ``open_lo``), ≤ ``hi``.
+
+    ``None``: no bound on that side.
+    """
     import math
 
     def parse(text: str) -> float:

@@ -113,8 +113,11 @@ def data_convert(cfg: DataConvertConfig) -> int:
 
 
 def _load_for_convert(cfg: DataConvertConfig):  # noqa: ANN202
-    """Episodes of ``cfg.paths``: MCAP files / ROS 2 bags through the topic map, the rest as
-    published pickles or store episodes."""
+    """Episodes of ``cfg.paths``.
+
+    MCAP files / ROS 2 bags through the topic map, the rest as published pickles or store
+    episodes.
+    """
     from hapticpose.data import load_episodes
     from hapticpose.data.mcap_bag import TopicMap, is_mcap_path, load_bag_episodes
 

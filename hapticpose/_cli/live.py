@@ -64,8 +64,10 @@ class ParticleTap:
             estimator.core.step_hook = hook
 
     def per_episode(self, name: str, lengths: Sequence[int]) -> list[np.ndarray | None]:
-        """The tapped particles split by episode, or ``None`` per episode when they do not fit
-        (the estimator ran in other processes, or skipped the tap)."""
+        """The tapped particles split by episode, or ``None`` per episode when they do not fit.
+
+        They do not fit when the estimator ran in other processes, or skipped the tap.
+        """
         kept = self.steps.get(name, [])
         if len(kept) != sum(lengths) or not kept:
             return [None] * len(lengths)

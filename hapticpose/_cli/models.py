@@ -245,8 +245,10 @@ def lookahead_line(summary: dict) -> str:
 
 
 def theta_floor_line(summary: dict) -> str:
-    """One line: whether θ's variance is floored at Γ's own θ spread
-    (`calibration.theta_floor_summary`)."""
+    """One line: whether θ's variance is floored at Γ's own θ spread.
+
+    ``summary``: what `calibration.theta_floor_summary` returns.
+    """
     gain, se = summary.get("gain_per_theta_step"), summary.get("se_per_theta_step")
     judged = "" if gain is None else (
         f" (log-likelihood {gain:+.3f}" + ("" if se is None else f" ± {se:.3f}")

@@ -30,8 +30,9 @@ def parallel_config(a: argparse.Namespace, progress: bool = True) -> ParallelCon
 
 def start_workers(a: argparse.Namespace, modules: Sequence[str],
                   estimators: Sequence[str] = ()) -> None:
-    """With ``--jobs N``, start the local workers' fork server now, importing there ``modules``
-    and the modules of the registered ``estimators``.
+    """With ``--jobs N``, start the local workers' fork server now.
+
+    The server imports ``modules`` and the modules of the registered ``estimators``.
 
     Called before the command loads anything, so the workers' imports overlap its own.
     """

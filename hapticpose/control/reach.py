@@ -126,9 +126,12 @@ def check_stream_gamma(gamma_mode: str, models: Any, path: str) -> None:
 
 
 def resolve_gamma_mode(gamma_mode: str, models: Any, path: str) -> str:
-    """The controllers' Γ mode for ``--gamma``: ``auto`` is ``stream`` where the set has a
-    stream Γ (it measured best on goals of other seeds than the reported ones: README), else
-    ``exact``; any other mode is checked against the set and kept."""
+    """The controllers' Γ mode for ``--gamma``.
+
+    ``auto`` is ``stream`` where the set has a stream Γ (it measured best on goals of other seeds
+    than the reported ones: README), else ``exact``; any other mode is checked against the set
+    and kept.
+    """
     if gamma_mode not in REACH_GAMMA_MODES:
         raise ReachError(f"--gamma must be one of {', '.join(REACH_GAMMA_MODES)}, got "
                          f"{gamma_mode!r}")

@@ -76,9 +76,11 @@ class RolloutModel(abc.ABC):
         """
 
     def row_gate(self):  # noqa: ANN201 - an OnlineGate
-        """A fresh `hapticpose.estimation.gating.OnlineGate` for the controllers' feature rows:
-        the same rule as the estimators' (the models' training envelope where they have one,
-        else non-finite values only)."""
+        """A fresh `hapticpose.estimation.gating.OnlineGate` for the controllers' feature rows.
+
+        The same rule as the estimators' (the models' training envelope where they have one,
+        else non-finite values only).
+        """
         from hapticpose.estimation.gating import OnlineGate
 
         return OnlineGate(None)

@@ -99,8 +99,10 @@ class ReachOutcome:
 
     @property
     def estimated_goal_error_mm(self) -> float:
-        """Final distance of the estimate's mean to the goal (mm): what a hand without a true
-        pose knows of the outcome."""
+        """Final distance of the estimate's mean to the goal (mm).
+
+        What a hand without a true pose knows of the outcome.
+        """
         return float(np.hypot(*(self.mean[-1, :2] - self.goal_mm)))
 
     @property

@@ -41,8 +41,10 @@ class LoadResult:
     _seen: set[str] = field(default_factory=set, repr=False)
 
     def add(self, ep: Episode, keep: bool = True) -> None:
-        """Count one read episode; keep it unless its content was seen before (or ``keep`` is
-        False, e.g. another object than asked for)."""
+        """Count one read episode; keep it unless its content was seen before.
+
+        Nor keep it when ``keep`` is False, e.g. another object than asked for.
+        """
         self.files_per_object[ep.object] += 1
         if ep.content_hash in self._seen:
             self.duplicates_skipped += 1

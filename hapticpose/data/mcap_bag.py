@@ -260,8 +260,10 @@ def _collect_mcap(p: Path, by_topic: dict[str, str], got: dict[str, list]) -> No
 
 
 def _collect_rosbag(p: Path, by_topic: dict[str, str], got: dict[str, list]) -> None:
-    """Read the wanted topics of a ROS 2 bag directory (sqlite3 or MCAP storage) with rosbags,
-    which takes the message definitions from the bag itself."""
+    """Read the wanted topics of a ROS 2 bag directory (sqlite3 or MCAP storage) with rosbags.
+
+    Rosbags takes the message definitions from the bag itself.
+    """
     try:
         from rosbags.highlevel import AnyReader
     except ImportError:
@@ -289,8 +291,10 @@ def is_rosbag_dir(path: str | Path) -> bool:
 
 
 def read_episode_mcap(path: str | Path, topics: TopicMap | None = None) -> EpisodeMcap:
-    """Read one episode from an MCAP file with ROS 2 messages (ours or a lab's), or from a
-    ROS 2 bag directory (sqlite3 or MCAP storage; needs rosbags).
+    """Read one episode from an MCAP file with ROS 2 messages, or from a ROS 2 bag directory.
+
+    The messages may be ours or a lab's; a bag directory may have sqlite3 or MCAP storage
+    (needs rosbags).
 
     Rows are the messages of ``topics.haptic`` (or ``topics.joint_states`` when the file has no
     haptic topic), in stamp order; time is re-based to the first row. The truth is matched to
@@ -385,8 +389,11 @@ def struct_error() -> type[Exception]:
 
 
 def find_mcap_files(path: str | Path) -> list[Path]:
-    """Episode sources at ``path``: the file itself; below a directory, every ROS 2 bag
-    directory (one episode each) and every ``*.mcap`` file outside them, sorted."""
+    """Episode sources at ``path``, sorted.
+
+    The file itself; below a directory, every ROS 2 bag directory (one episode each) and every
+    ``*.mcap`` file outside them.
+    """
     p = Path(path).absolute()
     if p.is_file() or is_rosbag_dir(p):
         return [p]

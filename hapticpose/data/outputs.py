@@ -113,10 +113,11 @@ def _check_parent(p: Path, flag: str, exists: bool) -> None:
 def check_outputs(outputs: Sequence[tuple[str, str | Path | None, Kind]], *,
                   inputs: Iterable[str | Path] = (), models: Iterable[str | Path] = ()
                   ) -> list[Path | None]:
-    """`check_output` for each ``(flag, path, kind)`` given (``None`` and ``-`` skipped), that
-    no two name the same place, and that none lies inside a ``modelset`` output (that folder
-    is replaced as a whole and may hold nothing else: a report inside it would be deleted by
-    the save or would make the set unloadable).
+    """`check_output` for each ``(flag, path, kind)`` given (``None`` and ``-`` skipped).
+
+    Also checks that no two name the same place, and that none lies inside a ``modelset`` output
+    (that folder is replaced as a whole and may hold nothing else: a report inside it would be
+    deleted by the save or would make the set unloadable).
 
     Returns:
         The absolute paths, ``None`` where none was given.

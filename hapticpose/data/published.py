@@ -98,7 +98,7 @@ class _Reconstruct:
 
 
 def _frombuffer(buffer: Any, dtype: Any, shape: Any, order: str) -> np.ndarray:
-    """numpy's protocol-5 ``_frombuffer``: an array over bytes the pickle itself carries."""
+    """NumPy's protocol-5 ``_frombuffer``: an array over bytes the pickle itself carries."""
     if not isinstance(buffer, (bytes, bytearray)):
         raise pickle.UnpicklingError("_frombuffer needs in-band bytes")
     dt = _safe_dtype(dtype)
@@ -110,7 +110,7 @@ def _frombuffer(buffer: Any, dtype: Any, shape: Any, order: str) -> np.ndarray:
 
 
 def _scalar(dtype: Any, data: Any = None) -> Any:
-    """numpy's ``scalar(dtype, bytes)``: one value from its raw bytes."""
+    """NumPy's ``scalar(dtype, bytes)``: one value from its raw bytes."""
     dt = _safe_dtype(dtype)
     if isinstance(data, str):  # a Python-2 str, decoded as latin-1 by the unpickler
         data = data.encode("latin1")

@@ -189,9 +189,10 @@ BASE_CALIBRATION_EPISODES = 16
 
 def base_calibration_episodes(base: ModelSet, pool: Sequence[Episode] | None = None,
                               limit: int = BASE_CALIBRATION_EPISODES) -> list[Episode]:
-    """The base's own episodes of `BASE_CALIBRATION_ROLES`, from ``pool`` or the paths its
-    manifest names, at most ``limit``: validation episodes first, then test episodes, each in
-    the order of their content hashes.
+    """The base's own episodes of `BASE_CALIBRATION_ROLES`, at most ``limit``.
+
+    From ``pool`` or the paths its manifest names: validation episodes first, then test episodes,
+    each in the order of their content hashes.
 
     Returns ``[]`` when the base records none of those roles or its data cannot be read.
     """

@@ -32,8 +32,9 @@ class AlignmentError(HapticposeError):
 
 
 def first_row_mean(episodes: Sequence[Episode]) -> np.ndarray:
-    """(6,) mean of the episodes' first feature rows (empty episodes and non-finite first rows
-    skipped).
+    """(6,) mean of the episodes' first feature rows.
+
+    Empty episodes and non-finite first rows are skipped.
 
     Raises:
         AlignmentError: no episode with a finite first row.

@@ -202,8 +202,9 @@ def _encode(p: np.ndarray) -> np.ndarray:
 def search(arrays: StackedArrays, *, smooth: bool, start: np.ndarray, cfg: CalibrationConfig,
            rng: np.random.Generator, iterations: int | None = None, spread: float = 0.25
            ) -> tuple[np.ndarray, np.ndarray]:
-    """Cross-entropy search of the per-axis parameters (the axes are independent problems,
-    searched side by side in one batched pass per iteration).
+    """Cross-entropy search of the per-axis parameters.
+
+    The axes are independent problems, searched side by side in one batched pass per iteration.
 
     Args:
         arrays: the stacked rows (all axes and glance modes).
@@ -276,7 +277,6 @@ def student_nu_mle(nis: np.ndarray) -> float | None:
 
 def _fusion_from_params(params: np.ndarray, base: FusionConfig) -> FusionConfig:
     """(3, 5) per-axis parameters → a FusionConfig."""
-
     m, q, rho, rho_c, tau = (tuple(float(v) for v in params[:, i]) for i in range(5))
     bias = BiasProcess(fraction=rho, constant_fraction=rho_c, tau_s=tau,
                        max_gap_factor=base.bias.max_gap_factor)

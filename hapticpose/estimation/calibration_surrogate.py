@@ -1,5 +1,6 @@
-"""The calibration's surrogate: the exact Kalman filter / RTS smoother of the fusion model, run for
-many candidate parameters and episodes at once (numpy, batched).
+"""The calibration's surrogate: the exact Kalman filter / RTS smoother of the fusion model.
+
+It is run for many candidate parameters and episodes at once (numpy, batched).
 
 Every (axis, glance mode, episode) of a calibration problem is one row of `StackedArrays`; with a
 diagonal critic and motion covariance the axes decouple, so `kalman_rows` runs the per-axis
@@ -168,8 +169,9 @@ def stacked_arrays(models: Any, episodes: Sequence[Episode], glance_modes: Seque
 
 @dataclass(frozen=True)
 class _Layout:
-    """Every (row, candidate) pair of a `kalman_rows` call as one entry, rows longest first:
-    the parameter-free inputs for P candidates.
+    """Every (row, candidate) pair of a `kalman_rows` call as one entry, rows longest first.
+
+    The parameter-free inputs for P candidates.
 
     Entries are row-major (a row's P candidates side by side) over the rows sorted by how many
     steps they use, so the entries still running at step t are a prefix ``[:active[t]]``: past
@@ -351,9 +353,11 @@ def kalman_rows(arrays: StackedArrays, params: np.ndarray, *, smooth: bool,
 
 
 def _rts(kept: np.ndarray, en: _Entries, mean: np.ndarray, var: np.ndarray) -> None:
-    """RTS pass over the filtered states ``kept`` (T, 9, N); writes the running entries'
-    smoothed marginals into ``mean`` and ``var`` (T, N) in place (the others keep their last
-    filtered value, which is their smoothed one)."""
+    """RTS pass over the filtered states ``kept`` (T, 9, N).
+
+    Writes the running entries' smoothed marginals into ``mean`` and ``var`` (T, N) in place (the
+    others keep their last filtered value, which is their smoothed one).
+    """
     T = kept.shape[0]
     sx = kept[T - 1, :3].copy()
     sc = kept[T - 1, 3:].copy()
@@ -371,8 +375,11 @@ def _rts(kept: np.ndarray, en: _Entries, mean: np.ndarray, var: np.ndarray) -> N
 
 def _rts_step(fx: np.ndarray, fc: np.ndarray, pred: tuple, ph: np.ndarray,
               sx: np.ndarray, sc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """One backward RTS step: the filtered state (fx (3, …), fc (6, …)) at t, its prediction
-    ``pred`` into t + 1 and the smoothed state (sx, sc) at t + 1 → the smoothed state at t."""
+    """One backward RTS step.
+
+    The filtered state (fx (3, …), fc (6, …)) at t, its prediction ``pred`` into t + 1 and the
+    smoothed state (sx, sc) at t + 1 → the smoothed state at t.
+    """
     px, pc = pred[:3], pred[3:]
     ps = 1.0 - ph
     fa, fb, fcc, fd, fe, ff = fc
@@ -389,8 +396,9 @@ def _rts_step(fx: np.ndarray, fc: np.ndarray, pred: tuple, ph: np.ndarray,
 
 def _lookahead(kept: np.ndarray, en: _Entries, mean: np.ndarray, var: np.ndarray,
                filtered: tuple[np.ndarray, np.ndarray], L: int) -> None:
-    """Overwrite ``mean``, ``var`` (T, N), the RTS marginals, with each step's marginal given
-    the rows up to L steps after it.
+    """Overwrite ``mean``, ``var`` (T, N), the RTS marginals, with the L-step lookahead ones.
+
+    A step's lookahead marginal is its marginal given the rows up to L steps after it.
 
     Every step t whose row runs on past t + L gets an L-step backward RTS pass that starts from
     the filtered state at t + L; the passes of all steps run side by side (each iteration
@@ -471,8 +479,10 @@ def row_log_likelihood(arrays: StackedArrays, mean: np.ndarray, var: np.ndarray
 
 def episode_log_likelihood(arrays: StackedArrays, mean: np.ndarray, var: np.ndarray
                            ) -> np.ndarray:
-    """(E,) log-likelihood of the truth per episode, all axes and glance modes (θ wrapped),
-    each axis's variances under their best common scale (the mean of e²/var over its rows).
+    """(E,) log-likelihood of the truth per episode, all axes and glance modes (θ wrapped).
+
+    Each axis's variances are taken under their best common scale (the mean of e²/var over its
+    rows).
 
     The scale is what the residual scale fits afterwards; profiling it out compares estimates
     by their error and by how well their variances rank it, not by a level fitted for another
@@ -499,8 +509,10 @@ def episode_log_likelihood(arrays: StackedArrays, mean: np.ndarray, var: np.ndar
 
 def axis_episode_log_likelihood(arrays: StackedArrays, mean: np.ndarray, var: np.ndarray,
                                 axis: int) -> np.ndarray:
-    """(E,) log-likelihood of the truth per episode on one axis's rows (θ wrapped), every
-    glance mode; ``mean`` and ``var`` (R, T)."""
+    """(E,) log-likelihood of the truth per episode on one axis's rows (θ wrapped).
+
+    Every glance mode; ``mean`` and ``var`` are (R, T).
+    """
     ll = _truth_log_likelihood(arrays, truth_error(arrays, mean), var).sum(axis=1)
     rows = arrays.axis == axis
     out = np.zeros(int(arrays.episode.max()) + 1)

@@ -223,9 +223,11 @@ def envelope_of(models: Any) -> Envelope | None:
 
 
 def gated_motion_cov(envelope: Envelope | None, default: np.ndarray) -> np.ndarray:
-    """(3, 3) covariance of one nominal step whose motion prior is gated: the training pose
-    change (`Envelope.pose_step_cov`), or ``default`` (the fusion's unknown motion) without an
-    envelope."""
+    """(3, 3) covariance of one nominal step whose motion prior is gated.
+
+    The training pose change (`Envelope.pose_step_cov`), or ``default`` (the fusion's unknown
+    motion) without an envelope.
+    """
     return np.array(default if envelope is None else envelope.pose_step_cov, dtype=np.float64)
 
 

@@ -365,7 +365,8 @@ def model_arrays(models: EstimationModels, episode: Episode, glance: np.ndarray 
 def _bridged_motion(models: EstimationModels, features: np.ndarray, action: np.ndarray,
                     gate: Any, glance: np.ndarray | None, envelope: Any
                     ) -> tuple[np.ndarray, np.ndarray]:
-    """(delta (T−1, 3), Q (T−1, 3, 3)) of an episode with gated rows (`gating.MotionBridges`);
+    """(delta (T−1, 3), Q (T−1, 3, 3)) of an episode with gated rows (`gating.MotionBridges`).
+
     ``features`` already `gating.sanitized`.
 
     A missing step is zero-mean with the training distribution of one step of pose change

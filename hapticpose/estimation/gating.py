@@ -246,8 +246,10 @@ def gate_rows(features: np.ndarray, action: np.ndarray, time_s: np.ndarray | Non
 
 
 def affected(row_bad: np.ndarray, window: int) -> np.ndarray:
-    """(T,) bool: the measurements a set of gated rows spoils (row t's window holds rows
-    t−window+1..t, so every window that contains a gated row)."""
+    """(T,) bool: the measurements a set of gated rows spoils.
+
+    Row t's window holds rows t−window+1..t, so every window that contains a gated row.
+    """
     return _recent_any(np.asarray(row_bad, dtype=bool), window)
 
 
@@ -281,16 +283,21 @@ class MotionBridges:
         return list(zip(self.usable[long].tolist(), self.usable[long + 1].tolist(), strict=True))
 
     def features(self, features: np.ndarray) -> np.ndarray:
-        """(T, 6) what the motion prior reads: `sanitized` ``features`` with each gated run
-        between two usable rows interpolated (`interpolated_rows`)."""
+        """(T, 6) what the motion prior reads.
+
+        `sanitized` ``features`` with each gated run between two usable rows interpolated
+        (`interpolated_rows`).
+        """
         f = np.array(features, dtype=np.float64)
         for a, b in self.runs:
             f[a + 1:b] = interpolated_rows(f[a], f[b], b - a - 1)
         return f
 
     def summed(self, delta: np.ndarray, var: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Per-step motion (T − 1, ...) of the interpolated rows → each bridge's sum in the slot
-        of the step into its usable row (other slots unchanged; `missing` says which to drop).
+        """Per-step motion (T − 1, ...) of the interpolated rows → each bridge's sum.
+
+        The sum goes in the slot of the step into its usable row (other slots unchanged;
+        `missing` says which to drop).
         """
         delta, var = np.array(delta, dtype=np.float64), np.array(var, dtype=np.float64)
         for a, b in self.runs:
@@ -319,8 +326,10 @@ def motion_bridges(row_bad: np.ndarray, action_bad: np.ndarray) -> MotionBridges
 
 
 def interpolated_rows(last: np.ndarray, now: np.ndarray, n: int) -> np.ndarray:
-    """(n, 6) the rows of a gated run of ``n`` between usable rows ``last`` and ``now`` (6,),
-    linear in the row index (batch and online paths alike)."""
+    """(n, 6) the rows of a gated run of ``n`` between usable rows ``last`` and ``now`` (6,).
+
+    Linear in the row index (batch and online paths alike).
+    """
     k = np.arange(1, n + 1, dtype=np.float64)[:, None] / (n + 1)
     return last[None, :] + k * (now - last)[None, :]
 
@@ -333,9 +342,10 @@ def _recent_any(bad: np.ndarray, n: int) -> np.ndarray:
 
 
 def sanitized(features: np.ndarray, row_bad: np.ndarray) -> np.ndarray:
-    """(T, 6) finite features for the learned models: gated rows replaced by the nearest earlier
-    usable row (the first usable one at the start), remaining non-finite values (columns the
-    models do not read) by 0.
+    """(T, 6) finite features for the learned models.
+
+    Gated rows replaced by the nearest earlier usable row (the first usable one at the start),
+    remaining non-finite values (columns the models do not read) by 0.
 
     The outputs of every window that contains a replaced row are discarded (`affected`): the
     replacement only keeps garbage out of the networks, it is never used as data.

@@ -124,9 +124,11 @@ class ModelSet:
     # --- batch, one episode -------------------------------------------------------------------
     @property
     def theta_floor(self) -> bool:
-        """Whether the measurements' θ variance is at least Γ's own θ spread
-        (`WindowObservationModel.predict_with_theta_spread`): the calibration decides
-        (``calibration["measurement"]["theta_floor"]``); False without one."""
+        """Whether the measurements' θ variance is at least Γ's own θ spread.
+
+        The spread is `WindowObservationModel.predict_with_theta_spread`'s. The calibration
+        decides (``calibration["measurement"]["theta_floor"]``); False without one.
+        """
         return bool(((self.calibration or {}).get("measurement") or {}).get("theta_floor"))
 
     def _floor_theta(self, theta_floor: bool) -> bool:
@@ -137,8 +139,9 @@ class ModelSet:
 
     def measure(self, features: np.ndarray, glance: np.ndarray | None = None
                 ) -> tuple[np.ndarray, np.ndarray]:
-        """Causal measurements of one episode, θ's variance floored where the set's
-        calibration says so (`theta_floor`).
+        """Causal measurements of one episode.
+
+        θ's variance is floored where the set's calibration says so (`theta_floor`).
 
         Args:
             features: (T, 6) raw features.
@@ -151,7 +154,9 @@ class ModelSet:
 
     def measure_with(self, features: np.ndarray, glance: np.ndarray | None = None, *,
                      theta_floor: bool) -> tuple[np.ndarray, np.ndarray]:
-        """`measure` with the θ floor chosen here: R's θ variance raised to Γ's own θ spread
+        """`measure` with the θ floor chosen here.
+
+        R's θ variance raised to Γ's own θ spread
         (`WindowObservationModel.predict_with_theta_spread`) where that is larger, or not.
 
         Raises:
@@ -178,8 +183,9 @@ class ModelSet:
 
     def member_spread(self, features: np.ndarray, glance: np.ndarray | None = None
                       ) -> np.ndarray:
-        """(T,) σ_x + σ_y of Γ's members' positions per row of one episode [mm]; row t uses
-        rows ≤ t, as `measure`.
+        """(T,) σ_x + σ_y of Γ's members' positions per row of one episode [mm].
+
+        Row t uses rows ≤ t, as `measure`.
 
         Raises:
             ModelInputError: Γ is not an ensemble (`has_member_spread`).
@@ -196,8 +202,10 @@ class ModelSet:
     def measure_window_with_spread(self, window: np.ndarray, glance: np.ndarray | None = None,
                                    start: np.ndarray | None = None
                                    ) -> tuple[np.ndarray, np.ndarray, float]:
-        """`measure_window` and the window's `member_spread` [mm] from one pass of Γ's members
-        (a filter step whose residual scale reads the spread): ``(z (3,), R (3, 3), spread)``."""
+        """`measure_window` and the window's `member_spread` [mm] from one pass of Γ's members.
+
+        For a filter step whose residual scale reads the spread: ``(z (3,), R (3, 3), spread)``.
+        """
         self._check_member_spread()
         windows = check_array("window", window, (self.window, 6))[None]
         g = self._glance(glance, 1)
@@ -239,8 +247,9 @@ class ModelSet:
     # --- online, one step ---------------------------------------------------------------------
     def measure_window(self, window: np.ndarray, glance: np.ndarray | None = None,
                        start: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """(w, 6) last rows (oldest first, start padded with row 0) → (z (3,), R (3, 3)), θ's
-        variance floored as in `measure`.
+        """(w, 6) last rows (oldest first, start padded with row 0) → (z (3,), R (3, 3)).
+
+        θ's variance floored as in `measure`.
 
         ``start``: the episode's first (6,) feature row, required when Γ takes inputs relative
         to it (``observation.needs_start``).
@@ -481,8 +490,11 @@ class ModelSet:
                 raise ModelFileError(f"{directory / name}: a non-finite output on a zero sample")
 
     def training_hashes(self) -> set[str]:
-        """Content hashes of every episode used to fit or calibrate (train/critic/validation,
-        and the episodes an adapted set was fine-tuned and calibrated on)."""
+        """Content hashes of every episode used to fit or calibrate.
+
+        Train/critic/validation, and the episodes an adapted set was fine-tuned and calibrated
+        on.
+        """
         roles = self.manifest.get("data", {}).get("roles", {})
         return {h for r in ("train", "critic", "validation", "adapt", "adapt_calibration")
                 for h in roles.get(r, [])}

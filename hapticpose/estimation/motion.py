@@ -142,8 +142,10 @@ class MotionPrior(abc.ABC):
 
 
 class OdometryMotionPrior(SavedComponent, MotionPrior):
-    """Haptic odometry: a one-member `DeltaEnsemble` over rows t−k..t+1 (the feature set's
-    columns) + a_t → Δs."""
+    """Haptic odometry: a one-member `DeltaEnsemble` over rows t−k..t+1 + a_t → Δs.
+
+    The rows hold the feature set's columns.
+    """
 
     form = "odometry"
     role = "motion"

@@ -170,8 +170,10 @@ class OnlineModelInputs:
                           delta, Q, gap, verdict.gated, spread)
 
     def _run_rows(self, features: np.ndarray) -> np.ndarray:
-        """(n + 1, 6) the gated run's rows interpolated from the window's last row, then
-        ``features``: what enters the window now (`gating.MotionBridges`)."""
+        """(n + 1, 6) what enters the window now (`gating.MotionBridges`).
+
+        The gated run's rows interpolated from the window's last row, then ``features``.
+        """
         from hapticpose.estimation import gating
 
         rows = gating.interpolated_rows(self.window[-1], features, len(self.bridge_actions))
@@ -187,8 +189,11 @@ class OnlineModelInputs:
 
     def _bridged_step(self, features: np.ndarray, action: np.ndarray, glance: np.ndarray | None
                       ) -> tuple[np.ndarray, np.ndarray]:
-        """The motion prior (delta (3,), unscaled Q (3, 3)) into a usable row, summed over the
-        gated run's interpolated rows before it; pushes them all into the window."""
+        """The motion prior (delta (3,), unscaled Q (3, 3)) into a usable row.
+
+        Summed over the gated run's interpolated rows before it; pushes them all into the
+        window.
+        """
         if not self.bridge_actions:  # the usual step: the previous row was usable
             delta, Q = self.models.motion_step(self.window, features, action, glance)
             self._push(features)

@@ -1,5 +1,6 @@
-"""The residual scale: how far the measurements sit from the fused estimate, read back into its
-covariance.
+"""The residual scale: how far the measurements sit from the fused estimate.
+
+That distance is read back into the estimate's covariance.
 
 A linear-Gaussian fusion's covariance does not depend on the data: it is the same whether Γ and
 the motion prior agree or pull apart. The error left after fusion is mostly the observation
@@ -102,8 +103,10 @@ class ResidualScale:
         return max(self.spread_slope) > 0.0
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-able form (a calibration entry's ``fusion.residual_scale``); the spread's keys
-        only when the law uses it."""
+        """JSON-able form (a calibration entry's ``fusion.residual_scale``).
+
+        The spread's keys only when the law uses it.
+        """
         out: dict[str, Any] = {"tau_s": list(self.tau_s), "intercept": list(self.intercept),
                                "slope": list(self.slope)}
         if self.uses_spread:
@@ -123,8 +126,10 @@ class ResidualScale:
 
     def factors(self, sums: np.ndarray, weights: np.ndarray,
                 spread_feature: np.ndarray | None = None) -> np.ndarray:
-        """λ (T, 3) from the discounted residual sums and weights (T, 3) [and the spread's
-        feature (T, 3), `spread_feature`, when the law uses it]."""
+        """λ (T, 3) from the discounted residual sums and weights (T, 3).
+
+        Also from the spread's feature (T, 3), `spread_feature`, when the law uses it.
+        """
         eta = np.asarray(self.intercept) + np.asarray(self.slope) * residual_feature(sums,
                                                                                      weights)
         if self.uses_spread:
@@ -138,8 +143,10 @@ _SPREAD_KEYS = {"spread_slope", "spread_tau_s", "spread_ref_mm"}
 
 
 def spread_feature(sums: np.ndarray, weights: np.ndarray, ref_mm: float) -> np.ndarray:
-    """log((s_ref + S) / (1 + W)): the discounted mean members' spread as a log, shrunk toward
-    s_ref by one row."""
+    """log((s_ref + S) / (1 + W)): the discounted mean members' spread as a log.
+
+    Shrunk toward s_ref by one row.
+    """
     return np.log(ref_mm + sums) - np.log1p(weights)
 
 

@@ -77,8 +77,10 @@ def _models(path: str) -> Any:
 
 def smoothed_arrays(path: str, episode: Episode, mean: np.ndarray, cov: np.ndarray,
                     gated: np.ndarray) -> dict[str, np.ndarray]:
-    """The arrays of a smoothed npz: source, time (T,), mean (T, 3), cov (T, 3, 3), gated,
-    truth (T, 3) when the log has a pose."""
+    """The arrays of a smoothed npz: source, time (T,), mean (T, 3), cov (T, 3, 3), gated, truth.
+
+    Truth (T, 3) only when the log has a pose.
+    """
     arrays = {"source": np.array(str(path)), "time": episode.time, "mean": mean, "cov": cov,
               "gated": gated}
     if episode.pose is not None:

@@ -121,8 +121,11 @@ def row_log_likelihoods(residual_rad: np.ndarray, sigma_rad: np.ndarray, order: 
 
 def _row_terms(residual_rad: np.ndarray, sigma_rad: np.ndarray, order: int, theta_scale: float,
                outlier: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(T, K) each: the residuals turned back by each offset (wrapped), the log-density of the
-    inlier part ((1 − u) N), and the whole row log-likelihood (`row_log_likelihoods`)."""
+    """Three (T, K) arrays: residuals, inlier log-density and row log-likelihood.
+
+    The residuals turned back by each offset (wrapped), the log-density of the inlier part
+    ((1 − u) N), and the whole row log-likelihood (`row_log_likelihoods`); (T, K) each.
+    """
     e = np.asarray(residual_rad, dtype=np.float64)[:, None]
     offsets = hypothesis_offsets(order)[None, :]
     s = theta_scale * np.asarray(sigma_rad, dtype=np.float64)[:, None]

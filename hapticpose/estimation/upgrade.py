@@ -329,8 +329,11 @@ def _fit_stream(models: Any, paths: Sequence[str], source: Path, seed: int) -> d
 
 def _role_episodes(models: Any, paths: Sequence[str], source: Path, role: str, option: str,
                    *, labelled: bool = False, noun: str | None = None) -> list:
-    """The episodes of the set's ``role`` found below ``paths`` by content hash (with a true
-    pose, when ``labelled``); one-line errors name ``option`` and the episodes as ``noun``."""
+    """The episodes of the set's ``role`` found below ``paths`` by content hash.
+
+    With a true pose, when ``labelled``; one-line errors name ``option`` and the episodes as
+    ``noun``.
+    """
     from hapticpose.data import load_episodes
 
     noun = noun or role

@@ -112,7 +112,10 @@ class BiasProcess:
 
 
 def axis_scale_outer(scale: np.ndarray | float) -> np.ndarray:
-    """(3, 3) d dᵀ with d = √scale: D cov D is ``cov * axis_scale_outer(scale)`` elementwise."""
+    """(3, 3) d dᵀ with d = √scale.
+
+    D cov D is ``cov * axis_scale_outer(scale)`` elementwise.
+    """
     d = np.sqrt(np.broadcast_to(np.asarray(scale, dtype=np.float64), (3,)))
     return d[:, None] * d[None, :]
 

@@ -247,8 +247,10 @@ class DynamixelBus:
         raise exhausted(value)
 
     def _attempts(self, attempt: Callable[[], tuple[int, Any]]) -> tuple[bool, Any]:
-        """The retry loop of every transaction: ``(True, value)``, or ``(False, kind)`` of the
-        last failure once all ``retries + 1`` attempts failed.
+        """The retry loop of every transaction.
+
+        ``(True, value)``, or ``(False, kind)`` of the last failure once all ``retries + 1``
+        attempts failed.
 
         Every attempt is counted in `stats`; before each retry a late reply is flushed.
         """

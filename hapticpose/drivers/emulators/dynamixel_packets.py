@@ -188,8 +188,11 @@ def _p1_total(buf: bytearray) -> int | None:
 
 
 class _Framing(NamedTuple):
-    """How one protocol frames a packet: its header, its total length from the first bytes
-    (``None``: not known yet, 0: these bytes cannot start a packet), its check, its fields."""
+    """How one protocol frames a packet: its header, its total length, its check, its fields.
+
+    The total length comes from the first bytes (``None``: not known yet, 0: these bytes cannot
+    start a packet).
+    """
 
     header: bytes
     total: Callable[[bytearray], int | None]

@@ -386,8 +386,9 @@ def mean_cov(particles: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np
 
 
 def _circular_theta_var(cov: np.ndarray, resultant: float) -> np.ndarray:
-    """``cov`` with θ's variance raised toward the wrapped-normal one, −2 ln C
-    (C = Σ w cos(θ − mean)), at most `UNIFORM_THETA_VAR`.
+    """``cov`` with θ's variance raised toward the wrapped-normal one, at most `UNIFORM_THETA_VAR`.
+
+    The wrapped-normal variance is −2 ln C (C = Σ w cos(θ − mean)).
 
     Deviations wrapped to (−π, π] understate a wide cloud's spread (a wrapped Gaussian of σ 1.7 rad
     shows 0.81 σ²); −2 ln C is the variance of the wrapped Gaussian with that mean resultant. It

@@ -1,6 +1,7 @@
-"""The rollout's dense forms, derived from the batched weights: the critic with its input map
-folded in, and the MLP transition ensemble as one wide network (both on `DenseLayer`, in float32
-or bfloat16).
+"""The rollout's dense forms, derived from the batched weights.
+
+The critic with its input map folded in, and the MLP transition ensemble as one wide network
+(both on `DenseLayer`, in float32 or bfloat16).
 """
 
 from __future__ import annotations
@@ -138,9 +139,14 @@ class DenseDeltaEnsemble:
 
     def __init__(self, transition: Any, dtype: torch.dtype = torch.float32,
                  layout: str | None = None):
-        """Args: transition: an `MLPTransition`; dtype: working dtype; layout: one of `LAYOUTS`
-        (``None``: ``block`` where the dense layers run oneDNN's fused bf16 op, else
-        ``members``)."""
+        """Build the dense form of an MLP transition ensemble.
+
+        Args:
+            transition: an `MLPTransition`.
+            dtype: working dtype.
+            layout: one of `LAYOUTS` (``None``: ``block`` where the dense layers run oneDNN's
+                fused bf16 op, else ``members``).
+        """
         from hapticpose.estimation.inference.dense import DenseLayer, block_diagonal
 
         net = transition.net

@@ -31,9 +31,11 @@ class ModelFileError(HapticposeError):
 
 
 def weights_misfit(exc: BaseException) -> str:
-    """One line saying why weights did not load: torch's ``load_state_dict`` puts the reason
-    (a size mismatch, missing or unexpected keys) on the lines after its header, so the first
-    of those is kept beside it."""
+    """One line saying why weights did not load.
+
+    Torch's ``load_state_dict`` puts the reason (a size mismatch, missing or unexpected keys) on
+    the lines after its header, so the first of those is kept beside it.
+    """
     lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
     if not lines:
         return type(exc).__name__

@@ -201,9 +201,11 @@ def fine_tune_episodes(net: nn.Module, loss_fn: Callable[[nn.Module, tuple], tor
                        tensors: Callable[[Sequence], tuple[torch.Tensor, ...]],
                        episodes: Sequence, validation: Sequence, folds: Sequence[tuple],
                        cfg: FitConfig, seed: int, strengths: Sequence[float]) -> list[dict]:
-    """A component's fine-tuning on episodes: `fine_tune_network` on ``tensors(episodes)``,
-    chosen on ``tensors(validation)``, or, given ``folds`` (``(fitted, validation)`` episode
-    pairs), `fine_tune_network_folds` over their tensors.
+    """A component's fine-tuning on episodes.
+
+    `fine_tune_network` on ``tensors(episodes)``, chosen on ``tensors(validation)``, or, given
+    ``folds`` (``(fitted, validation)`` episode pairs), `fine_tune_network_folds` over their
+    tensors.
 
     Returns:
         one record per member, as the function that ran returns them.

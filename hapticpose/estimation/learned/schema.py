@@ -226,8 +226,11 @@ class ComponentRef(_Strict):
 
 
 class Components(_Strict):
-    """The set's components; ``motion`` only for the odometry motion prior (it has weights);
-    ``stream_observation`` only where `hapticpose train --stream-gamma` fitted the stream Γ."""
+    """The set's components.
+
+    ``motion`` only for the odometry motion prior (it has weights); ``stream_observation`` only
+    where `hapticpose train --stream-gamma` fitted the stream Γ.
+    """
 
     observation: ComponentRef
     critic: ComponentRef

@@ -229,7 +229,7 @@ def _fsync_dir(path: Path) -> None:
 
 
 def _fsync_tree(root: Path) -> None:
-    """fsync every file and folder under ``root`` (folders deepest first)."""
+    """Fsync every file and folder under ``root`` (folders deepest first)."""
     for dirpath, _, filenames in os.walk(root):
         for name in filenames:
             fd = os.open(Path(dirpath) / name, os.O_RDONLY)

@@ -156,8 +156,11 @@ class NeuralObservationModel(WindowObservationModel):
         self._stats = (cols, scaler, extra)
 
     def _network(self, seed: int) -> WindowEnsemble:
-        """The untrained ensemble, member i initialised from seed ``seed`` (i = 0) or
-        ``seed·1000 + i`` (each member as the per-member code seeded it)."""
+        """The untrained ensemble.
+
+        Member i is initialised from seed ``seed`` (i = 0) or ``seed·1000 + i`` (each member as
+        the per-member code seeded it).
+        """
         cols, scaler, extra = self._stats
         net = WindowEnsemble(self.net_config, self.members, cols, self.window, scaler.mean,
                              scaler.scale, 4, None if extra is None else extra.mean,
@@ -313,8 +316,10 @@ class NeuralObservationModel(WindowObservationModel):
     def predict_with_member_spread(self, windows: np.ndarray, glance: np.ndarray | None = None,
                                    start: np.ndarray | None = None
                                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The poses and θ variances of `predict_with_theta_spread` and the spread of
-        `member_position_spread`, from one pass of the members: (N, 3), (N,), (N,).
+        """Poses, θ variances and spread from one pass of the members: (N, 3), (N,), (N,).
+
+        The poses and θ variances of `predict_with_theta_spread` and the spread of
+        `member_position_spread`.
 
         The poses are the members' mean output decoded, as `predict_checked` gives them (to
         float32 rounding: the mean is taken after the members' last layer, not folded into it).

@@ -59,8 +59,9 @@ STREAM_DIR = "stream_observation"
 
 
 class StreamNet(nn.Module):
-    """Standardised rows → LSTM (state carried); the head reads the LSTM's output beside the
-    row itself [and the glance] → [x̃, ỹ, cos θ, sin θ].
+    """Standardised rows → LSTM (state carried) → head → [x̃, ỹ, cos θ, sin θ].
+
+    The head reads the LSTM's output beside the row itself [and the glance].
 
     The row beside the state lets the head map the current features directly, as the window
     Γ does, and leaves the state to carry what the history adds; the glance, constant over an
@@ -98,8 +99,10 @@ class StreamNet(nn.Module):
     def forward(self, rows: torch.Tensor, extra: torch.Tensor | None = None,
                 state: tuple[torch.Tensor, torch.Tensor] | None = None
                 ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
-        """(B, T, 6) rows (already start-relative) [+ (B, 4) encoded glance] from ``state``
-        (None: zero) → ((B, T, 4) outputs, the state after row T)."""
+        """(B, T, 6) rows [+ (B, 4) encoded glance] → ((B, T, 4) outputs, the state after row T).
+
+        The rows are already start-relative; the pass starts from ``state`` (None: zero).
+        """
         x = (rows[..., self.columns] - self.input_mean) / self.input_scale
         out, new_state = self.lstm(x, state)
         parts = [out, x]

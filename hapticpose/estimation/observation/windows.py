@@ -97,8 +97,10 @@ def relative_to_start(windows: np.ndarray, start: np.ndarray, columns: Sequence[
 
 
 def pose_targets(pose: np.ndarray, glance: np.ndarray | None) -> np.ndarray:
-    """What Γ learns: the (N, 3) pose, or with a glance ((N, 3) or (3,)) the pose relative to
-    it (θ wrapped)."""
+    """What Γ learns: the (N, 3) pose, or with a glance the pose relative to it (θ wrapped).
+
+    The glance is (N, 3) or (3,).
+    """
     if glance is None:
         return pose
     rel = pose - glance
@@ -163,8 +165,10 @@ class PoseCoder:
         return pose
 
     def decode_torch(self, out, glance=None):  # noqa: ANN001, ANN201 - torch tensors
-        """Torch form of `decode`: (..., 4) outputs [+ the glance, (..., 3) or (3,), that the
-        outputs are relative to] → (..., 3) float32 poses, θ wrapped to [−π, π)."""
+        """Torch form of `decode`: (..., 4) outputs [+ the glance] → (..., 3) float32 poses.
+
+        The glance, (..., 3) or (3,), is what the outputs are relative to; θ wrapped to [−π, π).
+        """
         import torch
 
         out = out.float()

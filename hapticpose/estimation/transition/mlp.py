@@ -89,8 +89,10 @@ class MLPTransition(SavedComponent, TransitionModel):
     def fit(self, episodes: Sequence[Episode], *, seed: int = 0,
             validation: Sequence[Episode] | None = None, progress: bool = False
             ) -> MLPTransition:
-        """Train the members (one module, each its own init) on ``episodes``; ``validation``
-        stops each member early."""
+        """Train the members (one module, each its own init) on ``episodes``.
+
+        ``validation`` stops each member early.
+        """
         hist, act, delta = transition_samples(episodes, self.history)
         self.delta_scale = Standardizer.fit(delta).scale
         stats = fit_stats(hist, act, range(6))

@@ -58,8 +58,10 @@ class DeltaInput(nn.Module):
 
     def parts(self, history: torch.Tensor, action: torch.Tensor
               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(B, rows, 6), (B, 2) → standardised (diff (B, k, d), cur (B, rows, d), act (B, 2)),
-        and the selected raw rows (B, rows, d); ``cur`` uses the current-row statistics."""
+        """(B, rows, 6), (B, 2) → standardised (diff (B, k, d), cur (B, rows, d), act (B, 2)).
+
+        Also the selected raw rows (B, rows, d); ``cur`` uses the current-row statistics.
+        """
         h = history.index_select(-1, self.columns)
         diff = ((h[:, 1:] - h[:, :-1]) - self.diff_mean) / self.diff_scale
         cur = (h - self.cur_mean) / self.cur_scale
