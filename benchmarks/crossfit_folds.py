@@ -34,6 +34,7 @@ from hapticpose.estimation.calibration_scale import CROSSFIT_POOLINGS  # noqa: E
 
 
 def main() -> None:
+    """Fit the calibration at each cross-fit folds/pooling pair and print its held-out scores."""
     def extra(ap) -> None:  # noqa: ANN001
         ap.add_argument("--folds", type=int, nargs="+", default=[2, 5],
                         help="cross-fit folds to compare")

@@ -54,6 +54,7 @@ def _run(estimators, episode):
 
 
 def main() -> None:
+    """Inject each glitch into held-out episodes, run every estimator and print the damage."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--models", required=True)
     ap.add_argument("--data", nargs="+", required=True)

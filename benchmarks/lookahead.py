@@ -64,6 +64,7 @@ def sweep(models, by_role: dict[str, list], glance: bool, seed: int) -> dict:
 
 
 def main() -> None:
+    """Fit the calibration without and with the look-ahead and print the held-out scores."""
     args = arguments(__doc__.splitlines()[0], lambda ap: ap.add_argument(
         "--sweep", action="store_true", help="also score the smoother at every horizon, forced"))
     models, by_role, population, glance = load_split(args)

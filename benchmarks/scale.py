@@ -42,6 +42,7 @@ def run(cmd: list[str], label: str) -> float:
 
 
 def npz_arrays(path: Path) -> dict[str, np.ndarray]:
+    """Every array of the npz file at ``path``, by key."""
     with np.load(path, allow_pickle=False) as z:
         return {k: z[k] for k in z.files}
 
@@ -65,6 +66,7 @@ def same_eval(a: Path, b: Path) -> bool:
 
 
 def same_tree(a: Path, b: Path) -> bool:
+    """The same ``*.npz`` files below ``a`` and ``b`` (relative paths), each `same_npz`."""
     fa = sorted(p.relative_to(a) for p in a.rglob("*.npz"))
     fb = sorted(p.relative_to(b) for p in b.rglob("*.npz"))
     return fa == fb and all(same_npz(a / f, b / f) for f in fa)

@@ -28,6 +28,7 @@ from hapticpose.estimation.calibration import CalibrationConfig, fit_calibration
 
 
 def main() -> None:
+    """Fit the calibration without and with the start spread and print the held-out scores."""
     args = arguments(__doc__.splitlines()[0])
     models, by_role, population, glance = load_split(args)
     print(f"{args.models}: calibration on {len(by_role['validation'])} validation episodes, "

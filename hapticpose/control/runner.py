@@ -289,7 +289,8 @@ def load_band_share(features: np.ndarray, low: np.ndarray, high: np.ndarray) -> 
 
     Args:
         features: (T, 6) feature rows (loads in columns 2 and 3).
-        low, high: (2,) the band of the two loads (`reach.feature_band`'s load columns).
+        low: (2,) the band's lower edge for the two loads (`reach.feature_band`'s load columns).
+        high: (2,) the band's upper edge for the two loads.
 
     Returns:
         The share of rows with a load within `LOAD_BAND_EDGE_FRACTION` of the band's width from

@@ -70,6 +70,7 @@ def atomic_write_json(path: Path, obj: Any, *, sort_keys: bool = True) -> None:
 
 
 def json_default(obj: Any) -> Any:
+    """``json.dump``'s ``default``: NumPy scalars and arrays as Python values, paths as str."""
     if isinstance(obj, np.generic):
         return obj.item()
     if isinstance(obj, np.ndarray):

@@ -146,6 +146,11 @@ def fit_envelope(episodes: Sequence[Any], *, quantile: float = 0.001, range_marg
     Args:
         episodes: `hapticpose.data.Episode` objects (features (T, 6), action (T, 2), time (T,),
             pose (T, 3) or None).
+        quantile: the range starts as each feature's [quantile, 1 − quantile] interval.
+        range_margin: robust scales (IQR / 1.349) the range is widened by on each side.
+        step_quantile: quantile of a feature's absolute one-row change that sets its step scale.
+        step_margin: the step scale as a multiple of that quantile.
+        action_margin: widening of the action range on each side, as a multiple of its width.
 
     Returns:
         The JSON-able envelope dict (``Envelope.to_dict``).

@@ -194,7 +194,10 @@ def evaluation_episodes(models: ModelSet, paths: Sequence[str], *, skip_bad: boo
     """Episodes below ``paths`` with a true pose, minus those the models were fitted on.
 
     Args:
+        models: the model set whose training episodes (`ModelSet.training_hashes`) are excluded.
+        paths: episode files or folders, read with `load_episodes`.
         skip_bad: go on without bad files, appending their `DatasetError` to ``skipped``.
+        skipped: a list the bad files' errors are appended to, or None.
 
     Returns:
         ``(episodes, excluded)``.

@@ -130,7 +130,10 @@ def load_training_episodes(paths: Sequence[str], object_name: str | None, *,
     """Unique episodes with a true pose below ``paths`` (optionally one object).
 
     Args:
+        paths: episode files or folders, read with `load_episodes`.
+        object_name: keep only this object's episodes (None: every object).
         skip_bad: go on without bad files, appending their `DatasetError` to ``skipped``.
+        skipped: a list the bad files' errors are appended to, or None.
     """
     result = load_episodes(list(paths), objects=[object_name] if object_name else None,
                            skip_bad=skip_bad)

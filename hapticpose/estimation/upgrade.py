@@ -253,6 +253,7 @@ def upgrade(source: str | Path, out: str | Path,
             (`hapticpose.estimation.observation.stream`) is fitted on its train role and
             early-stopped on its validation role, found there by content hash, as ``train``
             fits it (``seed`` seeds it), for a set trained without one.
+        seed: seeds the stream Γ's fit (used only with ``stream_data``).
 
     Returns:
         ``{"from_version", "to_version", "out", "sha256", "calibrated", "envelope_rows",

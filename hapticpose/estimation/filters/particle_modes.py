@@ -69,9 +69,12 @@ def bank_predict(x: np.ndarray, P: np.ndarray, delta_theta: float, q_theta: floa
     """One motion step of every hypothesis' θ filter.
 
     Args:
-        x: (K, 3) means; P: (K, 3, 3) covariances.
-        delta_theta: motion prior of θ [rad]; q_theta: its variance [rad²].
-        phi: the AR(1) bias' coefficient over the step; ar_var: its stationary variance [rad²].
+        x: (K, 3) means.
+        P: (K, 3, 3) covariances.
+        delta_theta: motion prior of θ [rad].
+        q_theta: the variance of that motion prior [rad²].
+        phi: the AR(1) bias' coefficient over the step.
+        ar_var: the AR(1) bias' stationary variance [rad²].
 
     Returns:
         ``(x (K, 3), P (K, 3, 3))``.
@@ -93,7 +96,9 @@ def bank_update(x: np.ndarray, P: np.ndarray, log_weights: np.ndarray, z_theta: 
     hypothesis' log-weight grows by log[(1 − u) N(ν; 0, s) + u / 2π].
 
     Args:
-        x: (K, 3); P: (K, 3, 3); log_weights: (K,) normalised.
+        x: (K, 3) means.
+        P: (K, 3, 3) covariances.
+        log_weights: (K,) normalised.
         z_theta: the measured θ [rad].
         white_var: w [rad²].
         offsets_rad: (K,) o_k.
@@ -126,8 +131,10 @@ def mode_summary(xy_mean: np.ndarray, xy_cov: np.ndarray, theta: np.ndarray,
     """The mixture belief of a position (2,) ± (2, 2) and K θ modes.
 
     Args:
-        xy_mean: (2,); xy_cov: (2, 2) the position's moments.
-        theta: (K,) the modes' θ [rad]; theta_var: (K,) their variances [rad²].
+        xy_mean: (2,) the position's mean.
+        xy_cov: (2, 2) the position's covariance.
+        theta: (K,) the modes' θ [rad].
+        theta_var: (K,) their variances [rad²].
         weights: (K,) their normalised weights.
 
     Returns:

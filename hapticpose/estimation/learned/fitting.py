@@ -160,7 +160,9 @@ def fine_tune_network(net: nn.Module, loss_fn: Callable[[nn.Module, tuple], torc
     Args:
         net: a batched network (modified in place to each member's chosen candidate).
         loss_fn: ``loss_fn(net, batch) -> (E,)`` as in `fit_network`.
-        train, val: tensors sharing their first dimension (``val`` is required).
+        train: tensors sharing their first dimension, fitted on.
+        val: tensors sharing their first dimension, for early stopping and the choice
+            (required).
         cfg: optimisation settings of every candidate.
         seed: seeds each candidate's shuffle order (the same for every λ).
         strengths: the λ candidates (> 0).
