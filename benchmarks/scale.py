@@ -6,7 +6,8 @@ is identical to the 1-worker run (timings excepted). The cluster is started here
 ``dask scheduler`` + ``dask worker --nworkers N --nthreads 1`` on this machine and stopped at the
 end.
 
-    nice python benchmarks/scale.py --models SET --rounds 3   # everything: shared cyl30, all objects
+    # everything: shared cyl30, all objects
+    nice python benchmarks/scale.py --models SET --rounds 3
     python benchmarks/scale.py --models SET --skip cluster --smooth-limit 100
 """
 
@@ -161,7 +162,7 @@ def main() -> None:
 
         def compare(name: str, cmd: list[str], out_flag: str, suffix: str, same) -> dict:
             t1s, tns, ok = [], [], True
-            for r in range(args.rounds):
+            for _ in range(args.rounds):
                 t1s.append(run(cmd + [out_flag, str(work / f"{name}1{suffix}")],
                                f"{name} --jobs 1"))
                 tns.append(run(cmd + [out_flag, str(work / f"{name}{n}{suffix}"), "--jobs",
@@ -170,7 +171,7 @@ def main() -> None:
             t1, tn = float(np.median(t1s)), float(np.median(tns))
             row = {"what": name, "t1": t1, "tn": tn, "identical": ok}
             rounds = (f" (median of {args.rounds} alternated rounds; per round "
-                      + ", ".join(f"{a / b:.2f}x" for a, b in zip(t1s, tns)) + ")"
+                      + ", ".join(f"{a / b:.2f}x" for a, b in zip(t1s, tns, strict=True)) + ")"
                       if args.rounds > 1 else "")
             print(f"{name:>9}: 1 worker {t1:7.1f} s, {n} workers {tn:7.1f} s, "
                   f"speed-up {t1 / tn:4.2f}x, identical: {'yes' if ok else 'NO'}{rounds}",

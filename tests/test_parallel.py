@@ -270,7 +270,7 @@ def test_sim_collect_is_identical_for_any_backend(cluster, tmp_path):
     for k in range(1, len(runs)):
         got = [read_episode_file(p) for p in EpisodeStore(tmp_path / str(k)).files()]
         assert [e.name for e in got] == [e.name for e in ref]
-        for a, b in zip(ref, got):
+        for a, b in zip(ref, got, strict=True):
             for key in ("time", "features", "action", "pose", "setpoint"):
                 np.testing.assert_array_equal(getattr(a, key), getattr(b, key), err_msg=key)
 

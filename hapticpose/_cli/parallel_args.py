@@ -1,4 +1,4 @@
-"""The ``--jobs N`` / ``--scheduler ADDRESS`` / ``--threads-per-job T`` options of batch commands."""
+"""The batch commands' ``--jobs N`` / ``--scheduler ADDRESS`` / ``--threads-per-job T`` options."""
 
 from __future__ import annotations
 

@@ -173,14 +173,14 @@ def smooth_files(cfg: SmoothManyConfig) -> dict[str, Any]:
     local = cfg.parallel.backend == "sequential"
     opts = tuple(sorted(cfg.options.items()))
     tasks = [SmoothTask(src, ep.content_hash, models_dir, cfg.glance, opts, offset,
-                        ep if local else None) for src, ep in zip(sources, episodes)]
+                        ep if local else None) for src, ep in zip(sources, episodes, strict=True)]
     start = time.perf_counter()
     outcome = run_tasks(smooth_episode, tasks, sources, cfg.parallel, label="smoothing",
                         paths=[models_dir] + sources)
     wall_s = time.perf_counter() - start
     rows = 0
     written = []
-    for dest, value in zip(dests, outcome.values):
+    for dest, value in zip(dests, outcome.values, strict=True):
         if value is None:
             continue
         atomic_write_bytes(dest, value["npz"])

@@ -15,7 +15,8 @@ between-episode variance of the inlier rows' mean normalised error over the tota
 are fitted by EM over the validation episodes, the constant share after it, and
 the order K is chosen by the held-out log-likelihood of whole episodes (episode-wise cross-fit):
 K = 1 (one hypothesis) whenever the second one does not predict better. The particle filter's
-``pf-modes`` backend carries each particle's hypothesis (`hapticpose.estimation.filters.particle_modes`).
+``pf-modes`` backend carries each particle's hypothesis
+(`hapticpose.estimation.filters.particle_modes`).
 
 Shapes: per-episode ``(T,)`` residuals [rad] and critic σ [rad]; lists of them over episodes.
 """

@@ -28,7 +28,10 @@ def published_payload(rows: int = 20, seed: int = 0, reason: str = "drop") -> di
 
 
 def write_published(root: Path, obj: str, plan: int, name: str, payload: dict) -> Path:
-    """Write ``payload`` as ``root/rollout_plans/obj/plan<k>/transition/name.pickle`` (protocol 2)."""
+    """Write ``payload`` as ``root/rollout_plans/obj/plan<k>/transition/name.pickle``.
+
+    Pickle protocol 2.
+    """
     path = root / "rollout_plans" / obj / f"plan{plan}" / "transition" / f"{name}.pickle"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_bytes(pickle.dumps(payload, protocol=2))

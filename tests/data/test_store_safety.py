@@ -187,7 +187,8 @@ def test_convert_keeps_episodes_whose_sanitised_names_clash(tmp_path, capsys):
                                             "cyl30/plan1/states_a"]
     # Converting again replaces them (same names, same content): still three files.
     assert main(["data", "convert", str(tmp_path / "src"), "--out", str(out)]) == 0
-    assert len(list((out / "episodes").glob("*.npz"))) == 3 and len(load_episodes(out).episodes) == 3
+    assert (len(list((out / "episodes").glob("*.npz"))) == 3
+            and len(load_episodes(out).episodes) == 3)
 
 
 def test_rewriting_a_name_with_new_content_removes_the_old_file(tmp_path):

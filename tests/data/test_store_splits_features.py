@@ -50,14 +50,14 @@ def test_store_round_trip_is_exact(tmp_path):
     store.write(eps)
     back = store.load()
     assert len(back) == 5
-    for a, b in zip(eps, back):
+    for a, b in zip(eps, back, strict=True):
         _same(a, b)
     # No temporary files are left behind by the atomic writes.
     assert not [p for p in (tmp_path / "store").rglob("*") if p.name.startswith(".")]
     manifest = json.loads((tmp_path / "store" / "manifest.json").read_text())
     assert manifest["format"] == "hapticpose-episode-store" and len(manifest["episodes"]) == 5
     # load_episodes finds the store by its manifest and gives the same episodes.
-    for a, b in zip(eps, load_episodes(tmp_path / "store").episodes):
+    for a, b in zip(eps, load_episodes(tmp_path / "store").episodes, strict=True):
         _same(a, b)
 
 
@@ -172,7 +172,8 @@ def test_merging_loads_keeps_one_copy_of_each_episode_and_counts_the_rest():
     from hapticpose.data.loader import LoadResult
     from tests.models.synth import synthetic_episodes
 
-    a_eps, b_eps = synthetic_episodes(n=3, rows=12, seed=1), synthetic_episodes(n=2, rows=12, seed=2)
+    a_eps, b_eps = (synthetic_episodes(n=3, rows=12, seed=1),
+                    synthetic_episodes(n=2, rows=12, seed=2))
     first, second = LoadResult(files=3), LoadResult(files=3)
     for ep in a_eps:
         first.add(ep)

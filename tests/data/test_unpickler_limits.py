@@ -24,7 +24,8 @@ _ARRAYS = [np.arange(3.0), np.zeros((0, 12)), np.zeros((0,)), np.array([True, Fa
 def test_numpy_pickles_of_every_protocol_load(protocol):
     for arr in _ARRAYS:
         data = pickle.dumps({"a": arr, "r": "ok", "s": False}, protocol=protocol)
-        out, ref = restricted_loads(data), pickle.loads(data)  # numpy's own reading is the reference
+        # numpy's own reading is the reference
+        out, ref = restricted_loads(data), pickle.loads(data)
         assert out["a"].dtype == ref["a"].dtype and out["a"].shape == np.shape(arr)
         np.testing.assert_array_equal(out["a"], arr)
         assert out["r"] == "ok" and out["s"] is False

@@ -416,7 +416,8 @@ def test_lookahead_is_kept_only_where_the_far_future_misleads():
     steps, report = choose_lookahead(stacked_arrays(models, eps, (False,), sigma), params)
     assert steps is None and report["candidates"]
     drift = np.clip(np.arange(300) - 150, 0, None)[:, None] * np.array([0.08, -0.08, 0.002])
-    drifted = [dataclasses.replace(ep, features=ep.features + np.hstack([drift, np.zeros((300, 3))]))
+    drifted = [dataclasses.replace(ep, features=ep.features
+                                   + np.hstack([drift, np.zeros((300, 3))]))
                for ep in eps]
     steps, report = choose_lookahead(stacked_arrays(models, drifted, (False,), sigma), params)
     assert steps is not None and steps < 150
@@ -449,7 +450,8 @@ def test_a_horizon_whose_score_is_not_finite_is_not_kept(monkeypatch):
     syns, eps = _episodes(12, 300, 21, fraction=0.6, tau_s=3.0, constant_fraction=0.2)
     models = FakeModels(syns[0].R[0], syns[0].Q[0])
     drift = np.clip(np.arange(300) - 150, 0, None)[:, None] * np.array([0.08, -0.08, 0.002])
-    drifted = [dataclasses.replace(ep, features=ep.features + np.hstack([drift, np.zeros((300, 3))]))
+    drifted = [dataclasses.replace(ep, features=ep.features
+                                   + np.hstack([drift, np.zeros((300, 3))]))
                for ep in eps]
     arrays = stacked_arrays(models, drifted, (False,), FusionConfig().glance_sigma)
     params = np.array([[1.0, 1.0, 0.6, 0.2, 3.0]] * 3)

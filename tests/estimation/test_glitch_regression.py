@@ -42,7 +42,7 @@ def check_glitch_recovery(models, episodes, estimators=ESTIMATORS, recover_steps
     """
     k = np.ones(10) / 10
     for name in estimators:
-        def build(seed):
+        def build(seed, name=name):
             return make_estimator(name, models, seed=seed,
                                   **({"n_particles": n_particles} if name == "pf" else {}))
         ests = [build(seed) for seed in ((0, 1, 2) if name == "pf" else (0,))]

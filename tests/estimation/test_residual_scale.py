@@ -226,7 +226,8 @@ def test_the_cross_fit_uses_the_folds_it_is_given():
     # understates it depends on how many episodes that fit had
     scale = np.where(episode[:, None] == 5, 10.0, 1.0)
     ratio = scale * rng.standard_normal((12, 200)) ** 2
-    halves, fifths = _cross_fit(episode, valid, f, ratio, 2), _cross_fit(episode, valid, f, ratio, 5)
+    halves, fifths = (_cross_fit(episode, valid, f, ratio, 2),
+                      _cross_fit(episode, valid, f, ratio, 5))
     assert halves[1][False] != pytest.approx(fifths[1][False])
     assert halves[1][False] > 1.0 and fifths[1][False] > 1.0
 

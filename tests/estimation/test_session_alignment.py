@@ -1,4 +1,7 @@
-"""The session alignment as the commands apply it: the set's stored reference, ``--align-session``."""
+"""The session alignment as the commands apply it.
+
+The set's stored reference, ``--align-session``.
+"""
 
 from __future__ import annotations
 
