@@ -30,7 +30,6 @@ import json  # noqa: E402
 import time  # noqa: E402
 
 import numpy as np  # noqa: E402
-
 from _heldout import COLUMNS, ESTIMATORS, arguments, load_split, score_row  # noqa: E402
 
 from hapticpose.estimation.calibration import (  # noqa: E402
@@ -65,6 +64,7 @@ def sweep(models, by_role: dict[str, list], glance: bool, seed: int) -> dict:
 
 
 def main() -> None:
+    """Fit the calibration without and with the look-ahead and print the held-out scores."""
     args = arguments(__doc__.splitlines()[0], lambda ap: ap.add_argument(
         "--sweep", action="store_true", help="also score the smoother at every horizon, forced"))
     models, by_role, population, glance = load_split(args)

@@ -28,7 +28,6 @@ from hapticpose._cli.parallel_args import add_parallel_arguments, parallel_confi
 from hapticpose.data.features import FEATURE_SETS
 from hapticpose.parallel import task_error_line
 
-
 #: A feature set number of the paper's Table I (the keys of `FEATURE_SETS`).
 FEATURE_SET = int_range(min(FEATURE_SETS), max(FEATURE_SETS))
 
@@ -262,8 +261,10 @@ def start_prior_line(summary: dict) -> str:
 
 
 def theta_floor_line(summary: dict) -> str:
-    """One line: whether θ's variance is floored at Γ's own θ spread
-    (`calibration.theta_floor_summary`)."""
+    """One line: whether θ's variance is floored at Γ's own θ spread.
+
+    ``summary``: what `calibration.theta_floor_summary` returns.
+    """
     gain, se = summary.get("gain_per_theta_step"), summary.get("se_per_theta_step")
     judged = "" if gain is None else (
         f" (log-likelihood {gain:+.3f}" + ("" if se is None else f" ± {se:.3f}")

@@ -99,8 +99,10 @@ class ReachOutcome:
 
     @property
     def estimated_goal_error_mm(self) -> float:
-        """Final distance of the estimate's mean to the goal (mm): what a hand without a true
-        pose knows of the outcome."""
+        """Final distance of the estimate's mean to the goal (mm).
+
+        What a hand without a true pose knows of the outcome.
+        """
         return float(np.hypot(*(self.mean[-1, :2] - self.goal_mm)))
 
     @property
@@ -287,7 +289,8 @@ def load_band_share(features: np.ndarray, low: np.ndarray, high: np.ndarray) -> 
 
     Args:
         features: (T, 6) feature rows (loads in columns 2 and 3).
-        low, high: (2,) the band of the two loads (`reach.feature_band`'s load columns).
+        low: (2,) the band's lower edge for the two loads (`reach.feature_band`'s load columns).
+        high: (2,) the band's upper edge for the two loads.
 
     Returns:
         The share of rows with a load within `LOAD_BAND_EDGE_FRACTION` of the band's width from

@@ -146,6 +146,11 @@ def fit_envelope(episodes: Sequence[Any], *, quantile: float = 0.001, range_marg
     Args:
         episodes: `hapticpose.data.Episode` objects (features (T, 6), action (T, 2), time (T,),
             pose (T, 3) or None).
+        quantile: the range starts as each feature's [quantile, 1 − quantile] interval.
+        range_margin: robust scales (IQR / 1.349) the range is widened by on each side.
+        step_quantile: quantile of a feature's absolute one-row change that sets its step scale.
+        step_margin: the step scale as a multiple of that quantile.
+        action_margin: widening of the action range on each side, as a multiple of its width.
 
     Returns:
         The JSON-able envelope dict (``Envelope.to_dict``).
@@ -223,9 +228,11 @@ def envelope_of(models: Any) -> Envelope | None:
 
 
 def gated_motion_cov(envelope: Envelope | None, default: np.ndarray) -> np.ndarray:
-    """(3, 3) covariance of one nominal step whose motion prior is gated: the training pose
-    change (`Envelope.pose_step_cov`), or ``default`` (the fusion's unknown motion) without an
-    envelope."""
+    """(3, 3) covariance of one nominal step whose motion prior is gated.
+
+    The training pose change (`Envelope.pose_step_cov`), or ``default`` (the fusion's unknown
+    motion) without an envelope.
+    """
     return np.array(default if envelope is None else envelope.pose_step_cov, dtype=np.float64)
 
 

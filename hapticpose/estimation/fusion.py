@@ -29,6 +29,7 @@ from hapticpose.factors.error_process import (
 )
 from hapticpose.factors.pose_factors import RobustConfig
 
+
 class EstimatorConfigError(HapticposeError, ValueError):
     """An estimator option is unknown or out of range."""
 
@@ -63,7 +64,8 @@ class FusionConfig:
         lookahead_s: the batch smoother's look-ahead, seconds: each row is estimated from the
             rows up to this long after it (`hapticpose.estimation.smoothers.lookahead`); None:
             from every row of the episode. The calibration sets it where the model is wrong at
-            long range, so that a bounded look-ahead beats the whole episode on its episodes.        use_start_prior: start an episode without the glance from the model set's start prior
+            long range, so that a bounded look-ahead beats the whole episode on its episodes.
+        use_start_prior: start an episode without the glance from the model set's start prior
             (`hapticpose.estimation.start_prior`) where it has one; False: from the first
             measurement alone.
     """
@@ -377,7 +379,8 @@ def model_arrays(models: EstimationModels, episode: Episode, glance: np.ndarray 
 def _bridged_motion(models: EstimationModels, features: np.ndarray, action: np.ndarray,
                     gate: Any, glance: np.ndarray | None, envelope: Any
                     ) -> tuple[np.ndarray, np.ndarray]:
-    """(delta (T−1, 3), Q (T−1, 3, 3)) of an episode with gated rows (`gating.MotionBridges`);
+    """(delta (T−1, 3), Q (T−1, 3, 3)) of an episode with gated rows (`gating.MotionBridges`).
+
     ``features`` already `gating.sanitized`.
 
     A missing step is zero-mean with the training distribution of one step of pose change

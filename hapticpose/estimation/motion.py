@@ -28,8 +28,8 @@ import torch
 
 from hapticpose.data.episode import Episode, wrap_angle
 from hapticpose.data.features import FeatureSet
-from hapticpose.estimation.learned.arrays import ModelInputError, check_array
 from hapticpose.estimation.learned import fitting
+from hapticpose.estimation.learned.arrays import ModelInputError, check_array
 from hapticpose.estimation.learned.batched import init_members
 from hapticpose.estimation.learned.components import (
     SavedComponent,
@@ -142,8 +142,10 @@ class MotionPrior(abc.ABC):
 
 
 class OdometryMotionPrior(SavedComponent, MotionPrior):
-    """Haptic odometry: a one-member `DeltaEnsemble` over rows t−k..t+1 (the feature set's
-    columns) + a_t → Δs."""
+    """Haptic odometry: a one-member `DeltaEnsemble` over rows t−k..t+1 + a_t → Δs.
+
+    The rows hold the feature set's columns.
+    """
 
     form = "odometry"
     role = "motion"

@@ -77,8 +77,10 @@ def _models(path: str) -> Any:
 
 def smoothed_arrays(path: str, episode: Episode, mean: np.ndarray, cov: np.ndarray,
                     gated: np.ndarray) -> dict[str, np.ndarray]:
-    """The arrays of a smoothed npz: source, time (T,), mean (T, 3), cov (T, 3, 3), gated,
-    truth (T, 3) when the log has a pose."""
+    """The arrays of a smoothed npz: source, time (T,), mean (T, 3), cov (T, 3, 3), gated, truth.
+
+    Truth (T, 3) only when the log has a pose.
+    """
     arrays = {"source": np.array(str(path)), "time": episode.time, "mean": mean, "cov": cov,
               "gated": gated}
     if episode.pose is not None:
@@ -171,14 +173,14 @@ def smooth_files(cfg: SmoothManyConfig) -> dict[str, Any]:
     local = cfg.parallel.backend == "sequential"
     opts = tuple(sorted(cfg.options.items()))
     tasks = [SmoothTask(src, ep.content_hash, models_dir, cfg.glance, opts, offset,
-                        ep if local else None) for src, ep in zip(sources, episodes)]
+                        ep if local else None) for src, ep in zip(sources, episodes, strict=True)]
     start = time.perf_counter()
     outcome = run_tasks(smooth_episode, tasks, sources, cfg.parallel, label="smoothing",
                         paths=[models_dir] + sources)
     wall_s = time.perf_counter() - start
     rows = 0
     written = []
-    for dest, value in zip(dests, outcome.values):
+    for dest, value in zip(dests, outcome.values, strict=True):
         if value is None:
             continue
         atomic_write_bytes(dest, value["npz"])

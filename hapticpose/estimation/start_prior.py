@@ -313,6 +313,6 @@ def cross_fitted_priors(prior: StartPrior, population: Sequence[Episode],
     return out
 
 
-__all__ = ["DIFFUSE_VARIANCE", "MIN_START_PRIOR_EPISODES", "RIDGE_GRID", "START_PRIOR_FOLDS", "START_ROWS_GRID",
-           "StartPrior", "StartPriorError", "cross_fitted_priors", "fit_start_prior",
-           "start_prior_of"]
+__all__ = ["DIFFUSE_VARIANCE", "MIN_START_PRIOR_EPISODES", "RIDGE_GRID", "START_PRIOR_FOLDS",
+           "START_ROWS_GRID", "StartPrior", "StartPriorError", "cross_fitted_priors",
+           "fit_start_prior", "start_prior_of"]

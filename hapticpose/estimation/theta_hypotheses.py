@@ -15,7 +15,8 @@ between-episode variance of the inlier rows' mean normalised error over the tota
 are fitted by EM over the validation episodes, the constant share after it, and
 the order K is chosen by the held-out log-likelihood of whole episodes (episode-wise cross-fit):
 K = 1 (one hypothesis) whenever the second one does not predict better. The particle filter's
-``pf-modes`` backend carries each particle's hypothesis (`hapticpose.estimation.filters.particle_modes`).
+``pf-modes`` backend carries each particle's hypothesis
+(`hapticpose.estimation.filters.particle_modes`).
 
 Shapes: per-episode ``(T,)`` residuals [rad] and critic σ [rad]; lists of them over episodes.
 """
@@ -121,8 +122,11 @@ def row_log_likelihoods(residual_rad: np.ndarray, sigma_rad: np.ndarray, order: 
 
 def _row_terms(residual_rad: np.ndarray, sigma_rad: np.ndarray, order: int, theta_scale: float,
                outlier: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(T, K) each: the residuals turned back by each offset (wrapped), the log-density of the
-    inlier part ((1 − u) N), and the whole row log-likelihood (`row_log_likelihoods`)."""
+    """Three (T, K) arrays: residuals, inlier log-density and row log-likelihood.
+
+    The residuals turned back by each offset (wrapped), the log-density of the inlier part
+    ((1 − u) N), and the whole row log-likelihood (`row_log_likelihoods`); (T, K) each.
+    """
     e = np.asarray(residual_rad, dtype=np.float64)[:, None]
     offsets = hypothesis_offsets(order)[None, :]
     s = theta_scale * np.asarray(sigma_rad, dtype=np.float64)[:, None]

@@ -253,6 +253,7 @@ def upgrade(source: str | Path, out: str | Path,
             (`hapticpose.estimation.observation.stream`) is fitted on its train role and
             early-stopped on its validation role, found there by content hash, as ``train``
             fits it (``seed`` seeds it), for a set trained without one.
+        seed: seeds the stream Γ's fit (used only with ``stream_data``).
 
     Returns:
         ``{"from_version", "to_version", "out", "sha256", "calibrated", "envelope_rows",
@@ -329,8 +330,11 @@ def _fit_stream(models: Any, paths: Sequence[str], source: Path, seed: int) -> d
 
 def _role_episodes(models: Any, paths: Sequence[str], source: Path, role: str, option: str,
                    *, labelled: bool = False, noun: str | None = None) -> list:
-    """The episodes of the set's ``role`` found below ``paths`` by content hash (with a true
-    pose, when ``labelled``); one-line errors name ``option`` and the episodes as ``noun``."""
+    """The episodes of the set's ``role`` found below ``paths`` by content hash.
+
+    With a true pose, when ``labelled``; one-line errors name ``option`` and the episodes as
+    ``noun``.
+    """
     from hapticpose.data import load_episodes
 
     noun = noun or role

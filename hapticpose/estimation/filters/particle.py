@@ -17,15 +17,15 @@ from typing import Any
 import numpy as np
 
 from hapticpose.data.episode import wrap_angle
+from hapticpose.estimation.envelope import pose_prior
 from hapticpose.estimation.filters import pf_core
 from hapticpose.estimation.fusion import (
     EstimatorConfigError,
     FusionConfig,
     calibration_entry,
-    fusion_config_for,
     check_glance,
+    fusion_config_for,
 )
-from hapticpose.estimation.envelope import pose_prior
 from hapticpose.estimation.online import EstimationModels, FusedFilter, OnlineCore
 
 
@@ -106,8 +106,10 @@ class ParticleFilterCore(OnlineCore):
 
     def reset(self, glance: np.ndarray | None = None,
               glance_cov: np.ndarray | None = None) -> None:
-        """Start an episode (glance (3,) as the first pose's prior when given, with covariance
-        ``glance_cov`` (3, 3); None: the fusion's glance covariance)."""
+        """Start an episode (glance (3,) as the first pose's prior when given).
+
+        ``glance_cov`` (3, 3) is that prior's covariance (None: the fusion's glance covariance).
+        """
         self.glance = check_glance(glance)
         self.glance_cov = self.cfg.fusion.glance_cov if glance_cov is None else \
             np.asarray(glance_cov, dtype=np.float64)

@@ -70,9 +70,12 @@ def bank_predict(x: np.ndarray, P: np.ndarray, delta_theta: float, q_theta: floa
     """One motion step of every hypothesis' θ filter.
 
     Args:
-        x: (K, 3) means; P: (K, 3, 3) covariances.
-        delta_theta: motion prior of θ [rad]; q_theta: its variance [rad²].
-        phi: the AR(1) bias' coefficient over the step; ar_var: its stationary variance [rad²].
+        x: (K, 3) means.
+        P: (K, 3, 3) covariances.
+        delta_theta: motion prior of θ [rad].
+        q_theta: the variance of that motion prior [rad²].
+        phi: the AR(1) bias' coefficient over the step.
+        ar_var: the AR(1) bias' stationary variance [rad²].
 
     Returns:
         ``(x (K, 3), P (K, 3, 3))``.
@@ -94,7 +97,9 @@ def bank_update(x: np.ndarray, P: np.ndarray, log_weights: np.ndarray, z_theta: 
     hypothesis' log-weight grows by log[(1 − u) N(ν; 0, s) + u / 2π].
 
     Args:
-        x: (K, 3); P: (K, 3, 3); log_weights: (K,) normalised.
+        x: (K, 3) means.
+        P: (K, 3, 3) covariances.
+        log_weights: (K,) normalised.
         z_theta: the measured θ [rad].
         white_var: w [rad²].
         offsets_rad: (K,) o_k.
@@ -127,8 +132,10 @@ def mode_summary(xy_mean: np.ndarray, xy_cov: np.ndarray, theta: np.ndarray,
     """The mixture belief of a position (2,) ± (2, 2) and K θ modes.
 
     Args:
-        xy_mean: (2,); xy_cov: (2, 2) the position's moments.
-        theta: (K,) the modes' θ [rad]; theta_var: (K,) their variances [rad²].
+        xy_mean: (2,) the position's mean.
+        xy_cov: (2, 2) the position's covariance.
+        theta: (K,) the modes' θ [rad].
+        theta_var: (K,) their variances [rad²].
         weights: (K,) their normalised weights.
 
     Returns:
@@ -195,8 +202,10 @@ class HypothesisFilterCore(ParticleFilterCore):
 
     def reset(self, glance: np.ndarray | None = None,
               glance_cov: np.ndarray | None = None) -> None:
-        """Start an episode (``glance`` (3,): the first pose's prior when given, with covariance
-        ``glance_cov``)."""
+        """Start an episode (``glance`` (3,): the first pose's prior when given).
+
+        ``glance_cov`` (3, 3) is that prior's covariance (None: the fusion's glance covariance).
+        """
         super().reset(glance, glance_cov)
         hyp = self.cfg.hypotheses
         self.offsets = hyp.offsets_rad

@@ -6,8 +6,8 @@ functions return one loss per member.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
 import dataclasses
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -160,7 +160,9 @@ def fine_tune_network(net: nn.Module, loss_fn: Callable[[nn.Module, tuple], torc
     Args:
         net: a batched network (modified in place to each member's chosen candidate).
         loss_fn: ``loss_fn(net, batch) -> (E,)`` as in `fit_network`.
-        train, val: tensors sharing their first dimension (``val`` is required).
+        train: tensors sharing their first dimension, fitted on.
+        val: tensors sharing their first dimension, for early stopping and the choice
+            (required).
         cfg: optimisation settings of every candidate.
         seed: seeds each candidate's shuffle order (the same for every λ).
         strengths: the λ candidates (> 0).
@@ -201,9 +203,11 @@ def fine_tune_episodes(net: nn.Module, loss_fn: Callable[[nn.Module, tuple], tor
                        tensors: Callable[[Sequence], tuple[torch.Tensor, ...]],
                        episodes: Sequence, validation: Sequence, folds: Sequence[tuple],
                        cfg: FitConfig, seed: int, strengths: Sequence[float]) -> list[dict]:
-    """A component's fine-tuning on episodes: `fine_tune_network` on ``tensors(episodes)``,
-    chosen on ``tensors(validation)``, or, given ``folds`` (``(fitted, validation)`` episode
-    pairs), `fine_tune_network_folds` over their tensors.
+    """A component's fine-tuning on episodes.
+
+    `fine_tune_network` on ``tensors(episodes)``, chosen on ``tensors(validation)``, or, given
+    ``folds`` (``(fitted, validation)`` episode pairs), `fine_tune_network_folds` over their
+    tensors.
 
     Returns:
         one record per member, as the function that ran returns them.

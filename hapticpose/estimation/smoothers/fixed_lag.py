@@ -13,6 +13,7 @@ from typing import Any
 import gtsam
 import numpy as np
 
+from hapticpose.estimation.envelope import pose_prior
 from hapticpose.estimation.fusion import (
     EstimatorConfigError,
     FusionConfig,
@@ -21,7 +22,6 @@ from hapticpose.estimation.fusion import (
     pose_estimate,
     unwrap_near,
 )
-from hapticpose.estimation.envelope import pose_prior
 from hapticpose.estimation.online import EstimationModels, FusedFilter, OnlineCore
 from hapticpose.factors.error_process import ar1_innovation
 from hapticpose.factors.pose_factors import (
@@ -71,8 +71,10 @@ class FixedLagCore(OnlineCore):
 
     def reset(self, glance: np.ndarray | None = None,
               glance_cov: np.ndarray | None = None) -> None:
-        """Start an episode, with the glance (3,) as a prior on the first pose when given (of
-        covariance ``glance_cov`` (3, 3); None: the fusion's glance covariance)."""
+        """Start an episode, with the glance (3,) as a prior on the first pose when given.
+
+        ``glance_cov`` (3, 3) is that prior's covariance (None: the fusion's glance covariance).
+        """
         self.glance = check_glance(glance)
         self.glance_cov = self.cfg.fusion.glance_cov if glance_cov is None else \
             np.asarray(glance_cov, dtype=np.float64)

@@ -16,8 +16,8 @@ import torch
 
 from hapticpose.data.episode import Episode
 from hapticpose.estimation.base import TransitionModel
-from hapticpose.estimation.learned.arrays import ModelInputError, check_array
 from hapticpose.estimation.learned import fitting
+from hapticpose.estimation.learned.arrays import ModelInputError, check_array
 from hapticpose.estimation.learned.batched import init_members
 from hapticpose.estimation.learned.components import SavedComponent, module_arrays, module_state
 from hapticpose.estimation.learned.fitting import FitConfig, to_tensor
@@ -89,8 +89,10 @@ class MLPTransition(SavedComponent, TransitionModel):
     def fit(self, episodes: Sequence[Episode], *, seed: int = 0,
             validation: Sequence[Episode] | None = None, progress: bool = False
             ) -> MLPTransition:
-        """Train the members (one module, each its own init) on ``episodes``; ``validation``
-        stops each member early."""
+        """Train the members (one module, each its own init) on ``episodes``.
+
+        ``validation`` stops each member early.
+        """
         hist, act, delta = transition_samples(episodes, self.history)
         self.delta_scale = Standardizer.fit(delta).scale
         stats = fit_stats(hist, act, range(6))
