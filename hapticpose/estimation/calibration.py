@@ -530,7 +530,8 @@ def fit_calibration(models: Any, episodes: Sequence[Episode], *,
         source = [ep for ep in (population if population is not None else eps)
                   if ep.pose is not None]
         try:
-            start_prior, start_report = fit_start_prior(source, floor_sigma=base.glance_sigma)
+            start_prior, start_report = fit_start_prior(
+                source, floor_sigma=base.glance_sigma, columns=models.feature_set.columns)
             priors = cross_fitted_priors(start_prior, source, kept)
         except StartPriorError as exc:  # too few labelled episodes: a diffuse first pose
             start_report = {"skipped": str(exc)}

@@ -11,6 +11,9 @@ code on labelled episodes (`fit_start_prior`): the number of rows and the ridge 
 episode-wise cross-validation of the held-out log-likelihood of the start poses, candidates
 including the plain population prior (intercept only).
 
+It reads only the feature columns of the set's feature set (``columns``): a set trained on the
+angles alone does not learn where the object starts from the loads.
+
 Shapes: ``features`` (T, 6) as the episode files hold them; poses (3,) [mm, mm, rad].
 """
 
@@ -47,9 +50,10 @@ class StartPrior:
 
     Attributes:
         rows: how many first rows it reads (their mean features).
-        feature_mean: (6,) standardisation centre of those mean features.
-        feature_scale: (6,) their scale (> 0).
-        weights: (3, 6) ridge weights per pose axis (x mm, y mm, θ rad) on standardised features.
+        columns: (C,) the feature columns it reads (the set's feature set's), C ≥ 1.
+        feature_mean: (C,) standardisation centre of those mean features.
+        feature_scale: (C,) their scale (> 0).
+        weights: (3, C) ridge weights per pose axis (x mm, y mm, θ rad) on standardised features.
         intercept: (3,) the pose when the features are at their centre (θ: the population's
             circular mean start).
         variance: (3,) held-out variance of its errors per axis [mm², mm², rad²].
@@ -59,6 +63,7 @@ class StartPrior:
     """
 
     rows: int
+    columns: tuple[int, ...]
     feature_mean: tuple[float, ...]
     feature_scale: tuple[float, ...]
     weights: tuple[tuple[float, ...], ...]
@@ -68,8 +73,15 @@ class StartPrior:
     axes: tuple[bool, bool, bool] = (True, True, True)
 
     def __post_init__(self) -> None:
-        shapes = {"feature_mean": (_N_FEATURES,), "feature_scale": (_N_FEATURES,),
-                  "weights": (3, _N_FEATURES), "intercept": (3,), "variance": (3,)}
+        cols = self.columns
+        if not (isinstance(cols, tuple) and cols and all(isinstance(c, int) and 0 <= c < 6
+                                                          for c in cols)
+                and len(set(cols)) == len(cols)):
+            raise StartPriorError(f"start prior: columns must be distinct feature columns 0–5, "
+                                  f"got {cols!r}")
+        C = len(cols)
+        shapes = {"feature_mean": (C,), "feature_scale": (C,), "weights": (3, C),
+                  "intercept": (3,), "variance": (3,)}
         for name, shape in shapes.items():
             value = np.asarray(getattr(self, name), dtype=np.float64)
             if value.shape != shape or not np.isfinite(value).all():
@@ -101,11 +113,13 @@ class StartPrior:
         if f.ndim != 2 or f.shape[1] != _N_FEATURES:
             raise ValueError(f"start prior: features must have shape (T, 6), got {f.shape}")
         k = self.rows
-        if not any(self.axes) or f.shape[0] < k or not np.isfinite(f[:k]).all():
+        if not any(self.axes) or f.shape[0] < k \
+                or not np.isfinite(f[:k, list(self.columns)]).all():
             return None
         if gated is not None and bool(np.asarray(gated[:k], dtype=bool).any()):
             return None
-        x = (f[:k].mean(axis=0) - np.asarray(self.feature_mean)) / np.asarray(self.feature_scale)
+        x = (f[:k, list(self.columns)].mean(axis=0) - np.asarray(self.feature_mean)) \
+            / np.asarray(self.feature_scale)
         mean = np.asarray(self.intercept) + np.asarray(self.weights) @ x
         mean[2] = float(wrap_angle(mean[2]))
         var = np.where(self.axes, np.asarray(self.variance, dtype=np.float64), DIFFUSE_VARIANCE)
@@ -113,7 +127,8 @@ class StartPrior:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-able form (the ``start_prior`` entry of ``calibration.json``)."""
-        return {"rows": int(self.rows), "feature_mean": [float(v) for v in self.feature_mean],
+        return {"rows": int(self.rows), "columns": [int(c) for c in self.columns],
+                "feature_mean": [float(v) for v in self.feature_mean],
                 "feature_scale": [float(v) for v in self.feature_scale],
                 "weights": [[float(v) for v in row] for row in self.weights],
                 "intercept": [float(v) for v in self.intercept],
@@ -124,14 +139,16 @@ class StartPrior:
     @classmethod
     def from_dict(cls, values: Any) -> StartPrior:
         """Inverse of `to_dict`; a missing or unknown key or a bad value is a `StartPriorError`."""
-        keys = {"rows", "feature_mean", "feature_scale", "weights", "intercept", "variance",
-                "ridge", "axes"}
+        keys = {"rows", "columns", "feature_mean", "feature_scale", "weights", "intercept",
+                "variance", "ridge", "axes"}
         if not isinstance(values, Mapping) or set(values) != keys:
             got = sorted(values) if isinstance(values, Mapping) else type(values).__name__
             raise StartPriorError(f"start prior: expected the keys {sorted(keys)}, got {got}")
         try:
             ridge = float("inf") if values["ridge"] is None else float(values["ridge"])
+            columns = values["columns"]
             return cls(rows=values["rows"],
+                       columns=tuple(columns) if isinstance(columns, list) else columns,
                        feature_mean=tuple(float(v) for v in values["feature_mean"]),
                        feature_scale=tuple(float(v) for v in values["feature_scale"]),
                        weights=tuple(tuple(float(v) for v in row) for row in values["weights"]),
@@ -156,14 +173,14 @@ def start_prior_of(models: Any) -> StartPrior | None:
     entry = (getattr(models, "calibration", None) or {}).get("start_prior")
     if entry is None:
         return None
-    cached = _PARSED.get(id(entry))
+    cached = getattr(models, "_start_prior_parsed", None)
     if cached is None or cached[0] is not entry:
         cached = (entry, StartPrior.from_dict(entry))
-        _PARSED[id(entry)] = cached
+        try:
+            models._start_prior_parsed = cached
+        except AttributeError:       # an object that takes no attributes: parsed each time
+            pass
     return cached[1]
-
-
-_PARSED: dict[int, tuple[Any, StartPrior]] = {}
 
 
 def _targets(episodes: Sequence[Episode]) -> tuple[np.ndarray, float]:
@@ -198,6 +215,7 @@ def _folds(n: int, folds: int) -> np.ndarray:
 
 
 def fit_start_prior(episodes: Sequence[Episode], *, floor_sigma: Sequence[float],
+                    columns: Sequence[int] = tuple(range(_N_FEATURES)),
                     rows_grid: Sequence[int] = START_ROWS_GRID,
                     ridge_grid: Sequence[float] = RIDGE_GRID, folds: int = START_PRIOR_FOLDS
                     ) -> tuple[StartPrior, dict[str, Any]]:
@@ -214,6 +232,7 @@ def fit_start_prior(episodes: Sequence[Episode], *, floor_sigma: Sequence[float]
             candidate it is scored for (shorter ones only count for fewer rows).
         floor_sigma: (3,) smallest standard deviation of the prior [mm, mm, rad] (the glance's:
             the prior is never tighter than a look at the object).
+        columns: the feature columns it may read (the set's feature set's).
         rows_grid: candidate numbers of first rows.
         ridge_grid: candidate ridge strengths (inf: the intercept alone, the population prior).
         folds: episode folds.
@@ -231,11 +250,12 @@ def fit_start_prior(episodes: Sequence[Episode], *, floor_sigma: Sequence[float]
         raise StartPriorError(f"start prior: needs at least {MIN_START_PRIOR_EPISODES} labelled "
                               f"episodes, got {len(eps)}")
     floor = np.square(np.asarray(floor_sigma, dtype=np.float64))
+    cols = [int(c) for c in columns]
     rows_ok = [k for k in rows_grid if sum(len(ep) >= k for ep in eps) >= MIN_START_PRIOR_EPISODES]
     candidates = []
     for k in rows_ok:
-        usable = [ep for ep in eps if len(ep) >= k and np.isfinite(ep.features[:k]).all()]
-        X = np.array([ep.features[:k].mean(axis=0) for ep in usable])
+        usable = [ep for ep in eps if len(ep) >= k and np.isfinite(ep.features[:k, cols]).all()]
+        X = np.array([ep.features[:k, cols].mean(axis=0) for ep in usable])
         Y, _ = _targets(usable)
         fold = _folds(len(usable), folds)
         for ridge in ridge_grid:
@@ -253,15 +273,16 @@ def fit_start_prior(episodes: Sequence[Episode], *, floor_sigma: Sequence[float]
                                "_var": var, "_ridge": float(ridge)})
     best = max(candidates, key=lambda c: c["heldout_loglik_per_episode"])
     k = best["rows"]
-    usable = [ep for ep in eps if len(ep) >= k and np.isfinite(ep.features[:k]).all()]
-    X = np.array([ep.features[:k].mean(axis=0) for ep in usable])
+    usable = [ep for ep in eps if len(ep) >= k and np.isfinite(ep.features[:k, cols]).all()]
+    X = np.array([ep.features[:k, cols].mean(axis=0) for ep in usable])
     Y, centre = _targets(usable)
     mu, sd, W, b = _fit(X, Y, best["_ridge"])
     b = b.copy()
     b[2] = float(wrap_angle(b[2] + centre))
-    prior = StartPrior(rows=int(k), feature_mean=tuple(mu), feature_scale=tuple(sd),
-                       weights=tuple(tuple(r) for r in W), intercept=tuple(b),
-                       variance=tuple(float(v) for v in best["_var"]), ridge=best["_ridge"])
+    prior = StartPrior(rows=int(k), columns=tuple(cols), feature_mean=tuple(mu),
+                       feature_scale=tuple(sd), weights=tuple(tuple(r) for r in W),
+                       intercept=tuple(b), variance=tuple(float(v) for v in best["_var"]),
+                       ridge=best["_ridge"])
     report = {"episodes": len(eps), "folds": int(folds), "chosen": {"rows": best["rows"],
                                                                     "ridge": best["ridge"]},
               "rule": "the (rows, ridge) with the highest held-out log-likelihood of the start "
@@ -284,19 +305,19 @@ def cross_fitted_priors(prior: StartPrior, population: Sequence[Episode],
         content hash → ``(mean (3,), variance (3,))``; episodes whose first rows are unusable are
         left out (no prior).
     """
-    k = prior.rows
+    k, cols = prior.rows, list(prior.columns)
     pop = sorted((ep for ep in population if ep.pose is not None and len(ep) >= k
-                  and np.isfinite(ep.features[:k]).all()), key=lambda ep: ep.content_hash)
+                  and np.isfinite(ep.features[:k, cols]).all()), key=lambda ep: ep.content_hash)
     index = {ep.content_hash: i for i, ep in enumerate(pop)}
     var = np.asarray(prior.variance, dtype=np.float64)
     out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     fold_fits: dict[int, Any] = {}
     fold = _folds(len(pop), folds) if pop else np.zeros(0, dtype=int)
     if pop:
-        X = np.array([ep.features[:k].mean(axis=0) for ep in pop])
+        X = np.array([ep.features[:k, cols].mean(axis=0) for ep in pop])
         Y, centre = _targets(pop)
     for ep in episodes:
-        if len(ep) < k or not np.isfinite(ep.features[:k]).all():
+        if len(ep) < k or not np.isfinite(ep.features[:k, cols]).all():
             continue
         i = index.get(ep.content_hash)
         if i is None:

@@ -63,6 +63,20 @@ def test_uninformative_rows_give_the_population_prior():
     assert 2.5 < np.sqrt(prior.variance[0]) < 3.5
 
 
+def test_only_the_feature_sets_columns_are_read():
+    eps = _episodes(120, np.random.default_rng(2), True)
+    # feature set 4 (the angles, columns 0 and 1) cannot see column 2, which tells the start
+    prior, report = fit_start_prior(eps, floor_sigma=FLOOR, columns=(0, 1))
+    assert prior.columns == (0, 1) and np.asarray(prior.weights).shape == (3, 2)
+    assert np.sqrt(prior.variance[0]) > 2.5
+    f = eps[0].features.copy()
+    before = prior.predict(f)
+    f[:, 2:] = np.nan                              # columns it does not read: no matter
+    np.testing.assert_allclose(prior.predict(f)[0], before[0])
+    with pytest.raises(StartPriorError, match="columns"):
+        StartPrior.from_dict(dict(prior.to_dict(), columns=[0, 0]))
+
+
 def test_too_few_episodes_is_a_clear_error():
     with pytest.raises(StartPriorError, match="at least 10 labelled episodes, got 9"):
         fit_start_prior(_episodes(9, np.random.default_rng(0), True), floor_sigma=FLOOR)
@@ -124,7 +138,7 @@ def _prior_models(syn, rows: int, sigma: float, offset: float = 0.0) -> FakeMode
     # features[:, 0:3] are the measurements z = s + d + v: their mean over the first rows,
     # minus the truth's, is what this hand-made prior gets wrong
     models.calibration = {"start_prior": StartPrior(
-        rows=rows, feature_mean=(0.0,) * 6, feature_scale=(1.0,) * 6,
+        rows=rows, columns=(0, 1, 2, 3, 4, 5), feature_mean=(0.0,) * 6, feature_scale=(1.0,) * 6,
         weights=((1.0, 0, 0, 0, 0, 0), (0, 1.0, 0, 0, 0, 0), (0, 0, 1.0, 0, 0, 0)),
         intercept=(offset, 0.0, 0.0), variance=(sigma ** 2, sigma ** 2, 1e-4),
         ridge=1.0).to_dict()}
