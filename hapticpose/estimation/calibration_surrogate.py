@@ -21,8 +21,7 @@ import numpy as np
 from hapticpose.data.episode import Episode, wrap_angle
 from hapticpose.errors import HapticposeError
 from hapticpose.estimation.fusion import EpisodeArrays, FusionConfig, prepare_arrays
-
-_DIFFUSE_VAR = 1e8          # prior variance of s_0 without a glance (mm², rad²): uninformative
+from hapticpose.estimation.start_prior import DIFFUSE_VARIANCE
 
 
 class CalibrationError(HapticposeError):
@@ -273,7 +272,7 @@ def _layout(arrays: StackedArrays, P: int) -> _Layout:
         r=steps(arrays.r), delta=steps(arrays.delta), q=steps(arrays.q), dt=steps(arrays.dt),
         axis=arrays.axis[order], first=first,
         x0=np.where(glance, per_entry(arrays.glance_value), 0.0),
-        var0=np.where(glance, per_entry(arrays.glance_var), _DIFFUSE_VAR))
+        var0=np.where(glance, per_entry(arrays.glance_var), DIFFUSE_VARIANCE))
     arrays._layouts[P] = layout
     return layout
 

@@ -35,7 +35,8 @@ RIDGE_GRID = (1e-3, 1e-2, 1e-1, 1.0, float("inf"))
 START_PRIOR_FOLDS = 5
 #: fewer labelled episodes than this: no start prior (the held-out errors say too little)
 MIN_START_PRIOR_EPISODES = 10
-#: variance of an axis the prior is not put on [mm², rad²]: uninformative, as a diffuse start
+#: prior variance of a first pose nothing is known of [mm², rad²] (an axis the start prior is
+#: not put on; a calibration row without the glance or a prior): uninformative
 DIFFUSE_VARIANCE = 1e8
 _N_FEATURES = 6
 
