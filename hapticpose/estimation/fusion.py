@@ -166,6 +166,10 @@ class FusionConfig:
         """(3, 3) covariance of the glance prior."""
         return np.diag(np.square(self.glance_sigma))
 
+    def prior_cov(self, glance_cov: np.ndarray | None = None) -> np.ndarray:
+        """(3, 3) covariance of a prior on the first pose: ``glance_cov``, else the glance's."""
+        return self.glance_cov if glance_cov is None else np.asarray(glance_cov, np.float64)
+
     @classmethod
     def from_options(cls, base: FusionConfig | None = None, **options: Any) -> FusionConfig:
         """Build from flat keyword options; unknown names raise a clear error.

@@ -26,7 +26,7 @@ from hapticpose.estimation.fusion import (
 )
 from hapticpose.estimation.online_inputs import OnlineModelInputs, OnlineStep, sample_features
 from hapticpose.estimation.residual_scale import ResidualScaleState
-from hapticpose.estimation.start_prior import StartPrior, start_prior_of
+from hapticpose.estimation.start_prior import StartPrior, start_prior_for
 from hapticpose.estimation.trajectory import Trajectory
 
 __all__ = ["EstimationModels", "FusedFilter", "OnlineCore", "estimate_by_steps",
@@ -76,13 +76,11 @@ class FusedFilter(Filter):
         self.core.reset(glance)
         self.inputs.reset(glance)
         scale = self.cfg.fusion.scale_for(glance is not None)
-        self._scale = scale
         self.scale_state = None if scale is None else ResidualScaleState(scale)
         self.inputs.spread_wanted = scale is not None and scale.uses_spread
         #: the start prior still to come this episode (None: the glance, none, or applied)
-        self.start_prior: StartPrior | None = None
-        if glance is None and self.cfg.fusion.use_start_prior:
-            self.start_prior = start_prior_of(self.models)
+        self.start_prior: StartPrior | None = start_prior_for(self.models, self.cfg.fusion,
+                                                                glance)
         self._start_rows: list[tuple[np.ndarray, OnlineStep]] = []
 
     def step(self, features: Any, action: np.ndarray | None,
@@ -120,8 +118,9 @@ class FusedFilter(Filter):
         if prior is None:  # a bad first row is never read: the episode goes on without it
             return self._fuse(rows[-1][1])
         self.core.reset(*prior)
-        if self._scale is not None:
-            self.scale_state = ResidualScaleState(self._scale)
+        scale = self.cfg.fusion.scale_for(False)   # a start prior comes only without the glance
+        if scale is not None:
+            self.scale_state = ResidualScaleState(scale)
         for _, s in rows:
             out = self._fuse(s)
         return out

@@ -163,6 +163,17 @@ class StartPrior:
             raise StartPriorError(f"start prior: {exc}") from exc
 
 
+def start_prior_for(models: Any, fusion: Any, glance: np.ndarray | None) -> StartPrior | None:
+    """The start prior an episode begins from, or None.
+
+    The set's (`start_prior_of`), unless the glance is given or the fusion config switches it
+    off (``FusionConfig.use_start_prior``).
+    """
+    if glance is not None or not fusion.use_start_prior:
+        return None
+    return start_prior_of(models)
+
+
 def start_prior_of(models: Any) -> StartPrior | None:
     """The start prior in a model set's calibration (``calibration["start_prior"]``), or None.
 
@@ -337,4 +348,4 @@ def cross_fitted_priors(prior: StartPrior, population: Sequence[Episode],
 
 __all__ = ["DIFFUSE_VARIANCE", "MIN_START_PRIOR_EPISODES", "RIDGE_GRID", "START_PRIOR_FOLDS",
            "START_ROWS_GRID", "StartPrior", "StartPriorError", "cross_fitted_priors",
-           "fit_start_prior", "start_prior_of"]
+           "fit_start_prior", "start_prior_for", "start_prior_of"]

@@ -111,8 +111,7 @@ class ParticleFilterCore(OnlineCore):
         ``glance_cov`` (3, 3) is that prior's covariance (None: the fusion's glance covariance).
         """
         self.glance = check_glance(glance)
-        self.glance_cov = self.cfg.fusion.glance_cov if glance_cov is None else \
-            np.asarray(glance_cov, dtype=np.float64)
+        self.glance_cov = self.cfg.fusion.prior_cov(glance_cov)
         # a prior of its own covariance (the start prior) may be far wider than the first
         # measurement: the particles are then drawn from the Gaussian posterior of the two
         self.posterior_start = self.glance is not None and glance_cov is not None

@@ -76,8 +76,7 @@ class UKFCore(OnlineCore):
         ``glance_cov`` (3, 3) is that prior's covariance (None: the fusion's glance covariance).
         """
         self.glance = check_glance(glance)
-        self.glance_cov = self.cfg.fusion.glance_cov if glance_cov is None else \
-            np.asarray(glance_cov, dtype=np.float64)
+        self.glance_cov = self.cfg.fusion.prior_cov(glance_cov)
         self.posterior_start = self.glance is not None and glance_cov is not None
         pts = MerweScaledSigmaPoints(self.dim, self.cfg.alpha, self.cfg.beta, self.cfg.kappa,
                                      subtract=_residual_theta_at(2))

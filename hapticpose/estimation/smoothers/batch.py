@@ -69,8 +69,7 @@ def build_graph(arrays: EpisodeArrays, cfg: FusionConfig, glance: np.ndarray | N
     for t, inputs in enumerate(step_inputs(arrays, cfg)):
         graph.push_back(step_factors(t, inputs, cfg.robust))
     if glance is not None:
-        graph.add(glance_prior(glance_on_branch(glance, arrays),
-                               cfg.glance_cov if glance_cov is None else glance_cov))
+        graph.add(glance_prior(glance_on_branch(glance, arrays), cfg.prior_cov(glance_cov)))
     values = gtsam.Values()
     for t, s in enumerate(initial_poses(arrays, glance)):
         values.insert(pose_key(t), gtsam.Point3(*s))
@@ -165,13 +164,13 @@ class BatchSmoother(Smoother):
     def estimate(self, episode: Episode, glance: np.ndarray | None = None) -> Trajectory:
         """Smooth ``episode`` (models evaluated once, in one batch)."""
         from hapticpose.estimation.envelope import envelope_of, pose_prior
-        from hapticpose.estimation.start_prior import start_prior_of
+        from hapticpose.estimation.start_prior import start_prior_for
 
         start = time.perf_counter()
         arrays = model_arrays(self.models, episode, check_glance(glance), self.cfg.fusion)
         first, first_cov = glance, None
-        start_prior = start_prior_of(self.models)
-        if glance is None and start_prior is not None and self.cfg.fusion.use_start_prior:
+        start_prior = start_prior_for(self.models, self.cfg.fusion, glance)
+        if start_prior is not None:
             predicted = start_prior.predict(episode.features, arrays.gated)
             if predicted is not None:   # a gated first row: no prior
                 first, first_cov = predicted

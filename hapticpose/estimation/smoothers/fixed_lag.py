@@ -76,8 +76,7 @@ class FixedLagCore(OnlineCore):
         ``glance_cov`` (3, 3) is that prior's covariance (None: the fusion's glance covariance).
         """
         self.glance = check_glance(glance)
-        self.glance_cov = self.cfg.fusion.glance_cov if glance_cov is None else \
-            np.asarray(glance_cov, dtype=np.float64)
+        self.glance_cov = self.cfg.fusion.prior_cov(glance_cov)
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(self.cfg.relinearize_threshold)
         params.relinearizeSkip = 1

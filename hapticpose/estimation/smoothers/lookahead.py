@@ -62,8 +62,7 @@ def episode_rows(arrays: EpisodeArrays, fusion: FusionConfig, glance: np.ndarray
         valid=np.ones((3, T), dtype=bool), axis=np.arange(3),
         glance=np.full(3, has_glance), glance_value=(np.asarray(glance, dtype=np.float64)
                                                      if has_glance else np.zeros(3)),
-        glance_var=(np.square(np.asarray(fusion.glance_sigma, dtype=np.float64))
-                    if glance_cov is None else np.diag(np.asarray(glance_cov, np.float64))),
+        glance_var=np.diag(fusion.prior_cov(glance_cov)).copy(),
         first=np.full(3, first), episode=np.zeros(3, dtype=np.int64))
 
 
