@@ -11,8 +11,8 @@ from hapticpose.data.episode import Episode
 
 ROLES = ("train", "critic", "validation", "test")
 #: The validation role carries Γ's early stopping and every calibration (critic scale, motion
-#: prior factors, the estimators' fusion parameters); at 10 % (17 cyl30 episodes) its choices
-#: did not carry to new episodes, so it takes 15 % and the critic 10 % (the README's A/B).
+#: prior factors, the estimators' fusion parameters), so it gets the larger of the two held-out
+#: shares (the README's A/B of the split).
 DEFAULT_FRACTIONS = {"train": 0.55, "critic": 0.10, "validation": 0.15, "test": 0.20}
 
 

@@ -90,8 +90,8 @@ class NLLCritic(SavedComponent, Critic):
         self.err_scale = np.maximum(np.sqrt(np.mean(err ** 2, axis=0)), SIGMA_FLOOR)
         cols = list(self.feature_set.columns)
         scaler = Standardizer.fit(windows[:, -1, :][:, cols])
-        # floor 0.1 (mm, or unit cos/sin), as Γ's: a critic role of one or two episodes holds
-        # the glance nearly constant, and a 1e-6 floor sent other glances to log σ of ~1e5
+        # floor 0.1 (mm, or unit cos/sin), as Γ's: a critic role of a few episodes can hold the
+        # glance nearly constant, and a tiny floor would blow other glances' log σ up
         extra = None if glance is None else Standardizer.fit(encode_glance(glance), floor=0.1)
         self.net = WindowEnsemble(self.net_config, 1, cols, self.window, scaler.mean,
                                   scaler.scale, 3, None if extra is None else extra.mean,
