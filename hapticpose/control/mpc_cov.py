@@ -74,6 +74,8 @@ class MPCCovConfig(SamplingConfig):
         super().__post_init__()
         if not 0.0 <= self.explore_fraction <= 1.0:
             raise ValueError("MPCCovConfig: explore_fraction must be in [0, 1]")
+        if not self.temperature > 0.0:
+            raise ValueError("MPCCovConfig: temperature must be > 0")
         if self.patience < 1 or self.min_improvement_mm2 < 0.0 or self.stop_mean_mm < 0.0:
             raise ValueError("MPCCovConfig: patience must be ≥ 1, min_improvement_mm2 and "
                              "stop_mean_mm ≥ 0")

@@ -73,6 +73,8 @@ class ReachConfig:
             defaults are its own, chosen by `benchmarks/tune_mpc_cov.py`).
         patience: see ``stop_mean_mm``.
         min_improvement_mm2: see ``stop_mean_mm``.
+        temperature: MPC-cov's MPPI temperature (`MPCCovConfig.temperature`; the default is
+            its own, chosen with the stop constants by `benchmarks/tune_mpc_cov.py`).
         estimator_process: run the estimator in a child process (`EstimatorProcess`), so that
             its update overlaps the controller's rollout (`Controller.prepare`).
         threads: torch threads for the rollouts. More helps only on otherwise idle cores: a busy
@@ -101,6 +103,7 @@ class ReachConfig:
     stop_mean_mm: float = MPCCovConfig.stop_mean_mm
     patience: int = MPCCovConfig.patience
     min_improvement_mm2: float = MPCCovConfig.min_improvement_mm2
+    temperature: float = MPCCovConfig.temperature
     estimator_process: bool = False
     threads: int = 1
 
@@ -149,14 +152,15 @@ def make_controller(name: str, model: RolloutModel, hand: Hand, *, seed: int = 0
                     region_margin_mm: float = MPCCovConfig.region_margin_mm,
                     stop_mean_mm: float = MPCCovConfig.stop_mean_mm,
                     patience: int = MPCCovConfig.patience,
-                    min_improvement_mm2: float = MPCCovConfig.min_improvement_mm2
-                    ) -> Controller:
+                    min_improvement_mm2: float = MPCCovConfig.min_improvement_mm2,
+                    temperature: float = MPCCovConfig.temperature) -> Controller:
     """Build controller ``name`` (one of `CONTROLLERS`) for ``hand``.
 
     ``servo_signs``: the HS/VS matrix signs for the hand's frame (`haptic_servo.servo_signs`).
     ``gamma_mode``: Γ on the MPC variants' predicted windows, ``exact``, ``linear`` or
     ``stream`` (`SamplingConfig.gamma_mode`). ``region_margin_mm``, ``stop_mean_mm``, ``patience``,
-    ``min_improvement_mm2``: MPC-cov's stop constants (`MPCCovConfig`).
+    ``min_improvement_mm2``: MPC-cov's stop constants, ``temperature`` its MPPI temperature
+    (`MPCCovConfig`).
     """
     low, high = hand.action_low, hand.action_high
     servo = ServoConfig(goal_epsilon_mm=goal_epsilon_mm, sign_x=servo_signs[0],
@@ -183,7 +187,7 @@ def make_controller(name: str, model: RolloutModel, hand: Hand, *, seed: int = 0
                                                       stop_mean_mm=stop_mean_mm,
                                                       patience=patience,
                                                       min_improvement_mm2=min_improvement_mm2,
-                                                      seed=seed),
+                                                      temperature=temperature, seed=seed),
                                   low, high)
     if name == "ol":
         if initial_features is None:
@@ -307,7 +311,8 @@ def reach(cfg: ReachConfig, progress: bool = True,
                                gamma_mode=gamma_mode,
                                region_margin_mm=cfg.region_margin_mm,
                                stop_mean_mm=cfg.stop_mean_mm, patience=cfg.patience,
-                               min_improvement_mm2=cfg.min_improvement_mm2)
+                               min_improvement_mm2=cfg.min_improvement_mm2,
+                               temperature=cfg.temperature)
         if cfg.controller in cfg.band_controllers:
             with_load_band(ctrl, band, cfg.band_weight_mm2)
         return ctrl

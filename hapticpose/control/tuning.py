@@ -6,7 +6,9 @@ rule stops at the first step it fires (`stop_step`), and the reach's result is t
 there — or a failure if the object dropped first. `choose_stop_rule` scores a grid of rules on
 such runs and keeps the best (most successes, then fewest drops, then the lowest mean true error);
 `pool_scored_rows` makes one choice from the tables of several model sets (one default serves
-them all).
+them all). A constant that changes the actions (MPPI's temperature) cannot be scored that way:
+each of its values gets runs of its own, and its rows carry the value (``temperature``), so that
+the value and the rule are chosen together.
 `benchmarks/tune_mpc_cov.py` runs it on simulated goals and prints the table.
 """
 
@@ -101,18 +103,41 @@ def rule_grid(**values: Sequence) -> list[StopRule]:
             for combo in itertools.product(*(values[k] for k in keys))]
 
 
-def choose_stop_rule(runs: Sequence[ReachOutcome], grid: Sequence[StopRule]
-                     ) -> tuple[StopRule, list[dict]]:
-    """The best rule of ``grid`` on stop-free ``runs``, and one scored row per rule."""
+#: The scores of a row of `choose_stop_rule`; every other field of a row is part of its key.
+SCORE_FIELDS = ("success_rate", "drops", "goal_error_mm")
+
+
+def choose_stop_rule(runs: Sequence[ReachOutcome], grid: Sequence[StopRule],
+                     temperature: float | None = None) -> tuple[StopRule, list[dict]]:
+    """The best rule of ``grid`` on stop-free ``runs``, and one scored row per rule.
+
+    ``temperature``: the MPPI temperature the runs were made with, written into every row (the
+    runs of several temperatures are then scored apart and their rows pooled into one choice,
+    `best_scored_row`).
+    """
     if not runs or not grid:
         raise ValueError("choose_stop_rule needs runs and a non-empty grid")
+    extra = {} if temperature is None else {"temperature": float(temperature)}
     rows = []
     for rule in grid:
         res = [outcome_under(rule, r) for r in runs]
-        rows.append({**asdict(rule), "success_rate": float(np.mean([s for s, _, _ in res])),
+        rows.append({**asdict(rule), **extra,
+                     "success_rate": float(np.mean([s for s, _, _ in res])),
                      "drops": int(sum(d for _, d, _ in res)),
                      "goal_error_mm": float(np.mean([e for _, _, e in res]))})
     return grid[_best_row(rows)], rows
+
+
+def best_scored_row(rows: Sequence[dict]) -> dict:
+    """The best of scored rows (most successes, then fewest drops, then the lowest error)."""
+    if not rows:
+        raise ValueError("best_scored_row needs at least one row")
+    return rows[_best_row(rows)]
+
+
+def rule_of(row: dict) -> StopRule:
+    """The `StopRule` a scored row holds."""
+    return StopRule(**{f: row[f] for f in asdict(StopRule())})
 
 
 def _best_row(rows: Sequence[dict]) -> int:
@@ -122,25 +147,27 @@ def _best_row(rows: Sequence[dict]) -> int:
 
 
 def pool_scored_rows(tables: Sequence[tuple[Sequence[dict], int]]
-                     ) -> tuple[StopRule, list[dict]]:
+                     ) -> tuple[dict, list[dict]]:
     """One choice over several `choose_stop_rule` tables (other model sets, other seeds).
 
     Args:
         tables: ``(rows, runs)`` per table, ``rows`` as `choose_stop_rule` returns them over
-            the same grid and ``runs`` the number of reaches they were scored on.
+            the same grid (rules, and temperatures where the rows carry one) and ``runs`` the
+            number of reaches each row was scored on.
 
     Returns:
-        The best rule on the pooled reaches (success rate and error weighted by reaches, drops
-        summed, the same order as `choose_stop_rule`) and the pooled rows.
+        The best pooled row (success rate and error weighted by reaches, drops summed, the
+        order of `best_scored_row`; `rule_of` gives its rule) and the pooled rows.
 
     Raises:
         ValueError: no tables, or tables over different grids.
     """
     if not tables:
         raise ValueError("pool_scored_rows needs at least one table")
-    fields = list(asdict(StopRule()))
-    keyed = [{tuple(r[f] for f in fields): r for r in rows} for rows, _ in tables]
-    if any(k.keys() != keyed[0].keys() for k in keyed):
+    fields = [f for f in tables[0][0][0] if f not in SCORE_FIELDS] if tables[0][0] else []
+    keyed = [{tuple(r.get(f) for f in fields): r for r in rows} for rows, _ in tables]
+    if any(k.keys() != keyed[0].keys() for k in keyed) or \
+            any(set(r) - set(SCORE_FIELDS) != set(fields) for rows, _ in tables for r in rows):
         raise ValueError("pool_scored_rows: the tables score different grids")
     total = sum(n for _, n in tables)
     rows = []
@@ -150,8 +177,7 @@ def pool_scored_rows(tables: Sequence[tuple[Sequence[dict], int]]
                      "success_rate": sum(r["success_rate"] * n for r, n in parts) / total,
                      "drops": int(sum(r["drops"] for r, _ in parts)),
                      "goal_error_mm": sum(r["goal_error_mm"] * n for r, n in parts) / total})
-    best = rows[_best_row(rows)]
-    return StopRule(**{f: best[f] for f in fields}), rows
+    return best_scored_row(rows), rows
 
 
 class NeverDone(Controller):

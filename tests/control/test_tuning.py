@@ -48,7 +48,7 @@ def test_rule_grid_is_the_product():
 def test_pooled_tables_choose_as_one_table_of_all_the_runs():
     """Scoring two groups of runs apart and pooling the tables picks what scoring them together
     picks, with the same pooled figures."""
-    from hapticpose.control.tuning import pool_scored_rows
+    from hapticpose.control.tuning import pool_scored_rows, rule_of
 
     runs_a = [_run("budget", 0), _run("load", 1), _run("budget", 2)]
     runs_b = [_run("load", 3)]
@@ -56,10 +56,34 @@ def test_pooled_tables_choose_as_one_table_of_all_the_runs():
     together, rows = choose_stop_rule(runs_a + runs_b, grid)
     pooled, prow = pool_scored_rows([(choose_stop_rule(runs_a, grid)[1], 3),
                                      (choose_stop_rule(runs_b, grid)[1], 1)])
-    assert pooled == together
+    assert rule_of(pooled) == together
     for r, p in zip(rows, prow, strict=True):
         assert p["success_rate"] == pytest.approx(r["success_rate"])
         assert p["drops"] == r["drops"]
         assert p["goal_error_mm"] == pytest.approx(r["goal_error_mm"])
     with pytest.raises(ValueError):
         pool_scored_rows([(rows, 4), (rows[:2], 1)])
+
+
+def test_temperatures_are_chosen_with_the_rule():
+    """Rows of runs made at two temperatures pool per (temperature, rule): the temperature whose
+    runs succeed is chosen with its rule, and tables of other grids are refused."""
+    from hapticpose.control.tuning import best_scored_row, pool_scored_rows, rule_of
+
+    grid = rule_grid(stop_mean_mm=(0.0, 2.0), patience=(2, 30))
+    reaching = [_run("budget", 0), _run("load", 1)]
+    pushing = [_run("load", 2), _run("load", 3)]
+    for r in pushing:             # never near the goal: no rule can save these
+        r.true_pose[:, 0] += 20.0
+        r.mean[:, 0] += 20.0
+    set_a = choose_stop_rule(reaching, grid, temperature=0.5)[1] + \
+        choose_stop_rule(pushing, grid, temperature=0.1)[1]
+    set_b = choose_stop_rule(reaching[:1], grid, temperature=0.5)[1] + \
+        choose_stop_rule(pushing[:1], grid, temperature=0.1)[1]
+    best, rows = pool_scored_rows([(set_a, 2), (set_b, 1)])
+    assert best["temperature"] == 0.5 and best["success_rate"] == 1.0
+    assert rule_of(best) == rule_of(best_scored_row(set_a))
+    assert len(rows) == 2 * len(grid)
+    assert {r["temperature"] for r in rows if r["success_rate"] == 0.0} >= {0.1}
+    with pytest.raises(ValueError, match="different grids"):
+        pool_scored_rows([(set_a, 2), (choose_stop_rule(reaching, grid)[1], 1)])
