@@ -57,16 +57,16 @@ class MPCCovConfig(SamplingConfig):
 
     noise_fraction: float = 0.3
     explore_fraction: float = 0.1
-    temperature: float = 0.1
+    # temperature and stop constants: `benchmarks/tune_mpc_cov.py --combine`'s one choice for
+    # sets 7 and 9 on seeds 101-104, stream Γ (README)
+    temperature: float = 0.3
     tolerance_mm: float = 4.0
     region_margin_mm: float = 1.0
     use_critic: bool = True
     use_transition_var: bool = True
-    # stop constants: `benchmarks/tune_mpc_cov.py --combine`'s one choice for sets 7 and 9 on
-    # seeds 101-104, stream Γ (README)
     stop_mean_mm: float = 1.0
-    patience: int = 2
-    min_improvement_mm2: float = 0.5
+    patience: int = 8
+    min_improvement_mm2: float = 0.25
 
     min_samples = 3
 

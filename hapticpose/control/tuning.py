@@ -27,7 +27,7 @@ from hapticpose.control.runner import ReachOutcome
 
 @dataclass(frozen=True)
 class StopRule:
-    """MPC-cov's stop constants (`MPCCovConfig` holds the same names).
+    """MPC-cov's stop constants (`MPCCovConfig` holds the same names and defaults).
 
     Attributes:
         tolerance_mm: goal radius (the success criterion).
@@ -40,8 +40,8 @@ class StopRule:
     tolerance_mm: float = 4.0
     region_margin_mm: float = 1.0
     stop_mean_mm: float = 1.0
-    patience: int = 2
-    min_improvement_mm2: float = 0.5
+    patience: int = 8
+    min_improvement_mm2: float = 0.25
 
 
 def expected_sq_error_mm2(mean: np.ndarray, cov: np.ndarray, goal_mm: np.ndarray) -> float:

@@ -87,3 +87,9 @@ def test_temperatures_are_chosen_with_the_rule():
     assert {r["temperature"] for r in rows if r["success_rate"] == 0.0} >= {0.1}
     with pytest.raises(ValueError, match="different grids"):
         pool_scored_rows([(set_a, 2), (choose_stop_rule(reaching, grid)[1], 1)])
+
+
+def test_the_stop_rule_defaults_are_mpc_covs():
+    from hapticpose.control.mpc_cov import MPCCovConfig
+
+    assert MPCCovConfig().stop_rule == StopRule()
