@@ -376,6 +376,18 @@ def shortest_within_one_se(gains: dict[Any, np.ndarray]) -> tuple[Any, Any]:
     return chosen, best
 
 
+def _causal_axis_scores(arrays: StackedArrays, cfg: CalibrationConfig,
+                        rng: np.random.Generator) -> list[np.ndarray]:
+    """Per axis, the (E,) episode log-likelihood of the truth under the causal filter.
+
+    The filter runs at the causal parameters searched on ``arrays``: how a calibration variant
+    (the θ floor, the start prior) is judged against the plain rows.
+    """
+    params, _ = search(arrays, smooth=False, start=_START, cfg=cfg, rng=rng)
+    mean, var, _, _ = kalman_rows(arrays, params[None], smooth=False)
+    return [axis_episode_log_likelihood(arrays, mean[0], var[0], a) for a in range(3)]
+
+
 def choose_theta_floor(plain: StackedArrays, floored: StackedArrays, cfg: CalibrationConfig,
                        rng: np.random.Generator) -> tuple[bool, dict[str, Any]]:
     """Whether the θ variance floored at Γ's own spread fits the calibration episodes better.
@@ -389,11 +401,8 @@ def choose_theta_floor(plain: StackedArrays, floored: StackedArrays, cfg: Calibr
     Returns:
         ``(floor, report)``; the report has the gain per θ step and its standard error.
     """
-    scores = {}
-    for name, arrays in (("critic", plain), ("floor", floored)):
-        params, _ = search(arrays, smooth=False, start=_START, cfg=cfg, rng=rng)
-        mean, var, _, _ = kalman_rows(arrays, params[None], smooth=False)
-        scores[name] = axis_episode_log_likelihood(arrays, mean[0], var[0], 2)
+    scores = {name: _causal_axis_scores(arrays, cfg, rng)[2]
+              for name, arrays in (("critic", plain), ("floor", floored))}
     chosen, best = shortest_within_one_se(scores)
     steps = max(int(plain.valid[plain.axis == 2].sum()), 1)
     gain = scores["floor"] - scores["critic"]
@@ -420,12 +429,8 @@ def choose_start_prior_axes(plain: StackedArrays, primed: StackedArrays, cfg: Ca
     Returns:
         ``(axes (3,), report)``; the report has, per axis, the gain per step and its error.
     """
-    scores = {}
-    for name, arrays in (("diffuse", plain), ("prior", primed)):
-        params, _ = search(arrays, smooth=False, start=_START, cfg=cfg, rng=rng)
-        mean, var, _, _ = kalman_rows(arrays, params[None], smooth=False)
-        scores[name] = [axis_episode_log_likelihood(arrays, mean[0], var[0], a)
-                        for a in range(3)]
+    scores = {name: _causal_axis_scores(arrays, cfg, rng)
+              for name, arrays in (("diffuse", plain), ("prior", primed))}
     steps = episode_steps(plain).sum(axis=1)
     axes, report = [], []
     for a in range(3):

@@ -221,6 +221,15 @@ def _predict(fit: tuple[np.ndarray, ...], X: np.ndarray) -> np.ndarray:
     return b + ((X - mu) / sd) @ W.T
 
 
+def _first_rows(episodes: Sequence[Episode], k: int, cols: Sequence[int]
+                ) -> tuple[list[Episode], np.ndarray]:
+    """The episodes whose first ``k`` rows are finite in ``cols``, and (E, C) their means."""
+    usable = [ep for ep in episodes if len(ep) >= k and np.isfinite(ep.features[:k, cols]).all()]
+    X = np.array([ep.features[:k, cols].mean(axis=0) for ep in usable]).reshape(len(usable),
+                                                                              len(cols))
+    return usable, X
+
+
 def _folds(n: int, folds: int) -> np.ndarray:
     """(n,) fold of each episode: dealt round-robin in the given (content-hash) order."""
     return np.arange(n) % max(min(int(folds), n), 2)
@@ -266,8 +275,7 @@ def fit_start_prior(episodes: Sequence[Episode], *, floor_sigma: Sequence[float]
     rows_ok = [k for k in rows_grid if sum(len(ep) >= k for ep in eps) >= MIN_START_PRIOR_EPISODES]
     candidates = []
     for k in rows_ok:
-        usable = [ep for ep in eps if len(ep) >= k and np.isfinite(ep.features[:k, cols]).all()]
-        X = np.array([ep.features[:k, cols].mean(axis=0) for ep in usable])
+        usable, X = _first_rows(eps, k, cols)
         Y, _ = _targets(usable)
         fold = _folds(len(usable), folds)
         for ridge in ridge_grid:
@@ -285,8 +293,7 @@ def fit_start_prior(episodes: Sequence[Episode], *, floor_sigma: Sequence[float]
                                "_var": var, "_ridge": float(ridge)})
     best = max(candidates, key=lambda c: c["heldout_loglik_per_episode"])
     k = best["rows"]
-    usable = [ep for ep in eps if len(ep) >= k and np.isfinite(ep.features[:k, cols]).all()]
-    X = np.array([ep.features[:k, cols].mean(axis=0) for ep in usable])
+    usable, X = _first_rows(eps, k, cols)
     Y, centre = _targets(usable)
     mu, sd, W, b = _fit(X, Y, best["_ridge"])
     b = b.copy()
@@ -318,15 +325,14 @@ def cross_fitted_priors(prior: StartPrior, population: Sequence[Episode],
         left out (no prior).
     """
     k, cols = prior.rows, list(prior.columns)
-    pop = sorted((ep for ep in population if ep.pose is not None and len(ep) >= k
-                  and np.isfinite(ep.features[:k, cols]).all()), key=lambda ep: ep.content_hash)
+    pop, X = _first_rows(sorted((ep for ep in population if ep.pose is not None),
+                                key=lambda ep: ep.content_hash), k, cols)
     index = {ep.content_hash: i for i, ep in enumerate(pop)}
     var = np.asarray(prior.variance, dtype=np.float64)
     out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     fold_fits: dict[int, Any] = {}
     fold = _folds(len(pop), folds) if pop else np.zeros(0, dtype=int)
     if pop:
-        X = np.array([ep.features[:k, cols].mean(axis=0) for ep in pop])
         Y, centre = _targets(pop)
     for ep in episodes:
         if len(ep) < k or not np.isfinite(ep.features[:k, cols]).all():
