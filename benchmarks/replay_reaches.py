@@ -18,8 +18,6 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
-
 
 def goal_indices(args: argparse.Namespace) -> list[int]:
     """The goals to replay: ``--goals-index`` or the misses of ``--misses``."""
@@ -49,52 +47,38 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from hapticpose.control import reach as reach_mod
-    from hapticpose.control.modelset_rollout import ModelSetRolloutModel, native_bf16
-    from hapticpose.control.runner import GoalSampler, run_reach
-    from hapticpose.drivers.sim import SimHand
-    from hapticpose.estimation.models import ModelSet
+    from hapticpose.control.runner import run_reaches
     from hapticpose.estimation.registry import make_estimator
 
     torch.set_num_threads(1)
+    wanted = goal_indices(args)
     cfg = reach_mod.ReachConfig(models=args.models, object_name=args.object, seed=args.seed,
                                 max_steps=args.max_steps)
-    models = ModelSet.load(args.models)
-    gamma = reach_mod.resolve_gamma_mode(cfg.gamma_mode, models, str(args.models))
-    model = ModelSetRolloutModel(models, bf16=native_bf16())
-    episodes, _ = reach_mod.workspace_episodes(cfg, models.manifest)
-    sampler = GoalSampler.from_episodes(episodes)
-    band = reach_mod.feature_band(episodes, quantiles=(args.band_quantile,
-                                                       1.0 - args.band_quantile))
-    estimator = make_estimator(cfg.estimator, models, seed=args.seed)
+    parts = reach_mod.ReachParts.of(cfg, band_quantiles=(args.band_quantile,
+                                                         1.0 - args.band_quantile))
+    estimator = make_estimator(cfg.estimator, parts.models, seed=args.seed)
     changes = {k: v for k, v in (("temperature", args.temperature), ("horizon", args.horizon),
                                  ("noise_fraction", args.noise_fraction)) if v is not None}
-    wanted = goal_indices(args)
-    rng = np.random.default_rng(args.seed)
-    outcomes = []
-    for i in range(max(wanted, default=-1) + 1):
-        hand = SimHand(args.object, seed=args.seed * 1000 + i)
-        try:
-            first = hand.grasp()
-            goal = sampler.sample(np.asarray(hand.true_pose()), rng)   # keeps the goal stream
-            if i not in wanted:
-                continue
-            ctrl = reach_mod.make_controller("mpc-cov", model, hand, seed=args.seed,
-                                             horizon=args.horizon or cfg.horizon,
-                                             gamma_mode=gamma,
-                                             servo_signs=reach_mod.servo_signs(episodes),
-                                             **({"temperature": args.temperature}
-                                                if args.temperature is not None else {}))
-            if args.noise_fraction is not None:
-                ctrl.cfg = dataclasses.replace(ctrl.cfg, noise_fraction=args.noise_fraction)
-            ctrl.set_feature_band(band[0], band[1], cfg.band_weight_mm2)
-            o = run_reach(hand, ctrl, estimator, goal, max_steps=args.max_steps,
-                          use_glance=bool(models.feature_set.glance), first_sample=first)
-            outcomes.append(o)
-            print(f"goal {i}: {o.end} after {len(o.true_pose) - 1} steps, true error "
-                  f"{o.start_error_mm:.2f} → {o.goal_error_mm:.2f} mm "
-                  f"({'reached' if o.success else 'missed'})", flush=True)
-        finally:
-            hand.close()
+
+    def make_ctrl(hand):  # noqa: ANN001, ANN202
+        ctrl = reach_mod.make_controller("mpc-cov", parts.rollout, hand, seed=args.seed,
+                                         horizon=args.horizon or cfg.horizon,
+                                         gamma_mode=parts.gamma_mode, servo_signs=parts.signs,
+                                         **({"temperature": args.temperature}
+                                            if args.temperature is not None else {}))
+        if args.noise_fraction is not None:
+            ctrl.cfg = dataclasses.replace(ctrl.cfg, noise_fraction=args.noise_fraction)
+        ctrl.set_feature_band(parts.band[0], parts.band[1], cfg.band_weight_mm2)
+        return ctrl
+
+    outcomes = run_reaches(lambda i: reach_mod.sim_hand(cfg, i), make_ctrl, estimator,
+                           parts.sampler, max(wanted, default=-1) + 1, seed=args.seed,
+                           max_steps=args.max_steps,
+                           use_glance=bool(parts.models.feature_set.glance), only=set(wanted))
+    for i, o in zip(wanted, outcomes, strict=True):
+        print(f"goal {i}: {o.end} after {len(o.true_pose) - 1} steps, true error "
+              f"{o.start_error_mm:.2f} → {o.goal_error_mm:.2f} mm "
+              f"({'reached' if o.success else 'missed'})")
     ends = {}
     for o in outcomes:
         ends[o.end] = ends.get(o.end, 0) + 1

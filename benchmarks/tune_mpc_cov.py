@@ -34,11 +34,8 @@ def stop_free_runs(models: Path, object_name: str, seed: int, goals: int, gamma:
     import torch
 
     from hapticpose.control import reach as reach_mod
-    from hapticpose.control.modelset_rollout import ModelSetRolloutModel, native_bf16
-    from hapticpose.control.runner import GoalSampler, run_reaches
+    from hapticpose.control.runner import run_reaches
     from hapticpose.control.tuning import NeverDone
-    from hapticpose.drivers.sim import SimHand
-    from hapticpose.estimation.models import ModelSet
     from hapticpose.estimation.registry import make_estimator
 
     torch.set_num_threads(1)
@@ -46,26 +43,23 @@ def stop_free_runs(models: Path, object_name: str, seed: int, goals: int, gamma:
                                 controller="mpc-cov", seed=seed, gamma_mode=gamma,
                                 max_steps=max_steps, workspace_data=data,
                                 **({} if temperature is None else {"temperature": temperature}))
-    ms = ModelSet.load(models)
-    gamma = reach_mod.resolve_gamma_mode(gamma, ms, str(models))   # auto: what reach runs
-    model = ModelSetRolloutModel(ms, bf16=native_bf16() if cfg.bf16 is None else cfg.bf16)
-    episodes, _ = reach_mod.workspace_episodes(cfg, ms.manifest)
-    sampler = GoalSampler.from_episodes(episodes)
-    signs = reach_mod.servo_signs(episodes)
-    band = reach_mod.feature_band(episodes)
-    estimator = make_estimator(cfg.estimator, ms, seed=seed)
+    parts = reach_mod.ReachParts.of(cfg)            # gamma auto: what reach runs
+    band = parts.band
+    estimator = make_estimator(cfg.estimator, parts.models, seed=seed)
 
     def make_ctrl(hand):  # noqa: ANN001, ANN202
-        ctrl = reach_mod.make_controller("mpc-cov", model, hand, seed=seed, samples=cfg.samples,
-                                         horizon=cfg.horizon, tolerance_mm=cfg.tolerance_mm,
-                                         servo_signs=signs, gamma_mode=gamma,
+        ctrl = reach_mod.make_controller("mpc-cov", parts.rollout, hand, seed=seed,
+                                         samples=cfg.samples, horizon=cfg.horizon,
+                                         tolerance_mm=cfg.tolerance_mm, servo_signs=parts.signs,
+                                         gamma_mode=parts.gamma_mode,
                                          temperature=cfg.temperature)
         ctrl.set_feature_band(band[0], band[1], cfg.band_weight_mm2)
         return NeverDone(ctrl)
 
-    return run_reaches(lambda i: SimHand(object_name, seed=seed * 1000 + i), make_ctrl,
-                       estimator, sampler, goals, seed=seed, max_steps=max_steps,
-                       use_glance=bool(ms.feature_set.glance), tolerance_mm=cfg.tolerance_mm)
+    return run_reaches(lambda i: reach_mod.sim_hand(cfg, i), make_ctrl, estimator,
+                       parts.sampler, goals, seed=seed, max_steps=max_steps,
+                       use_glance=bool(parts.models.feature_set.glance),
+                       tolerance_mm=cfg.tolerance_mm)
 
 
 def print_rows(rows: list[dict], top: int = 15) -> None:

@@ -265,6 +265,56 @@ def workspace_episodes(cfg: ReachConfig, manifest: dict) -> tuple[list[Episode],
     return eps, f"{cfg.workspace_episodes} fresh random-action sim episodes"
 
 
+@dataclass(frozen=True)
+class ReachParts:
+    """What a simulated `reach` run is set up with (also the benchmarks that rerun its goals).
+
+    Attributes:
+        models: the loaded `ModelSet`.
+        gamma_mode: the controllers' Γ mode (`resolve_gamma_mode` of ``cfg.gamma_mode``).
+        bf16: whether the rollout networks run in bfloat16.
+        rollout: the set as a `ModelSetRolloutModel`.
+        episodes: the goal workspace's episodes (`workspace_episodes`).
+        source: where they came from.
+        sampler: the goal sampler over them.
+        signs: HS/VS servo signs of the hand's frame (`servo_signs`).
+        band: (low (6,), high (6,)) the load band (`feature_band`).
+    """
+
+    models: Any
+    gamma_mode: str
+    bf16: bool
+    rollout: ModelSetRolloutModel
+    episodes: list[Episode]
+    source: str
+    sampler: GoalSampler
+    signs: tuple[float, float]
+    band: tuple[np.ndarray, np.ndarray]
+
+    @classmethod
+    def of(cls, cfg: ReachConfig, band_quantiles: tuple[float, float] = (0.02, 0.98)
+           ) -> ReachParts:
+        """Load the set and the workspace of ``cfg`` (``band_quantiles``: `feature_band`'s)."""
+        from hapticpose.estimation.models import ModelSet
+
+        models = ModelSet.load(cfg.models)
+        gamma_mode = resolve_gamma_mode(cfg.gamma_mode, models, cfg.models)   # before any I/O
+        bf16 = native_bf16() if cfg.bf16 is None else cfg.bf16
+        rollout = ModelSetRolloutModel(models, bf16=bf16)
+        episodes, source = workspace_episodes(cfg, models.manifest)
+        return cls(models=models, gamma_mode=gamma_mode, bf16=bf16, rollout=rollout,
+                   episodes=episodes, source=source,
+                   sampler=GoalSampler.from_episodes(episodes), signs=servo_signs(episodes),
+                   band=feature_band(episodes, quantiles=band_quantiles))
+
+
+def sim_hand(cfg: ReachConfig, i: int) -> Hand:
+    """The simulated hand of goal ``i`` of a run (seeded ``cfg.seed`` · 1000 + i)."""
+    from hapticpose.drivers.sim import SimHand
+
+    return SimHand(cfg.object_name, seed=cfg.seed * 1000 + i)
+
+
 def reach(cfg: ReachConfig, progress: bool = True,
           on_interrupt: Callable[[dict], None] | None = None
           ) -> tuple[dict, list[ReachOutcome]]:
@@ -276,19 +326,14 @@ def reach(cfg: ReachConfig, progress: bool = True,
     """
     import torch
 
-    from hapticpose.drivers.sim import SimHand
-    from hapticpose.estimation.models import ModelSet
     from hapticpose.estimation.registry import make_estimator
 
     torch.set_num_threads(cfg.threads)
-    models = ModelSet.load(cfg.models)
-    gamma_mode = resolve_gamma_mode(cfg.gamma_mode, models, cfg.models)
-    bf16 = native_bf16() if cfg.bf16 is None else cfg.bf16
-    model = ModelSetRolloutModel(models, bf16=bf16)
-    episodes, source = workspace_episodes(cfg, models.manifest)
-    sampler = GoalSampler.from_episodes(episodes)
+    parts = ReachParts.of(cfg)
+    models, gamma_mode, bf16, model = parts.models, parts.gamma_mode, parts.bf16, parts.rollout
+    episodes, source, sampler, signs, band = (parts.episodes, parts.source, parts.sampler,
+                                              parts.signs, parts.band)
     initial = np.mean([ep.features[0] for ep in episodes], axis=0)
-    signs = servo_signs(episodes)
     if cfg.estimator_process:
         from hapticpose.control.estimator_process import EstimatorProcess
 
@@ -298,9 +343,7 @@ def reach(cfg: ReachConfig, progress: bool = True,
     use_glance = bool(models.feature_set.glance)
 
     def make_hand(i: int) -> Hand:
-        return SimHand(cfg.object_name, seed=cfg.seed * 1000 + i)
-
-    band = feature_band(episodes)
+        return sim_hand(cfg, i)
 
     def make_ctrl(hand: Hand) -> Controller:
         ctrl = make_controller(cfg.controller, model, hand, seed=cfg.seed,

@@ -19,7 +19,7 @@ start is used only to place the goal, never by a haptic controller.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -361,11 +361,14 @@ def run_reaches(make_hand: Callable[[int], Hand], make_controller: Callable[[Han
                 estimator, sampler: GoalSampler, goals: int, *, seed: int = 0,
                 max_steps: int = 150, use_glance: bool = False, tolerance_mm: float = 4.0,
                 progress: Callable[[int], None] | None = None,
-                outcomes: list[ReachOutcome] | None = None) -> list[ReachOutcome]:
+                outcomes: list[ReachOutcome] | None = None,
+                only: Collection[int] | None = None) -> list[ReachOutcome]:
     """``goals`` reaches, each on a fresh hand from ``make_hand(i)`` (seeded per reach).
 
     ``outcomes``: a list the finished reaches are appended to as they end (so a caller keeps
-    them when a later reach is interrupted); returned.
+    them when a later reach is interrupted); returned. ``only``: run just these goal indices;
+    the others are grasped and their goals drawn all the same, so every goal and hand is the
+    one of the full run (a run's misses replayed).
     """
     rng = np.random.default_rng(seed)
     outcomes = [] if outcomes is None else outcomes
@@ -377,6 +380,8 @@ def run_reaches(make_hand: Callable[[int], Hand], make_controller: Callable[[Han
             if start is None:
                 raise ReachError(f"{type(hand).__name__} has no true pose")
             goal = sampler.sample(np.asarray(start), rng)
+            if only is not None and i not in only:
+                continue
             controller = make_controller(hand)
             outcomes.append(run_reach(hand, controller, estimator, goal, max_steps=max_steps,
                                       use_glance=use_glance, tolerance_mm=tolerance_mm,

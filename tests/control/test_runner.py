@@ -133,3 +133,27 @@ def test_reach_records_its_feature_rows_and_the_time_at_the_load_band():
     assert [r["load_band_share"] for r in js["reaches"]] == [1.0, 0.0]
     assert js["budget_at_load_band"] == 1
     assert "budget_at_load_band" not in summarize_outcomes("mpc-cov", [stuck])
+
+
+def test_only_some_goals_replays_those_goals_of_the_full_run():
+    """Goals outside ``only`` are still drawn, so each replayed goal and hand is the full run's."""
+    from hapticpose.control.haptic_servo import HapticServo, ServoConfig
+    from hapticpose.control.runner import run_reaches
+    from hapticpose.drivers.base import Hand
+
+    eps = [_episode(i, np.column_stack([np.linspace(0, 12, 40), np.linspace(0, 4 * i, 40)]))
+           for i in range(4)]
+    sampler = GoalSampler.from_episodes(eps, goal_min_mm=6.0, goal_max_mm=15.0, min_episodes=1)
+
+    def run(**kw):
+        return run_reaches(lambda i: ToyHand(start_mm=(0.0, i), noise_mm=0.2, seed=i),
+                           lambda hand: HapticServo(ServoConfig(), Hand.action_low,
+                                                    Hand.action_high),
+                           ToyFilter(), sampler, 5, seed=3, max_steps=40, **kw)
+
+    full, some = run(), run(only={1, 3})
+    assert len(some) == 2
+    for got, want in zip(some, (full[1], full[3]), strict=True):
+        np.testing.assert_array_equal(got.goal_mm, want.goal_mm)
+        np.testing.assert_array_equal(got.true_pose, want.true_pose)
+    assert not np.array_equal(full[1].goal_mm, full[0].goal_mm)
